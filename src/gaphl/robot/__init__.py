@@ -1,0 +1,1 @@
+"""The Oli-class 31-DoF humanoid: MJCF model and its constants."""
