@@ -1,0 +1,17 @@
+"""Test-session setup: JAX persistent compilation cache outside the repo, CPU-only, quiet logs.
+
+MJX jit compiles cost 30-60 s each on a CI CPU; the persistent cache makes re-runs cheap and the
+session-scoped fixtures in the test modules make each env compile once per session.
+"""
+
+import os
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.expanduser("~/.cache/gaphl/jax_cache"))
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+
+import jax  # noqa: E402
+
+jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
