@@ -1,0 +1,115 @@
+"""The success criterion on hand-made trajectories, and confidence intervals on known counts."""
+
+import numpy as np
+import pytest
+
+from gaphl import evaluation as ev
+
+J = 3
+RANGE = np.array([[-1.0, 1.0]] * J)
+TAU_LIMIT = np.array([50.0] * J)
+
+
+def _traj(t=100, speed_m_per_step=0.02):
+    """A clean walk along +x: 0.02 m per 20 ms step = 1 m/s, upright, 0.9 m above the terrain."""
+    x = np.arange(t) * speed_m_per_step
+    return dict(
+        base_pos_m=np.stack([x, np.zeros(t), np.full(t, 0.9)], -1)[None],
+        base_height_above_terrain_m=np.full((1, t), 0.9),
+        projected_gravity=np.tile([0.0, 0.0, -1.0], (1, t, 1)),
+        body_clearance_m=np.full((1, t), 0.3),
+        joint_pos_rad=np.zeros((1, t, J)),
+        joint_range_rad=RANGE,
+        demanded_torque_nm=np.zeros((1, t, J)),
+        torque_limit_nm=TAU_LIMIT,
+        direction_xy=np.array([1.0, 0.0]),
+    )
+
+
+def _judge(traj, **kw):
+    return ev.judge_rollouts(**traj, criteria=ev.SuccessCriteria(distance_m=1.0, **kw))
+
+
+def test_clean_pass_reaches_goal_at_the_right_step():
+    out = _judge(_traj())
+    assert out["success"][0] and out["reason"][0] == ev.SUCCESS
+    assert out["steps_to_goal"][0] == 50  # 50 * 0.02 m = 1.0 m
+
+
+def test_backward_walk_counts_distance_along_the_command():
+    tr = _traj()
+    tr["base_pos_m"] = tr["base_pos_m"] * np.array([-1.0, 1.0, 1.0])
+    assert not _judge(tr)["success"][0]  # walking backward with a forward command
+    tr["direction_xy"] = np.array([-1.0, 0.0])
+    assert _judge(tr)["success"][0]
+
+
+def test_fall_before_goal_fails_with_reason_fall():
+    tr = _traj()
+    tr["base_height_above_terrain_m"][0, 30:] = 0.3
+    out = _judge(tr)
+    assert not out["success"][0] and out["reason"][0] == ev.FALL
+    assert out["distance_m"][0] == pytest.approx(30 * 0.02)
+
+
+def test_tilt_is_a_fall():
+    tr = _traj()
+    angle = 1.2  # rad > 1.0
+    tr["projected_gravity"][0, 20:] = [np.sin(angle), 0.0, -np.cos(angle)]
+    assert _judge(tr)["reason"][0] == ev.FALL
+    assert ev.tilt_from_projected_gravity(np.array([np.sin(angle), 0.0, -np.cos(angle)])) == pytest.approx(angle)
+
+
+def test_knee_hitting_a_step_is_body_contact():
+    tr = _traj()
+    tr["body_clearance_m"][0, 25] = -0.01  # knee 1 cm into a stair nosing for one step
+    out = _judge(tr)
+    assert out["reason"][0] == ev.BODY_CONTACT and not out["success"][0]
+
+
+def test_events_after_the_goal_do_not_count():
+    tr = _traj()
+    tr["base_height_above_terrain_m"][0, 60:] = 0.1  # falls after reaching 1 m at step 50
+    assert _judge(tr)["success"][0]
+
+
+def test_joint_limit_margin():
+    tr = _traj()
+    tr["joint_pos_rad"][0, 10, 1] = 1.04  # within the 0.05 margin
+    assert _judge(tr)["success"][0]
+    tr["joint_pos_rad"][0, 10, 1] = 1.06
+    assert _judge(tr)["reason"][0] == ev.JOINT_LIMIT
+
+
+def test_sustained_torque_saturation_only():
+    tr = _traj()
+    tr["demanded_torque_nm"][0, 10:35, 0] = 60.0  # 25 steps = 0.5 s: allowed (not more than 0.5 s)
+    assert _judge(tr)["success"][0]
+    tr["demanded_torque_nm"][0, 10:36, 0] = 60.0  # 26 steps: violation at step 35
+    out = _judge(tr)
+    assert out["reason"][0] == ev.TORQUE_LIMIT
+
+
+def test_timeout_when_too_slow():
+    out = _judge(_traj(speed_m_per_step=0.005))
+    assert out["reason"][0] == ev.TIMEOUT and out["distance_m"][0] == pytest.approx(99 * 0.005)
+
+
+def test_longest_run():
+    m = np.array([[1, 1, 0, 1, 1, 1, 0], [0, 0, 0, 0, 0, 0, 0]], dtype=bool)
+    assert ev.longest_run(m).tolist() == [3, 0]
+
+
+@pytest.mark.parametrize(
+    "k,n,low,high",
+    [(8, 10, 0.4902, 0.9433), (0, 10, 0.0, 0.2775), (10, 10, 0.7225, 1.0), (128, 256, 0.4392, 0.5608)],
+)
+def test_wilson_interval_known_counts(k, n, low, high):
+    lo, hi = ev.wilson_interval(k, n)
+    assert lo == pytest.approx(low, abs=1e-4) and hi == pytest.approx(high, abs=1e-4)
+
+
+def test_summarize_counts_reasons():
+    s = ev.summarize(np.array([True, False, False, True]), np.array([0, 1, 5, 0]))
+    assert s["n"] == 4 and s["successes"] == 2 and s["ratio"] == 0.5
+    assert s["reasons"]["fall"] == 1 and s["reasons"]["timeout"] == 1 and s["reasons"]["success"] == 2
