@@ -1,0 +1,67 @@
+# gaphl pipeline: five cached stages (run with `make reproduce`, inspect with `make status`).
+# Runner: src/gaphl/pipeline.py. Contract: docs/architecture.md, "Stages and the runner".
+#
+# params:   one group per stage; each key is a leaf field name of that stage's `Args` dataclass and is
+#           passed as `--<key-in-kebab-case> <value>`. Values here are the defaults of the `paper` scale
+#           unless a profile overrides them. Each stage's author owns its group (targeted edits only).
+# stages:   cmd (`python` = the runner's interpreter), deps (files/dirs + upstream `<stage>/<out>`),
+#           params (group names or dotted `group.leaf` keys), outs (names under the stage's --out-dir).
+# profiles: dotted-key overrides; `smoke` = minutes on a CPU, `gpu` = a quick GPU run, `paper` = the
+#           paper's scale. `--profile auto` picks paper on a GPU and smoke otherwise.
+
+params:
+  train:    # stage 01_train_teacher_student (owner: stage 01 author fills in its Args leaves)
+    seed: 0
+    num_envs: 4096          # paper: 4096 parallel environments
+  collect:  # stage 02_collect_depth (owner: stage 02 author)
+    seed: 0
+    num_envs: 100           # paper: 100 parallel environments, 10,000 frames at 10 Hz
+  unet:     # stage 03_train_unet (owner: stage 03 author)
+    seed: 0
+  eval:     # stage 04_eval_sim (owner: stage 04 author)
+    seed: 0
+  export:   # stage 05_export_deploy (owner: stage 05 author)
+    seed: 0
+
+stages:
+  01_train_teacher_student:
+    desc: S-TS PPO (teacher, student, shared head) plus the baselines -> self-describing policy folders
+    cmd: python stages/01_train_teacher_student.py
+    deps: [stages/01_train_teacher_student.py, src/gaphl]
+    params: [train]
+    outs: [policies, curves]
+  02_collect_depth:
+    desc: roll out the trained policy with the under-base depth camera -> depth / height-map MCAP dataset
+    cmd: python stages/02_collect_depth.py
+    deps: [stages/02_collect_depth.py, src/gaphl, 01_train_teacher_student/policies]
+    params: [collect]
+    outs: [dataset]
+  03_train_unet:
+    desc: train the height + edge U-Net on the depth dataset -> self-describing U-Net folders and a report
+    cmd: python stages/03_train_unet.py
+    deps: [stages/03_train_unet.py, src/gaphl, 02_collect_depth/dataset]
+    params: [unet]
+    outs: [unet, report]
+  04_eval_sim:
+    desc: success rates / terrain levels of every policy in sim, with the ground-truth and U-Net height maps
+    cmd: python stages/04_eval_sim.py
+    deps: [stages/04_eval_sim.py, src/gaphl, 01_train_teacher_student/policies, 03_train_unet/unet]
+    params: [eval]
+    outs: [eval]
+  05_export_deploy:
+    desc: ONNX export of policy + U-Net, deploy.json, checksums, sim-to-sim check of the numpy runtime
+    cmd: python stages/05_export_deploy.py
+    deps: [stages/05_export_deploy.py, src/gaphl, 01_train_teacher_student/policies, 03_train_unet/unet]
+    params: [export]
+    outs: [deploy]
+
+profiles:
+  smoke:    # a few minutes on a 2-core CPU: proves every stage runs end to end, no claim of results
+    train.num_envs: 8
+    collect.num_envs: 2
+  gpu:      # a quick run on one GPU (tens of minutes): curves should move, not paper numbers
+    train.num_envs: 1024
+    collect.num_envs: 32
+  paper:    # the paper's scale (Sec. IV): the values under params are already paper-scale
+    train.num_envs: 4096
+    collect.num_envs: 100

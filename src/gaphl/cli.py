@@ -1,0 +1,97 @@
+"""Stage command lines: a params dict -> tyro argv, and the stage's resolved Args -> JSON.
+
+The runner (``gaphl.pipeline``) resolves each stage's params from ``pipeline.yaml`` into a flat dict of
+``{leaf_field_name: value}`` and calls the stage as ``<cmd> --out-dir <dir> <params_to_argv(params)>``.
+The argv follows tyro's conventions for a frozen ``Args`` dataclass:
+
+| value            | argv                                   |
+| ---------------- | -------------------------------------- |
+| ``True``/``False`` | ``--flag`` / ``--no-flag``            |
+| int, float, str  | ``--name value`` (floats as ``repr``)  |
+| list / tuple     | ``--name v1 v2 v3`` (space-separated)  |
+| ``None``         | omitted (the dataclass default applies) |
+
+Field names are converted to kebab case (``num_envs`` -> ``--num-envs``), as tyro does by default.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import pathlib
+from collections.abc import Mapping
+from typing import Any
+
+
+def flag_name(field_name: str) -> str:
+    """``num_envs`` -> ``--num-envs`` (tyro's default kebab-case flag for a dataclass field)."""
+    if not field_name or not field_name.replace("_", "a").replace("-", "a").isalnum():
+        raise ValueError(f"not a valid Args field name: {field_name!r}")
+    return "--" + field_name.replace("_", "-")
+
+
+def _scalar_to_str(name: str, value: Any) -> str:
+    if isinstance(value, bool):
+        raise ValueError(f"param {name!r}: a bool inside a list cannot be passed to tyro; use a scalar bool")
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            raise ValueError(f"param {name!r}: non-finite float {value!r}")
+        return repr(value)
+    if isinstance(value, int | str):
+        return str(value)
+    if isinstance(value, os.PathLike):
+        return os.fspath(value)
+    raise ValueError(
+        f"param {name!r}: unsupported value type {type(value).__name__} ({value!r}); "
+        "params must be bool, int, float, str, a list of those, or null"
+    )
+
+
+def params_to_argv(params: Mapping[str, Any]) -> list[str]:
+    """Flat params dict -> argv list for a tyro-parsed Args dataclass (see the module table).
+
+    Keys keep their order. Raises ``ValueError`` naming the key for nested dicts, NaN/inf and other
+    values tyro cannot parse.
+    """
+    argv: list[str] = []
+    for name, value in params.items():
+        flag = flag_name(name)
+        if value is None:
+            continue
+        if isinstance(value, bool):
+            argv.append(flag if value else "--no-" + flag[2:])
+        elif isinstance(value, list | tuple):
+            argv.append(flag)
+            argv.extend(_scalar_to_str(name, v) for v in value)
+        elif isinstance(value, Mapping):
+            raise ValueError(f"param {name!r}: nested mappings are not supported; use flat leaf names")
+        else:
+            argv.extend([flag, _scalar_to_str(name, value)])
+    return argv
+
+
+def to_jsonable(obj: Any) -> Any:
+    """Dataclasses, paths, tuples and numpy scalars/arrays -> plain JSON types (recursively)."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: to_jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, Mapping):
+        return {str(k): to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [to_jsonable(v) for v in obj]
+    if isinstance(obj, os.PathLike):
+        return os.fspath(obj)
+    if hasattr(obj, "tolist"):  # numpy / jax arrays and scalars
+        return obj.tolist()
+    return obj
+
+
+def write_json(path: str | os.PathLike, obj: Any) -> pathlib.Path:
+    """Write ``to_jsonable(obj)`` as indented JSON to ``path`` atomically (temp file + rename)."""
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(to_jsonable(obj), indent=2, sort_keys=False) + "\n")
+    os.replace(tmp, path)
+    return path

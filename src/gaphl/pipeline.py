@@ -1,0 +1,827 @@
+"""The cached stage runner: ``python -m gaphl.pipeline run|status|clean`` (DVC-like semantics).
+
+``pipeline.yaml`` (next to this repo's ``src/``) declares
+
+- ``params:``   groups of stage settings, ``{group: {leaf_field_name: value}}``;
+- ``stages:``   per stage ``cmd``, ``deps`` (files/dirs, and upstream outputs written ``<stage>/<out>``),
+                ``params`` (group names or dotted ``group.leaf`` keys) and ``outs`` (output names);
+- ``profiles:`` ``{profile: {"group.leaf": value}}`` overrides (``smoke``, ``gpu``, ``paper``).
+
+A stage is called as ``<cmd> --out-dir <tmp> --<leaf> <value>... --<upstream-out>-dir <path>...`` with
+``python`` in ``cmd`` replaced by the running interpreter (``sys.executable``), cwd = the repo root.
+
+Cache key: sha256 of the JSON of the *key parts*: ``cmd``, ``script`` (hash of the stage's script),
+``deps`` (hash of every other file/dir dep, e.g. ``src/gaphl``), ``params`` (resolved values),
+``upstream`` (sha256 of each upstream output, from its verified manifest) and ``versions``
+(python, jax, jaxlib, mujoco, mujoco-mjx, brax, flax). Device, host, wall time and git SHA are recorded in
+the manifest but are not part of the key (the same code on CPU and GPU shares a key within a profile).
+
+Layout: ``artifacts/<profile>/<stage>/<key>/{<outs>..., manifest.json, params.json, stage.log}`` and
+``artifacts/<profile>/<stage>/latest`` -> ``<key>`` (a relative symlink, replaced atomically) pointing
+at the last good artifact. A stage runs into ``.tmp-<key>-<pid>/`` and is renamed to ``<key>/`` only
+when it exits 0 and wrote every declared output; otherwise (a crash, Ctrl-C, a missing output) the temp
+dir is removed and ``latest`` keeps pointing at the previous good artifact.
+
+Output verification: the manifest records, per output file, its size, mtime and sha256.
+``run`` re-hashes every file of an artifact fully (streaming sha256, ~1 GB/s) before trusting it as a
+cache hit or as an upstream input; ``status`` is cheaper: it re-hashes only files whose size or mtime
+changed since the manifest was written (a same-size, same-mtime in-place edit is caught by ``run``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import hashlib
+import importlib.metadata
+import json
+import os
+import pathlib
+import platform
+import shlex
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import yaml
+
+from gaphl.cli import flag_name, params_to_argv, to_jsonable
+
+PROFILES = ("smoke", "gpu", "paper")
+TOP_LEVEL_KEYS = ("params", "stages", "profiles")
+STAGE_KEYS = ("cmd", "deps", "params", "outs", "desc")
+VERSIONED_PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "brax", "flax")
+MANIFEST_NAME = "manifest.json"
+PARAMS_NAME = "params.json"
+LOG_NAME = "stage.log"
+LATEST_NAME = "latest"
+FAILED_LOG_NAME = "failed.log"  # stage.log of the last failed run, next to the artifacts
+HASH_CHUNK_BYTES = 1 << 20
+_CACHE: dict[str, Any] = {}  # per-process: library versions, device info
+
+
+class PipelineError(Exception):
+    """A problem with pipeline.yaml, an artifact or a stage run; the message names it and the fix."""
+
+
+# ----------------------------------------------------------------------------------------------------
+# pipeline.yaml
+# ----------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Stage:
+    """One stage of pipeline.yaml.
+
+    ``deps`` are paths relative to the root; ``upstream`` holds the ``(stage, out)`` pairs among them.
+    ``script`` is the ``.py`` file named in ``cmd`` (relative to the root), or None for a non-Python cmd.
+    """
+
+    name: str
+    cmd: str
+    deps: tuple[str, ...]
+    params: tuple[str, ...]
+    outs: tuple[str, ...]
+    upstream: tuple[tuple[str, str], ...]
+    script: str | None
+    line: int
+
+
+@dataclasses.dataclass(frozen=True)
+class Pipeline:
+    """A validated pipeline.yaml: stages in topological order (upstream first)."""
+
+    path: pathlib.Path
+    root: pathlib.Path
+    params: Mapping[str, Mapping[str, Any]]
+    stages: tuple[Stage, ...]
+    profiles: Mapping[str, Mapping[str, Any]]
+
+    def stage(self, name: str) -> Stage:
+        for stage in self.stages:
+            if stage.name == name:
+                return stage
+        raise PipelineError(f"no stage named {name!r} in {self.path}; stages: {[s.name for s in self.stages]}")
+
+
+def _key_lines(node: yaml.Node, prefix: tuple[str, ...] = ()) -> dict[tuple[str, ...], int]:
+    """1-based line of every mapping key in a composed YAML tree, keyed by its path of keys."""
+    lines: dict[tuple[str, ...], int] = {}
+    if isinstance(node, yaml.MappingNode):
+        for key_node, value_node in node.value:
+            path = (*prefix, str(key_node.value))
+            lines[path] = key_node.start_mark.line + 1
+            lines.update(_key_lines(value_node, path))
+    elif isinstance(node, yaml.SequenceNode):
+        for index, item in enumerate(node.value):
+            path = (*prefix, str(index))
+            lines[path] = item.start_mark.line + 1
+            lines.update(_key_lines(item, path))
+    return lines
+
+
+def _script_of(cmd: str) -> str | None:
+    """The first ``*.py`` token of a command (the stage script), or None."""
+    for token in shlex.split(cmd):
+        if token.endswith(".py"):
+            return token
+    return None
+
+
+def load_pipeline(path: str | os.PathLike) -> Pipeline:
+    """Parse and validate pipeline.yaml; raise ``PipelineError`` naming the problem, key and line."""
+    path = pathlib.Path(path).resolve()
+    if not path.is_file():
+        raise PipelineError(f"{path}: pipeline file not found (run from the repo root or pass --file)")
+    text = path.read_text()
+    try:
+        node = yaml.compose(text)
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        raise PipelineError(f"{path}: not valid YAML: {err}") from err
+    lines = _key_lines(node) if node is not None else {}
+
+    def fail(message: str, *key_path: str) -> PipelineError:
+        line = None
+        for n in range(len(key_path), 0, -1):
+            if tuple(key_path[:n]) in lines:
+                line = lines[tuple(key_path[:n])]
+                break
+        where = f"{path}:{line}" if line is not None else str(path)
+        return PipelineError(f"{where}: {message}")
+
+    if not isinstance(data, dict):
+        raise fail("top level must be a mapping with keys params, stages, profiles")
+    for key in data:
+        if key not in TOP_LEVEL_KEYS:
+            raise fail(f"unknown top-level key {key!r} (allowed: {', '.join(TOP_LEVEL_KEYS)})", str(key))
+    params_raw = data.get("params") or {}
+    stages_raw = data.get("stages") or {}
+    profiles_raw = data.get("profiles") or {}
+    if not isinstance(params_raw, dict):
+        raise fail("'params' must map group names to {leaf: value} mappings", "params")
+    for group, leaves in params_raw.items():
+        if not isinstance(leaves, dict | type(None)):
+            raise fail(f"params group {group!r} must be a mapping of leaf names to values", "params", group)
+        for leaf, value in (leaves or {}).items():
+            if isinstance(value, dict):
+                raise fail(f"param {group}.{leaf}: nested mappings are not supported", "params", group, leaf)
+    params = {str(g): dict(leaves or {}) for g, leaves in params_raw.items()}
+
+    if not isinstance(stages_raw, dict) or not stages_raw:
+        raise fail("'stages' must be a non-empty mapping of stage names", "stages")
+    stage_names = [str(s) for s in stages_raw]
+    raw_stages: dict[str, Stage] = {}
+    for name, spec in stages_raw.items():
+        name = str(name)
+        at = ("stages", name)
+        if not isinstance(spec, dict):
+            raise fail(f"stage {name!r} must be a mapping with cmd, deps, params, outs", *at)
+        for key in spec:
+            if key not in STAGE_KEYS:
+                raise fail(f"stage {name!r}: unknown key {key!r} (allowed: {', '.join(STAGE_KEYS)})", *at, key)
+        cmd = spec.get("cmd")
+        if not isinstance(cmd, str) or not cmd.strip():
+            raise fail(f"stage {name!r}: 'cmd' must be a non-empty string", *at, "cmd")
+        lists = {}
+        for key in ("deps", "params", "outs"):
+            value = spec.get(key) or []
+            if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+                raise fail(f"stage {name!r}: {key!r} must be a list of strings", *at, key)
+            lists[key] = tuple(value)
+        if not lists["outs"]:
+            raise fail(f"stage {name!r}: declares no 'outs'", *at)
+        for i, out in enumerate(lists["outs"]):
+            if "/" in out or out in (MANIFEST_NAME, PARAMS_NAME, LOG_NAME) or out.startswith("."):
+                raise fail(f"stage {name!r}: output name {out!r} must be a plain name, not a path or "
+                           f"a reserved file", *at, "outs", str(i))
+        seen_leaves: dict[str, str] = {}
+        for i, ref in enumerate(lists["params"]):
+            group, _, leaf = ref.partition(".")
+            if group not in params:
+                raise fail(f"stage {name!r}: param {ref!r} names unknown group {group!r} "
+                           f"(groups under params: {sorted(params)})", *at, "params", str(i))
+            leaves = [leaf] if leaf else list(params[group])
+            if leaf and leaf not in params[group]:
+                raise fail(f"stage {name!r}: unknown param {ref!r} (params.{group} has "
+                           f"{sorted(params[group])})", *at, "params", str(i))
+            for leaf_name in leaves:
+                if leaf_name in seen_leaves and seen_leaves[leaf_name] != group:
+                    raise fail(f"stage {name!r}: leaf name {leaf_name!r} comes from both "
+                               f"{seen_leaves[leaf_name]!r} and {group!r}; argv would be ambiguous",
+                               *at, "params", str(i))
+                seen_leaves[leaf_name] = group
+        upstream = []
+        for i, dep in enumerate(lists["deps"]):
+            head, _, out = dep.partition("/")
+            if head in stage_names:
+                up_spec = stages_raw[head] if isinstance(stages_raw[head], dict) else {}
+                if not out or out not in (up_spec.get("outs") or []):
+                    raise fail(f"stage {name!r}: dep {dep!r} names an output that stage {head!r} does not "
+                               f"declare (its outs: {up_spec.get('outs') or []})", *at, "deps", str(i))
+                if head == name:
+                    raise fail(f"stage {name!r} depends on its own output {dep!r}", *at, "deps", str(i))
+                upstream.append((head, out))
+            elif pathlib.PurePosixPath(dep).is_absolute() or ".." in pathlib.PurePosixPath(dep).parts:
+                raise fail(f"stage {name!r}: dep {dep!r} must be a path inside the repo", *at, "deps", str(i))
+        up_outs = [out for _, out in upstream]
+        if len(set(up_outs)) != len(up_outs):
+            raise fail(f"stage {name!r}: two upstream outputs share a name {up_outs}; --<out>-dir would clash",
+                       *at, "deps")
+        script = _script_of(cmd)
+        if script is not None and script not in lists["deps"]:
+            raise fail(f"stage {name!r}: its script {script!r} must be listed in its deps", *at, "deps")
+        raw_stages[name] = Stage(name=name, cmd=cmd, deps=lists["deps"], params=lists["params"],
+                                 outs=lists["outs"], upstream=tuple(upstream), script=script,
+                                 line=lines.get(at, 0))
+
+    # Topological order (upstream first), stable in declaration order; report a cycle by its path.
+    ordered: list[Stage] = []
+    state: dict[str, str] = {}
+
+    def visit(name: str, trail: list[str]) -> None:
+        if state.get(name) == "done":
+            return
+        if state.get(name) == "visiting":
+            cycle = trail[trail.index(name):] + [name]
+            raise fail(f"dependency cycle: {' -> '.join(cycle)}", "stages", name)
+        state[name] = "visiting"
+        for up, _ in raw_stages[name].upstream:
+            visit(up, [*trail, name])
+        state[name] = "done"
+        ordered.append(raw_stages[name])
+
+    for name in stage_names:
+        visit(name, [])
+
+    if not isinstance(profiles_raw, dict):
+        raise fail("'profiles' must map profile names to {group.leaf: value} overrides", "profiles")
+    profiles: dict[str, dict[str, Any]] = {}
+    for profile, overrides in profiles_raw.items():
+        profile = str(profile)
+        if profile == "auto":
+            raise fail("'auto' is reserved (it picks paper or smoke from the JAX platform)", "profiles", profile)
+        if not isinstance(overrides, dict | type(None)):
+            raise fail(f"profile {profile!r} must be a mapping of dotted keys to values", "profiles", profile)
+        for key, value in (overrides or {}).items():
+            group, _, leaf = str(key).partition(".")
+            if group not in params or leaf not in params[group]:
+                raise fail(f"profile {profile!r}: unknown param {key!r} (declare it under params.{group} "
+                           "first)", "profiles", profile, str(key))
+            default = params[group][leaf]
+            if not _same_kind(default, value):
+                raise fail(f"profile {profile!r}: {key} = {value!r} ({type(value).__name__}) does not match "
+                           f"the type of params.{key} = {default!r} ({type(default).__name__})",
+                           "profiles", profile, str(key))
+        profiles[profile] = dict(overrides or {})
+    return Pipeline(path=path, root=path.parent, params=params, stages=tuple(ordered), profiles=profiles)
+
+
+def _same_kind(default: Any, value: Any) -> bool:
+    """Whether a profile override is type-compatible with the default (ints may override floats; null
+    matches anything)."""
+    if default is None or value is None:
+        return True
+    if isinstance(default, bool) or isinstance(value, bool):
+        return isinstance(default, bool) and isinstance(value, bool)
+    if isinstance(default, float):
+        return isinstance(value, int | float)
+    return isinstance(value, type(default))
+
+
+def resolve_params(pipeline: Pipeline, stage: Stage, profile: str) -> dict[str, Any]:
+    """The stage's ``{leaf: value}`` after applying the profile's overrides, in declaration order."""
+    if profile not in pipeline.profiles:
+        raise PipelineError(f"unknown profile {profile!r}; {pipeline.path} defines {sorted(pipeline.profiles)}")
+    overrides = pipeline.profiles[profile]
+    resolved: dict[str, Any] = {}
+    for ref in stage.params:
+        group, _, leaf = ref.partition(".")
+        for leaf_name in [leaf] if leaf else list(pipeline.params[group]):
+            resolved[leaf_name] = overrides.get(f"{group}.{leaf_name}", pipeline.params[group][leaf_name])
+    return resolved
+
+
+# ----------------------------------------------------------------------------------------------------
+# hashing
+# ----------------------------------------------------------------------------------------------------
+
+
+def sha256_file(path: pathlib.Path) -> str:
+    """Streaming sha256 of a file (1 MiB chunks)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(HASH_CHUNK_BYTES):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def _walk_files(path: pathlib.Path) -> list[pathlib.Path]:
+    """Files under a dir, sorted, skipping caches (``__pycache__``, ``*.pyc``, ``*.egg-info``)."""
+    files = []
+    for p in sorted(path.rglob("*")):
+        rel = p.relative_to(path).parts
+        if any(part == "__pycache__" or part.endswith(".egg-info") for part in rel) or p.suffix == ".pyc":
+            continue
+        if p.is_file():
+            files.append(p)
+    return files
+
+
+def file_records(path: pathlib.Path) -> dict[str, dict[str, Any]]:
+    """``{relative posix path: {size, mtime_ns, sha256}}`` for a file ("" key) or every file of a dir."""
+    files = [path] if path.is_file() else _walk_files(path)
+    records = {}
+    for f in files:
+        stat = f.stat()
+        rel = "" if f == path else f.relative_to(path).as_posix()
+        records[rel] = {"size": stat.st_size, "mtime_ns": stat.st_mtime_ns, "sha256": sha256_file(f)}
+    return records
+
+
+def tree_hash(records: Mapping[str, Mapping[str, Any]]) -> str:
+    """One sha256 over the (path, content hash) pairs of ``file_records`` (sizes/mtimes excluded)."""
+    digest = hashlib.sha256()
+    for rel in sorted(records):
+        digest.update(f"{rel}\0{records[rel]['sha256']}\n".encode())
+    return digest.hexdigest()
+
+
+def dep_hash(root: pathlib.Path, dep: str) -> str | None:
+    """Content hash of a file or dir dep, or None if it does not exist."""
+    path = root / dep
+    if not path.exists():
+        return None
+    return tree_hash(file_records(path))
+
+
+# ----------------------------------------------------------------------------------------------------
+# key parts, artifacts, verification
+# ----------------------------------------------------------------------------------------------------
+
+
+def library_versions() -> dict[str, str]:
+    """Installed versions of python and ``VERSIONED_PACKAGES`` (``"absent"`` if not installed)."""
+    if "_versions" not in _CACHE:
+        versions = {"python": platform.python_version()}
+        for package in VERSIONED_PACKAGES:
+            try:
+                versions[package] = importlib.metadata.version(package)
+            except importlib.metadata.PackageNotFoundError:
+                versions[package] = "absent"
+        _CACHE["_versions"] = versions
+    return dict(_CACHE["_versions"])
+
+
+def key_of(parts: Mapping[str, Any]) -> str:
+    """The cache key: first 16 hex digits of sha256 over the canonical JSON of the key parts."""
+    blob = json.dumps(to_jsonable(parts), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def diff_parts(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
+    """Dotted names of the key parts that differ (``params.num_envs``, ``script``, ``upstream.policies``)."""
+    changed = []
+    for part in sorted(set(old) | set(new)):
+        a, b = old.get(part), new.get(part)
+        if isinstance(a, dict) and isinstance(b, dict):
+            changed += [f"{part}.{k}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+        elif a != b:
+            changed.append(part)
+    return changed
+
+
+def stage_dir(artifacts: pathlib.Path, profile: str, stage: str) -> pathlib.Path:
+    return artifacts / profile / stage
+
+
+def read_manifest(artifact: pathlib.Path) -> dict[str, Any]:
+    """Load ``<artifact>/manifest.json``; ``PipelineError`` naming the file if missing or corrupt."""
+    path = artifact / MANIFEST_NAME
+    try:
+        manifest = json.loads(path.read_text())
+    except FileNotFoundError as err:
+        raise PipelineError(f"{path}: missing; the artifact is incomplete (it will be rebuilt)") from err
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise PipelineError(f"{path}: corrupt JSON ({err}); the artifact will be rebuilt") from err
+    if not isinstance(manifest, dict) or not {"key", "key_parts", "outputs"} <= set(manifest):
+        raise PipelineError(f"{path}: missing key/key_parts/outputs; the artifact will be rebuilt")
+    return manifest
+
+
+def verify_artifact(artifact: pathlib.Path, manifest: Mapping[str, Any], full: bool) -> str | None:
+    """None if every declared output matches the manifest, else a message saying what differs.
+
+    ``full=True`` re-hashes every file; ``full=False`` re-hashes only files whose size or mtime changed.
+    """
+    for out, record in manifest["outputs"].items():
+        out_path = artifact / out
+        if not out_path.exists():
+            return f"output {out!r} is missing ({out_path})"
+        files = [out_path] if out_path.is_file() else _walk_files(out_path)
+        current = {("" if f == out_path else f.relative_to(out_path).as_posix()): f for f in files}
+        expected = record["files"]
+        if set(current) != set(expected):
+            extra, gone = sorted(set(current) - set(expected)), sorted(set(expected) - set(current))
+            return f"output {out!r} has different files (added {extra[:3]}, removed {gone[:3]})"
+        for rel, f in current.items():
+            want = expected[rel]
+            stat = f.stat()
+            if stat.st_size != want["size"]:
+                return f"output {out!r}: {f} has size {stat.st_size}, manifest says {want['size']}"
+            if (full or stat.st_mtime_ns != want["mtime_ns"]) and sha256_file(f) != want["sha256"]:
+                return f"output {out!r}: {f} does not match its sha256 in the manifest (hash mismatch)"
+    return None
+
+
+@dataclasses.dataclass(frozen=True)
+class StageState:
+    """What the runner knows about a stage for one profile before running it.
+
+    ``status``: ``cached`` | ``stale`` (``reason`` says which key parts changed) | ``missing`` |
+    ``corrupt`` (``reason`` says which output differs) | ``not implemented`` (script missing) |
+    ``broken`` (a file dep is missing). When an upstream stage is not cached its output hashes, hence
+    this stage's key, are unknown: then ``key`` is None and the status is ``stale`` or ``missing``.
+    """
+
+    stage: Stage
+    status: str
+    reason: str
+    key: str | None
+    parts: Mapping[str, Any] | None
+    artifact: pathlib.Path | None
+
+
+def _latest(artifacts: pathlib.Path, profile: str, stage: str) -> pathlib.Path | None:
+    link = stage_dir(artifacts, profile, stage) / LATEST_NAME
+    if not link.is_symlink() and not link.exists():
+        return None
+    target = link.resolve()
+    return target if target.is_dir() else None
+
+
+def key_parts(pipeline: Pipeline, stage: Stage, profile: str,
+              upstream_hashes: Mapping[str, str]) -> dict[str, Any]:
+    """The key parts of a stage (see the module docstring); deps that are stage outputs are excluded."""
+    file_deps = [d for d in stage.deps if d.partition("/")[0] not in {s.name for s in pipeline.stages}]
+    deps = {}
+    for dep in file_deps:
+        if dep == stage.script:
+            continue
+        digest = dep_hash(pipeline.root, dep)
+        if digest is None:
+            raise PipelineError(f"stage {stage.name!r}: dep {dep!r} does not exist under {pipeline.root} "
+                                f"({pipeline.path}:{stage.line})")
+        deps[dep] = digest
+    return {
+        "cmd": stage.cmd,
+        "script": dep_hash(pipeline.root, stage.script) if stage.script else None,
+        "deps": deps,
+        "params": resolve_params(pipeline, stage, profile),
+        "upstream": dict(upstream_hashes),
+        "versions": library_versions(),
+    }
+
+
+def inspect_stages(pipeline: Pipeline, profile: str, artifacts: pathlib.Path,
+                   full_verify: bool) -> dict[str, StageState]:
+    """Status of every stage in topological order, without running anything."""
+    states: dict[str, StageState] = {}
+    for stage in pipeline.stages:
+        states[stage.name] = _inspect_one(pipeline, stage, profile, artifacts, states, full_verify)
+    return states
+
+
+def _inspect_one(pipeline: Pipeline, stage: Stage, profile: str, artifacts: pathlib.Path,
+                 states: Mapping[str, StageState], full_verify: bool) -> StageState:
+    if stage.script is not None and not (pipeline.root / stage.script).is_file():
+        return StageState(stage, "not implemented", f"{stage.script} does not exist yet", None, None, None)
+    upstream_hashes = {}
+    for up, out in stage.upstream:
+        up_state = states[up]
+        if up_state.status != "cached":
+            built = _latest(artifacts, profile, stage.name) is not None
+            return StageState(stage, "stale" if built else "missing", f"upstream {up} is {up_state.status}",
+                              None, None, None)
+        manifest = read_manifest(up_state.artifact)
+        upstream_hashes[out] = manifest["outputs"][out]["sha256"]
+    try:
+        parts = key_parts(pipeline, stage, profile, upstream_hashes)
+    except PipelineError as err:
+        return StageState(stage, "broken", str(err), None, None, None)
+    key = key_of(parts)
+    artifact = stage_dir(artifacts, profile, stage.name) / key
+    if (artifact / MANIFEST_NAME).exists():
+        try:
+            manifest = read_manifest(artifact)
+            problem = verify_artifact(artifact, manifest, full=full_verify)
+        except (PipelineError, KeyError, TypeError) as err:
+            problem = str(err) if isinstance(err, PipelineError) else f"malformed manifest ({err!r})"
+        if problem is None:
+            return StageState(stage, "cached", key, key, parts, artifact)
+        return StageState(stage, "corrupt", problem, key, parts, artifact)
+    latest = _latest(artifacts, profile, stage.name)
+    if latest is None:
+        return StageState(stage, "missing", "never built for this profile", key, parts, None)
+    try:
+        old_parts = read_manifest(latest)["key_parts"]
+        changed = diff_parts(old_parts, parts)
+        reason = "changed: " + ", ".join(changed) if changed else "key scheme changed"
+    except PipelineError as err:
+        reason = str(err)
+    return StageState(stage, "stale", reason, key, parts, None)
+
+
+# ----------------------------------------------------------------------------------------------------
+# running a stage
+# ----------------------------------------------------------------------------------------------------
+
+
+def _git_sha(root: pathlib.Path) -> str | None:
+    try:
+        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
+                             timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               capture_output=True, text=True, timeout=30).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return (sha + ("-dirty" if dirty else "")) if sha else None
+
+
+def device_info() -> dict[str, str]:
+    """JAX default backend and device kind of this host (imports jax; cached after the first call)."""
+    if "_device" not in _CACHE:
+        try:
+            import jax
+
+            device = jax.devices()[0]
+            _CACHE["_device"] = {"backend": jax.default_backend(), "device_kind": device.device_kind,
+                                 "device_count": str(jax.device_count())}
+        except Exception as err:  # noqa: BLE001 - device info is informational only
+            _CACHE["_device"] = {"backend": "unknown", "device_kind": f"jax failed: {err!r}"}
+    return _CACHE["_device"]
+
+
+def build_argv(stage: Stage, params: Mapping[str, Any], out_dir: pathlib.Path,
+               upstream_dirs: Mapping[str, pathlib.Path]) -> list[str]:
+    """``<cmd> --out-dir <dir> <params> --<out>-dir <path>...`` with ``python`` -> ``sys.executable``."""
+    cmd = shlex.split(stage.cmd)
+    if cmd[0] in ("python", "python3"):
+        cmd[0] = sys.executable
+    argv = [*cmd, "--out-dir", str(out_dir), *params_to_argv(params)]
+    for out, path in upstream_dirs.items():
+        argv += [flag_name(out) + "-dir", str(path)]
+    return argv
+
+
+def _point_latest(stage_root: pathlib.Path, key: str) -> None:
+    tmp_link = stage_root / f".{LATEST_NAME}-{os.getpid()}"
+    if tmp_link.is_symlink() or tmp_link.exists():
+        tmp_link.unlink()
+    tmp_link.symlink_to(key)
+    os.replace(tmp_link, stage_root / LATEST_NAME)
+
+
+def _remove(path: pathlib.Path) -> None:
+    """Remove a dir by renaming it aside first, so a half-deleted tree never sits under a key name."""
+    if not path.exists():
+        return
+    aside = path.with_name(f".trash-{path.name}-{os.getpid()}")
+    os.replace(path, aside)
+    shutil.rmtree(aside, ignore_errors=True)
+
+
+def run_stage(pipeline: Pipeline, state: StageState, profile: str, artifacts: pathlib.Path,
+              upstream_dirs: Mapping[str, pathlib.Path], log=print) -> pathlib.Path:
+    """Run one stage into a temp dir, verify its outs, write manifest + params, rename into the cache.
+
+    Returns the artifact dir. On a non-zero exit, missing outputs or Ctrl-C, removes the temp dir and
+    raises ``PipelineError`` (``KeyboardInterrupt`` is re-raised); ``latest`` is left untouched.
+    """
+    stage, key, parts = state.stage, state.key, state.parts
+    stage_root = stage_dir(artifacts, profile, stage.name)
+    stage_root.mkdir(parents=True, exist_ok=True)
+    tmp = stage_root / f".tmp-{key}-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    argv = build_argv(stage, parts["params"], tmp, upstream_dirs)
+    log(f"[{stage.name}] $ {shlex.join(argv)}")
+    start = time.monotonic()
+    proc = None
+    try:
+        with open(tmp / LOG_NAME, "wb") as log_file:
+            proc = subprocess.Popen(argv, cwd=pipeline.root, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+            for chunk in iter(proc.stdout.readline, b""):
+                sys.stdout.buffer.write(chunk)
+                sys.stdout.flush()
+                log_file.write(chunk)
+            returncode = proc.wait()
+        wall_time_s = time.monotonic() - start
+        if returncode != 0:
+            raise PipelineError(f"stage {stage.name} failed with exit code {returncode} after {wall_time_s:.1f} s "
+                                f"(log kept in {stage_root / FAILED_LOG_NAME}); no artifact was written and "
+                                f"the previous good one (if any) is still served")
+        missing = [out for out in stage.outs if not (tmp / out).exists()]
+        if missing:
+            raise PipelineError(f"stage {stage.name} exited 0 but did not write its declared outputs {missing} "
+                                f"under --out-dir; fix the script or the 'outs' in {pipeline.path}:{stage.line}")
+        outputs = {}
+        for out in stage.outs:
+            records = file_records(tmp / out)
+            outputs[out] = {"sha256": tree_hash(records), "files": records}
+        manifest = {
+            "stage": stage.name,
+            "profile": profile,
+            "key": key,
+            "key_parts": parts,
+            "outputs": outputs,
+            "argv": [str(a) for a in argv],
+            "wall_time_s": round(wall_time_s, 3),
+            "host": platform.node(),
+            "device": device_info(),
+            "git_sha": _git_sha(pipeline.root),
+            "finished_utc": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        }
+        (tmp / PARAMS_NAME).write_text(json.dumps(to_jsonable(parts["params"]), indent=2) + "\n")
+        (tmp / MANIFEST_NAME).write_text(json.dumps(to_jsonable(manifest), indent=2) + "\n")
+        final = stage_root / key
+        _remove(final)
+        os.replace(tmp, final)
+        _point_latest(stage_root, key)
+        log(f"[{stage.name}] done in {wall_time_s:.1f} s -> {final}")
+        return final
+    except BaseException:
+        if proc is not None and proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        if (tmp / LOG_NAME).exists():
+            os.replace(tmp / LOG_NAME, stage_root / FAILED_LOG_NAME)
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+# ----------------------------------------------------------------------------------------------------
+# commands
+# ----------------------------------------------------------------------------------------------------
+
+
+def pick_profile(profile: str, log=print) -> str:
+    """``auto`` -> ``paper`` if JAX's first device is a GPU else ``smoke`` (printing why); others as is."""
+    if profile != "auto":
+        return profile
+    try:
+        import jax
+
+        platform_name = jax.devices()[0].platform
+    except Exception as err:  # noqa: BLE001
+        platform_name = f"unavailable ({err!r})"
+    chosen = "paper" if platform_name == "gpu" else "smoke"
+    log(f"--profile auto: JAX's first device platform is {platform_name!r} -> profile {chosen!r}"
+        + ("" if chosen == "paper" else " (paper-scale training needs a GPU; use --profile paper to force)"))
+    return chosen
+
+
+def select_stages(pipeline: Pipeline, names: Sequence[str]) -> list[str]:
+    """Resolve ``--stage`` values (full names or their ``NN`` number prefix) to stage names."""
+    selected = []
+    for name in names:
+        matches = [s.name for s in pipeline.stages if s.name == name or s.name.split("_")[0] == name]
+        if len(matches) != 1:
+            raise PipelineError(f"--stage {name!r} matches {matches or 'no stage'}; stages: "
+                                f"{[s.name for s in pipeline.stages]}")
+        selected.append(matches[0])
+    return selected
+
+
+def _with_upstream(pipeline: Pipeline, names: Sequence[str]) -> set[str]:
+    needed: set[str] = set()
+    todo = list(names)
+    while todo:
+        name = todo.pop()
+        if name not in needed:
+            needed.add(name)
+            todo += [up for up, _ in pipeline.stage(name).upstream]
+    return needed
+
+
+def cmd_run(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, stages: Sequence[str] = (),
+            force: bool = False, log=print) -> int:
+    """Bring the selected stages (all by default) and their upstream up to date. Returns an exit code."""
+    selected = select_stages(pipeline, stages) if stages else [s.name for s in pipeline.stages]
+    needed = _with_upstream(pipeline, selected)
+    forced = set(selected) if force else set()
+    done: dict[str, StageState] = {}
+    ran, hits = [], []
+    for stage in pipeline.stages:
+        if stage.name not in needed:
+            continue
+        state = _inspect_one(pipeline, stage, profile, artifacts, done, full_verify=True)
+        if state.status == "not implemented":
+            log(f"[{stage.name}] not implemented: {stage.script} does not exist yet. Stopping here "
+                f"(cached so far: {hits or 'none'}, ran: {ran or 'none'}).")
+            return 2
+        if state.status == "broken" or state.key is None:
+            log(f"[{stage.name}] cannot run: {state.reason}")
+            return 1
+        if state.status == "cached" and stage.name not in forced:
+            log(f"[{stage.name}] cached {state.key} ({state.artifact})")
+            hits.append(stage.name)
+            done[stage.name] = state
+            continue
+        if state.status == "corrupt":
+            log(f"[{stage.name}] cached artifact {state.artifact} is corrupt: {state.reason}; rebuilding")
+        elif stage.name in forced:
+            log(f"[{stage.name}] --force: rerunning")
+        else:
+            log(f"[{stage.name}] {state.status}: {state.reason}; running")
+        upstream_dirs = {out: done[up].artifact / out for up, out in stage.upstream}
+        try:
+            artifact = run_stage(pipeline, state, profile, artifacts, upstream_dirs, log=log)
+        except PipelineError as err:
+            log(f"[{stage.name}] {err}")
+            return 1
+        except KeyboardInterrupt:
+            log(f"[{stage.name}] interrupted; temp dir removed, previous good artifact kept")
+            return 130
+        ran.append(stage.name)
+        done[stage.name] = dataclasses.replace(state, status="cached", artifact=artifact)
+    log(f"pipeline ({profile}): ran {ran or 'none'}, cached {hits or 'none'}")
+    return 0
+
+
+def cmd_status(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, log=print) -> int:
+    """Print one line per stage: cached / stale (what changed) / missing / corrupt / not implemented."""
+    states = inspect_stages(pipeline, profile, artifacts, full_verify=False)
+    width = max(len(name) for name in states)
+    log(f"profile {profile} ({artifacts / profile})")
+    for name, state in states.items():
+        detail = f"{state.key}" if state.status == "cached" else state.reason
+        log(f"  {name:<{width}}  {state.status:<15}  {detail}")
+    return 0
+
+
+def cmd_clean(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, remove_all: bool, log=print) -> int:
+    """Remove temp dirs and every artifact that ``latest`` does not point to (``--all``: everything)."""
+    profile_dir = artifacts / profile
+    if remove_all:
+        _remove(profile_dir)
+        log(f"removed {profile_dir}")
+        return 0
+    removed = 0
+    for stage in pipeline.stages:
+        root = stage_dir(artifacts, profile, stage.name)
+        if not root.is_dir():
+            continue
+        latest = _latest(artifacts, profile, stage.name)
+        for child in root.iterdir():
+            if child.name == LATEST_NAME or (latest is not None and child.resolve() == latest):
+                continue
+            if child.is_dir():
+                shutil.rmtree(child, ignore_errors=True)
+                removed += 1
+    log(f"clean ({profile}): removed {removed} artifact/temp dirs not pointed to by 'latest'")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m gaphl.pipeline", description=__doc__.split("\n")[0])
+    parser.add_argument("--file", default="pipeline.yaml", help="pipeline file (its dir is the repo root)")
+    parser.add_argument("--artifacts-dir", default=None, help="default: <root>/artifacts")
+    sub = parser.add_subparsers(dest="command", required=True)
+    for name in ("run", "status", "clean"):
+        p = sub.add_parser(name)
+        p.add_argument("--profile", default="auto", help=f"one of auto, {', '.join(PROFILES)}")
+        if name == "run":
+            p.add_argument("--stage", action="append", default=[], help="stage name or NN (repeatable)")
+            p.add_argument("--force", action="store_true", help="rerun the selected stages even if cached")
+        if name == "clean":
+            p.add_argument("--all", action="store_true", help="remove all artifacts of the profile")
+    args = parser.parse_args(argv)
+    try:
+        pipeline = load_pipeline(args.file)
+        artifacts = pathlib.Path(args.artifacts_dir) if args.artifacts_dir else pipeline.root / "artifacts"
+        profile = pick_profile(args.profile)
+        if profile not in pipeline.profiles:
+            raise PipelineError(f"unknown profile {profile!r}; {pipeline.path} defines {sorted(pipeline.profiles)}")
+        if args.command == "run":
+            return cmd_run(pipeline, profile, artifacts, args.stage, args.force)
+        if args.command == "status":
+            return cmd_status(pipeline, profile, artifacts)
+        return cmd_clean(pipeline, profile, artifacts, args.all)
+    except PipelineError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
