@@ -1,0 +1,534 @@
+"""Successive Teacher-Student PPO (paper Section III-C/D, Algorithm 1): GAE, losses, switch gate, train step.
+
+Built from Brax's training building blocks (``compute_gae``, ``running_statistics``,
+``distribution.NormalDistribution``) and an own loop, because brax 0.14.2's ``ppo.train`` does not run
+on jax >= 0.10. One call of the jitted :func:`make_train_iteration` result is one PPO iteration:
+
+    rollout (lax.scan over ``unroll_length`` env steps, teacher/student selected per env)
+    -> GAE -> epochs (lax.scan) -> minibatches (lax.scan) -> {PPO step, L_rec step}
+    -> observation-normalizer update (used from the next iteration on).
+
+Policy distribution: a plain Gaussian with a learned state-independent std (rsl_rl), no tanh; the
+env scales/clips actions. Adaptive-KL learning rate as in rsl_rl: per minibatch the KL between the
+behaviour policy and the current policy is measured and the PPO learning rate divided / multiplied by
+1.5 when it is above ``2 * desired_kl`` / below ``desired_kl / 2``.
+
+Methods (one trainer, ``PPOConfig.method``):
+
+| method       | acting envs                             | PPO trains                          | L_rec |
+| ------------ | --------------------------------------- | ----------------------------------- | ----- |
+| `sts`        | teacher, then lambda_k N students (gate) | teacher enc + head + critic + std   | yes   |
+| `cts`        | fixed `cts_student_ratio` from k = 0     | same as `sts`                       | yes   |
+| `baseline`   | all student                              | student enc + head + critic + std   | no    |
+| `sts_nogait` | as `sts` (env runs without gait action) | as `sts`                            | yes   |
+
+Loss (per minibatch, means over all its samples, i.e. ``L_ppo-T + L_ppo-S`` with the expectation over
+the joint buffer): teacher-driven samples use ``pi(z_T, o_pro)``, student-driven samples use
+``pi(stop_grad(z_S), o_pro_noisy)``, so PPO never trains the student encoder (except in `baseline`).
+``L_rec = mean ||stop_grad(z_T) - z_S||^2`` (summed over latent dims) trains only the student encoder,
+with its own Adam optimizer and learning rate. The mirror loss
+``mean ||mu(mirror_obs(o)) - mirror_action(mu(o))||^2`` on the acting path's action mean is added to
+the PPO loss with weight ``mirror_loss_weight``.
+
+Truncation follows Brax: ``compute_gae`` masks timed-out steps (no advantage, no value target).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import flax
+import jax
+import jax.numpy as jnp
+import optax
+from brax.training import distribution
+from brax.training.acme import running_statistics
+from brax.training.agents.ppo.losses import compute_gae
+
+from gaphl import networks
+
+METHODS = ("sts", "cts", "baseline", "sts_nogait")
+MirrorObsFn = Callable[[Mapping[str, jax.Array]], dict]
+MirrorActionFn = Callable[[jax.Array], jax.Array]
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    """Trainer settings (defaults: rsl_rl / IsaacLab humanoid rough-terrain PPO)."""
+
+    method: str = "sts"
+    """One of ``METHODS``."""
+    num_envs: int = 4096
+    """Parallel environments N."""
+    unroll_length: int = 24
+    """Env steps per env per iteration."""
+    num_epochs: int = 5
+    """Passes over the rollout per iteration."""
+    num_minibatches: int = 4
+    """Minibatches per epoch (must divide unroll_length * num_envs)."""
+    discount: float = 0.99
+    """gamma."""
+    gae_lambda: float = 0.95
+    """GAE lambda."""
+    clip_epsilon: float = 0.2
+    """PPO ratio clip and value clip."""
+    value_loss_coef: float = 1.0
+    """Weight of the (clipped) value loss."""
+    entropy_coef: float = 0.005
+    """Entropy bonus weight."""
+    max_grad_norm: float = 1.0
+    """Global-norm gradient clip (both optimizers)."""
+    learning_rate: float = 1e-3
+    """Initial PPO learning rate (adapted by KL)."""
+    desired_kl: float = 0.01
+    """Adaptive-KL target; <= 0 disables the adaptation."""
+    lr_factor: float = 1.5
+    """Multiplicative learning-rate step of the KL adaptation."""
+    min_learning_rate: float = 1e-5
+    """Lower bound of the adapted learning rate."""
+    max_learning_rate: float = 1e-2
+    """Upper bound of the adapted learning rate."""
+    student_learning_rate: float = 1e-3
+    """Adam learning rate of the student encoder (L_rec)."""
+    mirror_loss_weight: float = 0.1
+    """Weight of the mirror (symmetry) loss; 0 disables it."""
+    normalize_advantages: bool = True
+    """Standardize advantages over the whole rollout before the epochs."""
+    obs_clip: float = 10.0
+    """Normalized observations are clipped to +-obs_clip."""
+    obs_std_eps: float = 1e-4
+    """Added to the variance of the running normalizer (std floor ~ sqrt(eps))."""
+    gate_start_iteration: int = 4000
+    """`sts`: iterations with lambda = 0 (teacher-exclusive phase)."""
+    gate_ramp_iterations: int = 2000
+    """`sts`: iterations over which lambda rises linearly to student_ratio_max (0 = step)."""
+    student_ratio_max: float = 0.5
+    """`sts`: final student share lambda."""
+    cts_student_ratio: float = 0.25
+    """`cts`: fixed student share from iteration 0."""
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ValueError(f"PPOConfig.method={self.method!r}; choose one of {METHODS}")
+        if (self.unroll_length * self.num_envs) % self.num_minibatches:
+            raise ValueError(
+                f"unroll_length * num_envs = {self.unroll_length * self.num_envs} is not divisible by "
+                f"num_minibatches = {self.num_minibatches}"
+            )
+        if not 0.0 <= self.max_student_ratio <= 1.0:
+            raise ValueError(f"student ratio must lie in [0, 1], got {self.max_student_ratio}")
+
+    @property
+    def max_student_ratio(self) -> float:
+        """lambda_max over the whole run."""
+        return {"cts": self.cts_student_ratio, "baseline": 1.0}.get(self.method, self.student_ratio_max)
+
+    @property
+    def uses_teacher(self) -> bool:
+        return self.method != "baseline"
+
+
+# ----------------------------------------------------------------------------------------------
+# Switch gate
+# ----------------------------------------------------------------------------------------------
+def student_ratio(iteration, cfg: PPOConfig) -> jax.Array:
+    """Student share lambda_k at ``iteration`` (scalar; works on Python ints and traced int32).
+
+    `sts`/`sts_nogait`: 0 for k < gate_start, then ``max * clip((k - start) / ramp, 0, 1)``
+    (a step to max at k = start when ramp = 0). `cts`: constant. `baseline`: 1.
+    """
+    k = jnp.asarray(iteration, jnp.float32)
+    if cfg.method == "cts":
+        return jnp.float32(cfg.cts_student_ratio)
+    if cfg.method == "baseline":
+        return jnp.float32(1.0)
+    start = jnp.float32(cfg.gate_start_iteration)
+    if cfg.gate_ramp_iterations > 0:
+        frac = jnp.clip((k - start) / cfg.gate_ramp_iterations, 0.0, 1.0)
+    else:
+        frac = (k >= start).astype(jnp.float32)
+    return jnp.float32(cfg.student_ratio_max) * frac
+
+
+def num_student_envs(ratio, num_envs: int) -> jax.Array:
+    """round(lambda N) as int32 (round half to even, like numpy)."""
+    return jnp.round(jnp.asarray(ratio, jnp.float32) * num_envs).astype(jnp.int32)
+
+
+def num_teacher_only_envs(cfg: PPOConfig) -> int:
+    """Static size of the env prefix [0, N (1 - lambda_max)) that is always teacher-driven."""
+    return cfg.num_envs - int(round(cfg.max_student_ratio * cfg.num_envs))
+
+
+def student_mask(iteration, cfg: PPOConfig) -> jax.Array:
+    """Per-env bool (N,): ``env_index >= N - round(lambda_k N)`` (students occupy the tail)."""
+    n_s = num_student_envs(student_ratio(iteration, cfg), cfg.num_envs)
+    return jnp.arange(cfg.num_envs) >= cfg.num_envs - n_s
+
+
+# ----------------------------------------------------------------------------------------------
+# Pure math
+# ----------------------------------------------------------------------------------------------
+def gae(rewards, values, bootstrap_value, termination, truncation, discount: float, gae_lambda: float):
+    """GAE via Brax's ``compute_gae``. Inputs [T, B] (bootstrap [B]); returns (value targets, advantages)."""
+    return compute_gae(
+        truncation=truncation, termination=termination, rewards=rewards, values=values,
+        bootstrap_value=bootstrap_value, lambda_=gae_lambda, discount=discount,
+    )
+
+
+_DIST = distribution.NormalDistribution(event_size=1)  # event_size only sets param_size; unused here
+
+
+def gaussian_log_prob(mean, log_std, action) -> jax.Array:
+    """log N(action; mean, exp(log_std)) summed over the last axis. (..., A) -> (...)."""
+    return _DIST.log_prob((mean, jnp.exp(log_std) * jnp.ones_like(mean)), action)
+
+
+def gaussian_entropy(log_std, shape) -> jax.Array:
+    """Entropy of a diagonal Gaussian, summed over actions, broadcast to ``shape[:-1]``."""
+    scale = jnp.exp(log_std) * jnp.ones(shape)
+    return jnp.sum(_DIST.create_dist((jnp.zeros(shape), scale)).entropy(), axis=-1)
+
+
+def gaussian_kl(old_mean, old_log_std, new_mean, new_log_std) -> jax.Array:
+    """KL(old || new) of diagonal Gaussians summed over the last axis (rsl_rl's formula). (..., A) -> (...)."""
+    old_std = jnp.exp(old_log_std) * jnp.ones_like(old_mean)
+    new_std = jnp.exp(new_log_std) * jnp.ones_like(new_mean)
+    return jnp.sum(
+        jnp.log(new_std / old_std + 1e-5)
+        + (jnp.square(old_std) + jnp.square(old_mean - new_mean)) / (2.0 * jnp.square(new_std))
+        - 0.5,
+        axis=-1,
+    )
+
+
+def surrogate_loss(log_prob, old_log_prob, advantages, clip_epsilon: float) -> jax.Array:
+    """PPO clipped surrogate, to minimize: ``-mean(min(r A, clip(r, 1-e, 1+e) A))``. Inputs (B,)."""
+    ratio = jnp.exp(log_prob - old_log_prob)
+    return -jnp.mean(jnp.minimum(ratio * advantages, jnp.clip(ratio, 1 - clip_epsilon, 1 + clip_epsilon) * advantages))
+
+
+def clipped_value_loss(values, old_values, targets, clip_epsilon: float) -> jax.Array:
+    """rsl_rl clipped value loss ``mean(max((v - R)^2, (v_old + clip(v - v_old) - R)^2))``. Inputs (B,)."""
+    v_clipped = old_values + jnp.clip(values - old_values, -clip_epsilon, clip_epsilon)
+    return jnp.mean(jnp.maximum(jnp.square(values - targets), jnp.square(v_clipped - targets)))
+
+
+def mirror_loss(mean_fn: Callable[[Mapping], jax.Array], obs: Mapping, mirror_obs_fn: MirrorObsFn,
+                mirror_action_fn: MirrorActionFn) -> jax.Array:
+    """``mean ||mean_fn(mirror_obs(obs)) - mirror_action(mean_fn(obs))||^2`` (sum over actions, mean over batch).
+
+    ``obs``: raw observation dict (B, D_k); ``mean_fn``: raw obs dict -> action mean (B, A). Zero for a
+    policy that is equivariant under the mirror maps.
+    """
+    diff = mean_fn(mirror_obs_fn(obs)) - mirror_action_fn(mean_fn(obs))
+    return jnp.mean(jnp.sum(jnp.square(diff), axis=-1))
+
+
+def adapt_learning_rate(lr, kl, cfg: PPOConfig) -> jax.Array:
+    """rsl_rl adaptive schedule: lr / f if kl > 2 kl*, lr * f if 0 < kl < kl* / 2, clipped to the bounds."""
+    if cfg.desired_kl <= 0:
+        return lr
+    lr = jnp.where(kl > 2.0 * cfg.desired_kl, jnp.maximum(cfg.min_learning_rate, lr / cfg.lr_factor), lr)
+    lr = jnp.where((kl < 0.5 * cfg.desired_kl) & (kl > 0.0), jnp.minimum(cfg.max_learning_rate, lr * cfg.lr_factor), lr)
+    return lr
+
+
+# ----------------------------------------------------------------------------------------------
+# State
+# ----------------------------------------------------------------------------------------------
+@flax.struct.dataclass
+class TrainingState:
+    """Everything a bit-exact resume needs (all leaves are arrays)."""
+
+    params: dict
+    ppo_opt_state: Any
+    student_opt_state: Any
+    normalizer: running_statistics.RunningStatisticsState
+    iteration: jax.Array  # int32 ()
+    env_steps: jax.Array  # int32 () (fits 2^31 > 4096 * 24 * 8000)
+    key: jax.Array  # PRNG key (2,) uint32
+    env_state: Any  # the env's State (incl. curriculum levels)
+    episode_return: jax.Array  # (N,) running undiscounted return of the current episode
+    episode_length: jax.Array  # (N,) steps in the current episode
+
+
+@flax.struct.dataclass
+class UpdateBatch:
+    """Samples the PPO update consumes; leaves have a leading batch dim (B, ...)."""
+
+    obs: dict  # raw observations
+    action: jax.Array  # (B, A) sampled action
+    old_mean: jax.Array  # (B, A) behaviour action mean
+    old_log_prob: jax.Array  # (B,)
+    old_value: jax.Array  # (B,)
+    target: jax.Array  # (B,) GAE value target
+    advantage: jax.Array  # (B,)
+    is_student: jax.Array  # (B,) bool: the sample was collected by the student
+
+
+@flax.struct.dataclass
+class Rollout:
+    """One iteration of experience; every leaf has leading dims [T, N]."""
+
+    obs: dict
+    action: jax.Array
+    mean: jax.Array
+    log_prob: jax.Array
+    value: jax.Array
+    reward: jax.Array
+    termination: jax.Array
+    truncation: jax.Array
+    is_student: jax.Array  # (N,) bool, the same for all T
+
+
+def ppo_param_keys(cfg: PPOConfig) -> tuple[str, ...]:
+    """Top-level param groups the PPO optimizer owns."""
+    enc = "teacher" if cfg.uses_teacher else "student"
+    return (enc, "head", "critic", "log_std")
+
+
+def _ppo_optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
+    def make(learning_rate):
+        return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(learning_rate))
+
+    return optax.inject_hyperparams(make)(learning_rate=cfg.learning_rate)
+
+
+def _student_optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
+    return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.student_learning_rate))
+
+
+def _split(params: Mapping, keys) -> dict:
+    return {k: params[k] for k in keys}
+
+
+def normalize_obs(normalizer, obs: Mapping, cfg: PPOConfig) -> dict:
+    """Normalize the six observation keys with the running statistics (clipped to +-obs_clip)."""
+    sel = {k: obs[k] for k in networks.ALL_OBS_KEYS}
+    return running_statistics.normalize(sel, normalizer, max_abs_value=cfg.obs_clip)
+
+
+def init_training_state(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig, key: jax.Array) -> TrainingState:
+    """Reset the (batched) env and initialize networks, optimizers and normalizer.
+
+    ``env.reset(keys (N, 2)) -> State`` and ``env.step(State, action (N, A)) -> State`` must be batched
+    and auto-resetting; ``State.obs`` is the observation dict of architecture.md with leading dim N.
+    """
+    key, k_env, k_net = jax.random.split(key, 3)
+    env_state = env.reset(jax.random.split(k_env, cfg.num_envs))
+    missing = [k for k in networks.ALL_OBS_KEYS if k not in env_state.obs]
+    if missing:
+        raise KeyError(f"env observation dict lacks {missing}; it has {sorted(env_state.obs)} (see docs/architecture.md)")
+    params = networks.init_params(net_cfg, env_state.obs, k_net)
+    normalizer = running_statistics.init_state(
+        {k: jnp.zeros(env_state.obs[k].shape[-1:], jnp.float32) for k in networks.ALL_OBS_KEYS}, std_eps=cfg.obs_std_eps
+    )
+    return TrainingState(
+        params=params,
+        ppo_opt_state=_ppo_optimizer(cfg).init(_split(params, ppo_param_keys(cfg))),
+        student_opt_state=_student_optimizer(cfg).init(params["student"]),
+        normalizer=normalizer,
+        iteration=jnp.int32(0),
+        env_steps=jnp.int32(0),
+        key=key,
+        env_state=env_state,
+        episode_return=jnp.zeros((cfg.num_envs,), jnp.float32),
+        episode_length=jnp.zeros((cfg.num_envs,), jnp.float32),
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# Acting and losses
+# ----------------------------------------------------------------------------------------------
+def acting_mean(net_cfg, cfg: PPOConfig, params, nobs: Mapping, is_student: jax.Array, stop_student_grad: bool = True):
+    """Action mean (B, A) of the acting path: student rows pi(z_S, o_pro_noisy), teacher rows pi(z_T, o_pro).
+
+    With ``stop_student_grad`` z_S is a constant (PPO-S trains the head only); `baseline` has no teacher.
+    """
+    z_s = networks.student_latent(net_cfg, params, nobs)
+    if not cfg.uses_teacher:
+        return networks.head_mean(net_cfg, params, z_s, nobs["o_pro_noisy"])
+    if stop_student_grad:
+        z_s = jax.lax.stop_gradient(z_s)
+    mean_s = networks.head_mean(net_cfg, params, z_s, nobs["o_pro_noisy"])
+    mean_t = networks.teacher_mean(net_cfg, params, nobs)
+    return jnp.where(is_student[..., None], mean_s, mean_t)
+
+
+def ppo_loss(params, normalizer, batch: UpdateBatch, old_log_std: jax.Array, cfg: PPOConfig,
+             net_cfg: networks.NetworkConfig, mirror_obs_fn: MirrorObsFn | None = None,
+             mirror_action_fn: MirrorActionFn | None = None):
+    """Total PPO loss of a minibatch: surrogate + c_v value - c_e entropy + w_mir mirror.
+
+    ``old_log_std`` (A,) is the behaviour policy's log-std (state-independent). Returns
+    (loss, aux dict with surrogate, value, entropy, mirror, kl); kl = mean KL(behaviour || current).
+    """
+    nobs = normalize_obs(normalizer, batch.obs, cfg)
+    mean = acting_mean(net_cfg, cfg, params, nobs, batch.is_student)
+    log_std = params["log_std"]
+    log_prob = gaussian_log_prob(mean, log_std, batch.action)
+    surrogate = surrogate_loss(log_prob, batch.old_log_prob, batch.advantage, cfg.clip_epsilon)
+    v_loss = clipped_value_loss(networks.value(net_cfg, params, nobs), batch.old_value, batch.target, cfg.clip_epsilon)
+    entropy = jnp.mean(gaussian_entropy(log_std, mean.shape))
+    if cfg.mirror_loss_weight > 0 and mirror_obs_fn is not None:
+        def mean_fn(raw_obs):
+            return acting_mean(net_cfg, cfg, params, normalize_obs(normalizer, raw_obs, cfg), batch.is_student)
+
+        m_loss = mirror_loss(mean_fn, batch.obs, mirror_obs_fn, mirror_action_fn)
+    else:
+        m_loss = jnp.float32(0.0)
+    kl = jnp.mean(gaussian_kl(batch.old_mean, old_log_std, jax.lax.stop_gradient(mean), jax.lax.stop_gradient(log_std)))
+    total = surrogate + cfg.value_loss_coef * v_loss - cfg.entropy_coef * entropy + cfg.mirror_loss_weight * m_loss
+    return total, {"surrogate": surrogate, "value": v_loss, "entropy": entropy, "mirror": m_loss, "kl": kl}
+
+
+def reconstruction_loss(params, normalizer, obs: Mapping, cfg: PPOConfig, net_cfg: networks.NetworkConfig) -> jax.Array:
+    """L_rec = mean over samples of ||stop_grad(z_T) - z_S||^2 (sum over latent dims). obs: raw (B, D_k)."""
+    nobs = normalize_obs(normalizer, obs, cfg)
+    z_t = jax.lax.stop_gradient(networks.teacher_latent(net_cfg, params, nobs))
+    z_s = networks.student_latent(net_cfg, params, nobs)
+    return jnp.mean(jnp.sum(jnp.square(z_t - z_s), axis=-1))
+
+
+# ----------------------------------------------------------------------------------------------
+# The jitted iteration
+# ----------------------------------------------------------------------------------------------
+def _masked_mean(x, mask):
+    n = jnp.sum(mask)
+    return jnp.where(n > 0, jnp.sum(jnp.where(mask, x, 0.0)) / jnp.maximum(n, 1), jnp.nan)
+
+
+def make_train_iteration(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
+                         mirror_obs_fn: MirrorObsFn | None = None,
+                         mirror_action_fn: MirrorActionFn | None = None) -> Callable:
+    """Return the pure ``train_iteration(state) -> (state, metrics)`` (not yet jitted).
+
+    ``metrics`` is a flat dict of scalars: ``loss/*``, ``kl``, ``learning_rate``, ``student_ratio``,
+    ``num_student_envs``, ``reward/<term>`` (per-step means), ``terrain_level/teacher|student``,
+    ``episode_return``/``episode_length`` (completed episodes, NaN if none), ``reward_per_step``.
+    """
+    if (mirror_obs_fn is None) != (mirror_action_fn is None):
+        raise ValueError("pass both mirror_obs_fn and mirror_action_fn, or neither")
+    ppo_opt = _ppo_optimizer(cfg)
+    student_opt = _student_optimizer(cfg)
+    keys = ppo_param_keys(cfg)
+    n_envs, T = cfg.num_envs, cfg.unroll_length
+    batch_size = T * n_envs
+    mb_size = batch_size // cfg.num_minibatches
+
+    def rollout(state: TrainingState, is_student, key):
+        params, normalizer = state.params, state.normalizer
+
+        def step(carry, k):
+            env_state, ep_ret, ep_len = carry
+            obs = env_state.obs
+            nobs = normalize_obs(normalizer, obs, cfg)
+            mean = acting_mean(net_cfg, cfg, params, nobs, is_student)
+            std = jnp.exp(params["log_std"])
+            action = mean + std * jax.random.normal(k, mean.shape)
+            log_prob = gaussian_log_prob(mean, params["log_std"], action)
+            v = networks.value(net_cfg, params, nobs)
+            nstate = env.step(env_state, action)
+            truncation = nstate.info["truncation"].astype(jnp.float32)
+            done = nstate.done.astype(jnp.float32)
+            ep_ret = ep_ret + nstate.reward
+            ep_len = ep_len + 1.0
+            step_metrics = {k_: v_ for k_, v_ in nstate.metrics.items() if k_.startswith("reward/")}
+            episode = {"done": done, "return": ep_ret, "length": ep_len}
+            ep_ret = ep_ret * (1.0 - done)
+            ep_len = ep_len * (1.0 - done)
+            tr = Rollout(
+                obs={k_: obs[k_] for k_ in networks.ALL_OBS_KEYS}, action=action, mean=mean, log_prob=log_prob,
+                value=v, reward=nstate.reward, termination=done * (1.0 - truncation), truncation=truncation,
+                is_student=is_student,
+            )
+            return (nstate, ep_ret, ep_len), (tr, step_metrics, episode)
+
+        (env_state, ep_ret, ep_len), (data, step_metrics, episode) = jax.lax.scan(
+            step, (state.env_state, state.episode_return, state.episode_length), jax.random.split(key, T)
+        )
+        bootstrap = networks.value(net_cfg, params, normalize_obs(normalizer, env_state.obs, cfg))
+        return env_state, ep_ret, ep_len, data, bootstrap, step_metrics, episode
+
+    def minibatch_step(carry, mb: UpdateBatch, old_log_std):
+        params, ppo_os, st_os, normalizer = carry
+        ppo_params = _split(params, keys)
+
+        def loss_fn(pp):
+            return ppo_loss({**params, **pp}, normalizer, mb, old_log_std, cfg, net_cfg, mirror_obs_fn, mirror_action_fn)
+
+        (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(ppo_params)
+        lr = adapt_learning_rate(ppo_os.hyperparams["learning_rate"], aux["kl"], cfg)
+        ppo_os = ppo_os._replace(hyperparams={**ppo_os.hyperparams, "learning_rate": lr})
+        updates, ppo_os = ppo_opt.update(grads, ppo_os, ppo_params)
+        new_params = {**params, **optax.apply_updates(ppo_params, updates)}
+        if cfg.uses_teacher:
+            def rec_fn(sp):
+                return reconstruction_loss({**params, "student": sp}, normalizer, mb.obs, cfg, net_cfg)
+
+            rec, g_s = jax.value_and_grad(rec_fn)(params["student"])
+            s_updates, st_os = student_opt.update(g_s, st_os, params["student"])
+            new_params["student"] = optax.apply_updates(params["student"], s_updates)
+        else:
+            rec = jnp.float32(0.0)
+        aux = {**aux, "total": loss, "reconstruction": rec, "learning_rate": lr}
+        return (new_params, ppo_os, st_os, normalizer), aux
+
+    def epoch_step(carry, key, flat: UpdateBatch, old_log_std):
+        perm = jax.random.permutation(key, batch_size)
+        shuffled = jax.tree_util.tree_map(lambda x: x[perm].reshape((cfg.num_minibatches, mb_size) + x.shape[1:]), flat)
+        return jax.lax.scan(functools.partial(minibatch_step, old_log_std=old_log_std), carry, shuffled)
+
+    def train_iteration(state: TrainingState):
+        key, k_roll, k_epochs = jax.random.split(state.key, 3)
+        ratio = student_ratio(state.iteration, cfg)
+        is_student = student_mask(state.iteration, cfg)
+        env_state, ep_ret, ep_len, data, bootstrap, step_metrics, episode = rollout(state, is_student, k_roll)
+
+        targets, advantages = gae(data.reward, data.value, bootstrap, data.termination, data.truncation,
+                                  cfg.discount, cfg.gae_lambda)
+        if cfg.normalize_advantages:
+            advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+        upd = UpdateBatch(
+            obs=data.obs, action=data.action, old_mean=data.mean, old_log_prob=data.log_prob, old_value=data.value,
+            target=targets, advantage=advantages, is_student=jnp.broadcast_to(is_student, (T, n_envs)),
+        )
+        flat = jax.tree_util.tree_map(lambda x: x.reshape((batch_size,) + x.shape[2:]), upd)
+        carry = (state.params, state.ppo_opt_state, state.student_opt_state, state.normalizer)
+        epoch = functools.partial(epoch_step, flat=flat, old_log_std=state.params["log_std"])
+        carry, aux = jax.lax.scan(epoch, carry, jax.random.split(k_epochs, cfg.num_epochs))
+        params, ppo_os, st_os, _ = carry
+
+        normalizer = running_statistics.update(state.normalizer, data.obs)
+
+        metrics = {f"loss/{k}": jnp.mean(aux[k]) for k in ("total", "surrogate", "value", "entropy", "mirror", "reconstruction")}
+        metrics["kl"] = jnp.mean(aux["kl"])
+        metrics["learning_rate"] = aux["learning_rate"][-1, -1]
+        metrics["student_ratio"] = ratio
+        metrics["num_student_envs"] = jnp.sum(is_student)
+        metrics["action_std"] = jnp.mean(jnp.exp(params["log_std"]))
+        metrics["reward_per_step"] = jnp.mean(data.reward)
+        metrics.update({k: jnp.mean(v) for k, v in step_metrics.items()})
+        if "terrain_level" in env_state.metrics:
+            level = env_state.metrics["terrain_level"].astype(jnp.float32)
+            metrics["terrain_level/teacher"] = _masked_mean(level, ~is_student)
+            metrics["terrain_level/student"] = _masked_mean(level, is_student)
+            metrics["terrain_level/all"] = jnp.mean(level)
+        done = episode["done"] > 0
+        metrics["episode_return"] = _masked_mean(episode["return"], done)
+        metrics["episode_length"] = _masked_mean(episode["length"], done)
+        metrics["episodes_done"] = jnp.sum(episode["done"])
+
+        new_state = TrainingState(
+            params=params, ppo_opt_state=ppo_os, student_opt_state=st_os, normalizer=normalizer,
+            iteration=state.iteration + 1, env_steps=state.env_steps + batch_size, key=key,
+            env_state=env_state, episode_return=ep_ret, episode_length=ep_len,
+        )
+        return new_state, metrics
+
+    return train_iteration
