@@ -1,0 +1,336 @@
+"""Reward terms of the paper's Table "Reward Term", as pure functions with an explicit name -> (fn, scale) map.
+
+Every term returns its *raw* value (a scalar per env) from a :class:`RewardInputs` built once per control
+step by env.py; the total is ``sum_k scale_k * raw_k * ctrl_dt``-free (scales are per control step, not per
+second: the paper's weights are used as printed). The sign lives in the scale.
+
+Readings of ambiguous formulas (the table's printed form in brackets):
+
+- contact_swing_track [``-sum C̄ (1 - exp(|f|^2/50)) - sum C (1 - exp(|v_xy|^2/5))``, weight +0.5]: as printed the
+  exponents are positive, which would *reward* force in swing. Read with negative exponents:
+  ``-sum_i (1 - C_i)(1 - exp(-|F_i|^2/50)) - sum_i C_i (1 - exp(-|v_xy,i|^2/5))`` in [-2, 0] per foot pair:
+  a swing foot (gait phase says swing) is punished for carrying force, a stance foot for moving. C_i is the
+  stance indicator from the gait clock (gait.stance_mask). Forces in N, velocities in m/s.
+- natural_swing_arm [``exp((q-q_tgt)^2/0.02) + exp((v-v_tgt)^2/0.1)``, +0.05]: read with negative exponents,
+  each in (0, 1], squared norms over the 14 arm joints. The target is a contralateral swing: each shoulder
+  pitch follows the *opposite* hip pitch, ``q_tgt = q_def + g * (q_hip_opp - q_hip_opp_def)``,
+  ``v_tgt = g * qd_hip_opp`` with ``g = arm_swing_gain`` (both pitch axes along +y, so same-sign flexion
+  means left arm forward with right leg forward); the other arm joints target their default and zero velocity.
+- gait_action_limit [``-n_lim``, -0.25]: the raw value is ``n_lim`` = Hz by which the scaled, unclipped
+  frequency left [0.7, 1.3] (gait.clip_frequency); the negative scale punishes it (the printed ``-`` and ``-``
+  would cancel into a bonus).
+- joint_{pos,vel,torque}_limits [``-n_lim``, 0.2/0.025/0.01]: raw ``n_lim`` >= 0 (IsaacLab's definitions:
+  rad outside the soft position range; rad/s above the soft velocity limit, clipped to 1 per joint; N m clipped
+  away by the torque limit), scales -0.2/-0.025/-0.01.
+- joint_deviation_{waist,arm,hip} [``-sum |theta - theta_def|^2``, 0.3/0.01/0.5]: raw ``sum (q - q_def)^2`` and
+  negative scales. Waist group = 3 waist + 2 head joints (the head has no other term and no task); hip group =
+  hip roll + hip yaw of both legs (IsaacLab G1); arm group = 14 arm joints.
+- lin_acc_l2 [``|v_dot|^2``]: world-frame base linear acceleration by finite difference over one control step.
+- undesired_contacts [``n_coll``]: number of robot bodies other than the feet touching terrain (env.py).
+- feet_stumble: count of feet with horizontal contact force > 2 x vertical.
+- feet_slide [``I_c (|v_foot| + 0.25 |w_foot|)``]: summed over feet in contact, full 3-D norms as printed.
+- feet_air_time [``min(air_time, 0.5)``]: IsaacLab's ``feet_air_time_positive_biped``: in single stance, the
+  smaller of (swing foot's air time, stance foot's contact time), capped at 0.5 s; zero for stand commands.
+- feet_hold [``exp(-100 |p_foot - p_ctr|^2)``]: p_ctr is the tread centre: along each world axis (boxes are
+  axis-aligned) the midpoint between the nearest terrain edges (height jump > ``edge_height_m``) on either
+  side of the foot, an edge not found within the search range counting at that range; env.py gives the
+  squared distance. Summed over feet that are in stance (clock) and in contact.
+- feet_stair_flat [``exp(-4 r_D)``]: ``r_D`` = unevenness under the sole = sum over a 3 x 3 grid of sole
+  points of the depth below the highest of them, each clipped at 0.2 m (a sole hanging over a stair edge or
+  a gap scores low). Summed over feet in stance and in contact.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import flax.struct
+import jax.numpy as jnp
+import numpy as np
+
+
+@flax.struct.dataclass
+class RewardInputs:
+    """Everything the terms read, for one env at one control step (shapes without the env axis)."""
+
+    command: jnp.ndarray  # (3,) vx, vy (m/s, yaw frame), yaw rate (rad/s)
+    base_lin_vel_yaw: jnp.ndarray  # (3,) base linear velocity in the yaw-aligned frame, m/s
+    base_ang_vel: jnp.ndarray  # (3,) base angular velocity in the base frame, rad/s
+    base_yaw_rate: jnp.ndarray  # () world-z angular velocity, rad/s
+    base_lin_acc: jnp.ndarray  # (3,) world base linear acceleration, m/s^2
+    projected_gravity: jnp.ndarray  # (3,) gravity direction in the base frame (unit)
+    base_height_over_feet_m: jnp.ndarray  # () base z - mean z of the feet in contact (both if none)
+    joint_pos: jnp.ndarray  # (31,) rad, canonical order
+    joint_vel: jnp.ndarray  # (31,) rad/s
+    joint_acc: jnp.ndarray  # (31,) rad/s^2
+    torque: jnp.ndarray  # (31,) applied (clipped) torque, N m
+    torque_desired: jnp.ndarray  # (31,) PD torque before clipping, N m
+    prev_torque: jnp.ndarray  # (31,) applied torque at the previous control step
+    action: jnp.ndarray  # (32,) a_t (policy space)
+    prev_action: jnp.ndarray  # (32,) a_{t-1}
+    prev_prev_action: jnp.ndarray  # (32,) a_{t-2}
+    gait_violation_hz: jnp.ndarray  # () n_lim of the gait frequency
+    stance: jnp.ndarray  # (2,) C_i in {0, 1}, [left, right]
+    foot_contact: jnp.ndarray  # (2,) 1.0 if the foot touches terrain
+    foot_force: jnp.ndarray  # (2, 3) world contact force on each foot, N
+    foot_vel: jnp.ndarray  # (2, 3) world linear velocity of each foot, m/s
+    foot_ang_vel: jnp.ndarray  # (2, 3) angular velocity of each foot, rad/s
+    foot_air_time_s: jnp.ndarray  # (2,) time since the foot left the ground (0 in contact)
+    foot_contact_time_s: jnp.ndarray  # (2,) time since the foot touched down (0 in the air)
+    undesired_contact_count: jnp.ndarray  # () bodies other than feet touching terrain
+    hold_dist_sq_m2: jnp.ndarray  # (2,) squared distance foot -> tread centre
+    sole_unevenness_m: jnp.ndarray  # (2,) r_D per foot
+
+
+@dataclass(frozen=True)
+class RewardParams:
+    """Robot-dependent constants the terms need (arrays in canonical joint order)."""
+
+    default_pose_rad: np.ndarray  # (31,)
+    joint_pos_soft_lower_rad: np.ndarray  # (31,)
+    joint_pos_soft_upper_rad: np.ndarray  # (31,)
+    joint_vel_soft_limit_rad_s: np.ndarray  # (31,)
+    base_height_target_m: float
+    arm_swing_gain: float = 1.0
+    standing_speed_threshold: float = 0.1
+    feet_air_time_cap_s: float = 0.5
+    # index groups
+    waist_ids: tuple[int, ...] = (12, 13, 14, 15, 16)
+    arm_ids: tuple[int, ...] = tuple(range(17, 31))
+    hip_ids: tuple[int, ...] = (1, 2, 7, 8)
+    # arm-swing coupling: (shoulder pitch index, opposite hip pitch index)
+    arm_swing_pairs: tuple[tuple[int, int], ...] = ((17, 6), (24, 0))
+
+
+Term = Callable[[RewardInputs, RewardParams], jnp.ndarray]
+
+
+def _sq(x: jnp.ndarray) -> jnp.ndarray:
+    return jnp.sum(jnp.square(x), axis=-1)
+
+
+# ------------------------------------------------------------------ task
+def tracking_lin_vel(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
+    """exp(-4 |v_cmd_xy - v_xy|^2), yaw frame."""
+    return jnp.exp(-4.0 * _sq(x.command[:2] - x.base_lin_vel_yaw[:2]))
+
+
+def tracking_ang_vel(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
+    """exp(-4 (w_cmd - w_z)^2), world yaw rate."""
+    return jnp.exp(-4.0 * jnp.square(x.command[2] - x.base_yaw_rate))
+
+
+def base_height(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
+    """exp(-200 (h_tgt - h)^2), h = base height over the (contact) feet."""
+    return jnp.exp(-200.0 * jnp.square(p.base_height_target_m - x.base_height_over_feet_m))
+
+
+# ------------------------------------------------------------------ gait
+def contact_swing_track(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
+    """-sum (1-C)(1 - exp(-|F|^2/50)) - sum C (1 - exp(-|v_xy|^2/5)); see module docstring."""
+    swing_force = (1.0 - x.stance) * (1.0 - jnp.exp(-_sq(x.foot_force) / 50.0))
+    stance_vel = x.stance * (1.0 - jnp.exp(-_sq(x.foot_vel[:, :2]) / 5.0))
+    return -jnp.sum(swing_force) - jnp.sum(stance_vel)
+
+
+def _arm_targets(x: RewardInputs, p: RewardParams) -> tuple[jnp.ndarray, jnp.ndarray]:
+    q_def = jnp.asarray(p.default_pose_rad, dtype=x.joint_pos.dtype)
+    q_tgt = q_def
+    v_tgt = jnp.zeros_like(x.joint_vel)
+    for shoulder, hip in p.arm_swing_pairs:
+        q_tgt = q_tgt.at[shoulder].add(p.arm_swing_gain * (x.joint_pos[hip] - q_def[hip]))
+        v_tgt = v_tgt.at[shoulder].set(p.arm_swing_gain * x.joint_vel[hip])
+    ids = np.asarray(p.arm_ids)
+    return q_tgt[ids], v_tgt[ids]
+
+
+def natural_swing_arm(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
+    """exp(-|q_arm - q_tgt|^2/0.02) + exp(-|v_arm - v_tgt|^2/0.1); contralateral hip-coupled targets."""
+    ids = np.asarray(p.arm_ids)
+    q_tgt, v_tgt = _arm_targets(x, p)
+    return jnp.exp(-_sq(x.joint_pos[ids] - q_tgt) / 0.02) + jnp.exp(-_sq(x.joint_vel[ids] - v_tgt) / 0.1)
+
+
+# ------------------------------------------------------------------ regularization
+def action_smoothness(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
+    """|a_t - 2 a_{t-1} + a_{t-2}|^2 over all 32 entries (joint targets and frequency)."""
+    return _sq(x.action - 2.0 * x.prev_action + x.prev_prev_action)
+
+
+def gait_action_limit(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
+    """n_lim: Hz outside [0.7, 1.3] before clipping."""
+    return x.gait_violation_hz
+
+
+def joint_acc_l2(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
+    """|qdd|^2."""
+    return _sq(x.joint_acc)
+
+
+def joint_vel_l2(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
+    """|qd|^2."""
+    return _sq(x.joint_vel)
+
+
+def joint_torque_l2(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
+    """|tau|^2."""
+    return _sq(x.torque)
+
+
+def torque_rate(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
+    """|tau_t - tau_{t-1}|^2 (control-step difference)."""
+    return _sq(x.torque - x.prev_torque)
+
+
+def joint_power(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
+    """|tau|^T |qd|."""
+    return jnp.sum(jnp.abs(x.torque) * jnp.abs(x.joint_vel))
+
+
+def joint_pos_limits(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
+    """rad outside the soft position range, summed."""
+    lo = jnp.asarray(p.joint_pos_soft_lower_rad, dtype=x.joint_pos.dtype)
+    hi = jnp.asarray(p.joint_pos_soft_upper_rad, dtype=x.joint_pos.dtype)
+    return jnp.sum(jnp.clip(lo - x.joint_pos, 0.0) + jnp.clip(x.joint_pos - hi, 0.0))
+
+
+def joint_vel_limits(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
+    """rad/s above the soft velocity limit, each joint clipped at 1, summed."""
+    lim = jnp.asarray(p.joint_vel_soft_limit_rad_s, dtype=x.joint_vel.dtype)
+    return jnp.sum(jnp.clip(jnp.abs(x.joint_vel) - lim, 0.0, 1.0))
+
+
+def joint_torque_limits(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
+    """N m clipped away by the torque limits, summed."""
+    return jnp.sum(jnp.abs(x.torque_desired - x.torque))
+
+
+def _deviation(x: RewardInputs, p: RewardParams, ids: tuple[int, ...]) -> jnp.ndarray:
+    i = np.asarray(ids)
+    return _sq(x.joint_pos[i] - jnp.asarray(p.default_pose_rad, dtype=x.joint_pos.dtype)[i])
+
+
+def joint_deviation_waist(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
+    """sum (q - q_def)^2 over waist (3) + head (2) joints."""
+    return _deviation(x, p, p.waist_ids)
+
+
+def joint_deviation_arm(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
+    """sum (q - q_def)^2 over the 14 arm joints."""
+    return _deviation(x, p, p.arm_ids)
+
+
+def joint_deviation_hip(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
+    """sum (q - q_def)^2 over hip roll and hip yaw of both legs."""
+    return _deviation(x, p, p.hip_ids)
+
+
+# ------------------------------------------------------------------ base
+def lin_acc_l2(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
+    """|v_dot|^2 of the base (world frame)."""
+    return _sq(x.base_lin_acc)
+
+
+def ang_vel_xy_l2(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
+    """|w_xy|^2 (base frame)."""
+    return _sq(x.base_ang_vel[:2])
+
+
+def projected_gravity_l2(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
+    """g_x^2 + g_y^2 (base frame)."""
+    return _sq(x.projected_gravity[:2])
+
+
+# ------------------------------------------------------------------ contacts and feet
+def undesired_contacts(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
+    """n_coll: non-foot bodies touching terrain."""
+    return x.undesired_contact_count
+
+
+def feet_stumble(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
+    """Feet with |F_horizontal| > 2 |F_vertical|."""
+    f_hor = jnp.linalg.norm(x.foot_force[:, :2], axis=-1)
+    return jnp.sum((f_hor > 2.0 * jnp.abs(x.foot_force[:, 2])).astype(jnp.float32))
+
+
+def feet_slide(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
+    """sum over feet in contact of |v_foot| + 0.25 |w_foot|."""
+    speed = jnp.linalg.norm(x.foot_vel, axis=-1) + 0.25 * jnp.linalg.norm(x.foot_ang_vel, axis=-1)
+    return jnp.sum(x.foot_contact * speed)
+
+
+def feet_air_time(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
+    """IsaacLab biped air time: single stance -> min over feet of (air or contact) time, capped; 0 if standing."""
+    in_contact = x.foot_contact > 0.5
+    in_mode_time = jnp.where(in_contact, x.foot_contact_time_s, x.foot_air_time_s)
+    single_stance = jnp.sum(in_contact.astype(jnp.int32)) == 1
+    value = jnp.where(single_stance, jnp.min(in_mode_time), 0.0)
+    value = jnp.minimum(value, p.feet_air_time_cap_s)
+    moving = jnp.linalg.norm(x.command[:2]) > p.standing_speed_threshold
+    return jnp.where(moving, value, 0.0)
+
+
+def feet_hold(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
+    """sum over stance feet in contact of exp(-100 |p_foot - p_ctr|^2)."""
+    return jnp.sum(x.stance * x.foot_contact * jnp.exp(-100.0 * x.hold_dist_sq_m2))
+
+
+def feet_stair_flat(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
+    """sum over stance feet in contact of exp(-4 r_D)."""
+    return jnp.sum(x.stance * x.foot_contact * jnp.exp(-4.0 * x.sole_unevenness_m))
+
+
+# name -> (raw term, default scale = the paper's weight with the sign that makes the term do what it says)
+REWARD_TERMS: dict[str, tuple[Term, float]] = {
+    "tracking_lin_vel": (tracking_lin_vel, 1.0),
+    "tracking_ang_vel": (tracking_ang_vel, 0.5),
+    "base_height": (base_height, 0.4),
+    "contact_swing_track": (contact_swing_track, 0.5),
+    "natural_swing_arm": (natural_swing_arm, 0.05),
+    "action_smoothness": (action_smoothness, -2.5e-3),
+    "gait_action_limit": (gait_action_limit, -0.25),
+    "joint_acc_l2": (joint_acc_l2, -5e-7),
+    "joint_vel_l2": (joint_vel_l2, -1e-3),
+    "joint_torque_l2": (joint_torque_l2, -4e-7),
+    "torque_rate": (torque_rate, -1.5e-7),
+    "joint_power": (joint_power, -2.5e-7),
+    "joint_pos_limits": (joint_pos_limits, -0.2),
+    "joint_vel_limits": (joint_vel_limits, -0.025),
+    "joint_torque_limits": (joint_torque_limits, -0.01),
+    "joint_deviation_waist": (joint_deviation_waist, -0.3),
+    "joint_deviation_arm": (joint_deviation_arm, -0.01),
+    "joint_deviation_hip": (joint_deviation_hip, -0.5),
+    "lin_acc_l2": (lin_acc_l2, -2e-3),
+    "ang_vel_xy_l2": (ang_vel_xy_l2, -0.15),
+    "projected_gravity_l2": (projected_gravity_l2, -0.15),
+    "undesired_contacts": (undesired_contacts, -1.5),
+    "feet_stumble": (feet_stumble, -1.5),
+    "feet_slide": (feet_slide, -0.05),
+    "feet_air_time": (feet_air_time, 0.03),
+    "feet_hold": (feet_hold, 0.5),
+    "feet_stair_flat": (feet_stair_flat, 0.25),
+}
+
+CLOCK_TERMS = ("contact_swing_track", "natural_swing_arm")
+"""Terms that need the gait clock; zeroed when ``gait_clock_enabled`` is False (STS w/o gait)."""
+
+
+def default_scales() -> dict[str, float]:
+    """name -> the paper's weight."""
+    return {name: scale for name, (_, scale) in REWARD_TERMS.items()}
+
+
+def compute_rewards(
+    x: RewardInputs, p: RewardParams, scales: dict[str, float]
+) -> tuple[jnp.ndarray, dict[str, jnp.ndarray]]:
+    """Raw terms and the weighted total. ``scales`` must name exactly the terms of REWARD_TERMS.
+
+    Returns (total (), {name: raw ()}).
+    """
+    if set(scales) != set(REWARD_TERMS):
+        missing, unknown = set(REWARD_TERMS) - set(scales), set(scales) - set(REWARD_TERMS)
+        raise KeyError(f"reward scales: missing {sorted(missing)}, unknown {sorted(unknown)}")
+    raw = {name: fn(x, p) for name, (fn, _) in REWARD_TERMS.items()}
+    total = sum(scales[name] * value for name, value in raw.items())
+    return total, raw
