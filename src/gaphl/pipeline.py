@@ -249,7 +249,8 @@ def load_pipeline(path: str | os.PathLike) -> Pipeline:
             return
         if state.get(name) == "visiting":
             cycle = trail[trail.index(name):] + [name]
-            raise fail(f"dependency cycle: {' -> '.join(cycle)}", "stages", name)
+            raise fail(f"dependency cycle (x -> y: x needs y's output): {' -> '.join(cycle)}",
+                       "stages", name)
         state[name] = "visiting"
         for up, _ in raw_stages[name].upstream:
             visit(up, [*trail, name])
@@ -734,6 +735,8 @@ def cmd_run(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, stages: S
             log(f"[{stage.name}] cannot run: {state.reason}")
             return 1
         if state.status == "cached" and stage.name not in forced:
+            if _latest(artifacts, profile, stage.name) != state.artifact.resolve():
+                _point_latest(stage_dir(artifacts, profile, stage.name), state.key)
             log(f"[{stage.name}] cached {state.key} ({state.artifact})")
             hits.append(stage.name)
             done[stage.name] = state
@@ -794,13 +797,17 @@ def cmd_clean(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, remove_
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--profile", default="auto", help=f"one of auto, {', '.join(PROFILES)} (default auto: "
+                        "paper if JAX sees a GPU, else smoke)")
+    common.add_argument("--file", default="pipeline.yaml", help="pipeline file (its dir is the repo root)")
+    common.add_argument("--artifacts-dir", default=None, help="default: <root>/artifacts")
     parser = argparse.ArgumentParser(prog="python -m gaphl.pipeline", description=__doc__.split("\n")[0])
-    parser.add_argument("--file", default="pipeline.yaml", help="pipeline file (its dir is the repo root)")
-    parser.add_argument("--artifacts-dir", default=None, help="default: <root>/artifacts")
     sub = parser.add_subparsers(dest="command", required=True)
-    for name in ("run", "status", "clean"):
-        p = sub.add_parser(name)
-        p.add_argument("--profile", default="auto", help=f"one of auto, {', '.join(PROFILES)}")
+    helps = {"run": "bring stages up to date (cached ones are skipped)", "status": "cached / stale / missing "
+             "per stage", "clean": "remove temp dirs and artifacts that 'latest' does not point to"}
+    for name, help_text in helps.items():
+        p = sub.add_parser(name, parents=[common], help=help_text)
         if name == "run":
             p.add_argument("--stage", action="append", default=[], help="stage name or NN (repeatable)")
             p.add_argument("--force", action="store_true", help="rerun the selected stages even if cached")

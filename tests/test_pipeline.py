@@ -1,0 +1,371 @@
+"""The cached runner (gaphl.pipeline) and params -> argv (gaphl.cli), on the fixture pipeline
+tests/fixtures/pipeline (a_gen -> b_mid -> c_report, tiny argparse scripts, no jax)."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import pathlib
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import tyro
+import yaml
+
+from gaphl import pipeline as pl
+from gaphl.cli import params_to_argv
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+FIXTURE = REPO / "tests" / "fixtures" / "pipeline"
+STAGES = ["a_gen", "b_mid", "c_report"]
+
+
+@pytest.fixture
+def repo(tmp_path: pathlib.Path) -> pathlib.Path:
+    """A fresh copy of the fixture pipeline (its own artifacts/ dir)."""
+    root = tmp_path / "repo"
+    shutil.copytree(FIXTURE, root, ignore=shutil.ignore_patterns("artifacts", "__pycache__"))
+    return root
+
+
+def run(root: pathlib.Path, *stages: str, force: bool = False, profile: str = "smoke") -> tuple[int, list[str]]:
+    lines: list[str] = []
+    pipeline = pl.load_pipeline(root / "pipeline.yaml")
+    rc = pl.cmd_run(pipeline, profile, root / "artifacts", stages, force=force, log=lines.append)
+    return rc, lines
+
+
+def ran(lines: list[str]) -> list[str]:
+    """Stage names the runner actually launched (it logs `[name] $ <argv>` before each launch)."""
+    return [line.split("]")[0][1:] for line in lines if "] $ " in line]
+
+
+def status(root: pathlib.Path, profile: str = "smoke") -> dict[str, pl.StageState]:
+    pipeline = pl.load_pipeline(root / "pipeline.yaml")
+    return pl.inspect_stages(pipeline, profile, root / "artifacts", full_verify=False)
+
+
+def set_override(root: pathlib.Path, key: str, value, profile: str = "smoke") -> None:
+    path = root / "pipeline.yaml"
+    data = yaml.safe_load(path.read_text())
+    data["profiles"][profile][key] = value
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+
+
+def latest(root: pathlib.Path, stage: str) -> pathlib.Path:
+    return (root / "artifacts" / "smoke" / stage / "latest").resolve()
+
+
+# ---------------------------------------------------------------------------------------------------
+# params -> argv
+# ---------------------------------------------------------------------------------------------------
+
+
+def test_params_to_argv_follows_tyro_conventions():
+    argv = params_to_argv({"num_envs": 8, "lr": 1e-05, "use_gate": False, "render": True,
+                           "sizes": [3, 4], "names": [], "bias": -0.5, "checkpoint": None, "method": "sts"})
+    assert argv == ["--num-envs", "8", "--lr", "1e-05", "--no-use-gate", "--render", "--sizes", "3", "4",
+                    "--names", "--bias", "-0.5", "--method", "sts"]
+
+
+def test_params_to_argv_round_trips_through_tyro():
+    @dataclasses.dataclass(frozen=True)
+    class Args:
+        num_envs: int = 4
+        lr: float = 3e-4
+        use_gate: bool = True
+        sizes: tuple[int, ...] = (1, 2)
+        bias: float = 0.0
+        method: str = "ts"
+
+    params = {"num_envs": 8, "lr": 0.1, "use_gate": False, "sizes": [3, 4, 5], "bias": -0.5, "method": "sts"}
+    args = tyro.cli(Args, args=params_to_argv(params))
+    assert args == Args(num_envs=8, lr=0.1, use_gate=False, sizes=(3, 4, 5), bias=-0.5, method="sts")
+
+
+@pytest.mark.parametrize("bad", [{"x": {"nested": 1}}, {"x": float("nan")}, {"x": [True]}])
+def test_params_to_argv_rejects_values_tyro_cannot_parse(bad):
+    with pytest.raises(ValueError, match="'x'"):
+        params_to_argv(bad)
+
+
+# ---------------------------------------------------------------------------------------------------
+# caching
+# ---------------------------------------------------------------------------------------------------
+
+
+def test_first_run_builds_all_and_second_run_is_a_cache_hit(repo):
+    rc, lines = run(repo)
+    assert rc == 0 and ran(lines) == STAGES
+    # smoke: size 3, seed 0 -> values 0 1 2; b scales by 2 -> 0 2 4; c sums -> 6.
+    assert (latest(repo, "a_gen") / "data" / "values.txt").read_text() == "0 1 2\n"
+    assert json.loads((latest(repo, "c_report") / "report.json").read_text()) == {"title": "fixture", "sum": 6.0}
+    rc, lines = run(repo)
+    assert rc == 0 and ran(lines) == []
+    assert sum("cached" in line for line in lines if line.startswith("[")) == 3
+    assert all(s.status == "cached" for s in status(repo).values())
+
+
+def test_manifest_records_key_parts_params_and_output_hashes(repo):
+    run(repo)
+    artifact = latest(repo, "b_mid")
+    manifest = json.loads((artifact / "manifest.json").read_text())
+    assert manifest["key"] == artifact.name == pl.key_of(manifest["key_parts"])
+    parts = manifest["key_parts"]
+    assert parts["params"] == {"scale": 2.0, "fail": False, "sleep_s": 0.0, "seed": 0}
+    assert json.loads((artifact / "params.json").read_text()) == parts["params"]
+    script_sha = hashlib.sha256((repo / "stages" / "b_mid.py").read_bytes()).hexdigest()
+    assert parts["script"] == hashlib.sha256(f"\0{script_sha}\n".encode()).hexdigest()
+    assert set(parts["deps"]) == {"lib"}
+    assert set(parts["versions"]) == {"python", "jax", "jaxlib", "mujoco", "mujoco-mjx", "brax", "flax"}
+    # upstream hash = a_gen's recorded output hash; output hash = sha256 over (path, file sha256).
+    a_manifest = json.loads((latest(repo, "a_gen") / "manifest.json").read_text())
+    assert parts["upstream"] == {"data": a_manifest["outputs"]["data"]["sha256"]}
+    file_sha = hashlib.sha256(b"0 2 4\n").hexdigest()
+    assert manifest["outputs"]["mid"]["files"]["values.txt"]["sha256"] == file_sha
+    assert manifest["outputs"]["mid"]["sha256"] == hashlib.sha256(f"values.txt\0{file_sha}\n".encode()).hexdigest()
+    assert {"wall_time_s", "host", "device", "git_sha"} <= set(manifest)
+    assert manifest["device"]["backend"] == "cpu"
+    assert (artifact / "stage.log").read_text().startswith("b_mid started")
+
+
+def test_changing_a_middle_param_reruns_that_stage_and_downstream(repo):
+    run(repo)
+    set_override(repo, "mid.scale", 3.0)
+    states = status(repo)
+    assert states["a_gen"].status == "cached"
+    assert states["b_mid"].status == "stale" and states["b_mid"].reason == "changed: params.scale"
+    assert states["c_report"].status == "stale" and "upstream b_mid is stale" in states["c_report"].reason
+    rc, lines = run(repo)
+    assert rc == 0 and ran(lines) == ["b_mid", "c_report"]
+    assert json.loads((latest(repo, "c_report") / "report.json").read_text())["sum"] == 9.0
+    # Going back to the old value is a cache hit on the old artifacts (no rerun).
+    set_override(repo, "mid.scale", 2.0)
+    rc, lines = run(repo)
+    assert rc == 0 and ran(lines) == []
+    assert json.loads((latest(repo, "c_report") / "report.json").read_text())["sum"] == 6.0
+
+
+def test_same_output_from_a_changed_stage_keeps_downstream_cached(repo):
+    run(repo)
+    set_override(repo, "mid.sleep_s", 0.01)  # b reruns but writes the same bytes -> c's key is unchanged
+    rc, lines = run(repo)
+    assert rc == 0 and ran(lines) == ["b_mid"]
+
+
+def test_editing_a_stage_script_invalidates_only_it_and_downstream(repo):
+    run(repo)
+    with open(repo / "stages" / "c_report.py", "a") as f:
+        f.write("# an edit\n")
+    assert status(repo)["c_report"].reason == "changed: script"
+    rc, lines = run(repo)
+    assert rc == 0 and ran(lines) == ["c_report"]
+
+
+def test_editing_the_library_invalidates_every_stage(repo):
+    run(repo)
+    (repo / "lib" / "constants.txt").write_text("changed\n")
+    assert status(repo)["a_gen"].reason == "changed: deps.lib"
+    rc, lines = run(repo)
+    assert rc == 0 and ran(lines) == STAGES
+
+
+def test_profiles_have_separate_artifacts(repo):
+    run(repo)
+    rc, lines = run(repo, profile="gpu")
+    assert rc == 0 and ran(lines) == STAGES
+    gpu_values = (repo / "artifacts" / "gpu" / "a_gen" / "latest" / "data" / "values.txt").read_text()
+    assert gpu_values == "0 1 2 3 4\n"
+
+
+def test_stage_selection_runs_upstream_but_not_downstream_and_force_reruns(repo):
+    rc, lines = run(repo, "b_mid")
+    assert rc == 0 and ran(lines) == ["a_gen", "b_mid"]
+    rc, lines = run(repo, "b_mid", force=True)
+    assert rc == 0 and ran(lines) == ["b_mid"]
+
+
+# ---------------------------------------------------------------------------------------------------
+# corruption and failures
+# ---------------------------------------------------------------------------------------------------
+
+
+def test_corrupted_output_is_detected_and_rebuilt(repo):
+    run(repo)
+    values = latest(repo, "a_gen") / "data" / "values.txt"
+    values.write_text("9 9 9\n")  # same size, different bytes
+    states = status(repo)
+    assert states["a_gen"].status == "corrupt" and "hash mismatch" in states["a_gen"].reason
+    rc, lines = run(repo)
+    assert rc == 0 and ran(lines) == ["a_gen"]  # rebuilt bytes are identical -> b, c stay cached
+    assert any("corrupt" in line and "hash mismatch" in line and "rebuilding" in line for line in lines)
+    assert values.read_text() == "0 1 2\n"
+
+
+def test_same_size_same_mtime_corruption_is_caught_by_run(repo):
+    run(repo)
+    values = latest(repo, "a_gen") / "data" / "values.txt"
+    stat = values.stat()
+    values.write_text("7 7 7\n")
+    os.utime(values, ns=(stat.st_atime_ns, stat.st_mtime_ns))
+    assert status(repo)["a_gen"].status == "cached"  # status trusts (size, mtime): documented
+    rc, lines = run(repo)
+    assert rc == 0 and ran(lines) == ["a_gen"]
+
+
+def test_deleted_output_and_corrupt_manifest_are_rebuilt(repo):
+    run(repo)
+    (latest(repo, "c_report") / "manifest.json").write_text("{not json")
+    assert "corrupt JSON" in status(repo)["c_report"].reason
+    rc, lines = run(repo)
+    assert rc == 0 and ran(lines) == ["c_report"]
+    shutil.rmtree(latest(repo, "b_mid") / "mid")
+    states = status(repo)
+    assert states["b_mid"].status == "corrupt" and "output 'mid' is missing" in states["b_mid"].reason
+    assert states["c_report"].reason == "upstream b_mid is corrupt"
+    rc, lines = run(repo)
+    assert rc == 0 and ran(lines) == ["b_mid"]  # same bytes again -> c_report's key is unchanged
+
+
+def test_failing_stage_leaves_no_artifact_and_previous_good_one_is_served(repo):
+    run(repo)
+    good = latest(repo, "b_mid")
+    set_override(repo, "mid.fail", True)
+    rc, lines = run(repo)
+    assert rc == 1 and ran(lines) == ["b_mid"]  # c does not run after b fails
+    assert any("failed with exit code 1" in line for line in lines)
+    b_dir = repo / "artifacts" / "smoke" / "b_mid"
+    assert sorted(p.name for p in b_dir.iterdir()) == sorted([good.name, "latest", "failed.log"])
+    assert latest(repo, "b_mid") == good
+    assert "failing on purpose" in (b_dir / "failed.log").read_text()
+    assert status(repo)["b_mid"].status == "stale"
+
+
+def test_failing_stage_on_first_run_leaves_nothing(repo):
+    set_override(repo, "mid.fail", True)
+    rc, lines = run(repo)
+    assert rc == 1 and ran(lines) == ["a_gen", "b_mid"]
+    b_dir = repo / "artifacts" / "smoke" / "b_mid"
+    assert [p.name for p in b_dir.iterdir()] == ["failed.log"]
+    assert status(repo)["b_mid"].status == "missing"
+
+
+def test_missing_declared_output_is_a_failure(repo):
+    data = yaml.safe_load((repo / "pipeline.yaml").read_text())
+    data["stages"]["c_report"]["outs"] = ["report.json", "plot.png"]
+    (repo / "pipeline.yaml").write_text(yaml.safe_dump(data, sort_keys=False))
+    rc, lines = run(repo)
+    assert rc == 1 and any("did not write its declared outputs ['plot.png']" in line for line in lines)
+    assert not (repo / "artifacts" / "smoke" / "c_report" / "latest").exists()
+
+
+def test_ctrl_c_removes_the_temp_dir_and_keeps_the_previous_artifact(repo):
+    run(repo)
+    good = latest(repo, "b_mid")
+    set_override(repo, "mid.sleep_s", 30.0)
+    proc = subprocess.Popen([sys.executable, "-m", "gaphl.pipeline", "run", "--profile", "smoke"], cwd=repo,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    for line in proc.stdout:
+        if "b_mid started" in line:
+            break
+    time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    out = proc.communicate(timeout=20)[0]
+    assert proc.returncode == 130, out
+    assert "interrupted" in out
+    b_dir = repo / "artifacts" / "smoke" / "b_mid"
+    assert not [p for p in b_dir.iterdir() if p.name.startswith(".tmp-")]
+    assert latest(repo, "b_mid") == good
+
+
+def test_missing_script_stops_the_run_with_a_clear_message(repo):
+    (repo / "stages" / "c_report.py").unlink()
+    assert status(repo)["c_report"].status == "not implemented"
+    rc, lines = run(repo)
+    assert rc == 2 and ran(lines) == ["a_gen", "b_mid"]
+    assert "[c_report] not implemented: stages/c_report.py does not exist yet" in lines[-1]
+
+
+# ---------------------------------------------------------------------------------------------------
+# bad pipeline files
+# ---------------------------------------------------------------------------------------------------
+
+
+GOOD = (FIXTURE / "pipeline.yaml").read_text()
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "message", "line_text"),
+    [
+        ("profiles:", "extras: 1\nprofiles:", "unknown top-level key 'extras'", "extras: 1"),
+        ("    outs: [mid]", "    outs: [mid]\n    output: [x]", "unknown key 'output'", "    output: [x]"),
+        ("deps: [stages/a_gen.py, lib]", "deps: [stages/a_gen.py, lib, c_report/report.json]",
+         "a_gen -> c_report -> b_mid -> a_gen", "  a_gen:"),
+        ("lib, b_mid/mid]", "lib, b_mid/middle]", "dep 'b_mid/middle' names an output that stage 'b_mid' does "
+         "not declare", None),
+        ("    gen.size: 3", "    gen.sise: 3", "profile 'smoke': unknown param 'gen.sise'", "    gen.sise: 3"),
+        ("    gen.size: 3", "    gen.size: three", "does not match the type of params.gen.size", "    gen.size"),
+        ("params: [mid, gen.seed]", "params: [mid, gen.sed]", "unknown param 'gen.sed'", None),
+        ("params: [report]", "params: [reports]", "unknown group 'reports'", None),
+        ("deps: [stages/c_report.py, lib, b_mid/mid]", "deps: [lib, b_mid/mid]",
+         "its script 'stages/c_report.py' must be listed in its deps", None),
+    ],
+)
+def test_bad_pipeline_files_name_the_problem_and_line(tmp_path, old, new, message, line_text):
+    assert old in GOOD
+    text = GOOD.replace(old, new, 1)
+    path = tmp_path / "pipeline.yaml"
+    path.write_text(text)
+    with pytest.raises(pl.PipelineError) as err:
+        pl.load_pipeline(path)
+    assert message in str(err.value)
+    if line_text is not None:
+        line = next(i for i, t in enumerate(text.splitlines(), 1) if t.startswith(line_text))
+        assert f"{path}:{line}:" in str(err.value)
+
+
+def test_unknown_profile_is_an_error(repo):
+    pipeline = pl.load_pipeline(repo / "pipeline.yaml")
+    with pytest.raises(pl.PipelineError, match="unknown profile 'laptop'"):
+        pl.resolve_params(pipeline, pipeline.stage("a_gen"), "laptop")
+
+
+# ---------------------------------------------------------------------------------------------------
+# the real pipeline.yaml
+# ---------------------------------------------------------------------------------------------------
+
+
+def test_status_runs_on_the_real_pipeline(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "gaphl.pipeline", "status", "--profile", "smoke",
+                          "--artifacts-dir", str(tmp_path)], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    names = ["01_train_teacher_student", "02_collect_depth", "03_train_unet", "04_eval_sim", "05_export_deploy"]
+    lines = [line.split() for line in out.stdout.splitlines()[1:]]
+    assert [line[0] for line in lines] == names
+    for line in lines:
+        assert line[1] in ("cached", "stale", "missing", "not", "corrupt", "broken"), line
+
+
+def test_real_pipeline_declares_the_contracted_stages_and_profiles():
+    pipeline = pl.load_pipeline(REPO / "pipeline.yaml")
+    assert set(pipeline.profiles) == {"smoke", "gpu", "paper"}
+    assert pipeline.stage("02_collect_depth").upstream == (("01_train_teacher_student", "policies"),)
+    assert pipeline.stage("03_train_unet").upstream == (("02_collect_depth", "dataset"),)
+    for name in ("04_eval_sim", "05_export_deploy"):
+        assert set(pipeline.stage(name).upstream) == {("01_train_teacher_student", "policies"),
+                                                      ("03_train_unet", "unet")}
+    for stage in pipeline.stages:
+        assert "src/gaphl" in stage.deps and stage.script in stage.deps
+
+
+def test_auto_profile_picks_smoke_on_cpu():
+    messages: list[str] = []
+    assert pl.pick_profile("auto", log=messages.append) == "smoke"
+    assert "'cpu'" in messages[0] and "'smoke'" in messages[0]
+    assert pl.pick_profile("paper", log=messages.append) == "paper"
