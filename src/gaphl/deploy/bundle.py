@@ -101,7 +101,8 @@ class DeployConfig:
     camera_pos_in_base_m: tuple[float, float, float]
     """Camera optical centre in the base (pelvis) frame."""
     camera_rot_in_base: tuple[float, ...]
-    """Row-major 3x3 rotation camera -> base; camera axes x right, y down, z forward (optical)."""
+    """Row-major 3x3 ``cam_mat_base`` of gaphl.camera: its columns are the OpenCV camera axes (x along image
+    columns, y along rows, z optical) in the base frame, i.e. the rotation camera -> base."""
     # networks (file names relative to the bundle)
     policy_onnx: str
     policy_fp16_onnx: str

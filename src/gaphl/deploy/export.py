@@ -218,3 +218,165 @@ def build_trt_script(onnx_files: Sequence[str], fp16_from_fp32: Sequence[str] = 
         lines.append(f'"$TRTEXEC" --onnx={f} --saveEngine={stem}_trtfp16.engine --fp16 --skipInference')
     lines.append('echo "engines written: $(ls *.engine)"')
     return "\n".join(lines) + "\n"
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The bundle
+# ---------------------------------------------------------------------------------------------------------
+POLICY_INPUT_NAMES = ("o_his", "height", "o_pro")
+POLICY_OUTPUT_NAMES = ("action",)
+UNET_INPUT_NAMES = ("raw_height_m", "mask")
+UNET_OUTPUT_NAMES = ("height_m",)
+FP32_PARITY_TOLERANCE_ABS = 1e-5
+"""ONNX fp32 vs JAX, max |difference| on the recorded inputs (actions and metres)."""
+FP16_TOLERANCE_ABS = 5e-2
+"""fp16 ONNX vs fp32 ONNX on the recorded inputs: actions (policy space, ~[-1, 1]) and height (m)."""
+
+
+def default_deploy_config(
+    history_length: int,
+    action_scale_rad: Sequence[float] | float,
+    o_pro_segment_scales: Sequence[float] | None = None,
+    source_policy: str = "",
+    source_unet: str = "",
+    camera_config=None,
+    gait_config=None,
+    fp16_tolerance_abs: float = FP16_TOLERANCE_ABS,
+):
+    """DeployConfig from the robot constants, gaphl.camera and gaphl.gait defaults (or the given configs)."""
+    from gaphl import camera, grid
+    from gaphl.deploy.bundle import O_PRO_SEGMENTS, DeployConfig
+    from gaphl.gait import GaitConfig
+    from gaphl.robot import constants as C
+
+    cam_cfg = camera_config or camera.CameraConfig()
+    intr = camera.intrinsics_from_config(cam_cfg)
+    gait = gait_config or GaitConfig()
+    n = C.NUM_JOINTS
+    scale = np.broadcast_to(np.asarray(action_scale_rad, np.float64), (n,))
+    seg_scales = tuple(float(s) for s in (o_pro_segment_scales or [1.0] * len(O_PRO_SEGMENTS)))
+    cam_pos = (0.0, 0.0, -float(C.DEPTH_CAMERA_BELOW_BASE_M))
+    tup = lambda a: tuple(float(x) for x in np.asarray(a).reshape(-1))
+    return DeployConfig(
+        joint_names=tuple(C.JOINT_NAMES),
+        default_pose_rad=tup(C.DEFAULT_POSE_RAD),
+        kp_nm_per_rad=tup(C.KP_NM_PER_RAD),
+        kd_nm_s_per_rad=tup(C.KD_NM_S_PER_RAD),
+        torque_limit_nm=tup(C.TORQUE_LIMIT_NM),
+        action_scale_rad=tup(scale),
+        ctrl_dt_s=float(C.CTRL_DT_S),
+        pd_dt_s=float(C.PHYSICS_DT_S),
+        gait_nominal_frequency_hz=gait.nominal_frequency_hz,
+        gait_frequency_scale_hz=gait.frequency_scale_hz,
+        gait_frequency_min_hz=gait.frequency_min_hz,
+        gait_frequency_max_hz=gait.frequency_max_hz,
+        gait_filter_window=int(gait.filter_window),
+        history_length=int(history_length),
+        o_pro_segment_names=tuple(name for name, _ in O_PRO_SEGMENTS),
+        o_pro_segment_sizes=tuple(size for _, size in O_PRO_SEGMENTS),
+        o_pro_segment_scales=seg_scales,
+        observation_normalization="in_graph",
+        heightmap_shape=tuple(grid.HEIGHTMAP_SHAPE),
+        heightmap_cell_size_m=float(grid.CELL_SIZE_M),
+        camera_width_px=intr.width_px,
+        camera_height_px=intr.height_px,
+        camera_fx_px=float(intr.fx_px),
+        camera_fy_px=float(intr.fy_px),
+        camera_cx_px=float(intr.cx_px),
+        camera_cy_px=float(intr.cy_px),
+        camera_min_depth_m=float(cam_cfg.min_depth_m),
+        camera_max_depth_m=float(cam_cfg.max_depth_m),
+        camera_pos_in_base_m=cam_pos,
+        camera_rot_in_base=tup(camera.DOWNWARD_CAM_MAT_BASE),
+        policy_onnx="policy.onnx",
+        policy_fp16_onnx="policy_fp16.onnx",
+        unet_onnx="unet.onnx",
+        unet_fp16_onnx="unet_fp16.onnx",
+        policy_input_names=POLICY_INPUT_NAMES,
+        policy_output_names=POLICY_OUTPUT_NAMES,
+        unet_input_names=UNET_INPUT_NAMES,
+        unet_output_names=UNET_OUTPUT_NAMES,
+        onnx_opset=ONNX_OPSET,
+        fp16_tolerance_abs=float(fp16_tolerance_abs),
+        source_policy=source_policy,
+        source_unet=source_unet,
+    )
+
+
+def _max_abs(a, b) -> float:
+    return float(np.max(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64))))
+
+
+def export_bundle(
+    out_dir: str | os.PathLike,
+    cfg,
+    policy_fn: Callable[[jax.Array, jax.Array, jax.Array], jax.Array],
+    unet_fn: Callable[[jax.Array, jax.Array], jax.Array],
+    policy_inputs: Mapping[str, np.ndarray],
+    unet_inputs: Mapping[str, np.ndarray],
+) -> dict:
+    """Export both networks (fp32 + fp16), check parity on recorded inputs, write build_trt.sh, checksums and
+    deploy.json into ``out_dir``. Returns the parity metrics.
+
+    policy_fn(o_his (1, H*106), height (1, 425), o_pro (1, 106)) -> action (1, 32): *raw* observations in,
+    i.e. normalization already wrapped (see :func:`normalized`).
+    unet_fn(raw_height_m (1, 25, 17), mask (1, 25, 17) float) -> height_m (1, 25, 17): the height head only.
+    policy_inputs / unet_inputs: recorded batches (N, ...) keyed by the input names; every row is checked.
+    Raises ValueError if the fp32 parity exceeds FP32_PARITY_TOLERANCE_ABS or fp16 exceeds cfg.fp16_tolerance_abs.
+    """
+    import json
+
+    from gaphl.deploy import bundle as B
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    meta_common = {
+        "gaphl.deploy_config": json.dumps(cfg.to_json_dict()),
+        "gaphl.observation_normalization": "in_graph",
+        "gaphl.opset": str(ONNX_OPSET),
+    }
+    d_his = cfg.history_length * cfg.o_pro_dim
+    n_cells = int(np.prod(cfg.heightmap_shape))
+    shapes_pol = dict(zip(POLICY_INPUT_NAMES, [(1, d_his), (1, n_cells), (1, cfg.o_pro_dim)], strict=True))
+    shapes_unet = {n: (1, *cfg.heightmap_shape) for n in UNET_INPUT_NAMES}
+    pol = export_function(policy_fn, shapes_pol, POLICY_OUTPUT_NAMES, "gaphl_policy",
+                          meta_common | {"gaphl.role": "student_policy",
+                                         "gaphl.inputs": json.dumps({k: list(v) for k, v in shapes_pol.items()}),
+                                         "gaphl.outputs": json.dumps({"action": [1, len(cfg.joint_names) + 1]})})
+    unet = export_function(unet_fn, shapes_unet, UNET_OUTPUT_NAMES, "gaphl_unet_height",
+                           meta_common | {"gaphl.role": "unet_height_head",
+                                          "gaphl.inputs": json.dumps({k: list(v) for k, v in shapes_unet.items()}),
+                                          "gaphl.outputs": json.dumps({"height_m": [1, *cfg.heightmap_shape]})})
+    pol16, unet16 = convert_float16(pol), convert_float16(unet)
+
+    metrics: dict = {}
+    for name, fn, m32, m16, inputs in (("policy", policy_fn, pol, pol16, policy_inputs),
+                                       ("unet", unet_fn, unet, unet16, unet_inputs)):
+        names = list(inputs)
+        n = len(next(iter(inputs.values())))
+        err32 = err16 = 0.0
+        for i in range(n):
+            row = {k: np.asarray(inputs[k][i:i + 1], np.float32) for k in names}
+            ref = np.asarray(jax.jit(fn)(*[row[k] for k in names]))
+            (y32,) = run_onnx(m32, row)
+            (y16,) = run_onnx(m16, row)
+            err32, err16 = max(err32, _max_abs(y32, ref)), max(err16, _max_abs(y16, y32))
+        metrics[f"{name}_fp32_max_abs_err"] = err32
+        metrics[f"{name}_fp16_max_abs_err"] = err16
+        metrics[f"{name}_parity_rows"] = n
+        if err32 > FP32_PARITY_TOLERANCE_ABS:
+            raise ValueError(f"{name}.onnx fp32 differs from JAX by {err32:.3g} > {FP32_PARITY_TOLERANCE_ABS}")
+        if err16 > cfg.fp16_tolerance_abs:
+            raise ValueError(f"{name}_fp16.onnx differs from fp32 by {err16:.3g} > {cfg.fp16_tolerance_abs}")
+    for m in (pol16, unet16):
+        set_metadata(m, get_metadata(m) | {"gaphl.precision": "fp16 weights/activations, fp32 I/O"})
+    save_model(pol, out / cfg.policy_onnx)
+    save_model(pol16, out / cfg.policy_fp16_onnx)
+    save_model(unet, out / cfg.unet_onnx)
+    save_model(unet16, out / cfg.unet_fp16_onnx)
+    script = out / "build_trt.sh"
+    script.write_text(build_trt_script(cfg.onnx_files, fp16_from_fp32=(cfg.policy_onnx, cfg.unet_onnx)))
+    script.chmod(0o755)
+    B.write_deploy_json(out, cfg, extra_files=("build_trt.sh",))
+    B.write_checksums_file(out, cfg.onnx_files + ("build_trt.sh", B.DEPLOY_JSON))
+    return metrics
