@@ -1,0 +1,73 @@
+# gaphl: on a fresh machine `make reproduce` and `make test` are all a user types (both run `setup`).
+#
+#   make reproduce [PROFILE=auto|smoke|gpu|paper]   all five stages (cached; auto = paper on GPU, else smoke)
+#   make smoke                                      = make reproduce PROFILE=smoke
+#   make stage STAGE=03 [PROFILE=...] [FORCE=1]     one stage (and whatever upstream it needs)
+#   make status [PROFILE=...]                       cached / stale (what changed) / missing, per stage
+#   make test | test-slow | lint | clean
+#
+# Using an existing interpreter instead of .venv (e.g. a GPU image with CUDA jax preinstalled and no
+# network): `make reproduce PY=python3`; setup is then skipped and src/ is put on PYTHONPATH.
+
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV ?= .venv
+PROFILE ?= auto
+STAGE ?=
+FORCE ?=
+PYTEST_WORKERS ?= 2
+STAMP := $(VENV)/.gaphl-setup-stamp
+
+ifeq ($(origin PY),command line)
+SETUP :=
+export PYTHONPATH := $(CURDIR)/src$(if $(PYTHONPATH),:$(PYTHONPATH))
+else
+PY := $(VENV)/bin/python
+SETUP := setup
+endif
+
+# Reuse a preinstalled jax (e.g. the GPU image's CUDA build) instead of pulling CPU jax from PyPI.
+VENV_FLAGS ?= $(shell $(PYTHON) -c "import jax" >/dev/null 2>&1 && echo --system-site-packages)
+
+.PHONY: setup test test-slow smoke reproduce stage status lint clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@$(PYTHON) -c 'import sys; v = sys.version_info; sys.exit(0 if v >= (3, 11) else f"gaphl needs Python >= 3.11, but $(PYTHON) is {v.major}.{v.minor}; run: make setup PYTHON=python3.11")'
+	@test -x $(VENV)/bin/python || { echo "creating $(VENV) with $$($(PYTHON) --version) $(VENV_FLAGS)"; $(PYTHON) -m venv $(VENV_FLAGS) $(VENV); }
+	$(VENV)/bin/python -m pip install -e ".[dev]"
+	@touch $@
+
+# pytest exit code 5 = no tests collected: not a failure for an empty selection.
+test: $(SETUP)
+	@$(PY) -m pytest -m "not slow" -n $(PYTEST_WORKERS) -q; rc=$$?; \
+	  if [ $$rc -eq 5 ]; then echo "pytest: no tests collected (exit 5) -> ok"; rc=0; fi; exit $$rc
+
+test-slow: $(SETUP)
+	@$(PY) -m pytest -m slow -q; rc=$$?; \
+	  if [ $$rc -eq 5 ]; then echo "pytest: no slow tests collected (exit 5) -> ok"; rc=0; fi; exit $$rc
+
+reproduce: $(SETUP)
+	$(PY) -m gaphl.pipeline run --profile $(PROFILE)
+
+smoke:
+	$(MAKE) reproduce PROFILE=smoke
+
+stage: $(SETUP)
+	@test -n "$(STAGE)" || { echo "usage: make stage STAGE=NN [PROFILE=auto|smoke|gpu|paper] [FORCE=1]"; exit 2; }
+	$(PY) -m gaphl.pipeline run --profile $(PROFILE) --stage $(STAGE) $(if $(FORCE),--force)
+
+status: $(SETUP)
+	$(PY) -m gaphl.pipeline status --profile $(PROFILE)
+
+lint: $(SETUP)
+	$(PY) -m ruff check src tests stages bench
+
+# Removes caches and artifacts that no `latest` points to; the latest good artifacts are kept
+# (remove those with `python -m gaphl.pipeline clean --profile P --all`).
+clean:
+	rm -rf .pytest_cache .ruff_cache build dist src/*.egg-info
+	find src tests stages bench -name __pycache__ -type d -prune -exec rm -rf {} + 2>/dev/null || true
+	@if [ -x "$(PY)" ] || command -v "$(PY)" >/dev/null; then \
+	  for p in smoke gpu paper; do $(PY) -m gaphl.pipeline clean --profile $$p; done; fi
