@@ -90,8 +90,10 @@ def normalized(
     input_names: Sequence[str],
     obs_mean: Mapping[str, np.ndarray] | None,
     obs_std: Mapping[str, np.ndarray] | None,
+    obs_clip: float | None = None,
 ) -> Callable[..., jax.Array]:
-    """Wrap ``fn(*normalized_inputs)`` so it takes raw inputs: ``x_i -> (x_i - mean_i) * (1 / max(std_i, floor))``.
+    """Wrap ``fn(*normalized_inputs)`` so it takes raw inputs:
+    ``x_i -> clip((x_i - mean_i) * (1 / max(std_i, floor)), +-obs_clip)`` (brax running_statistics.normalize).
 
     Inputs without an entry in ``obs_mean`` pass through unchanged. Means/stds are (D,) per input name.
     """
@@ -107,6 +109,8 @@ def normalized(
 
     def wrapped(*xs: jax.Array) -> jax.Array:
         ys = [(x - consts[n][0]) * consts[n][1] if n in consts else x for n, x in zip(input_names, xs, strict=True)]
+        if obs_clip is not None:
+            ys = [jnp.clip(y, -obs_clip, obs_clip) if n in consts else y for n, y in zip(input_names, ys, strict=True)]
         return fn(*ys)
 
     return wrapped
@@ -380,3 +384,34 @@ def export_bundle(
     B.write_deploy_json(out, cfg, extra_files=("build_trt.sh",))
     B.write_checksums_file(out, cfg.onnx_files + ("build_trt.sh", B.DEPLOY_JSON))
     return metrics
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The real networks -> exportable functions
+# ---------------------------------------------------------------------------------------------------------
+# Policy ONNX input name -> the env observation key it carries (architecture.md).
+POLICY_INPUT_OBS_KEYS = {"o_his": "o_his", "height": "height_noisy", "o_pro": "o_pro_noisy"}
+
+
+def student_policy_fn(net_cfg, params: Mapping, obs_mean: Mapping[str, np.ndarray] | None,
+                      obs_std: Mapping[str, np.ndarray] | None, obs_clip: float | None
+                      ) -> Callable[[jax.Array, jax.Array, jax.Array], jax.Array]:
+    """The deployable student ``(o_his, height, o_pro)`` (raw, batch-first) -> action mean (B, 32).
+
+    ``obs_mean`` / ``obs_std`` are keyed by env observation keys (``o_his``, ``height_noisy``, ``o_pro_noisy``;
+    others ignored), as in the training normalizer; None = no normalization.
+    """
+    from gaphl import networks
+
+    def raw_fn(o_his, height, o_pro):
+        obs = {"o_his": o_his, "height_noisy": height, "o_pro_noisy": o_pro}
+        return networks.student_mean(net_cfg, params, obs)
+
+    mean = {k: obs_mean[v] for k, v in POLICY_INPUT_OBS_KEYS.items()} if obs_mean is not None else None
+    std = {k: obs_std[v] for k, v in POLICY_INPUT_OBS_KEYS.items()} if obs_std is not None else None
+    return normalized(raw_fn, POLICY_INPUT_NAMES, mean, std, obs_clip)
+
+
+def unet_height_fn(apply_fn, params) -> Callable[[jax.Array, jax.Array], jax.Array]:
+    """The U-Net height head only ``(raw_height_m (B,25,17), mask (B,25,17) float) -> height_m (B,25,17)``."""
+    return lambda raw, mask: apply_fn(params, raw, mask)[0]
