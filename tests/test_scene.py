@@ -1,0 +1,146 @@
+"""Scene assembly, terrain-slot selection/application, and contact support on slot-selected stair treads."""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from gaphl import scene
+from gaphl import terrain as T
+from gaphl.robot import constants as C
+from gaphl.robot import robot_xml
+
+K = 8
+BALL_RADIUS_M = 0.05
+
+# A stand-in "robot": one free sphere with the robot's collision bits (the foot-support test needs no legs).
+BALL_XML = f"""
+<mujoco model="ball">
+  <option timestep="0.005"/>
+  <asset><material name="ball" rgba="1 0 0 1"/></asset>
+  <worldbody>
+    <body name="ball" pos="0 0 1">
+      <freejoint/>
+      <geom name="ball" type="sphere" size="{BALL_RADIUS_M}" mass="1" material="ball"
+            contype="{C.ROBOT_CONTYPE}" conaffinity="{C.ROBOT_CONAFFINITY}" group="1"/>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
+
+def test_scene_layout_and_collision_bits():
+    mj_model, _ = scene.load_scene(K)
+    scene.check_scene_layout(mj_model, K)
+    assert mj_model.geom_type[scene.FLOOR_GEOM_ID] == mujoco.mjtGeom.mjGEOM_PLANE
+    assert mj_model.geom_pos[scene.FLOOR_GEOM_ID, 2] == pytest.approx(T.PIT_FLOOR_Z_M)
+    slots = slice(scene.FIRST_SLOT_GEOM_ID, scene.FIRST_SLOT_GEOM_ID + K)
+    assert (mj_model.geom_type[slots] == mujoco.mjtGeom.mjGEOM_BOX).all()
+    assert (mj_model.geom_contype[: K + 1] == 1).all() and (mj_model.geom_conaffinity[: K + 1] == 2).all()
+    assert (mj_model.geom_group[: K + 1] == C.GEOM_GROUP_TERRAIN).all()
+    assert mj_model.nmat >= 2 and mj_model.geom_matid[1] >= 0
+    assert mj_model.nu == C.NUM_JOINTS
+    # nothing of the robot's collides with the robot
+    robot = np.arange(K + 1, mj_model.ngeom)
+    ct, ca = mj_model.geom_contype[robot], mj_model.geom_conaffinity[robot]
+    assert not (ct[:, None] & ca[None, :]).any()
+    # the parked slots start far below the floor
+    assert (mj_model.geom_pos[slots, 2] == T.PARK_Z_M).all()
+
+
+def test_build_scene_rejects_a_robot_with_its_own_floor():
+    with_floor = BALL_XML.replace("<worldbody>", '<worldbody><geom name="ground" type="plane" size="1 1 1"/>')
+    with pytest.raises(ValueError, match="floor plane"):
+        scene.build_scene_xml(with_floor, K)
+    xml = scene.build_scene_xml(BALL_XML, 3, floor_collides=False, max_contact_points=16)
+    m = mujoco.MjModel.from_xml_string(xml)
+    assert m.geom_contype[0] == 0 and m.geom_conaffinity[0] == 0
+    assert m.nnumeric == 1 and m.numeric_data[0] == 16
+
+
+def test_select_slots_picks_nearest_boxes():
+    ter = T.generate_tile(jax.random.PRNGKey(0), T.TERRAIN_TYPES.index("pyramid_stairs_down"), T.NUM_LEVELS - 1)
+    pos, size = scene.select_slots(ter, jnp.array([1.70, 0.0]), 3)
+    # east strips of rings 2 (x 1.55..1.85, the point is on it), then rings 1 and 3 (both 0.15 m away)
+    lo_x = np.asarray(pos[:, 0] - size[:, 0])
+    assert lo_x[0] == pytest.approx(1.55, abs=1e-5)
+    assert sorted(np.round(lo_x[1:], 4)) == [1.25, 1.85]
+    top = np.asarray(pos[:, 2] + size[:, 2])
+    assert top[0] == pytest.approx(4 * 0.23, abs=1e-5)
+    np.testing.assert_allclose(sorted(top[1:]), [3 * 0.23, 5 * 0.23], atol=1e-5)
+    # two query points: the boxes under each come first
+    pos2, size2 = scene.select_slots(ter, jnp.array([[1.70, 0.0], [0.0, -3.5]]), 2)
+    got = {tuple(round(float(v), 3) for v in p[:2] - s[:2]) for p, s in zip(pos2, size2)}
+    assert got == {(1.55, -1.55), (-4.0, -4.0)}  # ring-2 east strip; outer ring's south strip
+    # never a parked box while real ones remain; flat has 5 real boxes, so K = 8 gets 3 parked ones last
+    flat = T.generate_tile(jax.random.PRNGKey(0), 0, 0)
+    pos3, _ = scene.select_slots(flat, jnp.zeros(2), 8)
+    assert (np.asarray(pos3[:5, 2]) > T.PIT_FLOOR_Z_M).all() and (np.asarray(pos3[5:, 2]) == T.PARK_Z_M).all()
+
+
+def test_apply_slots_matches_mujoco_compiled_fields():
+    pos = np.array([[0.3, -0.2, -0.8], [1.0, 2.0, -1.5], [0.0, 0.0, T.PARK_Z_M]], np.float32)
+    size = np.array([[0.5, 0.25, 1.2], [0.1, 3.0, 0.5], [0.01, 0.01, 0.01]], np.float32)
+    mj_model = mujoco.MjModel.from_xml_string(scene.build_scene_xml(BALL_XML, 3))
+    out = scene.apply_slots(mjx.put_model(mj_model), jnp.asarray(pos), jnp.asarray(size))
+    # reference: the same boxes compiled by MuJoCo
+    xml = scene.build_scene_xml(BALL_XML, 3)
+    for i in range(3):
+        xml = xml.replace(
+            f'name="terrain_slot_{i}" type="box" pos="0 0 -50" size="0.01 0.01 0.01"',
+            f'name="terrain_slot_{i}" type="box" pos="{pos[i, 0]:.9g} {pos[i, 1]:.9g} {pos[i, 2]:.9g}" '
+            f'size="{size[i, 0]:.9g} {size[i, 1]:.9g} {size[i, 2]:.9g}"',
+        )
+    ref = mujoco.MjModel.from_xml_string(xml)
+    sl = slice(1, 4)
+    np.testing.assert_allclose(np.asarray(out.geom_pos[sl]), ref.geom_pos[sl], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(out.geom_size[sl]), ref.geom_size[sl], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(out.geom_rbound[sl]), ref.geom_rbound[sl], atol=1e-5)
+    np.testing.assert_allclose(np.asarray(out.geom_aabb[sl]), ref.geom_aabb[sl], atol=1e-6)
+    # the numpy twin for native models writes the same values
+    scene.apply_slots_mj(mj_model, pos, size)
+    np.testing.assert_allclose(mj_model.geom_rbound[sl], ref.geom_rbound[sl], atol=1e-5)
+    np.testing.assert_allclose(mj_model.geom_aabb[sl], ref.geom_aabb[sl], atol=1e-6)
+
+
+@pytest.fixture(scope="session")
+def ball_rollout():
+    """jit(vmap) of a 1.2 s MJX rollout of the ball, re-selecting the K slots every 4 physics steps."""
+    mj_model = mujoco.MjModel.from_xml_string(scene.build_scene_xml(BALL_XML, K))
+    m = mjx.put_model(mj_model)
+
+    def one_env(ter, start_xyz):
+        d = mjx.make_data(m)
+        d = d.replace(qpos=d.qpos.at[:3].set(start_xyz))
+
+        def ctrl_step(d, _):
+            slot_pos, slot_size = scene.select_slots(ter, d.qpos[None, :2], K)
+            m_env = scene.apply_slots(m, slot_pos, slot_size)
+            d = jax.lax.fori_loop(0, 4, lambda _, d: mjx.step(m_env, d), d)
+            return d, d.qpos[2]
+
+        _, z = jax.lax.scan(ctrl_step, d, None, length=60)
+        return z
+
+    return jax.jit(jax.vmap(one_env))
+
+
+def test_sphere_rests_on_stair_tread_in_mjx_with_slot_selection(ball_rollout):
+    hard = T.NUM_LEVELS - 1
+    terrains = [
+        T.generate_tile(jax.random.PRNGKey(0), T.TERRAIN_TYPES.index("pyramid_stairs_down"), hard),
+        T.generate_tile(jax.random.PRNGKey(0), T.TERRAIN_TYPES.index("pyramid_stairs_up"), 0),
+        T.generate_tile(jax.random.PRNGKey(0), T.TERRAIN_TYPES.index("gaps"), hard),
+    ]
+    batch = jax.tree.map(lambda *x: jnp.stack(x), *terrains)
+    # second tread (x 1.55..1.85) 5 cm from the riser up to the next tread; over a 0.55 m gap
+    tread_z = np.array([4 * 0.23, -4 * 0.05, T.PIT_FLOOR_Z_M])
+    start = jnp.array([[1.62, 0.0, tread_z[0] + 0.07], [-0.3, 1.62, tread_z[1] + 0.07], [1.27, 0.0, 0.07]])
+    z = np.asarray(ball_rollout(batch, start))
+    assert np.isfinite(z).all()
+    np.testing.assert_allclose(z[:2, -1], tread_z[:2] + BALL_RADIUS_M, atol=3e-3)
+    assert np.abs(np.diff(z[:2, -5:], axis=1)).max() < 1e-3  # at rest
+    # the ball over the gap falls to the pit floor
+    assert z[2, -1] == pytest.approx(T.PIT_FLOOR_Z_M + BALL_RADIUS_M, abs=3e-3)
