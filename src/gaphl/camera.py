@@ -37,7 +37,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gaphl import grid
+from gaphl import grid, terrain as terrain_lib
+from gaphl.robot import constants
 
 # ----------------------------------------------------------------------------------------------------------
 # Configs
@@ -59,7 +60,7 @@ class CameraConfig:
     """Ground footprint along base x at ``nominal_camera_height_m`` (paper: 2.0 m)."""
     footprint_y_m: float = 1.0
     """Ground footprint along base y at ``nominal_camera_height_m`` (paper: 1.0 m)."""
-    nominal_camera_height_m: float = 0.85
+    nominal_camera_height_m: float = constants.DEPTH_CAMERA_HEIGHT_M
     """Camera height above flat ground when the robot stands; fixes the intrinsics with the footprint."""
     min_depth_m: float = 0.1
     """Closer returns (e.g. a thigh right in front of the lens) are invalid (0)."""
@@ -282,26 +283,6 @@ def ray_dirs_world(intr: CameraIntrinsics, cam_mat_w):
     return (rays / norm[:, None]) @ cam_mat_w.T, 1.0 / norm
 
 
-def ray_boxes_world(pnt, vec, box_pos, box_size):
-    """Ray vs axis-aligned world boxes (slab test). pnt, vec (3,); box_pos, box_size (K, 3) half-sizes.
-
-    Returns the distance (scalar) to the nearest box surface in front of the origin, -1 if none. Boxes with
-    any half-size <= 0 are padding and never hit. Matches ``mjx.ray`` on the same boxes as geoms.
-    """
-    safe_vec = jnp.where(jnp.abs(vec) < 1e-12, 1e-12, vec)
-    inv = 1.0 / safe_vec
-    t1 = (box_pos - box_size - pnt) * inv
-    t2 = (box_pos + box_size - pnt) * inv
-    t_near = jnp.max(jnp.minimum(t1, t2), axis=-1)
-    t_far = jnp.min(jnp.maximum(t1, t2), axis=-1)
-    real = jnp.all(box_size > 0, axis=-1)
-    hit = real & (t_far >= jnp.maximum(t_near, 0.0))
-    t = jnp.where(t_near >= 0, t_near, t_far)  # origin inside a box -> exit distance, like mjx
-    t = jnp.where(hit, t, jnp.inf)
-    best = jnp.min(t)
-    return jnp.where(jnp.isinf(best), -1.0, best)
-
-
 def ray_distances_to_depth(dist, inv_norm, cfg: CameraConfig, intr: CameraIntrinsics):
     """Ray lengths (H*W,) (-1 = miss) -> depth image (H, W), invalid = 0 (miss or out of range)."""
     depth = dist * inv_norm
@@ -318,17 +299,17 @@ def render_depth(
     cam_mat_base,
     base_body_id: int,
     geomgroup: Sequence[int] = (),
-    terrain_box_pos=None,
-    terrain_box_size=None,
+    terrain: terrain_lib.Terrain | None = None,
 ):
-    """Noise-free depth image (H, W) of one MJX state by ``mjx.ray`` vmapped over pixels.
+    """Noise-free depth image (H, W) of one MJX state: ``mjx.ray`` vmapped over the pixels.
 
-    Rays hit the model geoms selected by ``geomgroup`` (MuJoCo's mask; empty = all) except those of
-    ``base_body_id`` (the camera's own body), so the legs occlude the ground. If ``terrain_box_*`` (K, 3) are
-    given, rays also hit those world boxes analytically (use it for the full terrain tile when the model's
-    collision slots only hold the nearest boxes, and exclude the slots via ``geomgroup``). jit/vmap-able.
+    Rays hit the model geoms selected by ``geomgroup`` (MuJoCo's 6-group mask; empty = all) except those of
+    ``base_body_id`` (the camera's own body), so the legs occlude the ground. If ``terrain`` ((M, 3) arrays)
+    is given, rays also hit all its boxes and the pit floor through ``terrain.ray_distance``: use it with
+    ``geomgroup=ROBOT_GEOMGROUP`` because the model's collision slots hold only the boxes nearest the feet,
+    while the camera sees the whole 2 m x 1 m footprint. jit/vmap-able (static: cfg, intr, ids, geomgroup).
     """
-    from mujoco import mjx  # local: keeps numpy-only users (deploy) free of the mjx import
+    from mujoco import mjx  # local: numpy-only users of this module (deploy runtime) never load mjx
 
     cam_pos_w, cam_mat_w = camera_pose_world(
         d.xpos[base_body_id], d.xmat[base_body_id], jnp.asarray(cam_pos_base_m), jnp.asarray(cam_mat_base)
@@ -337,12 +318,38 @@ def render_depth(
     dist, _ = jax.vmap(
         lambda v: mjx.ray(m, d, cam_pos_w, v, geomgroup=tuple(geomgroup), flg_static=True, bodyexclude=base_body_id)
     )(vecs)
-    if terrain_box_pos is not None:
-        dist_t = jax.vmap(lambda v: ray_boxes_world(cam_pos_w, v, terrain_box_pos, terrain_box_size))(vecs)
-        both = jnp.stack([jnp.where(dist < 0, jnp.inf, dist), jnp.where(dist_t < 0, jnp.inf, dist_t)])
-        best = jnp.min(both, axis=0)
+    if terrain is not None:
+        dist_t = terrain_lib.ray_distance(terrain, jnp.broadcast_to(cam_pos_w, vecs.shape), vecs)  # inf = miss
+        best = jnp.minimum(jnp.where(dist < 0, jnp.inf, dist), dist_t)
         dist = jnp.where(jnp.isinf(best), -1.0, best)
     return ray_distances_to_depth(dist, inv_norm, cfg, intr)
+
+
+def extrinsics_from_model(mj_model) -> tuple[np.ndarray, np.ndarray]:
+    """(cam_pos_base_m (3,), cam_mat_base (3, 3)) of the ``DEPTH_CAMERA_SITE`` site in its (base) body frame.
+
+    The site's axes are the camera axes (z = optical axis, pointing down at the default pose).
+    """
+    import mujoco
+
+    sid = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_SITE, constants.DEPTH_CAMERA_SITE)
+    if sid < 0:
+        raise ValueError(f"model has no site {constants.DEPTH_CAMERA_SITE!r}; regenerate src/gaphl/robot/oli.xml")
+    body = mujoco.mj_id2name(mj_model, mujoco.mjtObj.mjOBJ_BODY, int(mj_model.site_bodyid[sid]))
+    if body != constants.BASE_BODY:
+        raise ValueError(f"site {constants.DEPTH_CAMERA_SITE!r} is on body {body!r}, expected {constants.BASE_BODY!r}")
+    mat = np.zeros(9)
+    mujoco.mju_quat2Mat(mat, mj_model.site_quat[sid])
+    return mj_model.site_pos[sid].astype(np.float32), mat.reshape(3, 3).astype(np.float32)
+
+
+def geomgroup_mask(groups: Sequence[int]) -> tuple[int, ...]:
+    """MuJoCo's 6-entry geom-group inclusion mask with the given groups enabled."""
+    return tuple(1 if g in groups else 0 for g in range(6))
+
+
+# Rays against the robot's own bodies only (legs, feet, arms); terrain comes from terrain.ray_distance.
+ROBOT_GEOMGROUP = geomgroup_mask((constants.GEOM_GROUP_ROBOT_COLLISION, constants.GEOM_GROUP_ROBOT_BODY))
 
 
 # ----------------------------------------------------------------------------------------------------------
