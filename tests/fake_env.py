@@ -113,3 +113,9 @@ def mirror_obs(obs):
 
 def mirror_action(a):
     return a.at[..., 1].multiply(-1.0)
+
+
+def make_env(num_envs: int, gait_action_enabled: bool = True, gait_clock_enabled: bool = True):
+    """Stage 01 ``--env-factory fake_env:make_env`` hook (the gait flags have no effect here)."""
+    del num_envs, gait_action_enabled, gait_clock_enabled
+    return PointMassEnv(), mirror_obs, mirror_action

@@ -1,0 +1,287 @@
+"""Stage 01: Successive Teacher-Student PPO and the paper's baselines (paper Sec. III-C/D, Algorithm 1).
+
+Inputs:  none (the env is built from ``gaphl.env``; ``--env-factory module:function`` swaps it, e.g. tests).
+Outputs (under ``--out-dir``):
+  ``policies/<method>/``        self-describing policy folder (``gaphl.checkpoint.load_policy``): student
+                                (deployable) and, except for `baseline`, teacher
+  ``curves/<method>/``          ``metrics.jsonl`` (one line per iteration) and TensorBoard logs
+  ``curves/*.png``              episode reward and terrain level (teacher / student envs) per method
+  ``config.json``, ``metrics.json``
+Training checkpoints go to ``--checkpoint-dir`` (default ``<out-dir>/checkpoints``; give a persistent
+folder to continue a run across calls with ``--resume``). With ``--max-minutes`` the stage stops at a
+checkpoint once the budget is spent, writes what it has (``"complete": false``) and exits with code 75
+(EX_TEMPFAIL) so the runner does not cache a partial result; call again with ``--resume``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import json
+import math
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import tyro
+from tensorboardX import SummaryWriter
+
+from gaphl import checkpoint, networks, ppo
+from gaphl.cli import to_jsonable
+
+_P = ppo.PPOConfig()
+_N = networks.NetworkConfig()
+EXIT_STOPPED_EARLY = 75
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    out_dir: Path
+    """Output folder (the runner's temp dir)."""
+    methods: tuple[str, ...] = ("sts", "cts", "baseline", "sts_nogait")
+    """Methods to train, any of sts, cts, baseline, sts_nogait (one policy folder each)."""
+    seed: int = 0
+    """RNG seed (the same for every method)."""
+    num_envs: int = _P.num_envs
+    """Parallel environments N."""
+    num_iterations: int = 8000
+    """PPO iterations per method."""
+    unroll_length: int = _P.unroll_length
+    """Env steps per env per iteration."""
+    num_epochs: int = _P.num_epochs
+    """Epochs per iteration."""
+    num_minibatches: int = _P.num_minibatches
+    """Minibatches per epoch."""
+    discount: float = _P.discount
+    """gamma."""
+    gae_lambda: float = _P.gae_lambda
+    """GAE lambda."""
+    clip_epsilon: float = _P.clip_epsilon
+    """PPO ratio / value clip."""
+    value_loss_coef: float = _P.value_loss_coef
+    """Value-loss weight."""
+    entropy_coef: float = _P.entropy_coef
+    """Entropy bonus weight."""
+    max_grad_norm: float = _P.max_grad_norm
+    """Gradient global-norm clip."""
+    learning_rate: float = _P.learning_rate
+    """Initial PPO learning rate."""
+    desired_kl: float = _P.desired_kl
+    """Adaptive-KL target (<= 0: fixed learning rate)."""
+    student_learning_rate: float = _P.student_learning_rate
+    """Learning rate of the student encoder (L_rec)."""
+    mirror_loss_weight: float = _P.mirror_loss_weight
+    """Mirror-loss weight (0: off)."""
+    gate_start_iteration: int = _P.gate_start_iteration
+    """sts: teacher-only iterations before the switch gate opens."""
+    gate_ramp_iterations: int = _P.gate_ramp_iterations
+    """sts: iterations over which the student share rises to student_ratio_max."""
+    student_ratio_max: float = _P.student_ratio_max
+    """sts: final student share."""
+    cts_student_ratio: float = _P.cts_student_ratio
+    """cts: fixed student share from iteration 0."""
+    pri_encoder_hidden: tuple[int, ...] = _N.pri_encoder_hidden
+    """E_pri hidden layers."""
+    pro_encoder_hidden: tuple[int, ...] = _N.pro_encoder_hidden
+    """E_pro (history) hidden layers."""
+    per_encoder_hidden: tuple[int, ...] = _N.per_encoder_hidden
+    """Height-map encoder hidden layers."""
+    pri_latent_dim: int = _N.pri_latent_dim
+    """E_pri / E_pro output size."""
+    per_latent_dim: int = _N.per_latent_dim
+    """Height-map encoder output size."""
+    head_hidden: tuple[int, ...] = _N.head_hidden
+    """Policy head hidden layers."""
+    critic_hidden: tuple[int, ...] = _N.critic_hidden
+    """Critic hidden layers."""
+    init_noise_std: float = _N.init_noise_std
+    """Initial action std."""
+    checkpoint_every: int = 500
+    """Save a training checkpoint every this many iterations (and at the end)."""
+    checkpoint_dir: Path | None = None
+    """Training checkpoints (per method subfolder); default <out-dir>/checkpoints."""
+    resume: bool = False
+    """Continue each method from its newest checkpoint in --checkpoint-dir."""
+    max_minutes: float = 0.0
+    """Stop cleanly at a checkpoint after this many minutes of training (0: no limit)."""
+    log_every: int = 10
+    """Print a progress line every this many iterations."""
+    env_factory: str = "gaphl.env:make_training_env"
+    """'module:function' returning (batched env, mirror_obs_fn, mirror_action_fn); called as
+    f(num_envs=, gait_action_enabled=, gait_clock_enabled=)."""
+
+
+def ppo_config(args: Args, method: str) -> ppo.PPOConfig:
+    names = {f.name for f in dataclasses.fields(ppo.PPOConfig)} - {"method"}
+    return ppo.PPOConfig(method=method, **{n: getattr(args, n) for n in names if hasattr(args, n)})
+
+
+def network_config(args: Args) -> networks.NetworkConfig:
+    return networks.NetworkConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(networks.NetworkConfig)
+                                     if hasattr(args, f.name)})
+
+
+def load_factory(spec: str):
+    module, _, fn = spec.partition(":")
+    if not fn:
+        raise ValueError(f"--env-factory {spec!r} must be 'module:function'")
+    return getattr(importlib.import_module(module), fn)
+
+
+def jsonable_metrics(m: dict) -> dict:
+    return {k: (None if not math.isfinite(v) else v) for k, v in ((k, float(v)) for k, v in m.items())}
+
+
+def read_jsonl(path: Path, max_iteration: int | None = None) -> list[dict]:
+    if not path.is_file():
+        return []
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return [r for r in rows if max_iteration is None or r["iteration"] <= max_iteration]
+
+
+def plot_curves(curves_dir: Path, runs: dict[str, list[dict]]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    for name, keys in (("reward", ("episode_return",)), ("terrain_level", ("terrain_level/teacher", "terrain_level/student"))):
+        fig, ax = plt.subplots(figsize=(7, 4))
+        for method, rows in runs.items():
+            for key in keys:
+                pts = [(r["iteration"], r[key]) for r in rows if r.get(key) is not None]
+                if pts:
+                    x, y = zip(*pts, strict=True)
+                    ax.plot(x, y, label=f"{method} {key.split('/')[-1]}" if len(keys) > 1 else method)
+        ax.set_xlabel("iteration")
+        ax.set_ylabel({"reward": "mean episode return", "terrain_level": "mean terrain level"}[name])
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        tmp = curves_dir / f".{name}.png.tmp.png"
+        fig.savefig(tmp, dpi=120)
+        plt.close(fig)
+        os.replace(tmp, curves_dir / f"{name}.png")
+
+
+def main(args: Args) -> int:
+    out_dir = args.out_dir
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "config.json").write_text(json.dumps(to_jsonable(dataclasses.asdict(args)), indent=2))
+    ckpt_root = args.checkpoint_dir or out_dir / "checkpoints"
+    curves_dir = out_dir / "curves"
+    curves_dir.mkdir(exist_ok=True)
+    factory = load_factory(args.env_factory)
+    net_cfg = network_config(args)
+    t_start = time.time()
+    summary: dict = {"methods": {}, "device": str(jax.devices()[0].device_kind), "complete": True}
+    runs: dict[str, list[dict]] = {}
+
+    for method in args.methods:
+        cfg = ppo_config(args, method)
+        gait = method != "sts_nogait"
+        env, mirror_obs_fn, mirror_action_fn = factory(num_envs=cfg.num_envs, gait_action_enabled=gait,
+                                                       gait_clock_enabled=gait)
+        ckpt_dir = Path(ckpt_root) / method
+        log_path = ckpt_dir / "metrics.jsonl"
+        ckpt_dir.mkdir(parents=True, exist_ok=True)
+
+        # ---- init or resume
+        state = ppo.init_training_state(env, cfg, net_cfg, jax.random.PRNGKey(args.seed))
+        latest = checkpoint.latest_checkpoint(ckpt_dir) if args.resume else None
+        if latest is not None:
+            state = checkpoint.restore_training_state(latest, state)
+            print(f"[{method}] resumed from {latest} (iteration {int(state.iteration)})", flush=True)
+        start_it = int(state.iteration)
+        rows = read_jsonl(log_path, max_iteration=start_it)
+        tmp = log_path.with_suffix(".jsonl.tmp")
+        tmp.write_text("".join(json.dumps(r) + "\n" for r in rows))
+        os.replace(tmp, log_path)
+
+        # ALGO LOGIC: one jitted PPO iteration (rollout -> GAE -> epochs x minibatches)
+        train_iteration = jax.jit(ppo.make_train_iteration(env, cfg, net_cfg, mirror_obs_fn, mirror_action_fn),
+                                  donate_argnums=0)
+        writer = SummaryWriter(str(curves_dir / method / "tb"))
+        steps_per_it = cfg.num_envs * cfg.unroll_length
+        stopped_early = False
+        t_block, it_block, sps = time.time(), start_it, float("nan")
+        with log_path.open("a") as log_file:
+            for it in range(start_it, args.num_iterations):
+                state, metrics = train_iteration(state)
+                m = jsonable_metrics(jax.device_get(metrics))
+                now = time.time()
+                done_it = it + 1
+                if it == start_it:  # the first call includes compilation
+                    t_block, it_block = now, done_it
+                    m["compile_and_first_iteration_s"] = now - t_start
+                row = {"iteration": done_it, "env_steps": int(state.env_steps), "wall_s": now - t_start, **m}
+                if done_it % args.log_every == 0 or done_it == args.num_iterations:
+                    if done_it > it_block:
+                        sps = (done_it - it_block) * steps_per_it / (now - t_block)
+                        t_block, it_block = now, done_it
+                    row["env_steps_per_s"] = sps
+                    eta_min = (args.num_iterations - done_it) * steps_per_it / sps / 60 if sps == sps else float("nan")
+                    print(f"[{method}] it {done_it}/{args.num_iterations} | {sps:,.0f} steps/s | "
+                          f"ep_return {m['episode_return']} | level T {m.get('terrain_level/teacher')} "
+                          f"S {m.get('terrain_level/student')} | lambda {m['student_ratio']:.3f} | "
+                          f"kl {m['kl']:.4f} lr {m['learning_rate']:.2e} | ETA {eta_min:.1f} min", flush=True)
+                log_file.write(json.dumps(row) + "\n")
+                log_file.flush()
+                for k, v in row.items():
+                    if isinstance(v, (int, float)) and v is not None and math.isfinite(v):
+                        writer.add_scalar(k, v, done_it)
+                over_budget = args.max_minutes > 0 and (now - t_start) / 60 >= args.max_minutes
+                if done_it % args.checkpoint_every == 0 or done_it == args.num_iterations or over_budget:
+                    t_save = time.time()
+                    checkpoint.save_training_state(ckpt_dir, state, done_it)
+                    t_block += time.time() - t_save  # steps/s counts training only
+                if over_budget and done_it < args.num_iterations:
+                    stopped_early = True
+                    print(f"[{method}] --max-minutes {args.max_minutes} reached at iteration {done_it}; "
+                          f"checkpoint in {ckpt_dir}, continue with --resume", flush=True)
+                    break
+        writer.close()
+        if int(state.iteration) >= args.num_iterations and checkpoint.latest_checkpoint(ckpt_dir) is None:
+            checkpoint.save_training_state(ckpt_dir, state, int(state.iteration))
+
+        # ---- outputs of this method
+        rows = read_jsonl(log_path)
+        runs[method] = rows
+        (curves_dir / method).mkdir(parents=True, exist_ok=True)
+        (curves_dir / method / "metrics.jsonl").write_text(log_path.read_text())
+        norm = state.normalizer
+        checkpoint.write_policy(
+            out_dir / "policies" / method, jax.device_get(state.params), jax.device_get(norm.mean),
+            jax.device_get(norm.std), net_cfg, method, cfg.obs_clip,
+            extra={"iteration": int(state.iteration), "env_steps": int(state.env_steps), "seed": args.seed},
+        )
+        last = rows[-1] if rows else {}
+        sps_all = [r["env_steps_per_s"] for r in rows if r.get("env_steps_per_s")]
+        summary["methods"][method] = {
+            "iterations": int(state.iteration), "env_steps": int(state.env_steps),
+            "complete": int(state.iteration) >= args.num_iterations,
+            "env_steps_per_s": sps_all[-1] if sps_all else None,
+            **{k: last.get(k) for k in ("episode_return", "episode_length", "terrain_level/teacher",
+                                        "terrain_level/student", "terrain_level/all", "student_ratio")},
+        }
+        if stopped_early:
+            summary["complete"] = False
+            break
+
+    plot_curves(curves_dir, runs)
+    if args.checkpoint_dir is None and summary["complete"]:
+        shutil.rmtree(ckpt_root, ignore_errors=True)  # not a declared output; only needed to resume
+    summary["wall_s"] = time.time() - t_start
+    tmp = out_dir / ".metrics.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=2))
+    os.replace(tmp, out_dir / "metrics.json")
+    return 0 if summary["complete"] and set(summary["methods"]) == set(args.methods) else EXIT_STOPPED_EARLY
+
+
+if __name__ == "__main__":
+    sys.exit(main(tyro.cli(Args)))
