@@ -15,7 +15,10 @@ VENV ?= .venv
 PROFILE ?= auto
 STAGE ?=
 FORCE ?=
-PYTEST_WORKERS ?= 2
+# pytest-xdist workers for `make test` (0 = in-process). Measured on the 2-core CI box (4 test files,
+# 58 tests, load ~11): serial 90 s, -n 2 107 s; each worker also recompiles the session-scoped MJX
+# fixtures, so serial is the default. Try PYTEST_WORKERS=auto on a machine with idle cores.
+PYTEST_WORKERS ?= 0
 STAMP := $(VENV)/.gaphl-setup-stamp
 
 ifeq ($(origin PY),command line)
