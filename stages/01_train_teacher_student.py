@@ -111,9 +111,9 @@ class Args:
     """Stop cleanly at a checkpoint after this many minutes of training (0: no limit)."""
     log_every: int = 10
     """Print a progress line every this many iterations."""
-    env_factory: str = "gaphl.env:make_training_env"
-    """'module:function' returning (batched env, mirror_obs_fn, mirror_action_fn); called as
-    f(num_envs=, gait_action_enabled=, gait_clock_enabled=)."""
+    env_factory: str = ""
+    """'' = GaphlEnv (make_gaphl_env below); else 'module:function' returning (batched env, mirror_obs_fn,
+    mirror_action_fn), called as f(num_envs=, gait_action_enabled=, gait_clock_enabled=) (tests' fake env)."""
 
 
 def ppo_config(args: Args, method: str) -> ppo.PPOConfig:
@@ -126,7 +126,20 @@ def network_config(args: Args) -> networks.NetworkConfig:
                                      if hasattr(args, f.name)})
 
 
+def make_gaphl_env(num_envs: int, gait_action_enabled: bool, gait_clock_enabled: bool):
+    """GaphlEnv with the paper's config (gait flags for `sts_nogait`) and gaphl.mirror's maps."""
+    from gaphl import env as gaphl_env
+    from gaphl import mirror
+
+    del num_envs  # GaphlEnv vmaps itself over the batch of reset keys
+    cfg = dataclasses.replace(gaphl_env.default_config(), gait_action_enabled=gait_action_enabled,
+                              gait_clock_enabled=gait_clock_enabled)
+    return gaphl_env.GaphlEnv(cfg), mirror.mirror_obs, mirror.mirror_action
+
+
 def load_factory(spec: str):
+    if not spec:
+        return make_gaphl_env
     module, _, fn = spec.partition(":")
     if not fn:
         raise ValueError(f"--env-factory {spec!r} must be 'module:function'")

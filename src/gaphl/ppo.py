@@ -173,11 +173,17 @@ def student_mask(iteration, cfg: PPOConfig) -> jax.Array:
 # Pure math
 # ----------------------------------------------------------------------------------------------
 def gae(rewards, values, bootstrap_value, termination, truncation, discount: float, gae_lambda: float):
-    """GAE via Brax's ``compute_gae``. Inputs [T, B] (bootstrap [B]); returns (value targets, advantages)."""
-    return compute_gae(
+    """GAE from Brax's ``compute_gae``. Inputs [T, B] (bootstrap [B]); returns (value targets vs, advantages).
+
+    Advantages are the standard GAE ``A_t = vs_t - V_t = delta_t + gamma lambda (1 - d_t) A_{t+1}`` (rsl_rl);
+    Brax's own second output, ``r_t + gamma vs_{t+1} - V_t``, would use lambda = 1 one step ahead.
+    Truncated (timed-out) steps get A = 0 and vs = V (Brax's masking).
+    """
+    vs, _ = compute_gae(
         truncation=truncation, termination=termination, rewards=rewards, values=values,
         bootstrap_value=bootstrap_value, lambda_=gae_lambda, discount=discount,
     )
+    return vs, jax.lax.stop_gradient(vs - values)
 
 
 _DIST = distribution.NormalDistribution(event_size=1)  # event_size only sets param_size; unused here
