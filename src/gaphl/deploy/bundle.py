@@ -77,6 +77,8 @@ class DeployConfig:
     gait_frequency_min_hz: float
     gait_frequency_max_hz: float
     gait_filter_window: int
+    gait_action_enabled: bool
+    """False for the ``sts_nogait`` ablation: the clock runs at the nominal frequency, action[31] is ignored."""
     # observation
     history_length: int
     """Number of o_pro_noisy frames in o_his, oldest first."""

@@ -79,6 +79,8 @@ class TickOutput:
     """(25, 17) bool, raw map validity."""
     o_pro: np.ndarray
     """(106,) the observation fed this tick."""
+    o_his: np.ndarray
+    """(H * 106,) the history fed this tick, oldest first."""
     timings_s: dict
     """Wall time per part of the tick: heightmap, unet, policy, total."""
 
@@ -143,7 +145,8 @@ def post_process_gait(cfg: DeployConfig, action_f: float, buffer_hz: np.ndarray,
 
     Returns (new_phase, filtered_frequency_hz, new_buffer (N,)).
     """
-    f_raw = cfg.gait_nominal_frequency_hz + cfg.gait_frequency_scale_hz * float(action_f)
+    a_f = float(action_f) if cfg.gait_action_enabled else 0.0
+    f_raw = cfg.gait_nominal_frequency_hz + cfg.gait_frequency_scale_hz * a_f
     f_clip = float(np.clip(f_raw, cfg.gait_frequency_min_hz, cfg.gait_frequency_max_hz))
     buffer_hz = np.concatenate([buffer_hz[1:], np.array([f_clip], np.float32)]).astype(np.float32)
     f_hz = float(np.mean(buffer_hz))
@@ -244,4 +247,5 @@ class DeployRuntime:
         self.state = RuntimeState(history=history, prev_action=action, phase=phase, gait_frequency_hz=f_hz,
                                   gait_buffer_hz=buffer_hz, tick=s.tick + 1)
         return TickOutput(q_target_rad=action_to_targets(cfg, action), action=action, height_m=np.asarray(height_m),
-                          raw_height_m=np.zeros(0), mask=np.zeros(0, bool), o_pro=o_pro, timings_s={})
+                          raw_height_m=np.zeros(0), mask=np.zeros(0, bool), o_pro=o_pro,
+                          o_his=history.reshape(-1), timings_s={})

@@ -122,9 +122,14 @@ class DepthRayCaster:
         return np.where(ok, depth, 0.0).astype(np.float32).reshape(self.shape)
 
 
-def run_episode(runtime: DeployRuntime, sim_cfg: Sim2SimConfig, model: mujoco.MjModel | None = None
-                ) -> Sim2SimResult:
-    """One episode of ``sim_cfg.course`` with ``runtime`` (reset at the start)."""
+def run_episode(runtime: DeployRuntime, sim_cfg: Sim2SimConfig, model: mujoco.MjModel | None = None,
+                record_ticks: int = 0) -> tuple[Sim2SimResult, list[dict]]:
+    """One episode of ``sim_cfg.course`` with ``runtime`` (reset at the start).
+
+    Returns the result and, for the first ``record_ticks`` ticks, what the runtime fed and got: dicts with
+    ``o_his`` (H*106,), ``height`` (425,), ``o_pro`` (106,), ``action`` (32,), ``height_m``, ``raw_height_m``,
+    ``mask`` (25, 17), ``depth_m`` (H, W).
+    """
     from gaphl.robot import constants as C
 
     cfg = runtime.cfg
@@ -153,7 +158,7 @@ def run_episode(runtime: DeployRuntime, sim_cfg: Sim2SimConfig, model: mujoco.Mj
     geomid = np.zeros(1, np.int32)
     command = np.asarray(sim_cfg.command, np.float32)
     num_ticks = int(round(sim_cfg.duration_s / cfg.ctrl_dt_s))
-    latencies, freqs, valid = [], [], []
+    latencies, freqs, valid, recorded = [], [], [], []
     fell = False
     tick = 0
     for tick in range(num_ticks):
@@ -170,6 +175,10 @@ def run_episode(runtime: DeployRuntime, sim_cfg: Sim2SimConfig, model: mujoco.Mj
         latencies.append(time.perf_counter() - t0)
         freqs.append(runtime.state.gait_frequency_hz)
         valid.append(float(np.mean(out.mask)))
+        if tick < record_ticks:
+            recorded.append({"o_his": out.o_his, "height": out.height_m.reshape(-1), "o_pro": out.o_pro,
+                             "action": out.action, "height_m": out.height_m, "raw_height_m": out.raw_height_m,
+                             "mask": out.mask, "depth_m": depth})
         for _ in range(decimation):
             tau = pd_torque(cfg, out.q_target_rad, data.qpos[joint_qpos], data.qvel[joint_dof])
             data.ctrl[act_of_joint] = tau
@@ -186,7 +195,7 @@ def run_episode(runtime: DeployRuntime, sim_cfg: Sim2SimConfig, model: mujoco.Mj
             break
     lat_ms = np.asarray(latencies) * 1e3
     x_end = float(data.qpos[0]) if np.isfinite(data.qpos[0]) else x0
-    return Sim2SimResult(
+    result = Sim2SimResult(
         course=sim_cfg.course,
         distance_m=x_end - x0,
         fell=fell,
@@ -197,3 +206,4 @@ def run_episode(runtime: DeployRuntime, sim_cfg: Sim2SimConfig, model: mujoco.Mj
         mean_gait_frequency_hz=float(np.mean(freqs)),
         mean_valid_cell_fraction=float(np.mean(valid)),
     )
+    return result, recorded

@@ -1,0 +1,144 @@
+"""Stage 05: Jetson-ready export of the student policy and the U-Net height head, plus a sim-to-sim check.
+
+Inputs:  ``--policies-dir`` = stage 01's ``policies/`` (``<method>/`` read by gaphl.checkpoint.load_policy),
+         ``--unet-dir`` = stage 03's ``unet/`` (``<variant>/`` read by gaphl.unet.load_unet).
+Outputs (under ``--out-dir``):
+  ``deploy/``        the bundle: policy.onnx, policy_fp16.onnx, unet.onnx, unet_fp16.onnx (opset 17, batch 1,
+                     normalization inside the policy graph, fp32 I/O), deploy.json (gaphl.deploy.bundle),
+                     checksums.sha256, build_trt.sh (trtexec commands for the Jetson Orin)
+  ``sim2sim.json``   per course (flat, 15 cm stairs): distance walked, fall, runtime latency
+  ``config.json``, ``metrics.json``  (parity errors fp32 vs JAX and fp16 vs fp32, sim-to-sim summary)
+
+Parity inputs: observations sampled from the policy's own normalizer statistics (mean + std * N(0, 1)) and
+U-Net frames from ``gaphl.unet.synthetic_frames``; after sim-to-sim, the inputs the runtime actually fed on the
+first ticks are checked again against the JAX policy (``recorded_*`` metrics).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import tyro
+
+from gaphl import camera, unet
+from gaphl.checkpoint import load_policy
+from gaphl.cli import to_jsonable
+from gaphl.deploy import export, runtime, sim2sim
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    out_dir: Path
+    """Output folder (the runner's temp dir)."""
+    policies_dir: Path | None = None
+    """Stage 01's policies/ folder."""
+    unet_dir: Path | None = None
+    """Stage 03's unet/ folder."""
+    method: str = "sts"
+    """Which policy folder (policies/<method>) to export: the deployable student."""
+    unet_variant: str = "ours"
+    """Which U-Net folder (unet/<variant>) to export (height head only)."""
+    action_scale_rad: float = 0.25
+    """q_target = default + action_scale * action; must equal the env's action scale."""
+    camera_width_px: int = 64
+    """Depth image columns (must match the camera the U-Net's dataset was collected with)."""
+    camera_height_px: int = 32
+    """Depth image rows."""
+    parity_rows: int = 8
+    """Number of sampled inputs per network for the ONNX-vs-JAX parity check."""
+    sim_courses: tuple[str, ...] = ("flat", "stairs")
+    """Sim-to-sim courses (gaphl.deploy.sim2sim.COURSES)."""
+    sim_duration_s: float = 10.0
+    """Sim-to-sim episode length per course."""
+    sim_command_vx_m_s: float = 0.5
+    """Forward velocity command of the sim-to-sim episodes."""
+    recorded_ticks: int = 8
+    """Ticks of the first sim-to-sim episode whose runtime inputs are re-checked against JAX."""
+    seed: int = 0
+    """RNG seed of the parity inputs."""
+
+
+def main(args: Args) -> None:
+    if args.policies_dir is None or args.unet_dir is None:
+        raise SystemExit("stage 05 needs --policies-dir (stage 01) and --unet-dir (stage 03)")
+    out = args.out_dir
+    out.mkdir(parents=True, exist_ok=True)
+    bundle_dir = out / "deploy"
+    rng = np.random.default_rng(args.seed)
+
+    # ---- load inputs -------------------------------------------------------------------------------
+    policy_path = args.policies_dir / args.method
+    unet_path = args.unet_dir / args.unet_variant
+    policy = load_policy(policy_path)
+    apply_unet, unet_params, unet_cfg = unet.load_unet(unet_path)
+    history_length = int(policy.config["history_length"])
+    cfg = export.default_deploy_config(
+        history_length=history_length,
+        action_scale_rad=args.action_scale_rad,
+        source_policy=f"{policy_path.name} iteration {policy.config.get('iteration', '?')}",
+        source_unet=f"{unet_path.name} features {list(unet_cfg.features)}",
+        camera_config=camera.CameraConfig(width_px=args.camera_width_px, height_px=args.camera_height_px),
+        gait_action_enabled=args.method != "sts_nogait",
+    )
+
+    # ---- export (normalization baked into the graph) -----------------------------------------------
+    obs_keys = export.POLICY_INPUT_OBS_KEYS
+    policy_fn = export.normalized(policy.student_from_normalized, export.POLICY_INPUT_NAMES,
+                                  {k: policy.obs_mean[v] for k, v in obs_keys.items()},
+                                  {k: policy.obs_std[v] for k, v in obs_keys.items()})
+    unet_fn = export.unet_height_fn(apply_unet, unet_params)
+    policy_inputs = {k: (policy.obs_mean[v] + policy.obs_std[v] * rng.normal(size=(args.parity_rows, policy.obs_mean[v].size))
+                         ).astype(np.float32) for k, v in obs_keys.items()}
+    frames = unet.synthetic_frames(rng, args.parity_rows)
+    unet_inputs = {"raw_height_m": np.nan_to_num(frames["raw_height"], nan=0.0).astype(np.float32),  # holes: 0
+                   "mask": frames["mask"].astype(np.float32)}
+    t0 = time.time()
+    metrics = export.export_bundle(bundle_dir, cfg, policy_fn, unet_fn, policy_inputs, unet_inputs)
+    # The JAX reference of record: the checkpoint's own raw-observation student (no export wrapper).
+    ref = jax.jit(lambda a, b, c: policy.student({"o_his": a, "height_noisy": b, "o_pro_noisy": c}))
+    (y,) = export.run_onnx(bundle_dir / cfg.policy_onnx, {k: v[:1] for k, v in policy_inputs.items()})
+    metrics["policy_fp32_vs_checkpoint_max_abs_err"] = float(np.max(np.abs(
+        y - np.asarray(ref(*[policy_inputs[k][:1] for k in export.POLICY_INPUT_NAMES])))))
+    metrics["export_s"] = time.time() - t0
+    print(f"exported to {bundle_dir}: " + json.dumps(metrics), flush=True)
+
+    # ---- sim-to-sim ---------------------------------------------------------------------------------
+    rt = runtime.DeployRuntime(bundle_dir)
+    results = {}
+    recorded = None
+    for course in args.sim_courses:
+        sim_cfg = sim2sim.Sim2SimConfig(course=course, duration_s=args.sim_duration_s,
+                                        command=(args.sim_command_vx_m_s, 0.0, 0.0))
+        res, rec = sim2sim.run_episode(rt, sim_cfg, record_ticks=args.recorded_ticks if recorded is None else 0)
+        recorded = recorded or rec
+        results[course] = res.to_json_dict()
+        print(f"sim2sim {course}: " + json.dumps(results[course]), flush=True)
+    if recorded:
+        feeds = {k: np.stack([r[k] for r in recorded]) for k in export.POLICY_INPUT_NAMES}
+        got = np.stack([r["action"] for r in recorded])
+        want = np.asarray(ref(*[feeds[k] for k in export.POLICY_INPUT_NAMES]))
+        metrics["recorded_policy_fp32_vs_jax_max_abs_err"] = float(np.max(np.abs(got - want)))
+        h_got = np.stack([r["height_m"] for r in recorded])
+        h_want = np.asarray(jax.jit(unet_fn)(np.stack([r["raw_height_m"] for r in recorded]),
+                                             np.stack([r["mask"] for r in recorded]).astype(np.float32)))
+        metrics["recorded_unet_fp32_vs_jax_max_abs_err"] = float(np.max(np.abs(h_got - h_want)))
+        metrics["recorded_ticks"] = len(recorded)
+
+    # ---- outputs ------------------------------------------------------------------------------------
+    sim_doc = {"policy": str(policy_path), "unet": str(unet_path), "command_vx_m_s": args.sim_command_vx_m_s,
+               "duration_s": args.sim_duration_s, "results": results}
+    for name, doc in (("sim2sim.json", sim_doc), ("config.json", to_jsonable(dataclasses.asdict(args))),
+                      ("metrics.json", metrics | {"sim2sim": results})):
+        tmp = out / f".{name}.tmp"
+        tmp.write_text(json.dumps(doc, indent=2) + "\n")
+        os.replace(tmp, out / name)
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
