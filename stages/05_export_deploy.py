@@ -85,6 +85,7 @@ def main(args: Args) -> None:
         source_unet=f"{unet_path.name} features {list(unet_cfg.features)}",
         camera_config=camera.CameraConfig(width_px=args.camera_width_px, height_px=args.camera_height_px),
         gait_action_enabled=args.method != "sts_nogait",
+        gait_clock_observed=args.method != "sts_nogait",
     )
 
     # ---- export (normalization baked into the graph) -----------------------------------------------

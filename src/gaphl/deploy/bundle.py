@@ -79,6 +79,8 @@ class DeployConfig:
     gait_filter_window: int
     gait_action_enabled: bool
     """False for the ``sts_nogait`` ablation: the clock runs at the nominal frequency, action[31] is ignored."""
+    gait_clock_observed: bool
+    """False for ``sts_nogait``: the gait segment of o_pro is zeros (env ``gait_clock_enabled``)."""
     # observation
     history_length: int
     """Number of o_pro_noisy frames in o_his, oldest first."""

@@ -247,6 +247,7 @@ def default_deploy_config(
     gait_config=None,
     fp16_tolerance_abs: float = FP16_TOLERANCE_ABS,
     gait_action_enabled: bool = True,
+    gait_clock_observed: bool = True,
 ):
     """DeployConfig from the robot constants, gaphl.camera and gaphl.gait defaults (or the given configs)."""
     from gaphl import camera, grid
@@ -277,6 +278,7 @@ def default_deploy_config(
         gait_frequency_max_hz=gait.frequency_max_hz,
         gait_filter_window=int(gait.filter_window),
         gait_action_enabled=bool(gait_action_enabled),
+        gait_clock_observed=bool(gait_clock_observed),
         history_length=int(history_length),
         o_pro_segment_names=tuple(name for name, _ in O_PRO_SEGMENTS),
         o_pro_segment_sizes=tuple(size for _, size in O_PRO_SEGMENTS),

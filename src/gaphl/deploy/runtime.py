@@ -120,7 +120,8 @@ def assemble_o_pro(cfg: DeployConfig, proprio: Proprio, prev_action: np.ndarray,
         "joint_pos_minus_default": np.asarray(proprio.joint_pos_rad) - np.asarray(cfg.default_pose_rad),
         "joint_vel": proprio.joint_vel_rad_s,
         "previous_action": prev_action,
-        "gait": np.array([gait_frequency_hz, np.sin(ang), np.cos(ang)]),
+        "gait": (np.array([gait_frequency_hz, np.sin(ang), np.cos(ang)]) if cfg.gait_clock_observed
+                 else np.zeros(3)),
     }
     out = []
     for name, size, scale in zip(cfg.o_pro_segment_names, cfg.o_pro_segment_sizes, cfg.o_pro_segment_scales, strict=True):
