@@ -19,6 +19,8 @@ FORCE ?=
 # 58 tests, load ~11): serial 90 s, -n 2 107 s; each worker also recompiles the session-scoped MJX
 # fixtures, so serial is the default. Try PYTEST_WORKERS=auto on a machine with idle cores.
 PYTEST_WORKERS ?= 0
+# extra pytest arguments, e.g. make test PYTEST_ARGS=tests/test_pipeline.py
+PYTEST_ARGS ?=
 STAMP := $(VENV)/.gaphl-setup-stamp
 
 ifeq ($(origin PY),command line)
@@ -44,11 +46,11 @@ $(STAMP): pyproject.toml
 
 # pytest exit code 5 = no tests collected: not a failure for an empty selection.
 test: $(SETUP)
-	@$(PY) -m pytest -m "not slow" -n $(PYTEST_WORKERS) -q; rc=$$?; \
+	@$(PY) -m pytest -m "not slow" -n $(PYTEST_WORKERS) -q $(PYTEST_ARGS); rc=$$?; \
 	  if [ $$rc -eq 5 ]; then echo "pytest: no tests collected (exit 5) -> ok"; rc=0; fi; exit $$rc
 
 test-slow: $(SETUP)
-	@$(PY) -m pytest -m slow -q; rc=$$?; \
+	@$(PY) -m pytest -m slow -q $(PYTEST_ARGS); rc=$$?; \
 	  if [ $$rc -eq 5 ]; then echo "pytest: no slow tests collected (exit 5) -> ok"; rc=0; fi; exit $$rc
 
 reproduce: $(SETUP)
