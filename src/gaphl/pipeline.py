@@ -555,17 +555,30 @@ def _git_sha(root: pathlib.Path) -> str | None:
     return (sha + ("-dirty" if dirty else "")) if sha else None
 
 
-def device_info() -> dict[str, str]:
-    """JAX default backend and device kind of this host (imports jax; cached after the first call)."""
+_DEVICE_PROBE = (
+    "import json, jax; d = jax.devices()[0]; print(json.dumps({'backend': jax.default_backend(), "
+    "'platform': d.platform, 'device_kind': d.device_kind, 'device_count': jax.device_count()}))"
+)
+
+
+def device_info() -> dict[str, Any]:
+    """JAX's default backend, first device's platform and kind, device count (cached per process).
+
+    Probed in a short child interpreter, never in the runner itself: initialising a GPU backend here
+    would preallocate GPU memory for the runner's whole lifetime and starve the stages it launches.
+    """
     if "_device" not in _CACHE:
         try:
-            import jax
-
-            device = jax.devices()[0]
-            _CACHE["_device"] = {"backend": jax.default_backend(), "device_kind": device.device_kind,
-                                 "device_count": str(jax.device_count())}
-        except Exception as err:  # noqa: BLE001 - device info is informational only
-            _CACHE["_device"] = {"backend": "unknown", "device_kind": f"jax failed: {err!r}"}
+            out = subprocess.run([sys.executable, "-c", _DEVICE_PROBE], capture_output=True, text=True,
+                                 timeout=300, env={**os.environ, "XLA_PYTHON_CLIENT_PREALLOCATE": "false"})
+            info = json.loads(out.stdout.strip().splitlines()[-1]) if out.returncode == 0 else None
+        except (OSError, subprocess.SubprocessError, json.JSONDecodeError, IndexError):
+            info, out = None, None
+        if info is None:
+            reason = (out.stderr.strip().splitlines() or ["no output"])[-1] if out is not None else "probe failed"
+            info = {"backend": "unknown", "platform": "unknown", "device_kind": f"jax failed: {reason}",
+                    "device_count": 0}
+        _CACHE["_device"] = info
     return _CACHE["_device"]
 
 
@@ -618,8 +631,11 @@ def run_stage(pipeline: Pipeline, state: StageState, profile: str, artifacts: pa
     proc = None
     try:
         with open(tmp / LOG_NAME, "wb") as log_file:
-            proc = subprocess.Popen(argv, cwd=pipeline.root, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-            for chunk in iter(proc.stdout.readline, b""):
+            # Unbuffered child so its output (tqdm bars included) streams live; read1 returns partial lines.
+            env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+            proc = subprocess.Popen(argv, cwd=pipeline.root, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                    env=env)
+            for chunk in iter(lambda: proc.stdout.read1(1 << 16), b""):
                 sys.stdout.buffer.write(chunk)
                 sys.stdout.flush()
                 log_file.write(chunk)
@@ -681,14 +697,11 @@ def pick_profile(profile: str, log=print) -> str:
     """``auto`` -> ``paper`` if JAX's first device is a GPU else ``smoke`` (printing why); others as is."""
     if profile != "auto":
         return profile
-    try:
-        import jax
-
-        platform_name = jax.devices()[0].platform
-    except Exception as err:  # noqa: BLE001
-        platform_name = f"unavailable ({err!r})"
+    device = device_info()
+    platform_name = device["platform"]
     chosen = "paper" if platform_name == "gpu" else "smoke"
-    log(f"--profile auto: JAX's first device platform is {platform_name!r} -> profile {chosen!r}"
+    log(f"--profile auto: JAX's first device is {device['device_kind']!r}, platform {platform_name!r} "
+        f"-> profile {chosen!r}"
         + ("" if chosen == "paper" else " (paper-scale training needs a GPU; use --profile paper to force)"))
     return chosen
 
