@@ -17,11 +17,21 @@ params:
     seed: 0
     num_envs: 100           # paper: 100 parallel environments, 10,000 frames at 10 Hz
   unet:     # stage 03_train_unet (owner: stage 03 author)
-    seed: 0
+    seeds: [0]              # its Args has `seeds: tuple[int, ...]`, not `seed`
   eval:     # stage 04_eval_sim (owner: stage 04 author)
     seed: 0
   export:   # stage 05_export_deploy (owner: stage 05 author)
     seed: 0
+    method: sts             # the deployable student of this policy folder is exported
+    unet_variant: ours      # U-Net folder; only its height head is exported
+    action_scale_rad: 0.25  # must equal gaphl.env.EnvConfig.action_scale_rad
+    camera_width_px: 64     # must match the camera of the depth dataset (gaphl.camera.CameraConfig)
+    camera_height_px: 32
+    parity_rows: 8          # sampled inputs per network for ONNX-vs-JAX parity
+    sim_courses: [flat, stairs]   # sim-to-sim courses: flat ground and 15 cm stairs
+    sim_duration_s: 10.0
+    sim_command_vx_m_s: 0.5
+    recorded_ticks: 8       # runtime inputs of the first episode re-checked against JAX
 
 stages:
   01_train_teacher_student:
@@ -59,6 +69,8 @@ profiles:
   smoke:    # a few minutes on a 2-core CPU: proves every stage runs end to end, no claim of results
     train.num_envs: 8
     collect.num_envs: 2
+    export.sim_duration_s: 2.0
+    export.parity_rows: 2
   gpu:      # a quick run on one GPU (tens of minutes): curves should move, not paper numbers
     train.num_envs: 1024
     collect.num_envs: 32

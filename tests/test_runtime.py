@@ -159,3 +159,29 @@ def test_sim2sim_runs_briefly_on_both_courses(bundle):
         assert 1 <= res.num_ticks <= 20 and np.isfinite(res.distance_m)
         assert len(rec) == 2 and rec[0]["depth_m"].shape == (8, 16)
         assert 0.0 < res.mean_valid_cell_fraction <= 1.0  # the camera sees the ground
+
+
+@pytest.mark.slow  # compiles GaphlEnv reset + step (MJX), minutes on the CI CPU
+def test_observation_assembly_equals_env(cfg):
+    from gaphl import env as E
+
+    ecfg = dataclasses.replace(E.default_config(), observation_noise_enabled=False, randomization_enabled=False)
+    env = E.GaphlEnv(ecfg)
+    dcfg = dataclasses.replace(cfg, history_length=E.HISTORY_LENGTH, action_scale_rad=(ecfg.action_scale_rad,) * 31)
+    state = jax.jit(env.reset)(jax.random.key(0))
+    action = 0.3 * jnp.sin(jnp.arange(32.0))
+    state = jax.jit(env.step)(state, action)
+
+    def proprio(s):
+        d, i = s.pipeline_state, s.info
+        return runtime.Proprio(command=np.asarray(i["command"]), base_ang_vel_rad_s=np.asarray(d.qvel[3:6]),
+                               base_quat_wxyz=np.asarray(d.qpos[3:7]),
+                               joint_pos_rad=np.asarray(d.qpos[env.joint_qpos_adr]),
+                               joint_vel_rad_s=np.asarray(d.qvel[env.joint_dof_adr]))
+
+    # the runtime's state after acting `action` once from reset
+    st = runtime.initial_state(dcfg)
+    phase, f_hz, buf = runtime.post_process_gait(dcfg, float(action[31]), st.gait_buffer_hz, st.phase)
+    o_pro = runtime.assemble_o_pro(dcfg, proprio(state), np.asarray(action), f_hz, phase)
+    np.testing.assert_allclose(o_pro, np.asarray(state.obs["o_pro"]), atol=1e-5)
+    np.testing.assert_allclose(phase, float(state.info["gait_phase"]), atol=1e-6)
