@@ -1,0 +1,153 @@
+"""GaphlEnv: sizes, smoke on every terrain type, standing, mirror symmetry, curriculum, randomization ranges.
+
+One session-scoped env (4 envs) compiles ``reset_from`` and ``step`` once; every env test reuses them.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gaphl import env as E
+from gaphl import mirror, randomize
+from gaphl import terrain as T
+
+N = 4
+
+
+@pytest.fixture(scope="session")
+def sim():
+    env = E.GaphlEnv(E.default_config())
+    reset_from = jax.jit(env.reset_from)
+    step = jax.jit(env.step)
+    return env, reset_from, step
+
+
+def flat_batch(reset_from, command, key=0):
+    tile = T.generate_tile(jax.random.PRNGKey(0), 0, 0)
+    return reset_from(jax.random.split(jax.random.PRNGKey(key), N), 0, 0, tile.box_pos, tile.box_half_size,
+                      jnp.asarray(command, jnp.float32), 0.0, True)
+
+
+def test_observation_sizes(sim):
+    env, reset_from, _ = sim
+    state = flat_batch(reset_from, [0.0, 0.0, 0.0])
+    assert env.observation_size == {
+        "o_pro": (106,), "o_pro_noisy": (106,), "o_pri": (74,), "height_gt": (425,), "height_noisy": (425,),
+        "o_his": (E.HISTORY_LENGTH * 106,),
+    }
+    assert env.action_size == 32
+    for key, shape in env.observation_size.items():
+        assert state.obs[key].shape == (N, *shape), key
+    # standing on flat ground at z = 0: the height map reads about -base height everywhere
+    np.testing.assert_allclose(state.obs["height_gt"], -state.info["base_pos"][:, 2:3], atol=1e-5)
+    assert set(k for k in state.metrics if k.startswith("reward/")) == {f"reward/{n}" for n in E.rewards.REWARD_TERMS}
+
+
+@pytest.mark.parametrize("types", [(0, 1, 2, 3), (4, 5, 1, 2)])
+def test_random_actions_200_steps_every_terrain_no_nan(sim, types):
+    env, reset_from, step = sim
+    zeros = jnp.zeros((T.MAX_BOXES, 3))
+    state = reset_from(jax.random.split(jax.random.PRNGKey(1), N), jnp.asarray(types), 5, zeros, zeros,
+                       jnp.zeros(3), 0.0, False)
+    np.testing.assert_array_equal(state.info["terrain_type"], types)
+    key = jax.random.PRNGKey(2)
+    dones = 0.0
+    for _ in range(200):
+        key, k = jax.random.split(key)
+        state = step(state, jax.random.uniform(k, (N, 32), minval=-1.0, maxval=1.0))
+        dones += float(jnp.sum(state.done))
+        for name, x in state.obs.items():
+            assert bool(jnp.all(jnp.isfinite(x))), name
+        assert bool(jnp.all(jnp.isfinite(state.reward)))
+    assert bool(jnp.all(state.info["terrain_type"] == jnp.asarray(types)))  # type persists across resets
+    assert dones >= 0
+
+
+def test_zero_action_stands_for_2_s(sim):
+    env, reset_from, step = sim
+    state = flat_batch(reset_from, [0.0, 0.0, 0.0])
+    z0 = np.asarray(state.info["base_pos"][:, 2])
+    for _ in range(100):  # 2 s
+        state = step(state, jnp.zeros((N, 32)))
+        assert not bool(jnp.any(state.done))
+    z = np.asarray(state.info["base_pos"][:, 2])
+    assert np.all(z > z0 - 0.1), (z0, z)
+    gravity = np.asarray(state.obs["o_pro"][:, mirror.O_PRO_SLICES["projected_gravity"]])
+    assert np.all(gravity[:, 2] < -0.98)
+    assert np.all(np.linalg.norm(np.asarray(state.info["base_pos"][:, :2]), axis=-1) < 0.1)
+    # both feet loaded, about the robot's weight in total (55 kg)
+    forces = np.asarray(state.obs["o_pri"][:, mirror.O_PRI_SLICES["foot_force"]]).reshape(N, 2, 3)
+    np.testing.assert_allclose(forces[..., 2].sum(-1), 55.0 * 9.81, rtol=0.1)
+
+
+def test_mirrored_action_from_mirrored_state_gives_mirrored_state(sim):
+    env, reset_from, step = sim
+    state = flat_batch(reset_from, [0.5, 0.2, 0.3], key=3)
+    key = jax.random.PRNGKey(4)
+    for _ in range(10):
+        key, k = jax.random.split(key)
+        state = step(state, 0.3 * jax.random.normal(k, (N, 32)))
+    one = jax.tree_util.tree_map(lambda x: x[0], state)
+    twin = E.mirror_state(env, one)
+    pair = jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b, a, b]), one, twin)
+    for _ in range(3):
+        key, k = jax.random.split(key)
+        a = 0.3 * jax.random.normal(k, (32,))
+        actions = jnp.stack([a, mirror.mirror_action(a), a, mirror.mirror_action(a)])
+        pair = step(pair, actions)
+        assert not bool(jnp.any(pair.done))
+        mirrored = mirror.mirror_obs({k_: pair.obs[k_][0] for k_ in ("o_pro", "o_pri", "height_gt")})
+        np.testing.assert_allclose(mirrored["o_pro"], pair.obs["o_pro"][1], atol=0.05)
+        np.testing.assert_allclose(mirrored["height_gt"], pair.obs["height_gt"][1], atol=1e-3)
+        pri_a, pri_b = mirrored["o_pri"], pair.obs["o_pri"][1]
+        s = mirror.O_PRI_SLICES
+        np.testing.assert_allclose(pri_a[s["base_lin_vel"]], pri_b[s["base_lin_vel"]], atol=0.02)
+        np.testing.assert_allclose(pri_a[s["foot_height"]], pri_b[s["foot_height"]], atol=0.005)
+    np.testing.assert_allclose(pair.info["base_pos"][1], pair.info["base_pos"][0] * jnp.array([1, -1, 1]), atol=5e-3)
+
+
+def test_curriculum_promotion_demotion():
+    key = jax.random.PRNGKey(0)
+    lvl = jnp.int32(3)
+    up = E.update_terrain_level(lvl, jnp.float32(4.5), jnp.float32(1.0), key, 20.0)
+    assert int(up) == 4  # walked past half the 8 m tile
+    down = E.update_terrain_level(lvl, jnp.float32(3.0), jnp.float32(0.8), key, 20.0)
+    assert int(down) == 2  # 3 m < 0.5 * 0.8 m/s * 20 s = 8 m
+    stay = E.update_terrain_level(lvl, jnp.float32(3.0), jnp.float32(0.2), key, 20.0)
+    assert int(stay) == 3  # 3 m >= 0.5 * 0.2 * 20 = 2 m and < 4 m
+    assert int(E.update_terrain_level(jnp.int32(0), jnp.float32(0.0), jnp.float32(1.0), key, 20.0)) == 0
+    top = jax.vmap(lambda k: E.update_terrain_level(jnp.int32(9), jnp.float32(5.0), jnp.float32(1.0), k, 20.0))(
+        jax.random.split(key, 64))
+    assert int(top.min()) >= 0 and int(top.max()) <= 9 and len(set(np.asarray(top).tolist())) > 3  # random level
+
+
+def test_randomization_ranges():
+    class M:  # the fields randomize reads, as a stand-in model
+        body_mass = jnp.array([0.0, 7.0, 1.0, 2.0])
+        body_ipos = jnp.zeros((4, 3))
+        body_inertia = jnp.ones((4, 3))
+        geom_friction = jnp.ones((3, 3))
+        geom_solref = jnp.tile(jnp.array([0.02, 1.0]), (3, 1))
+
+    groups = randomize.BodyGroups(base=1, waist=(2,), legs=(3,))
+    cfg = randomize.RandomizationConfig()
+    kp, kd = np.full(31, 100.0, np.float32), np.full(31, 2.0, np.float32)
+    dr = jax.vmap(lambda k: randomize.sample(k, M, groups, kp, kd, cfg))(jax.random.split(jax.random.PRNGKey(0), 256))
+    assert float(dr.body_mass[:, 1].min()) >= 6.0 and float(dr.body_mass[:, 1].max()) <= 10.0
+    assert float(dr.body_mass[:, 2].min()) >= 0.9 and float(dr.body_mass[:, 3].max()) <= 2.2
+    np.testing.assert_array_equal(dr.body_mass[:, 0], 0.0)
+    assert float(jnp.abs(dr.body_ipos[:, 1]).max()) <= 0.03 and float(jnp.abs(dr.body_ipos[:, 2]).max()) == 0.0
+    f = dr.geom_friction[:, :, 0]
+    assert float(f.min()) >= 0.4 and float(f.max()) <= 1.25
+    assert bool(jnp.all(f == f[:, :1]))  # one coefficient per env on every geom
+    assert float(dr.geom_solref[:, :, 1].min()) >= 0.7
+    assert float(dr.kp.min()) >= 90.0 and float(dr.kp.max()) <= 110.0
+    assert float(dr.next_push_time_s.min()) >= 5.0 and float(dr.next_push_time_s.max()) <= 10.0
+    # a push fires once its time has come: velocity kick and a held force
+    one = jax.tree_util.tree_map(lambda x: x[0], dr)
+    new, qvel, force = randomize.push_step(jax.random.PRNGKey(1), one, one.next_push_time_s, jnp.zeros(6), cfg)
+    assert float(jnp.abs(qvel[:2]).max()) > 0 and float(jnp.abs(qvel[:2]).max()) <= 0.5 and float(qvel[2]) == 0.0
+    assert float(jnp.abs(force).max()) > 0 and float(new.next_push_time_s) >= float(one.next_push_time_s) + 5.0
+    _, qvel2, force2 = randomize.push_step(jax.random.PRNGKey(2), new, one.next_push_time_s + 1.0, jnp.zeros(6), cfg)
+    assert float(jnp.abs(qvel2).max()) == 0.0 and float(jnp.abs(force2).max()) == 0.0  # force over after 0.2 s
