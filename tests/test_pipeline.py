@@ -292,6 +292,18 @@ def test_missing_script_stops_the_run_with_a_clear_message(repo):
     assert "[c_report] not implemented: stages/c_report.py does not exist yet" in lines[-1]
 
 
+def test_flags_missing_from_the_scripts_args_stop_the_run_before_launch(repo):
+    (repo / "stages" / "c_report.py").write_text(
+        "import dataclasses\nimport pathlib\n\n\n@dataclasses.dataclass(frozen=True)\nclass Args:\n"
+        "    out_dir: pathlib.Path\n    mid_dir: pathlib.Path\n    heading: str = 'x'\n")
+    pipeline = pl.load_pipeline(repo / "pipeline.yaml")
+    assert pl.args_mismatches(pipeline, pipeline.stage("c_report"), "smoke") == [
+        "--title: stages/c_report.py has no Args field 'title' (it comes from pipeline.yaml params; rename one side)"]
+    rc, lines = run(repo)
+    assert rc == 1 and ran(lines) == ["a_gen", "b_mid"]
+    assert "cannot run: the runner's flags do not match the script's Args" in lines[-1]
+
+
 # ---------------------------------------------------------------------------------------------------
 # bad pipeline files
 # ---------------------------------------------------------------------------------------------------
@@ -362,6 +374,13 @@ def test_real_pipeline_declares_the_contracted_stages_and_profiles():
                                                       ("03_train_unet", "unet")}
     for stage in pipeline.stages:
         assert "src/gaphl" in stage.deps and stage.script in stage.deps
+
+
+@pytest.mark.parametrize("profile", ["smoke", "gpu", "paper"])
+def test_real_stage_scripts_accept_every_flag_the_runner_passes(profile):
+    pipeline = pl.load_pipeline(REPO / "pipeline.yaml")
+    problems = {s.name: pl.args_mismatches(pipeline, s, profile) for s in pipeline.stages}
+    assert all(not p for p in problems.values()), problems
 
 
 def test_auto_profile_picks_smoke_on_cpu():

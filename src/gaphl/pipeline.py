@@ -32,6 +32,7 @@ is caught by ``run``). A failed run's log is kept as ``artifacts/<profile>/<stag
 from __future__ import annotations
 
 import argparse
+import ast
 import dataclasses
 import datetime
 import hashlib
@@ -544,6 +545,33 @@ def _inspect_one(pipeline: Pipeline, stage: Stage, profile: str, artifacts: path
 # ----------------------------------------------------------------------------------------------------
 
 
+def script_args_fields(script: pathlib.Path) -> list[str] | None:
+    """Field names of the module-level ``class Args`` dataclass of a stage script, read with ``ast``
+    (nothing is imported). None if the script has no ``Args`` class or cannot be parsed."""
+    try:
+        tree = ast.parse(script.read_text(), filename=str(script))
+    except (OSError, SyntaxError, ValueError):
+        return None
+    for node in tree.body:
+        if isinstance(node, ast.ClassDef) and node.name == "Args":
+            return [n.target.id for n in node.body if isinstance(n, ast.AnnAssign) and isinstance(n.target, ast.Name)]
+    return None
+
+
+def args_mismatches(pipeline: Pipeline, stage: Stage, profile: str) -> list[str]:
+    """Flags the runner would pass that the stage script's ``Args`` does not declare (empty if none, or if
+    the script has no ``Args`` class to check against). Names the flag and where to fix it."""
+    if stage.script is None or not (pipeline.root / stage.script).is_file():
+        return []
+    fields = script_args_fields(pipeline.root / stage.script)
+    if fields is None:
+        return []
+    wanted = ["out_dir", *resolve_params(pipeline, stage, profile), *(f"{out}_dir" for _, out in stage.upstream)]
+    return [f"{flag_name(name)}: {stage.script} has no Args field {name!r} (it comes from "
+            f"{'its upstream deps' if name.endswith('_dir') and name != 'out_dir' else 'pipeline.yaml params'}"
+            f"; rename one side)" for name in wanted if name not in fields]
+
+
 def _git_sha(root: pathlib.Path) -> str | None:
     try:
         sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
@@ -761,6 +789,11 @@ def cmd_run(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, stages: S
             log(f"[{stage.name}] --force: rerunning")
         else:
             log(f"[{stage.name}] {state.status}: {state.reason}; running")
+        mismatches = args_mismatches(pipeline, stage, profile)
+        if mismatches:
+            log(f"[{stage.name}] cannot run: the runner's flags do not match the script's Args:\n  "
+                + "\n  ".join(mismatches))
+            return 1
         upstream_dirs = {out: done[up].artifact / out for up, out in stage.upstream}
         try:
             artifact = run_stage(pipeline, state, profile, artifacts, upstream_dirs, log=log)
@@ -784,6 +817,8 @@ def cmd_status(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, log=pr
     for name, state in states.items():
         detail = f"{state.key}" if state.status == "cached" else state.reason
         log(f"  {name:<{width}}  {state.status:<15}  {detail}")
+        for problem in args_mismatches(pipeline, state.stage, profile):
+            log(f"  {'':<{width}}  {'! args':<15}  {problem}")
     return 0
 
 
