@@ -10,7 +10,6 @@ from mujoco import mjx
 from gaphl import scene
 from gaphl import terrain as T
 from gaphl.robot import constants as C
-from gaphl.robot import robot_xml
 
 K = 8
 BALL_RADIUS_M = 0.05
@@ -72,7 +71,7 @@ def test_select_slots_picks_nearest_boxes():
     np.testing.assert_allclose(sorted(top[1:]), [3 * 0.23, 5 * 0.23], atol=1e-5)
     # two query points: the boxes under each come first
     pos2, size2 = scene.select_slots(ter, jnp.array([[1.70, 0.0], [0.0, -3.5]]), 2)
-    got = {tuple(round(float(v), 3) for v in p[:2] - s[:2]) for p, s in zip(pos2, size2)}
+    got = {tuple(round(float(v), 3) for v in p[:2] - s[:2]) for p, s in zip(pos2, size2, strict=True)}
     assert got == {(1.55, -1.55), (-4.0, -4.0)}  # ring-2 east strip; outer ring's south strip
     # never a parked box while real ones remain; flat has 5 real boxes, so K = 8 gets 3 parked ones last
     flat = T.generate_tile(jax.random.PRNGKey(0), 0, 0)

@@ -171,7 +171,7 @@ def test_eval_courses():
     h = 0.20
     for direction, (ux, uy) in (("forward", (1, 0)), ("backward", (-1, 0)), ("left", (0, 1)), ("right", (0, -1))):
         ter = T.eval_stairs(h, 5, 0.3, direction)
-        at = lambda s, t=0.0: height(ter, ux * s - uy * t, uy * s + ux * t)
+        at = lambda s, t=0.0, ter=ter, ux=ux, uy=uy: height(ter, ux * s - uy * t, uy * s + ux * t)
         assert at(0.0) == pytest.approx(0.0, abs=1e-6)
         assert at(-1.5) == pytest.approx(0.0, abs=1e-6)  # behind the spawn point: ground / apron
         assert at(1.15) == pytest.approx(h, abs=1e-5)
@@ -212,5 +212,5 @@ def test_ray_distance_matches_mj_ray_for_slanted_rays(all_tiles):
         dirs = np.concatenate([rng.uniform(-0.7, 0.7, (64, 2)), -np.ones((64, 1))], axis=1)
         dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
         got = np.asarray(T.ray_distance(ter, jnp.asarray(origins, jnp.float32), jnp.asarray(dirs, jnp.float32)))
-        ref = np.array([mujoco.mj_ray(m, d, o, v, group, 1, -1, geomid) for o, v in zip(origins, dirs)])
+        ref = np.array([mujoco.mj_ray(m, d, o, v, group, 1, -1, geomid) for o, v in zip(origins, dirs, strict=True)])
         np.testing.assert_allclose(got, ref, atol=1e-3, err_msg=name)

@@ -1,0 +1,191 @@
+"""MJX physics throughput of the Oli robot on box terrain: steps/s vs number of envs and terrain slots.
+
+Each env stands on its own curriculum tile (types cycled over envs, hardest-but-one level). One control step
+= select the K boxes nearest to the feet and base (``scene.select_slots``), write them into the model
+(``scene.apply_slots``), then ``decimation`` MJX physics steps with the PD law holding the default pose.
+Timing covers ``jit(vmap(scan(control step)))`` after a warm-up call (compile excluded).
+
+Prints markdown tables (and writes them to ``--out`` if given):
+  1. steps/s vs num_envs at ``--num-slots``;
+  2. per-slot cost at ``--slot-sweep-envs`` envs: K in ``--slot-sweep`` (K = 0: pit-floor plane only, robot on
+     it), plus K with the pit floor not colliding and with ``max_contact_points`` culling.
+Each row also gives the static MJX contact count (all candidate contacts, the solver's size) and the mean
+number of active contacts (dist < 0) per env.
+
+    python bench/physics_throughput.py --num-envs 16 64 --slot-sweep 0 4 8 16      # CPU (here)
+    python bench/physics_throughput.py --num-envs 1024 4096 8192 --slot-sweep-envs 4096 --control-steps 50
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import platform
+import time
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import tyro
+from mujoco import mjx
+
+from gaphl import scene
+from gaphl import terrain as T
+from gaphl.robot import constants as C
+from gaphl.robot import pd_torque
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    num_envs: tuple[int, ...] = (16, 64)
+    """env counts for the main table"""
+    num_slots: int = scene.DEFAULT_NUM_SLOTS
+    """terrain slots K for the main table"""
+    slot_sweep: tuple[int, ...] = (0, 4, 8, 16)
+    """K values for the per-slot-cost table (empty: skip it)"""
+    slot_sweep_envs: int = 16
+    """env count of the per-slot-cost table"""
+    variants: bool = True
+    """add rows for K = num_slots with a non-colliding pit floor and with max_contact_points culling"""
+    max_contact_points: int = 16
+    """culling value used by the max_contact_points variant row"""
+    control_steps: int = 10
+    """control steps per timed call"""
+    repeats: int = 3
+    """timed calls (best is reported)"""
+    decimation: int = C.DECIMATION
+    """physics steps per control step"""
+    level: int = T.NUM_LEVELS - 2
+    """curriculum level of every env's tile"""
+    out: str = ""
+    """markdown file to write the tables to (written to a temp path, then renamed)"""
+
+
+def _device_name() -> str:
+    dev = jax.devices()[0]
+    if dev.platform == "cpu":
+        cpu = platform.processor() or "cpu"
+        try:
+            with open("/proc/cpuinfo") as f:
+                for line in f:
+                    if line.startswith("model name"):
+                        cpu = line.split(":", 1)[1].strip()
+                        break
+        except OSError:
+            pass
+        return f"CPU: {cpu}, {os.cpu_count()} cores visible"
+    return f"{dev.platform.upper()}: {dev.device_kind}"
+
+
+def measure(num_envs: int, num_slots: int, args: Args, floor_collides: bool = True,
+            max_contact_points: int | None = None) -> dict:
+    mj_model, m = scene.load_scene(num_slots, floor_collides=floor_collides, max_contact_points=max_contact_points)
+    qadr = np.array([mj_model.jnt_qposadr[mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_JOINT, n)]
+                     for n in C.JOINT_NAMES])
+    vadr = np.array([mj_model.jnt_dofadr[mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_JOINT, n)]
+                     for n in C.JOINT_NAMES])
+    foot_sites = np.array([mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_SITE, s) for s in C.FOOT_SITES])
+    default = jnp.asarray(C.DEFAULT_POSE_RAD)
+    kp, kd, tau_max = (jnp.asarray(x) for x in (C.KP_NM_PER_RAD, C.KD_NM_S_PER_RAD, C.TORQUE_LIMIT_NM))
+
+    types = jnp.arange(num_envs) % T.NUM_TERRAIN_TYPES
+    keys = jax.random.split(jax.random.PRNGKey(0), num_envs)
+    terrains = jax.vmap(T.generate_tile)(keys, types, jnp.full((num_envs,), args.level))
+
+    def init(ter):
+        d = mjx.make_data(m)
+        ground = T.terrain_height_at(ter, jnp.zeros(2)) if num_slots > 0 else T.PIT_FLOOR_Z_M
+        qpos = jnp.asarray(mj_model.qpos0).at[2].set(ground + C.STANDING_BASE_HEIGHT_M + 0.01)
+        qpos = qpos.at[qadr].set(default)
+        return mjx.forward(m, d.replace(qpos=qpos))
+
+    def control_step(carry, _):
+        ter, d = carry
+        if num_slots > 0:
+            query = jnp.concatenate([d.site_xpos[foot_sites, :2], d.qpos[None, :2]])
+            m_env = scene.apply_slots(m, *scene.select_slots(ter, query, num_slots))
+        else:
+            m_env = m
+
+        def physics_step(_, d):
+            tau = pd_torque(d.qpos[qadr], d.qvel[vadr], default, kp, kd, tau_max)
+            return mjx.step(m_env, d.replace(ctrl=tau))
+
+        d = jax.lax.fori_loop(0, args.decimation, physics_step, d)
+        active = jnp.sum(d._impl.contact.dist < 0)
+        return (ter, d), active
+
+    def rollout(ter, d):
+        (_, d), active = jax.lax.scan(control_step, (ter, d), None, length=args.control_steps)
+        return d, active
+
+    run = jax.jit(jax.vmap(rollout))
+    d0 = jax.jit(jax.vmap(init))(terrains)
+    t0 = time.perf_counter()
+    d, active = run(terrains, d0)
+    jax.block_until_ready(d.qpos)
+    compile_s = time.perf_counter() - t0
+    best = np.inf
+    for _ in range(args.repeats):
+        t0 = time.perf_counter()
+        d, active = run(terrains, d)
+        jax.block_until_ready(d.qpos)
+        best = min(best, time.perf_counter() - t0)
+    physics_steps = num_envs * args.control_steps * args.decimation
+    base_z = np.asarray(d.qpos[:, 2])
+    return {
+        "num_envs": num_envs, "num_slots": num_slots, "floor_collides": floor_collides,
+        "max_contact_points": max_contact_points,
+        "physics_steps_per_s": physics_steps / best, "control_steps_per_s": physics_steps / args.decimation / best,
+        "ncon_static": int(d0._impl.contact.dist.shape[1]), "nefc": int(d0._impl.efc_J.shape[1]),
+        "active_contacts": float(np.mean(np.asarray(active))), "first_call_s": compile_s,
+        "finite": bool(np.isfinite(base_z).all()),
+    }
+
+
+def _row(r: dict) -> str:
+    variant = []
+    if not r["floor_collides"]:
+        variant.append("pit floor off")
+    if r["max_contact_points"] is not None:
+        variant.append(f"max_contact_points={r['max_contact_points']}")
+    return (f"| {r['num_envs']} | {r['num_slots']} | {', '.join(variant) or '-'} | {r['physics_steps_per_s']:,.0f} | "
+            f"{r['control_steps_per_s']:,.0f} | {r['ncon_static']} | {r['nefc']} | {r['active_contacts']:.1f} | "
+            f"{r['first_call_s']:.0f} |")
+
+
+HEADER = ("| envs | K slots | variant | physics steps/s | control steps/s | MJX contacts (static) | efc rows | "
+          "active contacts/env | first call s (compile) |\n|---|---|---|---|---|---|---|---|---|")
+
+
+def main(args: Args) -> str:
+    lines = [f"Device: {_device_name()}; jax {jax.__version__}, mujoco {mujoco.__version__}; "
+             f"dt {C.PHYSICS_DT_S} s, decimation {args.decimation}, {args.control_steps} control steps per call, "
+             f"best of {args.repeats}, level {args.level}, types cycled over envs.", "", "### Steps/s vs envs", "",
+             HEADER]
+    print("\n".join(lines), flush=True)
+    for n in args.num_envs:
+        lines.append(_row(measure(n, args.num_slots, args)))
+        print(lines[-1], flush=True)
+    if args.slot_sweep or args.variants:
+        lines += ["", f"### Per-slot cost ({args.slot_sweep_envs} envs)", "", HEADER]
+        print("\n".join(lines[-4:]), flush=True)
+        for k in args.slot_sweep:
+            lines.append(_row(measure(args.slot_sweep_envs, k, args)))
+            print(lines[-1], flush=True)
+        if args.variants:
+            for kw in ({"floor_collides": False}, {"max_contact_points": args.max_contact_points}):
+                lines.append(_row(measure(args.slot_sweep_envs, args.num_slots, args, **kw)))
+                print(lines[-1], flush=True)
+    text = "\n".join(lines) + "\n"
+    if args.out:
+        tmp = args.out + ".tmp"
+        with open(tmp, "w") as f:
+            f.write(text)
+        os.replace(tmp, args.out)
+    return text
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
