@@ -342,10 +342,25 @@ def test_bad_pipeline_files_name_the_problem_and_line(tmp_path, old, new, messag
         assert f"{path}:{line}:" in str(err.value)
 
 
-def test_unknown_profile_is_an_error(repo):
+def test_unknown_profile_and_stage_are_errors(repo, capsys):
+    assert pl.main(["status", "--profile", "laptop", "--file", str(repo / "pipeline.yaml")]) == 1
+    assert "unknown profile 'laptop'" in capsys.readouterr().err
+    assert pl.main(["run", "--profile", "smoke", "--stage", "z_none", "--file", str(repo / "pipeline.yaml")]) == 1
+    assert "--stage 'z_none' matches no stage" in capsys.readouterr().err
+
+
+def test_clean_keeps_latest_and_removes_superseded_artifacts(repo):
+    run(repo)
+    old_c = latest(repo, "c_report")
+    set_override(repo, "report.title", "second")
+    run(repo)
+    c_dir = repo / "artifacts" / "smoke" / "c_report"
+    (c_dir / ".tmp-deadbeef-1").mkdir()  # left by a killed runner
+    assert old_c.exists() and len([p for p in c_dir.iterdir() if p.is_dir() and not p.is_symlink()]) == 3
     pipeline = pl.load_pipeline(repo / "pipeline.yaml")
-    with pytest.raises(pl.PipelineError, match="unknown profile 'laptop'"):
-        pl.resolve_params(pipeline, pipeline.stage("a_gen"), "laptop")
+    assert pl.cmd_clean(pipeline, "smoke", repo / "artifacts", remove_all=False, log=lambda _: None) == 0
+    assert sorted(p.name for p in c_dir.iterdir()) == sorted([latest(repo, "c_report").name, "latest"])
+    assert json.loads((latest(repo, "c_report") / "report.json").read_text())["title"] == "second"
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -381,6 +396,12 @@ def test_real_stage_scripts_accept_every_flag_the_runner_passes(profile):
     pipeline = pl.load_pipeline(REPO / "pipeline.yaml")
     problems = {s.name: pl.args_mismatches(pipeline, s, profile) for s in pipeline.stages}
     assert all(not p for p in problems.values()), problems
+
+
+def test_stage_numbers_select_real_stages():
+    pipeline = pl.load_pipeline(REPO / "pipeline.yaml")
+    assert pl.select_stages(pipeline, ["03", "01_train_teacher_student"]) == ["03_train_unet",
+                                                                            "01_train_teacher_student"]
 
 
 def test_auto_profile_picks_smoke_on_cpu():
