@@ -1,0 +1,77 @@
+"""Training checkpoints (atomic, pruned) and self-describing policy folders."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gaphl import checkpoint, networks
+
+CFG = networks.NetworkConfig(pri_encoder_hidden=(8,), pro_encoder_hidden=(8,), per_encoder_hidden=(8,),
+                             pri_latent_dim=3, per_latent_dim=5, head_hidden=(8,), critic_hidden=(8,))
+SIZES = {"o_pro": 106, "o_pro_noisy": 106, "o_pri": 74, "height_gt": 425, "height_noisy": 425, "o_his": 2 * 106}
+
+
+def _setup(method="sts"):
+    key = jax.random.PRNGKey(0)
+    obs = {k: jax.random.normal(jax.random.fold_in(key, i), (3, d)) for i, (k, d) in enumerate(SIZES.items())}
+    params = networks.init_params(CFG, obs, key)
+    mean = {k: np.full((d,), 0.5, np.float32) for k, d in SIZES.items()}
+    std = {k: np.full((d,), 2.0, np.float32) for k, d in SIZES.items()}
+    return obs, params, mean, std
+
+
+def test_policy_round_trip_reproduces_student_and_teacher(tmp_path):
+    obs, params, mean, std = _setup()
+    folder = checkpoint.write_policy(tmp_path / "policies" / "sts", params, mean, std, CFG, "sts", obs_clip=10.0,
+                                     extra={"iteration": 7})
+    policy = checkpoint.load_policy(folder)
+    assert policy.config["iteration"] == 7 and policy.config["history_length"] == 2
+    nobs = {k: (v - 0.5) / 2.0 for k, v in obs.items()}
+    np.testing.assert_allclose(policy.student(obs), networks.student_mean(CFG, params, nobs), atol=1e-6)
+    np.testing.assert_allclose(policy.teacher(obs), networks.teacher_mean(CFG, params, nobs), atol=1e-6)
+    direct = policy.student_from_normalized(nobs["o_his"], nobs["height_noisy"], nobs["o_pro_noisy"])
+    np.testing.assert_allclose(direct, policy.student(obs), atol=1e-6)
+    assert not any(p.name.startswith(".tmp") for p in (tmp_path / "policies").iterdir())
+
+
+def test_baseline_policy_has_no_teacher(tmp_path):
+    obs, params, mean, std = _setup()
+    policy = checkpoint.load_policy(checkpoint.write_policy(tmp_path / "b", params, mean, std, CFG, "baseline", 10.0))
+    assert policy.student(obs).shape == (3, 32)
+    with pytest.raises(ValueError, match="no teacher"):
+        policy.teacher(obs)
+
+
+def test_bad_policy_folders_fail_clearly(tmp_path):
+    with pytest.raises(FileNotFoundError, match="policy.json"):
+        checkpoint.load_policy(tmp_path / "nothing")
+    obs, params, mean, std = _setup()
+    folder = checkpoint.write_policy(tmp_path / "p", params, mean, std, CFG, "sts", 10.0)
+    (folder / "weights.npz").write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="weights.npz"):
+        checkpoint.load_policy(folder)
+    folder = checkpoint.write_policy(tmp_path / "q", params, mean, std, CFG, "sts", 10.0)
+    cfg = json.loads((folder / "policy.json").read_text())
+    cfg["network"]["head_hidden"] = [9]
+    (folder / "policy.json").write_text(json.dumps(cfg))
+    with pytest.raises(ValueError, match="does not match"):
+        checkpoint.load_policy(folder)
+    bad = {**params, "log_std": params["log_std"].at[0].set(jnp.nan)}
+    with pytest.raises(ValueError, match="NaN"):
+        checkpoint.write_policy(tmp_path / "r", bad, mean, std, CFG, "sts", 10.0)
+
+
+def test_training_checkpoints_are_atomic_and_pruned(tmp_path):
+    state = {"w": jnp.arange(4.0), "it": jnp.int32(0)}
+    for it in (1, 2, 3):
+        checkpoint.save_training_state(tmp_path, {**state, "it": jnp.int32(it)}, it, keep=2)
+    (tmp_path / ".tmp_iter_00000004_x").mkdir()  # an interrupted save is never picked up
+    (tmp_path / "iter_00000009").mkdir()  # nor a folder without meta.json
+    assert [p.name for p in checkpoint.list_checkpoints(tmp_path)] == ["iter_00000002", "iter_00000003"]
+    restored = checkpoint.restore_training_state(checkpoint.latest_checkpoint(tmp_path), state)
+    assert int(restored["it"]) == 3 and np.array_equal(restored["w"], np.arange(4.0))
+    with pytest.raises(FileNotFoundError, match="not a complete"):
+        checkpoint.restore_training_state(tmp_path / "iter_00000009", state)
