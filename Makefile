@@ -72,7 +72,7 @@ lint: $(SETUP)
 # Removes caches and artifacts that no `latest` points to; the latest good artifacts are kept
 # (remove those with `python -m gaphl.pipeline clean --profile P --all`).
 clean:
-	rm -rf .pytest_cache .ruff_cache build dist src/*.egg-info
+	rm -rf .pytest_cache .ruff_cache build dist
 	find src tests stages bench -name __pycache__ -type d -prune -exec rm -rf {} + 2>/dev/null || true
 	@if [ -x "$(PY)" ] || command -v "$(PY)" >/dev/null; then \
 	  for p in smoke gpu paper; do $(PY) -m gaphl.pipeline clean --profile $$p; done; fi
