@@ -265,7 +265,8 @@ def test_missing_declared_output_is_a_failure(repo):
     assert not (repo / "artifacts" / "smoke" / "c_report" / "latest").exists()
 
 
-def test_ctrl_c_removes_the_temp_dir_and_keeps_the_previous_artifact(repo):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_ctrl_c_removes_the_temp_dir_and_keeps_the_previous_artifact(repo, sig):
     run(repo)
     good = latest(repo, "b_mid")
     set_override(repo, "mid.sleep_s", 30.0)
@@ -275,7 +276,7 @@ def test_ctrl_c_removes_the_temp_dir_and_keeps_the_previous_artifact(repo):
         if "b_mid started" in line:
             break
     time.sleep(0.2)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(sig)
     out = proc.communicate(timeout=20)[0]
     assert proc.returncode == 130, out
     assert "interrupted" in out

@@ -845,6 +845,11 @@ def cmd_clean(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, remove_
     return 0
 
 
+def _sigterm_as_interrupt(signum, frame) -> None:
+    """SIGTERM (``timeout``, a batch scheduler) cleans up like Ctrl-C: temp dir removed, exit 130."""
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--profile", default="auto", help=f"one of auto, {', '.join(PROFILES)} (default auto: "
@@ -870,6 +875,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if profile not in pipeline.profiles:
             raise PipelineError(f"unknown profile {profile!r}; {pipeline.path} defines {sorted(pipeline.profiles)}")
         if args.command == "run":
+            signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
             return cmd_run(pipeline, profile, artifacts, args.stage, args.force)
         if args.command == "status":
             return cmd_status(pipeline, profile, artifacts)
