@@ -16,6 +16,12 @@ params:
   collect:  # stage 02_collect_depth (owner: stage 02 author)
     seed: 0
     num_envs: 100           # paper: 100 parallel environments, 10,000 frames at 10 Hz
+    num_frames: 10000       # paper: 10,000 frames
+    record_every_steps: 5   # 10 Hz at the 50 Hz control rate
+    policy_method: sts      # policy folder under stage 01's policies/
+    actor: teacher          # teacher (ground-truth heights) or student
+    camera_width_px: 64     # must equal export.camera_width_px (the U-Net's input size follows the dataset)
+    camera_height_px: 32
   unet:     # stage 03_train_unet (owner: stage 03 author)
     seeds: [0]              # its Args has `seeds: tuple[int, ...]`, not `seed`
   eval:     # stage 04_eval_sim (owner: stage 04 author)
@@ -69,11 +75,13 @@ profiles:
   smoke:    # a few minutes on a 2-core CPU: proves every stage runs end to end, no claim of results
     train.num_envs: 8
     collect.num_envs: 2
+    collect.num_frames: 200
     export.sim_duration_s: 2.0
     export.parity_rows: 2
   gpu:      # a quick run on one GPU (tens of minutes): curves should move, not paper numbers
     train.num_envs: 1024
     collect.num_envs: 32
+    collect.num_frames: 2000
   paper:    # the paper's scale (Sec. IV): the values under params are already paper-scale
     train.num_envs: 4096
     collect.num_envs: 100
