@@ -1,0 +1,55 @@
+"""Stage 01 end to end: the fake env through the script (outputs, --max-minutes stop, --resume), and the
+smoke profile through the pipeline runner with GaphlEnv (slow: MJX compile)."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from gaphl import checkpoint
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["--env-factory", "fake_env:make_env", "--num-envs", "4", "--unroll-length", "4", "--num-epochs", "1",
+        "--num-minibatches", "2", "--gate-start-iteration", "1", "--gate-ramp-iterations", "1", "--log-every", "1",
+        "--pri-encoder-hidden", "8", "--pro-encoder-hidden", "8", "--per-encoder-hidden", "8", "--head-hidden", "8",
+        "--critic-hidden", "8", "--pri-latent-dim", "4", "--per-latent-dim", "4", "--methods", "sts"]
+
+
+def _run(out, *extra):
+    env = {**os.environ, "PYTHONPATH": str(ROOT / "tests") + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    return subprocess.run([sys.executable, str(ROOT / "stages" / "01_train_teacher_student.py"), "--out-dir", str(out),
+                           *TINY, *extra], env=env, capture_output=True, text=True, timeout=900)
+
+
+@pytest.mark.slow
+def test_stage01_fake_env_stop_resume_and_outputs(tmp_path):
+    ckpt = tmp_path / "ckpt"
+    # --max-minutes 0.0001: stops after the first iteration with a checkpoint, exit 75
+    r = _run(tmp_path / "a", "--num-iterations", "3", "--checkpoint-dir", str(ckpt), "--max-minutes", "0.0001")
+    assert r.returncode == 75, r.stdout + r.stderr
+    assert [p.name for p in checkpoint.list_checkpoints(ckpt / "sts")] == ["iter_00000001"]
+    r = _run(tmp_path / "b", "--num-iterations", "3", "--checkpoint-dir", str(ckpt), "--resume")
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "resumed from" in r.stdout
+    out = tmp_path / "b"
+    summary = json.loads((out / "metrics.json").read_text())
+    assert summary["complete"] and summary["methods"]["sts"]["iterations"] == 3
+    rows = [json.loads(x) for x in (out / "curves" / "sts" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in rows] == [1, 2, 3]
+    assert rows[-1]["student_ratio"] == 0.5 and "reward/tracking" in rows[-1] and "loss/reconstruction" in rows[-1]
+    assert (out / "curves" / "reward.png").is_file() and (out / "curves" / "terrain_level.png").is_file()
+    policy = checkpoint.load_policy(out / "policies" / "sts")
+    assert policy.config["iteration"] == 3 and policy.has_teacher
+
+
+@pytest.mark.slow
+def test_stage01_smoke_profile_through_runner(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "gaphl.pipeline", "run", "--profile", "smoke", "--stage",
+                        "01_train_teacher_student"], cwd=ROOT, capture_output=True, text=True, timeout=1800)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    latest = ROOT / "artifacts" / "smoke" / "01_train_teacher_student" / "latest"
+    for method in json.loads((latest / "metrics.json").read_text())["methods"]:
+        assert checkpoint.load_policy(latest / "policies" / method).student
