@@ -10,9 +10,18 @@
 #           paper's scale. `--profile auto` picks paper on a GPU and smoke otherwise.
 
 params:
-  train:    # stage 01_train_teacher_student (owner: stage 01 author fills in its Args leaves)
+  train:    # stage 01_train_teacher_student (Args in stages/01_train_teacher_student.py; PPO defaults there)
     seed: 0
     num_envs: 4096          # paper: 4096 parallel environments
+    methods: [sts, cts, baseline, sts_nogait]   # paper Sec. IV-C: all four
+    num_iterations: 8000    # paper: 8000 iterations per method
+    gate_start_iteration: 4000   # paper: teacher-only for the first 4000 iterations ...
+    gate_ramp_iterations: 2000   # ... then lambda rises linearly (ramp length not given in the paper) ...
+    student_ratio_max: 0.5       # ... to 0.5
+    cts_student_ratio: 0.25      # CTS (Wang et al. 2024): fixed student share from iteration 0
+    unroll_length: 24
+    checkpoint_every: 500
+    log_every: 10
   collect:  # stage 02_collect_depth (owner: stage 02 author)
     seed: 0
     num_envs: 100           # paper: 100 parallel environments, 10,000 frames at 10 Hz
@@ -74,12 +83,24 @@ stages:
 profiles:
   smoke:    # a few minutes on a 2-core CPU: proves every stage runs end to end, no claim of results
     train.num_envs: 8
+    train.methods: [sts]
+    train.num_iterations: 3
+    train.unroll_length: 8
+    train.gate_start_iteration: 1
+    train.gate_ramp_iterations: 1
+    train.checkpoint_every: 3
+    train.log_every: 1
     collect.num_envs: 2
     collect.num_frames: 200
     export.sim_duration_s: 2.0
     export.parity_rows: 2
   gpu:      # a quick run on one GPU (tens of minutes): curves should move, not paper numbers
-    train.num_envs: 1024
+    train.num_envs: 4096
+    train.methods: [sts]
+    train.num_iterations: 200   # ~8 min per method on one H100 (measure: results/train/)
+    train.gate_start_iteration: 100
+    train.gate_ramp_iterations: 50
+    train.checkpoint_every: 50
     collect.num_envs: 32
     collect.num_frames: 2000
   paper:    # the paper's scale (Sec. IV): the values under params are already paper-scale
