@@ -280,6 +280,18 @@ def frame_metrics(height_m: jax.Array, edge_logits: jax.Array, gt_height_m: jax.
     }
 
 
+def make_metrics_fn(config: UNetConfig) -> Callable:
+    """Jitted ``metrics(params, raw_height, mask, gt_height, edge_target) -> frame_metrics`` (all (B, 25, 17))."""
+    apply_fn = make_apply_fn(config)
+
+    @jax.jit
+    def metrics(params, raw_height_m, mask, gt_height_m, edge_target):
+        height, logits = apply_fn(params, raw_height_m, mask)
+        return frame_metrics(height, logits, gt_height_m, edge_target, config)
+
+    return metrics
+
+
 # ----------------------------------------------------------------------------------------------------------
 # Training step
 # ----------------------------------------------------------------------------------------------------------
