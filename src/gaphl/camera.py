@@ -410,3 +410,59 @@ def footprint_at_height_m(intr: CameraIntrinsics, camera_height_m: float) -> tup
     """Ground footprint (along base x, along base y) in metres of a downward camera at a given height."""
     return (intr.width_px * camera_height_m / intr.fx_px, intr.height_px * camera_height_m / intr.fy_px)
 
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The rig: everything needed to take a frame in simulation (collection, evaluation with the U-Net)
+# ----------------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class DepthRig:
+    """Camera + noise + mounting on a model's base body; hashable, so it can be closed over in ``jax.jit``."""
+
+    camera: CameraConfig
+    noise: DepthNoiseConfig
+    intrinsics: CameraIntrinsics
+    cam_pos_base_m: tuple[float, float, float]
+    cam_mat_base: tuple[tuple[float, float, float], ...]
+    base_body_id: int
+
+
+def make_rig(mj_model, camera_cfg: CameraConfig = CameraConfig(), noise: DepthNoiseConfig = DepthNoiseConfig()
+             ) -> DepthRig:
+    """The depth rig of a scene model (``scene.load_scene`` or the bare robot): site extrinsics, base body id."""
+    import mujoco
+
+    pos, mat = extrinsics_from_model(mj_model)
+    base = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, constants.BASE_BODY)
+    return DepthRig(camera=camera_cfg, noise=noise, intrinsics=intrinsics_from_config(camera_cfg),
+                    cam_pos_base_m=tuple(float(v) for v in pos),
+                    cam_mat_base=tuple(tuple(float(v) for v in row) for row in mat), base_body_id=int(base))
+
+
+def capture(rig: DepthRig, mjx_model, data, terrain: terrain_lib.Terrain, key,
+            augment: HeightmapAugmentConfig | None = None) -> dict:
+    """One simulated frame of one env (vmap over envs with ``mjx_model`` unbatched).
+
+    Depth is ray-cast against the robot's geoms (``mjx.ray``, camera body excluded) and the full terrain tile,
+    then corrupted by ``rig.noise``; the raw map is projected with the nominal extrinsics (``augment=None``, the
+    deploy-time function) or with the calibration/bias/dropout augmentation. The base pose is the one the
+    kinematics of ``data`` were computed for (``data.xpos``/``data.xquat`` of the base body), the pose the
+    camera saw. Returns ``depth_m`` (H, W) noisy, ``depth_clean_m`` (H, W), ``height_raw`` (25, 17),
+    ``height_mask`` (25, 17) bool, ``base_pos_m`` (3,), ``base_quat_wxyz`` (4,).
+    """
+    k_noise, k_aug = jax.random.split(key)
+    pos = jnp.asarray(rig.cam_pos_base_m, jnp.float32)
+    mat = jnp.asarray(rig.cam_mat_base, jnp.float32)
+    clean = render_depth(mjx_model, data, rig.camera, rig.intrinsics, pos, mat, rig.base_body_id,
+                         geomgroup=ROBOT_GEOMGROUP, terrain=terrain)
+    noisy = apply_depth_noise(k_noise, clean, rig.noise)
+    base_pos = data.xpos[rig.base_body_id]
+    base_quat = data.xquat[rig.base_body_id]
+    if augment is None:
+        height, mask = depth_to_heightmap(noisy, rig.intrinsics, pos, mat, base_quat)
+    else:
+        height, mask = raw_heightmap_augmented(k_aug, noisy, rig.intrinsics, pos, mat, base_quat, augment)
+    return {"depth_m": noisy, "depth_clean_m": clean, "height_raw": height, "height_mask": mask,
+            "base_pos_m": base_pos, "base_quat_wxyz": base_quat}
