@@ -40,7 +40,7 @@ def test_observation_sizes(sim):
     for key, shape in env.observation_size.items():
         assert state.obs[key].shape == (N, *shape), key
     # standing on flat ground at z = 0: the height map reads about -base height everywhere
-    np.testing.assert_allclose(state.obs["height_gt"], -state.info["base_pos"][:, 2:3], atol=1e-5)
+    np.testing.assert_allclose(state.obs["height_gt"], np.broadcast_to(-state.info["base_pos"][:, 2:3], (N, 425)), atol=1e-5)
     assert set(k for k in state.metrics if k.startswith("reward/")) == {f"reward/{n}" for n in E.rewards.REWARD_TERMS}
 
 
