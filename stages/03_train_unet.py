@@ -171,8 +171,9 @@ def main(args: Args) -> None:
             if len(args.seeds) > 1:
                 unet.save_unet(args.out_dir / "unet" / variant / f"seed_{seed}", params, config, extra)
             per_seed.append(frames)
-            print(f"[{variant} seed {seed}] test MAE {frames['mae_cm'].mean():.2f} cm  BCE {frames['bce'].mean():.3f}"
-                  f"  Dice {100 * frames['dice'].mean():.2f}e-2")
+            t = summarize([frames], np.ones(len(frames["mae_cm"]), bool), len(frames["mae_cm"]))
+            print(f"[{variant} seed {seed}] test MAE {t['mae_cm'][0]:.2f} cm  BCE {t['bce'][0]:.3f}  "
+                  f"Dice {t['dice'][0]:.2f}e-2")
         results[variant] = {"per_seed": per_seed}
 
     # -------------------------------------------------------------------------------------------------
@@ -257,9 +258,11 @@ def train_one(args: Args, config: unet.UNetConfig, splits: dict, seed: int, metr
                 raise SystemExit(f"03_train_unet: loss became {loss} at step {done} ({config.variant}, seed {seed}); "
                                  f"lower --learning-rate")
             val = evaluate(metrics_fn, params, splits["val"], args.eval_batch_size)
+            val_dice = unet.dice_from_sums(val["dice_intersection"].sum(), val["dice_sum_probs"].sum(),
+                                           val["dice_sum_targets"].sum())
             row = {"step": done, "loss": loss, **{k: float(v) for k, v in aux.items()},
                    "val_mae_cm": float(val["mae_cm"].mean()), "val_bce": float(val["bce"].mean()),
-                   "val_dice": float(val["dice"].mean()), "steps_per_s": done / (time.time() - t0)}
+                   "val_dice": float(val_dice), "steps_per_s": done / (time.time() - t0)}
             log.write(json.dumps(row) + "\n")
             for k, v in row.items():
                 if k != "step":
@@ -274,29 +277,38 @@ def train_one(args: Args, config: unet.UNetConfig, splits: dict, seed: int, metr
 def evaluate(metrics_fn, params, d: dict, batch_size: int) -> dict[str, np.ndarray]:
     """Per-frame metrics (N,) each: mae_cm, bce, dice (fixed-size batches, last one padded: one compile)."""
     n = len(d["gt_height"])
-    out: dict[str, list] = {"mae_cm": [], "bce": [], "dice": []}
+    out: dict[str, list] = {}
     for start in range(0, n, batch_size):
         sl = slice(start, min(n, start + batch_size))
         arrays = [d[k][sl] for k in (*FIELDS, "edge_target")]
         pad = batch_size - (sl.stop - sl.start)
         arrays = [np.concatenate([a, np.repeat(a[-1:], pad, 0)]) if pad else a for a in arrays]
         m = metrics_fn(params, *arrays)
-        for k in out:
-            out[k].append(np.asarray(m[k])[: sl.stop - sl.start])
+        for k, v in m.items():
+            out.setdefault(k, []).append(np.asarray(v)[: sl.stop - sl.start])
     return {k: np.concatenate(v) for k, v in out.items()}
 
 
 def summarize(per_seed: list[dict], select: np.ndarray, batch_size: int) -> dict[str, list[float]]:
-    """{metric: [mean, std]} in table units (MAE cm, BCE, Dice x1e-2): std over seeds, else over test batches."""
-    scale = {"mae_cm": 1.0, "bce": 1.0, "dice": 100.0}
-    out = {}
-    for k, s in scale.items():
-        if len(per_seed) > 1:
-            vals = np.array([f[k][select].mean() for f in per_seed]) * s
-        else:
-            x = per_seed[0][k][select] * s
-            vals = np.array([x[i:i + batch_size].mean() for i in range(0, len(x), batch_size)])
-        out[k] = [float(vals.mean()), float(vals.std())]
+    """{metric: [mean, std]} in table units (MAE cm, BCE, Dice x1e-2) over the selected test frames.
+
+    With > 1 seed: mean and std over seeds of each seed's value; with one seed: over consecutive test batches
+    of ``batch_size`` selected frames. Dice is pooled (sums of intersection / probabilities / targets) per group.
+    """
+
+    def values(f: dict, sel: np.ndarray) -> dict[str, float]:
+        dice = unet.dice_from_sums(*(f[k][sel].sum() for k in ("dice_intersection", "dice_sum_probs",
+                                                               "dice_sum_targets")))
+        return {"mae_cm": float(f["mae_cm"][sel].mean()), "bce": float(f["bce"][sel].mean()),
+                "dice": 100.0 * float(dice)}
+
+    if len(per_seed) > 1:
+        groups = [values(f, select) for f in per_seed]
+    else:
+        idx = np.flatnonzero(select)
+        groups = [values(per_seed[0], idx[i:i + batch_size]) for i in range(0, len(idx), batch_size)]
+    out: dict = {k: [float(np.mean([g[k] for g in groups])), float(np.std([g[k] for g in groups]))]
+                 for k in ("mae_cm", "bce", "dice")}
     out["num_frames"] = int(select.sum())
     return out
 

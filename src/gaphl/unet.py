@@ -231,19 +231,24 @@ def bce_probabilities(probs: jax.Array, targets: jax.Array, eps: float = 1e-7) -
     return -jnp.mean(targets * jnp.log(p) + (1.0 - targets) * jnp.log(1.0 - p))
 
 
-def dice_loss_probabilities(probs: jax.Array, targets: jax.Array, smooth: float = 1.0) -> jax.Array:
-    """Per-frame soft Dice loss, (B, ...) -> (B,): ``1 - (2 sum(p t) + s) / (sum p + sum t + s)``.
+def dice_from_sums(intersection: jax.Array, sum_probs: jax.Array, sum_targets: jax.Array,
+                   smooth: float = 1.0) -> jax.Array:
+    """Soft Dice loss from pooled sums: ``1 - (2 I + s) / (P + T + s)`` (any matching shapes)."""
+    return 1.0 - (2.0 * intersection + smooth) / (sum_probs + sum_targets + smooth)
 
-    ``smooth`` = 1 keeps an empty target with an empty prediction at loss 0 (never NaN).
+
+def dice_loss_probabilities(probs: jax.Array, targets: jax.Array, smooth: float = 1.0) -> jax.Array:
+    """Soft Dice loss pooled over every element of the batch (frames and cells), any shape -> scalar.
+
+    Pooling over the batch (as segmentation libraries do) keeps frames without any edge (flat ground) from
+    dominating; ``smooth`` = 1 keeps an empty target with an empty prediction at loss 0 (never NaN).
     """
-    axes = tuple(range(1, probs.ndim))
-    inter = jnp.sum(probs * targets, axis=axes)
-    return 1.0 - (2.0 * inter + smooth) / (jnp.sum(probs, axis=axes) + jnp.sum(targets, axis=axes) + smooth)
+    return dice_from_sums(jnp.sum(probs * targets), jnp.sum(probs), jnp.sum(targets), smooth)
 
 
 def dice_loss(logits: jax.Array, targets: jax.Array, smooth: float = 1.0) -> jax.Array:
-    """Mean over the batch of the per-frame soft Dice loss of ``sigmoid(logits)``, (B, ...) -> scalar."""
-    return jnp.mean(dice_loss_probabilities(jax.nn.sigmoid(logits), targets, smooth))
+    """Batch-pooled soft Dice loss of ``sigmoid(logits)`` against {0, 1} targets, any shape -> scalar."""
+    return dice_loss_probabilities(jax.nn.sigmoid(logits), targets, smooth)
 
 
 def unet_loss(height_m: jax.Array, edge_logits: jax.Array, gt_height_m: jax.Array, edge_target: jax.Array,
@@ -263,8 +268,10 @@ def unet_loss(height_m: jax.Array, edge_logits: jax.Array, gt_height_m: jax.Arra
 
 def frame_metrics(height_m: jax.Array, edge_logits: jax.Array, gt_height_m: jax.Array, edge_target: jax.Array,
                   config: UNetConfig) -> dict[str, jax.Array]:
-    """Per-frame test metrics, inputs (B, 25, 17) -> {"mae_cm", "bce", "dice"} each (B,).
+    """Per-frame test quantities, inputs (B, 25, 17) -> dict of (B,) arrays.
 
+    ``mae_cm`` and ``bce`` are per-frame means; ``dice_intersection``, ``dice_sum_probs``, ``dice_sum_targets``
+    are per-frame sums, so the Dice of any set of frames is ``dice_from_sums`` of their totals.
     Edge probabilities come from the edge head, or (``no_edge``) from ``soft_edge_probability(height_m)``.
     """
     if config.edge_head:
@@ -276,7 +283,9 @@ def frame_metrics(height_m: jax.Array, edge_logits: jax.Array, gt_height_m: jax.
     return {
         "mae_cm": 100.0 * jnp.mean(jnp.abs(height_m - gt_height_m), axis=(1, 2)),
         "bce": bce,
-        "dice": dice_loss_probabilities(probs, edge_target),
+        "dice_intersection": jnp.sum(probs * edge_target, axis=(1, 2)),
+        "dice_sum_probs": jnp.sum(probs, axis=(1, 2)),
+        "dice_sum_targets": jnp.sum(edge_target, axis=(1, 2)),
     }
 
 

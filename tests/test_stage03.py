@@ -1,0 +1,105 @@
+"""Stage 03 end to end on a tiny synthetic MCAP dataset written with gaphl.dataset's writer: outputs, report,
+publishing, the saved U-Net folders, and a clear error on a corrupted dataset."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gaphl import dataset, unet
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["--features", "8", "16", "--num-steps", "20", "--eval-every", "10", "--batch-size", "16",
+        "--eval-batch-size", "32", "--variants", "ours", "no_edge"]
+
+
+def _write_dataset(folder: Path, num_frames: int = 96, frames_per_episode: int = 8) -> None:
+    rng = np.random.default_rng(0)
+    d = unet.synthetic_frames(rng, num_frames)
+    yaw = d["yaw_rad"]
+    folder.mkdir(parents=True)
+    episode = np.arange(num_frames) // frames_per_episode
+    batch = {
+        "depth_m": np.full((num_frames, 4, 8), 0.9, np.float32),
+        "height_raw": np.nan_to_num(d["raw_height"], nan=0.0),  # the dataset's convention: 0 in holes
+        "height_mask": d["mask"] > 0,
+        "height_gt": d["gt_height"],
+        "base_pos_m": np.zeros((num_frames, 3), np.float32) + [0, 0, 0.9],
+        "base_quat_wxyz": np.stack([np.cos(yaw / 2), 0 * yaw, 0 * yaw, np.sin(yaw / 2)], axis=1).astype(np.float32),
+        "command": np.zeros((num_frames, 3), np.float32),
+        "episode_id": episode,
+        "env_id": episode % 2,
+        "terrain_type": d["terrain_type"].astype(np.int64),
+        "terrain_level": np.zeros(num_frames, np.int64),
+        "sim_time_ns": np.arange(num_frames, dtype=np.int64) * 100_000_000,
+    }
+    with dataset.DepthDatasetWriter(str(folder / dataset.DATASET_FILE), depth_shape=(4, 8),
+                                    terrain_type_names=unet.SYNTHETIC_TERRAIN_TYPES) as w:
+        w.write_batch(batch)
+    splits = dataset.split_episodes(episode, (0.7, 0.15, 0.15), seed=0)
+    dataset.write_json_atomic(str(folder / dataset.SPLITS_FILE), {"episodes": splits})
+    dataset.write_checksums(str(folder))
+
+
+def _run(*argv: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(ROOT / "stages" / "03_train_unet.py"), *argv],
+                          capture_output=True, text=True, timeout=900, cwd=ROOT)
+
+
+@pytest.fixture(scope="module")
+def dataset_dir(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("s02") / "dataset"
+    _write_dataset(folder)
+    return folder
+
+
+@pytest.mark.slow
+def test_stage03_end_to_end_on_a_tiny_mcap(tmp_path, dataset_dir):
+    out, pub = tmp_path / "out", tmp_path / "results" / "smoke"
+    r = _run("--out-dir", str(out), "--dataset-dir", str(dataset_dir), "--publish-dir", str(pub), *TINY)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert set(metrics["variants"]) == {"ours", "no_edge"}
+    n_test = metrics["num_frames"]["test"]
+    assert n_test > 0 and sum(metrics["num_frames"].values()) == 96
+    for variant, row in metrics["variants"].items():
+        assert row["num_frames"] == n_test
+        assert all(np.isfinite(row[k][0]) and row[k][1] >= 0 for k in ("mae_cm", "bce", "dice")), variant
+        assert sum(t["num_frames"] for t in metrics["per_terrain"][variant].values()) == n_test
+        assert set(metrics["per_terrain"][variant]) <= set(unet.SYNTHETIC_TERRAIN_TYPES)
+    report = (out / "report" / "reconstruction.md").read_text()
+    assert "| Ours |" in report and "| w/o edge branch |" in report and "2.64 ± 0.12" in report
+    assert (out / "report" / "reconstruction.png").stat().st_size > 10_000
+    assert (pub / "reconstruction.md").read_text() == report
+    assert (pub.parent / "figures" / "reconstruction.png").is_file()
+    rows = [json.loads(x) for x in (out / "report" / "curves" / "ours_seed0.jsonl").read_text().splitlines()]
+    assert [row["step"] for row in rows] == [10, 20]
+    config = json.loads((out / "config.json").read_text())
+    assert config["num_steps"] == 20 and config["variants"] == ["ours", "no_edge"]
+    apply_fn, params, cfg = unet.load_unet(out / "unet" / "ours")
+    assert cfg.variant == "ours" and cfg.features == (8, 16) and cfg.edge_head
+    assert not unet.load_unet(out / "unet" / "no_edge")[2].edge_head
+    frames, _, splits = dataset.load_dataset_dir(str(dataset_dir))
+    idx = dataset.split_frame_indices(frames["episode_id"], splits, "test")
+    height, _ = apply_fn(params, frames["height_raw"][idx], frames["height_mask"][idx].astype(np.float32))
+    mae_cm = 100 * np.abs(np.asarray(height) - frames["height_gt"][idx]).mean()
+    assert mae_cm == pytest.approx(metrics["variants"]["ours"]["mae_cm"][0], rel=0.05)  # one test batch
+
+
+def test_stage03_corrupted_dataset_fails_with_a_clear_message(tmp_path, dataset_dir):
+    broken = tmp_path / "dataset"
+    broken.mkdir()
+    for name in os.listdir(dataset_dir):
+        (broken / name).write_bytes((dataset_dir / name).read_bytes())
+    data = bytearray((broken / dataset.DATASET_FILE).read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    (broken / dataset.DATASET_FILE).write_bytes(bytes(data))
+    r = _run("--out-dir", str(tmp_path / "out"), "--dataset-dir", str(broken), *TINY)
+    assert r.returncode != 0
+    assert "depth.mcap" in r.stderr and "02" in r.stderr, r.stderr[-2000:]
+    r = _run("--out-dir", str(tmp_path / "out2"), "--variants", "dice_only")
+    assert r.returncode != 0 and "unknown variant" in r.stderr
