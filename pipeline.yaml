@@ -31,8 +31,16 @@ params:
     actor: teacher          # teacher (ground-truth heights) or student
     camera_width_px: 64     # must equal export.camera_width_px (the U-Net's input size follows the dataset)
     camera_height_px: 32
-  unet:     # stage 03_train_unet (owner: stage 03 author)
-    seeds: [0]              # its Args has `seeds: tuple[int, ...]`, not `seed`
+  unet:     # stage 03_train_unet (owner: stage 03 author); paper Sec. III-E, Table III
+    variants: [ours, only_dice, only_bce, no_edge]   # the loss ablation
+    seeds: [0, 1, 2]        # table +- over seeds (one seed: over test batches)
+    features: [16, 32, 64]  # U-Net channels per level
+    lambda_edge: 0.5
+    num_steps: 4000
+    batch_size: 64
+    learning_rate: 0.002
+    eval_every: 250
+    publish_dir: results/paper   # report -> results/paper/reconstruction.md, figure -> results/figures/
   eval:     # stage 04_eval_sim (owner: stage 04 author)
     seed: 0
   export:   # stage 05_export_deploy (owner: stage 05 author)
@@ -91,6 +99,12 @@ profiles:
     train.checkpoint_every: 3
     train.log_every: 1
     collect.num_envs: 2
+    unet.variants: [ours, no_edge]
+    unet.seeds: [0]
+    unet.features: [8, 16]
+    unet.num_steps: 40
+    unet.eval_every: 20
+    unet.publish_dir: ""
     collect.num_frames: 200
     export.sim_duration_s: 2.0
     export.parity_rows: 2
@@ -102,6 +116,9 @@ profiles:
     train.gate_ramp_iterations: 50
     train.checkpoint_every: 50
     collect.num_envs: 32
+    unet.seeds: [0]
+    unet.num_steps: 2000
+    unet.publish_dir: results/gpu
     collect.num_frames: 2000
   paper:    # the paper's scale (Sec. IV): the values under params are already paper-scale
     train.num_envs: 4096
