@@ -22,6 +22,10 @@ replicated border). ``|Sobel| / 4`` equals the height jump ``d`` for a straight 
 both sides of it; a cell is an edge when that estimated jump is ``>= edge_jump_threshold_m`` (default 4 cm:
 stair risers (>= 5 cm) and gap rims are edges, rough-ground bumps of 1-3 cm are not).
 
+Losses: ``L1`` on heights in normalized units, ``bce_with_logits`` (mean over cells), ``dice_loss`` = soft
+Dice pooled over the whole batch with smooth 1 (``1 - (2 sum p t + 1) / (sum p + sum t + 1)``: 0, not NaN, for
+an empty target and prediction; pooling keeps edge-free flat frames from dominating the metric).
+
 Loss variants (the paper's ablation): ``ours`` = L1 + lambda (BCE + Dice), ``only_dice`` = L1 + lambda Dice,
 ``only_bce`` = L1 + lambda BCE, ``no_edge`` = L1 and no edge head. For ``no_edge`` the edge metrics are
 computed from a soft edge map of the *predicted height* (``soft_edge_probability``: the same Sobel jump
