@@ -45,8 +45,9 @@ def test_smoke_collection_writes_verified_dataset(tmp_path):
     frames, meta, splits = dataset.load_dataset_dir(str(d))
     assert meta["num_frames"] == 30 and frames["depth_m"].shape == (30, 32, 64)
     assert frames["height_raw"].shape == (30, *grid.HEIGHTMAP_SHAPE)
-    # 2 envs, all respawned every 25 control steps = every 5 frames per env -> 6 respawns x 2 envs (+ falls)
-    assert len(np.unique(frames["episode_id"])) >= 12
+    # 15 frames per env; all envs respawn every 25 control steps = 5 frames -> 3 tiles x 2 envs (+ falls)
+    assert len(np.unique(frames["episode_id"])) >= 6
+    assert frames["episode_id"][:2].tolist() == [0, 1] and set(frames["episode_id"][10:12]).isdisjoint({0, 1})
     eps = set(splits["train"]) | set(splits["val"]) | set(splits["test"])
     assert eps == set(np.unique(frames["episode_id"]).tolist())
     assert all(splits[k] for k in ("train", "val", "test"))
