@@ -75,3 +75,17 @@ def test_training_checkpoints_are_atomic_and_pruned(tmp_path):
     assert int(restored["it"]) == 3 and np.array_equal(restored["w"], np.arange(4.0))
     with pytest.raises(FileNotFoundError, match="not a complete"):
         checkpoint.restore_training_state(tmp_path / "iter_00000009", state)
+
+
+def test_training_state_with_zero_size_leaves_round_trips(tmp_path):
+    """MJX data carries zero-size arrays (``act`` without activations), which orbax refuses to write."""
+    import jax.numpy as jnp
+
+    from gaphl import checkpoint
+
+    state = {"act": jnp.zeros((8, 0)), "qpos": jnp.arange(6.0).reshape(2, 3), "it": jnp.int32(7)}
+    path = checkpoint.save_training_state(tmp_path / "ckpt", state, iteration=7)
+    template = {"act": jnp.zeros((8, 0)), "qpos": jnp.zeros((2, 3)), "it": jnp.int32(0)}
+    restored = checkpoint.restore_training_state(path, template)
+    assert restored["act"].shape == (8, 0)
+    assert restored["qpos"].tolist() == [[0.0, 1.0, 2.0], [3.0, 4.0, 5.0]] and int(restored["it"]) == 7

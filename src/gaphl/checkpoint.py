@@ -69,7 +69,7 @@ def save_training_state(ckpt_dir: str | os.PathLike, state: Any, iteration: int,
     final = ckpt_dir / f"iter_{iteration:08d}"
     tmp = Path(tempfile.mkdtemp(dir=ckpt_dir, prefix=f".tmp_iter_{iteration:08d}_"))
     ckptr = _checkpointer()
-    ckptr.save(tmp / "state", jax.device_get(state))
+    ckptr.save(tmp / "state", _nonempty_leaves(jax.device_get(state)))
     ckptr.wait_until_finished()
     ckptr.close()
     (tmp / "meta.json").write_text(json.dumps({"iteration": int(iteration)}))
@@ -104,7 +104,9 @@ def restore_training_state(path: str | os.PathLike, template: Any) -> Any:
             f"{path} is not a complete gaphl training checkpoint (missing meta.json or state/); "
             "delete it and resume from an older one, or start without --resume"
         )
-    abstract = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype), template)
+    abstract = {
+        k: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype) for k, x in _nonempty_leaves(template).items()
+    }
     ckptr = _checkpointer()
     try:
         restored = ckptr.restore(path / "state", abstract)
@@ -115,9 +117,17 @@ def restore_training_state(path: str | os.PathLike, template: Any) -> Any:
         ) from e
     finally:
         ckptr.close()
-    # orbax may return numpy arrays / plain containers; rebuild the template's tree with restored leaves.
-    leaves = jax.tree_util.tree_leaves(restored)
-    return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(template), [jnp.asarray(x) for x in leaves])
+    # Rebuild the template's tree: restored leaves by index, zero-size leaves (never saved) from the template.
+    leaves, treedef = jax.tree_util.tree_flatten(template)
+    out = [jnp.asarray(restored[f"leaf_{i:05d}"]) if np.size(x) else jnp.asarray(x) for i, x in enumerate(leaves)]
+    return jax.tree_util.tree_unflatten(treedef, out)
+
+
+def _nonempty_leaves(tree: Any) -> dict[str, np.ndarray]:
+    """The tree's leaves as a flat {"leaf_<index>": array} dict without zero-size arrays (orbax refuses them;
+    e.g. MJX data's ``act`` for a model without actuator activations). Index = position in tree_flatten."""
+    leaves = jax.tree_util.tree_leaves(tree)
+    return {f"leaf_{i:05d}": np.asarray(x) for i, x in enumerate(leaves) if np.size(x)}
 
 
 # ----------------------------------------------------------------------------------------------
