@@ -80,7 +80,13 @@ class EnvConfig:
     gait_clock_enabled: bool = True
     """False: gait signals zeroed in the observation, clock rewards (rewards.CLOCK_TERMS) off."""
     # terrain and curriculum
-    num_slots: int = scene.DEFAULT_NUM_SLOTS
+    num_slots: int = 4
+    """Collision box slots per env, refilled each control step with the boxes nearest to the feet and base.
+    4 covers >= 99.5 % of foot-support points on every terrain type (results/bench/physics.md) at less than
+    half the solver rows of 8: MJX solves over all candidate contacts, so slots are the main physics cost."""
+    floor_collides: bool = False
+    """The pit-floor plane 2 m below the terrain collides with the robot: not needed, since a robot that falls
+    into a gap has terminated (base height) long before it reaches it; off saves 16 candidate contacts."""
     terrain_types: tuple[str, ...] = T.TERRAIN_TYPES
     curriculum_enabled: bool = True
     initial_level_max: int = 3
@@ -190,7 +196,7 @@ class GaphlEnv(Env):
             missing = set(rewards.REWARD_TERMS) - set(cfg.reward_scales)
             extra = set(cfg.reward_scales) - set(rewards.REWARD_TERMS)
             raise KeyError(f"EnvConfig.reward_scales: missing {sorted(missing)}, unknown {sorted(extra)}")
-        self.mj_model, mjx_model = scene.load_scene(num_slots=cfg.num_slots)
+        self.mj_model, mjx_model = scene.load_scene(num_slots=cfg.num_slots, floor_collides=cfg.floor_collides)
         self.mj_model.opt.timestep = cfg.physics_dt_s
         mjx_model = mjx_model.tree_replace({"opt.timestep": jnp.float32(cfg.physics_dt_s)})
         self.mjx_model = mjx_model
