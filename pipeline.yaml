@@ -41,8 +41,17 @@ params:
     learning_rate: 0.002
     eval_every: 250
     publish_dir: results/paper   # report -> results/paper/reconstruction.md, figure -> results/figures/
-  eval:     # stage 04_eval_sim (owner: stage 04 author)
+  eval:     # stage 04_eval_sim (Args in stages/04_eval_sim.py; protocol in gaphl.evaluation)
     seed: 0
+    num_rollouts: 256       # per (scenario, method, mode) cell; paper protocol: >= 256
+    modes: [height_noisy, unet]   # training-distribution height map, and the full depth -> U-Net loop
+    unet_variant: ours
+    camera_width_px: 64     # must equal collect.camera_width_px
+    camera_height_px: 32
+    max_duration_s: 0.0     # 0: each scenario's own duration (12 s)
+    distance_scale: 1.0
+    trace_duration_s: 24.0
+    publish_dir: results/paper
   export:   # stage 05_export_deploy (owner: stage 05 author)
     seed: 0
     method: sts             # the deployable student of this policy folder is exported
@@ -78,7 +87,8 @@ stages:
   04_eval_sim:
     desc: success rates / terrain levels of every policy in sim, with the ground-truth and U-Net height maps
     cmd: python stages/04_eval_sim.py
-    deps: [stages/04_eval_sim.py, src/gaphl, 01_train_teacher_student/policies, 03_train_unet/unet]
+    deps: [stages/04_eval_sim.py, src/gaphl, 01_train_teacher_student/policies, 01_train_teacher_student/curves,
+           03_train_unet/unet]
     params: [eval]
     outs: [eval]
   05_export_deploy:
@@ -107,6 +117,11 @@ profiles:
     unet.publish_dir: ""
     collect.num_frames: 200
     export.sim_duration_s: 2.0
+    eval.num_rollouts: 2
+    eval.max_duration_s: 1.0
+    eval.distance_scale: 0.1
+    eval.trace_duration_s: 1.0
+    eval.publish_dir: results/smoke
     export.parity_rows: 2
   gpu:      # a quick run on one GPU (tens of minutes): curves should move, not paper numbers
     train.num_envs: 4096
@@ -120,6 +135,8 @@ profiles:
     unet.num_steps: 2000
     unet.publish_dir: results/gpu
     collect.num_frames: 2000
+    eval.num_rollouts: 64
+    eval.publish_dir: results/gpu
   paper:    # the paper's scale (Sec. IV): the values under params are already paper-scale
     train.num_envs: 4096
     collect.num_envs: 100

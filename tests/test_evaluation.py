@@ -113,3 +113,21 @@ def test_summarize_counts_reasons():
     s = ev.summarize(np.array([True, False, False, True]), np.array([0, 1, 5, 0]))
     assert s["n"] == 4 and s["successes"] == 2 and s["ratio"] == 0.5
     assert s["reasons"]["fall"] == 1 and s["reasons"]["timeout"] == 1 and s["reasons"]["success"] == 2
+
+
+def test_env_termination_is_a_fall_and_distance_is_taken_before_the_reset():
+    tr = _traj()
+    terminated = np.zeros((1, 100), dtype=bool)
+    terminated[0, 40] = True
+    tr["base_pos_m"][0, 40:, 0] = 0.0  # auto-reset puts the robot back at the start
+    out = ev.judge_rollouts(**tr, criteria=ev.SuccessCriteria(distance_m=1.0), terminated=terminated)
+    assert out["reason"][0] == ev.FALL
+    assert out["distance_m"][0] == pytest.approx(39 * 0.02)
+
+
+def test_success_table_lists_every_cell():
+    cells = [dict(scenario="s1", method=m, mode="height_noisy", successes=k, n=4, ratio=k / 4, ci_low=0.1,
+                  ci_high=0.9, reasons={n: 0 for n in ev.REASON_NAMES.values()}, mean_distance_m=1.0)
+             for m, k in (("sts", 3), ("cts", 1))]
+    md = ev.success_table_markdown(cells, {"sts": {"iteration": 5}}, "cpu")
+    assert "3/4 = 0.75" in md and "1/4 = 0.25" in md and "| s1 |" in md

@@ -126,6 +126,7 @@ def judge_rollouts(
     torque_limit_nm: np.ndarray,
     direction_xy: np.ndarray,
     criteria: SuccessCriteria,
+    terminated: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     """Judge B recorded rollouts of T control steps.
 
@@ -138,6 +139,8 @@ def judge_rollouts(
       demanded_torque_nm: [B, T, J] unclipped PD torque; torque_limit_nm: [J].
       direction_xy: [B, 2] or [2], unit direction of travel (the command's direction).
       criteria: thresholds.
+      terminated: [B, T] bool, optional: the env ended the episode at this step (its own fall / torso-contact
+        checks). Counted as ``FALL``; the env auto-resets then, so the distance is taken one step earlier.
 
     Returns dict with ``success`` [B] bool, ``reason`` [B] int (REASON_NAMES), ``distance_m`` [B] (progress
     along the direction at the end or at the first failure), ``steps_to_goal`` [B] (-1 if never reached).
@@ -151,6 +154,8 @@ def judge_rollouts(
     fall = (np.asarray(base_height_above_terrain_m) < criteria.min_base_height_m) | (
         tilt_from_projected_gravity(projected_gravity) > criteria.max_tilt_rad
     )
+    if terminated is not None:
+        fall = fall | np.asarray(terminated, dtype=bool)
     contact = np.asarray(body_clearance_m) < criteria.contact_margin_m
     q = np.asarray(joint_pos_rad)
     lo, hi = np.asarray(joint_range_rad)[:, 0], np.asarray(joint_range_rad)[:, 1]
@@ -181,6 +186,8 @@ def judge_rollouts(
             if reason[i] == SUCCESS:
                 steps_to_goal[i] = first[i]
     end = np.minimum(first, t - 1)
+    if terminated is not None:  # the step of an env termination already shows the reset robot
+        end = np.where((reason != SUCCESS) & (reason != TIMEOUT), np.maximum(end - 1, 0), end)
     distance = progress[np.arange(b), end]
     return {"success": reason == SUCCESS, "reason": reason, "distance_m": distance, "steps_to_goal": steps_to_goal}
 
@@ -223,3 +230,128 @@ def summarize(success: np.ndarray, reason: np.ndarray, confidence: float = 0.95)
     counts = {name: int(np.sum(np.asarray(reason) == code)) for code, name in REASON_NAMES.items()}
     return {"n": n, "successes": k, "ratio": k / n if n else float("nan"), "ci_low": low, "ci_high": high,
             "reasons": counts}
+
+
+# ----------------------------------------------------------------------------------------------
+# Reports and figures (used by stage 04)
+# ----------------------------------------------------------------------------------------------
+def success_table_markdown(cells: list[dict], provenance: dict, device: str) -> str:
+    """Markdown table scenario x (method, mode) of success ratio with 95 % Wilson interval."""
+    scenarios = list(dict.fromkeys(c["scenario"] for c in cells))
+    columns = list(dict.fromkeys((c["method"], c["mode"]) for c in cells))
+    by = {(c["scenario"], c["method"], c["mode"]): c for c in cells}
+    lines = ["# Success ratios (stage 04_eval_sim)", "",
+             f"Device: {device}. Each cell: successes / rollouts = ratio [95 % Wilson interval]. Modes: "
+             "`height_noisy` = the env's noisy ground-truth height map (training distribution); `unet` = depth "
+             "camera -> raw height map -> U-Net -> policy, all in MJX. Criterion: gaphl.evaluation.", "",
+             "Policies: " + ", ".join(f"`{m}` (iteration {p.get('iteration')}, {p.get('env_steps')} env steps)"
+                                     for m, p in provenance.items()), "",
+             "| scenario | " + " | ".join(f"{m} / {mode}" for m, mode in columns) + " |",
+             "|---|" + "---|" * len(columns)]
+    for s in scenarios:
+        row = [s]
+        for m, mode in columns:
+            c = by.get((s, m, mode))
+            row.append("-" if c is None else
+                       f"{c['successes']}/{c['n']} = {c['ratio']:.2f} [{c['ci_low']:.2f}, {c['ci_high']:.2f}]")
+        lines.append("| " + " | ".join(row) + " |")
+    lines += ["", "Failure reasons (counts) and mean distance travelled:", "",
+              "| scenario | method | mode | " + " | ".join(REASON_NAMES.values()) + " | mean distance m |",
+              "|---|---|---|" + "---|" * (len(REASON_NAMES) + 1)]
+    for c in cells:
+        lines.append(f"| {c['scenario']} | {c['method']} | {c['mode']} | "
+                     + " | ".join(str(c["reasons"][n]) for n in REASON_NAMES.values())
+                     + f" | {c['mean_distance_m']:.2f} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_success_bars(cells: list[dict], out_dir) -> list:
+    """One grouped bar chart per perception mode (scenarios on x, one bar per method, 95 % CI whiskers)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from pathlib import Path
+
+    written = []
+    for mode in dict.fromkeys(c["mode"] for c in cells):
+        sub = [c for c in cells if c["mode"] == mode]
+        scenarios = list(dict.fromkeys(c["scenario"] for c in sub))
+        methods = list(dict.fromkeys(c["method"] for c in sub))
+        width = 0.8 / max(len(methods), 1)
+        fig, ax = plt.subplots(figsize=(max(6, 1.6 * len(scenarios)), 3.6))
+        for j, m in enumerate(methods):
+            xs, ys, lo, hi = [], [], [], []
+            for i, s in enumerate(scenarios):
+                c = next((c for c in sub if c["scenario"] == s and c["method"] == m), None)
+                if c is None:
+                    continue
+                xs.append(i + (j - (len(methods) - 1) / 2) * width)
+                ys.append(c["ratio"])
+                lo.append(c["ratio"] - c["ci_low"])
+                hi.append(c["ci_high"] - c["ratio"])
+            ax.bar(xs, ys, width, yerr=[lo, hi], capsize=2, label=m)
+        ax.set_xticks(range(len(scenarios)), scenarios, rotation=20, ha="right", fontsize=8)
+        ax.set_ylim(0, 1.05)
+        ax.set_ylabel("success ratio")
+        ax.set_title(f"success ratio ({mode})")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        path = Path(out_dir) / f"success_{mode}.png"
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+        written.append(path)
+    return written
+
+
+def plot_gait_trace(series: dict, path) -> None:
+    """Commanded vx / yaw rate and post-processed gait frequency over time (the paper's adaptive-gait figure)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = np.asarray(series["time_s"])
+    fig, ax = plt.subplots(figsize=(8, 3))
+    ax.plot(t, series["command_vx_m_s"], label="command vx (m/s)", color="tab:blue")
+    ax.plot(t, series["command_yaw_rad_s"], label="command yaw rate (rad/s)", color="tab:blue", ls=":")
+    ax.plot(t, series["gait_frequency_hz"], label="gait frequency (Hz)", color="tab:orange")
+    done = np.flatnonzero(np.asarray(series["done"]))
+    for d in done:
+        ax.axvline(t[d], color="red", lw=0.8, alpha=0.5)
+    ax.set_xlabel("time (s)")
+    ax.set_title(f"adaptive gait: flat -> stairs up -> turn -> stairs down ({series.get('method')})"
+                 + (" [red: episode ended]" if done.size else ""))
+    ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_terrain_levels(curves_dir, path) -> bool:
+    """Terrain level during training for every method in a stage-01 curves/ folder (teacher and student envs)."""
+    import json
+    from pathlib import Path
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    found = False
+    for f in sorted(Path(curves_dir).glob("*/metrics.jsonl")):
+        rows = [json.loads(line) for line in f.read_text().splitlines() if line.strip()]
+        for role, ls in (("teacher", "-"), ("student", "--")):
+            pts = [(r["iteration"], r[f"terrain_level/{role}"]) for r in rows
+                   if r.get(f"terrain_level/{role}") is not None and "iteration" in r]
+            if pts:
+                found = True
+                ax.plot(*zip(*pts), ls=ls, label=f"{f.parent.name}-{role}")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("mean terrain level")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return found
