@@ -35,7 +35,7 @@ def test_dice_hand_computed_and_empty_edges_without_nan():
     t = jnp.array([[1.0, 0.0, 0.0, 0.0]])
     # p = (0.5, 0.5, 0, 0): inter 0.5, sum p 1, sum t 1 -> 1 - (2 * 0.5 + 1) / (1 + 1 + 1) = 1/3
     p = jnp.array([[0.5, 0.5, 0.0, 0.0]])
-    assert float(unet.dice_loss_probabilities(p, t)[0]) == pytest.approx(1 / 3, rel=1e-6)
+    assert float(unet.dice_loss_probabilities(p, t)) == pytest.approx(1 / 3, rel=1e-6)
     # logits 0 -> p = 0.5 everywhere: inter 0.5, sum p 2, sum t 1 -> 1 - 2 / 4 = 0.5
     assert float(unet.dice_loss(jnp.zeros((1, 4)), t)) == pytest.approx(0.5, rel=1e-6)
     # empty target, empty prediction: 1 - 1 / (sum p + 1) ~ 0 ; with p = 0.5 everywhere: 1 - 1 / 3
@@ -43,11 +43,13 @@ def test_dice_hand_computed_and_empty_edges_without_nan():
     assert float(unet.dice_loss(jnp.full((1, 4), -30.0), empty)) == pytest.approx(0.0, abs=1e-6)
     assert float(unet.dice_loss(jnp.zeros((1, 4)), empty)) == pytest.approx(2 / 3, rel=1e-6)
     # exactly zero probabilities and targets: finite value and finite gradient
-    value, grad = jax.value_and_grad(lambda p: jnp.mean(unet.dice_loss_probabilities(p, empty)))(jnp.zeros((1, 4)))
+    value, grad = jax.value_and_grad(lambda p: unet.dice_loss_probabilities(p, empty))(jnp.zeros((1, 4)))
     assert float(value) == 0.0 and np.all(np.isfinite(np.asarray(grad)))
-    # per-frame mean over the batch: frames (1/3, 0) -> 1/6
-    both = unet.dice_loss_probabilities(jnp.concatenate([p, jnp.zeros((1, 4))]), jnp.concatenate([t, empty]))
-    assert np.allclose(np.asarray(both), [1 / 3, 0.0], atol=1e-6)
+    # pooled over the batch: frame 2 adds 0.5 to sum p only -> 1 - (2 * 0.5 + 1) / (1.5 + 1 + 1) = 1 - 2 / 3.5
+    both = unet.dice_loss_probabilities(jnp.concatenate([p, jnp.array([[0.0, 0.0, 0.0, 0.5]])]),
+                                        jnp.concatenate([t, empty]))
+    assert float(both) == pytest.approx(1 - 2 / 3.5, rel=1e-6)
+    assert float(unet.dice_from_sums(jnp.array(0.5), jnp.array(1.5), jnp.array(1.0))) == pytest.approx(1 - 2 / 3.5)
 
 
 def test_unet_loss_variants_combine_terms():
