@@ -101,6 +101,8 @@ class Args:
     """Critic hidden layers."""
     init_noise_std: float = _N.init_noise_std
     """Initial action std."""
+    normalizer_warmup_iterations: int = _P.normalizer_warmup_iterations
+    """First iterations that only gather observation statistics (no SGD step)."""
     checkpoint_every: int = 500
     """Save a training checkpoint every this many iterations (and at the end)."""
     checkpoint_dir: Path | None = None

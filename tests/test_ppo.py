@@ -15,7 +15,7 @@ SMALL_NET = networks.NetworkConfig(
     pri_encoder_hidden=(16,), pro_encoder_hidden=(16,), per_encoder_hidden=(16,), pri_latent_dim=4,
     per_latent_dim=4, head_hidden=(16,), critic_hidden=(16,),
 )
-SMALL_PPO = ppo.PPOConfig(method="sts", num_envs=8, unroll_length=4, num_epochs=2, num_minibatches=2,
+SMALL_PPO = ppo.PPOConfig(method="sts", num_envs=8, normalizer_warmup_iterations=0, unroll_length=4, num_epochs=2, num_minibatches=2,
                           gate_start_iteration=1000)
 
 
@@ -216,3 +216,20 @@ def test_resume_after_k_iterations_is_bit_identical(env, train_fn, init_state, t
     assert _equal(resumed.ppo_opt_state, straight.ppo_opt_state)
     assert _equal(resumed.normalizer, straight.normalizer)
     assert _equal(resumed.env_state, straight.env_state)
+
+
+def test_normalizer_warmup_iteration_changes_only_the_normalizer():
+    """With one warm-up iteration, iteration 0 updates the observation statistics and nothing trainable."""
+    import dataclasses
+
+    cfg = dataclasses.replace(SMALL_PPO, normalizer_warmup_iterations=1)
+    env = PointMassEnv()
+    state = ppo.init_training_state(env, cfg, SMALL_NET, jax.random.PRNGKey(0))
+    step = jax.jit(ppo.make_train_iteration(env, cfg, SMALL_NET, mirror_obs, mirror_action))
+    new, _ = step(state)
+    same = jax.tree_util.tree_map(lambda a, b: bool(jnp.all(a == b)), new.params, state.params)
+    assert all(jax.tree_util.tree_leaves(same))
+    assert int(new.normalizer.count) > int(state.normalizer.count)
+    newer, _ = step(new)  # iteration 1 trains
+    changed = jax.tree_util.tree_map(lambda a, b: bool(jnp.any(a != b)), newer.params["head"], new.params["head"])
+    assert any(jax.tree_util.tree_leaves(changed))

@@ -98,6 +98,8 @@ class PPOConfig:
     normalize_advantages: bool = True
     """Standardize advantages over the whole rollout before the epochs."""
     obs_clip: float = 10.0
+    normalizer_warmup_iterations: int = 1
+    """Iterations at the start that only update the observation normalizer (no SGD step)."""
     """Normalized observations are clipped to +-obs_clip."""
     obs_std_eps: float = 1e-4
     """Added to the variance of the running normalizer (std floor ~ sqrt(eps))."""
@@ -509,6 +511,13 @@ def make_train_iteration(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
         epoch = functools.partial(epoch_step, flat=flat, old_log_std=state.params["log_std"])
         carry, aux = jax.lax.scan(epoch, carry, jax.random.split(k_epochs, cfg.num_epochs))
         params, ppo_os, st_os, _ = carry
+        # Normalizer warm-up: the first iterations only gather observation statistics (the rollout ran on an
+        # identity normalizer, whose raw inputs -- torques of 100 N m, joint velocities of 10 rad/s -- would make
+        # the first updates jump by a KL of ~10 and crash the adaptive learning rate to its floor).
+        warm = state.iteration < cfg.normalizer_warmup_iterations
+        keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(warm, b, a), new, old)
+        params, ppo_os, st_os = (keep(params, state.params), keep(ppo_os, state.ppo_opt_state),
+                                 keep(st_os, state.student_opt_state))
 
         normalizer = running_statistics.update(state.normalizer, data.obs)
 

@@ -1,0 +1,103 @@
+"""The real five-stage pipeline, smoke profile, end to end through the runner (what `make smoke` does).
+
+One session-scoped run into a temporary artifacts folder (hermetic: a developer's artifacts/ is untouched),
+then one test per stage checking its declared outputs with the library's own readers, and a second run that
+must be a full cache hit. This is the CI proof that every stage runs; the numbers it produces mean nothing
+(3 PPO iterations, a few hundred frames).
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+STAGES = ("01_train_teacher_student", "02_collect_depth", "03_train_unet", "04_eval_sim", "05_export_deploy")
+
+
+def _runner(artifacts: pathlib.Path, timeout_s: float) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "gaphl.pipeline", "run", "--profile", "smoke", "--artifacts-dir", str(artifacts)],
+        cwd=REPO, capture_output=True, text=True, timeout=timeout_s)
+
+
+@pytest.fixture(scope="session")
+def smoke(tmp_path_factory) -> pathlib.Path:
+    artifacts = tmp_path_factory.mktemp("smoke_artifacts")
+    proc = _runner(artifacts, timeout_s=2400)
+    if proc.returncode != 0:
+        pytest.fail(f"smoke pipeline failed (rc {proc.returncode}):\n{proc.stdout[-6000:]}\n{proc.stderr[-6000:]}")
+    return artifacts / "smoke"
+
+
+def _out(smoke: pathlib.Path, stage: str) -> pathlib.Path:
+    latest = smoke / stage / "latest"
+    assert latest.exists(), f"{stage} has no latest artifact"
+    manifest = json.loads((latest / "manifest.json").read_text())
+    assert manifest["outputs"], f"{stage} manifest lists no outputs"
+    return latest
+
+
+def test_stage01_writes_a_loadable_student_policy(smoke):
+    from gaphl import checkpoint
+
+    out = _out(smoke, "01_train_teacher_student")
+    policy = checkpoint.load_policy(out / "policies" / "sts")
+    sizes = policy.config["obs_sizes"]
+    obs = {k: np.zeros((2, sizes[k]), np.float32) for k in ("o_his", "height_noisy", "o_pro_noisy")}
+    action = np.asarray(policy.student(obs))
+    assert action.shape == (2, 32) and np.all(np.isfinite(action))
+    assert (out / "curves" / "sts" / "metrics.jsonl").is_file()
+
+
+def test_stage02_dataset_reads_back_with_splits(smoke):
+    from gaphl import dataset
+
+    out = _out(smoke, "02_collect_depth")
+    frames, meta, splits = dataset.load_dataset_dir(out / "dataset")
+    n = len(frames["episode_id"])
+    assert n >= 100
+    assert frames["height_gt"].shape == (n, 25, 17) and frames["height_raw"].shape == (n, 25, 17)
+    assert np.all(np.isfinite(frames["height_gt"]))
+    assert 0.2 < frames["height_mask"].mean() < 1.0  # holes exist (legs, dropout), most cells seen
+
+
+def test_stage03_unet_reconstructs_finite_maps(smoke):
+    from gaphl import unet
+
+    out = _out(smoke, "03_train_unet")
+    apply_fn, params, _ = unet.load_unet(out / "unet" / "ours")
+    height, edges = apply_fn(params, np.zeros((1, 25, 17), np.float32) - 0.8, np.ones((1, 25, 17), bool))
+    assert height.shape == (1, 25, 17) and np.all(np.isfinite(np.asarray(height)))
+
+
+def test_stage04_writes_the_success_table_and_figures(smoke):
+    from gaphl import evaluation
+
+    out = _out(smoke, "04_eval_sim") / "eval"
+    cells = json.loads((out / "success.json").read_text())["cells"]
+    names = {s.name for s in evaluation.PAPER_SCENARIOS + evaluation.EXTRA_SCENARIOS}
+    assert {c["scenario"] for c in cells} == names
+    assert {c["mode"] for c in cells} == {"height_noisy", "unet"}
+    assert all(c["n"] == 2 and 0.0 <= c["ci_low"] <= c["ratio"] <= c["ci_high"] <= 1.0 for c in cells)
+    for f in ("success.md", "success_height_noisy.png", "success_unet.png", "gait_trace.png", "terrain_level.png"):
+        assert (out / f).is_file(), f
+
+
+def test_stage05_bundle_validates(smoke):
+    from gaphl.deploy import bundle
+
+    out = _out(smoke, "05_export_deploy")
+    cfg = bundle.load_bundle(out / "deploy")
+    assert cfg is not None
+
+
+def test_second_run_is_a_full_cache_hit(smoke):
+    proc = _runner(smoke.parent, timeout_s=600)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert " $ " not in proc.stdout, "a stage re-ran although nothing changed:\n" + proc.stdout[-3000:]
