@@ -137,6 +137,20 @@ profiles:
     collect.num_frames: 2000
     eval.num_rollouts: 64
     eval.publish_dir: results/gpu
+  cpu:      # the best a 2-core CPU does in about an hour: real (tiny) training, every stage at a small scale
+    train.num_envs: 64
+    train.methods: [sts]
+    train.num_iterations: 300
+    train.gate_start_iteration: 150
+    train.gate_ramp_iterations: 50
+    train.checkpoint_every: 50
+    collect.num_envs: 16
+    collect.num_frames: 2000
+    unet.seeds: [0]
+    unet.num_steps: 1500
+    unet.publish_dir: results/cpu
+    eval.num_rollouts: 16
+    eval.publish_dir: results/cpu
   paper:    # the paper's scale (Sec. IV): the values under params are already paper-scale
     train.num_envs: 4096
     collect.num_envs: 100
