@@ -382,17 +382,19 @@ def test_status_runs_on_the_real_pipeline(tmp_path):
 
 def test_real_pipeline_declares_the_contracted_stages_and_profiles():
     pipeline = pl.load_pipeline(REPO / "pipeline.yaml")
-    assert set(pipeline.profiles) == {"smoke", "gpu", "paper"}
+    assert set(pipeline.profiles) == {"smoke", "cpu", "gpu", "paper"}
     assert pipeline.stage("02_collect_depth").upstream == (("01_train_teacher_student", "policies"),)
     assert pipeline.stage("03_train_unet").upstream == (("02_collect_depth", "dataset"),)
-    for name in ("04_eval_sim", "05_export_deploy"):
-        assert set(pipeline.stage(name).upstream) == {("01_train_teacher_student", "policies"),
-                                                      ("03_train_unet", "unet")}
+    assert set(pipeline.stage("05_export_deploy").upstream) == {("01_train_teacher_student", "policies"),
+                                                                 ("03_train_unet", "unet")}
+    assert set(pipeline.stage("04_eval_sim").upstream) == {("01_train_teacher_student", "policies"),
+                                                           ("01_train_teacher_student", "curves"),
+                                                           ("03_train_unet", "unet")}
     for stage in pipeline.stages:
         assert "src/gaphl" in stage.deps and stage.script in stage.deps
 
 
-@pytest.mark.parametrize("profile", ["smoke", "gpu", "paper"])
+@pytest.mark.parametrize("profile", ["smoke", "cpu", "gpu", "paper"])
 def test_real_stage_scripts_accept_every_flag_the_runner_passes(profile):
     pipeline = pl.load_pipeline(REPO / "pipeline.yaml")
     problems = {s.name: pl.args_mismatches(pipeline, s, profile) for s in pipeline.stages}
