@@ -1,11 +1,11 @@
 """Under-base depth camera: intrinsics, depth -> raw height map (numpy/jax), mjx.ray vs mj_ray, occlusion."""
 
+import jax
+import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
 
-import jax
-import jax.numpy as jnp
 from gaphl import camera, grid, terrain
 from gaphl.robot import constants, robot_xml_path
 
@@ -158,7 +158,7 @@ def _mj_ray_depth(m, d, geomgroup=None):
     norms = np.linalg.norm(rays, axis=-1)
     gg = None if geomgroup is None else np.asarray(geomgroup, np.uint8)
     geomid = np.zeros(1, np.int32)
-    dist = np.array([mujoco.mj_ray(m, d, cam_p, cam_m @ (r / n), gg, 1, base, geomid) for r, n in zip(rays, norms)])
+    dist = np.array([mujoco.mj_ray(m, d, cam_p, cam_m @ (r / n), gg, 1, base, geomid) for r, n in zip(rays, norms, strict=True)])
     depth = dist / norms
     ok = (dist >= 0) & (depth >= CFG.min_depth_m) & (depth <= CFG.max_depth_m)
     return np.where(ok, depth, 0.0).reshape(INTR.height_px, INTR.width_px)

@@ -1,7 +1,7 @@
 """Gait-frequency scale/clip/filter and phase clock against hand-computed sequences."""
 
-import numpy as np
 import jax.numpy as jnp
+import numpy as np
 
 from gaphl import gait
 

@@ -71,8 +71,10 @@ def test_regularization_terms():
     x = make(action=a, prev_action=a1, prev_prev_action=a2)
     assert val("action_smoothness", x) == pytest.approx(0.25 + 0.04, rel=1e-5)
     assert val("gait_action_limit", make(gait_violation_hz=0.3)) == pytest.approx(0.3)
-    qd = np.zeros(NJ); qd[:2] = [3.0, -4.0]
-    tau = np.zeros(NJ); tau[:2] = [10.0, 2.0]
+    qd = np.zeros(NJ)
+    qd[:2] = [3.0, -4.0]
+    tau = np.zeros(NJ)
+    tau[:2] = [10.0, 2.0]
     x = make(joint_vel=qd, torque=tau, prev_torque=np.zeros(NJ), joint_acc=qd * 10)
     assert val("joint_vel_l2", x) == pytest.approx(25.0)
     assert val("joint_acc_l2", x) == pytest.approx(2500.0)
@@ -82,10 +84,14 @@ def test_regularization_terms():
 
 
 def test_limit_terms():
-    q = np.zeros(NJ); q[0], q[1] = 1.25, -1.5  # 0.25 + 0.5 outside [-1, 1]
-    qd = np.zeros(NJ); qd[0], qd[1] = 10.5, -15.0  # 0.5 + min(5, 1)
-    tau_d = np.zeros(NJ); tau_d[0] = 200.0
-    tau = np.zeros(NJ); tau[0] = 150.0
+    q = np.zeros(NJ)
+    q[0], q[1] = 1.25, -1.5  # 0.25 + 0.5 outside [-1, 1]
+    qd = np.zeros(NJ)
+    qd[0], qd[1] = 10.5, -15.0  # 0.5 + min(5, 1)
+    tau_d = np.zeros(NJ)
+    tau_d[0] = 200.0
+    tau = np.zeros(NJ)
+    tau[0] = 150.0
     x = make(joint_pos=q, joint_vel=qd, torque=tau, torque_desired=tau_d)
     assert val("joint_pos_limits", x) == pytest.approx(0.75)
     assert val("joint_vel_limits", x) == pytest.approx(1.5)
@@ -94,9 +100,11 @@ def test_limit_terms():
 
 def test_joint_deviation_groups():
     q = DEFAULT.copy()
-    q[12] += 0.1; q[16] += 0.2  # waist yaw, head pitch
+    q[12] += 0.1
+    q[16] += 0.2  # waist yaw, head pitch
     q[20] -= 0.3  # left elbow
-    q[1] += 0.4; q[0] += 9.0  # hip roll counts, hip pitch does not
+    q[1] += 0.4
+    q[0] += 9.0  # hip roll counts, hip pitch does not
     x = make(joint_pos=q)
     assert val("joint_deviation_waist", x) == pytest.approx(0.05, rel=1e-4)
     assert val("joint_deviation_arm", x) == pytest.approx(0.09, rel=1e-4)
