@@ -15,10 +15,12 @@ VENV ?= .venv
 PROFILE ?= auto
 STAGE ?=
 FORCE ?=
-# pytest-xdist workers for `make test` (0 = in-process). Measured on the 2-core CI box (4 test files,
-# 58 tests, load ~11): serial 90 s, -n 2 107 s; each worker also recompiles the session-scoped MJX
-# fixtures, so serial is the default. Try PYTEST_WORKERS=auto on a machine with idle cores.
-PYTEST_WORKERS ?= 0
+# pytest-xdist workers for `make test` (0 = in-process). Files are distributed whole (--dist loadfile), so
+# a module's session-scoped MJX fixtures compile once. The suite is dominated by one long test module (the
+# smoke pipeline, ~10 min on 2 cores) that runs its stages as subprocesses, so 2 workers let the rest of
+# the suite run beside it (measured: see README, Development).
+PYTEST_WORKERS ?= 2
+PYTEST_DIST ?= loadfile
 # extra pytest arguments, e.g. make test PYTEST_ARGS=tests/test_pipeline.py
 PYTEST_ARGS ?=
 STAMP := $(VENV)/.gaphl-setup-stamp
@@ -46,7 +48,7 @@ $(STAMP): pyproject.toml
 
 # pytest exit code 5 = no tests collected: not a failure for an empty selection.
 test: $(SETUP)
-	@$(PY) -m pytest -m "not slow" -n $(PYTEST_WORKERS) -q $(PYTEST_ARGS); rc=$$?; \
+	@$(PY) -m pytest -m "not slow" -n $(PYTEST_WORKERS) --dist $(PYTEST_DIST) -q $(PYTEST_ARGS); rc=$$?; \
 	  if [ $$rc -eq 5 ]; then echo "pytest: no tests collected (exit 5) -> ok"; rc=0; fi; exit $$rc
 
 test-slow: $(SETUP)

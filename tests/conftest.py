@@ -15,3 +15,9 @@ import jax  # noqa: E402
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Start the long smoke-pipeline module first, so with `-n 2 --dist loadfile` the rest of the suite runs
+    on the other worker beside it instead of after it."""
+    items.sort(key=lambda item: 0 if item.nodeid.startswith("tests/test_smoke_pipeline.py") else 1)
