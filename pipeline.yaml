@@ -140,9 +140,9 @@ profiles:
   cpu:      # the best a 2-core CPU does in about an hour: real (tiny) training, every stage at a small scale
     train.num_envs: 64
     train.methods: [sts]
-    train.num_iterations: 300
-    train.gate_start_iteration: 150
-    train.gate_ramp_iterations: 50
+    train.num_iterations: 200
+    train.gate_start_iteration: 100
+    train.gate_ramp_iterations: 40
     train.checkpoint_every: 50
     collect.num_envs: 16
     collect.num_frames: 2000

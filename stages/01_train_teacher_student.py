@@ -26,8 +26,6 @@ import time
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
-import numpy as np
 import tyro
 from tensorboardX import SummaryWriter
 

@@ -36,11 +36,11 @@ import tyro
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+from mujoco import mjx  # noqa: E402
 
 from gaphl import camera, checkpoint, dataset, grid, terrain  # noqa: E402
 from gaphl.cli import to_jsonable  # noqa: E402
 from gaphl.env import EnvConfig, GaphlEnv  # noqa: E402
-from mujoco import mjx  # noqa: E402
 
 _CAM = camera.CameraConfig()
 _NOISE = camera.DepthNoiseConfig()

@@ -148,7 +148,7 @@ def main(args: Args) -> None:
     splits = {s: validate_split(s, raw_splits[s], source) for s in ("train", "val", "test")}
     for d in splits.values():
         d["edge_target"] = unet.edge_targets(d["gt_height"], args.edge_jump_threshold_m)
-    print(f"frames: " + ", ".join(f"{s} {len(d['gt_height'])}" for s, d in splits.items())
+    print("frames: " + ", ".join(f"{s} {len(d['gt_height'])}" for s, d in splits.items())
           + f"; edge cells {100 * splits['train']['edge_target'].mean():.1f} %")
 
     results: dict[str, dict] = {}  # variant -> {"per_seed": [...], "frames": per-frame metrics of seed 0}

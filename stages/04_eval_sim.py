@@ -28,7 +28,6 @@ torque-limit violation. Policies are the deployable students (``Policy.student``
 from __future__ import annotations
 
 import dataclasses
-import json
 import shutil
 import time
 from pathlib import Path

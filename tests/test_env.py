@@ -3,6 +3,8 @@
 One session-scoped env (4 envs) compiles ``reset_from`` and ``step`` once; every env test reuses them.
 """
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -41,7 +43,8 @@ def test_observation_sizes(sim):
         assert state.obs[key].shape == (N, *shape), key
     # standing on flat ground at z = 0: the height map reads about -base height everywhere
     np.testing.assert_allclose(state.obs["height_gt"], np.broadcast_to(-state.info["base_pos"][:, 2:3], (N, 425)), atol=1e-5)
-    assert set(k for k in state.metrics if k.startswith("reward/")) == {f"reward/{n}" for n in E.rewards.REWARD_TERMS}
+    assert set(k for k in state.metrics if k.startswith("reward/")) == (
+        {f"reward/{n}" for n in E.rewards.REWARD_TERMS} | {"reward/termination"})
 
 
 @pytest.mark.parametrize("types", [(0, 1, 2, 3), (4, 5, 1, 2)])
@@ -156,3 +159,13 @@ def test_randomization_ranges():
     assert float(jnp.abs(force).max()) > 0 and float(new.next_push_time_s) >= float(one.next_push_time_s) + 5.0
     _, qvel2, force2 = randomize.push_step(jax.random.PRNGKey(2), new, one.next_push_time_s + 1.0, jnp.zeros(6), cfg)
     assert float(jnp.abs(qvel2).max()) == 0.0 and float(jnp.abs(force2).max()) == 0.0  # force over after 0.2 s
+
+
+
+def test_finalize_reward_clips_at_zero_then_adds_the_termination_penalty():
+    cfg = E.default_config()  # ctrl_dt 0.02 s, only_positive_rewards, termination_penalty -200
+    r = E.finalize_reward(jnp.array([-0.3, 0.25, jnp.nan, -0.1]), jnp.array([False, False, False, True]), cfg)
+    assert np.allclose(np.asarray(r), [0.0, 0.25, 0.0, -4.0])
+    raw = dataclasses.replace(cfg, only_positive_rewards=False, reward_times_dt=False)
+    r = E.finalize_reward(jnp.array([-0.3, -0.1]), jnp.array([False, True]), raw)
+    assert np.allclose(np.asarray(r), [-0.3, -200.1])

@@ -37,7 +37,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gaphl import grid, terrain as terrain_lib
+from gaphl import grid
+from gaphl import terrain as terrain_lib
 from gaphl.robot import constants
 
 # ----------------------------------------------------------------------------------------------------------

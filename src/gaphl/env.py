@@ -27,7 +27,9 @@ the terrain at auto-reset: the eval stage), ``gait_phase``, ``gait_frequency_hz`
 ``spawn_xy``, ``command_speed_sum``, ``height_offset_m``, ``history`` (H, 106), ``randomization``
 (``randomize.Randomization``), ``base_pos``, ``base_quat`` (wxyz), ``truncation``, ``episode_distance_m``
 (distance walked by the last finished episode, logged at its reset).
-``State.metrics``: ``reward/<term>`` (scaled contribution, i.e. ``scale * raw``) and ``terrain_level``.
+``State.metrics``: ``reward/<term>`` (scaled contribution, i.e. ``scale * raw * ctrl_dt``), ``reward/termination``
+and ``terrain_level``. The reward is ``finalize_reward``: the sum of the contributions clipped at 0, plus the
+termination penalty.
 """
 
 from __future__ import annotations
@@ -125,6 +127,16 @@ class EnvConfig:
     arm_swing_gain: float = 1.0
     soft_joint_limit_factor: float = 0.9
     reward_scales: dict[str, float] = field(default_factory=rewards.default_scales)
+    reward_times_dt: bool = True
+    """Multiply the weighted sum by ctrl_dt, IsaacLab's convention (the paper's weights are IsaacLab's)."""
+    only_positive_rewards: bool = True
+    """Clip the per-step weighted sum at 0 before the termination penalty (legged_gym's only_positive_rewards).
+    With the paper's penalty weights a randomly initialized humanoid earns about -9 per step, so without the
+    clip PPO learns to end episodes early: measured on the cpu profile, mean episode length fell from 40 to
+    12 steps in 300 iterations while the return 'improved' from -549 to -104."""
+    termination_penalty: float = -200.0
+    """Added (times ctrl_dt when reward_times_dt) on the step an episode terminates (not on timeouts);
+    IsaacLab's humanoid termination_penalty weight."""
 
     @property
     def ctrl_dt_s(self) -> float:
@@ -502,7 +514,7 @@ class GaphlEnv(Env):
         history = jnp.broadcast_to(obs["o_pro_noisy"], history.shape)
         obs["o_his"] = history.reshape(-1)
         info["history"] = history
-        metrics = {f"reward/{n}": jnp.float32(0.0) for n in rewards.REWARD_TERMS}
+        metrics = {f"reward/{n}": jnp.float32(0.0) for n in (*rewards.REWARD_TERMS, "termination")}
         metrics["terrain_level"] = info["terrain_level"].astype(jnp.float32)
         return State(pipeline_state=data, obs=obs, reward=jnp.float32(0.0), done=jnp.float32(0.0),
                      metrics=metrics, info=info)
@@ -587,7 +599,8 @@ class GaphlEnv(Env):
             sole_unevenness_m=self._sole_unevenness(local, foot_pos[:, :2], foot_yaw),
         )
         _, raw = rewards.compute_rewards(x, self.reward_params, self.scales)
-        contributions = {n: self.scales[n] * v for n, v in raw.items()}
+        dt_factor = cfg.ctrl_dt_s if cfg.reward_times_dt else 1.0
+        contributions = {n: self.scales[n] * v * dt_factor for n, v in raw.items()}
         reward = sum(contributions.values())
         # ---- terminations
         geom_xy = data.geom_xpos[self.body_contact_geoms]
@@ -600,7 +613,7 @@ class GaphlEnv(Env):
         timeout = step_count >= cfg.episode_steps
         done = terminated | timeout
         truncation = (timeout & ~terminated).astype(jnp.float32)
-        reward = jnp.where(jnp.isfinite(reward), reward, 0.0)
+        reward = finalize_reward(reward, terminated, cfg)
         # ---- next info (continuing episode)
         resample = (step_count % cfg.command_resample_steps == 0) & ~info["command_fixed"]
         command = jnp.where(resample, self._sample_command(k_cmd), info["command"])
@@ -617,6 +630,7 @@ class GaphlEnv(Env):
                                      k_obs)
         info["history"] = history
         metrics = {f"reward/{n}": v for n, v in contributions.items()}
+        metrics["reward/termination"] = terminated.astype(jnp.float32) * cfg.termination_penalty * dt_factor
         metrics["terrain_level"] = info["terrain_level"].astype(jnp.float32)
         stepped = State(pipeline_state=data, obs=obs, reward=reward, done=done.astype(jnp.float32),
                         metrics=metrics, info=info)
@@ -634,6 +648,16 @@ class GaphlEnv(Env):
         fresh = fresh.replace(reward=reward, done=stepped.done, metrics=metrics,
                               info={**fresh.info, "truncation": truncation})
         return jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), fresh, stepped)
+
+
+def finalize_reward(weighted_sum: jnp.ndarray, terminated: jnp.ndarray, cfg: EnvConfig) -> jnp.ndarray:
+    """Per-step reward from the (dt-scaled) weighted sum of the terms: NaN -> 0, clipped at 0 when
+    ``only_positive_rewards``, then the termination penalty (times dt) on a terminating step."""
+    r = jnp.where(jnp.isfinite(weighted_sum), weighted_sum, 0.0)
+    if cfg.only_positive_rewards:
+        r = jnp.maximum(r, 0.0)
+    dt_factor = cfg.ctrl_dt_s if cfg.reward_times_dt else 1.0
+    return r + terminated.astype(jnp.float32) * cfg.termination_penalty * dt_factor
 
 
 def _quat_rotate(quat: jnp.ndarray, v: jnp.ndarray) -> jnp.ndarray:

@@ -270,8 +270,9 @@ def plot_success_bars(cells: list[dict], out_dir) -> list:
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     from pathlib import Path
+
+    import matplotlib.pyplot as plt
 
     written = []
     for mode in dict.fromkeys(c["mode"] for c in cells):
@@ -347,7 +348,7 @@ def plot_terrain_levels(curves_dir, path) -> bool:
                    if r.get(f"terrain_level/{role}") is not None and "iteration" in r]
             if pts:
                 found = True
-                ax.plot(*zip(*pts), ls=ls, label=f"{f.parent.name}-{role}")
+                ax.plot(*zip(*pts, strict=True), ls=ls, label=f"{f.parent.name}-{role}")
     ax.set_xlabel("iteration")
     ax.set_ylabel("mean terrain level")
     ax.legend(fontsize=8)

@@ -17,8 +17,8 @@ stored as an ``(index, sign)`` pair and applied as ``x[..., index] * sign``.
 
 from __future__ import annotations
 
-import numpy as np
 import jax.numpy as jnp
+import numpy as np
 
 from gaphl import grid
 from gaphl.robot import constants as rc

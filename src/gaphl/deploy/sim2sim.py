@@ -135,7 +135,6 @@ def run_episode(runtime: DeployRuntime, sim_cfg: Sim2SimConfig, model: mujoco.Mj
     cfg = runtime.cfg
     model = model if model is not None else mujoco.MjModel.from_xml_string(course_model_xml(sim_cfg.course))
     data = mujoco.MjData(model)
-    n = len(cfg.joint_names)
     joint_qpos = np.array([model.jnt_qposadr[model.joint(name).id] for name in cfg.joint_names])
     joint_dof = np.array([model.jnt_dofadr[model.joint(name).id] for name in cfg.joint_names])
     act_of_joint = np.array([model.actuator(name).id for name in cfg.joint_names])
