@@ -147,7 +147,9 @@ profiles:
     collect.num_envs: 16
     collect.num_frames: 2000
     unet.seeds: [0]
-    unet.num_steps: 1500
+    unet.features: [8, 16]
+    unet.num_steps: 600
+    unet.eval_every: 200
     unet.publish_dir: results/cpu
     eval.num_rollouts: 16
     eval.publish_dir: results/cpu
