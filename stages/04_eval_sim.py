@@ -105,10 +105,7 @@ def make_rollout(env: env_lib.GaphlEnv, policy_fn, mode: str, unet_apply, unet_p
         if mode != "unet":
             return state.obs
         def one(data, box_pos, box_half, k):
-            # the boxes nearest the base (as for the env's height map) cover the 2 m x 1 m camera footprint;
-            # ray-casting them instead of the whole 260-box tile is what keeps this mode affordable
-            local = env._local_terrain(T.Terrain(box_pos, box_half), data.qpos[:2])
-            return camera.capture(rig, env.mjx_model, data, local, k)
+            return camera.capture(rig, env.mjx_model, data, T.Terrain(box_pos, box_half), k)
         keys = jax.random.split(key, state.obs["o_pro"].shape[0])
         frame = jax.vmap(one)(state.pipeline_state, state.info["box_pos"], state.info["box_half_size"], keys)
         height, _ = unet_apply(unet_params, frame["height_raw"], frame["height_mask"])

@@ -442,6 +442,11 @@ def make_rig(mj_model, camera_cfg: CameraConfig = CameraConfig(), noise: DepthNo
                     cam_mat_base=tuple(tuple(float(v) for v in row) for row in mat), base_body_id=int(base))
 
 
+CAPTURE_NUM_BOXES = 64
+"""Terrain boxes nearest the base that ``capture`` ray-casts (they cover the 2 m x 1 m footprint; measured:
+identical depth to the full 260-box tile on all six terrain types at level 9, up to the tile edge)."""
+
+
 def capture(rig: DepthRig, mjx_model, data, terrain: terrain_lib.Terrain, key,
             augment: HeightmapAugmentConfig | None = None) -> dict:
     """One simulated frame of one env (vmap over envs with ``mjx_model`` unbatched).
@@ -454,6 +459,11 @@ def capture(rig: DepthRig, mjx_model, data, terrain: terrain_lib.Terrain, key,
     ``height_mask`` (25, 17) bool, ``base_pos_m`` (3,), ``base_quat_wxyz`` (4,).
     """
     k_noise, k_aug = jax.random.split(key)
+    if terrain.box_pos.shape[0] > CAPTURE_NUM_BOXES:  # cast the nearest boxes only: 4x fewer ray-box tests
+        from gaphl import scene  # scene imports mujoco/mjx; keep camera's numpy path free of it
+
+        terrain = terrain_lib.Terrain(*scene.select_slots(terrain, data.xpos[rig.base_body_id, None, :2],
+                                                          CAPTURE_NUM_BOXES))
     pos = jnp.asarray(rig.cam_pos_base_m, jnp.float32)
     mat = jnp.asarray(rig.cam_mat_base, jnp.float32)
     clean = render_depth(mjx_model, data, rig.camera, rig.intrinsics, pos, mat, rig.base_body_id,
