@@ -99,6 +99,8 @@ class Args:
     """Critic hidden layers."""
     init_noise_std: float = _N.init_noise_std
     """Initial action std."""
+    head_output_init_scale: float = _N.head_output_init_scale
+    """Std multiplier of the policy head's output-layer init (0.01: initial actions ~ default pose)."""
     normalizer_warmup_iterations: int = _P.normalizer_warmup_iterations
     """First iterations that only gather observation statistics (no SGD step)."""
     checkpoint_every: int = 500

@@ -47,3 +47,20 @@ def test_config_json_round_trip_and_unknown_keys():
     assert networks.NetworkConfig.from_json_dict({k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}) == CFG
     with pytest.raises(ValueError, match="unknown keys"):
         networks.NetworkConfig.from_json_dict({**d, "dropout": 0.1})
+
+
+def test_head_output_layer_init_scale():
+    """The head's output kernel std is head_output_init_scale / sqrt(fan_in); other layers stay LeCun."""
+    import dataclasses
+
+    big = dataclasses.replace(CFG, head_hidden=(256,), head_output_init_scale=1.0)
+    small = dataclasses.replace(big, head_output_init_scale=0.01)
+    p_big = networks.init_params(big, _obs(), jax.random.PRNGKey(3))
+    p_small = networks.init_params(small, _obs(), jax.random.PRNGKey(3))
+    k_big = p_big["head"]["params"]["Dense_1"]["kernel"]
+    k_small = p_small["head"]["params"]["Dense_1"]["kernel"]
+    # truncated normal of std s/sqrt(256): the sample std of 256 x 32 draws is within 10 % of it
+    assert float(jnp.std(k_big)) == pytest.approx(1.0 / 16.0, rel=0.1)
+    assert float(jnp.std(k_small)) == pytest.approx(0.01 / 16.0, rel=0.1)
+    assert jnp.array_equal(p_big["head"]["params"]["Dense_0"]["kernel"], p_small["head"]["params"]["Dense_0"]["kernel"])
+    assert jnp.array_equal(p_big["critic"]["params"]["Dense_1"]["kernel"], p_small["critic"]["params"]["Dense_1"]["kernel"])

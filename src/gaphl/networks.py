@@ -56,6 +56,9 @@ class NetworkConfig:
     """Action size (31 joint targets + gait frequency)."""
     init_noise_std: float = 1.0
     """Initial action std (log_std = log(init_noise_std))."""
+    head_output_init_scale: float = 0.01
+    """Std multiplier of the policy head's output layer at init (CleanRL / Brax practice: initial actions ~ 0,
+    i.e. the default pose, and the first Adam steps of the encoders barely move the action; 1.0 = LeCun)."""
 
     @property
     def latent_dim(self) -> int:
@@ -79,12 +82,15 @@ class MLP(nn.Module):
 
     hidden: Sequence[int]
     out_dim: int
+    out_init_scale: float = 1.0
+    """Std multiplier of the output layer's LeCun-normal init."""
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         for width in self.hidden:
             x = nn.elu(nn.Dense(width)(x))
-        return nn.Dense(self.out_dim)(x)
+        init = nn.initializers.variance_scaling(self.out_init_scale ** 2, "fan_in", "truncated_normal")
+        return nn.Dense(self.out_dim, kernel_init=init)(x)
 
 
 def _modules(cfg: NetworkConfig) -> dict[str, MLP]:
@@ -92,7 +98,7 @@ def _modules(cfg: NetworkConfig) -> dict[str, MLP]:
         "pri": MLP(cfg.pri_encoder_hidden, cfg.pri_latent_dim),
         "pro": MLP(cfg.pro_encoder_hidden, cfg.pri_latent_dim),
         "per": MLP(cfg.per_encoder_hidden, cfg.per_latent_dim),
-        "head": MLP(cfg.head_hidden, cfg.action_dim),
+        "head": MLP(cfg.head_hidden, cfg.action_dim, cfg.head_output_init_scale),
         "critic": MLP(cfg.critic_hidden, 1),
     }
 
