@@ -126,7 +126,7 @@ profiles:
   gpu:      # a quick run on one GPU (tens of minutes): curves should move, not paper numbers
     train.num_envs: 4096
     train.methods: [sts]
-    train.num_iterations: 400   # ~8 min per method on one H100 (measured: results/train/)
+    train.num_iterations: 400   # ~9.5 min per method on one H200: 179 s compile + 0.96 s/iteration (results/train/gpu_sts.md)
     train.gate_start_iteration: 200
     train.gate_ramp_iterations: 100
     train.checkpoint_every: 50

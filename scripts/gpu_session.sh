@@ -49,7 +49,7 @@ case "${1:-}" in
     ;;
   data)
     run_stage 02_collect_depth stages/02_collect_depth.py "$R/02" --policies-dir "$R/01/policies" || exit
-    run_stage 03_train_unet stages/03_train_unet.py "$R/03" --dataset-dir "$R/02/dataset"
+    run_stage 03_train_unet stages/03_train_unet.py "$R/03" --dataset-dir "$R/02/dataset" ${UNET_EXTRA:-}
     ;;
   eval)
     run_stage 04_eval_sim stages/04_eval_sim.py "$R/04" --policies-dir "$R/01/policies" \

@@ -14,7 +14,8 @@ Outputs (under ``--out-dir``):
   ``dataset/depth_frames.png``  depth / raw map / ground truth on stairs, a gap, side-on stairs + random frames
   ``config.json``, ``metrics.json`` (frames, throughput, raw-map coverage and error)
 
-Every env spawns on a random (type, level) tile (curriculum off, levels uniform over all 10); every
+Every env spawns on a random (type, level) tile (curriculum off, levels uniform over all 10) at a random point
+within ``--spawn-xy-range-m`` of its centre; every
 ``--reset-every-steps`` control steps all envs respawn on new random tiles, so 100 envs see ~2 tiles each per
 10k frames. A new episode id starts at every respawn and at every fall (the env's auto-reset).
 """
@@ -69,6 +70,10 @@ class Args:
     """Control steps between frames: 5 x 20 ms = 10 Hz (paper)."""
     reset_every_steps: int = 250
     """Control steps after which all envs respawn on new random tiles (0: never)."""
+    spawn_xy_range_m: float = 2.0
+    """Spawn x, y uniform in +-this around the tile centre (the env trains with +-0.25 m, on the flat spawn
+    platform of most types: 1.25 m half-width for stairs, 1.0 m for gaps). +-2 m puts the 1.2 x 0.8 m map over
+    risers, gap edges and stones even for a policy that walks little; a spawn over a gap falls and respawns."""
     camera_width_px: int = _CAM.width_px
     """Depth image columns (along base x, 2.0 m footprint)."""
     camera_height_px: int = _CAM.height_px
@@ -133,7 +138,8 @@ def main(args: Args) -> None:
     (args.out_dir / "config.json").write_text(json.dumps(to_jsonable(dataclasses.asdict(args)), indent=2))
 
     # ---- env, camera rig, policy
-    env = GaphlEnv(EnvConfig(curriculum_enabled=False, initial_level_max=terrain.NUM_LEVELS - 1))
+    env = GaphlEnv(EnvConfig(curriculum_enabled=False, initial_level_max=terrain.NUM_LEVELS - 1,
+                             spawn_xy_noise_m=args.spawn_xy_range_m))
     cam_cfg = camera.CameraConfig(width_px=args.camera_width_px, height_px=args.camera_height_px,
                                   min_depth_m=args.min_depth_m, max_depth_m=args.max_depth_m)
     noise = camera.DepthNoiseConfig(args.noise_sigma_base_m, args.noise_sigma_linear, args.noise_sigma_quadratic_per_m,
