@@ -16,7 +16,7 @@
 set -uo pipefail
 PY=${PY:-python3}
 PROFILE=${PROFILE:-gpu}
-R=artifacts/gpu_run
+R=${R:-artifacts/gpu_run}
 mkdir -p "$R"
 
 stage_args() {  # the runner's arguments for stage $1 under $PROFILE, one per line

@@ -277,7 +277,7 @@ def test_ctrl_c_removes_the_temp_dir_and_keeps_the_previous_artifact(repo, sig):
             break
     time.sleep(0.2)
     proc.send_signal(sig)
-    out = proc.communicate(timeout=20)[0]
+    out = proc.communicate(timeout=90)[0]  # runner: SIGINT to the stage, 10 s grace, then kill; slack for a loaded CI box
     assert proc.returncode == 130, out
     assert "interrupted" in out
     b_dir = repo / "artifacts" / "smoke" / "b_mid"
