@@ -220,25 +220,28 @@ def train_one(args: Args, config: unet.UNetConfig, splits: dict, seed: int, metr
     num_train = train["gt_height"].shape[0]
 
     @jax.jit
-    def train_chunk(params, opt_state, key, num_active):
-        """``chunk`` steps in one scan; steps >= num_active leave the state unchanged (one compile per run)."""
+    def train_step(params, opt_state, key, train):
+        """One step on a random batch (with a random left-right flip of every map)."""
+        k_idx, k_flip = jax.random.split(key)
+        idx = jax.random.randint(k_idx, (args.batch_size,), 0, num_train)
+        flip = jax.random.bernoulli(k_flip, 0.5 if args.flip_augment else 0.0, (args.batch_size, 1, 1))
+        batch = {n: jnp.where(flip, v[idx][:, :, ::-1], v[idx]) for n, v in train.items()}
+        return step_fn(params, opt_state, batch)
 
-        def body(carry, inp):
-            params, opt_state = carry
-            i, k = inp
-            k_idx, k_flip = jax.random.split(k)
-            idx = jax.random.randint(k_idx, (args.batch_size,), 0, num_train)
-            flip = jax.random.bernoulli(k_flip, 0.5 if args.flip_augment else 0.0, (args.batch_size, 1, 1))
-            batch = {n: jnp.where(flip, v[idx][:, :, ::-1], v[idx]) for n, v in train.items()}
-            new_params, new_opt_state, loss, aux = step_fn(params, opt_state, batch)
-            keep = i < num_active
-            params, opt_state = jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), (new_params, new_opt_state),
-                                                       (params, opt_state))
-            return (params, opt_state), (loss * keep, jax.tree_util.tree_map(lambda x: x * keep, aux))
+    def train_chunk(params, opt_state, key, num_active, train):
+        """``num_active`` steps of ``train_step`` (step i uses the i-th of ``chunk`` keys split from ``key``).
 
-        steps = (jnp.arange(chunk), jax.random.split(key, chunk))
-        (params, opt_state), (loss, aux) = jax.lax.scan(body, (params, opt_state), steps)
-        return params, opt_state, jnp.sum(loss) / num_active, jax.tree_util.tree_map(lambda x: jnp.sum(x) / num_active, aux)
+        A Python loop over one jitted step, not a ``lax.scan``: XLA:CPU runs the convolutions inside a while
+        loop ~18x slower (measured on the 2-core CPU: 3.2 s vs 0.18 s per step); on a GPU the per-step
+        dispatch costs well under a millisecond. ``train`` is an argument, not a closure, so the training split
+        is not baked into the program as constants. Losses stay on the device until the chunk ends."""
+        keys = jax.random.split(key, chunk)
+        loss_sum, aux_sum = jnp.float32(0.0), None
+        for i in range(num_active):
+            params, opt_state, loss, aux = train_step(params, opt_state, keys[i], train)
+            loss_sum = loss_sum + loss
+            aux_sum = aux if aux_sum is None else jax.tree_util.tree_map(jnp.add, aux_sum, aux)
+        return params, opt_state, loss_sum / num_active, jax.tree_util.tree_map(lambda x: x / num_active, aux_sum)
 
     curve_dir = args.out_dir / "report" / "curves"
     curve_dir.mkdir(parents=True, exist_ok=True)
@@ -251,7 +254,7 @@ def train_one(args: Args, config: unet.UNetConfig, splits: dict, seed: int, metr
         for _ in trange(0, args.num_steps, chunk, desc=f"{config.variant} seed {seed}"):
             n = min(chunk, args.num_steps - done)
             key, sub = jax.random.split(key)
-            params, opt_state, loss, aux = train_chunk(params, opt_state, sub, n)
+            params, opt_state, loss, aux = train_chunk(params, opt_state, sub, n, train)
             done += n
             loss = float(loss)
             if not np.isfinite(loss):
