@@ -228,13 +228,14 @@ def train_one(args: Args, config: unet.UNetConfig, splits: dict, seed: int, metr
         batch = {n: jnp.where(flip, v[idx][:, :, ::-1], v[idx]) for n, v in train.items()}
         return step_fn(params, opt_state, batch)
 
-    def train_chunk(params, opt_state, key, num_active, train):
+    def train_chunk(params, opt_state, key, num_active):
         """``num_active`` steps of ``train_step`` (step i uses the i-th of ``chunk`` keys split from ``key``).
 
         A Python loop over one jitted step, not a ``lax.scan``: XLA:CPU runs the convolutions inside a while
         loop ~18x slower (measured on the 2-core CPU: 3.2 s vs 0.18 s per step); on a GPU the per-step
-        dispatch costs well under a millisecond. ``train`` is an argument, not a closure, so the training split
-        is not baked into the program as constants. Losses stay on the device until the chunk ends."""
+        dispatch costs well under a millisecond. ``train`` is an argument of the jitted step, not a closure, so
+        the training split is not baked into the program as constants. Losses stay on the device until the
+        chunk ends."""
         keys = jax.random.split(key, chunk)
         loss_sum, aux_sum = jnp.float32(0.0), None
         for i in range(num_active):
@@ -254,7 +255,7 @@ def train_one(args: Args, config: unet.UNetConfig, splits: dict, seed: int, metr
         for _ in trange(0, args.num_steps, chunk, desc=f"{config.variant} seed {seed}"):
             n = min(chunk, args.num_steps - done)
             key, sub = jax.random.split(key)
-            params, opt_state, loss, aux = train_chunk(params, opt_state, sub, n, train)
+            params, opt_state, loss, aux = train_chunk(params, opt_state, sub, n)
             done += n
             loss = float(loss)
             if not np.isfinite(loss):

@@ -1,5 +1,7 @@
 """Networks: input sizes come from the observation shapes; latent and action sizes from the config."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import pytest
@@ -51,8 +53,6 @@ def test_config_json_round_trip_and_unknown_keys():
 
 def test_head_output_layer_init_scale():
     """The head's output kernel std is head_output_init_scale / sqrt(fan_in); other layers stay LeCun."""
-    import dataclasses
-
     big = dataclasses.replace(CFG, head_hidden=(256,), head_output_init_scale=1.0)
     small = dataclasses.replace(big, head_output_init_scale=0.01)
     p_big = networks.init_params(big, _obs(), jax.random.PRNGKey(3))

@@ -876,10 +876,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise PipelineError(f"unknown profile {profile!r}; {pipeline.path} defines {sorted(pipeline.profiles)}")
         if args.command == "run":
             signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
-            # A process started in the background of a non-interactive shell (or by a pytest-xdist worker)
-            # inherits SIGINT as *ignored*, and Python then installs no KeyboardInterrupt handler: Ctrl-C / kill
-            # -INT would be lost and the stage would finish. Ask for it explicitly (the stages we launch then get
-            # the default disposition back at exec).
+            # A process started in the background of a non-interactive shell (`(make reproduce &)`, measured)
+            # inherits SIGINT as *ignored*, and Python then installs no KeyboardInterrupt handler: kill -INT would
+            # be lost and the stage would finish. Ask for it explicitly (the stages we launch then get the default
+            # disposition back at exec).
             signal.signal(signal.SIGINT, signal.default_int_handler)
             return cmd_run(pipeline, profile, artifacts, args.stage, args.force)
         if args.command == "status":
