@@ -6,9 +6,9 @@ Each env stands on its own curriculum tile (types cycled over envs, hardest-but-
 Timing covers ``jit(vmap(scan(control step)))`` after a warm-up call (compile excluded).
 
 Prints markdown tables (and writes them to ``--out`` if given):
-  1. steps/s vs num_envs at ``--num-slots``;
-  2. per-slot cost at ``--slot-sweep-envs`` envs: K in ``--slot-sweep`` (K = 0: pit-floor plane only, robot on
-     it), plus K with the pit floor not colliding and with ``max_contact_points`` culling.
+  1. steps/s vs num_envs at the env's contact setup (``EnvConfig``: K = 4 slots, pit floor not colliding);
+  2. per-slot cost at ``--slot-sweep-envs`` envs: K in ``--slot-sweep`` with the pit floor colliding (K = 0:
+     the robot stands on the pit-floor plane only), plus the main setup with ``max_contact_points`` culling.
 Each row also gives the static MJX contact count (all candidate contacts, the solver's size) and the mean
 number of active contacts (dist < 0) per env.
 
@@ -33,6 +33,7 @@ from mujoco import mjx
 from gaphl import scene
 from gaphl import terrain as T
 from gaphl.robot import constants as C
+from gaphl.env import EnvConfig
 from gaphl.robot import pd_torque
 
 
@@ -40,14 +41,16 @@ from gaphl.robot import pd_torque
 class Args:
     num_envs: tuple[int, ...] = (16, 64)
     """env counts for the main table"""
-    num_slots: int = scene.DEFAULT_NUM_SLOTS
-    """terrain slots K for the main table"""
+    num_slots: int = EnvConfig.num_slots
+    """terrain slots K for the main table (default: the env's)"""
+    floor_collides: bool = EnvConfig.floor_collides
+    """pit floor collides in the main table and the variant row (default: the env's)"""
     slot_sweep: tuple[int, ...] = (0, 4, 8, 16)
-    """K values for the per-slot-cost table (empty: skip it)"""
+    """K values for the per-slot-cost table (empty: skip it); pit floor on (K = 0 stands on it)"""
     slot_sweep_envs: int = 16
     """env count of the per-slot-cost table"""
     variants: bool = True
-    """add rows for K = num_slots with a non-colliding pit floor and with max_contact_points culling"""
+    """add a row for K = num_slots (main-table floor setting) with max_contact_points culling"""
     max_contact_points: int = 16
     """culling value used by the max_contact_points variant row"""
     control_steps: int = 10
@@ -166,7 +169,7 @@ def main(args: Args) -> str:
              HEADER]
     print("\n".join(lines), flush=True)
     for n in args.num_envs:
-        lines.append(_row(measure(n, args.num_slots, args)))
+        lines.append(_row(measure(n, args.num_slots, args, floor_collides=args.floor_collides)))
         print(lines[-1], flush=True)
     if args.slot_sweep or args.variants:
         lines += ["", f"### Per-slot cost ({args.slot_sweep_envs} envs)", "", HEADER]
@@ -175,9 +178,9 @@ def main(args: Args) -> str:
             lines.append(_row(measure(args.slot_sweep_envs, k, args)))
             print(lines[-1], flush=True)
         if args.variants:
-            for kw in ({"floor_collides": False}, {"max_contact_points": args.max_contact_points}):
-                lines.append(_row(measure(args.slot_sweep_envs, args.num_slots, args, **kw)))
-                print(lines[-1], flush=True)
+            lines.append(_row(measure(args.slot_sweep_envs, args.num_slots, args, floor_collides=args.floor_collides,
+                                      max_contact_points=args.max_contact_points)))
+            print(lines[-1], flush=True)
     text = "\n".join(lines) + "\n"
     if args.out:
         tmp = args.out + ".tmp"

@@ -56,7 +56,7 @@ case "${1:-}" in
       --unet-dir "$R/03/unet" --curves-dir "$R/01/curves"
     ;;
   bench)
-    "$PY" bench/physics_throughput.py --num-envs 1024 4096 8192 --slot-sweep 0 8 --slot-sweep-envs 4096 \
+    "$PY" bench/physics_throughput.py --num-envs 1024 4096 8192 --slot-sweep 0 4 8 --slot-sweep-envs 4096 --repeats 2 \
       --control-steps 50 --out results/bench/physics_gpu.md 2>&1 | tee "$R/bench.log"
     ;;
   pack)
