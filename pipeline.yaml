@@ -19,6 +19,8 @@ params:
     gate_ramp_iterations: 2000   # ... then lambda rises linearly (ramp length not given in the paper) ...
     student_ratio_max: 0.5       # ... to 0.5
     cts_student_ratio: 0.25      # CTS (Wang et al. 2024): fixed student share from iteration 0
+    penalty_scale_start: 0.1     # penalty curriculum (not in the paper): negative terms x0.1 at first ...
+    penalty_ramp_iterations: 2000   # ... rising linearly to the paper's weights (rewards.penalty_curriculum_scale)
     unroll_length: 24
     checkpoint_every: 500
     log_every: 10
@@ -106,6 +108,7 @@ profiles:
     train.unroll_length: 8
     train.gate_start_iteration: 1
     train.gate_ramp_iterations: 1
+    train.penalty_ramp_iterations: 2
     train.checkpoint_every: 3
     train.log_every: 1
     collect.num_envs: 2
@@ -129,6 +132,7 @@ profiles:
     train.num_iterations: 400   # ~9.5 min per method on one H200: 179 s compile + 0.96 s/iteration (results/train/gpu_sts.md)
     train.gate_start_iteration: 200
     train.gate_ramp_iterations: 100
+    train.penalty_ramp_iterations: 300
     train.checkpoint_every: 50
     # collect: the paper's size (100 envs, 10,000 frames; well under a minute of GPU time)
     unet.seeds: [0]
@@ -142,6 +146,7 @@ profiles:
     train.num_iterations: 200
     train.gate_start_iteration: 100
     train.gate_ramp_iterations: 40
+    train.penalty_ramp_iterations: 150
     train.checkpoint_every: 50
     collect.num_envs: 16
     collect.num_frames: 2000

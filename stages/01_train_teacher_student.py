@@ -83,6 +83,10 @@ class Args:
     """sts: final student share."""
     cts_student_ratio: float = _P.cts_student_ratio
     """cts: fixed student share from iteration 0."""
+    penalty_scale_start: float = _P.penalty_scale_start
+    """Penalty curriculum: factor on the negative reward terms at iteration 0 (1: the paper's weights throughout)."""
+    penalty_ramp_iterations: int = _P.penalty_ramp_iterations
+    """Iterations over which the penalty factor rises linearly to 1."""
     pri_encoder_hidden: tuple[int, ...] = _N.pri_encoder_hidden
     """E_pri hidden layers."""
     pro_encoder_hidden: tuple[int, ...] = _N.pro_encoder_hidden

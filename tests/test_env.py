@@ -169,3 +169,19 @@ def test_finalize_reward_clips_at_zero_then_adds_the_termination_penalty():
     raw = dataclasses.replace(cfg, only_positive_rewards=False, reward_times_dt=False)
     r = E.finalize_reward(jnp.array([-0.3, -0.1]), jnp.array([False, True]), raw)
     assert np.allclose(np.asarray(r), [-0.3, -200.1])
+
+
+def test_penalty_scale_multiplies_only_negative_terms_and_survives_resets(sim):
+    """info["penalty_scale"] (written by the trainer's penalty curriculum) scales the negative-weight terms."""
+    env, reset_from, step = sim
+    state = flat_batch(reset_from, [0.5, 0.0, 0.0])
+    np.testing.assert_array_equal(state.info["penalty_scale"], 1.0)  # eval / standalone default
+    action = 0.3 * jax.random.normal(jax.random.PRNGKey(3), (N, 32))
+    full = step(state, action)
+    half = step(state.replace(info={**state.info, "penalty_scale": jnp.full((N,), 0.25)}), action)
+    for name, scale in env.scales.items():
+        a, b = np.asarray(full.metrics[f"reward/{name}"]), np.asarray(half.metrics[f"reward/{name}"])
+        np.testing.assert_allclose(b, a * (0.25 if scale < 0 else 1.0), rtol=1e-5, atol=1e-9, err_msg=name)
+    assert float(jnp.sum(jnp.abs(full.metrics["reward/joint_vel_l2"]))) > 0  # the check above is not vacuous
+    np.testing.assert_array_equal(half.info["penalty_scale"], 0.25)
+    np.testing.assert_array_equal(half.metrics["penalty_scale"], 0.25)

@@ -2,6 +2,7 @@
 
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -163,3 +164,13 @@ def test_paper_weights_signs():
     assert s["tracking_lin_vel"] == 1.0 and s["joint_pos_limits"] == -0.2 and s["gait_action_limit"] == -0.25
     assert s["joint_deviation_hip"] == -0.5 and s["feet_stair_flat"] == 0.25 and s["undesired_contacts"] == -1.5
     assert len(s) == 27
+
+
+def test_penalty_curriculum_scale_by_hand():
+    f = R.penalty_curriculum_scale
+    assert float(f(0, 0.1, 100)) == pytest.approx(0.1)
+    assert float(f(50, 0.1, 100)) == pytest.approx(0.1 + 0.9 * 0.5)   # 0.55
+    assert float(f(100, 0.1, 100)) == pytest.approx(1.0)
+    assert float(f(5000, 0.1, 100)) == pytest.approx(1.0)
+    assert float(f(0, 0.1, 0)) == 1.0                                  # ramp 0: the paper's weights throughout
+    assert float(jax.jit(lambda k: f(k, 0.2, 10))(jnp.int32(5))) == pytest.approx(0.6)

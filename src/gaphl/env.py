@@ -500,6 +500,7 @@ class GaphlEnv(Env):
             "history": jnp.zeros((HISTORY_LENGTH, mirror.O_PRO_SIZE)), "randomization": dr,
             "base_pos": qpos[0:3], "base_quat": qpos[3:7], "truncation": jnp.float32(0.0),
             "episode_distance_m": jnp.float32(0.0),
+            "penalty_scale": jnp.float32(1.0),
         }
         if carry is not None:
             info.update(carry)
@@ -600,7 +601,9 @@ class GaphlEnv(Env):
         )
         _, raw = rewards.compute_rewards(x, self.reward_params, self.scales)
         dt_factor = cfg.ctrl_dt_s if cfg.reward_times_dt else 1.0
-        contributions = {n: self.scales[n] * v * dt_factor for n, v in raw.items()}
+        # penalty curriculum: the trainer writes info["penalty_scale"] (rewards.penalty_curriculum_scale)
+        contributions = {n: self.scales[n] * v * dt_factor * (info["penalty_scale"] if self.scales[n] < 0 else 1.0)
+                         for n, v in raw.items()}
         reward = sum(contributions.values())
         # ---- terminations
         geom_xy = data.geom_xpos[self.body_contact_geoms]
@@ -632,6 +635,7 @@ class GaphlEnv(Env):
         metrics = {f"reward/{n}": v for n, v in contributions.items()}
         metrics["reward/termination"] = terminated.astype(jnp.float32) * cfg.termination_penalty * dt_factor
         metrics["terrain_level"] = info["terrain_level"].astype(jnp.float32)
+        metrics["penalty_scale"] = info["penalty_scale"]
         stepped = State(pipeline_state=data, obs=obs, reward=reward, done=done.astype(jnp.float32),
                         metrics=metrics, info=info)
         # ---- auto-reset with the curriculum
@@ -644,7 +648,7 @@ class GaphlEnv(Env):
                 level, distance, mean_speed, k_level, cfg.episode_length_s))
         fresh = self._new_episode(k_reset, info["terrain_type"], level, T.Terrain(info["box_pos"], info["box_half_size"]),
                                   info["command"], info["command_fixed"], yaw_rad=info["spawn_yaw_rad"],
-                                  carry={"episode_distance_m": distance})
+                                  carry={"episode_distance_m": distance, "penalty_scale": info["penalty_scale"]})
         fresh = fresh.replace(reward=reward, done=stepped.done, metrics=metrics,
                               info={**fresh.info, "truncation": truncation})
         return jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), fresh, stepped)

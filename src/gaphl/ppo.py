@@ -48,7 +48,7 @@ from brax.training import distribution
 from brax.training.acme import running_statistics
 from brax.training.agents.ppo.losses import compute_gae
 
-from gaphl import networks
+from gaphl import networks, rewards
 
 METHODS = ("sts", "cts", "baseline", "sts_nogait")
 MirrorObsFn = Callable[[Mapping[str, jax.Array]], dict]
@@ -111,6 +111,10 @@ class PPOConfig:
     """`sts`: final student share lambda."""
     cts_student_ratio: float = 0.25
     """`cts`: fixed student share from iteration 0."""
+    penalty_scale_start: float = 0.1
+    """Penalty curriculum: factor on the negative reward terms at iteration 0 (rewards.penalty_curriculum_scale)."""
+    penalty_ramp_iterations: int = 2000
+    """Iterations over which that factor rises linearly to 1 (0: the paper's weights from the start)."""
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -496,6 +500,11 @@ def make_train_iteration(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
         key, k_roll, k_epochs = jax.random.split(state.key, 3)
         ratio = student_ratio(state.iteration, cfg)
         is_student = student_mask(state.iteration, cfg)
+        penalty_scale = rewards.penalty_curriculum_scale(state.iteration, cfg.penalty_scale_start,
+                                                         cfg.penalty_ramp_iterations)
+        if "penalty_scale" in state.env_state.info:
+            info = {**state.env_state.info, "penalty_scale": jnp.full((n_envs,), penalty_scale, jnp.float32)}
+            state = state.replace(env_state=state.env_state.replace(info=info))
         env_state, ep_ret, ep_len, data, bootstrap, step_metrics, episode = rollout(state, is_student, k_roll)
 
         targets, advantages = gae(data.reward, data.value, bootstrap, data.termination, data.truncation,
@@ -525,6 +534,7 @@ def make_train_iteration(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
         metrics["kl"] = jnp.mean(aux["kl"])
         metrics["learning_rate"] = aux["learning_rate"][-1, -1]
         metrics["student_ratio"] = ratio
+        metrics["penalty_scale"] = penalty_scale
         metrics["num_student_envs"] = jnp.sum(is_student)
         metrics["action_std"] = jnp.mean(jnp.exp(params["log_std"]))
         metrics["reward_per_step"] = jnp.mean(data.reward)

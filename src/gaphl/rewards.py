@@ -316,6 +316,23 @@ CLOCK_TERMS = ("contact_swing_track", "natural_swing_arm")
 """Terms that need the gait clock; zeroed when ``gait_clock_enabled`` is False (STS w/o gait)."""
 
 
+def penalty_curriculum_scale(iteration, start: float, ramp_iterations: int) -> jnp.ndarray:
+    """Factor on every negative-scale term at PPO ``iteration``: ``start`` at 0, rising linearly to 1 at
+    ``ramp_iterations`` (<= 0: always 1). Works on Python ints and traced int32.
+
+    Why: with the paper's penalty weights and the initial action noise (std 1 x 0.25 rad per 20 ms), a fresh
+    humanoid pays ~18 reward/s in penalties (joint acceleration, base angular velocity, joint velocity, action
+    rate) against < 1/s of tracking reward, so the clipped per-step reward is 0 almost everywhere and PPO sees
+    only the termination penalty (results/train/gpu_sts.md). Starting the penalties at 0.1 x lets the
+    tracking terms dominate until the policy is smooth enough to pay them in full (legged_gym-style humanoid
+    setups schedule penalties the same way).
+    """
+    if ramp_iterations <= 0:
+        return jnp.float32(1.0)
+    frac = jnp.clip(jnp.asarray(iteration, jnp.float32) / ramp_iterations, 0.0, 1.0)
+    return jnp.float32(start) + (1.0 - jnp.float32(start)) * frac
+
+
 def default_scales() -> dict[str, float]:
     """name -> the paper's weight."""
     return {name: scale for name, (_, scale) in REWARD_TERMS.items()}
