@@ -185,3 +185,14 @@ def test_penalty_scale_multiplies_only_negative_terms_and_survives_resets(sim):
     assert float(jnp.sum(jnp.abs(full.metrics["reward/joint_vel_l2"]))) > 0  # the check above is not vacuous
     np.testing.assert_array_equal(half.info["penalty_scale"], 0.25)
     np.testing.assert_array_equal(half.metrics["penalty_scale"], 0.25)
+
+
+def test_step_keeps_the_state_pytree_of_reset(sim):
+    """A scan over env.step (the trainer's rollout) needs reset and step to return the same pytree."""
+    env, _, _ = sim
+    keys = jax.random.split(jax.random.PRNGKey(0), N)
+    s0 = jax.eval_shape(env.reset, keys)
+    s1 = jax.eval_shape(env.step, s0, jax.ShapeDtypeStruct((N, env.action_size), jnp.float32))
+    assert jax.tree_util.tree_structure(s0) == jax.tree_util.tree_structure(s1)
+    assert [(x.shape, x.dtype) for x in jax.tree_util.tree_leaves(s0)] == \
+        [(x.shape, x.dtype) for x in jax.tree_util.tree_leaves(s1)]

@@ -517,6 +517,7 @@ class GaphlEnv(Env):
         info["history"] = history
         metrics = {f"reward/{n}": jnp.float32(0.0) for n in (*rewards.REWARD_TERMS, "termination")}
         metrics["terrain_level"] = info["terrain_level"].astype(jnp.float32)
+        metrics["penalty_scale"] = info["penalty_scale"]
         return State(pipeline_state=data, obs=obs, reward=jnp.float32(0.0), done=jnp.float32(0.0),
                      metrics=metrics, info=info)
 
