@@ -32,8 +32,8 @@ from mujoco import mjx
 
 from gaphl import scene
 from gaphl import terrain as T
-from gaphl.robot import constants as C
 from gaphl.env import EnvConfig
+from gaphl.robot import constants as C
 from gaphl.robot import pd_torque
 
 
