@@ -156,7 +156,7 @@ def main(args: Args) -> None:
         shots = jax.vmap(lambda d, t, k: camera.capture(rig, env.mjx_model, d, t, k, aug))(
             ps, tiles, jax.random.split(key, n))
         yaw = jax.vmap(lambda q: camera.yaw_of_mat(camera.quat_to_mat(q)))(shots["base_quat_wxyz"])
-        gt = jax.vmap(terrain.heightmap)(tiles, shots["base_pos_m"], yaw)
+        gt = grid.clip_heights(jax.vmap(terrain.heightmap)(tiles, shots["base_pos_m"], yaw))  # the policy's range
         return {**shots, "height_gt": gt, "command": info["command"], "terrain_type": info["terrain_type"],
                 "terrain_level": info["terrain_level"]}
 
@@ -284,7 +284,8 @@ def write_figure(path: Path, env: GaphlEnv, rig: camera.DepthRig, examples: dict
         ps = mjx.kinematics(env.mjx_model, ps.replace(qpos=ps.qpos.at[0:2].set(jnp.asarray(xy, jnp.float32))))
         shot = jax.device_get(capture(ps, tile, jax.random.PRNGKey(1)))
         q = shot["base_quat_wxyz"]
-        gt = np.asarray(terrain.heightmap(tile, jnp.asarray(shot["base_pos_m"]), camera.yaw_of_mat(camera.quat_to_mat(q))))
+        gt = np.asarray(grid.clip_heights(terrain.heightmap(tile, jnp.asarray(shot["base_pos_m"]),
+                                                            camera.yaw_of_mat(camera.quat_to_mat(q)))))
         rows.append((title, shot["depth_m"], shot["height_raw"], shot["height_mask"], gt))
     for t, ex in sorted(examples.items()):
         rows.append((f"recorded: {terrain.TERRAIN_TYPES[t]} L{ex['terrain_level']}", ex["depth_m"], ex["height_raw"],

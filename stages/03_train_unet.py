@@ -30,7 +30,7 @@ import tyro
 from tensorboardX import SummaryWriter
 from tqdm import trange
 
-from gaphl import dataset, unet
+from gaphl import dataset, grid, unet
 from gaphl.cli import to_jsonable
 from gaphl.grid import HEIGHTMAP_SHAPE
 
@@ -130,8 +130,12 @@ def validate_split(name: str, d: dict[str, np.ndarray], source: str) -> dict[str
     raw = np.where(mask > 0, np.nan_to_num(np.asarray(d["raw_height"], np.float32), nan=0.0), 0.0)
     if not np.all(np.isfinite(raw)):
         raise SystemExit(f"03_train_unet: {source} split {name!r}: raw_height has inf on valid cells; re-run stage 02")
+    # heights in the policy's clipped range (grid.HEIGHT_RANGE_M); datasets from before the clip are mapped into
+    # it here (idempotent for newer ones). The raw map's calibration bias may push a valid cell just past a bound.
+    raw = np.where(mask > 0, grid.clip_heights(raw), 0.0)
     out = dict(d)
-    out.update(raw_height=raw.astype(np.float32), mask=mask, gt_height=np.asarray(d["gt_height"], np.float32))
+    out.update(raw_height=raw.astype(np.float32), mask=mask,
+               gt_height=grid.clip_heights(np.asarray(d["gt_height"], np.float32)))
     return out
 
 

@@ -42,6 +42,20 @@ def test_site_extrinsics_match_downward_convention():
     np.testing.assert_allclose(mat, CAM_MAT, atol=1e-7)
 
 
+def test_heights_are_clipped_to_the_policy_range():
+    lo, hi = grid.HEIGHT_RANGE_M
+    assert (lo, hi) == (-1.5, 0.5)
+    np.testing.assert_allclose(grid.clip_heights(np.array([-2.84, -0.84, 0.7], np.float32)), [-1.5, -0.84, 0.5])
+    np.testing.assert_allclose(np.asarray(grid.clip_heights(jnp.array([-3.0, 0.1]))), [-1.5, 0.1])
+    # a pit (2 m below the terrain) and a tread seen by the camera: the pit cell reads the floor of the range
+    pts = np.array([[0.0, 0.0, -2.84], [0.3, 0.0, -0.64]], np.float32)
+    h, mask = camera.points_to_heightmap(pts, np.array([True, True]))
+    cells = np.argwhere(mask)
+    assert len(cells) == 2
+    np.testing.assert_allclose(sorted(h[mask]), [-1.5, -0.64], atol=1e-6)
+    assert np.all(h[~mask] == 0.0)
+
+
 def test_flat_depth_gives_constant_height_every_cell():
     depth = np.full((32, 64), 0.74505, np.float32)
     h, mask = camera.depth_to_heightmap(depth, INTR, CAM_POS, CAM_MAT, IDENTITY_QUAT)

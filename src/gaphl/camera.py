@@ -235,7 +235,7 @@ def points_to_heightmap(points_yaw, valid):
       points_yaw: (N, 3) points, x/y in the yaw-aligned base frame, z = terrain z - base z.
       valid: (N,) bool.
     Returns:
-      height (25, 17) float32 (0 where empty), mask (25, 17) bool.
+      height (25, 17) float32 (0 where empty; else clipped to grid.HEIGHT_RANGE_M), mask (25, 17) bool.
     """
     xp = _xp(points_yaw, valid)
     half_x = grid.LENGTH_X_M / 2 + grid.CELL_SIZE_M / 2
@@ -252,7 +252,8 @@ def points_to_heightmap(points_yaw, valid):
         best = jnp.full(grid.NUM_CELLS + 1, -jnp.inf, jnp.float32).at[flat].max(z)
     best = best[: grid.NUM_CELLS]
     mask = xp.isfinite(best)
-    height = xp.where(mask, best, 0.0).astype(xp.float32)
+    lo, hi = grid.HEIGHT_RANGE_M
+    height = xp.where(mask, xp.clip(best, lo, hi), 0.0).astype(xp.float32)
     return xp.reshape(height, grid.HEIGHTMAP_SHAPE), xp.reshape(mask, grid.HEIGHTMAP_SHAPE)
 
 

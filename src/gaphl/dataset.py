@@ -7,9 +7,9 @@ One JSON-schema channel per stream; every message of frame ``i`` carries ``seque
 | topic | schema | content |
 | --- | --- | --- |
 | ``/depth`` | ``foxglove.RawImage`` | depth (H, W) float32 m, encoding ``32FC1``, 0 = invalid |
-| ``/height_raw`` | ``foxglove.RawImage`` | raw (augmented) height map (25, 17) float32 ``32FC1``, 0 in holes |
+| ``/height_raw`` | ``foxglove.RawImage`` | raw (augmented) height map (25, 17) float32 ``32FC1``, 0 in holes, else clipped to ``grid.HEIGHT_RANGE_M`` |
 | ``/height_mask`` | ``foxglove.RawImage`` | validity of ``/height_raw`` (25, 17), ``mono8`` 0/1 |
-| ``/height_gt`` | ``foxglove.RawImage`` | ground-truth height map (25, 17) float32 ``32FC1`` |
+| ``/height_gt`` | ``foxglove.RawImage`` | ground-truth height map (25, 17) float32 ``32FC1``, clipped to ``grid.HEIGHT_RANGE_M`` |
 | ``/base_pose`` | ``foxglove.PoseInFrame`` | base position (m) and orientation in the world |
 | ``/frame_info`` | ``gaphl.DepthFrameInfo`` | episode id, env id, terrain type/level, command, frame index |
 

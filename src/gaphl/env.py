@@ -673,8 +673,8 @@ def _quat_rotate(quat: jnp.ndarray, v: jnp.ndarray) -> jnp.ndarray:
 
 
 def grid_heightmap(local: T.Terrain, base_pos: jnp.ndarray, yaw: jnp.ndarray) -> jnp.ndarray:
-    """Flattened (425,) ground-truth height map from the local boxes."""
-    return T.heightmap(local, base_pos, yaw).reshape(-1)
+    """Flattened (425,) ground-truth height map from the local boxes, clipped to ``grid.HEIGHT_RANGE_M``."""
+    return grid.clip_heights(T.heightmap(local, base_pos, yaw)).reshape(-1)
 
 
 def mirror_state(env: GaphlEnv, state: State) -> State:
