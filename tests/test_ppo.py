@@ -233,3 +233,32 @@ def test_normalizer_warmup_iteration_changes_only_the_normalizer():
     newer, _ = step(new)  # iteration 1 trains
     changed = jax.tree_util.tree_map(lambda a, b: bool(jnp.any(a != b)), newer.params["head"], new.params["head"])
     assert any(jax.tree_util.tree_leaves(changed))
+
+
+def test_kl_diagnostics_first_minibatch_is_the_formula_bias_and_rows_split(init_state):
+    """Before any update the rollout policy equals the current one: KL is only rsl_rl's log(. + 1e-5) bias,
+    A x log(1 + 1e-5) = 32e-5 for A = 32. The per-path KLs average the rows of each acting path."""
+    st = init_state
+    n = 8
+    mask = jnp.arange(n) >= n - 3
+    batch = _batch(st, mask)
+    nobs = ppo.normalize_obs(st.normalizer, batch.obs, SMALL_PPO)
+    mean = ppo.acting_mean(SMALL_NET, SMALL_PPO, st.params, nobs, mask)
+    batch = batch.replace(old_mean=mean)
+    _, aux = ppo.ppo_loss(st.params, st.normalizer, batch, st.params["log_std"], SMALL_PPO, SMALL_NET)
+    assert float(aux["kl"]) == pytest.approx(32 * math.log(1 + 1e-5), rel=1e-2)  # float32 log: 0.14 % off
+    # shift the student rows' behaviour mean by 0.1 in every dim: their KL grows by 32 x 0.1^2 / (2 std^2)
+    std = float(jnp.exp(st.params["log_std"][0]))
+    shifted = batch.replace(old_mean=jnp.where(mask[:, None], mean + 0.1, mean))
+    _, aux = ppo.ppo_loss(st.params, st.normalizer, shifted, st.params["log_std"], SMALL_PPO, SMALL_NET)
+    bias = 32 * math.log(1 + 1e-5)
+    assert float(aux["kl_teacher"]) == pytest.approx(bias, rel=1e-2)
+    assert float(aux["kl_student"]) == pytest.approx(bias + 32 * 0.01 / (2 * std**2), rel=1e-3)
+    assert float(aux["kl"]) == pytest.approx((5 * bias + 3 * float(aux["kl_student"])) / 8, rel=1e-3)
+
+
+def test_train_iteration_reports_kl_diagnostics(train_fn, init_state):
+    _, metrics = train_fn(init_state)
+    for k in ("kl/first_minibatch", "kl/teacher_rows", "kl/student_rows", "penalty_scale"):
+        assert k in metrics, k
+    assert float(metrics["kl/first_minibatch"]) == pytest.approx(32 * math.log(1 + 1e-5), rel=1e-2)

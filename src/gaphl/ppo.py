@@ -394,9 +394,15 @@ def ppo_loss(params, normalizer, batch: UpdateBatch, old_log_std: jax.Array, cfg
         m_loss = mirror_loss(mean_fn, batch.obs, mirror_obs_fn, mirror_action_fn)
     else:
         m_loss = jnp.float32(0.0)
-    kl = jnp.mean(gaussian_kl(batch.old_mean, old_log_std, jax.lax.stop_gradient(mean), jax.lax.stop_gradient(log_std)))
+    kl_rows = gaussian_kl(batch.old_mean, old_log_std, jax.lax.stop_gradient(mean), jax.lax.stop_gradient(log_std))
+    kl = jnp.mean(kl_rows)
     total = surrogate + cfg.value_loss_coef * v_loss - cfg.entropy_coef * entropy + cfg.mirror_loss_weight * m_loss
-    return total, {"surrogate": surrogate, "value": v_loss, "entropy": entropy, "mirror": m_loss, "kl": kl}
+    # per acting path (NaN where the minibatch has no such rows): student rows also move with the student
+    # encoder's L_rec updates, which the PPO learning rate does not control
+    kl_teacher = _masked_mean(kl_rows, ~batch.is_student)
+    kl_student = _masked_mean(kl_rows, batch.is_student)
+    return total, {"surrogate": surrogate, "value": v_loss, "entropy": entropy, "mirror": m_loss, "kl": kl,
+                   "kl_teacher": kl_teacher, "kl_student": kl_student}
 
 
 def reconstruction_loss(params, normalizer, obs: Mapping, cfg: PPOConfig, net_cfg: networks.NetworkConfig) -> jax.Array:
@@ -532,6 +538,9 @@ def make_train_iteration(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
 
         metrics = {f"loss/{k}": jnp.mean(aux[k]) for k in ("total", "surrogate", "value", "entropy", "mirror", "reconstruction")}
         metrics["kl"] = jnp.mean(aux["kl"])
+        metrics["kl/first_minibatch"] = aux["kl"][0, 0]  # before any update: 0 unless acting and loss disagree
+        metrics["kl/teacher_rows"] = jnp.nanmean(aux["kl_teacher"])
+        metrics["kl/student_rows"] = jnp.nanmean(aux["kl_student"])
         metrics["learning_rate"] = aux["learning_rate"][-1, -1]
         metrics["student_ratio"] = ratio
         metrics["penalty_scale"] = penalty_scale
