@@ -8,6 +8,7 @@
 #                                                on the policy folder from `train` (partial runs included)
 #   bash scripts/gpu_session.sh eval             stage 04 (gpu profile) on the same policy and U-Nets
 #   bash scripts/gpu_session.sh bench            physics sweep (1024 / 4096 / 8192 envs, per-slot cost at 4096)
+#   bash scripts/gpu_session.sh bench-more       max_contact_points row + per-phase step breakdown at 4096 envs
 #   bash scripts/gpu_session.sh pack DEST.tgz    everything small (no MCAP, no checkpoints) into one archive
 #
 # Every stage gets exactly the arguments the pipeline runner would give it for the profile
@@ -55,9 +56,14 @@ case "${1:-}" in
     run_stage 04_eval_sim stages/04_eval_sim.py "$R/04" --policies-dir "$R/01/policies" \
       --unet-dir "$R/03/unet" --curves-dir "$R/01/curves"
     ;;
-  bench)
+  bench)  # ~9.5 min on an H100 (six ~40 s compiles): fills one 10-minute call
     "$PY" bench/physics_throughput.py --num-envs 1024 4096 8192 --slot-sweep 0 4 8 --slot-sweep-envs 4096 --repeats 2 \
-      --control-steps 50 --out results/bench/physics_gpu.md 2>&1 | tee "$R/bench.log"
+      --no-variants --control-steps 50 --out results/bench/physics_gpu.md 2>&1 | tee "$R/bench.log"
+    ;;
+  bench-more)  # the max_contact_points row and the per-phase breakdown at 4096 envs (~4 min)
+    "$PY" bench/physics_throughput.py --num-envs --slot-sweep --slot-sweep-envs 4096 --repeats 2 \
+      --control-steps 50 --out results/bench/physics_gpu_variants.md 2>&1 | tee "$R/bench_more.log"
+    "$PY" bench/step_breakdown.py --num-envs 4096 --slot-counts 0 4 2>&1 | tee -a "$R/bench_more.log"
     ;;
   pack)
     dest=${2:?dest.tgz}
