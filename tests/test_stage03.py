@@ -103,3 +103,25 @@ def test_stage03_corrupted_dataset_fails_with_a_clear_message(tmp_path, dataset_
     assert "depth.mcap" in r.stderr and "02" in r.stderr, r.stderr[-2000:]
     r = _run("--out-dir", str(tmp_path / "out2"), "--variants", "dice_only")
     assert r.returncode != 0 and "unknown variant" in r.stderr
+
+
+def test_validate_split_maps_heights_into_the_policy_range():
+    """Datasets from before the height clip (pits at -2.8 m) are mapped into grid.HEIGHT_RANGE_M at load."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("gaphl_stage03_under_test", ROOT / "stages" / "03_train_unet.py")
+    stage03 = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = stage03  # dataclasses look their module up there
+    spec.loader.exec_module(stage03)
+    gt = np.full((1, 25, 17), -0.84, np.float32)
+    gt[0, :5] = -2.84                       # a pit
+    raw = gt.copy()
+    mask = np.ones_like(gt)
+    mask[0, -1] = 0.0                       # a hole
+    raw[0, -1] = -7.0                       # whatever a hole holds is zeroed
+    out = stage03.validate_split("train", {"raw_height": raw, "mask": mask, "gt_height": gt}, "test")
+    np.testing.assert_allclose(out["gt_height"][0, :5], -1.5)
+    np.testing.assert_allclose(out["gt_height"][0, 5:], -0.84, rtol=1e-6)
+    np.testing.assert_allclose(out["raw_height"][0, :5], -1.5)
+    np.testing.assert_array_equal(out["raw_height"][0, -1], 0.0)
+    np.testing.assert_allclose(out["raw_height"][0, 5:-1], -0.84, rtol=1e-6)
