@@ -245,12 +245,25 @@ def main(args: Args) -> int:
                         t_block, it_block = now, done_it
                     row["env_steps_per_s"] = sps
                     eta_min = (args.num_iterations - done_it) * steps_per_it / sps / 60 if sps == sps else float("nan")
+                    def f(key, spec, m=m):  # NaN metrics arrive as None (jsonable_metrics)
+                        v = m.get(key)
+                        return "nan" if v is None else format(v, spec)
+
                     print(f"[{method}] it {done_it}/{args.num_iterations} | {sps:,.0f} steps/s | "
-                          f"ep_return {m['episode_return']} | level T {m.get('terrain_level/teacher')} "
-                          f"S {m.get('terrain_level/student')} | lambda {m['student_ratio']:.3f} | "
-                          f"kl {m['kl']:.4f} lr {m['learning_rate']:.2e} | ETA {eta_min:.1f} min", flush=True)
+                          f"ep_return {f('episode_return', '.3f')} | level T {f('terrain_level/teacher', '.2f')} "
+                          f"S {f('terrain_level/student', '.2f')} | lambda {f('student_ratio', '.3f')} | "
+                          f"kl {f('kl', '.4f')} lr {f('learning_rate', '.2e')} | ETA {eta_min:.1f} min", flush=True)
                 log_file.write(json.dumps(row) + "\n")
                 log_file.flush()
+                diverged = ppo.divergence_message(m)
+                if diverged:  # before any checkpoint of this iteration: the cached ones stay good
+                    good = checkpoint.latest_checkpoint(ckpt_dir)
+                    raise SystemExit(
+                        f"01_train_teacher_student: [{method}] training diverged at iteration {done_it}: {diverged}. "
+                        f"Nothing of this iteration was saved; the newest good checkpoint is "
+                        f"{good if good is not None else '(none yet)'}. Fix: look at the last rows of {log_path} "
+                        f"(reward terms, kl, learning_rate), lower --learning-rate or --desired-kl (or the reward "
+                        f"term that blew up), then rerun with --resume --checkpoint-dir {ckpt_dir}.")
                 for k, v in row.items():
                     if isinstance(v, (int, float)) and v is not None and math.isfinite(v):
                         writer.add_scalar(k, v, done_it)

@@ -119,3 +119,17 @@ def make_env(num_envs: int, gait_action_enabled: bool = True, gait_clock_enabled
     """Stage 01 ``--env-factory fake_env:make_env`` hook (the gait flags have no effect here)."""
     del num_envs, gait_action_enabled, gait_clock_enabled
     return PointMassEnv(), mirror_obs, mirror_action
+
+
+class NaNRewardEnv(PointMassEnv):
+    """PointMassEnv whose reward is NaN: a diverging run for stage 01's divergence check."""
+
+    def step(self, state: State, action) -> State:
+        nxt = super().step(state, action)
+        return nxt.replace(reward=jnp.full_like(nxt.reward, jnp.nan))
+
+
+def make_nan_env(num_envs: int, gait_action_enabled: bool = True, gait_clock_enabled: bool = True):
+    """Stage 01 ``--env-factory fake_env:make_nan_env`` hook."""
+    del num_envs, gait_action_enabled, gait_clock_enabled
+    return NaNRewardEnv(), mirror_obs, mirror_action

@@ -262,3 +262,20 @@ def test_train_iteration_reports_kl_diagnostics(train_fn, init_state):
     for k in ("kl/first_minibatch", "kl/teacher_rows", "kl/student_rows", "penalty_scale"):
         assert k in metrics, k
     assert float(metrics["kl/first_minibatch"]) == pytest.approx(32 * math.log(1 + 1e-5), rel=1e-2)
+
+
+def test_divergence_message_by_hand():
+    assert ppo.divergence_message({"loss/total": 0.3, "params_finite": 1.0, "episode_return": None}) is None
+    assert "loss/total = nan" in ppo.divergence_message({"loss/total": float("nan"), "params_finite": 1.0})
+    assert "loss/total = None" in ppo.divergence_message({"loss/total": None, "params_finite": 1.0})  # jsonable NaN
+    assert "parameters" in ppo.divergence_message({"loss/total": 0.3, "params_finite": 0.0})
+
+
+def test_train_iteration_flags_nan_parameters(train_fn, init_state):
+    _, healthy = train_fn(init_state)
+    assert float(healthy["params_finite"]) == 1.0 and ppo.divergence_message(jax.device_get(healthy)) is None
+    head = jax.tree_util.tree_map(lambda x: x.at[(0,) * x.ndim].set(jnp.nan), init_state.params["head"])
+    poisoned = init_state.replace(params={**init_state.params, "head": head})
+    _, metrics = train_fn(poisoned)
+    assert float(metrics["params_finite"]) == 0.0
+    assert ppo.divergence_message(jax.device_get(metrics)) is not None

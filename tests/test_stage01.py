@@ -53,3 +53,26 @@ def test_stage01_smoke_profile_through_runner(tmp_path):
     latest = ROOT / "artifacts" / "smoke" / "01_train_teacher_student" / "latest"
     for method in json.loads((latest / "metrics.json").read_text())["methods"]:
         assert checkpoint.load_policy(latest / "policies" / method).student
+
+
+def test_stage01_stops_on_divergence_and_keeps_the_good_checkpoint(tmp_path):
+    """~25 s on the 2-core CPU (two tiny fake-env runs), so it runs in `make test`."""
+    ckpt = tmp_path / "ckpt"
+    r = _run(tmp_path / "a", "--num-iterations", "3", "--checkpoint-dir", str(ckpt), "--max-minutes", "0.0001")
+    assert r.returncode == 75, r.stdout + r.stderr
+    good = checkpoint.list_checkpoints(ckpt / "sts")
+    assert [p.name for p in good] == ["iter_00000001"]
+    def saved():  # the checkpoints (the run log metrics.jsonl beside them gets the diverged row, for diagnosis)
+        return sorted((p.relative_to(ckpt), p.stat().st_size) for p in ckpt.rglob("*")
+                      if p.is_file() and p.name != "metrics.jsonl")
+
+    before = saved()
+    # the same run resumed on an env whose rewards are NaN: a clear error, no new checkpoint, no policy
+    r = _run(tmp_path / "b", "--num-iterations", "3", "--checkpoint-dir", str(ckpt), "--resume",
+             "--env-factory", "fake_env:make_nan_env")
+    assert r.returncode != 0
+    assert "training diverged at iteration 2" in r.stderr and "iter_00000001" in r.stderr and "--resume" in r.stderr
+    assert saved() == before
+    rows = [json.loads(x) for x in (ckpt / "sts" / "metrics.jsonl").read_text().splitlines()]
+    assert rows[-1]["iteration"] == 2 and rows[-1]["loss/total"] is None
+    assert not (tmp_path / "b" / "policies").exists()

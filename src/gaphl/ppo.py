@@ -413,6 +413,20 @@ def reconstruction_loss(params, normalizer, obs: Mapping, cfg: PPOConfig, net_cf
     return jnp.mean(jnp.sum(jnp.square(z_t - z_s), axis=-1))
 
 
+def divergence_message(metrics: Mapping[str, Any]) -> str | None:
+    """None if an iteration's (host) metrics are healthy, else what diverged: a non-finite total loss or
+    non-finite parameters after the update (``params_finite`` < 1). Episode statistics may be NaN legitimately
+    (no episode ended) and are not checked."""
+    problems = []
+    loss = metrics.get("loss/total")
+    if loss is None or not bool(jnp.isfinite(jnp.asarray(loss, jnp.float32))):
+        problems.append(f"loss/total = {loss}")
+    finite = metrics.get("params_finite")
+    if finite is None or float(finite) < 1.0:
+        problems.append("parameters are NaN/inf after the update")
+    return "; ".join(problems) or None
+
+
 # ----------------------------------------------------------------------------------------------
 # The jitted iteration
 # ----------------------------------------------------------------------------------------------
@@ -538,6 +552,8 @@ def make_train_iteration(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
 
         metrics = {f"loss/{k}": jnp.mean(aux[k]) for k in ("total", "surrogate", "value", "entropy", "mirror", "reconstruction")}
         metrics["kl"] = jnp.mean(aux["kl"])
+        metrics["params_finite"] = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(params)
+                                                       ])).astype(jnp.float32)
         metrics["kl/first_minibatch"] = aux["kl"][0, 0]  # before any update: 0 unless acting and loss disagree
         metrics["kl/teacher_rows"] = jnp.nanmean(aux["kl_teacher"])
         metrics["kl/student_rows"] = jnp.nanmean(aux["kl_student"])
