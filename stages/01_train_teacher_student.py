@@ -122,6 +122,12 @@ class Args:
     mirror_action_fn), called as f(num_envs=, gait_action_enabled=, gait_clock_enabled=) (tests' fake env)."""
 
 
+def _fmt(metrics: dict, key: str, spec: str) -> str:
+    """One progress-line value; NaN metrics arrive as None (jsonable_metrics)."""
+    v = metrics.get(key)
+    return "nan" if v is None else format(v, spec)
+
+
 def ppo_config(args: Args, method: str) -> ppo.PPOConfig:
     names = {f.name for f in dataclasses.fields(ppo.PPOConfig)} - {"method"}
     return ppo.PPOConfig(method=method, **{n: getattr(args, n) for n in names if hasattr(args, n)})
@@ -245,14 +251,12 @@ def main(args: Args) -> int:
                         t_block, it_block = now, done_it
                     row["env_steps_per_s"] = sps
                     eta_min = (args.num_iterations - done_it) * steps_per_it / sps / 60 if sps == sps else float("nan")
-                    def f(key, spec, m=m):  # NaN metrics arrive as None (jsonable_metrics)
-                        v = m.get(key)
-                        return "nan" if v is None else format(v, spec)
-
                     print(f"[{method}] it {done_it}/{args.num_iterations} | {sps:,.0f} steps/s | "
-                          f"ep_return {f('episode_return', '.3f')} | level T {f('terrain_level/teacher', '.2f')} "
-                          f"S {f('terrain_level/student', '.2f')} | lambda {f('student_ratio', '.3f')} | "
-                          f"kl {f('kl', '.4f')} lr {f('learning_rate', '.2e')} | ETA {eta_min:.1f} min", flush=True)
+                          f"ep_return {_fmt(m, 'episode_return', '.3f')} | "
+                          f"level T {_fmt(m, 'terrain_level/teacher', '.2f')} "
+                          f"S {_fmt(m, 'terrain_level/student', '.2f')} | lambda {_fmt(m, 'student_ratio', '.3f')} | "
+                          f"kl {_fmt(m, 'kl', '.4f')} lr {_fmt(m, 'learning_rate', '.2e')} | ETA {eta_min:.1f} min",
+                          flush=True)
                 log_file.write(json.dumps(row) + "\n")
                 log_file.flush()
                 diverged = ppo.divergence_message(m)

@@ -252,8 +252,7 @@ def points_to_heightmap(points_yaw, valid):
         best = jnp.full(grid.NUM_CELLS + 1, -jnp.inf, jnp.float32).at[flat].max(z)
     best = best[: grid.NUM_CELLS]
     mask = xp.isfinite(best)
-    lo, hi = grid.HEIGHT_RANGE_M
-    height = xp.where(mask, xp.clip(best, lo, hi), 0.0).astype(xp.float32)
+    height = xp.where(mask, grid.clip_heights(best), 0.0).astype(xp.float32)
     return xp.reshape(height, grid.HEIGHTMAP_SHAPE), xp.reshape(mask, grid.HEIGHTMAP_SHAPE)
 
 

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -419,7 +420,7 @@ def divergence_message(metrics: Mapping[str, Any]) -> str | None:
     (no episode ended) and are not checked."""
     problems = []
     loss = metrics.get("loss/total")
-    if loss is None or not bool(jnp.isfinite(jnp.asarray(loss, jnp.float32))):
+    if loss is None or not math.isfinite(float(loss)):
         problems.append(f"loss/total = {loss}")
     finite = metrics.get("params_finite")
     if finite is None or float(finite) < 1.0:
