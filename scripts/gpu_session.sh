@@ -10,6 +10,13 @@
 #   bash scripts/gpu_session.sh bench            physics sweep (1024 / 4096 / 8192 envs, per-slot cost at 4096)
 #   bash scripts/gpu_session.sh bench-more       max_contact_points row + per-phase step breakdown at 4096 envs
 #   bash scripts/gpu_session.sh pack DEST.tgz    everything small (no MCAP, no checkpoints) into one archive
+#   bash scripts/gpu_session.sh walk RECIPE MIN  the walking run (results/train/walk.md): stage 01 with --recipe RECIPE
+#                                                (walk_flat, then walk_terrain) at 4096 envs for MIN minutes, resumed
+#                                                from artifacts/walk/ckpt (transfer checkpoint: networks, optimizers,
+#                                                normalizer, curricula), then stage 04's flat (and, for walk_terrain,
+#                                                stairs/gap) cells for teacher and student; packs ckpt, policy,
+#                                                logs and the JAX compilation cache into $OUT for the next call
+#   bash scripts/gpu_session.sh unpack DIR       here: unpack a call's $OUT files into artifacts/walk/ (the carry)
 #
 # Every stage gets exactly the arguments the pipeline runner would give it for the profile
 # (`gaphl.pipeline.resolve_params`), plus in/out folders under artifacts/gpu_run/. On a GPU box without a time
@@ -65,6 +72,47 @@ case "${1:-}" in
       --control-steps 50 --out results/bench/physics_gpu_variants.md 2>&1 | tee "$R/bench_more.log"
     "$PY" bench/step_breakdown.py --num-envs 4096 --slot-counts 0 4 2>&1 | tee -a "$R/bench_more.log"
     ;;
+  walk)
+    recipe=${2:?recipe}; minutes=${3:?minutes}
+    W=${W:-artifacts/walk}
+    export GAPHL_JAX_CACHE_DIR=${GAPHL_JAX_CACHE_DIR:-$PWD/$W/jax_cache}
+    mkdir -p "$W" "$GAPHL_JAX_CACHE_DIR"
+    echo "== jax cache before: $(du -sh "$GAPHL_JAX_CACHE_DIR" | cut -f1) in $GAPHL_JAX_CACHE_DIR" | tee -a "$W/commands.txt"
+    init=()
+    if [ "$recipe" = walk_terrain ] && [ ! -d "$W/ckpt_terrain/sts/transfer" ]; then init=(--init-from "$W/ckpt"); fi
+    ck="$W/ckpt"; [ "$recipe" = walk_terrain ] && ck="$W/ckpt_terrain"
+    t0=$SECONDS
+    cmd=("$PY" stages/01_train_teacher_student.py --out-dir "$W/01_$recipe" --recipe "$recipe" --methods sts
+         --num-envs "${NUM_ENVS:-4096}" --num-iterations "${ITERS:-6000}" --unroll-length 24 --checkpoint-every 50
+         --log-every 10 --gate-start-iteration "${GATE_START:-1000}" --gate-ramp-iterations 300
+         --checkpoint-dir "$ck" --resume --max-minutes "$minutes" "${init[@]}")
+    echo "== ${cmd[*]}" | tee -a "$W/commands.txt"
+    "${cmd[@]}" 2>&1 | tee -a "$W/train_$recipe.log"
+    echo "== train exit ${PIPESTATUS[0]} after $((SECONDS - t0)) s" | tee -a "$W/commands.txt"
+    scen=(flat_forward_0.5 flat_forward_1.0)
+    [ "$recipe" = walk_terrain ] && scen+=(stairs15_backward_0.5 stairs20_forward_0.5 stairs20_forward_0.8 gap40_forward_0.5)
+    t1=$SECONDS
+    "$PY" stages/04_eval_sim.py --out-dir "$W/04_$recipe" --policies-dir "$W/01_$recipe/policies" \
+      --scenarios "${scen[@]}" --actors teacher student --modes height_noisy --num-rollouts 64 --no-trace \
+      --curves-dir "$W/01_$recipe/curves" 2>&1 | tee -a "$W/eval_$recipe.log"
+    echo "== eval exit ${PIPESTATUS[0]} after $((SECONDS - t1)) s" | tee -a "$W/commands.txt"
+    echo "== jax cache after: $(du -sh "$GAPHL_JAX_CACHE_DIR" | cut -f1)" | tee -a "$W/commands.txt"
+    if [ -n "${OUT:-}" ]; then
+      tar czf "$OUT/ckpt.tgz" -C "$W" --exclude='iter_*' "$(basename "$ck")" && \
+        tar czf "$OUT/ckpt_transfer.tgz" -C "$W" "$(basename "$ck")/sts/transfer"
+      tar czf "$OUT/run.tgz" -C "$W" --exclude='tb' "01_$recipe/policies" "01_$recipe/curves" "04_$recipe" \
+        commands.txt "train_$recipe.log" "eval_$recipe.log" "01_$recipe/metrics.json" 2>/dev/null
+      tar czf - -C "$W" jax_cache | split -b 15m - "$OUT/jax_cache.tgz.part"
+      ls -la "$OUT"
+    fi
+    ;;
+  unpack)  # here, after a call: DIR = the call's files_at
+    src=${2:?dir}; W=${W:-artifacts/walk}; mkdir -p "$W"
+    [ -f "$src/ckpt_transfer.tgz" ] && tar xzf "$src/ckpt_transfer.tgz" -C "$W"
+    [ -f "$src/ckpt.tgz" ] && tar xzf "$src/ckpt.tgz" -C "$W"
+    [ -f "$src/run.tgz" ] && tar xzf "$src/run.tgz" -C "$W"
+    if ls "$src"/jax_cache.tgz.part* >/dev/null 2>&1; then rm -rf "$W/jax_cache"; cat "$src"/jax_cache.tgz.part* | tar xzf - -C "$W"; fi
+    du -sh "$W"/* ;;
   pack)
     dest=${2:?dest.tgz}
     tar czf "$dest" --exclude='*.mcap' --exclude='ckpt' --exclude='tb' "$R" results 2>/dev/null

@@ -23,6 +23,32 @@ def fmt(v, nd=3):
     return str(v)
 
 
+CTRL_DT_S = 0.02  # per-step metrics -> per second of sim
+
+
+def probe_table(rows: list[dict], picks: list[int]) -> list[str]:
+    """Walking probes (gaphl.env.PROBE_METRICS, gaphl.ppo): per second of sim where it is a rate."""
+    if not rows or not any("probe/reward_unclipped" in r for r in rows):
+        return []
+    types = sorted({k.split("/", 1)[1] for r in rows for k in r if k.startswith("terrain_level/")} -
+                   {"teacher", "student", "all"})
+    head = ["iteration", "env steps", "unclipped reward /s", "raw |w_xy|^2", "air time s", "tracking_lin_vel /s",
+            "episode distance m", "walked > 4 m", "survival /24 steps", "curriculum", "penalty factor",
+            *[f"level {t}" for t in types]]
+    out = ["Walking probes:", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for i in picks:
+        r = rows[i]
+        per_s = lambda k: None if r.get(k) is None else r[k] / CTRL_DT_S
+        vals = [str(r["iteration"]), f"{r['env_steps']:,}", fmt(per_s("probe/reward_unclipped")),
+                fmt(r.get("probe/ang_vel_xy_sq")), fmt(r.get("probe/air_time_s")),
+                fmt(per_s("reward/tracking_lin_vel")), fmt(r.get("probe/episode_distance_m"), 2),
+                fmt(r.get("probe/walked_4m_share"), 2), fmt(r.get("probe/survival")),
+                fmt(r.get("curriculum_progress"), 2), fmt(r.get("penalty_scale"), 2),
+                *[fmt(r.get(f"terrain_level/{t}"), 2) for t in types]]
+        out.append("| " + " | ".join(vals) + " |")
+    return out + [""]
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("stage_out", type=Path)
@@ -58,6 +84,7 @@ def main() -> int:
                          f"{fmt(r.get('terrain_level/student'), 2)} | {fmt(r.get('student_ratio'), 2)} | "
                          f"{fmt(r.get('kl'), 4)} | {fmt(r.get('learning_rate'), 6)} | {fmt(r.get('action_std'), 3)} |")
         lines.append("")
+        lines += probe_table(rows, picks)
     a.out.parent.mkdir(parents=True, exist_ok=True)
     for png in sorted((a.stage_out / "curves").glob("*.png")):
         dst = a.out.parent / f"{a.out.stem}_{png.name}"

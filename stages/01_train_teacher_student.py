@@ -29,7 +29,7 @@ import jax
 import tyro
 from tensorboardX import SummaryWriter
 
-from gaphl import checkpoint, networks, ppo
+from gaphl import checkpoint, compile_cache, networks, ppo, recipes
 from gaphl.cli import to_jsonable
 
 _P = ppo.PPOConfig()
@@ -41,6 +41,13 @@ EXIT_STOPPED_EARLY = 75
 class Args:
     out_dir: Path
     """Output folder (the runner's temp dir)."""
+    recipe: str = "paper"
+    """Training recipe (gaphl.recipes): paper (the paper's Table rewards as printed), walk_flat (walking on a
+    plane), walk_terrain (climbing; start it with --init-from the walk_flat checkpoint dir)."""
+    init_from: Path | None = None
+    """Start each method from the newest checkpoint in <init-from>/<method> (networks, optimizers, normalizer,
+    curriculum progress, iteration and step counts) on a fresh env of this recipe; e.g. walk_terrain from
+    walk_flat. That checkpoint dir's recipe.json names the env it was trained in."""
     methods: tuple[str, ...] = ("sts", "cts", "baseline", "sts_nogait")
     """Methods to train, any of sts, cts, baseline, sts_nogait (one policy folder each)."""
     seed: int = 0
@@ -130,23 +137,46 @@ def _fmt(metrics: dict, key: str, spec: str) -> str:
 
 def ppo_config(args: Args, method: str) -> ppo.PPOConfig:
     names = {f.name for f in dataclasses.fields(ppo.PPOConfig)} - {"method"}
-    return ppo.PPOConfig(method=method, **{n: getattr(args, n) for n in names if hasattr(args, n)})
+    cfg = ppo.PPOConfig(method=method, **{n: getattr(args, n) for n in names if hasattr(args, n)})
+    return recipes.apply(recipes.get(args.recipe), "ppo", cfg, ppo.PPOConfig(method=method))
 
 
 def network_config(args: Args) -> networks.NetworkConfig:
-    return networks.NetworkConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(networks.NetworkConfig)
-                                     if hasattr(args, f.name)})
+    cfg = networks.NetworkConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(networks.NetworkConfig)
+                                    if hasattr(args, f.name)})
+    return recipes.apply(recipes.get(args.recipe), "network", cfg, networks.NetworkConfig())
 
 
-def make_gaphl_env(num_envs: int, gait_action_enabled: bool, gait_clock_enabled: bool):
-    """GaphlEnv with the paper's config (gait flags for `sts_nogait`) and gaphl.mirror's maps."""
+def method_env_config(recipe: str, method: str):
+    """The recipe's EnvConfig with the gait flags of ``method`` (`sts_nogait`: no gait action, no clock)."""
+    gait = method != "sts_nogait"
+    return dataclasses.replace(recipes.get(recipe).env, gait_action_enabled=gait, gait_clock_enabled=gait)
+
+
+def make_gaphl_env(num_envs: int, gait_action_enabled: bool, gait_clock_enabled: bool, recipe: str = "paper"):
+    """GaphlEnv with the recipe's config (gait flags for `sts_nogait`) and gaphl.mirror's maps."""
     from gaphl import env as gaphl_env
     from gaphl import mirror
 
     del num_envs  # GaphlEnv vmaps itself over the batch of reset keys
-    cfg = dataclasses.replace(gaphl_env.default_config(), gait_action_enabled=gait_action_enabled,
+    cfg = dataclasses.replace(recipes.get(recipe).env, gait_action_enabled=gait_action_enabled,
                               gait_clock_enabled=gait_clock_enabled)
     return gaphl_env.GaphlEnv(cfg), mirror.mirror_obs, mirror.mirror_action
+
+
+def init_from_checkpoint(source_dir: Path, state, method: str):
+    """``state`` (fresh, this recipe's env) with everything but the env batch from the newest transfer
+    checkpoint in ``source_dir`` (any recipe: the networks and normalizer do not depend on the terrain)."""
+    latest = checkpoint.latest_transfer_checkpoint(source_dir)
+    if latest is None:
+        raise SystemExit(f"01_train_teacher_student: --init-from: no transfer checkpoint in {source_dir}/transfer; "
+                         f"train that run first (bash scripts/gpu_session.sh walk-flat MINUTES)")
+    state = checkpoint.restore_transfer_state(latest, state)
+    meta = source_dir / "recipe.json"
+    recipe = json.loads(meta.read_text())["recipe"] if meta.is_file() else "?"
+    print(f"[{method}] initialized from {latest} (recipe {recipe}, iteration {int(state.iteration)}; fresh episodes)",
+          flush=True)
+    return state
 
 
 def load_factory(spec: str):
@@ -195,6 +225,7 @@ def plot_curves(curves_dir: Path, runs: dict[str, list[dict]]) -> None:
 
 
 def main(args: Args) -> int:
+    compile_cache.enable()
     out_dir = args.out_dir
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "config.json").write_text(json.dumps(to_jsonable(dataclasses.asdict(args)), indent=2))
@@ -211,7 +242,7 @@ def main(args: Args) -> int:
         cfg = ppo_config(args, method)
         gait = method != "sts_nogait"
         env, mirror_obs_fn, mirror_action_fn = factory(num_envs=cfg.num_envs, gait_action_enabled=gait,
-                                                       gait_clock_enabled=gait)
+                                                       gait_clock_enabled=gait, recipe=args.recipe)
         ckpt_dir = Path(ckpt_root) / method
         log_path = ckpt_dir / "metrics.jsonl"
         ckpt_dir.mkdir(parents=True, exist_ok=True)
@@ -219,9 +250,17 @@ def main(args: Args) -> int:
         # ---- init or resume
         state = ppo.init_training_state(env, cfg, net_cfg, jax.random.PRNGKey(args.seed))
         latest = checkpoint.latest_checkpoint(ckpt_dir) if args.resume else None
-        if latest is not None:
+        transfer = checkpoint.latest_transfer_checkpoint(ckpt_dir) if args.resume else None
+        if latest is not None and (transfer is None or transfer.name <= latest.name):
             state = checkpoint.restore_training_state(latest, state)
             print(f"[{method}] resumed from {latest} (iteration {int(state.iteration)})", flush=True)
+        elif transfer is not None:  # e.g. carried from another machine without the env batch
+            state = init_from_checkpoint(ckpt_dir, state, method)
+        elif args.init_from is not None:
+            state = init_from_checkpoint(Path(args.init_from) / method, state, method)
+        env_cfg_dict = recipes.env_config_to_dict(method_env_config(args.recipe, method))
+        (ckpt_dir / "recipe.json").write_text(json.dumps(to_jsonable({"recipe": args.recipe, "env": env_cfg_dict}),
+                                                         indent=2))
         start_it = int(state.iteration)
         rows = read_jsonl(log_path, max_iteration=start_it)
         tmp = log_path.with_suffix(".jsonl.tmp")
@@ -275,6 +314,7 @@ def main(args: Args) -> int:
                 if done_it % args.checkpoint_every == 0 or done_it == args.num_iterations or over_budget:
                     t_save = time.time()
                     checkpoint.save_training_state(ckpt_dir, state, done_it)
+                    checkpoint.save_transfer_state(ckpt_dir, state, done_it)
                     t_block += time.time() - t_save  # steps/s counts training only
                 if over_budget and done_it < args.num_iterations:
                     stopped_early = True
@@ -284,6 +324,7 @@ def main(args: Args) -> int:
         writer.close()
         if int(state.iteration) >= args.num_iterations and checkpoint.latest_checkpoint(ckpt_dir) is None:
             checkpoint.save_training_state(ckpt_dir, state, int(state.iteration))
+            checkpoint.save_transfer_state(ckpt_dir, state, int(state.iteration))
 
         # ---- outputs of this method
         rows = read_jsonl(log_path)
@@ -294,7 +335,8 @@ def main(args: Args) -> int:
         checkpoint.write_policy(
             out_dir / "policies" / method, jax.device_get(state.params), jax.device_get(norm.mean),
             jax.device_get(norm.std), net_cfg, method, cfg.obs_clip,
-            extra={"iteration": int(state.iteration), "env_steps": int(state.env_steps), "seed": args.seed},
+            extra={"iteration": int(state.iteration), "env_steps": int(state.env_steps), "seed": args.seed,
+                   "recipe": args.recipe, "env_config": to_jsonable(env_cfg_dict)},
         )
         last = rows[-1] if rows else {}
         sps_all = [r["env_steps_per_s"] for r in rows if r.get("env_steps_per_s")]

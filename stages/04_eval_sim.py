@@ -37,13 +37,14 @@ import jax.numpy as jnp
 import numpy as np
 import tyro
 
-from gaphl import camera, checkpoint, evaluation, unet
+from gaphl import camera, checkpoint, evaluation, recipes, unet
 from gaphl import env as env_lib
 from gaphl import terrain as T
 from gaphl.cli import to_jsonable, write_json
 from gaphl.robot import constants as rc
 
 MODES = ("height_noisy", "unet")
+ALL_SCENARIOS = evaluation.FLAT_SCENARIOS + evaluation.PAPER_SCENARIOS + evaluation.EXTRA_SCENARIOS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,8 +61,11 @@ class Args:
     """RNG seed for start offsets and sensor noise."""
     num_rollouts: int = 256
     """Rollouts per (scenario, method, mode) cell (paper profile: >= 256)."""
-    scenarios: tuple[str, ...] = tuple(s.name for s in evaluation.PAPER_SCENARIOS + evaluation.EXTRA_SCENARIOS)
-    """Scenario names from gaphl.evaluation (PAPER_SCENARIOS + EXTRA_SCENARIOS)."""
+    scenarios: tuple[str, ...] = tuple(s.name for s in ALL_SCENARIOS)
+    """Scenario names from gaphl.evaluation (FLAT_SCENARIOS + PAPER_SCENARIOS + EXTRA_SCENARIOS)."""
+    actors: tuple[str, ...] = ("student",)
+    """Acting paths to judge: student (the deployable policy) and/or teacher (privileged; its cells are labelled
+    <method>_teacher and use the ground-truth height map, so modes do not apply to it)."""
     modes: tuple[str, ...] = MODES
     """Perception modes: height_noisy (training distribution) and/or unet (depth -> U-Net -> policy)."""
     unet_variant: str = "ours"
@@ -90,15 +94,17 @@ def scenario_terrain(s: evaluation.Scenario, stair_steps: int) -> T.Terrain:
         return T.eval_stairs(s.step_height_m, stair_steps, direction=direction)
     if s.terrain == "side_stairs":
         return T.eval_stairs(s.step_height_m, stair_steps, direction="left" if s.command_vy_m_s >= 0 else "right")
+    if s.terrain == "flat":
+        return T.eval_flat(length_m=max(20.0, 1.5 * s.command_vx_m_s * s.duration_s))
     if s.terrain == "gap":
         return T.eval_gap(s.gap_width_m, direction="forward" if s.command_vx_m_s >= 0 else "backward")
-    raise ValueError(f"unknown scenario terrain {s.terrain!r} (stairs, side_stairs, gap)")
+    raise ValueError(f"unknown scenario terrain {s.terrain!r} (flat, stairs, side_stairs, gap)")
 
 
 def make_rollout(env: env_lib.GaphlEnv, policy_fn, mode: str, unet_apply, unet_params, rig, num_steps: int):
     """jit(rollout)(keys (N,2), box_pos (N,M,3), box_half (N,M,3), command (N,3)) -> per-step records."""
     cfg = env.cfg
-    kp, kd = jnp.asarray(rc.KP_NM_PER_RAD), jnp.asarray(rc.KD_NM_S_PER_RAD)
+    kp, kd = jnp.asarray(env.kp), jnp.asarray(env.kd)
     qadr, dadr = jnp.asarray(env.joint_qpos_adr), jnp.asarray(env.joint_dof_adr)
 
     def perceive(state, key):
@@ -171,7 +177,10 @@ def main(args: Args) -> None:
     for m in args.modes:
         if m not in MODES:
             raise ValueError(f"--modes: unknown mode {m!r}; choose from {MODES}")
-    by_name = {s.name: s for s in evaluation.PAPER_SCENARIOS + evaluation.EXTRA_SCENARIOS}
+    by_name = {s.name: s for s in ALL_SCENARIOS}
+    for a in args.actors:
+        if a not in ("student", "teacher"):
+            raise ValueError(f"--actors: unknown {a!r}; choose student and/or teacher")
     unknown = [s for s in args.scenarios if s not in by_name]
     if unknown:
         raise ValueError(f"--scenarios: unknown {unknown}; choose from {sorted(by_name)}")
@@ -221,47 +230,52 @@ def main(args: Args) -> None:
 
     envs = {}
     cells = []
-    for method in methods:
-        pcfg = policies[method].config
-        gait_on = pcfg.get("method") != "sts_nogait"
-        if gait_on not in envs:
-            envs[gait_on] = env_lib.GaphlEnv(dataclasses.replace(
-                base_env_cfg, gait_action_enabled=gait_on, gait_clock_enabled=gait_on, curriculum_enabled=False))
-        env = envs[gait_on]
+    trace_envs = {}
+    runs = [(m, a, mode) for m in methods for a in args.actors for mode in (args.modes if a == "student" else ("height_gt",))
+            if a == "student" or policies[m].has_teacher]
+    for method, actor, mode in runs:
+        env_cfg = policy_env_config(policies[method].config)
+        key = repr(env_cfg)
+        if key not in envs:
+            envs[key] = env_lib.GaphlEnv(env_cfg)
+        env = envs[key]
+        trace_envs.setdefault(method, env)
         rig = camera.make_rig(env.mj_model, camera.CameraConfig(width_px=args.camera_width_px,
                                                                 height_px=args.camera_height_px))
-        for mode in args.modes:
-            t0 = time.time()
-            rollout = make_rollout(env, policies[method].student, mode, unet_apply, unet_params, rig, num_steps)
-            recs = jax.device_get(rollout(keys, box_pos, box_half, command))
-            wall = time.time() - t0
-            for i, s in enumerate(scenarios):
-                sel = cell_of_env == i
-                steps_i = int(round(durations[i] / ctrl_dt))
-                crit = evaluation.SuccessCriteria(distance_m=s.distance_m * args.distance_scale, ctrl_dt_s=ctrl_dt)
-                judged = evaluation.judge_rollouts(
-                    base_pos_m=recs["base_pos_m"][sel, :steps_i],
-                    base_height_above_terrain_m=recs["base_height_above_terrain_m"][sel, :steps_i],
-                    projected_gravity=recs["projected_gravity"][sel, :steps_i],
-                    body_clearance_m=recs["body_clearance_m"][sel, :steps_i],
-                    joint_pos_rad=recs["joint_pos_rad"][sel, :steps_i],
-                    joint_range_rad=np.asarray(rc.JOINT_RANGE_RAD),
-                    demanded_torque_nm=recs["demanded_torque_nm"][sel, :steps_i],
-                    torque_limit_nm=np.asarray(rc.TORQUE_LIMIT_NM),
-                    direction_xy=direction[sel], criteria=crit,
-                    terminated=recs["terminated"][sel, :steps_i])
-                summary = evaluation.summarize(judged["success"], judged["reason"])
-                summary.update(scenario=s.name, method=method, mode=mode,
-                               mean_distance_m=float(np.mean(judged["distance_m"])),
-                               mean_gait_frequency_hz=float(np.mean(recs["gait_frequency_hz"][sel, :steps_i])))
-                cells.append(summary)
-                print(f"[eval] {method:11s} {mode:12s} {s.name:28s} {summary['successes']:4d}/{summary['n']:<4d} "
-                      f"= {summary['ratio']:.3f} [{summary['ci_low']:.3f}, {summary['ci_high']:.3f}]  "
-                      f"dist {summary['mean_distance_m']:.2f} m  reasons {summary['reasons']}", flush=True)
-            print(f"[eval] {method} / {mode}: {len(cell_of_env)} envs x {num_steps} steps in {wall:.1f} s "
-                  f"(incl. compile)", flush=True)
+        label = method if actor == "student" else f"{method}_teacher"
+        policy_fn = policies[method].student if actor == "student" else policies[method].teacher
+        t0 = time.time()
+        rollout = make_rollout(env, policy_fn, mode, unet_apply, unet_params, rig, num_steps)
+        recs = jax.device_get(rollout(keys, box_pos, box_half, command))
+        wall = time.time() - t0
+        for i, s in enumerate(scenarios):
+            sel = cell_of_env == i
+            steps_i = int(round(durations[i] / ctrl_dt))
+            crit = evaluation.SuccessCriteria(distance_m=s.distance_m * args.distance_scale, ctrl_dt_s=ctrl_dt)
+            judged = evaluation.judge_rollouts(
+                base_pos_m=recs["base_pos_m"][sel, :steps_i],
+                base_height_above_terrain_m=recs["base_height_above_terrain_m"][sel, :steps_i],
+                projected_gravity=recs["projected_gravity"][sel, :steps_i],
+                body_clearance_m=recs["body_clearance_m"][sel, :steps_i],
+                joint_pos_rad=recs["joint_pos_rad"][sel, :steps_i],
+                joint_range_rad=np.asarray(rc.JOINT_RANGE_RAD),
+                demanded_torque_nm=recs["demanded_torque_nm"][sel, :steps_i],
+                torque_limit_nm=np.asarray(rc.TORQUE_LIMIT_NM),
+                direction_xy=direction[sel], criteria=crit,
+                terminated=recs["terminated"][sel, :steps_i])
+            summary = evaluation.summarize(judged["success"], judged["reason"])
+            summary.update(scenario=s.name, method=label, mode=mode,
+                           mean_distance_m=float(np.mean(judged["distance_m"])),
+                           mean_gait_frequency_hz=float(np.mean(recs["gait_frequency_hz"][sel, :steps_i])))
+            cells.append(summary)
+            print(f"[eval] {label:11s} {mode:12s} {s.name:28s} {summary['successes']:4d}/{summary['n']:<4d} "
+                  f"= {summary['ratio']:.3f} [{summary['ci_low']:.3f}, {summary['ci_high']:.3f}]  "
+                  f"dist {summary['mean_distance_m']:.2f} m  reasons {summary['reasons']}", flush=True)
+        print(f"[eval] {label} / {mode}: {len(cell_of_env)} envs x {num_steps} steps in {wall:.1f} s "
+              f"(incl. compile)", flush=True)
 
-    provenance = {m: {k: policies[m].config.get(k) for k in ("method", "iteration", "env_steps")} for m in methods}
+    provenance = {m: {k: policies[m].config.get(k) for k in ("method", "iteration", "env_steps", "recipe")}
+                  for m in methods}
     write_json(out / "success.json", {"cells": cells, "provenance": provenance,
                                       "device": str(jax.devices()[0].device_kind), "args": to_jsonable(args)})
     (out / "success.md").write_text(evaluation.success_table_markdown(cells, provenance, str(jax.devices()[0].device_kind)))
@@ -272,7 +286,7 @@ def main(args: Args) -> None:
     trace_methods = [m for m in methods if policies[m].config.get("method") != "sts_nogait"]
     if args.trace and trace_methods:
         m = "sts" if "sts" in trace_methods else trace_methods[0]
-        env = envs[True]
+        env = trace_envs[m]
         ter, cmd = gait_trace_course(args.stair_steps, args.trace_duration_s, ctrl_dt)
         series = gait_trace(env, policies[m].student, ter, cmd, args.seed)
         series["method"] = m
@@ -292,6 +306,17 @@ def main(args: Args) -> None:
             if (out / f).is_file():
                 shutil.copy2(out / f, args.publish_dir / f)
         print(f"[eval] published to {args.publish_dir}", flush=True)
+
+
+def policy_env_config(policy_config: dict) -> env_lib.EnvConfig:
+    """The env a policy is judged in: the MDP it was trained in (policy.json's env_config; policies written
+    before it existed: the paper's), on the scripted courses (recipes.eval_env_config), no terrain curriculum."""
+    if "env_config" in policy_config:
+        cfg = recipes.env_config_from_dict(policy_config["env_config"])
+    else:
+        gait_on = policy_config.get("method") != "sts_nogait"
+        cfg = dataclasses.replace(env_lib.default_config(), gait_action_enabled=gait_on, gait_clock_enabled=gait_on)
+    return dataclasses.replace(recipes.eval_env_config(cfg), curriculum_enabled=False)
 
 
 def gait_trace(env: env_lib.GaphlEnv, policy_fn, ter: T.Terrain, cmd: np.ndarray, seed: int) -> dict:

@@ -78,7 +78,13 @@ def main(args: Args) -> None:
     policy = load_policy(policy_path)
     apply_unet, unet_params, unet_cfg = unet.load_unet(unet_path)
     history_length = int(policy.config["history_length"])
+    env_cfg = policy.config.get("env_config", {})  # the MDP stage 01 trained in (absent: older policy folders)
+    if "action_scale_rad" in env_cfg and abs(env_cfg["action_scale_rad"] - args.action_scale_rad) > 1e-9:
+        raise SystemExit(f"05_export_deploy: --action-scale-rad {args.action_scale_rad} contradicts the policy's "
+                         f"env_config.action_scale_rad {env_cfg['action_scale_rad']} in {policy_path}/policy.json; "
+                         f"drop the flag or pass --action-scale-rad {env_cfg['action_scale_rad']}")
     cfg = export.default_deploy_config(
+        pd_gains=env_cfg.get("pd_gains", "stiff"),
         history_length=history_length,
         action_scale_rad=args.action_scale_rad,
         source_policy=f"{policy_path.name} iteration {policy.config.get('iteration', '?')}",

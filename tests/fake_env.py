@@ -115,9 +115,9 @@ def mirror_action(a):
     return a.at[..., 1].multiply(-1.0)
 
 
-def make_env(num_envs: int, gait_action_enabled: bool = True, gait_clock_enabled: bool = True):
+def make_env(num_envs: int, gait_action_enabled: bool = True, gait_clock_enabled: bool = True, recipe: str = "paper"):
     """Stage 01 ``--env-factory fake_env:make_env`` hook (the gait flags have no effect here)."""
-    del num_envs, gait_action_enabled, gait_clock_enabled
+    del num_envs, gait_action_enabled, gait_clock_enabled, recipe
     return PointMassEnv(), mirror_obs, mirror_action
 
 
@@ -129,7 +129,8 @@ class NaNRewardEnv(PointMassEnv):
         return nxt.replace(reward=jnp.full_like(nxt.reward, jnp.nan))
 
 
-def make_nan_env(num_envs: int, gait_action_enabled: bool = True, gait_clock_enabled: bool = True):
+def make_nan_env(num_envs: int, gait_action_enabled: bool = True, gait_clock_enabled: bool = True,
+                 recipe: str = "paper"):
     """Stage 01 ``--env-factory fake_env:make_nan_env`` hook."""
-    del num_envs, gait_action_enabled, gait_clock_enabled
+    del num_envs, gait_action_enabled, gait_clock_enabled, recipe
     return NaNRewardEnv(), mirror_obs, mirror_action

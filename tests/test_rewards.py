@@ -31,6 +31,7 @@ def make(**kw) -> R.RewardInputs:
         prev_prev_action=za, gait_violation_hz=jnp.float32(0), stance=z2, foot_contact=z2, foot_force=z23,
         foot_vel=z23, foot_ang_vel=z23, foot_air_time_s=z2, foot_contact_time_s=z2,
         undesired_contact_count=jnp.float32(0), hold_dist_sq_m2=z2, sole_unevenness_m=z2,
+        foot_near_edge=z2, foot_height_m=z2, gait_phase=jnp.float32(0),
     )
     base.update({k: jnp.asarray(v, jnp.float32) for k, v in kw.items()})
     return R.RewardInputs(**base)
@@ -163,7 +164,7 @@ def test_paper_weights_signs():
     s = R.default_scales()
     assert s["tracking_lin_vel"] == 1.0 and s["joint_pos_limits"] == -0.2 and s["gait_action_limit"] == -0.25
     assert s["joint_deviation_hip"] == -0.5 and s["feet_stair_flat"] == 0.25 and s["undesired_contacts"] == -1.5
-    assert len(s) == 27
+    assert len(R.PAPER_TERMS) == 27 and all(s[n] == 0.0 for n in set(s) - set(R.PAPER_TERMS))
 
 
 def test_penalty_curriculum_scale_by_hand():

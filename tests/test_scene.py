@@ -143,3 +143,49 @@ def test_sphere_rests_on_stair_tread_in_mjx_with_slot_selection(ball_rollout):
     assert np.abs(np.diff(z[:2, -5:], axis=1)).max() < 1e-3  # at rest
     # the ball over the gap falls to the pit floor
     assert z[2, -1] == pytest.approx(T.PIT_FLOOR_Z_M + BALL_RADIUS_M, abs=3e-3)
+
+
+def _native_stand(m, steps: int, kp, kd):
+    """Native MuJoCo: the robot at the default pose held by PD for ``steps`` physics steps -> (qpos, ncon)."""
+    import mujoco
+
+    from gaphl.robot import constants as C
+    from gaphl.robot import pd_torque
+
+    d = mujoco.MjData(m)
+    jadr = [m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)] for n in C.JOINT_NAMES]
+    dadr = [m.jnt_dofadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)] for n in C.JOINT_NAMES]
+    d.qpos[2] = C.STANDING_BASE_HEIGHT_M + 0.005
+    d.qpos[3] = 1.0
+    d.qpos[jadr] = C.DEFAULT_POSE_RAD
+    act_joint = [C.JOINT_NAMES.index(m.joint(m.actuator_trnid[i, 0]).name) for i in range(m.nu)]
+    for _ in range(steps):
+        tau = pd_torque(d.qpos[jadr], d.qvel[dadr], C.DEFAULT_POSE_RAD, kp, kd, C.TORQUE_LIMIT_NM)
+        d.ctrl[:] = tau[act_joint]
+        mujoco.mj_step(m, d)
+    return d.qpos.copy(), d.ncon
+
+
+def test_plane_only_model_matches_slotted_model_on_flat_ground():
+    """EnvConfig.plane_only (floor plane at z = 0, no slots) feels like 4 slots filled with the flat tile."""
+    from gaphl.robot import constants as C
+
+    plane, _ = scene.load_scene(num_slots=0, floor_collides=True, floor_z_m=0.0)
+    tile = T.generate_tile(jax.random.PRNGKey(0), 0, 0)  # flat: one 8 x 8 m box, top at 0
+    pos, half = (np.asarray(x) for x in scene.select_slots(tile, jnp.zeros((1, 2)), 4))
+    import xml.etree.ElementTree as ET
+
+    from gaphl.robot import robot_xml
+
+    root = ET.fromstring(scene.build_scene_xml(robot_xml(), num_slots=4, floor_collides=False))
+    for i in range(4):
+        g = root.find(f".//geom[@name='{scene.slot_geom_name(i)}']")
+        g.set("pos", " ".join(f"{v:g}" for v in pos[i]))
+        g.set("size", " ".join(f"{v:g}" for v in half[i]))
+    slotted = mujoco.MjModel.from_xml_string(ET.tostring(root, encoding="unicode"))
+    kp, kd = C.pd_gains("soft")
+    q_plane, ncon_plane = _native_stand(plane, 400, kp, kd)
+    q_slot, ncon_slot = _native_stand(slotted, 400, kp, kd)
+    assert ncon_plane == ncon_slot > 0  # the same sole spheres touch the ground
+    np.testing.assert_allclose(q_plane, q_slot, atol=2e-3)
+    assert plane.ngeom == slotted.ngeom - 4

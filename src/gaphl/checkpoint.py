@@ -123,6 +123,33 @@ def restore_training_state(path: str | os.PathLike, template: Any) -> Any:
     return jax.tree_util.tree_unflatten(treedef, out)
 
 
+ENV_FIELDS = ("env_state", "episode_return", "episode_length")
+"""TrainingState fields that belong to the env batch (left out of transfer checkpoints)."""
+
+
+def _transfer_part(state: Any) -> dict:
+    return {f.name: getattr(state, f.name) for f in dataclasses.fields(state) if f.name not in ENV_FIELDS}
+
+
+def save_transfer_state(ckpt_dir: str | os.PathLike, state: Any, iteration: int, keep: int = 1) -> Path:
+    """Save the env-independent part of a TrainingState (networks, optimizers incl. the adapted learning rate,
+    normalizer, counters, RNG key, curricula) to ``ckpt_dir/transfer/iter_<iteration>``: a few MB instead of the
+    full state's env batch, so it travels between machines and can start another recipe's env
+    (:func:`restore_transfer_state`). Atomic like :func:`save_training_state`."""
+    return save_training_state(Path(ckpt_dir) / "transfer", _transfer_part(state), iteration, keep=keep)
+
+
+def latest_transfer_checkpoint(ckpt_dir: str | os.PathLike) -> Path | None:
+    return latest_checkpoint(Path(ckpt_dir) / "transfer")
+
+
+def restore_transfer_state(path: str | os.PathLike, state: Any) -> Any:
+    """``state`` (a fresh TrainingState: its env batch is kept) with every other field from the transfer
+    checkpoint ``path``."""
+    restored = restore_training_state(path, _transfer_part(state))
+    return state.replace(**restored)
+
+
 def _nonempty_leaves(tree: Any) -> dict[str, np.ndarray]:
     """The tree's leaves as a flat {"leaf_<index>": array} dict without zero-size arrays (orbax refuses them;
     e.g. MJX data's ``act`` for a model without actuator activations). Index = position in tree_flatten."""

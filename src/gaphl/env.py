@@ -55,6 +55,14 @@ BODY_CONTACT_GEOMS = (
     "right_shoulder", "right_upper_arm", "right_forearm", "right_hand",
 )
 UNDESIRED_CONTACT_GEOMS = ("left_thigh", "left_shin", "right_thigh", "right_shin")
+PROBE_METRICS = (
+    "probe/reward_unclipped", "probe/ang_vel_xy_sq", "probe/tracking_lin_vel", "probe/touchdowns",
+    "probe/touchdown_air_time_s", "probe/episode_distance_m",
+)
+"""Walking probes in ``State.metrics`` (per env step): the weighted reward sum before the positive clip and the
+termination penalty (per step, dt included), raw |w_xy|^2 (rad^2/s^2), raw tracking_lin_vel (in [0, 1]),
+feet touching down this step and their summed air time (s), and the distance from spawn (m, meaningful on done
+steps: the distance walked by the episode that just ended)."""
 
 
 @dataclass(frozen=True)
@@ -74,8 +82,18 @@ class EnvConfig:
     """Fraction of sampled commands that are zero (stand still)."""
     standing_speed_threshold: float = 0.1
     """|v_cmd_xy| and |yaw| below this count as a stand command (gait stance, air-time reward)."""
+    command_curriculum: bool = False
+    """Sample commands from ranges interpolated between the ``command_easy_*`` ranges (progress 0) and the
+    full ranges above (progress 1) by ``info["curriculum_progress"]``, which the trainer advances from measured
+    tracking and episode length (``gaphl.ppo``, ``PPOConfig.curriculum``). Off: the full ranges always."""
+    command_easy_vx_m_s: tuple[float, float] = (0.0, 1.0)
+    """Forward-only speeds at progress 0 (the issue's 'forward first')."""
+    command_easy_vy_m_s: tuple[float, float] = (-0.1, 0.1)
+    command_easy_yaw_rad_s: tuple[float, float] = (-0.3, 0.3)
     # action
     action_scale_rad: float = 0.25
+    pd_gains: str = "stiff"
+    """PD gain table (``robot.constants.pd_gains``): "stiff" (stands with zero action) or "soft" (G1-like legs)."""
     gait: gait.GaitConfig = field(default_factory=gait.GaitConfig)
     gait_action_enabled: bool = True
     """False: ignore a[31], f fixed at gait.nominal_frequency_hz ("STS w/o gait")."""
@@ -89,7 +107,11 @@ class EnvConfig:
     floor_collides: bool = False
     """The pit-floor plane 2 m below the terrain collides with the robot: not needed, since a robot that falls
     into a gap has terminated (base height) long before it reaches it; off saves 16 candidate contacts."""
+    plane_only: bool = False
+    """Flat-ground training model: the floor plane at z = 0 is the only collision partner (no box slots; the
+    terrain must be ``("flat",)``). Fewer constraint rows than K slots (results/bench/physics.md)."""
     terrain_types: tuple[str, ...] = T.TERRAIN_TYPES
+    """Terrain types of the first reset, drawn uniformly from this tuple: repeat a type to weight it."""
     curriculum_enabled: bool = True
     initial_level_max: int = 3
     """First-reset level is uniform in [0, initial_level_max] (IsaacLab's max_init_terrain_level)."""
@@ -122,6 +144,10 @@ class EnvConfig:
     hold_search_m: float = 0.3
     hold_search_points: int = 15
     edge_height_m: float = 0.03
+    foothold_needs_edge: bool = False
+    """feet_hold / feet_stair_flat only for feet with a terrain edge within ``hold_search_m`` (rewards.py)."""
+    swing_height_m: float = 0.08
+    """Peak sole clearance of the clock's swing trajectory (rewards.feet_swing_height)."""
     # rewards
     base_height_target_m: float = rc.STANDING_BASE_HEIGHT_M - 0.02
     arm_swing_gain: float = 1.0
@@ -208,7 +234,14 @@ class GaphlEnv(Env):
             missing = set(rewards.REWARD_TERMS) - set(cfg.reward_scales)
             extra = set(cfg.reward_scales) - set(rewards.REWARD_TERMS)
             raise KeyError(f"EnvConfig.reward_scales: missing {sorted(missing)}, unknown {sorted(extra)}")
-        self.mj_model, mjx_model = scene.load_scene(num_slots=cfg.num_slots, floor_collides=cfg.floor_collides)
+        if cfg.plane_only and set(cfg.terrain_types) != {"flat"}:
+            raise ValueError(f"EnvConfig.plane_only needs terrain_types=('flat',), got {cfg.terrain_types}")
+        if cfg.plane_only:
+            self.mj_model, mjx_model = scene.load_scene(num_slots=0, floor_collides=True, floor_z_m=0.0)
+        else:
+            self.mj_model, mjx_model = scene.load_scene(num_slots=cfg.num_slots, floor_collides=cfg.floor_collides)
+        self.num_slots = 0 if cfg.plane_only else cfg.num_slots
+        self.kp, self.kd = rc.pd_gains(cfg.pd_gains)
         self.mj_model.opt.timestep = cfg.physics_dt_s
         mjx_model = mjx_model.tree_replace({"opt.timestep": jnp.float32(cfg.physics_dt_s)})
         self.mjx_model = mjx_model
@@ -250,6 +283,8 @@ class GaphlEnv(Env):
             joint_vel_soft_limit_rad_s=np.asarray(rc.VELOCITY_LIMIT_RAD_S) * cfg.soft_joint_limit_factor,
             base_height_target_m=cfg.base_height_target_m, arm_swing_gain=cfg.arm_swing_gain,
             standing_speed_threshold=cfg.standing_speed_threshold,
+            stance_fraction=cfg.gait.stance_fraction, swing_height_m=cfg.swing_height_m,
+            foothold_needs_edge=cfg.foothold_needs_edge,
             waist_ids=rc.WAIST_JOINT_IDS + rc.HEAD_JOINT_IDS, arm_ids=rc.ARM_JOINT_IDS,
             hip_ids=rc.HIP_ROLL_YAW_JOINT_IDS,
             arm_swing_pairs=((rc.JOINT_NAMES.index("left_shoulder_pitch"), rc.JOINT_NAMES.index("right_hip_pitch")),
@@ -260,6 +295,7 @@ class GaphlEnv(Env):
             scales.update({k: 0.0 for k in rewards.CLOCK_TERMS})
         self.scales = scales
         self.terrain_type_ids = jnp.asarray([T.TERRAIN_TYPES.index(t) for t in cfg.terrain_types], jnp.int32)
+        self.terrain_type_names = T.TERRAIN_TYPES  # metric names of info["terrain_type"] ids (gaphl.ppo)
         # a reference data at the default pose (reset starts from it and runs kinematics only)
         data = mjx.make_data(mjx_model)
         qpos0 = jnp.asarray(m.qpos0, jnp.float32).at[self.joint_qpos_adr].set(self.default_pose)
@@ -328,11 +364,22 @@ class GaphlEnv(Env):
         xs, ys = np.meshgrid([-hx, 0.0, hx], [-hy, 0.0, hy], indexing="ij")
         return np.stack([xs.ravel(), ys.ravel()], axis=-1).astype(np.float32)
 
-    def _sample_command(self, key: jax.Array) -> jnp.ndarray:
+    def command_ranges(self, progress) -> tuple[jnp.ndarray, jnp.ndarray]:
+        """(low (3,), high (3,)) of the command ranges at curriculum ``progress`` in [0, 1] (vx, vy, yaw)."""
         cfg = self.cfg
-        k = jax.random.split(key, 4)
         lo = jnp.array([cfg.command_vx_m_s[0], cfg.command_vy_m_s[0], cfg.command_yaw_rad_s[0]])
         hi = jnp.array([cfg.command_vx_m_s[1], cfg.command_vy_m_s[1], cfg.command_yaw_rad_s[1]])
+        if not cfg.command_curriculum:
+            return lo, hi
+        easy_lo = jnp.array([cfg.command_easy_vx_m_s[0], cfg.command_easy_vy_m_s[0], cfg.command_easy_yaw_rad_s[0]])
+        easy_hi = jnp.array([cfg.command_easy_vx_m_s[1], cfg.command_easy_vy_m_s[1], cfg.command_easy_yaw_rad_s[1]])
+        p = jnp.clip(jnp.asarray(progress, jnp.float32), 0.0, 1.0)
+        return easy_lo + p * (lo - easy_lo), easy_hi + p * (hi - easy_hi)
+
+    def _sample_command(self, key: jax.Array, progress=1.0) -> jnp.ndarray:
+        cfg = self.cfg
+        k = jax.random.split(key, 4)
+        lo, hi = self.command_ranges(progress)
         cmd = jax.random.uniform(k[0], (3,), minval=lo, maxval=hi)
         stand = jax.random.uniform(k[1]) < cfg.standing_fraction
         return jnp.where(stand, 0.0, cmd)
@@ -371,8 +418,9 @@ class GaphlEnv(Env):
         hit = jnp.zeros(len(self.undesired_geoms)).at[jnp.where(mask, und, 0)].max(mask.astype(jnp.float32))
         return force, jnp.sum(hit)
 
-    def _hold_dist_sq(self, local: T.Terrain, foot_xy: jnp.ndarray) -> jnp.ndarray:
-        """(2,) squared distance of each foot to its tread centre (see rewards.feet_hold)."""
+    def _hold_dist_sq(self, local: T.Terrain, foot_xy: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+        """(2,) squared distance of each foot to its tread centre (see rewards.feet_hold) and (2,) 1.0 where
+        a terrain edge lies within the search range of the foot."""
         cfg = self.cfg
         s = jnp.linspace(cfg.hold_search_m / cfg.hold_search_points, cfg.hold_search_m, cfg.hold_search_points)
         dirs = jnp.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
@@ -384,7 +432,7 @@ class GaphlEnv(Env):
         d = jnp.min(first, axis=-1)  # (2, 4): +x, -x, +y, -y
         off_x = (d[:, 0] - d[:, 1]) / 2
         off_y = (d[:, 2] - d[:, 3]) / 2
-        return off_x ** 2 + off_y ** 2
+        return off_x ** 2 + off_y ** 2, jnp.any(edge, axis=(1, 2)).astype(jnp.float32)
 
     def _sole_unevenness(self, local: T.Terrain, foot_xy: jnp.ndarray, foot_yaw: jnp.ndarray) -> jnp.ndarray:
         """(2,) r_D: sum over 3 x 3 sole points of the depth below the highest (each clipped at 0.2 m)."""
@@ -459,7 +507,8 @@ class GaphlEnv(Env):
             terrain = jax.tree_util.tree_map(lambda a, b: jnp.where(fixed, a, b), terrain, generated)
         else:
             terrain = generated
-        sampled = self._sample_command(k[1])
+        progress = (carry or {}).get("curriculum_progress", jnp.float32(1.0))
+        sampled = self._sample_command(k[1], progress)
         command = sampled if command is None else jnp.where(fixed, command, sampled)
         yaw_random = jax.random.uniform(k[2], (), minval=-jnp.pi, maxval=jnp.pi)
         yaw_rad = jnp.where(fixed, jnp.float32(0.0) if yaw_rad is None else yaw_rad, yaw_random)
@@ -477,12 +526,12 @@ class GaphlEnv(Env):
         data = mjx.kinematics(self.mjx_model, self._data0.replace(qpos=qpos, qvel=qvel))
         data = mjx.com_pos(self.mjx_model, data)
         if cfg.randomization_enabled:
-            dr = randomize.sample(k[5], self.mjx_model, self.body_groups, rc.KP_NM_PER_RAD, rc.KD_NM_S_PER_RAD,
+            dr = randomize.sample(k[5], self.mjx_model, self.body_groups, self.kp, self.kd,
                                   cfg.randomization, pushes_enabled=cfg.pushes_enabled)
-            nom = randomize.nominal(self.mjx_model, rc.KP_NM_PER_RAD, rc.KD_NM_S_PER_RAD)
+            nom = randomize.nominal(self.mjx_model, self.kp, self.kd)
             dr = jax.tree_util.tree_map(lambda a, b: jnp.where(fixed, a, b), nom, dr)
         else:
-            dr = randomize.nominal(self.mjx_model, rc.KP_NM_PER_RAD, rc.KD_NM_S_PER_RAD)
+            dr = randomize.nominal(self.mjx_model, self.kp, self.kd)
         f0 = cfg.gait.nominal_frequency_hz
         zeros_a = jnp.zeros(rc.ACTION_DIM)
         info = {
@@ -501,6 +550,7 @@ class GaphlEnv(Env):
             "base_pos": qpos[0:3], "base_quat": qpos[3:7], "truncation": jnp.float32(0.0),
             "episode_distance_m": jnp.float32(0.0),
             "penalty_scale": jnp.float32(1.0),
+            "curriculum_progress": jnp.float32(1.0),
         }
         if carry is not None:
             info.update(carry)
@@ -518,6 +568,7 @@ class GaphlEnv(Env):
         metrics = {f"reward/{n}": jnp.float32(0.0) for n in (*rewards.REWARD_TERMS, "termination")}
         metrics["terrain_level"] = info["terrain_level"].astype(jnp.float32)
         metrics["penalty_scale"] = info["penalty_scale"]
+        metrics.update({k: jnp.float32(0.0) for k in PROBE_METRICS})
         return State(pipeline_state=data, obs=obs, reward=jnp.float32(0.0), done=jnp.float32(0.0),
                      metrics=metrics, info=info)
 
@@ -555,10 +606,12 @@ class GaphlEnv(Env):
         if not cfg.gait_action_enabled:
             violation = jnp.float32(0.0)
         # ---- model for this env: randomization + terrain slots near the feet
-        foot_xy = data0.site_xpos[self.foot_sites][:, :2]
-        slot_pos, slot_size = scene.select_slots(terrain, jnp.concatenate([foot_xy, data0.qpos[None, 0:2]]),
-                                                 cfg.num_slots)
-        model = scene.apply_slots(randomize.apply_to_model(self.mjx_model, dr), slot_pos, slot_size)
+        model = randomize.apply_to_model(self.mjx_model, dr)
+        if self.num_slots > 0:
+            foot_xy = data0.site_xpos[self.foot_sites][:, :2]
+            slot_pos, slot_size = scene.select_slots(terrain, jnp.concatenate([foot_xy, data0.qpos[None, 0:2]]),
+                                                     self.num_slots)
+            model = scene.apply_slots(model, slot_pos, slot_size)
         time_s = info["step_count"].astype(jnp.float32) * cfg.ctrl_dt_s
         dr, qvel, push_force = randomize.push_step(k_push, dr, time_s, data0.qvel, cfg.randomization)
         data = data0.replace(qvel=qvel)
@@ -572,6 +625,7 @@ class GaphlEnv(Env):
         foot_force, n_undesired = self._contacts(data)
         foot_height = self._foot_terrain(local, foot_pos)
         contact = (foot_force[:, 2] > cfg.contact_force_threshold_n).astype(jnp.float32)
+        info_prev_air = info["foot_air_time_s"]
         air = jnp.where(contact > 0, 0.0, info["foot_air_time_s"] + cfg.ctrl_dt_s)
         contact_time = jnp.where(contact > 0, info["foot_contact_time_s"] + cfg.ctrl_dt_s, 0.0)
         ground_under_base = T.terrain_height_at(local, base_pos[:2])
@@ -587,6 +641,7 @@ class GaphlEnv(Env):
         q = qpos[self.joint_qpos_adr]
         qd = qvel[self.joint_dof_adr]
         joint_acc = data.qacc[self.joint_dof_adr]
+        hold_dist_sq, near_edge = self._hold_dist_sq(local, foot_pos[:, :2])
         x = rewards.RewardInputs(
             command=info["command"], base_lin_vel_yaw=yaw_rotate_inv(yaw, lin_vel_world),
             base_ang_vel=qvel[3:6], base_yaw_rate=jnp.dot(_quat_rotate(quat, qvel[3:6]), jnp.array([0.0, 0.0, 1.0])),
@@ -597,8 +652,9 @@ class GaphlEnv(Env):
             prev_prev_action=info["prev_prev_action"], gait_violation_hz=violation, stance=stance,
             foot_contact=contact, foot_force=foot_force, foot_vel=foot_vel, foot_ang_vel=foot_ang_vel,
             foot_air_time_s=air, foot_contact_time_s=contact_time,
-            undesired_contact_count=n_undesired, hold_dist_sq_m2=self._hold_dist_sq(local, foot_pos[:, :2]),
+            undesired_contact_count=n_undesired, hold_dist_sq_m2=hold_dist_sq,
             sole_unevenness_m=self._sole_unevenness(local, foot_pos[:, :2], foot_yaw),
+            foot_near_edge=near_edge, foot_height_m=foot_height, gait_phase=phase,
         )
         _, raw = rewards.compute_rewards(x, self.reward_params, self.scales)
         dt_factor = cfg.ctrl_dt_s if cfg.reward_times_dt else 1.0
@@ -606,6 +662,7 @@ class GaphlEnv(Env):
         contributions = {n: self.scales[n] * v * dt_factor * (info["penalty_scale"] if self.scales[n] < 0 else 1.0)
                          for n, v in raw.items()}
         reward = sum(contributions.values())
+        unclipped = reward
         # ---- terminations
         geom_xy = data.geom_xpos[self.body_contact_geoms]
         body_clear = geom_xy[:, 2] - T.terrain_height_at(local, geom_xy[:, :2]) - jnp.asarray(self.body_contact_rbound)
@@ -620,7 +677,7 @@ class GaphlEnv(Env):
         reward = finalize_reward(reward, terminated, cfg)
         # ---- next info (continuing episode)
         resample = (step_count % cfg.command_resample_steps == 0) & ~info["command_fixed"]
-        command = jnp.where(resample, self._sample_command(k_cmd), info["command"])
+        command = jnp.where(resample, self._sample_command(k_cmd, info["curriculum_progress"]), info["command"])
         info.update({
             "rng": rng, "step_count": step_count, "command": command, "gait_phase": phase,
             "gait_frequency_hz": f_hz, "gait_filter_hz": f_buf, "prev_action": action,
@@ -637,6 +694,15 @@ class GaphlEnv(Env):
         metrics["reward/termination"] = terminated.astype(jnp.float32) * cfg.termination_penalty * dt_factor
         metrics["terrain_level"] = info["terrain_level"].astype(jnp.float32)
         metrics["penalty_scale"] = info["penalty_scale"]
+        touchdown = (contact > 0) & (info_prev_air > 0)
+        metrics.update({
+            "probe/reward_unclipped": jnp.where(jnp.isfinite(unclipped), unclipped, 0.0),
+            "probe/ang_vel_xy_sq": raw["ang_vel_xy_l2"],
+            "probe/tracking_lin_vel": raw["tracking_lin_vel"],
+            "probe/touchdowns": jnp.sum(touchdown.astype(jnp.float32)),
+            "probe/touchdown_air_time_s": jnp.sum(jnp.where(touchdown, info_prev_air, 0.0)),
+            "probe/episode_distance_m": jnp.float32(0.0),
+        })
         stepped = State(pipeline_state=data, obs=obs, reward=reward, done=done.astype(jnp.float32),
                         metrics=metrics, info=info)
         # ---- auto-reset with the curriculum
@@ -649,7 +715,10 @@ class GaphlEnv(Env):
                 level, distance, mean_speed, k_level, cfg.episode_length_s))
         fresh = self._new_episode(k_reset, info["terrain_type"], level, T.Terrain(info["box_pos"], info["box_half_size"]),
                                   info["command"], info["command_fixed"], yaw_rad=info["spawn_yaw_rad"],
-                                  carry={"episode_distance_m": distance, "penalty_scale": info["penalty_scale"]})
+                                  carry={"episode_distance_m": distance, "penalty_scale": info["penalty_scale"],
+                                         "curriculum_progress": info["curriculum_progress"]})
+        metrics = {**metrics, "probe/episode_distance_m": distance}
+        stepped = stepped.replace(metrics=metrics)
         fresh = fresh.replace(reward=reward, done=stepped.done, metrics=metrics,
                               info={**fresh.info, "truncation": truncation})
         return jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), fresh, stepped)

@@ -82,7 +82,12 @@ class Scenario:
     """Start positions are drawn uniformly within +/- this along the direction of travel (and laterally)."""
 
 
-# The paper's four cells plus the issue's extra rows.
+# Walking on flat ground, judged like the climbing cells (80 % of the commanded distance in 12 s).
+FLAT_SCENARIOS: tuple[Scenario, ...] = (
+    Scenario("flat_forward_0.5", "flat", command_vx_m_s=0.5, distance_m=4.8),
+    Scenario("flat_forward_1.0", "flat", command_vx_m_s=1.0, distance_m=9.6),
+)
+# The paper's four cells, then cells beyond the paper (a wider gap, sideways stairs).
 PAPER_SCENARIOS: tuple[Scenario, ...] = (
     Scenario("stairs15_backward_0.5", "stairs", step_height_m=0.15, command_vx_m_s=-0.5),
     Scenario("stairs20_forward_0.5", "stairs", step_height_m=0.20, command_vx_m_s=0.5),

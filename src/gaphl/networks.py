@@ -26,6 +26,7 @@ from collections.abc import Mapping, Sequence
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 # Observation keys each network reads (architecture.md "Environment observations").
 TEACHER_KEYS = ("o_pro", "o_pri", "height_gt")
@@ -56,6 +57,9 @@ class NetworkConfig:
     """Action size (31 joint targets + gait frequency)."""
     init_noise_std: float = 1.0
     """Initial action std (log_std = log(init_noise_std))."""
+    init_noise_std_upper_body: float = 0.0
+    """Initial std of the waist, head and arm targets (robot.constants.UPPER_BODY_JOINT_IDS); 0: init_noise_std.
+    The upper body carries no task, and its noise shakes the base (results/train/walk.md)."""
     head_output_init_scale: float = 0.01
     """Std multiplier of the policy head's output layer at init (CleanRL / Brax practice: initial actions ~ 0,
     i.e. the default pose, and the first Adam steps of the encoders barely move the action; 1.0 = LeCun)."""
@@ -120,8 +124,18 @@ def init_params(cfg: NetworkConfig, obs: Mapping[str, jax.Array], key: jax.Array
         },
         "head": m["head"].init(k[4], jnp.concatenate([z, one["o_pro"]])),
         "critic": m["critic"].init(k[5], jnp.concatenate([one[n] for n in CRITIC_KEYS])),
-        "log_std": jnp.full((cfg.action_dim,), jnp.log(cfg.init_noise_std), jnp.float32),
+        "log_std": initial_log_std(cfg),
     }
+
+
+def initial_log_std(cfg: NetworkConfig) -> jax.Array:
+    """(action_dim,) log std at init: init_noise_std, upper-body joints init_noise_std_upper_body if > 0."""
+    from gaphl.robot import constants as rc
+
+    std = np.full((cfg.action_dim,), cfg.init_noise_std, np.float32)
+    if cfg.init_noise_std_upper_body > 0:
+        std[list(rc.UPPER_BODY_JOINT_IDS)] = cfg.init_noise_std_upper_body
+    return jnp.log(jnp.asarray(std))
 
 
 def teacher_latent(cfg: NetworkConfig, params: Mapping, obs: Mapping[str, jax.Array]) -> jax.Array:

@@ -116,6 +116,24 @@ class PPOConfig:
     """Penalty curriculum: factor on the negative reward terms at iteration 0 (rewards.penalty_curriculum_scale)."""
     penalty_ramp_iterations: int = 2000
     """Iterations over which that factor rises linearly to 1 (0: the paper's weights from the start)."""
+    curriculum: str = "iterations"
+    """How the penalty factor (and the env's command curriculum) advance: "iterations" (linear over
+    ``penalty_ramp_iterations``, the env's command ranges full from the start) or "performance": a progress
+    p in [0, 1] rises by ``curriculum_step`` on every iteration whose rollout tracked well and survived
+    (``curriculum_min_tracking``, ``curriculum_min_survival``); the penalty factor is
+    ``start + (1 - start) p`` and the env widens its command ranges with p (``info["curriculum_progress"]``)."""
+    curriculum_step: float = 0.005
+    """performance curriculum: progress added per qualifying iteration (0.005: at least 200 iterations)."""
+    curriculum_min_tracking: float = 0.6
+    """performance curriculum: mean raw tracking_lin_vel (exp(-4 |dv|^2) in [0, 1]) over the rollout."""
+    curriculum_min_survival: float = 0.97
+    """performance curriculum: 1 - terminations per env over the rollout (0.97 at 24 steps ~ episodes of 16 s)."""
+    gate_mode: str = "iterations"
+    """`sts` switch gate: "iterations" (opens at ``gate_start_iteration``, the paper) or "performance" (opens at
+    the first iteration >= ``gate_start_iteration`` with curriculum progress 1 and the teacher's mean terrain
+    level >= ``gate_min_terrain_level``; then ramps over ``gate_ramp_iterations``)."""
+    gate_min_terrain_level: float = 3.0
+    """performance gate: teacher terrain level needed to open the gate."""
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -125,6 +143,10 @@ class PPOConfig:
                 f"unroll_length * num_envs = {self.unroll_length * self.num_envs} is not divisible by "
                 f"num_minibatches = {self.num_minibatches}"
             )
+        if self.curriculum not in ("iterations", "performance"):
+            raise ValueError(f"PPOConfig.curriculum={self.curriculum!r}; choose 'iterations' or 'performance'")
+        if self.gate_mode not in ("iterations", "performance"):
+            raise ValueError(f"PPOConfig.gate_mode={self.gate_mode!r}; choose 'iterations' or 'performance'")
         if not 0.0 <= self.max_student_ratio <= 1.0:
             raise ValueError(f"student ratio must lie in [0, 1], got {self.max_student_ratio}")
 
@@ -141,18 +163,19 @@ class PPOConfig:
 # ----------------------------------------------------------------------------------------------
 # Switch gate
 # ----------------------------------------------------------------------------------------------
-def student_ratio(iteration, cfg: PPOConfig) -> jax.Array:
+def student_ratio(iteration, cfg: PPOConfig, gate_start=None) -> jax.Array:
     """Student share lambda_k at ``iteration`` (scalar; works on Python ints and traced int32).
 
     `sts`/`sts_nogait`: 0 for k < gate_start, then ``max * clip((k - start) / ramp, 0, 1)``
-    (a step to max at k = start when ramp = 0). `cts`: constant. `baseline`: 1.
+    (a step to max at k = start when ramp = 0). `cts`: constant. `baseline`: 1. ``gate_start`` (traced int)
+    replaces ``cfg.gate_start_iteration`` (the performance gate's opening iteration).
     """
     k = jnp.asarray(iteration, jnp.float32)
     if cfg.method == "cts":
         return jnp.float32(cfg.cts_student_ratio)
     if cfg.method == "baseline":
         return jnp.float32(1.0)
-    start = jnp.float32(cfg.gate_start_iteration)
+    start = jnp.asarray(cfg.gate_start_iteration if gate_start is None else gate_start, jnp.float32)
     if cfg.gate_ramp_iterations > 0:
         frac = jnp.clip((k - start) / cfg.gate_ramp_iterations, 0.0, 1.0)
     else:
@@ -170,15 +193,42 @@ def num_teacher_only_envs(cfg: PPOConfig) -> int:
     return cfg.num_envs - int(round(cfg.max_student_ratio * cfg.num_envs))
 
 
-def student_mask(iteration, cfg: PPOConfig) -> jax.Array:
+def student_mask(iteration, cfg: PPOConfig, gate_start=None) -> jax.Array:
     """Per-env bool (N,): ``env_index >= N - round(lambda_k N)`` (students occupy the tail)."""
-    n_s = num_student_envs(student_ratio(iteration, cfg), cfg.num_envs)
+    n_s = num_student_envs(student_ratio(iteration, cfg, gate_start), cfg.num_envs)
     return jnp.arange(cfg.num_envs) >= cfg.num_envs - n_s
 
 
 # ----------------------------------------------------------------------------------------------
 # Pure math
 # ----------------------------------------------------------------------------------------------
+GATE_CLOSED = 2 ** 30
+"""``TrainingState.gate_open_iteration`` before the performance gate has opened."""
+
+
+def curriculum_update(progress, tracking, survival, cfg: PPOConfig) -> jax.Array:
+    """Next curriculum progress: ``min(1, p + step)`` if the rollout's mean raw tracking >= min_tracking and its
+    survival >= min_survival, else p (progress never falls back). Scalars; jit-safe."""
+    ok = (tracking >= cfg.curriculum_min_tracking) & (survival >= cfg.curriculum_min_survival)
+    return jnp.where(ok, jnp.minimum(1.0, progress + cfg.curriculum_step), progress).astype(jnp.float32)
+
+
+def curriculum_penalty_scale(iteration, progress, cfg: PPOConfig) -> jax.Array:
+    """The penalty factor of this iteration under ``cfg.curriculum``."""
+    if cfg.curriculum == "performance":
+        return jnp.float32(cfg.penalty_scale_start) + (1.0 - jnp.float32(cfg.penalty_scale_start)) * progress
+    return rewards.penalty_curriculum_scale(iteration, cfg.penalty_scale_start, cfg.penalty_ramp_iterations)
+
+
+def gate_update(gate_open_iteration, iteration, progress, teacher_level, cfg: PPOConfig) -> jax.Array:
+    """Performance gate: the iteration at which the gate opened (``GATE_CLOSED`` while shut). It opens at the
+    next iteration once progress is 1, the teacher's terrain level >= gate_min_terrain_level and
+    iteration >= gate_start_iteration; an open gate stays open."""
+    ready = ((progress >= 1.0) & (teacher_level >= cfg.gate_min_terrain_level)
+             & (iteration >= cfg.gate_start_iteration))
+    return jnp.where((gate_open_iteration >= GATE_CLOSED) & ready, iteration + 1, gate_open_iteration).astype(jnp.int32)
+
+
 def gae(rewards, values, bootstrap_value, termination, truncation, discount: float, gae_lambda: float):
     """GAE from Brax's ``compute_gae``. Inputs [T, B] (bootstrap [B]); returns (value targets vs, advantages).
 
@@ -268,6 +318,8 @@ class TrainingState:
     env_state: Any  # the env's State (incl. curriculum levels)
     episode_return: jax.Array  # (N,) running undiscounted return of the current episode
     episode_length: jax.Array  # (N,) steps in the current episode
+    curriculum_progress: jax.Array  # float32 () performance curriculum progress in [0, 1]
+    gate_open_iteration: jax.Array  # int32 () iteration the performance gate opened (GATE_CLOSED: shut)
 
 
 @flax.struct.dataclass
@@ -352,6 +404,8 @@ def init_training_state(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig, ke
         env_state=env_state,
         episode_return=jnp.zeros((cfg.num_envs,), jnp.float32),
         episode_length=jnp.zeros((cfg.num_envs,), jnp.float32),
+        curriculum_progress=jnp.float32(0.0 if cfg.curriculum == "performance" else 1.0),
+        gate_open_iteration=jnp.int32(GATE_CLOSED),
     )
 
 
@@ -453,6 +507,7 @@ def make_train_iteration(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
     n_envs, T = cfg.num_envs, cfg.unroll_length
     batch_size = T * n_envs
     mb_size = batch_size // cfg.num_minibatches
+    terrain_names = getattr(env, "terrain_type_names", None)
 
     def rollout(state: TrainingState, is_student, key):
         params, normalizer = state.params, state.normalizer
@@ -471,8 +526,11 @@ def make_train_iteration(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
             done = nstate.done.astype(jnp.float32)
             ep_ret = ep_ret + nstate.reward
             ep_len = ep_len + 1.0
-            step_metrics = {k_: v_ for k_, v_ in nstate.metrics.items() if k_.startswith("reward/")}
-            episode = {"done": done, "return": ep_ret, "length": ep_len}
+            step_metrics = {k_: v_ for k_, v_ in nstate.metrics.items()
+                            if k_.startswith("reward/") or (k_.startswith("probe/") and k_ != "probe/episode_distance_m")}
+            episode = {"done": done, "return": ep_ret, "length": ep_len,
+                       "terminated": done * (1.0 - truncation),
+                       "distance": nstate.metrics.get("probe/episode_distance_m", jnp.zeros_like(done))}
             ep_ret = ep_ret * (1.0 - done)
             ep_len = ep_len * (1.0 - done)
             tr = Rollout(
@@ -519,13 +577,16 @@ def make_train_iteration(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
 
     def train_iteration(state: TrainingState):
         key, k_roll, k_epochs = jax.random.split(state.key, 3)
-        ratio = student_ratio(state.iteration, cfg)
-        is_student = student_mask(state.iteration, cfg)
-        penalty_scale = rewards.penalty_curriculum_scale(state.iteration, cfg.penalty_scale_start,
-                                                         cfg.penalty_ramp_iterations)
-        if "penalty_scale" in state.env_state.info:
-            info = {**state.env_state.info, "penalty_scale": jnp.full((n_envs,), penalty_scale, jnp.float32)}
-            state = state.replace(env_state=state.env_state.replace(info=info))
+        gate_start = state.gate_open_iteration if cfg.gate_mode == "performance" else None
+        ratio = student_ratio(state.iteration, cfg, gate_start)
+        is_student = student_mask(state.iteration, cfg, gate_start)
+        penalty_scale = curriculum_penalty_scale(state.iteration, state.curriculum_progress, cfg)
+        info = dict(state.env_state.info)
+        if "penalty_scale" in info:
+            info["penalty_scale"] = jnp.full((n_envs,), penalty_scale, jnp.float32)
+        if "curriculum_progress" in info:
+            info["curriculum_progress"] = jnp.full((n_envs,), state.curriculum_progress, jnp.float32)
+        state = state.replace(env_state=state.env_state.replace(info=info))
         env_state, ep_ret, ep_len, data, bootstrap, step_metrics, episode = rollout(state, is_student, k_roll)
 
         targets, advantages = gae(data.reward, data.value, bootstrap, data.termination, data.truncation,
@@ -574,11 +635,38 @@ def make_train_iteration(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
         metrics["episode_return"] = _masked_mean(episode["return"], done)
         metrics["episode_length"] = _masked_mean(episode["length"], done)
         metrics["episodes_done"] = jnp.sum(episode["done"])
+        # walking probes (results/train/walk.md): per second of sim where the env reports ctrl_dt
+        dist = episode["distance"]
+        metrics["probe/episode_distance_m"] = _masked_mean(dist, done)
+        metrics["probe/walked_4m_share"] = _masked_mean((dist > 4.0).astype(jnp.float32), done)
+        if "probe/touchdowns" in step_metrics:
+            n_td = jnp.sum(step_metrics["probe/touchdowns"])
+            metrics["probe/air_time_s"] = jnp.where(
+                n_td > 0, jnp.sum(step_metrics["probe/touchdown_air_time_s"]) / jnp.maximum(n_td, 1.0), jnp.nan)
+        survival = 1.0 - jnp.sum(episode["terminated"]) / n_envs
+        metrics["probe/survival"] = survival
+        teacher_level = metrics.get("terrain_level/teacher", jnp.float32(0.0))
+        if terrain_names is not None and "terrain_type" in env_state.info and "terrain_level" in env_state.metrics:
+            ttype = env_state.info["terrain_type"]
+            level = env_state.metrics["terrain_level"].astype(jnp.float32)
+            for i, name in enumerate(terrain_names):
+                metrics[f"terrain_level/{name}"] = _masked_mean(level, (ttype == i) & ~is_student)
+        tracking = jnp.mean(step_metrics["probe/tracking_lin_vel"]) if "probe/tracking_lin_vel" in step_metrics \
+            else jnp.float32(0.0)
+        progress = state.curriculum_progress
+        if cfg.curriculum == "performance":
+            progress = curriculum_update(progress, tracking, survival, cfg)
+        gate_open = state.gate_open_iteration
+        if cfg.gate_mode == "performance":
+            gate_open = gate_update(gate_open, state.iteration, progress, jnp.nan_to_num(teacher_level), cfg)
+        metrics["curriculum_progress"] = progress
+        metrics["gate_open_iteration"] = jnp.where(gate_open >= GATE_CLOSED, -1, gate_open).astype(jnp.float32)
 
         new_state = TrainingState(
             params=params, ppo_opt_state=ppo_os, student_opt_state=st_os, normalizer=normalizer,
             iteration=state.iteration + 1, env_steps=state.env_steps + batch_size, key=key,
             env_state=env_state, episode_return=ep_ret, episode_length=ep_len,
+            curriculum_progress=progress, gate_open_iteration=gate_open,
         )
         return new_state, metrics
 

@@ -81,6 +81,9 @@ class RewardInputs:
     undesired_contact_count: jnp.ndarray  # () bodies other than feet touching terrain
     hold_dist_sq_m2: jnp.ndarray  # (2,) squared distance foot -> tread centre
     sole_unevenness_m: jnp.ndarray  # (2,) r_D per foot
+    foot_near_edge: jnp.ndarray  # (2,) 1.0 if a terrain edge lies within the hold search range of the foot
+    foot_height_m: jnp.ndarray  # (2,) sole height above the terrain under it, m
+    gait_phase: jnp.ndarray  # () global gait phase phi in [0, 1) (left leg phi, right leg phi + 0.5)
 
 
 @dataclass(frozen=True)
@@ -95,6 +98,15 @@ class RewardParams:
     arm_swing_gain: float = 1.0
     standing_speed_threshold: float = 0.1
     feet_air_time_cap_s: float = 0.5
+    stance_fraction: float = 0.5
+    """gait.GaitConfig.stance_fraction: a leg is in swing while its phase is >= this."""
+    swing_height_m: float = 0.08
+    """feet_swing_height: peak sole clearance of the clock's swing trajectory (Playground G1: 0.08-0.12 m)."""
+    swing_height_sigma_m: float = 0.05
+    """feet_swing_height: tolerance of the swing-height tracking, exp(-sum err^2 / sigma^2)."""
+    foothold_needs_edge: bool = False
+    """feet_hold / feet_stair_flat pay only feet with a terrain edge within the hold search range (on flat
+    ground they would pay a motionless robot in full: results/train/walk.md)."""
     # index groups
     waist_ids: tuple[int, ...] = (12, 13, 14, 15, 16)
     arm_ids: tuple[int, ...] = tuple(range(17, 31))
@@ -271,14 +283,42 @@ def feet_air_time(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
     return jnp.where(moving, value, 0.0)
 
 
+def _foothold_gate(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
+    return x.foot_near_edge if p.foothold_needs_edge else jnp.ones_like(x.foot_contact)
+
+
 def feet_hold(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
-    """sum over stance feet in contact of exp(-100 |p_foot - p_ctr|^2)."""
-    return jnp.sum(x.stance * x.foot_contact * jnp.exp(-100.0 * x.hold_dist_sq_m2))
+    """sum over stance feet in contact of exp(-100 |p_foot - p_ctr|^2) (only feet near an edge when
+    ``foothold_needs_edge``)."""
+    return jnp.sum(_foothold_gate(x, p) * x.stance * x.foot_contact * jnp.exp(-100.0 * x.hold_dist_sq_m2))
 
 
 def feet_stair_flat(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
-    """sum over stance feet in contact of exp(-4 r_D)."""
-    return jnp.sum(x.stance * x.foot_contact * jnp.exp(-4.0 * x.sole_unevenness_m))
+    """sum over stance feet in contact of exp(-4 r_D) (only feet near an edge when ``foothold_needs_edge``)."""
+    return jnp.sum(_foothold_gate(x, p) * x.stance * x.foot_contact * jnp.exp(-4.0 * x.sole_unevenness_m))
+
+
+# ------------------------------------------------------------------ walking recipe (not in the paper's table)
+def swing_height_target_m(gait_phase: jnp.ndarray, standing: jnp.ndarray, p: RewardParams) -> jnp.ndarray:
+    """(2,) clock-driven sole-height targets of [left, right]: ``h * sin(pi s)`` over a leg's swing (s in [0, 1)
+    from lift-off to touch-down), 0 in stance and for stand commands."""
+    phases = jnp.stack([gait_phase, jnp.mod(gait_phase + 0.5, 1.0)])
+    s = (phases - p.stance_fraction) / (1.0 - p.stance_fraction)
+    target = jnp.where(s >= 0.0, p.swing_height_m * jnp.sin(jnp.pi * jnp.clip(s, 0.0, 1.0)), 0.0)
+    return jnp.where(standing, 0.0, target)
+
+
+def feet_swing_height(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
+    """exp(-sum_i (h_i - h_tgt,i)^2 / sigma^2): sole heights follow the gait clock's swing trajectory
+    (MuJoCo Playground's G1 ``feet_phase``); for stand commands the target is both feet down."""
+    standing = jnp.linalg.norm(x.command[:2]) <= p.standing_speed_threshold
+    err = x.foot_height_m - swing_height_target_m(x.gait_phase, standing, p)
+    return jnp.exp(-jnp.sum(jnp.square(err)) / p.swing_height_sigma_m ** 2)
+
+
+def alive(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
+    """1 per step alive (legged_gym / Playground ``alive``)."""
+    return jnp.ones_like(x.base_yaw_rate)
 
 
 # name -> (raw term, default scale = the paper's weight with the sign that makes the term do what it says)
@@ -310,9 +350,15 @@ REWARD_TERMS: dict[str, tuple[Term, float]] = {
     "feet_air_time": (feet_air_time, 0.03),
     "feet_hold": (feet_hold, 0.5),
     "feet_stair_flat": (feet_stair_flat, 0.25),
+    # not in the paper's table (scale 0 in the paper preset; gaphl.recipes sets them)
+    "feet_swing_height": (feet_swing_height, 0.0),
+    "alive": (alive, 0.0),
 }
 
-CLOCK_TERMS = ("contact_swing_track", "natural_swing_arm")
+PAPER_TERMS: tuple[str, ...] = tuple(n for n in REWARD_TERMS if n not in ("feet_swing_height", "alive"))
+"""The 27 terms of the paper's reward table."""
+
+CLOCK_TERMS = ("contact_swing_track", "natural_swing_arm", "feet_swing_height")
 """Terms that need the gait clock; zeroed when ``gait_clock_enabled`` is False (STS w/o gait)."""
 
 

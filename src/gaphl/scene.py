@@ -47,7 +47,8 @@ def slot_geom_name(i: int) -> str:
 
 
 def build_scene_xml(robot_xml: str, num_slots: int = DEFAULT_NUM_SLOTS, floor_collides: bool = True,
-                    max_contact_points: int | None = None, max_geom_pairs: int | None = None) -> str:
+                    max_contact_points: int | None = None, max_geom_pairs: int | None = None,
+                    floor_z_m: float = T.PIT_FLOOR_Z_M) -> str:
     """Robot MJCF text -> scene MJCF text with the pit-floor plane, ``num_slots`` terrain slots and a light.
 
     Args:
@@ -57,6 +58,8 @@ def build_scene_xml(robot_xml: str, num_slots: int = DEFAULT_NUM_SLOTS, floor_co
         into a gap falls through; the env terminates on base height anyway). Benchmarked in
         results/bench/physics.md.
       max_contact_points / max_geom_pairs: MJX culling options written as ``<custom><numeric>`` (None: off).
+      floor_z_m: height of the floor plane; 0 with ``num_slots=0`` is the plane-only model of flat-ground
+        training (``EnvConfig.plane_only``: the robot's only collision partner is the plane).
     """
     if num_slots < 0:
         raise ValueError(f"num_slots must be >= 0, got {num_slots}")
@@ -78,7 +81,7 @@ def build_scene_xml(robot_xml: str, num_slots: int = DEFAULT_NUM_SLOTS, floor_co
                "conaffinity": str(C.TERRAIN_CONAFFINITY)}
     new = [ET.Element("light", name="sun", pos="0 0 6", dir="0 0 -1", directional="true")]
     floor = ET.Element("geom", name=FLOOR_GEOM_NAME, type="plane", size="0 0 0.05",
-                       pos=f"0 0 {T.PIT_FLOOR_Z_M:g}", material=TERRAIN_MATERIAL, **collide)
+                       pos=f"0 0 {floor_z_m:g}", material=TERRAIN_MATERIAL, **collide)
     if not floor_collides:
         floor.set("contype", "0")
         floor.set("conaffinity", "0")
@@ -112,13 +115,13 @@ def check_scene_layout(mj_model: mujoco.MjModel, num_slots: int) -> None:
 
 def load_scene(num_slots: int = DEFAULT_NUM_SLOTS, robot_xml: str | None = None, floor_collides: bool = True,
                max_contact_points: int | None = None, max_geom_pairs: int | None = None,
-               ) -> tuple[mujoco.MjModel, mjx.Model]:
+               floor_z_m: float = T.PIT_FLOOR_Z_M) -> tuple[mujoco.MjModel, mjx.Model]:
     """Compiles the scene (the committed Oli model unless ``robot_xml`` is given) for MuJoCo and MJX."""
     if robot_xml is None:
         from gaphl.robot import robot_xml as _robot_xml
 
         robot_xml = _robot_xml()
-    xml = build_scene_xml(robot_xml, num_slots, floor_collides, max_contact_points, max_geom_pairs)
+    xml = build_scene_xml(robot_xml, num_slots, floor_collides, max_contact_points, max_geom_pairs, floor_z_m)
     mj_model = mujoco.MjModel.from_xml_string(xml)
     check_scene_layout(mj_model, num_slots)
     return mj_model, mjx.put_model(mj_model)

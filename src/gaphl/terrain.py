@@ -363,6 +363,14 @@ def eval_stairs_sideways(step_height_m: float, num_steps: int, tread_m: float = 
     return eval_stairs(step_height_m, num_steps, tread_m, direction=side)
 
 
+def eval_flat(length_m: float = 20.0, direction: str = "forward") -> Terrain:
+    """Flat ground at z = 0: a ``length_m`` course from behind the spawn point, apron around it (the walking
+    scenarios of stage 04). Returns a Terrain of (MAX_BOXES, 3) arrays."""
+    if length_m <= 0:
+        raise ValueError(f"eval_flat needs length_m > 0, got {length_m}")
+    return _course_along([(-EVAL_RUNUP_M - 1.0, length_m, 0.0)], direction)
+
+
 def eval_gap(width_m: float, direction: str = "forward") -> Terrain:
     """A single gap of ``width_m`` across a 4 m wide course, its near edge ``EVAL_RUNUP_M`` ahead.
 

@@ -248,8 +248,10 @@ def default_deploy_config(
     fp16_tolerance_abs: float = FP16_TOLERANCE_ABS,
     gait_action_enabled: bool = True,
     gait_clock_observed: bool = True,
+    pd_gains: str = "stiff",
 ):
-    """DeployConfig from the robot constants, gaphl.camera and gaphl.gait defaults (or the given configs)."""
+    """DeployConfig from the robot constants, gaphl.camera and gaphl.gait defaults (or the given configs);
+    ``pd_gains`` names the gain table the policy was trained with (EnvConfig.pd_gains)."""
     from gaphl import camera, grid
     from gaphl.deploy.bundle import O_PRO_SEGMENTS, DeployConfig
     from gaphl.gait import GaitConfig
@@ -266,8 +268,8 @@ def default_deploy_config(
     return DeployConfig(
         joint_names=tuple(C.JOINT_NAMES),
         default_pose_rad=tup(C.DEFAULT_POSE_RAD),
-        kp_nm_per_rad=tup(C.KP_NM_PER_RAD),
-        kd_nm_s_per_rad=tup(C.KD_NM_S_PER_RAD),
+        kp_nm_per_rad=tup(C.pd_gains(pd_gains)[0]),
+        kd_nm_s_per_rad=tup(C.pd_gains(pd_gains)[1]),
         torque_limit_nm=tup(C.TORQUE_LIMIT_NM),
         action_scale_rad=tup(scale),
         ctrl_dt_s=float(C.CTRL_DT_S),

@@ -142,6 +142,36 @@ for _arr in (DEFAULT_POSE_RAD, KP_NM_PER_RAD, KD_NM_S_PER_RAD, TORQUE_LIMIT_NM, 
              ARMATURE_KG_M2, DAMPING_NM_S_PER_RAD, JOINT_RANGE_RAD):
     _arr.setflags(write=False)
 
+# PD gain tables (nm/rad, nm s/rad per joint in JOINT_NAMES order), selected by ``EnvConfig.pd_gains``.
+# "stiff": the table's kp/kd above (stands with zero action for 5 s: tests/test_robot.py). "soft": G1-like leg
+# gains scaled to this robot's 55 kg (references: Playground g1 feetonly MJCF, IsaacLab unitree.py G1, unitree_rl_gym
+# g1_config.py: hip 100-150, knee 150-200, ankle 20-40 nm/rad), upper body unchanged. Why soft: with the initial
+# action noise (std x action scale 0.25 rad) a knee kp of 1000 asks 250 N m per sigma of a 200 N m motor, so a
+# fresh policy vibrates and pays ~9/s of motion penalties (results/train/walk.md). Every gain keeps the explicit
+# PD stable on its lightest link: kd * dt / armature < 2 at dt = 5 ms (tests/test_recipes.py checks it).
+SOFT_LEG_GAINS: dict[str, tuple[float, float]] = {
+    "hip_pitch": (150.0, 4.0), "hip_roll": (150.0, 4.0), "hip_yaw": (100.0, 3.0),
+    "knee": (200.0, 6.0), "ankle_pitch": (40.0, 2.0), "ankle_roll": (20.0, 1.0),
+}
+
+
+def pd_gains(name: str) -> tuple[np.ndarray, np.ndarray]:
+    """(kp (31,), kd (31,)) of the gain table ``name`` ("stiff" | "soft")."""
+    if name == "stiff":
+        return KP_NM_PER_RAD, KD_NM_S_PER_RAD
+    if name == "soft":
+        kp, kd = KP_NM_PER_RAD.copy(), KD_NM_S_PER_RAD.copy()
+        for i, n in enumerate(JOINT_NAMES):
+            if joint_kind(n) in SOFT_LEG_GAINS:
+                kp[i], kd[i] = SOFT_LEG_GAINS[joint_kind(n)]
+        kp.setflags(write=False)
+        kd.setflags(write=False)
+        return kp, kd
+    raise ValueError(f"unknown PD gain table {name!r}; choose 'stiff' or 'soft'")
+
+
+PD_GAIN_TABLES = ("stiff", "soft")
+
 # Mirror maps: joint i of the mirrored robot is MIRROR_SIGN[i] * q[MIRROR_PERMUTATION[i]] of the original.
 MIRROR_PERMUTATION: tuple[int, ...] = tuple(JOINT_NAMES.index(_mirror_name(n)) for n in JOINT_NAMES)
 MIRROR_SIGN: tuple[int, ...] = tuple(joint_mirror_sign(n) for n in JOINT_NAMES)

@@ -1,0 +1,116 @@
+"""Walking recipe: new reward terms, schedules, gains and presets, by hand-computed values."""
+
+import dataclasses
+import json
+import math
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gaphl import ppo, recipes, rewards as R
+from gaphl.robot import constants as rc
+from tests.test_rewards import PARAMS, make
+
+
+def _params(**kw):
+    return dataclasses.replace(PARAMS, **kw)
+
+
+def test_swing_height_target_follows_the_clock():
+    p = _params(swing_height_m=0.1, stance_fraction=0.5)
+    # phase 0.75: left leg mid-swing (s = 0.5 -> h), right leg (phase 0.25) in stance
+    np.testing.assert_allclose(R.swing_height_target_m(jnp.float32(0.75), jnp.bool_(False), p), [0.1, 0.0], atol=1e-6)
+    # phase 0.625: left at s = 0.25 -> h sin(pi/4)
+    np.testing.assert_allclose(R.swing_height_target_m(jnp.float32(0.625), jnp.bool_(False), p),
+                               [0.1 * math.sin(math.pi / 4), 0.0], atol=1e-6)
+    np.testing.assert_allclose(R.swing_height_target_m(jnp.float32(0.75), jnp.bool_(True), p), [0.0, 0.0])
+
+
+def test_feet_swing_height_reward():
+    p = _params(swing_height_m=0.1, swing_height_sigma_m=0.05)
+    fn = R.REWARD_TERMS["feet_swing_height"][0]
+    walking = dict(command=[0.5, 0.0, 0.0], gait_phase=0.75)
+    assert float(fn(make(foot_height_m=[0.1, 0.0], **walking), p)) == pytest.approx(1.0)
+    # both feet down mid-swing: err 0.1 on the left -> exp(-0.01 / 0.0025)
+    assert float(fn(make(foot_height_m=[0.0, 0.0], **walking), p)) == pytest.approx(math.exp(-4.0), rel=1e-5)
+    # stand command: target both feet down
+    assert float(fn(make(foot_height_m=[0.0, 0.0], gait_phase=0.75), p)) == pytest.approx(1.0)
+
+
+def test_alive_and_paper_terms():
+    assert float(R.REWARD_TERMS["alive"][0](make(), PARAMS)) == 1.0
+    assert len(R.PAPER_TERMS) == 27 and set(R.REWARD_TERMS) - set(R.PAPER_TERMS) == {"feet_swing_height", "alive"}
+    assert R.default_scales()["feet_swing_height"] == 0.0 and R.default_scales()["alive"] == 0.0
+
+
+def test_foothold_terms_gated_by_edges():
+    x = make(stance=[1.0, 1.0], foot_contact=[1.0, 1.0], hold_dist_sq_m2=[0.0, 0.0], sole_unevenness_m=[0.0, 0.0],
+             foot_near_edge=[1.0, 0.0])
+    assert float(R.feet_hold(x, PARAMS)) == pytest.approx(2.0)  # paper: every stance foot
+    gated = _params(foothold_needs_edge=True)
+    assert float(R.feet_hold(x, gated)) == pytest.approx(1.0)  # only the foot near an edge
+    assert float(R.feet_stair_flat(x, gated)) == pytest.approx(1.0)
+
+
+def test_curriculum_update_and_penalty_scale():
+    cfg = ppo.PPOConfig(curriculum="performance", curriculum_step=0.25, curriculum_min_tracking=0.6,
+                        curriculum_min_survival=0.9, penalty_scale_start=0.2)
+    assert float(ppo.curriculum_update(0.5, 0.7, 0.95, cfg)) == 0.75
+    assert float(ppo.curriculum_update(0.5, 0.5, 0.95, cfg)) == 0.5  # tracking too low: hold
+    assert float(ppo.curriculum_update(0.5, 0.7, 0.8, cfg)) == 0.5  # falling too often: hold
+    assert float(ppo.curriculum_update(0.9, 0.7, 0.95, cfg)) == 1.0  # capped
+    assert float(ppo.curriculum_penalty_scale(0, 0.5, cfg)) == pytest.approx(0.2 + 0.8 * 0.5)
+    it_cfg = ppo.PPOConfig(penalty_scale_start=0.1, penalty_ramp_iterations=100)
+    assert float(ppo.curriculum_penalty_scale(50, 0.0, it_cfg)) == pytest.approx(0.55)
+
+
+def test_performance_gate_opens_once_and_ramps():
+    cfg = ppo.PPOConfig(gate_mode="performance", gate_start_iteration=10, gate_ramp_iterations=4,
+                        gate_min_terrain_level=3.0, student_ratio_max=0.5, num_envs=8)
+    closed = ppo.GATE_CLOSED
+    assert int(ppo.gate_update(closed, 20, 1.0, 2.9, cfg)) == closed  # level too low
+    assert int(ppo.gate_update(closed, 5, 1.0, 4.0, cfg)) == closed  # before the minimum iteration
+    assert int(ppo.gate_update(closed, 20, 0.9, 4.0, cfg)) == closed  # curriculum not done
+    assert int(ppo.gate_update(closed, 20, 1.0, 4.0, cfg)) == 21
+    assert int(ppo.gate_update(21, 30, 1.0, 0.0, cfg)) == 21  # stays open
+    assert float(ppo.student_ratio(23, cfg, gate_start=21)) == pytest.approx(0.25)
+    assert float(ppo.student_ratio(23, cfg, gate_start=closed)) == 0.0
+
+
+def test_soft_gains_are_stable_explicit_pd():
+    kp, kd = rc.pd_gains("soft")
+    legs = list(rc.LEG_JOINT_IDS)
+    assert kp[rc.JOINT_NAMES.index("left_knee")] == 200.0 and kp[rc.JOINT_NAMES.index("right_ankle_pitch")] == 40.0
+    np.testing.assert_array_equal(kp[list(rc.UPPER_BODY_JOINT_IDS)], rc.KP_NM_PER_RAD[list(rc.UPPER_BODY_JOINT_IDS)])
+    assert np.all(kp[legs] <= rc.KP_NM_PER_RAD[legs])
+    # kd dt / I < 2 with I the joint's armature alone (the lightest possible link)
+    for name in ("soft", "stiff"):
+        _, kd_ = rc.pd_gains(name)
+        assert np.all(kd_ * rc.PHYSICS_DT_S / rc.ARMATURE_KG_M2 < 2.0), name
+    with pytest.raises(ValueError, match="unknown PD gain table"):
+        rc.pd_gains("medium")
+
+
+def test_recipes_presets_and_flag_conflicts():
+    paper, flat, terrain = (recipes.get(n) for n in ("paper", "walk_flat", "walk_terrain"))
+    assert paper.env.only_positive_rewards and paper.env.pd_gains == "stiff"
+    assert paper.env.reward_scales == R.default_scales()
+    assert not flat.env.only_positive_rewards and flat.env.plane_only and flat.env.terrain_types == ("flat",)
+    stairs = sum(t.startswith("pyramid_stairs") for t in terrain.env.terrain_types) / len(terrain.env.terrain_types)
+    assert stairs >= 0.4 and terrain.env.initial_level_max == 2 and not terrain.env.plane_only
+    cfg = recipes.apply(flat, "ppo", ppo.PPOConfig(), ppo.PPOConfig())
+    assert cfg.curriculum == "performance" and cfg.gate_mode == "performance"
+    with pytest.raises(ValueError, match="contradicts recipe 'walk_flat'"):
+        recipes.apply(flat, "ppo", ppo.PPOConfig(curriculum="iterations", penalty_scale_start=0.5), ppo.PPOConfig())
+    with pytest.raises(ValueError, match="unknown recipe"):
+        recipes.get("run_fast")
+
+
+def test_env_config_round_trips_through_json():
+    for name in recipes.RECIPES:
+        cfg = recipes.get(name).env
+        back = recipes.env_config_from_dict(json.loads(json.dumps(recipes.env_config_to_dict(cfg))))
+        assert back == cfg, name
+    with pytest.raises(ValueError, match="unknown keys"):
+        recipes.env_config_from_dict({"warp_speed": 9})
