@@ -53,6 +53,9 @@ class Args:
     """add a row for K = num_slots (main-table floor setting) with max_contact_points culling"""
     max_contact_points: int = 16
     """culling value used by the max_contact_points variant row"""
+    row_cuts: bool = True
+    """the row-cut table at --slot-sweep-envs envs: each EnvConfig setting that removes constraint rows, on its
+    own and together, on slots (K = num_slots) and on the plane-only flat model"""
     control_steps: int = 10
     """control steps per timed call"""
     repeats: int = 3
@@ -81,9 +84,25 @@ def _device_name() -> str:
     return f"{dev.platform.upper()}: {dev.device_kind}"
 
 
+UNLIMITED_UPPER = tuple(C.JOINT_NAMES[i] for i in C.HEAD_JOINT_IDS + C.ARM_JOINT_IDS)
+ROW_CUTS = (  # label, scene kwargs (EnvConfig: leg_contact_condim, hard_joint_limits, ls_iterations, plane_only)
+    ("default", {}),
+    ("leg_contact_condim=1", {"leg_condim": 1}),
+    ("hard_joint_limits=legs_waist", {"unlimited_joints": UNLIMITED_UPPER}),
+    ("ls_iterations=5", {"ls_iterations": 5}),
+    ("condim 1 + legs_waist", {"leg_condim": 1, "unlimited_joints": UNLIMITED_UPPER}),
+    ("condim 1 + legs_waist + ls 5", {"leg_condim": 1, "unlimited_joints": UNLIMITED_UPPER, "ls_iterations": 5}),
+)
+
+
 def measure(num_envs: int, num_slots: int, args: Args, floor_collides: bool = True,
-            max_contact_points: int | None = None) -> dict:
-    mj_model, m = scene.load_scene(num_slots, floor_collides=floor_collides, max_contact_points=max_contact_points)
+            max_contact_points: int | None = None, scene_kw: dict | None = None, plane_only: bool = False,
+            label: str = "") -> dict:
+    scene_kw = dict(scene_kw or {})
+    if plane_only:
+        num_slots, floor_collides, scene_kw["floor_z_m"] = 0, True, 0.0
+    mj_model, m = scene.load_scene(num_slots, floor_collides=floor_collides, max_contact_points=max_contact_points,
+                                   **scene_kw)
     qadr = np.array([mj_model.jnt_qposadr[mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_JOINT, n)]
                      for n in C.JOINT_NAMES])
     vadr = np.array([mj_model.jnt_dofadr[mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_JOINT, n)]
@@ -98,7 +117,7 @@ def measure(num_envs: int, num_slots: int, args: Args, floor_collides: bool = Tr
 
     def init(ter):
         d = mjx.make_data(m)
-        ground = T.terrain_height_at(ter, jnp.zeros(2)) if num_slots > 0 else T.PIT_FLOOR_Z_M
+        ground = T.terrain_height_at(ter, jnp.zeros(2)) if num_slots > 0 else scene_kw.get("floor_z_m", T.PIT_FLOOR_Z_M)
         qpos = jnp.asarray(mj_model.qpos0).at[2].set(ground + C.STANDING_BASE_HEIGHT_M + 0.01)
         qpos = qpos.at[qadr].set(default)
         return mjx.forward(m, d.replace(qpos=qpos))
@@ -139,7 +158,7 @@ def measure(num_envs: int, num_slots: int, args: Args, floor_collides: bool = Tr
     base_z = np.asarray(d.qpos[:, 2])
     return {
         "num_envs": num_envs, "num_slots": num_slots, "floor_collides": floor_collides,
-        "max_contact_points": max_contact_points,
+        "max_contact_points": max_contact_points, "label": label + (" (plane only)" if plane_only else ""),
         "physics_steps_per_s": physics_steps / best, "control_steps_per_s": physics_steps / args.decimation / best,
         "ncon_static": int(d0._impl.contact.dist.shape[1]), "nefc": int(d0._impl.efc_J.shape[1]),
         "active_contacts": float(np.mean(np.asarray(active))), "first_call_s": compile_s,
@@ -153,6 +172,8 @@ def _row(r: dict) -> str:
         variant.append("pit floor off")
     if r["max_contact_points"] is not None:
         variant.append(f"max_contact_points={r['max_contact_points']}")
+    if r.get("label"):
+        variant.append(r["label"])
     return (f"| {r['num_envs']} | {r['num_slots']} | {', '.join(variant) or '-'} | {r['physics_steps_per_s']:,.0f} | "
             f"{r['control_steps_per_s']:,.0f} | {r['ncon_static']} | {r['nefc']} | {r['active_contacts']:.1f} | "
             f"{r['first_call_s']:.0f} |")
@@ -181,6 +202,19 @@ def main(args: Args) -> str:
             lines.append(_row(measure(args.slot_sweep_envs, args.num_slots, args, floor_collides=args.floor_collides,
                                       max_contact_points=args.max_contact_points)))
             print(lines[-1], flush=True)
+    if args.row_cuts:
+        lines += ["", f"### Row cuts ({args.slot_sweep_envs} envs; ratio = physics steps/s over the first row of its "
+                  "block)", "", HEADER.replace("| first call s (compile) |", "| first call s (compile) | ratio |")
+                  .replace("|---|---|---|---|---|---|---|---|---|", "|---|---|---|---|---|---|---|---|---|---|")]
+        print("\n".join(lines[-4:]), flush=True)
+        for plane in (False, True):
+            base = None
+            for label, kw in ROW_CUTS:
+                r = measure(args.slot_sweep_envs, args.num_slots, args, floor_collides=args.floor_collides,
+                            scene_kw=kw, plane_only=plane, label=label)
+                base = base or r["physics_steps_per_s"]
+                lines.append(_row(r) + f" {r['physics_steps_per_s'] / base:.2f} |")
+                print(lines[-1], flush=True)
     text = "\n".join(lines) + "\n"
     if args.out:
         tmp = args.out + ".tmp"

@@ -56,7 +56,8 @@ def main() -> int:
     budget = min(rs[-1]["env_steps"] for rs in runs.values())
     points = [budget * (i + 1) / a.points for i in range(a.points)]
     lines = [f"# {a.title}", ""] + ([a.note, ""] if a.note else [])
-    lines += [f"Runs: {', '.join(f'`{k}` ({len(v)} iterations, {v[-1]["env_steps"]:,} env steps)' for k, v in runs.items())}; "
+    desc = ", ".join(f"`{k}` ({len(v)} iterations, {v[-1]['env_steps']:,} env steps)" for k, v in runs.items())
+    lines += [f"Runs: {desc}; "
               f"compared up to {budget:,.0f} env steps (the shortest run).", ""]
     head = ["env steps", "run", *[p[1] for p in PROBES]]
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]

@@ -38,7 +38,9 @@ def probe_table(rows: list[dict], picks: list[int]) -> list[str]:
     out = ["Walking probes:", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for i in picks:
         r = rows[i]
-        per_s = lambda k: None if r.get(k) is None else r[k] / CTRL_DT_S
+        def per_s(k, r=r):
+            return None if r.get(k) is None else r[k] / CTRL_DT_S
+
         vals = [str(r["iteration"]), f"{r['env_steps']:,}", fmt(per_s("probe/reward_unclipped")),
                 fmt(r.get("probe/ang_vel_xy_sq")), fmt(r.get("probe/air_time_s")),
                 fmt(per_s("reward/tracking_lin_vel")), fmt(r.get("probe/episode_distance_m"), 2),

@@ -4,7 +4,8 @@ Inputs:  none (the env is built from ``gaphl.env``; ``--env-factory module:funct
 Outputs (under ``--out-dir``):
   ``policies/<method>/``        self-describing policy folder (``gaphl.checkpoint.load_policy``): student
                                 (deployable) and, except for `baseline`, teacher
-  ``curves/<method>/``          ``metrics.jsonl`` (one line per iteration) and TensorBoard logs
+  ``curves/<method>/``          ``metrics.jsonl`` (one line per iteration), TensorBoard logs and ``report.html``
+                                (a self-contained dashboard, refreshed at every log step)
   ``curves/*.png``              episode reward and terrain level (teacher / student envs) per method
   ``config.json``, ``metrics.json``
 Training checkpoints go to ``--checkpoint-dir`` (default ``<out-dir>/checkpoints``; give a persistent
@@ -29,7 +30,7 @@ import jax
 import tyro
 from tensorboardX import SummaryWriter
 
-from gaphl import checkpoint, compile_cache, networks, ppo, recipes
+from gaphl import checkpoint, compile_cache, dashboard, networks, ppo, recipes
 from gaphl.cli import to_jsonable
 
 _P = ppo.PPOConfig()
@@ -259,6 +260,7 @@ def main(args: Args) -> int:
         elif args.init_from is not None:
             state = init_from_checkpoint(Path(args.init_from) / method, state, method)
         env_cfg_dict = recipes.env_config_to_dict(method_env_config(args.recipe, method))
+        env_ctrl_dt_s = method_env_config(args.recipe, method).ctrl_dt_s
         (ckpt_dir / "recipe.json").write_text(json.dumps(to_jsonable({"recipe": args.recipe, "env": env_cfg_dict}),
                                                          indent=2))
         start_it = int(state.iteration)
@@ -290,14 +292,24 @@ def main(args: Args) -> int:
                         t_block, it_block = now, done_it
                     row["env_steps_per_s"] = sps
                     eta_min = (args.num_iterations - done_it) * steps_per_it / sps / 60 if sps == sps else float("nan")
+                    next_ckpt = min(args.num_iterations, -(-done_it // args.checkpoint_every) * args.checkpoint_every)
+                    ckpt_min = (next_ckpt - done_it) * steps_per_it / sps / 60 if sps == sps else float("nan")
                     print(f"[{method}] it {done_it}/{args.num_iterations} | {sps:,.0f} steps/s | "
                           f"ep_return {_fmt(m, 'episode_return', '.3f')} | "
                           f"level T {_fmt(m, 'terrain_level/teacher', '.2f')} "
                           f"S {_fmt(m, 'terrain_level/student', '.2f')} | lambda {_fmt(m, 'student_ratio', '.3f')} | "
-                          f"kl {_fmt(m, 'kl', '.4f')} lr {_fmt(m, 'learning_rate', '.2e')} | ETA {eta_min:.1f} min",
+                          f"kl {_fmt(m, 'kl', '.4f')} lr {_fmt(m, 'learning_rate', '.2e')} | "
+                          f"track {_fmt(m, 'probe/tracking_lin_vel', '.2f')} air {_fmt(m, 'probe/air_time_s', '.2f')} s "
+                          f"dist {_fmt(m, 'probe/episode_distance_m', '.2f')} m | "
+                          f"ETA {eta_min:.1f} min, next checkpoint {ckpt_min:.1f} min",
                           flush=True)
                 log_file.write(json.dumps(row) + "\n")
                 log_file.flush()
+                rows.append(row)
+                if "env_steps_per_s" in row:  # a log step: refresh the dashboard next to the TensorBoard logs
+                    dashboard.write_dashboard(curves_dir / method / "report.html", rows,
+                                              f"01_train_teacher_student: {method} ({args.recipe})",
+                                              eta_s=eta_min * 60, ctrl_dt_s=env_ctrl_dt_s)
                 diverged = ppo.divergence_message(m)
                 if diverged:  # before any checkpoint of this iteration: the cached ones stay good
                     good = checkpoint.latest_checkpoint(ckpt_dir)
@@ -329,6 +341,8 @@ def main(args: Args) -> int:
         # ---- outputs of this method
         rows = read_jsonl(log_path)
         runs[method] = rows
+        dashboard.write_dashboard(curves_dir / method / "report.html", rows,
+                                  f"01_train_teacher_student: {method} ({args.recipe})", ctrl_dt_s=env_ctrl_dt_s)
         (curves_dir / method).mkdir(parents=True, exist_ok=True)
         (curves_dir / method / "metrics.jsonl").write_text(log_path.read_text())
         norm = state.normalizer

@@ -8,7 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gaphl import ppo, recipes, rewards as R
+from gaphl import ppo, recipes
+from gaphl import rewards as R
 from gaphl.robot import constants as rc
 from tests.test_rewards import PARAMS, make
 

@@ -8,19 +8,31 @@ One JSON-schema channel per stream; every message of frame ``i`` carries ``seque
 | --- | --- | --- |
 | ``/depth`` | ``foxglove.RawImage`` | depth (H, W) float32 m, encoding ``32FC1``, 0 = invalid |
 | ``/height_raw`` | ``foxglove.RawImage`` | raw (augmented) height map (25, 17) float32 ``32FC1``, 0 in holes, else clipped to ``grid.HEIGHT_RANGE_M`` |
-| ``/height_mask`` | ``foxglove.RawImage`` | validity of ``/height_raw`` (25, 17), ``mono8`` 0/1 |
+| ``/height_mask`` | ``foxglove.RawImage`` | validity of ``/height_raw`` (25, 17), ``mono8`` 255 = valid, 0 = hole (format 1: 1 = valid) |
 | ``/height_gt`` | ``foxglove.RawImage`` | ground-truth height map (25, 17) float32 ``32FC1``, clipped to ``grid.HEIGHT_RANGE_M`` |
 | ``/base_pose`` | ``foxglove.PoseInFrame`` | base position (m) and orientation in the world |
 | ``/frame_info`` | ``gaphl.DepthFrameInfo`` | episode id, env id, terrain type/level, command, frame index |
+| ``/preview/height_raw`` | ``foxglove.RawImage`` | display copy of ``/height_raw`` (format 2): ``mono8``, 0 = hole, 1..255 linear over ``grid.HEIGHT_RANGE_M`` |
+| ``/preview/height_gt`` | ``foxglove.RawImage`` | display copy of ``/height_gt`` (format 2), same mapping |
 
 Images are row-major: a (25, 17) height map ``[ix, iy]`` is an image of 25 rows and 17 columns. Bytes are
 base64 of little-endian values (Foxglove's JSON convention for ``bytes``), so round trips are bit-exact.
-A metadata record ``gaphl.dataset`` holds ``num_frames`` and the collection config (camera intrinsics,
-extrinsics, noise) as JSON strings. Foxglove Studio opens the file directly (the images render as depth).
+A metadata record ``gaphl.dataset`` holds ``format_version``, ``num_frames`` and the collection config (camera
+intrinsics, extrinsics, noise) as JSON strings.
 
-``read_dataset`` loads everything into numpy arrays keyed like ``FRAME_FIELDS``; a truncated or corrupted
-file raises ``DatasetError`` naming the file and the fix. ``write_checksums`` / ``verify_checksums`` keep a
-sha256 next to the file so a stale or damaged cache entry is rejected before it is parsed.
+Foxglove: every image and pose channel uses a schema Foxglove knows (``foxglove.RawImage``,
+``foxglove.PoseInFrame``; schema encoding ``jsonschema``, message encoding ``json``), so its Image panel
+shows the images and its 3D panel the base pose of ``depth.mcap`` as is (no camera calibration or frame
+transforms are written, so the 3D panel does not project the depth image). The Image panel shows ``32FC1``
+over [0, 1] by default: depth (about 0.75 m under a standing robot) renders directly, but heights relative
+to the base (mostly below -0.5 m) render black, hence the grey-level ``/preview/*`` copies; the exact
+``32FC1`` channels stay the data. The envs of one frame share a timestamp, so a panel shows one env per
+step; ``frame_id`` (``env<k>/<stream>``) names it.
+
+``read_dataset`` loads everything into numpy arrays keyed like ``FRAME_FIELDS`` from format 1 and 2 files
+(the preview channels are skipped); a truncated or corrupted file raises ``DatasetError`` naming the file
+and the fix. ``write_checksums`` / ``verify_checksums`` keep a sha256 next to the file so a stale or damaged
+cache entry is rejected before it is parsed.
 """
 
 from __future__ import annotations
@@ -43,7 +55,9 @@ DATASET_FILE = "depth.mcap"
 SPLITS_FILE = "splits.json"
 CHECKSUMS_FILE = "checksums.json"
 METADATA_NAME = "gaphl.dataset"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+READABLE_FORMAT_VERSIONS = (1, 2)
+"""Format 1: mask stored as 0/1, no ``/preview/*`` channels. Format 2: mask 0/255, preview channels."""
 
 # field -> (dtype, per-frame shape; None = depth image shape from metadata)
 FRAME_FIELDS: dict[str, tuple[np.dtype, tuple[int, ...] | None]] = {
@@ -119,7 +133,12 @@ _IMAGE_TOPICS = {  # topic -> (field, encoding, numpy little-endian dtype)
     "/height_mask": ("height_mask", "mono8", "u1"),
     "/height_gt": ("height_gt", "32FC1", "<f4"),
 }
-TOPICS = (*_IMAGE_TOPICS, "/base_pose", "/frame_info")
+_MASK_VALID = 255  # mono8 value of a valid cell (white in Foxglove); the reader takes any nonzero as valid
+_PREVIEW_TOPICS = {  # display-only topic -> (height field, mask field that marks holes or None)
+    "/preview/height_raw": ("height_raw", "height_mask"),
+    "/preview/height_gt": ("height_gt", None),
+}
+TOPICS = (*_IMAGE_TOPICS, "/base_pose", "/frame_info", *_PREVIEW_TOPICS)
 
 
 class DatasetError(RuntimeError):
@@ -146,6 +165,23 @@ def write_json_atomic(path: str, obj) -> None:
         json.dump(obj, f, indent=2, sort_keys=True)
         f.write("\n")
     os.replace(tmp, path)
+
+
+def height_preview(height_m: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
+    """Display form of a height map (uint8, same shape): 1..255 linear over ``grid.HEIGHT_RANGE_M`` (values
+    outside clip to the ends), 0 where ``valid`` is False. Foxglove shows ``mono8`` as grey levels 0..255."""
+    lo, hi = grid.HEIGHT_RANGE_M
+    frac = (np.clip(np.asarray(height_m, np.float64), lo, hi) - lo) / (hi - lo)
+    level = (1 + np.rint(frac * 254)).astype(np.uint8)
+    return level if valid is None else np.where(valid, level, np.uint8(0))
+
+
+def _image_message(stamp: dict, frame_id: str, encoding: str, pixels: np.ndarray) -> dict:
+    """A ``foxglove.RawImage`` JSON message of a (rows, cols) array already in its little-endian dtype."""
+    data = np.ascontiguousarray(pixels)
+    return {"timestamp": stamp, "frame_id": frame_id, "width": data.shape[1], "height": data.shape[0],
+            "encoding": encoding, "step": data.shape[1] * data.itemsize,
+            "data": base64.b64encode(data.tobytes()).decode("ascii")}
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -190,8 +226,13 @@ class DepthDatasetWriter:
         pose = self._writer.register_schema("foxglove.PoseInFrame", "jsonschema",
                                             json.dumps(_POSE_IN_FRAME_SCHEMA).encode())
         info = self._writer.register_schema("gaphl.DepthFrameInfo", "jsonschema", json.dumps(_FRAME_INFO_SCHEMA).encode())
-        schema_of = {t: raw for t in _IMAGE_TOPICS} | {"/base_pose": pose, "/frame_info": info}
-        self._channels = {t: self._writer.register_channel(t, "json", schema_of[t]) for t in TOPICS}
+        schema_of = {t: raw for t in (*_IMAGE_TOPICS, *_PREVIEW_TOPICS)} | {"/base_pose": pose, "/frame_info": info}
+        lo, hi = grid.HEIGHT_RANGE_M
+        meta_of = {t: {"derived_from": "/" + field, "display_only": "true", "value_range_m": json.dumps([lo, hi]),
+                       "mapping": "mono8: 0 = no data, 1..255 linear over value_range_m"}
+                   for t, (field, _) in _PREVIEW_TOPICS.items()}
+        self._channels = {t: self._writer.register_channel(t, "json", schema_of[t], meta_of.get(t, {}))
+                          for t in TOPICS}
 
     def __enter__(self):
         return self
@@ -219,11 +260,14 @@ class DepthDatasetWriter:
                 raise ValueError(f"frame field {field} has shape {arr.shape}, expected {shape}")
             if not np.all(np.isfinite(arr)):
                 raise ValueError(f"frame {idx} field {field} has non-finite values")
-            data = np.ascontiguousarray(arr.astype(le_dtype))
-            msg = {"timestamp": stamp, "frame_id": f"env{env_id}/{topic.strip('/')}", "width": shape[1],
-                   "height": shape[0], "encoding": encoding, "step": shape[1] * data.itemsize,
-                   "data": base64.b64encode(data.tobytes()).decode("ascii")}
-            self._add(topic, t_ns, msg, idx)
+            if field == "height_mask":
+                arr = arr.astype(bool) * np.uint8(_MASK_VALID)
+            self._add(topic, t_ns, _image_message(stamp, f"env{env_id}/{topic.strip('/')}", encoding,
+                                                  arr.astype(le_dtype)), idx)
+        for topic, (field, mask_field) in _PREVIEW_TOPICS.items():
+            valid = np.asarray(frame[mask_field], bool) if mask_field else None
+            self._add(topic, t_ns, _image_message(stamp, f"env{env_id}/{field}", "mono8",
+                                                  height_preview(frame[field], valid)), idx)
         pos = np.asarray(frame["base_pos_m"], np.float32)
         q = np.asarray(frame["base_quat_wxyz"], np.float32)
         pose = {"timestamp": stamp, "frame_id": "world", "pose": {
@@ -284,10 +328,13 @@ def _decode_image(path: str, msg: dict, encoding: str, le_dtype: str) -> np.ndar
 
 
 def _decode_message(path: str, topic: str, message: Message, fr: dict) -> None:
+    if topic in _PREVIEW_TOPICS:  # display-only copies of streams read elsewhere
+        return
     payload = json.loads(message.data)
     if topic in _IMAGE_TOPICS:
         field, enc, le = _IMAGE_TOPICS[topic]
-        fr[field] = _decode_image(path, payload, enc, le)
+        image = _decode_image(path, payload, enc, le)
+        fr[field] = image != 0 if field == "height_mask" else image  # mask: 1 (format 1) or 255 (format 2)
     elif topic == "/base_pose":
         p, q = payload["pose"]["position"], payload["pose"]["orientation"]
         fr["base_pos_m"] = np.array([p["x"], p["y"], p["z"]], np.float32)
@@ -339,6 +386,9 @@ def read_dataset(path: str) -> tuple[dict[str, np.ndarray], dict]:
     meta = {"num_frames": int(meta_raw["num_frames"]), "depth_shape": tuple(json.loads(meta_raw["depth_shape"])),
             "terrain_type_names": json.loads(meta_raw["terrain_type_names"]),
             "config": json.loads(meta_raw["config"]), "format_version": int(meta_raw["format_version"])}
+    if meta["format_version"] not in READABLE_FORMAT_VERSIONS:
+        raise DatasetError(f"{path}: dataset format {meta['format_version']}, this gaphl reads "
+                           f"{list(READABLE_FORMAT_VERSIONS)}; update gaphl or {_fix_hint(path)}")
     n = meta["num_frames"]
     if sorted(frames) != list(range(n)):
         raise DatasetError(f"{path}: metadata says {n} frames but the file has frame indices "

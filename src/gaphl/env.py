@@ -110,6 +110,16 @@ class EnvConfig:
     plane_only: bool = False
     """Flat-ground training model: the floor plane at z = 0 is the only collision partner (no box slots; the
     terrain must be ``("flat",)``). Fewer constraint rows than K slots (results/bench/physics.md)."""
+    leg_contact_condim: int = 3
+    """Thigh/shin contact dimension: 3 (friction, the paper's model) or 1 (frictionless: a quarter of their
+    constraint rows; they only carry the undesired-contact signal and stop a knee passing a step)."""
+    hard_joint_limits: str = "all"
+    """"all": every joint has a hard range limit (one constraint row each); "legs_waist": arm, wrist and head
+    limits dropped (16 rows), left to the joint_pos_limits penalty."""
+    solver_iterations: int | None = None
+    """MuJoCo solver iterations (None: the robot model's 3)."""
+    ls_iterations: int | None = None
+    """MuJoCo line-search iterations (None: the robot model's 8; Playground's humanoids use 5)."""
     terrain_types: tuple[str, ...] = T.TERRAIN_TYPES
     """Terrain types of the first reset, drawn uniformly from this tuple: repeat a type to weight it."""
     curriculum_enabled: bool = True
@@ -236,10 +246,17 @@ class GaphlEnv(Env):
             raise KeyError(f"EnvConfig.reward_scales: missing {sorted(missing)}, unknown {sorted(extra)}")
         if cfg.plane_only and set(cfg.terrain_types) != {"flat"}:
             raise ValueError(f"EnvConfig.plane_only needs terrain_types=('flat',), got {cfg.terrain_types}")
+        if cfg.hard_joint_limits not in ("all", "legs_waist"):
+            raise ValueError(f"EnvConfig.hard_joint_limits={cfg.hard_joint_limits!r}; choose 'all' or 'legs_waist'")
+        unlimited = tuple(rc.JOINT_NAMES[i] for i in rc.HEAD_JOINT_IDS + rc.ARM_JOINT_IDS) \
+            if cfg.hard_joint_limits == "legs_waist" else ()
+        model_kw = dict(leg_condim=cfg.leg_contact_condim, unlimited_joints=unlimited,
+                        solver_iterations=cfg.solver_iterations, ls_iterations=cfg.ls_iterations)
         if cfg.plane_only:
-            self.mj_model, mjx_model = scene.load_scene(num_slots=0, floor_collides=True, floor_z_m=0.0)
+            self.mj_model, mjx_model = scene.load_scene(num_slots=0, floor_collides=True, floor_z_m=0.0, **model_kw)
         else:
-            self.mj_model, mjx_model = scene.load_scene(num_slots=cfg.num_slots, floor_collides=cfg.floor_collides)
+            self.mj_model, mjx_model = scene.load_scene(num_slots=cfg.num_slots, floor_collides=cfg.floor_collides,
+                                                        **model_kw)
         self.num_slots = 0 if cfg.plane_only else cfg.num_slots
         self.kp, self.kd = rc.pd_gains(cfg.pd_gains)
         self.mj_model.opt.timestep = cfg.physics_dt_s
@@ -270,8 +287,10 @@ class GaphlEnv(Env):
         undesired_of_geom = -np.ones(m.ngeom, np.int32)
         undesired_of_geom[self.undesired_geoms] = np.arange(len(self.undesired_geoms))
         self.undesired_of_geom = undesired_of_geom
-        if m.opt.cone != mujoco.mjtCone.mjCONE_PYRAMIDAL or np.any(m.geom_condim[m.geom_contype > 0] != 3):
-            raise ValueError("GaphlEnv decodes contact forces for pyramidal cones with condim 3 only")
+        foot_geoms = np.isin(m.geom_bodyid, self.foot_bodies) & (m.geom_contype > 0)
+        if m.opt.cone != mujoco.mjtCone.mjCONE_PYRAMIDAL or np.any(m.geom_condim[foot_geoms] != 3) or \
+                np.any(m.geom_condim[(m.geom_contype > 0) & (m.geom_bodyid == 0)] != 3):
+            raise ValueError("GaphlEnv decodes foot contact forces for pyramidal cones with condim-3 feet and terrain")
         self.body_groups = randomize.BodyGroups.from_body_names([m.body(i).name for i in range(m.nbody)])
         self.default_pose = jnp.asarray(rc.DEFAULT_POSE_RAD)
         self.torque_limit = jnp.asarray(rc.TORQUE_LIMIT_NM)

@@ -48,7 +48,9 @@ def slot_geom_name(i: int) -> str:
 
 def build_scene_xml(robot_xml: str, num_slots: int = DEFAULT_NUM_SLOTS, floor_collides: bool = True,
                     max_contact_points: int | None = None, max_geom_pairs: int | None = None,
-                    floor_z_m: float = T.PIT_FLOOR_Z_M) -> str:
+                    floor_z_m: float = T.PIT_FLOOR_Z_M, leg_condim: int = 3,
+                    unlimited_joints: tuple[str, ...] = (), solver_iterations: int | None = None,
+                    ls_iterations: int | None = None) -> str:
     """Robot MJCF text -> scene MJCF text with the pit-floor plane, ``num_slots`` terrain slots and a light.
 
     Args:
@@ -60,6 +62,11 @@ def build_scene_xml(robot_xml: str, num_slots: int = DEFAULT_NUM_SLOTS, floor_co
       max_contact_points / max_geom_pairs: MJX culling options written as ``<custom><numeric>`` (None: off).
       floor_z_m: height of the floor plane; 0 with ``num_slots=0`` is the plane-only model of flat-ground
         training (``EnvConfig.plane_only``: the robot's only collision partner is the plane).
+      leg_condim: contact dimension of the thigh/shin capsules (3 = with friction, 1 = frictionless: 1 row per
+        contact instead of 4; they only carry the undesired-contact penalty and stop a knee passing a step).
+      unlimited_joints: joints whose hard range limit is dropped (no constraint row; the env's
+        joint_pos_limits penalty still punishes leaving the soft range).
+      solver_iterations / ls_iterations: ``<option iterations / ls_iterations>`` (None: the robot model's).
     """
     if num_slots < 0:
         raise ValueError(f"num_slots must be >= 0, got {num_slots}")
@@ -94,6 +101,26 @@ def build_scene_xml(robot_xml: str, num_slots: int = DEFAULT_NUM_SLOTS, floor_co
     for j, el in enumerate(new):
         world.insert(j, el)
 
+    for g in root.iter("geom"):
+        if g.get("name", "").endswith(("_thigh", "_shin")) and leg_condim != 3:
+            g.set("condim", str(int(leg_condim)))
+            g.set("priority", "1")  # a pair takes the condim of the higher-priority geom (else the max)
+    unknown = set(unlimited_joints) - {j.get("name") for j in root.iter("joint")}
+    if unknown:
+        raise ValueError(f"unlimited_joints: no joints named {sorted(unknown)} in the robot MJCF")
+    for j in root.iter("joint"):
+        if j.get("name") in unlimited_joints:
+            j.set("limited", "false")
+    if solver_iterations is not None or ls_iterations is not None:
+        opt = root.find("option")
+        if opt is None:
+            opt = ET.Element("option")
+            root.insert(0, opt)
+        if solver_iterations is not None:
+            opt.set("iterations", str(int(solver_iterations)))
+        if ls_iterations is not None:
+            opt.set("ls_iterations", str(int(ls_iterations)))
+
     numerics = {"max_contact_points": max_contact_points, "max_geom_pairs": max_geom_pairs}
     if any(v is not None for v in numerics.values()):
         custom = root.find("custom")
@@ -115,13 +142,16 @@ def check_scene_layout(mj_model: mujoco.MjModel, num_slots: int) -> None:
 
 def load_scene(num_slots: int = DEFAULT_NUM_SLOTS, robot_xml: str | None = None, floor_collides: bool = True,
                max_contact_points: int | None = None, max_geom_pairs: int | None = None,
-               floor_z_m: float = T.PIT_FLOOR_Z_M) -> tuple[mujoco.MjModel, mjx.Model]:
+               floor_z_m: float = T.PIT_FLOOR_Z_M, leg_condim: int = 3, unlimited_joints: tuple[str, ...] = (),
+               solver_iterations: int | None = None, ls_iterations: int | None = None,
+               ) -> tuple[mujoco.MjModel, mjx.Model]:
     """Compiles the scene (the committed Oli model unless ``robot_xml`` is given) for MuJoCo and MJX."""
     if robot_xml is None:
         from gaphl.robot import robot_xml as _robot_xml
 
         robot_xml = _robot_xml()
-    xml = build_scene_xml(robot_xml, num_slots, floor_collides, max_contact_points, max_geom_pairs, floor_z_m)
+    xml = build_scene_xml(robot_xml, num_slots, floor_collides, max_contact_points, max_geom_pairs, floor_z_m,
+                          leg_condim, unlimited_joints, solver_iterations, ls_iterations)
     mj_model = mujoco.MjModel.from_xml_string(xml)
     check_scene_layout(mj_model, num_slots)
     return mj_model, mjx.put_model(mj_model)
