@@ -5,6 +5,7 @@
 #   make stage STAGE=03 [PROFILE=...] [FORCE=1]     one stage (and whatever upstream it needs)
 #   make status [PROFILE=...]                       cached / stale (what changed) / missing, per stage
 #   make test | test-slow | lint | clean
+#   make play POLICY=<deploy bundle> [TERRAIN=..] [RECORD=out.mp4]  drive an exported policy (keyboard) or record
 #
 # Using an existing interpreter instead of .venv (e.g. a GPU image with CUDA jax preinstalled and no
 # network): `make reproduce PY=python3`; setup is then skipped and src/ is put on PYTHONPATH.
@@ -36,7 +37,7 @@ endif
 # Reuse a preinstalled jax (e.g. the GPU image's CUDA build) instead of pulling CPU jax from PyPI.
 VENV_FLAGS ?= $(shell $(PYTHON) -c "import jax" >/dev/null 2>&1 && echo --system-site-packages)
 
-.PHONY: setup test test-slow smoke reproduce stage status lint clean
+.PHONY: setup test test-slow smoke reproduce stage status lint clean play
 
 setup: $(STAMP)
 
@@ -78,3 +79,9 @@ clean:
 	find src tests stages bench -name __pycache__ -type d -prune -exec rm -rf {} + 2>/dev/null || true
 	@if [ -x "$(PY)" ] || command -v "$(PY)" >/dev/null; then \
 	  for p in smoke gpu paper; do $(PY) -m gaphl.pipeline clean --profile $$p; done; fi
+
+# make play [POLICY=<deploy bundle>] [TERRAIN=flat|stairs|rough|...] [LEVEL=5] [RECORD=out.mp4 PLAY_SECONDS=5]
+POLICY ?= artifacts/smoke/05_export_deploy/latest/deploy
+play: $(SETUP)
+	$(PY) -m gaphl.play --policy $(POLICY) $(if $(TERRAIN),--terrain $(TERRAIN)) $(if $(LEVEL),--level $(LEVEL)) \
+	  $(if $(RECORD),--record $(RECORD) --seconds $(or $(PLAY_SECONDS),5))

@@ -53,6 +53,7 @@ params:
     max_duration_s: 0.0     # 0: each scenario's own duration (12 s)
     distance_scale: 1.0
     trace_duration_s: 24.0
+    video_max_cells: 0      # videos of the first success / failure of every (scenario, method) cell
     publish_dir: results/paper
   export:   # stage 05_export_deploy (owner: stage 05 author)
     seed: 0
@@ -124,6 +125,7 @@ profiles:
     eval.max_duration_s: 1.0
     eval.distance_scale: 0.1
     eval.trace_duration_s: 1.0
+    eval.video_max_cells: 1   # one MP4 + contact sheet proves the video path (about a minute of CPU rendering)
     eval.publish_dir: results/smoke
     export.parity_rows: 2
   gpu:      # a quick run on one GPU (tens of minutes): curves should move, not paper numbers

@@ -56,6 +56,8 @@ class Args:
     row_cuts: bool = True
     """the row-cut table at --slot-sweep-envs envs: each EnvConfig setting that removes constraint rows, on its
     own and together, on slots (K = num_slots) and on the plane-only flat model"""
+    row_cut_labels: tuple[str, ...] = ()
+    """only these rows of the row-cut table (labels of ROW_CUTS; empty: all)"""
     control_steps: int = 10
     """control steps per timed call"""
     repeats: int = 3
@@ -210,6 +212,8 @@ def main(args: Args) -> str:
         for plane in (False, True):
             base = None
             for label, kw in ROW_CUTS:
+                if args.row_cut_labels and label not in args.row_cut_labels:
+                    continue
                 r = measure(args.slot_sweep_envs, args.num_slots, args, floor_collides=args.floor_collides,
                             scene_kw=kw, plane_only=plane, label=label)
                 base = base or r["physics_steps_per_s"]

@@ -16,6 +16,7 @@
 #                                                normalizer, curricula), then stage 04's flat (and, for walk_terrain,
 #                                                stairs/gap) cells for teacher and student; packs ckpt, policy,
 #                                                logs and the JAX compilation cache into $OUT for the next call
+#   bash scripts/gpu_session.sh bench-throughput row cuts (bare physics) + training env steps/s per recipe, 4096 envs
 #   bash scripts/gpu_session.sh unpack DIR       here: unpack a call's $OUT files into artifacts/walk/ (the carry)
 #
 # Every stage gets exactly the arguments the pipeline runner would give it for the profile
@@ -106,6 +107,14 @@ case "${1:-}" in
       ls -la "$OUT"
     fi
     ;;
+  bench-throughput)  # issue #15: row cuts (bare physics) + training iteration per recipe, 4096 envs (~8 min)
+    "$PY" bench/physics_throughput.py --num-envs --slot-sweep --slot-sweep-envs 4096 --no-variants --control-steps 50 \
+      --repeats 2 --row-cut-labels default "condim 1 + legs_waist" "condim 1 + legs_waist + ls 5" \
+      --out results/bench/physics_rowcuts_gpu.md 2>&1 | tee "$R/bench_rows.log"
+    "$PY" bench/train_throughput.py --num-envs 4096 --iterations 5 \
+      --cases paper walk_flat walk_flat+cuts walk_terrain walk_terrain+cuts \
+      --out results/bench/train_gpu.md 2>&1 | tee "$R/bench_train.log"
+    [ -n "${OUT:-}" ] && cp results/bench/physics_rowcuts_gpu.md results/bench/train_gpu.md "$R"/bench_*.log "$OUT"/ ;;
   unpack)  # here, after a call: DIR = the call's files_at
     src=${2:?dir}; W=${W:-artifacts/walk}; mkdir -p "$W"
     [ -f "$src/ckpt_transfer.tgz" ] && tar xzf "$src/ckpt_transfer.tgz" -C "$W"

@@ -9,6 +9,7 @@ Outputs (under ``--out-dir``):
   ``eval/success_<mode>.png``   bar charts like the paper's success-ratio figure
   ``eval/gait_trace.png/.json`` commanded vx and post-processed gait frequency over flat -> stairs up ->
                                 turn -> stairs down (the paper's "adaptive gait" figure) and its raw series
+  ``eval/videos/``              MP4 + contact sheet of the first success / failure per (scenario, method)
   ``eval/terrain_level.png``    terrain level during training for every method (the paper's Fig. 5)
   ``config.json``, ``metrics.json``
 
@@ -37,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 import tyro
 
-from gaphl import camera, checkpoint, evaluation, recipes, unet
+from gaphl import camera, checkpoint, evaluation, recipes, unet, video
 from gaphl import env as env_lib
 from gaphl import terrain as T
 from gaphl.cli import to_jsonable, write_json
@@ -84,6 +85,14 @@ class Args:
     """Record the gait-adaptation trace (flat -> stairs up -> turn -> stairs down) of the first method."""
     trace_duration_s: float = 24.0
     """Length of the gait trace."""
+    videos: bool = True
+    """Render the first success and the first failure of every (scenario, method) cell (students: the first of
+    --modes; teachers: height_gt) to eval/videos/<scenario>__<method>__<mode>__{success,failure}.mp4 and a .png
+    contact sheet; skipped with one line when no headless GL backend works (gaphl.video.pick_backend)."""
+    video_every: int = 2
+    """Render every n-th control step (2 = 25 fps video, half the render time)."""
+    video_max_cells: int = 0
+    """Render videos for at most this many (scenario, method) cells (0: all; the smoke profile renders one)."""
     publish_dir: Path | None = None
     """Copy success.md and the figures here after success (e.g. results/paper); None: don't."""
 
@@ -142,6 +151,7 @@ def make_rollout(env: env_lib.GaphlEnv, policy_fn, mode: str, unet_apply, unet_p
                 "demanded_torque_nm": kp * (q_target - q) - kd * qd,
                 "terminated": (nxt.done > 0) & (nxt.info["truncation"] == 0),
                 "gait_frequency_hz": nxt.info["gait_frequency_hz"],
+                "base_quat_wxyz": quat,  # with base_pos_m and joint_pos_rad: the full qpos (videos)
             }
             return nxt, rec
 
@@ -149,6 +159,47 @@ def make_rollout(env: env_lib.GaphlEnv, policy_fn, mode: str, unet_apply, unet_p
         return jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), recs)  # [N, T, ...]
 
     return jax.jit(rollout)
+
+
+def write_cell_videos(folder: Path, label: str, mode: str, s: evaluation.Scenario, judged: dict, recs: dict,
+                      sel: np.ndarray, steps: int, box_pos, box_half, env, ctrl_dt: float, every: int) -> list[Path]:
+    """The first success and the first failure of one (scenario, method, mode) cell -> MP4 + contact sheet.
+
+    A success plays until 1 s after the goal; a failure until the env terminated (the next step already
+    shows the auto-reset robot) or the end of the scenario."""
+    rows = np.nonzero(sel)[0]  # env indices of this cell; judged's arrays are over these rows
+    d = np.array([s.command_vx_m_s, s.command_vy_m_s]) / np.hypot(s.command_vx_m_s, s.command_vy_m_s)
+    written = []
+    for kind, cand in (("success", np.nonzero(judged["success"])[0]), ("failure", np.nonzero(~judged["success"])[0])):
+        if not cand.size:
+            continue
+        j = int(cand[0])
+        e = int(rows[j])
+        if kind == "success":
+            end = min(steps, int(judged["steps_to_goal"][j]) + int(round(1.0 / ctrl_dt)))
+        else:
+            term = np.nonzero(recs["terminated"][e, :steps])[0]
+            end = int(term[0]) if term.size else steps
+        end = max(end, 2)
+        base = recs["base_pos_m"][e, :end]
+        qpos = np.zeros((end, env.mj_model.nq), np.float32)
+        qpos[:, 0:3] = base
+        qpos[:, 3:7] = recs["base_quat_wxyz"][e, :end]
+        qpos[:, env.joint_qpos_adr] = recs["joint_pos_rad"][e, :end]
+        speed = np.gradient((base[:, :2] - base[:1, :2]) @ d, ctrl_dt)  # along the command direction
+        k = min(25, end)  # 0.5 s moving average
+        speed = np.convolve(speed, np.ones(k) / k, mode="same")
+        freq = recs["gait_frequency_hz"][e, :end]
+        result = f"{evaluation.REASON_NAMES[int(judged['reason'][j])]}, {judged['distance_m'][j]:.2f} m"
+        overlay = [f"{label} / {mode} / {s.name}\n"
+                   f"cmd vx {s.command_vx_m_s:+.2f} vy {s.command_vy_m_s:+.2f} m/s | speed {speed[t]:+.2f} m/s\n"
+                   f"gait {freq[t]:.2f} Hz | t {t * ctrl_dt:.1f} s | result: {result}" for t in range(end)]
+        stem = f"{s.name}__{label}__{mode}__{kind}"  # no with_suffix: scenario names contain dots
+        mp4 = video.render_rollout(None, qpos, folder / f"{stem}.mp4", fps=1.0 / ctrl_dt, overlay=overlay,
+                                   box_pos=np.asarray(box_pos[e]), box_half_size=np.asarray(box_half[e]),
+                                   every=every)
+        written += [mp4, video.contact_sheet(mp4, folder / f"{stem}.png")]
+    return written
 
 
 def gait_trace_course(stair_steps: int, duration_s: float, ctrl_dt_s: float):
@@ -233,6 +284,10 @@ def main(args: Args) -> None:
     trace_envs = {}
     runs = [(m, a, mode) for m in methods for a in args.actors for mode in (args.modes if a == "student" else ("height_gt",))
             if a == "student" or policies[m].has_teacher]
+    videos_on = args.videos and video.pick_backend() is not None
+    if args.videos and not videos_on:
+        print(f"[eval] {video.NO_BACKEND_MESSAGE}", flush=True)
+    video_cells = 0
     for method, actor, mode in runs:
         env_cfg = policy_env_config(policies[method].config)
         key = repr(env_cfg)
@@ -271,6 +326,12 @@ def main(args: Args) -> None:
             print(f"[eval] {label:11s} {mode:12s} {s.name:28s} {summary['successes']:4d}/{summary['n']:<4d} "
                   f"= {summary['ratio']:.3f} [{summary['ci_low']:.3f}, {summary['ci_high']:.3f}]  "
                   f"dist {summary['mean_distance_m']:.2f} m  reasons {summary['reasons']}", flush=True)
+            if videos_on and mode in (args.modes[0], "height_gt") and (
+                    args.video_max_cells <= 0 or video_cells < args.video_max_cells):
+                video_cells += 1
+                for f in write_cell_videos(out / "videos", label, mode, s, judged, recs, sel, steps_i, box_pos,
+                                           box_half, env, ctrl_dt, args.video_every):
+                    print(f"[eval] video {f}", flush=True)
         print(f"[eval] {label} / {mode}: {len(cell_of_env)} envs x {num_steps} steps in {wall:.1f} s "
               f"(incl. compile)", flush=True)
 

@@ -1,0 +1,138 @@
+"""gaphl.play: scripted keys drive the command the deploy runtime feeds the policy; reset, terrain cycling,
+the headless fallback and --record.
+
+The bundle is real (deploy.json, checksums, ONNX files loaded by DeployRuntime) but its two networks are
+hand-written ONNX graphs (policy: action = 0.1 tanh(o_pro W); U-Net: height = raw height), built with
+onnx.helper in milliseconds: exporting even tiny JAX networks takes over a minute on the CI CPU."""
+
+import numpy as np
+import onnx
+import pytest
+from onnx import TensorProto, helper
+
+from gaphl import camera, play, video
+from gaphl.deploy import bundle as B
+from gaphl.deploy import export
+from gaphl.deploy.runtime import DeployRuntime
+
+HISTORY = 2
+
+
+def write_fake_bundle(folder):
+    cfg = export.default_deploy_config(history_length=HISTORY, action_scale_rad=0.25,
+                                       camera_config=camera.CameraConfig(width_px=16, height_px=8))
+    n_his, n_height, n_pro = cfg.policy_input_names
+    w = (0.05 * np.random.default_rng(0).normal(size=(cfg.o_pro_dim, 32))).astype(np.float32)
+    f32 = TensorProto.FLOAT
+    policy = helper.make_graph(
+        [helper.make_node("MatMul", [n_pro, "w"], ["z"]), helper.make_node("Tanh", ["z"], ["t"]),
+         helper.make_node("Mul", ["t", "scale"], [cfg.policy_output_names[0]])],
+        "fake_policy",
+        [helper.make_tensor_value_info(n_his, f32, [1, HISTORY * cfg.o_pro_dim]),
+         helper.make_tensor_value_info(n_height, f32, [1, 425]),
+         helper.make_tensor_value_info(n_pro, f32, [1, cfg.o_pro_dim])],
+        [helper.make_tensor_value_info(cfg.policy_output_names[0], f32, [1, 32])],
+        initializer=[helper.make_tensor("w", f32, w.shape, w.ravel()), helper.make_tensor("scale", f32, [], [0.1])])
+    n_raw, n_mask = cfg.unet_input_names
+    unet = helper.make_graph(
+        [helper.make_node("Identity", [n_raw], [cfg.unet_output_names[0]])], "fake_unet",
+        [helper.make_tensor_value_info(n_raw, f32, [1, 25, 17]), helper.make_tensor_value_info(n_mask, f32, [1, 25, 17])],
+        [helper.make_tensor_value_info(cfg.unet_output_names[0], f32, [1, 25, 17])])
+    folder.mkdir(parents=True, exist_ok=True)
+    for graph, names in ((policy, (cfg.policy_onnx, cfg.policy_fp16_onnx)), (unet, (cfg.unet_onnx, cfg.unet_fp16_onnx))):
+        model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", export.ONNX_OPSET)])
+        model.ir_version = 8
+        onnx.checker.check_model(model)
+        for name in names:
+            onnx.save(model, folder / name)
+    B.write_deploy_json(folder, cfg)
+    B.write_checksums_file(folder, cfg.onnx_files + (B.DEPLOY_JSON,))
+    return folder
+
+
+@pytest.fixture(scope="module")
+def bundle_dir(tmp_path_factory):
+    return write_fake_bundle(tmp_path_factory.mktemp("play") / "out" / "deploy")
+
+
+@pytest.fixture()
+def loop(bundle_dir):
+    return play.PlayLoop(DeployRuntime(bundle_dir), terrain="flat", command=(0.5, 0.0, 0.0))
+
+
+def test_resolve_bundle_accepts_bundle_and_stage05_folder_and_explains_policy_folders(bundle_dir, tmp_path):
+    assert play.resolve_bundle(bundle_dir) == bundle_dir
+    assert play.resolve_bundle(bundle_dir.parent) == bundle_dir  # stage 05's output folder
+    (tmp_path / "sts").mkdir()
+    (tmp_path / "sts" / "policy.json").write_text("{}")
+    with pytest.raises(SystemExit, match="stage 05"):
+        play.resolve_bundle(tmp_path / "sts")
+    with pytest.raises(SystemExit, match="no deploy bundle"):
+        play.resolve_bundle(tmp_path / "missing")
+
+
+def test_keys_change_the_command_the_policy_sees(loop):
+    out = loop.tick()
+    np.testing.assert_allclose(out.o_pro[:3], [0.5, 0.0, 0.0], atol=1e-6)  # o_pro starts with the command
+    script = {3: [play.KEY_UP, play.KEY_UP], 6: [play.KEY_LEFT], 9: [play.KEY_DOWN, play.KEY_RIGHT, play.KEY_RIGHT],
+              12: [ord("x")]}  # an unbound key changes nothing
+    expected = {2: (0.5, 0.0), 5: (0.7, 0.0), 8: (0.7, 0.1), 11: (0.6, -0.1), 14: (0.6, -0.1)}
+    seen = {}
+    for i in range(15):
+        for key in script.get(i, []):
+            loop.handle_key(key)
+        out = loop.tick()
+        seen[i] = out
+        if i in expected:
+            vx, yaw = expected[i]
+            np.testing.assert_allclose(out.o_pro[:3], [vx, 0.0, yaw], atol=1e-6)
+            np.testing.assert_allclose(out.o_his[-loop.runtime.cfg.o_pro_dim:][:3], [vx, 0.0, yaw], atol=1e-6)
+    assert not np.allclose(seen[2].action, seen[5].action)  # a different command, a different action
+    rows = dict(loop.overlay_rows())
+    assert "+0.60 m/s" in rows["command"] and "-0.10 rad/s" in rows["command"]
+    assert rows["gait"].endswith("Hz") and np.isfinite(loop.measured).all()
+
+
+def test_command_keys_saturate(loop):
+    for _ in range(40):
+        loop.handle_key(play.KEY_UP)
+        loop.handle_key(play.KEY_RIGHT)
+    assert loop.command[0] == pytest.approx(play.VX_LIMIT_M_S) and loop.command[2] == pytest.approx(-play.YAW_LIMIT_RAD_S)
+
+
+def test_reset_restores_spawn_and_runtime_state(loop):
+    q0 = loop.data.qpos.copy()
+    for _ in range(10):
+        loop.tick()
+    assert loop.runtime.state.tick == 10 and not np.allclose(loop.data.qpos, q0)
+    loop.handle_key(play.KEY_R)
+    np.testing.assert_allclose(loop.data.qpos, q0)
+    assert loop.runtime.state.tick == 0 and loop.time_s == 0.0
+    assert loop.command[0] == pytest.approx(0.5)  # the command is the user's; reset keeps it
+
+
+def test_terrain_key_cycles_and_rebuilds_the_model(loop):
+    loop.model_changed = False
+    old = loop.model
+    loop.handle_key(play.KEY_T)
+    assert loop.terrain_name == play.PLAY_TERRAINS[1] and loop.model is not old and loop.model_changed
+    assert loop.spawn_z_m > 0.8  # on the ground of the stairs course
+    loop.tick()
+    assert loop.runtime.state.tick == 1
+
+
+def test_viewer_without_display_prints_hint_and_exits_2(bundle_dir, monkeypatch, capsys):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    assert play.main(play.Args(policy=bundle_dir)) == 2
+    out = capsys.readouterr().out
+    assert "--record out.mp4" in out and out.count("\n") == 1
+
+
+def test_record_writes_mp4(bundle_dir, tmp_path):
+    if video.pick_backend() is None:
+        pytest.skip(video.NO_BACKEND_MESSAGE)
+    path = tmp_path / "walk.mp4"
+    assert play.main(play.Args(policy=bundle_dir, record=path, seconds=0.4)) == 0
+    frames, fps = video.read_mp4(path)
+    assert frames.shape == (20, 320, 480, 3) and fps == pytest.approx(50.0)
