@@ -17,6 +17,7 @@ reason is measured in results/train/walk.md and listed in README's "Departures f
 | ``command_curriculum`` | off | forward first | 45 % backward commands from step 0 |
 | terrain | 6 types, levels 0-3 | flat (plane only), then >= 40 % stairs, levels 0-2 | level fell to 0 by it. 20 |
 | penalty factor / gate | by iteration | by measured tracking + survival / terrain level | gate opened before the teacher walked |
+| ``obs_std_eps`` (normalizer std floor) | 1e-4 (0.01) | 1e-2 (0.1) | near-constant, perfectly correlated inputs (a flat height map: 425 cells moving together by 1-5 cm) normalize to several units, Adam's sign-like steps move them coherently, and the KL rule pinned the learning rate at its 1e-5 floor from iteration 1 (CPU screening, results/train/walk.md) |
 
 A recipe fixes the fields it names; stage 01 refuses a flag that contradicts them (see :func:`apply`).
 """
@@ -61,7 +62,8 @@ def _walk_env(**kw) -> env_lib.EnvConfig:
         command_curriculum=True, reward_scales=_walk_scales(), **kw)
 
 
-_WALK_PPO = {"curriculum": "performance", "penalty_scale_start": 0.1, "gate_mode": "performance"}
+_WALK_PPO = {"curriculum": "performance", "penalty_scale_start": 0.1, "gate_mode": "performance",
+             "obs_std_eps": 1e-2}
 _WALK_NET = {"init_noise_std": 0.5, "init_noise_std_upper_body": 0.2}
 
 RECIPES: dict[str, Recipe] = {
