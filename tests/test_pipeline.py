@@ -3,6 +3,7 @@ tests/fixtures/pipeline (a_gen -> b_mid -> c_report, tiny argparse scripts, no j
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -12,7 +13,9 @@ import shutil
 import signal
 import subprocess
 import sys
+import textwrap
 import time
+from collections.abc import Sequence
 
 import pytest
 import tyro
@@ -424,3 +427,343 @@ def test_auto_profile_picks_smoke_on_cpu():
     assert pl.pick_profile("auto", log=messages.append) == "smoke"
     assert "'cpu'" in messages[0] and "'smoke'" in messages[0]
     assert pl.pick_profile("paper", log=messages.append) == "paper"
+
+
+# ---------------------------------------------------------------------------------------------------
+# import closure: a package dep (src/gaphl) counts only the modules a stage imports
+# ---------------------------------------------------------------------------------------------------
+
+
+CLOSURE_FILES = {
+    "pipeline.yaml": """\
+        params:
+          p: {seed: 0}
+        stages:
+          a_train:
+            cmd: python stages/a_train.py
+            deps: [stages/a_train.py, src/gaphl]
+            params: [p]
+            outs: [out.txt]
+          b_deploy:
+            cmd: python stages/b_deploy.py
+            deps: [stages/b_deploy.py, src/gaphl]
+            params: [p]
+            outs: [out.txt]
+        profiles:
+          smoke: {}
+        """,
+    "stages/a_train.py": """\
+        import argparse, pathlib, sys
+        sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "src"))
+        from gaphl import env
+        parser = argparse.ArgumentParser()
+        parser.add_argument("--out-dir", type=pathlib.Path, required=True)
+        parser.add_argument("--seed", type=int, required=True)
+        args = parser.parse_args()
+        (args.out_dir / "out.txt").write_text(f"{env.STEP + args.seed}\\n")
+        """,
+    "stages/b_deploy.py": """\
+        import argparse, pathlib, sys
+        sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "src"))
+        import gaphl.deploy.runtime
+
+
+        def never_called():
+            from gaphl import late  # a function-level import counts too
+
+
+        parser = argparse.ArgumentParser()
+        parser.add_argument("--out-dir", type=pathlib.Path, required=True)
+        parser.add_argument("--seed", type=int, required=True)
+        args = parser.parse_args()
+        (args.out_dir / "out.txt").write_text(f"{gaphl.deploy.runtime.TICKS + args.seed}\\n")
+        """,
+    "src/gaphl/__init__.py": '"""A fake gaphl."""\n',
+    "src/gaphl/env.py": "from . import robot\nfrom .robot import constants\n\nSTEP = constants.N + len(robot.__name__)\n",
+    "src/gaphl/robot/__init__.py": "from gaphl.robot.constants import N  # noqa: F401\n",
+    "src/gaphl/robot/constants.py": "N = 3\n",
+    "src/gaphl/robot/body.xml": "<mujoco/>\n",
+    "src/gaphl/robot/README.md": "docs, read by no code\n",
+    "src/gaphl/deploy/__init__.py": "",
+    "src/gaphl/deploy/runtime.py": "from .. import env\nfrom ..robot import N  # N is a name, not a module\n\n"
+                                   "TICKS = env.STEP * N\n",
+    "src/gaphl/late.py": "",
+    "src/gaphl/unused.py": "",
+}
+CLOSURE_A = ["src/gaphl/__init__.py", "src/gaphl/env.py", "src/gaphl/robot/__init__.py", "src/gaphl/robot/body.xml",
+             "src/gaphl/robot/constants.py"]
+CLOSURE_B = sorted([*CLOSURE_A, "src/gaphl/deploy/__init__.py", "src/gaphl/deploy/runtime.py", "src/gaphl/late.py"])
+
+
+@pytest.fixture
+def closure_repo(tmp_path: pathlib.Path) -> pathlib.Path:
+    """A tiny project with a fake ``src/gaphl``: a_train imports gaphl.env, b_deploy gaphl.deploy.runtime."""
+    root = tmp_path / "closure"
+    for rel, text in CLOSURE_FILES.items():
+        (root / rel).parent.mkdir(parents=True, exist_ok=True)
+        (root / rel).write_text(textwrap.dedent(text))
+    return root
+
+
+def test_import_closure_follows_absolute_relative_and_function_level_imports(closure_repo):
+    closure_a = pl.import_closure(closure_repo, "stages/a_train.py", "src/gaphl")
+    closure_b = pl.import_closure(closure_repo, "stages/b_deploy.py", "src/gaphl")
+    assert list(closure_a) == CLOSURE_A  # sorted; README.md (docs) and unused.py are in neither
+    assert list(closure_b) == CLOSURE_B
+    assert closure_a["src/gaphl/env.py"] == hashlib.sha256((closure_repo / "src/gaphl/env.py").read_bytes()).hexdigest()
+
+
+def test_editing_a_module_one_stage_does_not_import_keeps_that_stage_cached(closure_repo):
+    rc, lines = run(closure_repo)
+    assert rc == 0 and ran(lines) == ["a_train", "b_deploy"]
+    manifest = json.loads((latest(closure_repo, "b_deploy") / "manifest.json").read_text())
+    assert list(manifest["key_parts"]["imports"]) == CLOSURE_B and manifest["key_parts"]["deps"] == {}
+
+    with open(closure_repo / "src/gaphl/deploy/runtime.py", "a") as f:
+        f.write("# an edit\n")
+    states = status(closure_repo)
+    assert states["a_train"].status == "cached"
+    assert states["b_deploy"].status == "stale"
+    assert states["b_deploy"].reason == "changed: imports.src/gaphl/deploy/runtime.py"
+    rc, lines = run(closure_repo)
+    assert rc == 0 and ran(lines) == ["b_deploy"]
+
+    (closure_repo / "src/gaphl/unused.py").write_text("X = 1\n")
+    (closure_repo / "src/gaphl/robot/README.md").write_text("edited docs\n")
+    assert all(s.status == "cached" for s in status(closure_repo).values())
+
+    (closure_repo / "src/gaphl/robot/body.xml").write_text("<mujoco model='edited'/>\n")  # package data
+    assert {s.reason for s in status(closure_repo).values()} == {"changed: imports.src/gaphl/robot/body.xml"}
+    with open(closure_repo / "src/gaphl/env.py", "a") as f:
+        f.write("from gaphl import unused\n")  # a new import joins both closures
+    assert status(closure_repo)["a_train"].reason == ("changed: imports.src/gaphl/env.py, "
+                                                      "imports.src/gaphl/robot/body.xml, imports.src/gaphl/unused.py")
+    rc, lines = run(closure_repo)
+    assert rc == 0 and ran(lines) == ["a_train", "b_deploy"]
+
+
+def test_a_long_list_of_changed_files_is_cut_short_in_the_reason(closure_repo):
+    run(closure_repo)
+    for rel in CLOSURE_B:
+        with open(closure_repo / rel, "a") as f:
+            f.write("<!-- edit -->\n" if rel.endswith(".xml") else "# an edit\n")
+    shown = [f"imports.{rel}" for rel in CLOSURE_B[:pl.MAX_CHANGES_SHOWN - 1]]
+    assert status(closure_repo)["b_deploy"].reason == f"changed: {', '.join(shown)}, and 3 more"
+
+
+def test_real_training_stage_does_not_depend_on_the_deploy_runtime():
+    closure_01 = pl.import_closure(REPO, "stages/01_train_teacher_student.py", "src/gaphl")
+    closure_05 = pl.import_closure(REPO, "stages/05_export_deploy.py", "src/gaphl")
+    assert "src/gaphl/env.py" in closure_01 and "src/gaphl/robot/oli.xml" in closure_01
+    assert "src/gaphl/deploy/runtime.py" not in closure_01 and "src/gaphl/pipeline.py" not in closure_01
+    assert "src/gaphl/deploy/runtime.py" in closure_05
+    pipeline = pl.load_pipeline(REPO / "pipeline.yaml")
+    parts = pl.key_parts(pipeline, pipeline.stage("01_train_teacher_student"), "smoke", {})
+    assert parts["imports"] == closure_01 and "src/gaphl" not in parts["deps"]
+
+
+# ---------------------------------------------------------------------------------------------------
+# the per-profile run lock
+# ---------------------------------------------------------------------------------------------------
+
+
+HOLD_LOCK = """\
+import pathlib, sys, time
+from gaphl import pipeline as pl
+with pl.profile_lock(pathlib.Path(sys.argv[1])):
+    print("locked", flush=True)
+    time.sleep(60)
+"""
+
+
+@pytest.fixture
+def locked_profile(repo):
+    """A child process holding ``artifacts/smoke/.lock`` of ``repo`` (through the runner's own helper)."""
+    proc = subprocess.Popen([sys.executable, "-c", HOLD_LOCK, str(repo / "artifacts" / "smoke")],
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline() == "locked\n"
+        yield proc
+    finally:
+        proc.kill()
+        proc.wait()
+
+
+def test_a_second_run_on_a_locked_profile_exits_naming_the_holder(repo, locked_profile, capsys):
+    rc = pl.main(["run", "--profile", "smoke", "--file", str(repo / "pipeline.yaml")])
+    err = capsys.readouterr().err
+    assert rc == pl.LOCKED_EXIT_CODE == 3
+    assert err.count("\n") == 1 and err.startswith("error: ") and "is locked by" in err
+    assert f"pid {locked_profile.pid} (" in err and "pl.profile_lock" in err  # its command line, one line
+    assert not (repo / "artifacts" / "smoke" / "a_gen").exists()  # nothing ran
+    with pytest.raises(pl.ProfileLocked):
+        run(repo)
+
+
+def test_clean_refuses_and_status_names_the_holder_while_a_run_holds_the_lock(repo, capsys):
+    run(repo)
+    before = sorted(p.relative_to(repo) for p in (repo / "artifacts").rglob("*"))
+    proc = subprocess.Popen([sys.executable, "-c", HOLD_LOCK, str(repo / "artifacts" / "smoke")],
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline() == "locked\n"
+        for extra in ([], ["--all"]):
+            assert pl.main(["clean", "--profile", "smoke", "--file", str(repo / "pipeline.yaml"), *extra]) == 3
+            assert f"is locked by pid {proc.pid} (" in capsys.readouterr().err
+        assert sorted(p.relative_to(repo) for p in (repo / "artifacts").rglob("*")) == before
+        assert pl.main(["status", "--profile", "smoke", "--file", str(repo / "pipeline.yaml")]) == 0
+        out = capsys.readouterr().out.splitlines()
+        assert out[1].startswith(f"  locked by pid {proc.pid} (") and len(out) == 5
+    finally:
+        proc.kill()
+        proc.wait()
+    # The kernel drops the lock with its holder: clean now works, and status prints no lock line.
+    assert pl.main(["clean", "--profile", "smoke", "--file", str(repo / "pipeline.yaml")]) == 0
+    assert pl.main(["status", "--profile", "smoke", "--file", str(repo / "pipeline.yaml")]) == 0
+    assert "locked" not in capsys.readouterr().out
+
+
+def test_a_finished_run_leaves_the_lock_free_and_empty(repo):
+    run(repo)
+    lock = repo / "artifacts" / "smoke" / ".lock"
+    assert lock.read_text() == ""
+    with pl.profile_lock(lock.parent, wait_s=0):
+        assert json.loads(lock.read_text())["pid"] == os.getpid()
+
+
+# ---------------------------------------------------------------------------------------------------
+# temp dirs of killed runners
+# ---------------------------------------------------------------------------------------------------
+
+
+def dead_pid() -> int:
+    proc = subprocess.Popen(["true"])
+    proc.wait()
+    return proc.pid
+
+
+def test_status_and_run_remove_temp_dirs_whose_runner_is_gone(repo):
+    run(repo)
+    b_dir = repo / "artifacts" / "smoke" / "b_mid"
+    gone = b_dir / f".tmp-0123456789abcdef-{dead_pid()}"
+    (gone / "mid").mkdir(parents=True)
+    (gone / "mid" / "values.txt").write_text("half written")
+    alive = b_dir / f".tmp-fedcba9876543210-{os.getppid()}"  # a live pid: a run in progress elsewhere
+    alive.mkdir()
+    lines: list[str] = []
+    pipeline = pl.load_pipeline(repo / "pipeline.yaml")
+    assert pl.cmd_status(pipeline, "smoke", repo / "artifacts", log=lines.append) == 0
+    assert lines[0] == f"[b_mid] removed stale temp dir {gone} (its runner, pid {gone.name.rsplit('-', 1)[1]}, " \
+                       "is no longer running)"
+    assert lines[1].startswith("profile smoke") and not gone.exists() and alive.exists()
+    assert not [p for p in b_dir.iterdir() if p.name.startswith(".trash-")]
+
+    gone = repo / "artifacts" / "smoke" / "c_report" / f".tmp-0123456789abcdef-{dead_pid()}"
+    gone.mkdir()
+    rc, lines = run(repo)
+    assert rc == 0 and ran(lines) == [] and not gone.exists() and alive.exists()
+    assert lines[0].startswith(f"[c_report] removed stale temp dir {gone} (its runner, pid ")
+
+
+# ---------------------------------------------------------------------------------------------------
+# the stage's process group
+# ---------------------------------------------------------------------------------------------------
+
+
+SPAWN_PIPELINE = """\
+params:
+  g: {sleep_s: 60.0}
+stages:
+  spawn:
+    cmd: python stages/spawn.py
+    deps: [stages/spawn.py]
+    params: [g]
+    outs: [done.txt]
+profiles:
+  smoke: {}
+"""
+SPAWN_STAGE = """\
+import argparse, os, pathlib, subprocess, sys, time
+parser = argparse.ArgumentParser()
+parser.add_argument("--out-dir", type=pathlib.Path, required=True)
+parser.add_argument("--sleep-s", type=float, required=True)
+args = parser.parse_args()
+helper_code = ("import signal, time; signal.signal(signal.SIGINT, signal.SIG_IGN); print('ready', flush=True); "
+               "time.sleep(60)")  # deaf to Ctrl-C: only the runner's SIGKILL to the group stops it
+helper = subprocess.Popen([sys.executable, "-c", helper_code], stdout=subprocess.PIPE, text=True)
+assert helper.stdout.readline() == "ready\\n"
+print(f"pids {os.getpid()} {helper.pid}", flush=True)
+time.sleep(args.sleep_s)
+(args.out_dir / "done.txt").write_text("done\\n")
+"""
+
+
+def is_running(pid: int) -> bool:
+    """Whether ``pid`` exists and is not a zombie (an orphan's zombie may wait for a busy init)."""
+    try:
+        stat = pathlib.Path(f"/proc/{pid}/stat").read_text()
+    except FileNotFoundError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] not in ("Z", "X")
+
+
+def wait_gone(pids: Sequence[int], timeout_s: float = 10.0) -> list[int]:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and any(is_running(pid) for pid in pids):
+        time.sleep(0.05)
+    return [pid for pid in pids if is_running(pid)]
+
+
+@pytest.fixture
+def spawning_runner(tmp_path):
+    """A runner (``python -m gaphl.pipeline run``) whose stage started a helper process: (runner, stage pid,
+    helper pid, artifacts dir). Whatever is left of the stage's process group is killed at the end."""
+    root = tmp_path / "spawn"
+    (root / "stages").mkdir(parents=True)
+    (root / "pipeline.yaml").write_text(SPAWN_PIPELINE)
+    (root / "stages" / "spawn.py").write_text(SPAWN_STAGE)
+    runner = subprocess.Popen([sys.executable, "-m", "gaphl.pipeline", "run", "--profile", "smoke"], cwd=root,
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    stage_pid, seen = None, []
+    try:
+        for line in runner.stdout:
+            seen.append(line)
+            if line.startswith("pids "):
+                stage_pid, helper_pid = map(int, line.split()[1:])
+                break
+        assert stage_pid is not None, "the stage never started:\n" + "".join(seen)
+        yield runner, stage_pid, helper_pid, root / "artifacts"
+    finally:
+        runner.kill()
+        runner.communicate()
+        if stage_pid is not None:
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(stage_pid, signal.SIGKILL)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_the_stage_has_its_own_process_group_and_sigterm_stops_all_of_it(spawning_runner):
+    runner, stage_pid, helper_pid, artifacts = spawning_runner
+    assert os.getpgid(stage_pid) == stage_pid != os.getpgid(runner.pid)
+    assert os.getpgid(helper_pid) == stage_pid
+    runner.send_signal(signal.SIGTERM)
+    out = runner.communicate(timeout=30)[0]
+    assert runner.returncode == 130 and "interrupted" in out, out
+    assert wait_gone([stage_pid, helper_pid]) == []
+    assert not [p for p in (artifacts / "smoke" / "spawn").iterdir() if p.name.startswith(".tmp-")]
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux-only")
+def test_a_runner_killed_by_sigkill_takes_its_stage_along_and_status_sweeps_the_temp_dir(spawning_runner):
+    runner, stage_pid, helper_pid, artifacts = spawning_runner
+    runner.kill()
+    runner.communicate(timeout=30)
+    assert wait_gone([stage_pid]) == []  # the kernel's parent-death signal; the helper is not covered
+    spawn_dir = artifacts / "smoke" / "spawn"
+    (tmp,) = [p for p in spawn_dir.iterdir() if p.name.startswith(".tmp-")]
+    assert tmp.name.endswith(f"-{runner.pid}")
+    lines: list[str] = []
+    pipeline = pl.load_pipeline(artifacts.parent / "pipeline.yaml")
+    assert pl.cmd_status(pipeline, "smoke", artifacts, log=lines.append) == 0
+    assert lines[0] == f"[spawn] removed stale temp dir {tmp} (its runner, pid {runner.pid}, is no longer running)"
+    assert not tmp.exists()

@@ -11,8 +11,9 @@ A stage is called as ``<cmd> --out-dir <tmp> --<leaf> <value>... --<upstream-out
 ``python`` in ``cmd`` replaced by the running interpreter (``sys.executable``), cwd = the repo root.
 
 Cache key: sha256 of the JSON of the *key parts*: ``cmd``, ``script`` (hash of the stage's script),
-``deps`` (hash of every other file/dir dep, e.g. ``src/gaphl``), ``params`` (resolved values),
-``upstream`` (sha256 of each upstream output, from its verified manifest) and ``versions``
+``deps`` (hash of every other file/dir dep), ``imports`` (``{path: sha256}`` of the files of a package dep,
+e.g. ``src/gaphl``, that the script imports transitively: ``import_closure``), ``params`` (resolved
+values), ``upstream`` (sha256 of each upstream output, from its verified manifest) and ``versions``
 (python, jax, jaxlib, mujoco, mujoco-mjx, brax, flax). Device, host, wall time and git SHA are recorded in
 the manifest but are not part of the key (the same code on CPU and GPU shares a key within a profile).
 
@@ -20,7 +21,14 @@ Layout: ``artifacts/<profile>/<stage>/<key>/{<outs>..., manifest.json, params.js
 ``artifacts/<profile>/<stage>/latest`` -> ``<key>`` (a relative symlink, replaced atomically) pointing
 at the last good artifact. A stage runs into ``.tmp-<key>-<pid>/`` and is renamed to ``<key>/`` only
 when it exits 0 and wrote every declared output; otherwise (a crash, Ctrl-C, a missing output) the temp
-dir is removed and ``latest`` keeps pointing at the previous good artifact.
+dir is removed and ``latest`` keeps pointing at the previous good artifact. The stage runs in its own
+process group; the runner stops that group when it is interrupted (SIGINT, SIGTERM, SIGHUP) or fails, and
+on Linux the kernel kills the stage if the runner itself is killed.
+
+Locking: ``run`` and ``clean`` hold ``artifacts/<profile>/.lock`` (``fcntl.flock``; the file names the
+holder's pid, command and start time). A second ``run`` or a ``clean`` of a locked profile exits with
+code 3 and one line naming the holder; ``status`` prints a ``locked by`` line. ``run`` and ``status`` remove
+(one line each) the temp dirs whose runner pid is no longer alive.
 
 Output verification: the manifest records, per output file, its size, mtime and sha256.
 ``run`` re-hashes every file of an artifact fully (streaming sha256: 0.21 s for a 100 MB file on the CI
@@ -33,21 +41,24 @@ from __future__ import annotations
 
 import argparse
 import ast
+import contextlib
 import dataclasses
 import datetime
+import fcntl
 import hashlib
 import importlib.metadata
 import json
 import os
 import pathlib
 import platform
+import re
 import shlex
 import shutil
 import signal
 import subprocess
 import sys
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
 
 import yaml
@@ -64,6 +75,12 @@ LOG_NAME = "stage.log"
 LATEST_NAME = "latest"
 FAILED_LOG_NAME = "failed.log"  # stage.log of the last failed run, next to the artifacts
 HASH_CHUNK_BYTES = 1 << 20
+MAX_CHANGES_SHOWN = 6  # a stale stage's reason names at most this many changed key parts ("and N more")
+LOCK_NAME = ".lock"  # artifacts/<profile>/.lock: the run lock (fcntl.flock) and its holder's pid, cmd, start
+LOCK_WAIT_S = 1.0  # a command retries this long before refusing (status holds the lock for a moment)
+LOCKED_EXIT_CODE = 3  # run / clean refused: another process holds the profile's lock
+STOP_GRACE_S = 10.0  # after SIGINT to a stage's process group, SIGKILL follows this much later
+_TEMP_DIR_RE = re.compile(r"^\.(?:tmp|trash)-.+-(\d+)$")  # .tmp-<key>-<pid>, .trash-<name>-<pid>
 _CACHE: dict[str, Any] = {}  # per-process: library versions, device info
 
 
@@ -364,6 +381,119 @@ def dep_hash(root: pathlib.Path, dep: str) -> str | None:
 
 
 # ----------------------------------------------------------------------------------------------------
+# import closure: which files of a package dep a stage's script can load
+# ----------------------------------------------------------------------------------------------------
+
+
+DOC_SUFFIXES = (".md", ".rst")  # files in a package dir that no code reads (everything else non-.py is data)
+
+
+def is_package_dep(root: pathlib.Path, dep: str) -> bool:
+    """Whether a dep is a Python package dir (it has an ``__init__.py``), e.g. ``src/gaphl``."""
+    return (root / dep / "__init__.py").is_file()
+
+
+def _package_location(package_dir: pathlib.Path) -> tuple[pathlib.Path, str]:
+    """``(import root, dotted name)`` of a package dir: ``src/gaphl/deploy`` -> ``(src, "gaphl.deploy")``."""
+    parts = [package_dir.name]
+    parent = package_dir.parent
+    while (parent / "__init__.py").is_file():
+        parts.insert(0, parent.name)
+        parent = parent.parent
+    return parent, ".".join(parts)
+
+
+def _module_file(import_root: pathlib.Path, dotted: str) -> pathlib.Path | None:
+    """The file that ``import <dotted>`` loads from ``import_root`` (a package's ``__init__.py`` wins over a
+    same-named ``.py``, as in Python's own finder), or None (a name that is not a module, e.g. a function)."""
+    base = import_root.joinpath(*dotted.split("."))
+    for candidate in (base / "__init__.py", base.with_name(base.name + ".py")):
+        if candidate.is_file():
+            return candidate
+    return None
+
+
+def _imported_names(source: bytes, module: str | None, is_package: bool) -> set[str]:
+    """Dotted names a module may import, anywhere in it (functions, ``try`` and ``if`` blocks included).
+
+    ``from a.b import c`` yields ``a.b`` and ``a.b.c`` (``c`` may be a submodule; the caller drops names
+    that are not files). Relative imports are resolved against ``module`` (None for a stage script, which
+    cannot use them). An unparsable file yields nothing: the file itself is still hashed.
+    """
+    try:
+        tree = ast.parse(source)
+    except (SyntaxError, ValueError):
+        return set()
+    names: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            if node.level == 0:
+                base = node.module or ""
+            else:
+                if module is None:
+                    continue
+                package = module.split(".") if is_package else module.split(".")[:-1]
+                package = package[:len(package) - (node.level - 1)] if node.level > 1 else package
+                base = ".".join([*package, *([node.module] if node.module else [])])
+            if not base:
+                continue
+            names.add(base)
+            names.update(f"{base}.{alias.name}" for alias in node.names if alias.name != "*")
+    return names
+
+
+def _package_data(package_dir: pathlib.Path) -> list[pathlib.Path]:
+    """Non-Python files a package ships beside its modules (``robot/oli.xml``): every file in its dir and
+    in its non-package subdirs, except docs (``DOC_SUFFIXES``), dotfiles and caches."""
+    data = []
+    for path in sorted(package_dir.iterdir()):
+        if path.name.startswith(".") or path.name == "__pycache__":
+            continue
+        if path.is_file() and path.suffix not in (".py", ".pyc", *DOC_SUFFIXES):
+            data.append(path)
+        elif path.is_dir() and not (path / "__init__.py").is_file():
+            data += [f for f in _walk_files(path) if f.suffix not in DOC_SUFFIXES
+                     and not any(part.startswith(".") for part in f.relative_to(path).parts)]
+    return data
+
+
+def import_closure(root: pathlib.Path, script: str, package_dep: str) -> dict[str, str]:
+    """``{path: sha256}`` (paths relative to ``root``, sorted) of the files under the package dir
+    ``package_dep`` that ``script`` imports, directly or through the package's own modules.
+
+    Found with ``ast`` (nothing is imported): ``import p.x``, ``from p import x``, ``from p.x import y`` and
+    relative imports inside the package. Importing ``p.x.y`` also loads ``p/__init__.py`` and
+    ``p/x/__init__.py``; every imported package brings its data files (``_package_data``). Not seen:
+    dynamic imports (``importlib.import_module``) and ``python -m p.x`` subprocesses.
+    """
+    package_dir = root / package_dep
+    import_root, package_name = _package_location(package_dir)
+    files: dict[pathlib.Path, str] = {}  # file -> sha256
+    todo: list[tuple[bytes, str | None, bool]] = [((root / script).read_bytes(), None, False)]
+    while todo:
+        source, module, is_package = todo.pop()
+        for name in _imported_names(source, module, is_package):
+            if name != package_name and not name.startswith(package_name + "."):
+                continue
+            parts = name.split(".")
+            for n in range(len(package_name.split(".")), len(parts) + 1):  # p, p.x, p.x.y: each one loads
+                dotted = ".".join(parts[:n])
+                path = _module_file(import_root, dotted)
+                if path is None or path in files:
+                    continue
+                data = path.read_bytes()
+                files[path] = hashlib.sha256(data).hexdigest()
+                todo.append((data, dotted, path.name == "__init__.py"))
+                if path.name == "__init__.py":
+                    for extra in _package_data(path.parent):
+                        files[extra] = sha256_file(extra)
+    by_name = {path.relative_to(root).as_posix(): digest for path, digest in files.items()}
+    return {name: by_name[name] for name in sorted(by_name)}
+
+
+# ----------------------------------------------------------------------------------------------------
 # key parts, artifacts, verification
 # ----------------------------------------------------------------------------------------------------
 
@@ -470,11 +600,18 @@ def _latest(artifacts: pathlib.Path, profile: str, stage: str) -> pathlib.Path |
 
 def key_parts(pipeline: Pipeline, stage: Stage, profile: str,
               upstream_hashes: Mapping[str, str]) -> dict[str, Any]:
-    """The key parts of a stage (see the module docstring); deps that are stage outputs are excluded."""
+    """The key parts of a stage (see the module docstring); deps that are stage outputs are excluded.
+
+    A dep that is a package dir (``src/gaphl``) of a stage with a Python script is replaced by the
+    script's import closure in that package (``imports``); other file/dir deps are hashed whole (``deps``).
+    """
     file_deps = [d for d in stage.deps if d.partition("/")[0] not in {s.name for s in pipeline.stages}]
-    deps = {}
+    deps, imports = {}, {}
     for dep in file_deps:
         if dep == stage.script:
+            continue
+        if stage.script is not None and is_package_dep(pipeline.root, dep):
+            imports.update(import_closure(pipeline.root, stage.script, dep))
             continue
         digest = dep_hash(pipeline.root, dep)
         if digest is None:
@@ -485,6 +622,7 @@ def key_parts(pipeline: Pipeline, stage: Stage, profile: str,
         "cmd": stage.cmd,
         "script": dep_hash(pipeline.root, stage.script) if stage.script else None,
         "deps": deps,
+        "imports": dict(sorted(imports.items())),
         "params": resolve_params(pipeline, stage, profile),
         "upstream": dict(upstream_hashes),
         "versions": library_versions(),
@@ -534,7 +672,9 @@ def _inspect_one(pipeline: Pipeline, stage: Stage, profile: str, artifacts: path
     try:
         old_parts = read_manifest(latest)["key_parts"]
         changed = diff_parts(old_parts, parts)
-        reason = "changed: " + ", ".join(changed) if changed else "key scheme changed"
+        shown = changed if len(changed) <= MAX_CHANGES_SHOWN else [
+            *changed[:MAX_CHANGES_SHOWN - 1], f"and {len(changed) - MAX_CHANGES_SHOWN + 1} more"]
+        reason = "changed: " + ", ".join(shown) if changed else "key scheme changed"
     except PipelineError as err:
         reason = str(err)
     return StageState(stage, "stale", reason, key, parts, None)
@@ -639,12 +779,57 @@ def _remove(path: pathlib.Path) -> None:
     shutil.rmtree(aside, ignore_errors=True)
 
 
+def _signal_group(pgid: int, sig: int) -> None:
+    try:
+        os.killpg(pgid, sig)
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
+def _stop_stage(proc: subprocess.Popen) -> None:
+    """Stop a stage's process group: SIGINT (the stage sees Ctrl-C), SIGKILL after ``STOP_GRACE_S`` or at
+    a second Ctrl-C; then SIGKILL to whatever of the group is left (processes the stage spawned)."""
+    if proc.poll() is None:
+        _signal_group(proc.pid, signal.SIGINT)
+        try:
+            proc.wait(timeout=STOP_GRACE_S)
+        except (subprocess.TimeoutExpired, KeyboardInterrupt):
+            _signal_group(proc.pid, signal.SIGKILL)
+            proc.wait()
+    _signal_group(proc.pid, signal.SIGKILL)
+
+
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def _die_with_runner():
+    """A ``preexec_fn`` that makes the kernel SIGKILL the stage when the runner dies (Linux
+    ``PR_SET_PDEATHSIG``), so a runner killed with SIGKILL leaves no stage running; None elsewhere."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        import ctypes
+
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+    runner_pid = os.getpid()
+
+    def preexec() -> None:
+        prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+        if os.getppid() != runner_pid:  # the runner died before prctl took effect
+            os._exit(1)
+
+    return preexec
+
+
 def run_stage(pipeline: Pipeline, state: StageState, profile: str, artifacts: pathlib.Path,
               upstream_dirs: Mapping[str, pathlib.Path], log=print) -> pathlib.Path:
     """Run one stage into a temp dir, verify its outs, write manifest + params, rename into the cache.
 
     Returns the artifact dir. On a non-zero exit, missing outputs or Ctrl-C, removes the temp dir and
-    raises ``PipelineError`` (``KeyboardInterrupt`` is re-raised); ``latest`` is left untouched.
+    raises ``PipelineError`` (``KeyboardInterrupt`` is re-raised); ``latest`` is left untouched. The stage
+    runs in its own process group, which is stopped (``_stop_stage``) on any exception in the runner.
     """
     stage, key, parts = state.stage, state.key, state.parts
     stage_root = stage_dir(artifacts, profile, stage.name)
@@ -661,8 +846,9 @@ def run_stage(pipeline: Pipeline, state: StageState, profile: str, artifacts: pa
         with open(tmp / LOG_NAME, "wb") as log_file:
             # Unbuffered child so its output (tqdm bars included) streams live; read1 returns partial lines.
             env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+            # Its own session and process group, so the runner can stop the stage with everything it spawned.
             proc = subprocess.Popen(argv, cwd=pipeline.root, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                    env=env)
+                                    env=env, start_new_session=True, preexec_fn=_die_with_runner())
             for chunk in iter(lambda: proc.stdout.read1(1 << 16), b""):
                 sys.stdout.buffer.write(chunk)
                 sys.stdout.flush()
@@ -703,17 +889,131 @@ def run_stage(pipeline: Pipeline, state: StageState, profile: str, artifacts: pa
         log(f"[{stage.name}] done in {wall_time_s:.1f} s -> {final}")
         return final
     except BaseException:
-        if proc is not None and proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        if proc is not None:
+            _stop_stage(proc)
         if (tmp / LOG_NAME).exists():
             os.replace(tmp / LOG_NAME, stage_root / FAILED_LOG_NAME)
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+# ----------------------------------------------------------------------------------------------------
+# the per-profile run lock and stale temp dirs
+# ----------------------------------------------------------------------------------------------------
+
+
+class ProfileLocked(PipelineError):
+    """Another process holds ``artifacts/<profile>/.lock``; ``holder`` is its JSON (pid, cmd, started_utc)."""
+
+    def __init__(self, lock_path: pathlib.Path, holder: Mapping[str, Any]):
+        self.holder = dict(holder)
+        super().__init__(f"{lock_path.parent} is locked by {describe_holder(holder)}; wait for it to finish "
+                         f"or stop it (kill {holder.get('pid', '<pid>')})")
+
+
+def describe_holder(holder: Mapping[str, Any]) -> str:
+    """``pid 123 (`python -m gaphl.pipeline run --profile smoke`, since 2025-01-01T10:00:00+00:00)``, one line."""
+    if not holder.get("pid"):
+        return "a process that has not written its details yet"
+    cmd = str(holder.get("cmd", "?")).replace("\n", "\\n")
+    cmd = cmd if len(cmd) <= 200 else cmd[:197] + "..."
+    return f"pid {holder['pid']} (`{cmd}`, since {holder.get('started_utc', '?')})"
+
+
+def _read_holder(fd: int) -> dict[str, Any]:
+    try:
+        holder = json.loads(os.pread(fd, 1 << 16, 0).decode() or "{}")
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return {}
+    return holder if isinstance(holder, dict) else {}
+
+
+def acquire_profile_lock(profile_dir: pathlib.Path, wait_s: float = LOCK_WAIT_S) -> int:
+    """Take the advisory lock ``<profile_dir>/.lock`` (``fcntl.flock``, exclusive) and write this process's
+    pid, command line and start time into it; returns the fd (pass it to ``release_profile_lock``).
+
+    Retries for ``wait_s`` (another command may hold it for a moment), then raises ``ProfileLocked``
+    naming the holder. The kernel drops the lock when the holder exits, however it exits.
+    """
+    profile_dir.mkdir(parents=True, exist_ok=True)
+    path = profile_dir / LOCK_NAME
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)  # no O_TRUNC: the holder's details stay readable
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            break
+        except BlockingIOError:
+            if time.monotonic() >= deadline:
+                holder = _read_holder(fd)
+                os.close(fd)
+                raise ProfileLocked(path, holder) from None
+            time.sleep(0.05)
+        except BaseException:
+            os.close(fd)
+            raise
+    argv = getattr(sys, "orig_argv", sys.argv)
+    holder = {"pid": os.getpid(), "cmd": shlex.join(argv),
+              "started_utc": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")}
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, (json.dumps(holder) + "\n").encode(), 0)
+    return fd
+
+
+def release_profile_lock(fd: int) -> None:
+    """Clear the holder's details, then drop the lock."""
+    try:
+        os.ftruncate(fd, 0)
+    finally:
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def profile_lock(profile_dir: pathlib.Path, wait_s: float = LOCK_WAIT_S) -> Iterator[None]:
+    """``with profile_lock(artifacts / profile):`` holds the profile's run lock (see ``acquire_profile_lock``)."""
+    fd = acquire_profile_lock(profile_dir, wait_s)
+    try:
+        yield
+    finally:
+        release_profile_lock(fd)
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, another user's
+        return True
+    return True
+
+
+def stale_temp_dirs(pipeline: Pipeline, profile: str, artifacts: pathlib.Path) -> list[tuple[str, pathlib.Path, int]]:
+    """``(stage, dir, pid)`` of every ``.tmp-<key>-<pid>`` (and ``.trash-...-<pid>``) dir of the profile whose
+    runner ``pid`` is no longer alive: left by a runner that was killed (SIGKILL, power loss)."""
+    stale = []
+    for stage in pipeline.stages:
+        root = stage_dir(artifacts, profile, stage.name)
+        if not root.is_dir():
+            continue
+        for child in sorted(root.iterdir()):
+            match = _TEMP_DIR_RE.match(child.name)
+            if match is None or child.is_symlink() or not child.is_dir():
+                continue
+            pid = int(match.group(1))
+            if pid > 0 and pid != os.getpid() and not _pid_alive(pid):
+                stale.append((stage.name, child, pid))
+    return stale
+
+
+def sweep_stale_temp_dirs(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, log=print) -> int:
+    """Remove the ``stale_temp_dirs`` (one log line each); call with the profile lock held. Returns how many."""
+    stale = stale_temp_dirs(pipeline, profile, artifacts)
+    for stage_name, path, pid in stale:
+        _remove(path)
+        log(f"[{stage_name}] removed stale temp dir {path} (its runner, pid {pid}, is no longer running)")
+    return len(stale)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -759,8 +1059,21 @@ def _with_upstream(pipeline: Pipeline, names: Sequence[str]) -> set[str]:
 
 def cmd_run(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, stages: Sequence[str] = (),
             force: bool = False, log=print) -> int:
-    """Bring the selected stages (all by default) and their upstream up to date. Returns an exit code."""
+    """Bring the selected stages (all by default) and their upstream up to date. Returns an exit code.
+
+    Holds the profile's lock throughout (``ProfileLocked`` if another run or a clean holds it) and first
+    removes the temp dirs that killed runners left behind.
+    """
+    if profile not in pipeline.profiles:
+        raise PipelineError(f"unknown profile {profile!r}; {pipeline.path} defines {sorted(pipeline.profiles)}")
     selected = select_stages(pipeline, stages) if stages else [s.name for s in pipeline.stages]
+    with profile_lock(artifacts / profile):
+        sweep_stale_temp_dirs(pipeline, profile, artifacts, log=log)
+        return _run_selected(pipeline, profile, artifacts, selected, force, log)
+
+
+def _run_selected(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, selected: Sequence[str],
+                  force: bool, log) -> int:
     needed = _with_upstream(pipeline, selected)
     forced = set(selected) if force else set()
     done: dict[str, StageState] = {}
@@ -810,10 +1123,25 @@ def cmd_run(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, stages: S
 
 
 def cmd_status(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, log=print) -> int:
-    """Print one line per stage: cached / stale (what changed) / missing / corrupt / not implemented."""
+    """Print one line per stage: cached / stale (what changed) / missing / corrupt / not implemented.
+
+    Unless a run holds the profile's lock (then a ``locked by`` line names it), first removes the temp dirs
+    that killed runners left behind (one line each).
+    """
+    holder = None
+    if (artifacts / profile).is_dir():
+        try:
+            with profile_lock(artifacts / profile, wait_s=0.2):
+                sweep_stale_temp_dirs(pipeline, profile, artifacts, log=log)
+        except ProfileLocked as err:
+            holder = err.holder
+        except PermissionError:  # someone else's read-only artifacts: report without sweeping
+            pass
     states = inspect_stages(pipeline, profile, artifacts, full_verify=False)
     width = max(len(name) for name in states)
     log(f"profile {profile} ({artifacts / profile})")
+    if holder is not None:
+        log(f"  locked by {describe_holder(holder)}")
     for name, state in states.items():
         detail = f"{state.key}" if state.status == "cached" else state.reason
         log(f"  {name:<{width}}  {state.status:<15}  {detail}")
@@ -823,12 +1151,30 @@ def cmd_status(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, log=pr
 
 
 def cmd_clean(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, remove_all: bool, log=print) -> int:
-    """Remove temp dirs and every artifact that ``latest`` does not point to (``--all``: everything)."""
+    """Remove temp dirs and every artifact that ``latest`` does not point to (``--all``: everything).
+
+    Holds the profile's lock (``ProfileLocked`` while a run holds it, so a running stage's temp dir is
+    never removed).
+    """
     profile_dir = artifacts / profile
-    if remove_all:
-        _remove(profile_dir)
-        log(f"removed {profile_dir}")
+    if not profile_dir.is_dir():
+        log(f"clean ({profile}): nothing to remove ({profile_dir} does not exist)")
         return 0
+    with profile_lock(profile_dir):
+        if remove_all:
+            for child in sorted(profile_dir.iterdir()):
+                if child.name == LOCK_NAME:
+                    continue
+                if child.is_dir() and not child.is_symlink():
+                    _remove(child)
+                else:
+                    child.unlink()
+            log(f"removed {profile_dir}")
+            return 0
+        return _clean_superseded(pipeline, profile, artifacts, log)
+
+
+def _clean_superseded(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, log) -> int:
     removed = 0
     for stage in pipeline.stages:
         root = stage_dir(artifacts, profile, stage.name)
@@ -846,7 +1192,8 @@ def cmd_clean(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, remove_
 
 
 def _sigterm_as_interrupt(signum, frame) -> None:
-    """SIGTERM (``timeout``, a batch scheduler) cleans up like Ctrl-C: temp dir removed, exit 130."""
+    """SIGTERM (``timeout``, a batch scheduler) and SIGHUP (the terminal closed) clean up like Ctrl-C: the
+    stage's process group is stopped, the temp dir removed, exit 130."""
     raise KeyboardInterrupt(f"signal {signum}")
 
 
@@ -876,6 +1223,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise PipelineError(f"unknown profile {profile!r}; {pipeline.path} defines {sorted(pipeline.profiles)}")
         if args.command == "run":
             signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
+            # The stage runs in its own session, so a closing terminal's SIGHUP reaches only the runner, which
+            # then stops it; under `nohup` (SIGHUP ignored) both keep running, as before.
+            if signal.getsignal(signal.SIGHUP) is not signal.SIG_IGN:
+                signal.signal(signal.SIGHUP, _sigterm_as_interrupt)
             # A process started in the background of a non-interactive shell (`(make reproduce &)`, measured)
             # inherits SIGINT as *ignored*, and Python then installs no KeyboardInterrupt handler: kill -INT would
             # be lost and the stage would finish. Ask for it explicitly (the stages we launch then get the default
@@ -885,6 +1236,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "status":
             return cmd_status(pipeline, profile, artifacts)
         return cmd_clean(pipeline, profile, artifacts, args.all)
+    except ProfileLocked as err:
+        print(f"error: {err}", file=sys.stderr)
+        return LOCKED_EXIT_CODE
     except PipelineError as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
