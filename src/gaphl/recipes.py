@@ -17,7 +17,7 @@ reason is measured in results/train/walk.md and listed in README's "Departures f
 | ``command_curriculum`` | off | forward first | 45 % backward commands from step 0 |
 | terrain | 6 types, levels 0-3 | flat (plane only), then >= 40 % stairs, levels 0-2 | level fell to 0 by it. 20 |
 | penalty factor / gate | by iteration | by measured tracking + survival / terrain level | gate opened before the teacher walked |
-| ``obs_std_eps`` (normalizer std floor) | 1e-4 (0.01) | 1e-2 (0.1) | near-constant, perfectly correlated inputs (a flat height map: 425 cells moving together by 1-5 cm) normalize to several units, Adam's sign-like steps move them coherently, and the KL rule pinned the learning rate at its 1e-5 floor from iteration 1 (CPU screening, results/train/walk.md) |
+| ``obs_std_eps`` (normalizer std floor) | 1e-4 (0.01) | 1e-2 (0.1) | a flat height map is 425 near-constant cells moving together; the 0.1 floor keeps them within +-0.5 after normalization (measured on the CPU screening batch). It does *not* lift the learning rate off its 1e-5 floor: that is the KL rule at work (one fresh Adam step at 1e-5 already moves the policy by KL 7e-5; results/train/walk.md) |
 
 A recipe fixes the fields it names; stage 01 refuses a flag that contradicts them (see :func:`apply`).
 """
