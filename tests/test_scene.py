@@ -189,3 +189,48 @@ def test_plane_only_model_matches_slotted_model_on_flat_ground():
     assert ncon_plane == ncon_slot > 0  # the same sole spheres touch the ground
     np.testing.assert_allclose(q_plane, q_slot, atol=2e-3)
     assert plane.ngeom == slotted.ngeom - 4
+
+
+def test_row_cut_settings_shrink_the_solver_as_counted():
+    """Constraint rows per setting (MJX sizes its solver by every candidate contact): pyramidal condim 3 = 4 rows
+    per contact, condim 1 = 1; each hard-limited joint 1 row. 4 slots x 12 robot collision geoms (4 capsules with
+    2 box contacts each, 8 spheres) = 64 contacts."""
+    legs_waist_free = tuple(C.JOINT_NAMES[i] for i in C.HEAD_JOINT_IDS + C.ARM_JOINT_IDS)
+
+    def sizes(**kw):
+        _, mx = scene.load_scene(**kw)
+        d = mjx.make_data(mx)
+        return int(d._impl.contact.dist.shape[0]), int(d._impl.efc_J.shape[0])
+
+    assert sizes(num_slots=4, floor_collides=False) == (64, 64 * 4 + 31)
+    # thigh/shin capsules: 2 contacts per box each, 4 capsules x 4 slots = 32 contacts at 1 row instead of 4
+    assert sizes(num_slots=4, floor_collides=False, leg_condim=1) == (64, 32 * 4 + 32 * 1 + 31)
+    assert sizes(num_slots=4, floor_collides=False, leg_condim=1, unlimited_joints=legs_waist_free) == (
+        64, 32 * 4 + 32 + 31 - 16)
+    # the plane-only flat model: 8 capsule-plane + 8 sphere-plane contacts
+    assert sizes(num_slots=0, floor_collides=True, floor_z_m=0.0) == (16, 16 * 4 + 31)
+    assert sizes(num_slots=0, floor_collides=True, floor_z_m=0.0, leg_condim=1,
+                 unlimited_joints=legs_waist_free) == (16, 8 * 4 + 8 + 15)
+
+
+def test_frictionless_shin_still_touches_a_step():
+    """leg_contact_condim=1: a shin pressed into a box still makes an active (dist < 0) contact, so the env's
+    undesired-contact signal and termination still fire; the contact has 1 row (no friction)."""
+    import xml.etree.ElementTree as ET
+
+    from gaphl.robot import robot_xml
+
+    root = ET.fromstring(scene.build_scene_xml(robot_xml(), num_slots=1, floor_collides=False, leg_condim=1))
+    m = mujoco.MjModel.from_xml_string(ET.tostring(root, encoding="unicode"))
+    d = mujoco.MjData(m)
+    d.qpos[2] = C.STANDING_BASE_HEIGHT_M
+    d.qpos[3] = 1.0
+    mujoco.mj_kinematics(m, d)
+    shin = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "left_shin")
+    g = scene.FIRST_SLOT_GEOM_ID
+    m.geom_pos[g] = d.geom_xpos[shin]  # a 10 cm box around the middle of the left shin
+    m.geom_size[g] = 0.05
+    m.geom_rbound[g] = float(np.sqrt(3) * 0.05)
+    mujoco.mj_forward(m, d)
+    hits = [i for i in range(d.ncon) if shin in (d.contact[i].geom1, d.contact[i].geom2)]
+    assert hits and all(d.contact[i].dist < 0 and d.contact[i].dim == 1 for i in hits)
