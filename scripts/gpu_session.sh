@@ -81,6 +81,9 @@ case "${1:-}" in
     echo "== jax cache before: $(du -sh "$GAPHL_JAX_CACHE_DIR" | cut -f1) in $GAPHL_JAX_CACHE_DIR" | tee -a "$W/commands.txt"
     init=()
     if [ "$recipe" = walk_terrain ] && [ ! -d "$W/ckpt_terrain/sts/transfer" ]; then init=(--init-from "$W/ckpt"); fi
+    # a lost transfer checkpoint: warm start from the run's policy folder (networks + normalizer)
+    if [ "$recipe" = walk_flat ] && ! ls "$W"/ckpt/sts/transfer/iter_* >/dev/null 2>&1 && [ -d "$W/01_walk_flat/policies/sts" ]; then
+      init=(--init-from-policy "$W/01_walk_flat/policies"); fi
     ck="$W/ckpt"; [ "$recipe" = walk_terrain ] && ck="$W/ckpt_terrain"
     t0=$SECONDS
     cmd=("$PY" stages/01_train_teacher_student.py --out-dir "$W/01_$recipe" --recipe "$recipe" --methods sts
@@ -90,17 +93,17 @@ case "${1:-}" in
     echo "== ${cmd[*]}" | tee -a "$W/commands.txt"
     "${cmd[@]}" 2>&1 | tee -a "$W/train_$recipe.log"
     echo "== train exit ${PIPESTATUS[0]} after $((SECONDS - t0)) s" | tee -a "$W/commands.txt"
-    scen=(flat_forward_0.5 flat_forward_1.0)
+    if [ "${SKIP_EVAL:-0}" = 1 ]; then scen=(); else scen=(flat_forward_0.5 flat_forward_1.0); fi
     [ "$recipe" = walk_terrain ] && scen+=(stairs15_backward_0.5 stairs20_forward_0.5 stairs20_forward_0.8 gap40_forward_0.5)
     t1=$SECONDS
-    "$PY" stages/04_eval_sim.py --out-dir "$W/04_$recipe" --policies-dir "$W/01_$recipe/policies" \
+    [ ${#scen[@]} -gt 0 ] && "$PY" stages/04_eval_sim.py --out-dir "$W/04_$recipe" --policies-dir "$W/01_$recipe/policies" \
       --scenarios "${scen[@]}" --actors teacher student --modes height_noisy --num-rollouts 64 --no-trace \
       --curves-dir "$W/01_$recipe/curves" 2>&1 | tee -a "$W/eval_$recipe.log"
     echo "== eval exit ${PIPESTATUS[0]} after $((SECONDS - t1)) s" | tee -a "$W/commands.txt"
     echo "== jax cache after: $(du -sh "$GAPHL_JAX_CACHE_DIR" | cut -f1)" | tee -a "$W/commands.txt"
     if [ -n "${OUT:-}" ]; then
       tar czf "$OUT/ckpt.tgz" -C "$W" --exclude='iter_*' "$(basename "$ck")" && \
-        tar czf "$OUT/ckpt_transfer.tgz" -C "$W" "$(basename "$ck")/sts/transfer"
+        tar czf - -C "$W" "$(basename "$ck")/sts/transfer" | split -b 15m - "$OUT/ckpt_transfer.tgz.part"
       tar czf "$OUT/run.tgz" -C "$W" --exclude='tb' "01_$recipe/policies" "01_$recipe/curves" "04_$recipe" \
         commands.txt "train_$recipe.log" "eval_$recipe.log" "01_$recipe/metrics.json" 2>/dev/null
       tar czf - -C "$W" jax_cache | split -b 15m - "$OUT/jax_cache.tgz.part"
@@ -117,7 +120,7 @@ case "${1:-}" in
     [ -n "${OUT:-}" ] && cp results/bench/physics_rowcuts_gpu.md results/bench/train_gpu.md "$R"/bench_*.log "$OUT"/ ;;
   unpack)  # here, after a call: DIR = the call's files_at
     src=${2:?dir}; W=${W:-artifacts/walk}; mkdir -p "$W"
-    [ -f "$src/ckpt_transfer.tgz" ] && tar xzf "$src/ckpt_transfer.tgz" -C "$W"
+    if ls "$src"/ckpt_transfer.tgz.part* >/dev/null 2>&1; then cat "$src"/ckpt_transfer.tgz.part* | tar xzf - -C "$W"; fi
     [ -f "$src/ckpt.tgz" ] && tar xzf "$src/ckpt.tgz" -C "$W"
     [ -f "$src/run.tgz" ] && tar xzf "$src/run.tgz" -C "$W"
     if ls "$src"/jax_cache.tgz.part* >/dev/null 2>&1; then rm -rf "$W/jax_cache"; cat "$src"/jax_cache.tgz.part* | tar xzf - -C "$W"; fi

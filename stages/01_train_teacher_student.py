@@ -49,6 +49,9 @@ class Args:
     """Start each method from the newest checkpoint in <init-from>/<method> (networks, optimizers, normalizer,
     curriculum progress, iteration and step counts) on a fresh env of this recipe; e.g. walk_terrain from
     walk_flat. That checkpoint dir's recipe.json names the env it was trained in."""
+    init_from_policy: Path | None = None
+    """Warm start each method from <init-from-policy>/<method> (a policy folder: networks, normalizer,
+    iteration and env-step counts; fresh optimizers and curricula) when no checkpoint is there to resume."""
     methods: tuple[str, ...] = ("sts", "cts", "baseline", "sts_nogait")
     """Methods to train, any of sts, cts, baseline, sts_nogait (one policy folder each)."""
     seed: int = 0
@@ -259,6 +262,10 @@ def main(args: Args) -> int:
             state = init_from_checkpoint(ckpt_dir, state, method)
         elif args.init_from is not None:
             state = init_from_checkpoint(Path(args.init_from) / method, state, method)
+        elif args.init_from_policy is not None:
+            state = checkpoint.warm_start_from_policy(Path(args.init_from_policy) / method, state)
+            print(f"[{method}] warm start from {Path(args.init_from_policy) / method} (iteration "
+                  f"{int(state.iteration)}; fresh optimizers and curricula)", flush=True)
         env_cfg_dict = recipes.env_config_to_dict(method_env_config(args.recipe, method))
         env_ctrl_dt_s = method_env_config(args.recipe, method).ctrl_dt_s
         (ckpt_dir / "recipe.json").write_text(json.dumps(to_jsonable({"recipe": args.recipe, "env": env_cfg_dict}),

@@ -89,3 +89,36 @@ def test_training_state_with_zero_size_leaves_round_trips(tmp_path):
     restored = checkpoint.restore_training_state(path, template)
     assert restored["act"].shape == (8, 0)
     assert restored["qpos"].tolist() == [[0.0, 1.0, 2.0], [3.0, 4.0, 5.0]] and int(restored["it"]) == 7
+
+
+def test_warm_start_from_policy_and_transfer_round_trip(tmp_path):
+    """A policy folder warm-starts a fresh TrainingState (networks, normalizer, counters); a transfer checkpoint
+    restores everything but the env batch."""
+    from gaphl import ppo
+    from tests import fake_env
+
+    env, _, _ = fake_env.make_env(num_envs=4)
+    cfg = ppo.PPOConfig(num_envs=4, unroll_length=4, num_minibatches=2)
+    net = networks.NetworkConfig(pri_encoder_hidden=(8,), pro_encoder_hidden=(8,), per_encoder_hidden=(8,),
+                                 head_hidden=(8,), critic_hidden=(8,), pri_latent_dim=4, per_latent_dim=4)
+    trained = ppo.init_training_state(env, cfg, net, jax.random.PRNGKey(1))
+    trained = trained.replace(iteration=jnp.int32(7), env_steps=jnp.int32(112), curriculum_progress=jnp.float32(0.4))
+    norm = trained.normalizer.replace(mean={k: v + 1.5 for k, v in trained.normalizer.mean.items()},
+                                      std={k: v * 2.0 for k, v in trained.normalizer.std.items()})
+    trained = trained.replace(normalizer=norm)
+    folder = checkpoint.write_policy(tmp_path / "sts", trained.params, norm.mean, norm.std, net, "sts", cfg.obs_clip,
+                                     extra={"iteration": 7, "env_steps": 112})
+    fresh = ppo.init_training_state(env, cfg, net, jax.random.PRNGKey(2))
+    warm = checkpoint.warm_start_from_policy(folder, fresh)
+    for a, b in zip(jax.tree_util.tree_leaves(warm.params), jax.tree_util.tree_leaves(trained.params), strict=True):
+        np.testing.assert_allclose(a, b)
+    k = next(iter(norm.mean))
+    np.testing.assert_allclose(warm.normalizer.mean[k], norm.mean[k])
+    np.testing.assert_allclose(warm.normalizer.std[k], norm.std[k])
+    assert int(warm.iteration) == 7 and int(warm.env_steps) == 112
+    # transfer checkpoint: all but the env batch, curriculum progress included
+    checkpoint.save_transfer_state(tmp_path / "ck", trained, 7)
+    back = checkpoint.restore_transfer_state(checkpoint.latest_transfer_checkpoint(tmp_path / "ck"), fresh)
+    assert float(back.curriculum_progress) == pytest.approx(0.4) and int(back.iteration) == 7
+    np.testing.assert_allclose(back.normalizer.mean[k], norm.mean[k])
+    assert back.env_state is fresh.env_state

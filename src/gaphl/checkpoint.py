@@ -150,6 +150,27 @@ def restore_transfer_state(path: str | os.PathLike, state: Any) -> Any:
     return state.replace(**restored)
 
 
+def warm_start_from_policy(policy_dir: str | os.PathLike, state: Any) -> Any:
+    """``state`` (a fresh TrainingState) with the networks and observation normalizer of a policy folder and its
+    iteration / env-step counters; optimizers, RNG and curricula stay fresh. The fallback when a run's transfer
+    checkpoint is lost but its policy folder survived (e.g. a file too large to come back from a GPU machine)."""
+    policy = load_policy(policy_dir)
+    params = dict(state.params)
+    for k, v in policy.params.items():
+        params[k] = jax.tree_util.tree_map(jnp.asarray, v)
+    norm = state.normalizer
+    n = int(policy.config.get("env_steps", 0)) or 1
+    mean = {k: jnp.asarray(policy.obs_mean[k]) for k in norm.mean}
+    std = {k: jnp.asarray(policy.obs_std[k]) for k in norm.std}
+    var = {k: jnp.maximum(std[k] ** 2 - norm.std_eps, 0.0) * n for k in std}
+    count = norm.count.replace(hi=jnp.zeros_like(norm.count.hi), lo=jnp.full_like(norm.count.lo, n)) \
+        if hasattr(norm.count, "replace") else jnp.full_like(norm.count, n)
+    norm = norm.replace(mean=mean, std=std, summed_variance=var, count=count)
+    it = int(policy.config.get("iteration", 0))
+    return state.replace(params=params, normalizer=norm, iteration=jnp.int32(it),
+                         env_steps=jnp.int32(int(policy.config.get("env_steps", 0))))
+
+
 def _nonempty_leaves(tree: Any) -> dict[str, np.ndarray]:
     """The tree's leaves as a flat {"leaf_<index>": array} dict without zero-size arrays (orbax refuses them;
     e.g. MJX data's ``act`` for a model without actuator activations). Index = position in tree_flatten."""
