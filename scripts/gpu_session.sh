@@ -17,6 +17,7 @@
 #                                                stairs/gap) cells for teacher and student; packs ckpt, policy,
 #                                                logs and the JAX compilation cache into $OUT for the next call
 #   bash scripts/gpu_session.sh bench-throughput row cuts (bare physics) + training env steps/s per recipe, 4096 envs
+#   bash scripts/gpu_session.sh restore checkpoints/RUN   here: a committed run -> artifacts/walk/ (then `walk` resumes it)
 #   bash scripts/gpu_session.sh unpack DIR       here: unpack a call's $OUT files into artifacts/walk/ (the carry)
 #
 # Every stage gets exactly the arguments the pipeline runner would give it for the profile
@@ -118,6 +119,12 @@ case "${1:-}" in
       --cases paper walk_flat walk_flat+cuts walk_terrain walk_terrain+cuts \
       --out results/bench/train_gpu.md 2>&1 | tee "$R/bench_train.log"
     [ -n "${OUT:-}" ] && cp results/bench/physics_rowcuts_gpu.md results/bench/train_gpu.md "$R"/bench_*.log "$OUT"/ ;;
+  restore)  # here: a committed run (checkpoints/<run>/) -> artifacts/walk/, ready to carry into `walk`
+    src=${2:?checkpoints/RUN}; W=${W:-artifacts/walk}; mkdir -p "$W/ckpt/sts" "$W/01_walk_flat"
+    tar xzf "$src"/ckpt_transfer_iter*.tgz -C "$W"
+    zcat "$src/metrics.jsonl.gz" > "$W/ckpt/sts/metrics.jsonl"
+    rm -rf "$W/01_walk_flat/policies"; cp -r "$src/policies" "$W/01_walk_flat/policies"
+    ls "$W"/ckpt/sts/transfer ;;
   unpack)  # here, after a call: DIR = the call's files_at
     src=${2:?dir}; W=${W:-artifacts/walk}; mkdir -p "$W"
     if ls "$src"/ckpt_transfer.tgz.part* >/dev/null 2>&1; then cat "$src"/ckpt_transfer.tgz.part* | tar xzf - -C "$W"; fi
