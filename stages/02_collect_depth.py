@@ -39,9 +39,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 from mujoco import mjx  # noqa: E402
 
-from gaphl import camera, checkpoint, dataset, grid, terrain  # noqa: E402
+from gaphl import camera, checkpoint, dataset, grid, recipes, terrain  # noqa: E402
 from gaphl.cli import to_jsonable  # noqa: E402
-from gaphl.env import EnvConfig, GaphlEnv  # noqa: E402
+from gaphl.env import GaphlEnv  # noqa: E402
 
 _CAM = camera.CameraConfig()
 _NOISE = camera.DepthNoiseConfig()
@@ -111,9 +111,9 @@ class Args:
 
 
 def load_actor(args: Args):
-    """obs dict (N, D) -> action (N, 32); fails clearly without a policy."""
+    """(obs dict (N, D) -> action (N, 32), the policy's policy.json or {}); fails clearly without a policy."""
     if args.zero_actions:
-        return lambda obs: jnp.zeros((obs["o_pro"].shape[0], 32))
+        return lambda obs: jnp.zeros((obs["o_pro"].shape[0], 32)), {}
     if args.policies_dir is None:
         raise SystemExit("stage 02 needs a trained policy: pass --policies-dir <stage 01 policies/> "
                          "(the runner does), or --zero-actions for development runs")
@@ -123,23 +123,25 @@ def load_actor(args: Args):
         raise SystemExit(f"{folder}: no policy folder (found {have}); re-run stage 01 or pick --policy-method")
     policy = checkpoint.load_policy(folder)
     if args.actor == "teacher":
-        return policy.teacher
+        return policy.teacher, policy.config
     if args.actor == "student":
-        return policy.student
+        return policy.student, policy.config
     raise SystemExit(f"--actor must be 'teacher' or 'student', got {args.actor!r}")
 
 
 def main(args: Args) -> None:
     if args.num_envs < 1 or args.num_frames < 1 or args.record_every_steps < 1:
         raise SystemExit(f"num_envs, num_frames, record_every_steps must be >= 1: {args}")
-    act = load_actor(args)  # fail before any expensive setup
+    act, policy_config = load_actor(args)  # fail before any expensive setup
     out = args.out_dir / "dataset"
     out.mkdir(parents=True, exist_ok=True)
     (args.out_dir / "config.json").write_text(json.dumps(to_jsonable(dataclasses.asdict(args)), indent=2))
 
     # ---- env, camera rig, policy
-    env = GaphlEnv(EnvConfig(curriculum_enabled=False, initial_level_max=terrain.NUM_LEVELS - 1,
-                             spawn_xy_noise_m=args.spawn_xy_range_m))
+    # the MDP the policy was trained in (gains, action scale: policy.json), on every terrain type and level
+    env_cfg = recipes.eval_env_config(recipes.policy_env_config(policy_config))
+    env = GaphlEnv(dataclasses.replace(env_cfg, curriculum_enabled=False, initial_level_max=terrain.NUM_LEVELS - 1,
+                                       spawn_xy_noise_m=args.spawn_xy_range_m))
     cam_cfg = camera.CameraConfig(width_px=args.camera_width_px, height_px=args.camera_height_px,
                                   min_depth_m=args.min_depth_m, max_depth_m=args.max_depth_m)
     noise = camera.DepthNoiseConfig(args.noise_sigma_base_m, args.noise_sigma_linear, args.noise_sigma_quadratic_per_m,
@@ -176,7 +178,9 @@ def main(args: Args) -> None:
     # ---- rollout
     num_blocks = math.ceil(args.num_frames / n)
     writer = dataset.DepthDatasetWriter(str(out / dataset.DATASET_FILE), (cam_cfg.height_px, cam_cfg.width_px),
-                                        config={"args": to_jsonable(dataclasses.asdict(args)),
+                                        # no run-specific paths inside the hashed dataset (reproducible bytes)
+                                        config={"args": to_jsonable({k: v for k, v in dataclasses.asdict(args).items()
+                                                                     if k not in ("out_dir", "policies_dir")}),
                                                 "rig": to_jsonable(dataclasses.asdict(rig))},
                                         terrain_type_names=terrain.TERRAIN_TYPES, compression=args.compression)
     episode_id = np.arange(n, dtype=np.int64)

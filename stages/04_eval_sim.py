@@ -370,14 +370,10 @@ def main(args: Args) -> None:
 
 
 def policy_env_config(policy_config: dict) -> env_lib.EnvConfig:
-    """The env a policy is judged in: the MDP it was trained in (policy.json's env_config; policies written
-    before it existed: the paper's), on the scripted courses (recipes.eval_env_config), no terrain curriculum."""
-    if "env_config" in policy_config:
-        cfg = recipes.env_config_from_dict(policy_config["env_config"])
-    else:
-        gait_on = policy_config.get("method") != "sts_nogait"
-        cfg = dataclasses.replace(env_lib.default_config(), gait_action_enabled=gait_on, gait_clock_enabled=gait_on)
-    return dataclasses.replace(recipes.eval_env_config(cfg), curriculum_enabled=False)
+    """The env a policy is judged in: the MDP it was trained in (recipes.policy_env_config) on the scripted
+    courses (recipes.eval_env_config), no terrain curriculum."""
+    return dataclasses.replace(recipes.eval_env_config(recipes.policy_env_config(policy_config)),
+                               curriculum_enabled=False)
 
 
 def gait_trace(env: env_lib.GaphlEnv, policy_fn, ter: T.Terrain, cmd: np.ndarray, seed: int) -> dict:

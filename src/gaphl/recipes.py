@@ -146,10 +146,20 @@ def _dataclass_from(cls, d: Mapping):
     return cls(**kw)
 
 
+def policy_env_config(policy_config: Mapping) -> env_lib.EnvConfig:
+    """The MDP a policy folder was trained in (its policy.json's ``env_config``); policy folders written before
+    that field existed get the paper's config with the gait flags of their method."""
+    if "env_config" in policy_config:
+        return env_config_from_dict(policy_config["env_config"])
+    gait_on = policy_config.get("method") != "sts_nogait"
+    return dataclasses.replace(env_lib.default_config(), gait_action_enabled=gait_on, gait_clock_enabled=gait_on)
+
+
 def eval_env_config(cfg: env_lib.EnvConfig) -> env_lib.EnvConfig:
     """The env a trained policy is evaluated in: its own MDP (gains, action scale, rewards) on box terrain with
     the default slots (plane-only training models cannot hold stairs), full command ranges."""
     return dataclasses.replace(cfg, plane_only=False, terrain_types=T.TERRAIN_TYPES, command_curriculum=False)
 
 
-__all__ = ["RECIPES", "Recipe", "apply", "env_config_from_dict", "env_config_to_dict", "eval_env_config", "get"]
+__all__ = ["RECIPES", "Recipe", "apply", "env_config_from_dict", "env_config_to_dict", "eval_env_config", "get",
+           "policy_env_config"]
