@@ -187,7 +187,7 @@ def write_cell_videos(folder: Path, label: str, mode: str, s: evaluation.Scenari
         qpos[:, 3:7] = recs["base_quat_wxyz"][e, :end]
         qpos[:, env.joint_qpos_adr] = recs["joint_pos_rad"][e, :end]
         speed = np.gradient((base[:, :2] - base[:1, :2]) @ d, ctrl_dt)  # along the command direction
-        k = min(25, end)  # 0.5 s moving average
+        k = min(int(round(1.0 / ctrl_dt)), end)  # 1 s moving average: one gait cycle, so fore-aft rocking cancels
         speed = np.convolve(speed, np.ones(k) / k, mode="same")
         freq = recs["gait_frequency_hz"][e, :end]
         result = f"{evaluation.REASON_NAMES[int(judged['reason'][j])]}, {judged['distance_m'][j]:.2f} m"

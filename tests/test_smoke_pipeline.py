@@ -53,6 +53,10 @@ def test_stage01_writes_a_loadable_student_policy(smoke):
     action = np.asarray(policy.student(obs))
     assert action.shape == (2, 32) and np.all(np.isfinite(action))
     assert (out / "curves" / "sts" / "metrics.jsonl").is_file()
+    html = (out / "curves" / "sts" / "report.html").read_text()  # the training dashboard
+    for title in ("return", "episode length", "terrain level", "velocity tracking", "air time", "action std", "learning rate", "KL",
+                  "student share", "env steps/s"):
+        assert title.lower() in html.lower(), title
 
 
 def test_stage02_dataset_reads_back_with_splits(smoke):
@@ -81,12 +85,16 @@ def test_stage04_writes_the_success_table_and_figures(smoke):
 
     out = _out(smoke, "04_eval_sim") / "eval"
     cells = json.loads((out / "success.json").read_text())["cells"]
-    names = {s.name for s in evaluation.PAPER_SCENARIOS + evaluation.EXTRA_SCENARIOS}
+    names = {s.name for s in evaluation.FLAT_SCENARIOS + evaluation.PAPER_SCENARIOS + evaluation.EXTRA_SCENARIOS}
     assert {c["scenario"] for c in cells} == names
     assert {c["mode"] for c in cells} == {"height_noisy", "unet"}
     assert all(c["n"] == 2 and 0.0 <= c["ci_low"] <= c["ratio"] <= c["ci_high"] <= 1.0 for c in cells)
     for f in ("success.md", "success_height_noisy.png", "success_unet.png", "gait_trace.png", "terrain_level.png"):
         assert (out / f).is_file(), f
+    from gaphl import video
+
+    if video.pick_backend() is not None:  # one cell's first failure (smoke: video_max_cells 1): MP4 + contact sheet
+        assert list((out / "videos").glob("*.mp4")) and list((out / "videos").glob("*.png"))
 
 
 def test_stage05_bundle_validates(smoke):
