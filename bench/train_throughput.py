@@ -1,7 +1,7 @@
 """Training throughput (rollout + PPO update) of stage 01's jitted iteration, per recipe and row-cut setting.
 
 For each case: build the env of ``--recipe`` with the EnvConfig overrides of the case, jit
-``ppo.make_train_iteration`` at ``--num-envs``, run one iteration (compile, timed apart), then time
+``ppo.make_train_iteration`` at ``--num-envs``, run two iterations (both compile; timed apart as "first calls"), then time
 ``--iterations`` iterations; separately time the rollout alone (the same env steps with zero actions, no
 networks) so the update's share of an iteration is measured, not guessed. Prints a markdown table with the
 ratio of every case's env steps/s to the first case's (``--out`` writes it too).
@@ -59,6 +59,8 @@ def measure(case: str, args: Args) -> dict:
     it = jax.jit(ppo.make_train_iteration(env, cfg, net, mirror.mirror_obs, mirror.mirror_action), donate_argnums=0)
     t0 = time.perf_counter()
     state, m = it(state)
+    jax.block_until_ready(m["kl"])
+    state, m = it(state)  # the second call compiles again (the first state's leaves differ in weak type/layout)
     jax.block_until_ready(m["kl"])
     compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
