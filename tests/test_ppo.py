@@ -279,3 +279,19 @@ def test_train_iteration_flags_nan_parameters(train_fn, init_state):
     _, metrics = train_fn(poisoned)
     assert float(metrics["params_finite"]) == 0.0
     assert ppo.divergence_message(jax.device_get(metrics)) is not None
+
+
+def test_train_iteration_compiles_once():
+    """The state returned by the jitted iteration has the input's signature (no second compile); a Python float
+    leaf (the normalizer's std_eps) used to make the second call compile the whole iteration again."""
+    from tests import fake_env
+
+    env, mo, ma = fake_env.make_env(num_envs=4)
+    cfg = ppo.PPOConfig(num_envs=4, unroll_length=4, num_minibatches=2)
+    net = networks.NetworkConfig(pri_encoder_hidden=(8,), pro_encoder_hidden=(8,), per_encoder_hidden=(8,),
+                                 head_hidden=(8,), critic_hidden=(8,), pri_latent_dim=4, per_latent_dim=4)
+    state = ppo.init_training_state(env, cfg, net, jax.random.PRNGKey(0))
+    step = jax.jit(ppo.make_train_iteration(env, cfg, net, mo, ma))
+    state, _ = step(state)
+    state, _ = step(state)
+    assert step._cache_size() == 1

@@ -393,6 +393,9 @@ def init_training_state(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig, ke
     normalizer = running_statistics.init_state(
         {k: jnp.zeros(env_state.obs[k].shape[-1:], jnp.float32) for k in networks.ALL_OBS_KEYS}, std_eps=cfg.obs_std_eps
     )
+    # std_eps is a pytree leaf of brax's state: as a Python float it comes back from the jitted iteration as a
+    # float32 array, so the second call saw a new input signature and compiled the whole iteration again
+    normalizer = normalizer.replace(std_eps=jnp.float32(cfg.obs_std_eps))
     return TrainingState(
         params=params,
         ppo_opt_state=_ppo_optimizer(cfg).init(_split(params, ppo_param_keys(cfg))),
