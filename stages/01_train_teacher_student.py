@@ -266,8 +266,9 @@ def main(args: Args) -> int:
             state = checkpoint.warm_start_from_policy(Path(args.init_from_policy) / method, state)
             print(f"[{method}] warm start from {Path(args.init_from_policy) / method} (iteration "
                   f"{int(state.iteration)}; fresh optimizers and curricula)", flush=True)
-        env_cfg_dict = recipes.env_config_to_dict(method_env_config(args.recipe, method))
-        env_ctrl_dt_s = method_env_config(args.recipe, method).ctrl_dt_s
+        env_cfg = method_env_config(args.recipe, method)
+        env_cfg_dict = recipes.env_config_to_dict(env_cfg)
+        env_ctrl_dt_s = env_cfg.ctrl_dt_s
         (ckpt_dir / "recipe.json").write_text(json.dumps(to_jsonable({"recipe": args.recipe, "env": env_cfg_dict}),
                                                          indent=2))
         start_it = int(state.iteration)
