@@ -19,6 +19,10 @@
 #   bash scripts/gpu_session.sh bench-throughput row cuts (bare physics) + training env steps/s per recipe, 4096 envs
 #   bash scripts/gpu_session.sh restore checkpoints/RUN   here: a committed run -> artifacts/walk/ (then `walk` resumes it)
 #   bash scripts/gpu_session.sh unpack DIR       here: unpack a call's $OUT files into artifacts/walk/ (the carry)
+#   bash scripts/gpu_session.sh save checkpoints/RUN   here: artifacts/walk/ -> the committed run folder (newest transfer
+#                                                checkpoint, policy folder, metrics); the next call restores from it
+#   bash scripts/gpu_session.sh slim-wheels      here: drop the viewer/studio binaries and test data from .whl/
+#                                                (35 -> 11 MB, so wheels + repo + a checkpoint fit the 64 MiB carry)
 #
 # Every stage gets exactly the arguments the pipeline runner would give it for the profile
 # (`gaphl.pipeline.resolve_params`), plus in/out folders under artifacts/gpu_run/. On a GPU box without a time
@@ -132,6 +136,24 @@ case "${1:-}" in
     [ -f "$src/run.tgz" ] && tar xzf "$src/run.tgz" -C "$W"
     if ls "$src"/jax_cache.tgz.part* >/dev/null 2>&1; then rm -rf "$W/jax_cache"; cat "$src"/jax_cache.tgz.part* | tar xzf - -C "$W"; fi
     du -sh "$W"/* ;;
+  save)  # here: artifacts/walk/ -> checkpoints/<run>/ (what `restore` reads; commit it)
+    dest=${2:?checkpoints/RUN}; W=${W:-artifacts/walk}; recipe=${RECIPE:-walk_flat}
+    ck=ckpt; [ "$recipe" = walk_terrain ] && ck=ckpt_terrain
+    latest=$(ls -d "$W/$ck"/sts/transfer/iter_* 2>/dev/null | sort | tail -1)
+    [ -n "$latest" ] || { echo "save: no transfer checkpoint under $W/$ck/sts/transfer (run unpack first)"; exit 1; }
+    it=$(basename "$latest" | sed 's/iter_0*//')
+    mkdir -p "$dest"; tmp=$(mktemp -d)
+    tar czf "$tmp/ckpt_transfer_iter$it.tgz" -C "$W" "$ck/sts/transfer/$(basename "$latest")" || exit 1
+    gzip -c "$W/$ck/sts/metrics.jsonl" > "$tmp/metrics.jsonl.gz" || exit 1
+    cp -r "$W/01_$recipe/policies" "$tmp/policies" || exit 1
+    rm -f "$dest"/ckpt_transfer_iter*.tgz; rm -rf "$dest/policies"
+    mv "$tmp"/* "$dest"/ && rmdir "$tmp"
+    ls -la "$dest"; echo "save: iteration $it -> $dest (commit it)" ;;
+  slim-wheels)  # here: the mujoco viewer/studio/filament binaries and the mjx test data are not used on the device
+    for w in .whl/mujoco-[0-9]*.whl; do zip -q -d "$w" 'mujoco/experimental/*' 'mujoco/_render_filament*' \
+      'mujoco/_simulate*' 'mujoco/include/*' >/dev/null || true; done
+    for w in .whl/mujoco_mjx-*.whl; do zip -q -d "$w" 'mujoco/mjx/test_data/*' >/dev/null || true; done
+    du -sh .whl ;;
   pack)
     dest=${2:?dest.tgz}
     tar czf "$dest" --exclude='*.mcap' --exclude='ckpt' --exclude='tb' "$R" results 2>/dev/null
