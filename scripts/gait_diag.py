@@ -1,0 +1,94 @@
+"""What a policy's legs do on flat ground: speed, step rate, swing height, contact flicker, gait frequency.
+
+    python scripts/gait_diag.py checkpoints/walk_flat_h100/policies/sts --vx 0.5 --seconds 6 --envs 8
+
+Rolls the policy's teacher (or ``--actor student``) out in the MJX env it was trained in (its policy.json's env
+config, on stage 04's flat course, nominal physics), with a fixed forward command, and prints per-second
+figures a person can compare against a walking gait (0.5 m/s, ~1 Hz per leg, swing ~8-10 cm). CPU is fine:
+one compile (~1-2 min on 2 cores), then a few seconds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gaphl import checkpoint, compile_cache, recipes
+from gaphl import env as env_lib
+from gaphl import terrain as T
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("policy_dir")
+    ap.add_argument("--vx", type=float, default=0.5, help="commanded forward speed (m/s)")
+    ap.add_argument("--seconds", type=float, default=6.0)
+    ap.add_argument("--envs", type=int, default=8)
+    ap.add_argument("--actor", choices=("teacher", "student"), default="teacher")
+    ap.add_argument("--json", help="also write the figures here")
+    a = ap.parse_args()
+    compile_cache.enable()
+
+    policy = checkpoint.load_policy(a.policy_dir)
+    cfg = dataclasses.replace(recipes.eval_env_config(recipes.policy_env_config(policy.config)),
+                              curriculum_enabled=False)
+    env = env_lib.GaphlEnv(cfg)
+    act = policy.teacher if a.actor == "teacher" else policy.student
+    ter = T.eval_flat(length_m=max(20.0, 2 * a.vx * a.seconds))
+    steps = int(round(a.seconds / cfg.ctrl_dt_s))
+    cmd = jnp.array([a.vx, 0.0, 0.0], jnp.float32)
+
+    @jax.jit
+    def run(key):
+        keys = jax.random.split(key, a.envs)
+        n = a.envs
+        state = env.reset_with_terrain(keys, jnp.broadcast_to(ter.box_pos, (n,) + ter.box_pos.shape),
+                                       jnp.broadcast_to(ter.box_half_size, (n,) + ter.box_half_size.shape),
+                                       jnp.broadcast_to(cmd, (n, 3)))
+
+        def step(state, _):
+            action = act(state.obs)
+            nxt = env.step(state, action)
+            info = nxt.info
+            rec = {"base_pos": info["base_pos"], "done": nxt.done, "gait_hz": info["gait_frequency_hz"],
+                   "action": action}
+            rec["foot_air_time_s"] = info["foot_air_time_s"]
+            return nxt, rec
+
+        return jax.lax.scan(step, state, None, length=steps)[1]
+
+    rec = jax.device_get(run(jax.random.PRNGKey(0)))
+    print("recorded:", {k: np.shape(v) for k, v in rec.items()})
+    dt = cfg.ctrl_dt_s
+    done = np.asarray(rec["done"]).astype(bool)                     # (T, N)
+    alive = ~np.maximum.accumulate(done, axis=0)
+    pos = np.asarray(rec["base_pos"])                                # (T, N, 3)
+    first_done = np.where(done.any(0), done.argmax(0), steps)
+    dist = np.array([pos[max(t - 1, 0), i, 0] - pos[0, i, 0] for i, t in enumerate(first_done)])
+    out = {"command_vx_m_s": a.vx, "seconds": a.seconds, "envs": a.envs,
+           "fell_share": float(done.any(0).mean()),
+           "distance_m_mean": float(dist.mean()), "speed_m_s_mean": float((dist / (first_done * dt)).mean()),
+           "gait_frequency_hz_mean": float(np.asarray(rec["gait_hz"])[alive].mean()),
+           "action_abs_mean": float(np.abs(np.asarray(rec["action"]))[alive].mean())}
+    air = np.asarray(rec["foot_air_time_s"])                         # (T, N, 2): 0 while in contact
+    c = air == 0
+    td = (c[1:] & ~c[:-1]) & alive[1:, :, None]                      # touchdown: air -> contact
+    out["touchdowns_per_foot_s"] = float(td.sum() / (alive[1:].sum() * 2) / dt)
+    out["stance_share"] = float(c[alive].mean())
+    air_at_td = air[:-1][td]
+    out["air_time_at_touchdown_s_mean"] = float(air_at_td.mean()) if air_at_td.size else 0.0
+    out["air_time_at_touchdown_s_p90"] = float(np.percentile(air_at_td, 90)) if air_at_td.size else 0.0
+    out["both_feet_air_share"] = float((~c).all(-1)[alive].mean())
+    print(json.dumps(out, indent=1))
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(out, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
