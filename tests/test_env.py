@@ -196,3 +196,17 @@ def test_step_keeps_the_state_pytree_of_reset(sim):
     assert jax.tree_util.tree_structure(s0) == jax.tree_util.tree_structure(s1)
     assert [(x.shape, x.dtype) for x in jax.tree_util.tree_leaves(s0)] == \
         [(x.shape, x.dtype) for x in jax.tree_util.tree_leaves(s1)]
+
+
+def test_step_matches_the_golden_rollout(sim):
+    """8 steps covering a fall, a timeout, a penalty scale and stairs reproduce the recorded rollout
+    (tests/env_golden.py, recorded before the step was split into named steps)."""
+    from tests import env_golden
+
+    env, reset_from, step = sim
+    got = env_golden.rollout(env, reset_from, step)
+    want = dict(np.load(env_golden.GOLDEN_PATH))
+    assert sorted(got) == sorted(want)
+    assert want["done"].sum() >= 2 and want["metrics/reward/termination"].min() < 0  # a fall and a timeout
+    for name, w in want.items():
+        np.testing.assert_allclose(got[name], w, rtol=0, atol=1e-6, err_msg=name)
