@@ -105,7 +105,7 @@ def test_mirrored_action_from_mirrored_state_gives_mirrored_state(sim):
         assert not bool(jnp.any(pair.done))
         mirrored = mirror.mirror_obs({k_: pair.obs[k_][0] for k_ in ("o_pro", "o_pri", "height_gt")})
         got = pair.obs["o_pro"][1]
-        for name, atol in (("command", 1e-6), ("projected_gravity", 1e-3), ("joint_pos", 1e-3), ("prev_action", 1e-6),
+        for name, atol in (("command", 1e-6), ("projected_gravity", 1e-3), ("joint_pos_minus_default", 1e-3), ("previous_action", 1e-6),
                            ("gait", 1e-5), ("base_ang_vel", 0.01), ("joint_vel", 0.02)):
             np.testing.assert_allclose(mirrored["o_pro"][s[name]], got[s[name]], atol=atol, err_msg=name)
         np.testing.assert_allclose(mirrored["height_gt"], pair.obs["height_gt"][1], atol=1e-2)
@@ -206,7 +206,7 @@ def test_step_matches_the_golden_rollout(sim):
     env, reset_from, step = sim
     got = env_golden.rollout(env, reset_from, step)
     want = dict(np.load(env_golden.GOLDEN_PATH))
-    assert sorted(got) == sorted(want)
+    assert set(want) <= set(got)  # keys added since (MEASURE_METRICS) are checked by their own tests
     assert want["done"].sum() >= 2 and want["metrics/reward/termination"].min() < 0  # a fall and a timeout
     for name, w in want.items():
         np.testing.assert_allclose(got[name], w, rtol=0, atol=1e-6, err_msg=name)

@@ -40,23 +40,23 @@ def test_o_pro_entries():
     x[s["command"]] = [1.0, 0.2, 0.5]
     x[s["base_ang_vel"]] = [0.1, 0.2, 0.3]
     x[s["projected_gravity"]] = [0.1, 0.2, -0.9]
-    jp = x[s["joint_pos"]]
+    jp = x[s["joint_pos_minus_default"]]
     jp[rc.JOINT_NAMES.index("left_hip_roll")] = 0.3
     jp[rc.JOINT_NAMES.index("left_knee")] = 0.7
     jp[rc.JOINT_NAMES.index("waist_yaw")] = 0.4
-    x[s["joint_pos"]] = jp
-    x[s["prev_action"].stop - 1] = 0.9  # gait frequency action
+    x[s["joint_pos_minus_default"]] = jp
+    x[s["previous_action"].stop - 1] = 0.9  # gait frequency action
     x[s["gait"]] = [1.1, 0.6, 0.8]
     m = np.asarray(mirror.mirror_obs({"o_pro": jnp.asarray(x)})["o_pro"])
     np.testing.assert_allclose(m[s["command"]], [1.0, -0.2, -0.5])
     np.testing.assert_allclose(m[s["base_ang_vel"]], [-0.1, 0.2, -0.3])
     np.testing.assert_allclose(m[s["projected_gravity"]], [0.1, -0.2, -0.9])
-    mj = m[s["joint_pos"]]
+    mj = m[s["joint_pos_minus_default"]]
     assert mj[rc.JOINT_NAMES.index("right_hip_roll")] == pytest.approx(-0.3)
     assert mj[rc.JOINT_NAMES.index("right_knee")] == pytest.approx(0.7)
     assert mj[rc.JOINT_NAMES.index("left_knee")] == 0.0
     assert mj[rc.JOINT_NAMES.index("waist_yaw")] == pytest.approx(-0.4)
-    assert m[s["prev_action"].stop - 1] == pytest.approx(0.9)
+    assert m[s["previous_action"].stop - 1] == pytest.approx(0.9)
     np.testing.assert_allclose(m[s["gait"]], [1.1, -0.6, -0.8])
 
 

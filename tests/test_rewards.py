@@ -153,11 +153,22 @@ def test_feet_hold_and_stair_flat():
 def test_compute_rewards_total_and_key_check():
     x = make(command=[1.0, 0.0, 0.0])
     scales = R.default_scales()
-    total, raw = R.compute_rewards(x, PARAMS, scales)
-    assert set(raw) == set(R.REWARD_TERMS)
+    total, contributions, raw = R.compute_rewards(x, PARAMS, scales)
+    assert set(raw) == set(R.REWARD_TERMS) and list(contributions) == list(R.REWARD_TERMS)
     assert float(total) == pytest.approx(sum(scales[k] * float(v) for k, v in raw.items()), rel=1e-5)
     with pytest.raises(KeyError, match="missing"):
         R.compute_rewards(x, PARAMS, {k: v for k, v in scales.items() if k != "feet_hold"})
+
+
+def test_compute_rewards_dt_factor_scales_all_and_penalty_scale_only_negative_terms():
+    """tracking_lin_vel (+1.0) = 1 at a perfectly tracked command; joint_vel_l2 (-1e-3) = |qd|^2 = 4 * 31."""
+    x = make(command=[0.0, 0.0, 0.0], joint_vel=np.full(31, 2.0))
+    scales = {k: 0.0 for k in R.REWARD_TERMS} | {"tracking_lin_vel": 1.0, "joint_vel_l2": -1e-3}
+    total, contributions, raw = R.compute_rewards(x, PARAMS, scales, dt_factor=0.02, penalty_scale=0.25)
+    assert float(raw["joint_vel_l2"]) == pytest.approx(124.0)
+    assert float(contributions["tracking_lin_vel"]) == pytest.approx(1.0 * 1.0 * 0.02, rel=1e-6)
+    assert float(contributions["joint_vel_l2"]) == pytest.approx(-1e-3 * 124.0 * 0.02 * 0.25, rel=1e-6)
+    assert float(total) == pytest.approx(0.02 - 0.00062, rel=1e-5)
 
 
 def test_paper_weights_signs():

@@ -40,6 +40,8 @@ import numpy as np
 from gaphl import grid
 from gaphl import terrain as terrain_lib
 from gaphl.robot import constants
+from gaphl.rotations import array_module as _xp
+from gaphl.rotations import axis_angle_to_mat, quat_to_mat, rot_z, yaw_of_mat
 
 # ----------------------------------------------------------------------------------------------------------
 # Configs
@@ -140,58 +142,6 @@ def pixel_rays_cam(intr: CameraIntrinsics) -> np.ndarray:
     v = (np.arange(intr.height_px) + 0.5 - intr.cy_px) / intr.fy_px
     uu, vv = np.meshgrid(u, v, indexing="xy")  # (H, W)
     return np.stack([uu, vv, np.ones_like(uu)], axis=-1).astype(np.float32)
-
-
-# ----------------------------------------------------------------------------------------------------------
-# Rotations (numpy or jax, picked by the input type)
-# ----------------------------------------------------------------------------------------------------------
-
-
-def _xp(*arrays):
-    return jnp if any(isinstance(a, jax.Array) for a in arrays) else np
-
-
-def quat_to_mat(quat_wxyz):
-    """MuJoCo (w, x, y, z) quaternion (normalised inside) -> rotation matrix (3, 3). numpy or jax."""
-    xp = _xp(quat_wxyz)
-    q = quat_wxyz / xp.linalg.norm(quat_wxyz)
-    w, x, y, z = q[0], q[1], q[2], q[3]
-    return xp.stack(
-        [
-            xp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)]),
-            xp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)]),
-            xp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]),
-        ]
-    )
-
-
-def yaw_of_mat(mat):
-    """Heading of a rotation matrix: the yaw of its x axis projected on the horizontal plane (rad)."""
-    xp = _xp(mat)
-    return xp.arctan2(mat[1, 0], mat[0, 0])
-
-
-def rot_z(yaw_rad):
-    """Rotation about world z, (3, 3). numpy or jax."""
-    xp = _xp(yaw_rad)
-    c, s = xp.cos(yaw_rad), xp.sin(yaw_rad)
-    zero, one = xp.zeros_like(c), xp.ones_like(c)
-    return xp.stack([xp.stack([c, -s, zero]), xp.stack([s, c, zero]), xp.stack([zero, zero, one])])
-
-
-def axis_angle_to_mat(rotvec):
-    """Rodrigues: axis-angle vector (3,) (rad) -> rotation matrix (3, 3). numpy or jax; safe at zero."""
-    xp = _xp(rotvec)
-    theta = xp.sqrt(xp.sum(rotvec * rotvec) + 1e-24)
-    k = rotvec / theta
-    kx = xp.stack(
-        [
-            xp.stack([0.0 * k[0], -k[2], k[1]]),
-            xp.stack([k[2], 0.0 * k[0], -k[0]]),
-            xp.stack([-k[1], k[0], 0.0 * k[0]]),
-        ]
-    )
-    return xp.eye(3, dtype=kx.dtype) + xp.sin(theta) * kx + (1 - xp.cos(theta)) * (kx @ kx)
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -8,12 +8,15 @@ which is what the trainer (``gaphl.ppo``) calls.
 Timing: physics 0.005 s, decimation 4 (policy at 50 Hz), PD torques (``robot.pd_torque``) every physics step,
 20 s episodes, commands resampled every 10 s (a ``standing_fraction`` of them zero).
 
-Action (32,): ``q_target = q_default + action_scale * a[:31]``; ``a[31]`` -> gait frequency (``gaphl.gait``).
+Action (32,): ``q_target = q_default + action_scale_rad * a[:31]`` (:func:`joint_targets`); ``a[31]`` -> gait
+frequency (``gaphl.gait``). Observations: ``o_pro``, ``o_pro_noisy``, ``o_pri``, ``height_gt``, ``height_noisy``,
+``o_his``; names, sizes and part order are ``gaphl.observations`` (one layout for env, mirror and deploy).
 
-Observations (docs/architecture.md): ``o_pro`` (106), ``o_pro_noisy`` (106), ``o_pri`` (74), ``height_gt`` (425),
-``height_noisy`` (425), ``o_his`` (HISTORY_LENGTH * 106, oldest first). Layout order: ``gaphl.mirror.O_PRO_LAYOUT``
-and ``O_PRI_LAYOUT``. ``HISTORY_LENGTH = 10`` (0.2 s): the paper does not give H; 10 frames cover a third of
-the slowest gait cycle's stance and keep the student's input at about 1k values.
+Step (:meth:`GaphlEnv._step`), a chain of named steps: ``_apply_action`` (action -> joint targets, gait clock)
+-> ``_advance_physics`` (randomized model, terrain slots, pushes, ``decimation`` PD physics steps) ->
+``_measure`` (every quantity the rest reads, incl. the reward inputs) -> ``_terminate`` -> ``_reward``
+(``rewards.compute_rewards`` + :func:`finalize_reward`) -> ``_next_info`` / ``_observe`` / ``_step_metrics``
+-> ``_auto_reset``.
 
 Auto-reset: ``step`` resets a done env in place (Brax ``AutoResetWrapper`` semantics: the returned state of a
 done step carries the *new* episode's observation, the done step's reward/done/truncation and metrics). The
@@ -27,14 +30,20 @@ the terrain at auto-reset: the eval stage), ``gait_phase``, ``gait_frequency_hz`
 ``spawn_xy``, ``command_speed_sum``, ``height_offset_m``, ``history`` (H, 106), ``randomization``
 (``randomize.Randomization``), ``base_pos``, ``base_quat`` (wxyz), ``truncation``, ``episode_distance_m``
 (distance walked by the last finished episode, logged at its reset).
-``State.metrics``: ``reward/<term>`` (scaled contribution, i.e. ``scale * raw * ctrl_dt``), ``reward/termination``
-and ``terrain_level``. The reward is ``finalize_reward``: the sum of the contributions clipped at 0, plus the
-termination penalty.
+``State.metrics``: ``reward/<term>`` (scaled contribution, i.e. ``scale * raw * ctrl_dt``, times the penalty
+curriculum for negative scales), ``reward/termination``, ``terrain_level``, ``penalty_scale``, the
+``PROBE_METRICS`` and the ``MEASURE_METRICS``. The reward is ``finalize_reward``: the sum of the contributions
+(computed once, by ``rewards.compute_rewards``) clipped at 0, plus the termination penalty.
+
+Curricula (``CURRICULA``): named info terms the env owns, initialised at the first reset and kept across
+auto-resets; the trainer sets them each iteration with :func:`set_curriculum`, the env reads them with
+:func:`curriculum`. The terrain curriculum (``terrain_level``) is the env's own, updated at auto-reset.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -43,12 +52,14 @@ import numpy as np
 from brax.envs.base import Env, State
 from mujoco import mjx
 
-from gaphl import gait, grid, mirror, randomize, rewards, scene
+from gaphl import gait, grid, mirror, randomize, rewards, scene, terminations
+from gaphl import observations as O
 from gaphl import terrain as T
+from gaphl.control import pd_demanded_torque, pd_torque
 from gaphl.robot import constants as rc
-from gaphl.robot import pd_torque
+from gaphl.rotations import quat_rotate, quat_rotate_inv, quat_yaw, yaw_rotate_inv
 
-HISTORY_LENGTH = 10
+HISTORY_LENGTH = O.HISTORY_LENGTH
 NUM_LOCAL_BOXES = 64  # boxes nearest to the base used for height-map / foot queries (a tile has <= 25 in reach)
 BODY_CONTACT_GEOMS = (
     "torso", "head", "left_shoulder", "left_upper_arm", "left_forearm", "left_hand",
@@ -63,6 +74,18 @@ PROBE_METRICS = (
 termination penalty (per step, dt included), raw |w_xy|^2 (rad^2/s^2), raw tracking_lin_vel (in [0, 1]),
 feet touching down this step and their summed air time (s), and the distance from spawn (m, meaningful on done
 steps: the distance walked by the episode that just ended)."""
+MEASURE_METRICS = ("measure/body_clearance_m", "measure/leg_contact_count")
+"""Measured safety quantities in ``State.metrics`` (per env step, 0 on a reset state), independent of any reward
+scale: the smallest clearance (m) of a torso/head/arm geom's bounding sphere above the terrain under it
+(``BODY_CONTACT_GEOMS``; below ``body_contact_margin_m`` the episode terminates), and the number of thigh/shin
+geoms touching the terrain (``UNDESIRED_CONTACT_GEOMS``: a knee hitting a step)."""
+CURRICULA: dict[str, str] = {
+    "penalty_scale": "factor on every negative-scale reward term (1: full penalties); the trainer's penalty "
+                     "curriculum (gaphl.ppo) sets it; 1 in eval and standalone use",
+    "curriculum_progress": "command-range progress in [0, 1] (EnvConfig.command_curriculum); the trainer "
+                           "advances it from measured tracking; 1 (full ranges) in eval and standalone use",
+}
+"""The curricula the env owns: ``info`` key -> what it does. Each starts at 1.0 and survives auto-resets."""
 
 
 @dataclass(frozen=True)
@@ -87,11 +110,12 @@ class EnvConfig:
     full ranges above (progress 1) by ``info["curriculum_progress"]``, which the trainer advances from measured
     tracking and episode length (``gaphl.ppo``, ``PPOConfig.curriculum``). Off: the full ranges always."""
     command_easy_vx_m_s: tuple[float, float] = (0.0, 1.0)
-    """Forward-only speeds at progress 0 (the issue's 'forward first')."""
+    """Forward-only speeds at progress 0 (walking forward is learnt first)."""
     command_easy_vy_m_s: tuple[float, float] = (-0.1, 0.1)
     command_easy_yaw_rad_s: tuple[float, float] = (-0.3, 0.3)
     # action
     action_scale_rad: float = 0.25
+    """Joint-target offset per unit action (rad): ``q_target = q_default + action_scale_rad * a[:31]``."""
     pd_gains: str = "stiff"
     """PD gain table (``robot.constants.pd_gains``): "stiff" (stands with zero action) or "soft" (G1-like legs)."""
     gait: gait.GaitConfig = field(default_factory=gait.GaitConfig)
@@ -144,9 +168,10 @@ class EnvConfig:
     height_dropout_prob: float = 0.02
     """Per-cell probability that a cell is missing; it then reads the flat-ground value -STANDING_BASE_HEIGHT_M."""
     # terminations
-    min_base_height_m: float = 0.45
+    min_base_height_m: float = terminations.FALL_MIN_BASE_HEIGHT_M
     """Base height above the terrain under it below which the robot has fallen."""
-    max_tilt_rad: float = 1.0
+    max_tilt_rad: float = terminations.FALL_MAX_TILT_RAD
+    """Base tilt from world up above which the robot has fallen."""
     body_contact_margin_m: float = 0.0
     """A torso/head/arm geom whose bounding sphere dips below terrain + margin terminates the episode."""
     # feet
@@ -192,25 +217,26 @@ def default_config() -> EnvConfig:
     return EnvConfig()
 
 
-# ---------------------------------------------------------------------------------------------------- math
-def quat_rotate_inv(quat: jnp.ndarray, v: jnp.ndarray) -> jnp.ndarray:
-    """World vector v (3,) into the frame of ``quat`` (wxyz)."""
-    w, u = quat[0], -quat[1:]
-    t = 2.0 * jnp.cross(u, v)
-    return v + w * t + jnp.cross(u, t)
+# ---------------------------------------------------------------------------------------------------- action
+def joint_targets(action: jnp.ndarray, default_pose_rad, action_scale_rad: float) -> jnp.ndarray:
+    """PD joint targets (..., 31) from actions (..., 32): ``default_pose_rad + action_scale_rad * a[..., :31]``."""
+    return default_pose_rad + action_scale_rad * action[..., O.ACTION_SLICES["joint_targets"]]
 
 
-def quat_yaw(quat: jnp.ndarray) -> jnp.ndarray:
-    w, x, y, z = quat
-    return jnp.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+# ---------------------------------------------------------------------------------------------------- curricula
+def curriculum(info: dict, name: str) -> jnp.ndarray:
+    """The current value of the env curriculum ``name`` (a key of ``CURRICULA``) in a state's ``info``."""
+    if name not in CURRICULA:
+        raise KeyError(f"unknown env curriculum {name!r}; the env has {sorted(CURRICULA)}")
+    return info[name]
 
 
-def yaw_rotate_inv(yaw: jnp.ndarray, v: jnp.ndarray) -> jnp.ndarray:
-    c, s = jnp.cos(yaw), jnp.sin(yaw)
-    return jnp.stack([c * v[0] + s * v[1], -s * v[0] + c * v[1], v[2]])
+def set_curriculum(info: dict, name: str, value) -> dict:
+    """A copy of ``info`` (batched or not) with curriculum ``name`` set to ``value`` (broadcast, float32)."""
+    old = curriculum(info, name)
+    return {**info, name: jnp.broadcast_to(jnp.asarray(value, jnp.float32), jnp.shape(old))}
 
 
-# ---------------------------------------------------------------------------------------------------- curriculum
 def update_terrain_level(
     level: jnp.ndarray, distance_m: jnp.ndarray, mean_command_speed_m_s: jnp.ndarray, key: jax.Array,
     episode_length_s: float, tile_size_m: float = T.TILE_SIZE_M, num_levels: int = T.NUM_LEVELS,
@@ -324,11 +350,7 @@ class GaphlEnv(Env):
     # ------------------------------------------------------------------ Brax interface
     @property
     def observation_size(self) -> dict[str, tuple[int, ...]]:
-        return {
-            "o_pro": (mirror.O_PRO_SIZE,), "o_pro_noisy": (mirror.O_PRO_SIZE,), "o_pri": (mirror.O_PRI_SIZE,),
-            "height_gt": (grid.NUM_CELLS,), "height_noisy": (grid.NUM_CELLS,),
-            "o_his": (HISTORY_LENGTH * mirror.O_PRO_SIZE,),
-        }
+        return O.observation_sizes(HISTORY_LENGTH)
 
     @property
     def action_size(self) -> int:
@@ -480,11 +502,11 @@ class GaphlEnv(Env):
         o_pri = jnp.concatenate([lin_vel, torque, joint_acc, foot_force.reshape(-1), foot_height, base_height[None]])
         k = jax.random.split(key, 4)
         if cfg.observation_noise_enabled:
-            sd = np.zeros(mirror.O_PRO_SIZE, np.float32)
-            sl = mirror.O_PRO_SLICES
+            sd = np.zeros(O.O_PRO_SIZE, np.float32)
+            sl = O.O_PRO_SLICES
             sd[sl["base_ang_vel"]] = cfg.noise_ang_vel_rad_s
             sd[sl["projected_gravity"]] = cfg.noise_gravity
-            sd[sl["joint_pos"]] = cfg.noise_joint_pos_rad
+            sd[sl["joint_pos_minus_default"]] = cfg.noise_joint_pos_rad
             sd[sl["joint_vel"]] = cfg.noise_joint_vel_rad_s
             o_pro_noisy = o_pro + jnp.asarray(sd) * jax.random.normal(k[0], o_pro.shape)
             drop = jax.random.uniform(k[1], height_gt.shape) < cfg.height_dropout_prob
@@ -565,11 +587,10 @@ class GaphlEnv(Env):
             "command_speed_sum": jnp.float32(0.0),
             "height_offset_m": (jax.random.uniform(k[7], (), minval=-1.0, maxval=1.0) * cfg.noise_height_offset_m
                                 if cfg.observation_noise_enabled else jnp.float32(0.0)),
-            "history": jnp.zeros((HISTORY_LENGTH, mirror.O_PRO_SIZE)), "randomization": dr,
+            "history": jnp.zeros((HISTORY_LENGTH, O.O_PRO_SIZE)), "randomization": dr,
             "base_pos": qpos[0:3], "base_quat": qpos[3:7], "truncation": jnp.float32(0.0),
             "episode_distance_m": jnp.float32(0.0),
-            "penalty_scale": jnp.float32(1.0),
-            "curriculum_progress": jnp.float32(1.0),
+            **{name: jnp.float32(1.0) for name in CURRICULA},
         }
         if carry is not None:
             info.update(carry)
@@ -586,10 +607,57 @@ class GaphlEnv(Env):
         info["history"] = history
         metrics = {f"reward/{n}": jnp.float32(0.0) for n in (*rewards.REWARD_TERMS, "termination")}
         metrics["terrain_level"] = info["terrain_level"].astype(jnp.float32)
-        metrics["penalty_scale"] = info["penalty_scale"]
-        metrics.update({k: jnp.float32(0.0) for k in PROBE_METRICS})
+        metrics["penalty_scale"] = curriculum(info, "penalty_scale")
+        metrics.update({k: jnp.float32(0.0) for k in (*PROBE_METRICS, *MEASURE_METRICS)})
         return State(pipeline_state=data, obs=obs, reward=jnp.float32(0.0), done=jnp.float32(0.0),
                      metrics=metrics, info=info)
+
+    def _step(self, state: State, action: jax.Array) -> State:
+        """One control step of one env: action -> physics -> measure -> terminate -> reward -> reset."""
+        info = dict(state.info)
+        rng, k_push, k_cmd, k_obs, k_reset, k_level = jax.random.split(info["rng"], 6)
+        act = self._apply_action(action, info)
+        data, torque, torque_desired, dr = self._advance_physics(state.pipeline_state, info, act.q_target, k_push)
+        m = self._measure(data, info, act, torque, torque_desired)
+        terminated, timeout = self._terminate(m, info)
+        reward, total = self._reward(m.reward_inputs, terminated, info)
+        info = self._next_info(info, rng, k_cmd, act, m, dr, truncation=(timeout & ~terminated))
+        obs, info["history"] = self._observe(data, info, grid_heightmap(m.local, m.base_pos, m.yaw), m.torque,
+                                             m.joint_acc, m.foot_force, m.foot_height, m.base_height, k_obs)
+        metrics = self._step_metrics(total, m, terminated, info)
+        stepped = State(pipeline_state=data, obs=obs, reward=reward, done=(terminated | timeout).astype(jnp.float32),
+                        metrics=metrics, info=info)
+        return self._auto_reset(stepped, k_reset, k_level)
+
+    # ------------------------------------------------------------------ the steps of _step, in order
+    def _apply_action(self, action: jax.Array, info: dict) -> _Action:
+        """Action (32,) -> joint targets and the gait clock (non-finite entries read as 0)."""
+        cfg = self.cfg
+        action = jnp.where(jnp.isfinite(action), action, 0.0)
+        q_target = joint_targets(action, self.default_pose, cfg.action_scale_rad)
+        a_f = action[O.ACTION_SLICES["gait_frequency"].start] if cfg.gait_action_enabled else jnp.float32(0.0)
+        phase, f_hz, f_buf, violation = gait.process_gait_action(
+            a_f, info["gait_filter_hz"], info["gait_phase"], cfg.ctrl_dt_s, cfg.gait)
+        if not cfg.gait_action_enabled:
+            violation = jnp.float32(0.0)
+        return _Action(action, q_target, phase, f_hz, f_buf, violation)
+
+    def _advance_physics(self, data0, info: dict, q_target: jax.Array, key: jax.Array):
+        """This env's model (randomization, terrain slots near the feet and base), the push schedule, then
+        ``decimation`` physics steps with PD torques. Returns (data, applied torque (31,), PD torque before the
+        limit (31,), the randomization with its push state advanced)."""
+        cfg = self.cfg
+        dr = info["randomization"]
+        model = randomize.apply_to_model(self.mjx_model, dr)
+        if self.num_slots > 0:
+            foot_xy = data0.site_xpos[self.foot_sites][:, :2]
+            slot_pos, slot_size = scene.select_slots(T.Terrain(info["box_pos"], info["box_half_size"]),
+                                                     jnp.concatenate([foot_xy, data0.qpos[None, 0:2]]), self.num_slots)
+            model = scene.apply_slots(model, slot_pos, slot_size)
+        time_s = info["step_count"].astype(jnp.float32) * cfg.ctrl_dt_s
+        dr, qvel, push_force = randomize.push_step(key, dr, time_s, data0.qvel, cfg.randomization)
+        data, torque, torque_desired = self._physics(model, data0.replace(qvel=qvel), q_target, dr, push_force)
+        return data, torque, torque_desired, dr
 
     def _physics(self, model, data, q_target, dr, push_force):
         """``decimation`` physics steps with PD torques each step. Returns (data, applied torque, desired)."""
@@ -601,7 +669,7 @@ class GaphlEnv(Env):
         def substep(d, _):
             q = d.qpos[self.joint_qpos_adr]
             qd = d.qvel[self.joint_dof_adr]
-            desired = kp * (q_target - q) - kd * qd
+            desired = pd_demanded_torque(q, qd, q_target, kp, kd)
             tau = pd_torque(q, qd, q_target, kp, kd, self.torque_limit)
             d = mjx.step(model, d.replace(ctrl=tau[act_idx]))
             return d, (tau, desired)
@@ -609,138 +677,170 @@ class GaphlEnv(Env):
         data, (tau, desired) = jax.lax.scan(substep, data, None, length=self.cfg.decimation)
         return data, tau[-1], desired[-1]
 
-    def _step(self, state: State, action: jax.Array) -> State:
+    def _measure(self, data, info: dict, act: _Action, torque, torque_desired) -> _Measured:
+        """Every quantity the termination, reward, observation and metrics read, from the stepped physics."""
         cfg = self.cfg
-        info = dict(state.info)
-        rng, k_push, k_cmd, k_obs, k_reset, k_level = jax.random.split(info["rng"], 6)
-        data0 = state.pipeline_state
-        terrain = T.Terrain(info["box_pos"], info["box_half_size"])
-        dr = info["randomization"]
-        # ---- action -> joint targets and gait clock
-        action = jnp.where(jnp.isfinite(action), action, 0.0)
-        q_target = self.default_pose + cfg.action_scale_rad * action[: rc.NUM_JOINTS]
-        a_f = action[rc.NUM_JOINTS] if cfg.gait_action_enabled else jnp.float32(0.0)
-        phase, f_hz, f_buf, violation = gait.process_gait_action(
-            a_f, info["gait_filter_hz"], info["gait_phase"], cfg.ctrl_dt_s, cfg.gait)
-        if not cfg.gait_action_enabled:
-            violation = jnp.float32(0.0)
-        # ---- model for this env: randomization + terrain slots near the feet
-        model = randomize.apply_to_model(self.mjx_model, dr)
-        if self.num_slots > 0:
-            foot_xy = data0.site_xpos[self.foot_sites][:, :2]
-            slot_pos, slot_size = scene.select_slots(terrain, jnp.concatenate([foot_xy, data0.qpos[None, 0:2]]),
-                                                     self.num_slots)
-            model = scene.apply_slots(model, slot_pos, slot_size)
-        time_s = info["step_count"].astype(jnp.float32) * cfg.ctrl_dt_s
-        dr, qvel, push_force = randomize.push_step(k_push, dr, time_s, data0.qvel, cfg.randomization)
-        data = data0.replace(qvel=qvel)
-        data, torque, torque_desired = self._physics(model, data, q_target, dr, push_force)
-        # ---- quantities
         qpos, qvel = data.qpos, data.qvel
         base_pos, quat = qpos[0:3], qpos[3:7]
         yaw = quat_yaw(quat)
-        local = self._local_terrain(terrain, base_pos[:2])
+        local = self._local_terrain(T.Terrain(info["box_pos"], info["box_half_size"]), base_pos[:2])
         foot_pos, foot_vel, foot_ang_vel, foot_yaw = self._feet_kinematics(data)
         foot_force, n_undesired = self._contacts(data)
         foot_height = self._foot_terrain(local, foot_pos)
         contact = (foot_force[:, 2] > cfg.contact_force_threshold_n).astype(jnp.float32)
-        info_prev_air = info["foot_air_time_s"]
         air = jnp.where(contact > 0, 0.0, info["foot_air_time_s"] + cfg.ctrl_dt_s)
         contact_time = jnp.where(contact > 0, info["foot_contact_time_s"] + cfg.ctrl_dt_s, 0.0)
-        ground_under_base = T.terrain_height_at(local, base_pos[:2])
-        base_height = base_pos[2] - ground_under_base
+        base_height = base_pos[2] - T.terrain_height_at(local, base_pos[:2])
         feet_z = foot_pos[:, 2]
         n_contact = jnp.sum(contact)
         mean_feet_z = jnp.where(n_contact > 0, jnp.sum(contact * feet_z) / jnp.maximum(n_contact, 1.0),
                                 jnp.mean(feet_z))
         gravity = quat_rotate_inv(quat, jnp.array([0.0, 0.0, -1.0]))
         lin_vel_world = qvel[0:3]
-        standing = self._is_standing(info["command"])
-        stance = gait.stance_mask(phase, standing, cfg.gait)
-        q = qpos[self.joint_qpos_adr]
-        qd = qvel[self.joint_dof_adr]
+        stance = gait.stance_mask(act.gait_phase, self._is_standing(info["command"]), cfg.gait)
         joint_acc = data.qacc[self.joint_dof_adr]
         hold_dist_sq, near_edge = self._hold_dist_sq(local, foot_pos[:, :2])
+        geom_pos = data.geom_xpos[self.body_contact_geoms]
+        body_clearance = (geom_pos[:, 2] - T.terrain_height_at(local, geom_pos[:, :2])
+                          - jnp.asarray(self.body_contact_rbound))
         x = rewards.RewardInputs(
             command=info["command"], base_lin_vel_yaw=yaw_rotate_inv(yaw, lin_vel_world),
-            base_ang_vel=qvel[3:6], base_yaw_rate=jnp.dot(_quat_rotate(quat, qvel[3:6]), jnp.array([0.0, 0.0, 1.0])),
+            base_ang_vel=qvel[3:6], base_yaw_rate=jnp.dot(quat_rotate(quat, qvel[3:6]), jnp.array([0.0, 0.0, 1.0])),
             base_lin_acc=(lin_vel_world - info["prev_base_lin_vel"]) / cfg.ctrl_dt_s,
             projected_gravity=gravity, base_height_over_feet_m=base_pos[2] - mean_feet_z,
-            joint_pos=q, joint_vel=qd, joint_acc=joint_acc, torque=torque, torque_desired=torque_desired,
-            prev_torque=info["prev_torque"], action=action, prev_action=info["prev_action"],
-            prev_prev_action=info["prev_prev_action"], gait_violation_hz=violation, stance=stance,
-            foot_contact=contact, foot_force=foot_force, foot_vel=foot_vel, foot_ang_vel=foot_ang_vel,
-            foot_air_time_s=air, foot_contact_time_s=contact_time,
+            joint_pos=qpos[self.joint_qpos_adr], joint_vel=qvel[self.joint_dof_adr], joint_acc=joint_acc,
+            torque=torque, torque_desired=torque_desired, prev_torque=info["prev_torque"], action=act.action,
+            prev_action=info["prev_action"], prev_prev_action=info["prev_prev_action"],
+            gait_violation_hz=act.gait_violation_hz, stance=stance, foot_contact=contact, foot_force=foot_force,
+            foot_vel=foot_vel, foot_ang_vel=foot_ang_vel, foot_air_time_s=air, foot_contact_time_s=contact_time,
             undesired_contact_count=n_undesired, hold_dist_sq_m2=hold_dist_sq,
             sole_unevenness_m=self._sole_unevenness(local, foot_pos[:, :2], foot_yaw),
-            foot_near_edge=near_edge, foot_height_m=foot_height, gait_phase=phase,
+            foot_near_edge=near_edge, foot_height_m=foot_height, gait_phase=act.gait_phase,
         )
-        _, raw = rewards.compute_rewards(x, self.reward_params, self.scales)
-        dt_factor = cfg.ctrl_dt_s if cfg.reward_times_dt else 1.0
-        # penalty curriculum: the trainer writes info["penalty_scale"] (rewards.penalty_curriculum_scale)
-        contributions = {n: self.scales[n] * v * dt_factor * (info["penalty_scale"] if self.scales[n] < 0 else 1.0)
-                         for n, v in raw.items()}
-        reward = sum(contributions.values())
-        unclipped = reward
-        # ---- terminations
-        geom_xy = data.geom_xpos[self.body_contact_geoms]
-        body_clear = geom_xy[:, 2] - T.terrain_height_at(local, geom_xy[:, :2]) - jnp.asarray(self.body_contact_rbound)
-        body_contact = jnp.any(body_clear < cfg.body_contact_margin_m)
-        fell = (base_height < cfg.min_base_height_m) | (gravity[2] > -jnp.cos(cfg.max_tilt_rad))
-        nan = ~jnp.all(jnp.isfinite(qpos)) | ~jnp.all(jnp.isfinite(qvel))
-        terminated = fell | body_contact | nan
+        return _Measured(
+            base_pos=base_pos, quat=quat, yaw=yaw, local=local, lin_vel_world=lin_vel_world, gravity=gravity,
+            base_height=base_height, foot_force=foot_force, foot_height=foot_height, contact=contact,
+            prev_air_time_s=info["foot_air_time_s"], air_time_s=air, contact_time_s=contact_time,
+            joint_acc=joint_acc, torque=torque, body_clearance_m=body_clearance, leg_contact_count=n_undesired,
+            finite=jnp.all(jnp.isfinite(qpos)) & jnp.all(jnp.isfinite(qvel)), reward_inputs=x)
+
+    def _terminate(self, m: _Measured, info: dict) -> tuple[jnp.ndarray, jnp.ndarray]:
+        """(terminated, timeout), bools: a fall (base height or tilt), a torso/head/arm geom at the terrain, or
+        a non-finite state terminates; reaching ``episode_steps`` times out."""
+        cfg = self.cfg
+        body_contact = jnp.any(m.body_clearance_m < cfg.body_contact_margin_m)
+        fell = (m.base_height < cfg.min_base_height_m) | (m.gravity[2] > -jnp.cos(cfg.max_tilt_rad))
+        terminated = fell | body_contact | ~m.finite
+        timeout = info["step_count"] + 1 >= cfg.episode_steps
+        return terminated, timeout
+
+    def _reward(self, x: rewards.RewardInputs, terminated, info: dict) -> tuple[jnp.ndarray, rewards.RewardTotal]:
+        """(the step's reward, the weighted terms): ``rewards.compute_rewards`` with the dt factor and the penalty
+        curriculum, then :func:`finalize_reward` (NaN -> 0, clip, termination penalty)."""
+        total = rewards.compute_rewards(x, self.reward_params, self.scales, dt_factor=reward_dt_factor(self.cfg),
+                                        penalty_scale=curriculum(info, "penalty_scale"))
+        return finalize_reward(total.total, terminated, self.cfg), total
+
+    def _next_info(self, info: dict, rng, k_cmd, act: _Action, m: _Measured, dr, truncation) -> dict:
+        """``info`` of the continuing episode: counters, command resampling, gait clock, previous-step values."""
+        cfg = self.cfg
         step_count = info["step_count"] + 1
-        timeout = step_count >= cfg.episode_steps
-        done = terminated | timeout
-        truncation = (timeout & ~terminated).astype(jnp.float32)
-        reward = finalize_reward(reward, terminated, cfg)
-        # ---- next info (continuing episode)
         resample = (step_count % cfg.command_resample_steps == 0) & ~info["command_fixed"]
-        command = jnp.where(resample, self._sample_command(k_cmd, info["curriculum_progress"]), info["command"])
-        info.update({
-            "rng": rng, "step_count": step_count, "command": command, "gait_phase": phase,
-            "gait_frequency_hz": f_hz, "gait_filter_hz": f_buf, "prev_action": action,
-            "prev_prev_action": info["prev_action"], "prev_torque": torque, "prev_base_lin_vel": lin_vel_world,
-            "foot_air_time_s": air, "foot_contact_time_s": contact_time, "randomization": dr,
+        sampled = self._sample_command(k_cmd, curriculum(info, "curriculum_progress"))
+        return {
+            **info, "rng": rng, "step_count": step_count, "command": jnp.where(resample, sampled, info["command"]),
+            "gait_phase": act.gait_phase, "gait_frequency_hz": act.gait_frequency_hz,
+            "gait_filter_hz": act.gait_filter_hz, "prev_action": act.action, "prev_prev_action": info["prev_action"],
+            "prev_torque": m.torque, "prev_base_lin_vel": m.lin_vel_world, "foot_air_time_s": m.air_time_s,
+            "foot_contact_time_s": m.contact_time_s, "randomization": dr,
             "command_speed_sum": info["command_speed_sum"] + jnp.linalg.norm(info["command"][:2]),
-            "base_pos": base_pos, "base_quat": quat, "truncation": truncation,
-        })
-        height_gt = grid_heightmap(local, base_pos, yaw)
-        obs, history = self._observe(data, info, height_gt, torque, joint_acc, foot_force, foot_height, base_height,
-                                     k_obs)
-        info["history"] = history
-        metrics = {f"reward/{n}": v for n, v in contributions.items()}
-        metrics["reward/termination"] = terminated.astype(jnp.float32) * cfg.termination_penalty * dt_factor
+            "base_pos": m.base_pos, "base_quat": m.quat, "truncation": truncation.astype(jnp.float32),
+        }
+
+    def _step_metrics(self, total: rewards.RewardTotal, m: _Measured, terminated, info: dict) -> dict:
+        """``State.metrics`` of a step: reward contributions, curricula, walking probes, measured safety values."""
+        metrics = {f"reward/{n}": v for n, v in total.contributions.items()}
+        metrics["reward/termination"] = termination_reward(terminated, self.cfg)
         metrics["terrain_level"] = info["terrain_level"].astype(jnp.float32)
-        metrics["penalty_scale"] = info["penalty_scale"]
-        touchdown = (contact > 0) & (info_prev_air > 0)
+        metrics["penalty_scale"] = curriculum(info, "penalty_scale")
+        touchdown = (m.contact > 0) & (m.prev_air_time_s > 0)
         metrics.update({
-            "probe/reward_unclipped": jnp.where(jnp.isfinite(unclipped), unclipped, 0.0),
-            "probe/ang_vel_xy_sq": raw["ang_vel_xy_l2"],
-            "probe/tracking_lin_vel": raw["tracking_lin_vel"],
+            "probe/reward_unclipped": jnp.where(jnp.isfinite(total.total), total.total, 0.0),
+            "probe/ang_vel_xy_sq": total.raw["ang_vel_xy_l2"],
+            "probe/tracking_lin_vel": total.raw["tracking_lin_vel"],
             "probe/touchdowns": jnp.sum(touchdown.astype(jnp.float32)),
-            "probe/touchdown_air_time_s": jnp.sum(jnp.where(touchdown, info_prev_air, 0.0)),
+            "probe/touchdown_air_time_s": jnp.sum(jnp.where(touchdown, m.prev_air_time_s, 0.0)),
             "probe/episode_distance_m": jnp.float32(0.0),
+            "measure/body_clearance_m": jnp.min(m.body_clearance_m),
+            "measure/leg_contact_count": m.leg_contact_count,
         })
-        stepped = State(pipeline_state=data, obs=obs, reward=reward, done=done.astype(jnp.float32),
-                        metrics=metrics, info=info)
-        # ---- auto-reset with the curriculum
-        distance = jnp.linalg.norm(base_pos[:2] - info["spawn_xy"])
+        return metrics
+
+    def _auto_reset(self, stepped: State, k_reset, k_level) -> State:
+        """Brax ``AutoResetWrapper`` semantics: a done env restarts in place (terrain curriculum from the
+        distance walked; the curricula, terrain type and, for fixed episodes, terrain/command/yaw carried over);
+        the returned state keeps the done step's reward, done, truncation and metrics."""
+        cfg, info = self.cfg, stepped.info
+        distance = jnp.linalg.norm(info["base_pos"][:2] - info["spawn_xy"])
         distance = jnp.where(jnp.isfinite(distance), distance, 0.0)
-        mean_speed = info["command_speed_sum"] / step_count.astype(jnp.float32)
+        mean_speed = info["command_speed_sum"] / info["step_count"].astype(jnp.float32)
         level = info["terrain_level"]
         if cfg.curriculum_enabled:
             level = jnp.where(info["command_fixed"], level, update_terrain_level(
                 level, distance, mean_speed, k_level, cfg.episode_length_s))
         fresh = self._new_episode(k_reset, info["terrain_type"], level, T.Terrain(info["box_pos"], info["box_half_size"]),
                                   info["command"], info["command_fixed"], yaw_rad=info["spawn_yaw_rad"],
-                                  carry={"episode_distance_m": distance, "penalty_scale": info["penalty_scale"],
-                                         "curriculum_progress": info["curriculum_progress"]})
-        metrics = {**metrics, "probe/episode_distance_m": distance}
+                                  carry={"episode_distance_m": distance, **{n: info[n] for n in CURRICULA}})
+        metrics = {**stepped.metrics, "probe/episode_distance_m": distance}
         stepped = stepped.replace(metrics=metrics)
-        fresh = fresh.replace(reward=reward, done=stepped.done, metrics=metrics,
-                              info={**fresh.info, "truncation": truncation})
-        return jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), fresh, stepped)
+        fresh = fresh.replace(reward=stepped.reward, done=stepped.done, metrics=metrics,
+                              info={**fresh.info, "truncation": info["truncation"]})
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(stepped.done > 0, a, b), fresh, stepped)
+
+
+class _Action(NamedTuple):
+    """What ``GaphlEnv._apply_action`` makes of an action."""
+
+    action: jax.Array  # (32,) the action with non-finite entries zeroed
+    q_target: jax.Array  # (31,) PD joint targets, rad
+    gait_phase: jax.Array  # () gait phase after this step
+    gait_frequency_hz: jax.Array  # () post-processed gait frequency
+    gait_filter_hz: jax.Array  # (N,) the frequency filter's buffer
+    gait_violation_hz: jax.Array  # () Hz by which the raw frequency left its range (0 without the gait action)
+
+
+class _Measured(NamedTuple):
+    """What ``GaphlEnv._measure`` reads off the stepped physics (one env)."""
+
+    base_pos: jax.Array  # (3,) world, m
+    quat: jax.Array  # (4,) base orientation, wxyz
+    yaw: jax.Array  # () heading, rad
+    local: T.Terrain  # the NUM_LOCAL_BOXES boxes nearest the base
+    lin_vel_world: jax.Array  # (3,) base linear velocity, world, m/s
+    gravity: jax.Array  # (3,) gravity direction in the base frame
+    base_height: jax.Array  # () base height above the terrain under it, m
+    foot_force: jax.Array  # (2, 3) world contact force on each foot, N
+    foot_height: jax.Array  # (2,) sole height above the terrain under it, m
+    contact: jax.Array  # (2,) 1.0 where the foot's vertical force exceeds contact_force_threshold_n
+    prev_air_time_s: jax.Array  # (2,) air time before this step
+    air_time_s: jax.Array  # (2,)
+    contact_time_s: jax.Array  # (2,)
+    joint_acc: jax.Array  # (31,) rad/s^2
+    torque: jax.Array  # (31,) applied torque of the last physics step, N m
+    body_clearance_m: jax.Array  # (10,) BODY_CONTACT_GEOMS bounding-sphere clearance above the terrain, m
+    leg_contact_count: jax.Array  # () UNDESIRED_CONTACT_GEOMS touching the terrain
+    finite: jax.Array  # () bool, qpos and qvel finite
+    reward_inputs: rewards.RewardInputs
+
+
+def reward_dt_factor(cfg: EnvConfig) -> float:
+    """ctrl_dt_s when ``reward_times_dt`` (IsaacLab's convention), else 1: every weighted term is multiplied by it."""
+    return cfg.ctrl_dt_s if cfg.reward_times_dt else 1.0
+
+
+def termination_reward(terminated: jnp.ndarray, cfg: EnvConfig) -> jnp.ndarray:
+    """The termination penalty (times the dt factor) on a terminating step, else 0."""
+    return terminated.astype(jnp.float32) * cfg.termination_penalty * reward_dt_factor(cfg)
 
 
 def finalize_reward(weighted_sum: jnp.ndarray, terminated: jnp.ndarray, cfg: EnvConfig) -> jnp.ndarray:
@@ -749,15 +849,7 @@ def finalize_reward(weighted_sum: jnp.ndarray, terminated: jnp.ndarray, cfg: Env
     r = jnp.where(jnp.isfinite(weighted_sum), weighted_sum, 0.0)
     if cfg.only_positive_rewards:
         r = jnp.maximum(r, 0.0)
-    dt_factor = cfg.ctrl_dt_s if cfg.reward_times_dt else 1.0
-    return r + terminated.astype(jnp.float32) * cfg.termination_penalty * dt_factor
-
-
-def _quat_rotate(quat: jnp.ndarray, v: jnp.ndarray) -> jnp.ndarray:
-    """Body vector v (3,) into the world frame."""
-    w, u = quat[0], quat[1:]
-    t = 2.0 * jnp.cross(u, v)
-    return v + w * t + jnp.cross(u, t)
+    return r + termination_reward(terminated, cfg)
 
 
 def grid_heightmap(local: T.Terrain, base_pos: jnp.ndarray, yaw: jnp.ndarray) -> jnp.ndarray:
@@ -794,4 +886,6 @@ def mirror_state(env: GaphlEnv, state: State) -> State:
     return state.replace(pipeline_state=data, obs=mirror.mirror_obs(state.obs), info=info)
 
 
-__all__ = ["EnvConfig", "GaphlEnv", "HISTORY_LENGTH", "default_config", "mirror_state", "update_terrain_level"]
+__all__ = ["CURRICULA", "EnvConfig", "GaphlEnv", "HISTORY_LENGTH", "MEASURE_METRICS", "curriculum", "default_config",
+           "finalize_reward", "joint_targets", "mirror_state", "quat_rotate_inv", "set_curriculum",
+           "update_terrain_level"]

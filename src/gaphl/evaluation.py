@@ -28,6 +28,9 @@ import math
 
 import numpy as np
 
+from gaphl import terminations
+from gaphl.fileio import save_figure_atomic
+
 # Reason codes (first failure wins; ``SUCCESS`` = 0).
 SUCCESS = 0
 FALL = 1
@@ -51,9 +54,9 @@ class SuccessCriteria:
 
     distance_m: float = 3.0
     """Distance to travel along the commanded direction to succeed."""
-    min_base_height_m: float = 0.45
+    min_base_height_m: float = terminations.FALL_MIN_BASE_HEIGHT_M
     """Fall if the base is lower than this above the terrain under it (standing: about 0.9 m)."""
-    max_tilt_rad: float = 1.0
+    max_tilt_rad: float = terminations.FALL_MAX_TILT_RAD
     """Fall if the base z-axis is tilted more than this from vertical (57 deg)."""
     contact_margin_m: float = 0.0
     """Body contact if a non-foot body point is closer than this to the terrain surface (<= 0: penetration)."""
@@ -304,7 +307,7 @@ def plot_success_bars(cells: list[dict], out_dir) -> list:
         ax.legend(fontsize=8)
         fig.tight_layout()
         path = Path(out_dir) / f"success_{mode}.png"
-        fig.savefig(path, dpi=120)
+        save_figure_atomic(fig, path, dpi=120)
         plt.close(fig)
         written.append(path)
     return written
@@ -330,7 +333,7 @@ def plot_gait_trace(series: dict, path) -> None:
                  + (" [red: episode ended]" if done.size else ""))
     ax.legend(fontsize=8, loc="lower right")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    save_figure_atomic(fig, path, dpi=120)
     plt.close(fig)
 
 
@@ -358,6 +361,6 @@ def plot_terrain_levels(curves_dir, path) -> bool:
     ax.set_ylabel("mean terrain level")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    save_figure_atomic(fig, path, dpi=120)
     plt.close(fig)
     return found

@@ -21,34 +21,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from gaphl import grid
+from gaphl import observations as O
 from gaphl.robot import constants as rc
 
+# the layout lives in gaphl.observations; these names stay for older callers
+O_PRO_LAYOUT, O_PRI_LAYOUT, O_PRO_SIZE, O_PRI_SIZE = O.O_PRO_LAYOUT, O.O_PRI_LAYOUT, O.O_PRO_SIZE, O.O_PRI_SIZE
+O_PRO_SLICES, O_PRI_SLICES, layout_slices = O.O_PRO_SLICES, O.O_PRI_SLICES, O.layout_slices
+
 NJ = rc.NUM_JOINTS
-
-# ---- observation layouts (the contract in docs/architecture.md); env.py builds vectors in this order ----
-O_PRO_LAYOUT: tuple[tuple[str, int], ...] = (
-    ("command", 3), ("base_ang_vel", 3), ("projected_gravity", 3), ("joint_pos", NJ), ("joint_vel", NJ),
-    ("prev_action", rc.ACTION_DIM), ("gait", 3),
-)
-O_PRI_LAYOUT: tuple[tuple[str, int], ...] = (
-    ("base_lin_vel", 3), ("joint_torque", NJ), ("joint_acc", NJ), ("foot_force", 6), ("foot_height", 2),
-    ("base_height", 1),
-)
-O_PRO_SIZE = sum(n for _, n in O_PRO_LAYOUT)  # 106
-O_PRI_SIZE = sum(n for _, n in O_PRI_LAYOUT)  # 74
-
-
-def layout_slices(layout: tuple[tuple[str, int], ...]) -> dict[str, slice]:
-    """name -> slice into the flat vector."""
-    out, start = {}, 0
-    for name, n in layout:
-        out[name] = slice(start, start + n)
-        start += n
-    return out
-
-
-O_PRO_SLICES = layout_slices(O_PRO_LAYOUT)
-O_PRI_SLICES = layout_slices(O_PRI_LAYOUT)
 
 _POLAR = (np.arange(3), np.array([1.0, -1.0, 1.0]))
 _AXIAL = (np.arange(3), np.array([-1.0, 1.0, -1.0]))
@@ -77,12 +57,31 @@ def _concat(parts: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.
     return np.concatenate(idx), np.concatenate(sgn).astype(np.float32)
 
 
+def _part_maps() -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Mirror map of every named part of ``observations.O_PRO_LAYOUT`` and ``O_PRI_LAYOUT``."""
+    return {
+        "command": _COMMAND, "base_ang_vel": _AXIAL, "projected_gravity": _POLAR, "joint_pos_minus_default": _joints(),
+        "joint_vel": _joints(), "previous_action": _action(), "gait": _GAIT,
+        "base_lin_vel": _POLAR, "joint_torque": _joints(), "joint_acc": _joints(), "foot_force": _FEET_FORCE,
+        "foot_height": _FEET_SCALAR, "base_height": _SCALAR,
+    }
+
+
+def _layout_map(layout: O.Layout) -> tuple[np.ndarray, np.ndarray]:
+    """The layout's parts mirrored one by one, in its order; a part without a map (or of another size) raises."""
+    maps = _part_maps()
+    for name, size in layout:
+        if name not in maps or len(maps[name][0]) != size:
+            raise KeyError(f"no mirror map of size {size} for observation part {name!r}; add one in gaphl/mirror.py")
+    return _concat([maps[name] for name, _ in layout])
+
+
 def _o_pro_map() -> tuple[np.ndarray, np.ndarray]:
-    return _concat([_COMMAND, _AXIAL, _POLAR, _joints(), _joints(), _action(), _GAIT])
+    return _layout_map(O.O_PRO_LAYOUT)
 
 
 def _o_pri_map() -> tuple[np.ndarray, np.ndarray]:
-    return _concat([_POLAR, _joints(), _joints(), _FEET_FORCE, _FEET_SCALAR, _SCALAR])
+    return _layout_map(O.O_PRI_LAYOUT)
 
 
 def _height_map() -> tuple[np.ndarray, np.ndarray]:

@@ -35,6 +35,7 @@ import mujoco
 import numpy as np
 import tyro
 
+from gaphl import rotations
 from gaphl.deploy import sim2sim
 from gaphl.deploy.runtime import DeployRuntime, Proprio, TickOutput, pd_torque
 from gaphl.robot import constants as C
@@ -120,11 +121,6 @@ def play_terrain(name: str, level: int, seed: int = 0):
     xy = jnp.asarray(np.stack(np.meshgrid(s, s), -1).reshape(-1, 2), jnp.float32)
     ground = float(jnp.max(T.terrain_height_at(ter, xy)))
     return T.Terrain(np.asarray(ter.box_pos), np.asarray(ter.box_half_size)), ground + C.STANDING_BASE_HEIGHT_M
-
-
-def _yaw(quat_wxyz: np.ndarray) -> float:
-    w, x, y, z = quat_wxyz
-    return float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -220,7 +216,7 @@ class PlayLoop:
             self.falls += 1
             self.reset()
             return out
-        yaw = _yaw(d.qpos[3:7])
+        yaw = float(rotations.quat_yaw(d.qpos[3:7]))
         c, s = np.cos(yaw), np.sin(yaw)
         v = d.qvel[:3]
         rot = np.zeros(9)
@@ -237,9 +233,7 @@ class PlayLoop:
         geomid = np.zeros(1, np.int32)
         above = mujoco.mj_ray(self.model, d, d.qpos[:3].copy(), np.array([0.0, 0.0, -1.0]), self._terrain_group,
                               1, self.base_id, geomid)
-        rot = np.zeros(9)
-        mujoco.mju_quat2Mat(rot, d.qpos[3:7])
-        tilt = np.arccos(np.clip(rot[8], -1.0, 1.0))
+        tilt = rotations.tilt_rad(d.qpos[3:7])
         return bool((0 <= above < self.fall.fall_base_height_m) or tilt > self.fall.fall_tilt_rad)
 
     # ---- overlay

@@ -1,8 +1,12 @@
 """Reward terms of the paper's Table "Reward Term", as pure functions with an explicit name -> (fn, scale) map.
 
 Every term returns its *raw* value (a scalar per env) from a :class:`RewardInputs` built once per control
-step by env.py; the total is ``sum_k scale_k * raw_k * ctrl_dt``-free (scales are per control step, not per
-second: the paper's weights are used as printed). The sign lives in the scale.
+step by env.py. :func:`compute_rewards` is the one place that weights and sums them: term k contributes
+``scale_k * raw_k * dt_factor`` (times ``penalty_scale`` when ``scale_k < 0``), and the total is the sum of the
+contributions. The env passes ``dt_factor = ctrl_dt_s`` (0.02 s) when ``EnvConfig.reward_times_dt`` (the
+default: IsaacLab's convention, whose weights the paper prints, so the scales are per second of walking) and 1
+otherwise; ``penalty_scale`` is its penalty curriculum. The env then clips the total at 0 and adds the
+termination penalty (``env.finalize_reward``). The sign lives in the scale.
 
 Readings of ambiguous formulas (the table's printed form in brackets):
 
@@ -44,6 +48,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import flax.struct
 import jax.numpy as jnp
@@ -384,16 +389,29 @@ def default_scales() -> dict[str, float]:
     return {name: scale for name, (_, scale) in REWARD_TERMS.items()}
 
 
-def compute_rewards(
-    x: RewardInputs, p: RewardParams, scales: dict[str, float]
-) -> tuple[jnp.ndarray, dict[str, jnp.ndarray]]:
-    """Raw terms and the weighted total. ``scales`` must name exactly the terms of REWARD_TERMS.
+class RewardTotal(NamedTuple):
+    """What :func:`compute_rewards` returns (all per env, shape ())."""
 
-    Returns (total (), {name: raw ()}).
+    total: jnp.ndarray
+    """Sum of the contributions (before the env's clip and termination penalty)."""
+    contributions: dict[str, jnp.ndarray]
+    """name -> ``scale * raw * dt_factor`` (times ``penalty_scale`` for negative scales), REWARD_TERMS order."""
+    raw: dict[str, jnp.ndarray]
+    """name -> the term's raw value."""
+
+
+def compute_rewards(
+    x: RewardInputs, p: RewardParams, scales: dict[str, float], *, dt_factor: float = 1.0, penalty_scale=1.0,
+) -> RewardTotal:
+    """Raw terms, their weighted contributions and the total (see the module docstring for the formula).
+
+    ``scales`` must name exactly the terms of REWARD_TERMS (a ``KeyError`` names the missing and unknown ones).
+    ``penalty_scale`` (a float or a traced scalar) multiplies only the terms with a negative scale.
     """
     if set(scales) != set(REWARD_TERMS):
         missing, unknown = set(REWARD_TERMS) - set(scales), set(scales) - set(REWARD_TERMS)
         raise KeyError(f"reward scales: missing {sorted(missing)}, unknown {sorted(unknown)}")
     raw = {name: fn(x, p) for name, (fn, _) in REWARD_TERMS.items()}
-    total = sum(scales[name] * value for name, value in raw.items())
-    return total, raw
+    contributions = {name: scales[name] * value * dt_factor * (penalty_scale if scales[name] < 0 else 1.0)
+                     for name, value in raw.items()}
+    return RewardTotal(sum(contributions.values()), contributions, raw)

@@ -21,28 +21,21 @@ with one lookup per value.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import math
 import os
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
+
+from gaphl import observations
+from gaphl.fileio import sha256_file, write_text_atomic
 
 SCHEMA_VERSION = 1
 DEPLOY_JSON = "deploy.json"
 
-# o_pro segments in order (architecture.md "Environment observations"); sizes are fixed by the robot.
-O_PRO_SEGMENTS: tuple[tuple[str, int], ...] = (
-    ("command", 3),
-    ("base_ang_vel", 3),
-    ("projected_gravity", 3),
-    ("joint_pos_minus_default", 31),
-    ("joint_vel", 31),
-    ("previous_action", 32),
-    ("gait", 3),
-)
-O_PRO_DIM = sum(n for _, n in O_PRO_SEGMENTS)  # 106
+# o_pro segments in order: the env's layout (gaphl.observations), written into deploy.json by the exporter
+O_PRO_SEGMENTS = observations.O_PRO_LAYOUT
+O_PRO_DIM = observations.O_PRO_SIZE  # 106
 
 
 class BundleError(ValueError):
@@ -173,23 +166,6 @@ class DeployConfig:
         return cls(**kw)
 
 
-def sha256_file(path: str | os.PathLike) -> str:
-    """Hex sha256 of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.chmod(tmp, 0o644)  # mkstemp makes 0600; a deploy bundle is copied to the robot by other users
-    os.replace(tmp, path)
-
-
 def write_deploy_json(bundle_dir: str | os.PathLike, cfg: DeployConfig, extra_files: tuple[str, ...] = ()) -> Path:
     """Write ``deploy.json`` with sha256 of every ONNX file and ``extra_files`` (relative to ``bundle_dir``).
 
@@ -204,7 +180,7 @@ def write_deploy_json(bundle_dir: str | os.PathLike, cfg: DeployConfig, extra_fi
         files[rel] = sha256_file(p)
     doc = cfg.to_json_dict() | {"files": files}
     out = root / DEPLOY_JSON
-    _atomic_write_text(out, json.dumps(doc, indent=2) + "\n")
+    write_text_atomic(out, json.dumps(doc, indent=2) + "\n")
     return out
 
 
@@ -247,5 +223,5 @@ def write_checksums_file(bundle_dir: str | os.PathLike, rel_paths: tuple[str, ..
     root = Path(bundle_dir)
     text = "".join(f"{sha256_file(root / rel)}  {rel}\n" for rel in rel_paths)
     out = root / CHECKSUMS_FILE
-    _atomic_write_text(out, text)
+    write_text_atomic(out, text)
     return out

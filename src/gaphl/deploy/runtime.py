@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from gaphl import control, rotations
 from gaphl.deploy.bundle import DeployConfig, load_bundle
 
 
@@ -89,11 +90,9 @@ class TickOutput:
 # Pure numpy pieces (tested against gaphl.gait / the env)
 # ---------------------------------------------------------------------------------------------------------
 def projected_gravity(base_quat_wxyz: np.ndarray) -> np.ndarray:
-    """World gravity direction (0, 0, -1) in the base frame, (3,): ``R_wb^T @ [0, 0, -1]``."""
-    q = np.asarray(base_quat_wxyz, np.float64)
-    w, x, y, z = q / np.linalg.norm(q)
-    # third row of R_wb (= R^T e_z), negated
-    return -np.array([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], np.float32)
+    """World gravity direction (0, 0, -1) in the base frame, (3,) float32 (``rotations.projected_gravity`` in
+    float64)."""
+    return rotations.projected_gravity(np.asarray(base_quat_wxyz, np.float64)).astype(np.float32)
 
 
 def initial_state(cfg: DeployConfig) -> RuntimeState:
@@ -162,10 +161,10 @@ def action_to_targets(cfg: DeployConfig, action: np.ndarray) -> np.ndarray:
 
 
 def pd_torque(cfg: DeployConfig, q_target_rad: np.ndarray, q_rad: np.ndarray, qd_rad_s: np.ndarray) -> np.ndarray:
-    """Torque-limited PD (31,): ``clip(kp (q_target - q) - kd qd, +-torque_limit)`` (same law as robot/pd.py)."""
-    tau = np.asarray(cfg.kp_nm_per_rad) * (q_target_rad - q_rad) - np.asarray(cfg.kd_nm_s_per_rad) * qd_rad_s
-    lim = np.asarray(cfg.torque_limit_nm)
-    return np.clip(tau, -lim, lim)
+    """Torque-limited PD (31,) with the bundle's gains: ``gaphl.control.pd_torque``, the env's law."""
+    return control.pd_torque(np.asarray(q_rad), np.asarray(qd_rad_s), np.asarray(q_target_rad),
+                             np.asarray(cfg.kp_nm_per_rad), np.asarray(cfg.kd_nm_s_per_rad),
+                             np.asarray(cfg.torque_limit_nm))
 
 
 def camera_intrinsics(cfg: DeployConfig):

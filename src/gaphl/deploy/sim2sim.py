@@ -24,6 +24,7 @@ import time
 import mujoco
 import numpy as np
 
+from gaphl import rotations, terminations
 from gaphl.deploy.runtime import DeployRuntime, Proprio, pd_torque
 
 COURSES = ("flat", "stairs")
@@ -39,9 +40,9 @@ class Sim2SimConfig:
     """Episode length (stops early on a fall)."""
     command: tuple[float, float, float] = (0.5, 0.0, 0.0)
     """(v_x m/s, v_y m/s, yaw rate rad/s), constant over the episode."""
-    fall_base_height_m: float = 0.45
+    fall_base_height_m: float = terminations.FALL_MIN_BASE_HEIGHT_M
     """Fall when the base is less than this above the terrain below it."""
-    fall_tilt_rad: float = 1.0
+    fall_tilt_rad: float = terminations.FALL_MAX_TILT_RAD
     """Fall when the base z axis tilts more than this from vertical."""
     precision: str = "fp32"
     """Which ONNX files the runtime uses: fp32 or fp16."""
@@ -81,12 +82,6 @@ def course_model_xml(course: str) -> str:
     else:
         raise ValueError(f"unknown course {course!r}; expected one of {COURSES}")
     return scene.full_terrain_scene_xml(robot_xml(), terr)
-
-
-def _quat_to_mat(q: np.ndarray) -> np.ndarray:
-    m = np.zeros(9)
-    mujoco.mju_quat2Mat(m, np.asarray(q, np.float64))
-    return m.reshape(3, 3)
 
 
 class DepthRayCaster:
@@ -188,7 +183,7 @@ def run_episode(runtime: DeployRuntime, sim_cfg: Sim2SimConfig, model: mujoco.Mj
         base_pos = data.qpos[:3].copy()
         ground = mujoco.mj_ray(model, data, base_pos, down, terrain_group, 1, base_id, geomid)
         height_above = ground if ground >= 0 else np.inf
-        tilt = np.arccos(np.clip(_quat_to_mat(data.qpos[3:7])[2, 2], -1.0, 1.0))
+        tilt = rotations.tilt_rad(data.qpos[3:7])
         if height_above < sim_cfg.fall_base_height_m or tilt > sim_cfg.fall_tilt_rad:
             fell = True
             break
