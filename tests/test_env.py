@@ -82,6 +82,13 @@ def test_zero_action_stands_for_2_s(sim):
     # both feet loaded, about the robot's weight in total (55 kg)
     forces = np.asarray(state.obs["o_pri"][:, mirror.O_PRI_SLICES["foot_force"]]).reshape(N, 2, 3)
     np.testing.assert_allclose(forces[..., 2].sum(-1), 55.0 * 9.81, rtol=0.1)
+    # measured safety values, whatever the reward scales: no knee/shin on the ground, hands ~0.4 m above it
+    np.testing.assert_array_equal(state.metrics["measure/leg_contact_count"], 0.0)
+    clearance = np.asarray(state.metrics["measure/body_clearance_m"])
+    assert np.all((clearance > 0.2) & (clearance < 1.0)), clearance
+    np.testing.assert_array_equal(E.body_clearance_m(state.metrics), clearance)
+    knee_down = {**state.metrics, "measure/leg_contact_count": jnp.ones(N)}
+    np.testing.assert_array_equal(E.body_clearance_m(knee_down), -1.0)
 
 
 def test_mirrored_action_from_mirrored_state_gives_mirrored_state(sim):
@@ -178,7 +185,7 @@ def test_penalty_scale_multiplies_only_negative_terms_and_survives_resets(sim):
     np.testing.assert_array_equal(state.info["penalty_scale"], 1.0)  # eval / standalone default
     action = 0.3 * jax.random.normal(jax.random.PRNGKey(3), (N, 32))
     full = step(state, action)
-    half = step(state.replace(info={**state.info, "penalty_scale": jnp.full((N,), 0.25)}), action)
+    half = step(state.replace(info=E.set_curriculum(state.info, "penalty_scale", 0.25)), action)
     for name, scale in env.scales.items():
         a, b = np.asarray(full.metrics[f"reward/{name}"]), np.asarray(half.metrics[f"reward/{name}"])
         np.testing.assert_allclose(b, a * (0.25 if scale < 0 else 1.0), rtol=1e-5, atol=1e-9, err_msg=name)
@@ -210,3 +217,21 @@ def test_step_matches_the_golden_rollout(sim):
     assert want["done"].sum() >= 2 and want["metrics/reward/termination"].min() < 0  # a fall and a timeout
     for name, w in want.items():
         np.testing.assert_allclose(got[name], w, rtol=0, atol=1e-6, err_msg=name)
+
+
+def test_curricula_are_named_terms_that_start_at_one():
+    info = {"penalty_scale": jnp.ones(3), "curriculum_progress": jnp.ones(3), "other": 0}
+    assert set(E.CURRICULA) == {"penalty_scale", "curriculum_progress"}
+    new = E.set_curriculum(info, "curriculum_progress", 0.5)
+    np.testing.assert_array_equal(E.curriculum(new, "curriculum_progress"), [0.5, 0.5, 0.5])
+    assert new["curriculum_progress"].dtype == jnp.float32 and info["curriculum_progress"][0] == 1.0
+    with pytest.raises(KeyError, match="unknown env curriculum 'penalty'"):
+        E.curriculum(info, "penalty")
+
+
+def test_joint_targets_by_hand():
+    a = jnp.zeros((2, 32)).at[:, 0].set(1.0).at[:, 31].set(5.0)  # the gait entry never moves a joint
+    q = E.joint_targets(a, jnp.full(31, 0.1), 0.25)
+    np.testing.assert_allclose(q[:, 0], 0.35, rtol=1e-6)
+    np.testing.assert_allclose(q[:, 1:], 0.1, rtol=1e-6)
+    assert q.shape == (2, 31)

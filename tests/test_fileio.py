@@ -60,7 +60,7 @@ def test_failed_write_keeps_old_file_and_removes_temp(tmp_path):
         raise OSError("disk full")
 
     with pytest.raises(OSError, match="disk full"):
-        fileio._write_atomic(p, half_write)
+        fileio.write_atomic(p, half_write)
     assert json.loads(p.read_text()) == {"ok": 1}
     assert sorted(x.name for x in tmp_path.iterdir()) == ["m.json"]
 

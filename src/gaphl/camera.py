@@ -289,9 +289,8 @@ def extrinsics_from_model(mj_model) -> tuple[np.ndarray, np.ndarray]:
     body = mujoco.mj_id2name(mj_model, mujoco.mjtObj.mjOBJ_BODY, int(mj_model.site_bodyid[sid]))
     if body != constants.BASE_BODY:
         raise ValueError(f"site {constants.DEPTH_CAMERA_SITE!r} is on body {body!r}, expected {constants.BASE_BODY!r}")
-    mat = np.zeros(9)
-    mujoco.mju_quat2Mat(mat, mj_model.site_quat[sid])
-    return mj_model.site_pos[sid].astype(np.float32), mat.reshape(3, 3).astype(np.float32)
+    mat = quat_to_mat(np.asarray(mj_model.site_quat[sid], np.float64))
+    return mj_model.site_pos[sid].astype(np.float32), mat.astype(np.float32)
 
 
 def geomgroup_mask(groups: Sequence[int]) -> tuple[int, ...]:

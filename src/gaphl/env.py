@@ -833,6 +833,13 @@ class _Measured(NamedTuple):
     reward_inputs: rewards.RewardInputs
 
 
+def body_clearance_m(metrics: dict) -> jnp.ndarray:
+    """The success criterion's body clearance (``evaluation.judge_rollouts``) from a step's ``MEASURE_METRICS``:
+    -1 m while a thigh/shin touches the terrain, else the torso/head/arm bounding-sphere clearance (m). Measured,
+    so no reward scale can switch the check off."""
+    return jnp.where(metrics["measure/leg_contact_count"] > 0, -1.0, metrics["measure/body_clearance_m"])
+
+
 def reward_dt_factor(cfg: EnvConfig) -> float:
     """ctrl_dt_s when ``reward_times_dt`` (IsaacLab's convention), else 1: every weighted term is multiplied by it."""
     return cfg.ctrl_dt_s if cfg.reward_times_dt else 1.0
@@ -886,6 +893,6 @@ def mirror_state(env: GaphlEnv, state: State) -> State:
     return state.replace(pipeline_state=data, obs=mirror.mirror_obs(state.obs), info=info)
 
 
-__all__ = ["CURRICULA", "EnvConfig", "GaphlEnv", "HISTORY_LENGTH", "MEASURE_METRICS", "curriculum", "default_config",
+__all__ = ["CURRICULA", "EnvConfig", "body_clearance_m", "GaphlEnv", "HISTORY_LENGTH", "MEASURE_METRICS", "curriculum", "default_config",
            "finalize_reward", "joint_targets", "mirror_state", "quat_rotate_inv", "set_curriculum",
            "update_terrain_level"]

@@ -142,7 +142,8 @@ def judge_rollouts(
       base_pos_m: [B, T, 3] world base position.
       base_height_above_terrain_m: [B, T] base z minus terrain height under the base.
       projected_gravity: [B, T, 3] gravity in the base frame (unit).
-      body_clearance_m: [B, T] smallest height of any non-foot/shin body point above the terrain under it.
+      body_clearance_m: [B, T] smallest height of any non-foot/shin body point above the terrain under it
+        (the env measures it: ``gaphl.env.body_clearance_m(state.metrics)``).
       joint_pos_rad: [B, T, J]; joint_range_rad: [J, 2].
       demanded_torque_nm: [B, T, J] unclipped PD torque; torque_limit_nm: [J].
       direction_xy: [B, 2] or [2], unit direction of travel (the command's direction).

@@ -7,6 +7,7 @@ never a truncated one. Parent folders are created. Files are made ``0o644`` (``m
 
 | function             | writes                                                          |
 | -------------------- | --------------------------------------------------------------- |
+| ``write_atomic``       | whatever ``write(tmp_path)`` writes (e.g. ``onnx.save_model``)  |
 | ``write_text_atomic``  | a str                                                         |
 | ``write_json_atomic``  | ``to_jsonable(obj)`` as indented JSON plus a final newline    |
 | ``save_figure_atomic`` | a matplotlib figure (format from the path's suffix)           |
@@ -54,7 +55,7 @@ def to_jsonable(obj: Any) -> Any:
     return obj
 
 
-def _write_atomic(path: str | os.PathLike, write: Callable[[str], None]) -> pathlib.Path:
+def write_atomic(path: str | os.PathLike, write: Callable[[str], None]) -> pathlib.Path:
     """Call ``write(tmp_path)`` for a temp file next to ``path``, then rename it over ``path``.
 
     The temp file keeps ``path``'s suffix (matplotlib picks the format from it) and is removed if
@@ -77,7 +78,7 @@ def _write_atomic(path: str | os.PathLike, write: Callable[[str], None]) -> path
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> pathlib.Path:
     """Write ``text`` to ``path`` atomically; returns the path."""
-    return _write_atomic(path, lambda tmp: pathlib.Path(tmp).write_text(text))
+    return write_atomic(path, lambda tmp: pathlib.Path(tmp).write_text(text))
 
 
 def write_json_atomic(path: str | os.PathLike, obj: Any, *, sort_keys: bool = False) -> pathlib.Path:
@@ -88,4 +89,4 @@ def write_json_atomic(path: str | os.PathLike, obj: Any, *, sort_keys: bool = Fa
 def save_figure_atomic(fig, path: str | os.PathLike, **savefig_kwargs) -> pathlib.Path:
     """``fig.savefig`` to ``path`` atomically (format from ``path``'s suffix unless ``format=`` is given)."""
     fmt = savefig_kwargs.pop("format", pathlib.Path(path).suffix.lstrip(".") or None)
-    return _write_atomic(path, lambda tmp: fig.savefig(tmp, format=fmt, **savefig_kwargs))
+    return write_atomic(path, lambda tmp: fig.savefig(tmp, format=fmt, **savefig_kwargs))

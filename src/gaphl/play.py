@@ -216,12 +216,9 @@ class PlayLoop:
             self.falls += 1
             self.reset()
             return out
-        yaw = float(rotations.quat_yaw(d.qpos[3:7]))
-        c, s = np.cos(yaw), np.sin(yaw)
-        v = d.qvel[:3]
-        rot = np.zeros(9)
-        mujoco.mju_quat2Mat(rot, d.qpos[3:7])
-        now = np.array([c * v[0] + s * v[1], -s * v[0] + c * v[1], (rot.reshape(3, 3) @ d.qvel[3:6])[2]])
+        quat = d.qpos[3:7]
+        lin = rotations.yaw_rotate_inv(rotations.quat_yaw(quat), d.qvel[:3])  # heading frame
+        now = np.array([lin[0], lin[1], rotations.quat_rotate(quat, d.qvel[3:6])[2]])  # vx, vy, world yaw rate
         alpha = min(1.0, cfg.ctrl_dt_s / SPEED_FILTER_S)
         self.measured = (1 - alpha) * self.measured + alpha * now
         return out

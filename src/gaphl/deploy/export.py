@@ -19,7 +19,6 @@ Choices (documented in deploy.json and the ONNX metadata):
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
@@ -30,19 +29,16 @@ import onnx
 from jax2onnx import to_onnx
 from onnx import TensorProto, helper, numpy_helper
 
+from gaphl.fileio import write_atomic
+
 ONNX_OPSET = 17
 """Newest opset parsed by both TensorRT 8.6 and TensorRT 10 (JetPack 6.x)."""
 NORM_STD_FLOOR = 1e-2
 """Lower bound on the normalizer std baked into the graph (keeps fp16 activations finite)."""
 
 
-def _atomic_save(model: onnx.ModelProto, path: Path) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    onnx.save_model(model, tmp)
-    os.replace(tmp, path)
-    return path
+def _save_onnx(model: onnx.ModelProto, path: Path) -> Path:
+    return write_atomic(path, lambda tmp: onnx.save_model(model, tmp))
 
 
 def set_metadata(model: onnx.ModelProto, metadata: Mapping[str, str]) -> onnx.ModelProto:
@@ -182,7 +178,7 @@ def convert_float16(model: onnx.ModelProto) -> onnx.ModelProto:
 
 def save_model(model: onnx.ModelProto, path: str | os.PathLike) -> Path:
     """Save to ``path`` via a temp file + rename (a single self-contained .onnx; our nets are < 2 GB)."""
-    return _atomic_save(model, Path(path))
+    return _save_onnx(model, Path(path))
 
 
 def op_types(model: onnx.ModelProto) -> set[str]:

@@ -89,10 +89,7 @@ class TickOutput:
 # ---------------------------------------------------------------------------------------------------------
 # Pure numpy pieces (tested against gaphl.gait / the env)
 # ---------------------------------------------------------------------------------------------------------
-def projected_gravity(base_quat_wxyz: np.ndarray) -> np.ndarray:
-    """World gravity direction (0, 0, -1) in the base frame, (3,) float32 (``rotations.projected_gravity`` in
-    float64)."""
-    return rotations.projected_gravity(np.asarray(base_quat_wxyz, np.float64)).astype(np.float32)
+projected_gravity = rotations.projected_gravity  # world (0, 0, -1) in the base frame; the name stays for callers
 
 
 def initial_state(cfg: DeployConfig) -> RuntimeState:
@@ -115,7 +112,7 @@ def assemble_o_pro(cfg: DeployConfig, proprio: Proprio, prev_action: np.ndarray,
     parts = {
         "command": proprio.command,
         "base_ang_vel": proprio.base_ang_vel_rad_s,
-        "projected_gravity": projected_gravity(proprio.base_quat_wxyz),
+        "projected_gravity": rotations.projected_gravity(np.asarray(proprio.base_quat_wxyz, np.float64)),
         "joint_pos_minus_default": np.asarray(proprio.joint_pos_rad) - np.asarray(cfg.default_pose_rad),
         "joint_vel": proprio.joint_vel_rad_s,
         "previous_action": prev_action,
