@@ -1,8 +1,10 @@
 """gaphl.observations: the one layout of observations and actions (sizes by hand from the robot's 31 joints)."""
 
+import pytest
+
 from gaphl import mirror
 from gaphl import observations as O
-from gaphl.deploy import bundle
+from gaphl.deploy import export
 
 
 def test_sizes_by_hand():
@@ -22,6 +24,30 @@ def test_slices_tile_the_vectors_in_order():
 
 def test_mirror_and_deploy_use_the_same_layout():
     assert mirror.O_PRO_LAYOUT is O.O_PRO_LAYOUT and mirror.O_PRI_LAYOUT is O.O_PRI_LAYOUT
-    assert bundle.O_PRO_SEGMENTS is O.O_PRO_LAYOUT and bundle.O_PRO_DIM == O.O_PRO_SIZE
+    cfg = export.default_deploy_config(history_length=10, action_scale_rad=0.25)
+    assert tuple(zip(cfg.o_pro_segment_names, cfg.o_pro_segment_sizes, strict=True)) == O.O_PRO_LAYOUT
+    assert cfg.o_pro_dim == O.O_PRO_SIZE
     assert [n for n, _ in O.O_PRO_LAYOUT] == ["command", "base_ang_vel", "projected_gravity",
                                               "joint_pos_minus_default", "joint_vel", "previous_action", "gait"]
+
+
+def _jax_modules_after_importing(modules: str) -> list[str]:
+    import os
+    import subprocess
+    import sys
+
+    code = f"import sys; import {modules}; print(len([m for m in sys.modules if m.split('.')[0] == 'jax']))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
+    return int(out.stdout.strip())
+
+
+def test_the_deploy_runtime_imports_without_jax():
+    """The robot-side runtime (bundle, runtime, rotations, control) runs on numpy + onnxruntime."""
+    assert _jax_modules_after_importing("gaphl.deploy.runtime, gaphl.rotations, gaphl.control") == 0
+
+
+@pytest.mark.xfail(strict=True, reason="gaphl.robot/__init__ imports robot/pd.py, which imports jax.numpy; "
+                   "fixed when robot/pd.py becomes `from gaphl.control import pd_torque` (then drop this mark)")
+def test_observations_import_without_jax():
+    assert _jax_modules_after_importing("gaphl.observations") == 0

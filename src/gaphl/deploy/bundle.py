@@ -27,15 +27,13 @@ import os
 from collections.abc import Mapping
 from pathlib import Path
 
-from gaphl import observations
 from gaphl.fileio import sha256_file, write_text_atomic
 
 SCHEMA_VERSION = 1
 DEPLOY_JSON = "deploy.json"
 
-# o_pro segments in order: the env's layout (gaphl.observations), written into deploy.json by the exporter
-O_PRO_SEGMENTS = observations.O_PRO_LAYOUT
-O_PRO_DIM = observations.O_PRO_SIZE  # 106
+# The o_pro segments (names, sizes, order) are the env's layout, gaphl.observations.O_PRO_LAYOUT: the exporter
+# writes them into deploy.json (o_pro_segment_*), and the runtime assembles o_pro from there.
 
 
 class BundleError(ValueError):

@@ -249,8 +249,9 @@ def default_deploy_config(
     """DeployConfig from the robot constants, gaphl.camera and gaphl.gait defaults (or the given configs);
     ``pd_gains`` names the gain table the policy was trained with (EnvConfig.pd_gains)."""
     from gaphl import camera, grid
-    from gaphl.deploy.bundle import O_PRO_SEGMENTS, DeployConfig
+    from gaphl.deploy.bundle import DeployConfig
     from gaphl.gait import GaitConfig
+    from gaphl.observations import O_PRO_LAYOUT as O_PRO_SEGMENTS
     from gaphl.robot import constants as C
 
     cam_cfg = camera_config or camera.CameraConfig()
