@@ -35,6 +35,7 @@ import cv2
 import mujoco
 import numpy as np
 
+from gaphl.fileio import write_atomic
 from gaphl.robot import constants as C
 
 HEADLESS_BACKENDS = ("egl", "osmesa")
@@ -328,7 +329,9 @@ def contact_sheet(frames: np.ndarray | str | os.PathLike, path_png: str | os.Pat
         r, c = divmod(k, cols)
         sheet[r * th:(r + 1) * th, c * tw:(c + 1) * tw] = tile
     path = Path(path_png)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR)):
-        raise RuntimeError(f"OpenCV could not write {path}")
-    return path
+
+    def write_png(tmp: str) -> None:
+        if not cv2.imwrite(tmp, cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR)):
+            raise RuntimeError(f"OpenCV could not write {path}")
+
+    return write_atomic(path, write_png)

@@ -29,7 +29,7 @@ import onnx
 from jax2onnx import to_onnx
 from onnx import TensorProto, helper, numpy_helper
 
-from gaphl.fileio import write_atomic
+from gaphl.fileio import write_atomic, write_text_atomic
 
 ONNX_OPSET = 17
 """Newest opset parsed by both TensorRT 8.6 and TensorRT 10 (JetPack 6.x)."""
@@ -382,7 +382,7 @@ def export_bundle(
     save_model(unet, out / cfg.unet_onnx)
     save_model(unet16, out / cfg.unet_fp16_onnx)
     script = out / "build_trt.sh"
-    script.write_text(build_trt_script(cfg.onnx_files, fp16_from_fp32=(cfg.policy_onnx, cfg.unet_onnx)))
+    write_text_atomic(script, build_trt_script(cfg.onnx_files, fp16_from_fp32=(cfg.policy_onnx, cfg.unet_onnx)))
     script.chmod(0o755)
     B.write_deploy_json(out, cfg, extra_files=("build_trt.sh",))
     B.write_checksums_file(out, cfg.onnx_files + ("build_trt.sh", B.DEPLOY_JSON))
