@@ -19,7 +19,6 @@ Choices (documented in deploy.json and the ONNX metadata):
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
@@ -30,19 +29,16 @@ import onnx
 from jax2onnx import to_onnx
 from onnx import TensorProto, helper, numpy_helper
 
+from gaphl.fileio import write_atomic, write_text_atomic
+
 ONNX_OPSET = 17
 """Newest opset parsed by both TensorRT 8.6 and TensorRT 10 (JetPack 6.x)."""
 NORM_STD_FLOOR = 1e-2
 """Lower bound on the normalizer std baked into the graph (keeps fp16 activations finite)."""
 
 
-def _atomic_save(model: onnx.ModelProto, path: Path) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    onnx.save_model(model, tmp)
-    os.replace(tmp, path)
-    return path
+def _save_onnx(model: onnx.ModelProto, path: Path) -> Path:
+    return write_atomic(path, lambda tmp: onnx.save_model(model, tmp))
 
 
 def set_metadata(model: onnx.ModelProto, metadata: Mapping[str, str]) -> onnx.ModelProto:
@@ -182,7 +178,7 @@ def convert_float16(model: onnx.ModelProto) -> onnx.ModelProto:
 
 def save_model(model: onnx.ModelProto, path: str | os.PathLike) -> Path:
     """Save to ``path`` via a temp file + rename (a single self-contained .onnx; our nets are < 2 GB)."""
-    return _atomic_save(model, Path(path))
+    return _save_onnx(model, Path(path))
 
 
 def op_types(model: onnx.ModelProto) -> set[str]:
@@ -253,8 +249,9 @@ def default_deploy_config(
     """DeployConfig from the robot constants, gaphl.camera and gaphl.gait defaults (or the given configs);
     ``pd_gains`` names the gain table the policy was trained with (EnvConfig.pd_gains)."""
     from gaphl import camera, grid
-    from gaphl.deploy.bundle import O_PRO_SEGMENTS, DeployConfig
+    from gaphl.deploy.bundle import DeployConfig
     from gaphl.gait import GaitConfig
+    from gaphl.observations import O_PRO_LAYOUT as O_PRO_SEGMENTS
     from gaphl.robot import constants as C
 
     cam_cfg = camera_config or camera.CameraConfig()
@@ -385,7 +382,7 @@ def export_bundle(
     save_model(unet, out / cfg.unet_onnx)
     save_model(unet16, out / cfg.unet_fp16_onnx)
     script = out / "build_trt.sh"
-    script.write_text(build_trt_script(cfg.onnx_files, fp16_from_fp32=(cfg.policy_onnx, cfg.unet_onnx)))
+    write_text_atomic(script, build_trt_script(cfg.onnx_files, fp16_from_fp32=(cfg.policy_onnx, cfg.unet_onnx)))
     script.chmod(0o755)
     B.write_deploy_json(out, cfg, extra_files=("build_trt.sh",))
     B.write_checksums_file(out, cfg.onnx_files + ("build_trt.sh", B.DEPLOY_JSON))
