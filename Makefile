@@ -1,8 +1,11 @@
 # gaphl: on a fresh machine `make reproduce` and `make test` are all a user types (both run `setup`).
 #
-#   make reproduce [PROFILE=auto|smoke|gpu|paper]   all five stages (cached; auto = paper on GPU, else smoke)
+#   make reproduce [PROFILE=auto|smoke|cpu|gpu|paper] [PUBLISH=1]
+#                                                   all five stages (cached; auto = paper on GPU, else smoke);
+#                                                   PUBLISH=1 also copies tables/figures into results/<profile>/
+#                                                   (tracked files: without it the git tree stays clean)
 #   make smoke                                      = make reproduce PROFILE=smoke
-#   make stage STAGE=03 [PROFILE=...] [FORCE=1]     one stage (and whatever upstream it needs)
+#   make stage STAGE=03 [PROFILE=...] [FORCE=1] [PUBLISH=1]   one stage (and whatever upstream it needs)
 #   make status [PROFILE=...]                       cached / stale (what changed) / missing, per stage
 #   make test | test-slow | lint | clean
 #   make play POLICY=<deploy bundle> [TERRAIN=..] [RECORD=out.mp4]  drive an exported policy (keyboard) or record
@@ -16,6 +19,7 @@ VENV ?= .venv
 PROFILE ?= auto
 STAGE ?=
 FORCE ?=
+PUBLISH ?=
 # pytest-xdist workers for `make test` (0 = in-process). Files are distributed whole (--dist loadfile), so
 # a module's session-scoped MJX fixtures compile once. The suite is dominated by one long test module (the
 # smoke pipeline, ~10 min on 2 cores) that runs its stages as subprocesses, so 2 workers let the rest of
@@ -57,14 +61,14 @@ test-slow: $(SETUP)
 	  if [ $$rc -eq 5 ]; then echo "pytest: no slow tests collected (exit 5) -> ok"; rc=0; fi; exit $$rc
 
 reproduce: $(SETUP)
-	$(PY) -m gaphl.pipeline run --profile $(PROFILE)
+	$(PY) -m gaphl.pipeline run --profile $(PROFILE) $(if $(PUBLISH),--publish)
 
 smoke:
 	$(MAKE) reproduce PROFILE=smoke
 
 stage: $(SETUP)
-	@test -n "$(STAGE)" || { echo "usage: make stage STAGE=NN [PROFILE=auto|smoke|gpu|paper] [FORCE=1]"; exit 2; }
-	$(PY) -m gaphl.pipeline run --profile $(PROFILE) --stage $(STAGE) $(if $(FORCE),--force)
+	@test -n "$(STAGE)" || { echo "usage: make stage STAGE=NN [PROFILE=auto|smoke|cpu|gpu|paper] [FORCE=1] [PUBLISH=1]"; exit 2; }
+	$(PY) -m gaphl.pipeline run --profile $(PROFILE) --stage $(STAGE) $(if $(FORCE),--force) $(if $(PUBLISH),--publish)
 
 status: $(SETUP)
 	$(PY) -m gaphl.pipeline status --profile $(PROFILE)
@@ -78,7 +82,7 @@ clean:
 	rm -rf .pytest_cache .ruff_cache build dist
 	find src tests stages bench -name __pycache__ -type d -prune -exec rm -rf {} + 2>/dev/null || true
 	@if [ -x "$(PY)" ] || command -v "$(PY)" >/dev/null; then \
-	  for p in smoke gpu paper; do $(PY) -m gaphl.pipeline clean --profile $$p; done; fi
+	  for p in smoke cpu gpu paper; do $(PY) -m gaphl.pipeline clean --profile $$p; done; fi
 
 # make play [POLICY=<deploy bundle>] [TERRAIN=flat|stairs|rough|...] [LEVEL=5] [RECORD=out.mp4 PLAY_SECONDS=5]
 POLICY ?= artifacts/smoke/05_export_deploy/latest/deploy

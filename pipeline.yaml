@@ -2,12 +2,17 @@
 # Runner: src/gaphl/pipeline.py. Contract: docs/architecture.md, "Stages and the runner".
 #
 # params:   one group per stage; each key is a leaf field name of that stage's `Args` dataclass and is
-#           passed as `--<key-in-kebab-case> <value>`. Values here are the defaults of the `paper` scale
+#           passed as `--<key-in-kebab-case> <value>`; a dotted key addresses a config dataclass nested one level
+#           in `Args` (`camera.width_px` -> `--camera.width-px`). Values here are the defaults of the `paper` scale
 #           unless a profile overrides them. Each stage's author owns its group (targeted edits only).
 # stages:   cmd (`python` = the runner's interpreter), deps (files/dirs + upstream `<stage>/<out>`),
 #           params (group names or dotted `group.leaf` keys), outs (names under the stage's --out-dir).
-# profiles: dotted-key overrides; `smoke` = minutes on a CPU, `gpu` = a quick GPU run, `paper` = the
+# profiles: dotted-key overrides; `smoke` = every stage end to end on a CPU (no claim of results), `cpu` =
+#           about an hour of real (tiny) training on a 2-core CPU, `gpu` = a quick GPU run, `paper` = the
 #           paper's scale. `--profile auto` picks paper on a GPU and smoke otherwise.
+# publish_dir: kept by the runner (not passed to the stage, not in its cache key); only `run --publish`
+#           (`make reproduce PUBLISH=1`) copies a stage's tables and figures there. Without it nothing under
+#           version control is written.
 
 params:
   train:    # stage 01_train_teacher_student (Args in stages/01_train_teacher_student.py; PPO defaults there)
@@ -31,8 +36,8 @@ params:
     record_every_steps: 5   # 10 Hz at the 50 Hz control rate
     policy_method: sts      # policy folder under stage 01's policies/
     actor: teacher          # teacher (ground-truth heights) or student
-    camera_width_px: 64     # must equal export.camera_width_px (the U-Net's input size follows the dataset)
-    camera_height_px: 32
+    camera.width_px: 64     # the depth camera (gaphl.camera.CameraConfig, Args.camera); it travels in the dataset's
+    camera.height_px: 32    # metadata -> the U-Net folder -> stages 04/05 (the U-Net itself sees the 25 x 17 map)
   unet:     # stage 03_train_unet (owner: stage 03 author); paper Sec. III-E, Table III
     variants: [ours, only_dice, only_bce, no_edge]   # the loss ablation
     seeds: [0, 1, 2]        # table +- over seeds (one seed: over test batches)
@@ -48,8 +53,6 @@ params:
     num_rollouts: 256       # per (scenario, method, mode) cell; paper protocol: >= 256
     modes: [height_noisy, unet]   # training-distribution height map, and the full depth -> U-Net loop
     unet_variant: ours
-    camera_width_px: 64     # must equal collect.camera_width_px
-    camera_height_px: 32
     max_duration_s: 0.0     # 0: each scenario's own duration (12 s)
     distance_scale: 1.0
     trace_duration_s: 24.0
@@ -60,8 +63,6 @@ params:
     method: sts             # the deployable student of this policy folder is exported
     unet_variant: ours      # U-Net folder; only its height head is exported
     action_scale_rad: 0.25  # must equal gaphl.env.EnvConfig.action_scale_rad
-    camera_width_px: 64     # must match the camera of the depth dataset (gaphl.camera.CameraConfig)
-    camera_height_px: 32
     parity_rows: 8          # sampled inputs per network for ONNX-vs-JAX parity
     sim_courses: [flat, stairs]   # sim-to-sim courses: flat ground and 15 cm stairs
     sim_duration_s: 10.0

@@ -12,7 +12,11 @@ Outputs (under ``--out-dir``):
   ``dataset/splits.json``       train/val/test episode ids and frame counts (split by episode)
   ``dataset/checksums.json``    sha256 of depth.mcap (``gaphl.dataset.load_dataset_dir`` verifies it)
   ``dataset/depth_frames.png``  depth / raw map / ground truth on stairs, a gap, side-on stairs + random frames
-  ``config.json``, ``metrics.json`` (frames, throughput, raw-map coverage and error)
+  ``config.json``, ``metrics.json`` (frames, raw-map coverage and error); ``run_info/timing.json`` (compile and
+  collection wall times, frames/s, device: never hashed, so a rebuild on the same inputs gives the same dataset)
+
+The camera (``--camera.*``, ``--noise.*``, ``--augment.*``: ``gaphl.camera``'s config dataclasses, nested one
+level) is written into the MCAP metadata (``config.rig``); stages 03-05 read it from there, never from a flag.
 
 Every env spawns on a random (type, level) tile (curriculum off, levels uniform over all 10) at a random point
 within ``--spawn-xy-range-m`` of its centre; every
@@ -22,8 +26,11 @@ within ``--spawn-xy-range-m`` of its centre; every
 
 from __future__ import annotations
 
+# isort: off
+import gaphl.stage_io as sio  # first: silences mujoco.mjx's "Failed to import warp" lines
+# isort: on
+
 import dataclasses
-import json
 import math
 import os
 import time
@@ -31,21 +38,11 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-import matplotlib
 import numpy as np
-import tyro
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-from mujoco import mjx  # noqa: E402
-
-from gaphl import camera, checkpoint, dataset, grid, recipes, terrain  # noqa: E402
-from gaphl.cli import to_jsonable  # noqa: E402
-from gaphl.env import GaphlEnv  # noqa: E402
-
-_CAM = camera.CameraConfig()
-_NOISE = camera.DepthNoiseConfig()
-_AUG = camera.HeightmapAugmentConfig()
+from gaphl import camera, checkpoint, dataset, figures, grid, recipes, terrain
+from gaphl.cli import to_jsonable
+from gaphl.env import GaphlEnv
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,34 +71,12 @@ class Args:
     """Spawn x, y uniform in +-this around the tile centre (the env trains with +-0.25 m, on the flat spawn
     platform of most types: 1.25 m half-width for stairs, 1.0 m for gaps). +-2 m puts the 1.2 x 0.8 m map over
     risers, gap edges and stones even for a policy that walks little; a spawn over a gap falls and respawns."""
-    camera_width_px: int = _CAM.width_px
-    """Depth image columns (along base x, 2.0 m footprint)."""
-    camera_height_px: int = _CAM.height_px
-    """Depth image rows (along base y, 1.0 m footprint)."""
-    min_depth_m: float = _CAM.min_depth_m
-    """Closer returns are invalid (0)."""
-    max_depth_m: float = _CAM.max_depth_m
-    """Farther returns are invalid (0)."""
-    noise_sigma_base_m: float = _NOISE.sigma_base_m
-    """Depth noise std, constant part."""
-    noise_sigma_linear: float = _NOISE.sigma_linear
-    """Depth noise std per metre of depth."""
-    noise_sigma_quadratic_per_m: float = _NOISE.sigma_quadratic_per_m
-    """Depth noise std per metre^2 of depth."""
-    pixel_dropout_prob: float = _NOISE.pixel_dropout_prob
-    """Random invalid pixels."""
-    edge_threshold_m: float = _NOISE.edge_threshold_m
-    """Depth jump that makes a pixel an edge pixel."""
-    edge_dropout_prob: float = _NOISE.edge_dropout_prob
-    """Probability an edge pixel is invalid."""
-    aug_extrinsic_pos_std_m: float = _AUG.extrinsic_pos_std_m
-    """Per-frame camera position calibration error used for the raw map."""
-    aug_extrinsic_rot_std_rad: float = _AUG.extrinsic_rot_std_rad
-    """Per-frame camera rotation calibration error."""
-    aug_height_bias_std_m: float = _AUG.height_bias_std_m
-    """Per-frame height offset of the raw map."""
-    aug_cell_dropout_prob: float = _AUG.cell_dropout_prob
-    """Random raw-map holes."""
+    camera: camera.CameraConfig = camera.CameraConfig()
+    """The depth camera (resolution, footprint, range): ``--camera.width-px`` etc."""
+    noise: camera.DepthNoiseConfig = camera.DepthNoiseConfig()
+    """Depth noise (D435i-like): ``--noise.sigma-base-m`` etc."""
+    augment: camera.HeightmapAugmentConfig = camera.HeightmapAugmentConfig()
+    """Calibration errors and holes of the raw height map: ``--augment.cell-dropout-prob`` etc."""
     val_fraction: float = 0.1
     """Fraction of episodes in the validation split."""
     test_fraction: float = 0.1
@@ -114,41 +89,35 @@ def load_actor(args: Args):
     """(obs dict (N, D) -> action (N, 32), the policy's policy.json or {}); fails clearly without a policy."""
     if args.zero_actions:
         return lambda obs: jnp.zeros((obs["o_pro"].shape[0], 32)), {}
-    if args.policies_dir is None:
-        raise SystemExit("stage 02 needs a trained policy: pass --policies-dir <stage 01 policies/> "
-                         "(the runner does), or --zero-actions for development runs")
+    sio.require(args.actor in ("teacher", "student"), f"--actor must be teacher or student, not {args.actor!r}",
+                fix="pass --actor teacher")
+    sio.require(args.policies_dir is not None, "stage 02 needs a trained policy (--policies-dir, stage 01's "
+                "policies/; or --zero-actions for development runs)", fix=sio.rerun_command("02_collect_depth"))
     folder = args.policies_dir / args.policy_method
-    if not folder.is_dir():
-        have = sorted(p.name for p in args.policies_dir.iterdir()) if args.policies_dir.is_dir() else []
-        raise SystemExit(f"{folder}: no policy folder (found {have}); re-run stage 01 or pick --policy-method")
-    policy = checkpoint.load_policy(folder)
-    if args.actor == "teacher":
-        return policy.teacher, policy.config
-    if args.actor == "student":
-        return policy.student, policy.config
-    raise SystemExit(f"--actor must be 'teacher' or 'student', got {args.actor!r}")
+    if args.policies_dir.is_dir() and not folder.is_dir():
+        have = sorted(p.name for p in args.policies_dir.iterdir())
+        raise sio.ExpectedError(f"no policy folder {args.policy_method!r} (found {have})", folder,
+                                f"pass --policy-method {have[0]}" if have else sio.rerun_command(
+                                    "01_train_teacher_student", folder, force=True))
+    policy = sio.load_input(checkpoint.load_policy, folder, "01_train_teacher_student")
+    return (policy.teacher if args.actor == "teacher" else policy.student), policy.config
 
 
 def main(args: Args) -> None:
-    if args.num_envs < 1 or args.num_frames < 1 or args.record_every_steps < 1:
-        raise SystemExit(f"num_envs, num_frames, record_every_steps must be >= 1: {args}")
+    for name in ("num_envs", "num_frames", "record_every_steps"):
+        sio.require(getattr(args, name) >= 1, f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}",
+                    fix=f"pass --{name.replace('_', '-')} 1")
     act, policy_config = load_actor(args)  # fail before any expensive setup
-    out = args.out_dir / "dataset"
-    out.mkdir(parents=True, exist_ok=True)
-    (args.out_dir / "config.json").write_text(json.dumps(to_jsonable(dataclasses.asdict(args)), indent=2))
+    out = sio.fresh_output_dir(args.out_dir / "dataset")
+    sio.write_config(args.out_dir, args)
 
     # ---- env, camera rig, policy
     # the MDP the policy was trained in (gains, action scale: policy.json), on every terrain type and level
     env_cfg = recipes.eval_env_config(recipes.policy_env_config(policy_config))
     env = GaphlEnv(dataclasses.replace(env_cfg, curriculum_enabled=False, initial_level_max=terrain.NUM_LEVELS - 1,
                                        spawn_xy_noise_m=args.spawn_xy_range_m))
-    cam_cfg = camera.CameraConfig(width_px=args.camera_width_px, height_px=args.camera_height_px,
-                                  min_depth_m=args.min_depth_m, max_depth_m=args.max_depth_m)
-    noise = camera.DepthNoiseConfig(args.noise_sigma_base_m, args.noise_sigma_linear, args.noise_sigma_quadratic_per_m,
-                                    args.pixel_dropout_prob, args.edge_threshold_m, args.edge_dropout_prob)
-    aug = camera.HeightmapAugmentConfig(args.aug_extrinsic_pos_std_m, args.aug_extrinsic_rot_std_rad,
-                                        args.aug_height_bias_std_m, args.aug_cell_dropout_prob)
-    rig = camera.make_rig(env.mj_model, cam_cfg, noise)
+    cam_cfg, aug = args.camera, args.augment
+    rig = camera.make_rig(env.mj_model, cam_cfg, args.noise)
     n = args.num_envs
 
     # ---- one jitted block: record_every_steps control steps, then a frame of every env
@@ -181,6 +150,7 @@ def main(args: Args) -> None:
                                         # no run-specific paths inside the hashed dataset (reproducible bytes)
                                         config={"args": to_jsonable({k: v for k, v in dataclasses.asdict(args).items()
                                                                      if k not in ("out_dir", "policies_dir")}),
+                                                "camera": to_jsonable(cam_cfg),  # what stages 03-05 read
                                                 "rig": to_jsonable(dataclasses.asdict(rig))},
                                         terrain_type_names=terrain.TERRAIN_TYPES, compression=args.compression)
     episode_id = np.arange(n, dtype=np.int64)
@@ -189,6 +159,8 @@ def main(args: Args) -> None:
     stats = {"valid_cells": 0.0, "abs_err_sum": 0.0, "abs_err_count": 0.0, "depth_valid": 0.0}
     examples: dict[int, dict] = {}
     steps_per_block = args.record_every_steps
+    sio.compiling(f"the collection step ({n} envs x {args.record_every_steps} control steps + camera)",
+                  "1.5 min")
     t_compile = time.perf_counter()
     key, k0 = jax.random.split(key)
     state = reset(jax.random.split(k0, n))
@@ -254,13 +226,13 @@ def main(args: Args) -> None:
     sums = dataset.write_checksums(str(out))
 
     # ---- figure
-    write_figure(out / "depth_frames.png", env, rig, examples)
+    figures.depth_frames(out / "depth_frames.png", env, rig, examples)
 
+    timing = {"compile_s": compile_s, "collect_s": collect_s, "device": str(jax.devices()[0]),
+              "frames_per_s": frames_after_first / collect_s if collect_s > 0 and frames_after_first > 0 else None}
+    sio.write_run_info(args.out_dir, "timing", timing)
     metrics = {
-        "num_frames": written, "num_episodes": int(len(np.unique(back["episode_id"]))),
-        "compile_s": compile_s, "collect_s": collect_s,
-        "frames_per_s": frames_after_first / collect_s if collect_s > 0 and frames_after_first > 0 else None,
-        "device": str(jax.devices()[0]), "num_envs": n,
+        "num_frames": written, "num_episodes": int(len(np.unique(back["episode_id"]))), "num_envs": n,
         "raw_valid_cell_fraction": stats["valid_cells"] / written,
         "raw_abs_err_m_valid_cells": stats["abs_err_sum"] / max(stats["abs_err_count"], 1.0),
         "depth_valid_pixel_fraction": stats["depth_valid"] / written,
@@ -268,57 +240,11 @@ def main(args: Args) -> None:
                                     for t in range(terrain.NUM_TERRAIN_TYPES)},
         "mcap_bytes": os.path.getsize(out / dataset.DATASET_FILE), "mcap_sha256": sums[dataset.DATASET_FILE],
     }
-    (args.out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
-    print(json.dumps(metrics, indent=2))
-
-
-def write_figure(path: Path, env: GaphlEnv, rig: camera.DepthRig, examples: dict[int, dict]) -> None:
-    """Depth / raw map / ground truth for stairs, a gap, side-on stairs (robot at its default pose at the
-    course's first edge), then one recorded frame per terrain type. Written to a temp file, then renamed."""
-    # (title, course, base xy): the course's first edge 0.3 m ahead of (or beside) the base
-    near = terrain.EVAL_RUNUP_M - 0.3
-    scenes = [("stairs 15 cm (forward)", terrain.eval_stairs(0.15, 6), (near, 0.0)),
-              ("gap 40 cm", terrain.eval_gap(0.40), (near, 0.0)),
-              ("stairs 15 cm (side-on)", terrain.eval_stairs_sideways(0.15, 6), (0.0, near))]
-    rows = []
-    capture = jax.jit(lambda d, t, k: camera.capture(rig, env.mjx_model, d, t, k, None))
-    for title, tile, xy in scenes:
-        st = env.reset_with_terrain(jax.random.PRNGKey(0), tile.box_pos, tile.box_half_size, jnp.zeros(3), 0.0)
-        ps = st.pipeline_state
-        ps = mjx.kinematics(env.mjx_model, ps.replace(qpos=ps.qpos.at[0:2].set(jnp.asarray(xy, jnp.float32))))
-        shot = jax.device_get(capture(ps, tile, jax.random.PRNGKey(1)))
-        q = shot["base_quat_wxyz"]
-        gt = np.asarray(grid.clip_heights(terrain.heightmap(tile, jnp.asarray(shot["base_pos_m"]),
-                                                            camera.yaw_of_mat(camera.quat_to_mat(q)))))
-        rows.append((title, shot["depth_m"], shot["height_raw"], shot["height_mask"], gt))
-    for t, ex in sorted(examples.items()):
-        rows.append((f"recorded: {terrain.TERRAIN_TYPES[t]} L{ex['terrain_level']}", ex["depth_m"], ex["height_raw"],
-                     ex["height_mask"], ex["height_gt"]))
-    fig, axes = plt.subplots(len(rows), 3, figsize=(11, 2.3 * len(rows)), squeeze=False)
-    for r, (title, depth, raw, mask, gt) in enumerate(rows):
-        vmin, vmax = float(np.min(gt)), float(np.max(gt))
-        a = axes[r]
-        im = a[0].imshow(np.where(depth > 0, depth, np.nan), cmap="viridis")
-        a[0].set_title(f"{title}: depth (m)", fontsize=8)
-        fig.colorbar(im, ax=a[0], fraction=0.03)
-        ext = (-grid.LENGTH_X_M / 2, grid.LENGTH_X_M / 2, -grid.LENGTH_Y_M / 2, grid.LENGTH_Y_M / 2)
-        a[1].imshow(np.where(mask, raw, np.nan).T, origin="lower", extent=ext, vmin=vmin - 0.05, vmax=vmax + 0.05,
-                    cmap="terrain")
-        a[1].set_title(f"raw height map ({100 * np.mean(mask):.0f}% valid)", fontsize=8)
-        im = a[2].imshow(np.asarray(gt).T, origin="lower", extent=ext, vmin=vmin - 0.05, vmax=vmax + 0.05,
-                         cmap="terrain")
-        a[2].set_title("ground truth (m, rel. base)", fontsize=8)
-        fig.colorbar(im, ax=a[2], fraction=0.03)
-        for ax in a:
-            ax.tick_params(labelsize=6)
-    fig.suptitle("Under-base depth camera: image columns = base x (forward right), rows = base y (left up); "
-                 "maps: x forward right, y left up", fontsize=8)
-    fig.tight_layout()
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    os.replace(tmp, path)
+    sio.write_metrics(args.out_dir, metrics)
+    print(f"wrote {written} frames ({metrics['num_episodes']} episodes) to {out}; compile {compile_s:.0f} s, "
+          f"collection {collect_s:.1f} s; raw map {100 * metrics['raw_valid_cell_fraction']:.0f} % valid cells, "
+          f"{100 * metrics['raw_abs_err_m_valid_cells']:.1f} cm mean error", flush=True)
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    sio.run(main, Args)

@@ -11,7 +11,9 @@ The argv follows tyro's conventions for a frozen ``Args`` dataclass:
 | list / tuple     | ``--name v1 v2 v3`` (space-separated)  |
 | ``None``         | omitted (the dataclass default applies) |
 
-Field names are converted to kebab case (``num_envs`` -> ``--num-envs``), as tyro does by default.
+Field names are converted to kebab case (``num_envs`` -> ``--num-envs``), as tyro does by default. A dotted
+name addresses a field of a config dataclass nested one level in ``Args`` (``camera.width_px`` ->
+``--camera.width-px``, tyro's flag for ``Args.camera.width_px``).
 """
 
 from __future__ import annotations
@@ -26,9 +28,11 @@ from typing import Any
 
 
 def flag_name(field_name: str) -> str:
-    """``num_envs`` -> ``--num-envs`` (tyro's default kebab-case flag for a dataclass field)."""
-    if not field_name or not field_name.replace("_", "a").replace("-", "a").isalnum():
-        raise ValueError(f"not a valid Args field name: {field_name!r}")
+    """``num_envs`` -> ``--num-envs``, ``camera.width_px`` -> ``--camera.width-px`` (tyro's default flags for a
+    dataclass field and for a field of a nested config dataclass; one level of nesting)."""
+    parts = field_name.split(".")
+    if len(parts) > 2 or not all(p and p.replace("_", "a").replace("-", "a").isalnum() for p in parts):
+        raise ValueError(f"not a valid Args field name: {field_name!r} (a leaf, or <nested config>.<leaf>)")
     return "--" + field_name.replace("_", "-")
 
 

@@ -146,7 +146,8 @@ class DatasetError(RuntimeError):
 
 
 def _fix_hint(path: str) -> str:
-    return f"delete it and re-run stage 02 (`python -m gaphl.pipeline run 02_collect_depth`) to regenerate {path}"
+    return (f"rebuild the dataset ({path} is not used as is): "
+            f"`python -m gaphl.pipeline run --stage 02_collect_depth --force`")
 
 
 def sha256_file(path: str) -> str:

@@ -5,10 +5,20 @@
 - ``params:``   groups of stage settings, ``{group: {leaf_field_name: value}}``;
 - ``stages:``   per stage ``cmd``, ``deps`` (files/dirs, and upstream outputs written ``<stage>/<out>``),
                 ``params`` (group names or dotted ``group.leaf`` keys) and ``outs`` (output names);
-- ``profiles:`` ``{profile: {"group.leaf": value}}`` overrides (``smoke``, ``gpu``, ``paper``).
+- ``profiles:`` ``{profile: {"group.leaf": value}}`` overrides (``smoke``, ``cpu``, ``gpu``, ``paper``).
 
 A stage is called as ``<cmd> --out-dir <tmp> --<leaf> <value>... --<upstream-out>-dir <path>...`` with
 ``python`` in ``cmd`` replaced by the running interpreter (``sys.executable``), cwd = the repo root.
+
+Publishing: a param named ``publish_dir`` is never passed to the stage and is not part of its key. With
+``run --publish`` the runner copies the files a stage listed in ``<artifact>/publish.json`` into that dir
+(relative to the root) once the stage is up to date, cached or not; without ``--publish`` nothing outside
+the artifacts folder is written (``make test`` and ``make reproduce`` leave the git tree clean).
+
+Unhashed: only the declared ``outs`` are hashed. Everything else a stage writes beside them (``run_info/``
+with wall times, throughput, device and TensorBoard logs; ``config.json``, ``metrics.json``,
+``publish.json``) is kept in the artifact and listed in the manifest under ``unhashed``, so a rebuild on
+the same inputs reproduces the output hashes and downstream stays cached.
 
 Cache key: sha256 of the JSON of the *key parts*: ``cmd``, ``script`` (hash of the stage's script),
 ``deps`` (hash of every other file/dir dep), ``imports`` (``{path: sha256}`` of the files of a package dep,
@@ -65,13 +75,16 @@ import yaml
 
 from gaphl.cli import flag_name, params_to_argv, to_jsonable
 
-PROFILES = ("smoke", "gpu", "paper")
+PROFILES = ("smoke", "cpu", "gpu", "paper")
 TOP_LEVEL_KEYS = ("params", "stages", "profiles")
 STAGE_KEYS = ("cmd", "deps", "params", "outs", "desc")
 VERSIONED_PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "brax", "flax")
 MANIFEST_NAME = "manifest.json"
 PARAMS_NAME = "params.json"
 LOG_NAME = "stage.log"
+RUN_INFO_DIR = "run_info"  # <artifact>/run_info/: run-specific files (timings, host, TensorBoard), never hashed
+PUBLISH_LIST = "publish.json"  # <artifact>/publish.json: {artifact-relative file: publish-dir-relative path}
+PUBLISH_PARAM = "publish_dir"  # a stage param the runner keeps for itself (run --publish), not a stage input
 LATEST_NAME = "latest"
 FAILED_LOG_NAME = "failed.log"  # stage.log of the last failed run, next to the artifacts
 HASH_CHUNK_BYTES = 1 << 20
@@ -216,7 +229,8 @@ def load_pipeline(path: str | os.PathLike) -> Pipeline:
         if not lists["outs"]:
             raise fail(f"stage {name!r}: declares no 'outs'", *at)
         for i, out in enumerate(lists["outs"]):
-            if "/" in out or out in (MANIFEST_NAME, PARAMS_NAME, LOG_NAME) or out.startswith("."):
+            if "/" in out or out in (MANIFEST_NAME, PARAMS_NAME, LOG_NAME, RUN_INFO_DIR, PUBLISH_LIST) \
+                    or out.startswith("."):
                 raise fail(f"stage {name!r}: output name {out!r} must be a plain name, not a path or "
                            f"a reserved file", *at, "outs", str(i))
         seen_leaves: dict[str, str] = {}
@@ -300,6 +314,11 @@ def load_pipeline(path: str | os.PathLike) -> Pipeline:
                            "profiles", profile, str(key))
         profiles[profile] = dict(overrides or {})
     return Pipeline(path=path, root=path.parent, params=params, stages=tuple(ordered), profiles=profiles)
+
+
+def stage_inputs(params: Mapping[str, Any]) -> dict[str, Any]:
+    """The params a stage receives (its key part): all but ``PUBLISH_PARAM``, which the runner keeps."""
+    return {k: v for k, v in params.items() if k != PUBLISH_PARAM}
 
 
 def _same_kind(default: Any, value: Any) -> bool:
@@ -623,7 +642,7 @@ def key_parts(pipeline: Pipeline, stage: Stage, profile: str,
         "script": dep_hash(pipeline.root, stage.script) if stage.script else None,
         "deps": deps,
         "imports": dict(sorted(imports.items())),
-        "params": resolve_params(pipeline, stage, profile),
+        "params": stage_inputs(resolve_params(pipeline, stage, profile)),
         "upstream": dict(upstream_hashes),
         "versions": library_versions(),
     }
@@ -706,10 +725,11 @@ def args_mismatches(pipeline: Pipeline, stage: Stage, profile: str) -> list[str]
     fields = script_args_fields(pipeline.root / stage.script)
     if fields is None:
         return []
-    wanted = ["out_dir", *resolve_params(pipeline, stage, profile), *(f"{out}_dir" for _, out in stage.upstream)]
-    return [f"{flag_name(name)}: {stage.script} has no Args field {name!r} (it comes from "
+    wanted = ["out_dir", *stage_inputs(resolve_params(pipeline, stage, profile)),
+              *(f"{out}_dir" for _, out in stage.upstream)]
+    return [f"{flag_name(name)}: {stage.script} has no Args field {name.split('.')[0]!r} (it comes from "
             f"{'its upstream deps' if name.endswith('_dir') and name != 'out_dir' else 'pipeline.yaml params'}"
-            f"; rename one side)" for name in wanted if name not in fields]
+            f"; rename one side)" for name in wanted if name.split(".")[0] not in fields]
 
 
 def _git_sha(root: pathlib.Path) -> str | None:
@@ -873,6 +893,9 @@ def run_stage(pipeline: Pipeline, state: StageState, profile: str, artifacts: pa
             "key": key,
             "key_parts": parts,
             "outputs": outputs,
+            # kept in the artifact, outside every hash: run_info/ (timings, host, TensorBoard), config, metrics
+            "unhashed": sorted(p.name for p in tmp.iterdir() if p.name not in stage.outs and p.name != LOG_NAME)
+                        + [LOG_NAME, MANIFEST_NAME, PARAMS_NAME],
             "argv": [str(a) for a in argv],
             "wall_time_s": round(wall_time_s, 3),
             "host": platform.node(),
@@ -1058,7 +1081,7 @@ def _with_upstream(pipeline: Pipeline, names: Sequence[str]) -> set[str]:
 
 
 def cmd_run(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, stages: Sequence[str] = (),
-            force: bool = False, log=print) -> int:
+            force: bool = False, log=print, publish_results: bool = False) -> int:
     """Bring the selected stages (all by default) and their upstream up to date. Returns an exit code.
 
     Holds the profile's lock throughout (``ProfileLocked`` if another run or a clean holds it) and first
@@ -1069,11 +1092,11 @@ def cmd_run(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, stages: S
     selected = select_stages(pipeline, stages) if stages else [s.name for s in pipeline.stages]
     with profile_lock(artifacts / profile):
         sweep_stale_temp_dirs(pipeline, profile, artifacts, log=log)
-        return _run_selected(pipeline, profile, artifacts, selected, force, log)
+        return _run_selected(pipeline, profile, artifacts, selected, force, log, publish_results)
 
 
 def _run_selected(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, selected: Sequence[str],
-                  force: bool, log) -> int:
+                  force: bool, log, publish_results: bool = False) -> int:
     needed = _with_upstream(pipeline, selected)
     forced = set(selected) if force else set()
     done: dict[str, StageState] = {}
@@ -1119,7 +1142,75 @@ def _run_selected(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, sel
         ran.append(stage.name)
         done[stage.name] = dataclasses.replace(state, status="cached", artifact=artifact)
     log(f"pipeline ({profile}): ran {ran or 'none'}, cached {hits or 'none'}")
+    published = _publish_all(pipeline, profile, done, log) if publish_results else []
+    for line in summary_lines(pipeline, profile, artifacts, done, published, publish_results):
+        log(line)
     return 0
+
+
+def publish(artifact: pathlib.Path, publish_dir: pathlib.Path) -> list[pathlib.Path]:
+    """Copy the files listed in ``<artifact>/publish.json`` into ``publish_dir`` (atomic per file); returns the
+    written paths. An artifact without the list publishes nothing."""
+    artifact, publish_dir = pathlib.Path(artifact), pathlib.Path(publish_dir)
+    listing = artifact / PUBLISH_LIST
+    if not listing.is_file():
+        return []
+    written = []
+    for src, dst in json.loads(listing.read_text()).items():
+        target = (publish_dir / dst).resolve()
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tmp = target.with_name(f".{target.name}.tmp-{os.getpid()}")
+        shutil.copyfile(artifact / src, tmp)
+        os.replace(tmp, target)
+        written.append(target)
+    return written
+
+
+def _publish_all(pipeline: Pipeline, profile: str, done: Mapping[str, StageState], log) -> list[pathlib.Path]:
+    written = []
+    for name, state in done.items():
+        target = resolve_params(pipeline, state.stage, profile).get(PUBLISH_PARAM)
+        if not target:
+            continue
+        files = publish(state.artifact, pipeline.root / target)
+        log(f"[{name}] --publish: copied {len(files)} files to {target}")
+        written += files
+    return written
+
+
+def _shown(path: pathlib.Path) -> str:
+    """A path relative to the working dir when it is under it (shorter lines), else absolute."""
+    try:
+        return str(path.relative_to(pathlib.Path.cwd()))
+    except ValueError:
+        return str(path)
+
+
+def summary_lines(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, done: Mapping[str, StageState],
+                  published: Sequence[pathlib.Path], publish_requested: bool) -> list[str]:
+    """The closing summary: every stage's outputs (through its stable ``latest`` link), then the figures
+    (``*.png``), videos (``*.mp4``), reports (``*.md``) in them, and what was published."""
+    lines = ["results:"]
+    figures, videos, reports = [], [], []
+    for name, state in done.items():
+        latest = stage_dir(artifacts, profile, name) / LATEST_NAME
+        for out in state.stage.outs:
+            lines.append(f"  {name}/{out}: {_shown(latest / out)}")
+            out_dir = latest / out
+            if out_dir.is_dir():
+                figures += sorted(out_dir.rglob("*.png"))
+                videos += sorted(out_dir.rglob("*.mp4"))
+                reports += sorted(out_dir.rglob("*.md"))
+    for title, paths in (("figures", figures), ("videos", videos), ("reports", reports)):
+        if paths:
+            lines.append(f"{title} ({len(paths)}):")
+            lines += [f"  {_shown(p)}" for p in paths]
+    if published:
+        lines.append(f"published ({len(published)} files): " + ", ".join(sorted({_shown(p.parent) for p in published})))
+    elif not publish_requested:
+        lines.append("nothing published (add --publish, or make reproduce PUBLISH=1, to copy tables and figures "
+                     "into results/<profile>/)")
+    return lines
 
 
 def cmd_status(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, log=print) -> int:
@@ -1212,6 +1303,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if name == "run":
             p.add_argument("--stage", action="append", default=[], help="stage name or NN (repeatable)")
             p.add_argument("--force", action="store_true", help="rerun the selected stages even if cached")
+            p.add_argument("--publish", action="store_true", help="copy each stage's tables and figures into its "
+                           "publish_dir (pipeline.yaml; results/<profile>/); without it nothing under version "
+                           "control is written")
         if name == "clean":
             p.add_argument("--all", action="store_true", help="remove all artifacts of the profile")
     args = parser.parse_args(argv)
@@ -1232,7 +1326,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             # be lost and the stage would finish. Ask for it explicitly (the stages we launch then get the default
             # disposition back at exec).
             signal.signal(signal.SIGINT, signal.default_int_handler)
-            return cmd_run(pipeline, profile, artifacts, args.stage, args.force)
+            return cmd_run(pipeline, profile, artifacts, args.stage, args.force, publish_results=args.publish)
         if args.command == "status":
             return cmd_status(pipeline, profile, artifacts)
         return cmd_clean(pipeline, profile, artifacts, args.all)

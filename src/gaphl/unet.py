@@ -368,7 +368,7 @@ def load_unet(path: str | os.PathLike) -> tuple[ApplyFn, dict, UNetConfig]:
     for f in (cfg_file, params_file):
         if not f.is_file():
             raise FileNotFoundError(f"U-Net folder {path}: missing {f.name}; re-run stage 03_train_unet "
-                                    f"(python -m gaphl.pipeline run 03_train_unet) to regenerate it")
+                                    f"(python -m gaphl.pipeline run --stage 03_train_unet --force) to regenerate it")
     try:
         meta = json.loads(cfg_file.read_text())
         if meta.get("format") != "gaphl-unet" or meta.get("format_version") != UNET_FORMAT_VERSION:
