@@ -5,9 +5,15 @@ Inputs:  ``--policies-dir`` = stage 01's ``policies/`` (``<method>/`` read by ga
 Outputs (under ``--out-dir``):
   ``deploy/``        the bundle: policy.onnx, policy_fp16.onnx, unet.onnx, unet_fp16.onnx (opset 17, batch 1,
                      normalization inside the policy graph, fp32 I/O), deploy.json (gaphl.deploy.bundle),
-                     checksums.sha256, build_trt.sh (trtexec commands for the Jetson Orin)
-  ``sim2sim.json``   per course (flat, 15 cm stairs): distance walked, fall, runtime latency
+                     checksums.sha256, build_trt.sh (trtexec commands for the Jetson Orin), tensors.json (every
+                     ONNX input and output: name, shape, dtype, meaning; the action layout); all files 0644 (0755
+                     build_trt.sh): the bundle is copied to the robot by other users
+  ``sim2sim.json``   per course (flat, 15 cm stairs): distance walked, fall (runtime latency: run_info/)
   ``config.json``, ``metrics.json``  (parity errors fp32 vs JAX and fp16 vs fp32, sim-to-sim summary)
+
+Values that crossed a stage come from the inputs, not from flags: the action scale and PD gains from the policy
+folder's ``env_config`` (stage 01), the depth camera from the U-Net folder (stage 03, which copied it from the
+dataset of stage 02). An existing ``deploy`` dir is replaced whole (no stale file survives beside the checksums).
 
 Parity inputs: observations sampled from the policy's own normalizer statistics (mean + std * N(0, 1)) and
 U-Net frames from ``gaphl.unet.synthetic_frames``; after sim-to-sim, the inputs the runtime actually fed on the
@@ -15,6 +21,10 @@ first ticks are checked again against the JAX policy (``recorded_*`` metrics).
 """
 
 from __future__ import annotations
+
+# isort: off
+import gaphl.stage_io as sio  # first: silences mujoco.mjx's "Failed to import warp" lines
+# isort: on
 
 import dataclasses
 import json
@@ -24,12 +34,10 @@ from pathlib import Path
 
 import jax
 import numpy as np
-import tyro
 
-from gaphl import camera, unet
+from gaphl import camera, env, unet
 from gaphl.checkpoint import load_policy
-from gaphl.cli import to_jsonable
-from gaphl.deploy import export, runtime, sim2sim
+from gaphl.deploy import bundle, export, runtime, sim2sim
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,12 +52,6 @@ class Args:
     """Which policy folder (policies/<method>) to export: the deployable student."""
     unet_variant: str = "ours"
     """Which U-Net folder (unet/<variant>) to export (height head only)."""
-    action_scale_rad: float = 0.25
-    """q_target = default + action_scale * action; must equal the env's action scale."""
-    camera_width_px: int = 64
-    """Depth image columns (must match the camera the U-Net's dataset was collected with)."""
-    camera_height_px: int = 32
-    """Depth image rows."""
     parity_rows: int = 8
     """Number of sampled inputs per network for the ONNX-vs-JAX parity check."""
     sim_courses: tuple[str, ...] = ("flat", "stairs")
@@ -65,31 +67,29 @@ class Args:
 
 
 def main(args: Args) -> None:
-    if args.policies_dir is None or args.unet_dir is None:
-        raise SystemExit("stage 05 needs --policies-dir (stage 01) and --unet-dir (stage 03)")
+    run_cmd = sio.rerun_command("05_export_deploy")
+    sio.require(args.policies_dir is not None and args.unet_dir is not None,
+                "stage 05 needs --policies-dir (stage 01's policies/) and --unet-dir (stage 03's unet/)", fix=run_cmd)
     out = args.out_dir
     out.mkdir(parents=True, exist_ok=True)
-    bundle_dir = out / "deploy"
+    bundle_dir = sio.fresh_output_dir(out / "deploy")
     rng = np.random.default_rng(args.seed)
 
     # ---- load inputs -------------------------------------------------------------------------------
     policy_path = args.policies_dir / args.method
     unet_path = args.unet_dir / args.unet_variant
-    policy = load_policy(policy_path)
-    apply_unet, unet_params, unet_cfg = unet.load_unet(unet_path)
+    policy = sio.load_input(load_policy, policy_path, "01_train_teacher_student")
+    apply_unet, unet_params, unet_cfg = sio.load_input(unet.load_unet, unet_path, "03_train_unet")
     history_length = int(policy.config["history_length"])
     env_cfg = policy.config.get("env_config", {})  # the MDP stage 01 trained in (absent: older policy folders)
-    if "action_scale_rad" in env_cfg and abs(env_cfg["action_scale_rad"] - args.action_scale_rad) > 1e-9:
-        raise SystemExit(f"05_export_deploy: --action-scale-rad {args.action_scale_rad} contradicts the policy's "
-                         f"env_config.action_scale_rad {env_cfg['action_scale_rad']} in {policy_path}/policy.json; "
-                         f"drop the flag or pass --action-scale-rad {env_cfg['action_scale_rad']}")
+    action_scale_rad = env_cfg.get("action_scale_rad", env.default_config().action_scale_rad)
     cfg = export.default_deploy_config(
         pd_gains=env_cfg.get("pd_gains", "stiff"),
         history_length=history_length,
-        action_scale_rad=args.action_scale_rad,
+        action_scale_rad=action_scale_rad,
         source_policy=f"{policy_path.name} iteration {policy.config.get('iteration', '?')}",
         source_unet=f"{unet_path.name} features {list(unet_cfg.features)}",
-        camera_config=camera.CameraConfig(width_px=args.camera_width_px, height_px=args.camera_height_px),
+        camera_config=camera.CameraConfig(**(unet.unet_camera(unet_path) or {})),
         gait_action_enabled=args.method != "sts_nogait",
         gait_clock_observed=args.method != "sts_nogait",
     )
@@ -106,13 +106,15 @@ def main(args: Args) -> None:
     unet_inputs = {"raw_height_m": np.nan_to_num(frames["raw_height"], nan=0.0).astype(np.float32),  # holes: 0
                    "mask": frames["mask"].astype(np.float32)}
     t0 = time.time()
+    sio.compiling("the ONNX export and parity checks (policy + U-Net)", "1 min")
     metrics = export.export_bundle(bundle_dir, cfg, policy_fn, unet_fn, policy_inputs, unet_inputs)
     # The JAX reference of record: the checkpoint's own raw-observation student (no export wrapper).
     ref = jax.jit(lambda a, b, c: policy.student({"o_his": a, "height_noisy": b, "o_pro_noisy": c}))
     (y,) = export.run_onnx(bundle_dir / cfg.policy_onnx, {k: v[:1] for k, v in policy_inputs.items()})
     metrics["policy_fp32_vs_checkpoint_max_abs_err"] = float(np.max(np.abs(
         y - np.asarray(ref(*[policy_inputs[k][:1] for k in export.POLICY_INPUT_NAMES])))))
-    metrics["export_s"] = time.time() - t0
+    timing = {"export_s": time.time() - t0}
+    write_tensors_json(bundle_dir, cfg)
     print(f"exported to {bundle_dir}: " + json.dumps(metrics), flush=True)
 
     # ---- sim-to-sim ---------------------------------------------------------------------------------
@@ -124,8 +126,9 @@ def main(args: Args) -> None:
                                         command=(args.sim_command_vx_m_s, 0.0, 0.0))
         res, rec = sim2sim.run_episode(rt, sim_cfg, record_ticks=args.recorded_ticks if recorded is None else 0)
         recorded = recorded or rec
-        results[course] = res.to_json_dict()
-        print(f"sim2sim {course}: " + json.dumps(results[course]), flush=True)
+        results[course] = {k: v for k, v in res.to_json_dict().items() if "latency" not in k}  # timings: run_info
+        timing[f"sim2sim_{course}"] = {k: v for k, v in res.to_json_dict().items() if "latency" in k}
+        print(f"sim2sim {course}: " + json.dumps(res.to_json_dict()), flush=True)
     if recorded:
         feeds = {k: np.stack([r[k] for r in recorded]) for k in export.POLICY_INPUT_NAMES}
         got = np.stack([r["action"] for r in recorded])
@@ -138,14 +141,56 @@ def main(args: Args) -> None:
         metrics["recorded_ticks"] = len(recorded)
 
     # ---- outputs ------------------------------------------------------------------------------------
-    sim_doc = {"policy": str(policy_path), "unet": str(unet_path), "command_vx_m_s": args.sim_command_vx_m_s,
+    sim_doc = {"policy": policy_path.name, "unet": unet_path.name, "command_vx_m_s": args.sim_command_vx_m_s,
                "duration_s": args.sim_duration_s, "results": results}
-    for name, doc in (("sim2sim.json", sim_doc), ("config.json", to_jsonable(dataclasses.asdict(args))),
-                      ("metrics.json", metrics | {"sim2sim": results})):
-        tmp = out / f".{name}.tmp"
-        tmp.write_text(json.dumps(doc, indent=2) + "\n")
-        os.replace(tmp, out / name)
+    sio.write_json(out / "sim2sim.json", sim_doc)
+    sio.write_config(out, args)
+    sio.write_metrics(out, metrics | {"sim2sim": results})
+    sio.write_run_info(out, "timing", timing)
+    for path in sorted(bundle_dir.rglob("*")):  # world-readable: the bundle is copied to the robot by others
+        os.chmod(path, 0o755 if path.is_dir() or path.suffix == ".sh" else 0o644)
+    print(f"deploy bundle: {bundle_dir} (tensors.json: inputs, outputs and the action layout)", flush=True)
+
+
+def write_tensors_json(bundle_dir: Path, cfg: bundle.DeployConfig) -> None:
+    """``tensors.json``: name, shape, dtype and meaning of every ONNX input and output, then the checksums again
+    (``checksums.sha256`` lists it too). The action layout: 31 joint-target offsets + 1 gait-frequency entry."""
+    n = len(cfg.joint_names)
+    segments = ", ".join(f"{name} [{size}]" for name, size in zip(cfg.o_pro_segment_names, cfg.o_pro_segment_sizes,
+                                                                   strict=True))
+    hm = f"{cfg.heightmap_shape[0]} x {cfg.heightmap_shape[1]}"
+    tensors = {
+        cfg.policy_onnx: {
+            "inputs": {
+                "o_his": {"shape": [1, cfg.history_length * cfg.o_pro_dim], "dtype": "float32",
+                          "meaning": f"the last {cfg.history_length} o_pro frames, oldest first, raw (normalized "
+                                     "inside the graph)"},
+                "height": {"shape": [1, int(np.prod(cfg.heightmap_shape))], "dtype": "float32",
+                           "meaning": f"height map terrain_z - base_z (m), {hm} cells of {cfg.heightmap_cell_size_m} m "
+                                      "row-major (ix forward, iy to the left): the U-Net's height_m, flattened"},
+                "o_pro": {"shape": [1, cfg.o_pro_dim], "dtype": "float32",
+                          "meaning": f"proprioception, segments in order: {segments}; each segment times "
+                                     "o_pro_segment_scales (deploy.json)"}},
+            "outputs": {"action": {"shape": [1, n + 1], "dtype": "float32", "layout": {
+                f"[0:{n}]": f"joint-target offsets in joint_names order: q_target_rad = default_pose_rad + "
+                            f"action_scale_rad * action[0:{n}] (PD with kp/kd of deploy.json)",
+                f"[{n}]": "gait frequency: f_hz = gait_nominal_frequency_hz + gait_frequency_scale_hz * "
+                          "action[31], clipped to [gait_frequency_min_hz, gait_frequency_max_hz], moving average "
+                          "over gait_filter_window ticks (ignored when gait_action_enabled is false)"}}}},
+        cfg.unet_onnx: {
+            "inputs": {"raw_height_m": {"shape": [1, *cfg.heightmap_shape], "dtype": "float32",
+                                        "meaning": "raw height map from the depth image, terrain_z - base_z (m); "
+                                                   "holes: any value (0)"},
+                       "mask": {"shape": [1, *cfg.heightmap_shape], "dtype": "float32",
+                                "meaning": "1 where raw_height_m is valid, 0 in holes"}},
+            "outputs": {"height_m": {"shape": [1, *cfg.heightmap_shape], "dtype": "float32",
+                                     "meaning": "reconstructed height map (m); flatten row-major into height"}}},
+    }
+    tensors[cfg.policy_fp16_onnx] = {**tensors[cfg.policy_onnx], "precision": "fp16 inside, fp32 I/O"}
+    tensors[cfg.unet_fp16_onnx] = {**tensors[cfg.unet_onnx], "precision": "fp16 inside, fp32 I/O"}
+    sio.write_json(bundle_dir / "tensors.json", tensors)
+    bundle.write_checksums_file(bundle_dir, (*cfg.onnx_files, "build_trt.sh", bundle.DEPLOY_JSON, "tensors.json"))
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    sio.run(main, Args)

@@ -361,6 +361,13 @@ def save_unet(path: str | os.PathLike, params: dict, config: UNetConfig, extra: 
     return path
 
 
+def unet_camera(path: str | os.PathLike) -> dict | None:
+    """The depth camera (``gaphl.camera.CameraConfig`` fields) of the dataset a U-Net folder was trained on, as
+    stage 03 recorded it in ``extra.camera``; None for synthetic data or a folder from before it was recorded."""
+    meta = json.loads((Path(path) / CONFIG_FILE).read_text())
+    return (meta.get("extra") or {}).get("camera")
+
+
 def load_unet(path: str | os.PathLike) -> tuple[ApplyFn, dict, UNetConfig]:
     """Read a folder written by ``save_unet`` -> (apply_fn, params, config); clear errors on bad folders."""
     path = Path(path)
