@@ -62,7 +62,6 @@ params:
     seed: 0
     method: sts             # the deployable student of this policy folder is exported
     unet_variant: ours      # U-Net folder; only its height head is exported
-    action_scale_rad: 0.25  # must equal gaphl.env.EnvConfig.action_scale_rad
     parity_rows: 8          # sampled inputs per network for ONNX-vs-JAX parity
     sim_courses: [flat, stairs]   # sim-to-sim courses: flat ground and 15 cm stairs
     sim_duration_s: 10.0

@@ -767,3 +767,113 @@ def test_a_runner_killed_by_sigkill_takes_its_stage_along_and_status_sweeps_the_
     assert pl.cmd_status(pipeline, "smoke", artifacts, log=lines.append) == 0
     assert lines[0] == f"[spawn] removed stale temp dir {tmp} (its runner, pid {runner.pid}, is no longer running)"
     assert not tmp.exists()
+
+
+# ---------------------------------------------------------------------------------------------------
+# publishing, run_info (unhashed), dotted keys, the closing summary
+# ---------------------------------------------------------------------------------------------------
+
+_REPORT_WITH_RUN_INFO = '''
+import argparse, json, pathlib, time
+parser = argparse.ArgumentParser()
+parser.add_argument("--out-dir", type=pathlib.Path, required=True)
+parser.add_argument("--mid-dir", type=pathlib.Path, required=True)
+parser.add_argument("--title", required=True)
+args = parser.parse_args()
+values = [float(v) for v in (args.mid_dir / "values.txt").read_text().split()]
+(args.out_dir / "report.json").write_text(json.dumps({"title": args.title, "sum": sum(values)}) + "\\n")
+(args.out_dir / "run_info").mkdir()
+(args.out_dir / "run_info" / "timing.json").write_text(json.dumps({"t": time.time_ns()}))
+(args.out_dir / "publish.json").write_text(json.dumps({"report.json": "sub/report.json"}))
+'''
+
+
+def _publishing_repo(repo: pathlib.Path) -> pathlib.Path:
+    """The fixture with a c_report that writes run_info/ (a wall clock) and publish.json, and a publish_dir."""
+    (repo / "stages" / "c_report.py").write_text(_REPORT_WITH_RUN_INFO)
+    data = yaml.safe_load((repo / "pipeline.yaml").read_text())
+    data["params"]["report"]["publish_dir"] = "results/fx"
+    (repo / "pipeline.yaml").write_text(yaml.safe_dump(data, sort_keys=False))
+    return repo
+
+
+def test_publish_dir_is_not_passed_and_nothing_is_published_without_publish(repo):
+    _publishing_repo(repo)
+    rc, lines = run(repo)
+    assert rc == 0 and ran(lines) == STAGES
+    argv_line = next(line for line in lines if line.startswith("[c_report] $ "))
+    assert "--publish-dir" not in argv_line
+    manifest = json.loads((latest(repo, "c_report") / "manifest.json").read_text())
+    assert manifest["key_parts"]["params"] == {"title": "fixture"}
+    assert not (repo / "results").exists()
+    assert any(line.startswith("nothing published") for line in lines)
+
+
+def test_publish_copies_the_listed_files_even_when_cached(repo):
+    _publishing_repo(repo)
+    run(repo)
+    lines: list[str] = []
+    pipeline = pl.load_pipeline(repo / "pipeline.yaml")
+    rc = pl.cmd_run(pipeline, "smoke", repo / "artifacts", log=lines.append, publish_results=True)
+    assert rc == 0 and ran(lines) == []  # all cached, published anyway
+    published = repo / "results" / "fx" / "sub" / "report.json"
+    assert published.read_bytes() == (latest(repo, "c_report") / "report.json").read_bytes()
+    assert "[c_report] --publish: copied 1 files to results/fx" in lines
+
+
+def test_run_info_is_kept_but_unhashed_so_a_forced_rebuild_keeps_the_hashes(repo):
+    _publishing_repo(repo)
+    run(repo)
+    before = json.loads((latest(repo, "c_report") / "manifest.json").read_text())
+    rc, lines = run(repo, "c_report", force=True)
+    assert rc == 0 and ran(lines) == ["c_report"]
+    after = json.loads((latest(repo, "c_report") / "manifest.json").read_text())
+    assert (latest(repo, "c_report") / "run_info" / "timing.json").is_file()
+    assert "run_info" in after["unhashed"] and "publish.json" in after["unhashed"]
+    assert after["outputs"]["report.json"]["sha256"] == before["outputs"]["report.json"]["sha256"]
+    assert set(after["outputs"]) == {"report.json"}
+
+
+def test_closing_summary_lists_every_output_through_latest(repo):
+    rc, lines = run(repo)
+    assert rc == 0
+    start = lines.index("results:")
+    shown = lines[start + 1:start + 4]
+    assert [line.split(":")[0].strip() for line in shown] == ["a_gen/data", "b_mid/mid", "c_report/report.json"]
+    assert shown[2].endswith(str(pathlib.Path("smoke") / "c_report" / "latest" / "report.json"))
+
+
+@dataclasses.dataclass(frozen=True)
+class _Camera:
+    width_px: int = 64
+    max_depth_m: float = 3.0
+
+
+@dataclasses.dataclass(frozen=True)
+class _NestedArgs:
+    seed: int = 0
+    camera: _Camera = _Camera()
+
+
+def test_dotted_param_addresses_a_nested_config_through_tyro():
+    Args, Camera = _NestedArgs, _Camera
+    argv = params_to_argv({"seed": 1, "camera.width_px": 16, "camera.max_depth_m": 2.5})
+    assert argv == ["--seed", "1", "--camera.width-px", "16", "--camera.max-depth-m", "2.5"]
+    assert tyro.cli(Args, args=argv) == Args(seed=1, camera=Camera(width_px=16, max_depth_m=2.5))
+    with pytest.raises(SystemExit):  # an unknown nested field is an error, not silently dropped
+        tyro.cli(Args, args=["--camera.widht-px", "16"])
+    with pytest.raises(ValueError, match="nested config"):
+        params_to_argv({"a.b.c": 1})
+
+
+def test_args_check_accepts_dotted_keys_of_a_nested_field_and_names_a_missing_one(repo):
+    data = yaml.safe_load((repo / "pipeline.yaml").read_text())
+    data["params"]["report"]["camera.width_px"] = 16
+    (repo / "pipeline.yaml").write_text(yaml.safe_dump(data, sort_keys=False))
+    (repo / "stages" / "c_report.py").write_text(
+        "import dataclasses\n@dataclasses.dataclass\nclass Args:\n    out_dir: str\n    mid_dir: str\n"
+        "    title: str\n")
+    pipeline = pl.load_pipeline(repo / "pipeline.yaml")
+    problems = pl.args_mismatches(pipeline, pipeline.stage("c_report"), "smoke")
+    assert problems == ["--camera.width-px: stages/c_report.py has no Args field 'camera' (it comes from "
+                        "pipeline.yaml params; rename one side)"]
