@@ -41,6 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from gaphl import camera, checkpoint, dataset, figures, grid, recipes, terrain
+from gaphl.camera import CameraConfig, DepthNoiseConfig, HeightmapAugmentConfig
 from gaphl.cli import to_jsonable
 from gaphl.env import GaphlEnv
 
@@ -71,11 +72,11 @@ class Args:
     """Spawn x, y uniform in +-this around the tile centre (the env trains with +-0.25 m, on the flat spawn
     platform of most types: 1.25 m half-width for stairs, 1.0 m for gaps). +-2 m puts the 1.2 x 0.8 m map over
     risers, gap edges and stones even for a policy that walks little; a spawn over a gap falls and respawns."""
-    camera: camera.CameraConfig = camera.CameraConfig()
+    camera: CameraConfig = CameraConfig()
     """The depth camera (resolution, footprint, range): ``--camera.width-px`` etc."""
-    noise: camera.DepthNoiseConfig = camera.DepthNoiseConfig()
+    noise: DepthNoiseConfig = DepthNoiseConfig()
     """Depth noise (D435i-like): ``--noise.sigma-base-m`` etc."""
-    augment: camera.HeightmapAugmentConfig = camera.HeightmapAugmentConfig()
+    augment: HeightmapAugmentConfig = HeightmapAugmentConfig()
     """Calibration errors and holes of the raw height map: ``--augment.cell-dropout-prob`` etc."""
     val_fraction: float = 0.1
     """Fraction of episodes in the validation split."""

@@ -3,7 +3,9 @@
 One session-scoped run into a temporary artifacts folder (hermetic: a developer's artifacts/ is untouched),
 then one test per stage checking its declared outputs with the library's own readers, and a second run that
 must be a full cache hit. This is the CI proof that every stage runs; the numbers it produces mean nothing
-(3 PPO iterations, a few hundred frames).
+(3 PPO iterations, a few hundred frames). It also checks that the run writes nothing under version control
+(no --publish: results/ is untouched) and that a forced rebuild of stages 02-05 on the same inputs reproduces
+their output hashes, so everything downstream stays cached.
 """
 
 from __future__ import annotations
@@ -20,19 +22,54 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 STAGES = ("01_train_teacher_student", "02_collect_depth", "03_train_unet", "04_eval_sim", "05_export_deploy")
 
 
-def _runner(artifacts: pathlib.Path, timeout_s: float) -> subprocess.CompletedProcess:
+def _runner(artifacts: pathlib.Path, timeout_s: float, *extra: str) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "gaphl.pipeline", "run", "--profile", "smoke", "--artifacts-dir", str(artifacts)],
-        cwd=REPO, capture_output=True, text=True, timeout=timeout_s)
+        [sys.executable, "-m", "gaphl.pipeline", "run", "--profile", "smoke", "--artifacts-dir", str(artifacts),
+         *extra], cwd=REPO, capture_output=True, text=True, timeout=timeout_s)
+
+
+def _git_status() -> str | None:
+    """``git status --porcelain`` of the repo (None outside a git checkout)."""
+    proc = subprocess.run(["git", "status", "--porcelain", "--untracked-files=all"], cwd=REPO, capture_output=True,
+                          text=True)
+    return proc.stdout if proc.returncode == 0 else None
+
+
+def _results_files() -> dict[str, int]:
+    return {p.relative_to(REPO).as_posix(): p.stat().st_mtime_ns for p in (REPO / "results").rglob("*") if p.is_file()}
 
 
 @pytest.fixture(scope="session")
-def smoke(tmp_path_factory) -> pathlib.Path:
+def smoke_run(tmp_path_factory) -> tuple[pathlib.Path, subprocess.CompletedProcess, dict, dict]:
     artifacts = tmp_path_factory.mktemp("smoke_artifacts")
+    before = {"git": _git_status(), "results": _results_files()}
     proc = _runner(artifacts, timeout_s=2400)
     if proc.returncode != 0:
         pytest.fail(f"smoke pipeline failed (rc {proc.returncode}):\n{proc.stdout[-6000:]}\n{proc.stderr[-6000:]}")
-    return artifacts / "smoke"
+    after = {"git": _git_status(), "results": _results_files()}
+    return artifacts / "smoke", proc, before, after
+
+
+@pytest.fixture(scope="session")
+def smoke(smoke_run) -> pathlib.Path:
+    return smoke_run[0]
+
+
+def test_smoke_run_writes_nothing_under_version_control(smoke_run):
+    _, _, before, after = smoke_run
+    assert after["results"] == before["results"], "the smoke run wrote into results/ (tracked) without --publish"
+    if before["git"] is not None:  # other edits may be in progress; the run itself must add no change
+        assert after["git"] == before["git"]
+
+
+def test_smoke_run_prints_no_warp_warning_and_ends_with_the_summary(smoke_run):
+    _, proc, _, _ = smoke_run
+    out = proc.stdout + proc.stderr
+    assert "Failed to import warp" not in out and "Failed to import mujoco_warp" not in out
+    assert "No artists with labels" not in out
+    tail = proc.stdout[proc.stdout.index("\nresults:\n"):]
+    for needle in ("05_export_deploy/deploy: ", "04_eval_sim/eval: ", "figures (", "nothing published"):
+        assert needle in tail, needle
 
 
 def _out(smoke: pathlib.Path, stage: str) -> pathlib.Path:
@@ -97,15 +134,45 @@ def test_stage04_writes_the_success_table_and_figures(smoke):
         assert list((out / "videos").glob("*.mp4")) and list((out / "videos").glob("*.png"))
 
 
-def test_stage05_bundle_validates(smoke):
+def test_stage05_bundle_carries_the_dataset_camera_and_describes_its_tensors(smoke):
+    from gaphl import dataset
     from gaphl.deploy import bundle
 
     out = _out(smoke, "05_export_deploy")
     cfg = bundle.load_bundle(out / "deploy")
-    assert cfg is not None
+    _, meta, _ = dataset.load_dataset_dir(_out(smoke, "02_collect_depth") / "dataset")
+    camera = meta["config"]["camera"]  # stage 02 -> dataset metadata -> U-Net folder -> deploy.json
+    assert (cfg.camera_width_px, cfg.camera_height_px) == (camera["width_px"], camera["height_px"]) == (64, 32)
+    tensors = json.loads((out / "deploy" / "tensors.json").read_text())
+    action = tensors[cfg.policy_onnx]["outputs"]["action"]
+    assert action["shape"] == [1, 32] and set(action["layout"]) == {"[0:31]", "[31]"}
+    assert tensors[cfg.policy_onnx]["inputs"]["o_his"]["shape"] == [1, cfg.history_length * 106]
+    for f in (out / "deploy").iterdir():
+        assert f.stat().st_mode & 0o044 == 0o044, f"{f} is not world-readable"
 
 
 def test_second_run_is_a_full_cache_hit(smoke):
     proc = _runner(smoke.parent, timeout_s=600)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert " $ " not in proc.stdout, "a stage re-ran although nothing changed:\n" + proc.stdout[-3000:]
+
+
+def test_forced_rebuild_of_stages_02_to_05_reproduces_their_output_hashes(smoke):
+    """Same inputs -> byte-identical outputs (no wall time, pid, temp path or host inside a hashed output), so
+    a rebuild leaves everything downstream cached. Stage 01 is checked in test_reproducible.py (slow)."""
+    stages = STAGES[1:]
+
+    def hashes() -> dict[str, dict]:
+        return {s: json.loads((smoke / s / "latest" / "manifest.json").read_text())["outputs"] for s in stages}
+
+    before = hashes()
+    proc = _runner(smoke.parent, 1800, *[a for s in stages for a in ("--stage", s)], "--force")
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    after = hashes()
+    for stage in stages:
+        for out, record in before[stage].items():
+            changed = sorted(f for f in record["files"] if after[stage][out]["files"].get(f, {}).get("sha256")
+                             != record["files"][f]["sha256"])
+            assert after[stage][out]["sha256"] == record["sha256"], f"{stage}/{out} changed: {changed}"
+    proc = _runner(smoke.parent, 600)
+    assert proc.returncode == 0 and " $ " not in proc.stdout, proc.stdout[-3000:]
