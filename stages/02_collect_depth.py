@@ -27,7 +27,7 @@ within ``--spawn-xy-range-m`` of its centre; every
 from __future__ import annotations
 
 # isort: off
-import gaphl.stage_io as sio  # first: silences mujoco.mjx's "Failed to import warp" lines
+import gaphl.quiet_mjx  # noqa: F401  (first: drops mujoco.mjx's "Failed to import warp" lines)
 # isort: on
 
 import dataclasses
@@ -41,6 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from gaphl import camera, checkpoint, dataset, figures, grid, recipes, terrain
+from gaphl import stage_io as sio
 from gaphl.camera import CameraConfig, DepthNoiseConfig, HeightmapAugmentConfig
 from gaphl.cli import to_jsonable
 from gaphl.env import GaphlEnv

@@ -19,7 +19,7 @@ The U-Net folder's metadata carries the dataset's camera (``extra.camera``), whi
 from __future__ import annotations
 
 # isort: off
-import gaphl.stage_io as sio  # first: silences mujoco.mjx's "Failed to import warp" lines
+import gaphl.quiet_mjx  # noqa: F401  (first: drops mujoco.mjx's "Failed to import warp" lines)
 # isort: on
 
 import dataclasses
@@ -34,6 +34,7 @@ import optax
 from tensorboardX import SummaryWriter
 
 from gaphl import dataset, figures, grid, unet
+from gaphl import stage_io as sio
 from gaphl.grid import HEIGHTMAP_SHAPE
 from gaphl.unet_report import FIELDS, cpu_latency_ms, evaluate, render_report, summarize
 

@@ -33,7 +33,7 @@ folder (``gaphl.unet.unet_camera``); there is no camera flag to disagree with it
 from __future__ import annotations
 
 # isort: off
-import gaphl.stage_io as sio  # first: silences mujoco.mjx's "Failed to import warp" lines
+import gaphl.quiet_mjx  # noqa: F401  (first: drops mujoco.mjx's "Failed to import warp" lines)
 # isort: on
 
 import dataclasses
@@ -47,6 +47,7 @@ import numpy as np
 from gaphl import camera, checkpoint, evaluation, unet, video
 from gaphl import env as env_lib
 from gaphl import eval_rollout as er
+from gaphl import stage_io as sio
 from gaphl.cli import to_jsonable, write_json
 from gaphl.robot import constants as rc
 

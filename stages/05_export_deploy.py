@@ -23,7 +23,7 @@ first ticks are checked again against the JAX policy (``recorded_*`` metrics).
 from __future__ import annotations
 
 # isort: off
-import gaphl.stage_io as sio  # first: silences mujoco.mjx's "Failed to import warp" lines
+import gaphl.quiet_mjx  # noqa: F401  (first: drops mujoco.mjx's "Failed to import warp" lines)
 # isort: on
 
 import dataclasses
@@ -36,6 +36,7 @@ import jax
 import numpy as np
 
 from gaphl import camera, env, unet
+from gaphl import stage_io as sio
 from gaphl.checkpoint import load_policy
 from gaphl.deploy import bundle, export, runtime, sim2sim
 

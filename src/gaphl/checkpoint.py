@@ -303,8 +303,9 @@ def load_policy(path: str | os.PathLike) -> Policy:
             weights = {k: w[k] for k in w.files}
         with np.load(path / "normalizer.npz") as n:
             norm = {k: n[k] for k in n.files}
-    except (OSError, ValueError) as e:
-        raise ValueError(f"{path}: weights.npz / normalizer.npz missing or corrupt ({e}); re-run stage 01") from e
+    except (OSError, ValueError) as e:  # np.load of a non-npz file suggests allow_pickle: not the problem here
+        reason = "not a numpy .npz archive" if "pickle" in str(e) else str(e)
+        raise ValueError(f"{path}: weights.npz / normalizer.npz missing or corrupt ({reason}); re-run stage 01") from e
     net_cfg = networks.NetworkConfig.from_json_dict(config["network"])
     params = _unflatten(weights)
     obs_mean = {k: norm[f"{k}/mean"] for k in networks.ALL_OBS_KEYS}

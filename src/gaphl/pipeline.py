@@ -75,6 +75,9 @@ import yaml
 
 from gaphl.cli import flag_name, params_to_argv, to_jsonable
 
+# RUN_INFO_DIR: <artifact>/run_info/ (timings, host, TensorBoard), never hashed; PUBLISH_LIST: <artifact>/publish.json
+from gaphl.stage_io import PUBLISH_LIST, RUN_INFO_DIR, publish
+
 PROFILES = ("smoke", "cpu", "gpu", "paper")
 TOP_LEVEL_KEYS = ("params", "stages", "profiles")
 STAGE_KEYS = ("cmd", "deps", "params", "outs", "desc")
@@ -82,8 +85,6 @@ VERSIONED_PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "brax", "flax")
 MANIFEST_NAME = "manifest.json"
 PARAMS_NAME = "params.json"
 LOG_NAME = "stage.log"
-RUN_INFO_DIR = "run_info"  # <artifact>/run_info/: run-specific files (timings, host, TensorBoard), never hashed
-PUBLISH_LIST = "publish.json"  # <artifact>/publish.json: {artifact-relative file: publish-dir-relative path}
 PUBLISH_PARAM = "publish_dir"  # a stage param the runner keeps for itself (run --publish), not a stage input
 LATEST_NAME = "latest"
 FAILED_LOG_NAME = "failed.log"  # stage.log of the last failed run, next to the artifacts
@@ -1146,24 +1147,6 @@ def _run_selected(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, sel
     for line in summary_lines(pipeline, profile, artifacts, done, published, publish_results):
         log(line)
     return 0
-
-
-def publish(artifact: pathlib.Path, publish_dir: pathlib.Path) -> list[pathlib.Path]:
-    """Copy the files listed in ``<artifact>/publish.json`` into ``publish_dir`` (atomic per file); returns the
-    written paths. An artifact without the list publishes nothing."""
-    artifact, publish_dir = pathlib.Path(artifact), pathlib.Path(publish_dir)
-    listing = artifact / PUBLISH_LIST
-    if not listing.is_file():
-        return []
-    written = []
-    for src, dst in json.loads(listing.read_text()).items():
-        target = (publish_dir / dst).resolve()
-        target.parent.mkdir(parents=True, exist_ok=True)
-        tmp = target.with_name(f".{target.name}.tmp-{os.getpid()}")
-        shutil.copyfile(artifact / src, tmp)
-        os.replace(tmp, target)
-        written.append(target)
-    return written
 
 
 def _publish_all(pipeline: Pipeline, profile: str, done: Mapping[str, StageState], log) -> list[pathlib.Path]:

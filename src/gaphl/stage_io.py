@@ -1,8 +1,7 @@
 """Stage I/O shared by stages 02-05: one-line errors, config/metrics/run-info writing, atomic figures, publishing.
 
-Import this module before anything that imports ``mujoco.mjx``: the import below silences the two lines
-``Failed to import warp: ...`` / ``Failed to import mujoco_warp: ...`` that mujoco's MJX prints (to stdout)
-when the optional GPU backend ``warp`` is absent (it never is needed here); any other line it prints passes.
+A stage imports ``gaphl.quiet_mjx`` before anything else of gaphl (it silences MJX's "Failed to import warp"
+lines); this module itself imports neither jax nor mujoco, so the runner uses it too (``publish``).
 
 Layout of a stage's ``--out-dir`` (the runner's artifact):
 
@@ -25,46 +24,25 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import io
+import json
 import os
 import pathlib
 import re
 import shutil
 import sys
-import warnings
 from collections.abc import Callable, Iterator, Mapping
 from typing import Any, TypeVar
 
 from gaphl import compile_cache
 from gaphl.cli import to_jsonable, write_json
-from gaphl.pipeline import PUBLISH_LIST, publish  # noqa: F401  (re-exported: stages call stage_io.publish)
 
 RUN_INFO_DIR = "run_info"
+PUBLISH_LIST = "publish.json"
 EXPECTED_EXIT_CODE = 2
-_WARP_NOISE = re.compile(r"^Failed to import (warp|mujoco_warp):")
 # artifacts/<profile>/<stage>/<key or .tmp-...>/<out>: where a runner-built input lives
 _ARTIFACT_PATH = re.compile(r"artifacts/(?P<profile>[\w.-]+)/(?P<stage>\d\d_\w+)/")
 
 T = TypeVar("T")
-
-
-def _import_mjx_quietly() -> None:
-    """Import ``mujoco.mjx`` once with its warp-absent lines dropped (other output is passed through)."""
-    if "mujoco.mjx" in sys.modules:
-        return
-    buffer = io.StringIO()
-    try:
-        with contextlib.redirect_stdout(buffer):
-            import mujoco.mjx  # noqa: F401
-    finally:
-        kept = [line for line in buffer.getvalue().splitlines() if not _WARP_NOISE.match(line)]
-        if kept:
-            print("\n".join(kept))
-
-
-_import_mjx_quietly()
-# matplotlib's "No artists with labels found to put in legend": our figures draw a legend only over labelled data,
-# and where a panel is empty it says so on the panel (see the stages' figure code).
-warnings.filterwarnings("ignore", message="No artists with labels found to put in legend")
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -107,7 +85,7 @@ def load_input(loader: Callable[..., T], path: str | os.PathLike, upstream_stage
     try:
         return loader(path, *args)
     except (FileNotFoundError, ValueError, RuntimeError, OSError, KeyError) as err:
-        message = str(err).split("\n")[0]
+        message = str(err).split("\n")[0].split("; ")[0]  # the library's own hint is replaced by the fix below
         raise ExpectedError(f"input is incomplete or corrupt ({message})", path,
                             rerun_command(upstream_stage, path, force=True)) from err
 
@@ -238,3 +216,21 @@ def write_publish_list(out_dir: pathlib.Path, files: Mapping[str, str]) -> pathl
     out_dir = pathlib.Path(out_dir)
     present = {src: dst for src, dst in files.items() if (out_dir / src).is_file()}
     return write_json(out_dir / PUBLISH_LIST, present)
+
+
+def publish(artifact: pathlib.Path, publish_dir: pathlib.Path) -> list[pathlib.Path]:
+    """Copy the files listed in ``<artifact>/publish.json`` into ``publish_dir`` (atomic per file); returns the
+    written paths. An artifact without the list publishes nothing."""
+    artifact, publish_dir = pathlib.Path(artifact), pathlib.Path(publish_dir)
+    listing = artifact / PUBLISH_LIST
+    if not listing.is_file():
+        return []
+    written = []
+    for src, dst in json.loads(listing.read_text()).items():
+        target = (publish_dir / dst).resolve()
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tmp = target.with_name(f".{target.name}.tmp-{os.getpid()}")
+        shutil.copyfile(artifact / src, tmp)
+        os.replace(tmp, target)
+        written.append(target)
+    return written

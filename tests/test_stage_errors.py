@@ -1,0 +1,135 @@
+"""Expected failures of the stage entry points are one line: what is wrong, which path, the command that fixes it.
+
+Each case runs the real command as a subprocess (the stages' ``gaphl.stage_io.run`` wrapper) on inputs that are
+missing, corrupt or in the way, and checks that stderr is exactly one ``error: ...`` line with exit code 2 (the
+runner's own errors: exit 1) and no traceback. Where the fix is cheap (``rm`` of a file in the way) it is run and
+the same command then gets past that problem. All of these fail before any JAX compile (~5 s each, mostly the
+jax / mujoco import).
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from gaphl import checkpoint, dataset
+
+ROOT = Path(__file__).resolve().parents[1]
+RERUN = re.compile(r"fix: (python -m gaphl\.pipeline run --profile smoke --stage (\d\d_\w+)( --force)?)$")
+
+
+def _stage(name: str, *argv: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(ROOT / "stages" / f"{name}.py"), *map(str, argv)], cwd=ROOT,
+                          capture_output=True, text=True, timeout=300)
+
+
+def _one_line_error(proc: subprocess.CompletedProcess, code: int = 2) -> str:
+    """The single ``error:`` line of a failed command (asserting exit code, no traceback, nothing else)."""
+    assert proc.returncode == code, proc.stdout[-2000:] + proc.stderr[-2000:]
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert "Traceback" not in proc.stderr and len(lines) == 1, proc.stderr
+    assert lines[0].startswith("error: "), lines[0]
+    return lines[0]
+
+
+def _corrupt_policy(folder: Path) -> Path:
+    """A policy folder with a valid policy.json but a weights file that is not an npz (numpy's pickle path)."""
+    folder.mkdir(parents=True)
+    (folder / "policy.json").write_text(json.dumps({"format": checkpoint.POLICY_FORMAT}))
+    (folder / "weights.npz").write_bytes(b"not an npz archive")
+    (folder / "normalizer.npz").write_bytes(b"")
+    return folder
+
+
+def test_stage04_missing_policies_dir_is_one_line_naming_stage01(tmp_path):
+    line = _one_line_error(_stage("04_eval_sim", "--out-dir", tmp_path / "out", "--policies-dir", tmp_path / "nope",
+                                  "--unet-dir", tmp_path / "nope"))
+    assert f"policies folder missing (build it with stage 01): {tmp_path / 'nope'};" in line
+    assert RERUN.search(line).group(2) == "01_train_teacher_student"
+
+
+def test_stage04_corrupt_policy_is_one_line_without_numpys_pickle_hint(tmp_path):
+    _corrupt_policy(tmp_path / "policies" / "sts")
+    line = _one_line_error(_stage("04_eval_sim", "--out-dir", tmp_path / "out", "--policies-dir", tmp_path / "policies",
+                                  "--unet-dir", tmp_path / "nope", "--modes", "height_noisy"))
+    assert "input is incomplete or corrupt" in line and str(tmp_path / "policies" / "sts") in line
+    assert RERUN.search(line).groups()[1:] == ("01_train_teacher_student", " --force")
+
+
+def test_stage04_unknown_mode_is_one_line_with_the_valid_flag(tmp_path):
+    line = _one_line_error(_stage("04_eval_sim", "--out-dir", tmp_path / "out", "--modes", "lidar"))
+    assert line == "error: unknown --modes ['lidar'] (choose from ['height_noisy', 'unet']); fix: pass --modes " \
+                   "height_noisy unet"
+
+
+def test_stage05_deploy_as_a_plain_file_is_refused_and_the_printed_rm_fixes_it(tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "deploy").write_text("in the way")
+    argv = ("--out-dir", out, "--policies-dir", tmp_path / "policies", "--unet-dir", tmp_path / "unet")
+    line = _one_line_error(_stage("05_export_deploy", *argv))
+    assert line == f"error: output path exists and is not a directory: {out / 'deploy'}; fix: rm {out / 'deploy'}"
+    subprocess.run(shlex.split(line.split("fix: ")[1]), check=True)  # the printed fix, as printed
+    line = _one_line_error(_stage("05_export_deploy", *argv))  # past that problem: now the missing policy
+    assert "input missing (build it with stage 01_train_teacher_student)" in line
+    assert (out / "deploy").is_dir() and not any((out / "deploy").iterdir())  # a fresh, empty dir
+
+
+def test_stage05_replaces_an_existing_deploy_dir_so_no_stale_file_survives(tmp_path):
+    out = tmp_path / "out"
+    (out / "deploy").mkdir(parents=True)
+    (out / "deploy" / "stale.onnx").write_text("from an older export")
+    _one_line_error(_stage("05_export_deploy", "--out-dir", out, "--policies-dir", tmp_path / "policies",
+                           "--unet-dir", tmp_path / "unet"))
+    assert not (out / "deploy" / "stale.onnx").exists()
+
+
+def test_stage03_nonexistent_dataset_dir_names_stage02_not_a_checksum_file(tmp_path):
+    line = _one_line_error(_stage("03_train_unet", "--out-dir", tmp_path / "out", "--dataset-dir", tmp_path / "none"))
+    assert line == (f"error: input missing (build it with stage 02_collect_depth): {tmp_path / 'none'}; fix: "
+                    "python -m gaphl.pipeline run --profile smoke --stage 02_collect_depth")
+    assert "checksum" not in line
+
+
+def test_stage03_corrupt_dataset_is_one_line_with_a_forced_rebuild(tmp_path):
+    folder = tmp_path / "dataset"
+    folder.mkdir()
+    (folder / dataset.DATASET_FILE).write_bytes(b"flipped bytes")
+    (folder / dataset.CHECKSUMS_FILE).write_text(json.dumps({dataset.DATASET_FILE: "0" * 64}))
+    line = _one_line_error(_stage("03_train_unet", "--out-dir", tmp_path / "out", "--dataset-dir", folder))
+    assert "input is incomplete or corrupt" in line and "does not match checksums.json" in line
+    assert RERUN.search(line).groups()[1:] == ("02_collect_depth", " --force")
+
+
+def test_stage02_missing_policy_folder_is_one_line(tmp_path):
+    line = _one_line_error(_stage("02_collect_depth", "--out-dir", tmp_path / "out", "--policies-dir",
+                                  tmp_path / "policies"))
+    assert f"input missing (build it with stage 01_train_teacher_student): {tmp_path / 'policies' / 'sts'}" in line
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["run", "--profile", "smoke", "--stage", "99"], "--stage '99' matches no stage"),
+    (["run", "--profile", "nope"], "unknown profile 'nope'"),
+])
+def test_runner_errors_are_one_line(tmp_path, argv, message):
+    proc = subprocess.run([sys.executable, "-m", "gaphl.pipeline", *argv, "--artifacts-dir", str(tmp_path)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert message in _one_line_error(proc, code=1)
+
+
+def test_printed_rerun_commands_name_real_stages_with_the_runners_syntax():
+    from gaphl import pipeline as pl
+    from gaphl import stage_io
+
+    command = stage_io.rerun_command("02_collect_depth", ROOT / "artifacts" / "cpu" / "02_collect_depth" / "k" / "dataset",
+                                     force=True)
+    assert command == "python -m gaphl.pipeline run --profile cpu --stage 02_collect_depth --force"
+    pipeline = pl.load_pipeline(ROOT / "pipeline.yaml")
+    assert pl.select_stages(pipeline, [shlex.split(command)[7]]) == ["02_collect_depth"]
+    assert "cpu" in pipeline.profiles
