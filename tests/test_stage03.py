@@ -102,7 +102,7 @@ def test_stage03_corrupted_dataset_fails_with_a_clear_message(tmp_path, dataset_
     assert r.returncode != 0
     assert "depth.mcap" in r.stderr and "02" in r.stderr, r.stderr[-2000:]
     r = _run("--out-dir", str(tmp_path / "out2"), "--variants", "dice_only")
-    assert r.returncode != 0 and "unknown variant" in r.stderr
+    assert r.returncode != 0 and "unknown --variants" in r.stderr
 
 
 def test_validate_split_maps_heights_into_the_policy_range():

@@ -34,7 +34,8 @@ def write_smoke_policy(folder: Path, seed: int = 0) -> Path:
 
 def write_smoke_unet(folder: Path, seed: int = 0) -> Path:
     cfg = unet.UNetConfig(features=(8, 16))
-    return unet.save_unet(folder, unet.init_params(cfg, jax.random.key(seed)), cfg)
+    camera = {"width_px": 16, "height_px": 8}  # what stage 03 copies from the dataset; stage 05 must use it
+    return unet.save_unet(folder, unet.init_params(cfg, jax.random.key(seed)), cfg, {"camera": camera})
 
 
 @pytest.fixture(scope="module")
@@ -44,8 +45,7 @@ def stage_out(tmp_path_factory):
     write_smoke_unet(root / "unet" / "ours")
     out = root / "out"
     cmd = [sys.executable, str(ROOT / "stages" / "05_export_deploy.py"), "--out-dir", str(out),
-           "--policies-dir", str(root / "policies"), "--unet-dir", str(root / "unet"),
-           "--camera-width-px", "16", "--camera-height-px", "8", "--parity-rows", "2",
+           "--policies-dir", str(root / "policies"), "--unet-dir", str(root / "unet"), "--parity-rows", "2",
            "--sim-duration-s", "1.0", "--recorded-ticks", "3"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-4000:]
@@ -73,6 +73,8 @@ def test_stage_parity_metrics_within_tolerance(stage_out):
 def test_stage_sim2sim_ran_both_courses(stage_out):
     s = json.loads((stage_out / "sim2sim.json").read_text())
     assert set(s["results"]) == {"flat", "stairs"}
-    for r in s["results"].values():
+    timing = json.loads((stage_out / "run_info" / "timing.json").read_text())  # latencies: run_info (unhashed)
+    for course, r in s["results"].items():
         assert 1 <= r["num_ticks"] <= 50 and np.isfinite(r["distance_m"])
-        assert r["tick_latency_ms_mean"] > 0
+        assert not any("latency" in k for k in r)
+        assert timing[f"sim2sim_{course}"]["tick_latency_ms_mean"] > 0

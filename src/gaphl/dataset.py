@@ -146,8 +146,7 @@ class DatasetError(RuntimeError):
 
 
 def _fix_hint(path: str) -> str:
-    return (f"rebuild the dataset ({path} is not used as is): "
-            f"`python -m gaphl.pipeline run --stage 02_collect_depth --force`")
+    return f"re-run stage 02 to rebuild {path}: `python -m gaphl.pipeline run --stage 02_collect_depth --force`"
 
 
 def sha256_file(path: str) -> str:
