@@ -1,5 +1,5 @@
 # gaphl pipeline: five cached stages (run with `make reproduce`, inspect with `make status`).
-# Runner: src/gaphl/pipeline.py. Contract: docs/architecture.md, "Stages and the runner".
+# Runner: src/gaphl/runner/ (entry point python -m gaphl.pipeline). Contract: docs/architecture.md, "Stages and the runner".
 #
 # params:   one group per stage; each key is a leaf field name of that stage's `Args` dataclass and is
 #           passed as `--<key-in-kebab-case> <value>`; a dotted key addresses a config dataclass nested one level
