@@ -68,6 +68,12 @@ def test_stage04_unknown_mode_is_one_line_with_the_valid_flag(tmp_path):
                    "height_noisy unet"
 
 
+def test_stage05_unknown_flag_is_one_line_pointing_at_help(tmp_path):
+    line = _one_line_error(_stage("05_export_deploy", "--out-dir", tmp_path, "--camera-width-px", "16"))
+    assert line == ("error: Unrecognized options: --camera-width-px, 16; fix: see "
+                    f"`{ROOT / 'stages' / '05_export_deploy.py'} --help`")
+
+
 def test_stage05_deploy_as_a_plain_file_is_refused_and_the_printed_rm_fixes_it(tmp_path):
     out = tmp_path / "out"
     out.mkdir()

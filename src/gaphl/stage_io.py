@@ -113,15 +113,34 @@ def run(main: Callable[[Any], None], args_type: type, argv: list[str] | None = N
     import tyro
 
     compile_cache.enable()
+    printed = io.StringIO()
     try:
-        args = tyro.cli(args_type, args=argv)
-    except SystemExit as err:  # tyro printed its own usage error (exit 2) or --help (exit 0)
+        with contextlib.redirect_stderr(printed):
+            args = tyro.cli(args_type, args=argv)
+    except SystemExit as err:  # a usage error (tyro draws a box over several lines): one line; --help as is
+        if err.code in (0, None):
+            sys.stderr.write(printed.getvalue())
+        else:
+            print(f"error: {_usage_error_line(printed.getvalue())}", file=sys.stderr, flush=True)
         raise SystemExit(err.code) from None
+    sys.stderr.write(printed.getvalue())
     try:
         main(args)
     except ExpectedError as err:
         print(f"error: {err.line()}", file=sys.stderr, flush=True)
         raise SystemExit(EXPECTED_EXIT_CODE) from None
+
+
+def _usage_error_line(text: str) -> str:
+    """tyro's boxed usage error -> ``<its lines joined>; fix: <the --help line it names>``."""
+    rows = [line.strip().strip("│╭╮╰╯").strip(" ─") for line in text.splitlines()]
+    rows = [row for row in rows if row]
+    script = next((row.split()[-2] for row in rows if row.endswith("--help") and len(row.split()) > 1), None)
+    body = [row for row in rows if "helptext" not in row and "--help" not in row]
+    title = body[0] if body else "bad command line"
+    detail = [row.rstrip(":") for row in body[1:3] if row != title]
+    fix = f"; fix: see `{script} --help`" if script else ""
+    return "; ".join(detail or [title]) + fix
 
 
 def compiling(what: str, cpu_estimate: str) -> None:
