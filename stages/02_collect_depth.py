@@ -228,6 +228,7 @@ def main(args: Args) -> None:
     sums = dataset.write_checksums(str(out))
 
     # ---- figure
+    sio.compiling("the scripted camera shots of depth_frames.png (reset on 3 courses + capture)", "1 min")
     figures.depth_frames(out / "depth_frames.png", env, rig, examples)
 
     timing = {"compile_s": compile_s, "collect_s": collect_s, "device": str(jax.devices()[0]),

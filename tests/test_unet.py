@@ -169,3 +169,23 @@ def test_a_few_training_steps_lower_the_loss():
         losses.append(float(loss))
     assert np.all(np.isfinite(losses))
     assert np.mean(losses[-5:]) < 0.6 * losses[0], losses
+
+
+def test_reconstruction_figure_titles_say_what_the_picked_frames_show():
+    from gaphl import figures
+
+    names = ("flat", "stairs_up", "gaps")
+    gt = np.full((5, 25, 17), -0.83, np.float32)
+    gt[1, 12:] += 0.15           # stairs: a 15 cm riser along x (forward)
+    gt[2, 10:14] -= 0.5          # a gap across the path
+    gt[3, :, 9:] += 0.15         # stairs seen side-on: the riser runs along y
+    gt[4, 12:] += 0.01           # stairs type, but only a 1 cm step: not "showing" stairs
+    d = {"gt_height": gt, "terrain_type": np.array([0, 1, 2, 1, 1])}
+    assert figures.pick_reconstruction_examples(d, names) == [
+        ("frontal stairs (stairs_up)", 1), ("gap (gaps)", 2), ("side-facing stairs (stairs_up)", 3)]
+    only_flat = {"gt_height": gt[[0, 4]], "terrain_type": np.array([0, 1])}
+    picks = figures.pick_reconstruction_examples(only_flat, names)
+    assert [label for label, _ in picks] == ["no frontal stairs in the test split; stairs_up (flat here)",
+                                             "no gap in the test split; flat",
+                                             "no side-facing stairs in the test split; stairs_up (flat here)"]
+    assert [i for _, i in picks] == [1, 0, 1]  # two frames only: the third row repeats the most relief

@@ -66,6 +66,7 @@ def depth_frames(path: Path, env, rig: camera.DepthRig, examples: dict[int, dict
 
 
 RELIEF_MIN_M = 0.04  # a frame "shows" stairs or a gap when its ground truth has a height jump at least this big
+MIN_COLOUR_RANGE_M = 0.2  # the reconstruction figure's colour scale spans at least this much height
 
 
 def pick_reconstruction_examples(d: dict, type_names: tuple[str, ...]) -> list[tuple[str, int]]:
@@ -95,7 +96,8 @@ def pick_reconstruction_examples(d: dict, type_names: tuple[str, ...]) -> list[t
         else:
             rest = [i for i in range(len(gt)) if i not in used] or list(range(len(gt)))
             i = int(max(rest, key=lambda j: relief[j]))
-            shown = names[i] + (" (flat)" if relief[i] < RELIEF_MIN_M else "")
+            flat = relief[i] < RELIEF_MIN_M and "flat" not in names[i]
+            shown = names[i] + (" (flat here)" if flat else "")
             picks.append((f"no {label} in the test split; {shown}", i))
         used.add(picks[-1][1])
     return picks
@@ -113,7 +115,10 @@ def reconstruction(path: Path, d: dict, type_names: tuple[str, ...], apply_fn, p
     for r, (label, i) in enumerate(picks):
         gt = d["gt_height"][i]
         raw = np.where(d["mask"][i] > 0, d["raw_height"][i], np.nan)
-        vmin, vmax = float(gt.min()), float(gt.max()) + 1e-3
+        vmin, vmax = float(gt.min()), float(gt.max())
+        if vmax - vmin < MIN_COLOUR_RANGE_M:  # a flat frame: a centimetre-wide colour scale would show noise only
+            mid = 0.5 * (vmin + vmax)
+            vmin, vmax = mid - MIN_COLOUR_RANGE_M / 2, mid + MIN_COLOUR_RANGE_M / 2
         for c, (title, img) in enumerate((("raw", raw), ("reconstructed", pred[r]), ("ground truth", gt))):
             ax = axes[r, c]
             # rows = ix (back -> front) shown bottom -> top; columns = iy shown left side on the left
