@@ -361,6 +361,13 @@ def save_unet(path: str | os.PathLike, params: dict, config: UNetConfig, extra: 
     return path
 
 
+def unet_camera(path: str | os.PathLike) -> dict | None:
+    """The depth camera (``gaphl.camera.CameraConfig`` fields) of the dataset a U-Net folder was trained on, as
+    stage 03 recorded it in ``extra.camera``; None for synthetic data or a folder from before it was recorded."""
+    meta = json.loads((Path(path) / CONFIG_FILE).read_text())
+    return (meta.get("extra") or {}).get("camera")
+
+
 def load_unet(path: str | os.PathLike) -> tuple[ApplyFn, dict, UNetConfig]:
     """Read a folder written by ``save_unet`` -> (apply_fn, params, config); clear errors on bad folders."""
     path = Path(path)
@@ -368,7 +375,7 @@ def load_unet(path: str | os.PathLike) -> tuple[ApplyFn, dict, UNetConfig]:
     for f in (cfg_file, params_file):
         if not f.is_file():
             raise FileNotFoundError(f"U-Net folder {path}: missing {f.name}; re-run stage 03_train_unet "
-                                    f"(python -m gaphl.pipeline run 03_train_unet) to regenerate it")
+                                    f"(python -m gaphl.pipeline run --stage 03_train_unet --force) to regenerate it")
     try:
         meta = json.loads(cfg_file.read_text())
         if meta.get("format") != "gaphl-unet" or meta.get("format_version") != UNET_FORMAT_VERSION:
