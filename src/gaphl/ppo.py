@@ -99,9 +99,9 @@ class PPOConfig:
     normalize_advantages: bool = True
     """Standardize advantages over the whole rollout before the epochs."""
     obs_clip: float = 10.0
+    """Normalized observations are clipped to +-obs_clip."""
     normalizer_warmup_iterations: int = 1
     """Iterations at the start that only update the observation normalizer (no SGD step)."""
-    """Normalized observations are clipped to +-obs_clip."""
     obs_std_eps: float = 1e-4
     """Added to the variance of the running normalizer (std floor ~ sqrt(eps))."""
     gate_start_iteration: int = 4000
@@ -495,12 +495,23 @@ def _masked_mean(x, mask):
 
 def make_train_iteration(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
                          mirror_obs_fn: MirrorObsFn | None = None,
-                         mirror_action_fn: MirrorActionFn | None = None) -> Callable:
+                         mirror_action_fn: MirrorActionFn | None = None,
+                         axis_name: str | None = None, num_shards: int = 1) -> Callable:
     """Return the pure ``train_iteration(state) -> (state, metrics)`` (not yet jitted).
 
     ``metrics`` is a flat dict of scalars: ``loss/*``, ``kl``, ``learning_rate``, ``student_ratio``,
     ``num_student_envs``, ``reward/<term>`` (per-step means), ``terrain_level/teacher|student``,
     ``episode_return``/``episode_length`` (completed episodes, NaN if none), ``reward_per_step``.
+
+    Data parallel (``gaphl.parallel``): with ``axis_name`` the function is the per-device body of a
+    ``shard_map`` over ``num_shards`` devices. ``state.env_state``, ``episode_return`` and ``episode_length``
+    are then this device's ``num_envs / num_shards`` envs (global envs ``[i n_local, (i + 1) n_local)`` on
+    device i), everything else is replicated. Gradients are ``pmean``-ed, the normalizer update, the advantage
+    statistics and every metric (KL -> learning rate, tracking/survival -> curriculum, terrain level -> gate)
+    are reduced over all envs, so every device keeps the same parameters, learning rate and curricula. The
+    action noise is drawn for all ``num_envs`` envs and sliced, so the rollout equals the one-device rollout;
+    minibatches are drawn per device (the same permutation of each device's own shard: a different, equally
+    valid draw than one permutation of the global batch). ``axis_name=None`` is the one-device program.
     """
     if (mirror_obs_fn is None) != (mirror_action_fn is None):
         raise ValueError("pass both mirror_obs_fn and mirror_action_fn, or neither")
@@ -509,8 +520,39 @@ def make_train_iteration(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
     keys = ppo_param_keys(cfg)
     n_envs, T = cfg.num_envs, cfg.unroll_length
     batch_size = T * n_envs
-    mb_size = batch_size // cfg.num_minibatches
+    if axis_name is None and num_shards != 1:
+        raise ValueError(f"num_shards={num_shards} needs an axis_name")
+    if n_envs % num_shards or (T * (n_envs // num_shards)) % cfg.num_minibatches:
+        raise ValueError(f"num_envs = {n_envs} over {num_shards} devices: the device count must divide num_envs and "
+                         f"num_minibatches = {cfg.num_minibatches} must divide unroll_length * num_envs / devices")
+    n_local = n_envs // num_shards  # envs on this device (all of them without axis_name)
+    local_batch = T * n_local
+    mb_size = local_batch // cfg.num_minibatches
     terrain_names = getattr(env, "terrain_type_names", None)
+
+    # reductions over all envs (the identity ops of the one-device program without axis_name)
+    def all_mean(x):
+        m = jnp.mean(x)
+        return m if axis_name is None else jax.lax.pmean(m, axis_name)
+
+    def all_sum(x):
+        s = jnp.sum(x)
+        return s if axis_name is None else jax.lax.psum(s, axis_name)
+
+    def all_masked_mean(x, mask):
+        if axis_name is None:
+            return _masked_mean(x, mask)
+        n = jax.lax.psum(jnp.sum(mask), axis_name)
+        s = jax.lax.psum(jnp.sum(jnp.where(mask, x, 0.0)), axis_name)
+        return jnp.where(n > 0, s / jnp.maximum(n, 1), jnp.nan)
+
+    def pmean_tree(tree):
+        return tree if axis_name is None else jax.lax.pmean(tree, axis_name)
+
+    def local_rows(x):  # this device's rows of an array over all envs (N, ...)
+        if axis_name is None:
+            return x
+        return jax.lax.dynamic_slice_in_dim(x, jax.lax.axis_index(axis_name) * n_local, n_local, axis=0)
 
     def rollout(state: TrainingState, is_student, key):
         params, normalizer = state.params, state.normalizer
@@ -521,7 +563,7 @@ def make_train_iteration(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
             nobs = normalize_obs(normalizer, obs, cfg)
             mean = acting_mean(net_cfg, cfg, params, nobs, is_student)
             std = jnp.exp(params["log_std"])
-            action = mean + std * jax.random.normal(k, mean.shape)
+            action = mean + std * local_rows(jax.random.normal(k, (n_envs,) + mean.shape[1:]))
             log_prob = gaussian_log_prob(mean, params["log_std"], action)
             v = networks.value(net_cfg, params, nobs)
             nstate = env.step(env_state, action)
@@ -557,6 +599,17 @@ def make_train_iteration(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
             return ppo_loss({**params, **pp}, normalizer, mb, old_log_std, cfg, net_cfg, mirror_obs_fn, mirror_action_fn)
 
         (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(ppo_params)
+        if axis_name is not None:  # every device: the same gradient, KL (-> learning rate) and loss metrics
+            grads = pmean_tree(grads)
+            # per-path KL (NaN on a device without such rows): weighted by each device's row count
+            weights = {"kl_teacher": jnp.sum(~mb.is_student), "kl_student": jnp.sum(mb.is_student)}
+            path_kl = {}
+            for k_, w_ in weights.items():
+                n_all = jax.lax.psum(w_, axis_name)
+                s_all = jax.lax.psum(jnp.where(w_ > 0, aux[k_], 0.0) * w_, axis_name)
+                path_kl[k_] = jnp.where(n_all > 0, s_all / jnp.maximum(n_all, 1), jnp.nan)
+            aux = {**pmean_tree({k_: v_ for k_, v_ in aux.items() if k_ not in path_kl}), **path_kl}
+            loss = pmean_tree(loss)
         lr = adapt_learning_rate(ppo_os.hyperparams["learning_rate"], aux["kl"], cfg)
         ppo_os = ppo_os._replace(hyperparams={**ppo_os.hyperparams, "learning_rate": lr})
         updates, ppo_os = ppo_opt.update(grads, ppo_os, ppo_params)
@@ -566,6 +619,7 @@ def make_train_iteration(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
                 return reconstruction_loss({**params, "student": sp}, normalizer, mb.obs, cfg, net_cfg)
 
             rec, g_s = jax.value_and_grad(rec_fn)(params["student"])
+            rec, g_s = pmean_tree(rec), pmean_tree(g_s)
             s_updates, st_os = student_opt.update(g_s, st_os, params["student"])
             new_params["student"] = optax.apply_updates(params["student"], s_updates)
         else:
@@ -574,7 +628,7 @@ def make_train_iteration(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
         return (new_params, ppo_os, st_os, normalizer), aux
 
     def epoch_step(carry, key, flat: UpdateBatch, old_log_std):
-        perm = jax.random.permutation(key, batch_size)
+        perm = jax.random.permutation(key, local_batch)
         shuffled = jax.tree_util.tree_map(lambda x: x[perm].reshape((cfg.num_minibatches, mb_size) + x.shape[1:]), flat)
         return jax.lax.scan(functools.partial(minibatch_step, old_log_std=old_log_std), carry, shuffled)
 
@@ -582,25 +636,30 @@ def make_train_iteration(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
         key, k_roll, k_epochs = jax.random.split(state.key, 3)
         gate_start = state.gate_open_iteration if cfg.gate_mode == "performance" else None
         ratio = student_ratio(state.iteration, cfg, gate_start)
-        is_student = student_mask(state.iteration, cfg, gate_start)
+        all_students = student_mask(state.iteration, cfg, gate_start)  # (N,) over the global env index
+        is_student = local_rows(all_students)
         penalty_scale = curriculum_penalty_scale(state.iteration, state.curriculum_progress, cfg)
         info = dict(state.env_state.info)
         if "penalty_scale" in info:
-            info["penalty_scale"] = jnp.full((n_envs,), penalty_scale, jnp.float32)
+            info["penalty_scale"] = jnp.full((n_local,), penalty_scale, jnp.float32)
         if "curriculum_progress" in info:
-            info["curriculum_progress"] = jnp.full((n_envs,), state.curriculum_progress, jnp.float32)
+            info["curriculum_progress"] = jnp.full((n_local,), state.curriculum_progress, jnp.float32)
         state = state.replace(env_state=state.env_state.replace(info=info))
         env_state, ep_ret, ep_len, data, bootstrap, step_metrics, episode = rollout(state, is_student, k_roll)
 
         targets, advantages = gae(data.reward, data.value, bootstrap, data.termination, data.truncation,
                                   cfg.discount, cfg.gae_lambda)
-        if cfg.normalize_advantages:
+        if cfg.normalize_advantages and axis_name is None:
             advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+        elif cfg.normalize_advantages:  # the statistics of the whole (global) rollout
+            adv_mean = all_mean(advantages)
+            adv_std = jnp.sqrt(all_mean(jnp.square(advantages - adv_mean)))
+            advantages = (advantages - adv_mean) / (adv_std + 1e-8)
         upd = UpdateBatch(
             obs=data.obs, action=data.action, old_mean=data.mean, old_log_prob=data.log_prob, old_value=data.value,
-            target=targets, advantage=advantages, is_student=jnp.broadcast_to(is_student, (T, n_envs)),
+            target=targets, advantage=advantages, is_student=jnp.broadcast_to(is_student, (T, n_local)),
         )
-        flat = jax.tree_util.tree_map(lambda x: x.reshape((batch_size,) + x.shape[2:]), upd)
+        flat = jax.tree_util.tree_map(lambda x: x.reshape((local_batch,) + x.shape[2:]), upd)
         carry = (state.params, state.ppo_opt_state, state.student_opt_state, state.normalizer)
         epoch = functools.partial(epoch_step, flat=flat, old_log_std=state.params["log_std"])
         carry, aux = jax.lax.scan(epoch, carry, jax.random.split(k_epochs, cfg.num_epochs))
@@ -613,7 +672,7 @@ def make_train_iteration(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
         params, ppo_os, st_os = (keep(params, state.params), keep(ppo_os, state.ppo_opt_state),
                                  keep(st_os, state.student_opt_state))
 
-        normalizer = running_statistics.update(state.normalizer, data.obs)
+        normalizer = running_statistics.update(state.normalizer, data.obs, pmap_axis_name=axis_name)
 
         metrics = {f"loss/{k}": jnp.mean(aux[k]) for k in ("total", "surrogate", "value", "entropy", "mirror", "reconstruction")}
         metrics["kl"] = jnp.mean(aux["kl"])
@@ -625,36 +684,36 @@ def make_train_iteration(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
         metrics["learning_rate"] = aux["learning_rate"][-1, -1]
         metrics["student_ratio"] = ratio
         metrics["penalty_scale"] = penalty_scale
-        metrics["num_student_envs"] = jnp.sum(is_student)
+        metrics["num_student_envs"] = jnp.sum(all_students)
         metrics["action_std"] = jnp.mean(jnp.exp(params["log_std"]))
-        metrics["reward_per_step"] = jnp.mean(data.reward)
-        metrics.update({k: jnp.mean(v) for k, v in step_metrics.items()})
+        metrics["reward_per_step"] = all_mean(data.reward)
+        metrics.update({k: all_mean(v) for k, v in step_metrics.items()})
         if "terrain_level" in env_state.metrics:
             level = env_state.metrics["terrain_level"].astype(jnp.float32)
-            metrics["terrain_level/teacher"] = _masked_mean(level, ~is_student)
-            metrics["terrain_level/student"] = _masked_mean(level, is_student)
-            metrics["terrain_level/all"] = jnp.mean(level)
+            metrics["terrain_level/teacher"] = all_masked_mean(level, ~is_student)
+            metrics["terrain_level/student"] = all_masked_mean(level, is_student)
+            metrics["terrain_level/all"] = all_mean(level)
         done = episode["done"] > 0
-        metrics["episode_return"] = _masked_mean(episode["return"], done)
-        metrics["episode_length"] = _masked_mean(episode["length"], done)
-        metrics["episodes_done"] = jnp.sum(episode["done"])
+        metrics["episode_return"] = all_masked_mean(episode["return"], done)
+        metrics["episode_length"] = all_masked_mean(episode["length"], done)
+        metrics["episodes_done"] = all_sum(episode["done"])
         # walking probes (results/train/walk.md): per second of sim where the env reports ctrl_dt
         dist = episode["distance"]
-        metrics["probe/episode_distance_m"] = _masked_mean(dist, done)
-        metrics["probe/walked_4m_share"] = _masked_mean((dist > 4.0).astype(jnp.float32), done)
+        metrics["probe/episode_distance_m"] = all_masked_mean(dist, done)
+        metrics["probe/walked_4m_share"] = all_masked_mean((dist > 4.0).astype(jnp.float32), done)
         if "probe/touchdowns" in step_metrics:
-            n_td = jnp.sum(step_metrics["probe/touchdowns"])
+            n_td = all_sum(step_metrics["probe/touchdowns"])
             metrics["probe/air_time_s"] = jnp.where(
-                n_td > 0, jnp.sum(step_metrics["probe/touchdown_air_time_s"]) / jnp.maximum(n_td, 1.0), jnp.nan)
-        survival = 1.0 - jnp.sum(episode["terminated"]) / n_envs
+                n_td > 0, all_sum(step_metrics["probe/touchdown_air_time_s"]) / jnp.maximum(n_td, 1.0), jnp.nan)
+        survival = 1.0 - all_sum(episode["terminated"]) / n_envs
         metrics["probe/survival"] = survival
         teacher_level = metrics.get("terrain_level/teacher", jnp.float32(0.0))
         if terrain_names is not None and "terrain_type" in env_state.info and "terrain_level" in env_state.metrics:
             ttype = env_state.info["terrain_type"]
             level = env_state.metrics["terrain_level"].astype(jnp.float32)
             for i, name in enumerate(terrain_names):
-                metrics[f"terrain_level/{name}"] = _masked_mean(level, (ttype == i) & ~is_student)
-        tracking = jnp.mean(step_metrics["probe/tracking_lin_vel"]) if "probe/tracking_lin_vel" in step_metrics \
+                metrics[f"terrain_level/{name}"] = all_masked_mean(level, (ttype == i) & ~is_student)
+        tracking = all_mean(step_metrics["probe/tracking_lin_vel"]) if "probe/tracking_lin_vel" in step_metrics \
             else jnp.float32(0.0)
         progress = state.curriculum_progress
         if cfg.curriculum == "performance":
