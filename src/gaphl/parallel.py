@@ -100,6 +100,15 @@ class DataParallel:
             self._build(state)
         return jax.device_put(state, self._shardings)
 
+    def compile(self, state: ppo.TrainingState) -> Callable:
+        """Compile ``step`` for ``state``'s signature now (ahead of the first call, so the caller can time the
+        compile apart from the first iteration); returns the compiled step, also stored as ``self.step``."""
+        if self.mesh is not None and self._compiled is None:
+            self._build(state)
+        fn = self.step if self.mesh is None else self._compiled
+        self.step = fn.lower(state).compile()
+        return self.step
+
     def _step(self, state):
         if self._compiled is None:
             self._build(state)
