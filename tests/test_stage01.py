@@ -1,6 +1,9 @@
-"""Stage 01 end to end: the fake env through the script (outputs, --max-minutes stop, --resume), and the
-smoke profile through the pipeline runner with GaphlEnv (slow: MJX compile)."""
+"""Stage 01 end to end: the fake env through the script (outputs, --max-minutes stop, --resume, reproducible
+bytes, methods side by side on two devices), the flag mapping and device groups, and the smoke profile through
+the pipeline runner with GaphlEnv (slow: MJX compile)."""
 
+import dataclasses
+import importlib.util
 import json
 import os
 import subprocess
@@ -18,10 +21,23 @@ TINY = ["--env-factory", "fake_env:make_env", "--num-envs", "4", "--unroll-lengt
         "--critic-hidden", "8", "--pri-latent-dim", "4", "--per-latent-dim", "4", "--methods", "sts"]
 
 
-def _run(out, *extra):
-    env = {**os.environ, "PYTHONPATH": str(ROOT / "tests") + os.pathsep + os.environ.get("PYTHONPATH", "")}
+def _run(out, *extra, env_extra=None):
+    env = {**os.environ, "PYTHONPATH": str(ROOT / "tests") + os.pathsep + os.environ.get("PYTHONPATH", ""),
+           **(env_extra or {})}
     return subprocess.run([sys.executable, str(ROOT / "stages" / "01_train_teacher_student.py"), "--out-dir", str(out),
                            *TINY, *extra], env=env, capture_output=True, text=True, timeout=900)
+
+
+def _stage():
+    spec = importlib.util.spec_from_file_location("stage01", ROOT / "stages" / "01_train_teacher_student.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["stage01"] = module  # dataclasses look the module up while building Args
+    spec.loader.exec_module(module)
+    return module
+
+
+def _files(folder: Path) -> dict:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
 @pytest.mark.slow
@@ -56,10 +72,24 @@ def test_stage01_smoke_profile_through_runner(tmp_path):
 
 
 def test_stage01_stops_on_divergence_and_keeps_the_good_checkpoint(tmp_path):
-    """~25 s on the 2-core CPU (two tiny fake-env runs), so it runs in `make test`."""
+    """~35 s on the 2-core CPU (three tiny fake-env runs), so it runs in `make test`. Also: the same run twice
+    gives the same policies/ and curves/ bytes (timings only in run_info/), and its progress lines are numbers."""
     ckpt = tmp_path / "ckpt"
     r = _run(tmp_path / "a", "--num-iterations", "3", "--checkpoint-dir", str(ckpt), "--max-minutes", "0.0001")
     assert r.returncode == 75, r.stdout + r.stderr
+    assert "[sts] compiling the training step for 4 envs on 1 cpu device(s)" in r.stdout
+    progress = [line for line in r.stdout.splitlines() if line.startswith("[sts] it 1/3")]
+    assert len(progress) == 1 and "nan" not in progress[0] and " steps/s" in progress[0], r.stdout
+    again = _run(tmp_path / "a2", "--num-iterations", "3", "--checkpoint-dir", str(tmp_path / "ckpt2"),
+                 "--max-minutes", "0.0001")
+    assert again.returncode == 75, again.stdout + again.stderr
+    for out in ("policies", "curves"):
+        assert _files(tmp_path / "a" / out) == _files(tmp_path / "a2" / out), out
+    rows = [json.loads(x) for x in (tmp_path / "a" / "curves" / "sts" / "metrics.jsonl").read_text().splitlines()]
+    assert rows and not any(k in row for row in rows for k in ("wall_s", "env_steps_per_s"))
+    timing = json.loads((tmp_path / "a" / "run_info" / "sts" / "timings.jsonl").read_text().splitlines()[0])
+    assert timing["iteration"] == 1 and timing["env_steps_per_s"] > 0 and timing["compile_s"] > 0
+    assert list((tmp_path / "a" / "run_info" / "sts" / "tb").iterdir())  # TensorBoard events outside curves/
     good = checkpoint.list_checkpoints(ckpt / "sts")
     assert [p.name for p in good] == ["iter_00000001"]
     def saved():  # the checkpoints (the run log metrics.jsonl beside them gets the diverged row, for diagnosis)
@@ -76,3 +106,65 @@ def test_stage01_stops_on_divergence_and_keeps_the_good_checkpoint(tmp_path):
     rows = [json.loads(x) for x in (ckpt / "sts" / "metrics.jsonl").read_text().splitlines()]
     assert rows[-1]["iteration"] == 2 and rows[-1]["loss/total"] is None
     assert not (tmp_path / "b" / "policies").exists()
+
+
+def test_every_ppo_and_network_field_is_a_flag_or_listed_as_not_exposed():
+    s01 = _stage()
+    from gaphl import networks, ppo
+
+    s01.check_flag_mapping(ppo.PPOConfig, s01.PPO_FLAGS, s01.PPO_NOT_EXPOSED)  # the real mapping is total
+    s01.check_flag_mapping(networks.NetworkConfig, s01.NETWORK_FLAGS, s01.NETWORK_NOT_EXPOSED)
+
+    @dataclasses.dataclass(frozen=True)
+    class Grown(ppo.PPOConfig):  # a new PPOConfig field nobody mapped
+        new_knob: float = 1.0
+
+    with pytest.raises(ValueError, match=r"no flag and not listed as not exposed: \['new_knob'\]"):
+        s01.check_flag_mapping(Grown, s01.PPO_FLAGS, s01.PPO_NOT_EXPOSED)
+    # a renamed field: the old name is no PPOConfig field any more
+    with pytest.raises(ValueError, match=r"no PPOConfig field: \['discount_old'\]"):
+        s01.check_flag_mapping(ppo.PPOConfig, (*s01.PPO_FLAGS, "discount_old"), s01.PPO_NOT_EXPOSED)
+    # a mapped flag that Args lacks
+    renamed = tuple("gamma" if f == "discount" else f for f in s01.PPO_FLAGS)
+    with pytest.raises(ValueError, match="gamma"):
+        s01.check_flag_mapping(ppo.PPOConfig, renamed, {**s01.PPO_NOT_EXPOSED, "discount": "x"})
+    args = s01.Args(out_dir=Path("x"), discount=0.5, head_hidden=(3,))
+    assert s01.ppo_config(args, "sts").discount == 0.5 and s01.network_config(args).head_hidden == (3,)
+
+
+def test_device_groups_give_each_child_its_own_devices():
+    s01 = _stage()
+    assert s01.device_groups("gpu", 4, 2, {"CUDA_VISIBLE_DEVICES": "2,3,5,7"}) == [
+        {"CUDA_VISIBLE_DEVICES": "2,3"}, {"CUDA_VISIBLE_DEVICES": "5,7"}]
+    assert s01.device_groups("gpu", 3, 1, {}) == [{"CUDA_VISIBLE_DEVICES": str(i)} for i in range(3)]
+    assert s01.device_groups("gpu", 1, 1, {}) == [] and s01.device_groups("gpu", 3, 2, {}) == []  # < 2 groups
+    cpu = s01.device_groups("cpu", 2, 1, {"XLA_FLAGS": "--xla_force_host_platform_device_count=2 --foo"})
+    assert cpu == [{"XLA_FLAGS": "--foo --xla_force_host_platform_device_count=1"}] * 2
+    assert s01.device_groups("tpu", 8, 1, {}) == []
+
+
+def test_child_argv_parses_back_to_the_same_args_for_one_method(tmp_path):
+    import tyro
+
+    s01 = _stage()
+    args = s01.Args(out_dir=tmp_path, methods=("sts", "cts"), num_envs=16, head_hidden=(8, 8), resume=True,
+                    env_factory="fake_env:make_env")
+    argv = s01.child_argv(args, "cts", tmp_path / "ck")
+    child = tyro.cli(s01.Args, args=argv[2:])
+    assert child == dataclasses.replace(args, methods=("cts",), checkpoint_dir=tmp_path / "ck", worker=True)
+
+
+@pytest.mark.slow
+def test_methods_side_by_side_on_two_devices_give_the_sequential_outputs(tmp_path):
+    """Two fake CPU devices: sts and baseline in two child processes at once == one after another (~80 s)."""
+    two = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu"}
+    r = _run(tmp_path / "con", "--num-iterations", "2", "--methods", "sts", "baseline", env_extra=two)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    assert "2 methods on 2 device groups of 1: one process each" in r.stdout
+    r = _run(tmp_path / "seq", "--num-iterations", "2", "--methods", "sts", "baseline", "--no-concurrent-methods",
+             env_extra=two)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    for out in ("policies", "curves", "metrics.json"):
+        a, b = tmp_path / "con" / out, tmp_path / "seq" / out
+        assert (_files(a) == _files(b)) if a.is_dir() else a.read_bytes() == b.read_bytes(), out
+    assert set(json.loads((tmp_path / "con" / "metrics.json").read_text())["methods"]) == {"sts", "baseline"}
