@@ -10,6 +10,11 @@
 #   bash scripts/gpu_session.sh bench            physics sweep (1024 / 4096 / 8192 envs, per-slot cost at 4096)
 #   bash scripts/gpu_session.sh bench-more       max_contact_points row + per-phase step breakdown at 4096 envs
 #   bash scripts/gpu_session.sh pack DEST.tgz    everything small (no MCAP, no checkpoints) into one archive
+#   bash scripts/gpu_session.sh bench-multi [N..|side]  issue #18: stage-01 env steps/s of sts data parallel over N
+#                                                devices at a fixed per-device batch (PER_DEVICE_ENVS, 4096), N = 1 2 4 8
+#                                                (those the host has; ~3-4 min each on an H100), and `side` (4+ devices):
+#                                                the four methods at once, one per device -> results/bench/multi_gpu.md
+#                                                (BENCH_EXTRA: more stage-01 flags, e.g. the tests' fake env on a CPU)
 #   bash scripts/gpu_session.sh walk RECIPE MIN  the walking run (results/train/walk.md): stage 01 with --recipe RECIPE
 #                                                (walk_flat, then walk_terrain) at 4096 envs for MIN minutes, resumed
 #                                                from artifacts/walk/ckpt (transfer checkpoint: networks, optimizers,
@@ -154,11 +159,70 @@ case "${1:-}" in
       'mujoco/_simulate*' 'mujoco/include/*' >/dev/null || true; done
     for w in .whl/mujoco_mjx-*.whl; do zip -q -d "$w" 'mujoco/mjx/test_data/*' >/dev/null || true; done
     du -sh .whl ;;
+  bench-multi)  # issue #18 (README "Multiple GPUs"); one run per case, so a 10-minute call can take a few at a time
+    shift; B=${B:-$R/bench_multi}; mkdir -p "$B"
+    ndev=$("$PY" -c "import jax; print(jax.local_device_count())" 2>/dev/null | tail -1)
+    per=${PER_DEVICE_ENVS:-4096}; iters=${ITERS:-20}
+    cases=("$@")
+    if [ ${#cases[@]} -eq 0 ]; then
+      for n in 1 2 4 8; do [ "$n" -le "$ndev" ] && cases+=("$n"); done
+      [ "$ndev" -ge 4 ] && cases+=(side)
+    fi
+    echo "== bench-multi: $ndev device(s), $per envs per device, $iters iterations per run: ${cases[*]}" | tee -a "$B/bench.log"
+    for c in "${cases[@]}"; do
+      if [ "$c" = side ]; then extra=(--methods sts cts baseline sts_nogait --num-envs "$per")
+      elif [ "$c" -le "$ndev" ]; then extra=(--methods sts --num-envs $((per * c)) --devices-per-method "$c")
+      else echo "== skip N=$c: only $ndev device(s)" | tee -a "$B/bench.log"; continue; fi
+      rm -rf "${B:?}/$c"
+      run_stage 01_train_teacher_student stages/01_train_teacher_student.py "$B/$c" --num-iterations "$iters" \
+        --log-every 10 --checkpoint-every 100000 "${extra[@]}" ${BENCH_EXTRA:-} >> "$B/bench.log" 2>&1
+      echo "== $c: exit $?" | tee -a "$B/bench.log"
+    done
+    "$PY" - "$B" "$per" "$iters" <<'PYEOF'
+import json, sys
+from pathlib import Path
+b, per, iters = Path(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3])
+def info(case):
+    p = b / case / "run_info" / "summary.json"
+    return json.loads(p.read_text()) if p.is_file() else None
+lines = ["# Multi-GPU stage-01 throughput (issue #18)", "",
+         f"`bash scripts/gpu_session.sh bench-multi`: stage 01 (gpu profile flags, recipe paper) for {iters} iterations, "
+         f"{per} envs per device; env steps/s of the last logged block of iterations (11-20 at ITERS=20; training "
+         "incl. the update, without the compile; each run's run_info/summary.json).", "",
+         "## One method (sts) data parallel over N devices", "",
+         "| N | num_envs | device | env steps/s | per device | per device vs N=1 | compile s |",
+         "|---|---|---|---|---|---|---|"]
+base = None
+for n in (1, 2, 4, 8):
+    s = info(str(n))
+    if not s:
+        continue
+    t = s["methods"]["sts"]
+    sps = t["env_steps_per_s"]
+    if n == 1:
+        base = sps
+    eff = f"{sps / n / base:.2f}" if base else "-"
+    lines.append(f"| {n} | {per * n} | {t['device_kind']} | {sps:,.0f} | {sps / n:,.0f} | {eff} | {t['compile_s']:.0f} |")
+s = info("side")
+if s:
+    lines += ["", "## The four methods side by side, one device each", "",
+              f"Stage wall time {s['wall_s']:.0f} s for all four ({s['concurrent_device_groups']} device groups).", "",
+              "| method | devices | env steps/s | compile s | wall s |", "|---|---|---|---|---|"]
+    for m, t in s["methods"].items():
+        visible = f"CUDA_VISIBLE_DEVICES={t['cuda_visible_devices']}: " if t.get("cuda_visible_devices") else ""
+        lines.append(f"| {m} | {visible}{', '.join(t['devices'])} ({t['device_kind']}) | {t['env_steps_per_s']:,.0f} | "
+                     f"{t['compile_s']:.0f} | {t['wall_s']:.0f} |")
+out = Path("results/bench/multi_gpu.md")
+out.parent.mkdir(parents=True, exist_ok=True)
+out.write_text("\n".join(lines) + "\n")
+print(out.read_text())
+PYEOF
+    if [ -n "${OUT:-}" ]; then cp results/bench/multi_gpu.md "$B/bench.log" "$OUT"/; fi ;;
   pack)
     dest=${2:?dest.tgz}
     tar czf "$dest" --exclude='*.mcap' --exclude='ckpt' --exclude='tb' "$R" results 2>/dev/null
     ls -la "$dest"
     ;;
   *)
-    sed -n 2,15p "$0"; exit 2 ;;
+    sed -n '2,/^set -uo/p' "$0" | sed '$d'; exit 2 ;;
 esac

@@ -425,11 +425,12 @@ def train_method(args: Args, method: str, ckpt_root: Path, factory, net_cfg, t_s
             for k, v in {**row, **timing}.items():
                 if isinstance(v, (int, float)) and v is not None and math.isfinite(v):
                     writer.add_scalar(k, v, done_it)
-            over_budget = args.max_minutes > 0 and (now - t_start) / 60 >= args.max_minutes
+            over_budget = parallel.agree(args.max_minutes > 0 and (now - t_start) / 60 >= args.max_minutes)
             if done_it % args.checkpoint_every == 0 or done_it == args.num_iterations or over_budget:
                 t_save = time.time()
-                checkpoint.save_training_state(ckpt_dir, state, done_it)
-                checkpoint.save_transfer_state(ckpt_dir, state, done_it)
+                host_state = parallel.to_host(state)  # the env batch from every device (and host)
+                checkpoint.save_training_state(ckpt_dir, host_state, done_it)
+                checkpoint.save_transfer_state(ckpt_dir, host_state, done_it)
                 t_block += time.time() - t_save  # steps/s counts training only
             if over_budget and done_it < args.num_iterations:
                 stopped_early = True
@@ -437,6 +438,7 @@ def train_method(args: Args, method: str, ckpt_root: Path, factory, net_cfg, t_s
                       f"checkpoint in {ckpt_dir}, continue with --resume", flush=True)
                 break
     writer.close()
+    state = parallel.to_host(state)
     if int(state.iteration) >= args.num_iterations and checkpoint.latest_checkpoint(ckpt_dir) is None:
         checkpoint.save_training_state(ckpt_dir, state, int(state.iteration))
         checkpoint.save_transfer_state(ckpt_dir, state, int(state.iteration))
@@ -463,6 +465,7 @@ def train_method(args: Args, method: str, ckpt_root: Path, factory, net_cfg, t_s
                                                 "terrain_level/student", "terrain_level/all", "student_ratio")}},
         "timing": {"env_steps_per_s": sps_all[-1] if sps_all else None, "compile_s": compile_s,
                    "devices": [str(d) for d in devices], "device_kind": devices[0].device_kind,
+                   "cuda_visible_devices": os.environ.get("CUDA_VISIBLE_DEVICES"),
                    "wall_s": time.time() - t_start},
         "stopped_early": stopped_early,
     }

@@ -93,12 +93,18 @@ class DataParallel:
                                                          is_leaf=lambda x: isinstance(x, P)), state)
 
     def place(self, state: ppo.TrainingState) -> ppo.TrainingState:
-        """``state`` on the devices (env batch split, the rest replicated); one device: unchanged."""
+        """``state`` on the devices (env batch split, the rest replicated); one device: unchanged. Across hosts
+        every process passes the same full state (the same seed gives it) and keeps its own devices' part."""
         if self.mesh is None:
             return state
         if self._compiled is None:
             self._build(state)
-        return jax.device_put(state, self._shardings)
+        if jax.process_count() == 1:
+            return jax.device_put(state, self._shardings)
+        host = jax.device_get(state)
+        return jax.tree_util.tree_map(
+            lambda x, sh: jax.make_array_from_callback(np.shape(x), sh, lambda idx, x=x: np.asarray(x)[idx]),
+            host, self._shardings)
 
     def compile(self, state: ppo.TrainingState) -> Callable:
         """Compile ``step`` for ``state``'s signature now (ahead of the first call, so the caller can time the
@@ -113,3 +119,21 @@ class DataParallel:
         if self._compiled is None:
             self._build(state)
         return self._compiled(state)
+
+
+def to_host(tree):
+    """``tree`` as host (numpy) arrays; across hosts an all-gather first (every process must call it)."""
+    if jax.process_count() == 1:
+        return jax.device_get(tree)
+    from jax.experimental import multihost_utils
+
+    return multihost_utils.process_allgather(tree, tiled=True)
+
+
+def agree(flag: bool) -> bool:
+    """Process 0's ``flag`` on every process (a stop decision all hosts must take together)."""
+    if jax.process_count() == 1:
+        return flag
+    from jax.experimental import multihost_utils
+
+    return bool(multihost_utils.broadcast_one_to_all(np.asarray(flag)))
