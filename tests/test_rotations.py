@@ -57,3 +57,10 @@ def test_pd_torque_by_hand(xp):
     kp, kd, lim = xp.asarray([100.0, 100.0]), xp.asarray([2.0, 2.0]), xp.asarray([30.0, 20.0])
     np.testing.assert_allclose(control.pd_demanded_torque(q, qd, tgt, kp, kd), [8.0, 50.0], rtol=1e-6)
     np.testing.assert_allclose(control.pd_torque(q, qd, tgt, kp, kd, lim), [8.0, 20.0], rtol=1e-6)
+
+
+def test_quat_yaw_of_a_batch_laid_out_along_the_last_axis():
+    """(4, N) in, (N,) out: what stage 03 needs for its (N, 4) frames as ``quat_yaw(q.T)``."""
+    yaws = np.array([-2.0, -0.3, 0.0, 1.2, 3.0])
+    q = np.stack([quat_about([0, 0, 1], y) for y in yaws])  # (5, 4)
+    np.testing.assert_allclose(rotations.quat_yaw(q.T), yaws, atol=1e-12)
