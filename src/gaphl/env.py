@@ -5,7 +5,7 @@ MJX model's collision slots every control step (``gaphl.scene``). ``reset(rng)``
 one env; called with a batch (``rng`` of shape (N, 2), ``action`` of shape (N, 32)) they ``jax.vmap`` themselves,
 which is what the trainer (``gaphl.ppo``) calls.
 
-Timing: physics 0.005 s, decimation 4 (policy at 50 Hz), PD torques (``robot.pd_torque``) every physics step,
+Timing: physics 0.005 s, decimation 4 (policy at 50 Hz), PD torques (``control.pd_torque``) every physics step,
 20 s episodes, commands resampled every 10 s (a ``standing_fraction`` of them zero).
 
 Action (32,): ``q_target = q_default + action_scale_rad * a[:31]`` (:func:`joint_targets`); ``a[31]`` -> gait
@@ -27,9 +27,9 @@ stays, the level persists in ``info["terrain_level"]``, the tile is regenerated.
 the terrain at auto-reset: the eval stage), ``gait_phase``, ``gait_frequency_hz``, ``gait_filter_hz`` (N),
 ``prev_action``, ``prev_prev_action``, ``prev_torque``, ``prev_base_lin_vel``, ``foot_air_time_s``,
 ``foot_contact_time_s``, ``terrain_type``, ``terrain_level``, ``box_pos``, ``box_half_size`` (MAX_BOXES, 3),
-``spawn_xy``, ``command_speed_sum``, ``height_offset_m``, ``history`` (H, 106), ``randomization``
+``spawn_xy``, ``spawn_yaw_rad``, ``command_speed_sum``, ``height_offset_m``, ``history`` (H, 106), ``randomization``
 (``randomize.Randomization``), ``base_pos``, ``base_quat`` (wxyz), ``truncation``, ``episode_distance_m``
-(distance walked by the last finished episode, logged at its reset).
+(distance walked by the last finished episode, logged at its reset), and the ``CURRICULA`` keys.
 ``State.metrics``: ``reward/<term>`` (scaled contribution, i.e. ``scale * raw * ctrl_dt``, times the penalty
 curriculum for negative scales), ``reward/termination``, ``terrain_level``, ``penalty_scale``, the
 ``PROBE_METRICS`` and the ``MEASURE_METRICS``. The reward is ``finalize_reward``: the sum of the contributions
@@ -795,7 +795,8 @@ class GaphlEnv(Env):
         stepped = stepped.replace(metrics=metrics)
         fresh = fresh.replace(reward=stepped.reward, done=stepped.done, metrics=metrics,
                               info={**fresh.info, "truncation": info["truncation"]})
-        return jax.tree_util.tree_map(lambda a, b: jnp.where(stepped.done > 0, a, b), fresh, stepped)
+        done = stepped.done > 0
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), fresh, stepped)
 
 
 class _Action(NamedTuple):
