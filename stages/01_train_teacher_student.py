@@ -32,7 +32,6 @@ import json
 import math
 import os
 import shutil
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -477,36 +476,8 @@ def _with_timings(rows: list[dict], timings: list[dict]) -> list[dict]:
 
 
 # ----------------------------------------------------------------------------------------------
-# Several methods at once: one child process per device group
+# Several methods at once: one child process per device group (gaphl.parallel)
 # ----------------------------------------------------------------------------------------------
-def _probe_devices() -> tuple[str, int]:
-    """(platform, local device count) from a throwaway process, so this one never claims the GPUs its children
-    need (JAX preallocates GPU memory on every visible device at its first device query)."""
-    r = subprocess.run([sys.executable, "-c", "import jax; d = jax.local_devices(); print(d[0].platform, len(d))"],
-                       capture_output=True, text=True, env=os.environ.copy())
-    if r.returncode != 0:
-        return "unknown", 1
-    platform, n = r.stdout.split()[-2:]
-    return platform, int(n)
-
-
-def device_groups(platform: str, num_devices: int, per_method: int, environ: dict) -> list[dict[str, str]]:
-    """Environment overrides that give each child process its own ``per_method`` devices ([] if fewer than two
-    groups fit or the platform has no per-process device selection here)."""
-    groups = num_devices // per_method
-    if groups < 2:
-        return []
-    if platform in ("gpu", "cuda"):
-        visible = environ.get("CUDA_VISIBLE_DEVICES", "")
-        ids = [v for v in visible.split(",") if v] or [str(i) for i in range(num_devices)]
-        return [{"CUDA_VISIBLE_DEVICES": ",".join(ids[g * per_method:(g + 1) * per_method])} for g in range(groups)]
-    if platform == "cpu":  # host-platform "devices" (tests): each child gets per_method of them
-        flags = [f for f in environ.get("XLA_FLAGS", "").split() if "xla_force_host_platform_device_count" not in f]
-        return [{"XLA_FLAGS": " ".join([*flags, f"--xla_force_host_platform_device_count={per_method}"])}
-                for _ in range(groups)]
-    return []
-
-
 def child_argv(args: Args, method: str, ckpt_root: Path) -> list[str]:
     """This script's command line for one method's child (only the values that differ from Args' defaults)."""
     changed = {f.name: getattr(args, f.name) for f in dataclasses.fields(Args)
@@ -520,18 +491,7 @@ def run_concurrently(args: Args, ckpt_root: Path, groups: list[dict[str, str]]) 
     """Each method in its own child process on a free device group (a queue when methods outnumber groups)."""
     print(f"01_train_teacher_student: {len(args.methods)} methods on {len(groups)} device groups of "
           f"{args.devices_per_method}: one process each ({', '.join(args.methods)})", flush=True)
-    pending, running, codes = list(args.methods), {}, {}
-    free = list(range(len(groups)))
-    while pending or running:
-        while pending and free:
-            method, g = pending.pop(0), free.pop(0)
-            running[method] = (subprocess.Popen(child_argv(args, method, ckpt_root), env={**os.environ, **groups[g]}), g)
-        time.sleep(0.5)
-        for method, (proc, g) in list(running.items()):
-            if proc.poll() is not None:
-                codes[method] = proc.returncode
-                free.append(g)
-                del running[method]
+    codes = parallel.run_on_device_groups({m: child_argv(args, m, ckpt_root) for m in args.methods}, groups)
     failed = {m: c for m, c in codes.items() if c not in (0, EXIT_STOPPED_EARLY)}
     if failed:
         raise SystemExit(f"01_train_teacher_student: method process(es) failed: {failed} (their output is above; "
@@ -550,7 +510,7 @@ def main(args: Args) -> int:
     t_start = time.time()
     groups = []
     if args.concurrent_methods and not args.worker and len(args.methods) > 1 and "JAX_COORDINATOR_ADDRESS" not in os.environ:
-        groups = device_groups(*_probe_devices(), args.devices_per_method, dict(os.environ))
+        groups = parallel.device_groups(*parallel.probe_local_devices(), args.devices_per_method, dict(os.environ))
     if groups:
         results = run_concurrently(args, ckpt_root, groups)
     else:

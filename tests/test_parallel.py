@@ -1,4 +1,5 @@
-"""Data-parallel PPO (gaphl.parallel): two CPU devices give the one-device update to float tolerance.
+"""Data-parallel PPO (gaphl.parallel): two CPU devices give the one-device update to float tolerance; the device
+groups and the child-process queue that run stage 01's methods side by side.
 
 The device count of the CPU backend is fixed when jax initializes, so the comparison runs in a fresh
 interpreter with ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` (this pytest worker may have imported
@@ -89,3 +90,30 @@ def test_two_devices_agree_on_every_decision_metric(result):
 
 def test_device_count_must_divide_num_envs(result):
     assert "not divisible by the 2 devices" in result["bad"]
+
+
+def test_device_groups_give_each_child_its_own_devices():
+    from gaphl import parallel
+
+    assert parallel.device_groups("gpu", 4, 2, {"CUDA_VISIBLE_DEVICES": "2,3,5,7"}) == [
+        {"CUDA_VISIBLE_DEVICES": "2,3"}, {"CUDA_VISIBLE_DEVICES": "5,7"}]
+    assert parallel.device_groups("gpu", 3, 1, {}) == [{"CUDA_VISIBLE_DEVICES": str(i)} for i in range(3)]
+    assert parallel.device_groups("gpu", 1, 1, {}) == [] and parallel.device_groups("gpu", 3, 2, {}) == []  # < 2 groups
+    cpu = parallel.device_groups("cpu", 2, 1, {"XLA_FLAGS": "--xla_force_host_platform_device_count=2 --foo"})
+    assert cpu == [{"XLA_FLAGS": "--foo --xla_force_host_platform_device_count=1"}] * 2
+    assert parallel.device_groups("tpu", 8, 1, {}) == []
+
+
+def test_run_on_device_groups_queues_commands_over_the_groups(tmp_path):
+    """Three commands on two groups: each runs with a group's environment, never two on one group at once."""
+    from gaphl import parallel
+
+    code = ("import os, sys, time; g = os.environ['GROUP']; p = os.path.join(sys.argv[1], 'busy_' + g); "
+            "assert not os.path.exists(p), 'group ' + g + ' twice'; open(p, 'w').close(); time.sleep(0.3); "
+            "os.remove(p); open(os.path.join(sys.argv[1], sys.argv[2]), 'w').write(g); sys.exit(int(sys.argv[3]))")
+    cmds = {name: [sys.executable, "-c", code, str(tmp_path), name, rc] for name, rc in (("a", "0"), ("b", "75"),
+                                                                                            ("c", "3"))}
+    codes = parallel.run_on_device_groups(cmds, [{"GROUP": "0"}, {"GROUP": "1"}], poll_s=0.05)
+    assert codes == {"a": 0, "b": 75, "c": 3}
+    groups = {name: (tmp_path / name).read_text() for name in cmds}
+    assert groups["a"] == "0" and groups["b"] == "1" and groups["c"] in ("0", "1")

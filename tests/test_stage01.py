@@ -1,5 +1,5 @@
 """Stage 01 end to end: the fake env through the script (outputs, --max-minutes stop, --resume, reproducible
-bytes, methods side by side on two devices), the flag mapping and device groups, and the smoke profile through
+bytes, methods side by side on two devices), the flag mapping and the child command line, and the smoke profile through
 the pipeline runner with GaphlEnv (slow: MJX compile)."""
 
 import dataclasses
@@ -130,17 +130,6 @@ def test_every_ppo_and_network_field_is_a_flag_or_listed_as_not_exposed():
         s01.check_flag_mapping(ppo.PPOConfig, renamed, {**s01.PPO_NOT_EXPOSED, "discount": "x"})
     args = s01.Args(out_dir=Path("x"), discount=0.5, head_hidden=(3,))
     assert s01.ppo_config(args, "sts").discount == 0.5 and s01.network_config(args).head_hidden == (3,)
-
-
-def test_device_groups_give_each_child_its_own_devices():
-    s01 = _stage()
-    assert s01.device_groups("gpu", 4, 2, {"CUDA_VISIBLE_DEVICES": "2,3,5,7"}) == [
-        {"CUDA_VISIBLE_DEVICES": "2,3"}, {"CUDA_VISIBLE_DEVICES": "5,7"}]
-    assert s01.device_groups("gpu", 3, 1, {}) == [{"CUDA_VISIBLE_DEVICES": str(i)} for i in range(3)]
-    assert s01.device_groups("gpu", 1, 1, {}) == [] and s01.device_groups("gpu", 3, 2, {}) == []  # < 2 groups
-    cpu = s01.device_groups("cpu", 2, 1, {"XLA_FLAGS": "--xla_force_host_platform_device_count=2 --foo"})
-    assert cpu == [{"XLA_FLAGS": "--foo --xla_force_host_platform_device_count=1"}] * 2
-    assert s01.device_groups("tpu", 8, 1, {}) == []
 
 
 def test_child_argv_parses_back_to_the_same_args_for_one_method(tmp_path):

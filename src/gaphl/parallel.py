@@ -14,7 +14,11 @@ equally valid but different minibatch draw (tests/test_parallel.py).
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
 
 import jax
 import numpy as np
@@ -30,8 +34,6 @@ AXIS = "data"
 def maybe_initialize_distributed() -> bool:
     """``jax.distributed.initialize()`` when ``JAX_COORDINATOR_ADDRESS`` is set (a multi-host run; JAX reads the
     address, ``JAX_NUM_PROCESSES`` and ``JAX_PROCESS_ID`` from the environment). Returns whether it ran."""
-    import os
-
     if not os.environ.get("JAX_COORDINATOR_ADDRESS"):
         return False
     jax.distributed.initialize()
@@ -137,3 +139,54 @@ def agree(flag: bool) -> bool:
     from jax.experimental import multihost_utils
 
     return bool(multihost_utils.broadcast_one_to_all(np.asarray(flag)))
+
+
+# ----------------------------------------------------------------------------------------------
+# Several programs side by side: one child process per device group
+# ----------------------------------------------------------------------------------------------
+def probe_local_devices() -> tuple[str, int]:
+    """(platform, local device count) from a throwaway process, so this one never claims the GPUs its children
+    need (JAX preallocates GPU memory on every visible device at its first device query)."""
+    r = subprocess.run([sys.executable, "-c", "import jax; d = jax.local_devices(); print(d[0].platform, len(d))"],
+                       capture_output=True, text=True, env=os.environ.copy())
+    if r.returncode != 0:
+        return "unknown", 1
+    platform, n = r.stdout.split()[-2:]
+    return platform, int(n)
+
+
+def device_groups(platform: str, num_devices: int, per_method: int, environ: dict) -> list[dict[str, str]]:
+    """Environment overrides that give each child process its own ``per_method`` devices ([] if fewer than two
+    groups fit or the platform has no per-process device selection here)."""
+    groups = num_devices // per_method
+    if groups < 2:
+        return []
+    if platform in ("gpu", "cuda"):
+        visible = environ.get("CUDA_VISIBLE_DEVICES", "")
+        ids = [v for v in visible.split(",") if v] or [str(i) for i in range(num_devices)]
+        return [{"CUDA_VISIBLE_DEVICES": ",".join(ids[g * per_method:(g + 1) * per_method])} for g in range(groups)]
+    if platform == "cpu":  # host-platform "devices" (tests): each child gets per_method of them
+        flags = [f for f in environ.get("XLA_FLAGS", "").split() if "xla_force_host_platform_device_count" not in f]
+        return [{"XLA_FLAGS": " ".join([*flags, f"--xla_force_host_platform_device_count={per_method}"])}
+                for _ in range(groups)]
+    return []
+
+
+def run_on_device_groups(commands: Mapping[str, list[str]], groups: Sequence[Mapping[str, str]],
+                         poll_s: float = 0.5) -> dict[str, int]:
+    """Run each named command (argv) in a child process with one group's environment overrides, at most one
+    child per group at a time, in order; returns the exit codes. Children share this process's stdout/stderr
+    and process group (a runner that kills the group stops them too)."""
+    pending, running, codes = list(commands), {}, {}
+    free = list(range(len(groups)))
+    while pending or running:
+        while pending and free:
+            name, g = pending.pop(0), free.pop(0)
+            running[name] = (subprocess.Popen(commands[name], env={**os.environ, **groups[g]}), g)
+        time.sleep(poll_s)
+        for name, (proc, g) in list(running.items()):
+            if proc.poll() is not None:
+                codes[name] = proc.returncode
+                free.append(g)
+                del running[name]
+    return codes
