@@ -46,9 +46,11 @@ from gaphl.cli import params_to_argv, to_jsonable
 _P = ppo.PPOConfig()
 _N = networks.NetworkConfig()
 EXIT_STOPPED_EARLY = 75
-RUN_SPECIFIC_KEYS = ("wall_s", "env_steps_per_s", "compile_and_first_iteration_s", "compile_s", "first_iteration_s")
+RUN_SPECIFIC_KEYS = ("wall_s", "env_steps_per_s", "compile_and_first_iteration_s", "env_setup_s", "compile_s",
+                     "first_iteration_s")
 """Per-iteration values that differ between runs: kept in run_info/<method>/timings.jsonl, never in curves/."""
-COMPILE_ESTIMATES = {  # measured compile times of the GaphlEnv training step (they hardly depend on num_envs)
+SETUP_ESTIMATES = {  # measured time from the stage's start to the first iteration's end with GaphlEnv: env build,
+    # its first reset, the training-step compile (hardly dependent on num_envs) and one iteration, cold cache
     "gpu": "~3 min (179 s measured on an H200 at 4096 envs, results/train/gpu_sts.md)",
     "cpu": "~3 min on a 2-core CPU (166 s measured for the smoke profile's 8 envs, issue #19)",
 }
@@ -319,15 +321,22 @@ def train_method(args: Args, method: str, ckpt_root: Path, factory, net_cfg, t_s
     info_dir.mkdir(parents=True, exist_ok=True)
     cfg = ppo_config(args, method)
     gait = method != "sts_nogait"
+    devices = jax.devices() if jax.process_count() > 1 else jax.local_devices()[:args.devices_per_method]
+    if len(devices) < args.devices_per_method:
+        raise SystemExit(f"01_train_teacher_student: --devices-per-method {args.devices_per_method} but this process "
+                         f"sees {len(devices)} device(s) ({devices}); lower it or free the devices")
+    platform = devices[0].platform
+    estimate = ("a custom env (--env-factory): no measured estimate" if args.env_factory
+                else SETUP_ESTIMATES.get(platform, "no measured estimate for this platform"))
+    print(f"[{method}] building the env for {cfg.num_envs} envs on {len(devices)} {platform} device(s), its first "
+          f"reset and the training step's compile: {estimate} in all, much less once the persistent compilation "
+          f"cache ({compile_cache.cache_dir() or 'off'}) holds the programs", flush=True)
+    t_setup = time.time()
     env, mirror_obs_fn, mirror_action_fn = factory(num_envs=cfg.num_envs, gait_action_enabled=gait,
                                                    gait_clock_enabled=gait, recipe=args.recipe)
     ckpt_dir = Path(ckpt_root) / method
     log_path = ckpt_dir / "metrics.jsonl"
     ckpt_dir.mkdir(parents=True, exist_ok=True)
-    devices = jax.devices() if jax.process_count() > 1 else jax.local_devices()[:args.devices_per_method]
-    if len(devices) < args.devices_per_method:
-        raise SystemExit(f"01_train_teacher_student: --devices-per-method {args.devices_per_method} but this process "
-                         f"sees {len(devices)} device(s) ({devices}); lower it or free the devices")
     dp = parallel.DataParallel(env, cfg, net_cfg, mirror_obs_fn, mirror_action_fn, devices=devices)
 
     # ---- init or resume
@@ -358,12 +367,9 @@ def train_method(args: Args, method: str, ckpt_root: Path, factory, net_cfg, t_s
     state = dp.place(state)
 
     # ALGO LOGIC: one jitted PPO iteration (rollout -> GAE -> epochs x minibatches), compiled ahead of the loop
-    platform = devices[0].platform
-    estimate = ("a custom env (--env-factory): no measured estimate" if args.env_factory
-                else COMPILE_ESTIMATES.get(platform, "no measured estimate for this platform"))
-    cache = compile_cache.cache_dir()
-    print(f"[{method}] compiling the training step for {cfg.num_envs} envs on {len(devices)} {platform} device(s), "
-          f"{estimate}; seconds if the persistent compilation cache ({cache or 'off'}) holds it", flush=True)
+    env_setup_s = time.time() - t_setup
+    print(f"[{method}] env built and reset in {env_setup_s:.1f} s; compiling the training step for {cfg.num_envs} envs "
+          f"on {len(devices)} {platform} device(s)", flush=True)
     t_compile = time.time()
     train_iteration = dp.compile(state)
     compile_s = time.time() - t_compile
@@ -384,7 +390,7 @@ def train_method(args: Args, method: str, ckpt_root: Path, factory, net_cfg, t_s
             if it == start_it:  # steps/s and ETA from the first iteration on (compiled above, so without compile)
                 sps = steps_per_it / (now - t_block)
                 t_block, it_block = now, done_it
-                timing.update(compile_s=compile_s, first_iteration_s=now - t_compile - compile_s)
+                timing.update(env_setup_s=env_setup_s, compile_s=compile_s, first_iteration_s=now - t_compile - compile_s)
             log_step = done_it % args.log_every == 0 or done_it == args.num_iterations or it == start_it
             if log_step:
                 if done_it > it_block:
@@ -462,7 +468,8 @@ def train_method(args: Args, method: str, ckpt_root: Path, factory, net_cfg, t_s
                     "complete": int(state.iteration) >= args.num_iterations,
                     **{k: last.get(k) for k in ("episode_return", "episode_length", "terrain_level/teacher",
                                                 "terrain_level/student", "terrain_level/all", "student_ratio")}},
-        "timing": {"env_steps_per_s": sps_all[-1] if sps_all else None, "compile_s": compile_s,
+        "timing": {"env_steps_per_s": sps_all[-1] if sps_all else None, "env_setup_s": env_setup_s,
+                   "compile_s": compile_s,
                    "devices": [str(d) for d in devices], "device_kind": devices[0].device_kind,
                    "cuda_visible_devices": os.environ.get("CUDA_VISIBLE_DEVICES"),
                    "wall_s": time.time() - t_start},

@@ -77,7 +77,8 @@ def test_stage01_stops_on_divergence_and_keeps_the_good_checkpoint(tmp_path):
     ckpt = tmp_path / "ckpt"
     r = _run(tmp_path / "a", "--num-iterations", "3", "--checkpoint-dir", str(ckpt), "--max-minutes", "0.0001")
     assert r.returncode == 75, r.stdout + r.stderr
-    assert "[sts] compiling the training step for 4 envs on 1 cpu device(s)" in r.stdout
+    assert "[sts] building the env for 4 envs on 1 cpu device(s)" in r.stdout  # a line before the silent part
+    assert "compiling the training step for 4 envs on 1 cpu device(s)" in r.stdout
     progress = [line for line in r.stdout.splitlines() if line.startswith("[sts] it 1/3")]
     assert len(progress) == 1 and "nan" not in progress[0] and " steps/s" in progress[0], r.stdout
     again = _run(tmp_path / "a2", "--num-iterations", "3", "--checkpoint-dir", str(tmp_path / "ckpt2"),
