@@ -162,7 +162,7 @@ def main(args: Args) -> None:
     examples: dict[int, dict] = {}
     steps_per_block = args.record_every_steps
     sio.compiling(f"the collection step ({n} envs x {args.record_every_steps} control steps + camera)",
-                  "1.5 min")
+                  "3 min")
     t_compile = time.perf_counter()
     key, k0 = jax.random.split(key)
     state = reset(jax.random.split(k0, n))

@@ -249,7 +249,7 @@ def train_one(args: Args, config: unet.UNetConfig, splits: dict, seed: int, metr
     chunk = max(1, min(args.eval_every, args.num_steps))
     t0, done = time.time(), 0
     sio.compiling(f"the U-Net training step ({config.variant}, batch {args.batch_size}, features "
-                  f"{list(config.features)})", "20 s")
+                  f"{list(config.features)})", "10 s")
     with curve_path.open("w") as log, speed_log:
         for _ in range(0, args.num_steps, chunk):
             n = min(chunk, args.num_steps - done)

@@ -183,7 +183,7 @@ def main(args: Args) -> None:
         t0 = time.time()
         rollout = er.make_rollout(env, policy_fn, mode, unet_apply, unet_params, rig, num_steps)
         sio.compiling(f"the {mode} rollout of {label} ({len(cell_of_env)} envs x {num_steps} steps)",
-                      "1.5 min" if mode == "unet" else "1 min")
+                      "2 min" if mode == "unet" else "1.5 min")
         recs = jax.device_get(rollout(keys, box_pos, box_half, command, step_key))
         wall = time.time() - t0
         timing[f"{label}/{mode}_s"] = wall

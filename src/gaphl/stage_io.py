@@ -144,11 +144,11 @@ def _usage_error_line(text: str) -> str:
 
 
 def compiling(what: str, cpu_estimate: str) -> None:
-    """One line before a long JAX compile: what is compiled and how long it took on the 2-core CPU (measured;
-    seconds when the persistent compilation cache already holds it)."""
+    """One line before a long JAX compile: what is compiled and how long it took (``cpu_estimate``, measured in a
+    smoke run on the project's 2-core CPU shared with other jobs; seconds once the persistent cache holds it)."""
     where = compile_cache.cache_dir()
-    cached = f"; seconds if {where} already holds it" if where is not None else ""
-    print(f"compiling {what} (~{cpu_estimate} on a 2-core CPU{cached})", flush=True)
+    cached = f"; seconds once {where} holds it" if where is not None else ""
+    print(f"compiling {what}: ~{cpu_estimate} on a 2-core CPU{cached}", flush=True)
 
 
 # ----------------------------------------------------------------------------------------------------
