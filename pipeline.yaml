@@ -102,7 +102,7 @@ stages:
     outs: [deploy]
 
 profiles:
-  smoke:    # a few minutes on a 2-core CPU: proves every stage runs end to end, no claim of results
+  smoke:    # 17.5 min on a 2-core CPU, 6 min with a warm JAX cache (README, Profiles): every stage end to end, no results
     train.num_envs: 8
     train.methods: [sts]
     train.num_iterations: 3

@@ -107,7 +107,7 @@ def main(args: Args) -> None:
     unet_inputs = {"raw_height_m": np.nan_to_num(frames["raw_height"], nan=0.0).astype(np.float32),  # holes: 0
                    "mask": frames["mask"].astype(np.float32)}
     t0 = time.time()
-    sio.compiling("the ONNX export and parity checks (policy + U-Net)", "1 min")
+    sio.compiling("the ONNX export and parity checks (policy + U-Net)", "15 s")
     metrics = export.export_bundle(bundle_dir, cfg, policy_fn, unet_fn, policy_inputs, unet_inputs)
     # The JAX reference of record: the checkpoint's own raw-observation student (no export wrapper).
     ref = jax.jit(lambda a, b, c: policy.student({"o_his": a, "height_noisy": b, "o_pro_noisy": c}))
