@@ -7,7 +7,7 @@ Outputs (under ``--out-dir``):
   ``unet/<variant>/seed_<s>/``   every seed's folder when more than one seed is trained
   ``report/reconstruction.md``   test-split table (overall + per terrain type) beside the paper's numbers
   ``report/reconstruction.png``  raw / reconstructed / ground truth: frontal stairs, gap, side-facing stairs
-                                 (titled by what the chosen frames really show: ``gaphl.figures``)
+                                 (titled by what the chosen frames really show: ``gaphl.unet_report``)
   ``report/curves/``             ``<variant>_seed<s>.jsonl`` (loss and validation metrics per evaluation)
   ``config.json``, ``metrics.json``, ``publish.json``; ``run_info/`` (unhashed): TensorBoard logs, steps/s,
   single-frame inference latency
@@ -17,10 +17,6 @@ The U-Net folder's metadata carries the dataset's camera (``extra.camera``), whi
 """
 
 from __future__ import annotations
-
-# isort: off
-import gaphl.quiet_mjx  # noqa: F401  (first: drops mujoco.mjx's "Failed to import warp" lines)
-# isort: on
 
 import dataclasses
 import json
@@ -33,10 +29,17 @@ import numpy as np
 import optax
 from tensorboardX import SummaryWriter
 
-from gaphl import dataset, figures, grid, unet
+from gaphl import dataset, grid, unet
 from gaphl import stage_io as sio
 from gaphl.grid import HEIGHTMAP_SHAPE
-from gaphl.unet_report import FIELDS, cpu_latency_ms, evaluate, render_report, summarize
+from gaphl.unet_report import (
+    FIELDS,
+    cpu_latency_ms,
+    evaluate,
+    reconstruction_figure,
+    render_report,
+    summarize,
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -186,7 +189,7 @@ def main(args: Args) -> None:
     sio.write_run_info(args.out_dir, "latency", latency)
     report = render_report(args, source, splits, table, per_type)
     (report_dir / "reconstruction.md").write_text(report)
-    figures.reconstruction(report_dir / "reconstruction.png", splits["test"], type_names, *best_models[args.variants[0]])
+    reconstruction_figure(report_dir / "reconstruction.png", splits["test"], type_names, *best_models[args.variants[0]])
     sio.write_metrics(args.out_dir, {"variants": table, "per_terrain": per_type,
                                      "num_frames": {s: int(len(d["gt_height"])) for s, d in splits.items()},
                                      "dataset": source})

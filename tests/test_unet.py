@@ -172,7 +172,7 @@ def test_a_few_training_steps_lower_the_loss():
 
 
 def test_reconstruction_figure_titles_say_what_the_picked_frames_show():
-    from gaphl import figures
+    from gaphl import unet_report as figures
 
     names = ("flat", "stairs_up", "gaps")
     gt = np.full((5, 25, 17), -0.83, np.float32)

@@ -1,6 +1,7 @@
-"""The stages' figures whose data is not the library's own plot (stage 02's depth frames, stage 03's
-reconstruction examples). Saved through ``gaphl.stage_io.save_figure`` (atomic, no run-specific metadata);
-an empty or degenerate input says so on the figure instead of drawing empty axes.
+"""Stage 02's figure: depth image, raw height map and ground truth on scripted courses and recorded frames.
+
+Saved through ``gaphl.stage_io.save_figure`` (atomic, no run-specific metadata). Stage 03's reconstruction figure
+is in ``gaphl.unet_report`` (so stage 03 imports neither MJX nor the camera).
 """
 
 from __future__ import annotations
@@ -63,71 +64,3 @@ def depth_frames(path: Path, env, rig: camera.DepthRig, examples: dict[int, dict
                  "maps: x forward right, y left up", fontsize=8)
     fig.tight_layout()
     stage_io.save_figure(fig, path, dpi=90)
-
-
-RELIEF_MIN_M = 0.04  # a frame "shows" stairs or a gap when its ground truth has a height jump at least this big
-MIN_COLOUR_RANGE_M = 0.2  # the reconstruction figure's colour scale spans at least this much height
-
-
-def pick_reconstruction_examples(d: dict, type_names: tuple[str, ...]) -> list[tuple[str, int]]:
-    """Three distinct test frames for the reconstruction figure, with titles that say what they show.
-
-    Wanted: frontal stairs (height changes along x, forward), a gap, side-facing stairs (changes along y). A
-    wanted kind that the split does not hold (no frame of that terrain type with a jump >= ``RELIEF_MIN_M``) is
-    replaced by the remaining frame with the most relief, titled by its terrain type and ``(flat)`` if it has
-    none, so a title never promises terrain the frame does not show.
-    """
-    gt = np.asarray(d["gt_height"])
-    jump_x = np.abs(np.diff(gt, axis=1)).max(axis=(1, 2), initial=0.0)  # along ix (forward)
-    jump_y = np.abs(np.diff(gt, axis=2)).max(axis=(1, 2), initial=0.0)  # along iy (lateral)
-    relief = np.maximum(jump_x, jump_y)
-    names = np.array([type_names[t] for t in d["terrain_type"]]).astype(str)
-    stairs, gaps = np.char.find(names, "stairs") >= 0, np.char.find(names, "gap") >= 0
-    wanted = (("frontal stairs", stairs & (jump_x >= RELIEF_MIN_M) & (jump_x >= jump_y), jump_x),
-              ("gap", gaps & (relief >= RELIEF_MIN_M), relief),
-              ("side-facing stairs", stairs & (jump_y >= RELIEF_MIN_M) & (jump_y > jump_x), jump_y))
-    picks: list[tuple[str, int]] = []
-    used: set[int] = set()
-    for label, ok, score in wanted:
-        cand = [i for i in np.flatnonzero(ok) if i not in used]
-        if cand:
-            i = int(max(cand, key=lambda j: score[j]))
-            picks.append((f"{label} ({names[i]})", i))
-        else:
-            rest = [i for i in range(len(gt)) if i not in used] or list(range(len(gt)))
-            i = int(max(rest, key=lambda j: relief[j]))
-            flat = relief[i] < RELIEF_MIN_M and "flat" not in names[i]
-            shown = names[i] + (" (flat here)" if flat else "")
-            picks.append((f"no {label} in the test split; {shown}", i))
-        used.add(picks[-1][1])
-    return picks
-
-
-def reconstruction(path: Path, d: dict, type_names: tuple[str, ...], apply_fn, params, config) -> None:
-    """Raw / reconstructed / ground truth for the frames of ``pick_reconstruction_examples`` (stage 03)."""
-    import matplotlib.pyplot as plt
-
-    picks = pick_reconstruction_examples(d, type_names)
-    idx = np.array([i for _, i in picks])
-    pred, _ = apply_fn(params, jnp.asarray(d["raw_height"][idx]), jnp.asarray(d["mask"][idx]))
-    pred = np.asarray(pred)
-    fig, axes = plt.subplots(len(picks), 3, figsize=(9, 3 * len(picks)), constrained_layout=True, squeeze=False)
-    for r, (label, i) in enumerate(picks):
-        gt = d["gt_height"][i]
-        raw = np.where(d["mask"][i] > 0, d["raw_height"][i], np.nan)
-        vmin, vmax = float(gt.min()), float(gt.max())
-        if vmax - vmin < MIN_COLOUR_RANGE_M:  # a flat frame: a centimetre-wide colour scale would show noise only
-            mid = 0.5 * (vmin + vmax)
-            vmin, vmax = mid - MIN_COLOUR_RANGE_M / 2, mid + MIN_COLOUR_RANGE_M / 2
-        for c, (title, img) in enumerate((("raw", raw), ("reconstructed", pred[r]), ("ground truth", gt))):
-            ax = axes[r, c]
-            # rows = ix (back -> front) shown bottom -> top; columns = iy shown left side on the left
-            im = ax.imshow(img[:, ::-1], origin="lower", vmin=vmin, vmax=vmax, cmap="viridis")
-            mae = f" (MAE {100 * np.abs(pred[r] - gt).mean():.1f} cm)" if c == 1 else ""
-            ax.set_title(f"{title}{mae}", fontsize=8)
-            ax.set_xticks([])
-            ax.set_yticks([])
-        axes[r, 0].set_ylabel(label.replace("; ", ";\n"), fontsize=8)
-        fig.colorbar(im, ax=axes[r, :], shrink=0.8, label="terrain_z - base_z (m)")
-    fig.suptitle(f"U-Net reconstruction ({config.variant}); up = forward, left = robot's left")
-    stage_io.save_figure(fig, path, dpi=110)
