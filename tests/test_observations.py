@@ -47,7 +47,5 @@ def test_the_deploy_runtime_imports_without_jax():
     assert _jax_modules_after_importing("gaphl.deploy.runtime, gaphl.rotations, gaphl.control") == 0
 
 
-@pytest.mark.xfail(strict=True, reason="gaphl.robot/__init__ imports robot/pd.py, which imports jax.numpy; "
-                   "fixed when robot/pd.py becomes `from gaphl.control import pd_torque` (then drop this mark)")
 def test_observations_import_without_jax():
     assert _jax_modules_after_importing("gaphl.observations") == 0

@@ -34,7 +34,6 @@ NOT_YET_FIXED = {
     ("camera width 64 px", "pipeline.yaml"),  # three groups: one camera, written by stage 02
     ("action scale", "stages/05_export_deploy.py"),  # read EnvConfig.action_scale_rad from the policy folder
     ("action scale", "pipeline.yaml"),  # export.action_scale_rad: the same
-    ("PD law", "src/gaphl/robot/pd.py"),  # becomes `from gaphl.control import pd_torque`
     ("PD law", "stages/04_eval_sim.py"),  # control.pd_demanded_torque(q, qd, q_target, kp, kd)
     ("sha256_file", "src/gaphl/pipeline.py"),  # from gaphl.fileio import sha256_file
     ("sha256_file", "src/gaphl/dataset.py"),  # the same
