@@ -5,7 +5,7 @@ panel per curve group (``panels``): return, episode length, terrain level (teach
 type), velocity tracking, air time, action std, learning rate, KL, student share, env steps/s, plus the
 curriculum, episode distance and reward per step; a header gives the latest iteration, env steps, wall time and ETA. Missing,
 ``None`` or non-finite values are skipped (a curve joins the points it has); a panel with no value at all says
-"no data yet". The file is written to a temp file in the same folder and renamed, so a browser (which the page
+"no data yet". The file is written atomically (``gaphl.fileio``), so a browser (which the page
 asks to reload every ``auto_reload_s``) never sees half a file. Series longer than ``max_points`` are thinned to
 evenly spaced rows (the newest always kept).
 """
@@ -15,12 +15,12 @@ from __future__ import annotations
 import dataclasses
 import html
 import math
-import os
-import tempfile
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
+
+from gaphl.fileio import write_text_atomic
 
 _TERRAIN_GROUPS = ("terrain_level/teacher", "terrain_level/student", "terrain_level/all")
 """``terrain_level/*`` keys that are not a terrain type; every other ``terrain_level/<type>`` key is one."""
@@ -254,23 +254,11 @@ def render_dashboard(rows: Sequence[dict], title: str, eta_s: float | None = Non
 def write_dashboard(path: Path, rows: list[dict], title: str, eta_s: float | None = None, *,
                     ctrl_dt_s: float = 0.02, max_points: int = 2000, auto_reload_s: int | None = 30) -> Path:
     """Write the dashboard of ``rows`` (stage 01's per-iteration metric dicts, oldest first) to ``path``
-    atomically (temp file in the same folder, then ``os.replace``); returns ``path``.
+    atomically (``gaphl.fileio.write_text_atomic``); returns ``path``.
 
     ``eta_s``: seconds left (None or NaN: shown as '-'). ``ctrl_dt_s``: the env's control step, which turns the
     per-step ``reward/tracking_lin_vel`` into reward per second. ``auto_reload_s``: the page reloads itself
     this often in a browser (None: never).
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     text = render_dashboard(rows, title, eta_s, panels(rows, ctrl_dt_s), max_points, auto_reload_s)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.chmod(tmp, 0o644)  # mkstemp makes it owner-only
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-    return path
+    return write_text_atomic(path, text)
