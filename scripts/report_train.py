@@ -2,8 +2,12 @@
 
     python scripts/report_train.py artifacts/gpu_run/01 --out results/train/gpu.md --title "..." [--rows 12]
 
-Reads ``metrics.json`` and ``curves/<method>/metrics.jsonl``; copies ``curves/*.png`` beside ``--out``
-(prefixed with the out file's stem). Every number comes from those files.
+Reads ``metrics.json`` and ``curves/<method>/metrics.jsonl`` (the curves), ``run_info/summary.json`` (device and
+wall time: ``methods[m].device_kind``, ``wall_s``) and ``run_info/<method>/timings.jsonl`` (``env_steps_per_s``;
+"compile + first iteration" = ``env_setup_s + compile_s + first_iteration_s`` of its first row). Older runs
+(committed under results/ and checkpoints/) kept these in ``metrics.json`` (``device``, ``wall_s``) and in the
+metrics rows (``env_steps_per_s``, ``compile_and_first_iteration_s``): read there when run_info/ lacks them.
+Copies ``curves/*.png`` beside ``--out`` (prefixed with the out file's stem). Every number comes from those files.
 """
 
 from __future__ import annotations
@@ -13,6 +17,8 @@ import json
 import math
 import shutil
 from pathlib import Path
+
+from gaphl.fileio import write_text_atomic
 
 
 def fmt(v, nd=3):
@@ -24,6 +30,41 @@ def fmt(v, nd=3):
 
 
 CTRL_DT_S = 0.02  # per-step metrics -> per second of sim
+
+
+def read_jsonl(path: Path) -> list[dict]:
+    return [json.loads(x) for x in path.read_text().splitlines() if x.strip()] if path.is_file() else []
+
+
+def _finite(v) -> bool:
+    return isinstance(v, int | float) and math.isfinite(v)
+
+
+def device_and_wall(stage_out: Path, summary: dict) -> tuple[str | None, float | None]:
+    """(device, stage wall time s): run_info/summary.json (the methods' device kinds, distinct, in order),
+    else the old metrics.json keys ``device`` / ``wall_s``."""
+    path = stage_out / "run_info" / "summary.json"
+    info = json.loads(path.read_text()) if path.is_file() else {}
+    kinds = [t.get("device_kind") for t in info.get("methods", {}).values() if t.get("device_kind")]
+    device = ", ".join(dict.fromkeys(kinds)) if kinds else summary.get("device")
+    wall = info.get("wall_s", summary.get("wall_s"))
+    return device, wall
+
+
+def method_speed(stage_out: Path, method: str, rows: list[dict]) -> tuple[float | None, float | None]:
+    """(median env steps/s, compile + first iteration s) of one method: run_info/<method>/timings.jsonl, else the
+    old metrics rows' ``env_steps_per_s`` / ``compile_and_first_iteration_s``."""
+    timings = read_jsonl(stage_out / "run_info" / method / "timings.jsonl")
+    sps = [t["env_steps_per_s"] for t in timings if _finite(t.get("env_steps_per_s")) and t["env_steps_per_s"] > 0]
+    if not sps:
+        sps = [r["env_steps_per_s"] for r in rows if _finite(r.get("env_steps_per_s")) and r["env_steps_per_s"] > 0]
+    parts = [timings[0].get(k) for k in ("env_setup_s", "compile_s", "first_iteration_s")] if timings else []
+    if parts and all(_finite(p) for p in parts):
+        compile_s = sum(parts)
+    else:
+        compile_s = next((r["compile_and_first_iteration_s"] for r in rows
+                          if _finite(r.get("compile_and_first_iteration_s"))), None)
+    return (sorted(sps)[len(sps) // 2] if sps else None), compile_s
 
 
 def probe_table(rows: list[dict], picks: list[int]) -> list[str]:
@@ -51,28 +92,27 @@ def probe_table(rows: list[dict], picks: list[int]) -> list[str]:
     return out + [""]
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("stage_out", type=Path)
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--title", default="Stage 01 training record")
     ap.add_argument("--rows", type=int, default=12)
     ap.add_argument("--note", default="")
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
 
     summary = json.loads((a.stage_out / "metrics.json").read_text())
     lines = [f"# {a.title}", ""]
     if a.note:
         lines += [a.note, ""]
-    lines += [f"Device: `{summary.get('device')}`; stage wall time {fmt(summary.get('wall_s'), 0)} s; "
-              f"complete: {summary.get('complete')}.", ""]
+    device, wall_s = device_and_wall(a.stage_out, summary)
+    lines += [f"Device: `{device}`; stage wall time {fmt(wall_s, 0)} s; complete: {summary.get('complete')}.", ""]
     for method, s in summary["methods"].items():
-        rows = [json.loads(x) for x in (a.stage_out / "curves" / method / "metrics.jsonl").read_text().splitlines() if x]
-        sps = [r["env_steps_per_s"] for r in rows if r.get("env_steps_per_s") and math.isfinite(r["env_steps_per_s"])]
-        compile_s = next((r["compile_and_first_iteration_s"] for r in rows if "compile_and_first_iteration_s" in r), None)
+        rows = read_jsonl(a.stage_out / "curves" / method / "metrics.jsonl")
+        sps, compile_s = method_speed(a.stage_out, method, rows)
         lines += [f"## {method}", "",
                   f"{s['iterations']} iterations, {s['env_steps']:,} env steps; env steps/s (training, incl. the "
-                  f"update) median {fmt(sorted(sps)[len(sps) // 2] if sps else None, 0)}; compile + first iteration "
+                  f"update) median {fmt(sps, 0)}; compile + first iteration "
                   f"{fmt(compile_s, 0)} s.", "",
                   "| iteration | env steps | episode return | episode length (steps) | terrain level teacher | "
                   "terrain level student | student share | KL | learning rate | action std |",
@@ -92,9 +132,7 @@ def main() -> int:
         dst = a.out.parent / f"{a.out.stem}_{png.name}"
         shutil.copyfile(png, dst)
         lines.append(f"![{png.stem}]({dst.name})")
-    tmp = a.out.with_suffix(".md.tmp")
-    tmp.write_text("\n".join(lines) + "\n")
-    tmp.replace(a.out)
+    write_text_atomic(a.out, "\n".join(lines) + "\n")
     print(a.out)
     return 0
 
