@@ -147,6 +147,7 @@ class Args:
     """Internal (set by a concurrent parent for its children): train only --methods' one method and write its
     policy, curves and run_info/<method>/summary.json, not config.json, metrics.json or the figures."""
 
+
 # ---- one source per setting: every PPOConfig / NetworkConfig field is a flag of Args or listed as not exposed
 check_flag_mapping = functools.partial(run.check_flag_mapping, args_cls=Args)
 check_flag_mapping(ppo.PPOConfig, run.PPO_FLAGS, run.PPO_NOT_EXPOSED)
@@ -170,9 +171,7 @@ def make_gaphl_env(num_envs: int, gait_action_enabled: bool, gait_clock_enabled:
 # ----------------------------------------------------------------------------------------------
 def train_method(args: Args, method: str, ckpt_root: Path, factory, net_cfg, t_start: float) -> dict:
     """Train ``method`` and write its policy, curves and run_info; returns {"summary", "timing", "stopped_early"}."""
-    out_dir = args.out_dir
-    curves_dir, info_dir = out_dir / "curves" / method, out_dir / "run_info" / method
-    info_dir.mkdir(parents=True, exist_ok=True)
+    curves_dir, info_dir = args.out_dir / "curves" / method, args.out_dir / "run_info" / method
     cfg = run.ppo_config(args, method)
     gait = method != "sts_nogait"
     devices = run.method_devices(args.devices_per_method)
@@ -183,7 +182,6 @@ def train_method(args: Args, method: str, ckpt_root: Path, factory, net_cfg, t_s
     env, mirror_obs_fn, mirror_action_fn = factory(num_envs=cfg.num_envs, gait_action_enabled=gait,
                                                    gait_clock_enabled=gait, recipe=args.recipe)
     ckpt_dir = Path(ckpt_root) / method
-    ckpt_dir.mkdir(parents=True, exist_ok=True)
     dp = parallel.DataParallel(env, cfg, net_cfg, mirror_obs_fn, mirror_action_fn, devices=devices)
 
     # ---- init, resume or warm start
@@ -247,7 +245,7 @@ def train_method(args: Args, method: str, ckpt_root: Path, factory, net_cfg, t_s
 
     # ---- outputs of this method (reproducible: no wall times, no host; those went to run_info/)
     rows = log.write_curves(curves_dir)
-    run.write_policy(out_dir / "policies" / method, state, net_cfg, cfg, args.seed, args.recipe, env_cfg_dict)
+    run.write_policy(args.out_dir / "policies" / method, state, net_cfg, cfg, args.seed, args.recipe, env_cfg_dict)
     return run.method_result(state, args.num_iterations, rows[-1] if rows else {}, log.timings, setup, devices,
                              time.time() - t_start, stopped_early)
 

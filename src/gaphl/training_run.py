@@ -268,6 +268,7 @@ class IterationLog:
         self.rows = [reproducible(r) for r in read_jsonl(self.log_path, max_iteration=start_iteration)]
         self.timings: list[dict] = []
         write_jsonl(self.log_path, self.rows)
+        self.info_dir.mkdir(parents=True, exist_ok=True)
 
     def __enter__(self) -> IterationLog:
         from tensorboardX import SummaryWriter
