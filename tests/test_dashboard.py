@@ -107,3 +107,13 @@ def test_write_replaces_atomically_and_leaves_no_temp_file(tmp_path):
     dashboard.write_dashboard(path, _rows(), "a")
     assert path.read_text() != first and "iteration 5" in path.read_text()
     assert sorted(p.name for p in path.parent.iterdir()) == ["report.html"]
+
+
+def test_rewrite_replaces_the_file_whole_in_a_new_folder_with_no_temp_left(tmp_path):
+    path = tmp_path / "run_info" / "sts" / "report.html"  # the folders do not exist yet
+    dashboard.write_dashboard(path, [], "first")
+    dashboard.write_dashboard(path, [{"iteration": 1, "env_steps": 16}], "second")
+    text = path.read_text()
+    assert "<title>second</title>" in text and "first" not in text and "iteration 1" in text
+    assert [p.name for p in path.parent.iterdir()] == ["report.html"]  # the temp file was renamed over it
+    assert path.stat().st_mode & 0o777 == 0o644  # readable by others (mkstemp alone makes 0o600)
