@@ -77,8 +77,8 @@ def write_atomic(path: str | os.PathLike, write: Callable[[str], None]) -> pathl
 
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> pathlib.Path:
-    """Write ``text`` to ``path`` atomically; returns the path."""
-    return write_atomic(path, lambda tmp: pathlib.Path(tmp).write_text(text))
+    """Write ``text`` to ``path`` atomically as UTF-8; returns the path."""
+    return write_atomic(path, lambda tmp: pathlib.Path(tmp).write_text(text, encoding="utf-8"))
 
 
 def write_json_atomic(path: str | os.PathLike, obj: Any, *, sort_keys: bool = False) -> pathlib.Path:
