@@ -14,7 +14,7 @@ from gaphl import dataset, unet
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--features", "8", "16", "--num-steps", "20", "--eval-every", "10", "--batch-size", "16",
-        "--eval-batch-size", "32", "--variants", "ours", "no_edge"]
+        "--eval-batch-size", "32", "--variants", "ours", "no_edge", "--seeds", "0"]
 
 
 def _write_dataset(folder: Path, num_frames: int = 96, frames_per_episode: int = 8) -> None:
