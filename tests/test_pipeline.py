@@ -877,3 +877,12 @@ def test_args_check_accepts_dotted_keys_of_a_nested_field_and_names_a_missing_on
     problems = pl.args_mismatches(pipeline, pipeline.stage("c_report"), "smoke")
     assert problems == ["--camera.width-px: stages/c_report.py has no Args field 'camera' (it comes from "
                         "pipeline.yaml params; rename one side)"]
+
+
+def test_a_stage_that_runs_is_introduced_by_its_desc(repo):
+    data = yaml.safe_load((repo / "pipeline.yaml").read_text())
+    data["stages"]["a_gen"]["desc"] = "make the numbers"
+    (repo / "pipeline.yaml").write_text(yaml.safe_dump(data, sort_keys=False))
+    rc, lines = run(repo, "a_gen")
+    assert rc == 0 and "[a_gen] make the numbers" in lines
+    assert lines.index("[a_gen] make the numbers") < next(i for i, line in enumerate(lines) if "] $ " in line)

@@ -110,6 +110,8 @@ def _run_selected(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, sel
             log(f"[{stage.name}] --force: rerunning")
         else:
             log(f"[{stage.name}] {state.status}: {state.reason}; running")
+        if stage.desc:
+            log(f"[{stage.name}] {stage.desc}")
         mismatches = args_mismatches(pipeline, stage, profile)
         if mismatches:
             log(f"[{stage.name}] cannot run: the runner's flags do not match the script's Args:\n  "

@@ -53,6 +53,7 @@ class Stage:
     upstream: tuple[tuple[str, str], ...]
     script: str | None
     line: int
+    desc: str = ""
 @dataclasses.dataclass(frozen=True)
 class Pipeline:
     """A validated pipeline.yaml: stages in topological order (upstream first)."""
@@ -194,7 +195,7 @@ def load_pipeline(path: str | os.PathLike) -> Pipeline:
             raise fail(f"stage {name!r}: its script {script!r} must be listed in its deps", *at, "deps")
         raw_stages[name] = Stage(name=name, cmd=cmd, deps=lists["deps"], params=lists["params"],
                                  outs=lists["outs"], upstream=tuple(upstream), script=script,
-                                 line=lines.get(at, 0))
+                                 line=lines.get(at, 0), desc=str(spec.get("desc") or ""))
 
     # Topological order (upstream first), stable in declaration order; report a cycle by its path.
     ordered: list[Stage] = []
