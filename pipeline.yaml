@@ -36,8 +36,8 @@ params:
     record_every_steps: 5   # 10 Hz at the 50 Hz control rate
     policy_method: sts      # policy folder under stage 01's policies/
     actor: teacher          # teacher (ground-truth heights) or student
-    camera.width_px: 64     # the depth camera (gaphl.camera.CameraConfig, Args.camera); it travels in the dataset's
-    camera.height_px: 32    # metadata -> the U-Net folder -> stages 04/05 (the U-Net itself sees the 25 x 17 map)
+    # the depth camera: gaphl.camera.CameraConfig's defaults (Args.camera; override as `camera.width_px: 48`);
+    # it travels in the dataset's metadata -> the U-Net folder -> stages 04/05 (the U-Net sees the 25 x 17 map)
   unet:     # stage 03_train_unet (owner: stage 03 author); paper Sec. III-E, Table III
     variants: [ours, only_dice, only_bce, no_edge]   # the loss ablation
     seeds: [0, 1, 2]        # table +- over seeds (one seed: over test batches)

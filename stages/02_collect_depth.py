@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gaphl import camera, checkpoint, dataset, figures, grid, recipes, terrain
+from gaphl import camera, checkpoint, dataset, figures, fileio, grid, recipes, terrain
 from gaphl import stage_io as sio
 from gaphl.camera import CameraConfig, DepthNoiseConfig, HeightmapAugmentConfig
 from gaphl.cli import to_jsonable
@@ -220,11 +220,11 @@ def main(args: Args) -> None:
     back, _ = dataset.read_dataset(str(out / dataset.DATASET_FILE))  # validates the file we just wrote
     test_f, val_f = args.test_fraction, args.val_fraction
     splits = dataset.split_episodes(back["episode_id"], (1.0 - val_f - test_f, val_f, test_f), seed=args.seed)
-    dataset.write_json_atomic(str(out / dataset.SPLITS_FILE), {
+    fileio.write_json_atomic(out / dataset.SPLITS_FILE, {
         "episodes": splits,
         "num_frames": {k: int(len(dataset.split_frame_indices(back["episode_id"], splits, k))) for k in splits},
         "fractions": {"train": 1.0 - val_f - test_f, "val": val_f, "test": test_f}, "seed": args.seed,
-    })
+    }, sort_keys=True)
     sums = dataset.write_checksums(str(out))
 
     # ---- figure

@@ -29,7 +29,7 @@ import numpy as np
 import optax
 from tensorboardX import SummaryWriter
 
-from gaphl import dataset, grid, unet
+from gaphl import dataset, grid, rotations, unet
 from gaphl import stage_io as sio
 from gaphl.grid import HEIGHTMAP_SHAPE
 from gaphl.unet_report import (
@@ -100,7 +100,7 @@ def load_splits(args: Args) -> tuple[dict[str, dict[str, np.ndarray]], tuple[str
     sums = json.loads((args.dataset_dir / dataset.CHECKSUMS_FILE).read_text())
     source = f"stage 02 dataset {sums[dataset.DATASET_FILE][:12]}"
     q = frames["base_quat_wxyz"]
-    yaw = np.arctan2(2 * (q[:, 0] * q[:, 3] + q[:, 1] * q[:, 2]), 1 - 2 * (q[:, 2] ** 2 + q[:, 3] ** 2))
+    yaw = rotations.quat_yaw(q.T)
     columns = {"raw_height": frames["height_raw"], "mask": frames["height_mask"].astype(np.float32),
                "gt_height": frames["height_gt"], "terrain_type": frames["terrain_type"].astype(np.int32),
                "yaw_rad": yaw.astype(np.float32)}

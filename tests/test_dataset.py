@@ -8,7 +8,7 @@ import os
 import numpy as np
 import pytest
 
-from gaphl import dataset, grid
+from gaphl import dataset, fileio, grid
 
 DEPTH_SHAPE = (4, 6)
 
@@ -107,7 +107,7 @@ def test_checksums_reject_modified_file(written):
     path, frames, _ = written
     d = os.path.dirname(path)
     sums = dataset.write_checksums(d)
-    assert sums[dataset.DATASET_FILE] == dataset.sha256_file(path)
+    assert sums[dataset.DATASET_FILE] == fileio.sha256_file(path)
     dataset.verify_checksums(d)
     with open(path, "ab") as f:
         f.write(b"x")
@@ -138,7 +138,7 @@ def test_load_dataset_dir(written):
     path, frames, _ = written
     d = os.path.dirname(path)
     splits = dataset.split_episodes(frames["episode_id"], seed=0)
-    dataset.write_json_atomic(os.path.join(d, dataset.SPLITS_FILE), {"episodes": splits})
+    fileio.write_json_atomic(os.path.join(d, dataset.SPLITS_FILE), {"episodes": splits})
     dataset.write_checksums(d)
     back, meta, s = dataset.load_dataset_dir(d)
     assert s == splits and meta["terrain_type_names"] == ["a"] * 6

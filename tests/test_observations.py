@@ -1,6 +1,5 @@
 """gaphl.observations: the one layout of observations and actions (sizes by hand from the robot's 31 joints)."""
 
-import pytest
 
 from gaphl import mirror
 from gaphl import observations as O

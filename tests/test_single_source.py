@@ -28,22 +28,11 @@ DEFINITIONS = {
 }
 
 # (value, file): copies in files this change does not own; each line says what replaces it
-NOT_YET_FIXED = {
-    ("camera width 64 px", "stages/04_eval_sim.py"),  # read the camera from the dataset metadata (stage 02)
-    ("camera width 64 px", "stages/05_export_deploy.py"),  # the same
-    ("camera width 64 px", "pipeline.yaml"),  # three groups: one camera, written by stage 02
-    ("action scale", "stages/05_export_deploy.py"),  # read EnvConfig.action_scale_rad from the policy folder
-    ("action scale", "pipeline.yaml"),  # export.action_scale_rad: the same
-    ("PD law", "stages/04_eval_sim.py"),  # control.pd_demanded_torque(q, qd, q_target, kp, kd)
-    ("sha256_file", "src/gaphl/pipeline.py"),  # from gaphl.fileio import sha256_file
-    ("sha256_file", "src/gaphl/dataset.py"),  # the same
-    ("atomic JSON/text write", "src/gaphl/cli.py"),  # write_json -> fileio.write_json_atomic
-    ("atomic JSON/text write", "src/gaphl/dataset.py"),  # write_json_atomic -> fileio.write_json_atomic(sort_keys=True)
-    ("quaternion helpers", "stages/03_train_unet.py"),  # yaw = rotations.quat_yaw(q.T)
-}
+NOT_YET_FIXED: set[tuple[str, str]] = set()
 
 # a name that matches a pattern but is not a copy of the value
 NOT_A_COPY = {
+    ("atomic JSON/text write", "src/gaphl/training_run.py"),  # write_jsonl: JSON lines through fileio.write_text_atomic
     ("quaternion helpers", "src/gaphl/mirror.py"),  # mirror_quat_wxyz: the left-right mirror map of a quaternion
 }
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gaphl import dataset, unet
+from gaphl import dataset, fileio, unet
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--features", "8", "16", "--num-steps", "20", "--eval-every", "10", "--batch-size", "16",
@@ -41,7 +41,7 @@ def _write_dataset(folder: Path, num_frames: int = 96, frames_per_episode: int =
                                     terrain_type_names=unet.SYNTHETIC_TERRAIN_TYPES) as w:
         w.write_batch(batch)
     splits = dataset.split_episodes(episode, (0.7, 0.15, 0.15), seed=0)
-    dataset.write_json_atomic(str(folder / dataset.SPLITS_FILE), {"episodes": splits})
+    fileio.write_json_atomic(folder / dataset.SPLITS_FILE, {"episodes": splits})
     dataset.write_checksums(str(folder))
 
 

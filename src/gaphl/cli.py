@@ -18,13 +18,17 @@ name addresses a field of a config dataclass nested one level in ``Args`` (``cam
 
 from __future__ import annotations
 
-import dataclasses
-import json
 import math
 import os
-import pathlib
 from collections.abc import Mapping
 from typing import Any
+
+from gaphl.fileio import to_jsonable, write_json_atomic
+
+write_json = write_json_atomic
+"""``cli.write_json`` is :func:`gaphl.fileio.write_json_atomic` (kept: stages and the runner import it)."""
+
+__all__ = ["flag_name", "params_to_argv", "to_jsonable", "write_json"]
 
 
 def flag_name(field_name: str) -> str:
@@ -74,28 +78,3 @@ def params_to_argv(params: Mapping[str, Any]) -> list[str]:
         else:
             argv.extend([flag, _scalar_to_str(name, value)])
     return argv
-
-
-def to_jsonable(obj: Any) -> Any:
-    """Dataclasses, paths, tuples and numpy scalars/arrays -> plain JSON types (recursively)."""
-    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: to_jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
-    if isinstance(obj, Mapping):
-        return {str(k): to_jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [to_jsonable(v) for v in obj]
-    if isinstance(obj, os.PathLike):
-        return os.fspath(obj)
-    if hasattr(obj, "tolist"):  # numpy / jax arrays and scalars
-        return obj.tolist()
-    return obj
-
-
-def write_json(path: str | os.PathLike, obj: Any) -> pathlib.Path:
-    """Write ``to_jsonable(obj)`` as indented JSON to ``path`` atomically (temp file + rename)."""
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(to_jsonable(obj), indent=2, sort_keys=False) + "\n")
-    os.replace(tmp, path)
-    return path

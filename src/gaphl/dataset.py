@@ -38,7 +38,6 @@ cache entry is rejected before it is parsed.
 from __future__ import annotations
 
 import base64
-import hashlib
 import json
 import os
 from collections.abc import Iterator, Sequence
@@ -49,7 +48,7 @@ from mcap.records import Channel, Footer, Message, Metadata
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-from gaphl import grid
+from gaphl import fileio, grid
 
 DATASET_FILE = "depth.mcap"
 SPLITS_FILE = "splits.json"
@@ -147,24 +146,6 @@ class DatasetError(RuntimeError):
 
 def _fix_hint(path: str) -> str:
     return f"re-run stage 02 to rebuild {path}: `python -m gaphl.pipeline run --stage 02_collect_depth --force`"
-
-
-def sha256_file(path: str) -> str:
-    """Hex sha256 of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-def write_json_atomic(path: str, obj) -> None:
-    """Write JSON to ``path + '.tmp'`` then rename over ``path``."""
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=2, sort_keys=True)
-        f.write("\n")
-    os.replace(tmp, path)
 
 
 def height_preview(height_m: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
@@ -459,8 +440,8 @@ def load_splits(dataset_dir: str) -> dict[str, list[int]]:
 
 def write_checksums(dataset_dir: str, names: Sequence[str] = (DATASET_FILE,)) -> dict[str, str]:
     """sha256 of the named files into ``<dataset_dir>/checksums.json``; returns {name: hex}."""
-    sums = {n: sha256_file(os.path.join(dataset_dir, n)) for n in names}
-    write_json_atomic(os.path.join(dataset_dir, CHECKSUMS_FILE), sums)
+    sums = {n: fileio.sha256_file(os.path.join(dataset_dir, n)) for n in names}
+    fileio.write_json_atomic(os.path.join(dataset_dir, CHECKSUMS_FILE), sums, sort_keys=True)
     return sums
 
 
@@ -476,7 +457,7 @@ def verify_checksums(dataset_dir: str) -> None:
         fpath = os.path.join(dataset_dir, name)
         if not os.path.isfile(fpath):
             raise DatasetError(f"{fpath}: listed in {CHECKSUMS_FILE} but missing; {_fix_hint(fpath)}")
-        actual = sha256_file(fpath)
+        actual = fileio.sha256_file(fpath)
         if actual != expected:
             raise DatasetError(f"{fpath}: sha256 {actual[:12]}... does not match {CHECKSUMS_FILE} "
                                f"({expected[:12]}...): the file changed or is corrupted; {_fix_hint(fpath)}")

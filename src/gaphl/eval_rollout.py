@@ -11,10 +11,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gaphl import camera, evaluation, recipes, video
+from gaphl import camera, control, evaluation, recipes, rotations, video
 from gaphl import env as env_lib
 from gaphl import terrain as T
-from gaphl.robot import constants as rc
 
 
 def scenario_terrain(s: evaluation.Scenario, stair_steps: int) -> T.Terrain:
@@ -58,20 +57,20 @@ def make_rollout(env: env_lib.GaphlEnv, policy_fn, mode: str, unet_apply, unet_p
             nxt = env.step(state, action)
             data = nxt.pipeline_state
             q, qd = data.qpos[:, qadr], data.qvel[:, dadr]
-            q_target = env.default_pose + cfg.action_scale_rad * action[:, : rc.NUM_JOINTS]
+            q_target = env_lib.joint_targets(action, env.default_pose, cfg.action_scale_rad)
             base = nxt.info["base_pos"]
             terrain = T.Terrain(nxt.info["box_pos"], nxt.info["box_half_size"])
             ground = jax.vmap(T.terrain_height_at)(terrain, base[:, :2])
             quat = nxt.info["base_quat"]
-            gravity = jax.vmap(env_lib.quat_rotate_inv, in_axes=(0, None))(quat, jnp.array([0.0, 0.0, -1.0]))
+            gravity = jax.vmap(rotations.quat_rotate_inv, in_axes=(0, None))(quat, jnp.array([0.0, 0.0, -1.0]))
             rec = {
                 "base_pos_m": base,
                 "base_height_above_terrain_m": base[:, 2] - ground,
                 "projected_gravity": gravity,
-                # thigh/shin contact with the terrain (the env's undesired-contact term is non-zero)
-                "body_clearance_m": jnp.where(nxt.metrics["reward/undesired_contacts"] != 0, -1.0, 1.0),
+                # measured by the env (no reward scale can switch it off): -1 m during a thigh/shin contact
+                "body_clearance_m": env_lib.body_clearance_m(nxt.metrics),
                 "joint_pos_rad": q,
-                "demanded_torque_nm": kp * (q_target - q) - kd * qd,
+                "demanded_torque_nm": control.pd_demanded_torque(q, qd, q_target, kp, kd),
                 "terminated": (nxt.done > 0) & (nxt.info["truncation"] == 0),
                 "gait_frequency_hz": nxt.info["gait_frequency_hz"],
                 "base_quat_wxyz": quat,  # with base_pos_m and joint_pos_rad: the full qpos (videos)

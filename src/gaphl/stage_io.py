@@ -33,8 +33,9 @@ import sys
 from collections.abc import Callable, Iterator, Mapping
 from typing import Any, TypeVar
 
-from gaphl import compile_cache
-from gaphl.cli import to_jsonable, write_json
+from gaphl import compile_cache, fileio
+from gaphl.fileio import to_jsonable
+from gaphl.fileio import write_json_atomic as write_json
 
 RUN_INFO_DIR = "run_info"
 PUBLISH_LIST = "publish.json"
@@ -202,11 +203,10 @@ def save_figure(fig, path: pathlib.Path, dpi: int = 100) -> pathlib.Path:
     import matplotlib.pyplot as plt
 
     path = pathlib.Path(path)
-    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
-    fig.savefig(tmp, dpi=dpi, metadata={"Software": None} if path.suffix == ".png" else None)
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+    try:
+        return fileio.save_figure_atomic(fig, path, dpi=dpi, metadata={"Software": None} if path.suffix == ".png" else None)
+    finally:
+        plt.close(fig)
 
 
 def say_if_empty(ax, has_data: bool, what: str) -> bool:
@@ -247,9 +247,6 @@ def publish(artifact: pathlib.Path, publish_dir: pathlib.Path) -> list[pathlib.P
     written = []
     for src, dst in json.loads(listing.read_text()).items():
         target = (publish_dir / dst).resolve()
-        target.parent.mkdir(parents=True, exist_ok=True)
-        tmp = target.with_name(f".{target.name}.tmp-{os.getpid()}")
-        shutil.copyfile(artifact / src, tmp)
-        os.replace(tmp, target)
+        fileio.write_atomic(target, lambda tmp, src=src: shutil.copyfile(artifact / src, tmp))
         written.append(target)
     return written

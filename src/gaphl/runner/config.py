@@ -25,7 +25,6 @@ LOG_NAME = "stage.log"
 PUBLISH_PARAM = "publish_dir"  # a stage param the runner keeps for itself (run --publish), not a stage input
 LATEST_NAME = "latest"
 FAILED_LOG_NAME = "failed.log"  # stage.log of the last failed run, next to the artifacts
-HASH_CHUNK_BYTES = 1 << 20
 MAX_CHANGES_SHOWN = 6  # a stale stage's reason names at most this many changed key parts ("and N more")
 LOCK_NAME = ".lock"  # artifacts/<profile>/.lock: the run lock (fcntl.flock) and its holder's pid, cmd, start
 LOCK_WAIT_S = 1.0  # a command retries this long before refusing (status holds the lock for a moment)

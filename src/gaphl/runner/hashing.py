@@ -8,18 +8,11 @@ import pathlib
 from collections.abc import Mapping
 from typing import Any
 
-from gaphl.runner.config import HASH_CHUNK_BYTES
+from gaphl.fileio import sha256_file
 
 # RUN_INFO_DIR: <artifact>/run_info/ (timings, host, TensorBoard), never hashed; PUBLISH_LIST: <artifact>/publish.json
 
 
-def sha256_file(path: pathlib.Path) -> str:
-    """Streaming sha256 of a file (1 MiB chunks)."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(HASH_CHUNK_BYTES):
-            digest.update(chunk)
-    return digest.hexdigest()
 def _walk_files(path: pathlib.Path) -> list[pathlib.Path]:
     """Files under a dir, sorted, skipping caches (``__pycache__``, ``*.pyc``, ``*.egg-info``)."""
     files = []
@@ -30,6 +23,8 @@ def _walk_files(path: pathlib.Path) -> list[pathlib.Path]:
         if p.is_file():
             files.append(p)
     return files
+
+
 def file_records(path: pathlib.Path) -> dict[str, dict[str, Any]]:
     """``{relative posix path: {size, mtime_ns, sha256}}`` for a file ("" key) or every file of a dir."""
     files = [path] if path.is_file() else _walk_files(path)
@@ -39,12 +34,16 @@ def file_records(path: pathlib.Path) -> dict[str, dict[str, Any]]:
         rel = "" if f == path else f.relative_to(path).as_posix()
         records[rel] = {"size": stat.st_size, "mtime_ns": stat.st_mtime_ns, "sha256": sha256_file(f)}
     return records
+
+
 def tree_hash(records: Mapping[str, Mapping[str, Any]]) -> str:
     """One sha256 over the (path, content hash) pairs of ``file_records`` (sizes/mtimes excluded)."""
     digest = hashlib.sha256()
     for rel in sorted(records):
         digest.update(f"{rel}\0{records[rel]['sha256']}\n".encode())
     return digest.hexdigest()
+
+
 def dep_hash(root: pathlib.Path, dep: str) -> str | None:
     """Content hash of a file or dir dep, or None if it does not exist."""
     path = root / dep
@@ -54,9 +53,13 @@ def dep_hash(root: pathlib.Path, dep: str) -> str | None:
 
 
 DOC_SUFFIXES = (".md", ".rst")  # files in a package dir that no code reads (everything else non-.py is data)
+
+
 def is_package_dep(root: pathlib.Path, dep: str) -> bool:
     """Whether a dep is a Python package dir (it has an ``__init__.py``), e.g. ``src/gaphl``."""
     return (root / dep / "__init__.py").is_file()
+
+
 def _package_location(package_dir: pathlib.Path) -> tuple[pathlib.Path, str]:
     """``(import root, dotted name)`` of a package dir: ``src/gaphl/deploy`` -> ``(src, "gaphl.deploy")``."""
     parts = [package_dir.name]
@@ -65,6 +68,8 @@ def _package_location(package_dir: pathlib.Path) -> tuple[pathlib.Path, str]:
         parts.insert(0, parent.name)
         parent = parent.parent
     return parent, ".".join(parts)
+
+
 def _module_file(import_root: pathlib.Path, dotted: str) -> pathlib.Path | None:
     """The file that ``import <dotted>`` loads from ``import_root`` (a package's ``__init__.py`` wins over a
     same-named ``.py``, as in Python's own finder), or None (a name that is not a module, e.g. a function)."""
@@ -73,6 +78,8 @@ def _module_file(import_root: pathlib.Path, dotted: str) -> pathlib.Path | None:
         if candidate.is_file():
             return candidate
     return None
+
+
 def _imported_names(source: bytes, module: str | None, is_package: bool) -> set[str]:
     """Dotted names a module may import, anywhere in it (functions, ``try`` and ``if`` blocks included).
 
@@ -102,6 +109,8 @@ def _imported_names(source: bytes, module: str | None, is_package: bool) -> set[
             names.add(base)
             names.update(f"{base}.{alias.name}" for alias in node.names if alias.name != "*")
     return names
+
+
 def _package_data(package_dir: pathlib.Path) -> list[pathlib.Path]:
     """Non-Python files a package ships beside its modules (``robot/oli.xml``): every file in its dir and
     in its non-package subdirs, except docs (``DOC_SUFFIXES``), dotfiles and caches."""
@@ -115,6 +124,8 @@ def _package_data(package_dir: pathlib.Path) -> list[pathlib.Path]:
             data += [f for f in _walk_files(path) if f.suffix not in DOC_SUFFIXES
                      and not any(part.startswith(".") for part in f.relative_to(path).parts)]
     return data
+
+
 def import_closure(root: pathlib.Path, script: str, package_dep: str) -> dict[str, str]:
     """``{path: sha256}`` (paths relative to ``root``, sorted) of the files under the package dir
     ``package_dep`` that ``script`` imports, directly or through the package's own modules.
