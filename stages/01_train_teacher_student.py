@@ -25,18 +25,21 @@ run one after another. ``--devices-per-method N`` trains each method data parall
 """
 from __future__ import annotations
 
+# isort: off
+import gaphl.quiet_mjx  # noqa: F401  (first: drops mujoco.mjx's "Failed to import warp" lines)
+# isort: on
+
 import dataclasses
 import functools
 import os
 import shutil
-import sys
 import time
 from pathlib import Path
 
 import jax
-import tyro
 
 from gaphl import checkpoint, compile_cache, networks, parallel, ppo, recipes
+from gaphl import stage_io as sio
 from gaphl import training_run as run
 from gaphl.fileio import write_json_atomic
 
@@ -293,4 +296,4 @@ def main(args: Args) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main(tyro.cli(Args)))
+    sio.run(main, Args)

@@ -108,9 +108,9 @@ def fresh_output_dir(path: pathlib.Path) -> pathlib.Path:
     return path
 
 
-def run(main: Callable[[Any], None], args_type: type, argv: list[str] | None = None) -> None:
-    """A stage's ``__main__``: turn on the persistent compilation cache, parse ``Args`` with tyro, call ``main``;
-    an ``ExpectedError`` prints ``error: ...`` (one line, stderr) and exits 2. Other errors keep the traceback."""
+def run(main: Callable[[Any], int | None], args_type: type, argv: list[str] | None = None) -> None:
+    """A stage's ``__main__``: turn on the persistent compilation cache, parse ``Args`` with tyro, call ``main``
+    (a non-zero int it returns is the exit status); an ``ExpectedError`` prints ``error: ...`` (one line, stderr) and exits 2. Other errors keep the traceback."""
     import tyro
 
     compile_cache.enable()
@@ -126,10 +126,12 @@ def run(main: Callable[[Any], None], args_type: type, argv: list[str] | None = N
         raise SystemExit(err.code) from None
     sys.stderr.write(printed.getvalue())
     try:
-        main(args)
+        rc = main(args)
     except ExpectedError as err:
         print(f"error: {err.line()}", file=sys.stderr, flush=True)
         raise SystemExit(EXPECTED_EXIT_CODE) from None
+    if isinstance(rc, int) and rc:
+        raise SystemExit(rc)  # a stage's own exit status (stage 01: 75 = stopped early, call again)
 
 
 def _usage_error_line(text: str) -> str:
