@@ -131,3 +131,16 @@ def test_success_table_lists_every_cell():
              for m, k in (("sts", 3), ("cts", 1))]
     md = ev.success_table_markdown(cells, {"sts": {"iteration": 5}}, "cpu")
     assert "3/4 = 0.75" in md and "1/4 = 0.25" in md and "| s1 |" in md
+
+
+def test_gait_trace_title_says_what_the_trace_covers():
+    series = {"time_s": [0.0, 0.5], "base_x_m": [0.0, 0.25], "command_yaw_rad_s": [0.0, 0.0], "method": "sts"}
+    assert ev.gait_trace_title(series) == (
+        "gait trace (sts): 1 s, 0.2 m along the flat -> stairs up -> turn -> stairs down course, no turn commanded yet")
+    series["command_yaw_rad_s"] = [0.0, 0.5]
+    assert ev.gait_trace_title(series).endswith("course")
+
+
+def test_terrain_level_plot_says_so_when_empty(tmp_path):
+    assert ev.plot_terrain_levels(tmp_path, tmp_path / "levels.png") is False
+    assert (tmp_path / "levels.png").stat().st_size > 0

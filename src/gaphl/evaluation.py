@@ -314,6 +314,17 @@ def plot_success_bars(cells: list[dict], out_dir) -> list:
     return written
 
 
+def gait_trace_title(series: dict) -> str:
+    """What the trace really covers: its length, the distance walked along the flat -> stairs up -> turn -> stairs
+    down course, and whether a turn was commanded within it (a short trace never reaches the stairs)."""
+    t = np.asarray(series["time_s"])
+    x = np.asarray(series.get("base_x_m", [0.0]))
+    turns = bool(np.any(np.abs(np.asarray(series["command_yaw_rad_s"])) > 0))
+    return (f"gait trace ({series.get('method')}): {t[-1] + (t[1] - t[0] if t.size > 1 else 0):.0f} s, "
+            f"{x[-1] - x[0]:.1f} m along the flat -> stairs up -> turn -> stairs down course"
+            + ("" if turns else ", no turn commanded yet"))
+
+
 def plot_gait_trace(series: dict, path) -> None:
     """Commanded vx / yaw rate and post-processed gait frequency over time (the paper's adaptive-gait figure)."""
     import matplotlib
@@ -330,8 +341,7 @@ def plot_gait_trace(series: dict, path) -> None:
     for d in done:
         ax.axvline(t[d], color="red", lw=0.8, alpha=0.5)
     ax.set_xlabel("time (s)")
-    ax.set_title(f"adaptive gait: flat -> stairs up -> turn -> stairs down ({series.get('method')})"
-                 + (" [red: episode ended]" if done.size else ""))
+    ax.set_title(gait_trace_title(series) + (" [red: episode ended]" if done.size else ""), fontsize=9)
     ax.legend(fontsize=8, loc="lower right")
     fig.tight_layout()
     save_figure_atomic(fig, path, dpi=120)
@@ -356,11 +366,16 @@ def plot_terrain_levels(curves_dir, path) -> bool:
             pts = [(r["iteration"], r[f"terrain_level/{role}"]) for r in rows
                    if r.get(f"terrain_level/{role}") is not None and "iteration" in r]
             if pts:
-                found = True
-                ax.plot(*zip(*pts, strict=True), ls=ls, label=f"{f.parent.name}-{role}")
+                found = True  # a single logged point gets a marker (a line of one point is invisible)
+                ax.plot(*zip(*pts, strict=True), ls=ls, marker="o" if len(pts) == 1 else None,
+                        label=f"{f.parent.name}-{role}")
     ax.set_xlabel("iteration")
     ax.set_ylabel("mean terrain level")
-    ax.legend(fontsize=8)
+    if found:
+        ax.legend(fontsize=8)
+    else:
+        ax.text(0.5, 0.5, "no data: no terrain level logged in curves/", ha="center", va="center",
+                transform=ax.transAxes, fontsize=9, color="0.4")
     fig.tight_layout()
     save_figure_atomic(fig, path, dpi=120)
     plt.close(fig)
