@@ -44,7 +44,7 @@ import sys
 from gaphl import pipeline as p
 from gaphl.cli import params_to_argv
 pl = p.load_pipeline("pipeline.yaml")
-print("\n".join(params_to_argv(p.resolve_params(pl, pl.stage(sys.argv[1]), sys.argv[2]))))
+print("\n".join(params_to_argv(p.stage_inputs(p.resolve_params(pl, pl.stage(sys.argv[1]), sys.argv[2])))))
 EOF
 }
 

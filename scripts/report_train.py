@@ -79,6 +79,7 @@ def probe_table(rows: list[dict], picks: list[int]) -> list[str]:
     out = ["Walking probes:", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for i in picks:
         r = rows[i]
+
         def per_s(k, r=r):
             return None if r.get(k) is None else r[k] / CTRL_DT_S
 

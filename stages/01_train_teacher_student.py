@@ -46,6 +46,7 @@ from gaphl.fileio import write_json_atomic
 _P = ppo.PPOConfig()
 _N = networks.NetworkConfig()
 
+
 @dataclasses.dataclass(frozen=True)
 class Args:
     out_dir: Path

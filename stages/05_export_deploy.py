@@ -4,10 +4,10 @@ Inputs:  ``--policies-dir`` = stage 01's ``policies/`` (``<method>/`` read by ga
          ``--unet-dir`` = stage 03's ``unet/`` (``<variant>/`` read by gaphl.unet.load_unet).
 Outputs (under ``--out-dir``):
   ``deploy/``        the bundle: policy.onnx, policy_fp16.onnx, unet.onnx, unet_fp16.onnx (opset 17, batch 1,
-                     normalization inside the policy graph, fp32 I/O), deploy.json (gaphl.deploy.bundle),
-                     checksums.sha256, build_trt.sh (trtexec commands for the Jetson Orin), tensors.json (every
-                     ONNX input and output: name, shape, dtype, meaning; the action layout); all files 0644 (0755
-                     build_trt.sh): the bundle is copied to the robot by other users
+                     normalization inside the policy graph, fp32 I/O), deploy.json (gaphl.deploy.bundle:
+                     the config, ``tensors`` = every ONNX input and output with name, shape, dtype, meaning and the
+                     action layout, and the checksums), checksums.sha256, build_trt.sh (trtexec commands for the
+                     Jetson Orin); all files 0644 (0755 build_trt.sh): the bundle is copied to the robot by others
   ``sim2sim.json``   per course (flat, 15 cm stairs): distance walked, fall (runtime latency: run_info/)
   ``config.json``, ``metrics.json``  (parity errors fp32 vs JAX and fp16 vs fp32, sim-to-sim summary)
 
@@ -38,7 +38,7 @@ import numpy as np
 from gaphl import camera, env, unet
 from gaphl import stage_io as sio
 from gaphl.checkpoint import load_policy
-from gaphl.deploy import bundle, export, runtime, sim2sim
+from gaphl.deploy import export, runtime, sim2sim
 
 
 @dataclasses.dataclass(frozen=True)
@@ -115,7 +115,6 @@ def main(args: Args) -> None:
     metrics["policy_fp32_vs_checkpoint_max_abs_err"] = float(np.max(np.abs(
         y - np.asarray(ref(*[policy_inputs[k][:1] for k in export.POLICY_INPUT_NAMES])))))
     timing = {"export_s": time.time() - t0}
-    write_tensors_json(bundle_dir, cfg)
     print(f"exported to {bundle_dir}: " + json.dumps(metrics), flush=True)
 
     # ---- sim-to-sim ---------------------------------------------------------------------------------
@@ -150,47 +149,7 @@ def main(args: Args) -> None:
     sio.write_run_info(out, "timing", timing)
     for path in sorted(bundle_dir.rglob("*")):  # world-readable: the bundle is copied to the robot by others
         os.chmod(path, 0o755 if path.is_dir() or path.suffix == ".sh" else 0o644)
-    print(f"deploy bundle: {bundle_dir} (tensors.json: inputs, outputs and the action layout)", flush=True)
-
-
-def write_tensors_json(bundle_dir: Path, cfg: bundle.DeployConfig) -> None:
-    """``tensors.json``: name, shape, dtype and meaning of every ONNX input and output, then the checksums again
-    (``checksums.sha256`` lists it too). The action layout: 31 joint-target offsets + 1 gait-frequency entry."""
-    n = len(cfg.joint_names)
-    segments = ", ".join(f"{name} [{size}]" for name, size in zip(cfg.o_pro_segment_names, cfg.o_pro_segment_sizes,
-                                                                   strict=True))
-    hm = f"{cfg.heightmap_shape[0]} x {cfg.heightmap_shape[1]}"
-    tensors = {
-        cfg.policy_onnx: {
-            "inputs": {
-                "o_his": {"shape": [1, cfg.history_length * cfg.o_pro_dim], "dtype": "float32",
-                          "meaning": f"the last {cfg.history_length} o_pro frames, oldest first, raw (normalized "
-                                     "inside the graph)"},
-                "height": {"shape": [1, int(np.prod(cfg.heightmap_shape))], "dtype": "float32",
-                           "meaning": f"height map terrain_z - base_z (m), {hm} cells of {cfg.heightmap_cell_size_m} m "
-                                      "row-major (ix forward, iy to the left): the U-Net's height_m, flattened"},
-                "o_pro": {"shape": [1, cfg.o_pro_dim], "dtype": "float32",
-                          "meaning": f"proprioception, segments in order: {segments}; each segment times "
-                                     "o_pro_segment_scales (deploy.json)"}},
-            "outputs": {"action": {"shape": [1, n + 1], "dtype": "float32", "layout": {
-                f"[0:{n}]": f"joint-target offsets in joint_names order: q_target_rad = default_pose_rad + "
-                            f"action_scale_rad * action[0:{n}] (PD with kp/kd of deploy.json)",
-                f"[{n}]": "gait frequency: f_hz = gait_nominal_frequency_hz + gait_frequency_scale_hz * "
-                          "action[31], clipped to [gait_frequency_min_hz, gait_frequency_max_hz], moving average "
-                          "over gait_filter_window ticks (ignored when gait_action_enabled is false)"}}}},
-        cfg.unet_onnx: {
-            "inputs": {"raw_height_m": {"shape": [1, *cfg.heightmap_shape], "dtype": "float32",
-                                        "meaning": "raw height map from the depth image, terrain_z - base_z (m); "
-                                                   "holes: any value (0)"},
-                       "mask": {"shape": [1, *cfg.heightmap_shape], "dtype": "float32",
-                                "meaning": "1 where raw_height_m is valid, 0 in holes"}},
-            "outputs": {"height_m": {"shape": [1, *cfg.heightmap_shape], "dtype": "float32",
-                                     "meaning": "reconstructed height map (m); flatten row-major into height"}}},
-    }
-    tensors[cfg.policy_fp16_onnx] = {**tensors[cfg.policy_onnx], "precision": "fp16 inside, fp32 I/O"}
-    tensors[cfg.unet_fp16_onnx] = {**tensors[cfg.unet_onnx], "precision": "fp16 inside, fp32 I/O"}
-    sio.write_json(bundle_dir / "tensors.json", tensors)
-    bundle.write_checksums_file(bundle_dir, (*cfg.onnx_files, "build_trt.sh", bundle.DEPLOY_JSON, "tensors.json"))
+    print(f"deploy bundle: {bundle_dir} (deploy.json: config, tensors with the action layout, checksums)", flush=True)
 
 
 if __name__ == "__main__":

@@ -83,3 +83,17 @@ def test_inconsistent_values_are_refused(cfg):
 def test_checksums_file_is_sha256sum_format(bundle_dir):
     out = B.write_checksums_file(bundle_dir, ("policy.onnx",))
     assert out.read_text() == f"{hashlib.sha256(b'file 0').hexdigest()}  policy.onnx\n"
+
+
+def test_deploy_json_describes_every_tensor_and_the_action_layout(bundle_dir, cfg):
+    tensors = json.loads((bundle_dir / "deploy.json").read_text())["tensors"]
+    assert set(tensors) == set(cfg.onnx_files)
+    policy = tensors[cfg.policy_onnx]
+    assert policy["inputs"]["o_his"]["shape"] == [1, 5 * 106]  # history_length 5 x o_pro 106
+    assert policy["inputs"]["height"]["shape"] == [1, 25 * 17]
+    assert policy["outputs"]["action"]["shape"] == [1, 32]
+    assert set(policy["outputs"]["action"]["layout"]) == {"[0:31]", "[31]"}
+    assert "gait frequency" in policy["outputs"]["action"]["layout"]["[31]"]
+    assert tensors[cfg.unet_onnx]["inputs"]["mask"]["shape"] == [1, 25, 17]
+    assert all(t["dtype"] == "float32" for net in tensors.values() for io in ("inputs", "outputs")
+               for t in net[io].values())

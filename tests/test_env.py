@@ -168,7 +168,6 @@ def test_randomization_ranges():
     assert float(jnp.abs(qvel2).max()) == 0.0 and float(jnp.abs(force2).max()) == 0.0  # force over after 0.2 s
 
 
-
 def test_finalize_reward_clips_at_zero_then_adds_the_termination_penalty():
     cfg = E.default_config()  # ctrl_dt 0.02 s, only_positive_rewards, termination_penalty -200
     r = E.finalize_reward(jnp.array([-0.3, 0.25, jnp.nan, -0.1]), jnp.array([False, False, False, True]), cfg)

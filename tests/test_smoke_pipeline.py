@@ -144,7 +144,7 @@ def test_stage05_bundle_carries_the_dataset_camera_and_describes_its_tensors(smo
     _, meta, _ = dataset.load_dataset_dir(_out(smoke, "02_collect_depth") / "dataset")
     camera = meta["config"]["camera"]  # stage 02 -> dataset metadata -> U-Net folder -> deploy.json
     assert (cfg.camera_width_px, cfg.camera_height_px) == (camera["width_px"], camera["height_px"]) == (64, 32)
-    tensors = json.loads((out / "deploy" / "tensors.json").read_text())
+    tensors = json.loads((out / "deploy" / "deploy.json").read_text())["tensors"]
     action = tensors[cfg.policy_onnx]["outputs"]["action"]
     assert action["shape"] == [1, 32] and set(action["layout"]) == {"[0:31]", "[31]"}
     assert tensors[cfg.policy_onnx]["inputs"]["o_his"]["shape"] == [1, cfg.history_length * 106]

@@ -93,6 +93,7 @@ def test_stage01_stops_on_divergence_and_keeps_the_good_checkpoint(tmp_path):
     assert list((tmp_path / "a" / "run_info" / "sts" / "tb").iterdir())  # TensorBoard events outside curves/
     good = checkpoint.list_checkpoints(ckpt / "sts")
     assert [p.name for p in good] == ["iter_00000001"]
+
     def saved():  # the checkpoints (the run log metrics.jsonl beside them gets the diverged row, for diagnosis)
         return sorted((p.relative_to(ckpt), p.stat().st_size) for p in ckpt.rglob("*")
                       if p.is_file() and p.name != "metrics.jsonl")

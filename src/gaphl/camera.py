@@ -361,7 +361,6 @@ def footprint_at_height_m(intr: CameraIntrinsics, camera_height_m: float) -> tup
     return (intr.width_px * camera_height_m / intr.fx_px, intr.height_px * camera_height_m / intr.fy_px)
 
 
-
 # ----------------------------------------------------------------------------------------------------------
 # The rig: everything needed to take a frame in simulation (collection, evaluation with the U-Net)
 # ----------------------------------------------------------------------------------------------------------

@@ -39,6 +39,7 @@ def make_rollout(env: env_lib.GaphlEnv, policy_fn, mode: str, unet_apply, unet_p
     def perceive(state, key):
         if mode != "unet":
             return state.obs
+
         def one(data, box_pos, box_half, k):
             return camera.capture(rig, env.mjx_model, data, T.Terrain(box_pos, box_half), k)
         keys = jax.random.split(key, state.obs["o_pro"].shape[0])

@@ -164,6 +164,46 @@ class DeployConfig:
         return cls(**kw)
 
 
+def describe_tensors(cfg: DeployConfig) -> dict:
+    """Name, shape, dtype and meaning of every ONNX input and output of the bundle (``deploy.json``'s
+    ``tensors``, derived from the config: never read back). The action layout: 31 joint-target offsets + 1
+    gait-frequency entry."""
+    n = len(cfg.joint_names)
+    segments = ", ".join(f"{name} [{size}]" for name, size in zip(cfg.o_pro_segment_names, cfg.o_pro_segment_sizes,
+                                                                   strict=True))
+    hm = f"{cfg.heightmap_shape[0]} x {cfg.heightmap_shape[1]}"
+    tensors = {
+        cfg.policy_onnx: {
+            "inputs": {
+                "o_his": {"shape": [1, cfg.history_length * cfg.o_pro_dim], "dtype": "float32",
+                          "meaning": f"the last {cfg.history_length} o_pro frames, oldest first, raw (normalized "
+                                     "inside the graph)"},
+                "height": {"shape": [1, math.prod(cfg.heightmap_shape)], "dtype": "float32",
+                           "meaning": f"height map terrain_z - base_z (m), {hm} cells of {cfg.heightmap_cell_size_m} m "
+                                      "row-major (ix forward, iy to the left): the U-Net's height_m, flattened"},
+                "o_pro": {"shape": [1, cfg.o_pro_dim], "dtype": "float32",
+                          "meaning": f"proprioception, segments in order: {segments}; each segment times "
+                                     "o_pro_segment_scales (deploy.json)"}},
+            "outputs": {"action": {"shape": [1, n + 1], "dtype": "float32", "layout": {
+                f"[0:{n}]": f"joint-target offsets in joint_names order: q_target_rad = default_pose_rad + "
+                            f"action_scale_rad * action[0:{n}] (PD with kp/kd of deploy.json)",
+                f"[{n}]": "gait frequency: f_hz = gait_nominal_frequency_hz + gait_frequency_scale_hz * "
+                          "action[31], clipped to [gait_frequency_min_hz, gait_frequency_max_hz], moving average "
+                          "over gait_filter_window ticks (ignored when gait_action_enabled is false)"}}}},
+        cfg.unet_onnx: {
+            "inputs": {"raw_height_m": {"shape": [1, *cfg.heightmap_shape], "dtype": "float32",
+                                        "meaning": "raw height map from the depth image, terrain_z - base_z (m); "
+                                                   "holes: any value (0)"},
+                       "mask": {"shape": [1, *cfg.heightmap_shape], "dtype": "float32",
+                                "meaning": "1 where raw_height_m is valid, 0 in holes"}},
+            "outputs": {"height_m": {"shape": [1, *cfg.heightmap_shape], "dtype": "float32",
+                                     "meaning": "reconstructed height map (m); flatten row-major into height"}}},
+    }
+    tensors[cfg.policy_fp16_onnx] = {**tensors[cfg.policy_onnx], "precision": "fp16 inside, fp32 I/O"}
+    tensors[cfg.unet_fp16_onnx] = {**tensors[cfg.unet_onnx], "precision": "fp16 inside, fp32 I/O"}
+    return tensors
+
+
 def write_deploy_json(bundle_dir: str | os.PathLike, cfg: DeployConfig, extra_files: tuple[str, ...] = ()) -> Path:
     """Write ``deploy.json`` with sha256 of every ONNX file and ``extra_files`` (relative to ``bundle_dir``).
 
@@ -176,7 +216,7 @@ def write_deploy_json(bundle_dir: str | os.PathLike, cfg: DeployConfig, extra_fi
         if not p.is_file():
             raise BundleError(f"write_deploy_json: {p} does not exist; export it before writing deploy.json")
         files[rel] = sha256_file(p)
-    doc = cfg.to_json_dict() | {"files": files}
+    doc = cfg.to_json_dict() | {"tensors": describe_tensors(cfg), "files": files}
     out = root / DEPLOY_JSON
     write_text_atomic(out, json.dumps(doc, indent=2) + "\n")
     return out
@@ -195,6 +235,7 @@ def load_bundle(bundle_dir: str | os.PathLike, verify_checksums: bool = True) ->
     if not isinstance(doc, dict) or not isinstance(doc.get("files"), dict):
         raise BundleError(f"{path}: expected an object with a 'files' map of sha256 checksums; re-run stage 05")
     files = doc.pop("files")
+    doc.pop("tensors", None)  # derived from the config (describe_tensors); bundles before it have none
     cfg = DeployConfig.from_json_dict(doc, source=str(path))
     for rel in cfg.onnx_files:
         if rel not in files:

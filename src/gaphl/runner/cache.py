@@ -42,10 +42,14 @@ def library_versions() -> dict[str, str]:
                 versions[package] = "absent"
         _CACHE["_versions"] = versions
     return dict(_CACHE["_versions"])
+
+
 def key_of(parts: Mapping[str, Any]) -> str:
     """The cache key: first 16 hex digits of sha256 over the canonical JSON of the key parts."""
     blob = json.dumps(to_jsonable(parts), sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
 def diff_parts(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
     """Dotted names of the key parts that differ (``params.num_envs``, ``script``, ``upstream.policies``)."""
     changed = []
@@ -56,8 +60,12 @@ def diff_parts(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
         elif a != b:
             changed.append(part)
     return changed
+
+
 def stage_dir(artifacts: pathlib.Path, profile: str, stage: str) -> pathlib.Path:
     return artifacts / profile / stage
+
+
 def read_manifest(artifact: pathlib.Path) -> dict[str, Any]:
     """Load ``<artifact>/manifest.json``; ``PipelineError`` naming the file if missing or corrupt."""
     path = artifact / MANIFEST_NAME
@@ -70,6 +78,8 @@ def read_manifest(artifact: pathlib.Path) -> dict[str, Any]:
     if not isinstance(manifest, dict) or not {"key", "key_parts", "outputs"} <= set(manifest):
         raise PipelineError(f"{path}: missing key/key_parts/outputs; the artifact will be rebuilt")
     return manifest
+
+
 def verify_artifact(artifact: pathlib.Path, manifest: Mapping[str, Any], full: bool) -> str | None:
     """None if every declared output matches the manifest, else a message saying what differs.
 
@@ -93,6 +103,8 @@ def verify_artifact(artifact: pathlib.Path, manifest: Mapping[str, Any], full: b
             if (full or stat.st_mtime_ns != want["mtime_ns"]) and sha256_file(f) != want["sha256"]:
                 return f"output {out!r}: {f} does not match its sha256 in the manifest (hash mismatch)"
     return None
+
+
 @dataclasses.dataclass(frozen=True)
 class StageState:
     """What the runner knows about a stage for one profile before running it.
@@ -109,12 +121,16 @@ class StageState:
     key: str | None
     parts: Mapping[str, Any] | None
     artifact: pathlib.Path | None
+
+
 def _latest(artifacts: pathlib.Path, profile: str, stage: str) -> pathlib.Path | None:
     link = stage_dir(artifacts, profile, stage) / LATEST_NAME
     if not link.is_symlink() and not link.exists():
         return None
     target = link.resolve()
     return target if target.is_dir() else None
+
+
 def key_parts(pipeline: Pipeline, stage: Stage, profile: str,
               upstream_hashes: Mapping[str, str]) -> dict[str, Any]:
     """The key parts of a stage (see the module docstring); deps that are stage outputs are excluded.
@@ -144,6 +160,8 @@ def key_parts(pipeline: Pipeline, stage: Stage, profile: str,
         "upstream": dict(upstream_hashes),
         "versions": library_versions(),
     }
+
+
 def inspect_stages(pipeline: Pipeline, profile: str, artifacts: pathlib.Path,
                    full_verify: bool) -> dict[str, StageState]:
     """Status of every stage in topological order, without running anything."""
@@ -151,6 +169,8 @@ def inspect_stages(pipeline: Pipeline, profile: str, artifacts: pathlib.Path,
     for stage in pipeline.stages:
         states[stage.name] = _inspect_one(pipeline, stage, profile, artifacts, states, full_verify)
     return states
+
+
 def _inspect_one(pipeline: Pipeline, stage: Stage, profile: str, artifacts: pathlib.Path,
                  states: Mapping[str, StageState], full_verify: bool) -> StageState:
     if stage.script is not None and not (pipeline.root / stage.script).is_file():
@@ -199,6 +219,8 @@ def _point_latest(stage_root: pathlib.Path, key: str) -> None:
         tmp_link.unlink()
     tmp_link.symlink_to(key)
     os.replace(tmp_link, stage_root / LATEST_NAME)
+
+
 def _remove(path: pathlib.Path) -> None:
     """Remove a dir by renaming it aside first, so a half-deleted tree never sits under a key name."""
     if not path.exists():

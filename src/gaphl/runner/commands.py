@@ -48,6 +48,8 @@ def pick_profile(profile: str, log=print) -> str:
         f"-> profile {chosen!r}"
         + ("" if chosen == "paper" else " (paper-scale training needs a GPU; use --profile paper to force)"))
     return chosen
+
+
 def select_stages(pipeline: Pipeline, names: Sequence[str]) -> list[str]:
     """Resolve ``--stage`` values (full names or their ``NN`` number prefix) to stage names."""
     selected = []
@@ -58,6 +60,8 @@ def select_stages(pipeline: Pipeline, names: Sequence[str]) -> list[str]:
                                 f"{[s.name for s in pipeline.stages]}")
         selected.append(matches[0])
     return selected
+
+
 def _with_upstream(pipeline: Pipeline, names: Sequence[str]) -> set[str]:
     needed: set[str] = set()
     todo = list(names)
@@ -67,6 +71,8 @@ def _with_upstream(pipeline: Pipeline, names: Sequence[str]) -> set[str]:
             needed.add(name)
             todo += [up for up, _ in pipeline.stage(name).upstream]
     return needed
+
+
 def cmd_run(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, stages: Sequence[str] = (),
             force: bool = False, log=print, publish_results: bool = False) -> int:
     """Bring the selected stages (all by default) and their upstream up to date. Returns an exit code.
@@ -80,6 +86,8 @@ def cmd_run(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, stages: S
     with profile_lock(artifacts / profile):
         sweep_stale_temp_dirs(pipeline, profile, artifacts, log=log)
         return _run_selected(pipeline, profile, artifacts, selected, force, log, publish_results)
+
+
 def _run_selected(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, selected: Sequence[str],
                   force: bool, log, publish_results: bool = False) -> int:
     needed = _with_upstream(pipeline, selected)
@@ -133,6 +141,8 @@ def _run_selected(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, sel
     for line in summary_lines(pipeline, profile, artifacts, done, published, publish_results):
         log(line)
     return 0
+
+
 def _publish_all(pipeline: Pipeline, profile: str, done: Mapping[str, StageState], log) -> list[pathlib.Path]:
     written = []
     for name, state in done.items():
@@ -143,12 +153,16 @@ def _publish_all(pipeline: Pipeline, profile: str, done: Mapping[str, StageState
         log(f"[{name}] --publish: copied {len(files)} files to {target}")
         written += files
     return written
+
+
 def _shown(path: pathlib.Path) -> str:
     """A path relative to the working dir when it is under it (shorter lines), else absolute."""
     try:
         return str(path.relative_to(pathlib.Path.cwd()))
     except ValueError:
         return str(path)
+
+
 def summary_lines(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, done: Mapping[str, StageState],
                   published: Sequence[pathlib.Path], publish_requested: bool) -> list[str]:
     """The closing summary: every stage's outputs (through its stable ``latest`` link), then the figures
@@ -174,6 +188,8 @@ def summary_lines(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, don
         lines.append("nothing published (add --publish, or make reproduce PUBLISH=1, to copy tables and figures "
                      "into results/<profile>/)")
     return lines
+
+
 def cmd_status(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, log=print) -> int:
     """Print one line per stage: cached / stale (what changed) / missing / corrupt / not implemented.
 
@@ -200,6 +216,8 @@ def cmd_status(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, log=pr
         for problem in args_mismatches(pipeline, state.stage, profile):
             log(f"  {'':<{width}}  {'! args':<15}  {problem}")
     return 0
+
+
 def cmd_clean(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, remove_all: bool, log=print) -> int:
     """Remove temp dirs and every artifact that ``latest`` does not point to (``--all``: everything).
 
@@ -222,6 +240,8 @@ def cmd_clean(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, remove_
             log(f"removed {profile_dir}")
             return 0
         return _clean_superseded(pipeline, profile, artifacts, log)
+
+
 def _clean_superseded(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, log) -> int:
     removed = 0
     for stage in pipeline.stages:
@@ -237,10 +257,14 @@ def _clean_superseded(pipeline: Pipeline, profile: str, artifacts: pathlib.Path,
                 removed += 1
     log(f"clean ({profile}): removed {removed} artifact/temp dirs not pointed to by 'latest'")
     return 0
+
+
 def _sigterm_as_interrupt(signum, frame) -> None:
     """SIGTERM (``timeout``, a batch scheduler) and SIGHUP (the terminal closed) clean up like Ctrl-C: the
     stage's process group is stopped, the temp dir removed, exit 130."""
     raise KeyboardInterrupt(f"signal {signum}")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--profile", default="auto", help=f"one of auto, {', '.join(PROFILES)} (default auto: "

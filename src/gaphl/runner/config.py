@@ -32,6 +32,8 @@ LOCKED_EXIT_CODE = 3  # run / clean refused: another process holds the profile's
 STOP_GRACE_S = 10.0  # after SIGINT to a stage's process group, SIGKILL follows this much later
 _TEMP_DIR_RE = re.compile(r"^\.(?:tmp|trash)-.+-(\d+)$")  # .tmp-<key>-<pid>, .trash-<name>-<pid>
 _CACHE: dict[str, Any] = {}  # per-process: library versions, device info
+
+
 class PipelineError(Exception):
     """A problem with pipeline.yaml, an artifact or a stage run; the message names it and the fix."""
 
@@ -53,6 +55,8 @@ class Stage:
     script: str | None
     line: int
     desc: str = ""
+
+
 @dataclasses.dataclass(frozen=True)
 class Pipeline:
     """A validated pipeline.yaml: stages in topological order (upstream first)."""
@@ -68,6 +72,8 @@ class Pipeline:
             if stage.name == name:
                 return stage
         raise PipelineError(f"no stage named {name!r} in {self.path}; stages: {[s.name for s in self.stages]}")
+
+
 def _key_lines(node: yaml.Node, prefix: tuple[str, ...] = ()) -> dict[tuple[str, ...], int]:
     """1-based line of every mapping key in a composed YAML tree, keyed by its path of keys."""
     lines: dict[tuple[str, ...], int] = {}
@@ -82,12 +88,16 @@ def _key_lines(node: yaml.Node, prefix: tuple[str, ...] = ()) -> dict[tuple[str,
             lines[path] = item.start_mark.line + 1
             lines.update(_key_lines(item, path))
     return lines
+
+
 def _script_of(cmd: str) -> str | None:
     """The first ``*.py`` token of a command (the stage script), or None."""
     for token in shlex.split(cmd):
         if token.endswith(".py"):
             return token
     return None
+
+
 def load_pipeline(path: str | os.PathLike) -> Pipeline:
     """Parse and validate pipeline.yaml; raise ``PipelineError`` naming the problem, key and line."""
     path = pathlib.Path(path).resolve()
@@ -237,9 +247,13 @@ def load_pipeline(path: str | os.PathLike) -> Pipeline:
                            "profiles", profile, str(key))
         profiles[profile] = dict(overrides or {})
     return Pipeline(path=path, root=path.parent, params=params, stages=tuple(ordered), profiles=profiles)
+
+
 def stage_inputs(params: Mapping[str, Any]) -> dict[str, Any]:
     """The params a stage receives (its key part): all but ``PUBLISH_PARAM``, which the runner keeps."""
     return {k: v for k, v in params.items() if k != PUBLISH_PARAM}
+
+
 def _same_kind(default: Any, value: Any) -> bool:
     """Whether a profile override is type-compatible with the default (ints may override floats; null
     matches anything)."""
@@ -250,6 +264,8 @@ def _same_kind(default: Any, value: Any) -> bool:
     if isinstance(default, float):
         return isinstance(value, int | float)
     return isinstance(value, type(default))
+
+
 def resolve_params(pipeline: Pipeline, stage: Stage, profile: str) -> dict[str, Any]:
     """The stage's ``{leaf: value}`` after applying the profile's overrides, in declaration order."""
     if profile not in pipeline.profiles:

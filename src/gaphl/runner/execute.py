@@ -48,6 +48,8 @@ def script_args_fields(script: pathlib.Path) -> list[str] | None:
         if isinstance(node, ast.ClassDef) and node.name == "Args":
             return [n.target.id for n in node.body if isinstance(n, ast.AnnAssign) and isinstance(n.target, ast.Name)]
     return None
+
+
 def args_mismatches(pipeline: Pipeline, stage: Stage, profile: str) -> list[str]:
     """Flags the runner would pass that the stage script's ``Args`` does not declare (empty if none, or if
     the script has no ``Args`` class to check against). Names the flag and where to fix it."""
@@ -61,6 +63,8 @@ def args_mismatches(pipeline: Pipeline, stage: Stage, profile: str) -> list[str]
     return [f"{flag_name(name)}: {stage.script} has no Args field {name.split('.')[0]!r} (it comes from "
             f"{'its upstream deps' if name.endswith('_dir') and name != 'out_dir' else 'pipeline.yaml params'}"
             f"; rename one side)" for name in wanted if name.split(".")[0] not in fields]
+
+
 def _git_sha(root: pathlib.Path) -> str | None:
     try:
         sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
@@ -70,10 +74,14 @@ def _git_sha(root: pathlib.Path) -> str | None:
     except (OSError, subprocess.SubprocessError):
         return None
     return (sha + ("-dirty" if dirty else "")) if sha else None
+
+
 _DEVICE_PROBE = (
     "import json, jax; d = jax.devices()[0]; print(json.dumps({'backend': jax.default_backend(), "
     "'platform': d.platform, 'device_kind': d.device_kind, 'device_count': jax.device_count()}))"
 )
+
+
 def device_info() -> dict[str, Any]:
     """JAX's default backend, first device's platform and kind, device count (cached per process).
 
@@ -93,6 +101,8 @@ def device_info() -> dict[str, Any]:
                     "device_count": 0}
         _CACHE["_device"] = info
     return _CACHE["_device"]
+
+
 def build_argv(stage: Stage, params: Mapping[str, Any], out_dir: pathlib.Path,
                upstream_dirs: Mapping[str, pathlib.Path]) -> list[str]:
     """``<cmd> --out-dir <dir> <params> --<out>-dir <path>...`` with ``python`` -> ``sys.executable``."""
@@ -103,11 +113,15 @@ def build_argv(stage: Stage, params: Mapping[str, Any], out_dir: pathlib.Path,
     for out, path in upstream_dirs.items():
         argv += [flag_name(out) + "-dir", str(path)]
     return argv
+
+
 def _signal_group(pgid: int, sig: int) -> None:
     try:
         os.killpg(pgid, sig)
     except (ProcessLookupError, PermissionError):
         pass
+
+
 def _stop_stage(proc: subprocess.Popen) -> None:
     """Stop a stage's process group: SIGINT (the stage sees Ctrl-C), SIGKILL after ``STOP_GRACE_S`` or at
     a second Ctrl-C; then SIGKILL to whatever of the group is left (processes the stage spawned)."""
@@ -119,7 +133,11 @@ def _stop_stage(proc: subprocess.Popen) -> None:
             _signal_group(proc.pid, signal.SIGKILL)
             proc.wait()
     _signal_group(proc.pid, signal.SIGKILL)
+
+
 _PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
 def _die_with_runner():
     """A ``preexec_fn`` that makes the kernel SIGKILL the stage when the runner dies (Linux
     ``PR_SET_PDEATHSIG``), so a runner killed with SIGKILL leaves no stage running; None elsewhere."""
@@ -139,6 +157,8 @@ def _die_with_runner():
             os._exit(1)
 
     return preexec
+
+
 def run_stage(pipeline: Pipeline, state: StageState, profile: str, artifacts: pathlib.Path,
               upstream_dirs: Mapping[str, pathlib.Path], log=print) -> pathlib.Path:
     """Run one stage into a temp dir, verify its outs, write manifest + params, rename into the cache.

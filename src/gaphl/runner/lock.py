@@ -27,6 +27,8 @@ class ProfileLocked(PipelineError):
         self.holder = dict(holder)
         super().__init__(f"{lock_path.parent} is locked by {describe_holder(holder)}; wait for it to finish "
                          f"or stop it (kill {holder.get('pid', '<pid>')})")
+
+
 def describe_holder(holder: Mapping[str, Any]) -> str:
     """``pid 123 (`python -m gaphl.pipeline run --profile smoke`, since 2025-01-01T10:00:00+00:00)``, one line."""
     if not holder.get("pid"):
@@ -34,12 +36,16 @@ def describe_holder(holder: Mapping[str, Any]) -> str:
     cmd = str(holder.get("cmd", "?")).replace("\n", "\\n")
     cmd = cmd if len(cmd) <= 200 else cmd[:197] + "..."
     return f"pid {holder['pid']} (`{cmd}`, since {holder.get('started_utc', '?')})"
+
+
 def _read_holder(fd: int) -> dict[str, Any]:
     try:
         holder = json.loads(os.pread(fd, 1 << 16, 0).decode() or "{}")
     except (OSError, UnicodeDecodeError, json.JSONDecodeError):
         return {}
     return holder if isinstance(holder, dict) else {}
+
+
 def acquire_profile_lock(profile_dir: pathlib.Path, wait_s: float = LOCK_WAIT_S) -> int:
     """Take the advisory lock ``<profile_dir>/.lock`` (``fcntl.flock``, exclusive) and write this process's
     pid, command line and start time into it; returns the fd (pass it to ``release_profile_lock``).
@@ -70,6 +76,8 @@ def acquire_profile_lock(profile_dir: pathlib.Path, wait_s: float = LOCK_WAIT_S)
     os.ftruncate(fd, 0)
     os.pwrite(fd, (json.dumps(holder) + "\n").encode(), 0)
     return fd
+
+
 def release_profile_lock(fd: int) -> None:
     """Clear the holder's details, then drop the lock."""
     try:
@@ -77,6 +85,8 @@ def release_profile_lock(fd: int) -> None:
     finally:
         fcntl.flock(fd, fcntl.LOCK_UN)
         os.close(fd)
+
+
 @contextlib.contextmanager
 def profile_lock(profile_dir: pathlib.Path, wait_s: float = LOCK_WAIT_S) -> Iterator[None]:
     """``with profile_lock(artifacts / profile):`` holds the profile's run lock (see ``acquire_profile_lock``)."""
@@ -85,6 +95,8 @@ def profile_lock(profile_dir: pathlib.Path, wait_s: float = LOCK_WAIT_S) -> Iter
         yield
     finally:
         release_profile_lock(fd)
+
+
 def _pid_alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
@@ -93,6 +105,8 @@ def _pid_alive(pid: int) -> bool:
     except PermissionError:  # alive, another user's
         return True
     return True
+
+
 def stale_temp_dirs(pipeline: Pipeline, profile: str, artifacts: pathlib.Path) -> list[tuple[str, pathlib.Path, int]]:
     """``(stage, dir, pid)`` of every ``.tmp-<key>-<pid>`` (and ``.trash-...-<pid>``) dir of the profile whose
     runner ``pid`` is no longer alive: left by a runner that was killed (SIGKILL, power loss)."""
@@ -109,6 +123,8 @@ def stale_temp_dirs(pipeline: Pipeline, profile: str, artifacts: pathlib.Path) -
             if pid > 0 and pid != os.getpid() and not _pid_alive(pid):
                 stale.append((stage.name, child, pid))
     return stale
+
+
 def sweep_stale_temp_dirs(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, log=print) -> int:
     """Remove the ``stale_temp_dirs`` (one log line each); call with the profile lock held. Returns how many."""
     stale = stale_temp_dirs(pipeline, profile, artifacts)
