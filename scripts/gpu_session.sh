@@ -86,7 +86,8 @@ case "${1:-}" in
   walk)
     recipe=${2:?recipe}; minutes=${3:?minutes}
     W=${W:-artifacts/walk}
-    export GAPHL_JAX_CACHE_DIR=${GAPHL_JAX_CACHE_DIR:-$PWD/$W/jax_cache}
+    case $W in /*) wabs=$W ;; *) wabs=$PWD/$W ;; esac
+    export GAPHL_JAX_CACHE_DIR=${GAPHL_JAX_CACHE_DIR:-$wabs/jax_cache}
     mkdir -p "$W" "$GAPHL_JAX_CACHE_DIR"
     echo "== jax cache before: $(du -sh "$GAPHL_JAX_CACHE_DIR" | cut -f1) in $GAPHL_JAX_CACHE_DIR" | tee -a "$W/commands.txt"
     init=()

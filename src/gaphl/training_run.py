@@ -36,7 +36,7 @@ RUN_SPECIFIC_KEYS = ("wall_s", "env_steps_per_s", "compile_and_first_iteration_s
 SETUP_ESTIMATES = {  # measured time from the stage's start to the first iteration's end with GaphlEnv: env build,
     # its first reset, the training-step compile (hardly dependent on num_envs) and one iteration, cold cache
     "gpu": "~3 min (179 s measured on an H200 at 4096 envs, results/train/gpu_sts.md)",
-    "cpu": "~3 min on a 2-core CPU (166 s measured for the smoke profile's 8 envs, issue #19)",
+    "cpu": "~3 min on a 2-core CPU (166 s measured for the smoke profile's 8 envs)",
 }
 
 # ---- one source per setting: every PPOConfig / NetworkConfig field is a flag of the same name or listed here
