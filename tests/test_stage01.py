@@ -64,9 +64,10 @@ def test_stage01_fake_env_stop_resume_and_outputs(tmp_path):
 @pytest.mark.slow
 def test_stage01_smoke_profile_through_runner(tmp_path):
     r = subprocess.run([sys.executable, "-m", "gaphl.pipeline", "run", "--profile", "smoke", "--stage",
-                        "01_train_teacher_student"], cwd=ROOT, capture_output=True, text=True, timeout=1800)
+                        "01_train_teacher_student", "--artifacts-dir", str(tmp_path / "artifacts")],
+                       cwd=ROOT, capture_output=True, text=True, timeout=1800)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
-    latest = ROOT / "artifacts" / "smoke" / "01_train_teacher_student" / "latest"
+    latest = tmp_path / "artifacts" / "smoke" / "01_train_teacher_student" / "latest"  # not the repo's artifacts/
     for method in json.loads((latest / "metrics.json").read_text())["methods"]:
         assert checkpoint.load_policy(latest / "policies" / method).student
 
