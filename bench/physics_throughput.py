@@ -33,6 +33,7 @@ from mujoco import mjx
 from gaphl import scene
 from gaphl import terrain as T
 from gaphl.env import EnvConfig
+from gaphl.fileio import write_text_atomic
 from gaphl.robot import constants as C
 from gaphl.robot import pd_torque
 
@@ -221,10 +222,7 @@ def main(args: Args) -> str:
                 print(lines[-1], flush=True)
     text = "\n".join(lines) + "\n"
     if args.out:
-        tmp = args.out + ".tmp"
-        with open(tmp, "w") as f:
-            f.write(text)
-        os.replace(tmp, args.out)
+        write_text_atomic(args.out, text)
     return text
 
 

@@ -13,7 +13,6 @@ ratio of every case's env steps/s to the first case's (``--out`` writes it too).
 from __future__ import annotations
 
 import dataclasses
-import os
 import time
 
 import jax
@@ -22,6 +21,7 @@ import tyro
 
 from gaphl import compile_cache, mirror, networks, ppo, recipes
 from gaphl import env as env_lib
+from gaphl.fileio import write_text_atomic
 
 CUTS = {"leg_contact_condim": 1, "hard_joint_limits": "legs_waist", "ls_iterations": 5}
 """EnvConfig settings of the ``+cuts`` cases (results/bench/physics.md, row-cut table)."""
@@ -105,10 +105,7 @@ def main(args: Args) -> str:
         print(lines[-1], flush=True)
     text = "\n".join(lines) + "\n"
     if args.out:
-        tmp = args.out + ".tmp"
-        with open(tmp, "w") as f:
-            f.write(text)
-        os.replace(tmp, args.out)
+        write_text_atomic(args.out, text)
     return text
 
 
