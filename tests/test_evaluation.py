@@ -137,6 +137,7 @@ def test_gait_trace_title_says_what_the_trace_covers():
     series = {"time_s": [0.0, 0.5], "base_x_m": [0.0, 0.25], "command_yaw_rad_s": [0.0, 0.0], "method": "sts"}
     assert ev.gait_trace_title(series) == (
         "gait trace (sts): 1 s, 0.2 m along the flat -> stairs up -> turn -> stairs down course, no turn commanded yet")
+    assert " 0.0 m " in ev.gait_trace_title({**series, "base_x_m": [0.0, -0.004]})  # not "-0.0 m"
     series["command_yaw_rad_s"] = [0.0, 0.5]
     assert ev.gait_trace_title(series).endswith("course")
 

@@ -64,8 +64,7 @@ def test_smoke_run_writes_nothing_under_version_control(smoke_run):
 
 def test_smoke_run_prints_no_warp_warning_and_ends_with_the_summary(smoke_run):
     _, proc, _, _ = smoke_run
-    # stages 02-05 import gaphl.quiet_mjx first (stage 01 does not yet: its output is not checked here)
-    out = proc.stdout[proc.stdout.index("[02_collect_depth]"):] + proc.stderr
+    out = proc.stdout + proc.stderr  # every stage imports gaphl.quiet_mjx first
     assert "Failed to import warp" not in out and "Failed to import mujoco_warp" not in out
     assert "No artists with labels" not in out
     tail = proc.stdout[proc.stdout.index("\nresults:\n"):]

@@ -321,7 +321,7 @@ def gait_trace_title(series: dict) -> str:
     x = np.asarray(series.get("base_x_m", [0.0]))
     turns = bool(np.any(np.abs(np.asarray(series["command_yaw_rad_s"])) > 0))
     return (f"gait trace ({series.get('method')}): {t[-1] + (t[1] - t[0] if t.size > 1 else 0):.0f} s, "
-            f"{x[-1] - x[0]:.1f} m along the flat -> stairs up -> turn -> stairs down course"
+            f"{round(float(x[-1] - x[0]), 1) + 0.0:.1f} m along the flat -> stairs up -> turn -> stairs down course"
             + ("" if turns else ", no turn commanded yet"))
 
 
