@@ -11,14 +11,13 @@ one compile (~1-2 min on 2 cores), then a few seconds.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gaphl import checkpoint, compile_cache, recipes
+from gaphl import checkpoint, compile_cache, eval_rollout
 from gaphl import env as env_lib
 from gaphl import terrain as T
 
@@ -35,8 +34,7 @@ def main() -> None:
     compile_cache.enable()
 
     policy = checkpoint.load_policy(a.policy_dir)
-    cfg = dataclasses.replace(recipes.eval_env_config(recipes.policy_env_config(policy.config)),
-                              curriculum_enabled=False)
+    cfg = eval_rollout.policy_env_config(policy.config)  # the env stage 04 judges this policy in
     env = env_lib.GaphlEnv(cfg)
     act = policy.teacher if a.actor == "teacher" else policy.student
     ter = T.eval_flat(length_m=max(20.0, 2 * a.vx * a.seconds))
@@ -55,10 +53,8 @@ def main() -> None:
             action = act(state.obs)
             nxt = env.step(state, action)
             info = nxt.info
-            rec = {"base_pos": info["base_pos"], "done": nxt.done, "gait_hz": info["gait_frequency_hz"],
-                   "action": action}
-            rec["foot_air_time_s"] = info["foot_air_time_s"]
-            return nxt, rec
+            return nxt, {"base_pos": info["base_pos"], "done": nxt.done, "gait_hz": info["gait_frequency_hz"],
+                         "action": action, "foot_air_time_s": info["foot_air_time_s"]}
 
         return jax.lax.scan(step, state, None, length=steps)[1]
 

@@ -6,8 +6,7 @@ Outputs (under ``--out-dir``; the same bytes for the same inputs and seed, howev
                                 (deployable) and, except for `baseline`, teacher
   ``curves/<method>/``          ``metrics.jsonl`` (one line per iteration) and ``report.html`` (a self-contained
                                 dashboard)
-  ``curves/*.png``              episode reward and terrain level (teacher / student envs) per method
-  ``config.json``, ``metrics.json``
+  ``curves/*.png``, ``config.json``, ``metrics.json``  reward and terrain level per method; Args; summary
   ``run_info/``                 what differs between runs, outside the cached outputs: ``<method>/timings.jsonl``
                                 (wall time, env steps/s, compile time), ``<method>/tb`` (TensorBoard),
                                 ``<method>/report.html`` (the live dashboard with steps/s and ETA), ``summary.json``
@@ -175,7 +174,7 @@ def make_gaphl_env(num_envs: int, gait_action_enabled: bool, gait_clock_enabled:
 # ----------------------------------------------------------------------------------------------
 def train_method(args: Args, method: str, ckpt_root: Path, factory, net_cfg, t_start: float) -> dict:
     """Train ``method`` and write its policy, curves and run_info; returns {"summary", "timing", "stopped_early"}."""
-    curves_dir, info_dir = args.out_dir / "curves" / method, args.out_dir / "run_info" / method
+    curves_dir, info_dir = args.out_dir / "curves" / method, sio.run_info_dir(args.out_dir) / method
     cfg = run.ppo_config(args, method)
     gait = method != "sts_nogait"
     devices = run.method_devices(args.devices_per_method)
@@ -275,7 +274,7 @@ def main(args: Args) -> int:
         for method in args.methods:
             results[method] = train_method(args, method, ckpt_root, factory, net_cfg, t_start)
             if args.worker:
-                write_json_atomic(out_dir / "run_info" / method / "summary.json", results[method])
+                write_json_atomic(sio.run_info_dir(out_dir) / method / "summary.json", results[method])
             if results[method]["stopped_early"]:
                 break
     complete = all(not r["stopped_early"] for r in results.values()) and set(results) == set(args.methods)
@@ -289,7 +288,7 @@ def main(args: Args) -> int:
         shutil.rmtree(ckpt_root, ignore_errors=True)  # not a declared output; only needed to resume
     write_json_atomic(out_dir / "metrics.json",
                       {"methods": {m: r["summary"] for m, r in results.items()}, "complete": complete})
-    write_json_atomic(out_dir / "run_info" / "summary.json",
+    write_json_atomic(sio.run_info_dir(out_dir) / "summary.json",
                       {"wall_s": time.time() - t_start, "concurrent_device_groups": len(groups),
                        "devices_per_method": args.devices_per_method,
                        "methods": {m: r["timing"] for m, r in results.items()}})

@@ -173,11 +173,11 @@ def main(args: Args) -> None:
     for method, actor, mode in runs:
         env_cfg = er.policy_env_config(policies[method].config)
         key = repr(env_cfg)
-        if key not in envs:
-            envs[key] = env_lib.GaphlEnv(env_cfg)
-        env = envs[key]
+        if key not in envs:  # one env (and camera rig) per distinct MDP among the policies
+            env = env_lib.GaphlEnv(env_cfg)
+            envs[key] = (env, camera.make_rig(env.mj_model, cam_cfg))
+        env, rig = envs[key]
         trace_envs.setdefault(method, env)
-        rig = camera.make_rig(env.mj_model, cam_cfg)
         label = method if actor == "student" else f"{method}_teacher"
         policy_fn = policies[method].student if actor == "student" else policies[method].teacher
         t0 = time.time()
@@ -222,9 +222,9 @@ def main(args: Args) -> None:
     provenance = {m: {k: policies[m].config.get(k) for k in ("method", "iteration", "env_steps", "recipe")}
                   for m in methods}
     settings = {k: v for k, v in to_jsonable(args).items() if not k.endswith("_dir")}  # no run-specific paths
-    write_json(out / "success.json", {"cells": cells, "provenance": provenance,
-                                      "device": str(jax.devices()[0].device_kind), "args": settings})
-    (out / "success.md").write_text(evaluation.success_table_markdown(cells, provenance, str(jax.devices()[0].device_kind)))
+    device = str(jax.devices()[0].device_kind)
+    write_json(out / "success.json", {"cells": cells, "provenance": provenance, "device": device, "args": settings})
+    (out / "success.md").write_text(evaluation.success_table_markdown(cells, provenance, device))
     evaluation.plot_success_bars(cells, out)
 
     # ---- gait-adaptation trace (first gait-enabled method, first mode)

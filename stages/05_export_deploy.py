@@ -35,7 +35,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from gaphl import camera, env, unet
+from gaphl import camera, recipes, unet
 from gaphl import stage_io as sio
 from gaphl.checkpoint import load_policy
 from gaphl.deploy import export, runtime, sim2sim
@@ -82,12 +82,11 @@ def main(args: Args) -> None:
     policy = sio.load_input(load_policy, policy_path, "01_train_teacher_student")
     apply_unet, unet_params, unet_cfg = sio.load_input(unet.load_unet, unet_path, "03_train_unet")
     history_length = int(policy.config["history_length"])
-    env_cfg = policy.config.get("env_config", {})  # the MDP stage 01 trained in (absent: older policy folders)
-    action_scale_rad = env_cfg.get("action_scale_rad", env.default_config().action_scale_rad)
+    env_cfg = recipes.policy_env_config(policy.config)  # the MDP stage 01 trained in (gains, action scale)
     cfg = export.default_deploy_config(
-        pd_gains=env_cfg.get("pd_gains", "stiff"),
+        pd_gains=env_cfg.pd_gains,
         history_length=history_length,
-        action_scale_rad=action_scale_rad,
+        action_scale_rad=env_cfg.action_scale_rad,
         source_policy=f"{policy_path.name} iteration {policy.config.get('iteration', '?')}",
         source_unet=f"{unet_path.name} features {list(unet_cfg.features)}",
         camera_config=camera.CameraConfig(**(unet.unet_camera(unet_path) or {})),

@@ -78,3 +78,14 @@ def test_deploy_runtime_does_not_import_training_code():
 def test_the_checker_sees_a_cycle():
     g = {"a": {"b"}, "b": {"a"}, "c": {"a"}}
     assert "a" in _reachable(g, "a") and "c" not in _reachable(g, "a")
+
+
+def test_stage_files_and_the_env_step_stay_short():
+    """Issue #16: every stage reads top to bottom in under 300 lines; GaphlEnv._step is under 40."""
+    for stage in sorted((ROOT / "stages").glob("[0-9][0-9]_*.py")):
+        n = len(stage.read_text().splitlines())
+        assert n < 300, f"{stage.name} has {n} lines; move reusable logic into src/gaphl"
+    tree = ast.parse((SRC / "gaphl" / "env.py").read_text())
+    step = next(f for c in tree.body if isinstance(c, ast.ClassDef) and c.name == "GaphlEnv"
+                for f in c.body if isinstance(f, ast.FunctionDef) and f.name == "_step")
+    assert step.end_lineno - step.lineno + 1 < 40

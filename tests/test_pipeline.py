@@ -773,15 +773,9 @@ def test_a_runner_killed_by_sigkill_takes_its_stage_along_and_status_sweeps_the_
 # publishing, run_info (unhashed), dotted keys, the closing summary
 # ---------------------------------------------------------------------------------------------------
 
-_REPORT_WITH_RUN_INFO = '''
-import argparse, json, pathlib, time
-parser = argparse.ArgumentParser()
-parser.add_argument("--out-dir", type=pathlib.Path, required=True)
-parser.add_argument("--mid-dir", type=pathlib.Path, required=True)
-parser.add_argument("--title", required=True)
-args = parser.parse_args()
-values = [float(v) for v in (args.mid_dir / "values.txt").read_text().split()]
-(args.out_dir / "report.json").write_text(json.dumps({"title": args.title, "sum": sum(values)}) + "\\n")
+# the fixture's c_report, also writing a run-specific run_info/ (never hashed) and a publish list
+_REPORT_WITH_RUN_INFO = (FIXTURE / "stages" / "c_report.py").read_text() + '''
+import time
 (args.out_dir / "run_info").mkdir()
 (args.out_dir / "run_info" / "timing.json").write_text(json.dumps({"t": time.time_ns()}))
 (args.out_dir / "publish.json").write_text(json.dumps({"report.json": "sub/report.json"}))

@@ -36,8 +36,8 @@ curriculum for negative scales), ``reward/termination``, ``terrain_level``, ``pe
 (computed once, by ``rewards.compute_rewards``) clipped at 0, plus the termination penalty.
 
 Curricula (``CURRICULA``): named info terms the env owns, initialised at the first reset and kept across
-auto-resets; the trainer sets them each iteration with :func:`set_curriculum`, the env reads them with
-:func:`curriculum`. The terrain curriculum (``terrain_level``) is the env's own, updated at auto-reset.
+auto-resets; the trainer (``gaphl.ppo``) writes them into ``info`` each iteration (:func:`set_curriculum` does
+the same for one state), the env reads them with :func:`curriculum`. The terrain curriculum (``terrain_level``) is the env's own, updated at auto-reset.
 """
 
 from __future__ import annotations

@@ -30,6 +30,7 @@ import numpy as np
 
 from gaphl import terminations
 from gaphl.fileio import save_figure_atomic
+from gaphl.stage_io import say_if_empty
 
 # Reason codes (first failure wins; ``SUCCESS`` = 0).
 SUCCESS = 0
@@ -371,11 +372,8 @@ def plot_terrain_levels(curves_dir, path) -> bool:
                         label=f"{f.parent.name}-{role}")
     ax.set_xlabel("iteration")
     ax.set_ylabel("mean terrain level")
-    if found:
+    if say_if_empty(ax, found, "no terrain level logged in curves/"):
         ax.legend(fontsize=8)
-    else:
-        ax.text(0.5, 0.5, "no data: no terrain level logged in curves/", ha="center", va="center",
-                transform=ax.transAxes, fontsize=9, color="0.4")
     fig.tight_layout()
     save_figure_atomic(fig, path, dpi=120)
     plt.close(fig)

@@ -639,11 +639,10 @@ def make_train_iteration(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
         all_students = student_mask(state.iteration, cfg, gate_start)  # (N,) over the global env index
         is_student = local_rows(all_students)
         penalty_scale = curriculum_penalty_scale(state.iteration, state.curriculum_progress, cfg)
-        info = dict(state.env_state.info)
-        if "penalty_scale" in info:
-            info["penalty_scale"] = jnp.full((n_local,), penalty_scale, jnp.float32)
-        if "curriculum_progress" in info:
-            info["curriculum_progress"] = jnp.full((n_local,), state.curriculum_progress, jnp.float32)
+        info = dict(state.env_state.info)  # the env's curricula (gaphl.env.CURRICULA), where the env has them
+        for name, value in (("penalty_scale", penalty_scale), ("curriculum_progress", state.curriculum_progress)):
+            if name in info:
+                info[name] = jnp.full((n_local,), value, jnp.float32)
         state = state.replace(env_state=state.env_state.replace(info=info))
         env_state, ep_ret, ep_len, data, bootstrap, step_metrics, episode = rollout(state, is_student, k_roll)
 

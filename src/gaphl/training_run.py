@@ -27,6 +27,7 @@ from typing import Any
 from gaphl import checkpoint, dashboard, parallel
 from gaphl.cli import params_to_argv
 from gaphl.fileio import save_figure_atomic, to_jsonable, write_text_atomic
+from gaphl.stage_io import RUN_INFO_DIR, say_if_empty
 
 EXIT_STOPPED_EARLY = 75
 """Exit code (EX_TEMPFAIL) of a run that stopped at --max-minutes: the runner does not cache it."""
@@ -164,7 +165,7 @@ def start_state(state: Any, method: str, kind: str, source: Path | None) -> Any:
         latest = checkpoint.latest_transfer_checkpoint(source)
         if latest is None:
             raise SystemExit(f"01_train_teacher_student: --init-from: no transfer checkpoint in {source}/transfer; "
-                             f"train that run first (bash scripts/gpu_session.sh walk-flat MINUTES)")
+                             f"train that run first (bash scripts/gpu_session.sh walk walk_flat MINUTES)")
         state = checkpoint.restore_transfer_state(latest, state)
         meta = source / "recipe.json"
         recipe = json.loads(meta.read_text())["recipe"] if meta.is_file() else "?"
@@ -380,18 +381,16 @@ def plot_curves(curves_dir: Path, runs: dict[str, list[dict]]) -> None:
         for method, rows in runs.items():
             for key in keys:
                 pts = [(r["iteration"], r[key]) for r in rows if r.get(key) is not None]
-                if pts:
+                if pts:  # a single logged point gets a marker (a line of one point is invisible)
                     x, y = zip(*pts, strict=True)
-                    ax.plot(x, y, label=f"{method} {key.split('/')[-1]}" if len(keys) > 1 else method)
+                    ax.plot(x, y, marker="o" if len(pts) == 1 else None,
+                            label=f"{method} {key.split('/')[-1]}" if len(keys) > 1 else method)
         ax.set_xlabel("iteration")
         ax.set_ylabel({"reward": "mean episode return", "terrain_level": "mean terrain level"}[name])
         ax.grid(alpha=0.3)
-        if ax.get_legend_handles_labels()[0]:
+        what = {"reward": "no episode ended in this run", "terrain_level": "no terrain level reported"}[name]
+        if say_if_empty(ax, bool(ax.get_legend_handles_labels()[0]), what):  # not empty axes + an empty legend
             ax.legend(fontsize=8)
-        else:  # say so instead of empty axes with an empty legend
-            ax.text(0.5, 0.5, {"reward": "no episode ended in this run",
-                               "terrain_level": "no terrain level reported"}[name],
-                    ha="center", va="center", transform=ax.transAxes, color="0.4")
         fig.tight_layout()
         save_figure_atomic(fig, Path(curves_dir) / f"{name}.png", dpi=120)
         plt.close(fig)
@@ -418,4 +417,4 @@ def run_concurrently(args: Any, ckpt_root: Path, groups: list[dict[str, str]], *
     if failed:
         raise SystemExit(f"01_train_teacher_student: method process(es) failed: {failed} (their output is above; "
                          f"rerun one alone with --methods METHOD to see it by itself)")
-    return {m: json.loads((args.out_dir / "run_info" / m / "summary.json").read_text()) for m in args.methods}
+    return {m: json.loads((args.out_dir / RUN_INFO_DIR / m / "summary.json").read_text()) for m in args.methods}
