@@ -214,8 +214,27 @@ def test_step_matches_the_golden_rollout(sim):
     want = dict(np.load(env_golden.GOLDEN_PATH))
     assert set(want) <= set(got)  # keys added since (MEASURE_METRICS) are checked by their own tests
     assert want["done"].sum() >= 2 and want["metrics/reward/termination"].min() < 0  # a fall and a timeout
-    for name, w in want.items():
-        np.testing.assert_allclose(got[name], w, rtol=0, atol=1e-6, err_msg=name)
+    env_golden.assert_matches(got, want)  # per-quantity tolerances measured from float32 rounding (env_golden)
+
+
+def test_golden_tolerances_catch_a_small_behaviour_change(sim):
+    """The golden tolerances are not vacuous: 1e-3 added to every action (0.25 mrad of joint target) fails them."""
+    from tests import env_golden
+
+    env, reset_from, step = sim
+    want = dict(np.load(env_golden.GOLDEN_PATH))
+    with pytest.raises(AssertionError):
+        env_golden.assert_matches(env_golden.rollout(env, reset_from, step, action_offset=1e-3), want)
+
+
+def test_every_golden_key_has_a_tolerance():
+    from tests import env_golden
+
+    for name in np.load(env_golden.GOLDEN_PATH):
+        if name != "obs/o_pri":
+            env_golden.tolerance(name)
+    with pytest.raises(KeyError, match="no tolerance for 'obs/new_thing'"):
+        env_golden.tolerance("obs/new_thing")
 
 
 def test_curricula_are_named_terms_that_start_at_one():
