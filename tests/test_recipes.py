@@ -41,8 +41,9 @@ def test_feet_swing_height_reward():
 
 def test_alive_and_paper_terms():
     assert float(R.REWARD_TERMS["alive"][0](make(), PARAMS)) == 1.0
-    assert len(R.PAPER_TERMS) == 27 and set(R.REWARD_TERMS) - set(R.PAPER_TERMS) == {"feet_swing_height", "alive"}
-    assert R.default_scales()["feet_swing_height"] == 0.0 and R.default_scales()["alive"] == 0.0
+    assert len(R.PAPER_TERMS) == 27
+    assert set(R.REWARD_TERMS) - set(R.PAPER_TERMS) == {"feet_swing_height", "alive", "low_speed"}
+    assert all(R.default_scales()[n] == 0.0 for n in R.EXTRA_TERMS)
 
 
 def test_foothold_terms_gated_by_edges():
@@ -115,3 +116,57 @@ def test_env_config_round_trips_through_json():
         assert back == cfg, name
     with pytest.raises(ValueError, match="unknown keys"):
         recipes.env_config_from_dict({"warp_speed": 9})
+
+
+def test_forward_progress_by_hand():
+    cmd = [0.5, 0.0, 0.0]
+    assert float(R.forward_progress(make(command=cmd, base_lin_vel_yaw=[0.0, 0.3, 0.0]), PARAMS)) == 0.0  # sideways
+    assert float(R.forward_progress(make(command=cmd, base_lin_vel_yaw=[0.25, 0.0, 0.0]), PARAMS)) == \
+        pytest.approx(0.5)
+    assert float(R.forward_progress(make(command=cmd, base_lin_vel_yaw=[0.9, 0.0, 0.0]), PARAMS)) == 1.0  # capped
+    assert float(R.forward_progress(make(command=cmd, base_lin_vel_yaw=[-0.3, 0.0, 0.0]), PARAMS)) == 0.0
+    # diagonal command (0.3, 0.4): |c| = 0.5; v = (0.3, 0) -> along = 0.3 * 0.6 = 0.18 -> 0.36
+    x = make(command=[0.3, 0.4, 0.0], base_lin_vel_yaw=[0.3, 0.0, 0.0])
+    assert float(R.forward_progress(x, PARAMS)) == pytest.approx(0.36, rel=1e-5)
+    assert float(R.forward_progress(make(command=[0.05, 0.0, 0.5]), PARAMS)) == 1.0  # stand command: no gate
+
+
+def test_marching_in_place_earns_no_gait_reward_when_gated():
+    """The walk_flat_v2 gate: a robot whose clock swing is perfect but which does not move earns nothing from
+    feet_swing_height / feet_air_time; walking at half the command earns half."""
+    p = _params(swing_height_m=0.1, swing_height_sigma_m=0.05, gait_rewards_need_progress=True)
+    march = dict(command=[0.5, 0.0, 0.0], gait_phase=0.75, foot_height_m=[0.1, 0.0])
+    assert float(R.feet_swing_height(make(**march), _params(swing_height_m=0.1))) == pytest.approx(1.0)  # ungated
+    assert float(R.feet_swing_height(make(**march), p)) == 0.0
+    assert float(R.feet_swing_height(make(**march, base_lin_vel_yaw=[0.25, 0.0, 0.0]), p)) == pytest.approx(0.5)
+    # single stance, air 0.3 s / contact 0.2 s -> min 0.2, times progress 0.5
+    air = dict(command=[0.5, 0.0, 0.0], foot_contact=[1.0, 0.0], foot_contact_time_s=[0.2, 0.0],
+               foot_air_time_s=[0.0, 0.3])
+    assert float(R.feet_air_time(make(**air), p)) == 0.0
+    assert float(R.feet_air_time(make(**air, base_lin_vel_yaw=[0.25, 0.0, 0.0]), p)) == pytest.approx(0.1)
+
+
+def test_low_speed_is_humanoid_gyms_form():
+    fn = R.REWARD_TERMS["low_speed"][0]
+    c = [0.6, 0.0, 0.0]
+    assert float(fn(make(command=c, base_lin_vel_yaw=[0.1, 0, 0]), PARAMS)) == -1.0  # < 0.3
+    assert float(fn(make(command=c, base_lin_vel_yaw=[0.5, 0, 0]), PARAMS)) == pytest.approx(1.2)  # in [0.3, 0.72]
+    assert float(fn(make(command=c, base_lin_vel_yaw=[0.9, 0, 0]), PARAMS)) == 0.0  # faster than 1.2 x
+    assert float(fn(make(command=c, base_lin_vel_yaw=[-0.4, 0, 0]), PARAMS)) == -2.0  # wrong sign
+    assert float(fn(make(command=[-0.6, 0, 0], base_lin_vel_yaw=[-0.5, 0, 0]), PARAMS)) == pytest.approx(1.2)
+    assert float(fn(make(command=[0.08, 0, 0], base_lin_vel_yaw=[0.0, 0, 0]), PARAMS)) == 0.0  # |c_x| <= 0.1
+
+
+@pytest.mark.parametrize("name", ["walk_flat_v2", "walk_flat_v2_noclock", "walk_terrain_v2"])
+def test_v2_recipes_pay_tracking_twice_the_gait_shaping(name):
+    env = recipes.get(name).env
+    s = env.reward_scales
+    gait = sum(max(s[n], 0.0) for n in recipes.GAIT_SHAPING_TERMS)
+    assert s["tracking_lin_vel"] >= 2.0 * gait > 0
+    assert env.gait_rewards_need_progress and s["low_speed"] > 0
+    assert set(recipes.GAIT_SHAPING_TERMS) == set(R.PROGRESS_GATED_TERMS)
+    if name.endswith("noclock"):
+        assert s["feet_swing_height"] == 0.0 and s["contact_swing_track"] == 0.0
+    # the v2 config survives the policy folder's JSON
+    back = recipes.env_config_from_dict(json.loads(json.dumps(recipes.env_config_to_dict(env))))
+    assert back == env

@@ -181,6 +181,9 @@ class EnvConfig:
     edge_height_m: float = 0.03
     foothold_needs_edge: bool = False
     """feet_hold / feet_stair_flat only for feet with a terrain edge within ``hold_search_m`` (rewards.py)."""
+    gait_rewards_need_progress: bool = False
+    """feet_air_time, feet_swing_height, natural_swing_arm scaled by the measured forward progress
+    (rewards.forward_progress): nothing for stepping in place."""
     swing_height_m: float = 0.08
     """Peak sole clearance of the clock's swing trajectory (rewards.feet_swing_height)."""
     # rewards
@@ -329,7 +332,7 @@ class GaphlEnv(Env):
             base_height_target_m=cfg.base_height_target_m, arm_swing_gain=cfg.arm_swing_gain,
             standing_speed_threshold=cfg.standing_speed_threshold,
             stance_fraction=cfg.gait.stance_fraction, swing_height_m=cfg.swing_height_m,
-            foothold_needs_edge=cfg.foothold_needs_edge,
+            foothold_needs_edge=cfg.foothold_needs_edge, gait_rewards_need_progress=cfg.gait_rewards_need_progress,
             waist_ids=rc.WAIST_JOINT_IDS + rc.HEAD_JOINT_IDS, arm_ids=rc.ARM_JOINT_IDS,
             hip_ids=rc.HIP_ROLL_YAW_JOINT_IDS,
             arm_swing_pairs=((rc.JOINT_NAMES.index("left_shoulder_pitch"), rc.JOINT_NAMES.index("right_hip_pitch")),

@@ -19,6 +19,21 @@ reason is measured in results/train/walk.md and listed in README's "Departures f
 | penalty factor / gate | by iteration | by measured tracking + survival / terrain level | gate opened before the teacher walked |
 | ``obs_std_eps`` (normalizer std floor) | 1e-4 (0.01) | 1e-2 (0.1) | a flat height map is 425 near-constant cells moving together; the 0.1 floor keeps them within +-0.5 after normalization (measured on the CPU screening batch). It does *not* lift the learning rate off its 1e-5 floor: that is the KL rule at work (one fresh Adam step at 1e-5 already moves the policy by KL 7e-5; results/train/walk.md) |
 
+``walk_flat_v2`` (issue #23) pays for moving, not for marching: walk_flat stepped in place at 33.5 M env steps
+(0.044 m/s under a 0.5 m/s command) while its clock term paid the marching robot in full. Its departures from
+walk_flat (the anchors' sources in results/train/walk.md):
+
+| setting | walk_flat | walk_flat_v2 | why |
+| --- | --- | --- | --- |
+| ``gait_rewards_need_progress`` | False | True | air time, swing height, arm swing x clip(v_along / |v_cmd|, 0, 1) |
+| ``low_speed`` scale | - | 1.0 | humanoid-gym's -1 / +1.2 / -2 slower-than-commanded term |
+| ``tracking_lin_vel`` / ``tracking_ang_vel`` | 1.0 / 0.5 | 2.0 / 1.0 | >= 2 x the positive gait weights (mjlab v1: 2 / 2) |
+| ``feet_air_time`` / ``feet_swing_height`` | 1.0 / 1.0 | 0.4 / 0.5 | IsaacLab G1 0.75 x 0.4 s cap: at most 0.3 /s of gait pay |
+
+``walk_flat_v2_noclock`` is the same without the clock-following terms (``feet_swing_height``,
+``contact_swing_track`` at 0), as IsaacLab's and mjlab's G1 recipes walk without one; the policy still sees
+the clock and sets the gait frequency. ``walk_terrain_v2`` is walk_terrain with v2's rewards.
+
 A recipe fixes the fields it names; stage 01 refuses a flag that contradicts them (see :func:`apply`).
 """
 
@@ -62,6 +77,24 @@ def _walk_env(**kw) -> env_lib.EnvConfig:
         command_curriculum=True, reward_scales=_walk_scales(), **kw)
 
 
+def _walk_v2_scales(clock: bool = True) -> dict[str, float]:
+    s = _walk_scales()
+    s.update({"tracking_lin_vel": 2.0, "tracking_ang_vel": 1.0, "feet_air_time": 0.4, "feet_swing_height": 0.5,
+              "low_speed": 1.0})
+    if not clock:
+        s.update({"feet_swing_height": 0.0, "contact_swing_track": 0.0})
+    return s
+
+
+def _walk_v2_env(clock: bool = True, **kw) -> env_lib.EnvConfig:
+    return dataclasses.replace(_walk_env(**kw), gait_rewards_need_progress=True, reward_scales=_walk_v2_scales(clock))
+
+
+GAIT_SHAPING_TERMS = ("feet_air_time", "feet_swing_height", "natural_swing_arm")
+"""The positive-valued gait-shaping terms whose weights tracking must exceed twice over in the v2 recipes."""
+
+_FLAT = {"plane_only": True, "terrain_types": ("flat",), "initial_level_max": 0, "curriculum_enabled": False}
+
 _WALK_PPO = {"curriculum": "performance", "penalty_scale_start": 0.1, "gate_mode": "performance",
              "obs_std_eps": 1e-2}
 _WALK_NET = {"init_noise_std": 0.5, "init_noise_std_upper_body": 0.2}
@@ -76,12 +109,20 @@ RECIPES: dict[str, Recipe] = {
                             curriculum_enabled=False), {}, {}),
     "walk_flat": Recipe(
         "walk_flat", "walking phase: flat plane only, forward-first commands, no clip, soft gains, swing + air time",
-        _walk_env(plane_only=True, terrain_types=("flat",), initial_level_max=0, curriculum_enabled=False),
-        _WALK_PPO, _WALK_NET),
+        _walk_env(**_FLAT), _WALK_PPO, _WALK_NET),
     "walk_terrain": Recipe(
         "walk_terrain", "climbing phase (continue from walk_flat): >= 40 % stairs, levels 0-2 at first, 4 slots",
         _walk_env(terrain_types=STAIRS_WEIGHTED_TERRAINS, initial_level_max=2),
         _WALK_PPO, _WALK_NET),
+    "walk_flat_v2": Recipe(
+        "walk_flat_v2", "walk_flat paying for moving: gait terms x measured forward progress, low_speed, "
+        "tracking 2x the gait weights", _walk_v2_env(**_FLAT), _WALK_PPO, _WALK_NET),
+    "walk_flat_v2_noclock": Recipe(
+        "walk_flat_v2_noclock", "walk_flat_v2 without the clock-following terms (swing height, contact-swing)",
+        _walk_v2_env(clock=False, **_FLAT), _WALK_PPO, _WALK_NET),
+    "walk_terrain_v2": Recipe(
+        "walk_terrain_v2", "climbing phase with walk_flat_v2's rewards (continue from walk_flat_v2)",
+        _walk_v2_env(terrain_types=STAIRS_WEIGHTED_TERRAINS, initial_level_max=2), _WALK_PPO, _WALK_NET),
 }
 
 

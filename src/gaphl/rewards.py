@@ -112,6 +112,10 @@ class RewardParams:
     foothold_needs_edge: bool = False
     """feet_hold / feet_stair_flat pay only feet with a terrain edge within the hold search range (on flat
     ground they would pay a motionless robot in full: results/train/walk.md)."""
+    gait_rewards_need_progress: bool = False
+    """The positive gait-shaping terms (:data:`PROGRESS_GATED_TERMS`) are multiplied by
+    :func:`forward_progress`, so a robot that steps in place under a walking command earns none of them
+    (walk_flat's clock term paid a marching robot in full: results/train/walk.md)."""
     # index groups
     waist_ids: tuple[int, ...] = (12, 13, 14, 15, 16)
     arm_ids: tuple[int, ...] = tuple(range(17, 31))
@@ -166,7 +170,8 @@ def natural_swing_arm(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
     """exp(-|q_arm - q_tgt|^2/0.02) + exp(-|v_arm - v_tgt|^2/0.1); contralateral hip-coupled targets."""
     ids = np.asarray(p.arm_ids)
     q_tgt, v_tgt = _arm_targets(x, p)
-    return jnp.exp(-_sq(x.joint_pos[ids] - q_tgt) / 0.02) + jnp.exp(-_sq(x.joint_vel[ids] - v_tgt) / 0.1)
+    value = jnp.exp(-_sq(x.joint_pos[ids] - q_tgt) / 0.02) + jnp.exp(-_sq(x.joint_vel[ids] - v_tgt) / 0.1)
+    return value * _progress_gate(x, p)
 
 
 # ------------------------------------------------------------------ regularization
@@ -285,7 +290,7 @@ def feet_air_time(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
     value = jnp.where(single_stance, jnp.min(in_mode_time), 0.0)
     value = jnp.minimum(value, p.feet_air_time_cap_s)
     moving = jnp.linalg.norm(x.command[:2]) > p.standing_speed_threshold
-    return jnp.where(moving, value, 0.0)
+    return jnp.where(moving, value, 0.0) * _progress_gate(x, p)
 
 
 def _foothold_gate(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
@@ -304,6 +309,33 @@ def feet_stair_flat(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
 
 
 # ------------------------------------------------------------------ walking recipe (not in the paper's table)
+def forward_progress(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
+    """clip(v_along / |v_cmd|, 0, 1): the share of the commanded planar speed the base makes along the command
+    direction (yaw frame); 1 for stand commands (|v_cmd_xy| <= the standing threshold), where nothing is
+    asked to move. Marching in place scores 0, walking at the command 1."""
+    cmd = x.command[:2]
+    speed = jnp.linalg.norm(cmd)
+    along = jnp.dot(x.base_lin_vel_yaw[:2], cmd) / jnp.maximum(speed, 1e-6)
+    moving = speed > p.standing_speed_threshold
+    return jnp.where(moving, jnp.clip(along / jnp.maximum(speed, 1e-6), 0.0, 1.0), 1.0)
+
+
+def _progress_gate(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
+    return forward_progress(x, p) if p.gait_rewards_need_progress else jnp.float32(1.0)
+
+
+def low_speed(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
+    """humanoid-gym's ``_reward_low_speed`` (humanoid/envs/custom/humanoid_env.py @ae46e20), forward axis:
+    -1 if |v_x| < 0.5 |c_x|, +1.2 if 0.5 |c_x| <= |v_x| <= 1.2 |c_x|, 0 if faster, -2 if v_x and c_x
+    differ in sign; 0 when |c_x| <= 0.1 m/s. v_x in the yaw frame."""
+    vx, cx = x.base_lin_vel_yaw[0], x.command[0]
+    too_slow = jnp.abs(vx) < 0.5 * jnp.abs(cx)
+    desired = (jnp.abs(vx) >= 0.5 * jnp.abs(cx)) & (jnp.abs(vx) <= 1.2 * jnp.abs(cx))
+    value = jnp.where(too_slow, -1.0, jnp.where(desired, 1.2, 0.0))
+    value = jnp.where(jnp.sign(vx) != jnp.sign(cx), -2.0, value)
+    return jnp.where(jnp.abs(cx) > 0.1, value, 0.0)
+
+
 def swing_height_target_m(gait_phase: jnp.ndarray, standing: jnp.ndarray, p: RewardParams) -> jnp.ndarray:
     """(2,) clock-driven sole-height targets of [left, right]: ``h * sin(pi s)`` over a leg's swing (s in [0, 1)
     from lift-off to touch-down), 0 in stance and for stand commands."""
@@ -318,7 +350,7 @@ def feet_swing_height(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
     (MuJoCo Playground's G1 ``feet_phase``); for stand commands the target is both feet down."""
     standing = jnp.linalg.norm(x.command[:2]) <= p.standing_speed_threshold
     err = x.foot_height_m - swing_height_target_m(x.gait_phase, standing, p)
-    return jnp.exp(-jnp.sum(jnp.square(err)) / p.swing_height_sigma_m ** 2)
+    return jnp.exp(-jnp.sum(jnp.square(err)) / p.swing_height_sigma_m ** 2) * _progress_gate(x, p)
 
 
 def alive(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
@@ -358,10 +390,18 @@ REWARD_TERMS: dict[str, tuple[Term, float]] = {
     # not in the paper's table (scale 0 in the paper preset; gaphl.recipes sets them)
     "feet_swing_height": (feet_swing_height, 0.0),
     "alive": (alive, 0.0),
+    "low_speed": (low_speed, 0.0),
 }
 
-PAPER_TERMS: tuple[str, ...] = tuple(n for n in REWARD_TERMS if n not in ("feet_swing_height", "alive"))
+EXTRA_TERMS: tuple[str, ...] = ("feet_swing_height", "alive", "low_speed")
+"""Terms beyond the paper's table (scale 0 in the paper preset; the walking recipes set them)."""
+
+PAPER_TERMS: tuple[str, ...] = tuple(n for n in REWARD_TERMS if n not in EXTRA_TERMS)
 """The 27 terms of the paper's reward table."""
+
+PROGRESS_GATED_TERMS = ("feet_air_time", "feet_swing_height", "natural_swing_arm")
+"""Positive gait-shaping terms scaled by :func:`forward_progress` when ``gait_rewards_need_progress``
+(contact_swing_track is not: its value is <= 0, and gating a penalty would pay standing still)."""
 
 CLOCK_TERMS = ("contact_swing_track", "natural_swing_arm", "feet_swing_height")
 """Terms that need the gait clock; zeroed when ``gait_clock_enabled`` is False (STS w/o gait)."""

@@ -1,0 +1,351 @@
+"""Recipe arms side by side on one device: an A/B (or A/B/C) of stage 01 in one call, then the winner carried on.
+
+Device time is scarce, so arms that are compared must share one call and one GPU: each arm is its own stage-01
+process (same seed, env count and budget, its own ``--recipe``) with ``1/K`` of the GPU memory
+(``XLA_PYTHON_CLIENT_MEM_FRACTION``), all started at once. Every arm keeps its state in ``<work>/<arm>/``
+(transfer checkpoints, metrics, policy folder), so the next call on a warm machine resumes it from ``/tmp``;
+``--keep-best K`` continues only the K arms that track best so far.
+
+    python -m gaphl.arms run --work /tmp/ab --arms walk_flat walk_flat_v2 walk_flat_v2_noclock --minutes 6 \\
+        --diag --report results/train/walk_ab.md -- --num-envs 4096 --checkpoint-every 50
+    python -m gaphl.arms run --work /tmp/ab --keep-best 1 --minutes 7 --diag ...
+    python -m gaphl.arms report --work /tmp/ab --out results/train/walk_ab.md
+    python -m gaphl.arms pack --work /tmp/ab --out $OUT           # report, logs, policies, the best arm's checkpoint
+
+An arm is ``NAME`` (the recipe of that name) or ``NAME=RECIPE``. Flags after ``--`` go to every arm's stage 01.
+The report puts the arms' walking probes side by side at equal env steps: raw ``tracking_lin_vel`` on the
+training command distribution, episode distance, air time per touchdown and survival (``probe/*`` of stage 01's
+metrics), and, with ``--diag``, each policy's forward speed under a fixed 0.5 m/s command
+(``scripts/gait_diag.py``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import tarfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from gaphl.fileio import write_json_atomic, write_text_atomic
+
+ROOT = Path(__file__).resolve().parents[2]
+STAGE01 = ROOT / "stages" / "01_train_teacher_student.py"
+GAIT_DIAG = ROOT / "scripts" / "gait_diag.py"
+EXIT_STOPPED_EARLY = 75  # training_run.EXIT_STOPPED_EARLY (not imported: this module stays free of JAX)
+METHOD = "sts"
+PROBES = (("probe/tracking_lin_vel", "tracking", "{:.3f}"), ("probe/episode_distance_m", "distance m", "{:.2f}"),
+          ("probe/touchdown_air_time_s", "air time s", "{:.3f}"), ("probe/survival", "survival", "{:.3f}"))
+"""(metrics key, column, format) of the report's per-iteration table."""
+SCORE_KEY = "probe/tracking_lin_vel"
+SCORE_ROWS = 5
+"""An arm's score: the mean raw tracking of its last SCORE_ROWS logged iterations (the flat acceptance asks
+>= 0.75 of it on the training command distribution)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Arm:
+    name: str
+    recipe: str
+
+    @staticmethod
+    def parse(text: str) -> Arm:
+        name, _, recipe = text.partition("=")
+        if not name or "/" in name:
+            raise ValueError(f"arm {text!r}: expected NAME or NAME=RECIPE")
+        return Arm(name, recipe or name)
+
+
+def arm_dirs(work: Path, arm: Arm) -> dict[str, Path]:
+    base = work / arm.name
+    return {"base": base, "out": base / "01", "ckpt": base / "ckpt", "log": base / "train.log"}
+
+
+def stage01_argv(work: Path, arm: Arm, minutes: float, seed: int, extra: Sequence[str]) -> list[str]:
+    d = arm_dirs(work, arm)
+    return [sys.executable, str(STAGE01), "--out-dir", str(d["out"]), "--recipe", arm.recipe, "--methods", METHOD,
+            "--seed", str(seed), "--checkpoint-dir", str(d["ckpt"]), "--resume", "--max-minutes", str(minutes),
+            *extra]
+
+
+def memory_fraction(num_arms: int) -> str:
+    """Each arm's share of the GPU memory, with 10 % left to the driver and the other processes' overhead."""
+    return f"{0.9 / max(num_arms, 1):.3f}"
+
+
+def read_rows(work: Path, arm: Arm) -> list[dict]:
+    """The arm's metrics rows (one per iteration, continued across resumes); [] before its first iteration."""
+    path = arm_dirs(work, arm)["ckpt"] / METHOD / "metrics.jsonl"
+    if not path.is_file():
+        return []
+    rows = []
+    for line in path.read_text().splitlines():
+        if line.strip():
+            rows.append(json.loads(line))
+    return rows
+
+
+def score(rows: Sequence[dict]) -> float:
+    """Mean SCORE_KEY over the last SCORE_ROWS rows that have it (-inf without any)."""
+    vals = [r[SCORE_KEY] for r in rows if r.get(SCORE_KEY) is not None][-SCORE_ROWS:]
+    return sum(vals) / len(vals) if vals else float("-inf")
+
+
+def keep_best(work: Path, arms: Sequence[Arm], k: int) -> list[Arm]:
+    """The k arms with the highest :func:`score` (ties keep the given order); all of them when k <= 0."""
+    if k <= 0 or k >= len(arms):
+        return list(arms)
+    ranked = sorted(arms, key=lambda a: -score(read_rows(work, a)))
+    return ranked[:k]
+
+
+def load_state(work: Path) -> dict:
+    path = work / "arms.json"
+    return json.loads(path.read_text()) if path.is_file() else {"arms": [], "calls": []}
+
+
+def run_arms(work: Path, arms: Sequence[Arm], minutes: float, seed: int, extra: Sequence[str],
+             provenance: dict) -> dict[str, int]:
+    """Start every arm's stage 01 at once, wait for all; arm name -> exit status (0 done, 75 stopped at
+    its --max-minutes checkpoint, else failed: its train.log says why)."""
+    procs = {}
+    for arm in arms:
+        d = arm_dirs(work, arm)
+        d["base"].mkdir(parents=True, exist_ok=True)
+        argv = stage01_argv(work, arm, minutes, seed, extra)
+        env = {**os.environ, "XLA_PYTHON_CLIENT_MEM_FRACTION": memory_fraction(len(arms)),
+               "PYTHONUNBUFFERED": "1"}
+        log = open(d["log"], "a")  # noqa: SIM115 (closed after the process ends)
+        log.write(f"== {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(argv)}\n")
+        log.flush()
+        procs[arm.name] = (subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=ROOT), log, argv)
+        print(f"[arms] {arm.name}: recipe {arm.recipe}, log {d['log']}", flush=True)
+    codes = {}
+    for name, (proc, log, _) in procs.items():
+        codes[name] = proc.wait()
+        log.close()
+        print(f"[arms] {name}: exit {codes[name]}", flush=True)
+    state = load_state(work)
+    known = {a["name"] for a in state["arms"]}
+    state["arms"] += [dataclasses.asdict(a) for a in arms if a.name not in known]
+    state["calls"].append({**provenance, "arms": [a.name for a in arms], "minutes": minutes, "seed": seed,
+                           "extra": list(extra), "exit": codes,
+                           "commands": {n: " ".join(p[2]) for n, p in procs.items()},
+                           "env_steps": {a.name: (read_rows(work, a) or [{}])[-1].get("env_steps", 0) for a in arms}})
+    write_json_atomic(work / "arms.json", state)
+    return codes
+
+
+def run_diag(work: Path, arms: Sequence[Arm], vx: float = 0.5) -> None:
+    """scripts/gait_diag.py on every arm's policy folder at once (forward speed under a fixed ``vx`` command)."""
+    procs = []
+    for arm in arms:
+        d = arm_dirs(work, arm)
+        policy = d["out"] / "policies" / METHOD
+        if not policy.is_dir():
+            continue
+        out = d["base"] / "gait_diag.json"
+        argv = [sys.executable, str(GAIT_DIAG), str(policy), "--vx", str(vx), "--seconds", "6", "--envs", "8",
+                "--json", str(out)]
+        env = {**os.environ, "XLA_PYTHON_CLIENT_MEM_FRACTION": memory_fraction(len(arms))}
+        log = open(d["base"] / "gait_diag.log", "w")  # noqa: SIM115
+        procs.append((subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=ROOT), log))
+    for proc, log in procs:
+        proc.wait()
+        log.close()
+
+
+def _at_steps(rows: Sequence[dict], steps: int) -> dict | None:
+    for r in rows:
+        if r.get("env_steps") == steps:
+            return r
+    return None
+
+
+def report(work: Path, every: int = 0) -> str:
+    """Markdown: provenance, the arms side by side at equal env steps, their scores and gait_diag figures."""
+    state = load_state(work)
+    arms = [Arm(**a) for a in state["arms"]]
+    rows = {a.name: read_rows(work, a) for a in arms}
+    lines = ["# Recipe arms side by side (`python -m gaphl.arms`)", ""]
+    for i, call in enumerate(state["calls"], 1):
+        lines.append(f"- call {i}: {call.get('device', '?')}, commit {call.get('git_sha', '?')}, "
+                     f"{call['minutes']} min, arms {', '.join(call['arms'])}, seed {call['seed']}, "
+                     f"exit {call['exit']}, env steps after it {call['env_steps']}")
+    if state["calls"]:
+        first = state["calls"][0]["commands"]
+        lines += ["", "Commands (first call):", ""] + [f"- `{cmd}`" for cmd in first.values()]
+    lines += ["", "## Walking probes at equal env steps", "",
+              "Training-rollout probes of stage 01 (`probe/*`, on the training command distribution); one row per "
+              "logged iteration that every arm reached (an arm that was dropped by `--keep-best` ends earlier).", ""]
+    common = sorted(set.intersection(*[{r["env_steps"] for r in rs} for rs in rows.values()])) if rows else []
+    every = every or max(1, len(common) // 20)
+    header = "| env steps (M) | " + " | ".join(f"{a.name}: {col}" for a in arms for _, col, _ in PROBES) + " |"
+    lines += [header, "|" + "---|" * (1 + len(arms) * len(PROBES))]
+    picked = common[::every] + ([common[-1]] if common and common[-1] not in common[::every] else [])
+    for steps in picked:
+        cells = []
+        for a in arms:
+            r = _at_steps(rows[a.name], steps) or {}
+            cells += [fmt.format(r[k]) if r.get(k) is not None else "-" for k, _, fmt in PROBES]
+        lines.append(f"| {steps / 1e6:.1f} | " + " | ".join(cells) + " |")
+    lines += ["", "## Where each arm stands", "",
+              "| arm | recipe | iterations | env steps (M) | score (tracking, last 5) | gait_diag 0.5 m/s: forward m/s "
+              "| step Hz | swing cm |", "|---|---|---|---|---|---|---|---|"]
+    for a in arms:
+        last = rows[a.name][-1] if rows[a.name] else {}
+        diag = _read_diag(work, a)
+        lines.append(f"| {a.name} | {a.recipe} | {last.get('iteration', 0)} | {last.get('env_steps', 0) / 1e6:.1f} | "
+                     f"{score(rows[a.name]):.3f} | {diag.get('forward_speed_m_s', '-')} | "
+                     f"{diag.get('step_rate_hz', '-')} | {diag.get('swing_height_cm', '-')} |")
+    return "\n".join(lines) + "\n"
+
+
+def _read_diag(work: Path, arm: Arm) -> dict:
+    path = arm_dirs(work, arm)["base"] / "gait_diag.json"
+    if not path.is_file():
+        return {}
+    d = json.loads(path.read_text())
+    pick = {"forward_speed_m_s": d.get("forward_speed_m_s"), "step_rate_hz": d.get("step_rate_hz"),
+            "swing_height_cm": d.get("swing_height_cm")}
+    return {k: (f"{v:.3f}" if isinstance(v, float) else v) for k, v in pick.items() if v is not None}
+
+
+def plot(work: Path, out_png: Path) -> None:
+    """Tracking and episode distance against env steps, one line per arm."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from gaphl.fileio import save_figure_atomic
+
+    state = load_state(work)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for a in (Arm(**x) for x in state["arms"]):
+        rs = read_rows(work, a)
+        steps = [r["env_steps"] / 1e6 for r in rs]
+        for ax, key in zip(axes, ("probe/tracking_lin_vel", "probe/episode_distance_m"), strict=True):
+            ax.plot(steps, [float("nan") if r.get(key) is None else r[key] for r in rs], label=a.name)
+    for ax, title in zip(axes, ("raw tracking_lin_vel", "episode distance (m)"), strict=True):
+        ax.set_xlabel("env steps (M)")
+        ax.set_title(title)
+        ax.grid(alpha=0.3)
+    axes[0].legend()
+    save_figure_atomic(fig, out_png)
+    plt.close(fig)
+
+
+def pack(work: Path, out: Path) -> list[Path]:
+    """What comes back from a device call (<= 8 files of <= 16 MiB): report + figure, the arms' policies,
+    metrics and logs in one archive, and the best arm's newest transfer checkpoint in 15 MiB parts
+    (``cat best_ckpt.tgz.part* | tar xzf - -C <work>`` restores it where ``run`` resumes it)."""
+    from gaphl import checkpoint
+
+    out.mkdir(parents=True, exist_ok=True)
+    state = load_state(work)
+    arms = [Arm(**a) for a in state["arms"]]
+    files = [out / "arms_report.md"]
+    write_text_atomic(files[0], report(work))
+    plot(work, out / "arms_report.png")
+    files.append(out / "arms_report.png")
+    with tarfile.open(out / "arms.tgz", "w:gz") as tar:
+        tar.add(work / "arms.json", arcname="arms.json")
+        for a in arms:
+            d = arm_dirs(work, a)
+            for p in (d["log"], d["base"] / "gait_diag.json", d["base"] / "gait_diag.log",
+                      d["ckpt"] / METHOD / "metrics.jsonl", d["ckpt"] / METHOD / "recipe.json",
+                      d["out"] / "policies", d["out"] / "metrics.json"):
+                if p.exists():
+                    tar.add(p, arcname=str(p.relative_to(work)))
+    files.append(out / "arms.tgz")
+    best = keep_best(work, arms, 1)[0] if arms else None
+    if best is not None:
+        latest = checkpoint.latest_transfer_checkpoint(arm_dirs(work, best)["ckpt"] / METHOD)
+        if latest is not None:  # the transfer checkpoint (no env batch): what --resume continues on another machine
+            blob = out / "best_ckpt.tgz"
+            with tarfile.open(blob, "w:gz") as tar:
+                tar.add(latest, arcname=str(latest.relative_to(work)))
+            data, part_bytes = blob.read_bytes(), 15 * 2**20
+            blob.unlink()
+            for i in range(0, len(data), part_bytes):
+                part = out / f"best_ckpt.tgz.part{i // part_bytes:02d}"
+                part.write_bytes(data[i:i + part_bytes])
+                files.append(part)
+            write_text_atomic(out / "best_arm.txt", f"{best.name} {latest.name}\n")
+            files.append(out / "best_arm.txt")
+    return files
+
+
+def _provenance(git_sha: str) -> dict:
+    device = "cpu"
+    try:
+        smi = subprocess.run(["nvidia-smi", "--query-gpu=name", "--format=csv,noheader"], capture_output=True,
+                             text=True, timeout=20)
+        if smi.returncode == 0 and smi.stdout.strip():
+            device = smi.stdout.strip().splitlines()[0]
+    except (OSError, subprocess.TimeoutExpired):
+        pass
+    return {"device": device, "git_sha": git_sha or os.environ.get("GAPHL_GIT_SHA", "unknown"),
+            "started": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    extra: list[str] = []
+    if "--" in argv:
+        i = argv.index("--")
+        argv, extra = argv[:i], argv[i + 1:]
+    ap = argparse.ArgumentParser(prog="python -m gaphl.arms", description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("run", help="train the arms side by side (resuming each from <work>/<arm>/)")
+    r.add_argument("--work", type=Path, required=True)
+    r.add_argument("--arms", nargs="*", default=None, help="NAME or NAME=RECIPE; default: the arms of <work>")
+    r.add_argument("--minutes", type=float, required=True, help="each arm's --max-minutes")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--keep-best", type=int, default=0, help="continue only the K best-tracking arms (0: all)")
+    r.add_argument("--diag", action="store_true", help="gait_diag every trained arm's policy afterwards")
+    r.add_argument("--git-sha", default="")
+    r.add_argument("--report", type=Path, help="also write the report here")
+    for name in ("report", "pack"):
+        p = sub.add_parser(name)
+        p.add_argument("--work", type=Path, required=True)
+        p.add_argument("--out", type=Path, required=True)
+    a = ap.parse_args(argv)
+    if a.cmd == "report":
+        write_text_atomic(a.out, report(a.work))
+        plot(a.work, a.out.with_suffix(".png"))
+        print(a.out.read_text())
+        return 0
+    if a.cmd == "pack":
+        for f in pack(a.work, a.out):
+            print(f"{f}  {f.stat().st_size / 2**20:.1f} MiB")
+        return 0
+    known = [Arm(**x) for x in load_state(a.work)["arms"]]
+    arms = [Arm.parse(t) for t in a.arms] if a.arms else known
+    if not arms:
+        ap.error(f"no arms given and none recorded in {a.work}/arms.json")
+    arms = keep_best(a.work, arms, a.keep_best)
+    if a.keep_best:
+        print("[arms] scores: " + ", ".join(f"{x.name} {score(read_rows(a.work, x)):.3f}" for x in known or arms)
+              + f" -> continuing {[x.name for x in arms]}", flush=True)
+    codes = run_arms(a.work, arms, a.minutes, a.seed, extra, _provenance(a.git_sha))
+    if a.diag:
+        run_diag(a.work, arms)
+    if a.report:
+        write_text_atomic(a.report, report(a.work))
+    print(report(a.work), flush=True)
+    failed = {n: c for n, c in codes.items() if c not in (0, EXIT_STOPPED_EARLY)}
+    if failed:
+        print(f"[arms] failed: {failed} (see <work>/<arm>/train.log)", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

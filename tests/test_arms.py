@@ -1,0 +1,82 @@
+"""gaphl.arms: recipe arms side by side (the fake env on the CPU), scores, keep-best, report and pack."""
+
+import json
+import os
+import tarfile
+
+import pytest
+
+from gaphl import arms
+
+ROOT = arms.ROOT
+TINY = ["--env-factory", "fake_env:make_env", "--num-envs", "4", "--unroll-length", "4", "--num-epochs", "1",
+        "--num-minibatches", "2", "--log-every", "1", "--num-iterations", "3", "--checkpoint-every", "1",
+        "--pri-encoder-hidden", "8", "--pro-encoder-hidden", "8", "--per-encoder-hidden", "8", "--head-hidden", "8",
+        "--critic-hidden", "8", "--pri-latent-dim", "4", "--per-latent-dim", "4"]
+
+
+def test_arm_parsing_memory_share_and_argv(tmp_path):
+    assert arms.Arm.parse("walk_flat_v2") == arms.Arm("walk_flat_v2", "walk_flat_v2")
+    assert arms.Arm.parse("b=walk_flat") == arms.Arm("b", "walk_flat")
+    with pytest.raises(ValueError, match="NAME=RECIPE"):
+        arms.Arm.parse("=walk_flat")
+    assert arms.memory_fraction(3) == "0.300" and arms.memory_fraction(1) == "0.900"
+    argv = arms.stage01_argv(tmp_path, arms.Arm("b", "walk_flat"), 6.0, 7, ["--num-envs", "4096"])
+    assert argv[argv.index("--recipe") + 1] == "walk_flat" and argv[argv.index("--seed") + 1] == "7"
+    assert argv[argv.index("--checkpoint-dir") + 1] == str(tmp_path / "b" / "ckpt") and "--resume" in argv
+    assert argv[-2:] == ["--num-envs", "4096"] and argv[argv.index("--max-minutes") + 1] == "6.0"
+
+
+def _write_rows(work, name, tracking):
+    path = work / name / "ckpt" / "sts" / "metrics.jsonl"
+    path.parent.mkdir(parents=True)
+    path.write_text("".join(json.dumps({"iteration": i + 1, "env_steps": 96 * (i + 1), "probe/tracking_lin_vel": t})
+                            + "\n" for i, t in enumerate(tracking)))
+
+
+def test_score_is_the_mean_of_the_last_five_and_keep_best_ranks(tmp_path):
+    _write_rows(tmp_path, "a", [0.9, 0.9, 0.4, 0.4, 0.4, 0.4, 0.4])  # last five: 0.4
+    _write_rows(tmp_path, "b", [0.1, 0.5, 0.6, 0.7])  # fewer than five: (0.1 + 0.5 + 0.6 + 0.7) / 4 = 0.475
+    a, b, c = arms.Arm("a", "walk_flat"), arms.Arm("b", "walk_flat_v2"), arms.Arm("c", "paper")
+    assert arms.score(arms.read_rows(tmp_path, a)) == pytest.approx(0.4)
+    assert arms.score(arms.read_rows(tmp_path, b)) == pytest.approx(0.475)
+    assert arms.score(arms.read_rows(tmp_path, c)) == float("-inf")  # never ran
+    assert arms.keep_best(tmp_path, [a, b, c], 1) == [b]
+    assert arms.keep_best(tmp_path, [a, b, c], 2) == [b, a]
+    assert arms.keep_best(tmp_path, [a, b, c], 0) == [a, b, c]
+
+
+@pytest.mark.slow
+def test_two_arms_side_by_side_then_the_best_continues(tmp_path, monkeypatch):
+    """Two recipe arms of the fake env in one call (own processes, own state), a report with both at equal env
+    steps, then --keep-best 1 resumes only the leader, and pack returns its transfer checkpoint."""
+    monkeypatch.setenv("PYTHONPATH", str(ROOT / "tests") + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    work = tmp_path / "ab"
+    rc = arms.main(["run", "--work", str(work), "--arms", "a=paper", "b=walk_flat", "--minutes", "0.0001",
+                    "--git-sha", "abc123", "--", *TINY])
+    assert rc == 0
+    state = json.loads((work / "arms.json").read_text())
+    assert [x["name"] for x in state["arms"]] == ["a", "b"] and state["calls"][0]["git_sha"] == "abc123"
+    assert set(state["calls"][0]["exit"].values()) <= {0, 75}
+    for name in ("a", "b"):
+        assert (work / name / "01" / "policies" / "sts" / "policy.json").is_file()
+        assert "--max-minutes 0.0001 reached" in (work / name / "train.log").read_text()
+    text = arms.report(work)
+    assert "| a | paper |" in text and "| b | walk_flat |" in text and "abc123" in text
+    first = json.loads(json.dumps(state["calls"][0]["env_steps"]))
+    rc = arms.main(["run", "--work", str(work), "--keep-best", "1", "--minutes", "10", "--", *TINY])
+    assert rc == 0
+    state = json.loads((work / "arms.json").read_text())
+    leader = state["calls"][1]["arms"]
+    assert len(leader) == 1 and state["calls"][1]["env_steps"][leader[0]] > first[leader[0]]
+    files = arms.pack(work, tmp_path / "out")
+    names = sorted(f.name for f in files)
+    assert names[:3] == ["arms.tgz", "arms_report.md", "arms_report.png"] and "best_arm.txt" in names
+    assert len(files) <= 8 and all(f.stat().st_size <= 16 * 2**20 for f in files)
+    with tarfile.open(tmp_path / "out" / "arms.tgz") as tar:
+        assert "arms.json" in tar.getnames()
+    parts = sorted((tmp_path / "out").glob("best_ckpt.tgz.part*"))
+    blob = tmp_path / "best.tgz"
+    blob.write_bytes(b"".join(p.read_bytes() for p in parts))
+    with tarfile.open(blob) as tar:
+        assert any("/ckpt/sts/transfer/iter_" in n for n in tar.getnames())
