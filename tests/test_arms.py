@@ -80,3 +80,8 @@ def test_two_arms_side_by_side_then_the_best_continues(tmp_path, monkeypatch):
     blob.write_bytes(b"".join(p.read_bytes() for p in parts))
     with tarfile.open(blob) as tar:
         assert any("/ckpt/sts/transfer/iter_" in n for n in tar.getnames())
+    back = tmp_path / "back"
+    arms.main(["unpack", "--files", str(tmp_path / "out"), "--work", str(back)])
+    assert json.loads((back / "arms.json").read_text()) == state
+    assert list((back / leader[0] / "ckpt" / "sts" / "transfer").glob("iter_*"))
+    assert arms.report(back) == arms.report(work)  # the commands keep the paths they ran with

@@ -11,6 +11,7 @@ process (same seed, env count and budget, its own ``--recipe``) with ``1/K`` of 
     python -m gaphl.arms run --work /tmp/ab --keep-best 1 --minutes 7 --diag ...
     python -m gaphl.arms report --work /tmp/ab --out results/train/walk_ab.md
     python -m gaphl.arms pack --work /tmp/ab --out $OUT           # report, logs, policies, the best arm's checkpoint
+    python -m gaphl.arms unpack --files <files_at> --work artifacts/ab   # here: back into a work folder
 
 An arm is ``NAME`` (the recipe of that name) or ``NAME=RECIPE``. Flags after ``--`` go to every arm's stage 01.
 The report puts the arms' walking probes side by side at equal env steps: raw ``tracking_lin_vel`` on the
@@ -282,6 +283,21 @@ def pack(work: Path, out: Path) -> list[Path]:
     return files
 
 
+def unpack(files: Path, work: Path) -> None:
+    """The inverse of :func:`pack`: a call's returned files -> ``work`` (arms.json, logs, metrics, policies and
+    the best arm's transfer checkpoint), ready for ``run --work WORK`` on a fresh machine or for committing."""
+    work.mkdir(parents=True, exist_ok=True)
+    with tarfile.open(files / "arms.tgz") as tar:
+        tar.extractall(work, filter="data")
+    parts = sorted(files.glob("best_ckpt.tgz.part*"))
+    if parts:
+        blob = work / ".best_ckpt.tgz"
+        blob.write_bytes(b"".join(p.read_bytes() for p in parts))
+        with tarfile.open(blob) as tar:
+            tar.extractall(work, filter="data")
+        blob.unlink()
+
+
 def _provenance(git_sha: str) -> dict:
     device = "cpu"
     try:
@@ -316,7 +332,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         p = sub.add_parser(name)
         p.add_argument("--work", type=Path, required=True)
         p.add_argument("--out", type=Path, required=True)
+    u = sub.add_parser("unpack", help="a call's returned files (pack's output) -> a work folder")
+    u.add_argument("--files", type=Path, required=True)
+    u.add_argument("--work", type=Path, required=True)
     a = ap.parse_args(argv)
+    if a.cmd == "unpack":
+        unpack(a.files, a.work)
+        return 0
     if a.cmd == "report":
         write_text_atomic(a.out, report(a.work))
         plot(a.work, a.out.with_suffix(".png"))
