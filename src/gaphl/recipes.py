@@ -25,7 +25,7 @@ walk_flat (the anchors' sources in results/train/walk.md):
 
 | setting | walk_flat | walk_flat_v2 | why |
 | --- | --- | --- | --- |
-| ``gait_rewards_need_progress`` | False | True | air time, swing height, arm swing x clip(v_along / |v_cmd|, 0, 1) |
+| ``gait_rewards_need_progress`` | False | True | air time, swing height, arm swing x clip(v_along / v_cmd, 0, 1) |
 | ``low_speed`` scale | - | 1.0 | humanoid-gym's -1 / +1.2 / -2 slower-than-commanded term |
 | ``tracking_lin_vel`` / ``tracking_ang_vel`` | 1.0 / 0.5 | 2.0 / 1.0 | >= 2 x the positive gait weights (mjlab v1: 2 / 2) |
 | ``feet_air_time`` / ``feet_swing_height`` | 1.0 / 1.0 | 0.4 / 0.5 | IsaacLab G1 0.75 x 0.4 s cap: at most 0.3 /s of gait pay |
