@@ -34,7 +34,7 @@ def _write_rows(work, name, tracking):
                             + "\n" for i, t in enumerate(tracking)))
 
 
-def test_score_is_the_mean_of_the_last_five_and_keep_best_ranks(tmp_path):
+def test_score_is_the_mean_of_the_last_five_and_keep_best_ranks(tmp_path, capsys):
     _write_rows(tmp_path, "a", [0.9, 0.9, 0.4, 0.4, 0.4, 0.4, 0.4])  # last five: 0.4
     _write_rows(tmp_path, "b", [0.1, 0.5, 0.6, 0.7])  # fewer than five: (0.1 + 0.5 + 0.6 + 0.7) / 4 = 0.475
     a, b, c = arms.Arm("a", "walk_flat"), arms.Arm("b", "walk_flat_v2"), arms.Arm("c", "paper")
@@ -44,6 +44,10 @@ def test_score_is_the_mean_of_the_last_five_and_keep_best_ranks(tmp_path):
     assert arms.keep_best(tmp_path, [a, b, c], 1) == [b]
     assert arms.keep_best(tmp_path, [a, b, c], 2) == [b, a]
     assert arms.keep_best(tmp_path, [a, b, c], 0) == [a, b, c]
+    (tmp_path / "arms.json").write_text(json.dumps({"arms": [{"name": "a", "recipe": "walk_flat"},
+                                                             {"name": "b", "recipe": "walk_flat_v2"}], "calls": []}))
+    assert arms.main(["best", "--work", str(tmp_path)]) == 0
+    assert capsys.readouterr().out.split() == ["b", str(tmp_path / "b" / "01" / "policies")]
 
 
 @pytest.mark.slow

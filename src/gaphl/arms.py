@@ -332,10 +332,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         p = sub.add_parser(name)
         p.add_argument("--work", type=Path, required=True)
         p.add_argument("--out", type=Path, required=True)
+    b = sub.add_parser("best", help="print the best-tracking arm's name and its policy folder")
+    b.add_argument("--work", type=Path, required=True)
     u = sub.add_parser("unpack", help="a call's returned files (pack's output) -> a work folder")
     u.add_argument("--files", type=Path, required=True)
     u.add_argument("--work", type=Path, required=True)
     a = ap.parse_args(argv)
+    if a.cmd == "best":
+        recorded = [Arm(**x) for x in load_state(a.work)["arms"]]
+        if not recorded:
+            ap.error(f"no arms recorded in {a.work}/arms.json")
+        best = keep_best(a.work, recorded, 1)[0]
+        print(best.name, arm_dirs(a.work, best)["out"] / "policies")
+        return 0
     if a.cmd == "unpack":
         unpack(a.files, a.work)
         return 0
