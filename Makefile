@@ -87,5 +87,5 @@ clean:
 # make play [POLICY=<deploy bundle>] [TERRAIN=flat|stairs|rough|...] [LEVEL=5] [RECORD=out.mp4 PLAY_SECONDS=5]
 POLICY ?= artifacts/smoke/05_export_deploy/latest/deploy
 play: $(SETUP)
-	$(PY) -m gaphl.play --policy $(POLICY) $(if $(TERRAIN),--terrain $(TERRAIN)) $(if $(LEVEL),--level $(LEVEL)) \
+	$(PY) -m gaphl.evaluation.play --policy $(POLICY) $(if $(TERRAIN),--terrain $(TERRAIN)) $(if $(LEVEL),--level $(LEVEL)) \
 	  $(if $(RECORD),--record $(RECORD) --seconds $(or $(PLAY_SECONDS),5))

@@ -36,7 +36,7 @@ params:
     record_every_steps: 5   # 10 Hz at the 50 Hz control rate
     policy_method: sts      # policy folder under stage 01's policies/
     actor: teacher          # teacher (ground-truth heights) or student
-    # the depth camera: gaphl.camera.CameraConfig's defaults (Args.camera; override as `camera.width_px: 48`);
+    # the depth camera: gaphl.perception.camera.CameraConfig's defaults (Args.camera; override as `camera.width_px: 48`);
     # it travels in the dataset's metadata -> the U-Net folder -> stages 04/05 (the U-Net sees the 25 x 17 map)
   unet:     # stage 03_train_unet (owner: stage 03 author); paper Sec. III-E, Table III
     variants: [ours, only_dice, only_bce, no_edge]   # the loss ablation
@@ -48,7 +48,7 @@ params:
     learning_rate: 0.002
     eval_every: 250
     publish_dir: results/paper   # report -> results/paper/reconstruction.md, figure -> results/figures/
-  eval:     # stage 04_eval_sim (Args in stages/04_eval_sim.py; protocol in gaphl.evaluation)
+  eval:     # stage 04_eval_sim (Args in stages/04_eval_sim.py; protocol in gaphl.evaluation.protocol)
     seed: 0
     num_rollouts: 256       # per (scenario, method, mode) cell; paper protocol: >= 256
     modes: [height_noisy, unet]   # training-distribution height map, and the full depth -> U-Net loop

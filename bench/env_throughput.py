@@ -18,11 +18,11 @@ import jax.numpy as jnp
 import tyro
 from mujoco import mjx
 
-from gaphl import env as E
-from gaphl import scene
-from gaphl import terrain as T
-from gaphl.robot import constants as rc
-from gaphl.robot import pd_torque
+from gaphl.sim import env as env_lib
+from gaphl.sim import scene
+from gaphl.sim import terrain as T
+from gaphl.sim.robot import constants as rc
+from gaphl.sim.robot import pd_torque
 
 
 @dataclass(frozen=True)
@@ -48,7 +48,7 @@ def timed(fn, *args, repeats: int) -> float:
 
 
 def main(args: Args) -> None:
-    env = E.GaphlEnv(E.default_config())
+    env = env_lib.GaphlEnv(env_lib.default_config())
     keys = jax.random.split(jax.random.PRNGKey(0), args.num_envs)
     state = jax.jit(env.reset)(keys)
 

@@ -30,12 +30,12 @@ import numpy as np
 import tyro
 from mujoco import mjx
 
-from gaphl import scene
-from gaphl import terrain as T
-from gaphl.env import EnvConfig
-from gaphl.fileio import write_text_atomic
-from gaphl.robot import constants as C
-from gaphl.robot import pd_torque
+from gaphl.core.fileio import write_text_atomic
+from gaphl.sim import scene
+from gaphl.sim import terrain as T
+from gaphl.sim.env import EnvConfig
+from gaphl.sim.robot import constants as rc
+from gaphl.sim.robot import pd_torque
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,7 +63,7 @@ class Args:
     """control steps per timed call"""
     repeats: int = 3
     """timed calls (best is reported)"""
-    decimation: int = C.DECIMATION
+    decimation: int = rc.DECIMATION
     """physics steps per control step"""
     level: int = T.NUM_LEVELS - 2
     """curriculum level of every env's tile"""
@@ -87,7 +87,7 @@ def _device_name() -> str:
     return f"{dev.platform.upper()}: {dev.device_kind}"
 
 
-UNLIMITED_UPPER = tuple(C.JOINT_NAMES[i] for i in C.HEAD_JOINT_IDS + C.ARM_JOINT_IDS)
+UNLIMITED_UPPER = tuple(rc.JOINT_NAMES[i] for i in rc.HEAD_JOINT_IDS + rc.ARM_JOINT_IDS)
 ROW_CUTS = (  # label, scene kwargs (EnvConfig: leg_contact_condim, hard_joint_limits, ls_iterations, plane_only)
     ("default", {}),
     ("leg_contact_condim=1", {"leg_condim": 1}),
@@ -107,12 +107,12 @@ def measure(num_envs: int, num_slots: int, args: Args, floor_collides: bool = Tr
     mj_model, m = scene.load_scene(num_slots, floor_collides=floor_collides, max_contact_points=max_contact_points,
                                    **scene_kw)
     qadr = np.array([mj_model.jnt_qposadr[mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_JOINT, n)]
-                     for n in C.JOINT_NAMES])
+                     for n in rc.JOINT_NAMES])
     vadr = np.array([mj_model.jnt_dofadr[mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_JOINT, n)]
-                     for n in C.JOINT_NAMES])
-    foot_sites = np.array([mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_SITE, s) for s in C.FOOT_SITES])
-    default = jnp.asarray(C.DEFAULT_POSE_RAD)
-    kp, kd, tau_max = (jnp.asarray(x) for x in (C.KP_NM_PER_RAD, C.KD_NM_S_PER_RAD, C.TORQUE_LIMIT_NM))
+                     for n in rc.JOINT_NAMES])
+    foot_sites = np.array([mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_SITE, s) for s in rc.FOOT_SITES])
+    default = jnp.asarray(rc.DEFAULT_POSE_RAD)
+    kp, kd, tau_max = (jnp.asarray(x) for x in (rc.KP_NM_PER_RAD, rc.KD_NM_S_PER_RAD, rc.TORQUE_LIMIT_NM))
 
     types = jnp.arange(num_envs) % T.NUM_TERRAIN_TYPES
     keys = jax.random.split(jax.random.PRNGKey(0), num_envs)
@@ -121,7 +121,7 @@ def measure(num_envs: int, num_slots: int, args: Args, floor_collides: bool = Tr
     def init(ter):
         d = mjx.make_data(m)
         ground = T.terrain_height_at(ter, jnp.zeros(2)) if num_slots > 0 else scene_kw.get("floor_z_m", T.PIT_FLOOR_Z_M)
-        qpos = jnp.asarray(mj_model.qpos0).at[2].set(ground + C.STANDING_BASE_HEIGHT_M + 0.01)
+        qpos = jnp.asarray(mj_model.qpos0).at[2].set(ground + rc.STANDING_BASE_HEIGHT_M + 0.01)
         qpos = qpos.at[qadr].set(default)
         return mjx.forward(m, d.replace(qpos=qpos))
 
@@ -188,7 +188,7 @@ HEADER = ("| envs | K slots | variant | physics steps/s | control steps/s | MJX 
 
 def main(args: Args) -> str:
     lines = [f"Device: {_device_name()}; jax {jax.__version__}, mujoco {mujoco.__version__}; "
-             f"dt {C.PHYSICS_DT_S} s, decimation {args.decimation}, {args.control_steps} control steps per call, "
+             f"dt {rc.PHYSICS_DT_S} s, decimation {args.decimation}, {args.control_steps} control steps per call, "
              f"best of {args.repeats}, level {args.level}, types cycled over envs.", "", "### Steps/s vs envs", "",
              HEADER]
     print("\n".join(lines), flush=True)

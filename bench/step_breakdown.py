@@ -25,10 +25,10 @@ import numpy as np
 import tyro
 from mujoco import mjx
 
-from gaphl import scene
-from gaphl import terrain as T
-from gaphl.env import EnvConfig
-from gaphl.robot import constants as C
+from gaphl.sim import scene
+from gaphl.sim import terrain as T
+from gaphl.sim.env import EnvConfig
+from gaphl.sim.robot import constants as rc
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,7 +83,7 @@ def breakdown(num_slots: int, args: Args) -> list[str]:
     floor = num_slots == 0 or EnvConfig.floor_collides
     mj_model, m = scene.load_scene(num_slots, floor_collides=floor)
     qadr = np.array([mj_model.jnt_qposadr[mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_JOINT, n)]
-                     for n in C.JOINT_NAMES])
+                     for n in rc.JOINT_NAMES])
     n = args.num_envs
     types = jnp.full((n,), T.TERRAIN_TYPES.index("pyramid_stairs_up"))
     tiles = jax.vmap(T.generate_tile)(jax.random.split(jax.random.PRNGKey(0), n), types, jnp.full((n,), 5))
@@ -100,8 +100,8 @@ def breakdown(num_slots: int, args: Args) -> list[str]:
 
     def init(tile, slot_pos, slot_size):
         ground = T.terrain_height_at(tile, jnp.zeros(2)) if num_slots > 0 else T.PIT_FLOOR_Z_M
-        qpos = jnp.asarray(mj_model.qpos0).at[2].set(ground + C.STANDING_BASE_HEIGHT_M - 0.002)
-        qpos = qpos.at[qadr].set(jnp.asarray(C.DEFAULT_POSE_RAD))
+        qpos = jnp.asarray(mj_model.qpos0).at[2].set(ground + rc.STANDING_BASE_HEIGHT_M - 0.002)
+        qpos = qpos.at[qadr].set(jnp.asarray(rc.DEFAULT_POSE_RAD))
         return mjx.forward(model_of(slot_pos, slot_size), mjx.make_data(m).replace(qpos=qpos))
 
     d = jax.jit(jax.vmap(init))(tiles, *slots)

@@ -19,9 +19,11 @@ import jax
 import jax.numpy as jnp
 import tyro
 
-from gaphl import compile_cache, mirror, networks, ppo, recipes
-from gaphl import env as env_lib
-from gaphl.fileio import write_text_atomic
+from gaphl.core import compile_cache
+from gaphl.core.fileio import write_text_atomic
+from gaphl.rl import networks, ppo, recipes
+from gaphl.sim import env as env_lib
+from gaphl.sim import mirror
 
 CUTS = {"leg_contact_condim": 1, "hard_joint_limits": "legs_waist", "ls_iterations": 5}
 """EnvConfig settings of the ``+cuts`` cases (results/bench/physics.md, row-cut table)."""

@@ -18,8 +18,8 @@ import jax
 import numpy as np
 import tyro
 
-from gaphl import unet
-from gaphl.grid import HEIGHTMAP_SHAPE
+from gaphl.perception import unet
+from gaphl.sim.grid import HEIGHTMAP_SHAPE
 
 
 @dataclasses.dataclass(frozen=True)

@@ -17,9 +17,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gaphl import checkpoint, compile_cache, eval_rollout
-from gaphl import env as env_lib
-from gaphl import terrain as T
+from gaphl.core import compile_cache
+from gaphl.evaluation import rollout as er
+from gaphl.rl import checkpoint
+from gaphl.sim import env as env_lib
+from gaphl.sim import terrain as T
 
 
 def main() -> None:
@@ -34,7 +36,7 @@ def main() -> None:
     compile_cache.enable()
 
     policy = checkpoint.load_policy(a.policy_dir)
-    cfg = eval_rollout.policy_env_config(policy.config)  # the env stage 04 judges this policy in
+    cfg = er.policy_env_config(policy.config)  # the env stage 04 judges this policy in
     env = env_lib.GaphlEnv(cfg)
     act = policy.teacher if a.actor == "teacher" else policy.student
     ter = T.eval_flat(length_m=max(20.0, 2 * a.vx * a.seconds))

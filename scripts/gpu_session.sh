@@ -41,10 +41,10 @@ mkdir -p "$R"
 stage_args() {  # the runner's arguments for stage $1 under $PROFILE, one per line
   "$PY" - "$1" "$PROFILE" <<'EOF'
 import sys
-from gaphl import pipeline as p
-from gaphl.cli import params_to_argv
-pl = p.load_pipeline("pipeline.yaml")
-print("\n".join(params_to_argv(p.stage_inputs(p.resolve_params(pl, pl.stage(sys.argv[1]), sys.argv[2])))))
+from gaphl import pipeline as pl
+from gaphl.core.cli import params_to_argv
+pipe = pl.load_pipeline("pipeline.yaml")
+print("\n".join(params_to_argv(pl.stage_inputs(pl.resolve_params(pipe, pipe.stage(sys.argv[1]), sys.argv[2])))))
 EOF
 }
 

@@ -11,15 +11,17 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from gaphl import checkpoint, compile_cache, mirror, networks, ppo, recipes
-from gaphl import env as E
+from gaphl.core import compile_cache
+from gaphl.rl import checkpoint, networks, ppo, recipes
+from gaphl.sim import env as env_lib
+from gaphl.sim import mirror
 
 compile_cache.enable()
 rec = recipes.get("walk_flat")
 N = 32
 cfg = recipes.apply(rec, "ppo", ppo.PPOConfig(num_envs=N, unroll_length=24), ppo.PPOConfig())
 net = recipes.apply(rec, "network", networks.NetworkConfig(), networks.NetworkConfig())
-env = E.GaphlEnv(rec.env)
+env = env_lib.GaphlEnv(rec.env)
 state = ppo.init_training_state(env, cfg, net, jax.random.PRNGKey(0))
 latest = checkpoint.latest_transfer_checkpoint(sys.argv[1])
 state = checkpoint.restore_transfer_state(latest, state)

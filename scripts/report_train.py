@@ -18,7 +18,7 @@ import math
 import shutil
 from pathlib import Path
 
-from gaphl.fileio import write_text_atomic
+from gaphl.core.fileio import write_text_atomic
 
 
 def fmt(v, nd=3):
@@ -68,7 +68,7 @@ def method_speed(stage_out: Path, method: str, rows: list[dict]) -> tuple[float 
 
 
 def probe_table(rows: list[dict], picks: list[int]) -> list[str]:
-    """Walking probes (gaphl.env.PROBE_METRICS, gaphl.ppo): per second of sim where it is a rate."""
+    """Walking probes (gaphl.sim.env.PROBE_METRICS, gaphl.rl.ppo): per second of sim where it is a rate."""
     if not rows or not any("probe/reward_unclipped" in r for r in rows):
         return []
     types = sorted({k.split("/", 1)[1] for r in rows for k in r if k.startswith("terrain_level/")} -

@@ -1,11 +1,10 @@
 """Stage 01: Successive Teacher-Student PPO and the paper's baselines (paper Sec. III-C/D, Algorithm 1).
 
-Inputs:  none (the env is built from ``gaphl.env``; ``--env-factory module:function`` swaps it, e.g. tests).
+Inputs:  none (the env is built from ``gaphl.sim.env``; ``--env-factory module:function`` swaps it, e.g. tests).
 Outputs (under ``--out-dir``; the same bytes for the same inputs and seed, however many devices ran them):
-  ``policies/<method>/``        self-describing policy folder (``gaphl.checkpoint.load_policy``): student
+  ``policies/<method>/``        self-describing policy folder (``gaphl.rl.checkpoint.load_policy``): student
                                 (deployable) and, except for `baseline`, teacher
-  ``curves/<method>/``          ``metrics.jsonl`` (one line per iteration) and ``report.html`` (a self-contained
-                                dashboard)
+  ``curves/<method>/``          ``metrics.jsonl`` (one line per iteration), ``report.html`` (a self-contained dashboard)
   ``curves/*.png``, ``config.json``, ``metrics.json``  reward and terrain level per method; Args; summary
   ``run_info/``                 what differs between runs, outside the cached outputs: ``<method>/timings.jsonl``
                                 (wall time, env steps/s, compile time), ``<method>/tb`` (TensorBoard),
@@ -19,13 +18,13 @@ checkpoint once the budget is spent, writes what it has (``"complete": false``) 
 Devices (README "Multiple GPUs"): with several local devices and several methods, the methods run at once, one
 child process per device (``CUDA_VISIBLE_DEVICES``), each writing its own method's outputs; with one device they
 run one after another. ``--devices-per-method N`` trains each method data parallel over N devices
-(``gaphl.parallel``); the pipeline runner never passes it. ``JAX_COORDINATOR_ADDRESS`` set: the stage calls
+(``gaphl.rl.parallel``); the pipeline runner never passes it. ``JAX_COORDINATOR_ADDRESS`` set: the stage calls
 ``jax.distributed.initialize()`` first (multi-host; one method at a time over all hosts' devices).
 """
 from __future__ import annotations
 
 # isort: off
-import gaphl.quiet_mjx  # noqa: F401  (first: drops mujoco.mjx's "Failed to import warp" lines)
+import gaphl.core.quiet_mjx  # noqa: F401  (first: drops mujoco.mjx's "Failed to import warp" lines)
 # isort: on
 
 import dataclasses
@@ -37,10 +36,11 @@ from pathlib import Path
 
 import jax
 
-from gaphl import checkpoint, compile_cache, networks, parallel, ppo, recipes
-from gaphl import stage_io as sio
-from gaphl import training_run as run
-from gaphl.fileio import write_json_atomic
+from gaphl.core import compile_cache
+from gaphl.core import stage_io as sio
+from gaphl.core.fileio import write_json_atomic
+from gaphl.rl import checkpoint, networks, parallel, ppo, recipes
+from gaphl.rl import training_run as run
 
 _P = ppo.PPOConfig()
 _N = networks.NetworkConfig()
@@ -51,7 +51,7 @@ class Args:
     out_dir: Path
     """Output folder (the runner's temp dir)."""
     recipe: str = "paper"
-    """Training recipe (gaphl.recipes): paper (the paper's Table rewards as printed), walk_flat (walking on a
+    """Training recipe (gaphl.rl.recipes): paper (the paper's Table rewards as printed), walk_flat (walking on a
     plane), walk_terrain (climbing; start it with --init-from the walk_flat checkpoint dir)."""
     init_from: Path | None = None
     """Start each method from the newest checkpoint in <init-from>/<method> (networks, optimizers, normalizer,
@@ -140,7 +140,7 @@ class Args:
     """'' = GaphlEnv (make_gaphl_env below); else 'module:function' returning (batched env, mirror_obs_fn,
     mirror_action_fn), called as f(num_envs=, gait_action_enabled=, gait_clock_enabled=) (tests' fake env)."""
     devices_per_method: int = 1
-    """Devices each method trains on, data parallel (gaphl.parallel; must divide num_envs). Not a pipeline param:
+    """Devices each method trains on, data parallel (gaphl.rl.parallel; must divide num_envs). Not a pipeline param:
     N > 1 draws other minibatches (the same curve within seed noise, not the same bytes), so the runner's cached
     artifacts are always N = 1; use it in direct calls (README "Multiple GPUs")."""
     concurrent_methods: bool = True
@@ -159,14 +159,14 @@ child_argv = functools.partial(run.child_argv, script=Path(__file__))
 
 
 def make_gaphl_env(num_envs: int, gait_action_enabled: bool, gait_clock_enabled: bool, recipe: str = "paper"):
-    """GaphlEnv with the recipe's config (gait flags for `sts_nogait`) and gaphl.mirror's maps."""
-    from gaphl import env as gaphl_env
-    from gaphl import mirror
+    """GaphlEnv with the recipe's config (gait flags for `sts_nogait`) and gaphl.sim.mirror's maps."""
+    from gaphl.sim import env as env_lib
+    from gaphl.sim import mirror
 
     del num_envs  # GaphlEnv vmaps itself over the batch of reset keys
     env_cfg = dataclasses.replace(recipes.get(recipe).env, gait_action_enabled=gait_action_enabled,
                                   gait_clock_enabled=gait_clock_enabled)
-    return gaphl_env.GaphlEnv(env_cfg), mirror.mirror_obs, mirror.mirror_action
+    return env_lib.GaphlEnv(env_cfg), mirror.mirror_obs, mirror.mirror_action
 
 
 # ----------------------------------------------------------------------------------------------
@@ -265,7 +265,7 @@ def main(args: Args) -> int:
     groups = []
     if args.concurrent_methods and not args.worker and len(args.methods) > 1 and "JAX_COORDINATOR_ADDRESS" not in os.environ:
         groups = parallel.device_groups(*parallel.probe_local_devices(), args.devices_per_method, dict(os.environ))
-    if groups:  # several methods at once: one child process per device group (gaphl.parallel)
+    if groups:  # several methods at once: one child process per device group (gaphl.rl.parallel)
         results = run.run_concurrently(args, ckpt_root, groups, script=Path(__file__))
     else:
         factory = run.load_factory(args.env_factory, make_gaphl_env)

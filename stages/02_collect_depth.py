@@ -8,14 +8,14 @@ noise) and its mask, ground-truth height map, terrain type and level, command; 1
 Inputs:  ``--policies-dir`` (stage 01's ``policies/``; ``--policy-method`` picks the folder). Without it the
          stage fails, unless ``--zero-actions`` (development only: the robot just holds its default pose).
 Outputs (under ``--out-dir``):
-  ``dataset/depth.mcap``        frames, one typed JSON-schema channel per stream (``gaphl.dataset``)
+  ``dataset/depth.mcap``        frames, one typed JSON-schema channel per stream (``gaphl.perception.dataset``)
   ``dataset/splits.json``       train/val/test episode ids and frame counts (split by episode)
-  ``dataset/checksums.json``    sha256 of depth.mcap (``gaphl.dataset.load_dataset_dir`` verifies it)
+  ``dataset/checksums.json``    sha256 of depth.mcap (``gaphl.perception.dataset.load_dataset_dir`` verifies it)
   ``dataset/depth_frames.png``  depth / raw map / ground truth on stairs, a gap, side-on stairs + random frames
   ``config.json``, ``metrics.json`` (frames, raw-map coverage and error); ``run_info/timing.json`` (compile and
   collection wall times, frames/s, device: never hashed, so a rebuild on the same inputs gives the same dataset)
 
-The camera (``--camera.*``, ``--noise.*``, ``--augment.*``: ``gaphl.camera``'s config dataclasses, nested one
+The camera (``--camera.*``, ``--noise.*``, ``--augment.*``: ``gaphl.perception.camera``'s config dataclasses, nested one
 level) is written into the MCAP metadata (``config.rig``); stages 03-05 read it from there, never from a flag.
 
 Every env spawns on a random (type, level) tile (curriculum off, levels uniform over all 10) at a random point
@@ -27,7 +27,7 @@ within ``--spawn-xy-range-m`` of its centre; every
 from __future__ import annotations
 
 # isort: off
-import gaphl.quiet_mjx  # noqa: F401  (first: drops mujoco.mjx's "Failed to import warp" lines)
+import gaphl.core.quiet_mjx  # noqa: F401  (first: drops mujoco.mjx's "Failed to import warp" lines)
 # isort: on
 
 import dataclasses
@@ -40,11 +40,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gaphl import camera, checkpoint, dataset, figures, fileio, grid, recipes, terrain
-from gaphl import stage_io as sio
-from gaphl.camera import CameraConfig, DepthNoiseConfig, HeightmapAugmentConfig
-from gaphl.cli import to_jsonable
-from gaphl.env import GaphlEnv
+from gaphl.core import fileio
+from gaphl.core import stage_io as sio
+from gaphl.core.cli import to_jsonable
+from gaphl.evaluation import figures
+from gaphl.perception import camera, dataset
+from gaphl.perception.camera import CameraConfig, DepthNoiseConfig, HeightmapAugmentConfig
+from gaphl.rl import checkpoint, recipes
+from gaphl.sim import grid
+from gaphl.sim import terrain as T
+from gaphl.sim.env import GaphlEnv
 
 
 @dataclasses.dataclass(frozen=True)
@@ -116,7 +121,7 @@ def main(args: Args) -> None:
     # ---- env, camera rig, policy
     # the MDP the policy was trained in (gains, action scale: policy.json), on every terrain type and level
     env_cfg = recipes.eval_env_config(recipes.policy_env_config(policy_config))
-    env = GaphlEnv(dataclasses.replace(env_cfg, curriculum_enabled=False, initial_level_max=terrain.NUM_LEVELS - 1,
+    env = GaphlEnv(dataclasses.replace(env_cfg, curriculum_enabled=False, initial_level_max=T.NUM_LEVELS - 1,
                                        spawn_xy_noise_m=args.spawn_xy_range_m))
     cam_cfg, aug = args.camera, args.augment
     rig = camera.make_rig(env.mj_model, cam_cfg, args.noise)
@@ -125,11 +130,11 @@ def main(args: Args) -> None:
     # ---- one jitted block: record_every_steps control steps, then a frame of every env
     def take_frames(state, key):
         ps, info = state.pipeline_state, state.info
-        tiles = terrain.Terrain(info["box_pos"], info["box_half_size"])
+        tiles = T.Terrain(info["box_pos"], info["box_half_size"])
         shots = jax.vmap(lambda d, t, k: camera.capture(rig, env.mjx_model, d, t, k, aug))(
             ps, tiles, jax.random.split(key, n))
         yaw = jax.vmap(lambda q: camera.yaw_of_mat(camera.quat_to_mat(q)))(shots["base_quat_wxyz"])
-        gt = grid.clip_heights(jax.vmap(terrain.heightmap)(tiles, shots["base_pos_m"], yaw))  # the policy's range
+        gt = grid.clip_heights(jax.vmap(T.heightmap)(tiles, shots["base_pos_m"], yaw))  # the policy's range
         return {**shots, "height_gt": gt, "command": info["command"], "terrain_type": info["terrain_type"],
                 "terrain_level": info["terrain_level"]}
 
@@ -154,7 +159,7 @@ def main(args: Args) -> None:
                                                                      if k not in ("out_dir", "policies_dir")}),
                                                 "camera": to_jsonable(cam_cfg),  # what stages 03-05 read
                                                 "rig": to_jsonable(dataclasses.asdict(rig))},
-                                        terrain_type_names=terrain.TERRAIN_TYPES, compression=args.compression)
+                                        terrain_type_names=T.TERRAIN_TYPES, compression=args.compression)
     episode_id = np.arange(n, dtype=np.int64)
     next_episode = n
     written = 0
@@ -239,8 +244,8 @@ def main(args: Args) -> None:
         "raw_valid_cell_fraction": stats["valid_cells"] / written,
         "raw_abs_err_m_valid_cells": stats["abs_err_sum"] / max(stats["abs_err_count"], 1.0),
         "depth_valid_pixel_fraction": stats["depth_valid"] / written,
-        "frames_per_terrain_type": {terrain.TERRAIN_TYPES[t]: int((back["terrain_type"] == t).sum())
-                                    for t in range(terrain.NUM_TERRAIN_TYPES)},
+        "frames_per_terrain_type": {T.TERRAIN_TYPES[t]: int((back["terrain_type"] == t).sum())
+                                    for t in range(T.NUM_TERRAIN_TYPES)},
         "mcap_bytes": os.path.getsize(out / dataset.DATASET_FILE), "mcap_sha256": sums[dataset.DATASET_FILE],
     }
     sio.write_metrics(args.out_dir, metrics)

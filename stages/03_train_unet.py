@@ -1,13 +1,13 @@
 """Stage 03: train the U-Net height-map reconstructor and its loss ablation (paper Sec. III-E, Table III).
 
-Inputs:  ``--dataset-dir`` = stage 02's ``dataset/`` (``depth.mcap`` + ``splits.json``, read by gaphl.dataset),
-         or ``--synthetic-frames N`` (> 0) to train on ``gaphl.unet.synthetic_frames`` instead (no simulator).
+Inputs:  ``--dataset-dir`` = stage 02's ``dataset/`` (``depth.mcap`` + ``splits.json``, read by gaphl.perception.dataset),
+         or ``--synthetic-frames N`` (> 0) to train on ``gaphl.perception.unet.synthetic_frames`` instead (no simulator).
 Outputs (under ``--out-dir``):
-  ``unet/<variant>/``            self-describing U-Net folder (``gaphl.unet.load_unet``) of the first seed
+  ``unet/<variant>/``            self-describing U-Net folder (``gaphl.perception.unet.load_unet``) of the first seed
   ``unet/<variant>/seed_<s>/``   every seed's folder when more than one seed is trained
   ``report/reconstruction.md``   test-split table (overall + per terrain type) beside the paper's numbers
   ``report/reconstruction.png``  raw / reconstructed / ground truth: frontal stairs, gap, side-facing stairs
-                                 (titled by what the chosen frames really show: ``gaphl.unet_report``)
+                                 (titled by what the chosen frames really show: ``gaphl.perception.unet_report``)
   ``report/curves/``             ``<variant>_seed<s>.jsonl`` (loss and validation metrics per evaluation)
   ``config.json``, ``metrics.json``, ``publish.json``; ``run_info/`` (unhashed): TensorBoard logs, steps/s,
   single-frame inference latency
@@ -29,10 +29,10 @@ import numpy as np
 import optax
 from tensorboardX import SummaryWriter
 
-from gaphl import dataset, grid, rotations, unet
-from gaphl import stage_io as sio
-from gaphl.grid import HEIGHTMAP_SHAPE
-from gaphl.unet_report import (
+from gaphl.core import rotations
+from gaphl.core import stage_io as sio
+from gaphl.perception import dataset, unet
+from gaphl.perception.unet_report import (
     FIELDS,
     cpu_latency_ms,
     evaluate,
@@ -40,6 +40,8 @@ from gaphl.unet_report import (
     render_report,
     summarize,
 )
+from gaphl.sim import grid
+from gaphl.sim.grid import HEIGHTMAP_SHAPE
 
 
 @dataclasses.dataclass(frozen=True)

@@ -13,18 +13,18 @@ Outputs (under ``--out-dir``):
   ``eval/terrain_level.png``    terrain level during training for every method (the paper's Fig. 5)
   ``config.json``, ``metrics.json``
 
-Protocol (``gaphl.evaluation``): each rollout spawns at a random offset before a scripted course with a fixed
+Protocol (``gaphl.evaluation.protocol``): each rollout spawns at a random offset before a scripted course with a fixed
 command, nominal physics (no randomization, no pushes), and is judged by ``evaluation.judge_rollouts``:
 success = travelled ``distance_m`` along the command without a fall, an env termination (torso/head/arm
 contact), a thigh/shin contact with the terrain (a knee hitting a step), a joint-limit or sustained
 torque-limit violation. Policies are the deployable students (``Policy.student``) in two perception modes:
 
 * ``height_noisy``: the training distribution, the env's noisy ground-truth height map;
-* ``unet``: the deployed loop, all in MJX: under-base depth camera (``gaphl.camera.capture``, legs occlude)
+* ``unet``: the deployed loop, all in MJX: under-base depth camera (``gaphl.perception.camera.capture``, legs occlude)
   -> raw height map with holes -> U-Net height head -> policy. This goes beyond the paper's sim results.
 
 The depth camera of the ``unet`` mode is the one stage 02 collected the U-Net's data with, read from the U-Net
-folder (``gaphl.unet.unet_camera``); there is no camera flag to disagree with it. Timings go to ``run_info/``
+folder (``gaphl.perception.unet.unet_camera``); there is no camera flag to disagree with it. Timings go to ``run_info/``
 (unhashed); ``eval/success.json`` holds settings but no paths, so a rebuild on the same inputs is byte-identical.
 ``publish.json`` lists the table and figures for the runner's ``--publish`` (``eval.publish_dir``);
 ``--publish-dir`` copies them when the stage is run by hand.
@@ -33,7 +33,7 @@ folder (``gaphl.unet.unet_camera``); there is no camera flag to disagree with it
 from __future__ import annotations
 
 # isort: off
-import gaphl.quiet_mjx  # noqa: F401  (first: drops mujoco.mjx's "Failed to import warp" lines)
+import gaphl.core.quiet_mjx  # noqa: F401  (first: drops mujoco.mjx's "Failed to import warp" lines)
 # isort: on
 
 import dataclasses
@@ -44,15 +44,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gaphl import camera, checkpoint, evaluation, unet, video
-from gaphl import env as env_lib
-from gaphl import eval_rollout as er
-from gaphl import stage_io as sio
-from gaphl.cli import to_jsonable, write_json
-from gaphl.robot import constants as rc
+from gaphl.core import stage_io as sio
+from gaphl.core.cli import to_jsonable, write_json
+from gaphl.evaluation import protocol, video
+from gaphl.evaluation import rollout as er
+from gaphl.perception import camera, unet
+from gaphl.rl import checkpoint
+from gaphl.sim import env as env_lib
+from gaphl.sim.robot import constants as rc
 
 MODES = ("height_noisy", "unet")
-ALL_SCENARIOS = evaluation.FLAT_SCENARIOS + evaluation.PAPER_SCENARIOS + evaluation.EXTRA_SCENARIOS
+ALL_SCENARIOS = protocol.FLAT_SCENARIOS + protocol.PAPER_SCENARIOS + protocol.EXTRA_SCENARIOS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,7 +72,7 @@ class Args:
     num_rollouts: int = 256
     """Rollouts per (scenario, method, mode) cell (paper profile: >= 256)."""
     scenarios: tuple[str, ...] = tuple(s.name for s in ALL_SCENARIOS)
-    """Scenario names from gaphl.evaluation (FLAT_SCENARIOS + PAPER_SCENARIOS + EXTRA_SCENARIOS)."""
+    """Scenario names from gaphl.evaluation.protocol (FLAT_SCENARIOS + PAPER_SCENARIOS + EXTRA_SCENARIOS)."""
     actors: tuple[str, ...] = ("student",)
     """Acting paths to judge: student (the deployable policy) and/or teacher (privileged; its cells are labelled
     <method>_teacher and use the ground-truth height map, so modes do not apply to it)."""
@@ -91,7 +93,7 @@ class Args:
     videos: bool = True
     """Render the first success and the first failure of every (scenario, method) cell (students: the first of
     --modes; teachers: height_gt) to eval/videos/<scenario>__<method>__<mode>__{success,failure}.mp4 and a .png
-    contact sheet; skipped with one line when no headless GL backend works (gaphl.video.pick_backend)."""
+    contact sheet; skipped with one line when no headless GL backend works (gaphl.evaluation.video.pick_backend)."""
     video_every: int = 2
     """Render every n-th control step (2 = 25 fps video, half the render time)."""
     video_max_cells: int = 0
@@ -190,8 +192,8 @@ def main(args: Args) -> None:
         for i, s in enumerate(scenarios):
             sel = cell_of_env == i
             steps_i = int(round(durations[i] / ctrl_dt))
-            crit = evaluation.SuccessCriteria(distance_m=s.distance_m * args.distance_scale, ctrl_dt_s=ctrl_dt)
-            judged = evaluation.judge_rollouts(
+            crit = protocol.SuccessCriteria(distance_m=s.distance_m * args.distance_scale, ctrl_dt_s=ctrl_dt)
+            judged = protocol.judge_rollouts(
                 base_pos_m=recs["base_pos_m"][sel, :steps_i],
                 base_height_above_terrain_m=recs["base_height_above_terrain_m"][sel, :steps_i],
                 projected_gravity=recs["projected_gravity"][sel, :steps_i],
@@ -202,7 +204,7 @@ def main(args: Args) -> None:
                 torque_limit_nm=np.asarray(rc.TORQUE_LIMIT_NM),
                 direction_xy=direction[sel], criteria=crit,
                 terminated=recs["terminated"][sel, :steps_i])
-            summary = evaluation.summarize(judged["success"], judged["reason"])
+            summary = protocol.summarize(judged["success"], judged["reason"])
             summary.update(scenario=s.name, method=label, mode=mode,
                            mean_distance_m=float(np.mean(judged["distance_m"])),
                            mean_gait_frequency_hz=float(np.mean(recs["gait_frequency_hz"][sel, :steps_i])))
@@ -224,8 +226,8 @@ def main(args: Args) -> None:
     settings = {k: v for k, v in to_jsonable(args).items() if not k.endswith("_dir")}  # no run-specific paths
     device = str(jax.devices()[0].device_kind)
     write_json(out / "success.json", {"cells": cells, "provenance": provenance, "device": device, "args": settings})
-    (out / "success.md").write_text(evaluation.success_table_markdown(cells, provenance, device))
-    evaluation.plot_success_bars(cells, out)
+    (out / "success.md").write_text(protocol.success_table_markdown(cells, provenance, device))
+    protocol.plot_success_bars(cells, out)
 
     # ---- gait-adaptation trace (first gait-enabled method, first mode)
     metrics = {"num_cells": len(cells), "cells": cells}
@@ -237,10 +239,10 @@ def main(args: Args) -> None:
         series = er.gait_trace(env, policies[m].student, ter, cmd, args.seed)
         series["method"] = m
         write_json(out / "gait_trace.json", series)
-        evaluation.plot_gait_trace(series, out / "gait_trace.png")
+        protocol.plot_gait_trace(series, out / "gait_trace.png")
         metrics["gait_trace_method"] = m
     if args.curves_dir is not None and args.curves_dir.is_dir():
-        evaluation.plot_terrain_levels(args.curves_dir, out / "terrain_level.png")
+        protocol.plot_terrain_levels(args.curves_dir, out / "terrain_level.png")
 
     timing["wall_time_s"] = time.time() - t_start
     sio.write_run_info(args.out_dir, "timing", timing)

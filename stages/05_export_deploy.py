@@ -1,7 +1,7 @@
 """Stage 05: Jetson-ready export of the student policy and the U-Net height head, plus a sim-to-sim check.
 
-Inputs:  ``--policies-dir`` = stage 01's ``policies/`` (``<method>/`` read by gaphl.checkpoint.load_policy),
-         ``--unet-dir`` = stage 03's ``unet/`` (``<variant>/`` read by gaphl.unet.load_unet).
+Inputs:  ``--policies-dir`` = stage 01's ``policies/`` (``<method>/`` read by gaphl.rl.checkpoint.load_policy),
+         ``--unet-dir`` = stage 03's ``unet/`` (``<variant>/`` read by gaphl.perception.unet.load_unet).
 Outputs (under ``--out-dir``):
   ``deploy/``        the bundle: policy.onnx, policy_fp16.onnx, unet.onnx, unet_fp16.onnx (opset 17, batch 1,
                      normalization inside the policy graph, fp32 I/O), deploy.json (gaphl.deploy.bundle:
@@ -16,14 +16,14 @@ folder's ``env_config`` (stage 01), the depth camera from the U-Net folder (stag
 dataset of stage 02). An existing ``deploy`` dir is replaced whole (no stale file survives beside the checksums).
 
 Parity inputs: observations sampled from the policy's own normalizer statistics (mean + std * N(0, 1)) and
-U-Net frames from ``gaphl.unet.synthetic_frames``; after sim-to-sim, the inputs the runtime actually fed on the
+U-Net frames from ``gaphl.perception.unet.synthetic_frames``; after sim-to-sim, the inputs the runtime actually fed on the
 first ticks are checked again against the JAX policy (``recorded_*`` metrics).
 """
 
 from __future__ import annotations
 
 # isort: off
-import gaphl.quiet_mjx  # noqa: F401  (first: drops mujoco.mjx's "Failed to import warp" lines)
+import gaphl.core.quiet_mjx  # noqa: F401  (first: drops mujoco.mjx's "Failed to import warp" lines)
 # isort: on
 
 import dataclasses
@@ -35,10 +35,11 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from gaphl import camera, recipes, unet
-from gaphl import stage_io as sio
-from gaphl.checkpoint import load_policy
+from gaphl.core import stage_io as sio
 from gaphl.deploy import export, runtime, sim2sim
+from gaphl.perception import camera, unet
+from gaphl.rl import recipes
+from gaphl.rl.checkpoint import load_policy
 
 
 @dataclasses.dataclass(frozen=True)

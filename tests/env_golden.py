@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gaphl import terrain as T
+from gaphl.sim import terrain as T
 
 GOLDEN_PATH = pathlib.Path(__file__).parent / "fixtures" / "env_golden.npz"
 N_ENVS, N_STEPS = 4, 8
@@ -48,9 +48,9 @@ def rollout(env, reset_from, step) -> dict[str, np.ndarray]:
 
 
 if __name__ == "__main__":
-    from gaphl import env as E
+    from gaphl.sim import env as env_lib
 
-    env = E.GaphlEnv(E.default_config())
+    env = env_lib.GaphlEnv(env_lib.default_config())
     out = rollout(env, jax.jit(env.reset_from), jax.jit(env.step))
     GOLDEN_PATH.parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(GOLDEN_PATH, **out)

@@ -6,12 +6,15 @@ import mujoco
 import numpy as np
 import pytest
 
-from gaphl import camera, grid, terrain
-from gaphl.robot import constants, robot_xml_path
+from gaphl.perception import camera
+from gaphl.sim import grid
+from gaphl.sim import terrain as T
+from gaphl.sim.robot import constants as rc
+from gaphl.sim.robot import robot_xml_path
 
 CFG = camera.CameraConfig()  # 64 x 32
 INTR = camera.intrinsics_from_config(CFG)
-CAM_POS, CAM_MAT = camera.default_extrinsics([0.0, 0.0, -constants.DEPTH_CAMERA_BELOW_BASE_M])
+CAM_POS, CAM_MAT = camera.default_extrinsics([0.0, 0.0, -rc.DEPTH_CAMERA_BELOW_BASE_M])
 IDENTITY_QUAT = np.array([1.0, 0.0, 0.0, 0.0], np.float32)
 
 
@@ -25,7 +28,7 @@ def _quat_from_euler(roll, pitch, yaw):
 
 
 def test_intrinsics_give_paper_footprint_at_standing_height():
-    assert CFG.nominal_camera_height_m == constants.DEPTH_CAMERA_HEIGHT_M
+    assert CFG.nominal_camera_height_m == rc.DEPTH_CAMERA_HEIGHT_M
     np.testing.assert_allclose(INTR.fx_px, 64 * 0.74505 / 2.0)  # 23.8416 px
     np.testing.assert_allclose(INTR.fy_px, 32 * 0.74505 / 1.0)
     np.testing.assert_allclose(camera.footprint_at_height_m(INTR, 0.74505), (2.0, 1.0))
@@ -144,20 +147,20 @@ def test_augmentation_bias_and_dropout():
 # ---------------------------------------------------------------------------------------------- ray casting
 
 
-def _scene(boxes: terrain.Terrain, joint_qpos: dict[str, float], base_pos, base_quat):
+def _scene(boxes: T.Terrain, joint_qpos: dict[str, float], base_pos, base_quat):
     """Robot + the terrain's unparked boxes (group 0) + the pit-floor plane, posed; -> (MjModel, MjData)."""
     spec = mujoco.MjSpec.from_file(str(robot_xml_path()))
-    parked = np.asarray(terrain.is_parked(boxes))
+    parked = np.asarray(T.is_parked(boxes))
     for i in np.nonzero(~parked)[0]:
         spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=np.asarray(boxes.box_half_size[i], float),
-                                pos=np.asarray(boxes.box_pos[i], float), group=constants.GEOM_GROUP_TERRAIN,
+                                pos=np.asarray(boxes.box_pos[i], float), group=rc.GEOM_GROUP_TERRAIN,
                                 rgba=[0.5, 0.5, 0.5, 1])
-    spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_PLANE, size=[50, 50, 1], pos=[0, 0, terrain.PIT_FLOOR_Z_M],
-                            group=constants.GEOM_GROUP_TERRAIN, rgba=[0.3, 0.3, 0.3, 1])
+    spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_PLANE, size=[50, 50, 1], pos=[0, 0, T.PIT_FLOOR_Z_M],
+                            group=rc.GEOM_GROUP_TERRAIN, rgba=[0.3, 0.3, 0.3, 1])
     m = spec.compile()
     d = mujoco.MjData(m)
     d.qpos[:3], d.qpos[3:7] = base_pos, base_quat
-    for name, q in zip(constants.JOINT_NAMES, constants.DEFAULT_POSE_RAD, strict=True):
+    for name, q in zip(rc.JOINT_NAMES, rc.DEFAULT_POSE_RAD, strict=True):
         jid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name)
         d.qpos[m.jnt_qposadr[jid]] = joint_qpos.get(name, q)
     mujoco.mj_forward(m, d)
@@ -166,7 +169,7 @@ def _scene(boxes: terrain.Terrain, joint_qpos: dict[str, float], base_pos, base_
 
 def _mj_ray_depth(m, d, geomgroup=None):
     """Reference depth image by mujoco.mj_ray, one call per pixel, same rays as the camera."""
-    base = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, constants.BASE_BODY)
+    base = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, rc.BASE_BODY)
     cam_p, cam_m = camera.camera_pose_world(d.xpos[base], d.xmat[base].reshape(3, 3), CAM_POS, CAM_MAT)
     rays = camera.pixel_rays_cam(INTR).reshape(-1, 3).astype(np.float64)
     norms = np.linalg.norm(rays, axis=-1)
@@ -178,13 +181,13 @@ def _mj_ray_depth(m, d, geomgroup=None):
     return np.where(ok, depth, 0.0).reshape(INTR.height_px, INTR.width_px)
 
 
-STAND = np.array([0.0, 0.0, constants.STANDING_BASE_HEIGHT_M])
+STAND = np.array([0.0, 0.0, rc.STANDING_BASE_HEIGHT_M])
 
 
-def _standing_on(tile: terrain.Terrain, x: float, y: float) -> np.ndarray:
+def _standing_on(tile: T.Terrain, x: float, y: float) -> np.ndarray:
     """Base position standing at world (x, y) on the tile's surface."""
-    z = float(terrain.terrain_height_at(tile, jnp.array([x, y], jnp.float32)))
-    return np.array([x, y, z + constants.STANDING_BASE_HEIGHT_M])
+    z = float(T.terrain_height_at(tile, jnp.array([x, y], jnp.float32)))
+    return np.array([x, y, z + rc.STANDING_BASE_HEIGHT_M])
 
 
 @pytest.fixture(scope="session")
@@ -192,10 +195,10 @@ def render_fn():
     """One jitted renderer (robot geoms via mjx.ray + terrain via terrain.ray_distance) shared by tests."""
     from mujoco import mjx
 
-    def render(m, d, geomgroup, with_terrain: terrain.Terrain | None):
+    def render(m, d, geomgroup, with_terrain: T.Terrain | None):
         mx = mjx.put_model(m)
         dx = mjx.put_data(m, d)
-        base = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, constants.BASE_BODY)
+        base = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, rc.BASE_BODY)
         fn = jax.jit(lambda dx_, t: camera.render_depth(mx, dx_, CFG, INTR, CAM_POS, CAM_MAT, base, geomgroup, t))
         return np.asarray(fn(dx, with_terrain))
 
@@ -204,7 +207,7 @@ def render_fn():
 
 @pytest.fixture(scope="session")
 def stairs():
-    return terrain.generate_tile(jax.random.PRNGKey(0), terrain.TERRAIN_TYPES.index("pyramid_stairs_down"), 9)
+    return T.generate_tile(jax.random.PRNGKey(0), T.TERRAIN_TYPES.index("pyramid_stairs_down"), 9)
 
 
 def test_mjx_ray_matches_mj_ray_on_stairs(render_fn, stairs):
@@ -221,7 +224,7 @@ def test_mjx_ray_matches_mj_ray_on_stairs(render_fn, stairs):
 
 
 def _flat_tile():
-    return terrain.generate_tile(jax.random.PRNGKey(0), 0, 0)
+    return T.generate_tile(jax.random.PRNGKey(0), 0, 0)
 
 
 def test_flat_ground_without_legs_equals_ground_truth(render_fn):
@@ -231,7 +234,7 @@ def test_flat_ground_without_legs_equals_ground_truth(render_fn):
     m, d = _scene(flat, {}, STAND + [0.3, -0.2, 0.02], quat)
     depth = render_fn(m, d, camera.geomgroup_mask(()), flat)  # no model geom, only the tile
     h, mask = camera.depth_to_heightmap(depth, INTR, CAM_POS, CAM_MAT, quat)
-    gt = np.asarray(terrain.heightmap(flat, jnp.asarray(d.qpos[:3], jnp.float32), 0.9))
+    gt = np.asarray(T.heightmap(flat, jnp.asarray(d.qpos[:3], jnp.float32), 0.9))
     assert mask.all()
     np.testing.assert_allclose(h, gt, atol=1e-5)
 
@@ -242,10 +245,10 @@ def test_stairs_without_legs_match_ground_truth_off_edges(render_fn, stairs):
     m, d = _scene(stairs, {}, base, quat)
     depth = render_fn(m, d, camera.geomgroup_mask(()), stairs)
     h, mask = camera.depth_to_heightmap(depth, INTR, CAM_POS, CAM_MAT, quat)
-    gt = np.asarray(terrain.heightmap(stairs, jnp.asarray(base, jnp.float32), 0.3))
+    gt = np.asarray(T.heightmap(stairs, jnp.asarray(base, jnp.float32), 0.3))
     # cells whose centre and 4 corners lie on one tread (no riser inside the cell)
     corners = [(0, 0), (1, 1), (1, -1), (-1, 1), (-1, -1)]
-    heights = [np.asarray(terrain.heightmap(stairs, jnp.asarray(base + [0.0249 * cx * np.cos(0.3) - 0.0249 * cy
+    heights = [np.asarray(T.heightmap(stairs, jnp.asarray(base + [0.0249 * cx * np.cos(0.3) - 0.0249 * cy
                                                                          * np.sin(0.3), 0.0249 * cx * np.sin(0.3)
                                                                          + 0.0249 * cy * np.cos(0.3), 0.0],
                                                                         jnp.float32), 0.3)) for cx, cy in corners]
@@ -263,10 +266,10 @@ def test_default_pose_legs_occlude_the_cells_they_should(render_fn):
     m, d = _scene(flat, {}, STAND + [0.0, 0.0, 0.0], IDENTITY_QUAT)
     depth = render_fn(m, d, camera.ROBOT_GEOMGROUP, flat)
     h, mask = camera.depth_to_heightmap(depth, INTR, CAM_POS, CAM_MAT, IDENTITY_QUAT)
-    ground = -constants.STANDING_BASE_HEIGHT_M
+    ground = -rc.STANDING_BASE_HEIGHT_M
     sees_ground = mask & (np.abs(h - ground) < 2e-3)
     # reference occlusion: mj_ray from the camera to each cell's centre and corners, robot geoms only
-    base = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, constants.BASE_BODY)
+    base = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, rc.BASE_BODY)
     cam_p, _ = camera.camera_pose_world(d.xpos[base], d.xmat[base].reshape(3, 3), CAM_POS, CAM_MAT)
     gg = np.asarray(camera.ROBOT_GEOMGROUP, np.uint8)
     geomid = np.zeros(1, np.int32)

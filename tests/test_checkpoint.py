@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gaphl import checkpoint, networks
+from gaphl.rl import checkpoint, networks
 
 CFG = networks.NetworkConfig(pri_encoder_hidden=(8,), pro_encoder_hidden=(8,), per_encoder_hidden=(8,),
                              pri_latent_dim=3, per_latent_dim=5, head_hidden=(8,), critic_hidden=(8,))
@@ -81,7 +81,7 @@ def test_training_state_with_zero_size_leaves_round_trips(tmp_path):
     """MJX data carries zero-size arrays (``act`` without activations), which orbax refuses to write."""
     import jax.numpy as jnp
 
-    from gaphl import checkpoint
+    from gaphl.rl import checkpoint
 
     state = {"act": jnp.zeros((8, 0)), "qpos": jnp.arange(6.0).reshape(2, 3), "it": jnp.int32(7)}
     path = checkpoint.save_training_state(tmp_path / "ckpt", state, iteration=7)
@@ -94,7 +94,7 @@ def test_training_state_with_zero_size_leaves_round_trips(tmp_path):
 def test_warm_start_from_policy_and_transfer_round_trip(tmp_path):
     """A policy folder warm-starts a fresh TrainingState (networks, normalizer, counters); a transfer checkpoint
     restores everything but the env batch."""
-    from gaphl import ppo
+    from gaphl.rl import ppo
     from tests import fake_env
 
     env, _, _ = fake_env.make_env(num_envs=4)

@@ -4,7 +4,7 @@ panels say so, text is escaped, the file is replaced atomically."""
 import math
 import re
 
-from gaphl import dashboard
+from gaphl.rl import dashboard
 
 TITLES = ("Episode return", "Episode length", "Terrain level", "Terrain level per type", "Velocity tracking",
           "Air time", "Action std", "Learning rate", "KL", "Student share", "Env steps/s")

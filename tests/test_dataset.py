@@ -8,7 +8,9 @@ import os
 import numpy as np
 import pytest
 
-from gaphl import dataset, fileio, grid
+from gaphl.core import fileio
+from gaphl.perception import dataset
+from gaphl.sim import grid
 
 DEPTH_SHAPE = (4, 6)
 

@@ -10,16 +10,16 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gaphl import env as E
-from gaphl import mirror, randomize
-from gaphl import terrain as T
+from gaphl.sim import env as env_lib
+from gaphl.sim import mirror, randomize
+from gaphl.sim import terrain as T
 
 N = 4
 
 
 @pytest.fixture(scope="session")
 def sim():
-    env = E.GaphlEnv(E.default_config())
+    env = env_lib.GaphlEnv(env_lib.default_config())
     reset_from = jax.jit(env.reset_from)
     step = jax.jit(env.step)
     return env, reset_from, step
@@ -36,7 +36,7 @@ def test_observation_sizes(sim):
     state = flat_batch(reset_from, [0.0, 0.0, 0.0])
     assert env.observation_size == {
         "o_pro": (106,), "o_pro_noisy": (106,), "o_pri": (74,), "height_gt": (425,), "height_noisy": (425,),
-        "o_his": (E.HISTORY_LENGTH * 106,),
+        "o_his": (env_lib.HISTORY_LENGTH * 106,),
     }
     assert env.action_size == 32
     for key, shape in env.observation_size.items():
@@ -44,7 +44,7 @@ def test_observation_sizes(sim):
     # standing on flat ground at z = 0: the height map reads about -base height everywhere
     np.testing.assert_allclose(state.obs["height_gt"], np.broadcast_to(-state.info["base_pos"][:, 2:3], (N, 425)), atol=1e-5)
     assert set(k for k in state.metrics if k.startswith("reward/")) == (
-        {f"reward/{n}" for n in E.rewards.REWARD_TERMS} | {"reward/termination"})
+        {f"reward/{n}" for n in env_lib.rewards.REWARD_TERMS} | {"reward/termination"})
 
 
 @pytest.mark.parametrize("types", [(0, 1, 2, 3), (4, 5, 1, 2)])
@@ -86,9 +86,9 @@ def test_zero_action_stands_for_2_s(sim):
     np.testing.assert_array_equal(state.metrics["measure/leg_contact_count"], 0.0)
     clearance = np.asarray(state.metrics["measure/body_clearance_m"])
     assert np.all((clearance > 0.2) & (clearance < 1.0)), clearance
-    np.testing.assert_array_equal(E.body_clearance_m(state.metrics), clearance)
+    np.testing.assert_array_equal(env_lib.body_clearance_m(state.metrics), clearance)
     knee_down = {**state.metrics, "measure/leg_contact_count": jnp.ones(N)}
-    np.testing.assert_array_equal(E.body_clearance_m(knee_down), -1.0)
+    np.testing.assert_array_equal(env_lib.body_clearance_m(knee_down), -1.0)
 
 
 def test_mirrored_action_from_mirrored_state_gives_mirrored_state(sim):
@@ -101,7 +101,7 @@ def test_mirrored_action_from_mirrored_state_gives_mirrored_state(sim):
         key, k = jax.random.split(key)
         state = step(state, 0.1 * jax.random.normal(k, (N, 32)))
     one = jax.tree_util.tree_map(lambda x: x[0], state)
-    twin = E.mirror_state(env, one)
+    twin = env_lib.mirror_state(env, one)
     pair = jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b, a, b]), one, twin)
     s = mirror.O_PRO_SLICES
     for _ in range(3):
@@ -125,14 +125,14 @@ def test_mirrored_action_from_mirrored_state_gives_mirrored_state(sim):
 def test_curriculum_promotion_demotion():
     key = jax.random.PRNGKey(0)
     lvl = jnp.int32(3)
-    up = E.update_terrain_level(lvl, jnp.float32(4.5), jnp.float32(1.0), key, 20.0)
+    up = env_lib.update_terrain_level(lvl, jnp.float32(4.5), jnp.float32(1.0), key, 20.0)
     assert int(up) == 4  # walked past half the 8 m tile
-    down = E.update_terrain_level(lvl, jnp.float32(3.0), jnp.float32(0.8), key, 20.0)
+    down = env_lib.update_terrain_level(lvl, jnp.float32(3.0), jnp.float32(0.8), key, 20.0)
     assert int(down) == 2  # 3 m < 0.5 * 0.8 m/s * 20 s = 8 m
-    stay = E.update_terrain_level(lvl, jnp.float32(3.0), jnp.float32(0.2), key, 20.0)
+    stay = env_lib.update_terrain_level(lvl, jnp.float32(3.0), jnp.float32(0.2), key, 20.0)
     assert int(stay) == 3  # 3 m >= 0.5 * 0.2 * 20 = 2 m and < 4 m
-    assert int(E.update_terrain_level(jnp.int32(0), jnp.float32(0.0), jnp.float32(1.0), key, 20.0)) == 0
-    top = jax.vmap(lambda k: E.update_terrain_level(jnp.int32(9), jnp.float32(5.0), jnp.float32(1.0), k, 20.0))(
+    assert int(env_lib.update_terrain_level(jnp.int32(0), jnp.float32(0.0), jnp.float32(1.0), key, 20.0)) == 0
+    top = jax.vmap(lambda k: env_lib.update_terrain_level(jnp.int32(9), jnp.float32(5.0), jnp.float32(1.0), k, 20.0))(
         jax.random.split(key, 64))
     assert int(top.min()) >= 0 and int(top.max()) <= 9 and len(set(np.asarray(top).tolist())) > 3  # random level
 
@@ -169,11 +169,11 @@ def test_randomization_ranges():
 
 
 def test_finalize_reward_clips_at_zero_then_adds_the_termination_penalty():
-    cfg = E.default_config()  # ctrl_dt 0.02 s, only_positive_rewards, termination_penalty -200
-    r = E.finalize_reward(jnp.array([-0.3, 0.25, jnp.nan, -0.1]), jnp.array([False, False, False, True]), cfg)
+    cfg = env_lib.default_config()  # ctrl_dt 0.02 s, only_positive_rewards, termination_penalty -200
+    r = env_lib.finalize_reward(jnp.array([-0.3, 0.25, jnp.nan, -0.1]), jnp.array([False, False, False, True]), cfg)
     assert np.allclose(np.asarray(r), [0.0, 0.25, 0.0, -4.0])
     raw = dataclasses.replace(cfg, only_positive_rewards=False, reward_times_dt=False)
-    r = E.finalize_reward(jnp.array([-0.3, -0.1]), jnp.array([False, True]), raw)
+    r = env_lib.finalize_reward(jnp.array([-0.3, -0.1]), jnp.array([False, True]), raw)
     assert np.allclose(np.asarray(r), [-0.3, -200.1])
 
 
@@ -184,7 +184,7 @@ def test_penalty_scale_multiplies_only_negative_terms_and_survives_resets(sim):
     np.testing.assert_array_equal(state.info["penalty_scale"], 1.0)  # eval / standalone default
     action = 0.3 * jax.random.normal(jax.random.PRNGKey(3), (N, 32))
     full = step(state, action)
-    half = step(state.replace(info=E.set_curriculum(state.info, "penalty_scale", 0.25)), action)
+    half = step(state.replace(info=env_lib.set_curriculum(state.info, "penalty_scale", 0.25)), action)
     for name, scale in env.scales.items():
         a, b = np.asarray(full.metrics[f"reward/{name}"]), np.asarray(half.metrics[f"reward/{name}"])
         np.testing.assert_allclose(b, a * (0.25 if scale < 0 else 1.0), rtol=1e-5, atol=1e-9, err_msg=name)
@@ -220,17 +220,17 @@ def test_step_matches_the_golden_rollout(sim):
 
 def test_curricula_are_named_terms_that_start_at_one():
     info = {"penalty_scale": jnp.ones(3), "curriculum_progress": jnp.ones(3), "other": 0}
-    assert set(E.CURRICULA) == {"penalty_scale", "curriculum_progress"}
-    new = E.set_curriculum(info, "curriculum_progress", 0.5)
-    np.testing.assert_array_equal(E.curriculum(new, "curriculum_progress"), [0.5, 0.5, 0.5])
+    assert set(env_lib.CURRICULA) == {"penalty_scale", "curriculum_progress"}
+    new = env_lib.set_curriculum(info, "curriculum_progress", 0.5)
+    np.testing.assert_array_equal(env_lib.curriculum(new, "curriculum_progress"), [0.5, 0.5, 0.5])
     assert new["curriculum_progress"].dtype == jnp.float32 and info["curriculum_progress"][0] == 1.0
     with pytest.raises(KeyError, match="unknown env curriculum 'penalty'"):
-        E.curriculum(info, "penalty")
+        env_lib.curriculum(info, "penalty")
 
 
 def test_joint_targets_by_hand():
     a = jnp.zeros((2, 32)).at[:, 0].set(1.0).at[:, 31].set(5.0)  # the gait entry never moves a joint
-    q = E.joint_targets(a, jnp.full(31, 0.1), 0.25)
+    q = env_lib.joint_targets(a, jnp.full(31, 0.1), 0.25)
     np.testing.assert_allclose(q[:, 0], 0.35, rtol=1e-6)
     np.testing.assert_allclose(q[:, 1:], 0.1, rtol=1e-6)
     assert q.shape == (2, 31)

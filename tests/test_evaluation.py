@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from gaphl import evaluation as ev
+from gaphl.evaluation import protocol
 
 J = 3
 RANGE = np.array([[-1.0, 1.0]] * J)
@@ -27,12 +27,12 @@ def _traj(t=100, speed_m_per_step=0.02):
 
 
 def _judge(traj, **kw):
-    return ev.judge_rollouts(**traj, criteria=ev.SuccessCriteria(distance_m=1.0, **kw))
+    return protocol.judge_rollouts(**traj, criteria=protocol.SuccessCriteria(distance_m=1.0, **kw))
 
 
 def test_clean_pass_reaches_goal_at_the_right_step():
     out = _judge(_traj())
-    assert out["success"][0] and out["reason"][0] == ev.SUCCESS
+    assert out["success"][0] and out["reason"][0] == protocol.SUCCESS
     assert out["steps_to_goal"][0] == 50  # 50 * 0.02 m = 1.0 m
 
 
@@ -48,7 +48,7 @@ def test_fall_before_goal_fails_with_reason_fall():
     tr = _traj()
     tr["base_height_above_terrain_m"][0, 30:] = 0.3
     out = _judge(tr)
-    assert not out["success"][0] and out["reason"][0] == ev.FALL
+    assert not out["success"][0] and out["reason"][0] == protocol.FALL
     assert out["distance_m"][0] == pytest.approx(30 * 0.02)
 
 
@@ -56,15 +56,15 @@ def test_tilt_is_a_fall():
     tr = _traj()
     angle = 1.2  # rad > 1.0
     tr["projected_gravity"][0, 20:] = [np.sin(angle), 0.0, -np.cos(angle)]
-    assert _judge(tr)["reason"][0] == ev.FALL
-    assert ev.tilt_from_projected_gravity(np.array([np.sin(angle), 0.0, -np.cos(angle)])) == pytest.approx(angle)
+    assert _judge(tr)["reason"][0] == protocol.FALL
+    assert protocol.tilt_from_projected_gravity(np.array([np.sin(angle), 0.0, -np.cos(angle)])) == pytest.approx(angle)
 
 
 def test_knee_hitting_a_step_is_body_contact():
     tr = _traj()
     tr["body_clearance_m"][0, 25] = -0.01  # knee 1 cm into a stair nosing for one step
     out = _judge(tr)
-    assert out["reason"][0] == ev.BODY_CONTACT and not out["success"][0]
+    assert out["reason"][0] == protocol.BODY_CONTACT and not out["success"][0]
 
 
 def test_events_after_the_goal_do_not_count():
@@ -78,7 +78,7 @@ def test_joint_limit_margin():
     tr["joint_pos_rad"][0, 10, 1] = 1.04  # within the 0.05 margin
     assert _judge(tr)["success"][0]
     tr["joint_pos_rad"][0, 10, 1] = 1.06
-    assert _judge(tr)["reason"][0] == ev.JOINT_LIMIT
+    assert _judge(tr)["reason"][0] == protocol.JOINT_LIMIT
 
 
 def test_sustained_torque_saturation_only():
@@ -87,17 +87,17 @@ def test_sustained_torque_saturation_only():
     assert _judge(tr)["success"][0]
     tr["demanded_torque_nm"][0, 10:36, 0] = 60.0  # 26 steps: violation at step 35
     out = _judge(tr)
-    assert out["reason"][0] == ev.TORQUE_LIMIT
+    assert out["reason"][0] == protocol.TORQUE_LIMIT
 
 
 def test_timeout_when_too_slow():
     out = _judge(_traj(speed_m_per_step=0.005))
-    assert out["reason"][0] == ev.TIMEOUT and out["distance_m"][0] == pytest.approx(99 * 0.005)
+    assert out["reason"][0] == protocol.TIMEOUT and out["distance_m"][0] == pytest.approx(99 * 0.005)
 
 
 def test_longest_run():
     m = np.array([[1, 1, 0, 1, 1, 1, 0], [0, 0, 0, 0, 0, 0, 0]], dtype=bool)
-    assert ev.longest_run(m).tolist() == [3, 0]
+    assert protocol.longest_run(m).tolist() == [3, 0]
 
 
 @pytest.mark.parametrize(
@@ -105,12 +105,12 @@ def test_longest_run():
     [(8, 10, 0.4902, 0.9433), (0, 10, 0.0, 0.2775), (10, 10, 0.7225, 1.0), (128, 256, 0.4392, 0.5608)],
 )
 def test_wilson_interval_known_counts(k, n, low, high):
-    lo, hi = ev.wilson_interval(k, n)
+    lo, hi = protocol.wilson_interval(k, n)
     assert lo == pytest.approx(low, abs=1e-4) and hi == pytest.approx(high, abs=1e-4)
 
 
 def test_summarize_counts_reasons():
-    s = ev.summarize(np.array([True, False, False, True]), np.array([0, 1, 5, 0]))
+    s = protocol.summarize(np.array([True, False, False, True]), np.array([0, 1, 5, 0]))
     assert s["n"] == 4 and s["successes"] == 2 and s["ratio"] == 0.5
     assert s["reasons"]["fall"] == 1 and s["reasons"]["timeout"] == 1 and s["reasons"]["success"] == 2
 
@@ -120,28 +120,28 @@ def test_env_termination_is_a_fall_and_distance_is_taken_before_the_reset():
     terminated = np.zeros((1, 100), dtype=bool)
     terminated[0, 40] = True
     tr["base_pos_m"][0, 40:, 0] = 0.0  # auto-reset puts the robot back at the start
-    out = ev.judge_rollouts(**tr, criteria=ev.SuccessCriteria(distance_m=1.0), terminated=terminated)
-    assert out["reason"][0] == ev.FALL
+    out = protocol.judge_rollouts(**tr, criteria=protocol.SuccessCriteria(distance_m=1.0), terminated=terminated)
+    assert out["reason"][0] == protocol.FALL
     assert out["distance_m"][0] == pytest.approx(39 * 0.02)
 
 
 def test_success_table_lists_every_cell():
     cells = [dict(scenario="s1", method=m, mode="height_noisy", successes=k, n=4, ratio=k / 4, ci_low=0.1,
-                  ci_high=0.9, reasons={n: 0 for n in ev.REASON_NAMES.values()}, mean_distance_m=1.0)
+                  ci_high=0.9, reasons={n: 0 for n in protocol.REASON_NAMES.values()}, mean_distance_m=1.0)
              for m, k in (("sts", 3), ("cts", 1))]
-    md = ev.success_table_markdown(cells, {"sts": {"iteration": 5}}, "cpu")
+    md = protocol.success_table_markdown(cells, {"sts": {"iteration": 5}}, "cpu")
     assert "3/4 = 0.75" in md and "1/4 = 0.25" in md and "| s1 |" in md
 
 
 def test_gait_trace_title_says_what_the_trace_covers():
     series = {"time_s": [0.0, 0.5], "base_x_m": [0.0, 0.25], "command_yaw_rad_s": [0.0, 0.0], "method": "sts"}
-    assert ev.gait_trace_title(series) == (
+    assert protocol.gait_trace_title(series) == (
         "gait trace (sts): 1 s, 0.2 m along the flat -> stairs up -> turn -> stairs down course, no turn commanded yet")
-    assert " 0.0 m " in ev.gait_trace_title({**series, "base_x_m": [0.0, -0.004]})  # not "-0.0 m"
+    assert " 0.0 m " in protocol.gait_trace_title({**series, "base_x_m": [0.0, -0.004]})  # not "-0.0 m"
     series["command_yaw_rad_s"] = [0.0, 0.5]
-    assert ev.gait_trace_title(series).endswith("course")
+    assert protocol.gait_trace_title(series).endswith("course")
 
 
 def test_terrain_level_plot_says_so_when_empty(tmp_path):
-    assert ev.plot_terrain_levels(tmp_path, tmp_path / "levels.png") is False
+    assert protocol.plot_terrain_levels(tmp_path, tmp_path / "levels.png") is False
     assert (tmp_path / "levels.png").stat().st_size > 0

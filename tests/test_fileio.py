@@ -1,4 +1,4 @@
-"""gaphl.fileio: atomic writes leave the old file or the new one, never a partial one; sha256 of known bytes."""
+"""gaphl.core.fileio: atomic writes leave the old file or the new one, never a partial one; sha256 of known bytes."""
 
 import dataclasses
 import hashlib
@@ -9,7 +9,7 @@ import pathlib
 import numpy as np
 import pytest
 
-from gaphl import fileio
+from gaphl.core import fileio
 
 
 def test_sha256_file_matches_hashlib_across_chunk_boundary(tmp_path):

@@ -3,7 +3,7 @@
 import jax.numpy as jnp
 import numpy as np
 
-from gaphl import gait
+from gaphl.sim import gait
 
 CFG = gait.GaitConfig()  # 1.0 Hz + 0.3 Hz * a, clip [0.7, 1.3], window 4, stance 0.5
 

@@ -5,8 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gaphl import grid, mirror
-from gaphl.robot import constants as rc
+from gaphl.sim import grid, mirror
+from gaphl.sim.robot import constants as rc
 
 
 def random_obs(key, history_length=3):

@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from gaphl import networks
+from gaphl.rl import networks
 
 CFG = networks.NetworkConfig(pri_encoder_hidden=(8,), pro_encoder_hidden=(8,), per_encoder_hidden=(8,),
                              pri_latent_dim=3, per_latent_dim=5, head_hidden=(8,), critic_hidden=(8,))

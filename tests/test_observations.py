@@ -1,9 +1,9 @@
-"""gaphl.observations: the one layout of observations and actions (sizes by hand from the robot's 31 joints)."""
+"""gaphl.sim.observations: the one layout of observations and actions (sizes by hand from the robot's 31 joints)."""
 
 
-from gaphl import mirror
-from gaphl import observations as O
 from gaphl.deploy import export
+from gaphl.sim import mirror
+from gaphl.sim import observations as O
 
 
 def test_sizes_by_hand():
@@ -43,8 +43,8 @@ def _jax_modules_after_importing(modules: str) -> list[str]:
 
 def test_the_deploy_runtime_imports_without_jax():
     """The robot-side runtime (bundle, runtime, rotations, control) runs on numpy + onnxruntime."""
-    assert _jax_modules_after_importing("gaphl.deploy.runtime, gaphl.rotations, gaphl.control") == 0
+    assert _jax_modules_after_importing("gaphl.deploy.runtime, gaphl.core.rotations, gaphl.sim.control") == 0
 
 
 def test_observations_import_without_jax():
-    assert _jax_modules_after_importing("gaphl.observations") == 0
+    assert _jax_modules_after_importing("gaphl.sim.observations") == 0

@@ -1,4 +1,4 @@
-"""Data-parallel PPO (gaphl.parallel): two CPU devices give the one-device update to float tolerance; the device
+"""Data-parallel PPO (gaphl.rl.parallel): two CPU devices give the one-device update to float tolerance; the device
 groups and the child-process queue that run stage 01's methods side by side.
 
 The device count of the CPU backend is fixed when jax initializes, so the comparison runs in a fresh
@@ -20,7 +20,7 @@ SCRIPT = r"""
 import json, sys
 import jax, jax.numpy as jnp, numpy as np
 from fake_env import PointMassEnv, mirror_action, mirror_obs
-from gaphl import networks, parallel, ppo
+from gaphl.rl import networks, parallel, ppo
 
 assert len(jax.devices()) == 2, jax.devices()
 net = networks.NetworkConfig(pri_encoder_hidden=(8,), pro_encoder_hidden=(8,), per_encoder_hidden=(8,),
@@ -93,7 +93,7 @@ def test_device_count_must_divide_num_envs(result):
 
 
 def test_device_groups_give_each_child_its_own_devices():
-    from gaphl import parallel
+    from gaphl.rl import parallel
 
     assert parallel.device_groups("gpu", 4, 2, {"CUDA_VISIBLE_DEVICES": "2,3,5,7"}) == [
         {"CUDA_VISIBLE_DEVICES": "2,3"}, {"CUDA_VISIBLE_DEVICES": "5,7"}]
@@ -106,7 +106,7 @@ def test_device_groups_give_each_child_its_own_devices():
 
 def test_run_on_device_groups_queues_commands_over_the_groups(tmp_path):
     """Three commands on two groups: each runs with a group's environment, never two on one group at once."""
-    from gaphl import parallel
+    from gaphl.rl import parallel
 
     code = ("import os, sys, time; g = os.environ['GROUP']; p = os.path.join(sys.argv[1], 'busy_' + g); "
             "assert not os.path.exists(p), 'group ' + g + ' twice'; open(p, 'w').close(); time.sleep(0.3); "

@@ -1,4 +1,4 @@
-"""The cached runner (gaphl.pipeline) and params -> argv (gaphl.cli), on the fixture pipeline
+"""The cached runner (gaphl.pipeline) and params -> argv (gaphl.core.cli), on the fixture pipeline
 tests/fixtures/pipeline (a_gen -> b_mid -> c_report, tiny argparse scripts, no jax)."""
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ import tyro
 import yaml
 
 from gaphl import pipeline as pl
-from gaphl.cli import params_to_argv
+from gaphl.core.cli import params_to_argv
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 FIXTURE = REPO / "tests" / "fixtures" / "pipeline"
@@ -554,7 +554,7 @@ def test_a_long_list_of_changed_files_is_cut_short_in_the_reason(closure_repo):
 def test_real_training_stage_does_not_depend_on_the_deploy_runtime():
     closure_01 = pl.import_closure(REPO, "stages/01_train_teacher_student.py", "src/gaphl")
     closure_05 = pl.import_closure(REPO, "stages/05_export_deploy.py", "src/gaphl")
-    assert "src/gaphl/env.py" in closure_01 and "src/gaphl/robot/oli.xml" in closure_01
+    assert "src/gaphl/sim/env.py" in closure_01 and "src/gaphl/sim/robot/oli.xml" in closure_01
     assert "src/gaphl/deploy/runtime.py" not in closure_01 and "src/gaphl/pipeline.py" not in closure_01
     assert "src/gaphl/deploy/runtime.py" in closure_05
     pipeline = pl.load_pipeline(REPO / "pipeline.yaml")

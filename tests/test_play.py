@@ -1,4 +1,4 @@
-"""gaphl.play: scripted keys drive the command the deploy runtime feeds the policy; reset, terrain cycling,
+"""gaphl.evaluation.play: scripted keys drive the command the deploy runtime feeds the policy; reset, terrain cycling,
 the headless fallback and --record.
 
 The bundle is real (deploy.json, checksums, ONNX files loaded by DeployRuntime) but its two networks are
@@ -10,10 +10,11 @@ import onnx
 import pytest
 from onnx import TensorProto, helper
 
-from gaphl import camera, play, video
 from gaphl.deploy import bundle as B
 from gaphl.deploy import export
 from gaphl.deploy.runtime import DeployRuntime
+from gaphl.evaluation import play, video
+from gaphl.perception import camera
 
 HISTORY = 2
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from fake_env import PointMassEnv, mirror_action, mirror_obs
 
-from gaphl import checkpoint, networks, ppo
+from gaphl.rl import checkpoint, networks, ppo
 
 SMALL_NET = networks.NetworkConfig(
     pri_encoder_hidden=(16,), pro_encoder_hidden=(16,), per_encoder_hidden=(16,), pri_latent_dim=4,

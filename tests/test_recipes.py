@@ -8,9 +8,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gaphl import ppo, recipes
-from gaphl import rewards as R
-from gaphl.robot import constants as rc
+from gaphl.rl import ppo, recipes
+from gaphl.sim import rewards as R
+from gaphl.sim.robot import constants as rc
 from tests.test_rewards import PARAMS, make
 
 

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gaphl import rewards as R
+from gaphl.sim import rewards as R
 
 NJ = 31
 DEFAULT = np.linspace(-0.3, 0.3, NJ).astype(np.float32)

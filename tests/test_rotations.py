@@ -1,4 +1,4 @@
-"""gaphl.rotations and gaphl.control against hand-computed rotations and torques, in numpy and in JAX."""
+"""gaphl.core.rotations and gaphl.sim.control against hand-computed rotations and torques, in numpy and in JAX."""
 
 import math
 
@@ -7,7 +7,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from gaphl import control, rotations
+from gaphl.core import rotations
+from gaphl.sim import control
 
 
 def quat_about(axis, angle):

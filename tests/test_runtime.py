@@ -1,4 +1,4 @@
-"""The numpy runtime: pure pieces against hand values / gaphl.gait, a tick on a real exported bundle, a short
+"""The numpy runtime: pure pieces against hand values / gaphl.sim.gait, a tick on a real exported bundle, a short
 sim-to-sim episode, and the observation assembly against GaphlEnv for the same state."""
 
 import dataclasses
@@ -8,9 +8,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gaphl import camera, gait, networks, unet
 from gaphl.deploy import export, runtime, sim2sim
-from gaphl.robot import constants as C
+from gaphl.perception import camera, unet
+from gaphl.rl import networks
+from gaphl.sim import gait
+from gaphl.sim.robot import constants as rc
 
 H = 3
 
@@ -135,7 +137,7 @@ def test_runtime_tick_matches_jax_and_advances_state(bundle):
                           joint_vel_rad_s=np.zeros(31))
     o1 = rt.step(depth, pro)
     # raw map: ground is 0.8 m below the camera, which is DEPTH_CAMERA_BELOW_BASE_M below the base
-    expect = -(0.8 + C.DEPTH_CAMERA_BELOW_BASE_M)
+    expect = -(0.8 + rc.DEPTH_CAMERA_BELOW_BASE_M)
     np.testing.assert_allclose(o1.raw_height_m[o1.mask], expect, atol=1e-5)
     assert o1.mask.any()
     h_ref = np.asarray(ufn(o1.raw_height_m[None], o1.mask[None].astype(np.float32)))[0]
@@ -163,11 +165,11 @@ def test_sim2sim_runs_briefly_on_both_courses(bundle):
 
 @pytest.mark.slow  # compiles GaphlEnv reset + step (MJX), minutes on the CI CPU
 def test_observation_assembly_equals_env(cfg):
-    from gaphl import env as E
+    from gaphl.sim import env as env_lib
 
-    ecfg = dataclasses.replace(E.default_config(), observation_noise_enabled=False, randomization_enabled=False)
-    env = E.GaphlEnv(ecfg)
-    dcfg = dataclasses.replace(cfg, history_length=E.HISTORY_LENGTH, action_scale_rad=(ecfg.action_scale_rad,) * 31)
+    ecfg = dataclasses.replace(env_lib.default_config(), observation_noise_enabled=False, randomization_enabled=False)
+    env = env_lib.GaphlEnv(ecfg)
+    dcfg = dataclasses.replace(cfg, history_length=env_lib.HISTORY_LENGTH, action_scale_rad=(ecfg.action_scale_rad,) * 31)
     state = jax.jit(env.reset)(jax.random.key(0))
     action = 0.3 * jnp.sin(jnp.arange(32.0))
     state = jax.jit(env.step)(state, action)

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from gaphl import scene
-from gaphl import terrain as T
-from gaphl.robot import constants as C
+from gaphl.sim import scene
+from gaphl.sim import terrain as T
+from gaphl.sim.robot import constants as rc
 
 K = 8
 BALL_RADIUS_M = 0.05
@@ -23,7 +23,7 @@ BALL_XML = f"""
     <body name="ball" pos="0 0 1">
       <freejoint/>
       <geom name="ball" type="sphere" size="{BALL_RADIUS_M}" mass="1" material="ball"
-            contype="{C.ROBOT_CONTYPE}" conaffinity="{C.ROBOT_CONAFFINITY}" group="1"/>
+            contype="{rc.ROBOT_CONTYPE}" conaffinity="{rc.ROBOT_CONAFFINITY}" group="1"/>
     </body>
   </worldbody>
 </mujoco>
@@ -38,9 +38,9 @@ def test_scene_layout_and_collision_bits():
     slots = slice(scene.FIRST_SLOT_GEOM_ID, scene.FIRST_SLOT_GEOM_ID + K)
     assert (mj_model.geom_type[slots] == mujoco.mjtGeom.mjGEOM_BOX).all()
     assert (mj_model.geom_contype[: K + 1] == 1).all() and (mj_model.geom_conaffinity[: K + 1] == 2).all()
-    assert (mj_model.geom_group[: K + 1] == C.GEOM_GROUP_TERRAIN).all()
+    assert (mj_model.geom_group[: K + 1] == rc.GEOM_GROUP_TERRAIN).all()
     assert mj_model.nmat >= 2 and mj_model.geom_matid[1] >= 0
-    assert mj_model.nu == C.NUM_JOINTS
+    assert mj_model.nu == rc.NUM_JOINTS
     # nothing of the robot's collides with the robot
     robot = np.arange(K + 1, mj_model.ngeom)
     ct, ca = mj_model.geom_contype[robot], mj_model.geom_conaffinity[robot]
@@ -149,18 +149,18 @@ def _native_stand(m, steps: int, kp, kd):
     """Native MuJoCo: the robot at the default pose held by PD for ``steps`` physics steps -> (qpos, ncon)."""
     import mujoco
 
-    from gaphl.robot import constants as C
-    from gaphl.robot import pd_torque
+    from gaphl.sim.robot import constants as rc
+    from gaphl.sim.robot import pd_torque
 
     d = mujoco.MjData(m)
-    jadr = [m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)] for n in C.JOINT_NAMES]
-    dadr = [m.jnt_dofadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)] for n in C.JOINT_NAMES]
-    d.qpos[2] = C.STANDING_BASE_HEIGHT_M + 0.005
+    jadr = [m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)] for n in rc.JOINT_NAMES]
+    dadr = [m.jnt_dofadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)] for n in rc.JOINT_NAMES]
+    d.qpos[2] = rc.STANDING_BASE_HEIGHT_M + 0.005
     d.qpos[3] = 1.0
-    d.qpos[jadr] = C.DEFAULT_POSE_RAD
-    act_joint = [C.JOINT_NAMES.index(m.joint(m.actuator_trnid[i, 0]).name) for i in range(m.nu)]
+    d.qpos[jadr] = rc.DEFAULT_POSE_RAD
+    act_joint = [rc.JOINT_NAMES.index(m.joint(m.actuator_trnid[i, 0]).name) for i in range(m.nu)]
     for _ in range(steps):
-        tau = pd_torque(d.qpos[jadr], d.qvel[dadr], C.DEFAULT_POSE_RAD, kp, kd, C.TORQUE_LIMIT_NM)
+        tau = pd_torque(d.qpos[jadr], d.qvel[dadr], rc.DEFAULT_POSE_RAD, kp, kd, rc.TORQUE_LIMIT_NM)
         d.ctrl[:] = tau[act_joint]
         mujoco.mj_step(m, d)
     return d.qpos.copy(), d.ncon
@@ -168,14 +168,14 @@ def _native_stand(m, steps: int, kp, kd):
 
 def test_plane_only_model_matches_slotted_model_on_flat_ground():
     """EnvConfig.plane_only (floor plane at z = 0, no slots) feels like 4 slots filled with the flat tile."""
-    from gaphl.robot import constants as C
+    from gaphl.sim.robot import constants as rc
 
     plane, _ = scene.load_scene(num_slots=0, floor_collides=True, floor_z_m=0.0)
     tile = T.generate_tile(jax.random.PRNGKey(0), 0, 0)  # flat: one 8 x 8 m box, top at 0
     pos, half = (np.asarray(x) for x in scene.select_slots(tile, jnp.zeros((1, 2)), 4))
     import xml.etree.ElementTree as ET
 
-    from gaphl.robot import robot_xml
+    from gaphl.sim.robot import robot_xml
 
     root = ET.fromstring(scene.build_scene_xml(robot_xml(), num_slots=4, floor_collides=False))
     for i in range(4):
@@ -183,7 +183,7 @@ def test_plane_only_model_matches_slotted_model_on_flat_ground():
         g.set("pos", " ".join(f"{v:g}" for v in pos[i]))
         g.set("size", " ".join(f"{v:g}" for v in half[i]))
     slotted = mujoco.MjModel.from_xml_string(ET.tostring(root, encoding="unicode"))
-    kp, kd = C.pd_gains("soft")
+    kp, kd = rc.pd_gains("soft")
     q_plane, ncon_plane = _native_stand(plane, 400, kp, kd)
     q_slot, ncon_slot = _native_stand(slotted, 400, kp, kd)
     assert ncon_plane == ncon_slot > 0  # the same sole spheres touch the ground
@@ -195,7 +195,7 @@ def test_row_cut_settings_shrink_the_solver_as_counted():
     """Constraint rows per setting (MJX sizes its solver by every candidate contact): pyramidal condim 3 = 4 rows
     per contact, condim 1 = 1; each hard-limited joint 1 row. 4 slots x 12 robot collision geoms (4 capsules with
     2 box contacts each, 8 spheres) = 64 contacts."""
-    legs_waist_free = tuple(C.JOINT_NAMES[i] for i in C.HEAD_JOINT_IDS + C.ARM_JOINT_IDS)
+    legs_waist_free = tuple(rc.JOINT_NAMES[i] for i in rc.HEAD_JOINT_IDS + rc.ARM_JOINT_IDS)
 
     def sizes(**kw):
         _, mx = scene.load_scene(**kw)
@@ -218,12 +218,12 @@ def test_frictionless_shin_still_touches_a_step():
     undesired-contact signal and termination still fire; the contact has 1 row (no friction)."""
     import xml.etree.ElementTree as ET
 
-    from gaphl.robot import robot_xml
+    from gaphl.sim.robot import robot_xml
 
     root = ET.fromstring(scene.build_scene_xml(robot_xml(), num_slots=1, floor_collides=False, leg_condim=1))
     m = mujoco.MjModel.from_xml_string(ET.tostring(root, encoding="unicode"))
     d = mujoco.MjData(m)
-    d.qpos[2] = C.STANDING_BASE_HEIGHT_M
+    d.qpos[2] = rc.STANDING_BASE_HEIGHT_M
     d.qpos[3] = 1.0
     mujoco.mj_kinematics(m, d)
     shin = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "left_shin")

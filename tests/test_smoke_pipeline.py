@@ -64,7 +64,7 @@ def test_smoke_run_writes_nothing_under_version_control(smoke_run):
 
 def test_smoke_run_prints_no_warp_warning_and_ends_with_the_summary(smoke_run):
     _, proc, _, _ = smoke_run
-    out = proc.stdout + proc.stderr  # every stage imports gaphl.quiet_mjx first
+    out = proc.stdout + proc.stderr  # every stage imports gaphl.core.quiet_mjx first
     assert "Failed to import warp" not in out and "Failed to import mujoco_warp" not in out
     assert "No artists with labels" not in out
     tail = proc.stdout[proc.stdout.index("\nresults:\n"):]
@@ -81,7 +81,7 @@ def _out(smoke: pathlib.Path, stage: str) -> pathlib.Path:
 
 
 def test_stage01_writes_a_loadable_student_policy(smoke):
-    from gaphl import checkpoint
+    from gaphl.rl import checkpoint
 
     out = _out(smoke, "01_train_teacher_student")
     policy = checkpoint.load_policy(out / "policies" / "sts")
@@ -97,7 +97,7 @@ def test_stage01_writes_a_loadable_student_policy(smoke):
 
 
 def test_stage02_dataset_reads_back_with_splits(smoke):
-    from gaphl import dataset
+    from gaphl.perception import dataset
 
     out = _out(smoke, "02_collect_depth")
     frames, meta, splits = dataset.load_dataset_dir(out / "dataset")
@@ -109,7 +109,7 @@ def test_stage02_dataset_reads_back_with_splits(smoke):
 
 
 def test_stage03_unet_reconstructs_finite_maps(smoke):
-    from gaphl import unet
+    from gaphl.perception import unet
 
     out = _out(smoke, "03_train_unet")
     apply_fn, params, _ = unet.load_unet(out / "unet" / "ours")
@@ -118,28 +118,28 @@ def test_stage03_unet_reconstructs_finite_maps(smoke):
 
 
 def test_stage04_writes_the_success_table_and_figures(smoke):
-    from gaphl import evaluation
+    from gaphl.evaluation import protocol
 
     out = _out(smoke, "04_eval_sim") / "eval"
     cells = json.loads((out / "success.json").read_text())["cells"]
-    names = {s.name for s in evaluation.FLAT_SCENARIOS + evaluation.PAPER_SCENARIOS + evaluation.EXTRA_SCENARIOS}
+    names = {s.name for s in protocol.FLAT_SCENARIOS + protocol.PAPER_SCENARIOS + protocol.EXTRA_SCENARIOS}
     assert {c["scenario"] for c in cells} == names
     assert {c["mode"] for c in cells} == {"height_noisy", "unet"}
     assert all(c["n"] == 2 and 0.0 <= c["ci_low"] <= c["ratio"] <= c["ci_high"] <= 1.0 for c in cells)
     for f in ("success.md", "success_height_noisy.png", "success_unet.png", "gait_trace.png", "terrain_level.png"):
         assert (out / f).is_file(), f
-    from gaphl import video
+    from gaphl.evaluation import video
 
     if video.pick_backend() is not None:  # one cell's first failure (smoke: video_max_cells 1): MP4 + contact sheet
         assert list((out / "videos").glob("*.mp4")) and list((out / "videos").glob("*.png"))
 
 
 def test_stage05_bundle_carries_the_dataset_camera_and_describes_its_tensors(smoke):
-    from gaphl import dataset
-    from gaphl.deploy import bundle
+    from gaphl.deploy import bundle as B
+    from gaphl.perception import dataset
 
     out = _out(smoke, "05_export_deploy")
-    cfg = bundle.load_bundle(out / "deploy")
+    cfg = B.load_bundle(out / "deploy")
     _, meta, _ = dataset.load_dataset_dir(_out(smoke, "02_collect_depth") / "dataset")
     camera = meta["config"]["camera"]  # stage 02 -> dataset metadata -> U-Net folder -> deploy.json
     assert (cfg.camera_width_px, cfg.camera_height_px) == (camera["width_px"], camera["height_px"]) == (64, 32)

@@ -12,7 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from gaphl import checkpoint, training_run
+from gaphl.rl import checkpoint
+from gaphl.rl import training_run as run
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--env-factory", "fake_env:make_env", "--num-envs", "4", "--unroll-length", "4", "--num-epochs", "1",
@@ -113,26 +114,26 @@ def test_stage01_stops_on_divergence_and_keeps_the_good_checkpoint(tmp_path):
 
 def test_every_ppo_and_network_field_is_a_flag_or_listed_as_not_exposed():
     s01 = _stage()
-    from gaphl import networks, ppo
+    from gaphl.rl import networks, ppo
 
-    s01.check_flag_mapping(ppo.PPOConfig, training_run.PPO_FLAGS, training_run.PPO_NOT_EXPOSED)  # the real mapping is total
-    s01.check_flag_mapping(networks.NetworkConfig, training_run.NETWORK_FLAGS, training_run.NETWORK_NOT_EXPOSED)
+    s01.check_flag_mapping(ppo.PPOConfig, run.PPO_FLAGS, run.PPO_NOT_EXPOSED)  # the real mapping is total
+    s01.check_flag_mapping(networks.NetworkConfig, run.NETWORK_FLAGS, run.NETWORK_NOT_EXPOSED)
 
     @dataclasses.dataclass(frozen=True)
     class Grown(ppo.PPOConfig):  # a new PPOConfig field nobody mapped
         new_knob: float = 1.0
 
     with pytest.raises(ValueError, match=r"no flag and not listed as not exposed: \['new_knob'\]"):
-        s01.check_flag_mapping(Grown, training_run.PPO_FLAGS, training_run.PPO_NOT_EXPOSED)
+        s01.check_flag_mapping(Grown, run.PPO_FLAGS, run.PPO_NOT_EXPOSED)
     # a renamed field: the old name is no PPOConfig field any more
     with pytest.raises(ValueError, match=r"no PPOConfig field: \['discount_old'\]"):
-        s01.check_flag_mapping(ppo.PPOConfig, (*training_run.PPO_FLAGS, "discount_old"), training_run.PPO_NOT_EXPOSED)
+        s01.check_flag_mapping(ppo.PPOConfig, (*run.PPO_FLAGS, "discount_old"), run.PPO_NOT_EXPOSED)
     # a mapped flag that Args lacks
-    renamed = tuple("gamma" if f == "discount" else f for f in training_run.PPO_FLAGS)
+    renamed = tuple("gamma" if f == "discount" else f for f in run.PPO_FLAGS)
     with pytest.raises(ValueError, match="gamma"):
-        s01.check_flag_mapping(ppo.PPOConfig, renamed, {**training_run.PPO_NOT_EXPOSED, "discount": "x"})
+        s01.check_flag_mapping(ppo.PPOConfig, renamed, {**run.PPO_NOT_EXPOSED, "discount": "x"})
     args = s01.Args(out_dir=Path("x"), discount=0.5, head_hidden=(3,))
-    assert training_run.ppo_config(args, "sts").discount == 0.5 and training_run.network_config(args).head_hidden == (3,)
+    assert run.ppo_config(args, "sts").discount == 0.5 and run.network_config(args).head_hidden == (3,)
 
 
 def test_child_argv_parses_back_to_the_same_args_for_one_method(tmp_path):

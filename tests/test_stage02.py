@@ -9,7 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gaphl import dataset, fileio, grid
+from gaphl.core import fileio
+from gaphl.perception import dataset
+from gaphl.sim import grid
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "stages" / "02_collect_depth.py"

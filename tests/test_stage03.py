@@ -1,4 +1,4 @@
-"""Stage 03 end to end on a tiny synthetic MCAP dataset written with gaphl.dataset's writer: outputs, report,
+"""Stage 03 end to end on a tiny synthetic MCAP dataset written with gaphl.perception.dataset's writer: outputs, report,
 publishing, the saved U-Net folders, and a clear error on a corrupted dataset."""
 
 import json
@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gaphl import dataset, fileio, unet
+from gaphl.core import fileio
+from gaphl.perception import dataset, unet
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--features", "8", "16", "--num-steps", "20", "--eval-every", "10", "--batch-size", "16",

@@ -10,8 +10,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gaphl import checkpoint, networks, unet
-from gaphl.deploy import bundle
+from gaphl.deploy import bundle as B
+from gaphl.perception import unet
+from gaphl.rl import checkpoint, networks
 
 pytestmark = pytest.mark.slow  # ~2 min on the 2-core CI CPU (one export + two short sim2sim episodes)
 
@@ -53,7 +54,7 @@ def stage_out(tmp_path_factory):
 
 
 def test_stage_writes_a_valid_bundle(stage_out):
-    cfg = bundle.load_bundle(stage_out / "deploy")
+    cfg = B.load_bundle(stage_out / "deploy")
     assert cfg.history_length == HISTORY and cfg.camera_width_px == 16
     for rel in cfg.onnx_files + ("build_trt.sh", "checksums.sha256", "deploy.json"):
         assert (stage_out / "deploy" / rel).is_file()

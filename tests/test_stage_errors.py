@@ -1,6 +1,6 @@
 """Expected failures of the stage entry points are one line: what is wrong, which path, the command that fixes it.
 
-Each case runs the real command as a subprocess (the stages' ``gaphl.stage_io.run`` wrapper) on inputs that are
+Each case runs the real command as a subprocess (the stages' ``gaphl.core.stage_io.run`` wrapper) on inputs that are
 missing, corrupt or in the way, and checks that stderr is exactly one ``error: ...`` line with exit code 2 (the
 runner's own errors: exit 1) and no traceback. Where the fix is cheap (``rm`` of a file in the way) it is run and
 the same command then gets past that problem. All of these fail before any JAX compile (~5 s each, mostly the
@@ -18,7 +18,8 @@ from pathlib import Path
 
 import pytest
 
-from gaphl import checkpoint, dataset
+from gaphl.perception import dataset
+from gaphl.rl import checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 RERUN = re.compile(r"fix: (python -m gaphl\.pipeline run --profile smoke --stage (\d\d_\w+)( --force)?)$")
@@ -131,9 +132,9 @@ def test_runner_errors_are_one_line(tmp_path, argv, message):
 
 def test_printed_rerun_commands_name_real_stages_with_the_runners_syntax():
     from gaphl import pipeline as pl
-    from gaphl import stage_io
+    from gaphl.core import stage_io as sio
 
-    command = stage_io.rerun_command("02_collect_depth", ROOT / "artifacts" / "cpu" / "02_collect_depth" / "k" / "dataset",
+    command = sio.rerun_command("02_collect_depth", ROOT / "artifacts" / "cpu" / "02_collect_depth" / "k" / "dataset",
                                      force=True)
     assert command == "python -m gaphl.pipeline run --profile cpu --stage 02_collect_depth --force"
     pipeline = pl.load_pipeline(ROOT / "pipeline.yaml")

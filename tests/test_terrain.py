@@ -8,10 +8,10 @@ import mujoco
 import numpy as np
 import pytest
 
-from gaphl import grid, scene
-from gaphl import terrain as T
-from gaphl.robot import constants as C
-from gaphl.robot import robot_xml
+from gaphl.sim import grid, scene
+from gaphl.sim import terrain as T
+from gaphl.sim.robot import constants as rc
+from gaphl.sim.robot import robot_xml
 
 LEVELS = (0, T.NUM_LEVELS // 2, T.NUM_LEVELS - 1)
 
@@ -119,7 +119,7 @@ def _ray_model(ter):
 
 def _mj_ray_heights(m, d, cells_xy):
     group = np.zeros(6, np.uint8)
-    group[C.GEOM_GROUP_TERRAIN] = 1  # terrain only: the robot's geoms are in other groups
+    group[rc.GEOM_GROUP_TERRAIN] = 1  # terrain only: the robot's geoms are in other groups
     geomid = np.zeros(1, np.int32)
     out = np.empty(cells_xy.shape[:-1])
     top = 10.0
@@ -201,7 +201,7 @@ def test_eval_courses():
 def test_ray_distance_matches_mj_ray_for_slanted_rays(all_tiles):
     rng = np.random.default_rng(1)
     group = np.zeros(6, np.uint8)
-    group[C.GEOM_GROUP_TERRAIN] = 1
+    group[rc.GEOM_GROUP_TERRAIN] = 1
     geomid = np.zeros(1, np.int32)
     for name in ("stepping_stones", "pyramid_stairs_down", "gaps"):
         ter = all_tiles[name, T.NUM_LEVELS - 1]

@@ -1,4 +1,4 @@
-"""gaphl.training_run (stage 01's bookkeeping) against hand-computed values: steps/s and ETA, the progress line,
+"""gaphl.rl.training_run (stage 01's bookkeeping) against hand-computed values: steps/s and ETA, the progress line,
 the start choice, the per-iteration log on resume, the policy metadata and the method summary, the child
 command line, the flag mapping check. No JAX program is compiled."""
 
@@ -13,7 +13,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from gaphl import training_run as run
+from gaphl.rl import training_run as run
 
 
 def test_throughput_counts_steps_since_the_last_update_without_pauses():

@@ -9,8 +9,8 @@ import numpy as np
 import optax
 import pytest
 
-from gaphl import unet
-from gaphl.grid import HEIGHTMAP_SHAPE
+from gaphl.perception import unet
+from gaphl.sim.grid import HEIGHTMAP_SHAPE
 
 TINY = unet.UNetConfig(features=(8, 16))
 
@@ -172,7 +172,7 @@ def test_a_few_training_steps_lower_the_loss():
 
 
 def test_reconstruction_figure_titles_say_what_the_picked_frames_show():
-    from gaphl import unet_report as figures
+    from gaphl.perception import unet_report
 
     names = ("flat", "stairs_up", "gaps")
     gt = np.full((5, 25, 17), -0.83, np.float32)
@@ -181,10 +181,10 @@ def test_reconstruction_figure_titles_say_what_the_picked_frames_show():
     gt[3, :, 9:] += 0.15         # stairs seen side-on: the riser runs along y
     gt[4, 12:] += 0.01           # stairs type, but only a 1 cm step: not "showing" stairs
     d = {"gt_height": gt, "terrain_type": np.array([0, 1, 2, 1, 1])}
-    assert figures.pick_reconstruction_examples(d, names) == [
+    assert unet_report.pick_reconstruction_examples(d, names) == [
         ("frontal stairs (stairs_up)", 1), ("gap (gaps)", 2), ("side-facing stairs (stairs_up)", 3)]
     only_flat = {"gt_height": gt[[0, 4]], "terrain_type": np.array([0, 1])}
-    picks = figures.pick_reconstruction_examples(only_flat, names)
+    picks = unet_report.pick_reconstruction_examples(only_flat, names)
     assert [label for label, _ in picks] == ["no frontal stairs in the test split; stairs_up (flat here)",
                                              "no gap in the test split; flat",
                                              "no side-facing stairs in the test split; stairs_up (flat here)"]

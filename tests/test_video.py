@@ -1,11 +1,11 @@
-"""gaphl.video: headless rendering of a recorded qpos sequence -> MP4 and a contact sheet (no MJX, ~10 s)."""
+"""gaphl.evaluation.video: headless rendering of a recorded qpos sequence -> MP4 and a contact sheet (no MJX, ~10 s)."""
 
 import cv2
 import numpy as np
 import pytest
 
-from gaphl import terrain as T
-from gaphl import video
+from gaphl.evaluation import video
+from gaphl.sim import terrain as T
 
 NUM_FRAMES = 20
 W, H = 480, 320

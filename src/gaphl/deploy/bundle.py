@@ -27,12 +27,12 @@ import os
 from collections.abc import Mapping
 from pathlib import Path
 
-from gaphl.fileio import sha256_file, write_text_atomic
+from gaphl.core.fileio import sha256_file, write_text_atomic
 
 SCHEMA_VERSION = 1
 DEPLOY_JSON = "deploy.json"
 
-# The o_pro segments (names, sizes, order) are the env's layout, gaphl.observations.O_PRO_LAYOUT: the exporter
+# The o_pro segments (names, sizes, order) are the env's layout, gaphl.sim.observations.O_PRO_LAYOUT: the exporter
 # writes them into deploy.json (o_pro_segment_*), and the runtime assembles o_pro from there.
 
 
@@ -62,7 +62,7 @@ class DeployConfig:
     """Policy / U-Net period (0.02 s = 50 Hz)."""
     pd_dt_s: float
     """PD loop period (0.001 s = 1 kHz on the robot; the physics step in sim)."""
-    # gait (gaphl.gait.GaitConfig)
+    # gait (gaphl.sim.gait.GaitConfig)
     gait_nominal_frequency_hz: float
     gait_frequency_scale_hz: float
     gait_frequency_min_hz: float
@@ -81,10 +81,10 @@ class DeployConfig:
     """Multiplier applied to each raw o_pro segment before it enters the policy (and the history)."""
     observation_normalization: str
     """Where the running mean/std normalization happens: "in_graph" (baked into policy.onnx)."""
-    # height map (gaphl.grid)
+    # height map (gaphl.sim.grid)
     heightmap_shape: tuple[int, int]
     heightmap_cell_size_m: float
-    # camera (gaphl.camera)
+    # camera (gaphl.perception.camera)
     camera_width_px: int
     camera_height_px: int
     camera_fx_px: float
@@ -96,7 +96,7 @@ class DeployConfig:
     camera_pos_in_base_m: tuple[float, float, float]
     """Camera optical centre in the base (pelvis) frame."""
     camera_rot_in_base: tuple[float, ...]
-    """Row-major 3x3 ``cam_mat_base`` of gaphl.camera: its columns are the OpenCV camera axes (x along image
+    """Row-major 3x3 ``cam_mat_base`` of gaphl.perception.camera: its columns are the OpenCV camera axes (x along image
     columns, y along rows, z optical) in the base frame, i.e. the rotation camera -> base."""
     # networks (file names relative to the bundle)
     policy_onnx: str

@@ -29,7 +29,7 @@ import onnx
 from jax2onnx import to_onnx
 from onnx import TensorProto, helper, numpy_helper
 
-from gaphl.fileio import write_atomic, write_text_atomic
+from gaphl.core.fileio import write_atomic, write_text_atomic
 
 ONNX_OPSET = 17
 """Newest opset parsed by both TensorRT 8.6 and TensorRT 10 (JetPack 6.x)."""
@@ -246,31 +246,32 @@ def default_deploy_config(
     gait_clock_observed: bool = True,
     pd_gains: str = "stiff",
 ):
-    """DeployConfig from the robot constants, gaphl.camera and gaphl.gait defaults (or the given configs);
+    """DeployConfig from the robot constants, gaphl.perception.camera and gaphl.sim.gait defaults (or the given configs);
     ``pd_gains`` names the gain table the policy was trained with (EnvConfig.pd_gains)."""
-    from gaphl import camera, grid
     from gaphl.deploy.bundle import DeployConfig
-    from gaphl.gait import GaitConfig
-    from gaphl.observations import O_PRO_LAYOUT as O_PRO_SEGMENTS
-    from gaphl.robot import constants as C
+    from gaphl.perception import camera
+    from gaphl.sim import grid
+    from gaphl.sim.gait import GaitConfig
+    from gaphl.sim.observations import O_PRO_LAYOUT as O_PRO_SEGMENTS
+    from gaphl.sim.robot import constants as rc
 
     cam_cfg = camera_config or camera.CameraConfig()
     intr = camera.intrinsics_from_config(cam_cfg)
     gait = gait_config or GaitConfig()
-    n = C.NUM_JOINTS
+    n = rc.NUM_JOINTS
     scale = np.broadcast_to(np.asarray(action_scale_rad, np.float64), (n,))
     seg_scales = tuple(float(s) for s in (o_pro_segment_scales or [1.0] * len(O_PRO_SEGMENTS)))
-    cam_pos = (0.0, 0.0, -float(C.DEPTH_CAMERA_BELOW_BASE_M))
+    cam_pos = (0.0, 0.0, -float(rc.DEPTH_CAMERA_BELOW_BASE_M))
     tup = lambda a: tuple(float(x) for x in np.asarray(a).reshape(-1))
     return DeployConfig(
-        joint_names=tuple(C.JOINT_NAMES),
-        default_pose_rad=tup(C.DEFAULT_POSE_RAD),
-        kp_nm_per_rad=tup(C.pd_gains(pd_gains)[0]),
-        kd_nm_s_per_rad=tup(C.pd_gains(pd_gains)[1]),
-        torque_limit_nm=tup(C.TORQUE_LIMIT_NM),
+        joint_names=tuple(rc.JOINT_NAMES),
+        default_pose_rad=tup(rc.DEFAULT_POSE_RAD),
+        kp_nm_per_rad=tup(rc.pd_gains(pd_gains)[0]),
+        kd_nm_s_per_rad=tup(rc.pd_gains(pd_gains)[1]),
+        torque_limit_nm=tup(rc.TORQUE_LIMIT_NM),
         action_scale_rad=tup(scale),
-        ctrl_dt_s=float(C.CTRL_DT_S),
-        pd_dt_s=float(C.PHYSICS_DT_S),
+        ctrl_dt_s=float(rc.CTRL_DT_S),
+        pd_dt_s=float(rc.PHYSICS_DT_S),
         gait_nominal_frequency_hz=gait.nominal_frequency_hz,
         gait_frequency_scale_hz=gait.frequency_scale_hz,
         gait_frequency_min_hz=gait.frequency_min_hz,
@@ -404,7 +405,7 @@ def student_policy_fn(net_cfg, params: Mapping, obs_mean: Mapping[str, np.ndarra
     ``obs_mean`` / ``obs_std`` are keyed by env observation keys (``o_his``, ``height_noisy``, ``o_pro_noisy``;
     others ignored), as in the training normalizer; None = no normalization.
     """
-    from gaphl import networks
+    from gaphl.rl import networks
 
     def raw_fn(o_his, height, o_pro):
         obs = {"o_his": o_his, "height_noisy": height, "o_pro_noisy": o_pro}

@@ -2,7 +2,7 @@
 
 One tick (every ``ctrl_dt_s`` = 20 ms) takes a depth frame and proprioception and returns PD targets:
 
-1. raw height map + mask from the depth frame (``gaphl.camera.depth_to_heightmap``, the function the dataset
+1. raw height map + mask from the depth frame (``gaphl.perception.camera.depth_to_heightmap``, the function the dataset
    stage uses, called on numpy arrays), using the base orientation from the IMU;
 2. U-Net (ONNX) -> reconstructed height map (25, 17), metres, ``terrain_z - base_z``;
 3. ``o_pro`` (106,) assembled from the proprioception, the previous action and the gait clock *before* this
@@ -16,7 +16,7 @@ One tick (every ``ctrl_dt_s`` = 20 ms) takes a depth frame and proprioception an
 At reset (``initial_state``) the history is filled with the first o_pro, the previous action is zero, the
 phase 0 and the filter buffer holds the nominal frequency.
 
-Note: ``gaphl.camera`` currently imports jax at module level (its functions pick numpy or jax by input
+Note: ``gaphl.perception.camera`` currently imports jax at module level (its functions pick numpy or jax by input
 type); the runtime calls only its numpy path.
 """
 
@@ -29,8 +29,9 @@ from pathlib import Path
 
 import numpy as np
 
-from gaphl import control, rotations
+from gaphl.core import rotations
 from gaphl.deploy.bundle import DeployConfig, load_bundle
+from gaphl.sim import control
 
 
 @dataclasses.dataclass(frozen=True)
@@ -87,7 +88,7 @@ class TickOutput:
 
 
 # ---------------------------------------------------------------------------------------------------------
-# Pure numpy pieces (tested against gaphl.gait / the env)
+# Pure numpy pieces (tested against gaphl.sim.gait / the env)
 # ---------------------------------------------------------------------------------------------------------
 projected_gravity = rotations.projected_gravity  # world (0, 0, -1) in the base frame; the name stays for callers
 
@@ -138,7 +139,7 @@ def push_history(history: np.ndarray, o_pro: np.ndarray, history_length: int) ->
 
 def post_process_gait(cfg: DeployConfig, action_f: float, buffer_hz: np.ndarray, phase: float
                       ) -> tuple[float, float, np.ndarray]:
-    """numpy twin of ``gaphl.gait.process_gait_action``: scale, clip, moving average, phase advance.
+    """numpy twin of ``gaphl.sim.gait.process_gait_action``: scale, clip, moving average, phase advance.
 
     Returns (new_phase, filtered_frequency_hz, new_buffer (N,)).
     """
@@ -158,15 +159,15 @@ def action_to_targets(cfg: DeployConfig, action: np.ndarray) -> np.ndarray:
 
 
 def pd_torque(cfg: DeployConfig, q_target_rad: np.ndarray, q_rad: np.ndarray, qd_rad_s: np.ndarray) -> np.ndarray:
-    """Torque-limited PD (31,) with the bundle's gains: ``gaphl.control.pd_torque``, the env's law."""
+    """Torque-limited PD (31,) with the bundle's gains: ``gaphl.sim.control.pd_torque``, the env's law."""
     return control.pd_torque(np.asarray(q_rad), np.asarray(qd_rad_s), np.asarray(q_target_rad),
                              np.asarray(cfg.kp_nm_per_rad), np.asarray(cfg.kd_nm_s_per_rad),
                              np.asarray(cfg.torque_limit_nm))
 
 
 def camera_intrinsics(cfg: DeployConfig):
-    """gaphl.camera.CameraIntrinsics from the bundle."""
-    from gaphl.camera import CameraIntrinsics
+    """gaphl.perception.camera.CameraIntrinsics from the bundle."""
+    from gaphl.perception.camera import CameraIntrinsics
 
     return CameraIntrinsics(fx_px=cfg.camera_fx_px, fy_px=cfg.camera_fy_px, cx_px=cfg.camera_cx_px,
                             cy_px=cfg.camera_cy_px, width_px=cfg.camera_width_px, height_px=cfg.camera_height_px)
@@ -182,7 +183,7 @@ class DeployRuntime:
                  verify_checksums: bool = True):
         import onnxruntime as ort
 
-        from gaphl import camera
+        from gaphl.perception import camera
 
         if precision not in ("fp32", "fp16"):
             raise ValueError(f"precision={precision!r}; use 'fp32' or 'fp16'")

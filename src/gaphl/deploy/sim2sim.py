@@ -24,8 +24,9 @@ import time
 import mujoco
 import numpy as np
 
-from gaphl import rotations, terminations
+from gaphl.core import rotations
 from gaphl.deploy.runtime import DeployRuntime, Proprio, pd_torque
+from gaphl.sim import terminations
 
 COURSES = ("flat", "stairs")
 STAIR_STEP_HEIGHT_M = 0.15
@@ -71,9 +72,9 @@ def course_model_xml(course: str) -> str:
     """MJCF text of robot + pit floor + every terrain box of the course (native MuJoCo, no slots)."""
     import jax.numpy as jnp
 
-    from gaphl import scene
-    from gaphl import terrain as T
-    from gaphl.robot import robot_xml
+    from gaphl.sim import scene
+    from gaphl.sim import terrain as T
+    from gaphl.sim.robot import robot_xml
 
     if course == "flat":
         terr = T.Terrain(jnp.array([[0.0, 0.0, -0.5]]), jnp.array([[50.0, 50.0, 0.5]]))
@@ -125,7 +126,7 @@ def run_episode(runtime: DeployRuntime, sim_cfg: Sim2SimConfig, model: mujoco.Mj
     ``o_his`` (H*106,), ``height`` (425,), ``o_pro`` (106,), ``action`` (32,), ``height_m``, ``raw_height_m``,
     ``mask`` (25, 17), ``depth_m`` (H, W).
     """
-    from gaphl.robot import constants as C
+    from gaphl.sim.robot import constants as rc
 
     cfg = runtime.cfg
     model = model if model is not None else mujoco.MjModel.from_xml_string(course_model_xml(sim_cfg.course))
@@ -133,13 +134,13 @@ def run_episode(runtime: DeployRuntime, sim_cfg: Sim2SimConfig, model: mujoco.Mj
     joint_qpos = np.array([model.jnt_qposadr[model.joint(name).id] for name in cfg.joint_names])
     joint_dof = np.array([model.jnt_dofadr[model.joint(name).id] for name in cfg.joint_names])
     act_of_joint = np.array([model.actuator(name).id for name in cfg.joint_names])
-    base_id = model.body(C.BASE_BODY).id
+    base_id = model.body(rc.BASE_BODY).id
     physics_dt_s = float(model.opt.timestep)
     decimation = int(round(cfg.ctrl_dt_s / physics_dt_s))
     if decimation < 1 or abs(decimation * physics_dt_s - cfg.ctrl_dt_s) > 1e-9:
         raise ValueError(f"ctrl_dt_s {cfg.ctrl_dt_s} is not a multiple of the physics step {physics_dt_s}")
 
-    data.qpos[:3] = (0.0, 0.0, C.STANDING_BASE_HEIGHT_M)
+    data.qpos[:3] = (0.0, 0.0, rc.STANDING_BASE_HEIGHT_M)
     data.qpos[3:7] = (1.0, 0.0, 0.0, 0.0)
     data.qpos[joint_qpos] = cfg.default_pose_rad
     mujoco.mj_forward(model, data)
@@ -148,7 +149,7 @@ def run_episode(runtime: DeployRuntime, sim_cfg: Sim2SimConfig, model: mujoco.Mj
     x0 = float(data.qpos[0])
     down = np.array([0.0, 0.0, -1.0])
     terrain_group = np.zeros(6, np.uint8)
-    terrain_group[C.GEOM_GROUP_TERRAIN] = 1
+    terrain_group[rc.GEOM_GROUP_TERRAIN] = 1
     geomid = np.zeros(1, np.int32)
     command = np.asarray(sim_cfg.command, np.float32)
     num_ticks = int(round(sim_cfg.duration_s / cfg.ctrl_dt_s))

@@ -13,7 +13,7 @@ import shutil
 from collections.abc import Mapping
 from typing import Any
 
-from gaphl.cli import to_jsonable
+from gaphl.core.cli import to_jsonable
 from gaphl.runner.config import (
     _CACHE,
     LATEST_NAME,

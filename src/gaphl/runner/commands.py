@@ -10,6 +10,8 @@ import signal
 import sys
 from collections.abc import Mapping, Sequence
 
+# RUN_INFO_DIR: <artifact>/run_info/ (timings, host, TensorBoard), never hashed; PUBLISH_LIST: <artifact>/publish.json
+from gaphl.core.stage_io import publish
 from gaphl.runner.cache import (
     StageState,
     _inspect_one,
@@ -32,9 +34,6 @@ from gaphl.runner.config import (
 )
 from gaphl.runner.execute import args_mismatches, device_info, run_stage
 from gaphl.runner.lock import ProfileLocked, describe_holder, profile_lock, sweep_stale_temp_dirs
-
-# RUN_INFO_DIR: <artifact>/run_info/ (timings, host, TensorBoard), never hashed; PUBLISH_LIST: <artifact>/publish.json
-from gaphl.stage_io import publish
 
 
 def pick_profile(profile: str, log=print) -> str:

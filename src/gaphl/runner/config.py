@@ -13,7 +13,7 @@ from typing import Any
 import yaml
 
 # RUN_INFO_DIR: <artifact>/run_info/ (timings, host, TensorBoard), never hashed; PUBLISH_LIST: <artifact>/publish.json
-from gaphl.stage_io import PUBLISH_LIST, RUN_INFO_DIR
+from gaphl.core.stage_io import PUBLISH_LIST, RUN_INFO_DIR
 
 PROFILES = ("smoke", "cpu", "gpu", "paper")
 TOP_LEVEL_KEYS = ("params", "stages", "profiles")

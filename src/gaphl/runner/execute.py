@@ -17,7 +17,7 @@ import time
 from collections.abc import Mapping
 from typing import Any
 
-from gaphl.cli import flag_name, params_to_argv, to_jsonable
+from gaphl.core.cli import flag_name, params_to_argv, to_jsonable
 from gaphl.runner.cache import StageState, _point_latest, _remove, stage_dir
 from gaphl.runner.config import (
     _CACHE,

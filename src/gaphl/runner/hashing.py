@@ -8,7 +8,7 @@ import pathlib
 from collections.abc import Mapping
 from typing import Any
 
-from gaphl.fileio import sha256_file
+from gaphl.core.fileio import sha256_file
 
 # RUN_INFO_DIR: <artifact>/run_info/ (timings, host, TensorBoard), never hashed; PUBLISH_LIST: <artifact>/publish.json
 

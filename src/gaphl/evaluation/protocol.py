@@ -1,0 +1,380 @@
+"""Success-ratio evaluation: scenarios, the success criterion, confidence intervals.
+
+The paper (Sec. IV-C) defines the success ratio as "the fraction of rollouts in which the robot travels a
+fixed distance without falling or violating safety constraints". We make that precise:
+
+A rollout **succeeds** when its base has travelled ``distance_m`` along the commanded direction (measured
+from its start, in the world frame) before the time limit, and at no control step before that:
+
+* ``fall``: the base is lower than ``min_base_height_m`` above the terrain under it, or its tilt (angle
+  between the base z-axis and world up, from the projected gravity) exceeds ``max_tilt_rad``;
+* ``body_contact``: a body other than the feet and shins (torso, head, arms, thighs, knees) is within
+  ``contact_margin_m`` of the terrain surface under it — on stairs this is "a knee hitting a step";
+* ``joint_limit``: a joint position leaves its range by more than ``joint_limit_margin_rad`` (the hard stop);
+* ``torque_limit``: the PD law demanded more than the torque limit on some joint for more than
+  ``max_torque_saturation_s`` in a row (brief saturation is normal, sustained saturation is not).
+
+Rollouts that neither fail nor reach the distance in time are ``timeout`` failures. The reason codes let the
+report say *why* a method fails.
+
+All functions here are numpy, batched over rollouts: trajectories are recorded by the JAX rollout in the
+eval stage and judged here, so the criterion is testable on hand-made trajectories.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from gaphl.core.fileio import save_figure_atomic
+from gaphl.core.stage_io import say_if_empty
+from gaphl.sim import terminations
+
+# Reason codes (first failure wins; ``SUCCESS`` = 0).
+SUCCESS = 0
+FALL = 1
+BODY_CONTACT = 2
+JOINT_LIMIT = 3
+TORQUE_LIMIT = 4
+TIMEOUT = 5
+REASON_NAMES = {
+    SUCCESS: "success",
+    FALL: "fall",
+    BODY_CONTACT: "body_contact",
+    JOINT_LIMIT: "joint_limit",
+    TORQUE_LIMIT: "torque_limit",
+    TIMEOUT: "timeout",
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class SuccessCriteria:
+    """Thresholds of the success criterion (see module docstring)."""
+
+    distance_m: float = 3.0
+    """Distance to travel along the commanded direction to succeed."""
+    min_base_height_m: float = terminations.FALL_MIN_BASE_HEIGHT_M
+    """Fall if the base is lower than this above the terrain under it (standing: about 0.9 m)."""
+    max_tilt_rad: float = terminations.FALL_MAX_TILT_RAD
+    """Fall if the base z-axis is tilted more than this from vertical (57 deg)."""
+    contact_margin_m: float = 0.0
+    """Body contact if a non-foot body point is closer than this to the terrain surface (<= 0: penetration)."""
+    joint_limit_margin_rad: float = 0.05
+    """Joint-limit violation if a joint leaves its range by more than this."""
+    max_torque_saturation_s: float = 0.5
+    """Torque-limit violation if some joint's demanded torque exceeds its limit longer than this."""
+    ctrl_dt_s: float = 0.02
+    """Control period of the recorded trajectory."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Scenario:
+    """One evaluation cell: a scripted terrain, a constant command, a start offset range."""
+
+    name: str
+    terrain: str
+    """``stairs`` | ``gap`` | ``side_stairs`` | ``flat``."""
+    step_height_m: float = 0.0
+    gap_width_m: float = 0.0
+    command_vx_m_s: float = 0.0
+    command_vy_m_s: float = 0.0
+    distance_m: float = 3.0
+    duration_s: float = 12.0
+    start_offset_m: float = 0.3
+    """Start positions are drawn uniformly within +/- this along the direction of travel (and laterally)."""
+
+
+# Walking on flat ground, judged like the climbing cells (80 % of the commanded distance in 12 s).
+FLAT_SCENARIOS: tuple[Scenario, ...] = (
+    Scenario("flat_forward_0.5", "flat", command_vx_m_s=0.5, distance_m=4.8),
+    Scenario("flat_forward_1.0", "flat", command_vx_m_s=1.0, distance_m=9.6),
+)
+# The paper's four cells, then cells beyond the paper (a wider gap, sideways stairs).
+PAPER_SCENARIOS: tuple[Scenario, ...] = (
+    Scenario("stairs15_backward_0.5", "stairs", step_height_m=0.15, command_vx_m_s=-0.5),
+    Scenario("stairs20_forward_0.5", "stairs", step_height_m=0.20, command_vx_m_s=0.5),
+    Scenario("stairs20_forward_0.8", "stairs", step_height_m=0.20, command_vx_m_s=0.8),
+    Scenario("gap40_forward_0.5", "gap", gap_width_m=0.40, command_vx_m_s=0.5),
+)
+EXTRA_SCENARIOS: tuple[Scenario, ...] = (
+    Scenario("gap46_forward_0.5", "gap", gap_width_m=0.46, command_vx_m_s=0.5),
+    Scenario("side_stairs15_lateral_0.3", "side_stairs", step_height_m=0.15, command_vy_m_s=0.3, distance_m=1.5),
+)
+
+
+def tilt_from_projected_gravity(projected_gravity: np.ndarray) -> np.ndarray:
+    """Angle (rad) between the base z-axis and world up. projected_gravity [..., 3] (unit, base frame)."""
+    g = np.asarray(projected_gravity, dtype=np.float64)
+    g = g / np.maximum(np.linalg.norm(g, axis=-1, keepdims=True), 1e-9)
+    return np.arccos(np.clip(-g[..., 2], -1.0, 1.0))
+
+
+def longest_run(mask: np.ndarray) -> np.ndarray:
+    """Length of the longest run of True along axis 1. mask [B, T] -> [B] (int)."""
+    mask = np.asarray(mask, dtype=bool)
+    b, t = mask.shape
+    run = np.zeros(b, dtype=np.int64)
+    best = np.zeros(b, dtype=np.int64)
+    for i in range(t):
+        run = np.where(mask[:, i], run + 1, 0)
+        best = np.maximum(best, run)
+    return best
+
+
+def judge_rollouts(
+    *,
+    base_pos_m: np.ndarray,
+    base_height_above_terrain_m: np.ndarray,
+    projected_gravity: np.ndarray,
+    body_clearance_m: np.ndarray,
+    joint_pos_rad: np.ndarray,
+    joint_range_rad: np.ndarray,
+    demanded_torque_nm: np.ndarray,
+    torque_limit_nm: np.ndarray,
+    direction_xy: np.ndarray,
+    criteria: SuccessCriteria,
+    terminated: np.ndarray | None = None,
+) -> dict[str, np.ndarray]:
+    """Judge B recorded rollouts of T control steps.
+
+    Args:
+      base_pos_m: [B, T, 3] world base position.
+      base_height_above_terrain_m: [B, T] base z minus terrain height under the base.
+      projected_gravity: [B, T, 3] gravity in the base frame (unit).
+      body_clearance_m: [B, T] smallest height of any non-foot/shin body point above the terrain under it
+        (the env measures it: ``gaphl.sim.env.body_clearance_m(state.metrics)``).
+      joint_pos_rad: [B, T, J]; joint_range_rad: [J, 2].
+      demanded_torque_nm: [B, T, J] unclipped PD torque; torque_limit_nm: [J].
+      direction_xy: [B, 2] or [2], unit direction of travel (the command's direction).
+      criteria: thresholds.
+      terminated: [B, T] bool, optional: the env ended the episode at this step (its own fall / torso-contact
+        checks). Counted as ``FALL``; the env auto-resets then, so the distance is taken one step earlier.
+
+    Returns dict with ``success`` [B] bool, ``reason`` [B] int (REASON_NAMES), ``distance_m`` [B] (progress
+    along the direction at the end or at the first failure), ``steps_to_goal`` [B] (-1 if never reached).
+    """
+    base_pos_m = np.asarray(base_pos_m, dtype=np.float64)
+    b, t, _ = base_pos_m.shape
+    direction = np.broadcast_to(np.asarray(direction_xy, dtype=np.float64), (b, 2))
+    direction = direction / np.maximum(np.linalg.norm(direction, axis=-1, keepdims=True), 1e-9)
+    progress = np.einsum("btk,bk->bt", base_pos_m[..., :2] - base_pos_m[:, :1, :2], direction)
+
+    fall = (np.asarray(base_height_above_terrain_m) < criteria.min_base_height_m) | (
+        tilt_from_projected_gravity(projected_gravity) > criteria.max_tilt_rad
+    )
+    if terminated is not None:
+        fall = fall | np.asarray(terminated, dtype=bool)
+    contact = np.asarray(body_clearance_m) < criteria.contact_margin_m
+    q = np.asarray(joint_pos_rad)
+    lo, hi = np.asarray(joint_range_rad)[:, 0], np.asarray(joint_range_rad)[:, 1]
+    margin = criteria.joint_limit_margin_rad
+    joint_violation = np.any((q < lo - margin) | (q > hi + margin), axis=-1)
+    saturated = np.any(np.abs(np.asarray(demanded_torque_nm)) > np.asarray(torque_limit_nm), axis=-1)
+    max_run_steps = int(math.floor(criteria.max_torque_saturation_s / criteria.ctrl_dt_s))
+    # torque violation at step i: the saturation run ending at i is longer than allowed.
+    run = np.zeros(b, dtype=np.int64)
+    torque_violation = np.zeros((b, t), dtype=bool)
+    for i in range(t):
+        run = np.where(saturated[:, i], run + 1, 0)
+        torque_violation[:, i] = run > max_run_steps
+
+    reached = progress >= criteria.distance_m
+    events = np.stack([reached, fall, contact, joint_violation, torque_violation], axis=-1)  # [B, T, 5]
+    any_event = events.any(axis=-1)
+    first = np.where(any_event.any(axis=1), any_event.argmax(axis=1), t)  # [B]
+    reason = np.full(b, TIMEOUT, dtype=np.int64)
+    steps_to_goal = np.full(b, -1, dtype=np.int64)
+    codes = np.array([SUCCESS, FALL, BODY_CONTACT, JOINT_LIMIT, TORQUE_LIMIT])
+    for i in range(b):
+        if first[i] < t:
+            ev = events[i, first[i]]
+            # A failure on the same step as reaching the goal counts as a failure (safety first).
+            fail_codes = codes[1:][ev[1:]]
+            reason[i] = fail_codes[0] if fail_codes.size else SUCCESS
+            if reason[i] == SUCCESS:
+                steps_to_goal[i] = first[i]
+    end = np.minimum(first, t - 1)
+    if terminated is not None:  # the step of an env termination already shows the reset robot
+        end = np.where((reason != SUCCESS) & (reason != TIMEOUT), np.maximum(end - 1, 0), end)
+    distance = progress[np.arange(b), end]
+    return {"success": reason == SUCCESS, "reason": reason, "distance_m": distance, "steps_to_goal": steps_to_goal}
+
+
+def wilson_interval(successes: int, trials: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Wilson score interval for a binomial proportion (good at 0 and n, unlike the normal approximation).
+
+    Returns (low, high). trials == 0 gives (0, 1).
+    """
+    if trials <= 0:
+        return 0.0, 1.0
+    if not 0 <= successes <= trials:
+        raise ValueError(f"successes={successes} must be within [0, trials={trials}]")
+    z = _normal_quantile(0.5 + confidence / 2)
+    p = successes / trials
+    denom = 1 + z * z / trials
+    centre = (p + z * z / (2 * trials)) / denom
+    half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def _normal_quantile(p: float) -> float:
+    """Standard normal quantile by bisection on erf (no scipy needed; 1e-12 accurate)."""
+    lo, hi = -10.0, 10.0
+    for _ in range(200):
+        mid = (lo + hi) / 2
+        if 0.5 * (1 + math.erf(mid / math.sqrt(2))) < p:
+            lo = mid
+        else:
+            hi = mid
+    return (lo + hi) / 2
+
+
+def summarize(success: np.ndarray, reason: np.ndarray, confidence: float = 0.95) -> dict:
+    """Success ratio, Wilson interval, and failure-reason counts of a batch of judged rollouts."""
+    success = np.asarray(success, dtype=bool)
+    n = int(success.size)
+    k = int(success.sum())
+    low, high = wilson_interval(k, n, confidence)
+    counts = {name: int(np.sum(np.asarray(reason) == code)) for code, name in REASON_NAMES.items()}
+    return {"n": n, "successes": k, "ratio": k / n if n else float("nan"), "ci_low": low, "ci_high": high,
+            "reasons": counts}
+
+
+# ----------------------------------------------------------------------------------------------
+# Reports and figures (used by stage 04)
+# ----------------------------------------------------------------------------------------------
+def success_table_markdown(cells: list[dict], provenance: dict, device: str) -> str:
+    """Markdown table scenario x (method, mode) of success ratio with 95 % Wilson interval."""
+    scenarios = list(dict.fromkeys(c["scenario"] for c in cells))
+    columns = list(dict.fromkeys((c["method"], c["mode"]) for c in cells))
+    by = {(c["scenario"], c["method"], c["mode"]): c for c in cells}
+    lines = ["# Success ratios (stage 04_eval_sim)", "",
+             f"Device: {device}. Each cell: successes / rollouts = ratio [95 % Wilson interval]. Modes: "
+             "`height_noisy` = the env's noisy ground-truth height map (training distribution); `unet` = depth "
+             "camera -> raw height map -> U-Net -> policy, all in MJX. Criterion: gaphl.evaluation.protocol.", "",
+             "Policies: " + ", ".join(f"`{m}` (iteration {p.get('iteration')}, {p.get('env_steps')} env steps)"
+                                     for m, p in provenance.items()), "",
+             "| scenario | " + " | ".join(f"{m} / {mode}" for m, mode in columns) + " |",
+             "|---|" + "---|" * len(columns)]
+    for s in scenarios:
+        row = [s]
+        for m, mode in columns:
+            c = by.get((s, m, mode))
+            row.append("-" if c is None else
+                       f"{c['successes']}/{c['n']} = {c['ratio']:.2f} [{c['ci_low']:.2f}, {c['ci_high']:.2f}]")
+        lines.append("| " + " | ".join(row) + " |")
+    lines += ["", "Failure reasons (counts) and mean distance travelled:", "",
+              "| scenario | method | mode | " + " | ".join(REASON_NAMES.values()) + " | mean distance m |",
+              "|---|---|---|" + "---|" * (len(REASON_NAMES) + 1)]
+    for c in cells:
+        lines.append(f"| {c['scenario']} | {c['method']} | {c['mode']} | "
+                     + " | ".join(str(c["reasons"][n]) for n in REASON_NAMES.values())
+                     + f" | {c['mean_distance_m']:.2f} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_success_bars(cells: list[dict], out_dir) -> list:
+    """One grouped bar chart per perception mode (scenarios on x, one bar per method, 95 % CI whiskers)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from pathlib import Path
+
+    import matplotlib.pyplot as plt
+
+    written = []
+    for mode in dict.fromkeys(c["mode"] for c in cells):
+        sub = [c for c in cells if c["mode"] == mode]
+        scenarios = list(dict.fromkeys(c["scenario"] for c in sub))
+        methods = list(dict.fromkeys(c["method"] for c in sub))
+        width = 0.8 / max(len(methods), 1)
+        fig, ax = plt.subplots(figsize=(max(6, 1.6 * len(scenarios)), 3.6))
+        for j, m in enumerate(methods):
+            xs, ys, lo, hi = [], [], [], []
+            for i, s in enumerate(scenarios):
+                c = next((c for c in sub if c["scenario"] == s and c["method"] == m), None)
+                if c is None:
+                    continue
+                xs.append(i + (j - (len(methods) - 1) / 2) * width)
+                ys.append(c["ratio"])
+                lo.append(c["ratio"] - c["ci_low"])
+                hi.append(c["ci_high"] - c["ratio"])
+            ax.bar(xs, ys, width, yerr=[lo, hi], capsize=2, label=m)
+        ax.set_xticks(range(len(scenarios)), scenarios, rotation=20, ha="right", fontsize=8)
+        ax.set_ylim(0, 1.05)
+        ax.set_ylabel("success ratio")
+        ax.set_title(f"success ratio ({mode})")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        path = Path(out_dir) / f"success_{mode}.png"
+        save_figure_atomic(fig, path, dpi=120)
+        plt.close(fig)
+        written.append(path)
+    return written
+
+
+def gait_trace_title(series: dict) -> str:
+    """What the trace really covers: its length, the distance walked along the flat -> stairs up -> turn -> stairs
+    down course, and whether a turn was commanded within it (a short trace never reaches the stairs)."""
+    t = np.asarray(series["time_s"])
+    x = np.asarray(series.get("base_x_m", [0.0]))
+    turns = bool(np.any(np.abs(np.asarray(series["command_yaw_rad_s"])) > 0))
+    return (f"gait trace ({series.get('method')}): {t[-1] + (t[1] - t[0] if t.size > 1 else 0):.0f} s, "
+            f"{round(float(x[-1] - x[0]), 1) + 0.0:.1f} m along the flat -> stairs up -> turn -> stairs down course"
+            + ("" if turns else ", no turn commanded yet"))
+
+
+def plot_gait_trace(series: dict, path) -> None:
+    """Commanded vx / yaw rate and post-processed gait frequency over time (the paper's adaptive-gait figure)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = np.asarray(series["time_s"])
+    fig, ax = plt.subplots(figsize=(8, 3))
+    ax.plot(t, series["command_vx_m_s"], label="command vx (m/s)", color="tab:blue")
+    ax.plot(t, series["command_yaw_rad_s"], label="command yaw rate (rad/s)", color="tab:blue", ls=":")
+    ax.plot(t, series["gait_frequency_hz"], label="gait frequency (Hz)", color="tab:orange")
+    done = np.flatnonzero(np.asarray(series["done"]))
+    for d in done:
+        ax.axvline(t[d], color="red", lw=0.8, alpha=0.5)
+    ax.set_xlabel("time (s)")
+    ax.set_title(gait_trace_title(series) + (" [red: episode ended]" if done.size else ""), fontsize=9)
+    ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    save_figure_atomic(fig, path, dpi=120)
+    plt.close(fig)
+
+
+def plot_terrain_levels(curves_dir, path) -> bool:
+    """Terrain level during training for every method in a stage-01 curves/ folder (teacher and student envs)."""
+    import json
+    from pathlib import Path
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    found = False
+    for f in sorted(Path(curves_dir).glob("*/metrics.jsonl")):
+        rows = [json.loads(line) for line in f.read_text().splitlines() if line.strip()]
+        for role, ls in (("teacher", "-"), ("student", "--")):
+            pts = [(r["iteration"], r[f"terrain_level/{role}"]) for r in rows
+                   if r.get(f"terrain_level/{role}") is not None and "iteration" in r]
+            if pts:
+                found = True  # a single logged point gets a marker (a line of one point is invisible)
+                ax.plot(*zip(*pts, strict=True), ls=ls, marker="o" if len(pts) == 1 else None,
+                        label=f"{f.parent.name}-{role}")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("mean terrain level")
+    if say_if_empty(ax, found, "no terrain level logged in curves/"):
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    save_figure_atomic(fig, path, dpi=120)
+    plt.close(fig)
+    return found

@@ -1,0 +1,182 @@
+"""Stage 04's rollouts in MJX: scripted courses, the batched rollout (optionally through the depth camera and the
+U-Net), the first success / failure videos of a cell, and the adaptive-gait trace (``gaphl.evaluation.protocol`` judges
+and tabulates; this module produces the per-step records it judges)."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gaphl.core import rotations
+from gaphl.evaluation import protocol, video
+from gaphl.perception import camera
+from gaphl.rl import recipes
+from gaphl.sim import control
+from gaphl.sim import env as env_lib
+from gaphl.sim import terrain as T
+
+
+def scenario_terrain(s: protocol.Scenario, stair_steps: int) -> T.Terrain:
+    if s.terrain == "stairs":
+        direction = "forward" if s.command_vx_m_s >= 0 else "backward"
+        return T.eval_stairs(s.step_height_m, stair_steps, direction=direction)
+    if s.terrain == "side_stairs":
+        return T.eval_stairs(s.step_height_m, stair_steps, direction="left" if s.command_vy_m_s >= 0 else "right")
+    if s.terrain == "flat":
+        return T.eval_flat(length_m=max(20.0, 1.5 * s.command_vx_m_s * s.duration_s))
+    if s.terrain == "gap":
+        return T.eval_gap(s.gap_width_m, direction="forward" if s.command_vx_m_s >= 0 else "backward")
+    raise ValueError(f"unknown scenario terrain {s.terrain!r} (flat, stairs, side_stairs, gap)")
+
+
+def make_rollout(env: env_lib.GaphlEnv, policy_fn, mode: str, unet_apply, unet_params, rig, num_steps: int):
+    """jit(rollout)(keys (N,2), box_pos (N,M,3), box_half (N,M,3), command (N,3), step_key (2,)) -> per-step
+    records ``{name: [N, T, ...]}``."""
+    cfg = env.cfg
+    kp, kd = jnp.asarray(env.kp), jnp.asarray(env.kd)
+    qadr, dadr = jnp.asarray(env.joint_qpos_adr), jnp.asarray(env.joint_dof_adr)
+
+    def perceive(state, key):
+        if mode != "unet":
+            return state.obs
+
+        def one(data, box_pos, box_half, k):
+            return camera.capture(rig, env.mjx_model, data, T.Terrain(box_pos, box_half), k)
+        keys = jax.random.split(key, state.obs["o_pro"].shape[0])
+        frame = jax.vmap(one)(state.pipeline_state, state.info["box_pos"], state.info["box_half_size"], keys)
+        height, _ = unet_apply(unet_params, frame["height_raw"], frame["height_mask"])
+        return {**state.obs, "height_noisy": height.reshape(height.shape[0], -1)}
+
+    def rollout(keys, box_pos, box_half, command, step_key):
+        """``keys`` reset the envs; ``step_key`` (a key of its own, never one of ``keys``) drives the
+        per-step sensor noise."""
+        state = env.reset_with_terrain(keys, box_pos, box_half, command)
+
+        def step(carry, key):
+            state = carry
+            action = policy_fn(perceive(state, key))
+            nxt = env.step(state, action)
+            data = nxt.pipeline_state
+            q, qd = data.qpos[:, qadr], data.qvel[:, dadr]
+            q_target = env_lib.joint_targets(action, env.default_pose, cfg.action_scale_rad)
+            base = nxt.info["base_pos"]
+            terrain = T.Terrain(nxt.info["box_pos"], nxt.info["box_half_size"])
+            ground = jax.vmap(T.terrain_height_at)(terrain, base[:, :2])
+            quat = nxt.info["base_quat"]
+            gravity = jax.vmap(rotations.quat_rotate_inv, in_axes=(0, None))(quat, jnp.array([0.0, 0.0, -1.0]))
+            rec = {
+                "base_pos_m": base,
+                "base_height_above_terrain_m": base[:, 2] - ground,
+                "projected_gravity": gravity,
+                # measured by the env (no reward scale can switch it off): -1 m during a thigh/shin contact
+                "body_clearance_m": env_lib.body_clearance_m(nxt.metrics),
+                "joint_pos_rad": q,
+                "demanded_torque_nm": control.pd_demanded_torque(q, qd, q_target, kp, kd),
+                "terminated": (nxt.done > 0) & (nxt.info["truncation"] == 0),
+                "gait_frequency_hz": nxt.info["gait_frequency_hz"],
+                "base_quat_wxyz": quat,  # with base_pos_m and joint_pos_rad: the full qpos (videos)
+            }
+            return nxt, rec
+
+        _, recs = jax.lax.scan(step, state, jax.random.split(step_key, num_steps))
+        return jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), recs)  # [N, T, ...]
+
+    return jax.jit(rollout)
+
+
+def write_cell_videos(folder: Path, label: str, mode: str, s: protocol.Scenario, judged: dict, recs: dict,
+                      sel: np.ndarray, steps: int, box_pos, box_half, env, ctrl_dt: float, every: int) -> list[Path]:
+    """The first success and the first failure of one (scenario, method, mode) cell -> MP4 + contact sheet.
+
+    A success plays until 1 s after the goal; a failure until the env terminated (the next step already
+    shows the auto-reset robot) or the end of the scenario."""
+    rows = np.nonzero(sel)[0]  # env indices of this cell; judged's arrays are over these rows
+    d = np.array([s.command_vx_m_s, s.command_vy_m_s]) / np.hypot(s.command_vx_m_s, s.command_vy_m_s)
+    written = []
+    for kind, cand in (("success", np.nonzero(judged["success"])[0]), ("failure", np.nonzero(~judged["success"])[0])):
+        if not cand.size:
+            continue
+        j = int(cand[0])
+        e = int(rows[j])
+        if kind == "success":
+            end = min(steps, int(judged["steps_to_goal"][j]) + int(round(1.0 / ctrl_dt)))
+        else:
+            term = np.nonzero(recs["terminated"][e, :steps])[0]
+            end = int(term[0]) if term.size else steps
+        end = max(end, 2)
+        base = recs["base_pos_m"][e, :end]
+        qpos = np.zeros((end, env.mj_model.nq), np.float32)
+        qpos[:, 0:3] = base
+        qpos[:, 3:7] = recs["base_quat_wxyz"][e, :end]
+        qpos[:, env.joint_qpos_adr] = recs["joint_pos_rad"][e, :end]
+        speed = np.gradient((base[:, :2] - base[:1, :2]) @ d, ctrl_dt)  # along the command direction
+        k = min(int(round(1.0 / ctrl_dt)), end)  # 1 s moving average: one gait cycle, so fore-aft rocking cancels
+        speed = np.convolve(speed, np.ones(k) / k, mode="same")
+        freq = recs["gait_frequency_hz"][e, :end]
+        result = f"{protocol.REASON_NAMES[int(judged['reason'][j])]}, {judged['distance_m'][j]:.2f} m"
+        overlay = [f"{label} / {mode} / {s.name}\n"
+                   f"cmd vx {s.command_vx_m_s:+.2f} vy {s.command_vy_m_s:+.2f} m/s | speed {speed[t]:+.2f} m/s\n"
+                   f"gait {freq[t]:.2f} Hz | t {t * ctrl_dt:.1f} s | result: {result}" for t in range(end)]
+        stem = f"{s.name}__{label}__{mode}__{kind}"  # no with_suffix: scenario names contain dots
+        mp4 = video.render_rollout(None, qpos, folder / f"{stem}.mp4", fps=1.0 / ctrl_dt, overlay=overlay,
+                                   box_pos=np.asarray(box_pos[e]), box_half_size=np.asarray(box_half[e]),
+                                   every=every)
+        written += [mp4, video.contact_sheet(mp4, folder / f"{stem}.png")]
+    return written
+
+
+def gait_trace_course(stair_steps: int, duration_s: float, ctrl_dt_s: float):
+    """Flat run-up -> 15 cm stairs up -> turn on the platform -> back down the same stairs.
+
+    Returns (terrain, command [T, 3]): stand 1 s, walk 0.5 m/s, turn at 1 rad/s for pi s on the platform
+    (timed from the course geometry at the commanded speed), walk 0.5 m/s again (down the same flight)."""
+    terrain = T.eval_stairs(0.15, stair_steps, direction="forward")
+    n = int(round(duration_s / ctrl_dt_s))
+    t = np.arange(n) * ctrl_dt_s
+    up_done_m = T.EVAL_RUNUP_M + stair_steps * T.STAIR_TREAD_M + 0.8  # onto the platform
+    t_walk0, speed = 1.0, 0.5
+    t_turn0 = t_walk0 + up_done_m / speed
+    t_turn1 = t_turn0 + np.pi
+    cmd = np.zeros((n, 3), np.float32)
+    walking = (t >= t_walk0) & ((t < t_turn0) | (t >= t_turn1))
+    cmd[walking, 0] = speed
+    cmd[(t >= t_turn0) & (t < t_turn1), 2] = 1.0
+    return terrain, cmd
+
+
+def policy_env_config(policy_config: dict) -> env_lib.EnvConfig:
+    """The env a policy is judged in: the MDP it was trained in (recipes.policy_env_config) on the scripted
+    courses (recipes.eval_env_config), no terrain curriculum."""
+    return dataclasses.replace(recipes.eval_env_config(recipes.policy_env_config(policy_config)),
+                               curriculum_enabled=False)
+
+
+def gait_trace(env: env_lib.GaphlEnv, policy_fn, ter: T.Terrain, cmd: np.ndarray, seed: int) -> dict:
+    """One env on the trace course with a time-varying command -> per-step series (lists)."""
+    cmd = jnp.asarray(cmd)
+
+    @jax.jit
+    def run(key):
+        state = env.reset_with_terrain(key[None], ter.box_pos[None], ter.box_half_size[None], cmd[:1])
+
+        def step(state, c):
+            state = state.replace(info={**state.info, "command": c[None]})
+            nxt = env.step(state, policy_fn(state.obs))
+            rec = {"gait_frequency_hz": nxt.info["gait_frequency_hz"][0], "base_pos_m": nxt.info["base_pos"][0],
+                   "done": nxt.done[0]}
+            return nxt, rec
+
+        return jax.lax.scan(step, state, cmd)[1]
+
+    rec = jax.device_get(run(jax.random.PRNGKey(seed)))
+    t = np.arange(len(cmd)) * env.cfg.ctrl_dt_s
+    return {"time_s": t.tolist(), "command_vx_m_s": np.asarray(cmd[:, 0]).tolist(),
+            "command_yaw_rad_s": np.asarray(cmd[:, 2]).tolist(),
+            "gait_frequency_hz": np.asarray(rec["gait_frequency_hz"]).tolist(),
+            "base_x_m": np.asarray(rec["base_pos_m"][:, 0]).tolist(),
+            "base_z_m": np.asarray(rec["base_pos_m"][:, 2]).tolist(),
+            "done": np.asarray(rec["done"]).astype(bool).tolist()}

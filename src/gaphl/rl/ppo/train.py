@@ -1,0 +1,488 @@
+"""Successive Teacher-Student PPO (paper Section III-C/D, Algorithm 1): GAE, losses, switch gate, train step.
+
+Built from Brax's training building blocks (``compute_gae``, ``running_statistics``,
+``distribution.NormalDistribution``) and an own loop, because brax 0.14.2's ``ppo.train`` does not run
+on jax >= 0.10. One call of the jitted :func:`make_train_iteration` result is one PPO iteration:
+
+    rollout (lax.scan over ``unroll_length`` env steps, teacher/student selected per env)
+    -> GAE -> epochs (lax.scan) -> minibatches (lax.scan) -> {PPO step, L_rec step}
+    -> observation-normalizer update (used from the next iteration on).
+
+Policy distribution: a plain Gaussian with a learned state-independent std (rsl_rl), no tanh; the
+env scales/clips actions. Adaptive-KL learning rate as in rsl_rl: per minibatch the KL between the
+behaviour policy and the current policy is measured and the PPO learning rate divided / multiplied by
+1.5 when it is above ``2 * desired_kl`` / below ``desired_kl / 2``.
+
+Methods (one trainer, ``PPOConfig.method``):
+
+| method       | acting envs                             | PPO trains                          | L_rec |
+| ------------ | --------------------------------------- | ----------------------------------- | ----- |
+| `sts`        | teacher, then lambda_k N students (gate) | teacher enc + head + critic + std   | yes   |
+| `cts`        | fixed `cts_student_ratio` from k = 0     | same as `sts`                       | yes   |
+| `baseline`   | all student                              | student enc + head + critic + std   | no    |
+| `sts_nogait` | as `sts` (env runs without gait action) | as `sts`                            | yes   |
+
+Loss (per minibatch, means over all its samples, i.e. ``L_ppo-T + L_ppo-S`` with the expectation over
+the joint buffer): teacher-driven samples use ``pi(z_T, o_pro)``, student-driven samples use
+``pi(stop_grad(z_S), o_pro_noisy)``, so PPO never trains the student encoder (except in `baseline`).
+``L_rec = mean ||stop_grad(z_T) - z_S||^2`` (summed over latent dims) trains only the student encoder,
+with its own Adam optimizer and learning rate. The mirror loss
+``mean ||mu(mirror_obs(o)) - mirror_action(mu(o))||^2`` on the acting path's action mean is added to
+the PPO loss with weight ``mirror_loss_weight``.
+
+Truncation follows Brax: ``compute_gae`` masks timed-out steps (no advantage, no value target).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import flax
+import jax
+import jax.numpy as jnp
+import optax
+from brax.training.acme import running_statistics
+
+from gaphl.rl import networks
+from gaphl.rl.ppo.config import MirrorActionFn, MirrorObsFn, PPOConfig
+from gaphl.rl.ppo.losses import (
+    UpdateBatch,
+    _masked_mean,
+    acting_mean,
+    gae,
+    gaussian_log_prob,
+    normalize_obs,
+    ppo_loss,
+    reconstruction_loss,
+)
+from gaphl.sim import rewards as R
+
+
+# ----------------------------------------------------------------------------------------------
+# Switch gate
+# ----------------------------------------------------------------------------------------------
+def student_ratio(iteration, cfg: PPOConfig, gate_start=None) -> jax.Array:
+    """Student share lambda_k at ``iteration`` (scalar; works on Python ints and traced int32).
+
+    `sts`/`sts_nogait`: 0 for k < gate_start, then ``max * clip((k - start) / ramp, 0, 1)``
+    (a step to max at k = start when ramp = 0). `cts`: constant. `baseline`: 1. ``gate_start`` (traced int)
+    replaces ``cfg.gate_start_iteration`` (the performance gate's opening iteration).
+    """
+    k = jnp.asarray(iteration, jnp.float32)
+    if cfg.method == "cts":
+        return jnp.float32(cfg.cts_student_ratio)
+    if cfg.method == "baseline":
+        return jnp.float32(1.0)
+    start = jnp.asarray(cfg.gate_start_iteration if gate_start is None else gate_start, jnp.float32)
+    if cfg.gate_ramp_iterations > 0:
+        frac = jnp.clip((k - start) / cfg.gate_ramp_iterations, 0.0, 1.0)
+    else:
+        frac = (k >= start).astype(jnp.float32)
+    return jnp.float32(cfg.student_ratio_max) * frac
+
+
+def num_student_envs(ratio, num_envs: int) -> jax.Array:
+    """round(lambda N) as int32 (round half to even, like numpy)."""
+    return jnp.round(jnp.asarray(ratio, jnp.float32) * num_envs).astype(jnp.int32)
+
+
+def num_teacher_only_envs(cfg: PPOConfig) -> int:
+    """Static size of the env prefix [0, N (1 - lambda_max)) that is always teacher-driven."""
+    return cfg.num_envs - int(round(cfg.max_student_ratio * cfg.num_envs))
+
+
+def student_mask(iteration, cfg: PPOConfig, gate_start=None) -> jax.Array:
+    """Per-env bool (N,): ``env_index >= N - round(lambda_k N)`` (students occupy the tail)."""
+    n_s = num_student_envs(student_ratio(iteration, cfg, gate_start), cfg.num_envs)
+    return jnp.arange(cfg.num_envs) >= cfg.num_envs - n_s
+
+
+# ----------------------------------------------------------------------------------------------
+# Pure math
+# ----------------------------------------------------------------------------------------------
+GATE_CLOSED = 2 ** 30
+"""``TrainingState.gate_open_iteration`` before the performance gate has opened."""
+
+
+def curriculum_update(progress, tracking, survival, cfg: PPOConfig) -> jax.Array:
+    """Next curriculum progress: ``min(1, p + step)`` if the rollout's mean raw tracking >= min_tracking and its
+    survival >= min_survival, else p (progress never falls back). Scalars; jit-safe."""
+    ok = (tracking >= cfg.curriculum_min_tracking) & (survival >= cfg.curriculum_min_survival)
+    return jnp.where(ok, jnp.minimum(1.0, progress + cfg.curriculum_step), progress).astype(jnp.float32)
+
+
+def curriculum_penalty_scale(iteration, progress, cfg: PPOConfig) -> jax.Array:
+    """The penalty factor of this iteration under ``cfg.curriculum``."""
+    if cfg.curriculum == "performance":
+        return jnp.float32(cfg.penalty_scale_start) + (1.0 - jnp.float32(cfg.penalty_scale_start)) * progress
+    return R.penalty_curriculum_scale(iteration, cfg.penalty_scale_start, cfg.penalty_ramp_iterations)
+
+
+def gate_update(gate_open_iteration, iteration, progress, teacher_level, cfg: PPOConfig) -> jax.Array:
+    """Performance gate: the iteration at which the gate opened (``GATE_CLOSED`` while shut). It opens at the
+    next iteration once progress is 1, the teacher's terrain level >= gate_min_terrain_level and
+    iteration >= gate_start_iteration; an open gate stays open."""
+    ready = ((progress >= 1.0) & (teacher_level >= cfg.gate_min_terrain_level)
+             & (iteration >= cfg.gate_start_iteration))
+    return jnp.where((gate_open_iteration >= GATE_CLOSED) & ready, iteration + 1, gate_open_iteration).astype(jnp.int32)
+
+
+def adapt_learning_rate(lr, kl, cfg: PPOConfig) -> jax.Array:
+    """rsl_rl adaptive schedule: lr / f if kl > 2 kl*, lr * f if 0 < kl < kl* / 2, clipped to the bounds."""
+    if cfg.desired_kl <= 0:
+        return lr
+    lr = jnp.where(kl > 2.0 * cfg.desired_kl, jnp.maximum(cfg.min_learning_rate, lr / cfg.lr_factor), lr)
+    lr = jnp.where((kl < 0.5 * cfg.desired_kl) & (kl > 0.0), jnp.minimum(cfg.max_learning_rate, lr * cfg.lr_factor), lr)
+    return lr
+
+
+# ----------------------------------------------------------------------------------------------
+# State
+# ----------------------------------------------------------------------------------------------
+@flax.struct.dataclass
+class TrainingState:
+    """Everything a bit-exact resume needs (all leaves are arrays)."""
+
+    params: dict
+    ppo_opt_state: Any
+    student_opt_state: Any
+    normalizer: running_statistics.RunningStatisticsState
+    iteration: jax.Array  # int32 ()
+    env_steps: jax.Array  # int32 () (fits 2^31 > 4096 * 24 * 8000)
+    key: jax.Array  # PRNG key (2,) uint32
+    env_state: Any  # the env's State (incl. curriculum levels)
+    episode_return: jax.Array  # (N,) running undiscounted return of the current episode
+    episode_length: jax.Array  # (N,) steps in the current episode
+    curriculum_progress: jax.Array  # float32 () performance curriculum progress in [0, 1]
+    gate_open_iteration: jax.Array  # int32 () iteration the performance gate opened (GATE_CLOSED: shut)
+
+
+@flax.struct.dataclass
+class Rollout:
+    """One iteration of experience; every leaf has leading dims [T, N]."""
+
+    obs: dict
+    action: jax.Array
+    mean: jax.Array
+    log_prob: jax.Array
+    value: jax.Array
+    reward: jax.Array
+    termination: jax.Array
+    truncation: jax.Array
+    is_student: jax.Array  # (N,) bool, the same for all T
+
+
+def ppo_param_keys(cfg: PPOConfig) -> tuple[str, ...]:
+    """Top-level param groups the PPO optimizer owns."""
+    enc = "teacher" if cfg.uses_teacher else "student"
+    return (enc, "head", "critic", "log_std")
+
+
+def _ppo_optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
+    def make(learning_rate):
+        return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(learning_rate))
+
+    return optax.inject_hyperparams(make)(learning_rate=cfg.learning_rate)
+
+
+def _student_optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
+    return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.student_learning_rate))
+
+
+def _split(params: Mapping, keys) -> dict:
+    return {k: params[k] for k in keys}
+
+
+def init_training_state(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig, key: jax.Array) -> TrainingState:
+    """Reset the (batched) env and initialize networks, optimizers and normalizer.
+
+    ``env.reset(keys (N, 2)) -> State`` and ``env.step(State, action (N, A)) -> State`` must be batched
+    and auto-resetting; ``State.obs`` is the observation dict of architecture.md with leading dim N.
+    """
+    key, k_env, k_net = jax.random.split(key, 3)
+    env_state = env.reset(jax.random.split(k_env, cfg.num_envs))
+    missing = [k for k in networks.ALL_OBS_KEYS if k not in env_state.obs]
+    if missing:
+        raise KeyError(f"env observation dict lacks {missing}; it has {sorted(env_state.obs)} (see docs/architecture.md)")
+    params = networks.init_params(net_cfg, env_state.obs, k_net)
+    normalizer = running_statistics.init_state(
+        {k: jnp.zeros(env_state.obs[k].shape[-1:], jnp.float32) for k in networks.ALL_OBS_KEYS}, std_eps=cfg.obs_std_eps
+    )
+    # std_eps is a pytree leaf of brax's state: as a Python float it comes back from the jitted iteration as a
+    # float32 array, so the second call saw a new input signature and compiled the whole iteration again
+    normalizer = normalizer.replace(std_eps=jnp.float32(cfg.obs_std_eps))
+    return TrainingState(
+        params=params,
+        ppo_opt_state=_ppo_optimizer(cfg).init(_split(params, ppo_param_keys(cfg))),
+        student_opt_state=_student_optimizer(cfg).init(params["student"]),
+        normalizer=normalizer,
+        iteration=jnp.int32(0),
+        env_steps=jnp.int32(0),
+        key=key,
+        env_state=env_state,
+        episode_return=jnp.zeros((cfg.num_envs,), jnp.float32),
+        episode_length=jnp.zeros((cfg.num_envs,), jnp.float32),
+        curriculum_progress=jnp.float32(0.0 if cfg.curriculum == "performance" else 1.0),
+        gate_open_iteration=jnp.int32(GATE_CLOSED),
+    )
+
+
+def divergence_message(metrics: Mapping[str, Any]) -> str | None:
+    """None if an iteration's (host) metrics are healthy, else what diverged: a non-finite total loss or
+    non-finite parameters after the update (``params_finite`` < 1). Episode statistics may be NaN legitimately
+    (no episode ended) and are not checked."""
+    problems = []
+    loss = metrics.get("loss/total")
+    if loss is None or not math.isfinite(float(loss)):
+        problems.append(f"loss/total = {loss}")
+    finite = metrics.get("params_finite")
+    if finite is None or float(finite) < 1.0:
+        problems.append("parameters are NaN/inf after the update")
+    return "; ".join(problems) or None
+
+
+# ----------------------------------------------------------------------------------------------
+# The jitted iteration
+# ----------------------------------------------------------------------------------------------
+def make_train_iteration(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
+                         mirror_obs_fn: MirrorObsFn | None = None,
+                         mirror_action_fn: MirrorActionFn | None = None,
+                         axis_name: str | None = None, num_shards: int = 1) -> Callable:
+    """Return the pure ``train_iteration(state) -> (state, metrics)`` (not yet jitted).
+
+    ``metrics`` is a flat dict of scalars: ``loss/*``, ``kl``, ``learning_rate``, ``student_ratio``,
+    ``num_student_envs``, ``reward/<term>`` (per-step means), ``terrain_level/teacher|student``,
+    ``episode_return``/``episode_length`` (completed episodes, NaN if none), ``reward_per_step``.
+
+    Data parallel (``gaphl.rl.parallel``): with ``axis_name`` the function is the per-device body of a
+    ``shard_map`` over ``num_shards`` devices. ``state.env_state``, ``episode_return`` and ``episode_length``
+    are then this device's ``num_envs / num_shards`` envs (global envs ``[i n_local, (i + 1) n_local)`` on
+    device i), everything else is replicated. Gradients are ``pmean``-ed, the normalizer update, the advantage
+    statistics and every metric (KL -> learning rate, tracking/survival -> curriculum, terrain level -> gate)
+    are reduced over all envs, so every device keeps the same parameters, learning rate and curricula. The
+    action noise is drawn for all ``num_envs`` envs and sliced, so the rollout equals the one-device rollout;
+    minibatches are drawn per device (the same permutation of each device's own shard: a different, equally
+    valid draw than one permutation of the global batch). ``axis_name=None`` is the one-device program.
+    """
+    if (mirror_obs_fn is None) != (mirror_action_fn is None):
+        raise ValueError("pass both mirror_obs_fn and mirror_action_fn, or neither")
+    ppo_opt = _ppo_optimizer(cfg)
+    student_opt = _student_optimizer(cfg)
+    keys = ppo_param_keys(cfg)
+    n_envs, T = cfg.num_envs, cfg.unroll_length
+    batch_size = T * n_envs
+    if axis_name is None and num_shards != 1:
+        raise ValueError(f"num_shards={num_shards} needs an axis_name")
+    if n_envs % num_shards or (T * (n_envs // num_shards)) % cfg.num_minibatches:
+        raise ValueError(f"num_envs = {n_envs} over {num_shards} devices: the device count must divide num_envs and "
+                         f"num_minibatches = {cfg.num_minibatches} must divide unroll_length * num_envs / devices")
+    n_local = n_envs // num_shards  # envs on this device (all of them without axis_name)
+    local_batch = T * n_local
+    mb_size = local_batch // cfg.num_minibatches
+    terrain_names = getattr(env, "terrain_type_names", None)
+
+    # reductions over all envs (the identity ops of the one-device program without axis_name)
+    def all_mean(x):
+        m = jnp.mean(x)
+        return m if axis_name is None else jax.lax.pmean(m, axis_name)
+
+    def all_sum(x):
+        s = jnp.sum(x)
+        return s if axis_name is None else jax.lax.psum(s, axis_name)
+
+    def all_masked_mean(x, mask):
+        if axis_name is None:
+            return _masked_mean(x, mask)
+        n = jax.lax.psum(jnp.sum(mask), axis_name)
+        s = jax.lax.psum(jnp.sum(jnp.where(mask, x, 0.0)), axis_name)
+        return jnp.where(n > 0, s / jnp.maximum(n, 1), jnp.nan)
+
+    def pmean_tree(tree):
+        return tree if axis_name is None else jax.lax.pmean(tree, axis_name)
+
+    def local_rows(x):  # this device's rows of an array over all envs (N, ...)
+        if axis_name is None:
+            return x
+        return jax.lax.dynamic_slice_in_dim(x, jax.lax.axis_index(axis_name) * n_local, n_local, axis=0)
+
+    def rollout(state: TrainingState, is_student, key):
+        params, normalizer = state.params, state.normalizer
+
+        def step(carry, k):
+            env_state, ep_ret, ep_len = carry
+            obs = env_state.obs
+            nobs = normalize_obs(normalizer, obs, cfg)
+            mean = acting_mean(net_cfg, cfg, params, nobs, is_student)
+            std = jnp.exp(params["log_std"])
+            action = mean + std * local_rows(jax.random.normal(k, (n_envs,) + mean.shape[1:]))
+            log_prob = gaussian_log_prob(mean, params["log_std"], action)
+            v = networks.value(net_cfg, params, nobs)
+            nstate = env.step(env_state, action)
+            truncation = nstate.info["truncation"].astype(jnp.float32)
+            done = nstate.done.astype(jnp.float32)
+            ep_ret = ep_ret + nstate.reward
+            ep_len = ep_len + 1.0
+            step_metrics = {k_: v_ for k_, v_ in nstate.metrics.items()
+                            if k_.startswith("reward/") or (k_.startswith("probe/") and k_ != "probe/episode_distance_m")}
+            episode = {"done": done, "return": ep_ret, "length": ep_len,
+                       "terminated": done * (1.0 - truncation),
+                       "distance": nstate.metrics.get("probe/episode_distance_m", jnp.zeros_like(done))}
+            ep_ret = ep_ret * (1.0 - done)
+            ep_len = ep_len * (1.0 - done)
+            tr = Rollout(
+                obs={k_: obs[k_] for k_ in networks.ALL_OBS_KEYS}, action=action, mean=mean, log_prob=log_prob,
+                value=v, reward=nstate.reward, termination=done * (1.0 - truncation), truncation=truncation,
+                is_student=is_student,
+            )
+            return (nstate, ep_ret, ep_len), (tr, step_metrics, episode)
+
+        (env_state, ep_ret, ep_len), (data, step_metrics, episode) = jax.lax.scan(
+            step, (state.env_state, state.episode_return, state.episode_length), jax.random.split(key, T)
+        )
+        bootstrap = networks.value(net_cfg, params, normalize_obs(normalizer, env_state.obs, cfg))
+        return env_state, ep_ret, ep_len, data, bootstrap, step_metrics, episode
+
+    def minibatch_step(carry, mb: UpdateBatch, old_log_std):
+        params, ppo_os, st_os, normalizer = carry
+        ppo_params = _split(params, keys)
+
+        def loss_fn(pp):
+            return ppo_loss({**params, **pp}, normalizer, mb, old_log_std, cfg, net_cfg, mirror_obs_fn, mirror_action_fn)
+
+        (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(ppo_params)
+        if axis_name is not None:  # every device: the same gradient, KL (-> learning rate) and loss metrics
+            grads = pmean_tree(grads)
+            # per-path KL (NaN on a device without such rows): weighted by each device's row count
+            weights = {"kl_teacher": jnp.sum(~mb.is_student), "kl_student": jnp.sum(mb.is_student)}
+            path_kl = {}
+            for k_, w_ in weights.items():
+                n_all = jax.lax.psum(w_, axis_name)
+                s_all = jax.lax.psum(jnp.where(w_ > 0, aux[k_], 0.0) * w_, axis_name)
+                path_kl[k_] = jnp.where(n_all > 0, s_all / jnp.maximum(n_all, 1), jnp.nan)
+            aux = {**pmean_tree({k_: v_ for k_, v_ in aux.items() if k_ not in path_kl}), **path_kl}
+            loss = pmean_tree(loss)
+        lr = adapt_learning_rate(ppo_os.hyperparams["learning_rate"], aux["kl"], cfg)
+        ppo_os = ppo_os._replace(hyperparams={**ppo_os.hyperparams, "learning_rate": lr})
+        updates, ppo_os = ppo_opt.update(grads, ppo_os, ppo_params)
+        new_params = {**params, **optax.apply_updates(ppo_params, updates)}
+        if cfg.uses_teacher:
+            def rec_fn(sp):
+                return reconstruction_loss({**params, "student": sp}, normalizer, mb.obs, cfg, net_cfg)
+
+            rec, g_s = jax.value_and_grad(rec_fn)(params["student"])
+            rec, g_s = pmean_tree(rec), pmean_tree(g_s)
+            s_updates, st_os = student_opt.update(g_s, st_os, params["student"])
+            new_params["student"] = optax.apply_updates(params["student"], s_updates)
+        else:
+            rec = jnp.float32(0.0)
+        aux = {**aux, "total": loss, "reconstruction": rec, "learning_rate": lr}
+        return (new_params, ppo_os, st_os, normalizer), aux
+
+    def epoch_step(carry, key, flat: UpdateBatch, old_log_std):
+        perm = jax.random.permutation(key, local_batch)
+        shuffled = jax.tree_util.tree_map(lambda x: x[perm].reshape((cfg.num_minibatches, mb_size) + x.shape[1:]), flat)
+        return jax.lax.scan(functools.partial(minibatch_step, old_log_std=old_log_std), carry, shuffled)
+
+    def train_iteration(state: TrainingState):
+        key, k_roll, k_epochs = jax.random.split(state.key, 3)
+        gate_start = state.gate_open_iteration if cfg.gate_mode == "performance" else None
+        ratio = student_ratio(state.iteration, cfg, gate_start)
+        all_students = student_mask(state.iteration, cfg, gate_start)  # (N,) over the global env index
+        is_student = local_rows(all_students)
+        penalty_scale = curriculum_penalty_scale(state.iteration, state.curriculum_progress, cfg)
+        info = dict(state.env_state.info)  # the env's curricula (gaphl.sim.env.CURRICULA), where the env has them
+        for name, value in (("penalty_scale", penalty_scale), ("curriculum_progress", state.curriculum_progress)):
+            if name in info:
+                info[name] = jnp.full((n_local,), value, jnp.float32)
+        state = state.replace(env_state=state.env_state.replace(info=info))
+        env_state, ep_ret, ep_len, data, bootstrap, step_metrics, episode = rollout(state, is_student, k_roll)
+
+        targets, advantages = gae(data.reward, data.value, bootstrap, data.termination, data.truncation,
+                                  cfg.discount, cfg.gae_lambda)
+        if cfg.normalize_advantages and axis_name is None:
+            advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+        elif cfg.normalize_advantages:  # the statistics of the whole (global) rollout
+            adv_mean = all_mean(advantages)
+            adv_std = jnp.sqrt(all_mean(jnp.square(advantages - adv_mean)))
+            advantages = (advantages - adv_mean) / (adv_std + 1e-8)
+        upd = UpdateBatch(
+            obs=data.obs, action=data.action, old_mean=data.mean, old_log_prob=data.log_prob, old_value=data.value,
+            target=targets, advantage=advantages, is_student=jnp.broadcast_to(is_student, (T, n_local)),
+        )
+        flat = jax.tree_util.tree_map(lambda x: x.reshape((local_batch,) + x.shape[2:]), upd)
+        carry = (state.params, state.ppo_opt_state, state.student_opt_state, state.normalizer)
+        epoch = functools.partial(epoch_step, flat=flat, old_log_std=state.params["log_std"])
+        carry, aux = jax.lax.scan(epoch, carry, jax.random.split(k_epochs, cfg.num_epochs))
+        params, ppo_os, st_os, _ = carry
+        # Normalizer warm-up: the first iterations only gather observation statistics (the rollout ran on an
+        # identity normalizer, whose raw inputs -- torques of 100 N m, joint velocities of 10 rad/s -- would make
+        # the first updates jump by a KL of ~10 and crash the adaptive learning rate to its floor).
+        warm = state.iteration < cfg.normalizer_warmup_iterations
+        keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(warm, b, a), new, old)
+        params, ppo_os, st_os = (keep(params, state.params), keep(ppo_os, state.ppo_opt_state),
+                                 keep(st_os, state.student_opt_state))
+
+        normalizer = running_statistics.update(state.normalizer, data.obs, pmap_axis_name=axis_name)
+
+        metrics = {f"loss/{k}": jnp.mean(aux[k]) for k in ("total", "surrogate", "value", "entropy", "mirror", "reconstruction")}
+        metrics["kl"] = jnp.mean(aux["kl"])
+        metrics["params_finite"] = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(params)
+                                                       ])).astype(jnp.float32)
+        metrics["kl/first_minibatch"] = aux["kl"][0, 0]  # before any update: 0 unless acting and loss disagree
+        metrics["kl/teacher_rows"] = jnp.nanmean(aux["kl_teacher"])
+        metrics["kl/student_rows"] = jnp.nanmean(aux["kl_student"])
+        metrics["learning_rate"] = aux["learning_rate"][-1, -1]
+        metrics["student_ratio"] = ratio
+        metrics["penalty_scale"] = penalty_scale
+        metrics["num_student_envs"] = jnp.sum(all_students)
+        metrics["action_std"] = jnp.mean(jnp.exp(params["log_std"]))
+        metrics["reward_per_step"] = all_mean(data.reward)
+        metrics.update({k: all_mean(v) for k, v in step_metrics.items()})
+        if "terrain_level" in env_state.metrics:
+            level = env_state.metrics["terrain_level"].astype(jnp.float32)
+            metrics["terrain_level/teacher"] = all_masked_mean(level, ~is_student)
+            metrics["terrain_level/student"] = all_masked_mean(level, is_student)
+            metrics["terrain_level/all"] = all_mean(level)
+        done = episode["done"] > 0
+        metrics["episode_return"] = all_masked_mean(episode["return"], done)
+        metrics["episode_length"] = all_masked_mean(episode["length"], done)
+        metrics["episodes_done"] = all_sum(episode["done"])
+        # walking probes (results/train/walk.md): per second of sim where the env reports ctrl_dt
+        dist = episode["distance"]
+        metrics["probe/episode_distance_m"] = all_masked_mean(dist, done)
+        metrics["probe/walked_4m_share"] = all_masked_mean((dist > 4.0).astype(jnp.float32), done)
+        if "probe/touchdowns" in step_metrics:
+            n_td = all_sum(step_metrics["probe/touchdowns"])
+            metrics["probe/air_time_s"] = jnp.where(
+                n_td > 0, all_sum(step_metrics["probe/touchdown_air_time_s"]) / jnp.maximum(n_td, 1.0), jnp.nan)
+        survival = 1.0 - all_sum(episode["terminated"]) / n_envs
+        metrics["probe/survival"] = survival
+        teacher_level = metrics.get("terrain_level/teacher", jnp.float32(0.0))
+        if terrain_names is not None and "terrain_type" in env_state.info and "terrain_level" in env_state.metrics:
+            ttype = env_state.info["terrain_type"]
+            level = env_state.metrics["terrain_level"].astype(jnp.float32)
+            for i, name in enumerate(terrain_names):
+                metrics[f"terrain_level/{name}"] = all_masked_mean(level, (ttype == i) & ~is_student)
+        tracking = all_mean(step_metrics["probe/tracking_lin_vel"]) if "probe/tracking_lin_vel" in step_metrics \
+            else jnp.float32(0.0)
+        progress = state.curriculum_progress
+        if cfg.curriculum == "performance":
+            progress = curriculum_update(progress, tracking, survival, cfg)
+        gate_open = state.gate_open_iteration
+        if cfg.gate_mode == "performance":
+            gate_open = gate_update(gate_open, state.iteration, progress, jnp.nan_to_num(teacher_level), cfg)
+        metrics["curriculum_progress"] = progress
+        metrics["gate_open_iteration"] = jnp.where(gate_open >= GATE_CLOSED, -1, gate_open).astype(jnp.float32)
+
+        new_state = TrainingState(
+            params=params, ppo_opt_state=ppo_os, student_opt_state=st_os, normalizer=normalizer,
+            iteration=state.iteration + 1, env_steps=state.env_steps + batch_size, key=key,
+            env_state=env_state, episode_return=ep_ret, episode_length=ep_len,
+            curriculum_progress=progress, gate_open_iteration=gate_open,
+        )
+        return new_state, metrics
+
+    return train_iteration

@@ -1,0 +1,165 @@
+"""Training recipes: named, documented presets of the env, the trainer and the networks (stage 01's ``--recipe``).
+
+``paper`` is the paper's Table-reward setup as printed (positive-clipped sum, the paper's weights and gains as
+this repository chose them for the paper's robot), kept selectable so every departure stays visible. The
+``walk_*`` recipes are the departures that make the humanoid walk in this simulator, each a named setting
+of :class:`gaphl.env.EnvConfig`, :class:`gaphl.ppo.PPOConfig` or :class:`gaphl.networks.NetworkConfig` whose
+reason is measured in results/train/walk.md and listed in README's "Departures from the paper":
+
+| setting | paper | walk | why (measured) |
+| --- | --- | --- | --- |
+| ``only_positive_rewards`` | True | False | clipped per-step reward is 0 at every logged iteration |
+| ``pd_gains`` | stiff | soft | knee kp 1000 x init noise -> vibration, ~9/s of motion penalties |
+| ``feet_air_time`` scale | 0.03 | 1.0 | nothing paid for stepping |
+| ``feet_swing_height`` scale | - | 1.0 | clock-driven swing (Playground ``feet_phase``) |
+| ``foothold_needs_edge`` | False | True | feet_hold / stair_flat paid a motionless robot on flat ground |
+| ``init_noise_std`` (legs / upper body) | 1.0 | 0.5 / 0.2 | noise-driven penalties of a fresh policy |
+| ``command_curriculum`` | off | forward first | 45 % backward commands from step 0 |
+| terrain | 6 types, levels 0-3 | flat (plane only), then >= 40 % stairs, levels 0-2 | level fell to 0 by it. 20 |
+| penalty factor / gate | by iteration | by measured tracking + survival / terrain level | gate opened before the teacher walked |
+| ``obs_std_eps`` (normalizer std floor) | 1e-4 (0.01) | 1e-2 (0.1) | a flat height map is 425 near-constant cells moving together; the 0.1 floor keeps them within +-0.5 after normalization (measured on the CPU screening batch). It does *not* lift the learning rate off its 1e-5 floor: that is the KL rule at work (one fresh Adam step at 1e-5 already moves the policy by KL 7e-5; results/train/walk.md) |
+
+A recipe fixes the fields it names; stage 01 refuses a flag that contradicts them (see :func:`apply`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from typing import Any
+
+from gaphl.sim import env as env_lib
+from gaphl.sim import rewards as R
+from gaphl.sim import terrain as T
+
+STAIRS_WEIGHTED_TERRAINS = (
+    "flat", "rough", "stepping_stones", "gaps",
+    "pyramid_stairs_up", "pyramid_stairs_up", "pyramid_stairs_down", "pyramid_stairs_down",
+)
+"""Terrain types of the terrain phase, drawn uniformly from this tuple: 4 of 8 (50 %) are stairs."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Recipe:
+    name: str
+    description: str
+    env: env_lib.EnvConfig
+    ppo: Mapping[str, Any]
+    """PPOConfig fields this recipe fixes."""
+    network: Mapping[str, Any]
+    """NetworkConfig fields this recipe fixes."""
+
+
+def _walk_scales() -> dict[str, float]:
+    s = R.default_scales()
+    s.update({"feet_air_time": 1.0, "feet_swing_height": 1.0})
+    return s
+
+
+def _walk_env(**kw) -> env_lib.EnvConfig:
+    return dataclasses.replace(
+        env_lib.default_config(), only_positive_rewards=False, pd_gains="soft", foothold_needs_edge=True,
+        command_curriculum=True, reward_scales=_walk_scales(), **kw)
+
+
+_WALK_PPO = {"curriculum": "performance", "penalty_scale_start": 0.1, "gate_mode": "performance",
+             "obs_std_eps": 1e-2}
+_WALK_NET = {"init_noise_std": 0.5, "init_noise_std_upper_body": 0.2}
+
+RECIPES: dict[str, Recipe] = {
+    "paper": Recipe(
+        "paper", "the paper's Table rewards as printed: positive clip, stiff gains, all six terrains from step 0",
+        env_lib.default_config(), {}, {}),
+    "paper_flat": Recipe(
+        "paper_flat", "the paper's MDP on the flat plane (the CPU screening's control arm against walk_flat)",
+        dataclasses.replace(env_lib.default_config(), plane_only=True, terrain_types=("flat",), initial_level_max=0,
+                            curriculum_enabled=False), {}, {}),
+    "walk_flat": Recipe(
+        "walk_flat", "walking phase: flat plane only, forward-first commands, no clip, soft gains, swing + air time",
+        _walk_env(plane_only=True, terrain_types=("flat",), initial_level_max=0, curriculum_enabled=False),
+        _WALK_PPO, _WALK_NET),
+    "walk_terrain": Recipe(
+        "walk_terrain", "climbing phase (continue from walk_flat): >= 40 % stairs, levels 0-2 at first, 4 slots",
+        _walk_env(terrain_types=STAIRS_WEIGHTED_TERRAINS, initial_level_max=2),
+        _WALK_PPO, _WALK_NET),
+}
+
+
+def get(name: str) -> Recipe:
+    if name not in RECIPES:
+        raise ValueError(f"unknown recipe {name!r}; choose from {sorted(RECIPES)}")
+    return RECIPES[name]
+
+
+def apply(recipe: Recipe, kind: str, config: Any, defaults: Any) -> Any:
+    """``config`` (a PPOConfig or NetworkConfig built from flags) with the recipe's ``kind`` ("ppo" |
+    "network") fields set. A flag that differs from the dataclass default *and* from the recipe's value is an
+    error naming both (a recipe's field is never silently overridden)."""
+    fixed = dict(getattr(recipe, kind))
+    names = {f.name for f in dataclasses.fields(config)}
+    unknown = set(fixed) - names
+    if unknown:
+        raise KeyError(f"recipe {recipe.name!r} sets unknown {type(config).__name__} fields {sorted(unknown)}")
+    for k, v in fixed.items():
+        given, default = getattr(config, k), getattr(defaults, k)
+        if given != default and given != v:
+            raise ValueError(f"--{k.replace('_', '-')} {given!r} contradicts recipe {recipe.name!r} ({k} = {v!r}); "
+                             f"drop the flag or choose --recipe paper")
+    return dataclasses.replace(config, **fixed)
+
+
+# ---------------------------------------------------------------------------------------------- (de)serialization
+def env_config_to_dict(cfg: env_lib.EnvConfig) -> dict:
+    """JSON-able dict of an EnvConfig (nested dataclasses as dicts, tuples as lists)."""
+    return dataclasses.asdict(cfg)
+
+
+def env_config_from_dict(d: Mapping) -> env_lib.EnvConfig:
+    """Inverse of :func:`env_config_to_dict`; unknown keys are an error naming them."""
+    from gaphl.sim import gait, randomize
+
+    fields = {f.name: f for f in dataclasses.fields(env_lib.EnvConfig)}
+    unknown = set(d) - set(fields)
+    if unknown:
+        raise ValueError(f"env config has unknown keys {sorted(unknown)} (written by a newer gaphl?)")
+    kw = {}
+    for k, v in d.items():
+        if k == "gait":
+            kw[k] = gait.GaitConfig(**v)
+        elif k == "randomization":
+            kw[k] = _dataclass_from(randomize.RandomizationConfig, v)
+        elif k == "reward_scales":
+            kw[k] = {**{n: 0.0 for n in R.REWARD_TERMS if n not in R.PAPER_TERMS}, **dict(v)}
+        elif isinstance(v, list):
+            kw[k] = tuple(tuple(x) if isinstance(x, list) else x for x in v)
+        else:
+            kw[k] = v
+    return env_lib.EnvConfig(**kw)
+
+
+def _dataclass_from(cls, d: Mapping):
+    kw = {}
+    for f in dataclasses.fields(cls):
+        if f.name in d:
+            v = d[f.name]
+            kw[f.name] = tuple(tuple(x) if isinstance(x, list) else x for x in v) if isinstance(v, list) else v
+    return cls(**kw)
+
+
+def policy_env_config(policy_config: Mapping) -> env_lib.EnvConfig:
+    """The MDP a policy folder was trained in (its policy.json's ``env_config``); policy folders written before
+    that field existed get the paper's config with the gait flags of their method."""
+    if "env_config" in policy_config:
+        return env_config_from_dict(policy_config["env_config"])
+    gait_on = policy_config.get("method") != "sts_nogait"
+    return dataclasses.replace(env_lib.default_config(), gait_action_enabled=gait_on, gait_clock_enabled=gait_on)
+
+
+def eval_env_config(cfg: env_lib.EnvConfig) -> env_lib.EnvConfig:
+    """The env a trained policy is evaluated in: its own MDP (gains, action scale, rewards) on box terrain with
+    the default slots (plane-only training models cannot hold stairs), full command ranges."""
+    return dataclasses.replace(cfg, plane_only=False, terrain_types=T.TERRAIN_TYPES, command_curriculum=False)
+
+
+__all__ = ["RECIPES", "Recipe", "apply", "env_config_from_dict", "env_config_to_dict", "eval_env_config", "get",
+           "policy_env_config"]

@@ -1,4 +1,0 @@
-"""The joint PD law lives in :mod:`gaphl.control` (one definition for env, eval, deploy runtime and sim2sim);
-``gaphl.robot.pd_torque`` is kept as its public name in the robot package."""
-
-from gaphl.control import pd_torque  # noqa: F401

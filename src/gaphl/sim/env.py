@@ -1,0 +1,900 @@
+"""GaphlEnv: the MJX locomotion MDP of the paper's Sec. III with Brax's ``Env`` interface.
+
+One env = one robot on its own box terrain tile (``gaphl.sim.terrain``), whose K nearest boxes are copied into the
+MJX model's collision slots every control step (``gaphl.sim.scene``). ``reset(rng)`` / ``step(state, action)`` act on
+one env; called with a batch (``rng`` of shape (N, 2), ``action`` of shape (N, 32)) they ``jax.vmap`` themselves,
+which is what the trainer (``gaphl.rl.ppo``) calls.
+
+Timing: physics 0.005 s, decimation 4 (policy at 50 Hz), PD torques (``control.pd_torque``) every physics step,
+20 s episodes, commands resampled every 10 s (a ``standing_fraction`` of them zero).
+
+Action (32,): ``q_target = q_default + action_scale_rad * a[:31]`` (:func:`joint_targets`); ``a[31]`` -> gait
+frequency (``gaphl.sim.gait``). Observations: ``o_pro``, ``o_pro_noisy``, ``o_pri``, ``height_gt``, ``height_noisy``,
+``o_his``; names, sizes and part order are ``gaphl.sim.observations`` (one layout for env, mirror and deploy).
+
+Step (:meth:`GaphlEnv._step`), a chain of named steps: ``_apply_action`` (action -> joint targets, gait clock)
+-> ``_advance_physics`` (randomized model, terrain slots, pushes, ``decimation`` PD physics steps) ->
+``_measure`` (every quantity the rest reads, incl. the reward inputs) -> ``_terminate`` -> ``_reward``
+(``rewards.compute_rewards`` + :func:`finalize_reward`) -> ``_next_info`` / ``_observe`` / ``_step_metrics``
+-> ``_auto_reset``.
+
+Auto-reset: ``step`` resets a done env in place (Brax ``AutoResetWrapper`` semantics: the returned state of a
+done step carries the *new* episode's observation, the done step's reward/done/truncation and metrics). The
+terrain curriculum runs at that reset from the distance walked (:func:`update_terrain_level`); terrain type
+stays, the level persists in ``info["terrain_level"]``, the tile is regenerated.
+
+``State.info`` (per env): ``rng``, ``step_count``, ``command`` (3), ``command_fixed`` (bool: no resampling, keep
+the terrain at auto-reset: the eval stage), ``gait_phase``, ``gait_frequency_hz``, ``gait_filter_hz`` (N),
+``prev_action``, ``prev_prev_action``, ``prev_torque``, ``prev_base_lin_vel``, ``foot_air_time_s``,
+``foot_contact_time_s``, ``terrain_type``, ``terrain_level``, ``box_pos``, ``box_half_size`` (MAX_BOXES, 3),
+``spawn_xy``, ``spawn_yaw_rad``, ``command_speed_sum``, ``height_offset_m``, ``history`` (H, 106), ``randomization``
+(``randomize.Randomization``), ``base_pos``, ``base_quat`` (wxyz), ``truncation``, ``episode_distance_m``
+(distance walked by the last finished episode, logged at its reset), and the ``CURRICULA`` keys.
+``State.metrics``: ``reward/<term>`` (scaled contribution, i.e. ``scale * raw * ctrl_dt``, times the penalty
+curriculum for negative scales), ``reward/termination``, ``terrain_level``, ``penalty_scale``, the
+``PROBE_METRICS`` and the ``MEASURE_METRICS``. The reward is ``finalize_reward``: the sum of the contributions
+(computed once, by ``rewards.compute_rewards``) clipped at 0, plus the termination penalty.
+
+Curricula (``CURRICULA``): named info terms the env owns, initialised at the first reset and kept across
+auto-resets; the trainer (``gaphl.rl.ppo``) writes them into ``info`` each iteration (:func:`set_curriculum` does
+the same for one state), the env reads them with :func:`curriculum`. The terrain curriculum (``terrain_level``) is the env's own, updated at auto-reset.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from brax.envs.base import Env, State
+from mujoco import mjx
+
+from gaphl.core.rotations import quat_rotate, quat_rotate_inv, quat_yaw, yaw_rotate_inv
+from gaphl.sim import gait, grid, mirror, randomize, scene, terminations
+from gaphl.sim import observations as O
+from gaphl.sim import rewards as R
+from gaphl.sim import terrain as T
+from gaphl.sim.control import pd_demanded_torque, pd_torque
+from gaphl.sim.robot import constants as rc
+
+HISTORY_LENGTH = O.HISTORY_LENGTH
+NUM_LOCAL_BOXES = 64  # boxes nearest to the base used for height-map / foot queries (a tile has <= 25 in reach)
+BODY_CONTACT_GEOMS = (
+    "torso", "head", "left_shoulder", "left_upper_arm", "left_forearm", "left_hand",
+    "right_shoulder", "right_upper_arm", "right_forearm", "right_hand",
+)
+UNDESIRED_CONTACT_GEOMS = ("left_thigh", "left_shin", "right_thigh", "right_shin")
+PROBE_METRICS = (
+    "probe/reward_unclipped", "probe/ang_vel_xy_sq", "probe/tracking_lin_vel", "probe/touchdowns",
+    "probe/touchdown_air_time_s", "probe/episode_distance_m",
+)
+"""Walking probes in ``State.metrics`` (per env step): the weighted reward sum before the positive clip and the
+termination penalty (per step, dt included), raw |w_xy|^2 (rad^2/s^2), raw tracking_lin_vel (in [0, 1]),
+feet touching down this step and their summed air time (s), and the distance from spawn (m, meaningful on done
+steps: the distance walked by the episode that just ended)."""
+MEASURE_METRICS = ("measure/body_clearance_m", "measure/leg_contact_count")
+"""Measured safety quantities in ``State.metrics`` (per env step, 0 on a reset state), independent of any reward
+scale: the smallest clearance (m) of a torso/head/arm geom's bounding sphere above the terrain under it
+(``BODY_CONTACT_GEOMS``; below ``body_contact_margin_m`` the episode terminates), and the number of thigh/shin
+geoms touching the terrain (``UNDESIRED_CONTACT_GEOMS``: a knee hitting a step)."""
+CURRICULA: dict[str, str] = {
+    "penalty_scale": "factor on every negative-scale reward term (1: full penalties); the trainer's penalty "
+                     "curriculum (gaphl.rl.ppo) sets it; 1 in eval and standalone use",
+    "curriculum_progress": "command-range progress in [0, 1] (EnvConfig.command_curriculum); the trainer "
+                           "advances it from measured tracking; 1 (full ranges) in eval and standalone use",
+}
+"""The curricula the env owns: ``info`` key -> what it does. Each starts at 1.0 and survives auto-resets."""
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Every setting of the MDP. ``default_config()`` returns the paper's."""
+
+    # timing
+    physics_dt_s: float = rc.PHYSICS_DT_S
+    decimation: int = rc.DECIMATION
+    episode_length_s: float = 20.0
+    command_resample_s: float = 10.0
+    # commands
+    command_vx_m_s: tuple[float, float] = (-1.0, 1.0)
+    command_vy_m_s: tuple[float, float] = (-0.3, 0.3)
+    command_yaw_rad_s: tuple[float, float] = (-1.0, 1.0)
+    standing_fraction: float = 0.1
+    """Fraction of sampled commands that are zero (stand still)."""
+    standing_speed_threshold: float = 0.1
+    """|v_cmd_xy| and |yaw| below this count as a stand command (gait stance, air-time reward)."""
+    command_curriculum: bool = False
+    """Sample commands from ranges interpolated between the ``command_easy_*`` ranges (progress 0) and the
+    full ranges above (progress 1) by ``info["curriculum_progress"]``, which the trainer advances from measured
+    tracking and episode length (``gaphl.rl.ppo``, ``PPOConfig.curriculum``). Off: the full ranges always."""
+    command_easy_vx_m_s: tuple[float, float] = (0.0, 1.0)
+    """Forward-only speeds at progress 0 (walking forward is learnt first)."""
+    command_easy_vy_m_s: tuple[float, float] = (-0.1, 0.1)
+    command_easy_yaw_rad_s: tuple[float, float] = (-0.3, 0.3)
+    # action
+    action_scale_rad: float = 0.25
+    """Joint-target offset per unit action (rad): ``q_target = q_default + action_scale_rad * a[:31]``."""
+    pd_gains: str = "stiff"
+    """PD gain table (``robot.constants.pd_gains``): "stiff" (stands with zero action) or "soft" (G1-like legs)."""
+    gait: gait.GaitConfig = field(default_factory=gait.GaitConfig)
+    gait_action_enabled: bool = True
+    """False: ignore a[31], f fixed at gait.nominal_frequency_hz ("STS w/o gait")."""
+    gait_clock_enabled: bool = True
+    """False: gait signals zeroed in the observation, clock rewards (rewards.CLOCK_TERMS) off."""
+    # terrain and curriculum
+    num_slots: int = 4
+    """Collision box slots per env, refilled each control step with the boxes nearest to the feet and base.
+    4 covers >= 99.5 % of foot-support points on every terrain type (results/bench/physics.md) at less than
+    half the solver rows of 8: MJX solves over all candidate contacts, so slots are the main physics cost."""
+    floor_collides: bool = False
+    """The pit-floor plane 2 m below the terrain collides with the robot: not needed, since a robot that falls
+    into a gap has terminated (base height) long before it reaches it; off saves 16 candidate contacts."""
+    plane_only: bool = False
+    """Flat-ground training model: the floor plane at z = 0 is the only collision partner (no box slots; the
+    terrain must be ``("flat",)``). Fewer constraint rows than K slots (results/bench/physics.md)."""
+    leg_contact_condim: int = 3
+    """Thigh/shin contact dimension: 3 (friction, the paper's model) or 1 (frictionless: a quarter of their
+    constraint rows; they only carry the undesired-contact signal and stop a knee passing a step)."""
+    hard_joint_limits: str = "all"
+    """"all": every joint has a hard range limit (one constraint row each); "legs_waist": arm, wrist and head
+    limits dropped (16 rows), left to the joint_pos_limits penalty."""
+    solver_iterations: int | None = None
+    """MuJoCo solver iterations (None: the robot model's 3)."""
+    ls_iterations: int | None = None
+    """MuJoCo line-search iterations (None: the robot model's 8; Playground's humanoids use 5)."""
+    terrain_types: tuple[str, ...] = T.TERRAIN_TYPES
+    """Terrain types of the first reset, drawn uniformly from this tuple: repeat a type to weight it."""
+    curriculum_enabled: bool = True
+    initial_level_max: int = 3
+    """First-reset level is uniform in [0, initial_level_max] (IsaacLab's max_init_terrain_level)."""
+    spawn_xy_noise_m: float = 0.25
+    # randomization
+    randomization_enabled: bool = True
+    pushes_enabled: bool = True
+    randomization: randomize.RandomizationConfig = field(default_factory=randomize.RandomizationConfig)
+    initial_joint_noise_rad: float = 0.05
+    # observation noise (Gaussian std, per entry) for o_pro_noisy / height_noisy
+    observation_noise_enabled: bool = True
+    noise_ang_vel_rad_s: float = 0.2
+    noise_gravity: float = 0.05
+    noise_joint_pos_rad: float = 0.01
+    noise_joint_vel_rad_s: float = 1.5
+    noise_height_m: float = 0.02
+    """Per-cell Gaussian height noise."""
+    noise_height_offset_m: float = 0.03
+    """Per-episode constant vertical offset U(+-), a camera calibration error."""
+    height_dropout_prob: float = 0.02
+    """Per-cell probability that a cell is missing; it then reads the flat-ground value -STANDING_BASE_HEIGHT_M."""
+    # terminations
+    min_base_height_m: float = terminations.FALL_MIN_BASE_HEIGHT_M
+    """Base height above the terrain under it below which the robot has fallen."""
+    max_tilt_rad: float = terminations.FALL_MAX_TILT_RAD
+    """Base tilt from world up above which the robot has fallen."""
+    body_contact_margin_m: float = 0.0
+    """A torso/head/arm geom whose bounding sphere dips below terrain + margin terminates the episode."""
+    # feet
+    contact_force_threshold_n: float = 5.0
+    hold_search_m: float = 0.3
+    hold_search_points: int = 15
+    edge_height_m: float = 0.03
+    foothold_needs_edge: bool = False
+    """feet_hold / feet_stair_flat only for feet with a terrain edge within ``hold_search_m`` (rewards.py)."""
+    swing_height_m: float = 0.08
+    """Peak sole clearance of the clock's swing trajectory (rewards.feet_swing_height)."""
+    # rewards
+    base_height_target_m: float = rc.STANDING_BASE_HEIGHT_M - 0.02
+    arm_swing_gain: float = 1.0
+    soft_joint_limit_factor: float = 0.9
+    reward_scales: dict[str, float] = field(default_factory=R.default_scales)
+    reward_times_dt: bool = True
+    """Multiply the weighted sum by ctrl_dt, IsaacLab's convention (the paper's weights are IsaacLab's)."""
+    only_positive_rewards: bool = True
+    """Clip the per-step weighted sum at 0 before the termination penalty (legged_gym's only_positive_rewards).
+    With the paper's penalty weights a randomly initialized humanoid earns about -9 per step, so without the
+    clip PPO learns to end episodes early: measured on the cpu profile, mean episode length fell from 40 to
+    12 steps in 300 iterations while the return 'improved' from -549 to -104."""
+    termination_penalty: float = -200.0
+    """Added (times ctrl_dt when reward_times_dt) on the step an episode terminates (not on timeouts);
+    IsaacLab's humanoid termination_penalty weight."""
+
+    @property
+    def ctrl_dt_s(self) -> float:
+        return self.physics_dt_s * self.decimation
+
+    @property
+    def episode_steps(self) -> int:
+        return int(round(self.episode_length_s / self.ctrl_dt_s))
+
+    @property
+    def command_resample_steps(self) -> int:
+        return int(round(self.command_resample_s / self.ctrl_dt_s))
+
+
+def default_config() -> EnvConfig:
+    """The paper's settings."""
+    return EnvConfig()
+
+
+# ---------------------------------------------------------------------------------------------------- action
+def joint_targets(action: jnp.ndarray, default_pose_rad, action_scale_rad: float) -> jnp.ndarray:
+    """PD joint targets (..., 31) from actions (..., 32): ``default_pose_rad + action_scale_rad * a[..., :31]``."""
+    return default_pose_rad + action_scale_rad * action[..., O.ACTION_SLICES["joint_targets"]]
+
+
+# ---------------------------------------------------------------------------------------------------- curricula
+def curriculum(info: dict, name: str) -> jnp.ndarray:
+    """The current value of the env curriculum ``name`` (a key of ``CURRICULA``) in a state's ``info``."""
+    if name not in CURRICULA:
+        raise KeyError(f"unknown env curriculum {name!r}; the env has {sorted(CURRICULA)}")
+    return info[name]
+
+
+def set_curriculum(info: dict, name: str, value) -> dict:
+    """A copy of ``info`` (batched or not) with curriculum ``name`` set to ``value`` (broadcast, float32)."""
+    old = curriculum(info, name)
+    return {**info, name: jnp.broadcast_to(jnp.asarray(value, jnp.float32), jnp.shape(old))}
+
+
+def update_terrain_level(
+    level: jnp.ndarray, distance_m: jnp.ndarray, mean_command_speed_m_s: jnp.ndarray, key: jax.Array,
+    episode_length_s: float, tile_size_m: float = T.TILE_SIZE_M, num_levels: int = T.NUM_LEVELS,
+) -> jnp.ndarray:
+    """IsaacLab's ``terrain_levels_vel`` rule, per env (all args scalar).
+
+    Promote when the robot walked farther than half a tile from its spawn point; demote (if not promoted) when
+    it walked less than half the distance its commands asked for over a full episode
+    (``0.5 * mean |v_cmd_xy| * episode_length_s``: an early fall demotes). A robot promoted past the last level
+    is sent to a random level (IsaacLab), and levels never go below 0.
+    """
+    up = distance_m > tile_size_m / 2
+    down = (distance_m < 0.5 * mean_command_speed_m_s * episode_length_s) & ~up
+    new = level + up.astype(level.dtype) - down.astype(level.dtype)
+    random_level = jax.random.randint(key, (), 0, num_levels, dtype=level.dtype)
+    new = jnp.where(new >= num_levels, random_level, new)
+    return jnp.maximum(new, 0)
+
+
+# ---------------------------------------------------------------------------------------------------- env
+class GaphlEnv(Env):
+    """The GA-PHL locomotion env (see module docstring)."""
+
+    def __init__(self, config: EnvConfig | None = None):
+        self.cfg = config or default_config()
+        cfg = self.cfg
+        unknown = set(cfg.terrain_types) - set(T.TERRAIN_TYPES)
+        if unknown:
+            raise ValueError(f"EnvConfig.terrain_types has unknown {sorted(unknown)}; choose from {T.TERRAIN_TYPES}")
+        if set(cfg.reward_scales) != set(R.REWARD_TERMS):
+            missing = set(R.REWARD_TERMS) - set(cfg.reward_scales)
+            extra = set(cfg.reward_scales) - set(R.REWARD_TERMS)
+            raise KeyError(f"EnvConfig.reward_scales: missing {sorted(missing)}, unknown {sorted(extra)}")
+        if cfg.plane_only and set(cfg.terrain_types) != {"flat"}:
+            raise ValueError(f"EnvConfig.plane_only needs terrain_types=('flat',), got {cfg.terrain_types}")
+        if cfg.hard_joint_limits not in ("all", "legs_waist"):
+            raise ValueError(f"EnvConfig.hard_joint_limits={cfg.hard_joint_limits!r}; choose 'all' or 'legs_waist'")
+        unlimited = tuple(rc.JOINT_NAMES[i] for i in rc.HEAD_JOINT_IDS + rc.ARM_JOINT_IDS) \
+            if cfg.hard_joint_limits == "legs_waist" else ()
+        model_kw = dict(leg_condim=cfg.leg_contact_condim, unlimited_joints=unlimited,
+                        solver_iterations=cfg.solver_iterations, ls_iterations=cfg.ls_iterations)
+        if cfg.plane_only:
+            self.mj_model, mjx_model = scene.load_scene(num_slots=0, floor_collides=True, floor_z_m=0.0, **model_kw)
+        else:
+            self.mj_model, mjx_model = scene.load_scene(num_slots=cfg.num_slots, floor_collides=cfg.floor_collides,
+                                                        **model_kw)
+        self.num_slots = 0 if cfg.plane_only else cfg.num_slots
+        self.kp, self.kd = rc.pd_gains(cfg.pd_gains)
+        self.mj_model.opt.timestep = cfg.physics_dt_s
+        mjx_model = mjx_model.tree_replace({"opt.timestep": jnp.float32(cfg.physics_dt_s)})
+        self.mjx_model = mjx_model
+        m = self.mj_model
+
+        def jid(name):
+            return mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name)
+
+        self.joint_qpos_adr = np.array([m.jnt_qposadr[jid(n)] for n in rc.JOINT_NAMES])
+        self.joint_dof_adr = np.array([m.jnt_dofadr[jid(n)] for n in rc.JOINT_NAMES])
+        act_joint = [m.actuator_trnid[i, 0] for i in range(m.nu)]
+        # ctrl[i] = torque of canonical joint actuator_joint_index[i]
+        self.actuator_joint_index = np.array([rc.JOINT_NAMES.index(m.joint(j).name) for j in act_joint])
+        self.base_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, rc.BASE_BODY)
+        self.foot_bodies = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, n) for n in rc.FOOT_BODIES])
+        self.foot_sites = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, n) for n in rc.FOOT_SITES])
+        gid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n)
+        self.body_contact_geoms = np.array([gid(n) for n in BODY_CONTACT_GEOMS])
+        self.body_contact_rbound = np.asarray(m.geom_rbound[self.body_contact_geoms], np.float32)
+        self.undesired_geoms = np.array([gid(n) for n in UNDESIRED_CONTACT_GEOMS])
+        # geom -> foot index (0 left, 1 right, -1 other), geom -> undesired index
+        foot_of_geom = -np.ones(m.ngeom, np.int32)
+        for f, body in enumerate(self.foot_bodies):
+            foot_of_geom[(m.geom_bodyid == body) & (m.geom_contype > 0)] = f
+        self.foot_of_geom = foot_of_geom
+        undesired_of_geom = -np.ones(m.ngeom, np.int32)
+        undesired_of_geom[self.undesired_geoms] = np.arange(len(self.undesired_geoms))
+        self.undesired_of_geom = undesired_of_geom
+        foot_geoms = np.isin(m.geom_bodyid, self.foot_bodies) & (m.geom_contype > 0)
+        if m.opt.cone != mujoco.mjtCone.mjCONE_PYRAMIDAL or np.any(m.geom_condim[foot_geoms] != 3) or \
+                np.any(m.geom_condim[(m.geom_contype > 0) & (m.geom_bodyid == 0)] != 3):
+            raise ValueError("GaphlEnv decodes foot contact forces for pyramidal cones with condim-3 feet and terrain")
+        self.body_groups = randomize.BodyGroups.from_body_names([m.body(i).name for i in range(m.nbody)])
+        self.default_pose = jnp.asarray(rc.DEFAULT_POSE_RAD)
+        self.torque_limit = jnp.asarray(rc.TORQUE_LIMIT_NM)
+        lo, hi = rc.JOINT_RANGE_RAD[:, 0], rc.JOINT_RANGE_RAD[:, 1]
+        mid, half = (lo + hi) / 2, (hi - lo) / 2 * cfg.soft_joint_limit_factor
+        self.reward_params = R.RewardParams(
+            default_pose_rad=np.asarray(rc.DEFAULT_POSE_RAD),
+            joint_pos_soft_lower_rad=mid - half, joint_pos_soft_upper_rad=mid + half,
+            joint_vel_soft_limit_rad_s=np.asarray(rc.VELOCITY_LIMIT_RAD_S) * cfg.soft_joint_limit_factor,
+            base_height_target_m=cfg.base_height_target_m, arm_swing_gain=cfg.arm_swing_gain,
+            standing_speed_threshold=cfg.standing_speed_threshold,
+            stance_fraction=cfg.gait.stance_fraction, swing_height_m=cfg.swing_height_m,
+            foothold_needs_edge=cfg.foothold_needs_edge,
+            waist_ids=rc.WAIST_JOINT_IDS + rc.HEAD_JOINT_IDS, arm_ids=rc.ARM_JOINT_IDS,
+            hip_ids=rc.HIP_ROLL_YAW_JOINT_IDS,
+            arm_swing_pairs=((rc.JOINT_NAMES.index("left_shoulder_pitch"), rc.JOINT_NAMES.index("right_hip_pitch")),
+                             (rc.JOINT_NAMES.index("right_shoulder_pitch"), rc.JOINT_NAMES.index("left_hip_pitch"))),
+        )
+        scales = dict(cfg.reward_scales)
+        if not cfg.gait_clock_enabled:
+            scales.update({k: 0.0 for k in R.CLOCK_TERMS})
+        self.scales = scales
+        self.terrain_type_ids = jnp.asarray([T.TERRAIN_TYPES.index(t) for t in cfg.terrain_types], jnp.int32)
+        self.terrain_type_names = T.TERRAIN_TYPES  # metric names of info["terrain_type"] ids (gaphl.rl.ppo)
+        # a reference data at the default pose (reset starts from it and runs kinematics only)
+        data = mjx.make_data(mjx_model)
+        qpos0 = jnp.asarray(m.qpos0, jnp.float32).at[self.joint_qpos_adr].set(self.default_pose)
+        self._data0 = data.replace(qpos=qpos0)
+        self._sole_offsets = self._sole_grid()
+
+    # ------------------------------------------------------------------ Brax interface
+    @property
+    def observation_size(self) -> dict[str, tuple[int, ...]]:
+        return O.observation_sizes(HISTORY_LENGTH)
+
+    @property
+    def action_size(self) -> int:
+        return rc.ACTION_DIM
+
+    @property
+    def backend(self) -> str:
+        return "mjx"
+
+    def reset(self, rng: jax.Array) -> State:
+        """New episode(s) on a curriculum tile: rng (2,) -> one env; (N, 2) -> N envs (vmapped)."""
+        if rng.ndim > 1:
+            return jax.vmap(self.reset)(rng)
+        k_type, k_level, k_rest = jax.random.split(rng, 3)
+        terrain_type = jax.random.choice(k_type, self.terrain_type_ids)
+        level = jax.random.randint(k_level, (), 0, self.cfg.initial_level_max + 1, dtype=jnp.int32)
+        zeros = jnp.zeros((T.MAX_BOXES, 3))
+        return self.reset_from(k_rest, terrain_type, level, zeros, zeros, jnp.zeros(3), 0.0, False)
+
+    def reset_with_terrain(self, rng: jax.Array, box_pos: jax.Array, box_half_size: jax.Array,
+                           command: jax.Array, yaw_rad: jax.Array | float = 0.0) -> State:
+        """An episode on a given terrain (e.g. ``terrain.eval_stairs``; (MAX_BOXES, 3) arrays) with a fixed
+        command, spawned at the origin with yaw ``yaw_rad``, nominal physics (no randomization, no pushes, no
+        initial joint noise); auto-reset keeps terrain, command and yaw. Batched if ``rng`` is (N, 2)."""
+        return self.reset_from(rng, 0, 0, box_pos, box_half_size, command, yaw_rad, True)
+
+    def reset_from(self, rng, terrain_type, level, box_pos, box_half_size, command, yaw_rad, fixed) -> State:
+        """The general reset behind ``reset`` and ``reset_with_terrain`` (one traced graph for both: jit this
+        to compile the reset once). ``fixed`` False: generate the (type, level) tile and ignore the terrain,
+        command and yaw given. Batched if ``rng`` is (N, 2) (other args broadcast)."""
+        if rng.ndim > 1:
+            n = rng.shape[0]
+            bc = lambda x, shape, dt: jnp.broadcast_to(jnp.asarray(x, dt), (n, *shape))
+            return jax.vmap(self.reset_from)(
+                rng, bc(terrain_type, (), jnp.int32), bc(level, (), jnp.int32),
+                bc(box_pos, (T.MAX_BOXES, 3), jnp.float32), bc(box_half_size, (T.MAX_BOXES, 3), jnp.float32),
+                bc(command, (3,), jnp.float32), bc(yaw_rad, (), jnp.float32), bc(fixed, (), bool))
+        terrain = T.Terrain(jnp.asarray(box_pos, jnp.float32), jnp.asarray(box_half_size, jnp.float32))
+        return self._new_episode(rng, jnp.asarray(terrain_type, jnp.int32), jnp.asarray(level, jnp.int32), terrain,
+                                 jnp.asarray(command, jnp.float32), fixed, yaw_rad=jnp.asarray(yaw_rad, jnp.float32))
+
+    def step(self, state: State, action: jax.Array) -> State:
+        """One control step (+ auto-reset). Batched if ``action`` is (N, 32)."""
+        if action.ndim > 1:
+            return jax.vmap(self.step)(state, action)
+        return self._step(state, action)
+
+    # ------------------------------------------------------------------ pieces
+    def _sole_grid(self) -> np.ndarray:
+        """(9, 2) sole sample points in the foot frame (3 x 3 over the sole rectangle, inset 1 cm)."""
+        hx, hy = rc.SOLE_LENGTH_M / 2 - 0.01, rc.SOLE_WIDTH_M / 2 - 0.01
+        xs, ys = np.meshgrid([-hx, 0.0, hx], [-hy, 0.0, hy], indexing="ij")
+        return np.stack([xs.ravel(), ys.ravel()], axis=-1).astype(np.float32)
+
+    def command_ranges(self, progress) -> tuple[jnp.ndarray, jnp.ndarray]:
+        """(low (3,), high (3,)) of the command ranges at curriculum ``progress`` in [0, 1] (vx, vy, yaw)."""
+        cfg = self.cfg
+        lo = jnp.array([cfg.command_vx_m_s[0], cfg.command_vy_m_s[0], cfg.command_yaw_rad_s[0]])
+        hi = jnp.array([cfg.command_vx_m_s[1], cfg.command_vy_m_s[1], cfg.command_yaw_rad_s[1]])
+        if not cfg.command_curriculum:
+            return lo, hi
+        easy_lo = jnp.array([cfg.command_easy_vx_m_s[0], cfg.command_easy_vy_m_s[0], cfg.command_easy_yaw_rad_s[0]])
+        easy_hi = jnp.array([cfg.command_easy_vx_m_s[1], cfg.command_easy_vy_m_s[1], cfg.command_easy_yaw_rad_s[1]])
+        p = jnp.clip(jnp.asarray(progress, jnp.float32), 0.0, 1.0)
+        return easy_lo + p * (lo - easy_lo), easy_hi + p * (hi - easy_hi)
+
+    def _sample_command(self, key: jax.Array, progress=1.0) -> jnp.ndarray:
+        cfg = self.cfg
+        k = jax.random.split(key, 4)
+        lo, hi = self.command_ranges(progress)
+        cmd = jax.random.uniform(k[0], (3,), minval=lo, maxval=hi)
+        stand = jax.random.uniform(k[1]) < cfg.standing_fraction
+        return jnp.where(stand, 0.0, cmd)
+
+    def _is_standing(self, command: jnp.ndarray) -> jnp.ndarray:
+        thr = self.cfg.standing_speed_threshold
+        return (jnp.linalg.norm(command[:2]) < thr) & (jnp.abs(command[2]) < thr)
+
+    def _local_terrain(self, terrain: T.Terrain, xy: jnp.ndarray) -> T.Terrain:
+        pos, half = scene.select_slots(terrain, xy, NUM_LOCAL_BOXES)
+        return T.Terrain(pos, half)
+
+    def _contacts(self, data) -> tuple[jnp.ndarray, jnp.ndarray]:
+        """(foot force (2, 3) world, on the robot, N; undesired contact count ())."""
+        c = data._impl.contact
+        efc = data._impl.efc_force
+        addr = c.efc_address
+        valid = addr >= 0
+        a = jnp.where(valid, addr, 0)
+        p = efc[a[:, None] + jnp.arange(4)[None, :]]  # (C, 4) pyramid
+        fn = jnp.sum(p, axis=-1)
+        ft1 = (p[:, 0] - p[:, 1]) * c.friction[:, 0]
+        ft2 = (p[:, 2] - p[:, 3]) * c.friction[:, 1]
+        f_local = jnp.stack([fn, ft1, ft2], axis=-1) * valid[:, None]
+        f_world = jnp.einsum("ci,cij->cj", f_local, c.frame)  # force of geom1 on geom2
+        g1, g2 = c.geom[:, 0], c.geom[:, 1]
+        foot2 = jnp.asarray(self.foot_of_geom)[g2]
+        foot1 = jnp.asarray(self.foot_of_geom)[g1]
+        force = jnp.zeros((2, 3))
+        for f in range(2):
+            w = (foot2 == f).astype(jnp.float32) - (foot1 == f).astype(jnp.float32)
+            force = force.at[f].set(jnp.sum(w[:, None] * f_world, axis=0))
+        active = valid & (c.dist < 0.0)
+        und = jnp.maximum(jnp.asarray(self.undesired_of_geom)[g1], jnp.asarray(self.undesired_of_geom)[g2])
+        mask = active & (und >= 0)
+        hit = jnp.zeros(len(self.undesired_geoms)).at[jnp.where(mask, und, 0)].max(mask.astype(jnp.float32))
+        return force, jnp.sum(hit)
+
+    def _hold_dist_sq(self, local: T.Terrain, foot_xy: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+        """(2,) squared distance of each foot to its tread centre (see rewards.feet_hold) and (2,) 1.0 where
+        a terrain edge lies within the search range of the foot."""
+        cfg = self.cfg
+        s = jnp.linspace(cfg.hold_search_m / cfg.hold_search_points, cfg.hold_search_m, cfg.hold_search_points)
+        dirs = jnp.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+        pts = foot_xy[:, None, None, :] + dirs[None, :, None, :] * s[None, None, :, None]  # (2, 4, S, 2)
+        h = T.terrain_height_at(local, pts)
+        h0 = T.terrain_height_at(local, foot_xy)  # (2,)
+        edge = jnp.abs(h - h0[:, None, None]) > cfg.edge_height_m
+        first = jnp.where(edge, s[None, None, :], cfg.hold_search_m)
+        d = jnp.min(first, axis=-1)  # (2, 4): +x, -x, +y, -y
+        off_x = (d[:, 0] - d[:, 1]) / 2
+        off_y = (d[:, 2] - d[:, 3]) / 2
+        return off_x ** 2 + off_y ** 2, jnp.any(edge, axis=(1, 2)).astype(jnp.float32)
+
+    def _sole_unevenness(self, local: T.Terrain, foot_xy: jnp.ndarray, foot_yaw: jnp.ndarray) -> jnp.ndarray:
+        """(2,) r_D: sum over 3 x 3 sole points of the depth below the highest (each clipped at 0.2 m)."""
+        o = jnp.asarray(self._sole_offsets)
+        c, s = jnp.cos(foot_yaw)[:, None], jnp.sin(foot_yaw)[:, None]
+        px = foot_xy[:, None, 0] + c * o[None, :, 0] - s * o[None, :, 1]
+        py = foot_xy[:, None, 1] + s * o[None, :, 0] + c * o[None, :, 1]
+        h = T.terrain_height_at(local, jnp.stack([px, py], axis=-1))  # (2, 9)
+        return jnp.sum(jnp.clip(jnp.max(h, axis=-1, keepdims=True) - h, 0.0, 0.2), axis=-1)
+
+    def _observe(self, data, info: dict, height_gt: jnp.ndarray, torque: jnp.ndarray, joint_acc: jnp.ndarray,
+                 foot_force: jnp.ndarray, foot_height: jnp.ndarray, base_height: jnp.ndarray, key: jax.Array):
+        """Observation dict and the new history (H, 106)."""
+        cfg = self.cfg
+        quat = data.qpos[3:7]
+        q = data.qpos[self.joint_qpos_adr]
+        qd = data.qvel[self.joint_dof_adr]
+        ang_vel = data.qvel[3:6]
+        gravity = quat_rotate_inv(quat, jnp.array([0.0, 0.0, -1.0]))
+        gait_sig = gait.gait_signals(info["gait_phase"], info["gait_frequency_hz"])
+        if not cfg.gait_clock_enabled:
+            gait_sig = jnp.zeros(3)
+        parts = [info["command"], ang_vel, gravity, q - self.default_pose, qd, info["prev_action"], gait_sig]
+        o_pro = jnp.concatenate(parts)
+        lin_vel = quat_rotate_inv(quat, data.qvel[0:3])
+        o_pri = jnp.concatenate([lin_vel, torque, joint_acc, foot_force.reshape(-1), foot_height, base_height[None]])
+        k = jax.random.split(key, 4)
+        if cfg.observation_noise_enabled:
+            sd = np.zeros(O.O_PRO_SIZE, np.float32)
+            sl = O.O_PRO_SLICES
+            sd[sl["base_ang_vel"]] = cfg.noise_ang_vel_rad_s
+            sd[sl["projected_gravity"]] = cfg.noise_gravity
+            sd[sl["joint_pos_minus_default"]] = cfg.noise_joint_pos_rad
+            sd[sl["joint_vel"]] = cfg.noise_joint_vel_rad_s
+            o_pro_noisy = o_pro + jnp.asarray(sd) * jax.random.normal(k[0], o_pro.shape)
+            drop = jax.random.uniform(k[1], height_gt.shape) < cfg.height_dropout_prob
+            height_noisy = height_gt + info["height_offset_m"] + cfg.noise_height_m * jax.random.normal(
+                k[2], height_gt.shape)
+            height_noisy = jnp.where(drop, -rc.STANDING_BASE_HEIGHT_M, height_noisy)
+        else:
+            o_pro_noisy, height_noisy = o_pro, height_gt
+        history = jnp.concatenate([info["history"][1:], o_pro_noisy[None]], axis=0)
+        obs = {
+            "o_pro": o_pro, "o_pro_noisy": o_pro_noisy, "o_pri": o_pri, "height_gt": height_gt,
+            "height_noisy": height_noisy, "o_his": history.reshape(-1),
+        }
+        return obs, history
+
+    def _feet_kinematics(self, data):
+        """Foot site positions (2, 3), linear (2, 3) and angular (2, 3) world velocities, foot yaw (2,)."""
+        pos = data.site_xpos[self.foot_sites]
+        cvel = data.cvel[self.foot_bodies]  # (2, 6) [rot, lin] at subtree_com of the root
+        ang = cvel[:, :3]
+        lin = cvel[:, 3:] + jnp.cross(ang, pos - data.subtree_com[self.base_body][None])
+        mat = data.site_xmat[self.foot_sites].reshape(2, 3, 3)
+        yaw = jnp.arctan2(mat[:, 1, 0], mat[:, 0, 0])
+        return pos, lin, ang, yaw
+
+    def _foot_terrain(self, local: T.Terrain, foot_pos: jnp.ndarray) -> jnp.ndarray:
+        """(2,) foot sole height above the terrain under it."""
+        return foot_pos[:, 2] - T.terrain_height_at(local, foot_pos[:, :2])
+
+    def _new_episode(self, key, terrain_type, level, terrain: T.Terrain | None, command, fixed,
+                     yaw_rad=None, carry: dict | None = None) -> State:
+        """A fresh state. ``fixed`` (traced bool): use ``terrain``/``command``, spawn at the origin with yaw
+        ``yaw_rad`` (eval); else generate the (type, level) tile, sample the command, random spawn pose."""
+        cfg = self.cfg
+        k = jax.random.split(key, 10)
+        fixed = jnp.asarray(fixed)
+        generated = T.generate_tile(k[0], terrain_type, level)
+        if terrain is not None:
+            terrain = jax.tree_util.tree_map(lambda a, b: jnp.where(fixed, a, b), terrain, generated)
+        else:
+            terrain = generated
+        progress = (carry or {}).get("curriculum_progress", jnp.float32(1.0))
+        sampled = self._sample_command(k[1], progress)
+        command = sampled if command is None else jnp.where(fixed, command, sampled)
+        yaw_random = jax.random.uniform(k[2], (), minval=-jnp.pi, maxval=jnp.pi)
+        yaw_rad = jnp.where(fixed, jnp.float32(0.0) if yaw_rad is None else yaw_rad, yaw_random)
+        spawn_xy = jax.random.uniform(k[3], (2,), minval=-cfg.spawn_xy_noise_m, maxval=cfg.spawn_xy_noise_m)
+        spawn_xy = jnp.where(fixed, 0.0, spawn_xy)
+        ground_z = T.terrain_height_at(self._local_terrain(terrain, spawn_xy), spawn_xy)
+        base_pos = jnp.concatenate([spawn_xy, (ground_z + rc.STANDING_BASE_HEIGHT_M + 0.01)[None]])
+        quat = jnp.array([jnp.cos(yaw_rad / 2), 0.0, 0.0, jnp.sin(yaw_rad / 2)])
+        q = self.default_pose
+        if cfg.randomization_enabled:
+            noise = jax.random.uniform(k[4], q.shape, minval=-1.0, maxval=1.0) * cfg.initial_joint_noise_rad
+            q = q + jnp.where(fixed, 0.0, noise)
+        qpos = self._data0.qpos.at[0:3].set(base_pos).at[3:7].set(quat).at[self.joint_qpos_adr].set(q)
+        qvel = jnp.zeros_like(self._data0.qvel)
+        data = mjx.kinematics(self.mjx_model, self._data0.replace(qpos=qpos, qvel=qvel))
+        data = mjx.com_pos(self.mjx_model, data)
+        if cfg.randomization_enabled:
+            dr = randomize.sample(k[5], self.mjx_model, self.body_groups, self.kp, self.kd,
+                                  cfg.randomization, pushes_enabled=cfg.pushes_enabled)
+            nom = randomize.nominal(self.mjx_model, self.kp, self.kd)
+            dr = jax.tree_util.tree_map(lambda a, b: jnp.where(fixed, a, b), nom, dr)
+        else:
+            dr = randomize.nominal(self.mjx_model, self.kp, self.kd)
+        f0 = cfg.gait.nominal_frequency_hz
+        zeros_a = jnp.zeros(rc.ACTION_DIM)
+        info = {
+            "rng": k[6], "step_count": jnp.int32(0), "command": command, "command_fixed": jnp.asarray(fixed),
+            "gait_phase": jnp.float32(0.0), "gait_frequency_hz": jnp.float32(f0),
+            "gait_filter_hz": gait.init_filter(cfg.gait.filter_window, f0),
+            "prev_action": zeros_a, "prev_prev_action": zeros_a, "prev_torque": jnp.zeros(rc.NUM_JOINTS),
+            "prev_base_lin_vel": jnp.zeros(3), "foot_air_time_s": jnp.zeros(2), "foot_contact_time_s": jnp.zeros(2),
+            "terrain_type": jnp.asarray(terrain_type, jnp.int32), "terrain_level": jnp.asarray(level, jnp.int32),
+            "box_pos": terrain.box_pos, "box_half_size": terrain.box_half_size, "spawn_xy": spawn_xy,
+            "spawn_yaw_rad": yaw_rad,
+            "command_speed_sum": jnp.float32(0.0),
+            "height_offset_m": (jax.random.uniform(k[7], (), minval=-1.0, maxval=1.0) * cfg.noise_height_offset_m
+                                if cfg.observation_noise_enabled else jnp.float32(0.0)),
+            "history": jnp.zeros((HISTORY_LENGTH, O.O_PRO_SIZE)), "randomization": dr,
+            "base_pos": qpos[0:3], "base_quat": qpos[3:7], "truncation": jnp.float32(0.0),
+            "episode_distance_m": jnp.float32(0.0),
+            **{name: jnp.float32(1.0) for name in CURRICULA},
+        }
+        if carry is not None:
+            info.update(carry)
+        local = self._local_terrain(terrain, qpos[0:2])
+        height_gt = grid_heightmap(local, qpos[0:3], yaw_rad)
+        foot_pos = data.site_xpos[self.foot_sites]
+        foot_height = self._foot_terrain(local, foot_pos)
+        base_height = qpos[2] - T.terrain_height_at(local, qpos[0:2])
+        zj = jnp.zeros(rc.NUM_JOINTS)
+        obs, history = self._observe(data, info, height_gt, zj, zj, jnp.zeros((2, 3)), foot_height, base_height, k[8])
+        # the first history is the first noisy observation repeated
+        history = jnp.broadcast_to(obs["o_pro_noisy"], history.shape)
+        obs["o_his"] = history.reshape(-1)
+        info["history"] = history
+        metrics = {f"reward/{n}": jnp.float32(0.0) for n in (*R.REWARD_TERMS, "termination")}
+        metrics["terrain_level"] = info["terrain_level"].astype(jnp.float32)
+        metrics["penalty_scale"] = curriculum(info, "penalty_scale")
+        metrics.update({k: jnp.float32(0.0) for k in (*PROBE_METRICS, *MEASURE_METRICS)})
+        return State(pipeline_state=data, obs=obs, reward=jnp.float32(0.0), done=jnp.float32(0.0),
+                     metrics=metrics, info=info)
+
+    def _step(self, state: State, action: jax.Array) -> State:
+        """One control step of one env: action -> physics -> measure -> terminate -> reward -> reset."""
+        info = dict(state.info)
+        rng, k_push, k_cmd, k_obs, k_reset, k_level = jax.random.split(info["rng"], 6)
+        act = self._apply_action(action, info)
+        data, torque, torque_desired, dr = self._advance_physics(state.pipeline_state, info, act.q_target, k_push)
+        m = self._measure(data, info, act, torque, torque_desired)
+        terminated, timeout = self._terminate(m, info)
+        reward, total = self._reward(m.reward_inputs, terminated, info)
+        info = self._next_info(info, rng, k_cmd, act, m, dr, truncation=(timeout & ~terminated))
+        obs, info["history"] = self._observe(data, info, grid_heightmap(m.local, m.base_pos, m.yaw), m.torque,
+                                             m.joint_acc, m.foot_force, m.foot_height, m.base_height, k_obs)
+        metrics = self._step_metrics(total, m, terminated, info)
+        stepped = State(pipeline_state=data, obs=obs, reward=reward, done=(terminated | timeout).astype(jnp.float32),
+                        metrics=metrics, info=info)
+        return self._auto_reset(stepped, k_reset, k_level)
+
+    # ------------------------------------------------------------------ the steps of _step, in order
+    def _apply_action(self, action: jax.Array, info: dict) -> _Action:
+        """Action (32,) -> joint targets and the gait clock (non-finite entries read as 0)."""
+        cfg = self.cfg
+        action = jnp.where(jnp.isfinite(action), action, 0.0)
+        q_target = joint_targets(action, self.default_pose, cfg.action_scale_rad)
+        a_f = action[O.ACTION_SLICES["gait_frequency"].start] if cfg.gait_action_enabled else jnp.float32(0.0)
+        phase, f_hz, f_buf, violation = gait.process_gait_action(
+            a_f, info["gait_filter_hz"], info["gait_phase"], cfg.ctrl_dt_s, cfg.gait)
+        if not cfg.gait_action_enabled:
+            violation = jnp.float32(0.0)
+        return _Action(action, q_target, phase, f_hz, f_buf, violation)
+
+    def _advance_physics(self, data0, info: dict, q_target: jax.Array, key: jax.Array):
+        """This env's model (randomization, terrain slots near the feet and base), the push schedule, then
+        ``decimation`` physics steps with PD torques. Returns (data, applied torque (31,), PD torque before the
+        limit (31,), the randomization with its push state advanced)."""
+        cfg = self.cfg
+        dr = info["randomization"]
+        model = randomize.apply_to_model(self.mjx_model, dr)
+        if self.num_slots > 0:
+            foot_xy = data0.site_xpos[self.foot_sites][:, :2]
+            slot_pos, slot_size = scene.select_slots(T.Terrain(info["box_pos"], info["box_half_size"]),
+                                                     jnp.concatenate([foot_xy, data0.qpos[None, 0:2]]), self.num_slots)
+            model = scene.apply_slots(model, slot_pos, slot_size)
+        time_s = info["step_count"].astype(jnp.float32) * cfg.ctrl_dt_s
+        dr, qvel, push_force = randomize.push_step(key, dr, time_s, data0.qvel, cfg.randomization)
+        data, torque, torque_desired = self._physics(model, data0.replace(qvel=qvel), q_target, dr, push_force)
+        return data, torque, torque_desired, dr
+
+    def _physics(self, model, data, q_target, dr, push_force):
+        """``decimation`` physics steps with PD torques each step. Returns (data, applied torque, desired)."""
+        kp, kd = dr.kp, dr.kd
+        xfrc = jnp.zeros_like(data.xfrc_applied).at[self.base_body, 0:3].set(push_force)
+        data = data.replace(xfrc_applied=xfrc)
+        act_idx = jnp.asarray(self.actuator_joint_index)
+
+        def substep(d, _):
+            q = d.qpos[self.joint_qpos_adr]
+            qd = d.qvel[self.joint_dof_adr]
+            desired = pd_demanded_torque(q, qd, q_target, kp, kd)
+            tau = pd_torque(q, qd, q_target, kp, kd, self.torque_limit)
+            d = mjx.step(model, d.replace(ctrl=tau[act_idx]))
+            return d, (tau, desired)
+
+        data, (tau, desired) = jax.lax.scan(substep, data, None, length=self.cfg.decimation)
+        return data, tau[-1], desired[-1]
+
+    def _measure(self, data, info: dict, act: _Action, torque, torque_desired) -> _Measured:
+        """Every quantity the termination, reward, observation and metrics read, from the stepped physics."""
+        cfg = self.cfg
+        qpos, qvel = data.qpos, data.qvel
+        base_pos, quat = qpos[0:3], qpos[3:7]
+        yaw = quat_yaw(quat)
+        local = self._local_terrain(T.Terrain(info["box_pos"], info["box_half_size"]), base_pos[:2])
+        foot_pos, foot_vel, foot_ang_vel, foot_yaw = self._feet_kinematics(data)
+        foot_force, n_undesired = self._contacts(data)
+        foot_height = self._foot_terrain(local, foot_pos)
+        contact = (foot_force[:, 2] > cfg.contact_force_threshold_n).astype(jnp.float32)
+        air = jnp.where(contact > 0, 0.0, info["foot_air_time_s"] + cfg.ctrl_dt_s)
+        contact_time = jnp.where(contact > 0, info["foot_contact_time_s"] + cfg.ctrl_dt_s, 0.0)
+        base_height = base_pos[2] - T.terrain_height_at(local, base_pos[:2])
+        feet_z = foot_pos[:, 2]
+        n_contact = jnp.sum(contact)
+        mean_feet_z = jnp.where(n_contact > 0, jnp.sum(contact * feet_z) / jnp.maximum(n_contact, 1.0),
+                                jnp.mean(feet_z))
+        gravity = quat_rotate_inv(quat, jnp.array([0.0, 0.0, -1.0]))
+        lin_vel_world = qvel[0:3]
+        stance = gait.stance_mask(act.gait_phase, self._is_standing(info["command"]), cfg.gait)
+        joint_acc = data.qacc[self.joint_dof_adr]
+        hold_dist_sq, near_edge = self._hold_dist_sq(local, foot_pos[:, :2])
+        geom_pos = data.geom_xpos[self.body_contact_geoms]
+        body_clearance = (geom_pos[:, 2] - T.terrain_height_at(local, geom_pos[:, :2])
+                          - jnp.asarray(self.body_contact_rbound))
+        x = R.RewardInputs(
+            command=info["command"], base_lin_vel_yaw=yaw_rotate_inv(yaw, lin_vel_world),
+            base_ang_vel=qvel[3:6], base_yaw_rate=jnp.dot(quat_rotate(quat, qvel[3:6]), jnp.array([0.0, 0.0, 1.0])),
+            base_lin_acc=(lin_vel_world - info["prev_base_lin_vel"]) / cfg.ctrl_dt_s,
+            projected_gravity=gravity, base_height_over_feet_m=base_pos[2] - mean_feet_z,
+            joint_pos=qpos[self.joint_qpos_adr], joint_vel=qvel[self.joint_dof_adr], joint_acc=joint_acc,
+            torque=torque, torque_desired=torque_desired, prev_torque=info["prev_torque"], action=act.action,
+            prev_action=info["prev_action"], prev_prev_action=info["prev_prev_action"],
+            gait_violation_hz=act.gait_violation_hz, stance=stance, foot_contact=contact, foot_force=foot_force,
+            foot_vel=foot_vel, foot_ang_vel=foot_ang_vel, foot_air_time_s=air, foot_contact_time_s=contact_time,
+            undesired_contact_count=n_undesired, hold_dist_sq_m2=hold_dist_sq,
+            sole_unevenness_m=self._sole_unevenness(local, foot_pos[:, :2], foot_yaw),
+            foot_near_edge=near_edge, foot_height_m=foot_height, gait_phase=act.gait_phase,
+        )
+        return _Measured(
+            base_pos=base_pos, quat=quat, yaw=yaw, local=local, lin_vel_world=lin_vel_world, gravity=gravity,
+            base_height=base_height, foot_force=foot_force, foot_height=foot_height, contact=contact,
+            prev_air_time_s=info["foot_air_time_s"], air_time_s=air, contact_time_s=contact_time,
+            joint_acc=joint_acc, torque=torque, body_clearance_m=body_clearance, leg_contact_count=n_undesired,
+            finite=jnp.all(jnp.isfinite(qpos)) & jnp.all(jnp.isfinite(qvel)), reward_inputs=x)
+
+    def _terminate(self, m: _Measured, info: dict) -> tuple[jnp.ndarray, jnp.ndarray]:
+        """(terminated, timeout), bools: a fall (base height or tilt), a torso/head/arm geom at the terrain, or
+        a non-finite state terminates; reaching ``episode_steps`` times out."""
+        cfg = self.cfg
+        body_contact = jnp.any(m.body_clearance_m < cfg.body_contact_margin_m)
+        fell = (m.base_height < cfg.min_base_height_m) | (m.gravity[2] > -jnp.cos(cfg.max_tilt_rad))
+        terminated = fell | body_contact | ~m.finite
+        timeout = info["step_count"] + 1 >= cfg.episode_steps
+        return terminated, timeout
+
+    def _reward(self, x: R.RewardInputs, terminated, info: dict) -> tuple[jnp.ndarray, R.RewardTotal]:
+        """(the step's reward, the weighted terms): ``rewards.compute_rewards`` with the dt factor and the penalty
+        curriculum, then :func:`finalize_reward` (NaN -> 0, clip, termination penalty)."""
+        total = R.compute_rewards(x, self.reward_params, self.scales, dt_factor=reward_dt_factor(self.cfg),
+                                        penalty_scale=curriculum(info, "penalty_scale"))
+        return finalize_reward(total.total, terminated, self.cfg), total
+
+    def _next_info(self, info: dict, rng, k_cmd, act: _Action, m: _Measured, dr, truncation) -> dict:
+        """``info`` of the continuing episode: counters, command resampling, gait clock, previous-step values."""
+        cfg = self.cfg
+        step_count = info["step_count"] + 1
+        resample = (step_count % cfg.command_resample_steps == 0) & ~info["command_fixed"]
+        sampled = self._sample_command(k_cmd, curriculum(info, "curriculum_progress"))
+        return {
+            **info, "rng": rng, "step_count": step_count, "command": jnp.where(resample, sampled, info["command"]),
+            "gait_phase": act.gait_phase, "gait_frequency_hz": act.gait_frequency_hz,
+            "gait_filter_hz": act.gait_filter_hz, "prev_action": act.action, "prev_prev_action": info["prev_action"],
+            "prev_torque": m.torque, "prev_base_lin_vel": m.lin_vel_world, "foot_air_time_s": m.air_time_s,
+            "foot_contact_time_s": m.contact_time_s, "randomization": dr,
+            "command_speed_sum": info["command_speed_sum"] + jnp.linalg.norm(info["command"][:2]),
+            "base_pos": m.base_pos, "base_quat": m.quat, "truncation": truncation.astype(jnp.float32),
+        }
+
+    def _step_metrics(self, total: R.RewardTotal, m: _Measured, terminated, info: dict) -> dict:
+        """``State.metrics`` of a step: reward contributions, curricula, walking probes, measured safety values."""
+        metrics = {f"reward/{n}": v for n, v in total.contributions.items()}
+        metrics["reward/termination"] = termination_reward(terminated, self.cfg)
+        metrics["terrain_level"] = info["terrain_level"].astype(jnp.float32)
+        metrics["penalty_scale"] = curriculum(info, "penalty_scale")
+        touchdown = (m.contact > 0) & (m.prev_air_time_s > 0)
+        metrics.update({
+            "probe/reward_unclipped": jnp.where(jnp.isfinite(total.total), total.total, 0.0),
+            "probe/ang_vel_xy_sq": total.raw["ang_vel_xy_l2"],
+            "probe/tracking_lin_vel": total.raw["tracking_lin_vel"],
+            "probe/touchdowns": jnp.sum(touchdown.astype(jnp.float32)),
+            "probe/touchdown_air_time_s": jnp.sum(jnp.where(touchdown, m.prev_air_time_s, 0.0)),
+            "probe/episode_distance_m": jnp.float32(0.0),
+            "measure/body_clearance_m": jnp.min(m.body_clearance_m),
+            "measure/leg_contact_count": m.leg_contact_count,
+        })
+        return metrics
+
+    def _auto_reset(self, stepped: State, k_reset, k_level) -> State:
+        """Brax ``AutoResetWrapper`` semantics: a done env restarts in place (terrain curriculum from the
+        distance walked; the curricula, terrain type and, for fixed episodes, terrain/command/yaw carried over);
+        the returned state keeps the done step's reward, done, truncation and metrics."""
+        cfg, info = self.cfg, stepped.info
+        distance = jnp.linalg.norm(info["base_pos"][:2] - info["spawn_xy"])
+        distance = jnp.where(jnp.isfinite(distance), distance, 0.0)
+        mean_speed = info["command_speed_sum"] / info["step_count"].astype(jnp.float32)
+        level = info["terrain_level"]
+        if cfg.curriculum_enabled:
+            level = jnp.where(info["command_fixed"], level, update_terrain_level(
+                level, distance, mean_speed, k_level, cfg.episode_length_s))
+        fresh = self._new_episode(k_reset, info["terrain_type"], level, T.Terrain(info["box_pos"], info["box_half_size"]),
+                                  info["command"], info["command_fixed"], yaw_rad=info["spawn_yaw_rad"],
+                                  carry={"episode_distance_m": distance, **{n: info[n] for n in CURRICULA}})
+        metrics = {**stepped.metrics, "probe/episode_distance_m": distance}
+        stepped = stepped.replace(metrics=metrics)
+        fresh = fresh.replace(reward=stepped.reward, done=stepped.done, metrics=metrics,
+                              info={**fresh.info, "truncation": info["truncation"]})
+        done = stepped.done > 0
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), fresh, stepped)
+
+
+class _Action(NamedTuple):
+    """What ``GaphlEnv._apply_action`` makes of an action."""
+
+    action: jax.Array  # (32,) the action with non-finite entries zeroed
+    q_target: jax.Array  # (31,) PD joint targets, rad
+    gait_phase: jax.Array  # () gait phase after this step
+    gait_frequency_hz: jax.Array  # () post-processed gait frequency
+    gait_filter_hz: jax.Array  # (N,) the frequency filter's buffer
+    gait_violation_hz: jax.Array  # () Hz by which the raw frequency left its range (0 without the gait action)
+
+
+class _Measured(NamedTuple):
+    """What ``GaphlEnv._measure`` reads off the stepped physics (one env)."""
+
+    base_pos: jax.Array  # (3,) world, m
+    quat: jax.Array  # (4,) base orientation, wxyz
+    yaw: jax.Array  # () heading, rad
+    local: T.Terrain  # the NUM_LOCAL_BOXES boxes nearest the base
+    lin_vel_world: jax.Array  # (3,) base linear velocity, world, m/s
+    gravity: jax.Array  # (3,) gravity direction in the base frame
+    base_height: jax.Array  # () base height above the terrain under it, m
+    foot_force: jax.Array  # (2, 3) world contact force on each foot, N
+    foot_height: jax.Array  # (2,) sole height above the terrain under it, m
+    contact: jax.Array  # (2,) 1.0 where the foot's vertical force exceeds contact_force_threshold_n
+    prev_air_time_s: jax.Array  # (2,) air time before this step
+    air_time_s: jax.Array  # (2,)
+    contact_time_s: jax.Array  # (2,)
+    joint_acc: jax.Array  # (31,) rad/s^2
+    torque: jax.Array  # (31,) applied torque of the last physics step, N m
+    body_clearance_m: jax.Array  # (10,) BODY_CONTACT_GEOMS bounding-sphere clearance above the terrain, m
+    leg_contact_count: jax.Array  # () UNDESIRED_CONTACT_GEOMS touching the terrain
+    finite: jax.Array  # () bool, qpos and qvel finite
+    reward_inputs: R.RewardInputs
+
+
+def body_clearance_m(metrics: dict) -> jnp.ndarray:
+    """The success criterion's body clearance (``evaluation.judge_rollouts``) from a step's ``MEASURE_METRICS``:
+    -1 m while a thigh/shin touches the terrain, else the torso/head/arm bounding-sphere clearance (m). Measured,
+    so no reward scale can switch the check off."""
+    return jnp.where(metrics["measure/leg_contact_count"] > 0, -1.0, metrics["measure/body_clearance_m"])
+
+
+def reward_dt_factor(cfg: EnvConfig) -> float:
+    """ctrl_dt_s when ``reward_times_dt`` (IsaacLab's convention), else 1: every weighted term is multiplied by it."""
+    return cfg.ctrl_dt_s if cfg.reward_times_dt else 1.0
+
+
+def termination_reward(terminated: jnp.ndarray, cfg: EnvConfig) -> jnp.ndarray:
+    """The termination penalty (times the dt factor) on a terminating step, else 0."""
+    return terminated.astype(jnp.float32) * cfg.termination_penalty * reward_dt_factor(cfg)
+
+
+def finalize_reward(weighted_sum: jnp.ndarray, terminated: jnp.ndarray, cfg: EnvConfig) -> jnp.ndarray:
+    """Per-step reward from the (dt-scaled) weighted sum of the terms: NaN -> 0, clipped at 0 when
+    ``only_positive_rewards``, then the termination penalty (times dt) on a terminating step."""
+    r = jnp.where(jnp.isfinite(weighted_sum), weighted_sum, 0.0)
+    if cfg.only_positive_rewards:
+        r = jnp.maximum(r, 0.0)
+    return r + termination_reward(terminated, cfg)
+
+
+def grid_heightmap(local: T.Terrain, base_pos: jnp.ndarray, yaw: jnp.ndarray) -> jnp.ndarray:
+    """Flattened (425,) ground-truth height map from the local boxes, clipped to ``grid.HEIGHT_RANGE_M``."""
+    return grid.clip_heights(T.heightmap(local, base_pos, yaw)).reshape(-1)
+
+
+def mirror_state(env: GaphlEnv, state: State) -> State:
+    """The left-right mirrored twin of a single-env state on a y-symmetric terrain (for the mirror test).
+
+    Physics state reflected (``mirror.mirror_qpos_qvel``; derived kinematics are recomputed by the next
+    ``mjx.step``, only the foot sites used for slot selection are mirrored here); command, actions,
+    torques and history mirrored; gait phase shifted by 0.5; per-foot timers swapped; terrain boxes y-reflected.
+    """
+    info = dict(state.info)
+    qpos, qvel = mirror.mirror_qpos_qvel(state.pipeline_state.qpos, state.pipeline_state.qvel,
+                                         env.joint_qpos_adr, env.joint_dof_adr)
+    ps = state.pipeline_state
+    site_xpos = ps.site_xpos.at[env.foot_sites].set(ps.site_xpos[env.foot_sites[::-1]]) * jnp.array([1.0, -1.0, 1.0])
+    data = ps.replace(qpos=qpos, qvel=qvel, site_xpos=site_xpos)
+    flip3 = jnp.array([1.0, -1.0, 1.0])
+    info.update({
+        "command": info["command"] * jnp.array([1.0, -1.0, -1.0]),
+        "gait_phase": jnp.mod(info["gait_phase"] + 0.5, 1.0),
+        "prev_action": mirror.mirror_action(info["prev_action"]),
+        "prev_prev_action": mirror.mirror_action(info["prev_prev_action"]),
+        "prev_torque": mirror.mirror_joints(info["prev_torque"]),
+        "prev_base_lin_vel": info["prev_base_lin_vel"] * flip3,
+        "foot_air_time_s": info["foot_air_time_s"][::-1], "foot_contact_time_s": info["foot_contact_time_s"][::-1],
+        "box_pos": info["box_pos"] * flip3, "spawn_xy": info["spawn_xy"] * jnp.array([1.0, -1.0]),
+        "history": mirror.mirror_obs({"o_his": info["history"].reshape(-1)})["o_his"].reshape(info["history"].shape),
+        "base_pos": qpos[0:3], "base_quat": qpos[3:7], "spawn_yaw_rad": -info["spawn_yaw_rad"],
+    })
+    return state.replace(pipeline_state=data, obs=mirror.mirror_obs(state.obs), info=info)
+
+
+__all__ = ["CURRICULA", "EnvConfig", "body_clearance_m", "GaphlEnv", "HISTORY_LENGTH", "MEASURE_METRICS", "curriculum", "default_config",
+           "finalize_reward", "joint_targets", "mirror_state", "quat_rotate_inv", "set_curriculum",
+           "update_terrain_level"]
