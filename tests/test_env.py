@@ -12,6 +12,7 @@ import pytest
 
 from gaphl.sim import env as env_lib
 from gaphl.sim import mirror, randomize
+from gaphl.sim import rewards as R
 from gaphl.sim import terrain as T
 
 N = 4
@@ -44,7 +45,7 @@ def test_observation_sizes(sim):
     # standing on flat ground at z = 0: the height map reads about -base height everywhere
     np.testing.assert_allclose(state.obs["height_gt"], np.broadcast_to(-state.info["base_pos"][:, 2:3], (N, 425)), atol=1e-5)
     assert set(k for k in state.metrics if k.startswith("reward/")) == (
-        {f"reward/{n}" for n in env_lib.rewards.REWARD_TERMS} | {"reward/termination"})
+        {f"reward/{n}" for n in R.REWARD_TERMS} | {"reward/termination"})
 
 
 @pytest.mark.parametrize("types", [(0, 1, 2, 3), (4, 5, 1, 2)])
