@@ -26,8 +26,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gaphl import observations as obs_lib
-from gaphl import terrain as T
+from gaphl.sim import observations as O
+from gaphl.sim import terrain as T
 
 GOLDEN_PATH = pathlib.Path(__file__).parent / "fixtures" / "env_golden.npz"
 N_ENVS, N_STEPS = 4, 8
@@ -82,7 +82,7 @@ def assert_matches(got: dict[str, np.ndarray], want: dict[str, np.ndarray]) -> N
     for name, w in want.items():
         g = np.asarray(got[name])
         if name == "obs/o_pri":
-            for part, sl in obs_lib.layout_slices(obs_lib.O_PRI_LAYOUT).items():
+            for part, sl in O.layout_slices(O.O_PRI_LAYOUT).items():
                 rtol, atol = O_PRI_TOLERANCES[part]
                 np.testing.assert_allclose(g[..., sl], w[..., sl], rtol=rtol, atol=atol, err_msg=f"{name}[{part}]")
             continue
@@ -135,7 +135,7 @@ def sensitivity(env, reset_from, step, seeds: int = 4) -> dict[str, float]:
 
         got = rollout(env, reset_from, perturbed)
         for k, v in base.items():
-            parts = obs_lib.layout_slices(obs_lib.O_PRI_LAYOUT) if k == "obs/o_pri" else {"": slice(None)}
+            parts = O.layout_slices(O.O_PRI_LAYOUT) if k == "obs/o_pri" else {"": slice(None)}
             for part, sl in parts.items():
                 name = f"{k}[{part}]" if part else k
                 dev = float(np.max(np.abs(got[k][..., sl].astype(np.float64) - v[..., sl])))
@@ -146,9 +146,9 @@ def sensitivity(env, reset_from, step, seeds: int = 4) -> dict[str, float]:
 if __name__ == "__main__":
     import sys
 
-    from gaphl import env as E
+    from gaphl.sim import env as env_lib
 
-    env = E.GaphlEnv(E.default_config())
+    env = env_lib.GaphlEnv(env_lib.default_config())
     if "--sensitivity" in sys.argv:
         for name, dev in sorted(sensitivity(env, jax.jit(env.reset_from), jax.jit(env.step)).items()):
             print(f"{name:45s} {dev:.2e}")

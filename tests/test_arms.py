@@ -1,4 +1,4 @@
-"""gaphl.arms: recipe arms side by side (the fake env on the CPU), scores, keep-best, report and pack."""
+"""gaphl.rl.arms: recipe arms side by side (the fake env on the CPU), scores, keep-best, report and pack."""
 
 import json
 import os
@@ -6,7 +6,7 @@ import tarfile
 
 import pytest
 
-from gaphl import arms
+from gaphl.rl import arms
 
 ROOT = arms.ROOT
 TINY = ["--env-factory", "fake_env:make_env", "--num-envs", "4", "--unroll-length", "4", "--num-epochs", "1",
