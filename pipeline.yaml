@@ -47,7 +47,7 @@ params:
     batch_size: 64
     learning_rate: 0.002
     eval_every: 250
-    publish_dir: results/paper   # report -> results/paper/reconstruction.md, figure -> results/figures/
+    publish_dir: results/paper   # report and figure -> results/paper/
   eval:     # stage 04_eval_sim (Args in stages/04_eval_sim.py; protocol in gaphl.evaluation.protocol)
     seed: 0
     num_rollouts: 256       # per (scenario, method, mode) cell; paper protocol: >= 256
