@@ -6,7 +6,8 @@
 #           in `Args` (`camera.width_px` -> `--camera.width-px`). Values here are the defaults of the `paper` scale
 #           unless a profile overrides them. Each stage's author owns its group (targeted edits only).
 # stages:   cmd (`python` = the runner's interpreter), deps (files/dirs + upstream `<stage>/<out>`),
-#           params (group names or dotted `group.leaf` keys), outs (names under the stage's --out-dir).
+#           params (group names or dotted `group.leaf` keys), outs (names under the stage's --out-dir),
+#           resumable (optional: the stage continues from a checkpoint dir the runner keeps per cache key).
 # profiles: dotted-key overrides; `smoke` = every stage end to end on a CPU (no claim of results), `cpu` =
 #           about an hour of real (tiny) training on a 2-core CPU, `gpu` = a quick GPU run, `paper` = the
 #           paper's scale. `--profile auto` picks paper on a GPU and smoke otherwise.
@@ -75,6 +76,7 @@ stages:
     deps: [stages/01_train_teacher_student.py, src/gaphl]
     params: [train]
     outs: [policies, curves]
+    resumable: true   # --checkpoint-dir/--resume from the runner; `run --max-minutes M` stops it at a checkpoint (exit 75)
   02_collect_depth:
     desc: roll out the trained policy with the under-base depth camera -> depth / height-map MCAP dataset
     cmd: python stages/02_collect_depth.py

@@ -880,3 +880,64 @@ def test_a_stage_that_runs_is_introduced_by_its_desc(repo):
     rc, lines = run(repo, "a_gen")
     assert rc == 0 and "[a_gen] make the numbers" in lines
     assert lines.index("[a_gen] make the numbers") < next(i for i, line in enumerate(lines) if "] $ " in line)
+
+
+# ---------------------------------------------------------------------------------------------------
+# resumable stages (exit 75 = stopped at a checkpoint)
+# ---------------------------------------------------------------------------------------------------
+RESUMABLE_STAGE = '''"""Counts to --steps, one step per call when --max-minutes is set (then exit 75), keeping the count in
+--checkpoint-dir; writes out/count.txt when done."""
+import argparse
+import pathlib
+import sys
+
+p = argparse.ArgumentParser()
+p.add_argument("--out-dir", type=pathlib.Path, required=True)
+p.add_argument("--steps", type=int, required=True)
+p.add_argument("--checkpoint-dir", type=pathlib.Path, required=True)
+p.add_argument("--resume", action="store_true")
+p.add_argument("--max-minutes", type=float, default=0.0)
+a = p.parse_args()
+state = a.checkpoint_dir / "count"
+n = int(state.read_text()) if a.resume and state.exists() else 0
+while n < a.steps:
+    n += 1
+    state.write_text(str(n))
+    if a.max_minutes > 0 and n < a.steps:
+        print(f"stopped at {n}")
+        sys.exit(75)
+(a.out_dir / "out").mkdir()
+(a.out_dir / "out" / "count.txt").write_text(str(n))
+'''
+
+
+def test_a_resumable_stage_that_stops_at_a_checkpoint_continues_on_the_next_run(tmp_path):
+    root = tmp_path / "repo"
+    (root / "stages").mkdir(parents=True)
+    (root / "stages" / "r.py").write_text(RESUMABLE_STAGE)
+    (root / "pipeline.yaml").write_text(
+        "params:\n  r:\n    steps: 3\nstages:\n  r_train:\n    cmd: python stages/r.py\n    deps: [stages/r.py]\n"
+        "    params: [r]\n    outs: [out]\n    resumable: true\nprofiles:\n  smoke: {}\n")
+    pipeline = pl.load_pipeline(root / "pipeline.yaml")
+    assert pipeline.stage("r_train").resumable
+
+    def go(max_minutes):
+        lines = []
+        return pl.cmd_run(pipeline, "smoke", root / "artifacts", (), log=lines.append, max_minutes=max_minutes), lines
+
+    rc, lines = go(1.0)
+    assert rc == 75 and any("stopped at a checkpoint" in x and "run the same command again" in x for x in lines)
+    stage_root = root / "artifacts" / "smoke" / "r_train"
+    resume = [p for p in stage_root.iterdir() if p.name.startswith(".resume-")]
+    assert len(resume) == 1 and (resume[0] / "count").read_text() == "1"
+    assert not (stage_root / "latest").exists()  # nothing cached
+    assert pl.cmd_clean(pipeline, "smoke", root / "artifacts", False, log=lambda _: None) == 0
+    assert resume[0].is_dir()  # clean keeps a stopped run's checkpoint
+    rc, lines = go(1.0)
+    assert rc == 75 and any("continuing from the checkpoint" in x for x in lines)
+    assert (resume[0] / "count").read_text() == "2"
+    rc, lines = go(0.0)  # no limit: finishes from 2, caches, drops the checkpoint
+    assert rc == 0 and (stage_root / "latest" / "out" / "count.txt").read_text() == "3"
+    assert not resume[0].exists()
+    rc, lines = go(1.0)
+    assert rc == 0 and ran(lines) == []  # cached now

@@ -27,12 +27,14 @@ from gaphl.runner.config import (
     LOCKED_EXIT_CODE,
     PROFILES,
     PUBLISH_PARAM,
+    STOPPED_EXIT_CODE,
     Pipeline,
     PipelineError,
+    StageStopped,
     load_pipeline,
     resolve_params,
 )
-from gaphl.runner.execute import args_mismatches, device_info, run_stage
+from gaphl.runner.execute import RESUME_PREFIX, args_mismatches, device_info, run_stage
 from gaphl.runner.lock import ProfileLocked, describe_holder, profile_lock, sweep_stale_temp_dirs
 
 
@@ -73,22 +75,24 @@ def _with_upstream(pipeline: Pipeline, names: Sequence[str]) -> set[str]:
 
 
 def cmd_run(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, stages: Sequence[str] = (),
-            force: bool = False, log=print, publish_results: bool = False) -> int:
+            force: bool = False, log=print, publish_results: bool = False, max_minutes: float = 0.0) -> int:
     """Bring the selected stages (all by default) and their upstream up to date. Returns an exit code.
 
     Holds the profile's lock throughout (``ProfileLocked`` if another run or a clean holds it) and first
-    removes the temp dirs that killed runners left behind.
+    removes the temp dirs that killed runners left behind. ``max_minutes`` > 0 is passed to resumable stages
+    (pipeline.yaml ``resumable: true``): one that stops at a checkpoint ends the run with exit 75, and the same
+    command again continues it (a time-limited GPU machine runs a long stage as a chain of such calls).
     """
     if profile not in pipeline.profiles:
         raise PipelineError(f"unknown profile {profile!r}; {pipeline.path} defines {sorted(pipeline.profiles)}")
     selected = select_stages(pipeline, stages) if stages else [s.name for s in pipeline.stages]
     with profile_lock(artifacts / profile):
         sweep_stale_temp_dirs(pipeline, profile, artifacts, log=log)
-        return _run_selected(pipeline, profile, artifacts, selected, force, log, publish_results)
+        return _run_selected(pipeline, profile, artifacts, selected, force, log, publish_results, max_minutes)
 
 
 def _run_selected(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, selected: Sequence[str],
-                  force: bool, log, publish_results: bool = False) -> int:
+                  force: bool, log, publish_results: bool = False, max_minutes: float = 0.0) -> int:
     needed = _with_upstream(pipeline, selected)
     forced = set(selected) if force else set()
     done: dict[str, StageState] = {}
@@ -126,7 +130,11 @@ def _run_selected(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, sel
             return 1
         upstream_dirs = {out: done[up].artifact / out for up, out in stage.upstream}
         try:
-            artifact = run_stage(pipeline, state, profile, artifacts, upstream_dirs, log=log)
+            artifact = run_stage(pipeline, state, profile, artifacts, upstream_dirs, log=log, max_minutes=max_minutes)
+        except StageStopped as err:
+            log(f"[{stage.name}] {err}")
+            log(f"pipeline ({profile}): stopped at {stage.name} (ran {ran or 'none'}, cached {hits or 'none'})")
+            return STOPPED_EXIT_CODE
         except PipelineError as err:
             log(f"[{stage.name}] {err}")
             return 1
@@ -251,6 +259,9 @@ def _clean_superseded(pipeline: Pipeline, profile: str, artifacts: pathlib.Path,
         for child in root.iterdir():
             if child.name == LATEST_NAME or (latest is not None and child.resolve() == latest):
                 continue
+            if child.name.startswith(RESUME_PREFIX):  # a stopped run's checkpoint: the next run continues it
+                log(f"[{stage.name}] kept {child.name} (a stopped run's checkpoint; `clean --all` removes it)")
+                continue
             if child.is_dir():
                 shutil.rmtree(child, ignore_errors=True)
                 removed += 1
@@ -280,6 +291,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if name == "run":
             p.add_argument("--stage", action="append", default=[], help="stage name or NN (repeatable)")
             p.add_argument("--force", action="store_true", help="rerun the selected stages even if cached")
+            p.add_argument("--max-minutes", type=float, default=0.0, help="stop a resumable stage (stage 01) at a "
+                           "checkpoint after this many minutes: exit 75, and the same command continues it")
             p.add_argument("--publish", action="store_true", help="copy each stage's tables and figures into its "
                            "publish_dir (pipeline.yaml; results/<profile>/); without it nothing under version "
                            "control is written")
@@ -303,7 +316,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             # be lost and the stage would finish. Ask for it explicitly (the stages we launch then get the default
             # disposition back at exec).
             signal.signal(signal.SIGINT, signal.default_int_handler)
-            return cmd_run(pipeline, profile, artifacts, args.stage, args.force, publish_results=args.publish)
+            return cmd_run(pipeline, profile, artifacts, args.stage, args.force, publish_results=args.publish,
+                           max_minutes=args.max_minutes)
         if args.command == "status":
             return cmd_status(pipeline, profile, artifacts)
         return cmd_clean(pipeline, profile, artifacts, args.all)

@@ -17,7 +17,7 @@ from gaphl.core.stage_io import PUBLISH_LIST, RUN_INFO_DIR
 
 PROFILES = ("smoke", "cpu", "gpu", "paper")
 TOP_LEVEL_KEYS = ("params", "stages", "profiles")
-STAGE_KEYS = ("cmd", "deps", "params", "outs", "desc")
+STAGE_KEYS = ("cmd", "deps", "params", "outs", "desc", "resumable")
 VERSIONED_PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "brax", "flax")
 MANIFEST_NAME = "manifest.json"
 PARAMS_NAME = "params.json"
@@ -38,6 +38,15 @@ class PipelineError(Exception):
     """A problem with pipeline.yaml, an artifact or a stage run; the message names it and the fix."""
 
 
+STOPPED_EXIT_CODE = 75
+"""EX_TEMPFAIL: a resumable stage stopped at a checkpoint (its ``--max-minutes``); the runner keeps the
+checkpoint, caches nothing and exits with this code; the same command again continues the stage."""
+
+
+class StageStopped(PipelineError):
+    """A resumable stage exited with STOPPED_EXIT_CODE: not a failure, the run continues on the next call."""
+
+
 @dataclasses.dataclass(frozen=True)
 class Stage:
     """One stage of pipeline.yaml.
@@ -55,6 +64,9 @@ class Stage:
     script: str | None
     line: int
     desc: str = ""
+    resumable: bool = False
+    """The stage takes ``--checkpoint-dir DIR --resume`` (and ``--max-minutes``) and exits 75 when it stops at a
+    checkpoint: the runner gives it a checkpoint dir kept per cache key across calls (``.resume-<key>``)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -204,7 +216,8 @@ def load_pipeline(path: str | os.PathLike) -> Pipeline:
             raise fail(f"stage {name!r}: its script {script!r} must be listed in its deps", *at, "deps")
         raw_stages[name] = Stage(name=name, cmd=cmd, deps=lists["deps"], params=lists["params"],
                                  outs=lists["outs"], upstream=tuple(upstream), script=script,
-                                 line=lines.get(at, 0), desc=str(spec.get("desc") or ""))
+                                 line=lines.get(at, 0), desc=str(spec.get("desc") or ""),
+                                 resumable=bool(spec.get("resumable", False)))
 
     # Topological order (upstream first), stable in declaration order; report a cycle by its path.
     ordered: list[Stage] = []

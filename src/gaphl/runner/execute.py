@@ -26,9 +26,11 @@ from gaphl.runner.config import (
     MANIFEST_NAME,
     PARAMS_NAME,
     STOP_GRACE_S,
+    STOPPED_EXIT_CODE,
     Pipeline,
     PipelineError,
     Stage,
+    StageStopped,
     resolve_params,
     stage_inputs,
 )
@@ -159,12 +161,23 @@ def _die_with_runner():
     return preexec
 
 
+RESUME_PREFIX = ".resume-"
+
+
+def resume_dir(artifacts: pathlib.Path, profile: str, stage_name: str, key: str) -> pathlib.Path:
+    """A resumable stage's checkpoint dir for one cache key: kept when the stage stops at a checkpoint (exit
+    75), so the next run of the same key continues it; removed once the stage completes."""
+    return stage_dir(artifacts, profile, stage_name) / f"{RESUME_PREFIX}{key}"
+
+
 def run_stage(pipeline: Pipeline, state: StageState, profile: str, artifacts: pathlib.Path,
-              upstream_dirs: Mapping[str, pathlib.Path], log=print) -> pathlib.Path:
+              upstream_dirs: Mapping[str, pathlib.Path], log=print, max_minutes: float = 0.0) -> pathlib.Path:
     """Run one stage into a temp dir, verify its outs, write manifest + params, rename into the cache.
 
     Returns the artifact dir. On a non-zero exit, missing outputs or Ctrl-C, removes the temp dir and
-    raises ``PipelineError`` (``KeyboardInterrupt`` is re-raised); ``latest`` is left untouched. The stage
+    raises ``PipelineError`` (``KeyboardInterrupt`` is re-raised); ``latest`` is left untouched. A
+    ``resumable`` stage also gets ``--checkpoint-dir <resume dir> --resume`` (and ``--max-minutes`` when
+    ``max_minutes`` > 0); its exit 75 raises ``StageStopped`` with the checkpoint kept. The stage
     runs in its own process group, which is stopped (``_stop_stage``) on any exception in the runner.
     """
     stage, key, parts = state.stage, state.key, state.parts
@@ -175,6 +188,14 @@ def run_stage(pipeline: Pipeline, state: StageState, profile: str, artifacts: pa
         shutil.rmtree(tmp)
     tmp.mkdir()
     argv = build_argv(stage, parts["params"], tmp, upstream_dirs)
+    resume = resume_dir(artifacts, profile, stage.name, key) if stage.resumable else None
+    if resume is not None:
+        if resume.is_dir() and any(resume.iterdir()):
+            log(f"[{stage.name}] continuing from the checkpoint of an earlier stopped run: {resume}")
+        resume.mkdir(parents=True, exist_ok=True)
+        argv += ["--checkpoint-dir", str(resume), "--resume"]
+        if max_minutes > 0:
+            argv += ["--max-minutes", str(max_minutes)]
     log(f"[{stage.name}] $ {shlex.join(argv)}")
     start = time.monotonic()
     proc = None
@@ -191,6 +212,9 @@ def run_stage(pipeline: Pipeline, state: StageState, profile: str, artifacts: pa
                 log_file.write(chunk)
             returncode = proc.wait()
         wall_time_s = time.monotonic() - start
+        if resume is not None and returncode == STOPPED_EXIT_CODE:
+            raise StageStopped(f"stage {stage.name} stopped at a checkpoint after {wall_time_s:.1f} s (exit 75); "
+                               f"nothing was cached; run the same command again to continue from {resume}")
         if returncode != 0:
             raise PipelineError(f"stage {stage.name} failed with exit code {returncode} after {wall_time_s:.1f} s "
                                 f"(log kept in {stage_root / FAILED_LOG_NAME}); no artifact was written and "
@@ -225,6 +249,8 @@ def run_stage(pipeline: Pipeline, state: StageState, profile: str, artifacts: pa
         _remove(final)
         os.replace(tmp, final)
         _point_latest(stage_root, key)
+        if resume is not None:  # complete: the checkpoints of the stopped runs are no longer needed
+            shutil.rmtree(resume, ignore_errors=True)
         log(f"[{stage.name}] done in {wall_time_s:.1f} s -> {final}")
         return final
     except BaseException:
