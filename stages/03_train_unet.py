@@ -6,14 +6,15 @@ Outputs (under ``--out-dir``):
   ``unet/<variant>/``            self-describing U-Net folder (``gaphl.unet.load_unet``) of the first seed
   ``unet/<variant>/seed_<s>/``   every seed's folder when more than one seed is trained
   ``report/reconstruction.md``   test-split table (overall + per terrain type) beside the paper's numbers
-  ``report/reconstruction.png``  raw / reconstructed / ground truth: frontal stairs, gap, side-facing stairs
-                                 (titled by what the chosen frames really show: ``gaphl.unet_report``)
+  ``report/reconstruction.png``  depth / raw / reconstructed / ground truth / edge map: frontal stairs, gap,
+                                 side-facing stairs (titled by what the chosen frames really show: ``gaphl.unet_report``)
+  ``report/error_map.png``       mean |error| per cell of every variant and both baselines, occlusion rate per cell
   ``report/curves/``             ``<variant>_seed<s>.jsonl`` (loss and validation metrics per evaluation)
   ``config.json``, ``metrics.json``, ``publish.json``; ``run_info/`` (unhashed): TensorBoard logs, steps/s,
   single-frame inference latency
 The U-Net folder's metadata carries the dataset's camera (``extra.camera``), which stages 04/05 read.
-``publish.json`` lists ``reconstruction.md`` and ``../figures/reconstruction.png`` for the runner's ``--publish``
-(into ``unet.publish_dir``); ``--publish-dir DIR`` copies them when the stage is run by hand.
+``publish.json`` lists the report, its two figures and ``run_info/latency.md`` (as ``reconstruction_latency.md``)
+for the runner's ``--publish`` (into ``unet.publish_dir``); ``--publish-dir DIR`` copies them when run by hand.
 """
 
 from __future__ import annotations
@@ -32,14 +33,8 @@ from tensorboardX import SummaryWriter
 from gaphl import dataset, grid, rotations, unet
 from gaphl import stage_io as sio
 from gaphl.grid import HEIGHTMAP_SHAPE
-from gaphl.unet_report import (
-    FIELDS,
-    cpu_latency_ms,
-    evaluate,
-    reconstruction_figure,
-    render_report,
-    summarize,
-)
+from gaphl.unet_analysis import cell_error_sums, mean_error_map_cm
+from gaphl.unet_report import FIELDS, breakdown_context, evaluate, predict, summarize, write_report
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,8 +71,10 @@ class Args:
     """Evaluate on the validation split every this many steps; the best-validation-MAE weights are kept."""
     eval_batch_size: int = 256
     """Frames per evaluation batch (the per-batch spread gives the table's +- with one seed)."""
+    near_edge_width_cells: int = 1
+    """Error breakdown: a cell is near-edge within this many cells (Chebyshev) of an edge-target cell."""
     publish_dir: str = ""
-    """If non-empty, copy reconstruction.md here and reconstruction.png to <publish_dir>/../figures/."""
+    """If non-empty, copy the report (reconstruction.md, its figures, the latency) into this folder."""
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -86,11 +83,13 @@ class Args:
 
 
 def load_splits(args: Args) -> tuple[dict[str, dict[str, np.ndarray]], tuple[str, ...], str, dict | None]:
-    """-> ({split: {raw_height, mask, gt_height (N,25,17), terrain_type (N,) int, yaw_rad (N,)}}, type names,
+    """-> ({split: {raw_height, mask, gt_height (N,25,17), terrain_type, terrain_level (N,) int, yaw_rad (N,)}
+    (+ depth_m (N,H,W) in test)}, type names,
     the data's name (no path: ``stage 02 dataset <mcap sha256 prefix>``), the dataset's camera or None)."""
     if args.synthetic_frames > 0:
         d = unet.synthetic_frames(np.random.default_rng(12345), args.synthetic_frames)
         n = args.synthetic_frames
+        d["terrain_level"] = np.zeros(n, np.int32)
         cut = {"train": slice(0, int(0.8 * n)), "val": slice(int(0.8 * n), int(0.9 * n)), "test": slice(int(0.9 * n), n)}
         splits = {s: {k: v[c] for k, v in d.items()} for s, c in cut.items()}
         return splits, unet.SYNTHETIC_TERRAIN_TYPES, f"synthetic ({n} frames)", None
@@ -103,11 +102,12 @@ def load_splits(args: Args) -> tuple[dict[str, dict[str, np.ndarray]], tuple[str
     yaw = rotations.quat_yaw(q.T)
     columns = {"raw_height": frames["height_raw"], "mask": frames["height_mask"].astype(np.float32),
                "gt_height": frames["height_gt"], "terrain_type": frames["terrain_type"].astype(np.int32),
-               "yaw_rad": yaw.astype(np.float32)}
+               "terrain_level": frames["terrain_level"].astype(np.int32), "yaw_rad": yaw.astype(np.float32)}
     splits = {}
     for name in ("train", "val", "test"):
         idx = dataset.split_frame_indices(frames["episode_id"], episodes, name)
         splits[name] = {k: v[idx] for k, v in columns.items()}
+    splits["test"]["depth_m"] = frames["depth_m"][dataset.split_frame_indices(frames["episode_id"], episodes, "test")]
     names = tuple(meta["terrain_type_names"])
     max_type = int(frames["terrain_type"].max(initial=0))
     if len(names) <= max_type:  # unlabeled types: name them by their index
@@ -152,8 +152,11 @@ def main(args: Args) -> None:
     print("frames: " + ", ".join(f"{s} {len(d['gt_height'])}" for s, d in splits.items())
           + f"; edge cells {100 * splits['train']['edge_target'].mean():.1f} %")
 
-    results: dict[str, dict] = {}  # variant -> {"per_seed": [...], "frames": per-frame metrics of seed 0}
+    test = splits["test"]
+    ctx = breakdown_context(test, args.near_edge_width_cells, float(np.mean(splits["train"]["gt_height"])))
+    results: dict[str, dict] = {}  # variant -> {"per_seed": [per-frame metrics + "cells" of each seed]}
     best_models: dict[str, tuple] = {}
+    error_maps: dict[str, np.ndarray] = {}
     for variant in args.variants:
         config = unet.UNetConfig(features=args.features, variant=variant, lambda_edge=args.lambda_edge,
                                  height_scale_m=args.height_scale_m,
@@ -163,12 +166,15 @@ def main(args: Args) -> None:
         per_seed = []
         for seed in args.seeds:
             params, curve_path = train_one(args, config, splits, seed, metrics_fn)
-            frames = evaluate(metrics_fn, params, splits["test"], args.eval_batch_size)
+            frames = evaluate(metrics_fn, params, test, args.eval_batch_size)
+            pred = predict(apply_fn, params, test, args.eval_batch_size)
+            frames["cells"] = cell_error_sums(pred, test["gt_height"], ctx["groups"])
             extra = {"variant": variant, "seed": seed, "test_mae_cm": float(frames["mae_cm"].mean()),
                      "dataset": source, "num_steps": args.num_steps, "camera": camera_meta}
             if seed == args.seeds[0]:
                 unet.save_unet(args.out_dir / "unet" / variant, params, config, extra)
                 best_models[variant] = (apply_fn, params, config)
+                error_maps[variant] = mean_error_map_cm(pred, test["gt_height"])
             if len(args.seeds) > 1:
                 unet.save_unet(args.out_dir / "unet" / variant / f"seed_{seed}", params, config, extra)
             per_seed.append(frames)
@@ -180,27 +186,13 @@ def main(args: Args) -> None:
     # -------------------------------------------------------------------------------------------------
     # Report
     # -------------------------------------------------------------------------------------------------
-    terrain = splits["test"]["terrain_type"]
-    table = {v: summarize(r["per_seed"], np.ones_like(terrain, bool), args.eval_batch_size)
-             for v, r in results.items()}
-    per_type = {v: {type_names[t]: summarize(r["per_seed"], terrain == t, args.eval_batch_size)
-                    for t in np.unique(terrain)} for v, r in results.items()}
-    latency = cpu_latency_ms(*best_models[args.variants[0]])
-    sio.write_run_info(args.out_dir, "latency", latency)
-    report = render_report(args, source, splits, table, per_type)
-    (report_dir / "reconstruction.md").write_text(report)
-    reconstruction_figure(report_dir / "reconstruction.png", splits["test"], type_names, *best_models[args.variants[0]])
-    sio.write_metrics(args.out_dir, {"variants": table, "per_terrain": per_type,
-                                     "num_frames": {s: int(len(d["gt_height"])) for s, d in splits.items()},
-                                     "dataset": source})
-    sio.write_publish_list(args.out_dir, {"report/reconstruction.md": "reconstruction.md",
-                                          "report/reconstruction.png": "../figures/reconstruction.png"})
+    latency = write_report(args, report_dir, source, splits, type_names, results, ctx, best_models, error_maps)
     if args.publish_dir:
         written = sio.publish(args.out_dir, Path(args.publish_dir))
         print(f"published {', '.join(str(p) for p in written)}")
-    print(f"report: {report_dir / 'reconstruction.md'} (figure reconstruction.png beside it); single-frame "
-          f"inference median {latency['median_ms']:.2f} ms on {latency['device']}", flush=True)
-
+    print(f"report: {report_dir / 'reconstruction.md'} (figures beside it); single-frame inference median "
+          f"{latency['jax']['median_ms']:.2f} ms (jax, {latency['jax']['device']}), "
+          f"{latency['onnxruntime_cpu']['median_ms']:.2f} ms (onnxruntime CPU)", flush=True)
 
 # ----------------------------------------------------------------------------------------------------------
 # ALGO LOGIC: training (device-resident data, chunks of steps in lax.scan)

@@ -75,7 +75,9 @@ def test_stage03_end_to_end_on_a_tiny_mcap(tmp_path, dataset_dir):
     assert "| Ours |" in report and "| w/o edge branch |" in report and "2.64 ± 0.12" in report
     assert (out / "report" / "reconstruction.png").stat().st_size > 10_000
     assert (pub / "reconstruction.md").read_text() == report
-    assert (pub.parent / "figures" / "reconstruction.png").is_file()
+    assert (pub / "reconstruction.png").is_file() and (pub / "error_map.png").is_file()
+    assert "onnxruntime" in (pub / "reconstruction_latency.md").read_text()
+    assert "## Where the error is" in report and "nearest-valid fill" in report
     rows = [json.loads(x) for x in (out / "report" / "curves" / "ours_seed0.jsonl").read_text().splitlines()]
     assert [row["step"] for row in rows] == [10, 20]
     config = json.loads((out / "config.json").read_text())

@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from gaphl import stage_io, unet
+from gaphl import unet_analysis as analysis
 from gaphl.grid import HEIGHTMAP_SHAPE
 
 FIELDS = ("raw_height", "mask", "gt_height")  # the U-Net's inputs and target, as stage 03's splits name them
@@ -164,7 +165,10 @@ def pick_reconstruction_examples(d: dict, type_names: tuple[str, ...]) -> list[t
 
 
 def reconstruction_figure(path, d: dict, type_names: tuple[str, ...], apply_fn, params, config) -> None:
-    """Raw / reconstructed / ground truth for the frames of ``pick_reconstruction_examples`` (stage 03)."""
+    """Depth / raw / reconstructed / ground truth / edge map for the frames of ``pick_reconstruction_examples``.
+
+    The edge column is the edge head's probability (``no_edge``: the soft Sobel edge of the predicted height) with
+    the ground-truth edge cells outlined. ``d["depth_m"]`` (N, H, W) is optional (synthetic data has none)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -172,9 +176,11 @@ def reconstruction_figure(path, d: dict, type_names: tuple[str, ...], apply_fn, 
 
     picks = pick_reconstruction_examples(d, type_names)
     idx = np.array([i for _, i in picks])
-    pred, _ = apply_fn(params, jnp.asarray(d["raw_height"][idx]), jnp.asarray(d["mask"][idx]))
-    pred = np.asarray(pred)
-    fig, axes = plt.subplots(len(picks), 3, figsize=(9, 3 * len(picks)), constrained_layout=True, squeeze=False)
+    pred, logits = apply_fn(params, jnp.asarray(d["raw_height"][idx]), jnp.asarray(d["mask"][idx]))
+    edge = jax.nn.sigmoid(logits) if config.edge_head else unet.soft_edge_probability(pred, config)
+    pred, edge = np.asarray(pred), np.asarray(edge)
+    depth = d.get("depth_m")
+    fig, axes = plt.subplots(len(picks), 5, figsize=(15, 3 * len(picks)), constrained_layout=True, squeeze=False)
     for r, (label, i) in enumerate(picks):
         gt = d["gt_height"][i]
         raw = np.where(d["mask"][i] > 0, d["raw_height"][i], np.nan)
@@ -182,15 +188,223 @@ def reconstruction_figure(path, d: dict, type_names: tuple[str, ...], apply_fn, 
         if vmax - vmin < MIN_COLOUR_RANGE_M:  # a flat frame: a centimetre-wide colour scale would show noise only
             mid = 0.5 * (vmin + vmax)
             vmin, vmax = mid - MIN_COLOUR_RANGE_M / 2, mid + MIN_COLOUR_RANGE_M / 2
-        for c, (title, img) in enumerate((("raw", raw), ("reconstructed", pred[r]), ("ground truth", gt))):
+        ax = axes[r, 0]
+        if depth is not None and stage_io.say_if_empty(ax, depth[i].size > 0, "depth image"):
+            # camera image: columns = base x (forward right), rows = base y (left on top); 0 = invalid
+            ax.imshow(np.where(depth[i] > 0, depth[i], np.nan), cmap="cividis")
+        else:
+            stage_io.say_if_empty(ax, False, "depth image (synthetic data)")
+        ax.set_title("depth (forward = right)", fontsize=8)
+        for c, (title, img) in enumerate((("raw (holes white)", raw), ("reconstructed", pred[r]),
+                                          ("ground truth", gt)), start=1):
             ax = axes[r, c]
             # rows = ix (back -> front) shown bottom -> top; columns = iy shown left side on the left
             im = ax.imshow(img[:, ::-1], origin="lower", vmin=vmin, vmax=vmax, cmap="viridis")
-            mae = f" (MAE {100 * np.abs(pred[r] - gt).mean():.1f} cm)" if c == 1 else ""
+            mae = f" (MAE {100 * np.abs(pred[r] - gt).mean():.1f} cm)" if c == 2 else ""
             ax.set_title(f"{title}{mae}", fontsize=8)
+        ax = axes[r, 4]
+        ax.imshow(edge[r][:, ::-1], origin="lower", vmin=0, vmax=1, cmap="gray_r")
+        ax.contour(d["edge_target"][i][:, ::-1], levels=[0.5], colors="red", linewidths=0.8)
+        ax.set_title("edge probability (red: truth)", fontsize=8)
+        for ax in axes[r]:
             ax.set_xticks([])
             ax.set_yticks([])
         axes[r, 0].set_ylabel(label.replace("; ", ";\n"), fontsize=8)
-        fig.colorbar(im, ax=axes[r, :], shrink=0.8, label="terrain_z - base_z (m)")
-    fig.suptitle(f"U-Net reconstruction ({config.variant}); up = forward, left = robot's left")
+        fig.colorbar(im, ax=axes[r, 1:4], shrink=0.8, label="terrain_z - base_z (m)")
+    fig.suptitle(f"U-Net reconstruction ({config.variant}); maps: up = forward, left = robot's left")
     stage_io.save_figure(fig, path, dpi=110)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Error breakdown (gaphl.unet_analysis): where the error is, against the two baselines
+# ----------------------------------------------------------------------------------------------------------
+BASELINE_NAMES = {"nearest_fill": "nearest-valid fill of the raw map", "base_plane": "base plane (median raw)"}
+
+
+def predict(apply_fn, params, d: dict, batch_size: int) -> np.ndarray:
+    """Predicted heights (N, 25, 17) metres of ``d``'s raw maps (fixed-size batches, last one padded)."""
+    f = jax.jit(lambda p, r, m: apply_fn(p, r, m)[0])
+    n, out = len(d["gt_height"]), []
+    for start in range(0, n, batch_size):
+        raw, mask = d["raw_height"][start:start + batch_size], d["mask"][start:start + batch_size]
+        pad = batch_size - len(raw)
+        if pad:
+            raw, mask = (np.concatenate([a, np.repeat(a[-1:], pad, 0)]) for a in (raw, mask))
+        out.append(np.asarray(f(params, raw, mask))[: batch_size - pad])
+    return np.concatenate(out)
+
+
+def breakdown_context(d: dict, near_edge_width_cells: int, empty_value_m: float) -> dict:
+    """The test split's cell groups and the two baselines' per-frame error sums and per-frame MAE (cm)."""
+    groups = analysis.cell_groups(d["mask"], analysis.near_edge_cells(d["edge_target"], near_edge_width_cells))
+    base = {"nearest_fill": analysis.nearest_fill(d["raw_height"], d["mask"], empty_value_m),
+            "base_plane": analysis.base_plane(d["raw_height"], d["mask"], empty_value_m)}
+    return {"groups": groups, "width": near_edge_width_cells,
+            "baselines": {k: analysis.cell_error_sums(p, d["gt_height"], groups) for k, p in base.items()},
+            "baseline_maps": {k: analysis.mean_error_map_cm(p, d["gt_height"]) for k, p in base.items()}}
+
+
+def group_table(cell_sums: list[dict], select: np.ndarray | None = None) -> dict[str, list[float]]:
+    """{group: [mean, std]} over seeds of each seed's cell-pooled MAE (cm) in the selected frames."""
+    vals = {g: [analysis.pooled_mae_cm(s, g, select) for s in cell_sums] for g in analysis.GROUPS}
+    return {g: [float(np.mean(v)), float(np.std(v))] for g, v in vals.items()}
+
+
+def summarize_breakdown(results: dict, d: dict, ctx: dict, type_names: tuple[str, ...]) -> dict:
+    """Everything the report's breakdown sections show, JSON-ready (also written to metrics.json).
+
+    ``results``: variant -> {"per_seed": [frame metrics + "cells": cell_error_sums], ...}."""
+    terrain, level = np.asarray(d["terrain_type"]), np.asarray(d["terrain_level"])
+    rows = {v: [f["cells"] for f in r["per_seed"]] for v, r in results.items()}
+    rows.update({k: [s] for k, s in ctx["baselines"].items()})
+    slices = {"all": None}
+    slices.update({f"type {type_names[t]}": terrain == t for t in np.unique(terrain)})
+    slices.update({f"level {int(lv)}": level == lv for lv in np.unique(level)})
+    out = {"groups": {name: {v: group_table(s, sel) for v, s in rows.items()} for name, sel in slices.items()},
+           "cells_per_frame": {g: float(np.mean(np.sum(ctx["groups"][g], axis=(1, 2)))) for g in analysis.GROUPS},
+           "frames_per_slice": {name: int(len(terrain) if sel is None else sel.sum()) for name, sel in slices.items()}}
+    mae = {v: np.stack([f["mae_cm"] for f in r["per_seed"]]) for v, r in results.items()}
+    out["ordering"] = analysis.ordering_tests(mae) if len(mae) > 1 else []
+    if "ours" in results:  # Ours vs each baseline, per frame, in the occluded cells (each seed paired to the same frames)
+        occ = np.stack([100 * f["cells"]["occluded_sum"] / np.maximum(f["cells"]["occluded_count"], 1)
+                        for f in results["ours"]["per_seed"]])
+        out["ours_vs_baselines_occluded"] = {
+            k: analysis.paired_test(occ, np.tile(100 * s["occluded_sum"] / np.maximum(s["occluded_count"], 1),
+                                                 (len(occ), 1))) for k, s in ctx["baselines"].items()}
+    return out
+
+
+def render_breakdown(b: dict, width_cells: int, num_seeds: int) -> list[str]:
+    """Markdown lines of the breakdown sections (``b`` from ``summarize_breakdown``)."""
+    def name(v: str) -> str:
+        return PAPER_NAMES.get(v) or f"baseline: {BASELINE_NAMES[v]}"
+
+    spread = "over seeds" if num_seeds > 1 else "one seed: no spread"
+    cpf = b["cells_per_frame"]
+    lines = ["", "## Where the error is (test split)", "",
+             f"Cell-pooled MAE in cm (mean ± std {spread}; baselines are deterministic). Occluded = mask 0 in the raw "
+             f"map ({cpf['occluded']:.0f} of 425 cells per frame on average); near-edge = within {width_cells} cell(s) "
+             f"of an edge-target cell ({cpf['near_edge']:.0f} per frame); flat = the rest.", "",
+             "| Model | all | occluded | visible | near-edge | flat |", "| --- | --- | --- | --- | --- | --- |"]
+    for v, t in b["groups"]["all"].items():
+        lines.append(f"| {name(v)} | " + " | ".join(f"{t[g][0]:.2f} ± {t[g][1]:.2f}" for g in analysis.GROUPS) + " |")
+    ob = b.get("ours_vs_baselines_occluded", {})
+    if ob:
+        lines += ["", "Ours against the baselines in the occluded cells, per frame (paired over seeds x test frames, "
+                      "Wilcoxon signed-rank): " + "; ".join(
+                          f"{BASELINE_NAMES[k]}: Ours {r['mean_diff']:+.2f} cm, p = {r['p_wilcoxon']:.1e}"
+                          for k, r in ob.items()) + "."]
+        ours_occ, nn_occ = b["groups"]["all"]["ours"]["occluded"][0], b["groups"]["all"]["nearest_fill"]["occluded"][0]
+        lines.append(f"Occluded-cell MAE of Ours / nearest-valid fill = {ours_occ / nn_occ:.2f} "
+                     f"(acceptance: at most 0.5).")
+    lines += ["", "### Per terrain type and level (MAE cm: all cells / occluded cells)", "",
+              "| Slice | frames | " + " | ".join(name(v) for v in b["groups"]["all"]) + " |",
+              "| --- | --- | " + " | ".join("---" for _ in b["groups"]["all"]) + " |"]
+    for sl, rows in b["groups"].items():
+        if sl == "all":
+            continue
+        lines.append(f"| {sl} | {b['frames_per_slice'][sl]} | " + " | ".join(
+            f"{t['all'][0]:.2f} / {t['occluded'][0]:.2f}" for t in rows.values()) + " |")
+    if b["ordering"]:
+        lines += ["", "## Is the MAE ordering significant?", "",
+                  "Adjacent variants in the order of their mean test MAE; per-frame MAE paired over seeds x test frames "
+                  f"({b['ordering'][0]['num_pairs']} pairs). p < 0.05 (Wilcoxon signed-rank, two-sided) = told apart.",
+                  "", "| better | worse | mean diff cm | p Wilcoxon | p paired t | told apart |",
+                  "| --- | --- | --- | --- | --- | --- |"]
+        for r in b["ordering"]:
+            apart = "yes" if r["p_wilcoxon"] < 0.05 else "no"
+            lines.append(f"| {name(r['better'])} | {name(r['worse'])} | {r['mean_diff']:+.3f} | {r['p_wilcoxon']:.1e} | "
+                         f"{r['p_ttest']:.1e} | {apart} |")
+    lines += ["", "![mean error per cell](error_map.png)"]
+    return lines
+
+
+def error_map_figure(path, maps: dict[str, np.ndarray], occlusion_rate: np.ndarray) -> None:
+    """Mean |error| per cell (cm) of each model + the occlusion rate per cell, top-down (up = forward)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = [*maps.items(), ("occluded fraction", occlusion_rate)]
+    vmax = max(float(np.percentile(m, 99)) for m in maps.values())
+    fig, axes = plt.subplots(1, len(panels), figsize=(2.6 * len(panels), 3.6), constrained_layout=True, squeeze=False)
+    for ax, (title, img) in zip(axes[0], panels, strict=True):
+        occ = title == "occluded fraction"
+        im = ax.imshow(img[:, ::-1], origin="lower", vmin=0, vmax=1 if occ else vmax, cmap="gray_r" if occ else "magma")
+        label = title if occ else f"{PAPER_NAMES.get(title) or BASELINE_NAMES[title]}\nmean {img.mean():.2f} cm"
+        ax.set_title(label, fontsize=8)
+        ax.set_xticks([])
+        ax.set_yticks([])
+        fig.colorbar(im, ax=ax, shrink=0.7, label="fraction" if occ else "mean |error| (cm)")
+    fig.suptitle("Test split: mean height error per cell (up = forward, left = robot's left)", fontsize=9)
+    stage_io.save_figure(fig, path, dpi=110)
+
+
+def onnx_latency_ms(apply_fn, params, config, repeats: int = 300) -> dict[str, float | str]:
+    """Single-frame (batch 1) latency of the exported height head on onnxruntime's CPU provider, milliseconds."""
+    import onnxruntime as ort
+
+    from gaphl.deploy.export import UNET_INPUT_NAMES, export_function
+
+    shapes = {n: (1, *HEIGHTMAP_SHAPE) for n in UNET_INPUT_NAMES}
+    model = export_function(lambda r, m: apply_fn(params, r, m)[0], shapes, ("height_m",), "unet_latency")
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    sess = ort.InferenceSession(model.SerializeToString(), options, providers=["CPUExecutionProvider"])
+    feed = {UNET_INPUT_NAMES[0]: np.full((1, *HEIGHTMAP_SHAPE), -0.9, np.float32),
+            UNET_INPUT_NAMES[1]: np.ones((1, *HEIGHTMAP_SHAPE), np.float32)}
+    for _ in range(20):
+        sess.run(None, feed)
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        sess.run(None, feed)
+        times.append(1e3 * (time.perf_counter() - t))
+    return {"median_ms": float(np.median(times)), "p99_ms": float(np.percentile(times, 99)),
+            "device": "onnxruntime CPUExecutionProvider, 1 thread", "features": list(config.features)}
+
+
+def latency_markdown(latency: dict, config) -> str:
+    """The single-frame latency note published beside the report (a timing: written from run_info/)."""
+    j, o = latency["jax"], latency["onnxruntime_cpu"]
+    return "\n".join([
+        "# U-Net single-frame latency (batch 1, height head)", "",
+        f"Network: features {list(config.features)}, variant {config.variant}. Run-specific (this machine, this run).",
+        "", "| runtime | median ms | p99 ms |", "| --- | --- | --- |",
+        f"| jax.jit on {j['device']} | {j['median_ms']:.3f} | {j['p99_ms']:.3f} |",
+        f"| {o['device']} | {o['median_ms']:.3f} | {o['p99_ms']:.3f} |", "",
+        "Paper: about 11 ms per frame on a Jetson Orin NX (50 Hz control loop).", ""])
+
+
+def write_report(args, report_dir, source: str, splits: dict, type_names: tuple[str, ...], results: dict, ctx: dict,
+                 best_models: dict, error_maps: dict) -> dict:
+    """Stage 03's report: tables, breakdown, figures, metrics.json, latency (run_info/), publish.json -> latency.
+
+    ``results``: variant -> {"per_seed": [per-frame metrics + "cells"]}; ``best_models``: variant -> (apply_fn,
+    params, config) of the first seed; ``error_maps``: variant -> its mean error per cell (25, 17) cm."""
+    out_dir, test = args.out_dir, splits["test"]
+    terrain = test["terrain_type"]
+    table = {v: summarize(r["per_seed"], np.ones_like(terrain, bool), args.eval_batch_size)
+             for v, r in results.items()}
+    per_type = {v: {type_names[t]: summarize(r["per_seed"], terrain == t, args.eval_batch_size)
+                    for t in np.unique(terrain)} for v, r in results.items()}
+    breakdown = summarize_breakdown(results, test, ctx, type_names)
+    first = best_models[args.variants[0]]
+    latency = {"jax": cpu_latency_ms(*first), "onnxruntime_cpu": onnx_latency_ms(*first)}
+    stage_io.write_run_info(out_dir, "latency", latency)
+    (stage_io.run_info_dir(out_dir) / "latency.md").write_text(latency_markdown(latency, first[2]))
+    report = render_report(args, source, splits, table, per_type)
+    report += "\n".join(render_breakdown(breakdown, args.near_edge_width_cells, len(args.seeds))) + "\n"
+    (report_dir / "reconstruction.md").write_text(report)
+    reconstruction_figure(report_dir / "reconstruction.png", test, type_names, *first)
+    error_map_figure(report_dir / "error_map.png", {**error_maps, **ctx["baseline_maps"]},
+                     ctx["groups"]["occluded"].mean(axis=0))
+    stage_io.write_metrics(out_dir, {"variants": table, "per_terrain": per_type, "breakdown": breakdown,
+                                     "num_frames": {s: int(len(d["gt_height"])) for s, d in splits.items()},
+                                     "dataset": source})
+    stage_io.write_publish_list(out_dir, {"report/reconstruction.md": "reconstruction.md",
+                                          "report/reconstruction.png": "reconstruction.png",
+                                          "report/error_map.png": "error_map.png",
+                                          "run_info/latency.md": "reconstruction_latency.md"})
+    return latency
