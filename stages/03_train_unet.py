@@ -33,7 +33,7 @@ from tensorboardX import SummaryWriter
 from gaphl import dataset, grid, rotations, unet
 from gaphl import stage_io as sio
 from gaphl.grid import HEIGHTMAP_SHAPE
-from gaphl.unet_analysis import cell_error_sums, mean_error_map_cm
+from gaphl.unet_analysis import cell_error_sums, mean_error_map_cm, offset_free_mae_cm
 from gaphl.unet_report import FIELDS, breakdown_context, evaluate, predict, summarize, write_report
 
 
@@ -57,6 +57,8 @@ class Args:
     """Normalization scale of heights (network units = metres / this)."""
     edge_jump_threshold_m: float = 0.04
     """Sobel height-jump threshold of the edge targets (metres)."""
+    height_edge_weight: float = 0.0
+    """L1 weight of edge-target cells is 1 + this (0: the paper's plain L1; gaphl.unet.UNetConfig)."""
     num_steps: int = 4000
     """Optimizer steps per (variant, seed)."""
     batch_size: int = 64
@@ -161,7 +163,8 @@ def main(args: Args) -> None:
         config = unet.UNetConfig(features=args.features, variant=variant, lambda_edge=args.lambda_edge,
                                  height_scale_m=args.height_scale_m,
                                  default_centre_m=float(np.mean(splits["train"]["gt_height"])),
-                                 edge_jump_threshold_m=args.edge_jump_threshold_m)
+                                 edge_jump_threshold_m=args.edge_jump_threshold_m,
+                                 height_edge_weight=args.height_edge_weight)
         apply_fn, metrics_fn = unet.make_apply_fn(config), unet.make_metrics_fn(config)
         per_seed = []
         for seed in args.seeds:
@@ -169,6 +172,7 @@ def main(args: Args) -> None:
             frames = evaluate(metrics_fn, params, test, args.eval_batch_size)
             pred = predict(apply_fn, params, test, args.eval_batch_size)
             frames["cells"] = cell_error_sums(pred, test["gt_height"], ctx["groups"])
+            frames["offset_free_mae_cm"] = offset_free_mae_cm(pred, test["gt_height"])
             extra = {"variant": variant, "seed": seed, "test_mae_cm": float(frames["mae_cm"].mean()),
                      "dataset": source, "num_steps": args.num_steps, "camera": camera_meta}
             if seed == args.seeds[0]:

@@ -68,6 +68,18 @@ def test_unet_loss_variants_combine_terms():
         unet.unet_loss(pred, logits, gt, target, lambda_edge=0.5, variant="both", height_scale_m=0.1)
 
 
+def test_height_edge_weight_is_a_weighted_l1():
+    gt = jnp.zeros((1, *HEIGHTMAP_SHAPE))
+    target = jnp.zeros_like(gt).at[0, 3, :].set(1.0)          # 17 edge cells of 425
+    pred = gt.at[0, 3, :].set(0.1)                            # 10 cm error on the edge cells only
+    # plain: 17 * 1.0 / 425 = 0.04 (normalized units); weight 2 on edges: 3 * 17 * 1.0 / (408 + 3 * 17) = 51 / 459
+    _, plain = unet.unet_loss(pred, gt, gt, target, lambda_edge=0.0, variant="no_edge", height_scale_m=0.1)
+    _, weighted = unet.unet_loss(pred, gt, gt, target, lambda_edge=0.0, variant="no_edge", height_scale_m=0.1,
+                                 height_edge_weight=2.0)
+    assert float(plain["l1"]) == pytest.approx(17 / 425, rel=1e-5)
+    assert float(weighted["l1"]) == pytest.approx(51 / 459, rel=1e-5)
+
+
 # ---------------------------------------------------------------------------------------------- edges
 def _staircase() -> np.ndarray:
     """Steps of 10 cm between ix 11|12 and 17|18, a 3 cm bump (below threshold) between iy 3|4, base at -0.9."""

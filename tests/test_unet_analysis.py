@@ -46,7 +46,11 @@ def test_group_sums_pool_to_a_cell_weighted_mae():
     pred = np.array([[[0.01, 0.02, 0.03, 0.04]], [[0.10, 0.0, 0.0, 0.0]]])
     mask = np.array([[[1, 1, 0, 0]], [[0, 1, 1, 1]]])
     near = np.array([[[1, 0, 0, 0]], [[0, 0, 0, 0]]], bool)
-    sums = ua.cell_error_sums(pred, gt, ua.cell_groups(mask, near))
+    raw = np.array([[[0.0, 0.2, 0.0, 0.0]], [[0.0, 0.0, 0.0, 0.05]]])  # one visible cell 20 cm off: an artifact
+    groups = ua.cell_groups(mask, near, raw, gt, artifact_threshold_m=0.1)
+    np.testing.assert_array_equal(groups["artifact"], [[[0, 1, 0, 0]], [[0, 0, 0, 0]]])
+    sums = ua.cell_error_sums(pred, gt, groups)
+    assert ua.pooled_mae_cm(sums, "artifact") == pytest.approx(2.0)
     np.testing.assert_allclose(sums["occluded_sum"], [0.07, 0.10])
     np.testing.assert_array_equal(sums["occluded_count"], [2, 1])
     # occluded cells: (3 + 4 + 10) cm / 3 cells; visible (1 + 2 + 0 + 0 + 0) / 5; all 20 / 8
@@ -79,3 +83,41 @@ def test_ordering_tests_sort_by_mean_and_pair_neighbours():
     rows = ua.ordering_tests(per_frame)
     assert [(r["better"], r["worse"]) for r in rows] == [("y", "z"), ("z", "x")]
     assert rows[0]["num_pairs"] == 6 and rows[0]["mean_diff"] == pytest.approx(-1.0)
+
+
+def test_offset_free_mae_removes_the_frame_median():
+    gt = np.zeros((1, 1, 5))
+    pred = np.array([[[0.02, 0.02, 0.02, 0.02, 0.12]]])   # a 2 cm offset everywhere + one 10 cm bump
+    np.testing.assert_allclose(ua.offset_free_mae_cm(pred, gt), [10 / 5])  # offset gone, the bump stays
+
+
+def test_breakdown_over_two_seeds_renders_the_ordering_and_the_baselines():
+    from gaphl import unet_report
+
+    rng = np.random.default_rng(0)
+    n = 12
+    gt = np.full((n, 25, 17), -0.9, np.float32)
+    gt[:, 15:] = -1.2                                           # a 30 cm drop ahead
+    mask = (rng.random(gt.shape) > 0.3).astype(np.float32)
+    d = {"gt_height": gt, "raw_height": np.where(mask > 0, gt, 0.0), "mask": mask,
+         "edge_target": np.zeros_like(gt), "terrain_type": np.arange(n) % 2, "terrain_level": np.arange(n) % 3}
+    d["edge_target"][:, 14:16] = 1.0
+    ctx = unet_report.breakdown_context(d, 1, -0.9)
+    results = {}
+    for v, err in (("ours", 0.01), ("no_edge", 0.03)):
+        per_seed = []
+        for s in range(2):
+            pred = gt + err + 0.001 * s
+            per_seed.append({"mae_cm": 100 * np.abs(pred - gt).mean(axis=(1, 2)),
+                             "cells": ua.cell_error_sums(pred, gt, ctx["groups"]),
+                             "offset_free_mae_cm": ua.offset_free_mae_cm(pred, gt)})
+        results[v] = {"per_seed": per_seed}
+    b = unet_report.summarize_breakdown(results, d, ctx, ("flat", "gaps"))
+    assert b["groups"]["all"]["ours"]["all"][0] == pytest.approx(1.05, rel=1e-4)   # mean of 1.0 and 1.1 cm
+    assert b["groups"]["all"]["ours"]["all"][1] == pytest.approx(0.05, rel=1e-3)   # std over the two seeds
+    assert b["groups"]["all"]["nearest_fill"]["visible"][0] == pytest.approx(0.0, abs=1e-6)  # raw = truth there
+    assert [(r["better"], r["worse"], r["num_pairs"]) for r in b["ordering"]] == [("ours", "no_edge", 2 * n)]
+    assert b["ordering"][0]["p_wilcoxon"] < 1e-3
+    assert b["offset_free_mae_cm"]["ours"][0] == pytest.approx(0.0, abs=1e-4)     # a pure offset
+    text = "\n".join(unet_report.render_breakdown(b, 1, 2))
+    assert "| Ours | w/o edge branch |" in text and "| yes |" in text and "level 2" in text and "type gaps" in text

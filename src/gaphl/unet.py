@@ -78,6 +78,8 @@ class UNetConfig:
     """A cell is an edge when the Sobel-estimated height jump through it is >= this (metres)."""
     soft_edge_temperature_m: float = 0.005
     """Softness of the height-derived edge probability used for the ``no_edge`` variant's edge metrics."""
+    height_edge_weight: float = 0.0
+    """L1 height loss: an edge-target cell weighs 1 + this, the others 1 (weighted mean; 0 = the paper's plain L1)."""
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -256,14 +258,17 @@ def dice_loss(logits: jax.Array, targets: jax.Array, smooth: float = 1.0) -> jax
 
 
 def unet_loss(height_m: jax.Array, edge_logits: jax.Array, gt_height_m: jax.Array, edge_target: jax.Array,
-              *, lambda_edge: float, variant: str, height_scale_m: float) -> tuple[jax.Array, dict]:
+              *, lambda_edge: float, variant: str, height_scale_m: float,
+              height_edge_weight: float = 0.0) -> tuple[jax.Array, dict]:
     """The paper's L_total for one batch, all (B, 25, 17) -> (scalar, {"l1", "bce", "dice"}).
 
-    L1 is in normalized units (|error| / height_scale_m); the edge terms that enter depend on ``variant``.
+    L1 is in normalized units (|error| / height_scale_m), a weighted mean with weight 1 + ``height_edge_weight``
+    on edge-target cells (0: the plain mean); the edge terms that enter depend on ``variant``.
     """
     if variant not in VARIANTS:
         raise ValueError(f"unet_loss: variant={variant!r}; expected one of {VARIANTS}")
-    l1 = jnp.mean(jnp.abs(height_m - gt_height_m)) / height_scale_m
+    w = 1.0 + height_edge_weight * edge_target
+    l1 = jnp.sum(w * jnp.abs(height_m - gt_height_m)) / jnp.sum(w) / height_scale_m
     bce = bce_with_logits(edge_logits, edge_target)
     dice = dice_loss(edge_logits, edge_target)
     edge = {"ours": bce + dice, "only_dice": dice, "only_bce": bce, "no_edge": jnp.zeros_like(l1)}[variant]
@@ -318,7 +323,8 @@ def make_train_step(config: UNetConfig, optimizer: optax.GradientTransformation)
     def loss_fn(params, batch):
         height, edge = apply_fn(params, batch["raw_height"], batch["mask"])
         return unet_loss(height, edge, batch["gt_height"], batch["edge_target"], lambda_edge=config.lambda_edge,
-                         variant=config.variant, height_scale_m=config.height_scale_m)
+                         variant=config.variant, height_scale_m=config.height_scale_m,
+                         height_edge_weight=config.height_edge_weight)
 
     @jax.jit
     def step(params, opt_state, batch):

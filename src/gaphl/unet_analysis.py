@@ -6,7 +6,8 @@ Pure numpy/scipy functions on (N, 25, 17) maps in the grid's convention (``terra
   ``nearest_fill`` (every hole takes the value of its nearest valid cell, Euclidean in cells) and
   ``base_plane`` (the whole map is one level plane at the median of the frame's valid cells: "the robot stands
   on flat ground"). A U-Net that does not beat both, by a wide margin in the occluded cells, is not reconstructing.
-* Cell groups: occluded (mask 0) vs visible, near-edge (within ``width`` cells of an edge target cell,
+* Cell groups: occluded (mask 0) vs visible, artifact (visible, but the raw value is off by > 10 cm: the
+  camera sees the robot's own legs as terrain), near-edge (within ``width`` cells of an edge target cell,
   Chebyshev) vs flat.
 * ``cell_error_sums``: per-frame sums of |error| and cell counts per group, so any set of frames (a terrain
   type, a level, a seed) pools to a cell-weighted MAE with ``pooled_mae_cm``.
@@ -19,7 +20,8 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage, stats
 
-GROUPS = ("all", "occluded", "visible", "near_edge", "flat")
+GROUPS = ("all", "occluded", "visible", "artifact", "near_edge", "flat")
+ARTIFACT_THRESHOLD_M = 0.1  # a visible cell whose raw value is this far from the truth (legs, edge mixing)
 
 
 def nearest_fill(raw_height_m: np.ndarray, mask: np.ndarray, empty_value_m: float) -> np.ndarray:
@@ -66,11 +68,16 @@ def near_edge_cells(edge_target: np.ndarray, width_cells: int = 1) -> np.ndarray
     return ndimage.binary_dilation(edge, structure=structure, iterations=width_cells)
 
 
-def cell_groups(mask: np.ndarray, near_edge: np.ndarray) -> dict[str, np.ndarray]:
-    """Boolean (N, 25, 17) selections of ``GROUPS``: all, occluded (mask 0), visible, near_edge, flat."""
+def cell_groups(mask: np.ndarray, near_edge: np.ndarray, raw_height_m: np.ndarray, gt_m: np.ndarray,
+                artifact_threshold_m: float = ARTIFACT_THRESHOLD_M) -> dict[str, np.ndarray]:
+    """Boolean (N, 25, 17) selections of ``GROUPS``: all, occluded (mask 0), visible, artifact (visible but
+    ``|raw - gt| > artifact_threshold_m``: a leg or foot seen by the camera, a cell straddling a step), near_edge,
+    flat (not near an edge)."""
     visible = np.asarray(mask) > 0.5
     near = np.asarray(near_edge, bool)
-    return {"all": np.ones_like(visible), "occluded": ~visible, "visible": visible, "near_edge": near, "flat": ~near}
+    artifact = visible & (np.abs(np.asarray(raw_height_m) - np.asarray(gt_m)) > artifact_threshold_m)
+    return {"all": np.ones_like(visible), "occluded": ~visible, "visible": visible, "artifact": artifact,
+            "near_edge": near, "flat": ~near}
 
 
 def cell_error_sums(pred_m: np.ndarray, gt_m: np.ndarray, groups: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -95,6 +102,17 @@ def pooled_mae_cm(sums: dict[str, np.ndarray], group: str, select: np.ndarray | 
 def mean_error_map_cm(pred_m: np.ndarray, gt_m: np.ndarray) -> np.ndarray:
     """Mean |pred - gt| per cell over the frames, (N, 25, 17) -> (25, 17) cm."""
     return 100.0 * np.mean(np.abs(np.asarray(pred_m, np.float64) - np.asarray(gt_m, np.float64)), axis=0)
+
+
+def offset_free_mae_cm(pred_m: np.ndarray, gt_m: np.ndarray) -> np.ndarray:
+    """Per-frame MAE (cm) after removing the frame's median error, (N, 25, 17) -> (N,).
+
+    A diagnostic, not the table's metric: it separates the shape of the reconstruction from a constant offset
+    of the whole frame (the camera's per-frame calibration bias is not observable from one frame).
+    """
+    err = np.asarray(pred_m, np.float64) - np.asarray(gt_m, np.float64)
+    med = np.median(err.reshape(len(err), -1), axis=1)[:, None, None]
+    return 100.0 * np.mean(np.abs(err - med), axis=(1, 2))
 
 
 def paired_test(a: np.ndarray, b: np.ndarray) -> dict[str, float]:

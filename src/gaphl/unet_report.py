@@ -236,10 +236,12 @@ def predict(apply_fn, params, d: dict, batch_size: int) -> np.ndarray:
 
 def breakdown_context(d: dict, near_edge_width_cells: int, empty_value_m: float) -> dict:
     """The test split's cell groups and the two baselines' per-frame error sums and per-frame MAE (cm)."""
-    groups = analysis.cell_groups(d["mask"], analysis.near_edge_cells(d["edge_target"], near_edge_width_cells))
+    groups = analysis.cell_groups(d["mask"], analysis.near_edge_cells(d["edge_target"], near_edge_width_cells),
+                                  d["raw_height"], d["gt_height"])
     base = {"nearest_fill": analysis.nearest_fill(d["raw_height"], d["mask"], empty_value_m),
             "base_plane": analysis.base_plane(d["raw_height"], d["mask"], empty_value_m)}
     return {"groups": groups, "width": near_edge_width_cells,
+            "baseline_offset_free": {k: analysis.offset_free_mae_cm(p, d["gt_height"]) for k, p in base.items()},
             "baselines": {k: analysis.cell_error_sums(p, d["gt_height"], groups) for k, p in base.items()},
             "baseline_maps": {k: analysis.mean_error_map_cm(p, d["gt_height"]) for k, p in base.items()}}
 
@@ -264,6 +266,9 @@ def summarize_breakdown(results: dict, d: dict, ctx: dict, type_names: tuple[str
            "cells_per_frame": {g: float(np.mean(np.sum(ctx["groups"][g], axis=(1, 2)))) for g in analysis.GROUPS},
            "frames_per_slice": {name: int(len(terrain) if sel is None else sel.sum()) for name, sel in slices.items()}}
     mae = {v: np.stack([f["mae_cm"] for f in r["per_seed"]]) for v, r in results.items()}
+    off = {v: [float(f["offset_free_mae_cm"].mean()) for f in r["per_seed"]] for v, r in results.items()}
+    off.update({k: [float(v.mean())] for k, v in ctx["baseline_offset_free"].items()})
+    out["offset_free_mae_cm"] = {v: [float(np.mean(x)), float(np.std(x))] for v, x in off.items()}
     out["ordering"] = analysis.ordering_tests(mae) if len(mae) > 1 else []
     if "ours" in results:  # Ours vs each baseline, per frame, in the occluded cells (each seed paired to the same frames)
         occ = np.stack([100 * f["cells"]["occluded_sum"] / np.maximum(f["cells"]["occluded_count"], 1)
@@ -284,10 +289,16 @@ def render_breakdown(b: dict, width_cells: int, num_seeds: int) -> list[str]:
     lines = ["", "## Where the error is (test split)", "",
              f"Cell-pooled MAE in cm (mean ± std {spread}; baselines are deterministic). Occluded = mask 0 in the raw "
              f"map ({cpf['occluded']:.0f} of 425 cells per frame on average); near-edge = within {width_cells} cell(s) "
-             f"of an edge-target cell ({cpf['near_edge']:.0f} per frame); flat = the rest.", "",
-             "| Model | all | occluded | visible | near-edge | flat |", "| --- | --- | --- | --- | --- | --- |"]
+             f"of an edge-target cell ({cpf['near_edge']:.0f} per frame); flat = the rest. Artifact = visible cells whose raw "
+             f"value is > {100 * analysis.ARTIFACT_THRESHOLD_M:.0f} cm off the truth (the camera sees the legs; "
+             f"{cpf['artifact']:.0f} per frame). The nearest-fill row's visible column is the raw map's own error.", "",
+             "| Model | all | occluded | visible | artifact | near-edge | flat |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
     for v, t in b["groups"]["all"].items():
         lines.append(f"| {name(v)} | " + " | ".join(f"{t[g][0]:.2f} ± {t[g][1]:.2f}" for g in analysis.GROUPS) + " |")
+    lines += ["", "Offset-free MAE (a diagnostic: each frame's median error removed first, so a constant offset of the "
+              "whole frame, such as the camera's per-frame calibration bias, does not count): " + "; ".join(
+                  f"{name(v)} {t[0]:.2f} cm" for v, t in b["offset_free_mae_cm"].items()) + "."]
     ob = b.get("ours_vs_baselines_occluded", {})
     if ob:
         lines += ["", "Ours against the baselines in the occluded cells, per frame (paired over seeds x test frames, "
