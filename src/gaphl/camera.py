@@ -69,6 +69,11 @@ class CameraConfig:
     """Closer returns (e.g. a thigh right in front of the lens) are invalid (0)."""
     max_depth_m: float = 3.0
     """Farther returns and misses are invalid (0)."""
+    pit_carve_depth_m: float = 0.0
+    """0 = off. Else: a cell with no return of its own that a ray passed through more than this far below the
+    nominal ground plane (``nominal_camera_height_m`` under the camera) reads as a pit: the clip floor
+    ``grid.HEIGHT_RANGE_M[0]``, mask 1 (``points_to_heightmap``). Pit floors 2 m down mostly project outside the
+    window or are hidden by the stones, so without it a pit is a hole, like a leg."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,6 +86,8 @@ class CameraIntrinsics:
     cy_px: float
     width_px: int
     height_px: int
+    carve_below_camera_m: float = 0.0
+    """Pit carving (``CameraConfig.pit_carve_depth_m``): the plane this far below the camera; 0 = off."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -128,6 +135,7 @@ def intrinsics_from_config(cfg: CameraConfig) -> CameraIntrinsics:
         cy_px=cfg.height_px / 2.0,
         width_px=cfg.width_px,
         height_px=cfg.height_px,
+        carve_below_camera_m=cfg.nominal_camera_height_m + cfg.pit_carve_depth_m if cfg.pit_carve_depth_m > 0 else 0.0,
     )
 
 
@@ -178,31 +186,46 @@ def depth_to_points_yaw_frame(depth_m, intr: CameraIntrinsics, cam_pos_base_m, c
     return pts_yaw, valid
 
 
-def points_to_heightmap(points_yaw, valid):
-    """Bin yaw-frame points into the 25 x 17 grid, max height per cell.
-
-    Args:
-      points_yaw: (N, 3) points, x/y in the yaw-aligned base frame, z = terrain z - base z.
-      valid: (N,) bool.
-    Returns:
-      height (25, 17) float32 (0 where empty; else clipped to grid.HEIGHT_RANGE_M), mask (25, 17) bool.
-    """
-    xp = _xp(points_yaw, valid)
+def _bin_max(xp, xy, valid, value):
+    """Max of ``value`` per grid cell of the points ``xy`` (N, 2) -> (NUM_CELLS,), -inf where no point."""
     half_x = grid.LENGTH_X_M / 2 + grid.CELL_SIZE_M / 2
     half_y = grid.LENGTH_Y_M / 2 + grid.CELL_SIZE_M / 2
-    ix = xp.floor((points_yaw[:, 0] + half_x) / grid.CELL_SIZE_M).astype(xp.int32)
-    iy = xp.floor((points_yaw[:, 1] + half_y) / grid.CELL_SIZE_M).astype(xp.int32)
+    ix = xp.floor((xy[:, 0] + half_x) / grid.CELL_SIZE_M).astype(xp.int32)
+    iy = xp.floor((xy[:, 1] + half_y) / grid.CELL_SIZE_M).astype(xp.int32)
     inside = valid & (ix >= 0) & (ix < grid.NUM_X) & (iy >= 0) & (iy < grid.NUM_Y)
     flat = xp.where(inside, ix * grid.NUM_Y + iy, grid.NUM_CELLS)  # dummy bin for outside points
-    z = xp.where(inside, points_yaw[:, 2], -xp.inf).astype(xp.float32)
+    z = xp.where(inside, value, -xp.inf).astype(xp.float32)
     if xp is np:
         best = np.full(grid.NUM_CELLS + 1, -np.inf, np.float32)
         np.maximum.at(best, flat, z)
     else:
         best = jnp.full(grid.NUM_CELLS + 1, -jnp.inf, jnp.float32).at[flat].max(z)
-    best = best[: grid.NUM_CELLS]
+    return best[: grid.NUM_CELLS]
+
+
+def points_to_heightmap(points_yaw, valid, cam_yaw=None, carve_z_m=None):
+    """Bin yaw-frame points into the 25 x 17 grid, max height per cell (+ optional pit carving).
+
+    Args:
+      points_yaw: (N, 3) points, x/y in the yaw-aligned base frame, z = terrain z - base z.
+      valid: (N,) bool.
+      cam_yaw, carve_z_m: pit carving (both or neither): the camera position (3,) in the same frame and the
+        plane z (same frame). A cell without a point of its own where a ray from ``cam_yaw`` to a valid point
+        below ``carve_z_m`` crosses that plane reads ``grid.HEIGHT_RANGE_M[0]`` with mask True.
+    Returns:
+      height (25, 17) float32 (0 where empty; else clipped to grid.HEIGHT_RANGE_M), mask (25, 17) bool.
+    """
+    xp = _xp(points_yaw, valid)
+    best = _bin_max(xp, points_yaw[:, :2], valid, points_yaw[:, 2])
     mask = xp.isfinite(best)
     height = xp.where(mask, grid.clip_heights(best), 0.0).astype(xp.float32)
+    if carve_z_m is not None:
+        deep = valid & (points_yaw[:, 2] < carve_z_m)
+        t = (carve_z_m - cam_yaw[2]) / xp.where(deep, points_yaw[:, 2] - cam_yaw[2], -1.0)
+        crossing = cam_yaw[None, :2] + t[:, None] * (points_yaw[:, :2] - cam_yaw[None, :2])
+        carved = xp.isfinite(_bin_max(xp, crossing, deep, xp.zeros_like(t))) & ~mask
+        height = xp.where(carved, xp.float32(grid.HEIGHT_RANGE_M[0]), height).astype(xp.float32)
+        mask = mask | carved
     return xp.reshape(height, grid.HEIGHTMAP_SHAPE), xp.reshape(mask, grid.HEIGHTMAP_SHAPE)
 
 
@@ -214,7 +237,12 @@ def depth_to_heightmap(depth_m, intr: CameraIntrinsics, cam_pos_base_m, cam_mat_
     mask (25, 17) bool.
     """
     pts, valid = depth_to_points_yaw_frame(depth_m, intr, cam_pos_base_m, cam_mat_base, base_quat_wxyz)
-    return points_to_heightmap(pts, valid)
+    if not intr.carve_below_camera_m:
+        return points_to_heightmap(pts, valid)
+    xp = _xp(depth_m, cam_pos_base_m, cam_mat_base, base_quat_wxyz)
+    base_mat = quat_to_mat(xp.asarray(base_quat_wxyz, xp.float32))
+    cam_yaw = (rot_z(yaw_of_mat(base_mat)).T @ base_mat) @ xp.asarray(cam_pos_base_m, xp.float32)
+    return points_to_heightmap(pts, valid, cam_yaw, cam_yaw[2] - intr.carve_below_camera_m)
 
 
 # ----------------------------------------------------------------------------------------------------------
