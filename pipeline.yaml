@@ -40,14 +40,16 @@ params:
     # it travels in the dataset's metadata -> the U-Net folder -> stages 04/05 (the U-Net sees the 25 x 17 map)
   unet:     # stage 03_train_unet (owner: stage 03 author); paper Sec. III-E, Table III
     variants: [ours, only_dice, only_bce, no_edge]   # the loss ablation
-    seeds: [0, 1, 2]        # table +- over seeds (one seed: over test batches)
-    features: [16, 32, 64]  # U-Net channels per level
+    seeds: [0, 1, 2]        # table +- over seeds, paired test of the MAE ordering over seeds x test frames
+    features: [16, 32, 64]  # U-Net channels per level (7.2 GFLOP per training step at batch 64, 38 MFLOP a frame)
     lambda_edge: 0.5
-    num_steps: 4000
-    batch_size: 64
+    height_edge_weight: 0.0 # L1 weight 1 + this on edge cells (0 = the paper's plain L1; results/paper/reconstruction_settings.md)
+    near_edge_width_cells: 1  # error breakdown: near-edge = within this many cells of an edge-target cell
+    num_steps: 4000         # x batch 128 = ~60 epochs of the paper's 8.3k training frames; ~3 ms/step on an H100 (est.)
+    batch_size: 128
     learning_rate: 0.002
-    eval_every: 250
-    publish_dir: results/paper   # report -> results/paper/reconstruction.md, figure -> results/figures/
+    eval_every: 250         # the validation curve in report/curves/ (flattening = converged)
+    publish_dir: results/paper   # report, its figures and the latency note -> results/paper/
   eval:     # stage 04_eval_sim (Args in stages/04_eval_sim.py; protocol in gaphl.evaluation)
     seed: 0
     num_rollouts: 256       # per (scenario, method, mode) cell; paper protocol: >= 256
@@ -117,6 +119,7 @@ profiles:
     unet.seeds: [0]
     unet.features: [8, 16]
     unet.num_steps: 40
+    unet.batch_size: 64
     unet.eval_every: 20
     unet.publish_dir: ""
     collect.num_frames: 200
@@ -155,6 +158,7 @@ profiles:
     unet.seeds: [0]
     unet.features: [8, 16]
     unet.num_steps: 600
+    unet.batch_size: 64
     unet.eval_every: 200
     unet.publish_dir: results/cpu
     eval.num_rollouts: 16
