@@ -121,3 +121,15 @@ def test_breakdown_over_two_seeds_renders_the_ordering_and_the_baselines():
     assert b["offset_free_mae_cm"]["ours"][0] == pytest.approx(0.0, abs=1e-4)     # a pure offset
     text = "\n".join(unet_report.render_breakdown(b, 1, 2))
     assert "| Ours | w/o edge branch |" in text and "| yes |" in text and "level 2" in text and "type gaps" in text
+
+
+def test_summarize_one_seed_is_the_value_of_all_frames_not_the_mean_of_unequal_batches():
+    from gaphl import unet_report
+
+    f = {"mae_cm": np.array([1.0, 2.0, 6.0]), "bce": np.zeros(3), "dice_intersection": np.ones(3),
+         "dice_sum_probs": np.ones(3), "dice_sum_targets": np.ones(3)}
+    t = unet_report.summarize([f], np.ones(3, bool), batch_size=2)
+    assert t["mae_cm"][0] == pytest.approx(3.0)             # (1 + 2 + 6) / 3, not (1.5 + 6) / 2
+    assert t["mae_cm"][1] == pytest.approx(2.25)            # std of the batch values 1.5 and 6
+    two = unet_report.summarize([f, {**f, "mae_cm": f["mae_cm"] + 1}], np.ones(3, bool), batch_size=2)
+    assert two["mae_cm"] == pytest.approx([3.5, 0.5])       # mean and std over the two seeds

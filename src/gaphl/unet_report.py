@@ -28,8 +28,8 @@ PAPER_NAMES = {"ours": "Ours", "only_dice": "only-Dice", "only_bce": "only-BCE",
 def summarize(per_seed: list[dict], select: np.ndarray, batch_size: int) -> dict[str, list[float]]:
     """{metric: [mean, std]} in table units (MAE cm, BCE, Dice x1e-2) over the selected test frames.
 
-    With > 1 seed: mean and std over seeds of each seed's value; with one seed: over consecutive test batches
-    of ``batch_size`` selected frames. Dice is pooled (sums of intersection / probabilities / targets) per group.
+    With > 1 seed: mean and std over seeds of each seed's value; with one seed: the value of all selected frames
+    and the std over consecutive test batches of ``batch_size`` selected frames. Dice is pooled (sums of intersection / probabilities / targets) per group.
     """
 
     def values(f: dict, sel: np.ndarray) -> dict[str, float]:
@@ -40,11 +40,12 @@ def summarize(per_seed: list[dict], select: np.ndarray, batch_size: int) -> dict
 
     if len(per_seed) > 1:
         groups = [values(f, select) for f in per_seed]
-    else:
+        centre = {k: float(np.mean([g[k] for g in groups])) for k in ("mae_cm", "bce", "dice")}
+    else:  # the value of all selected frames (not the mean of unequal batches), the spread over the batches
         idx = np.flatnonzero(select)
         groups = [values(per_seed[0], idx[i:i + batch_size]) for i in range(0, len(idx), batch_size)]
-    out: dict = {k: [float(np.mean([g[k] for g in groups])), float(np.std([g[k] for g in groups]))]
-                 for k in ("mae_cm", "bce", "dice")}
+        centre = values(per_seed[0], idx)
+    out: dict = {k: [centre[k], float(np.std([g[k] for g in groups]))] for k in ("mae_cm", "bce", "dice")}
     out["num_frames"] = int(select.sum())
     return out
 
@@ -66,6 +67,12 @@ def render_report(args, source: str, splits: dict, table: dict, per_type: dict) 
         "Edge targets: Sobel height jump >= "
         f"{args.edge_jump_threshold_m * 100:.0f} cm (cells on both sides of a step). The w/o-edge variant has no "
         "edge head; its BCE/Dice are computed on a soft Sobel edge map of its predicted height.", "",
+        "Metrics: MAE = mean |height error| over all 425 cells of every test frame (cm); BCE = mean per-cell binary "
+        "cross-entropy of the edge probability; Dice = 1 - soft Dice coefficient with the intersection and sums pooled "
+        "over the whole test split (smooth 1), shown x1e-2. The paper defines neither its BCE nor its Dice "
+        "(Table III: lower is better, Dice x1e-2), so only its MAE is certainly the same quantity.", "",
+        "Settings behind this run and their measured effects (CPU, small scale): "
+        "results/paper/reconstruction_settings.md.", "",
         "| Variant | BCE (ours) | BCE (paper) | Dice x1e-2 (ours) | Dice x1e-2 (paper) | MAE cm (ours) | MAE cm (paper) |",
         "| --- | --- | --- | --- | --- | --- | --- |",
     ]
