@@ -338,18 +338,19 @@ def render_breakdown(b: dict, width_cells: int, num_seeds: int) -> list[str]:
 
 
 def error_map_figure(path, maps: dict[str, np.ndarray], occlusion_rate: np.ndarray) -> None:
-    """Mean |error| per cell (cm) of each model + the occlusion rate per cell, top-down (up = forward)."""
+    """Mean |error| per cell (cm) of each model + the occlusion rate per cell, top-down (up = forward); every panel
+    has its own colour scale (0 to its 99th percentile)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     panels = [*maps.items(), ("occluded fraction", occlusion_rate)]
-    vmax = max(float(np.percentile(m, 99)) for m in maps.values())
     fig, axes = plt.subplots(1, len(panels), figsize=(2.6 * len(panels), 3.6), constrained_layout=True, squeeze=False)
     for ax, (title, img) in zip(axes[0], panels, strict=True):
         occ = title == "occluded fraction"
-        im = ax.imshow(img[:, ::-1], origin="lower", vmin=0, vmax=1 if occ else vmax, cmap="gray_r" if occ else "magma")
+        vmax = 1.0 if occ else max(float(np.percentile(img, 99)), 1e-3)  # each panel its own scale (legs: 50 cm)
+        im = ax.imshow(img[:, ::-1], origin="lower", vmin=0, vmax=vmax, cmap="gray_r" if occ else "magma")
         label = title if occ else f"{PAPER_NAMES.get(title) or BASELINE_NAMES[title]}\nmean {img.mean():.2f} cm"
         ax.set_title(label, fontsize=8)
         ax.set_xticks([])
