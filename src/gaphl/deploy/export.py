@@ -419,3 +419,29 @@ def student_policy_fn(net_cfg, params: Mapping, obs_mean: Mapping[str, np.ndarra
 def unet_height_fn(apply_fn, params) -> Callable[[jax.Array, jax.Array], jax.Array]:
     """The U-Net height head only ``(raw_height_m (B,25,17), mask (B,25,17) float) -> height_m (B,25,17)``."""
     return lambda raw, mask: apply_fn(params, raw, mask)[0]
+
+
+def onnx_latency_ms(apply_fn, params, config, repeats: int = 300) -> dict[str, float | str]:
+    """Single-frame (batch 1) latency of the exported height head on onnxruntime's CPU provider, milliseconds."""
+    import time
+
+    import onnxruntime as ort
+
+    from gaphl.sim import grid
+
+    shapes = {n: (1, *grid.HEIGHTMAP_SHAPE) for n in UNET_INPUT_NAMES}
+    model = export_function(lambda r, m: apply_fn(params, r, m)[0], shapes, ("height_m",), "unet_latency")
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    sess = ort.InferenceSession(model.SerializeToString(), options, providers=["CPUExecutionProvider"])
+    feed = {UNET_INPUT_NAMES[0]: np.full((1, *grid.HEIGHTMAP_SHAPE), -0.9, np.float32),
+            UNET_INPUT_NAMES[1]: np.ones((1, *grid.HEIGHTMAP_SHAPE), np.float32)}
+    for _ in range(20):
+        sess.run(None, feed)
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        sess.run(None, feed)
+        times.append(1e3 * (time.perf_counter() - t))
+    return {"median_ms": float(np.median(times)), "p99_ms": float(np.percentile(times, 99)),
+            "device": "onnxruntime CPUExecutionProvider, 1 thread", "features": list(config.features)}
