@@ -15,18 +15,19 @@
 #           version control is written.
 
 params:
-  train:    # stage 01_train_teacher_student (Args in stages/01_train_teacher_student.py; PPO defaults there)
+  train:    # stage 01_train_teacher_student (Args in stages/01_train_teacher_student.py; `ppo.*`: gaphl.rl.ppo.PPOConfig,
+            # `network.*`: gaphl.rl.networks.NetworkConfig, nested in Args; their defaults there)
     seed: 0
-    num_envs: 4096          # paper: 4096 parallel environments
+    ppo.num_envs: 4096          # paper: 4096 parallel environments
     methods: [sts, cts, baseline, sts_nogait]   # paper Sec. IV-C: all four
     num_iterations: 8000    # paper: 8000 iterations per method
-    gate_start_iteration: 4000   # paper: teacher-only for the first 4000 iterations ...
-    gate_ramp_iterations: 2000   # ... then lambda rises linearly (ramp length not given in the paper) ...
-    student_ratio_max: 0.5       # ... to 0.5
-    cts_student_ratio: 0.25      # CTS (Wang et al. 2024): fixed student share from iteration 0
-    penalty_scale_start: 0.1     # penalty curriculum (not in the paper): negative terms x0.1 at first ...
-    penalty_ramp_iterations: 2000   # ... rising linearly to the paper's weights (rewards.penalty_curriculum_scale)
-    unroll_length: 24
+    ppo.gate_start_iteration: 4000   # paper: teacher-only for the first 4000 iterations ...
+    ppo.gate_ramp_iterations: 2000   # ... then lambda rises linearly (ramp length not given in the paper) ...
+    ppo.student_ratio_max: 0.5       # ... to 0.5
+    ppo.cts_student_ratio: 0.25      # CTS (Wang et al. 2024): fixed student share from iteration 0
+    ppo.penalty_scale_start: 0.1     # penalty curriculum (not in the paper): negative terms x0.1 at first ...
+    ppo.penalty_ramp_iterations: 2000   # ... rising linearly to the paper's weights (rewards.penalty_curriculum_scale)
+    ppo.unroll_length: 24
     checkpoint_every: 500
     log_every: 10
   collect:  # stage 02_collect_depth (owner: stage 02 author)
@@ -103,13 +104,13 @@ stages:
 
 profiles:
   smoke:    # 17.5 min on a 2-core CPU, 6 min with a warm JAX cache (README, Profiles): every stage end to end, no results
-    train.num_envs: 8
+    train.ppo.num_envs: 8
     train.methods: [sts]
     train.num_iterations: 3
-    train.unroll_length: 8
-    train.gate_start_iteration: 1
-    train.gate_ramp_iterations: 1
-    train.penalty_ramp_iterations: 2
+    train.ppo.unroll_length: 8
+    train.ppo.gate_start_iteration: 1
+    train.ppo.gate_ramp_iterations: 1
+    train.ppo.penalty_ramp_iterations: 2
     train.checkpoint_every: 3
     train.log_every: 1
     collect.num_envs: 2
@@ -129,12 +130,12 @@ profiles:
     eval.publish_dir: results/smoke
     export.parity_rows: 2
   gpu:      # a quick run on one GPU (tens of minutes): curves should move, not paper numbers
-    train.num_envs: 4096
+    train.ppo.num_envs: 4096
     train.methods: [sts]
     train.num_iterations: 400   # ~9.5 min per method on one H200: 179 s compile + 0.96 s/iteration (results/train/gpu_sts.md)
-    train.gate_start_iteration: 200
-    train.gate_ramp_iterations: 100
-    train.penalty_ramp_iterations: 300
+    train.ppo.gate_start_iteration: 200
+    train.ppo.gate_ramp_iterations: 100
+    train.ppo.penalty_ramp_iterations: 300
     train.checkpoint_every: 50
     # collect: the paper's size (100 envs, 10,000 frames; well under a minute of GPU time)
     unet.seeds: [0]
@@ -143,12 +144,12 @@ profiles:
     eval.num_rollouts: 64
     eval.publish_dir: results/gpu
   cpu:      # the best a 2-core CPU does in about an hour: real (tiny) training, every stage at a small scale
-    train.num_envs: 64
+    train.ppo.num_envs: 64
     train.methods: [sts]
     train.num_iterations: 200
-    train.gate_start_iteration: 100
-    train.gate_ramp_iterations: 40
-    train.penalty_ramp_iterations: 150
+    train.ppo.gate_start_iteration: 100
+    train.ppo.gate_ramp_iterations: 40
+    train.ppo.penalty_ramp_iterations: 150
     train.checkpoint_every: 50
     collect.num_envs: 16
     collect.num_frames: 2000
@@ -160,5 +161,5 @@ profiles:
     eval.num_rollouts: 16
     eval.publish_dir: results/cpu
   paper:    # the paper's scale (Sec. IV): the values under params are already paper-scale
-    train.num_envs: 4096
+    train.ppo.num_envs: 4096
     collect.num_envs: 100

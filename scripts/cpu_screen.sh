@@ -5,8 +5,8 @@ cd "$(dirname "$0")/.."
 export GAPHL_JAX_CACHE_DIR=$PWD/artifacts/screen/cache
 run() {  # recipe cpu
   taskset -c $2 .venv/bin/python stages/01_train_teacher_student.py --out-dir artifacts/screen/01_$1 --recipe $1 --methods sts \
-    --num-envs 32 --num-iterations 100000 --unroll-length 24 --num-minibatches 4 --checkpoint-every 25 --log-every 5 \
-    --gate-start-iteration 100000 --checkpoint-dir artifacts/screen/ckpt_$1 --resume --max-minutes ${MIN:-75} > artifacts/screen/$1.log 2>&1
+    --ppo.num-envs 32 --num-iterations 100000 --ppo.unroll-length 24 --ppo.num-minibatches 4 --checkpoint-every 25 \
+    --log-every 5 --ppo.gate-start-iteration 100000 --checkpoint-dir artifacts/screen/ckpt_$1 --resume --max-minutes ${MIN:-75} > artifacts/screen/$1.log 2>&1
 }
 run paper_flat 0 &
 run walk_flat 1 &

@@ -98,8 +98,8 @@ case "${1:-}" in
     ck="$W/ckpt"; [ "$recipe" = walk_terrain ] && ck="$W/ckpt_terrain"
     t0=$SECONDS
     cmd=("$PY" stages/01_train_teacher_student.py --out-dir "$W/01_$recipe" --recipe "$recipe" --methods sts
-         --num-envs "${NUM_ENVS:-4096}" --num-iterations "${ITERS:-6000}" --unroll-length 24 --checkpoint-every 50
-         --log-every 10 --gate-start-iteration "${GATE_START:-1000}" --gate-ramp-iterations 300
+         --ppo.num-envs "${NUM_ENVS:-4096}" --num-iterations "${ITERS:-6000}" --ppo.unroll-length 24 --checkpoint-every 50
+         --log-every 10 --ppo.gate-start-iteration "${GATE_START:-1000}" --ppo.gate-ramp-iterations 300
          --checkpoint-dir "$ck" --resume --max-minutes "$minutes" "${init[@]}")
     echo "== ${cmd[*]}" | tee -a "$W/commands.txt"
     "${cmd[@]}" 2>&1 | tee -a "$W/train_$recipe.log"
@@ -171,8 +171,8 @@ case "${1:-}" in
     fi
     echo "== bench-multi: $ndev device(s), $per envs per device, $iters iterations per run: ${cases[*]}" | tee -a "$B/bench.log"
     for c in "${cases[@]}"; do
-      if [ "$c" = side ]; then extra=(--methods sts cts baseline sts_nogait --num-envs "$per")
-      elif [ "$c" -le "$ndev" ]; then extra=(--methods sts --num-envs $((per * c)) --devices-per-method "$c")
+      if [ "$c" = side ]; then extra=(--methods sts cts baseline sts_nogait --ppo.num-envs "$per")
+      elif [ "$c" -le "$ndev" ]; then extra=(--methods sts --ppo.num-envs $((per * c)) --devices-per-method "$c")
       else echo "== skip N=$c: only $ndev device(s)" | tee -a "$B/bench.log"; continue; fi
       rm -rf "${B:?}/$c"
       run_stage 01_train_teacher_student stages/01_train_teacher_student.py "$B/$c" --num-iterations "$iters" \

@@ -9,10 +9,11 @@ import pytest
 from gaphl.rl import arms
 
 ROOT = arms.ROOT
-TINY = ["--env-factory", "fake_env:make_env", "--num-envs", "4", "--unroll-length", "4", "--num-epochs", "1",
-        "--num-minibatches", "2", "--log-every", "1", "--num-iterations", "3", "--checkpoint-every", "1",
-        "--pri-encoder-hidden", "8", "--pro-encoder-hidden", "8", "--per-encoder-hidden", "8", "--head-hidden", "8",
-        "--critic-hidden", "8", "--pri-latent-dim", "4", "--per-latent-dim", "4"]
+TINY = ["--env-factory", "fake_env:make_env", "--ppo.num-envs", "4", "--ppo.unroll-length", "4", "--ppo.num-epochs",
+        "1", "--ppo.num-minibatches", "2", "--log-every", "1", "--num-iterations", "3", "--checkpoint-every", "1",
+        "--network.pri-encoder-hidden", "8", "--network.pro-encoder-hidden", "8", "--network.per-encoder-hidden", "8",
+        "--network.head-hidden", "8", "--network.critic-hidden", "8", "--network.pri-latent-dim", "4",
+        "--network.per-latent-dim", "4"]
 
 
 def test_arm_parsing_memory_share_and_argv(tmp_path):
@@ -21,10 +22,10 @@ def test_arm_parsing_memory_share_and_argv(tmp_path):
     with pytest.raises(ValueError, match="NAME=RECIPE"):
         arms.Arm.parse("=walk_flat")
     assert arms.memory_fraction(3) == "0.300" and arms.memory_fraction(1) == "0.900"
-    argv = arms.stage01_argv(tmp_path, arms.Arm("b", "walk_flat"), 6.0, 7, ["--num-envs", "4096"])
+    argv = arms.stage01_argv(tmp_path, arms.Arm("b", "walk_flat"), 6.0, 7, ["--ppo.num-envs", "4096"])
     assert argv[argv.index("--recipe") + 1] == "walk_flat" and argv[argv.index("--seed") + 1] == "7"
     assert argv[argv.index("--checkpoint-dir") + 1] == str(tmp_path / "b" / "ckpt") and "--resume" in argv
-    assert argv[-2:] == ["--num-envs", "4096"] and argv[argv.index("--max-minutes") + 1] == "6.0"
+    assert argv[-2:] == ["--ppo.num-envs", "4096"] and argv[argv.index("--max-minutes") + 1] == "6.0"
 
 
 def _write_rows(work, name, tracking):

@@ -1,5 +1,5 @@
 """Stage 01 end to end: the fake env through the script (outputs, --max-minutes stop, --resume, reproducible
-bytes, methods side by side on two devices), the flag mapping and the child command line, and the smoke profile through
+bytes, methods side by side on two devices), the nested ppo / network flags and the child command line, and the smoke profile through
 the pipeline runner with GaphlEnv (slow: MJX compile)."""
 
 import dataclasses
@@ -16,10 +16,11 @@ from gaphl.rl import checkpoint
 from gaphl.rl import training_run as run
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY = ["--env-factory", "fake_env:make_env", "--num-envs", "4", "--unroll-length", "4", "--num-epochs", "1",
-        "--num-minibatches", "2", "--gate-start-iteration", "1", "--gate-ramp-iterations", "1", "--log-every", "1",
-        "--pri-encoder-hidden", "8", "--pro-encoder-hidden", "8", "--per-encoder-hidden", "8", "--head-hidden", "8",
-        "--critic-hidden", "8", "--pri-latent-dim", "4", "--per-latent-dim", "4", "--methods", "sts"]
+TINY = ["--env-factory", "fake_env:make_env", "--ppo.num-envs", "4", "--ppo.unroll-length", "4", "--ppo.num-epochs",
+        "1", "--ppo.num-minibatches", "2", "--ppo.gate-start-iteration", "1", "--ppo.gate-ramp-iterations", "1",
+        "--log-every", "1", "--network.pri-encoder-hidden", "8", "--network.pro-encoder-hidden", "8",
+        "--network.per-encoder-hidden", "8", "--network.head-hidden", "8", "--network.critic-hidden", "8",
+        "--network.pri-latent-dim", "4", "--network.per-latent-dim", "4", "--methods", "sts"]
 
 
 def _run(out, *extra, env_extra=None):
@@ -112,37 +113,36 @@ def test_stage01_stops_on_divergence_and_keeps_the_good_checkpoint(tmp_path):
     assert not (tmp_path / "b" / "policies").exists()
 
 
-def test_every_ppo_and_network_field_is_a_flag_or_listed_as_not_exposed():
-    s01 = _stage()
+def test_ppo_and_network_configs_are_nested_flags_and_recipes_refuse_contradictions():
+    """Every PPOConfig / NetworkConfig field is a flag (``--ppo.*``, ``--network.*``), with one source: the config."""
+    import tyro
+
     from gaphl.rl import networks, ppo
 
-    s01.check_flag_mapping(ppo.PPOConfig, run.PPO_FLAGS, run.PPO_NOT_EXPOSED)  # the real mapping is total
-    s01.check_flag_mapping(networks.NetworkConfig, run.NETWORK_FLAGS, run.NETWORK_NOT_EXPOSED)
-
-    @dataclasses.dataclass(frozen=True)
-    class Grown(ppo.PPOConfig):  # a new PPOConfig field nobody mapped
-        new_knob: float = 1.0
-
-    with pytest.raises(ValueError, match=r"no flag and not listed as not exposed: \['new_knob'\]"):
-        s01.check_flag_mapping(Grown, run.PPO_FLAGS, run.PPO_NOT_EXPOSED)
-    # a renamed field: the old name is no PPOConfig field any more
-    with pytest.raises(ValueError, match=r"no PPOConfig field: \['discount_old'\]"):
-        s01.check_flag_mapping(ppo.PPOConfig, (*run.PPO_FLAGS, "discount_old"), run.PPO_NOT_EXPOSED)
-    # a mapped flag that Args lacks
-    renamed = tuple("gamma" if f == "discount" else f for f in run.PPO_FLAGS)
-    with pytest.raises(ValueError, match="gamma"):
-        s01.check_flag_mapping(ppo.PPOConfig, renamed, {**run.PPO_NOT_EXPOSED, "discount": "x"})
-    args = s01.Args(out_dir=Path("x"), discount=0.5, head_hidden=(3,))
-    assert run.ppo_config(args, "sts").discount == 0.5 and run.network_config(args).head_hidden == (3,)
+    s01 = _stage()
+    args = tyro.cli(s01.Args, args=["--out-dir", "x", "--ppo.discount", "0.5", "--network.head-hidden", "3"])
+    assert args.ppo == ppo.PPOConfig(discount=0.5) and args.network == networks.NetworkConfig(head_hidden=(3,))
+    assert run.ppo_config(args.ppo, "paper", "cts") == ppo.PPOConfig(method="cts", discount=0.5)
+    assert run.network_config(args.network, "paper").head_hidden == (3,)
+    assert run.ppo_config(args.ppo, "walk_flat", "sts").curriculum == "performance"  # the recipe's field
+    with pytest.raises(ValueError, match=r"--ppo.obs-std-eps 0.5 contradicts recipe 'walk_flat'"):
+        run.ppo_config(ppo.PPOConfig(obs_std_eps=0.5), "walk_flat", "sts")
+    with pytest.raises(ValueError, match=r"--network.init-noise-std 0.3 contradicts recipe 'walk_flat'"):
+        run.network_config(networks.NetworkConfig(init_noise_std=0.3), "walk_flat")
+    with pytest.raises(ValueError, match="set by --methods"):
+        run.ppo_config(ppo.PPOConfig(method="cts"), "paper", "sts")
 
 
 def test_child_argv_parses_back_to_the_same_args_for_one_method(tmp_path):
     import tyro
 
     s01 = _stage()
-    args = s01.Args(out_dir=tmp_path, methods=("sts", "cts"), num_envs=16, head_hidden=(8, 8), resume=True,
-                    env_factory="fake_env:make_env")
+    from gaphl.rl import networks, ppo
+
+    args = s01.Args(out_dir=tmp_path, methods=("sts", "cts"), ppo=ppo.PPOConfig(num_envs=16),
+                    network=networks.NetworkConfig(head_hidden=(8, 8)), resume=True, env_factory="fake_env:make_env")
     argv = s01.child_argv(args, "cts", tmp_path / "ck")
+    assert argv[argv.index("--ppo.num-envs") + 1] == "16" and "--network.head-hidden" in argv
     child = tyro.cli(s01.Args, args=argv[2:])
     assert child == dataclasses.replace(args, methods=("cts",), checkpoint_dir=tmp_path / "ck", worker=True)
 

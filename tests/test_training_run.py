@@ -1,6 +1,6 @@
 """gaphl.rl.training_run (stage 01's bookkeeping) against hand-computed values: steps/s and ETA, the progress line,
 the start choice, the per-iteration log on resume, the policy metadata and the method summary, the child
-command line, the flag mapping check. No JAX program is compiled."""
+command line (nested configs as dotted flags). No JAX program is compiled."""
 
 import dataclasses
 import json
@@ -129,44 +129,30 @@ def test_policy_metadata_and_method_result():
 
 
 @dataclasses.dataclass(frozen=True)
+class _Net:
+    head_hidden: tuple[int, ...] = (64,)
+    critic_hidden: tuple[int, ...] = (64,)
+
+
+@dataclasses.dataclass(frozen=True)
 class _Args:
     out_dir: Path
     methods: tuple[str, ...] = ("sts", "cts")
     seed: int = 0
-    head_hidden: tuple[int, ...] = (64,)
+    network: _Net = _Net()
     checkpoint_dir: Path | None = None
     resume: bool = False
     worker: bool = False
 
 
-def test_child_argv_passes_only_the_changed_values(tmp_path):
-    args = _Args(out_dir=tmp_path / "out", seed=3, head_hidden=(8, 8), resume=True)
+def test_child_argv_passes_only_the_changed_values_nested_ones_dotted(tmp_path):
+    args = _Args(out_dir=tmp_path / "out", seed=3, network=_Net(head_hidden=(8, 8)), resume=True)
+    assert run.changed_params(args) == {"out_dir": tmp_path / "out", "seed": 3, "network.head_hidden": (8, 8),
+                                        "resume": True}
     argv = run.child_argv(args, "cts", tmp_path / "ck", script=Path("stages/x.py"))
     assert argv == [sys.executable, str(Path("stages/x.py").resolve()), "--out-dir", str(tmp_path / "out"),
-                    "--seed", "3", "--head-hidden", "8", "8", "--resume", "--methods", "cts", "--checkpoint-dir",
-                    str(tmp_path / "ck"), "--worker"]
-
-
-def test_check_flag_mapping_names_each_problem():
-    @dataclasses.dataclass
-    class Config:
-        a: int = 0
-        b: int = 0
-        c: int = 0
-
-    @dataclasses.dataclass
-    class Args:
-        a: int = 0
-
-    run.check_flag_mapping(Config, ("a",), {"b": "x", "c": "y"}, Args)  # total: no error
-    with pytest.raises(ValueError, match=r"no flag and not listed as not exposed: \['c'\]"):
-        run.check_flag_mapping(Config, ("a",), {"b": "x"}, Args)
-    with pytest.raises(ValueError, match=r"no Config field: \['d'\]"):
-        run.check_flag_mapping(Config, ("a",), {"b": "x", "c": "y", "d": "z"}, Args)
-    with pytest.raises(ValueError, match=r"both a flag and not exposed: \['a'\]"):
-        run.check_flag_mapping(Config, ("a",), {"a": "x", "b": "x", "c": "y"}, Args)
-    with pytest.raises(ValueError, match=r"flags missing from Args: \['b'\]"):
-        run.check_flag_mapping(Config, ("a", "b"), {"c": "y"}, Args)
+                    "--seed", "3", "--network.head-hidden", "8", "8", "--resume", "--methods", "cts",
+                    "--checkpoint-dir", str(tmp_path / "ck"), "--worker"]
 
 
 def test_load_factory_and_divergence_error(tmp_path):

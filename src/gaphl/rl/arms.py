@@ -7,7 +7,7 @@ process (same seed, env count and budget, its own ``--recipe``) with ``1/K`` of 
 ``--keep-best K`` continues only the K arms that track best so far.
 
     python -m gaphl.rl.arms run --work /tmp/ab --arms walk_flat walk_flat_v2 walk_flat_v2_noclock --minutes 6 \\
-        --diag --report results/train/walk_ab.md -- --num-envs 4096 --checkpoint-every 50
+        --diag --report results/train/walk_ab.md -- --ppo.num-envs 4096 --checkpoint-every 50
     python -m gaphl.rl.arms run --work /tmp/ab --keep-best 1 --minutes 7 --diag ...
     python -m gaphl.rl.arms report --work /tmp/ab --out results/train/walk_ab.md
     python -m gaphl.rl.arms pack --work /tmp/ab --out $OUT           # report, logs, policies, the best arm's checkpoint

@@ -133,9 +133,9 @@ def get(name: str) -> Recipe:
 
 
 def apply(recipe: Recipe, kind: str, config: Any, defaults: Any) -> Any:
-    """``config`` (a PPOConfig or NetworkConfig built from flags) with the recipe's ``kind`` ("ppo" |
-    "network") fields set. A flag that differs from the dataclass default *and* from the recipe's value is an
-    error naming both (a recipe's field is never silently overridden)."""
+    """``config`` (a PPOConfig or NetworkConfig from stage 01's ``--ppo.*`` / ``--network.*`` flags) with the
+    recipe's ``kind`` ("ppo" | "network") fields set. A flag that differs from the dataclass default *and* from
+    the recipe's value is an error naming both (a recipe's field is never silently overridden)."""
     fixed = dict(getattr(recipe, kind))
     names = {f.name for f in dataclasses.fields(config)}
     unknown = set(fixed) - names
@@ -144,7 +144,7 @@ def apply(recipe: Recipe, kind: str, config: Any, defaults: Any) -> Any:
     for k, v in fixed.items():
         given, default = getattr(config, k), getattr(defaults, k)
         if given != default and given != v:
-            raise ValueError(f"--{k.replace('_', '-')} {given!r} contradicts recipe {recipe.name!r} ({k} = {v!r}); "
+            raise ValueError(f"--{kind}.{k.replace('_', '-')} {given!r} contradicts recipe {recipe.name!r} ({k} = {v!r}); "
                              f"drop the flag or choose --recipe paper")
     return dataclasses.replace(config, **fixed)
 

@@ -3,7 +3,7 @@ what a finished method writes, and the methods' child processes. The algorithm i
 
 | name                          | does                                                                          |
 | ----------------------------- | ----------------------------------------------------------------------------- |
-| ``PPO_FLAGS`` ... ``check_flag_mapping`` | every PPOConfig / NetworkConfig field is a flag of the same name or listed as not exposed |
+| ``ppo_config``, ``network_config`` | ``--ppo.*`` / ``--network.*`` for one method, then the recipe's fixed fields |
 | ``choose_start``, ``start_state``   | resume > transfer checkpoint > ``--init-from`` > ``--init-from-policy`` > fresh |
 | ``Throughput``, ``progress_line``   | env steps/s since the last log line (checkpoint saves excluded), ETA, the progress line |
 | ``IterationLog``              | ``<ckpt>/<method>/metrics.jsonl``, ``run_info/<method>/timings.jsonl``, TensorBoard, the live dashboard |
@@ -22,12 +22,19 @@ import os
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from gaphl.core.cli import params_to_argv
 from gaphl.core.fileio import save_figure_atomic, to_jsonable, write_text_atomic
 from gaphl.core.stage_io import RUN_INFO_DIR, say_if_empty
 from gaphl.rl import checkpoint, dashboard, parallel
+
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
+
+    from gaphl.rl.networks import NetworkConfig
+    from gaphl.rl.ppo import PPOConfig, TrainingState
+    from gaphl.sim.env import EnvConfig
 
 EXIT_STOPPED_EARLY = 75
 """Exit code (EX_TEMPFAIL) of a run that stopped at --max-minutes: the runner does not cache it."""
@@ -40,61 +47,26 @@ SETUP_ESTIMATES = {  # measured time from the stage's start to the first iterati
     "cpu": "~3 min on a 2-core CPU (166 s measured for the smoke profile's 8 envs)",
 }
 
-# ---- one source per setting: every PPOConfig / NetworkConfig field is a flag of the same name or listed here
-PPO_FLAGS = ("num_envs", "unroll_length", "num_epochs", "num_minibatches", "discount", "gae_lambda", "clip_epsilon",
-             "value_loss_coef", "entropy_coef", "max_grad_norm", "learning_rate", "desired_kl", "student_learning_rate",
-             "mirror_loss_weight", "gate_start_iteration", "gate_ramp_iterations", "student_ratio_max",
-             "cts_student_ratio", "penalty_scale_start", "penalty_ramp_iterations", "normalizer_warmup_iterations")
-PPO_NOT_EXPOSED = {
-    "method": "one run per --methods entry",
-    **{name: "set by the recipe (gaphl.rl.recipes) or the PPOConfig default" for name in (
-        "lr_factor", "min_learning_rate", "max_learning_rate", "normalize_advantages", "obs_clip", "obs_std_eps",
-        "curriculum", "curriculum_step", "curriculum_min_tracking", "curriculum_min_survival", "gate_mode",
-        "gate_min_terrain_level")},
-}
-NETWORK_FLAGS = ("pri_encoder_hidden", "pro_encoder_hidden", "per_encoder_hidden", "pri_latent_dim", "per_latent_dim",
-                 "head_hidden", "critic_hidden", "init_noise_std", "head_output_init_scale")
-NETWORK_NOT_EXPOSED = {"action_dim": "the env's action size (31 joint targets + gait frequency)",
-                       "init_noise_std_upper_body": "set by the recipe (gaphl.rl.recipes) or the NetworkConfig default"}
-
-
-def check_flag_mapping(config_cls: type, flags: Sequence[str], not_exposed: dict[str, str], args_cls: type) -> None:
-    """Raise ValueError unless every field of ``config_cls`` is exactly one of: a flag of the same name in
-    ``args_cls`` (listed in ``flags``) or an entry of ``not_exposed``."""
-    fields = {f.name for f in dataclasses.fields(config_cls)}
-    arg_fields = {f.name for f in dataclasses.fields(args_cls)}
-    problems = []
-    if unmapped := fields - set(flags) - set(not_exposed):
-        problems.append(f"{config_cls.__name__} fields with no flag and not listed as not exposed: {sorted(unmapped)}")
-    if unknown := (set(flags) | set(not_exposed)) - fields:
-        problems.append(f"names that are no {config_cls.__name__} field: {sorted(unknown)}")
-    if both := set(flags) & set(not_exposed):
-        problems.append(f"both a flag and not exposed: {sorted(both)}")
-    if missing := set(flags) - arg_fields:
-        problems.append(f"flags missing from {args_cls.__name__}: {sorted(missing)}")
-    if problems:
-        raise ValueError("01_train_teacher_student: " + "; ".join(problems)
-                         + " (edit PPO_FLAGS / NETWORK_FLAGS / *_NOT_EXPOSED and Args together)")
-
-
-def ppo_config(args: Any, method: str) -> Any:
-    """``method``'s PPOConfig: the PPO_FLAGS of ``args``, then the recipe's settings (a contradicting flag is an
-    error naming both, ``gaphl.rl.recipes.apply``)."""
+def ppo_config(cfg: PPOConfig, recipe: str, method: str) -> PPOConfig:
+    """``method``'s PPOConfig: ``cfg`` (stage 01's ``--ppo.*``) for ``method``, then the recipe's settings (a
+    contradicting flag is an error naming both, ``gaphl.rl.recipes.apply``). ``cfg.method`` must stay the default:
+    the methods are ``--methods``."""
     from gaphl.rl import ppo, recipes
 
-    cfg = ppo.PPOConfig(method=method, **{n: getattr(args, n) for n in PPO_FLAGS})
-    return recipes.apply(recipes.get(args.recipe), "ppo", cfg, ppo.PPOConfig(method=method))
+    if cfg.method != ppo.PPOConfig().method:
+        raise ValueError(f"--ppo.method {cfg.method!r}: the methods are set by --methods (one run each); drop the flag")
+    cfg = dataclasses.replace(cfg, method=method)
+    return recipes.apply(recipes.get(recipe), "ppo", cfg, ppo.PPOConfig(method=method))
 
 
-def network_config(args: Any) -> Any:
-    """The NetworkConfig: the NETWORK_FLAGS of ``args``, then the recipe's settings."""
+def network_config(cfg: NetworkConfig, recipe: str) -> NetworkConfig:
+    """The NetworkConfig: ``cfg`` (stage 01's ``--network.*``), then the recipe's settings."""
     from gaphl.rl import networks, recipes
 
-    cfg = networks.NetworkConfig(**{n: getattr(args, n) for n in NETWORK_FLAGS})
-    return recipes.apply(recipes.get(args.recipe), "network", cfg, networks.NetworkConfig())
+    return recipes.apply(recipes.get(recipe), "network", cfg, networks.NetworkConfig())
 
 
-def method_env_config(recipe: str, method: str) -> Any:
+def method_env_config(recipe: str, method: str) -> EnvConfig:
     """The recipe's EnvConfig with the gait flags of ``method`` (`sts_nogait`: no gait action, no clock)."""
     from gaphl.rl import recipes
 
@@ -156,7 +128,7 @@ def choose_start(ckpt_dir: Path, resume: bool, init_from: Path | None, init_from
     return "fresh", None
 
 
-def start_state(state: Any, method: str, kind: str, source: Path | None) -> Any:
+def start_state(state: TrainingState, method: str, kind: str, source: Path | None) -> TrainingState:
     """``state`` (fresh, this recipe's env) restored from ``choose_start``'s choice, saying so on stdout."""
     if kind == "resume":
         state = checkpoint.restore_training_state(source, state)
@@ -318,11 +290,11 @@ def divergence_error(method: str, iteration: int, diverged: str, log_path: Path,
     return (f"01_train_teacher_student: [{method}] training diverged at iteration {iteration}: {diverged}. "
             f"Nothing of this iteration was saved; the newest good checkpoint is "
             f"{good if good is not None else '(none yet)'}. Fix: look at the last rows of {log_path} "
-            f"(reward terms, kl, learning_rate), lower --learning-rate or --desired-kl (or the reward "
+            f"(reward terms, kl, learning_rate), lower --ppo.learning-rate or --ppo.desired-kl (or the reward "
             f"term that blew up), then rerun with --resume --checkpoint-dir {ckpt_dir}.")
 
 
-def save_checkpoints(ckpt_dir: Path, state: Any, iteration: int) -> None:
+def save_checkpoints(ckpt_dir: Path, state: TrainingState, iteration: int) -> None:
     """The full and the transfer checkpoint of ``state`` (gathered to the host first: every device's env batch)."""
     host_state = parallel.to_host(state)
     checkpoint.save_training_state(ckpt_dir, host_state, iteration)
@@ -330,14 +302,14 @@ def save_checkpoints(ckpt_dir: Path, state: Any, iteration: int) -> None:
 
 
 # ---- what a finished method writes
-def policy_metadata(state: Any, seed: int, recipe: str, env_config: dict) -> dict:
+def policy_metadata(state: TrainingState, seed: int, recipe: str, env_config: dict) -> dict:
     """``policy.json``'s extra keys: the training counters, seed, recipe and the env config it was trained in."""
     return {"iteration": int(state.iteration), "env_steps": int(state.env_steps), "seed": seed, "recipe": recipe,
             "env_config": to_jsonable(env_config)}
 
 
-def write_policy(folder: Path, state: Any, net_cfg: Any, ppo_cfg: Any, seed: int, recipe: str, env_config: dict
-                 ) -> Path:
+def write_policy(folder: Path, state: TrainingState, net_cfg: NetworkConfig, ppo_cfg: PPOConfig, seed: int,
+                 recipe: str, env_config: dict) -> Path:
     """The deployable policy folder (``gaphl.rl.checkpoint.write_policy``) of a host ``state``."""
     import jax
 
@@ -351,7 +323,7 @@ SUMMARY_KEYS = ("episode_return", "episode_length", "terrain_level/teacher", "te
                 "terrain_level/all", "student_ratio")
 
 
-def method_result(state: Any, num_iterations: int, last_row: dict, timings: Sequence[dict], setup: dict,
+def method_result(state: TrainingState, num_iterations: int, last_row: dict, timings: Sequence[dict], setup: dict,
                   devices: Sequence[Any], wall_s: float, stopped_early: bool) -> dict:
     """{"summary" (metrics.json), "timing" (run_info/summary.json), "stopped_early"} of one method.
 
@@ -397,24 +369,38 @@ def plot_curves(curves_dir: Path, runs: dict[str, list[dict]]) -> None:
 
 
 # ---- several methods at once: one child process per device group
-def child_argv(args: Any, method: str, ckpt_root: Path, *, script: Path) -> list[str]:
-    """``script``'s command line for one method's child (only the values that differ from ``args``' defaults)."""
-    changed = {f.name: getattr(args, f.name) for f in dataclasses.fields(args)
-               if f.name != "out_dir" and getattr(args, f.name) != f.default}
+def changed_params(args: DataclassInstance) -> dict[str, Any]:
+    """The fields of the dataclass ``args`` that differ from their defaults, as params for ``params_to_argv``; a
+    nested config dataclass (``ppo``, ``network``) gives one dotted key per changed field (``ppo.num_envs``)."""
+    changed = {}
+    for f in dataclasses.fields(args):
+        value = getattr(args, f.name)
+        if dataclasses.is_dataclass(f.default) and dataclasses.is_dataclass(value):
+            changed.update({f"{f.name}.{g.name}": getattr(value, g.name) for g in dataclasses.fields(value)
+                            if getattr(value, g.name) != getattr(f.default, g.name)})
+        elif value != f.default:
+            changed[f.name] = value
+    return changed
+
+
+def child_argv(args: DataclassInstance, method: str, ckpt_root: Path, *, script: Path) -> list[str]:
+    """``script``'s command line for one method's child of the dataclass ``args`` (a stage's Args with ``out_dir``,
+    ``methods``, ``checkpoint_dir`` and ``worker``): only the values that differ from the defaults."""
+    changed = {k: v for k, v in changed_params(args).items() if k != "out_dir"}
     changed.update(methods=[method], checkpoint_dir=str(ckpt_root), worker=True)
     return [sys.executable, str(Path(script).resolve()), "--out-dir", str(args.out_dir),
             *params_to_argv(to_jsonable(changed))]
 
 
-def run_concurrently(args: Any, ckpt_root: Path, groups: list[dict[str, str]], *, script: Path) -> dict[str, dict]:
-    """Each method in its own child process on a free device group (a queue when methods outnumber groups);
-    returns each child's ``run_info/<method>/summary.json``."""
-    print(f"01_train_teacher_student: {len(args.methods)} methods on {len(groups)} device groups of "
-          f"{args.devices_per_method}: one process each ({', '.join(args.methods)})", flush=True)
-    commands = {m: child_argv(args, m, ckpt_root, script=script) for m in args.methods}
+def run_concurrently(commands: dict[str, list[str]], out_dir: Path, groups: list[dict[str, str]],
+                     devices_per_method: int) -> dict[str, dict]:
+    """Each method's command (``child_argv``) in its own child process on a free device group (a queue when
+    methods outnumber groups); returns each child's ``<out_dir>/run_info/<method>/summary.json``."""
+    print(f"01_train_teacher_student: {len(commands)} methods on {len(groups)} device groups of "
+          f"{devices_per_method}: one process each ({', '.join(commands)})", flush=True)
     codes = parallel.run_on_device_groups(commands, groups)
     failed = {m: c for m, c in codes.items() if c not in (0, EXIT_STOPPED_EARLY)}
     if failed:
         raise SystemExit(f"01_train_teacher_student: method process(es) failed: {failed} (their output is above; "
                          f"rerun one alone with --methods METHOD to see it by itself)")
-    return {m: json.loads((args.out_dir / RUN_INFO_DIR / m / "summary.json").read_text()) for m in args.methods}
+    return {m: json.loads((out_dir / RUN_INFO_DIR / m / "summary.json").read_text()) for m in commands}

@@ -35,6 +35,7 @@ Truncation follows Brax: ``compute_gae`` masks timed-out steps (no advantage, no
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from collections.abc import Callable, Mapping
@@ -247,6 +248,102 @@ def divergence_message(metrics: Mapping[str, Any]) -> str | None:
 # ----------------------------------------------------------------------------------------------
 # The jitted iteration
 # ----------------------------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class AllEnvs:
+    """Reductions over all envs: the plain ones of the one-device program (``axis_name=None``), else the per-device
+    partial results combined over ``axis_name`` (``gaphl.rl.parallel``)."""
+
+    axis_name: str | None = None
+
+    def mean(self, x):
+        m = jnp.mean(x)
+        return m if self.axis_name is None else jax.lax.pmean(m, self.axis_name)
+
+    def sum(self, x):
+        s = jnp.sum(x)
+        return s if self.axis_name is None else jax.lax.psum(s, self.axis_name)
+
+    def masked_mean(self, x, mask):
+        if self.axis_name is None:
+            return _masked_mean(x, mask)
+        n = jax.lax.psum(jnp.sum(mask), self.axis_name)
+        s = jax.lax.psum(jnp.sum(jnp.where(mask, x, 0.0)), self.axis_name)
+        return jnp.where(n > 0, s / jnp.maximum(n, 1), jnp.nan)
+
+    def tree_mean(self, tree):
+        return tree if self.axis_name is None else jax.lax.pmean(tree, self.axis_name)
+
+
+def write_curricula(env_state, penalty_scale, progress, num_local_envs: int):
+    """``env_state`` with this iteration's curricula (``gaphl.sim.env.CURRICULA``) in its info, where the env has
+    them: the penalty factor and the command-curriculum progress, one value per env."""
+    info = dict(env_state.info)
+    for name, value in (("penalty_scale", penalty_scale), ("curriculum_progress", progress)):
+        if name in info:
+            info[name] = jnp.full((num_local_envs,), value, jnp.float32)
+    return env_state.replace(info=info)
+
+
+def loss_metrics(aux: Mapping[str, jax.Array], params) -> dict:
+    """``loss/*``, the KL (mean, first minibatch, per acting path), the last learning rate, whether every
+    parameter is finite and the action std, from the epochs' (num_epochs, num_minibatches) aux arrays."""
+    metrics = {f"loss/{k}": jnp.mean(aux[k]) for k in ("total", "surrogate", "value", "entropy", "mirror", "reconstruction")}
+    metrics["kl"] = jnp.mean(aux["kl"])
+    metrics["params_finite"] = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(params)
+                                                   ])).astype(jnp.float32)
+    metrics["kl/first_minibatch"] = aux["kl"][0, 0]  # before any update: 0 unless acting and loss disagree
+    metrics["kl/teacher_rows"] = jnp.nanmean(aux["kl_teacher"])
+    metrics["kl/student_rows"] = jnp.nanmean(aux["kl_student"])
+    metrics["learning_rate"] = aux["learning_rate"][-1, -1]
+    return metrics
+
+
+def rollout_metrics(envs: AllEnvs, reward, step_metrics: Mapping[str, jax.Array], episode: Mapping[str, jax.Array],
+                    env_state, is_student, num_envs: int, terrain_names=None) -> dict:
+    """What the rollout did, reduced over all envs: ``reward_per_step``, the env's per-step ``reward/*`` and
+    ``probe/*`` means, terrain levels (teacher / student / all / per terrain type), completed episodes' return,
+    length and distance, air time per touchdown and ``probe/survival`` (1 - terminations per env)."""
+    metrics = {"reward_per_step": envs.mean(reward)}
+    metrics.update({k: envs.mean(v) for k, v in step_metrics.items()})
+    if "terrain_level" in env_state.metrics:
+        level = env_state.metrics["terrain_level"].astype(jnp.float32)
+        metrics["terrain_level/teacher"] = envs.masked_mean(level, ~is_student)
+        metrics["terrain_level/student"] = envs.masked_mean(level, is_student)
+        metrics["terrain_level/all"] = envs.mean(level)
+    done = episode["done"] > 0
+    metrics["episode_return"] = envs.masked_mean(episode["return"], done)
+    metrics["episode_length"] = envs.masked_mean(episode["length"], done)
+    metrics["episodes_done"] = envs.sum(episode["done"])
+    # walking probes (results/train/walk.md): per second of sim where the env reports ctrl_dt
+    dist = episode["distance"]
+    metrics["probe/episode_distance_m"] = envs.masked_mean(dist, done)
+    metrics["probe/walked_4m_share"] = envs.masked_mean((dist > 4.0).astype(jnp.float32), done)
+    if "probe/touchdowns" in step_metrics:
+        n_td = envs.sum(step_metrics["probe/touchdowns"])
+        metrics["probe/air_time_s"] = jnp.where(
+            n_td > 0, envs.sum(step_metrics["probe/touchdown_air_time_s"]) / jnp.maximum(n_td, 1.0), jnp.nan)
+    metrics["probe/survival"] = 1.0 - envs.sum(episode["terminated"]) / num_envs
+    if terrain_names is not None and "terrain_type" in env_state.info and "terrain_level" in env_state.metrics:
+        ttype = env_state.info["terrain_type"]
+        level = env_state.metrics["terrain_level"].astype(jnp.float32)
+        for i, name in enumerate(terrain_names):
+            metrics[f"terrain_level/{name}"] = envs.masked_mean(level, (ttype == i) & ~is_student)
+    return metrics
+
+
+def advance_curricula(progress, gate_open_iteration, iteration, metrics: Mapping[str, jax.Array], cfg: PPOConfig):
+    """(curriculum progress, gate-open iteration) after this iteration: the performance curriculum steps on the
+    rollout's tracking (``probe/tracking_lin_vel``) and survival, the performance gate on the progress and the
+    teacher's terrain level (``curriculum_update``, ``gate_update``); under "iterations" both stay."""
+    if cfg.curriculum == "performance":
+        progress = curriculum_update(progress, metrics.get("probe/tracking_lin_vel", jnp.float32(0.0)),
+                                     metrics["probe/survival"], cfg)
+    if cfg.gate_mode == "performance":
+        teacher_level = metrics.get("terrain_level/teacher", jnp.float32(0.0))
+        gate_open_iteration = gate_update(gate_open_iteration, iteration, progress, jnp.nan_to_num(teacher_level), cfg)
+    return progress, gate_open_iteration
+
+
 def make_train_iteration(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
                          mirror_obs_fn: MirrorObsFn | None = None,
                          mirror_action_fn: MirrorActionFn | None = None,
@@ -284,24 +381,7 @@ def make_train_iteration(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
     mb_size = local_batch // cfg.num_minibatches
     terrain_names = getattr(env, "terrain_type_names", None)
 
-    # reductions over all envs (the identity ops of the one-device program without axis_name)
-    def all_mean(x):
-        m = jnp.mean(x)
-        return m if axis_name is None else jax.lax.pmean(m, axis_name)
-
-    def all_sum(x):
-        s = jnp.sum(x)
-        return s if axis_name is None else jax.lax.psum(s, axis_name)
-
-    def all_masked_mean(x, mask):
-        if axis_name is None:
-            return _masked_mean(x, mask)
-        n = jax.lax.psum(jnp.sum(mask), axis_name)
-        s = jax.lax.psum(jnp.sum(jnp.where(mask, x, 0.0)), axis_name)
-        return jnp.where(n > 0, s / jnp.maximum(n, 1), jnp.nan)
-
-    def pmean_tree(tree):
-        return tree if axis_name is None else jax.lax.pmean(tree, axis_name)
+    envs = AllEnvs(axis_name)
 
     def local_rows(x):  # this device's rows of an array over all envs (N, ...)
         if axis_name is None:
@@ -354,7 +434,7 @@ def make_train_iteration(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
 
         (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(ppo_params)
         if axis_name is not None:  # every device: the same gradient, KL (-> learning rate) and loss metrics
-            grads = pmean_tree(grads)
+            grads = envs.tree_mean(grads)
             # per-path KL (NaN on a device without such rows): weighted by each device's row count
             weights = {"kl_teacher": jnp.sum(~mb.is_student), "kl_student": jnp.sum(mb.is_student)}
             path_kl = {}
@@ -362,8 +442,8 @@ def make_train_iteration(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
                 n_all = jax.lax.psum(w_, axis_name)
                 s_all = jax.lax.psum(jnp.where(w_ > 0, aux[k_], 0.0) * w_, axis_name)
                 path_kl[k_] = jnp.where(n_all > 0, s_all / jnp.maximum(n_all, 1), jnp.nan)
-            aux = {**pmean_tree({k_: v_ for k_, v_ in aux.items() if k_ not in path_kl}), **path_kl}
-            loss = pmean_tree(loss)
+            aux = {**envs.tree_mean({k_: v_ for k_, v_ in aux.items() if k_ not in path_kl}), **path_kl}
+            loss = envs.tree_mean(loss)
         lr = adapt_learning_rate(ppo_os.hyperparams["learning_rate"], aux["kl"], cfg)
         ppo_os = ppo_os._replace(hyperparams={**ppo_os.hyperparams, "learning_rate": lr})
         updates, ppo_os = ppo_opt.update(grads, ppo_os, ppo_params)
@@ -373,7 +453,7 @@ def make_train_iteration(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
                 return reconstruction_loss({**params, "student": sp}, normalizer, mb.obs, cfg, net_cfg)
 
             rec, g_s = jax.value_and_grad(rec_fn)(params["student"])
-            rec, g_s = pmean_tree(rec), pmean_tree(g_s)
+            rec, g_s = envs.tree_mean(rec), envs.tree_mean(g_s)
             s_updates, st_os = student_opt.update(g_s, st_os, params["student"])
             new_params["student"] = optax.apply_updates(params["student"], s_updates)
         else:
@@ -393,11 +473,8 @@ def make_train_iteration(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
         all_students = student_mask(state.iteration, cfg, gate_start)  # (N,) over the global env index
         is_student = local_rows(all_students)
         penalty_scale = curriculum_penalty_scale(state.iteration, state.curriculum_progress, cfg)
-        info = dict(state.env_state.info)  # the env's curricula (gaphl.sim.env.CURRICULA), where the env has them
-        for name, value in (("penalty_scale", penalty_scale), ("curriculum_progress", state.curriculum_progress)):
-            if name in info:
-                info[name] = jnp.full((n_local,), value, jnp.float32)
-        state = state.replace(env_state=state.env_state.replace(info=info))
+        state = state.replace(env_state=write_curricula(state.env_state, penalty_scale, state.curriculum_progress,
+                                                        n_local))
         env_state, ep_ret, ep_len, data, bootstrap, step_metrics, episode = rollout(state, is_student, k_roll)
 
         targets, advantages = gae(data.reward, data.value, bootstrap, data.termination, data.truncation,
@@ -405,8 +482,8 @@ def make_train_iteration(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
         if cfg.normalize_advantages and axis_name is None:
             advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
         elif cfg.normalize_advantages:  # the statistics of the whole (global) rollout
-            adv_mean = all_mean(advantages)
-            adv_std = jnp.sqrt(all_mean(jnp.square(advantages - adv_mean)))
+            adv_mean = envs.mean(advantages)
+            adv_std = jnp.sqrt(envs.mean(jnp.square(advantages - adv_mean)))
             advantages = (advantages - adv_mean) / (adv_std + 1e-8)
         upd = UpdateBatch(
             obs=data.obs, action=data.action, old_mean=data.mean, old_log_prob=data.log_prob, old_value=data.value,
@@ -427,53 +504,12 @@ def make_train_iteration(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
 
         normalizer = running_statistics.update(state.normalizer, data.obs, pmap_axis_name=axis_name)
 
-        metrics = {f"loss/{k}": jnp.mean(aux[k]) for k in ("total", "surrogate", "value", "entropy", "mirror", "reconstruction")}
-        metrics["kl"] = jnp.mean(aux["kl"])
-        metrics["params_finite"] = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(params)
-                                                       ])).astype(jnp.float32)
-        metrics["kl/first_minibatch"] = aux["kl"][0, 0]  # before any update: 0 unless acting and loss disagree
-        metrics["kl/teacher_rows"] = jnp.nanmean(aux["kl_teacher"])
-        metrics["kl/student_rows"] = jnp.nanmean(aux["kl_student"])
-        metrics["learning_rate"] = aux["learning_rate"][-1, -1]
-        metrics["student_ratio"] = ratio
-        metrics["penalty_scale"] = penalty_scale
-        metrics["num_student_envs"] = jnp.sum(all_students)
-        metrics["action_std"] = jnp.mean(jnp.exp(params["log_std"]))
-        metrics["reward_per_step"] = all_mean(data.reward)
-        metrics.update({k: all_mean(v) for k, v in step_metrics.items()})
-        if "terrain_level" in env_state.metrics:
-            level = env_state.metrics["terrain_level"].astype(jnp.float32)
-            metrics["terrain_level/teacher"] = all_masked_mean(level, ~is_student)
-            metrics["terrain_level/student"] = all_masked_mean(level, is_student)
-            metrics["terrain_level/all"] = all_mean(level)
-        done = episode["done"] > 0
-        metrics["episode_return"] = all_masked_mean(episode["return"], done)
-        metrics["episode_length"] = all_masked_mean(episode["length"], done)
-        metrics["episodes_done"] = all_sum(episode["done"])
-        # walking probes (results/train/walk.md): per second of sim where the env reports ctrl_dt
-        dist = episode["distance"]
-        metrics["probe/episode_distance_m"] = all_masked_mean(dist, done)
-        metrics["probe/walked_4m_share"] = all_masked_mean((dist > 4.0).astype(jnp.float32), done)
-        if "probe/touchdowns" in step_metrics:
-            n_td = all_sum(step_metrics["probe/touchdowns"])
-            metrics["probe/air_time_s"] = jnp.where(
-                n_td > 0, all_sum(step_metrics["probe/touchdown_air_time_s"]) / jnp.maximum(n_td, 1.0), jnp.nan)
-        survival = 1.0 - all_sum(episode["terminated"]) / n_envs
-        metrics["probe/survival"] = survival
-        teacher_level = metrics.get("terrain_level/teacher", jnp.float32(0.0))
-        if terrain_names is not None and "terrain_type" in env_state.info and "terrain_level" in env_state.metrics:
-            ttype = env_state.info["terrain_type"]
-            level = env_state.metrics["terrain_level"].astype(jnp.float32)
-            for i, name in enumerate(terrain_names):
-                metrics[f"terrain_level/{name}"] = all_masked_mean(level, (ttype == i) & ~is_student)
-        tracking = all_mean(step_metrics["probe/tracking_lin_vel"]) if "probe/tracking_lin_vel" in step_metrics \
-            else jnp.float32(0.0)
-        progress = state.curriculum_progress
-        if cfg.curriculum == "performance":
-            progress = curriculum_update(progress, tracking, survival, cfg)
-        gate_open = state.gate_open_iteration
-        if cfg.gate_mode == "performance":
-            gate_open = gate_update(gate_open, state.iteration, progress, jnp.nan_to_num(teacher_level), cfg)
+        metrics = {**loss_metrics(aux, params), "student_ratio": ratio, "penalty_scale": penalty_scale,
+                   "num_student_envs": jnp.sum(all_students), "action_std": jnp.mean(jnp.exp(params["log_std"]))}
+        metrics.update(rollout_metrics(envs, data.reward, step_metrics, episode, env_state, is_student, n_envs,
+                                       terrain_names))
+        progress, gate_open = advance_curricula(state.curriculum_progress, state.gate_open_iteration, state.iteration,
+                                                metrics, cfg)
         metrics["curriculum_progress"] = progress
         metrics["gate_open_iteration"] = jnp.where(gate_open >= GATE_CLOSED, -1, gate_open).astype(jnp.float32)
 
