@@ -102,7 +102,7 @@ def test_mirrored_action_from_mirrored_state_gives_mirrored_state(sim):
         key, k = jax.random.split(key)
         state = step(state, 0.1 * jax.random.normal(k, (N, 32)))
     one = jax.tree_util.tree_map(lambda x: x[0], state)
-    twin = env_lib.mirror_state(env, one)
+    twin = mirror.mirror_state(env, one)
     pair = jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b, a, b]), one, twin)
     s = mirror.O_PRO_SLICES
     for _ in range(3):
@@ -171,10 +171,10 @@ def test_randomization_ranges():
 
 def test_finalize_reward_clips_at_zero_then_adds_the_termination_penalty():
     cfg = env_lib.default_config()  # ctrl_dt 0.02 s, only_positive_rewards, termination_penalty -200
-    r = env_lib.finalize_reward(jnp.array([-0.3, 0.25, jnp.nan, -0.1]), jnp.array([False, False, False, True]), cfg)
+    r = R.finalize_reward(jnp.array([-0.3, 0.25, jnp.nan, -0.1]), jnp.array([False, False, False, True]), cfg)
     assert np.allclose(np.asarray(r), [0.0, 0.25, 0.0, -4.0])
     raw = dataclasses.replace(cfg, only_positive_rewards=False, reward_times_dt=False)
-    r = env_lib.finalize_reward(jnp.array([-0.3, -0.1]), jnp.array([False, True]), raw)
+    r = R.finalize_reward(jnp.array([-0.3, -0.1]), jnp.array([False, True]), raw)
     assert np.allclose(np.asarray(r), [-0.3, -200.1])
 
 

@@ -53,7 +53,7 @@ from brax.envs.base import Env, State
 from mujoco import mjx
 
 from gaphl.core.rotations import quat_rotate, quat_rotate_inv, quat_yaw, yaw_rotate_inv
-from gaphl.sim import gait, grid, mirror, randomize, scene, terminations
+from gaphl.sim import contacts, gait, grid, randomize, scene, terminations
 from gaphl.sim import observations as O
 from gaphl.sim import rewards as R
 from gaphl.sim import terrain as T
@@ -349,7 +349,7 @@ class GaphlEnv(Env):
         data = mjx.make_data(mjx_model)
         qpos0 = jnp.asarray(m.qpos0, jnp.float32).at[self.joint_qpos_adr].set(self.default_pose)
         self._data0 = data.replace(qpos=qpos0)
-        self._sole_offsets = self._sole_grid()
+        self._sole_offsets = contacts.sole_grid()
 
     # ------------------------------------------------------------------ Brax interface
     @property
@@ -403,12 +403,6 @@ class GaphlEnv(Env):
         return self._step(state, action)
 
     # ------------------------------------------------------------------ pieces
-    def _sole_grid(self) -> np.ndarray:
-        """(9, 2) sole sample points in the foot frame (3 x 3 over the sole rectangle, inset 1 cm)."""
-        hx, hy = rc.SOLE_LENGTH_M / 2 - 0.01, rc.SOLE_WIDTH_M / 2 - 0.01
-        xs, ys = np.meshgrid([-hx, 0.0, hx], [-hy, 0.0, hy], indexing="ij")
-        return np.stack([xs.ravel(), ys.ravel()], axis=-1).astype(np.float32)
-
     def command_ranges(self, progress) -> tuple[jnp.ndarray, jnp.ndarray]:
         """(low (3,), high (3,)) of the command ranges at curriculum ``progress`` in [0, 1] (vx, vy, yaw)."""
         cfg = self.cfg
@@ -437,57 +431,6 @@ class GaphlEnv(Env):
         pos, half = scene.select_slots(terrain, xy, NUM_LOCAL_BOXES)
         return T.Terrain(pos, half)
 
-    def _contacts(self, data) -> tuple[jnp.ndarray, jnp.ndarray]:
-        """(foot force (2, 3) world, on the robot, N; undesired contact count ())."""
-        c = data._impl.contact
-        efc = data._impl.efc_force
-        addr = c.efc_address
-        valid = addr >= 0
-        a = jnp.where(valid, addr, 0)
-        p = efc[a[:, None] + jnp.arange(4)[None, :]]  # (C, 4) pyramid
-        fn = jnp.sum(p, axis=-1)
-        ft1 = (p[:, 0] - p[:, 1]) * c.friction[:, 0]
-        ft2 = (p[:, 2] - p[:, 3]) * c.friction[:, 1]
-        f_local = jnp.stack([fn, ft1, ft2], axis=-1) * valid[:, None]
-        f_world = jnp.einsum("ci,cij->cj", f_local, c.frame)  # force of geom1 on geom2
-        g1, g2 = c.geom[:, 0], c.geom[:, 1]
-        foot2 = jnp.asarray(self.foot_of_geom)[g2]
-        foot1 = jnp.asarray(self.foot_of_geom)[g1]
-        force = jnp.zeros((2, 3))
-        for f in range(2):
-            w = (foot2 == f).astype(jnp.float32) - (foot1 == f).astype(jnp.float32)
-            force = force.at[f].set(jnp.sum(w[:, None] * f_world, axis=0))
-        active = valid & (c.dist < 0.0)
-        und = jnp.maximum(jnp.asarray(self.undesired_of_geom)[g1], jnp.asarray(self.undesired_of_geom)[g2])
-        mask = active & (und >= 0)
-        hit = jnp.zeros(len(self.undesired_geoms)).at[jnp.where(mask, und, 0)].max(mask.astype(jnp.float32))
-        return force, jnp.sum(hit)
-
-    def _hold_dist_sq(self, local: T.Terrain, foot_xy: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
-        """(2,) squared distance of each foot to its tread centre (see rewards.feet_hold) and (2,) 1.0 where
-        a terrain edge lies within the search range of the foot."""
-        cfg = self.cfg
-        s = jnp.linspace(cfg.hold_search_m / cfg.hold_search_points, cfg.hold_search_m, cfg.hold_search_points)
-        dirs = jnp.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
-        pts = foot_xy[:, None, None, :] + dirs[None, :, None, :] * s[None, None, :, None]  # (2, 4, S, 2)
-        h = T.terrain_height_at(local, pts)
-        h0 = T.terrain_height_at(local, foot_xy)  # (2,)
-        edge = jnp.abs(h - h0[:, None, None]) > cfg.edge_height_m
-        first = jnp.where(edge, s[None, None, :], cfg.hold_search_m)
-        d = jnp.min(first, axis=-1)  # (2, 4): +x, -x, +y, -y
-        off_x = (d[:, 0] - d[:, 1]) / 2
-        off_y = (d[:, 2] - d[:, 3]) / 2
-        return off_x ** 2 + off_y ** 2, jnp.any(edge, axis=(1, 2)).astype(jnp.float32)
-
-    def _sole_unevenness(self, local: T.Terrain, foot_xy: jnp.ndarray, foot_yaw: jnp.ndarray) -> jnp.ndarray:
-        """(2,) r_D: sum over 3 x 3 sole points of the depth below the highest (each clipped at 0.2 m)."""
-        o = jnp.asarray(self._sole_offsets)
-        c, s = jnp.cos(foot_yaw)[:, None], jnp.sin(foot_yaw)[:, None]
-        px = foot_xy[:, None, 0] + c * o[None, :, 0] - s * o[None, :, 1]
-        py = foot_xy[:, None, 1] + s * o[None, :, 0] + c * o[None, :, 1]
-        h = T.terrain_height_at(local, jnp.stack([px, py], axis=-1))  # (2, 9)
-        return jnp.sum(jnp.clip(jnp.max(h, axis=-1, keepdims=True) - h, 0.0, 0.2), axis=-1)
-
     def _observe(self, data, info: dict, height_gt: jnp.ndarray, torque: jnp.ndarray, joint_acc: jnp.ndarray,
                  foot_force: jnp.ndarray, foot_height: jnp.ndarray, base_height: jnp.ndarray, key: jax.Array):
         """Observation dict and the new history (H, 106)."""
@@ -500,10 +443,13 @@ class GaphlEnv(Env):
         gait_sig = gait.gait_signals(info["gait_phase"], info["gait_frequency_hz"])
         if not cfg.gait_clock_enabled:
             gait_sig = jnp.zeros(3)
-        parts = [info["command"], ang_vel, gravity, q - self.default_pose, qd, info["prev_action"], gait_sig]
-        o_pro = jnp.concatenate(parts)
-        lin_vel = quat_rotate_inv(quat, data.qvel[0:3])
-        o_pri = jnp.concatenate([lin_vel, torque, joint_acc, foot_force.reshape(-1), foot_height, base_height[None]])
+        o_pro = O.assemble(O.O_PRO_LAYOUT, {
+            "command": info["command"], "base_ang_vel": ang_vel, "projected_gravity": gravity,
+            "joint_pos_minus_default": q - self.default_pose, "joint_vel": qd, "previous_action": info["prev_action"],
+            "gait": gait_sig}, jnp.concatenate)
+        o_pri = O.assemble(O.O_PRI_LAYOUT, {
+            "base_lin_vel": quat_rotate_inv(quat, data.qvel[0:3]), "joint_torque": torque, "joint_acc": joint_acc,
+            "foot_force": foot_force, "foot_height": foot_height, "base_height": base_height}, jnp.concatenate)
         k = jax.random.split(key, 4)
         if cfg.observation_noise_enabled:
             sd = np.zeros(O.O_PRO_SIZE, np.float32)
@@ -525,20 +471,6 @@ class GaphlEnv(Env):
             "height_noisy": height_noisy, "o_his": history.reshape(-1),
         }
         return obs, history
-
-    def _feet_kinematics(self, data):
-        """Foot site positions (2, 3), linear (2, 3) and angular (2, 3) world velocities, foot yaw (2,)."""
-        pos = data.site_xpos[self.foot_sites]
-        cvel = data.cvel[self.foot_bodies]  # (2, 6) [rot, lin] at subtree_com of the root
-        ang = cvel[:, :3]
-        lin = cvel[:, 3:] + jnp.cross(ang, pos - data.subtree_com[self.base_body][None])
-        mat = data.site_xmat[self.foot_sites].reshape(2, 3, 3)
-        yaw = jnp.arctan2(mat[:, 1, 0], mat[:, 0, 0])
-        return pos, lin, ang, yaw
-
-    def _foot_terrain(self, local: T.Terrain, foot_pos: jnp.ndarray) -> jnp.ndarray:
-        """(2,) foot sole height above the terrain under it."""
-        return foot_pos[:, 2] - T.terrain_height_at(local, foot_pos[:, :2])
 
     def _new_episode(self, key, terrain_type, level, terrain: T.Terrain | None, command, fixed,
                      yaw_rad=None, carry: dict | None = None) -> State:
@@ -601,7 +533,7 @@ class GaphlEnv(Env):
         local = self._local_terrain(terrain, qpos[0:2])
         height_gt = grid_heightmap(local, qpos[0:3], yaw_rad)
         foot_pos = data.site_xpos[self.foot_sites]
-        foot_height = self._foot_terrain(local, foot_pos)
+        foot_height = contacts.foot_height(local, foot_pos)
         base_height = qpos[2] - T.terrain_height_at(local, qpos[0:2])
         zj = jnp.zeros(rc.NUM_JOINTS)
         obs, history = self._observe(data, info, height_gt, zj, zj, jnp.zeros((2, 3)), foot_height, base_height, k[8])
@@ -688,9 +620,11 @@ class GaphlEnv(Env):
         base_pos, quat = qpos[0:3], qpos[3:7]
         yaw = quat_yaw(quat)
         local = self._local_terrain(T.Terrain(info["box_pos"], info["box_half_size"]), base_pos[:2])
-        foot_pos, foot_vel, foot_ang_vel, foot_yaw = self._feet_kinematics(data)
-        foot_force, n_undesired = self._contacts(data)
-        foot_height = self._foot_terrain(local, foot_pos)
+        foot_pos, foot_vel, foot_ang_vel, foot_yaw = contacts.feet_kinematics(data, self.foot_sites, self.foot_bodies,
+                                                                          self.base_body)
+        foot_force, n_undesired = contacts.contact_forces(data, self.foot_of_geom, self.undesired_of_geom,
+                                                         len(self.undesired_geoms))
+        foot_height = contacts.foot_height(local, foot_pos)
         contact = (foot_force[:, 2] > cfg.contact_force_threshold_n).astype(jnp.float32)
         air = jnp.where(contact > 0, 0.0, info["foot_air_time_s"] + cfg.ctrl_dt_s)
         contact_time = jnp.where(contact > 0, info["foot_contact_time_s"] + cfg.ctrl_dt_s, 0.0)
@@ -703,7 +637,8 @@ class GaphlEnv(Env):
         lin_vel_world = qvel[0:3]
         stance = gait.stance_mask(act.gait_phase, self._is_standing(info["command"]), cfg.gait)
         joint_acc = data.qacc[self.joint_dof_adr]
-        hold_dist_sq, near_edge = self._hold_dist_sq(local, foot_pos[:, :2])
+        hold_dist_sq, near_edge = contacts.hold_dist_sq(local, foot_pos[:, :2], cfg.hold_search_m, cfg.hold_search_points,
+                                                       cfg.edge_height_m)
         geom_pos = data.geom_xpos[self.body_contact_geoms]
         body_clearance = (geom_pos[:, 2] - T.terrain_height_at(local, geom_pos[:, :2])
                           - jnp.asarray(self.body_contact_rbound))
@@ -718,7 +653,7 @@ class GaphlEnv(Env):
             gait_violation_hz=act.gait_violation_hz, stance=stance, foot_contact=contact, foot_force=foot_force,
             foot_vel=foot_vel, foot_ang_vel=foot_ang_vel, foot_air_time_s=air, foot_contact_time_s=contact_time,
             undesired_contact_count=n_undesired, hold_dist_sq_m2=hold_dist_sq,
-            sole_unevenness_m=self._sole_unevenness(local, foot_pos[:, :2], foot_yaw),
+            sole_unevenness_m=contacts.sole_unevenness(local, foot_pos[:, :2], foot_yaw, self._sole_offsets),
             foot_near_edge=near_edge, foot_height_m=foot_height, gait_phase=act.gait_phase,
         )
         return _Measured(
@@ -740,10 +675,10 @@ class GaphlEnv(Env):
 
     def _reward(self, x: R.RewardInputs, terminated, info: dict) -> tuple[jnp.ndarray, R.RewardTotal]:
         """(the step's reward, the weighted terms): ``rewards.compute_rewards`` with the dt factor and the penalty
-        curriculum, then :func:`finalize_reward` (NaN -> 0, clip, termination penalty)."""
-        total = R.compute_rewards(x, self.reward_params, self.scales, dt_factor=reward_dt_factor(self.cfg),
+        curriculum, then ``rewards.finalize_reward`` (NaN -> 0, clip, termination penalty)."""
+        total = R.compute_rewards(x, self.reward_params, self.scales, dt_factor=R.reward_dt_factor(self.cfg),
                                         penalty_scale=curriculum(info, "penalty_scale"))
-        return finalize_reward(total.total, terminated, self.cfg), total
+        return R.finalize_reward(total.total, terminated, self.cfg), total
 
     def _next_info(self, info: dict, rng, k_cmd, act: _Action, m: _Measured, dr, truncation) -> dict:
         """``info`` of the continuing episode: counters, command resampling, gait clock, previous-step values."""
@@ -764,7 +699,7 @@ class GaphlEnv(Env):
     def _step_metrics(self, total: R.RewardTotal, m: _Measured, terminated, info: dict) -> dict:
         """``State.metrics`` of a step: reward contributions, curricula, walking probes, measured safety values."""
         metrics = {f"reward/{n}": v for n, v in total.contributions.items()}
-        metrics["reward/termination"] = termination_reward(terminated, self.cfg)
+        metrics["reward/termination"] = R.termination_reward(terminated, self.cfg)
         metrics["terrain_level"] = info["terrain_level"].astype(jnp.float32)
         metrics["penalty_scale"] = curriculum(info, "penalty_scale")
         touchdown = (m.contact > 0) & (m.prev_air_time_s > 0)
@@ -845,59 +780,10 @@ def body_clearance_m(metrics: dict) -> jnp.ndarray:
     return jnp.where(metrics["measure/leg_contact_count"] > 0, -1.0, metrics["measure/body_clearance_m"])
 
 
-def reward_dt_factor(cfg: EnvConfig) -> float:
-    """ctrl_dt_s when ``reward_times_dt`` (IsaacLab's convention), else 1: every weighted term is multiplied by it."""
-    return cfg.ctrl_dt_s if cfg.reward_times_dt else 1.0
-
-
-def termination_reward(terminated: jnp.ndarray, cfg: EnvConfig) -> jnp.ndarray:
-    """The termination penalty (times the dt factor) on a terminating step, else 0."""
-    return terminated.astype(jnp.float32) * cfg.termination_penalty * reward_dt_factor(cfg)
-
-
-def finalize_reward(weighted_sum: jnp.ndarray, terminated: jnp.ndarray, cfg: EnvConfig) -> jnp.ndarray:
-    """Per-step reward from the (dt-scaled) weighted sum of the terms: NaN -> 0, clipped at 0 when
-    ``only_positive_rewards``, then the termination penalty (times dt) on a terminating step."""
-    r = jnp.where(jnp.isfinite(weighted_sum), weighted_sum, 0.0)
-    if cfg.only_positive_rewards:
-        r = jnp.maximum(r, 0.0)
-    return r + termination_reward(terminated, cfg)
-
-
 def grid_heightmap(local: T.Terrain, base_pos: jnp.ndarray, yaw: jnp.ndarray) -> jnp.ndarray:
     """Flattened (425,) ground-truth height map from the local boxes, clipped to ``grid.HEIGHT_RANGE_M``."""
     return grid.clip_heights(T.heightmap(local, base_pos, yaw)).reshape(-1)
 
 
-def mirror_state(env: GaphlEnv, state: State) -> State:
-    """The left-right mirrored twin of a single-env state on a y-symmetric terrain (for the mirror test).
-
-    Physics state reflected (``mirror.mirror_qpos_qvel``; derived kinematics are recomputed by the next
-    ``mjx.step``, only the foot sites used for slot selection are mirrored here); command, actions,
-    torques and history mirrored; gait phase shifted by 0.5; per-foot timers swapped; terrain boxes y-reflected.
-    """
-    info = dict(state.info)
-    qpos, qvel = mirror.mirror_qpos_qvel(state.pipeline_state.qpos, state.pipeline_state.qvel,
-                                         env.joint_qpos_adr, env.joint_dof_adr)
-    ps = state.pipeline_state
-    site_xpos = ps.site_xpos.at[env.foot_sites].set(ps.site_xpos[env.foot_sites[::-1]]) * jnp.array([1.0, -1.0, 1.0])
-    data = ps.replace(qpos=qpos, qvel=qvel, site_xpos=site_xpos)
-    flip3 = jnp.array([1.0, -1.0, 1.0])
-    info.update({
-        "command": info["command"] * jnp.array([1.0, -1.0, -1.0]),
-        "gait_phase": jnp.mod(info["gait_phase"] + 0.5, 1.0),
-        "prev_action": mirror.mirror_action(info["prev_action"]),
-        "prev_prev_action": mirror.mirror_action(info["prev_prev_action"]),
-        "prev_torque": mirror.mirror_joints(info["prev_torque"]),
-        "prev_base_lin_vel": info["prev_base_lin_vel"] * flip3,
-        "foot_air_time_s": info["foot_air_time_s"][::-1], "foot_contact_time_s": info["foot_contact_time_s"][::-1],
-        "box_pos": info["box_pos"] * flip3, "spawn_xy": info["spawn_xy"] * jnp.array([1.0, -1.0]),
-        "history": mirror.mirror_obs({"o_his": info["history"].reshape(-1)})["o_his"].reshape(info["history"].shape),
-        "base_pos": qpos[0:3], "base_quat": qpos[3:7], "spawn_yaw_rad": -info["spawn_yaw_rad"],
-    })
-    return state.replace(pipeline_state=data, obs=mirror.mirror_obs(state.obs), info=info)
-
-
-__all__ = ["CURRICULA", "EnvConfig", "body_clearance_m", "GaphlEnv", "HISTORY_LENGTH", "MEASURE_METRICS", "curriculum", "default_config",
-           "finalize_reward", "joint_targets", "mirror_state", "quat_rotate_inv", "set_curriculum",
-           "update_terrain_level"]
+__all__ = ["CURRICULA", "EnvConfig", "body_clearance_m", "GaphlEnv", "HISTORY_LENGTH", "MEASURE_METRICS", "curriculum",
+           "default_config", "joint_targets", "quat_rotate_inv", "set_curriculum", "update_terrain_level"]

@@ -17,12 +17,19 @@ stored as an ``(index, sign)`` pair and applied as ``x[..., index] * sign``.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import jax.numpy as jnp
 import numpy as np
 
 from gaphl.sim import grid
 from gaphl.sim import observations as O
 from gaphl.sim.robot import constants as rc
+
+if TYPE_CHECKING:
+    from brax.envs.base import State
+
+    from gaphl.sim.env import GaphlEnv
 
 # the layout lives in gaphl.sim.observations; these names stay for older callers
 O_PRO_LAYOUT, O_PRI_LAYOUT, O_PRO_SIZE, O_PRI_SIZE = O.O_PRO_LAYOUT, O.O_PRI_LAYOUT, O.O_PRO_SIZE, O.O_PRI_SIZE
@@ -158,3 +165,32 @@ def mirror_qpos_qvel(
     qvel_m = qvel.at[..., 0:3].set(lin).at[..., 3:6].set(ang)
     qvel_m = qvel_m.at[..., da].set(qvel[..., da[perm]] * jnp.asarray(sign, dtype=qvel.dtype))
     return qpos_m, qvel_m
+
+
+def mirror_state(env: GaphlEnv, state: State) -> State:
+    """The left-right mirrored twin of a single-env state on a y-symmetric terrain (for the mirror test).
+
+    Physics state reflected (``mirror_qpos_qvel``; derived kinematics are recomputed by the next
+    ``mjx.step``, only the foot sites used for slot selection are mirrored here); command, actions,
+    torques and history mirrored; gait phase shifted by 0.5; per-foot timers swapped; terrain boxes y-reflected.
+    """
+    info = dict(state.info)
+    qpos, qvel = mirror_qpos_qvel(state.pipeline_state.qpos, state.pipeline_state.qvel,
+                                         env.joint_qpos_adr, env.joint_dof_adr)
+    ps = state.pipeline_state
+    site_xpos = ps.site_xpos.at[env.foot_sites].set(ps.site_xpos[env.foot_sites[::-1]]) * jnp.array([1.0, -1.0, 1.0])
+    data = ps.replace(qpos=qpos, qvel=qvel, site_xpos=site_xpos)
+    flip3 = jnp.array([1.0, -1.0, 1.0])
+    info.update({
+        "command": info["command"] * jnp.array([1.0, -1.0, -1.0]),
+        "gait_phase": jnp.mod(info["gait_phase"] + 0.5, 1.0),
+        "prev_action": mirror_action(info["prev_action"]),
+        "prev_prev_action": mirror_action(info["prev_prev_action"]),
+        "prev_torque": mirror_joints(info["prev_torque"]),
+        "prev_base_lin_vel": info["prev_base_lin_vel"] * flip3,
+        "foot_air_time_s": info["foot_air_time_s"][::-1], "foot_contact_time_s": info["foot_contact_time_s"][::-1],
+        "box_pos": info["box_pos"] * flip3, "spawn_xy": info["spawn_xy"] * jnp.array([1.0, -1.0]),
+        "history": mirror_obs({"o_his": info["history"].reshape(-1)})["o_his"].reshape(info["history"].shape),
+        "base_pos": qpos[0:3], "base_quat": qpos[3:7], "spawn_yaw_rad": -info["spawn_yaw_rad"],
+    })
+    return state.replace(pipeline_state=data, obs=mirror_obs(state.obs), info=info)

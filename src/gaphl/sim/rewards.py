@@ -6,7 +6,7 @@ step by env.py. :func:`compute_rewards` is the one place that weights and sums t
 contributions. The env passes ``dt_factor = ctrl_dt_s`` (0.02 s) when ``EnvConfig.reward_times_dt`` (the
 default: IsaacLab's convention, whose weights the paper prints, so the scales are per second of walking) and 1
 otherwise; ``penalty_scale`` is its penalty curriculum. The env then clips the total at 0 and adds the
-termination penalty (``env.finalize_reward``). The sign lives in the scale.
+termination penalty (:func:`finalize_reward`). The sign lives in the scale.
 
 Readings of ambiguous formulas (the table's printed form in brackets):
 
@@ -48,11 +48,14 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import flax.struct
 import jax.numpy as jnp
 import numpy as np
+
+if TYPE_CHECKING:
+    from gaphl.sim.env import EnvConfig
 
 
 @flax.struct.dataclass
@@ -455,3 +458,23 @@ def compute_rewards(
     contributions = {name: scales[name] * value * dt_factor * (penalty_scale if scales[name] < 0 else 1.0)
                      for name, value in raw.items()}
     return RewardTotal(sum(contributions.values()), contributions, raw)
+
+
+# ---------------------------------------------------------------------------------------------- the step's reward
+def reward_dt_factor(cfg: EnvConfig) -> float:
+    """ctrl_dt_s when ``reward_times_dt`` (IsaacLab's convention), else 1: every weighted term is multiplied by it."""
+    return cfg.ctrl_dt_s if cfg.reward_times_dt else 1.0
+
+
+def termination_reward(terminated: jnp.ndarray, cfg: EnvConfig) -> jnp.ndarray:
+    """The termination penalty (times the dt factor) on a terminating step, else 0."""
+    return terminated.astype(jnp.float32) * cfg.termination_penalty * reward_dt_factor(cfg)
+
+
+def finalize_reward(weighted_sum: jnp.ndarray, terminated: jnp.ndarray, cfg: EnvConfig) -> jnp.ndarray:
+    """Per-step reward from the (dt-scaled) weighted sum of the terms: NaN -> 0, clipped at 0 when
+    ``only_positive_rewards``, then the termination penalty (times dt) on a terminating step."""
+    r = jnp.where(jnp.isfinite(weighted_sum), weighted_sum, 0.0)
+    if cfg.only_positive_rewards:
+        r = jnp.maximum(r, 0.0)
+    return r + termination_reward(terminated, cfg)
