@@ -47,7 +47,7 @@ from gaphl.evaluation import figures
 from gaphl.perception import camera, dataset
 from gaphl.perception.camera import CameraConfig, DepthNoiseConfig, HeightmapAugmentConfig
 from gaphl.rl import checkpoint, recipes
-from gaphl.sim import grid
+from gaphl.sim import acting, grid
 from gaphl.sim import terrain as T
 from gaphl.sim.env import GaphlEnv
 
@@ -140,13 +140,9 @@ def main(args: Args) -> None:
 
     @jax.jit
     def block(state, key):
-        def one(carry, _):
-            st, done = carry
-            st = env.step(st, act(st.obs))
-            return (st, done | (st.done > 0)), None
-
-        (state, done), _ = jax.lax.scan(one, (state, jnp.zeros(n, bool)), None, length=args.record_every_steps)
-        return state, done, take_frames(state, key)
+        state, dones = acting.generate_unroll(env, state, lambda st, _: act(st.obs), length=args.record_every_steps,
+                                              record=lambda st, _: st.done > 0)
+        return state, jnp.any(dones, axis=0), take_frames(state, key)  # done: an episode ended in the block
 
     reset = jax.jit(env.reset)
     key = jax.random.PRNGKey(args.seed)

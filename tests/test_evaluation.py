@@ -57,7 +57,6 @@ def test_tilt_is_a_fall():
     angle = 1.2  # rad > 1.0
     tr["projected_gravity"][0, 20:] = [np.sin(angle), 0.0, -np.cos(angle)]
     assert _judge(tr)["reason"][0] == protocol.FALL
-    assert protocol.tilt_from_projected_gravity(np.array([np.sin(angle), 0.0, -np.cos(angle)])) == pytest.approx(angle)
 
 
 def test_knee_hitting_a_step_is_body_contact():

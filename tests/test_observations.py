@@ -42,8 +42,10 @@ def _jax_modules_after_importing(modules: str) -> list[str]:
 
 
 def test_the_deploy_runtime_imports_without_jax():
-    """The robot-side runtime (bundle, runtime, rotations, control) runs on numpy + onnxruntime."""
-    assert _jax_modules_after_importing("gaphl.deploy.runtime, gaphl.core.rotations, gaphl.sim.control") == 0
+    """The robot-side runtime (bundle, runtime, rotations, control) runs on numpy + onnxruntime; so does the
+    native-MuJoCo loop around it (native_loop, the fall predicate)."""
+    assert _jax_modules_after_importing("gaphl.deploy.runtime, gaphl.core.rotations, gaphl.sim.control, "
+                                        "gaphl.deploy.native_loop, gaphl.sim.terminations") == 0
 
 
 def test_observations_import_without_jax():

@@ -11,7 +11,7 @@ import pytest
 from onnx import TensorProto, helper
 
 from gaphl.deploy import bundle as B
-from gaphl.deploy import export
+from gaphl.deploy import export, native_loop
 from gaphl.deploy.runtime import DeployRuntime
 from gaphl.evaluation import play, video
 from gaphl.perception import camera
@@ -137,3 +137,23 @@ def test_record_writes_mp4(bundle_dir, tmp_path):
     assert play.main(play.Args(policy=bundle_dir, record=path, seconds=0.4)) == 0
     frames, fps = video.read_mp4(path)
     assert frames.shape == (20, 320, 480, 3) and fps == pytest.approx(50.0)
+
+
+def test_native_loop_checks_decimation_spawns_and_detects_falls(loop):
+    assert native_loop.control_decimation(0.02, 0.005) == 4
+    with pytest.raises(ValueError, match="not a multiple"):
+        native_loop.control_decimation(0.021, 0.005)
+    native = loop.native
+    np.testing.assert_allclose(native.data.qpos[:7], [0.0, 0.0, loop.spawn_z_m, 1.0, 0.0, 0.0, 0.0])
+    np.testing.assert_allclose(native.data.qpos[native.joint_qpos], loop.runtime.cfg.default_pose_rad)
+    assert not native.fallen()
+    d = native.data
+    d.qpos[2] = 0.3  # base 0.3 m above the flat ground: below 0.45 m
+    assert native.base_height_above_terrain_m() == pytest.approx(0.3, abs=1e-6) and native.fallen()
+    d.qpos[2] = loop.spawn_z_m
+    d.qpos[3:7] = (np.cos(0.6), np.sin(0.6), 0.0, 0.0)  # rolled 1.2 rad: past 1.0 rad
+    assert native.fallen()
+    d.qpos[3:7] = (np.cos(0.4), np.sin(0.4), 0.0, 0.0)  # 0.8 rad
+    assert not native.fallen()
+    d.qpos[0] = np.nan
+    assert native.fallen()

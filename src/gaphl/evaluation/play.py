@@ -5,15 +5,16 @@
 
 ``--policy`` (alias ``--bundle``) is a *deploy bundle*: stage 05's ``deploy/`` folder (deploy.json + ONNX), or
 stage 05's output folder holding it. The loop is the robot's: ``gaphl.deploy.runtime.DeployRuntime``
-(numpy + onnxruntime: depth -> U-Net -> policy -> PD targets) fed by ``gaphl.deploy.sim2sim``'s CPU depth
-camera, with the torque-limited PD law at every physics step, as in ``sim2sim.run_episode``. A stage 01
+(numpy + onnxruntime: depth -> U-Net -> policy -> PD targets) driving native MuJoCo in
+``gaphl.deploy.native_loop.NativeLoop`` (CPU depth camera, PD law at every physics step, fall check), the loop
+``sim2sim.run_episode`` runs. A stage 01
 policy folder has no ONNX graphs and no U-Net; export it with stage 05 first (the error says how).
 
 Viewer keys (``mujoco.viewer.launch_passive``, 50 Hz real time): up/down change the forward command by
 0.1 m/s, left/right the yaw rate by 0.1 rad/s (left = turn left), R resets the robot, T cycles the terrain
 (``PLAY_TERRAINS``; the viewer reopens on the new model). MuJoCo's viewer also binds R (reflections) and T
 (transparency) to render toggles. The overlay shows the command, the measured speed and the gait frequency.
-A fall (sim2sim's thresholds) resets the robot and counts it. Without a display the viewer cannot open;
+A fall (``gaphl.sim.terminations.fallen`` with sim2sim's thresholds) resets the robot and counts it. Without a display the viewer cannot open;
 ``main`` then prints one line pointing to ``--record`` and returns 2.
 
 Terrains: ``flat`` (sim2sim's flat ground), ``stairs`` (the straight up-platform-down course of
@@ -31,13 +32,12 @@ import time
 from pathlib import Path
 from typing import Annotated
 
-import mujoco
 import numpy as np
 import tyro
 
 from gaphl.core import rotations
-from gaphl.deploy import sim2sim
-from gaphl.deploy.runtime import DeployRuntime, Proprio, TickOutput, pd_torque
+from gaphl.deploy import native_loop, sim2sim
+from gaphl.deploy.runtime import DeployRuntime, TickOutput
 from gaphl.sim.robot import constants as rc
 
 PLAY_TERRAINS = ("flat", "stairs", "rough", "stepping_stones", "gaps", "pyramid_stairs_up", "pyramid_stairs_down")
@@ -152,31 +152,15 @@ class PlayLoop:
 
         ter, self.spawn_z_m = play_terrain(name, self.level, self.seed)
         self.terrain_name, self.terrain = name, ter
-        self.model = video.render_model_with_terrain(ter.box_pos, ter.box_half_size)
-        self.data = mujoco.MjData(self.model)
-        cfg, m = self.runtime.cfg, self.model
-        self.joint_qpos = np.array([m.jnt_qposadr[m.joint(n).id] for n in cfg.joint_names])
-        self.joint_dof = np.array([m.jnt_dofadr[m.joint(n).id] for n in cfg.joint_names])
-        self.act_of_joint = np.array([m.actuator(n).id for n in cfg.joint_names])
-        self.base_id = m.body(rc.BASE_BODY).id
-        self.decimation = int(round(cfg.ctrl_dt_s / m.opt.timestep))
-        if self.decimation < 1 or abs(self.decimation * m.opt.timestep - cfg.ctrl_dt_s) > 1e-9:
-            raise ValueError(f"ctrl_dt_s {cfg.ctrl_dt_s} is not a multiple of the physics step {m.opt.timestep}")
-        self.caster = sim2sim.DepthRayCaster(m, self.runtime, self.base_id)
-        self._terrain_group = np.zeros(6, np.uint8)
-        self._terrain_group[rc.GEOM_GROUP_TERRAIN] = 1
+        self.native = native_loop.NativeLoop(video.render_model_with_terrain(ter.box_pos, ter.box_half_size),
+                                             self.runtime, self.fall.fall_base_height_m, self.fall.fall_tilt_rad)
+        self.model, self.data, self.base_id = self.native.model, self.native.data, self.native.base_id
         self.model_changed = True
         self.reset()
 
     def reset(self) -> None:
         """Robot back to the spawn pose (origin, facing +x, default pose), runtime state and clock to zero."""
-        d = self.data
-        mujoco.mj_resetData(self.model, d)
-        d.qpos[:3] = (0.0, 0.0, self.spawn_z_m)
-        d.qpos[3:7] = (1.0, 0.0, 0.0, 0.0)
-        d.qpos[self.joint_qpos] = self.runtime.cfg.default_pose_rad
-        mujoco.mj_forward(self.model, d)
-        self.runtime.reset()
+        self.native.reset(self.spawn_z_m)
         self.time_s = 0.0
         self.measured = np.zeros(3)  # filtered (v_x, v_y heading frame m/s, yaw rate rad/s)
         self.last = None
@@ -199,39 +183,21 @@ class PlayLoop:
 
     # ---- one control period
     def tick(self) -> TickOutput:
-        """Depth -> runtime -> PD at every physics step; a fall resets (and counts). Returns the runtime output."""
-        m, d, cfg = self.model, self.data, self.runtime.cfg
-        proprio = Proprio(command=self.command.copy(), base_ang_vel_rad_s=d.qvel[3:6].astype(np.float32),
-                          base_quat_wxyz=d.qpos[3:7].astype(np.float32),
-                          joint_pos_rad=d.qpos[self.joint_qpos].astype(np.float32),
-                          joint_vel_rad_s=d.qvel[self.joint_dof].astype(np.float32))
-        out = self.runtime.step(self.caster.render(d), proprio)
-        for _ in range(self.decimation):
-            d.ctrl[self.act_of_joint] = pd_torque(cfg, out.q_target_rad, d.qpos[self.joint_qpos],
-                                                  d.qvel[self.joint_dof])
-            mujoco.mj_step(m, d)
-        self.time_s += cfg.ctrl_dt_s
+        """One tick of the native loop with the keys' command; a fall resets (and counts). Returns the runtime output."""
+        step = self.native.tick(self.command)
+        out, d, dt = step.out, self.data, self.runtime.cfg.ctrl_dt_s
+        self.time_s += dt
         self.last = out
-        if self._fell():
+        if step.fell:
             self.falls += 1
             self.reset()
             return out
         quat = d.qpos[3:7]
         lin = rotations.yaw_rotate_inv(rotations.quat_yaw(quat), d.qvel[:3])  # heading frame
         now = np.array([lin[0], lin[1], rotations.quat_rotate(quat, d.qvel[3:6])[2]])  # vx, vy, world yaw rate
-        alpha = min(1.0, cfg.ctrl_dt_s / SPEED_FILTER_S)
+        alpha = min(1.0, dt / SPEED_FILTER_S)
         self.measured = (1 - alpha) * self.measured + alpha * now
         return out
-
-    def _fell(self) -> bool:
-        d = self.data
-        if not np.all(np.isfinite(d.qpos)):
-            return True
-        geomid = np.zeros(1, np.int32)
-        above = mujoco.mj_ray(self.model, d, d.qpos[:3].copy(), np.array([0.0, 0.0, -1.0]), self._terrain_group,
-                              1, self.base_id, geomid)
-        tilt = rotations.tilt_rad(d.qpos[3:7])
-        return bool((0 <= above < self.fall.fall_base_height_m) or tilt > self.fall.fall_tilt_rad)
 
     # ---- overlay
     @property

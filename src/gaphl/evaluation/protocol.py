@@ -104,13 +104,6 @@ EXTRA_SCENARIOS: tuple[Scenario, ...] = (
 )
 
 
-def tilt_from_projected_gravity(projected_gravity: np.ndarray) -> np.ndarray:
-    """Angle (rad) between the base z-axis and world up. projected_gravity [..., 3] (unit, base frame)."""
-    g = np.asarray(projected_gravity, dtype=np.float64)
-    g = g / np.maximum(np.linalg.norm(g, axis=-1, keepdims=True), 1e-9)
-    return np.arccos(np.clip(-g[..., 2], -1.0, 1.0))
-
-
 def longest_run(mask: np.ndarray) -> np.ndarray:
     """Length of the longest run of True along axis 1. mask [B, T] -> [B] (int)."""
     mask = np.asarray(mask, dtype=bool)
@@ -161,9 +154,10 @@ def judge_rollouts(
     direction = direction / np.maximum(np.linalg.norm(direction, axis=-1, keepdims=True), 1e-9)
     progress = np.einsum("btk,bk->bt", base_pos_m[..., :2] - base_pos_m[:, :1, :2], direction)
 
-    fall = (np.asarray(base_height_above_terrain_m) < criteria.min_base_height_m) | (
-        tilt_from_projected_gravity(projected_gravity) > criteria.max_tilt_rad
-    )
+    gravity = np.asarray(projected_gravity, dtype=np.float64)
+    gravity = gravity / np.maximum(np.linalg.norm(gravity, axis=-1, keepdims=True), 1e-9)  # recorded in float32
+    fall = terminations.fallen(np.asarray(base_height_above_terrain_m), gravity, criteria.min_base_height_m,
+                               criteria.max_tilt_rad)
     if terminated is not None:
         fall = fall | np.asarray(terminated, dtype=bool)
     contact = np.asarray(body_clearance_m) < criteria.contact_margin_m

@@ -15,7 +15,7 @@ from gaphl.core import rotations
 from gaphl.evaluation import protocol, video
 from gaphl.perception import camera
 from gaphl.rl import recipes
-from gaphl.sim import control
+from gaphl.sim import acting, control
 from gaphl.sim import env as env_lib
 from gaphl.sim import terrain as T
 
@@ -56,10 +56,7 @@ def make_rollout(env: env_lib.GaphlEnv, policy_fn, mode: str, unet_apply, unet_p
         per-step sensor noise."""
         state = env.reset_with_terrain(keys, box_pos, box_half, command)
 
-        def step(carry, key):
-            state = carry
-            action = policy_fn(perceive(state, key))
-            nxt = env.step(state, action)
+        def record(nxt, action):
             data = nxt.pipeline_state
             q, qd = data.qpos[:, qadr], data.qvel[:, dadr]
             q_target = env_lib.joint_targets(action, env.default_pose, cfg.action_scale_rad)
@@ -68,7 +65,7 @@ def make_rollout(env: env_lib.GaphlEnv, policy_fn, mode: str, unet_apply, unet_p
             ground = jax.vmap(T.terrain_height_at)(terrain, base[:, :2])
             quat = nxt.info["base_quat"]
             gravity = jax.vmap(rotations.quat_rotate_inv, in_axes=(0, None))(quat, jnp.array([0.0, 0.0, -1.0]))
-            rec = {
+            return {
                 "base_pos_m": base,
                 "base_height_above_terrain_m": base[:, 2] - ground,
                 "projected_gravity": gravity,
@@ -80,9 +77,9 @@ def make_rollout(env: env_lib.GaphlEnv, policy_fn, mode: str, unet_apply, unet_p
                 "gait_frequency_hz": nxt.info["gait_frequency_hz"],
                 "base_quat_wxyz": quat,  # with base_pos_m and joint_pos_rad: the full qpos (videos)
             }
-            return nxt, rec
 
-        _, recs = jax.lax.scan(step, state, jax.random.split(step_key, num_steps))
+        _, recs = acting.generate_unroll(env, state, lambda st, key: policy_fn(perceive(st, key)),
+                                         jax.random.split(step_key, num_steps), record=record)
         return jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), recs)  # [N, T, ...]
 
     return jax.jit(rollout)
@@ -163,14 +160,15 @@ def gait_trace(env: env_lib.GaphlEnv, policy_fn, ter: T.Terrain, cmd: np.ndarray
     def run(key):
         state = env.reset_with_terrain(key[None], ter.box_pos[None], ter.box_half_size[None], cmd[:1])
 
-        def step(state, c):
-            state = state.replace(info={**state.info, "command": c[None]})
-            nxt = env.step(state, policy_fn(state.obs))
-            rec = {"gait_frequency_hz": nxt.info["gait_frequency_hz"][0], "base_pos_m": nxt.info["base_pos"][0],
-                   "done": nxt.done[0]}
-            return nxt, rec
+        def set_command(state, c):
+            return state.replace(info={**state.info, "command": c[None]})
 
-        return jax.lax.scan(step, state, cmd)[1]
+        def record(nxt, _action):
+            return {"gait_frequency_hz": nxt.info["gait_frequency_hz"][0], "base_pos_m": nxt.info["base_pos"][0],
+                    "done": nxt.done[0]}
+
+        return acting.generate_unroll(env, state, lambda st, _c: policy_fn(st.obs), cmd, record=record,
+                                      set_input=set_command)[1]
 
     rec = jax.device_get(run(jax.random.PRNGKey(seed)))
     t = np.arange(len(cmd)) * env.cfg.ctrl_dt_s

@@ -36,6 +36,7 @@ import mujoco
 import numpy as np
 
 from gaphl.core.fileio import write_atomic
+from gaphl.deploy import native_loop
 from gaphl.sim.robot import constants as rc
 
 HEADLESS_BACKENDS = ("egl", "osmesa")
@@ -185,12 +186,8 @@ def tracking_camera(model: mujoco.MjModel, body: str = rc.BASE_BODY) -> mujoco.M
 
 
 def standing_qpos(model: mujoco.MjModel) -> np.ndarray:
-    """(nq,) the robot standing at the origin in the default pose (feet on z = 0)."""
-    qpos = np.array(model.qpos0, np.float64)
-    qpos[:3] = (0.0, 0.0, rc.STANDING_BASE_HEIGHT_M)
-    qpos[3:7] = (1.0, 0.0, 0.0, 0.0)
-    qpos[[model.jnt_qposadr[model.joint(n).id] for n in rc.JOINT_NAMES]] = rc.DEFAULT_POSE_RAD
-    return qpos
+    """(nq,) the robot standing at the origin in the default pose (feet on z = 0): the native loop's spawn pose."""
+    return native_loop.spawn_qpos(model, rc.JOINT_NAMES, rc.DEFAULT_POSE_RAD, rc.STANDING_BASE_HEIGHT_M)
 
 
 def draw_text(frame: np.ndarray, lines: str | Sequence[str], scale: float = 0.45, bottom: bool = False

@@ -733,7 +733,7 @@ class GaphlEnv(Env):
         a non-finite state terminates; reaching ``episode_steps`` times out."""
         cfg = self.cfg
         body_contact = jnp.any(m.body_clearance_m < cfg.body_contact_margin_m)
-        fell = (m.base_height < cfg.min_base_height_m) | (m.gravity[2] > -jnp.cos(cfg.max_tilt_rad))
+        fell = terminations.fallen(m.base_height, m.gravity, cfg.min_base_height_m, cfg.max_tilt_rad)
         terminated = fell | body_contact | ~m.finite
         timeout = info["step_count"] + 1 >= cfg.episode_steps
         return terminated, timeout

@@ -1,13 +1,33 @@
-"""When a robot has fallen: the thresholds shared by the env's termination, the success criterion
-(``gaphl.evaluation.protocol``) and the native-MuJoCo fall checks (``gaphl.deploy.sim2sim``, ``gaphl.evaluation.play``).
+"""When a robot has fallen: the thresholds and the one fall predicate, shared by the env's termination
+(``gaphl.sim.env``), the success criterion (``gaphl.evaluation.protocol``) and the native-MuJoCo control loop
+(``gaphl.deploy.native_loop``: sim-to-sim and the play viewer).
 
-Plain Python (no numpy, no JAX) so every layer can import it.
+numpy in -> numpy out, JAX in -> JAX out (jit-safe); JAX is never imported here (``core.rotations.array_module``),
+so the numpy-only deploy side can use it.
 """
 
 from __future__ import annotations
+
+from gaphl.core.rotations import array_module
 
 FALL_MIN_BASE_HEIGHT_M = 0.45
 """Fallen when the base is lower than this above the terrain under it (standing: about 0.84 m, robot.constants.STANDING_BASE_HEIGHT_M)."""
 
 FALL_MAX_TILT_RAD = 1.0
 """Fallen when the base z axis is tilted more than this from world up (57 deg)."""
+
+
+def fallen(base_height_above_terrain_m, projected_gravity, min_base_height_m=FALL_MIN_BASE_HEIGHT_M,
+           max_tilt_rad=FALL_MAX_TILT_RAD):
+    """True where the robot has fallen: the base is lower than ``min_base_height_m`` above the terrain under it,
+    or its z axis is tilted more than ``max_tilt_rad`` from world up.
+
+    ``base_height_above_terrain_m`` [...] (m; ``inf`` where nothing is under the base), ``projected_gravity``
+    [..., 3] the unit world gravity direction in the base frame (``rotations.projected_gravity``). The tilt
+    test is ``cos(tilt) = -g_z < cos(max_tilt_rad)``, no arccos. Returns a bool array [...]; a NaN input
+    reads as not fallen (the callers test finiteness themselves).
+    """
+    xp = array_module(base_height_above_terrain_m, projected_gravity)
+    too_low = base_height_above_terrain_m < min_base_height_m
+    tilted = projected_gravity[..., 2] > -xp.cos(max_tilt_rad)
+    return too_low | tilted

@@ -1,0 +1,54 @@
+"""gaphl.sim.terminations.fallen: the one fall predicate, hand-computed cases on numpy and on JAX."""
+
+import math
+
+import numpy as np
+
+from gaphl.sim import terminations
+
+
+def _gravity(tilt_rad):
+    """Projected gravity of a base pitched by ``tilt_rad``: (sin, 0, -cos)."""
+    return [math.sin(tilt_rad), 0.0, -math.cos(tilt_rad)]
+
+
+# (height above terrain m, tilt rad, fallen) with the defaults 0.45 m and 1.0 rad
+CASES = [
+    (0.84, 0.0, False),  # standing
+    (0.46, 0.0, False),  # low but above 0.45 m
+    (0.44, 0.0, True),  # below 0.45 m
+    (0.84, 0.95, False),  # tilted 54 deg: under 57 deg
+    (0.84, 1.05, True),  # tilted 60 deg
+    (0.84, math.pi, True),  # upside down
+    (math.inf, 0.0, False),  # nothing under the base (a gap, the native loop's ray missed)
+    (0.30, 1.2, True),  # both
+]
+
+
+def test_fallen_on_numpy_by_hand():
+    h = np.array([c[0] for c in CASES])
+    g = np.array([_gravity(c[1]) for c in CASES])
+    np.testing.assert_array_equal(terminations.fallen(h, g), [c[2] for c in CASES])
+    for hi, gi, (_, _, want) in zip(h, g, CASES, strict=True):  # one state at a time (the native loop's call)
+        assert bool(terminations.fallen(float(hi), gi)) is want
+
+
+def test_fallen_takes_the_thresholds():
+    g = np.array(_gravity(0.5))
+    assert terminations.fallen(0.6, g, min_base_height_m=0.7)
+    assert not terminations.fallen(0.6, g, min_base_height_m=0.5)
+    assert terminations.fallen(0.84, g, max_tilt_rad=0.4)
+    assert not terminations.fallen(0.84, g, max_tilt_rad=0.6)
+
+
+def test_fallen_on_jax_matches_numpy_and_jits():
+    import jax
+    import jax.numpy as jnp
+
+    h = jnp.array([c[0] for c in CASES], jnp.float32)
+    g = jnp.array([_gravity(c[1]) for c in CASES], jnp.float32)
+    out = jax.jit(terminations.fallen)(h, g)
+    assert isinstance(out, jax.Array) and out.dtype == jnp.bool_
+    np.testing.assert_array_equal(np.asarray(out), [c[2] for c in CASES])
+    per_env = jax.vmap(terminations.fallen, in_axes=(0, 0, None, None))(h, g, 0.45, 1.0)  # the env's call
+    np.testing.assert_array_equal(np.asarray(per_env), [c[2] for c in CASES])
