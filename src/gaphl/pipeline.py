@@ -1,6 +1,8 @@
-"""The cached stage runner's entry point: ``python -m gaphl.pipeline run|status|clean`` (the code: ``gaphl.runner``).
+"""The cached stage runner's entry point: ``python -m gaphl.pipeline run|status|clean`` (the code:
+``gaphl.runner``).
 
-Every name of the runner's modules is re-exported here (``from gaphl import pipeline as pl; pl.cmd_run(...)``).
+Every name of the runner's modules is re-exported here (``from gaphl import pipeline as pl;
+pl.cmd_run(...)``).
 """
 
 from __future__ import annotations

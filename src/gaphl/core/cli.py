@@ -26,14 +26,15 @@ from typing import Any
 from gaphl.core.fileio import to_jsonable, write_json_atomic
 
 write_json = write_json_atomic
-"""``cli.write_json`` is :func:`gaphl.core.fileio.write_json_atomic` (kept: stages and the runner import it)."""
+"""``cli.write_json`` is :func:`gaphl.core.fileio.write_json_atomic` (kept: stages and
+the runner import it)."""
 
 __all__ = ["flag_name", "params_to_argv", "to_jsonable", "write_json"]
 
 
 def flag_name(field_name: str) -> str:
-    """``num_envs`` -> ``--num-envs``, ``camera.width_px`` -> ``--camera.width-px`` (tyro's default flags for a
-    dataclass field and for a field of a nested config dataclass; one level of nesting)."""
+    """``num_envs`` -> ``--num-envs``, ``camera.width_px`` -> ``--camera.width-px`` (tyro's default flags for
+    a dataclass field and for a field of a nested config dataclass; one level of nesting)."""
     parts = field_name.split(".")
     if len(parts) > 2 or not all(p and p.replace("_", "a").replace("-", "a").isalnum() for p in parts):
         raise ValueError(f"not a valid Args field name: {field_name!r} (a leaf, or <nested config>.<leaf>)")

@@ -1,12 +1,14 @@
-"""Stage I/O shared by stages 02-05: one-line errors, config/metrics/run-info writing, atomic figures, publishing.
+"""Stage I/O shared by stages 02-05: one-line errors, config/metrics/run-info writing, atomic figures,
+publishing.
 
-A stage imports ``gaphl.core.quiet_mjx`` before anything else of gaphl (it silences MJX's "Failed to import warp"
-lines); this module itself imports neither jax nor mujoco, so the runner uses it too (``publish``).
+A stage imports ``gaphl.core.quiet_mjx`` before anything else of gaphl (it silences MJX's "Failed to import
+warp" lines); this module itself imports neither jax nor mujoco, so the runner uses it too (``publish``).
 
 Layout of a stage's ``--out-dir`` (the runner's artifact):
 
 - the declared outputs (``pipeline.yaml`` ``outs``): hashed by the runner; nothing run-specific goes in them
-  (no wall times, host names, pids, temp or absolute paths), so a rebuild on the same inputs is byte-identical;
+  (no wall times, host names, pids, temp or absolute paths), so a rebuild on the same inputs is
+  byte-identical;
 - ``run_info/`` (``RUN_INFO_DIR``): wall times, throughput, device, TensorBoard event files; kept in the
   artifact, never hashed (the runner records it in the manifest as ``unhashed``);
 - ``config.json`` (the resolved ``Args``, paths relative to the out dir's parent where possible) and
@@ -52,7 +54,8 @@ T = TypeVar("T")
 
 
 class ExpectedError(Exception):
-    """A failure the user can fix: ``what`` is wrong with ``path``; ``fix`` is the exact command that fixes it."""
+    """A failure the user can fix: ``what`` is wrong with ``path``; ``fix`` is the exact
+    command that fixes it."""
 
     def __init__(self, what: str, path: str | os.PathLike | None = None, fix: str | None = None):
         self.what, self.path, self.fix = what, None if path is None else os.fspath(path), fix
@@ -68,17 +71,18 @@ class ExpectedError(Exception):
 
 
 def rerun_command(stage: str, path: str | os.PathLike | None = None, force: bool = False) -> str:
-    """The runner command that (re)builds ``stage``; the profile is read from an ``artifacts/<profile>/`` path,
-    else ``smoke``. ``force``: rebuild even if the runner thinks it is cached."""
+    """The runner command that (re)builds ``stage``; the profile is read from an ``artifacts/<profile>/``
+    path, else ``smoke``. ``force``: rebuild even if the runner thinks it is cached."""
     match = _ARTIFACT_PATH.search(pathlib.Path(path).resolve().as_posix() + "/") if path is not None else None
     profile = match.group("profile") if match else "smoke"
     return f"python -m gaphl.pipeline run --profile {profile} --stage {stage}" + (" --force" if force else "")
 
 
 def load_input(loader: Callable[..., T], path: str | os.PathLike, upstream_stage: str, *args: Any) -> T:
-    """``loader(path, *args)``; a missing path or the library's own corrupt-input errors (``FileNotFoundError``,
-    ``ValueError``, ``RuntimeError`` subclasses raised by the readers) become one ``ExpectedError`` naming the
-    path and the command that rebuilds it (``upstream_stage`` forced: its cached copy is what is broken)."""
+    """``loader(path, *args)``; a missing path or the library's own corrupt-input errors
+    (``FileNotFoundError``, ``ValueError``, ``RuntimeError`` subclasses raised by the readers) become one
+    ``ExpectedError`` naming the path and the command that rebuilds it (``upstream_stage`` forced: its cached
+    copy is what is broken)."""
     path = pathlib.Path(path)
     if not path.exists():
         raise ExpectedError(f"input missing (build it with stage {upstream_stage})", path,
@@ -86,12 +90,14 @@ def load_input(loader: Callable[..., T], path: str | os.PathLike, upstream_stage
     try:
         return loader(path, *args)
     except (FileNotFoundError, ValueError, RuntimeError, OSError, KeyError) as err:
-        message = str(err).split("\n")[0].split("; ")[0]  # the library's own hint is replaced by the fix below
+        # the library's own hint is replaced by the fix below
+        message = str(err).split("\n")[0].split("; ")[0]
         raise ExpectedError(f"input is incomplete or corrupt ({message})", path,
                             rerun_command(upstream_stage, path, force=True)) from err
 
 
-def require(condition: bool, what: str, path: str | os.PathLike | None = None, fix: str | None = None) -> None:
+def require(condition: bool, what: str, path: str | os.PathLike | None = None,
+            fix: str | None = None) -> None:
     """Raise ``ExpectedError(what, path, fix)`` unless ``condition``."""
     if not condition:
         raise ExpectedError(what, path, fix)
@@ -109,8 +115,9 @@ def fresh_output_dir(path: pathlib.Path) -> pathlib.Path:
 
 
 def run(main: Callable[[Any], int | None], args_type: type, argv: list[str] | None = None) -> None:
-    """A stage's ``__main__``: turn on the persistent compilation cache, parse ``Args`` with tyro, call ``main``
-    (a non-zero int it returns is the exit status); an ``ExpectedError`` prints ``error: ...`` (one line, stderr) and exits 2. Other errors keep the traceback."""
+    """A stage's ``__main__``: turn on the persistent compilation cache, parse ``Args`` with tyro, call
+    ``main`` (a non-zero int it returns is the exit status); an ``ExpectedError`` prints ``error: ...`` (one
+    line, stderr) and exits 2. Other errors keep the traceback."""
     import tyro
 
     compile_cache.enable()
@@ -147,8 +154,9 @@ def _usage_error_line(text: str) -> str:
 
 
 def compiling(what: str, cpu_estimate: str) -> None:
-    """One line before a long JAX compile: what is compiled and how long it took (``cpu_estimate``, measured in a
-    smoke run on the project's 2-core CPU shared with other jobs; seconds once the persistent cache holds it)."""
+    """One line before a long JAX compile: what is compiled and how long it took (``cpu_estimate``, measured
+    in a smoke run on the project's 2-core CPU shared with other jobs; seconds once the persistent cache holds
+    it)."""
     where = compile_cache.cache_dir()
     cached = f"; seconds once {where} holds it" if where is not None else ""
     print(f"compiling {what}: ~{cpu_estimate} on a 2-core CPU{cached}", flush=True)
@@ -201,12 +209,14 @@ def write_run_info(out_dir: pathlib.Path, name: str, obj: Mapping[str, Any]) -> 
 
 
 def save_figure(fig, path: pathlib.Path, dpi: int = 100) -> pathlib.Path:
-    """Save a matplotlib figure atomically (temp file + rename) with no run-specific metadata, and close it."""
+    """Save a matplotlib figure atomically (temp file + rename) with no run-specific
+    metadata, and close it."""
     import matplotlib.pyplot as plt
 
     path = pathlib.Path(path)
     try:
-        return fileio.save_figure_atomic(fig, path, dpi=dpi, metadata={"Software": None} if path.suffix == ".png" else None)
+        return fileio.save_figure_atomic(fig, path, dpi=dpi, metadata={"Software": None}
+                                         if path.suffix == ".png" else None)
     finally:
         plt.close(fig)
 
@@ -232,16 +242,16 @@ def quiet_stderr() -> Iterator[None]:
 
 
 def write_publish_list(out_dir: pathlib.Path, files: Mapping[str, str]) -> pathlib.Path:
-    """``<out_dir>/publish.json``: ``{artifact-relative source: publish-dir-relative destination}``; only files
-    that exist are listed."""
+    """``<out_dir>/publish.json``: ``{artifact-relative source: publish-dir-relative destination}``; only
+    files that exist are listed."""
     out_dir = pathlib.Path(out_dir)
     present = {src: dst for src, dst in files.items() if (out_dir / src).is_file()}
     return write_json(out_dir / PUBLISH_LIST, present)
 
 
 def publish(artifact: pathlib.Path, publish_dir: pathlib.Path) -> list[pathlib.Path]:
-    """Copy the files listed in ``<artifact>/publish.json`` into ``publish_dir`` (atomic per file); returns the
-    written paths. An artifact without the list publishes nothing."""
+    """Copy the files listed in ``<artifact>/publish.json`` into ``publish_dir`` (atomic per file); returns
+    the written paths. An artifact without the list publishes nothing."""
     artifact, publish_dir = pathlib.Path(artifact), pathlib.Path(publish_dir)
     listing = artifact / PUBLISH_LIST
     if not listing.is_file():

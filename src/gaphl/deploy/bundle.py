@@ -32,8 +32,8 @@ from gaphl.core.fileio import sha256_file, write_text_atomic
 SCHEMA_VERSION = 1
 DEPLOY_JSON = "deploy.json"
 
-# The o_pro segments (names, sizes, order) are the env's layout, gaphl.sim.observations.O_PRO_LAYOUT: the exporter
-# writes them into deploy.json (o_pro_segment_*), and the runtime assembles o_pro from there.
+# The o_pro segments (names, sizes, order) are the env's layout, gaphl.sim.observations.O_PRO_LAYOUT: the
+# exporter writes them into deploy.json (o_pro_segment_*), and the runtime assembles o_pro from there.
 
 
 class BundleError(ValueError):
@@ -69,7 +69,8 @@ class DeployConfig:
     gait_frequency_max_hz: float
     gait_filter_window: int
     gait_action_enabled: bool
-    """False for the ``sts_nogait`` ablation: the clock runs at the nominal frequency, action[31] is ignored."""
+    """False for the ``sts_nogait`` ablation: the clock runs at the nominal frequency,
+    action[31] is ignored."""
     gait_clock_observed: bool
     """False for ``sts_nogait``: the gait segment of o_pro is zeros (env ``gait_clock_enabled``)."""
     # observation
@@ -96,8 +97,8 @@ class DeployConfig:
     camera_pos_in_base_m: tuple[float, float, float]
     """Camera optical centre in the base (pelvis) frame."""
     camera_rot_in_base: tuple[float, ...]
-    """Row-major 3x3 ``cam_mat_base`` of gaphl.perception.camera: its columns are the OpenCV camera axes (x along image
-    columns, y along rows, z optical) in the base frame, i.e. the rotation camera -> base."""
+    """Row-major 3x3 ``cam_mat_base`` of gaphl.perception.camera: its columns are the OpenCV camera axes (x
+    along image columns, y along rows, z optical) in the base frame, i.e. the rotation camera -> base."""
     # networks (file names relative to the bundle)
     policy_onnx: str
     policy_fp16_onnx: str
@@ -117,16 +118,20 @@ class DeployConfig:
 
     def __post_init__(self) -> None:
         n = len(self.joint_names)
-        for name in ("default_pose_rad", "kp_nm_per_rad", "kd_nm_s_per_rad", "torque_limit_nm", "action_scale_rad"):
+        for name in ("default_pose_rad", "kp_nm_per_rad", "kd_nm_s_per_rad", "torque_limit_nm",
+                     "action_scale_rad"):
             if len(getattr(self, name)) != n:
-                raise BundleError(f"deploy.json: {name} has {len(getattr(self, name))} entries, expected {n} (one per joint)")
+                raise BundleError(f"deploy.json: {name} has {len(getattr(self, name))} entries, expected {n} "
+                                  "(one per joint)")
         segs = (self.o_pro_segment_names, self.o_pro_segment_sizes, self.o_pro_segment_scales)
         if len({len(s) for s in segs}) != 1:
             raise BundleError("deploy.json: o_pro_segment_names/sizes/scales must have the same length")
         if len(self.camera_rot_in_base) != 9 or len(self.camera_pos_in_base_m) != 3:
-            raise BundleError("deploy.json: camera_rot_in_base needs 9 values (row-major 3x3), camera_pos_in_base_m 3")
+            raise BundleError("deploy.json: camera_rot_in_base needs 9 values (row-major 3x3), "
+                              "camera_pos_in_base_m 3")
         if self.observation_normalization != "in_graph":
-            raise BundleError(f"deploy.json: observation_normalization={self.observation_normalization!r}, only 'in_graph' is supported")
+            raise BundleError(f"deploy.json: observation_normalization={self.observation_normalization!r}, "
+                              "only 'in_graph' is supported")
         if not self.gait_frequency_min_hz <= self.gait_nominal_frequency_hz <= self.gait_frequency_max_hz:
             raise BundleError("deploy.json: gait nominal frequency outside [min, max]")
         if self.gait_filter_window < 1 or self.history_length < 1:
@@ -154,13 +159,16 @@ class DeployConfig:
         fields = {f.name: f for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - set(fields))
         if unknown:
-            raise BundleError(f"{source}: unknown keys {unknown}; the bundle was written by a different gaphl version, re-run stage 05")
+            raise BundleError(f"{source}: unknown keys {unknown}; the bundle was written by a different "
+                              "gaphl version, re-run stage 05")
         missing = sorted(n for n, f in fields.items() if n not in d and f.default is dataclasses.MISSING)
         if missing:
             raise BundleError(f"{source}: missing keys {missing}; re-run stage 05 to rewrite the bundle")
         if d.get("schema_version", SCHEMA_VERSION) != SCHEMA_VERSION:
-            raise BundleError(f"{source}: schema_version {d['schema_version']} != {SCHEMA_VERSION}; re-export the bundle")
-        kw = {k: tuple(tuple(x) if isinstance(x, list) else x for x in v) if isinstance(v, list) else v for k, v in d.items()}
+            raise BundleError(f"{source}: schema_version {d['schema_version']} != {SCHEMA_VERSION}; "
+                              "re-export the bundle")
+        kw = {k: tuple(tuple(x) if isinstance(x, list) else x for x in v) if isinstance(v, list) else v
+              for k, v in d.items()}
         return cls(**kw)
 
 
@@ -169,18 +177,20 @@ def describe_tensors(cfg: DeployConfig) -> dict:
     ``tensors``, derived from the config: never read back). The action layout: 31 joint-target offsets + 1
     gait-frequency entry."""
     n = len(cfg.joint_names)
-    segments = ", ".join(f"{name} [{size}]" for name, size in zip(cfg.o_pro_segment_names, cfg.o_pro_segment_sizes,
+    segments = ", ".join(f"{name} [{size}]"
+                         for name, size in zip(cfg.o_pro_segment_names, cfg.o_pro_segment_sizes,
                                                                    strict=True))
     hm = f"{cfg.heightmap_shape[0]} x {cfg.heightmap_shape[1]}"
     tensors = {
         cfg.policy_onnx: {
             "inputs": {
                 "o_his": {"shape": [1, cfg.history_length * cfg.o_pro_dim], "dtype": "float32",
-                          "meaning": f"the last {cfg.history_length} o_pro frames, oldest first, raw (normalized "
-                                     "inside the graph)"},
+                          "meaning": f"the last {cfg.history_length} o_pro frames, oldest first, raw "
+                                     "(normalized inside the graph)"},
                 "height": {"shape": [1, math.prod(cfg.heightmap_shape)], "dtype": "float32",
-                           "meaning": f"height map terrain_z - base_z (m), {hm} cells of {cfg.heightmap_cell_size_m} m "
-                                      "row-major (ix forward, iy to the left): the U-Net's height_m, flattened"},
+                           "meaning": f"height map terrain_z - base_z (m), {hm} cells of "
+                                      f"{cfg.heightmap_cell_size_m} m row-major (ix forward, iy to the "
+                                      "left): the U-Net's height_m, flattened"},
                 "o_pro": {"shape": [1, cfg.o_pro_dim], "dtype": "float32",
                           "meaning": f"proprioception, segments in order: {segments}; each segment times "
                                      "o_pro_segment_scales (deploy.json)"}},
@@ -188,23 +198,26 @@ def describe_tensors(cfg: DeployConfig) -> dict:
                 f"[0:{n}]": f"joint-target offsets in joint_names order: q_target_rad = default_pose_rad + "
                             f"action_scale_rad * action[0:{n}] (PD with kp/kd of deploy.json)",
                 f"[{n}]": "gait frequency: f_hz = gait_nominal_frequency_hz + gait_frequency_scale_hz * "
-                          "action[31], clipped to [gait_frequency_min_hz, gait_frequency_max_hz], moving average "
-                          "over gait_filter_window ticks (ignored when gait_action_enabled is false)"}}}},
+                          "action[31], clipped to [gait_frequency_min_hz, gait_frequency_max_hz], "
+                          "moving average over gait_filter_window ticks (ignored when "
+                          "gait_action_enabled is false)"}}}},
         cfg.unet_onnx: {
             "inputs": {"raw_height_m": {"shape": [1, *cfg.heightmap_shape], "dtype": "float32",
-                                        "meaning": "raw height map from the depth image, terrain_z - base_z (m); "
-                                                   "holes: any value (0)"},
+                                        "meaning": "raw height map from the depth image, terrain_z - "
+                                                   "base_z (m); holes: any value (0)"},
                        "mask": {"shape": [1, *cfg.heightmap_shape], "dtype": "float32",
                                 "meaning": "1 where raw_height_m is valid, 0 in holes"}},
             "outputs": {"height_m": {"shape": [1, *cfg.heightmap_shape], "dtype": "float32",
-                                     "meaning": "reconstructed height map (m); flatten row-major into height"}}},
+                                     "meaning": "reconstructed height map (m); flatten "
+                                                "row-major into height"}}},
     }
     tensors[cfg.policy_fp16_onnx] = {**tensors[cfg.policy_onnx], "precision": "fp16 inside, fp32 I/O"}
     tensors[cfg.unet_fp16_onnx] = {**tensors[cfg.unet_onnx], "precision": "fp16 inside, fp32 I/O"}
     return tensors
 
 
-def write_deploy_json(bundle_dir: str | os.PathLike, cfg: DeployConfig, extra_files: tuple[str, ...] = ()) -> Path:
+def write_deploy_json(bundle_dir: str | os.PathLike, cfg: DeployConfig,
+                      extra_files: tuple[str, ...] = ()) -> Path:
     """Write ``deploy.json`` with sha256 of every ONNX file and ``extra_files`` (relative to ``bundle_dir``).
 
     All referenced files must already exist in ``bundle_dir``. Written to a temp file and renamed.
@@ -233,7 +246,8 @@ def load_bundle(bundle_dir: str | os.PathLike, verify_checksums: bool = True) ->
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise BundleError(f"{path} is not valid JSON ({e}); re-run stage 05 to rewrite it") from e
     if not isinstance(doc, dict) or not isinstance(doc.get("files"), dict):
-        raise BundleError(f"{path}: expected an object with a 'files' map of sha256 checksums; re-run stage 05")
+        raise BundleError(f"{path}: expected an object with a 'files' map of sha256 checksums; "
+                          "re-run stage 05")
     files = doc.pop("files")
     doc.pop("tensors", None)  # derived from the config (describe_tensors); bundles before it have none
     cfg = DeployConfig.from_json_dict(doc, source=str(path))
@@ -243,7 +257,8 @@ def load_bundle(bundle_dir: str | os.PathLike, verify_checksums: bool = True) ->
     for rel, digest in files.items():
         p = root / rel
         if not p.is_file():
-            raise BundleError(f"bundle file missing: {p} (listed in {path}); copy the complete bundle folder or re-run stage 05")
+            raise BundleError(f"bundle file missing: {p} (listed in {path}); copy the complete bundle folder "
+                              "or re-run stage 05")
         if verify_checksums:
             got = sha256_file(p)
             if got != digest:
@@ -258,7 +273,8 @@ CHECKSUMS_FILE = "checksums.sha256"
 
 
 def write_checksums_file(bundle_dir: str | os.PathLike, rel_paths: tuple[str, ...]) -> Path:
-    """Write ``checksums.sha256`` in ``sha256sum -c`` format for ``rel_paths`` (what build_trt.sh checks first)."""
+    """Write ``checksums.sha256`` in ``sha256sum -c`` format for ``rel_paths`` (what
+    build_trt.sh checks first)."""
     root = Path(bundle_dir)
     text = "".join(f"{sha256_file(root / rel)}  {rel}\n" for rel in rel_paths)
     out = root / CHECKSUMS_FILE

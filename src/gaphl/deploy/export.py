@@ -46,7 +46,8 @@ def set_metadata(model: onnx.ModelProto, metadata: Mapping[str, str]) -> onnx.Mo
     del model.metadata_props[:]
     for k, v in metadata.items():
         if not isinstance(v, str):
-            raise TypeError(f"ONNX metadata value for {k!r} must be a str (json.dumps it), got {type(v).__name__}")
+            raise TypeError(f"ONNX metadata value for {k!r} must be a str (json.dumps it), got "
+                            f"{type(v).__name__}")
         entry = model.metadata_props.add()
         entry.key, entry.value = k, v
     return model
@@ -65,7 +66,8 @@ def export_function(
     metadata: Mapping[str, str] | None = None,
     opset: int = ONNX_OPSET,
 ) -> onnx.ModelProto:
-    """Trace a JAX function of float32 arrays (positional, in ``input_shapes`` order) into a checked ONNX model.
+    """Trace a JAX function of float32 arrays (positional, in ``input_shapes`` order) into a checked ONNX
+    model.
 
     Shapes are static (include the batch dimension 1). Parameters closed over by ``fn`` become initializers.
     """
@@ -100,13 +102,16 @@ def normalized(
             mean = np.asarray(obs_mean[name], np.float32)
             inv = 1.0 / np.maximum(np.asarray(obs_std[name], np.float32), NORM_STD_FLOOR)
             if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(inv))):
-                raise ValueError(f"normalizer for {name!r} contains NaN/inf; the policy checkpoint is corrupt")
+                raise ValueError(f"normalizer for {name!r} contains NaN/inf; the policy "
+                                 "checkpoint is corrupt")
             consts[name] = (mean, inv)
 
     def wrapped(*xs: jax.Array) -> jax.Array:
-        ys = [(x - consts[n][0]) * consts[n][1] if n in consts else x for n, x in zip(input_names, xs, strict=True)]
+        ys = [(x - consts[n][0]) * consts[n][1] if n in consts else x
+              for n, x in zip(input_names, xs, strict=True)]
         if obs_clip is not None:
-            ys = [jnp.clip(y, -obs_clip, obs_clip) if n in consts else y for n, y in zip(input_names, ys, strict=True)]
+            ys = [jnp.clip(y, -obs_clip, obs_clip) if n in consts else y
+                  for n, y in zip(input_names, ys, strict=True)]
         return fn(*ys)
 
     return wrapped
@@ -138,7 +143,8 @@ def convert_float16(model: onnx.ModelProto) -> onnx.ModelProto:
         if node.op_type == "Constant" and node.output[0] not in keep32:
             for attr in node.attribute:
                 if attr.name == "value" and attr.t.data_type == TensorProto.FLOAT:
-                    attr.t.CopyFrom(numpy_helper.from_array(numpy_helper.to_array(attr.t).astype(np.float16), attr.t.name))
+                    attr.t.CopyFrom(numpy_helper.from_array(numpy_helper.to_array(attr.t).astype(np.float16),
+                                                            attr.t.name))
         if node.op_type == "Cast":
             for attr in node.attribute:
                 if attr.name == "to" and attr.i == TensorProto.FLOAT and node.output[0] not in keep32:
@@ -149,7 +155,8 @@ def convert_float16(model: onnx.ModelProto) -> onnx.ModelProto:
     for inp in g.input:
         if inp.type.tensor_type.elem_type == TensorProto.FLOAT:
             rename[inp.name] = f"{inp.name}__fp16"
-            head.append(helper.make_node("Cast", [inp.name], [rename[inp.name]], to=TensorProto.FLOAT16, name=f"cast_in_{inp.name}"))
+            head.append(helper.make_node("Cast", [inp.name], [rename[inp.name]], to=TensorProto.FLOAT16,
+                                         name=f"cast_in_{inp.name}"))
     for node in g.node:
         for i, name in enumerate(node.input):
             if name in rename:
@@ -166,7 +173,8 @@ def convert_float16(model: onnx.ModelProto) -> onnx.ModelProto:
                     if name == out.name:
                         node.input[i] = internal
             src = rename.get(out.name, internal)  # an output that is directly an input
-            tail.append(helper.make_node("Cast", [src], [out.name], to=TensorProto.FLOAT, name=f"cast_out_{out.name}"))
+            tail.append(helper.make_node("Cast", [src], [out.name], to=TensorProto.FLOAT,
+                                         name=f"cast_out_{out.name}"))
     nodes = head + list(g.node) + tail
     del g.node[:]
     g.node.extend(nodes)
@@ -186,7 +194,8 @@ def op_types(model: onnx.ModelProto) -> set[str]:
     return {n.op_type for n in model.graph.node}
 
 
-def run_onnx(model: onnx.ModelProto | str | os.PathLike, inputs: Mapping[str, np.ndarray]) -> list[np.ndarray]:
+def run_onnx(model: onnx.ModelProto | str | os.PathLike,
+             inputs: Mapping[str, np.ndarray]) -> list[np.ndarray]:
     """Run a model on CPU with onnxruntime (inputs float32 by name); returns the outputs in graph order."""
     import onnxruntime as ort
 
@@ -203,7 +212,8 @@ def build_trt_script(onnx_files: Sequence[str], fp16_from_fp32: Sequence[str] = 
     """
     lines = [
         "#!/usr/bin/env bash",
-        "# Build TensorRT engines on the Jetson Orin (JetPack 6: TensorRT 8.6 or 10.x). Run inside the bundle folder.",
+        "# Build TensorRT engines on the Jetson Orin (JetPack 6: TensorRT 8.6 or 10.x). Run inside the "
+        "bundle folder.",
         "# Batch size is fixed to 1 in the ONNX graphs, so no optimization profiles are needed.",
         "set -euo pipefail",
         'cd "$(dirname "$0")"',
@@ -246,8 +256,8 @@ def default_deploy_config(
     gait_clock_observed: bool = True,
     pd_gains: str = "stiff",
 ):
-    """DeployConfig from the robot constants, gaphl.perception.camera and gaphl.sim.gait defaults (or the given configs);
-    ``pd_gains`` names the gain table the policy was trained with (EnvConfig.pd_gains)."""
+    """DeployConfig from the robot constants, gaphl.perception.camera and gaphl.sim.gait defaults (or the
+    given configs); ``pd_gains`` names the gain table the policy was trained with (EnvConfig.pd_gains)."""
     from gaphl.deploy.bundle import DeployConfig
     from gaphl.perception import camera
     from gaphl.sim import grid
@@ -330,7 +340,8 @@ def export_bundle(
     i.e. normalization already wrapped (see :func:`normalized`).
     unet_fn(raw_height_m (1, 25, 17), mask (1, 25, 17) float) -> height_m (1, 25, 17): the height head only.
     policy_inputs / unet_inputs: recorded batches (N, ...) keyed by the input names; every row is checked.
-    Raises ValueError if the fp32 parity exceeds FP32_PARITY_TOLERANCE_ABS or fp16 exceeds cfg.fp16_tolerance_abs.
+    Raises ValueError if the fp32 parity exceeds FP32_PARITY_TOLERANCE_ABS or fp16 exceeds
+    cfg.fp16_tolerance_abs.
     """
     import json
 
@@ -348,13 +359,15 @@ def export_bundle(
     shapes_pol = dict(zip(POLICY_INPUT_NAMES, [(1, d_his), (1, n_cells), (1, cfg.o_pro_dim)], strict=True))
     shapes_unet = {n: (1, *cfg.heightmap_shape) for n in UNET_INPUT_NAMES}
     pol = export_function(policy_fn, shapes_pol, POLICY_OUTPUT_NAMES, "gaphl_policy",
-                          meta_common | {"gaphl.role": "student_policy",
-                                         "gaphl.inputs": json.dumps({k: list(v) for k, v in shapes_pol.items()}),
-                                         "gaphl.outputs": json.dumps({"action": [1, len(cfg.joint_names) + 1]})})
+                          meta_common | {
+                              "gaphl.role": "student_policy",
+                              "gaphl.inputs": json.dumps({k: list(v) for k, v in shapes_pol.items()}),
+                              "gaphl.outputs": json.dumps({"action": [1, len(cfg.joint_names) + 1]})})
     unet = export_function(unet_fn, shapes_unet, UNET_OUTPUT_NAMES, "gaphl_unet_height",
-                           meta_common | {"gaphl.role": "unet_height_head",
-                                          "gaphl.inputs": json.dumps({k: list(v) for k, v in shapes_unet.items()}),
-                                          "gaphl.outputs": json.dumps({"height_m": [1, *cfg.heightmap_shape]})})
+                           meta_common | {
+                               "gaphl.role": "unet_height_head",
+                               "gaphl.inputs": json.dumps({k: list(v) for k, v in shapes_unet.items()}),
+                               "gaphl.outputs": json.dumps({"height_m": [1, *cfg.heightmap_shape]})})
     pol16, unet16 = convert_float16(pol), convert_float16(unet)
 
     metrics: dict = {}
@@ -373,7 +386,8 @@ def export_bundle(
         metrics[f"{name}_fp16_max_abs_err"] = err16
         metrics[f"{name}_parity_rows"] = n
         if err32 > FP32_PARITY_TOLERANCE_ABS:
-            raise ValueError(f"{name}.onnx fp32 differs from JAX by {err32:.3g} > {FP32_PARITY_TOLERANCE_ABS}")
+            raise ValueError(f"{name}.onnx fp32 differs from JAX by {err32:.3g} > "
+                             f"{FP32_PARITY_TOLERANCE_ABS}")
         if err16 > cfg.fp16_tolerance_abs:
             raise ValueError(f"{name}_fp16.onnx differs from fp32 by {err16:.3g} > {cfg.fp16_tolerance_abs}")
     for m in (pol16, unet16):
@@ -383,7 +397,8 @@ def export_bundle(
     save_model(unet, out / cfg.unet_onnx)
     save_model(unet16, out / cfg.unet_fp16_onnx)
     script = out / "build_trt.sh"
-    write_text_atomic(script, build_trt_script(cfg.onnx_files, fp16_from_fp32=(cfg.policy_onnx, cfg.unet_onnx)))
+    write_text_atomic(script,
+                      build_trt_script(cfg.onnx_files, fp16_from_fp32=(cfg.policy_onnx, cfg.unet_onnx)))
     script.chmod(0o755)
     B.write_deploy_json(out, cfg, extra_files=("build_trt.sh",))
     B.write_checksums_file(out, cfg.onnx_files + ("build_trt.sh", B.DEPLOY_JSON))
@@ -402,8 +417,8 @@ def student_policy_fn(net_cfg, params: Mapping, obs_mean: Mapping[str, np.ndarra
                       ) -> Callable[[jax.Array, jax.Array, jax.Array], jax.Array]:
     """The deployable student ``(o_his, height, o_pro)`` (raw, batch-first) -> action mean (B, 32).
 
-    ``obs_mean`` / ``obs_std`` are keyed by env observation keys (``o_his``, ``height_noisy``, ``o_pro_noisy``;
-    others ignored), as in the training normalizer; None = no normalization.
+    ``obs_mean`` / ``obs_std`` are keyed by env observation keys (``o_his``, ``height_noisy``,
+    ``o_pro_noisy``; others ignored), as in the training normalizer; None = no normalization.
     """
     from gaphl.rl import networks
 
@@ -422,7 +437,8 @@ def unet_height_fn(apply_fn, params) -> Callable[[jax.Array, jax.Array], jax.Arr
 
 
 def onnx_latency_ms(apply_fn, params, config, repeats: int = 300) -> dict[str, float | str]:
-    """Single-frame (batch 1) latency of the exported height head on onnxruntime's CPU provider, milliseconds."""
+    """Single-frame (batch 1) latency of the exported height head on onnxruntime's CPU
+    provider, milliseconds."""
     import time
 
     import onnxruntime as ort

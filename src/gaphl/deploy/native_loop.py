@@ -1,7 +1,7 @@
 """The one native-MuJoCo control loop: the deploy runtime driving a ``mujoco.MjModel`` (not MJX).
 
-Used by sim-to-sim (``gaphl.deploy.sim2sim``), the play viewer / recorder (``gaphl.evaluation.play``) and, for the
-spawn pose, the video renderer (``gaphl.evaluation.video.standing_qpos``).
+Used by sim-to-sim (``gaphl.deploy.sim2sim``), the play viewer / recorder (``gaphl.evaluation.play``) and, for
+the spawn pose, the video renderer (``gaphl.evaluation.video.standing_qpos``).
 
     loop = NativeLoop(model, runtime)          # joint addresses, decimation check, CPU depth camera
     loop.reset(base_z_m)                       # spawn pose: origin, facing +x, default pose; runtime reset
@@ -11,11 +11,11 @@ spawn pose, the video renderer (``gaphl.evaluation.video.standing_qpos``).
 Per control tick (``runtime.cfg.ctrl_dt_s``): the under-base depth image is ray-cast on the CPU with
 ``mujoco.mj_multiRay`` from the camera pose given by the *bundle's* extrinsics (rays hit every geom except the
 pelvis, so the legs occlude the ground as on the robot); the proprioception is read from ``qpos``/``qvel``
-(base orientation = the base quaternion, local angular velocity = ``qvel[3:6]``); ``DeployRuntime.step`` returns
-PD targets, and the torque-limited PD law (``runtime.pd_torque``, the bundle's gains) runs at every physics step
-(``model.opt.timestep``, the robot's motor loop in sim). A fall is :func:`gaphl.sim.terminations.fallen` on the
-base height above the terrain (a ray straight down onto the terrain geoms; nothing under the base: no fall) and
-the base orientation, or a non-finite ``qpos``.
+(base orientation = the base quaternion, local angular velocity = ``qvel[3:6]``); ``DeployRuntime.step``
+returns PD targets, and the torque-limited PD law (``runtime.pd_torque``, the bundle's gains) runs at every
+physics step (``model.opt.timestep``, the robot's motor loop in sim). A fall is
+:func:`gaphl.sim.terminations.fallen` on the base height above the terrain (a ray straight down onto the
+terrain geoms; nothing under the base: no fall) and the base orientation, or a non-finite ``qpos``.
 
 No JAX here (numpy + mujoco + the runtime).
 """
@@ -40,7 +40,8 @@ def joint_qpos_addresses(model: mujoco.MjModel, joint_names) -> np.ndarray:
 
 
 def control_decimation(ctrl_dt_s: float, physics_dt_s: float) -> int:
-    """Physics steps per control tick; ValueError unless ``ctrl_dt_s`` is a whole multiple of ``physics_dt_s``."""
+    """Physics steps per control tick; ValueError unless ``ctrl_dt_s`` is a whole
+    multiple of ``physics_dt_s``."""
     decimation = int(round(ctrl_dt_s / physics_dt_s))
     if decimation < 1 or abs(decimation * physics_dt_s - ctrl_dt_s) > 1e-9:
         raise ValueError(f"ctrl_dt_s {ctrl_dt_s} is not a multiple of the physics step {physics_dt_s}")
@@ -58,7 +59,8 @@ def spawn_qpos(model: mujoco.MjModel, joint_names, default_pose_rad, base_z_m: f
 
 
 class DepthRayCaster:
-    """CPU depth camera: one ``mj_multiRay`` per frame from the camera pose (base pose x bundle extrinsics)."""
+    """CPU depth camera: one ``mj_multiRay`` per frame from the camera pose (base pose x
+    bundle extrinsics)."""
 
     def __init__(self, model: mujoco.MjModel, runtime: DeployRuntime, base_body_id: int):
         cfg, intr = runtime.cfg, runtime.intr
@@ -105,11 +107,12 @@ class Tick:
 
 
 class NativeLoop:
-    """The deploy runtime driving native MuJoCo: ``reset(base_z_m)``, then ``tick(command)`` per control period.
+    """The deploy runtime driving native MuJoCo: ``reset(base_z_m)``, then ``tick(command)`` per control
+    period.
 
-    ``runtime`` is a :class:`DeployRuntime` (or anything with its ``cfg``, ``intr``, ``state``, ``reset()`` and
-    ``step(depth, proprio)``); joints are matched to the model by ``runtime.cfg.joint_names``. The fall thresholds
-    default to ``gaphl.sim.terminations``'.
+    ``runtime`` is a :class:`DeployRuntime` (or anything with its ``cfg``, ``intr``, ``state``, ``reset()``
+    and ``step(depth, proprio)``); joints are matched to the model by ``runtime.cfg.joint_names``. The fall
+    thresholds default to ``gaphl.sim.terminations``'.
     """
 
     def __init__(self, model: mujoco.MjModel, runtime: DeployRuntime,
@@ -128,9 +131,11 @@ class NativeLoop:
         self._terrain_group[rc.GEOM_GROUP_TERRAIN] = 1
 
     def reset(self, base_z_m: float = rc.STANDING_BASE_HEIGHT_M) -> None:
-        """Robot to the spawn pose (:func:`spawn_qpos`, zero velocity), kinematics current, runtime state reset."""
+        """Robot to the spawn pose (:func:`spawn_qpos`, zero velocity), kinematics
+        current, runtime state reset."""
         mujoco.mj_resetData(self.model, self.data)
-        self.data.qpos[:] = spawn_qpos(self.model, self.runtime.cfg.joint_names, self.runtime.cfg.default_pose_rad,
+        self.data.qpos[:] = spawn_qpos(self.model, self.runtime.cfg.joint_names,
+                                       self.runtime.cfg.default_pose_rad,
                                        base_z_m)
         mujoco.mj_forward(self.model, self.data)
         self.runtime.reset()
@@ -138,13 +143,15 @@ class NativeLoop:
     def proprio(self, command) -> Proprio:
         """The runtime's measurements of the current state, with the commanded (v_x, v_y, yaw rate)."""
         d = self.data
-        return Proprio(command=np.array(command, np.float32), base_ang_vel_rad_s=d.qvel[3:6].astype(np.float32),
+        return Proprio(command=np.array(command, np.float32),
+                       base_ang_vel_rad_s=d.qvel[3:6].astype(np.float32),
                        base_quat_wxyz=d.qpos[3:7].astype(np.float32),
                        joint_pos_rad=d.qpos[self.joint_qpos].astype(np.float32),
                        joint_vel_rad_s=d.qvel[self.joint_dof].astype(np.float32))
 
     def tick(self, command) -> Tick:
-        """One control period: proprio + depth -> ``runtime.step`` -> ``decimation`` PD physics steps -> fall check."""
+        """One control period: proprio + depth -> ``runtime.step`` -> ``decimation`` PD
+        physics steps -> fall check."""
         m, d = self.model, self.data
         proprio = self.proprio(command)
         depth = self.caster.render(d)
@@ -169,5 +176,6 @@ class NativeLoop:
         if not np.all(np.isfinite(self.data.qpos)):
             return True
         gravity = rotations.projected_gravity(self.data.qpos[3:7])
-        return bool(terminations.fallen(self.base_height_above_terrain_m(), gravity, self.fall_min_base_height_m,
+        return bool(terminations.fallen(self.base_height_above_terrain_m(), gravity,
+                                        self.fall_min_base_height_m,
                                         self.fall_max_tilt_rad))

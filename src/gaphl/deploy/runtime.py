@@ -2,8 +2,8 @@
 
 One tick (every ``ctrl_dt_s`` = 20 ms) takes a depth frame and proprioception and returns PD targets:
 
-1. raw height map + mask from the depth frame (``gaphl.perception.camera.depth_to_heightmap``, the function the dataset
-   stage uses, called on numpy arrays), using the base orientation from the IMU;
+1. raw height map + mask from the depth frame (``gaphl.perception.camera.depth_to_heightmap``, the function
+   the dataset stage uses, called on numpy arrays), using the base orientation from the IMU;
 2. U-Net (ONNX) -> reconstructed height map (25, 17), metres, ``terrain_z - base_z``;
 3. ``o_pro`` (106,) assembled from the proprioception, the previous action and the gait clock *before* this
    tick's action (the env's order: the observation at t carries a_{t-1} and the phase after a_{t-1});
@@ -16,8 +16,8 @@ One tick (every ``ctrl_dt_s`` = 20 ms) takes a depth frame and proprioception an
 At reset (``initial_state``) the history is filled with the first o_pro, the previous action is zero, the
 phase 0 and the filter buffer holds the nominal frequency.
 
-Note: ``gaphl.perception.camera`` currently imports jax at module level (its functions pick numpy or jax by input
-type); the runtime calls only its numpy path.
+Note: ``gaphl.perception.camera`` currently imports jax at module level (its functions pick numpy or jax by
+input type); the runtime calls only its numpy path.
 """
 
 from __future__ import annotations
@@ -90,7 +90,8 @@ class TickOutput:
 # ---------------------------------------------------------------------------------------------------------
 # Pure numpy pieces (tested against gaphl.sim.gait / the env)
 # ---------------------------------------------------------------------------------------------------------
-projected_gravity = rotations.projected_gravity  # world (0, 0, -1) in the base frame; the name stays for callers
+# world (0, 0, -1) in the base frame; the name stays for callers
+projected_gravity = rotations.projected_gravity
 
 
 def initial_state(cfg: DeployConfig) -> RuntimeState:
@@ -108,7 +109,8 @@ def initial_state(cfg: DeployConfig) -> RuntimeState:
 
 def assemble_o_pro(cfg: DeployConfig, proprio: Proprio, prev_action: np.ndarray, gait_frequency_hz: float,
                    phase: float) -> np.ndarray:
-    """o_pro (106,) = per-segment ``scale * [command, ang vel, gravity, q - default, qd, a_{t-1}, (f, sin, cos)]``."""
+    """o_pro (106,) = per-segment ``scale * [command, ang vel, gravity, q - default, qd,
+    a_{t-1}, (f, sin, cos)]``."""
     ang = 2.0 * np.pi * phase
     parts = {
         "command": proprio.command,
@@ -121,7 +123,8 @@ def assemble_o_pro(cfg: DeployConfig, proprio: Proprio, prev_action: np.ndarray,
                  else np.zeros(3)),
     }
     out = []
-    for name, size, scale in zip(cfg.o_pro_segment_names, cfg.o_pro_segment_sizes, cfg.o_pro_segment_scales, strict=True):
+    for name, size, scale in zip(cfg.o_pro_segment_names, cfg.o_pro_segment_sizes, cfg.o_pro_segment_scales,
+                                 strict=True):
         seg = np.asarray(parts[name], np.float32).reshape(-1)
         if seg.shape != (size,):
             raise ValueError(f"o_pro segment {name!r}: got shape {seg.shape}, expected ({size},)")
@@ -158,7 +161,8 @@ def action_to_targets(cfg: DeployConfig, action: np.ndarray) -> np.ndarray:
             + np.asarray(cfg.action_scale_rad, np.float32) * np.asarray(action[:n], np.float32))
 
 
-def pd_torque(cfg: DeployConfig, q_target_rad: np.ndarray, q_rad: np.ndarray, qd_rad_s: np.ndarray) -> np.ndarray:
+def pd_torque(cfg: DeployConfig, q_target_rad: np.ndarray, q_rad: np.ndarray,
+              qd_rad_s: np.ndarray) -> np.ndarray:
     """Torque-limited PD (31,) with the bundle's gains: ``gaphl.sim.control.pd_torque``, the env's law."""
     return control.pd_torque(np.asarray(q_rad), np.asarray(qd_rad_s), np.asarray(q_target_rad),
                              np.asarray(cfg.kp_nm_per_rad), np.asarray(cfg.kd_nm_s_per_rad),
@@ -170,14 +174,16 @@ def camera_intrinsics(cfg: DeployConfig):
     from gaphl.perception.camera import CameraIntrinsics
 
     return CameraIntrinsics(fx_px=cfg.camera_fx_px, fy_px=cfg.camera_fy_px, cx_px=cfg.camera_cx_px,
-                            cy_px=cfg.camera_cy_px, width_px=cfg.camera_width_px, height_px=cfg.camera_height_px)
+                            cy_px=cfg.camera_cy_px, width_px=cfg.camera_width_px,
+                            height_px=cfg.camera_height_px)
 
 
 # ---------------------------------------------------------------------------------------------------------
 # The runtime
 # ---------------------------------------------------------------------------------------------------------
 class DeployRuntime:
-    """ONNX sessions + state. ``step(depth, proprio)`` once per ``ctrl_dt_s``; ``reset()`` before an episode."""
+    """ONNX sessions + state. ``step(depth, proprio)`` once per ``ctrl_dt_s``;
+    ``reset()`` before an episode."""
 
     def __init__(self, bundle_dir: str | os.PathLike, precision: str = "fp32", num_threads: int = 1,
                  verify_checksums: bool = True):
@@ -195,7 +201,8 @@ class DeployRuntime:
         opts.inter_op_num_threads = 1
         pol = cfg.policy_onnx if precision == "fp32" else cfg.policy_fp16_onnx
         un = cfg.unet_onnx if precision == "fp32" else cfg.unet_fp16_onnx
-        self.policy = ort.InferenceSession(str(self.bundle_dir / pol), opts, providers=["CPUExecutionProvider"])
+        self.policy = ort.InferenceSession(str(self.bundle_dir / pol), opts,
+                                           providers=["CPUExecutionProvider"])
         self.unet = ort.InferenceSession(str(self.bundle_dir / un), opts, providers=["CPUExecutionProvider"])
         self._depth_to_heightmap = camera.depth_to_heightmap
         self.intr = camera_intrinsics(cfg)
@@ -206,7 +213,8 @@ class DeployRuntime:
     def reset(self) -> None:
         self.state = initial_state(self.cfg)
 
-    def reconstruct(self, depth_m: np.ndarray, base_quat_wxyz: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def reconstruct(self, depth_m: np.ndarray,
+                    base_quat_wxyz: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Depth (H, W) -> (height_m (25, 17) from the U-Net, raw (25, 17), mask (25, 17) bool)."""
         depth_m = np.asarray(depth_m, np.float32)
         if not np.all(np.isfinite(depth_m)):
@@ -244,6 +252,7 @@ class DeployRuntime:
         phase, f_hz, buffer_hz = post_process_gait(cfg, action[-1], s.gait_buffer_hz, s.phase)
         self.state = RuntimeState(history=history, prev_action=action, phase=phase, gait_frequency_hz=f_hz,
                                   gait_buffer_hz=buffer_hz, tick=s.tick + 1)
-        return TickOutput(q_target_rad=action_to_targets(cfg, action), action=action, height_m=np.asarray(height_m),
+        return TickOutput(q_target_rad=action_to_targets(cfg, action), action=action,
+                          height_m=np.asarray(height_m),
                           raw_height_m=np.zeros(0), mask=np.zeros(0, bool), o_pro=o_pro,
                           o_his=history.reshape(-1), timings_s={})

@@ -1,7 +1,7 @@
 """Stage 02's figure: depth image, raw height map and ground truth on scripted courses and recorded frames.
 
-Saved through ``gaphl.core.stage_io.save_figure`` (atomic, no run-specific metadata). Stage 03's reconstruction figure
-is in ``gaphl.perception.unet_report`` (so stage 03 imports neither MJX nor the camera).
+Saved through ``gaphl.core.stage_io.save_figure`` (atomic, no run-specific metadata). Stage 03's
+reconstruction figure is in ``gaphl.perception.unet_report`` (so stage 03 imports neither MJX nor the camera).
 """
 
 from __future__ import annotations
@@ -33,7 +33,8 @@ def depth_frames(path: Path, env, rig: camera.DepthRig, examples: dict[int, dict
     rows = []
     capture = jax.jit(lambda d, t, k: camera.capture(rig, env.mjx_model, d, t, k, None))
     for title, tile, xy in scenes:
-        st = env.reset_with_terrain(jax.random.PRNGKey(0), tile.box_pos, tile.box_half_size, jnp.zeros(3), 0.0)
+        st = env.reset_with_terrain(jax.random.PRNGKey(0), tile.box_pos, tile.box_half_size, jnp.zeros(3),
+                                    0.0)
         ps = st.pipeline_state
         ps = mjx.kinematics(env.mjx_model, ps.replace(qpos=ps.qpos.at[0:2].set(jnp.asarray(xy, jnp.float32))))
         shot = jax.device_get(capture(ps, tile, jax.random.PRNGKey(1)))
@@ -42,7 +43,8 @@ def depth_frames(path: Path, env, rig: camera.DepthRig, examples: dict[int, dict
                                                             camera.yaw_of_mat(camera.quat_to_mat(q)))))
         rows.append((title, shot["depth_m"], shot["height_raw"], shot["height_mask"], gt))
     for t, ex in sorted(examples.items()):
-        rows.append((f"recorded: {T.TERRAIN_TYPES[t]} L{ex['terrain_level']}", ex["depth_m"], ex["height_raw"],
+        rows.append((f"recorded: {T.TERRAIN_TYPES[t]} L{ex['terrain_level']}", ex["depth_m"],
+                     ex["height_raw"],
                      ex["height_mask"], ex["height_gt"]))
     import matplotlib.pyplot as plt
 
@@ -54,7 +56,8 @@ def depth_frames(path: Path, env, rig: camera.DepthRig, examples: dict[int, dict
         a[0].set_title(f"{title}: depth (m)", fontsize=8)
         fig.colorbar(im, ax=a[0], fraction=0.03)
         ext = (-grid.LENGTH_X_M / 2, grid.LENGTH_X_M / 2, -grid.LENGTH_Y_M / 2, grid.LENGTH_Y_M / 2)
-        a[1].imshow(np.where(mask, raw, np.nan).T, origin="lower", extent=ext, vmin=vmin - 0.05, vmax=vmax + 0.05,
+        a[1].imshow(np.where(mask, raw, np.nan).T, origin="lower", extent=ext, vmin=vmin - 0.05, vmax=vmax
+                    + 0.05,
                     cmap="terrain")
         a[1].set_title(f"raw height map ({100 * np.mean(mask):.0f}% valid)", fontsize=8)
         im = a[2].imshow(np.asarray(gt).T, origin="lower", extent=ext, vmin=vmin - 0.05, vmax=vmax + 0.05,

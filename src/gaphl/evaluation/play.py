@@ -1,7 +1,8 @@
 """Play an exported policy in native MuJoCo: an interactive viewer, or a headless MP4.
 
-    python -m gaphl.evaluation.play --policy artifacts/smoke/05_export_deploy/latest/deploy            # viewer
-    python -m gaphl.evaluation.play --policy <bundle> --terrain stairs --level 7 --record walk.mp4 --seconds 5
+    python -m gaphl.evaluation.play --policy artifacts/smoke/05_export_deploy/latest/deploy            #
+    viewer python -m gaphl.evaluation.play --policy <bundle> --terrain stairs --level 7 --record walk.mp4
+    --seconds 5
 
 ``--policy`` (alias ``--bundle``) is a *deploy bundle*: stage 05's ``deploy/`` folder (deploy.json + ONNX), or
 stage 05's output folder holding it. The loop is the robot's: ``gaphl.deploy.runtime.DeployRuntime``
@@ -14,8 +15,8 @@ Viewer keys (``mujoco.viewer.launch_passive``, 50 Hz real time): up/down change 
 0.1 m/s, left/right the yaw rate by 0.1 rad/s (left = turn left), R resets the robot, T cycles the terrain
 (``PLAY_TERRAINS``; the viewer reopens on the new model). MuJoCo's viewer also binds R (reflections) and T
 (transparency) to render toggles. The overlay shows the command, the measured speed and the gait frequency.
-A fall (``gaphl.sim.terminations.fallen`` with sim2sim's thresholds) resets the robot and counts it. Without a display the viewer cannot open;
-``main`` then prints one line pointing to ``--record`` and returns 2.
+A fall (``gaphl.sim.terminations.fallen`` with sim2sim's thresholds) resets the robot and counts it. Without a
+display the viewer cannot open; ``main`` then prints one line pointing to ``--record`` and returns 2.
 
 Terrains: ``flat`` (sim2sim's flat ground), ``stairs`` (the straight up-platform-down course of
 ``terrain.eval_stairs``, riser height of the curriculum's stairs at ``--level``; level 5 = 15 cm, sim2sim's),
@@ -40,7 +41,8 @@ from gaphl.deploy import native_loop, sim2sim
 from gaphl.deploy.runtime import DeployRuntime, TickOutput
 from gaphl.sim.robot import constants as rc
 
-PLAY_TERRAINS = ("flat", "stairs", "rough", "stepping_stones", "gaps", "pyramid_stairs_up", "pyramid_stairs_down")
+PLAY_TERRAINS = ("flat", "stairs", "rough", "stepping_stones", "gaps", "pyramid_stairs_up",
+                 "pyramid_stairs_down")
 STAIR_COURSE_STEPS = sim2sim.STAIR_NUM_STEPS
 VX_STEP_M_S = 0.1
 YAW_STEP_RAD_S = 0.1
@@ -57,8 +59,9 @@ SPAWN_FOOTPRINT_M = 0.2
 KEY_RIGHT, KEY_LEFT, KEY_DOWN, KEY_UP = 262, 263, 264, 265
 KEY_R, KEY_T = ord("R"), ord("T")
 
-HEADLESS_HINT = ("play: no display for the interactive viewer (DISPLAY is unset or GLFW cannot open a window); "
-                 "run headless instead: python -m gaphl.evaluation.play --policy <bundle> --record out.mp4 --seconds 5")
+HEADLESS_HINT = ("play: no display for the interactive viewer (DISPLAY is unset or GLFW cannot "
+                 "open a window); run headless instead: python -m gaphl.evaluation.play --policy <bundle> "
+                 "--record out.mp4 --seconds 5")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -95,8 +98,8 @@ def resolve_bundle(path: str | os.PathLike) -> Path:
             return cand
     if (p / "policy.json").is_file() or (p / "policies").is_dir():
         raise SystemExit(f"play: {p} is a stage 01 policy folder; play runs the exported deploy bundle (ONNX "
-                         "policy + U-Net, the robot's runtime). Export it with stage 05 (make stage STAGE=05) and "
-                         "pass --policy artifacts/<profile>/05_export_deploy/latest/deploy")
+                         "policy + U-Net, the robot's runtime). Export it with stage 05 (make stage "
+                         "STAGE=05) and pass --policy artifacts/<profile>/05_export_deploy/latest/deploy")
     raise SystemExit(f"play: no deploy bundle (deploy.json) in {p} or {p / 'deploy'}; run stage 05 "
                      "(make stage STAGE=05) and pass its deploy/ folder")
 
@@ -120,7 +123,8 @@ def play_terrain(name: str, level: int, seed: int = 0):
     s = np.linspace(-SPAWN_FOOTPRINT_M, SPAWN_FOOTPRINT_M, 5)
     xy = jnp.asarray(np.stack(np.meshgrid(s, s), -1).reshape(-1, 2), jnp.float32)
     ground = float(jnp.max(T.terrain_height_at(ter, xy)))
-    return T.Terrain(np.asarray(ter.box_pos), np.asarray(ter.box_half_size)), ground + rc.STANDING_BASE_HEIGHT_M
+    return T.Terrain(np.asarray(ter.box_pos),
+                     np.asarray(ter.box_half_size)), ground + rc.STANDING_BASE_HEIGHT_M
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -147,13 +151,15 @@ class PlayLoop:
 
     # ---- terrain / reset
     def set_terrain(self, name: str) -> None:
-        """Builds the scene of terrain ``name`` (robot + every box, with video's render touches) and resets."""
+        """Builds the scene of terrain ``name`` (robot + every box, with video's render
+        touches) and resets."""
         from gaphl.evaluation import video
 
         ter, self.spawn_z_m = play_terrain(name, self.level, self.seed)
         self.terrain_name, self.terrain = name, ter
         self.native = native_loop.NativeLoop(video.render_model_with_terrain(ter.box_pos, ter.box_half_size),
-                                             self.runtime, self.fall.fall_base_height_m, self.fall.fall_tilt_rad)
+                                             self.runtime, self.fall.fall_base_height_m,
+                                             self.fall.fall_tilt_rad)
         self.model, self.data, self.base_id = self.native.model, self.native.data, self.native.base_id
         self.model_changed = True
         self.reset()
@@ -183,7 +189,8 @@ class PlayLoop:
 
     # ---- one control period
     def tick(self) -> TickOutput:
-        """One tick of the native loop with the keys' command; a fall resets (and counts). Returns the runtime output."""
+        """One tick of the native loop with the keys' command; a fall resets (and
+        counts). Returns the runtime output."""
         step = self.native.tick(self.command)
         out, d, dt = step.out, self.data, self.runtime.cfg.ctrl_dt_s
         self.time_s += dt
@@ -194,7 +201,8 @@ class PlayLoop:
             return out
         quat = d.qpos[3:7]
         lin = rotations.yaw_rotate_inv(rotations.quat_yaw(quat), d.qvel[:3])  # heading frame
-        now = np.array([lin[0], lin[1], rotations.quat_rotate(quat, d.qvel[3:6])[2]])  # vx, vy, world yaw rate
+        # vx, vy, world yaw rate
+        now = np.array([lin[0], lin[1], rotations.quat_rotate(quat, d.qvel[3:6])[2]])
         alpha = min(1.0, dt / SPEED_FILTER_S)
         self.measured = (1 - alpha) * self.measured + alpha * now
         return out
@@ -220,7 +228,8 @@ class PlayLoop:
 # Front ends
 # ---------------------------------------------------------------------------------------------------------
 def record(loop: PlayLoop, path: str | os.PathLike, seconds: float) -> int:
-    """Runs ``seconds`` of simulated time headless and writes an MP4 (gaphl.evaluation.video). Returns an exit code."""
+    """Runs ``seconds`` of simulated time headless and writes an MP4
+    (gaphl.evaluation.video). Returns an exit code."""
     from gaphl.evaluation import video
 
     if video.pick_backend() is None:
@@ -241,7 +250,8 @@ def record(loop: PlayLoop, path: str | os.PathLike, seconds: float) -> int:
 def display_available() -> bool:
     """True if GLFW can open a window here. Checked in a subprocess: MuJoCo's viewer exits the whole process
     ("could not initialize GLFW") instead of raising when it cannot."""
-    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY")
+                                                 or os.environ.get("WAYLAND_DISPLAY")):
         return False
     probe = "import sys, glfw; ok = glfw.init(); glfw.terminate(); sys.exit(0 if ok else 1)"
     try:

@@ -60,7 +60,8 @@ class SuccessCriteria:
     max_tilt_rad: float = terminations.FALL_MAX_TILT_RAD
     """Fall if the base z-axis is tilted more than this from vertical (57 deg)."""
     contact_margin_m: float = 0.0
-    """Body contact if a non-foot body point is closer than this to the terrain surface (<= 0: penetration)."""
+    """Body contact if a non-foot body point is closer than this to the terrain surface
+    (<= 0: penetration)."""
     joint_limit_margin_rad: float = 0.05
     """Joint-limit violation if a joint leaves its range by more than this."""
     max_torque_saturation_s: float = 0.5
@@ -100,7 +101,8 @@ PAPER_SCENARIOS: tuple[Scenario, ...] = (
 )
 EXTRA_SCENARIOS: tuple[Scenario, ...] = (
     Scenario("gap46_forward_0.5", "gap", gap_width_m=0.46, command_vx_m_s=0.5),
-    Scenario("side_stairs15_lateral_0.3", "side_stairs", step_height_m=0.15, command_vy_m_s=0.3, distance_m=1.5),
+    Scenario("side_stairs15_lateral_0.3", "side_stairs", step_height_m=0.15, command_vy_m_s=0.3,
+             distance_m=1.5),
 )
 
 
@@ -155,7 +157,8 @@ def judge_rollouts(
     progress = np.einsum("btk,bk->bt", base_pos_m[..., :2] - base_pos_m[:, :1, :2], direction)
 
     gravity = np.asarray(projected_gravity, dtype=np.float64)
-    gravity = gravity / np.maximum(np.linalg.norm(gravity, axis=-1, keepdims=True), 1e-9)  # recorded in float32
+    # recorded in float32
+    gravity = gravity / np.maximum(np.linalg.norm(gravity, axis=-1, keepdims=True), 1e-9)
     fall = terminations.fallen(np.asarray(base_height_above_terrain_m), gravity, criteria.min_base_height_m,
                                criteria.max_tilt_rad)
     if terminated is not None:
@@ -193,7 +196,8 @@ def judge_rollouts(
     if terminated is not None:  # the step of an env termination already shows the reset robot
         end = np.where((reason != SUCCESS) & (reason != TIMEOUT), np.maximum(end - 1, 0), end)
     distance = progress[np.arange(b), end]
-    return {"success": reason == SUCCESS, "reason": reason, "distance_m": distance, "steps_to_goal": steps_to_goal}
+    return {"success": reason == SUCCESS, "reason": reason, "distance_m": distance,
+            "steps_to_goal": steps_to_goal}
 
 
 def wilson_interval(successes: int, trials: int, confidence: float = 0.95) -> tuple[float, float]:
@@ -246,9 +250,11 @@ def success_table_markdown(cells: list[dict], provenance: dict, device: str) -> 
     by = {(c["scenario"], c["method"], c["mode"]): c for c in cells}
     lines = ["# Success ratios (stage 04_eval_sim)", "",
              f"Device: {device}. Each cell: successes / rollouts = ratio [95 % Wilson interval]. Modes: "
-             "`height_noisy` = the env's noisy ground-truth height map (training distribution); `unet` = depth "
-             "camera -> raw height map -> U-Net -> policy, all in MJX. Criterion: gaphl.evaluation.protocol.", "",
-             "Policies: " + ", ".join(f"`{m}` (iteration {p.get('iteration')}, {p.get('env_steps')} env steps)"
+             "`height_noisy` = the env's noisy ground-truth height map (training distribution); "
+             "`unet` = depth camera -> raw height map -> U-Net -> policy, all in MJX. Criterion: "
+             "gaphl.evaluation.protocol.", "",
+             "Policies: " + ", ".join(f"`{m}` (iteration {p.get('iteration')}, "
+                                      f"{p.get('env_steps')} env steps)"
                                      for m, p in provenance.items()), "",
              "| scenario | " + " | ".join(f"{m} / {mode}" for m, mode in columns) + " |",
              "|---|" + "---|" * len(columns)]
@@ -257,7 +263,8 @@ def success_table_markdown(cells: list[dict], provenance: dict, device: str) -> 
         for m, mode in columns:
             c = by.get((s, m, mode))
             row.append("-" if c is None else
-                       f"{c['successes']}/{c['n']} = {c['ratio']:.2f} [{c['ci_low']:.2f}, {c['ci_high']:.2f}]")
+                       f"{c['successes']}/{c['n']} = {c['ratio']:.2f} [{c['ci_low']:.2f}, "
+                       f"{c['ci_high']:.2f}]")
         lines.append("| " + " | ".join(row) + " |")
     lines += ["", "Failure reasons (counts) and mean distance travelled:", "",
               "| scenario | method | mode | " + " | ".join(REASON_NAMES.values()) + " | mean distance m |",
@@ -310,18 +317,21 @@ def plot_success_bars(cells: list[dict], out_dir) -> list:
 
 
 def gait_trace_title(series: dict) -> str:
-    """What the trace really covers: its length, the distance walked along the flat -> stairs up -> turn -> stairs
-    down course, and whether a turn was commanded within it (a short trace never reaches the stairs)."""
+    """What the trace really covers: its length, the distance walked along the flat -> stairs up -> turn ->
+    stairs down course, and whether a turn was commanded within it (a short trace never reaches the
+    stairs)."""
     t = np.asarray(series["time_s"])
     x = np.asarray(series.get("base_x_m", [0.0]))
     turns = bool(np.any(np.abs(np.asarray(series["command_yaw_rad_s"])) > 0))
     return (f"gait trace ({series.get('method')}): {t[-1] + (t[1] - t[0] if t.size > 1 else 0):.0f} s, "
-            f"{round(float(x[-1] - x[0]), 1) + 0.0:.1f} m along the flat -> stairs up -> turn -> stairs down course"
+            f"{round(float(x[-1] - x[0]), 1) + 0.0:.1f} m along the flat -> stairs up -> turn -> "
+            "stairs down course"
             + ("" if turns else ", no turn commanded yet"))
 
 
 def plot_gait_trace(series: dict, path) -> None:
-    """Commanded vx / yaw rate and post-processed gait frequency over time (the paper's adaptive-gait figure)."""
+    """Commanded vx / yaw rate and post-processed gait frequency over time (the paper's
+    adaptive-gait figure)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -344,7 +354,8 @@ def plot_gait_trace(series: dict, path) -> None:
 
 
 def plot_terrain_levels(curves_dir, path) -> bool:
-    """Terrain level during training for every method in a stage-01 curves/ folder (teacher and student envs)."""
+    """Terrain level during training for every method in a stage-01 curves/ folder
+    (teacher and student envs)."""
     import json
     from pathlib import Path
 

@@ -1,6 +1,6 @@
-"""Stage 04's rollouts in MJX: scripted courses, the batched rollout (optionally through the depth camera and the
-U-Net), the first success / failure videos of a cell, and the adaptive-gait trace (``gaphl.evaluation.protocol`` judges
-and tabulates; this module produces the per-step records it judges)."""
+"""Stage 04's rollouts in MJX: scripted courses, the batched rollout (optionally through the depth camera and
+the U-Net), the first success / failure videos of a cell, and the adaptive-gait trace
+(``gaphl.evaluation.protocol`` judges and tabulates; this module produces the per-step records it judges)."""
 
 from __future__ import annotations
 
@@ -25,7 +25,8 @@ def scenario_terrain(s: protocol.Scenario, stair_steps: int) -> T.Terrain:
         direction = "forward" if s.command_vx_m_s >= 0 else "backward"
         return T.eval_stairs(s.step_height_m, stair_steps, direction=direction)
     if s.terrain == "side_stairs":
-        return T.eval_stairs(s.step_height_m, stair_steps, direction="left" if s.command_vy_m_s >= 0 else "right")
+        return T.eval_stairs(s.step_height_m, stair_steps, direction="left" if s.command_vy_m_s >= 0
+                             else "right")
     if s.terrain == "flat":
         return T.eval_flat(length_m=max(20.0, 1.5 * s.command_vx_m_s * s.duration_s))
     if s.terrain == "gap":
@@ -64,7 +65,8 @@ def make_rollout(env: env_lib.GaphlEnv, policy_fn, mode: str, unet_apply, unet_p
             terrain = T.Terrain(nxt.info["box_pos"], nxt.info["box_half_size"])
             ground = jax.vmap(T.terrain_height_at)(terrain, base[:, :2])
             quat = nxt.info["base_quat"]
-            gravity = jax.vmap(rotations.quat_rotate_inv, in_axes=(0, None))(quat, jnp.array([0.0, 0.0, -1.0]))
+            gravity = jax.vmap(rotations.quat_rotate_inv,
+                               in_axes=(0, None))(quat, jnp.array([0.0, 0.0, -1.0]))
             return {
                 "base_pos_m": base,
                 "base_height_above_terrain_m": base[:, 2] - ground,
@@ -86,7 +88,8 @@ def make_rollout(env: env_lib.GaphlEnv, policy_fn, mode: str, unet_apply, unet_p
 
 
 def write_cell_videos(folder: Path, label: str, mode: str, s: protocol.Scenario, judged: dict, recs: dict,
-                      sel: np.ndarray, steps: int, box_pos, box_half, env, ctrl_dt: float, every: int) -> list[Path]:
+                      sel: np.ndarray, steps: int, box_pos, box_half, env, ctrl_dt: float,
+                      every: int) -> list[Path]:
     """The first success and the first failure of one (scenario, method, mode) cell -> MP4 + contact sheet.
 
     A success plays until 1 s after the goal; a failure until the env terminated (the next step already
@@ -94,7 +97,8 @@ def write_cell_videos(folder: Path, label: str, mode: str, s: protocol.Scenario,
     rows = np.nonzero(sel)[0]  # env indices of this cell; judged's arrays are over these rows
     d = np.array([s.command_vx_m_s, s.command_vy_m_s]) / np.hypot(s.command_vx_m_s, s.command_vy_m_s)
     written = []
-    for kind, cand in (("success", np.nonzero(judged["success"])[0]), ("failure", np.nonzero(~judged["success"])[0])):
+    for kind, cand in (("success", np.nonzero(judged["success"])[0]),
+                       ("failure", np.nonzero(~judged["success"])[0])):
         if not cand.size:
             continue
         j = int(cand[0])
@@ -111,13 +115,15 @@ def write_cell_videos(folder: Path, label: str, mode: str, s: protocol.Scenario,
         qpos[:, 3:7] = recs["base_quat_wxyz"][e, :end]
         qpos[:, env.joint_qpos_adr] = recs["joint_pos_rad"][e, :end]
         speed = np.gradient((base[:, :2] - base[:1, :2]) @ d, ctrl_dt)  # along the command direction
-        k = min(int(round(1.0 / ctrl_dt)), end)  # 1 s moving average: one gait cycle, so fore-aft rocking cancels
+        # 1 s moving average: one gait cycle, so fore-aft rocking cancels
+        k = min(int(round(1.0 / ctrl_dt)), end)
         speed = np.convolve(speed, np.ones(k) / k, mode="same")
         freq = recs["gait_frequency_hz"][e, :end]
         result = f"{protocol.REASON_NAMES[int(judged['reason'][j])]}, {judged['distance_m'][j]:.2f} m"
         overlay = [f"{label} / {mode} / {s.name}\n"
-                   f"cmd vx {s.command_vx_m_s:+.2f} vy {s.command_vy_m_s:+.2f} m/s | speed {speed[t]:+.2f} m/s\n"
-                   f"gait {freq[t]:.2f} Hz | t {t * ctrl_dt:.1f} s | result: {result}" for t in range(end)]
+                   f"cmd vx {s.command_vx_m_s:+.2f} vy {s.command_vy_m_s:+.2f} m/s | speed "
+                   f"{speed[t]:+.2f} m/s\ngait {freq[t]:.2f} Hz | t {t * ctrl_dt:.1f} s | result: {result}"
+                   for t in range(end)]
         stem = f"{s.name}__{label}__{mode}__{kind}"  # no with_suffix: scenario names contain dots
         mp4 = video.render_rollout(None, qpos, folder / f"{stem}.mp4", fps=1.0 / ctrl_dt, overlay=overlay,
                                    box_pos=np.asarray(box_pos[e]), box_half_size=np.asarray(box_half[e]),
@@ -164,7 +170,8 @@ def gait_trace(env: env_lib.GaphlEnv, policy_fn, ter: T.Terrain, cmd: np.ndarray
             return state.replace(info={**state.info, "command": c[None]})
 
         def record(nxt, _action):
-            return {"gait_frequency_hz": nxt.info["gait_frequency_hz"][0], "base_pos_m": nxt.info["base_pos"][0],
+            return {"gait_frequency_hz": nxt.info["gait_frequency_hz"][0],
+                    "base_pos_m": nxt.info["base_pos"][0],
                     "done": nxt.done[0]}
 
         return acting.generate_unroll(env, state, lambda st, _c: policy_fn(st.obs), cmd, record=record,

@@ -15,10 +15,10 @@ backend that crashes cannot take the caller down) and :class:`OffscreenRenderer`
 GL context itself and then makes the same calls ``mujoco.Renderer`` makes (MjrContext, mjv_updateScene,
 mjr_render, mjr_readPixels). Nothing here sets an environment variable of the calling process.
 
-Terrain. The env's MJX model holds only K terrain slots (``gaphl.sim.scene``); a rollout's full box list is data
-(``box_pos`` / ``box_half_size`` [M, 3]). :func:`render_model_with_terrain` builds a render-only model with
-every non-parked box as a static geom (``scene.full_terrain_scene_xml``); the robot, and so the qpos layout,
-is the same as the env's.
+Terrain. The env's MJX model holds only K terrain slots (``gaphl.sim.scene``); a rollout's full box list is
+data (``box_pos`` / ``box_half_size`` [M, 3]). :func:`render_model_with_terrain` builds a render-only model
+with every non-parked box as a static geom (``scene.full_terrain_scene_xml``); the robot, and so the qpos
+layout, is the same as the env's.
 """
 
 from __future__ import annotations
@@ -42,7 +42,8 @@ from gaphl.sim.robot import constants as rc
 HEADLESS_BACKENDS = ("egl", "osmesa")
 """Tried in this order when MUJOCO_GL is not set."""
 NO_BACKEND_MESSAGE = ("video: skipped, no headless OpenGL backend works here (MUJOCO_GL=egl and osmesa both "
-                      "failed); on Debian/Ubuntu: apt-get install libegl1 libgl1-mesa-dri (EGL) or libosmesa6")
+                      "failed); on Debian/Ubuntu: apt-get install libegl1 libgl1-mesa-dri (EGL) "
+                      "or libosmesa6")
 _GL_MODULES = {"egl": "mujoco.egl", "osmesa": "mujoco.osmesa", "glfw": "mujoco.glfw", "glx": "mujoco.glfw"}
 _PROBE = """
 import mujoco
@@ -69,7 +70,8 @@ FONT = cv2.FONT_HERSHEY_SIMPLEX
 # GL backend
 # ---------------------------------------------------------------------------------------------------------
 def probe_backend(name: str, timeout_s: float = 60.0) -> tuple[bool, str]:
-    """Renders one 64x64 frame with ``MUJOCO_GL=name`` in a fresh interpreter. Returns (works, last error line)."""
+    """Renders one 64x64 frame with ``MUJOCO_GL=name`` in a fresh interpreter. Returns
+    (works, last error line)."""
     env = {**os.environ, "MUJOCO_GL": name}
     env.pop("PYOPENGL_PLATFORM", None)  # let mujoco.egl / mujoco.osmesa pick theirs
     try:
@@ -110,7 +112,8 @@ class OffscreenRenderer:
         self._gl = importlib.import_module(_GL_MODULES[backend]).GLContext(width, height)
         self._gl.make_current()
         self.scene = mujoco.MjvScene(model, maxgeom=10000)
-        self.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0  # shadow maps over a 30 m scene: stripes, and slow
+        # shadow maps over a 30 m scene: stripes, and slow
+        self.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
         self.option = mujoco.MjvOption()
         self._ctx = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._ctx)
@@ -120,7 +123,8 @@ class OffscreenRenderer:
     def render(self, data: mujoco.MjData, camera: mujoco.MjvCamera) -> np.ndarray:
         """(H, W, 3) uint8 RGB of ``data`` (kinematics must be current: call mj_forward first)."""
         self._gl.make_current()
-        mujoco.mjv_updateScene(self.model, data, self.option, None, camera, mujoco.mjtCatBit.mjCAT_ALL, self.scene)
+        mujoco.mjv_updateScene(self.model, data, self.option, None, camera, mujoco.mjtCatBit.mjCAT_ALL,
+                               self.scene)
         mujoco.mjr_render(self._rect, self.scene, self._ctx)
         mujoco.mjr_readPixels(self._rgb, None, self._rect, self._ctx)
         return np.flipud(self._rgb).copy()
@@ -160,7 +164,8 @@ def render_model_with_terrain(box_pos: np.ndarray, box_half_size: np.ndarray, wi
                     np.asarray(box_half_size, np.float32).reshape(-1, 3))
     root = ET.fromstring(scene.full_terrain_scene_xml(robot_xml(), ter))
     asset = root.find("asset")
-    ET.SubElement(asset, "texture", name="render_checker", type="2d", builtin="checker", width="64", height="64",
+    ET.SubElement(asset, "texture", name="render_checker", type="2d", builtin="checker", width="64",
+                  height="64",
                   rgb1="0.55 0.58 0.62", rgb2="0.42 0.45 0.5")
     ET.SubElement(asset, "texture", type="skybox", builtin="gradient", width="16", height="256",
                   rgb1="0.55 0.7 0.85", rgb2="0.1 0.12 0.15")
@@ -186,7 +191,8 @@ def tracking_camera(model: mujoco.MjModel, body: str = rc.BASE_BODY) -> mujoco.M
 
 
 def standing_qpos(model: mujoco.MjModel) -> np.ndarray:
-    """(nq,) the robot standing at the origin in the default pose (feet on z = 0): the native loop's spawn pose."""
+    """(nq,) the robot standing at the origin in the default pose (feet on z = 0): the
+    native loop's spawn pose."""
     return native_loop.spawn_qpos(model, rc.JOINT_NAMES, rc.DEFAULT_POSE_RAD, rc.STANDING_BASE_HEIGHT_M)
 
 
@@ -260,7 +266,8 @@ def write_mp4(frames: np.ndarray, path_mp4: str | os.PathLike, fps: float) -> Pa
 
 
 def render_rollout(mj_model: mujoco.MjModel | None, qpos: np.ndarray, path_mp4: str | os.PathLike,
-                   fps: float = 50.0, overlay: Sequence[str] | None = None, width: int = 480, height: int = 320,
+                   fps: float = 50.0, overlay: Sequence[str] | None = None, width: int = 480,
+                   height: int = 320,
                    box_pos: np.ndarray | None = None, box_half_size: np.ndarray | None = None,
                    every: int = 1) -> Path:
     """Replays recorded generalized positions and writes an MP4.
@@ -321,7 +328,8 @@ def contact_sheet(frames: np.ndarray | str | os.PathLike, path_png: str | os.Pat
     rows = int(np.ceil(len(idx) / cols))
     sheet = np.zeros((rows * th, cols * tw, 3), np.uint8)
     for k, i in enumerate(idx):
-        tile = frames[i] if (tw, th) == (w, h) else cv2.resize(frames[i], (tw, th), interpolation=cv2.INTER_AREA)
+        tile = frames[i] if (tw, th) == (w, h) else cv2.resize(frames[i], (tw, th),
+                                                               interpolation=cv2.INTER_AREA)
         tile = draw_text(tile.copy(), f"t = {i / fps:.1f} s", scale=0.4, bottom=True)
         r, c = divmod(k, cols)
         sheet[r * th:(r + 1) * th, c * tw:(c + 1) * tw] = tile

@@ -72,8 +72,8 @@ class CameraConfig:
     pit_carve_depth_m: float = 0.0
     """0 = off. Else: a cell with no return of its own that a ray passed through more than this far below the
     nominal ground plane (``nominal_camera_height_m`` under the camera) reads as a pit: the clip floor
-    ``grid.HEIGHT_RANGE_M[0]``, mask 1 (``points_to_heightmap``). Pit floors 2 m down mostly project outside the
-    window or are hidden by the stones, so without it a pit is a hole, like a leg."""
+    ``grid.HEIGHT_RANGE_M[0]``, mask 1 (``points_to_heightmap``). Pit floors 2 m down mostly project outside
+    the window or are hidden by the stones, so without it a pit is a hole, like a leg."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -135,7 +135,8 @@ def intrinsics_from_config(cfg: CameraConfig) -> CameraIntrinsics:
         cy_px=cfg.height_px / 2.0,
         width_px=cfg.width_px,
         height_px=cfg.height_px,
-        carve_below_camera_m=cfg.nominal_camera_height_m + cfg.pit_carve_depth_m if cfg.pit_carve_depth_m > 0 else 0.0,
+        carve_below_camera_m=cfg.nominal_camera_height_m + cfg.pit_carve_depth_m if cfg.pit_carve_depth_m > 0
+        else 0.0,
     )
 
 
@@ -172,7 +173,8 @@ def depth_to_points_yaw_frame(depth_m, intr: CameraIntrinsics, cam_pos_base_m, c
     """
     xp = _xp(depth_m, cam_pos_base_m, cam_mat_base, base_quat_wxyz)
     if depth_m.shape != (intr.height_px, intr.width_px):
-        raise ValueError(f"depth image has shape {depth_m.shape}, intrinsics expect {(intr.height_px, intr.width_px)}")
+        raise ValueError(f"depth image has shape {depth_m.shape}, intrinsics expect "
+                         f"{(intr.height_px, intr.width_px)}")
     rays = xp.asarray(pixel_rays_cam(intr)).reshape(-1, 3)
     depth = xp.reshape(depth_m, (-1,)).astype(xp.float32)
     valid = depth > 0
@@ -295,7 +297,8 @@ def render_depth(
     )
     vecs, inv_norm = ray_dirs_world(intr, cam_mat_w)
     dist, _ = jax.vmap(
-        lambda v: mjx.ray(m, d, cam_pos_w, v, geomgroup=tuple(geomgroup), flg_static=True, bodyexclude=base_body_id)
+        lambda v: mjx.ray(m, d, cam_pos_w, v, geomgroup=tuple(geomgroup), flg_static=True,
+                          bodyexclude=base_body_id)
     )(vecs)
     if terrain is not None:
         dist_t = T.ray_distance(terrain, jnp.broadcast_to(cam_pos_w, vecs.shape), vecs)  # inf = miss
@@ -313,7 +316,8 @@ def extrinsics_from_model(mj_model) -> tuple[np.ndarray, np.ndarray]:
 
     sid = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_SITE, rc.DEPTH_CAMERA_SITE)
     if sid < 0:
-        raise ValueError(f"model has no site {rc.DEPTH_CAMERA_SITE!r}; regenerate src/gaphl/sim/robot/oli.xml")
+        raise ValueError(f"model has no site {rc.DEPTH_CAMERA_SITE!r}; regenerate "
+                         "src/gaphl/sim/robot/oli.xml")
     body = mujoco.mj_id2name(mj_model, mujoco.mjtObj.mjOBJ_BODY, int(mj_model.site_bodyid[sid]))
     if body != rc.BASE_BODY:
         raise ValueError(f"site {rc.DEPTH_CAMERA_SITE!r} is on body {body!r}, expected {rc.BASE_BODY!r}")
@@ -344,7 +348,8 @@ def edge_pixels(depth_m, threshold_m: float):
     """(H, W) bool: a 4-neighbour differs by more than ``threshold_m`` (invalid neighbours count as edges)."""
     p = jnp.pad(depth_m, 1, mode="edge")
     c = p[1:-1, 1:-1]
-    jumps = [jnp.abs(c - p[:-2, 1:-1]), jnp.abs(c - p[2:, 1:-1]), jnp.abs(c - p[1:-1, :-2]), jnp.abs(c - p[1:-1, 2:])]
+    jumps = [jnp.abs(c - p[:-2, 1:-1]), jnp.abs(c - p[2:, 1:-1]), jnp.abs(c - p[1:-1, :-2]),
+             jnp.abs(c - p[1:-1, 2:])]
     return jnp.any(jnp.stack(jumps) > threshold_m, axis=0)
 
 
@@ -354,7 +359,9 @@ def apply_depth_noise(key, depth_m, cfg: DepthNoiseConfig):
     valid = depth_m > 0
     noisy = depth_m + depth_sigma_m(depth_m, cfg) * jax.random.normal(k_noise, depth_m.shape)
     drop = jax.random.uniform(k_drop, depth_m.shape) < cfg.pixel_dropout_prob
-    drop |= edge_pixels(depth_m, cfg.edge_threshold_m) & (jax.random.uniform(k_edge, depth_m.shape) < cfg.edge_dropout_prob)
+    drop |= edge_pixels(depth_m,
+                        cfg.edge_threshold_m) & (jax.random.uniform(k_edge,
+                                                                    depth_m.shape) < cfg.edge_dropout_prob)
     keep = valid & ~drop & (noisy > 0)
     return jnp.where(keep, noisy, 0.0).astype(jnp.float32)
 
@@ -375,7 +382,8 @@ def augment_heightmap(key, height, mask, cfg: HeightmapAugmentConfig):
     return jnp.where(mask, height + bias, 0.0).astype(jnp.float32), mask
 
 
-def raw_heightmap_augmented(key, depth_m, intr: CameraIntrinsics, cam_pos_base_m, cam_mat_base, base_quat_wxyz,
+def raw_heightmap_augmented(key, depth_m, intr: CameraIntrinsics, cam_pos_base_m, cam_mat_base,
+                            base_quat_wxyz,
                             cfg: HeightmapAugmentConfig):
     """Training input: project with perturbed extrinsics, then bias + cell dropout. -> (25, 17), (25, 17)."""
     k_ext, k_map = jax.random.split(key)
@@ -408,7 +416,8 @@ class DepthRig:
 
 def make_rig(mj_model, camera_cfg: CameraConfig = CameraConfig(), noise: DepthNoiseConfig = DepthNoiseConfig()
              ) -> DepthRig:
-    """The depth rig of a scene model (``scene.load_scene`` or the bare robot): site extrinsics, base body id."""
+    """The depth rig of a scene model (``scene.load_scene`` or the bare robot): site
+    extrinsics, base body id."""
     import mujoco
 
     pos, mat = extrinsics_from_model(mj_model)
@@ -428,8 +437,8 @@ def capture(rig: DepthRig, mjx_model, data, terrain: T.Terrain, key,
     """One simulated frame of one env (vmap over envs with ``mjx_model`` unbatched).
 
     Depth is ray-cast against the robot's geoms (``mjx.ray``, camera body excluded) and the full terrain tile,
-    then corrupted by ``rig.noise``; the raw map is projected with the nominal extrinsics (``augment=None``, the
-    deploy-time function) or with the calibration/bias/dropout augmentation. The base pose is the one the
+    then corrupted by ``rig.noise``; the raw map is projected with the nominal extrinsics (``augment=None``,
+    the deploy-time function) or with the calibration/bias/dropout augmentation. The base pose is the one the
     kinematics of ``data`` were computed for (``data.xpos``/``data.xquat`` of the base body), the pose the
     camera saw. Returns ``depth_m`` (H, W) noisy, ``depth_clean_m`` (H, W), ``height_raw`` (25, 17),
     ``height_mask`` (25, 17) bool, ``base_pos_m`` (3,), ``base_quat_wxyz`` (4,).

@@ -33,7 +33,7 @@ step; ``frame_id`` (``env<k>/<stream>``) names it.
 (the preview channels are skipped); a truncated or corrupted file raises ``DatasetError`` naming the file
 and the fix. ``write_checksums`` / ``verify_checksums`` keep a sha256 next to the file so a stale or damaged
 cache entry is rejected before it is parsed.
-"""
+"""  # noqa: E501 (markdown table rows cannot wrap)
 
 from __future__ import annotations
 
@@ -84,7 +84,8 @@ _RAW_IMAGE_SCHEMA = {
         "timestamp": {
             "type": "object",
             "title": "time",
-            "properties": {"sec": {"type": "integer", "minimum": 0}, "nsec": {"type": "integer", "minimum": 0}},
+            "properties": {"sec": {"type": "integer", "minimum": 0},
+                           "nsec": {"type": "integer", "minimum": 0}},
         },
         "frame_id": {"type": "string"},
         "width": {"type": "integer", "minimum": 0},
@@ -146,7 +147,8 @@ class DatasetError(RuntimeError):
 
 
 def _fix_hint(path: str) -> str:
-    return f"re-run stage 02 to rebuild {path}: `python -m gaphl.pipeline run --stage 02_collect_depth --force`"
+    return (f"re-run stage 02 to rebuild {path}: `python -m gaphl.pipeline run --stage "
+            "02_collect_depth --force`")
 
 
 def height_preview(height_m: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
@@ -204,13 +206,17 @@ class DepthDatasetWriter:
         self._writer = Writer(self._stream, chunk_size=chunk_size_bytes, compression=comp[compression],
                               enable_data_crcs=True)
         self._writer.start(profile="", library="gaphl")
-        raw = self._writer.register_schema("foxglove.RawImage", "jsonschema", json.dumps(_RAW_IMAGE_SCHEMA).encode())
+        raw = self._writer.register_schema("foxglove.RawImage", "jsonschema",
+                                           json.dumps(_RAW_IMAGE_SCHEMA).encode())
         pose = self._writer.register_schema("foxglove.PoseInFrame", "jsonschema",
                                             json.dumps(_POSE_IN_FRAME_SCHEMA).encode())
-        info = self._writer.register_schema("gaphl.DepthFrameInfo", "jsonschema", json.dumps(_FRAME_INFO_SCHEMA).encode())
-        schema_of = {t: raw for t in (*_IMAGE_TOPICS, *_PREVIEW_TOPICS)} | {"/base_pose": pose, "/frame_info": info}
+        info = self._writer.register_schema("gaphl.DepthFrameInfo", "jsonschema",
+                                            json.dumps(_FRAME_INFO_SCHEMA).encode())
+        schema_of = {t: raw for t in (*_IMAGE_TOPICS,
+                                      *_PREVIEW_TOPICS)} | {"/base_pose": pose, "/frame_info": info}
         lo, hi = grid.HEIGHT_RANGE_M
-        meta_of = {t: {"derived_from": "/" + field, "display_only": "true", "value_range_m": json.dumps([lo, hi]),
+        meta_of = {t: {"derived_from": "/" + field, "display_only": "true",
+                       "value_range_m": json.dumps([lo, hi]),
                        "mapping": "mono8: 0 = no data, 1..255 linear over value_range_m"}
                    for t, (field, _) in _PREVIEW_TOPICS.items()}
         self._channels = {t: self._writer.register_channel(t, "json", schema_of[t], meta_of.get(t, {}))
@@ -258,7 +264,8 @@ class DepthDatasetWriter:
         self._add("/base_pose", t_ns, pose, idx)
         ttype = int(frame["terrain_type"])
         name = self.terrain_type_names[ttype] if 0 <= ttype < len(self.terrain_type_names) else str(ttype)
-        info = {"frame_index": idx, "episode_id": int(frame["episode_id"]), "env_id": env_id, "terrain_type": ttype,
+        info = {"frame_index": idx, "episode_id": int(frame["episode_id"]), "env_id": env_id,
+                "terrain_type": ttype,
                 "terrain_type_name": name, "terrain_level": int(frame["terrain_level"]),
                 "command": [float(c) for c in np.asarray(frame["command"], np.float32)]}
         self._add("/frame_info", t_ns, info, idx)
@@ -300,7 +307,8 @@ class DepthDatasetWriter:
 
 def _decode_image(path: str, msg: dict, encoding: str, le_dtype: str) -> np.ndarray:
     if msg.get("encoding") != encoding:
-        raise DatasetError(f"{path}: image encoding {msg.get('encoding')!r}, expected {encoding!r}; {_fix_hint(path)}")
+        raise DatasetError(f"{path}: image encoding {msg.get('encoding')!r}, expected {encoding!r}; "
+                           f"{_fix_hint(path)}")
     raw = base64.b64decode(msg["data"], validate=True)
     arr = np.frombuffer(raw, dtype=le_dtype)
     if arr.size != msg["width"] * msg["height"]:
@@ -354,18 +362,24 @@ def read_dataset(path: str) -> tuple[dict[str, np.ndarray], dict]:
                 elif isinstance(record, Footer):
                     saw_footer = True
                 elif isinstance(record, Message):
-                    _decode_message(path, channels[record.channel_id], record, frames.setdefault(record.sequence, {}))
+                    _decode_message(path, channels[record.channel_id], record,
+                                    frames.setdefault(record.sequence, {}))
     except DatasetError:
         raise
-    except (McapError, ValueError, KeyError, TypeError, EOFError, OSError) as e:  # ValueError: JSON, base64, CRC
-        raise DatasetError(f"{path}: truncated or corrupted MCAP file ({type(e).__name__}: {e}); {_fix_hint(path)}") from e
+    # ValueError: JSON, base64, CRC
+    except (McapError, ValueError, KeyError, TypeError, EOFError, OSError) as e:
+        raise DatasetError(f"{path}: truncated or corrupted MCAP file ({type(e).__name__}: {e}); "
+                           f"{_fix_hint(path)}") from e
     except Exception as e:  # the mcap package raises plain exceptions from decompressors (zstd/lz4)
-        raise DatasetError(f"{path}: unreadable MCAP file ({type(e).__name__}: {e}); {_fix_hint(path)}") from e
+        raise DatasetError(
+            f"{path}: unreadable MCAP file ({type(e).__name__}: {e}); {_fix_hint(path)}") from e
     if not saw_footer:
         raise DatasetError(f"{path}: MCAP file ends without a footer (truncated); {_fix_hint(path)}")
     if meta_raw is None:
-        raise DatasetError(f"{path}: no '{METADATA_NAME}' metadata record (file truncated?); {_fix_hint(path)}")
-    meta = {"num_frames": int(meta_raw["num_frames"]), "depth_shape": tuple(json.loads(meta_raw["depth_shape"])),
+        raise DatasetError(f"{path}: no '{METADATA_NAME}' metadata record (file truncated?); "
+                           f"{_fix_hint(path)}")
+    meta = {"num_frames": int(meta_raw["num_frames"]),
+            "depth_shape": tuple(json.loads(meta_raw["depth_shape"])),
             "terrain_type_names": json.loads(meta_raw["terrain_type_names"]),
             "config": json.loads(meta_raw["config"]), "format_version": int(meta_raw["format_version"])}
     if meta["format_version"] not in READABLE_FORMAT_VERSIONS:
@@ -374,8 +388,8 @@ def read_dataset(path: str) -> tuple[dict[str, np.ndarray], dict]:
     n = meta["num_frames"]
     if sorted(frames) != list(range(n)):
         raise DatasetError(f"{path}: metadata says {n} frames but the file has frame indices "
-                           f"{min(frames, default=None)}..{max(frames, default=None)} ({len(frames)} frames); "
-                           f"{_fix_hint(path)}")
+                           f"{min(frames, default=None)}..{max(frames, default=None)} "
+                           f"({len(frames)} frames); {_fix_hint(path)}")
     out = {}
     for field, (dtype, shape) in FRAME_FIELDS.items():
         shape = meta["depth_shape"] if shape is None else shape
@@ -390,7 +404,8 @@ def read_dataset(path: str) -> tuple[dict[str, np.ndarray], dict]:
 
 def iter_batches(frames: dict[str, np.ndarray], indices: np.ndarray, batch_size: int, seed: int | None = None,
                  drop_last: bool = False) -> Iterator[dict[str, np.ndarray]]:
-    """Yield numpy batches (dicts, leading axis <= batch_size) of the given frame indices; shuffled if seed."""
+    """Yield numpy batches (dicts, leading axis <= batch_size) of the given frame
+    indices; shuffled if seed."""
     idx = np.asarray(indices)
     if seed is not None:
         idx = np.random.default_rng(seed).permutation(idx)

@@ -1,4 +1,5 @@
-"""The single-frame height-map reconstructor (paper Sec. III-E): a compact U-Net with a height and an edge head.
+"""The single-frame height-map reconstructor (paper Sec. III-E): a compact U-Net with a height and an edge
+head.
 
 Input: the raw under-base height map of the depth camera (``grid.HEIGHTMAP_SHAPE`` = (25, 17), values
 ``terrain_z - base_z`` in metres, holes anywhere, NaN allowed there) and its validity mask (1 = measured).
@@ -71,7 +72,8 @@ class UNetConfig:
     lambda_edge: float = 0.5
     """Weight of the edge loss (BCE and/or Dice) against the L1 height loss."""
     height_scale_m: float = 0.1
-    """Input/output scale: normalized value = (height - frame centre) / height_scale_m; L1 is in these units."""
+    """Input/output scale: normalized value = (height - frame centre) / height_scale_m;
+    L1 is in these units."""
     default_centre_m: float = -0.9
     """Frame centre used when no cell of the raw map is valid (terrain_z - base_z standing on flat ground)."""
     edge_jump_threshold_m: float = 0.04
@@ -79,7 +81,8 @@ class UNetConfig:
     soft_edge_temperature_m: float = 0.005
     """Softness of the height-derived edge probability used for the ``no_edge`` variant's edge metrics."""
     height_edge_weight: float = 0.0
-    """L1 height loss: an edge-target cell weighs 1 + this, the others 1 (weighted mean; 0 = the paper's plain L1)."""
+    """L1 height loss: an edge-target cell weighs 1 + this, the others 1 (weighted mean;
+    0 = the paper's plain L1)."""
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -106,7 +109,8 @@ def _pad_widths(config: UNetConfig) -> tuple[tuple[int, int], tuple[int, int]]:
     return ((px - nx) // 2, px - nx - (px - nx) // 2), ((py - ny) // 2, py - ny - (py - ny) // 2)
 
 
-def normalize_input(raw_height_m: jax.Array, mask: jax.Array, config: UNetConfig) -> tuple[jax.Array, jax.Array]:
+def normalize_input(raw_height_m: jax.Array, mask: jax.Array,
+                    config: UNetConfig) -> tuple[jax.Array, jax.Array]:
     """Raw map + mask (B, 25, 17) -> network input (B, 25, 17, 2) and the per-frame centre (B, 1, 1), metres.
 
     Holes (mask < 0.5, any value incl. NaN) become the constant 0 after centring.
@@ -130,7 +134,8 @@ class _ConvBlock(nn.Module):
 
 
 class UNet(nn.Module):
-    """U-Net over the normalized (B, 25, 17, 2) input -> (height_norm (B, 25, 17), edge_logits (B, 25, 17))."""
+    """U-Net over the normalized (B, 25, 17, 2) input -> (height_norm (B, 25, 17),
+    edge_logits (B, 25, 17))."""
 
     config: UNetConfig
 
@@ -162,7 +167,8 @@ ApplyFn = Callable[[dict, jax.Array, jax.Array], tuple[jax.Array, jax.Array]]
 
 
 def make_apply_fn(config: UNetConfig) -> ApplyFn:
-    """``apply_fn(params, raw_height_m (B,25,17), mask (B,25,17)) -> (height_m (B,25,17), edge_logits (B,25,17))``.
+    """``apply_fn(params, raw_height_m (B,25,17), mask (B,25,17)) -> (height_m (B,25,17), edge_logits
+    (B,25,17))``.
 
     ``edge_logits`` is all zeros for the ``no_edge`` variant (use ``soft_edge_probability`` on the height).
     """
@@ -186,7 +192,8 @@ def init_params(config: UNetConfig, rng: jax.Array) -> dict:
 # Edge targets
 # ----------------------------------------------------------------------------------------------------------
 def sobel_jump_numpy(height_m: np.ndarray) -> np.ndarray:
-    """OpenCV Sobel height-jump estimate, (..., 25, 17) -> same shape, metres (= d on both sides of a step d)."""
+    """OpenCV Sobel height-jump estimate, (..., 25, 17) -> same shape, metres (= d on
+    both sides of a step d)."""
     h = np.asarray(height_m, np.float32)
     flat = h.reshape(-1, *h.shape[-2:])
     out = np.empty_like(flat)
@@ -197,7 +204,8 @@ def sobel_jump_numpy(height_m: np.ndarray) -> np.ndarray:
     return out.reshape(h.shape)
 
 
-def edge_targets(gt_height_m: np.ndarray, jump_threshold_m: float = UNetConfig.edge_jump_threshold_m) -> np.ndarray:
+def edge_targets(gt_height_m: np.ndarray,
+                 jump_threshold_m: float = UNetConfig.edge_jump_threshold_m) -> np.ndarray:
     """Binary edge target E_truth from the ground-truth map, (..., 25, 17) -> float32 {0, 1}, same shape."""
     if not np.all(np.isfinite(gt_height_m)):
         raise ValueError("edge_targets: the ground-truth height map contains NaN/inf; fix the dataset")
@@ -220,14 +228,16 @@ def sobel_jump(height_m: jax.Array) -> jax.Array:
 
 def soft_edge_probability(height_m: jax.Array, config: UNetConfig) -> jax.Array:
     """Edge probability of a (predicted) height map, (B, 25, 17) -> (B, 25, 17) in (0, 1)."""
-    return jax.nn.sigmoid((sobel_jump(height_m) - config.edge_jump_threshold_m) / config.soft_edge_temperature_m)
+    return jax.nn.sigmoid(
+        (sobel_jump(height_m) - config.edge_jump_threshold_m) / config.soft_edge_temperature_m)
 
 
 # ----------------------------------------------------------------------------------------------------------
 # Losses and metrics
 # ----------------------------------------------------------------------------------------------------------
 def bce_with_logits(logits: jax.Array, targets: jax.Array) -> jax.Array:
-    """Mean binary cross-entropy of logits against {0, 1} targets, any shape -> scalar (numerically stable)."""
+    """Mean binary cross-entropy of logits against {0, 1} targets, any shape -> scalar
+    (numerically stable)."""
     return jnp.mean(jnp.maximum(logits, 0.0) - logits * targets + jnp.log1p(jnp.exp(-jnp.abs(logits))))
 
 
@@ -262,8 +272,9 @@ def unet_loss(height_m: jax.Array, edge_logits: jax.Array, gt_height_m: jax.Arra
               height_edge_weight: float = 0.0) -> tuple[jax.Array, dict]:
     """The paper's L_total for one batch, all (B, 25, 17) -> (scalar, {"l1", "bce", "dice"}).
 
-    L1 is in normalized units (|error| / height_scale_m), a weighted mean with weight 1 + ``height_edge_weight``
-    on edge-target cells (0: the plain mean); the edge terms that enter depend on ``variant``.
+    L1 is in normalized units (|error| / height_scale_m), a weighted mean with weight 1 +
+    ``height_edge_weight`` on edge-target cells (0: the plain mean); the edge terms that enter depend on
+    ``variant``.
     """
     if variant not in VARIANTS:
         raise ValueError(f"unet_loss: variant={variant!r}; expected one of {VARIANTS}")
@@ -279,9 +290,10 @@ def frame_metrics(height_m: jax.Array, edge_logits: jax.Array, gt_height_m: jax.
                   config: UNetConfig) -> dict[str, jax.Array]:
     """Per-frame test quantities, inputs (B, 25, 17) -> dict of (B,) arrays.
 
-    ``mae_cm`` and ``bce`` are per-frame means; ``dice_intersection``, ``dice_sum_probs``, ``dice_sum_targets``
-    are per-frame sums, so the Dice of any set of frames is ``dice_from_sums`` of their totals.
-    Edge probabilities come from the edge head, or (``no_edge``) from ``soft_edge_probability(height_m)``.
+    ``mae_cm`` and ``bce`` are per-frame means; ``dice_intersection``, ``dice_sum_probs``,
+    ``dice_sum_targets`` are per-frame sums, so the Dice of any set of frames is ``dice_from_sums`` of their
+    totals. Edge probabilities come from the edge head, or (``no_edge``) from
+    ``soft_edge_probability(height_m)``.
     """
     if config.edge_head:
         probs = jax.nn.sigmoid(edge_logits)
@@ -299,7 +311,8 @@ def frame_metrics(height_m: jax.Array, edge_logits: jax.Array, gt_height_m: jax.
 
 
 def make_metrics_fn(config: UNetConfig) -> Callable:
-    """Jitted ``metrics(params, raw_height, mask, gt_height, edge_target) -> frame_metrics`` (all (B, 25, 17))."""
+    """Jitted ``metrics(params, raw_height, mask, gt_height, edge_target) ->
+    frame_metrics`` (all (B, 25, 17))."""
     apply_fn = make_apply_fn(config)
 
     @jax.jit
@@ -322,7 +335,8 @@ def make_train_step(config: UNetConfig, optimizer: optax.GradientTransformation)
 
     def loss_fn(params, batch):
         height, edge = apply_fn(params, batch["raw_height"], batch["mask"])
-        return unet_loss(height, edge, batch["gt_height"], batch["edge_target"], lambda_edge=config.lambda_edge,
+        return unet_loss(height, edge, batch["gt_height"], batch["edge_target"],
+                         lambda_edge=config.lambda_edge,
                          variant=config.variant, height_scale_m=config.height_scale_m,
                          height_edge_weight=config.height_edge_weight)
 
@@ -349,9 +363,11 @@ def save_unet(path: str | os.PathLike, params: dict, config: UNetConfig, extra: 
             "format_version": UNET_FORMAT_VERSION,
             "config": dataclasses.asdict(config),
             "input": {"raw_height_m": list(HEIGHTMAP_SHAPE), "mask": list(HEIGHTMAP_SHAPE),
-                      "cell_size_m": CELL_SIZE_M, "value": "terrain_z - base_z (m); holes: mask 0, any value"},
+                      "cell_size_m": CELL_SIZE_M,
+                      "value": "terrain_z - base_z (m); holes: mask 0, any value"},
             "normalization": {"centre": "mean of valid raw cells, default_centre_m if none",
-                              "height_scale_m": config.height_scale_m, "default_centre_m": config.default_centre_m,
+                              "height_scale_m": config.height_scale_m,
+                              "default_centre_m": config.default_centre_m,
                               "hole_fill_normalized": 0.0},
             "outputs": {"height_m": list(HEIGHTMAP_SHAPE), "edge_logits": list(HEIGHTMAP_SHAPE)},
             "extra": extra or {},
@@ -368,8 +384,9 @@ def save_unet(path: str | os.PathLike, params: dict, config: UNetConfig, extra: 
 
 
 def unet_camera(path: str | os.PathLike) -> dict | None:
-    """The depth camera (``gaphl.perception.camera.CameraConfig`` fields) of the dataset a U-Net folder was trained on, as
-    stage 03 recorded it in ``extra.camera``; None for synthetic data or a folder from before it was recorded."""
+    """The depth camera (``gaphl.perception.camera.CameraConfig`` fields) of the dataset a U-Net folder was
+    trained on, as stage 03 recorded it in ``extra.camera``; None for synthetic data or a folder from before
+    it was recorded."""
     meta = json.loads((Path(path) / CONFIG_FILE).read_text())
     return (meta.get("extra") or {}).get("camera")
 
@@ -381,7 +398,8 @@ def load_unet(path: str | os.PathLike) -> tuple[ApplyFn, dict, UNetConfig]:
     for f in (cfg_file, params_file):
         if not f.is_file():
             raise FileNotFoundError(f"U-Net folder {path}: missing {f.name}; re-run stage 03_train_unet "
-                                    f"(python -m gaphl.pipeline run --stage 03_train_unet --force) to regenerate it")
+                                    "(python -m gaphl.pipeline run --stage 03_train_unet --force) to "
+                                    "regenerate it")
     try:
         meta = json.loads(cfg_file.read_text())
         if meta.get("format") != "gaphl-unet" or meta.get("format_version") != UNET_FORMAT_VERSION:
@@ -391,7 +409,8 @@ def load_unet(path: str | os.PathLike) -> tuple[ApplyFn, dict, UNetConfig]:
         raw_cfg["features"] = tuple(raw_cfg["features"])
         config = UNetConfig(**raw_cfg)
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
-        raise ValueError(f"U-Net folder {path}: corrupt {CONFIG_FILE} ({e}); re-run stage 03_train_unet") from e
+        raise ValueError(
+            f"U-Net folder {path}: corrupt {CONFIG_FILE} ({e}); re-run stage 03_train_unet") from e
     template = init_params(config, jax.random.PRNGKey(0))
     try:
         params = flax.serialization.from_bytes(template, params_file.read_bytes())
@@ -418,7 +437,8 @@ def synthetic_frames(rng: np.random.Generator, num_frames: int) -> dict[str, np.
     Raw = GT + 1 cm white noise + a per-frame 1 cm bias, with two foot-shaped occlusions and 5 % dropout.
     """
     xy = cell_centres_base_xy()
-    out = {k: np.zeros((num_frames, *HEIGHTMAP_SHAPE), np.float32) for k in ("gt_height", "raw_height", "mask")}
+    out = {k: np.zeros((num_frames, *HEIGHTMAP_SHAPE), np.float32)
+           for k in ("gt_height", "raw_height", "mask")}
     types = rng.integers(0, len(SYNTHETIC_TERRAIN_TYPES), num_frames)
     yaws = np.zeros(num_frames, np.float32)
     for n in range(num_frames):

@@ -5,7 +5,8 @@ Pure numpy/scipy functions on (N, 25, 17) maps in the grid's convention (``terra
 * Baselines that need no training, computed from the raw map + mask alone:
   ``nearest_fill`` (every hole takes the value of its nearest valid cell, Euclidean in cells) and
   ``base_plane`` (the whole map is one level plane at the median of the frame's valid cells: "the robot stands
-  on flat ground"). A U-Net that does not beat both, by a wide margin in the occluded cells, is not reconstructing.
+  on flat ground"). A U-Net that does not beat both, by a wide margin in the occluded cells, is not
+  reconstructing.
 * Cell groups: occluded (mask 0) vs visible, artifact (visible, but the raw value is off by > 10 cm: the
   camera sees the robot's own legs as terrain), near-edge (within ``width`` cells of an edge target cell,
   Chebyshev) vs flat.
@@ -71,8 +72,8 @@ def near_edge_cells(edge_target: np.ndarray, width_cells: int = 1) -> np.ndarray
 def cell_groups(mask: np.ndarray, near_edge: np.ndarray, raw_height_m: np.ndarray, gt_m: np.ndarray,
                 artifact_threshold_m: float = ARTIFACT_THRESHOLD_M) -> dict[str, np.ndarray]:
     """Boolean (N, 25, 17) selections of ``GROUPS``: all, occluded (mask 0), visible, artifact (visible but
-    ``|raw - gt| > artifact_threshold_m``: a leg or foot seen by the camera, a cell straddling a step), near_edge,
-    flat (not near an edge)."""
+    ``|raw - gt| > artifact_threshold_m``: a leg or foot seen by the camera, a cell straddling a step),
+    near_edge, flat (not near an edge)."""
     visible = np.asarray(mask) > 0.5
     near = np.asarray(near_edge, bool)
     artifact = visible & (np.abs(np.asarray(raw_height_m) - np.asarray(gt_m)) > artifact_threshold_m)
@@ -80,8 +81,10 @@ def cell_groups(mask: np.ndarray, near_edge: np.ndarray, raw_height_m: np.ndarra
             "near_edge": near, "flat": ~near}
 
 
-def cell_error_sums(pred_m: np.ndarray, gt_m: np.ndarray, groups: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """Per-frame |pred - gt| sums (metres) and cell counts per group: ``{"<g>_sum": (N,), "<g>_count": (N,)}``."""
+def cell_error_sums(pred_m: np.ndarray, gt_m: np.ndarray,
+                    groups: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Per-frame |pred - gt| sums (metres) and cell counts per group: ``{"<g>_sum": (N,),
+    "<g>_count": (N,)}``."""
     err = np.abs(np.asarray(pred_m, np.float64) - np.asarray(gt_m, np.float64))
     out = {}
     for g, sel in groups.items():
@@ -91,7 +94,8 @@ def cell_error_sums(pred_m: np.ndarray, gt_m: np.ndarray, groups: dict[str, np.n
 
 
 def pooled_mae_cm(sums: dict[str, np.ndarray], group: str, select: np.ndarray | None = None) -> float:
-    """Cell-weighted MAE (cm) of ``group`` over the selected frames (all if None); NaN when no cell is in it."""
+    """Cell-weighted MAE (cm) of ``group`` over the selected frames (all if None); NaN
+    when no cell is in it."""
     s, c = sums[f"{group}_sum"], sums[f"{group}_count"]
     if select is not None:
         s, c = s[select], c[select]
@@ -116,7 +120,8 @@ def offset_free_mae_cm(pred_m: np.ndarray, gt_m: np.ndarray) -> np.ndarray:
 
 
 def paired_test(a: np.ndarray, b: np.ndarray) -> dict[str, float]:
-    """Paired comparison of two variants' per-frame MAE (same frames, same seeds, flattened in the same order).
+    """Paired comparison of two variants' per-frame MAE (same frames, same seeds, flattened in the same
+    order).
 
     Returns the mean difference ``a - b`` (cm), the Wilcoxon signed-rank two-sided p-value (zero differences
     dropped: scipy's ``zero_method="wilcox"``), the paired t-test's two-sided p-value and the number of pairs.
@@ -124,10 +129,12 @@ def paired_test(a: np.ndarray, b: np.ndarray) -> dict[str, float]:
     """
     a, b = np.ravel(np.asarray(a, np.float64)), np.ravel(np.asarray(b, np.float64))
     if a.shape != b.shape or a.size == 0:
-        raise ValueError(f"paired_test: need two non-empty arrays of the same size, got {a.shape} and {b.shape}")
+        raise ValueError(f"paired_test: need two non-empty arrays of the same size, got {a.shape} "
+                         f"and {b.shape}")
     d = a - b
     if not np.any(d != 0):
-        return {"mean_diff": 0.0, "p_wilcoxon": float("nan"), "p_ttest": float("nan"), "num_pairs": int(a.size)}
+        return {"mean_diff": 0.0, "p_wilcoxon": float("nan"), "p_ttest": float("nan"),
+                "num_pairs": int(a.size)}
     p_w = float(stats.wilcoxon(a, b, zero_method="wilcox", alternative="two-sided").pvalue)
     p_t = float(stats.ttest_rel(a, b).pvalue) if np.std(d) > 0 else 0.0
     return {"mean_diff": float(np.mean(d)), "p_wilcoxon": p_w, "p_ttest": p_t, "num_pairs": int(a.size)}

@@ -1,6 +1,6 @@
-"""Stage 03's evaluation and report: per-frame test metrics, the loss-ablation table in the paper's units beside
-the paper's numbers (Table III), the reconstruction figure (titled by what its frames really show), and the
-single-frame inference latency (a timing: it goes to run_info/)."""
+"""Stage 03's evaluation and report: per-frame test metrics, the loss-ablation table in the paper's units
+beside the paper's numbers (Table III), the reconstruction figure (titled by what its frames really show), and
+the single-frame inference latency (a timing: it goes to run_info/)."""
 
 from __future__ import annotations
 
@@ -28,8 +28,9 @@ PAPER_NAMES = {"ours": "Ours", "only_dice": "only-Dice", "only_bce": "only-BCE",
 def summarize(per_seed: list[dict], select: np.ndarray, batch_size: int) -> dict[str, list[float]]:
     """{metric: [mean, std]} in table units (MAE cm, BCE, Dice x1e-2) over the selected test frames.
 
-    With > 1 seed: mean and std over seeds of each seed's value; with one seed: the value of all selected frames
-    and the std over consecutive test batches of ``batch_size`` selected frames. Dice is pooled (sums of intersection / probabilities / targets) per group.
+    With > 1 seed: mean and std over seeds of each seed's value; with one seed: the value of all selected
+    frames and the std over consecutive test batches of ``batch_size`` selected frames. Dice is pooled (sums
+    of intersection / probabilities / targets) per group.
     """
 
     def values(f: dict, sel: np.ndarray) -> dict[str, float]:
@@ -51,7 +52,8 @@ def summarize(per_seed: list[dict], select: np.ndarray, batch_size: int) -> dict
 
 
 def render_report(args, source: str, splits: dict, table: dict, per_type: dict) -> str:
-    """The markdown report of stage 03 (``args``: its Args; ``source``: which data, with no run-specific path).
+    """The markdown report of stage 03 (``args``: its Args; ``source``: which data, with no run-specific
+    path).
 
     Timings (inference latency, steps/s) are not in it: they go to the stage's ``run_info/`` (unhashed)."""
     def pm(x: list[float], digits: int = 2) -> str:
@@ -60,26 +62,30 @@ def render_report(args, source: str, splits: dict, table: dict, per_type: dict) 
     spread = "seeds" if len(args.seeds) > 1 else f"test batches of {args.eval_batch_size} frames"
     lines = [
         "# Height-map reconstruction: loss ablation (paper Table III)", "",
-        f"Data: {source}; frames train {len(splits['train']['gt_height'])}, val {len(splits['val']['gt_height'])}, "
-        f"test {len(splits['test']['gt_height'])}. Steps {args.num_steps}, batch {args.batch_size}, "
-        f"lambda_edge {args.lambda_edge}, features {list(args.features)}, seeds {list(args.seeds)}. "
-        f"Mean ± std over {spread}.", "",
+        f"Data: {source}; frames train {len(splits['train']['gt_height'])}, val "
+        f"{len(splits['val']['gt_height'])}, test {len(splits['test']['gt_height'])}. Steps "
+        f"{args.num_steps}, batch {args.batch_size}, lambda_edge {args.lambda_edge}, features "
+        f"{list(args.features)}, seeds {list(args.seeds)}. Mean ± std over {spread}.", "",
         "Edge targets: Sobel height jump >= "
-        f"{args.edge_jump_threshold_m * 100:.0f} cm (cells on both sides of a step). The w/o-edge variant has no "
-        "edge head; its BCE/Dice are computed on a soft Sobel edge map of its predicted height.", "",
-        "Metrics: MAE = mean |height error| over all 425 cells of every test frame (cm); BCE = mean per-cell binary "
-        "cross-entropy of the edge probability; Dice = 1 - soft Dice coefficient with the intersection and sums pooled "
-        "over the whole test split (smooth 1), shown x1e-2. The paper defines neither its BCE nor its Dice "
-        "(Table III: lower is better, Dice x1e-2), so only its MAE is certainly the same quantity.", "",
+        f"{args.edge_jump_threshold_m * 100:.0f} cm (cells on both sides of a step). The w/o-edge "
+        "variant has no edge head; its BCE/Dice are computed on a soft Sobel edge map of its "
+        "predicted height.", "",
+        "Metrics: MAE = mean |height error| over all 425 cells of every test frame (cm); BCE = mean "
+        "per-cell binary cross-entropy of the edge probability; Dice = 1 - soft Dice coefficient with the "
+        "intersection and sums pooled over the whole test split (smooth 1), shown x1e-2. The paper defines "
+        "neither its BCE nor its Dice (Table III: lower is better, Dice x1e-2), so only its MAE is certainly "
+        "the same quantity.", "",
         "Settings behind this run and their measured effects (CPU, small scale): "
         "results/paper/reconstruction_settings.md.", "",
-        "| Variant | BCE (ours) | BCE (paper) | Dice x1e-2 (ours) | Dice x1e-2 (paper) | MAE cm (ours) | MAE cm (paper) |",
+        "| Variant | BCE (ours) | BCE (paper) | Dice x1e-2 (ours) | Dice x1e-2 (paper) | MAE cm (ours) | MAE "
+        "cm (paper) |",
         "| --- | --- | --- | --- | --- | --- | --- |",
     ]
     for v, t in table.items():
         (pb, pd, pm_) = PAPER_TABLE[v]
-        lines.append(f"| {PAPER_NAMES[v]} | {pm(t['bce'], 3)} | {pb[0]:.2f} ± {pb[1]:.2f} | {pm(t['dice'])} | "
-                     f"{pd[0]:.2f} ± {pd[1]:.2f} | {pm(t['mae_cm'])} | {pm_[0]:.2f} ± {pm_[1]:.2f} |")
+        lines.append(f"| {PAPER_NAMES[v]} | {pm(t['bce'], 3)} | {pb[0]:.2f} ± {pb[1]:.2f} | "
+                     f"{pm(t['dice'])} | {pd[0]:.2f} ± {pd[1]:.2f} | {pm(t['mae_cm'])} | {pm_[0]:.2f} ± "
+                     f"{pm_[1]:.2f} |")
     lines += ["", "## Ordering", ""]
     for metric, name in (("mae_cm", "MAE"), ("bce", "BCE"), ("dice", "Dice")):
         order = sorted(table, key=lambda v: table[v][metric][0])
@@ -91,14 +97,17 @@ def render_report(args, source: str, splits: dict, table: dict, per_type: dict) 
     if "ours" in table:
         mae = table["ours"]["mae_cm"][0]
         lines.append(f"- Full model test MAE {mae:.2f} cm vs the paper's 2.64 cm: "
-                     f"{'better' if mae < 2.64 else 'not better'} (different data: our simulator and camera).")
+                     f"{'better' if mae < 2.64 else 'not better'} (different data: our simulator "
+                     "and camera).")
     lines += ["", "## Per terrain type (test split)", "",
-              "| Variant | Terrain | frames | MAE cm | BCE | Dice x1e-2 |", "| --- | --- | --- | --- | --- | --- |"]
+              "| Variant | Terrain | frames | MAE cm | BCE | Dice x1e-2 |",
+              "| --- | --- | --- | --- | --- | --- |"]
     for v, types in per_type.items():
         for name, t in types.items():
-            lines.append(f"| {PAPER_NAMES[v]} | {name} | {t['num_frames']} | {pm(t['mae_cm'])} | {pm(t['bce'], 3)} | "
-                         f"{pm(t['dice'])} |")
-    lines += ["", "Single-frame inference latency: see the stage's run_info/latency.json (paper: ~11 ms on a Jetson "
+            lines.append(f"| {PAPER_NAMES[v]} | {name} | {t['num_frames']} | {pm(t['mae_cm'])} | "
+                         f"{pm(t['bce'], 3)} | {pm(t['dice'])} |")
+    lines += ["", "Single-frame inference latency: see the stage's run_info/latency.json (paper: ~11 ms "
+                  "on a Jetson "
               "Orin NX).", "", "![reconstruction](reconstruction.png)", ""]
     return "\n".join(lines)
 
@@ -133,7 +142,8 @@ def cpu_latency_ms(apply_fn, params, config, repeats: int = 200) -> dict[str, fl
             "device": str(jax.devices()[0].platform)}
 
 
-RELIEF_MIN_M = 0.04  # a frame "shows" stairs or a gap when its ground truth has a height jump at least this big
+# a frame "shows" stairs or a gap when its ground truth has a height jump at least this big
+RELIEF_MIN_M = 0.04
 MIN_COLOUR_RANGE_M = 0.2  # the reconstruction figure's colour scale spans at least this much height
 
 
@@ -141,9 +151,9 @@ def pick_reconstruction_examples(d: dict, type_names: tuple[str, ...]) -> list[t
     """Three distinct test frames for the reconstruction figure, with titles that say what they show.
 
     Wanted: frontal stairs (height changes along x, forward), a gap, side-facing stairs (changes along y). A
-    wanted kind that the split does not hold (no frame of that terrain type with a jump >= ``RELIEF_MIN_M``) is
-    replaced by the remaining frame with the most relief, titled by its terrain type and ``(flat)`` if it has
-    none, so a title never promises terrain the frame does not show.
+    wanted kind that the split does not hold (no frame of that terrain type with a jump >= ``RELIEF_MIN_M``)
+    is replaced by the remaining frame with the most relief, titled by its terrain type and ``(flat)`` if it
+    has none, so a title never promises terrain the frame does not show.
     """
     gt = np.asarray(d["gt_height"])
     jump_x = np.abs(np.diff(gt, axis=1)).max(axis=(1, 2), initial=0.0)  # along ix (forward)
@@ -172,10 +182,12 @@ def pick_reconstruction_examples(d: dict, type_names: tuple[str, ...]) -> list[t
 
 
 def reconstruction_figure(path, d: dict, type_names: tuple[str, ...], apply_fn, params, config) -> None:
-    """Depth / raw / reconstructed / ground truth / edge map for the frames of ``pick_reconstruction_examples``.
+    """Depth / raw / reconstructed / ground truth / edge map for the frames of
+    ``pick_reconstruction_examples``.
 
-    The edge column is the edge head's probability (``no_edge``: the soft Sobel edge of the predicted height) with
-    the ground-truth edge cells outlined. ``d["depth_m"]`` (N, H, W) is optional (synthetic data has none)."""
+    The edge column is the edge head's probability (``no_edge``: the soft Sobel edge of the predicted height)
+    with the ground-truth edge cells outlined. ``d["depth_m"]`` (N, H, W) is optional (synthetic data has
+    none)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -187,12 +199,14 @@ def reconstruction_figure(path, d: dict, type_names: tuple[str, ...], apply_fn, 
     edge = jax.nn.sigmoid(logits) if config.edge_head else unet.soft_edge_probability(pred, config)
     pred, edge = np.asarray(pred), np.asarray(edge)
     depth = d.get("depth_m")
-    fig, axes = plt.subplots(len(picks), 5, figsize=(15, 3 * len(picks)), constrained_layout=True, squeeze=False)
+    fig, axes = plt.subplots(len(picks), 5, figsize=(15, 3 * len(picks)), constrained_layout=True,
+                             squeeze=False)
     for r, (label, i) in enumerate(picks):
         gt = d["gt_height"][i]
         raw = np.where(d["mask"][i] > 0, d["raw_height"][i], np.nan)
         vmin, vmax = float(gt.min()), float(gt.max())
-        if vmax - vmin < MIN_COLOUR_RANGE_M:  # a flat frame: a centimetre-wide colour scale would show noise only
+        # a flat frame: a centimetre-wide colour scale would show noise only
+        if vmax - vmin < MIN_COLOUR_RANGE_M:
             mid = 0.5 * (vmin + vmax)
             vmin, vmax = mid - MIN_COLOUR_RANGE_M / 2, mid + MIN_COLOUR_RANGE_M / 2
         ax = axes[r, 0]
@@ -225,7 +239,8 @@ def reconstruction_figure(path, d: dict, type_names: tuple[str, ...], apply_fn, 
 # ----------------------------------------------------------------------------------------------------------
 # Error breakdown (gaphl.perception.unet_analysis): where the error is, against the two baselines
 # ----------------------------------------------------------------------------------------------------------
-BASELINE_NAMES = {"nearest_fill": "nearest-valid fill of the raw map", "base_plane": "base plane (median raw)"}
+BASELINE_NAMES = {"nearest_fill": "nearest-valid fill of the raw map",
+                  "base_plane": "base plane (median raw)"}
 
 
 def predict(apply_fn, params, d: dict, batch_size: int) -> np.ndarray:
@@ -243,13 +258,16 @@ def predict(apply_fn, params, d: dict, batch_size: int) -> np.ndarray:
 
 def breakdown_context(d: dict, near_edge_width_cells: int, empty_value_m: float) -> dict:
     """The test split's cell groups and the two baselines' per-frame error sums and per-frame MAE (cm)."""
-    groups = unet_analysis.cell_groups(d["mask"], unet_analysis.near_edge_cells(d["edge_target"], near_edge_width_cells),
+    groups = unet_analysis.cell_groups(d["mask"],
+                                       unet_analysis.near_edge_cells(d["edge_target"], near_edge_width_cells),
                                   d["raw_height"], d["gt_height"])
     base = {"nearest_fill": unet_analysis.nearest_fill(d["raw_height"], d["mask"], empty_value_m),
             "base_plane": unet_analysis.base_plane(d["raw_height"], d["mask"], empty_value_m)}
     return {"groups": groups, "width": near_edge_width_cells,
-            "baseline_offset_free": {k: unet_analysis.offset_free_mae_cm(p, d["gt_height"]) for k, p in base.items()},
-            "baselines": {k: unet_analysis.cell_error_sums(p, d["gt_height"], groups) for k, p in base.items()},
+            "baseline_offset_free": {k: unet_analysis.offset_free_mae_cm(p, d["gt_height"])
+                                     for k, p in base.items()},
+            "baselines": {k: unet_analysis.cell_error_sums(p, d["gt_height"], groups)
+                          for k, p in base.items()},
             "baseline_maps": {k: unet_analysis.mean_error_map_cm(p, d["gt_height"]) for k, p in base.items()}}
 
 
@@ -269,19 +287,24 @@ def summarize_breakdown(results: dict, d: dict, ctx: dict, type_names: tuple[str
     slices = {"all": None}
     slices.update({f"type {type_names[t]}": terrain == t for t in np.unique(terrain)})
     slices.update({f"level {int(lv)}": level == lv for lv in np.unique(level)})
-    out = {"groups": {name: {v: group_table(s, sel) for v, s in rows.items()} for name, sel in slices.items()},
-           "cells_per_frame": {g: float(np.mean(np.sum(ctx["groups"][g], axis=(1, 2)))) for g in unet_analysis.GROUPS},
-           "frames_per_slice": {name: int(len(terrain) if sel is None else sel.sum()) for name, sel in slices.items()}}
+    out = {"groups": {name: {v: group_table(s, sel) for v, s in rows.items()}
+                      for name, sel in slices.items()},
+           "cells_per_frame": {g: float(np.mean(np.sum(ctx["groups"][g], axis=(1, 2))))
+                               for g in unet_analysis.GROUPS},
+           "frames_per_slice": {name: int(len(terrain) if sel is None else sel.sum())
+                                for name, sel in slices.items()}}
     mae = {v: np.stack([f["mae_cm"] for f in r["per_seed"]]) for v, r in results.items()}
     off = {v: [float(f["offset_free_mae_cm"].mean()) for f in r["per_seed"]] for v, r in results.items()}
     off.update({k: [float(v.mean())] for k, v in ctx["baseline_offset_free"].items()})
     out["offset_free_mae_cm"] = {v: [float(np.mean(x)), float(np.std(x))] for v, x in off.items()}
     out["ordering"] = unet_analysis.ordering_tests(mae) if len(mae) > 1 else []
-    if "ours" in results:  # Ours vs each baseline, per frame, in the occluded cells (each seed paired to the same frames)
+    # Ours vs each baseline, per frame, in the occluded cells (each seed paired to the same frames)
+    if "ours" in results:
         occ = np.stack([100 * f["cells"]["occluded_sum"] / np.maximum(f["cells"]["occluded_count"], 1)
                         for f in results["ours"]["per_seed"]])
         out["ours_vs_baselines_occluded"] = {
-            k: unet_analysis.paired_test(occ, np.tile(100 * s["occluded_sum"] / np.maximum(s["occluded_count"], 1),
+            k: unet_analysis.paired_test(occ,
+                                         np.tile(100 * s["occluded_sum"] / np.maximum(s["occluded_count"], 1),
                                                  (len(occ), 1))) for k, s in ctx["baselines"].items()}
     return out
 
@@ -294,25 +317,30 @@ def render_breakdown(b: dict, width_cells: int, num_seeds: int) -> list[str]:
     spread = "over seeds" if num_seeds > 1 else "one seed: no spread"
     cpf = b["cells_per_frame"]
     lines = ["", "## Where the error is (test split)", "",
-             f"Cell-pooled MAE in cm (mean ± std {spread}; baselines are deterministic). Occluded = mask 0 in the raw "
-             f"map ({cpf['occluded']:.0f} of 425 cells per frame on average); near-edge = within {width_cells} cell(s) "
-             f"of an edge-target cell ({cpf['near_edge']:.0f} per frame); flat = the rest. Artifact = visible cells whose raw "
-             f"value is > {100 * unet_analysis.ARTIFACT_THRESHOLD_M:.0f} cm off the truth (the camera sees the legs; "
-             f"{cpf['artifact']:.0f} per frame). The nearest-fill row's visible column is the raw map's own error.", "",
+             f"Cell-pooled MAE in cm (mean ± std {spread}; baselines are deterministic). Occluded = mask "
+             f"0 in the raw map ({cpf['occluded']:.0f} of 425 cells per frame on average); near-edge = "
+             f"within {width_cells} cell(s) of an edge-target cell ({cpf['near_edge']:.0f} per frame); flat "
+             "= the rest. Artifact = visible cells whose raw value is > "
+             f"{100 * unet_analysis.ARTIFACT_THRESHOLD_M:.0f} cm off the truth (the camera sees the legs; "
+             f"{cpf['artifact']:.0f} per frame). The nearest-fill row's visible column is the raw "
+             "map's own error.", "",
              "| Model | all | occluded | visible | artifact | near-edge | flat |",
              "| --- | --- | --- | --- | --- | --- | --- |"]
     for v, t in b["groups"]["all"].items():
-        lines.append(f"| {name(v)} | " + " | ".join(f"{t[g][0]:.2f} ± {t[g][1]:.2f}" for g in unet_analysis.GROUPS) + " |")
-    lines += ["", "Offset-free MAE (a diagnostic: each frame's median error removed first, so a constant offset of the "
+        lines.append(f"| {name(v)} | "
+                     + " | ".join(f"{t[g][0]:.2f} ± {t[g][1]:.2f}" for g in unet_analysis.GROUPS) + " |")
+    lines += ["", "Offset-free MAE (a diagnostic: each frame's median error removed first, so a constant "
+                  "offset of the "
               "whole frame, such as the camera's per-frame calibration bias, does not count): " + "; ".join(
                   f"{name(v)} {t[0]:.2f} cm" for v, t in b["offset_free_mae_cm"].items()) + "."]
     ob = b.get("ours_vs_baselines_occluded", {})
     if ob:
-        lines += ["", "Ours against the baselines in the occluded cells, per frame (paired over seeds x test frames, "
-                      "Wilcoxon signed-rank): " + "; ".join(
+        lines += ["", "Ours against the baselines in the occluded cells, per frame (paired over seeds x "
+                      "test frames, Wilcoxon signed-rank): " + "; ".join(
                           f"{BASELINE_NAMES[k]}: Ours {r['mean_diff']:+.2f} cm, p = {r['p_wilcoxon']:.1e}"
                           for k, r in ob.items()) + "."]
-        ours_occ, nn_occ = b["groups"]["all"]["ours"]["occluded"][0], b["groups"]["all"]["nearest_fill"]["occluded"][0]
+        ours_occ, nn_occ = b["groups"]["all"]["ours"]["occluded"][0], b["groups"]["all"]["nearest_fill"][
+            "occluded"][0]
         lines.append(f"Occluded-cell MAE of Ours / nearest-valid fill = {ours_occ / nn_occ:.2f} "
                      f"(acceptance: at most 0.5).")
     lines += ["", "### Per terrain type and level (MAE cm: all cells / occluded cells)", "",
@@ -325,33 +353,37 @@ def render_breakdown(b: dict, width_cells: int, num_seeds: int) -> list[str]:
             f"{t['all'][0]:.2f} / {t['occluded'][0]:.2f}" for t in rows.values()) + " |")
     if b["ordering"]:
         lines += ["", "## Is the MAE ordering significant?", "",
-                  "Adjacent variants in the order of their mean test MAE; per-frame MAE paired over seeds x test frames "
-                  f"({b['ordering'][0]['num_pairs']} pairs). p < 0.05 (Wilcoxon signed-rank, two-sided) = told apart.",
+                  "Adjacent variants in the order of their mean test MAE; per-frame MAE paired over seeds x "
+                  f"test frames ({b['ordering'][0]['num_pairs']} pairs). p < 0.05 (Wilcoxon signed-rank, "
+                  "two-sided) = told apart.",
                   "", "| better | worse | mean diff cm | p Wilcoxon | p paired t | told apart |",
                   "| --- | --- | --- | --- | --- | --- |"]
         for r in b["ordering"]:
             apart = "yes" if r["p_wilcoxon"] < 0.05 else "no"
-            lines.append(f"| {name(r['better'])} | {name(r['worse'])} | {r['mean_diff']:+.3f} | {r['p_wilcoxon']:.1e} | "
-                         f"{r['p_ttest']:.1e} | {apart} |")
+            lines.append(f"| {name(r['better'])} | {name(r['worse'])} | {r['mean_diff']:+.3f} | "
+                         f"{r['p_wilcoxon']:.1e} | {r['p_ttest']:.1e} | {apart} |")
     lines += ["", "![mean error per cell](error_map.png)"]
     return lines
 
 
 def error_map_figure(path, maps: dict[str, np.ndarray], occlusion_rate: np.ndarray) -> None:
-    """Mean |error| per cell (cm) of each model + the occlusion rate per cell, top-down (up = forward); every panel
-    has its own colour scale (0 to its 99th percentile)."""
+    """Mean |error| per cell (cm) of each model + the occlusion rate per cell, top-down (up = forward); every
+    panel has its own colour scale (0 to its 99th percentile)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     panels = [*maps.items(), ("occluded fraction", occlusion_rate)]
-    fig, axes = plt.subplots(1, len(panels), figsize=(2.6 * len(panels), 3.6), constrained_layout=True, squeeze=False)
+    fig, axes = plt.subplots(1, len(panels), figsize=(2.6 * len(panels), 3.6), constrained_layout=True,
+                             squeeze=False)
     for ax, (title, img) in zip(axes[0], panels, strict=True):
         occ = title == "occluded fraction"
-        vmax = 1.0 if occ else max(float(np.percentile(img, 99)), 1e-3)  # each panel its own scale (legs: 50 cm)
+        # each panel its own scale (legs: 50 cm)
+        vmax = 1.0 if occ else max(float(np.percentile(img, 99)), 1e-3)
         im = ax.imshow(img[:, ::-1], origin="lower", vmin=0, vmax=vmax, cmap="gray_r" if occ else "magma")
-        label = title if occ else f"{PAPER_NAMES.get(title) or BASELINE_NAMES[title]}\nmean {img.mean():.2f} cm"
+        label = title if occ else (f"{PAPER_NAMES.get(title) or BASELINE_NAMES[title]}\nmean "
+                                   f"{img.mean():.2f} cm")
         ax.set_title(label, fontsize=8)
         ax.set_xticks([])
         ax.set_yticks([])
@@ -365,20 +397,24 @@ def latency_markdown(latency: dict, config) -> str:
     j, o = latency["jax"], latency["onnxruntime_cpu"]
     return "\n".join([
         "# U-Net single-frame latency (batch 1, height head)", "",
-        f"Network: features {list(config.features)}, variant {config.variant}. Run-specific (this machine, this run).",
+        f"Network: features {list(config.features)}, variant {config.variant}. Run-specific (this "
+        "machine, this run).",
         "", "| runtime | median ms | p99 ms |", "| --- | --- | --- |",
         f"| jax.jit on {j['device']} | {j['median_ms']:.3f} | {j['p99_ms']:.3f} |",
         f"| {o['device']} | {o['median_ms']:.3f} | {o['p99_ms']:.3f} |", "",
         "Paper: about 11 ms per frame on a Jetson Orin NX (50 Hz control loop).", ""])
 
 
-def write_report(args, report_dir, source: str, splits: dict, type_names: tuple[str, ...], results: dict, ctx: dict,
+def write_report(args, report_dir, source: str, splits: dict, type_names: tuple[str, ...], results: dict,
+                 ctx: dict,
                  best_models: dict, error_maps: dict, onnx_latency) -> dict:
-    """Stage 03's report: tables, breakdown, figures, metrics.json, latency (run_info/), publish.json -> latency.
+    """Stage 03's report: tables, breakdown, figures, metrics.json, latency (run_info/), publish.json ->
+    latency.
 
-    ``results``: variant -> {"per_seed": [per-frame metrics + "cells"]}; ``best_models``: variant -> (apply_fn,
-    params, config) of the first seed; ``error_maps``: variant -> its mean error per cell (25, 17) cm;
-    ``onnx_latency(apply_fn, params, config)`` times the exported height head (``gaphl.deploy.export``)."""
+    ``results``: variant -> {"per_seed": [per-frame metrics + "cells"]}; ``best_models``: variant ->
+    (apply_fn, params, config) of the first seed; ``error_maps``: variant -> its mean error per cell (25, 17)
+    cm; ``onnx_latency(apply_fn, params, config)`` times the exported height head
+    (``gaphl.deploy.export``)."""
     out_dir, test = args.out_dir, splits["test"]
     terrain = test["terrain_type"]
     table = {v: summarize(r["per_seed"], np.ones_like(terrain, bool), args.eval_batch_size)

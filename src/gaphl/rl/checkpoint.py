@@ -105,7 +105,8 @@ def restore_training_state(path: str | os.PathLike, template: Any) -> Any:
             "delete it and resume from an older one, or start without --resume"
         )
     abstract = {
-        k: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype) for k, x in _nonempty_leaves(template).items()
+        k: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype)
+        for k, x in _nonempty_leaves(template).items()
     }
     ckptr = _checkpointer()
     try:
@@ -119,7 +120,8 @@ def restore_training_state(path: str | os.PathLike, template: Any) -> Any:
         ckptr.close()
     # Rebuild the template's tree: restored leaves by index, zero-size leaves (never saved) from the template.
     leaves, treedef = jax.tree_util.tree_flatten(template)
-    out = [jnp.asarray(restored[f"leaf_{i:05d}"]) if np.size(x) else jnp.asarray(x) for i, x in enumerate(leaves)]
+    out = [jnp.asarray(restored[f"leaf_{i:05d}"]) if np.size(x) else jnp.asarray(x)
+           for i, x in enumerate(leaves)]
     return jax.tree_util.tree_unflatten(treedef, out)
 
 
@@ -133,8 +135,8 @@ def _transfer_part(state: Any) -> dict:
 
 def save_transfer_state(ckpt_dir: str | os.PathLike, state: Any, iteration: int, keep: int = 1) -> Path:
     """Save the env-independent part of a TrainingState (networks, optimizers incl. the adapted learning rate,
-    normalizer, counters, RNG key, curricula) to ``ckpt_dir/transfer/iter_<iteration>``: a few MB instead of the
-    full state's env batch, so it travels between machines and can start another recipe's env
+    normalizer, counters, RNG key, curricula) to ``ckpt_dir/transfer/iter_<iteration>``: a few MB instead of
+    the full state's env batch, so it travels between machines and can start another recipe's env
     (:func:`restore_transfer_state`). Atomic like :func:`save_training_state`."""
     return save_training_state(Path(ckpt_dir) / "transfer", _transfer_part(state), iteration, keep=keep)
 
@@ -151,9 +153,10 @@ def restore_transfer_state(path: str | os.PathLike, state: Any) -> Any:
 
 
 def warm_start_from_policy(policy_dir: str | os.PathLike, state: Any) -> Any:
-    """``state`` (a fresh TrainingState) with the networks and observation normalizer of a policy folder and its
-    iteration / env-step counters; optimizers, RNG and curricula stay fresh. The fallback when a run's transfer
-    checkpoint is lost but its policy folder survived (e.g. a file too large to come back from a GPU machine)."""
+    """``state`` (a fresh TrainingState) with the networks and observation normalizer of a policy folder and
+    its iteration / env-step counters; optimizers, RNG and curricula stay fresh. The fallback when a run's
+    transfer checkpoint is lost but its policy folder survived (e.g. a file too large to come back from a GPU
+    machine)."""
     policy = load_policy(policy_dir)
     params = dict(state.params)
     for k, v in policy.params.items():
@@ -203,8 +206,10 @@ def _unflatten(flat: Mapping[str, np.ndarray]) -> dict:
     return tree
 
 
-def write_policy(folder: str | os.PathLike, params: Mapping, obs_mean: Mapping[str, Any], obs_std: Mapping[str, Any],
-                 net_cfg: networks.NetworkConfig, method: str, obs_clip: float, extra: Mapping | None = None) -> Path:
+def write_policy(folder: str | os.PathLike, params: Mapping, obs_mean: Mapping[str, Any],
+                 obs_std: Mapping[str, Any],
+                 net_cfg: networks.NetworkConfig, method: str, obs_clip: float,
+                 extra: Mapping | None = None) -> Path:
     """Write a self-describing policy folder (see the module docstring) atomically.
 
     ``params`` is the full parameter tree of :func:`gaphl.rl.networks.init_params`; for `baseline` the teacher
@@ -220,7 +225,8 @@ def write_policy(folder: str | os.PathLike, params: Mapping, obs_mean: Mapping[s
         norm[f"{k}/std"] = np.asarray(obs_std[k], np.float32)
     for name, v in {**weights, **norm}.items():
         if not np.all(np.isfinite(v)):
-            raise ValueError(f"refusing to write policy {folder}: {name} contains NaN/inf (training diverged)")
+            raise ValueError(f"refusing to write policy {folder}: {name} contains NaN/inf "
+                             "(training diverged)")
     obs_sizes = {k: int(norm[f"{k}/mean"].shape[-1]) for k in networks.ALL_OBS_KEYS}
     config = {
         "format": POLICY_FORMAT,
@@ -268,7 +274,8 @@ class Policy:
         return {k: jnp.clip((jnp.asarray(x) - self.obs_mean[k]) / self.obs_std[k], -c, c)
                 for k, x in obs.items() if k in self.obs_mean}
 
-    def student_from_normalized(self, o_his: jax.Array, height_noisy: jax.Array, o_pro_noisy: jax.Array) -> jax.Array:
+    def student_from_normalized(self, o_his: jax.Array, height_noisy: jax.Array,
+                                o_pro_noisy: jax.Array) -> jax.Array:
         """Deployable policy on normalized inputs (clip to +-obs_clip applied here): (..., D) -> (..., 32)."""
         c = self.obs_clip
         nobs = {"o_his": jnp.clip(o_his, -c, c), "height_noisy": jnp.clip(height_noisy, -c, c),
@@ -277,13 +284,15 @@ class Policy:
 
     def student(self, obs: Mapping[str, jax.Array]) -> jax.Array:
         """Raw ``o_his``, ``height_noisy``, ``o_pro_noisy`` (..., D) -> action mean (..., 32)."""
-        return networks.student_mean(self.net_cfg, self.params, self.normalize({k: obs[k] for k in networks.STUDENT_KEYS}))
+        return networks.student_mean(self.net_cfg, self.params,
+                                     self.normalize({k: obs[k] for k in networks.STUDENT_KEYS}))
 
     def teacher(self, obs: Mapping[str, jax.Array]) -> jax.Array:
         """Raw ``o_pro``, ``o_pri``, ``height_gt`` (..., D) -> teacher action mean (..., 32)."""
         if not self.has_teacher:
             raise ValueError(f"policy method {self.config['method']!r} has no teacher")
-        return networks.teacher_mean(self.net_cfg, self.params, self.normalize({k: obs[k] for k in networks.TEACHER_KEYS}))
+        return networks.teacher_mean(self.net_cfg, self.params,
+                                     self.normalize({k: obs[k] for k in networks.TEACHER_KEYS}))
 
 
 def load_policy(path: str | os.PathLike) -> Policy:
@@ -291,11 +300,13 @@ def load_policy(path: str | os.PathLike) -> Policy:
     path = Path(path)
     cfg_file = path / "policy.json"
     if not cfg_file.is_file():
-        raise FileNotFoundError(f"{cfg_file} not found: {path} is not a gaphl policy folder (run stage 01_train_teacher_student)")
+        raise FileNotFoundError(f"{cfg_file} not found: {path} is not a gaphl policy folder (run stage "
+                                "01_train_teacher_student)")
     try:
         config = json.loads(cfg_file.read_text())
     except json.JSONDecodeError as e:
-        raise ValueError(f"{cfg_file} is not valid JSON ({e}); re-run stage 01 to rewrite the policy folder") from e
+        raise ValueError(
+            f"{cfg_file} is not valid JSON ({e}); re-run stage 01 to rewrite the policy folder") from e
     if config.get("format") != POLICY_FORMAT:
         raise ValueError(f"{cfg_file}: format {config.get('format')!r}, expected {POLICY_FORMAT!r}")
     try:
@@ -303,21 +314,25 @@ def load_policy(path: str | os.PathLike) -> Policy:
             weights = {k: w[k] for k in w.files}
         with np.load(path / "normalizer.npz") as n:
             norm = {k: n[k] for k in n.files}
-    except (OSError, ValueError) as e:  # np.load of a non-npz file suggests allow_pickle: not the problem here
+    # np.load of a non-npz file suggests allow_pickle: not the problem here
+    except (OSError, ValueError) as e:
         reason = "not a numpy .npz archive" if "pickle" in str(e) else str(e)
-        raise ValueError(f"{path}: weights.npz / normalizer.npz missing or corrupt ({reason}); re-run stage 01") from e
+        raise ValueError(f"{path}: weights.npz / normalizer.npz missing or corrupt ({reason}); "
+                         "re-run stage 01") from e
     net_cfg = networks.NetworkConfig.from_json_dict(config["network"])
     params = _unflatten(weights)
     obs_mean = {k: norm[f"{k}/mean"] for k in networks.ALL_OBS_KEYS}
     obs_std = {k: norm[f"{k}/std"] for k in networks.ALL_OBS_KEYS}
     # Check the weights against the config: rebuild the tree from the config and compare shapes.
     sizes = config["obs_sizes"]
-    ref = networks.init_params(net_cfg, {k: jnp.zeros((sizes[k],)) for k in networks.ALL_OBS_KEYS}, jax.random.PRNGKey(0))
+    ref = networks.init_params(net_cfg, {k: jnp.zeros((sizes[k],)) for k in networks.ALL_OBS_KEYS},
+                               jax.random.PRNGKey(0))
     if not params.get("teacher"):
         ref.pop("teacher")
     ref_shapes = {k: v.shape for k, v in _flatten(ref).items()}
     got_shapes = {k: v.shape for k, v in weights.items()}
     if ref_shapes != got_shapes:
         diff = sorted(set(ref_shapes.items()) ^ set(got_shapes.items()))[:4]
-        raise ValueError(f"{path}/weights.npz does not match policy.json's network config (e.g. {diff}); re-run stage 01")
+        raise ValueError(f"{path}/weights.npz does not match policy.json's network config (e.g. {diff}); "
+                         "re-run stage 01")
     return Policy(config=config, net_cfg=net_cfg, params=params, obs_mean=obs_mean, obs_std=obs_std)

@@ -1,13 +1,14 @@
-"""Training dashboard: one self-contained HTML file (inline SVG, no scripts, opens offline) from stage 01's rows.
+"""Training dashboard: one self-contained HTML file (inline SVG, no scripts, opens offline) from stage 01's
+rows.
 
-``write_dashboard(path, rows, title, eta_s)`` renders the per-iteration dicts of ``metrics.jsonl`` as one small
-panel per curve group (``panels``): return, episode length, terrain level (teacher / student envs, per terrain
-type), velocity tracking, air time, action std, learning rate, KL, student share, env steps/s, plus the
-curriculum, episode distance and reward per step; a header gives the latest iteration, env steps, wall time and ETA. Missing,
-``None`` or non-finite values are skipped (a curve joins the points it has); a panel with no value at all says
-"no data yet". The file is written atomically (``gaphl.core.fileio``), so a browser (which the page
-asks to reload every ``auto_reload_s``) never sees half a file. Series longer than ``max_points`` are thinned to
-evenly spaced rows (the newest always kept).
+``write_dashboard(path, rows, title, eta_s)`` renders the per-iteration dicts of ``metrics.jsonl`` as one
+small panel per curve group (``panels``): return, episode length, terrain level (teacher / student envs, per
+terrain type), velocity tracking, air time, action std, learning rate, KL, student share, env steps/s, plus
+the curriculum, episode distance and reward per step; a header gives the latest iteration, env steps, wall
+time and ETA. Missing, ``None`` or non-finite values are skipped (a curve joins the points it has); a panel
+with no value at all says "no data yet". The file is written atomically (``gaphl.core.fileio``), so a browser
+(which the page asks to reload every ``auto_reload_s``) never sees half a file. Series longer than
+``max_points`` are thinned to evenly spaced rows (the newest always kept).
 """
 
 from __future__ import annotations
@@ -53,7 +54,8 @@ class Panel:
 
 
 def terrain_type_keys(rows: Sequence[dict]) -> list[str]:
-    """The ``terrain_level/<type>`` keys present in any row, first seen first (the env's types, whatever they are)."""
+    """The ``terrain_level/<type>`` keys present in any row, first seen first (the env's
+    types, whatever they are)."""
     seen: set[str] = set()
     keys: list[str] = []
     for r in rows:
@@ -68,7 +70,8 @@ def panels(rows: Sequence[dict] = (), ctrl_dt_s: float = 0.02) -> tuple[Panel, .
     """The dashboard's panels, in page order. ``rows`` name the terrain types (``terrain_type_keys``);
     ``ctrl_dt_s`` turns the per-step tracking reward into reward per second."""
     return (
-        Panel("Episode return", "undiscounted return of completed episodes", (Series("episode_return", "return"),)),
+        Panel("Episode return", "undiscounted return of completed episodes",
+              (Series("episode_return", "return"),)),
         Panel("Episode length", "control steps of completed episodes", (Series("episode_length", "length"),)),
         Panel("Terrain level", "mean level (0-9)", (Series("terrain_level/teacher", "teacher envs"),
                                                     Series("terrain_level/student", "student envs"))),
@@ -81,12 +84,16 @@ def panels(rows: Sequence[dict] = (), ctrl_dt_s: float = 0.02) -> tuple[Panel, .
         Panel("Action std", "mean policy std", (Series("action_std", "action std"),)),
         Panel("Learning rate", "log scale", (Series("learning_rate", "learning rate"),), log_y=True),
         Panel("KL", "mean KL (log scale)", (Series("kl", "kl"),), log_y=True),
-        Panel("Student share", "fraction of envs acting with the student", (Series("student_ratio", "student share"),)),
+        Panel("Student share", "fraction of envs acting with the student",
+              (Series("student_ratio", "student share"),)),
         Panel("Env steps/s", "training throughput (log rows)", (Series("env_steps_per_s", "env steps/s"),)),
         Panel("Curriculum", "progress and penalty scale in [0, 1]",
-              (Series("curriculum_progress", "curriculum progress"), Series("penalty_scale", "penalty scale"))),
-        Panel("Episode distance", "m walked per completed episode", (Series("probe/episode_distance_m", "distance"),)),
-        Panel("Reward per step", "unclipped, all terms", (Series("probe/reward_unclipped", "reward per step"),)),
+              (Series("curriculum_progress", "curriculum progress"),
+               Series("penalty_scale", "penalty scale"))),
+        Panel("Episode distance", "m walked per completed episode",
+              (Series("probe/episode_distance_m", "distance"),)),
+        Panel("Reward per step", "unclipped, all terms",
+              (Series("probe/reward_unclipped", "reward per step"),)),
     )
 
 
@@ -99,7 +106,8 @@ def _number(v) -> float | None:
 
 
 def _column(rows: Sequence[dict], key: str) -> np.ndarray:
-    """float64 values of ``key`` per row; NaN where missing, None, non-finite or not a number (bools: 0 / 1)."""
+    """float64 values of ``key`` per row; NaN where missing, None, non-finite or not a
+    number (bools: 0 / 1)."""
     values = [r.get(key) for r in rows]
     try:
         col = np.array(values, dtype=np.float64)  # None -> NaN
@@ -186,10 +194,13 @@ def _panel_svg(panel: Panel, curves: list[tuple[Series, str, list[tuple[float, f
     for yv in _ticks(y0, y1, panel.log_y):  # horizontal grid lines with value labels
         label = _fmt(10**yv if panel.log_y else yv)
         out.append(f'<line x1="{_LEFT}" x2="{_LEFT + pw}" y1="{sy(yv):.1f}" y2="{sy(yv):.1f}" stroke="#eee"/>'
-                   f'<text x="{_LEFT - 4}" y="{sy(yv) + 3:.1f}" text-anchor="end">{html.escape(label)}</text>')
+                   f'<text x="{_LEFT - 4}" y="{sy(yv) + 3:.1f}" '
+                   f'text-anchor="end">{html.escape(label)}</text>')
     for xv, anchor in ((x0, "start"), (x1, "end")):
-        out.append(f'<text x="{sx(xv):.1f}" y="{_H - 6}" text-anchor="{anchor}">{html.escape(_fmt(xv))}</text>')
-    out.append(f'<text x="{_LEFT + pw / 2:.1f}" y="{_H - 6}" text-anchor="middle" fill="#888">iteration</text>')
+        out.append(f'<text x="{sx(xv):.1f}" y="{_H - 6}" '
+                   f'text-anchor="{anchor}">{html.escape(_fmt(xv))}</text>')
+    out.append(f'<text x="{_LEFT + pw / 2:.1f}" y="{_H - 6}" text-anchor="middle" '
+               'fill="#888">iteration</text>')
     for s, color, pts in curves:
         if not pts:
             continue
@@ -198,7 +209,8 @@ def _panel_svg(panel: Panel, curves: list[tuple[Series, str, list[tuple[float, f
         out.append(f'<polyline data-series="{key}" fill="none" stroke="{color}" stroke-width="1.5" '
                    f'points="{coords}"/>')
         lx, ly = pts[-1]
-        out.append(f'<circle data-series="{key}" cx="{sx(lx):.1f}" cy="{sy(tf(ly)):.1f}" r="2.5" fill="{color}"/>')
+        out.append(f'<circle data-series="{key}" cx="{sx(lx):.1f}" cy="{sy(tf(ly)):.1f}" r="2.5" '
+                   f'fill="{color}"/>')
     out.append("</svg>")
     return "".join(out)
 
@@ -233,9 +245,11 @@ svg text { font-size: 10px; fill: #555; }
 
 
 def render_dashboard(rows: Sequence[dict], title: str, eta_s: float | None = None,
-                     panels_: Sequence[Panel] | None = None, max_points: int = 2000, auto_reload_s: int | None = 30
+                     panels_: Sequence[Panel] | None = None, max_points: int = 2000,
+                     auto_reload_s: int | None = 30
                      ) -> str:
-    """The dashboard page as an HTML string (see ``write_dashboard``); ``panels_`` default: ``panels(rows)``."""
+    """The dashboard page as an HTML string (see ``write_dashboard``); ``panels_``
+    default: ``panels(rows)``."""
     panels_ = panels(rows) if panels_ is None else panels_
     last = rows[-1] if rows else {}
     it, steps, wall = (_number(last.get(k)) for k in ("iteration", "env_steps", "wall_s"))
@@ -256,9 +270,9 @@ def write_dashboard(path: Path, rows: list[dict], title: str, eta_s: float | Non
     """Write the dashboard of ``rows`` (stage 01's per-iteration metric dicts, oldest first) to ``path``
     atomically (``gaphl.core.fileio.write_text_atomic``); returns ``path``.
 
-    ``eta_s``: seconds left (None or NaN: shown as '-'). ``ctrl_dt_s``: the env's control step, which turns the
-    per-step ``reward/tracking_lin_vel`` into reward per second. ``auto_reload_s``: the page reloads itself
-    this often in a browser (None: never).
+    ``eta_s``: seconds left (None or NaN: shown as '-'). ``ctrl_dt_s``: the env's control step, which turns
+    the per-step ``reward/tracking_lin_vel`` into reward per second. ``auto_reload_s``: the page reloads
+    itself this often in a browser (None: never).
     """
     text = render_dashboard(rows, title, eta_s, panels(rows, ctrl_dt_s), max_points, auto_reload_s)
     return write_text_atomic(path, text)

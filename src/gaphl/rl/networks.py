@@ -58,8 +58,8 @@ class NetworkConfig:
     init_noise_std: float = 1.0
     """Initial action std (log_std = log(init_noise_std))."""
     init_noise_std_upper_body: float = 0.0
-    """Initial std of the waist, head and arm targets (robot.constants.UPPER_BODY_JOINT_IDS); 0: init_noise_std.
-    The upper body carries no task, and its noise shakes the base (results/train/walk.md)."""
+    """Initial std of the waist, head and arm targets (robot.constants.UPPER_BODY_JOINT_IDS); 0:
+    init_noise_std. The upper body carries no task, and its noise shakes the base (results/train/walk.md)."""
     head_output_init_scale: float = 0.01
     """Std multiplier of the policy head's output layer at init (CleanRL / Brax practice: initial actions ~ 0,
     i.e. the default pose, and the first Adam steps of the encoders barely move the action; 1.0 = LeCun)."""
@@ -151,7 +151,8 @@ def student_latent(cfg: NetworkConfig, params: Mapping, obs: Mapping[str, jax.Ar
     """z_S (..., latent_dim) from normalized ``o_his``, ``height_noisy``."""
     m = _modules(cfg)
     p = params["student"]
-    return jnp.concatenate([m["pro"].apply(p["pro"], obs["o_his"]), m["per"].apply(p["per"], obs["height_noisy"])], axis=-1)
+    return jnp.concatenate([m["pro"].apply(p["pro"], obs["o_his"]),
+                            m["per"].apply(p["per"], obs["height_noisy"])], axis=-1)
 
 
 def head_mean(cfg: NetworkConfig, params: Mapping, z: jax.Array, o_pro: jax.Array) -> jax.Array:

@@ -1,10 +1,11 @@
-"""Data-parallel PPO over several devices of one host (or of several hosts after ``jax.distributed.initialize``).
+"""Data-parallel PPO over several devices of one host (or of several hosts after
+``jax.distributed.initialize``).
 
 One method, ``num_envs`` (the global count) split evenly over a 1-D mesh of ``devices`` with axis ``"data"``:
-the env batch (``TrainingState.env_state``, ``episode_return``, ``episode_length``) is sharded on its env axis,
-parameters, optimizer states, the observation normalizer, counters, curricula and the PRNG key are replicated.
-The per-device body is :func:`gaphl.rl.ppo.make_train_iteration` with ``axis_name="data"`` under ``jax.shard_map``
-(gradients ``pmean``-ed, normalizer and metrics reduced over all envs: see its docstring).
+the env batch (``TrainingState.env_state``, ``episode_return``, ``episode_length``) is sharded on its env
+axis, parameters, optimizer states, the observation normalizer, counters, curricula and the PRNG key are
+replicated. The per-device body is :func:`gaphl.rl.ppo.make_train_iteration` with ``axis_name="data"`` under
+``jax.shard_map`` (gradients ``pmean``-ed, normalizer and metrics reduced over all envs: see its docstring).
 
 One device is the plain ``jax.jit`` of the one-device program, unchanged (bit-identical to training without
 this module). Minibatches with N > 1 are drawn per device (each device permutes its own shard with the same
@@ -32,8 +33,9 @@ AXIS = "data"
 
 
 def maybe_initialize_distributed() -> bool:
-    """``jax.distributed.initialize()`` when ``JAX_COORDINATOR_ADDRESS`` is set (a multi-host run; JAX reads the
-    address, ``JAX_NUM_PROCESSES`` and ``JAX_PROCESS_ID`` from the environment). Returns whether it ran."""
+    """``jax.distributed.initialize()`` when ``JAX_COORDINATOR_ADDRESS`` is set (a multi-host run; JAX reads
+    the address, ``JAX_NUM_PROCESSES`` and ``JAX_PROCESS_ID`` from the environment). Returns whether it
+    ran."""
     if not os.environ.get("JAX_COORDINATOR_ADDRESS"):
         return False
     jax.distributed.initialize()
@@ -44,12 +46,14 @@ def state_specs(state: ppo.TrainingState, num_envs: int) -> ppo.TrainingState:
     """PartitionSpecs of a TrainingState: env-batched leaves on ``AXIS``, the rest replicated."""
     def env_spec(x):
         if getattr(x, "ndim", 0) < 1 or x.shape[0] != num_envs:
-            raise ValueError(f"env state leaf of shape {getattr(x, 'shape', ())} has no leading env axis of {num_envs}; "
-                             "data-parallel training needs every env-state leaf batched over the envs")
+            raise ValueError(f"env state leaf of shape {getattr(x, 'shape', ())} has no leading env axis of "
+                             f"{num_envs}; data-parallel training needs every env-state leaf batched "
+                             "over the envs")
         return P(AXIS)
 
     return ppo.TrainingState(
-        params=P(), ppo_opt_state=P(), student_opt_state=P(), normalizer=P(), iteration=P(), env_steps=P(), key=P(),
+        params=P(), ppo_opt_state=P(), student_opt_state=P(), normalizer=P(), iteration=P(), env_steps=P(),
+        key=P(),
         env_state=jax.tree_util.tree_map(env_spec, state.env_state),
         episode_return=P(AXIS), episode_length=P(AXIS), curriculum_progress=P(), gate_open_iteration=P(),
     )
@@ -76,7 +80,8 @@ class DataParallel:
         donate_argnums = (0,) if donate else ()
         if n == 1:
             self.mesh = None
-            self.step: Callable = jax.jit(ppo.make_train_iteration(env, cfg, net_cfg, mirror_obs_fn, mirror_action_fn),
+            self.step: Callable = jax.jit(ppo.make_train_iteration(env, cfg, net_cfg, mirror_obs_fn,
+                                                                   mirror_action_fn),
                                           donate_argnums=donate_argnums)
             return
         self.mesh = Mesh(np.array(self.devices), (AXIS,))
@@ -95,8 +100,9 @@ class DataParallel:
                                                          is_leaf=lambda x: isinstance(x, P)), state)
 
     def place(self, state: ppo.TrainingState) -> ppo.TrainingState:
-        """``state`` on the devices (env batch split, the rest replicated); one device: unchanged. Across hosts
-        every process passes the same full state (the same seed gives it) and keeps its own devices' part."""
+        """``state`` on the devices (env batch split, the rest replicated); one device: unchanged. Across
+        hosts every process passes the same full state (the same seed gives it) and keeps its own devices'
+        part."""
         if self.mesh is None:
             return state
         if self._compiled is None:
@@ -147,7 +153,8 @@ def agree(flag: bool) -> bool:
 def probe_local_devices() -> tuple[str, int]:
     """(platform, local device count) from a throwaway process, so this one never claims the GPUs its children
     need (JAX preallocates GPU memory on every visible device at its first device query)."""
-    r = subprocess.run([sys.executable, "-c", "import jax; d = jax.local_devices(); print(d[0].platform, len(d))"],
+    r = subprocess.run([sys.executable, "-c",
+                        "import jax; d = jax.local_devices(); print(d[0].platform, len(d))"],
                        capture_output=True, text=True, env=os.environ.copy())
     if r.returncode != 0:
         return "unknown", 1
@@ -164,9 +171,11 @@ def device_groups(platform: str, num_devices: int, per_method: int, environ: dic
     if platform in ("gpu", "cuda"):
         visible = environ.get("CUDA_VISIBLE_DEVICES", "")
         ids = [v for v in visible.split(",") if v] or [str(i) for i in range(num_devices)]
-        return [{"CUDA_VISIBLE_DEVICES": ",".join(ids[g * per_method:(g + 1) * per_method])} for g in range(groups)]
+        return [{"CUDA_VISIBLE_DEVICES": ",".join(ids[g * per_method:(g + 1) * per_method])}
+                for g in range(groups)]
     if platform == "cpu":  # host-platform "devices" (tests): each child gets per_method of them
-        flags = [f for f in environ.get("XLA_FLAGS", "").split() if "xla_force_host_platform_device_count" not in f]
+        flags = [f for f in environ.get("XLA_FLAGS", "").split()
+                 if "xla_force_host_platform_device_count" not in f]
         return [{"XLA_FLAGS": " ".join([*flags, f"--xla_force_host_platform_device_count={per_method}"])}
                 for _ in range(groups)]
     return []

@@ -1,10 +1,12 @@
-"""Training recipes: named, documented presets of the env, the trainer and the networks (stage 01's ``--recipe``).
+"""Training recipes: named, documented presets of the env, the trainer and the networks (stage 01's
+``--recipe``).
 
 ``paper`` is the paper's Table-reward setup as printed (positive-clipped sum, the paper's weights and gains as
 this repository chose them for the paper's robot), kept selectable so every departure stays visible. The
 ``walk_*`` recipes are the departures that make the humanoid walk in this simulator, each a named setting
-of :class:`gaphl.sim.env.EnvConfig`, :class:`gaphl.rl.ppo.PPOConfig` or :class:`gaphl.rl.networks.NetworkConfig` whose
-reason is measured in results/train/walk.md and listed in README's "Departures from the paper":
+of :class:`gaphl.sim.env.EnvConfig`, :class:`gaphl.rl.ppo.PPOConfig` or
+:class:`gaphl.rl.networks.NetworkConfig` whose reason is measured in results/train/walk.md and listed in
+README's "Departures from the paper":
 
 | setting | paper | walk | why (measured) |
 | --- | --- | --- | --- |
@@ -35,7 +37,7 @@ walk_flat (the anchors' sources in results/train/walk.md):
 the clock and sets the gait frequency. ``walk_terrain_v2`` is walk_terrain with v2's rewards.
 
 A recipe fixes the fields it names; stage 01 refuses a flag that contradicts them (see :func:`apply`).
-"""
+"""  # noqa: E501 (markdown table rows cannot wrap)
 
 from __future__ import annotations
 
@@ -79,7 +81,8 @@ def _walk_env(**kw) -> env_lib.EnvConfig:
 
 def _walk_v2_scales(clock: bool = True) -> dict[str, float]:
     s = _walk_scales()
-    s.update({"tracking_lin_vel": 2.0, "tracking_ang_vel": 1.0, "feet_air_time": 0.4, "feet_swing_height": 0.5,
+    s.update({"tracking_lin_vel": 2.0, "tracking_ang_vel": 1.0, "feet_air_time": 0.4,
+              "feet_swing_height": 0.5,
               "low_speed": 1.0})
     if not clock:
         s.update({"feet_swing_height": 0.0, "contact_swing_track": 0.0})
@@ -87,7 +90,8 @@ def _walk_v2_scales(clock: bool = True) -> dict[str, float]:
 
 
 def _walk_v2_env(clock: bool = True, **kw) -> env_lib.EnvConfig:
-    return dataclasses.replace(_walk_env(**kw), gait_rewards_need_progress=True, reward_scales=_walk_v2_scales(clock))
+    return dataclasses.replace(_walk_env(**kw), gait_rewards_need_progress=True,
+                               reward_scales=_walk_v2_scales(clock))
 
 
 GAIT_SHAPING_TERMS = ("feet_air_time", "feet_swing_height", "natural_swing_arm")
@@ -101,24 +105,29 @@ _WALK_NET = {"init_noise_std": 0.5, "init_noise_std_upper_body": 0.2}
 
 RECIPES: dict[str, Recipe] = {
     "paper": Recipe(
-        "paper", "the paper's Table rewards as printed: positive clip, stiff gains, all six terrains from step 0",
+        "paper", "the paper's Table rewards as printed: positive clip, stiff gains, all six "
+                 "terrains from step 0",
         env_lib.default_config(), {}, {}),
     "paper_flat": Recipe(
         "paper_flat", "the paper's MDP on the flat plane (the CPU screening's control arm against walk_flat)",
-        dataclasses.replace(env_lib.default_config(), plane_only=True, terrain_types=("flat",), initial_level_max=0,
+        dataclasses.replace(env_lib.default_config(), plane_only=True, terrain_types=("flat",),
+                            initial_level_max=0,
                             curriculum_enabled=False), {}, {}),
     "walk_flat": Recipe(
-        "walk_flat", "walking phase: flat plane only, forward-first commands, no clip, soft gains, swing + air time",
+        "walk_flat", "walking phase: flat plane only, forward-first commands, no clip, soft gains, "
+                     "swing + air time",
         _walk_env(**_FLAT), _WALK_PPO, _WALK_NET),
     "walk_terrain": Recipe(
-        "walk_terrain", "climbing phase (continue from walk_flat): >= 40 % stairs, levels 0-2 at first, 4 slots",
+        "walk_terrain", "climbing phase (continue from walk_flat): >= 40 % stairs, levels 0-2 at "
+                        "first, 4 slots",
         _walk_env(terrain_types=STAIRS_WEIGHTED_TERRAINS, initial_level_max=2),
         _WALK_PPO, _WALK_NET),
     "walk_flat_v2": Recipe(
         "walk_flat_v2", "walk_flat paying for moving: gait terms x measured forward progress, low_speed, "
         "tracking 2x the gait weights", _walk_v2_env(**_FLAT), _WALK_PPO, _WALK_NET),
     "walk_flat_v2_noclock": Recipe(
-        "walk_flat_v2_noclock", "walk_flat_v2 without the clock-following terms (swing height, contact-swing)",
+        "walk_flat_v2_noclock", "walk_flat_v2 without the clock-following terms (swing height, "
+                                "contact-swing)",
         _walk_v2_env(clock=False, **_FLAT), _WALK_PPO, _WALK_NET),
     "walk_terrain_v2": Recipe(
         "walk_terrain_v2", "climbing phase with walk_flat_v2's rewards (continue from walk_flat_v2)",
@@ -134,22 +143,23 @@ def get(name: str) -> Recipe:
 
 def apply(recipe: Recipe, kind: str, config: Any, defaults: Any) -> Any:
     """``config`` (a PPOConfig or NetworkConfig from stage 01's ``--ppo.*`` / ``--network.*`` flags) with the
-    recipe's ``kind`` ("ppo" | "network") fields set. A flag that differs from the dataclass default *and* from
-    the recipe's value is an error naming both (a recipe's field is never silently overridden)."""
+    recipe's ``kind`` ("ppo" | "network") fields set. A flag that differs from the dataclass default *and*
+    from the recipe's value is an error naming both (a recipe's field is never silently overridden)."""
     fixed = dict(getattr(recipe, kind))
     names = {f.name for f in dataclasses.fields(config)}
     unknown = set(fixed) - names
     if unknown:
-        raise KeyError(f"recipe {recipe.name!r} sets unknown {type(config).__name__} fields {sorted(unknown)}")
+        raise KeyError(f"recipe {recipe.name!r} sets unknown {type(config).__name__} fields "
+                       f"{sorted(unknown)}")
     for k, v in fixed.items():
         given, default = getattr(config, k), getattr(defaults, k)
         if given != default and given != v:
-            raise ValueError(f"--{kind}.{k.replace('_', '-')} {given!r} contradicts recipe {recipe.name!r} ({k} = {v!r}); "
-                             f"drop the flag or choose --recipe paper")
+            raise ValueError(f"--{kind}.{k.replace('_', '-')} {given!r} contradicts recipe {recipe.name!r} "
+                             f"({k} = {v!r}); drop the flag or choose --recipe paper")
     return dataclasses.replace(config, **fixed)
 
 
-# ---------------------------------------------------------------------------------------------- (de)serialization
+# ------------------------------------------------------------------------------------------ (de)serialization
 def env_config_to_dict(cfg: env_lib.EnvConfig) -> dict:
     """JSON-able dict of an EnvConfig (nested dataclasses as dicts, tuples as lists)."""
     return dataclasses.asdict(cfg)
@@ -183,24 +193,27 @@ def _dataclass_from(cls, d: Mapping):
     for f in dataclasses.fields(cls):
         if f.name in d:
             v = d[f.name]
-            kw[f.name] = tuple(tuple(x) if isinstance(x, list) else x for x in v) if isinstance(v, list) else v
+            kw[f.name] = tuple(tuple(x) if isinstance(x, list) else x
+                               for x in v) if isinstance(v, list) else v
     return cls(**kw)
 
 
 def policy_env_config(policy_config: Mapping) -> env_lib.EnvConfig:
-    """The MDP a policy folder was trained in (its policy.json's ``env_config``); policy folders written before
-    that field existed get the paper's config with the gait flags of their method."""
+    """The MDP a policy folder was trained in (its policy.json's ``env_config``); policy folders written
+    before that field existed get the paper's config with the gait flags of their method."""
     if "env_config" in policy_config:
         return env_config_from_dict(policy_config["env_config"])
     gait_on = policy_config.get("method") != "sts_nogait"
-    return dataclasses.replace(env_lib.default_config(), gait_action_enabled=gait_on, gait_clock_enabled=gait_on)
+    return dataclasses.replace(env_lib.default_config(), gait_action_enabled=gait_on,
+                               gait_clock_enabled=gait_on)
 
 
 def eval_env_config(cfg: env_lib.EnvConfig) -> env_lib.EnvConfig:
-    """The env a trained policy is evaluated in: its own MDP (gains, action scale, rewards) on box terrain with
-    the default slots (plane-only training models cannot hold stairs), full command ranges."""
+    """The env a trained policy is evaluated in: its own MDP (gains, action scale, rewards) on box terrain
+    with the default slots (plane-only training models cannot hold stairs), full command ranges."""
     return dataclasses.replace(cfg, plane_only=False, terrain_types=T.TERRAIN_TYPES, command_curriculum=False)
 
 
-__all__ = ["RECIPES", "Recipe", "apply", "env_config_from_dict", "env_config_to_dict", "eval_env_config", "get",
+__all__ = ["RECIPES", "Recipe", "apply", "env_config_from_dict", "env_config_to_dict", "eval_env_config",
+           "get",
            "policy_env_config"]

@@ -4,8 +4,8 @@
 start), the compiled PPO iteration (``gaphl.rl.ppo``, over devices: ``gaphl.rl.parallel``), then one loop of
 iterations with its progress line, run log, TensorBoard, live dashboard, divergence stop, checkpoints and the
 ``--max-minutes`` budget; at the end the method's policy folder and curves. The bookkeeping it calls is
-``gaphl.rl.training_run``; the stage (stages/01_train_teacher_student.py) only parses its Args, calls this once
-per method (or starts the methods' child processes) and writes the run's summary.
+``gaphl.rl.training_run``; the stage (stages/01_train_teacher_student.py) only parses its Args, calls this
+once per method (or starts the methods' child processes) and writes the run's summary.
 """
 
 from __future__ import annotations
@@ -40,7 +40,8 @@ def gaphl_env(num_envs: int, gait_action_enabled: bool, gait_clock_enabled: bool
     return env_lib.GaphlEnv(env_cfg), mirror.mirror_obs, mirror.mirror_action
 
 
-def learn(method: str, ppo_cfg: ppo.PPOConfig, net_cfg: networks.NetworkConfig, *, factory: EnvFactory, recipe: str,
+def learn(method: str, ppo_cfg: ppo.PPOConfig, net_cfg: networks.NetworkConfig, *, factory: EnvFactory,
+          recipe: str,
           seed: int, num_iterations: int, out_dir: Path, ckpt_dir: Path, start: tuple[str, Path | None],
           checkpoint_every: int, log_every: int, max_minutes: float = 0.0, devices_per_method: int = 1,
           custom_env: bool = False, t_start: float | None = None) -> dict:
@@ -48,8 +49,8 @@ def learn(method: str, ppo_cfg: ppo.PPOConfig, net_cfg: networks.NetworkConfig, 
     ``run_info/<method>``; returns {"summary", "timing", "stopped_early"} (``training_run.method_result``).
 
     ``ppo_cfg`` is this method's config (``training_run.ppo_config``); ``start`` is
-    ``training_run.choose_start``'s choice. The loop runs up to ``num_iterations`` (a resumed run continues to that
-    count), prints a progress line every ``log_every`` iterations, checkpoints into ``ckpt_dir`` every
+    ``training_run.choose_start``'s choice. The loop runs up to ``num_iterations`` (a resumed run continues to
+    that count), prints a progress line every ``log_every`` iterations, checkpoints into ``ckpt_dir`` every
     ``checkpoint_every`` (and at the end; ``recipe.json`` beside them names the env) and stops at a checkpoint
     once ``max_minutes`` (> 0) have passed since ``t_start`` (default: now; the wall times count from it too).
     """
@@ -58,7 +59,8 @@ def learn(method: str, ppo_cfg: ppo.PPOConfig, net_cfg: networks.NetworkConfig, 
     gait = method != "sts_nogait"
     devices = run.method_devices(devices_per_method)
     platform = devices[0].platform
-    print(run.setup_line(method, ppo_cfg.num_envs, len(devices), platform, custom_env, compile_cache.cache_dir()),
+    print(run.setup_line(method, ppo_cfg.num_envs, len(devices), platform, custom_env,
+                         compile_cache.cache_dir()),
           flush=True)
     t_setup = time.time()
     env, mirror_obs_fn, mirror_action_fn = factory(num_envs=ppo_cfg.num_envs, gait_action_enabled=gait,
@@ -74,7 +76,8 @@ def learn(method: str, ppo_cfg: ppo.PPOConfig, net_cfg: networks.NetworkConfig, 
     start_it = int(state.iteration)
     state = dp.place(state)
 
-    # ALGO LOGIC: one jitted PPO iteration (rollout -> GAE -> epochs x minibatches), compiled ahead of the loop
+    # ALGO LOGIC: one jitted PPO iteration (rollout -> GAE -> epochs x minibatches),
+    # compiled ahead of the loop
     setup = {"env_setup_s": time.time() - t_setup}
     print(f"[{method}] env built and reset in {setup['env_setup_s']:.1f} s; compiling the training step for "
           f"{ppo_cfg.num_envs} envs on {len(devices)} {platform} device(s)", flush=True)
@@ -92,7 +95,8 @@ def learn(method: str, ppo_cfg: ppo.PPOConfig, net_cfg: networks.NetworkConfig, 
             now, done_it = time.time(), it + 1
             row = {"iteration": done_it, "env_steps": int(state.env_steps), **m}
             timing = {"iteration": done_it, "wall_s": now - t_start}
-            if it == start_it:  # steps/s and ETA from the first iteration on (compiled above, so without compile)
+            # steps/s and ETA from the first iteration on (compiled above, so without compile)
+            if it == start_it:
                 timing.update(setup, first_iteration_s=now - t_compile - setup["compile_s"])
             log_step = done_it % log_every == 0 or done_it == num_iterations or it == start_it
             if log_step:

@@ -1,16 +1,17 @@
-"""Stage 01's bookkeeping around the PPO loop: flags -> configs, where a method starts, what each iteration logs,
-what a finished method writes, and the methods' child processes. The algorithm itself is ``gaphl.rl.ppo``.
+"""Stage 01's bookkeeping around the PPO loop: flags -> configs, where a method starts, what each iteration
+logs, what a finished method writes, and the methods' child processes. The algorithm itself is
+``gaphl.rl.ppo``.
 
-| name                          | does                                                                          |
-| ----------------------------- | ----------------------------------------------------------------------------- |
+| name | does |
+| --- | --- |
 | ``ppo_config``, ``network_config`` | ``--ppo.*`` / ``--network.*`` for one method, then the recipe's fixed fields |
-| ``choose_start``, ``start_state``   | resume > transfer checkpoint > ``--init-from`` > ``--init-from-policy`` > fresh |
-| ``Throughput``, ``progress_line``   | env steps/s since the last log line (checkpoint saves excluded), ETA, the progress line |
-| ``IterationLog``              | ``<ckpt>/<method>/metrics.jsonl``, ``run_info/<method>/timings.jsonl``, TensorBoard, the live dashboard |
+| ``choose_start``, ``start_state`` | resume > transfer checkpoint > ``--init-from`` > ``--init-from-policy`` > fresh |
+| ``Throughput``, ``progress_line`` | env steps/s since the last log line (checkpoint saves excluded), ETA, the progress line |
+| ``IterationLog`` | ``<ckpt>/<method>/metrics.jsonl``, ``run_info/<method>/timings.jsonl``, TensorBoard, the live dashboard |
 | ``policy_metadata``, ``method_result`` | ``policy.json``'s extra keys; a method's summary (metrics.json) and timing (run_info) |
-| ``plot_curves``               | ``curves/reward.png`` and ``curves/terrain_level.png``                        |
+| ``plot_curves`` | ``curves/reward.png`` and ``curves/terrain_level.png`` |
 | ``child_argv``, ``run_concurrently`` | one child process per method on its own device group (``gaphl.rl.parallel``) |
-"""
+"""  # noqa: E501 (markdown table rows cannot wrap)
 
 from __future__ import annotations
 
@@ -40,21 +41,25 @@ EXIT_STOPPED_EARLY = 75
 """Exit code (EX_TEMPFAIL) of a run that stopped at --max-minutes: the runner does not cache it."""
 RUN_SPECIFIC_KEYS = ("wall_s", "env_steps_per_s", "compile_and_first_iteration_s", "env_setup_s", "compile_s",
                      "first_iteration_s")
-"""Per-iteration values that differ between runs: kept in run_info/<method>/timings.jsonl, never in curves/."""
-SETUP_ESTIMATES = {  # measured time from the stage's start to the first iteration's end with GaphlEnv: env build,
-    # its first reset, the training-step compile (hardly dependent on num_envs) and one iteration, cold cache
+"""Per-iteration values that differ between runs: kept in
+run_info/<method>/timings.jsonl, never in curves/."""
+SETUP_ESTIMATES = {
+    # measured time from the stage's start to the first iteration's end with GaphlEnv: env build, its first
+    # reset, the training-step compile (hardly dependent on num_envs) and one iteration, cold cache
     "gpu": "~3 min (179 s measured on an H200 at 4096 envs, results/train/gpu_sts.md)",
     "cpu": "~3 min on a 2-core CPU (166 s measured for the smoke profile's 8 envs)",
 }
 
 def ppo_config(cfg: PPOConfig, recipe: str, method: str) -> PPOConfig:
     """``method``'s PPOConfig: ``cfg`` (stage 01's ``--ppo.*``) for ``method``, then the recipe's settings (a
-    contradicting flag is an error naming both, ``gaphl.rl.recipes.apply``). ``cfg.method`` must stay the default:
+    contradicting flag is an error naming both, ``gaphl.rl.recipes.apply``). ``cfg.method`` must stay the
+    default:
     the methods are ``--methods``."""
     from gaphl.rl import ppo, recipes
 
     if cfg.method != ppo.PPOConfig().method:
-        raise ValueError(f"--ppo.method {cfg.method!r}: the methods are set by --methods (one run each); drop the flag")
+        raise ValueError(f"--ppo.method {cfg.method!r}: the methods are set by --methods (one run each); "
+                         "drop the flag")
     cfg = dataclasses.replace(cfg, method=method)
     return recipes.apply(recipes.get(recipe), "ppo", cfg, ppo.PPOConfig(method=method))
 
@@ -84,14 +89,15 @@ def load_factory(spec: str, default: Callable) -> Callable:
     return getattr(importlib.import_module(module), fn)
 
 
-def setup_line(method: str, num_envs: int, num_devices: int, platform: str, custom_env: bool, cache_dir: str | None
+def setup_line(method: str, num_envs: int, num_devices: int, platform: str, custom_env: bool,
+               cache_dir: str | None
                ) -> str:
     """The line printed before the silent env build + compile, with the measured time it takes."""
     estimate = ("a custom env (--env-factory): no measured estimate" if custom_env
                 else SETUP_ESTIMATES.get(platform, "no measured estimate for this platform"))
-    return (f"[{method}] building the env for {num_envs} envs on {num_devices} {platform} device(s), its first "
-            f"reset and the training step's compile: {estimate} in all, much less once the persistent compilation "
-            f"cache ({cache_dir or 'off'}) holds the programs")
+    return (f"[{method}] building the env for {num_envs} envs on {num_devices} {platform} "
+            f"device(s), its first reset and the training step's compile: {estimate} in all, much less once "
+            f"the persistent compilation cache ({cache_dir or 'off'}) holds the programs")
 
 
 def method_devices(devices_per_method: int) -> list:
@@ -101,19 +107,21 @@ def method_devices(devices_per_method: int) -> list:
 
     devices = jax.devices() if jax.process_count() > 1 else jax.local_devices()[:devices_per_method]
     if len(devices) < devices_per_method:
-        raise SystemExit(f"01_train_teacher_student: --devices-per-method {devices_per_method} but this process "
-                         f"sees {len(devices)} device(s) ({devices}); lower it or free the devices")
+        raise SystemExit(f"01_train_teacher_student: --devices-per-method {devices_per_method} but "
+                         f"this process sees {len(devices)} device(s) ({devices}); lower it or "
+                         "free the devices")
     return devices
 
 
 # ---- where a method starts
 def choose_start(ckpt_dir: Path, resume: bool, init_from: Path | None, init_from_policy: Path | None,
                  method: str) -> tuple[str, Path | None]:
-    """("resume", checkpoint) | ("transfer", dir with transfer/) | ("policy", policy folder) | ("fresh", None).
+    """("resume", checkpoint) | ("transfer", dir with transfer/) | ("policy", policy folder) | ("fresh",
+    None).
 
-    With ``resume``: the newest full checkpoint in ``ckpt_dir``, unless its transfer checkpoint is newer (carried
-    from another machine without the env batch). Otherwise ``<init_from>/<method>``'s transfer checkpoint, then
-    the policy folder ``<init_from_policy>/<method>``.
+    With ``resume``: the newest full checkpoint in ``ckpt_dir``, unless its transfer checkpoint is newer
+    (carried from another machine without the env batch). Otherwise ``<init_from>/<method>``'s transfer
+    checkpoint, then the policy folder ``<init_from_policy>/<method>``.
     """
     latest = checkpoint.latest_checkpoint(ckpt_dir) if resume else None
     transfer = checkpoint.latest_transfer_checkpoint(ckpt_dir) if resume else None
@@ -133,11 +141,13 @@ def start_state(state: TrainingState, method: str, kind: str, source: Path | Non
     if kind == "resume":
         state = checkpoint.restore_training_state(source, state)
         print(f"[{method}] resumed from {source} (iteration {int(state.iteration)})", flush=True)
-    elif kind == "transfer":  # everything but the env batch (the networks and normalizer do not depend on terrain)
+    # everything but the env batch (the networks and normalizer do not depend on terrain)
+    elif kind == "transfer":
         latest = checkpoint.latest_transfer_checkpoint(source)
         if latest is None:
-            raise SystemExit(f"01_train_teacher_student: --init-from: no transfer checkpoint in {source}/transfer; "
-                             f"train that run first (bash scripts/gpu_session.sh walk walk_flat MINUTES)")
+            raise SystemExit("01_train_teacher_student: --init-from: no transfer checkpoint in "
+                             f"{source}/transfer; train that run first (bash scripts/gpu_session.sh walk "
+                             "walk_flat MINUTES)")
         state = checkpoint.restore_transfer_state(latest, state)
         meta = source / "recipe.json"
         recipe = json.loads(meta.read_text())["recipe"] if meta.is_file() else "?"
@@ -181,7 +191,8 @@ def with_timings(rows: Sequence[dict], timings: Sequence[dict]) -> list[dict]:
 
 @dataclasses.dataclass
 class Throughput:
-    """Env steps/s over the iterations since the last ``update``; ``pause`` takes time out (checkpoint saves)."""
+    """Env steps/s over the iterations since the last ``update``; ``pause`` takes time
+    out (checkpoint saves)."""
 
     steps_per_iteration: int
     t_block: float
@@ -210,7 +221,8 @@ def next_checkpoint(done_it: int, checkpoint_every: int, num_iterations: int) ->
 
 
 def _fmt(metrics: dict, key: str, spec: str) -> str:
-    """One progress-line value; NaN metrics arrive as None (jsonable_metrics): '-' (e.g. no episode ended yet)."""
+    """One progress-line value; NaN metrics arrive as None (jsonable_metrics): '-' (e.g.
+    no episode ended yet)."""
     v = metrics.get(key)
     return "-" if v is None else format(v, spec)
 
@@ -237,7 +249,8 @@ class IterationLog:
     """
 
     def __init__(self, log_path: Path, info_dir: Path, start_iteration: int, title: str, ctrl_dt_s: float):
-        self.log_path, self.info_dir, self.title, self.ctrl_dt_s = Path(log_path), Path(info_dir), title, ctrl_dt_s
+        self.log_path, self.info_dir, self.title, self.ctrl_dt_s = Path(log_path), Path(
+            info_dir), title, ctrl_dt_s
         self.rows = [reproducible(r) for r in read_jsonl(self.log_path, max_iteration=start_iteration)]
         self.timings: list[dict] = []
         write_jsonl(self.log_path, self.rows)
@@ -271,31 +284,35 @@ class IterationLog:
                 self.writer.add_scalar(k, v, step)
 
     def write_dashboard(self, eta_s: float | None = None) -> None:
-        dashboard.write_dashboard(self.info_dir / "report.html", with_timings(self.rows, self.timings), self.title,
+        dashboard.write_dashboard(self.info_dir / "report.html", with_timings(self.rows, self.timings),
+                                  self.title,
                                   eta_s=eta_s, ctrl_dt_s=self.ctrl_dt_s)
 
     def write_curves(self, curves_dir: Path) -> list[dict]:
         """``curves_dir/metrics.jsonl`` and ``report.html`` from the whole run log (no timings), and the final
         live dashboard; returns the rows."""
         self.rows = [reproducible(r) for r in read_jsonl(self.log_path)]
-        dashboard.write_dashboard(Path(curves_dir) / "report.html", self.rows, self.title, ctrl_dt_s=self.ctrl_dt_s)
+        dashboard.write_dashboard(Path(curves_dir) / "report.html", self.rows, self.title,
+                                  ctrl_dt_s=self.ctrl_dt_s)
         self.write_dashboard()
         write_jsonl(Path(curves_dir) / "metrics.jsonl", self.rows)
         return self.rows
 
 
 def divergence_error(method: str, iteration: int, diverged: str, log_path: Path, ckpt_dir: Path) -> str:
-    """The SystemExit text when ``iteration``'s metrics are NaN / inf: the newest good checkpoint and the fix."""
+    """The SystemExit text when ``iteration``'s metrics are NaN / inf: the newest good
+    checkpoint and the fix."""
     good = checkpoint.latest_checkpoint(ckpt_dir)
     return (f"01_train_teacher_student: [{method}] training diverged at iteration {iteration}: {diverged}. "
             f"Nothing of this iteration was saved; the newest good checkpoint is "
             f"{good if good is not None else '(none yet)'}. Fix: look at the last rows of {log_path} "
-            f"(reward terms, kl, learning_rate), lower --ppo.learning-rate or --ppo.desired-kl (or the reward "
-            f"term that blew up), then rerun with --resume --checkpoint-dir {ckpt_dir}.")
+            "(reward terms, kl, learning_rate), lower --ppo.learning-rate or --ppo.desired-kl "
+            f"(or the reward term that blew up), then rerun with --resume --checkpoint-dir {ckpt_dir}.")
 
 
 def save_checkpoints(ckpt_dir: Path, state: TrainingState, iteration: int) -> None:
-    """The full and the transfer checkpoint of ``state`` (gathered to the host first: every device's env batch)."""
+    """The full and the transfer checkpoint of ``state`` (gathered to the host first:
+    every device's env batch)."""
     host_state = parallel.to_host(state)
     checkpoint.save_training_state(ckpt_dir, host_state, iteration)
     checkpoint.save_transfer_state(ckpt_dir, host_state, iteration)
@@ -303,8 +320,10 @@ def save_checkpoints(ckpt_dir: Path, state: TrainingState, iteration: int) -> No
 
 # ---- what a finished method writes
 def policy_metadata(state: TrainingState, seed: int, recipe: str, env_config: dict) -> dict:
-    """``policy.json``'s extra keys: the training counters, seed, recipe and the env config it was trained in."""
-    return {"iteration": int(state.iteration), "env_steps": int(state.env_steps), "seed": seed, "recipe": recipe,
+    """``policy.json``'s extra keys: the training counters, seed, recipe and the env
+    config it was trained in."""
+    return {"iteration": int(state.iteration), "env_steps": int(state.env_steps), "seed": seed,
+            "recipe": recipe,
             "env_config": to_jsonable(env_config)}
 
 
@@ -323,7 +342,8 @@ SUMMARY_KEYS = ("episode_return", "episode_length", "terrain_level/teacher", "te
                 "terrain_level/all", "student_ratio")
 
 
-def method_result(state: TrainingState, num_iterations: int, last_row: dict, timings: Sequence[dict], setup: dict,
+def method_result(state: TrainingState, num_iterations: int, last_row: dict, timings: Sequence[dict],
+                  setup: dict,
                   devices: Sequence[Any], wall_s: float, stopped_early: bool) -> dict:
     """{"summary" (metrics.json), "timing" (run_info/summary.json), "stopped_early"} of one method.
 
@@ -332,10 +352,12 @@ def method_result(state: TrainingState, num_iterations: int, last_row: dict, tim
     sps_all = [t["env_steps_per_s"] for t in timings if t.get("env_steps_per_s")]
     return {
         "summary": {"iterations": int(state.iteration), "env_steps": int(state.env_steps),
-                    "complete": int(state.iteration) >= num_iterations, **{k: last_row.get(k) for k in SUMMARY_KEYS}},
+                    "complete": int(state.iteration) >= num_iterations,
+                    **{k: last_row.get(k) for k in SUMMARY_KEYS}},
         "timing": {"env_steps_per_s": sps_all[-1] if sps_all else None, "env_setup_s": setup["env_setup_s"],
                    "compile_s": setup["compile_s"], "devices": [str(d) for d in devices],
-                   "device_kind": devices[0].device_kind, "cuda_visible_devices": os.environ.get("CUDA_VISIBLE_DEVICES"),
+                   "device_kind": devices[0].device_kind,
+                   "cuda_visible_devices": os.environ.get("CUDA_VISIBLE_DEVICES"),
                    "wall_s": wall_s},
         "stopped_early": stopped_early,
     }
@@ -348,7 +370,8 @@ def plot_curves(curves_dir: Path, runs: dict[str, list[dict]]) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    for name, keys in (("reward", ("episode_return",)), ("terrain_level", ("terrain_level/teacher", "terrain_level/student"))):
+    for name, keys in (("reward", ("episode_return",)),
+                       ("terrain_level", ("terrain_level/teacher", "terrain_level/student"))):
         fig, ax = plt.subplots(figsize=(7, 4))
         for method, rows in runs.items():
             for key in keys:
@@ -361,7 +384,8 @@ def plot_curves(curves_dir: Path, runs: dict[str, list[dict]]) -> None:
         ax.set_ylabel({"reward": "mean episode return", "terrain_level": "mean terrain level"}[name])
         ax.grid(alpha=0.3)
         what = {"reward": "no episode ended in this run", "terrain_level": "no terrain level reported"}[name]
-        if say_if_empty(ax, bool(ax.get_legend_handles_labels()[0]), what):  # not empty axes + an empty legend
+        # not empty axes + an empty legend
+        if say_if_empty(ax, bool(ax.get_legend_handles_labels()[0]), what):
             ax.legend(fontsize=8)
         fig.tight_layout()
         save_figure_atomic(fig, Path(curves_dir) / f"{name}.png", dpi=120)
@@ -370,8 +394,9 @@ def plot_curves(curves_dir: Path, runs: dict[str, list[dict]]) -> None:
 
 # ---- several methods at once: one child process per device group
 def changed_params(args: DataclassInstance) -> dict[str, Any]:
-    """The fields of the dataclass ``args`` that differ from their defaults, as params for ``params_to_argv``; a
-    nested config dataclass (``ppo``, ``network``) gives one dotted key per changed field (``ppo.num_envs``)."""
+    """The fields of the dataclass ``args`` that differ from their defaults, as params for ``params_to_argv``;
+    a nested config dataclass (``ppo``, ``network``) gives one dotted key per changed field
+    (``ppo.num_envs``)."""
     changed = {}
     for f in dataclasses.fields(args):
         value = getattr(args, f.name)
@@ -384,8 +409,9 @@ def changed_params(args: DataclassInstance) -> dict[str, Any]:
 
 
 def child_argv(args: DataclassInstance, method: str, ckpt_root: Path, *, script: Path) -> list[str]:
-    """``script``'s command line for one method's child of the dataclass ``args`` (a stage's Args with ``out_dir``,
-    ``methods``, ``checkpoint_dir`` and ``worker``): only the values that differ from the defaults."""
+    """``script``'s command line for one method's child of the dataclass ``args`` (a stage's Args with
+    ``out_dir``, ``methods``, ``checkpoint_dir`` and ``worker``): only the values that differ from the
+    defaults."""
     changed = {k: v for k, v in changed_params(args).items() if k != "out_dir"}
     changed.update(methods=[method], checkpoint_dir=str(ckpt_root), worker=True)
     return [sys.executable, str(Path(script).resolve()), "--out-dir", str(args.out_dir),
@@ -401,6 +427,6 @@ def run_concurrently(commands: dict[str, list[str]], out_dir: Path, groups: list
     codes = parallel.run_on_device_groups(commands, groups)
     failed = {m: c for m, c in codes.items() if c not in (0, EXIT_STOPPED_EARLY)}
     if failed:
-        raise SystemExit(f"01_train_teacher_student: method process(es) failed: {failed} (their output is above; "
-                         f"rerun one alone with --methods METHOD to see it by itself)")
+        raise SystemExit(f"01_train_teacher_student: method process(es) failed: {failed} (their "
+                         f"output is above; rerun one alone with --methods METHOD to see it by itself)")
     return {m: json.loads((out_dir / RUN_INFO_DIR / m / "summary.json").read_text()) for m in commands}

@@ -47,6 +47,6 @@ files whose size or mtime changed since the manifest was written (a same-size, s
 is caught by ``run``). A failed run's log is kept as ``artifacts/<profile>/<stage>/failed.log``.
 
 Modules: ``config`` (pipeline.yaml), ``hashing`` (file hashes, import closures), ``cache`` (keys, manifests,
-status), ``execute`` (one stage run), ``lock`` (run lock, stale temp dirs), ``commands`` (run / status / clean,
-the command line). ``gaphl.pipeline`` re-exports them and stays the entry point.
+status), ``execute`` (one stage run), ``lock`` (run lock, stale temp dirs), ``commands`` (run / status /
+clean, the command line). ``gaphl.pipeline`` re-exports them and stays the entry point.
 """

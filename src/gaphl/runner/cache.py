@@ -1,4 +1,5 @@
-"""Cache keys, artifact layout (``<stage>/<key>/``, ``latest``), manifests, verification and a stage's status."""
+"""Cache keys, artifact layout (``<stage>/<key>/``, ``latest``), manifests, verification
+and a stage's status."""
 
 from __future__ import annotations
 
@@ -28,7 +29,8 @@ from gaphl.runner.config import (
 )
 from gaphl.runner.hashing import _walk_files, dep_hash, import_closure, is_package_dep, sha256_file
 
-# RUN_INFO_DIR: <artifact>/run_info/ (timings, host, TensorBoard), never hashed; PUBLISH_LIST: <artifact>/publish.json
+# RUN_INFO_DIR: <artifact>/run_info/ (timings, host, TensorBoard), never hashed;
+# PUBLISH_LIST: <artifact>/publish.json
 
 
 def library_versions() -> dict[str, str]:

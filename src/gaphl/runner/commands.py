@@ -10,7 +10,8 @@ import signal
 import sys
 from collections.abc import Mapping, Sequence
 
-# RUN_INFO_DIR: <artifact>/run_info/ (timings, host, TensorBoard), never hashed; PUBLISH_LIST: <artifact>/publish.json
+# RUN_INFO_DIR: <artifact>/run_info/ (timings, host, TensorBoard), never hashed;
+# PUBLISH_LIST: <artifact>/publish.json
 from gaphl.core.stage_io import publish
 from gaphl.runner.cache import (
     StageState,
@@ -80,11 +81,12 @@ def cmd_run(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, stages: S
 
     Holds the profile's lock throughout (``ProfileLocked`` if another run or a clean holds it) and first
     removes the temp dirs that killed runners left behind. ``max_minutes`` > 0 is passed to resumable stages
-    (pipeline.yaml ``resumable: true``): one that stops at a checkpoint ends the run with exit 75, and the same
-    command again continues it (a time-limited GPU machine runs a long stage as a chain of such calls).
+    (pipeline.yaml ``resumable: true``): one that stops at a checkpoint ends the run with exit 75, and the
+    same command again continues it (a time-limited GPU machine runs a long stage as a chain of such calls).
     """
     if profile not in pipeline.profiles:
-        raise PipelineError(f"unknown profile {profile!r}; {pipeline.path} defines {sorted(pipeline.profiles)}")
+        raise PipelineError(f"unknown profile {profile!r}; {pipeline.path} defines "
+                            f"{sorted(pipeline.profiles)}")
     selected = select_stages(pipeline, stages) if stages else [s.name for s in pipeline.stages]
     with profile_lock(artifacts / profile):
         sweep_stale_temp_dirs(pipeline, profile, artifacts, log=log)
@@ -130,10 +132,12 @@ def _run_selected(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, sel
             return 1
         upstream_dirs = {out: done[up].artifact / out for up, out in stage.upstream}
         try:
-            artifact = run_stage(pipeline, state, profile, artifacts, upstream_dirs, log=log, max_minutes=max_minutes)
+            artifact = run_stage(pipeline, state, profile, artifacts, upstream_dirs, log=log,
+                                 max_minutes=max_minutes)
         except StageStopped as err:
             log(f"[{stage.name}] {err}")
-            log(f"pipeline ({profile}): stopped at {stage.name} (ran {ran or 'none'}, cached {hits or 'none'})")
+            log(f"pipeline ({profile}): stopped at {stage.name} (ran {ran or 'none'}, cached "
+                f"{hits or 'none'})")
             return STOPPED_EXIT_CODE
         except PipelineError as err:
             log(f"[{stage.name}] {err}")
@@ -190,10 +194,11 @@ def summary_lines(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, don
             lines.append(f"{title} ({len(paths)}):")
             lines += [f"  {_shown(p)}" for p in paths]
     if published:
-        lines.append(f"published ({len(published)} files): " + ", ".join(sorted({_shown(p.parent) for p in published})))
+        lines.append(f"published ({len(published)} files): "
+                     + ", ".join(sorted({_shown(p.parent) for p in published})))
     elif not publish_requested:
-        lines.append("nothing published (add --publish, or make reproduce PUBLISH=1, to copy tables and figures "
-                     "into results/<profile>/)")
+        lines.append("nothing published (add --publish, or make reproduce PUBLISH=1, to copy tables "
+                     "and figures into results/<profile>/)")
     return lines
 
 
@@ -260,7 +265,8 @@ def _clean_superseded(pipeline: Pipeline, profile: str, artifacts: pathlib.Path,
             if child.name == LATEST_NAME or (latest is not None and child.resolve() == latest):
                 continue
             if child.name.startswith(RESUME_PREFIX):  # a stopped run's checkpoint: the next run continues it
-                log(f"[{stage.name}] kept {child.name} (a stopped run's checkpoint; `clean --all` removes it)")
+                log(f"[{stage.name}] kept {child.name} (a stopped run's checkpoint; `clean "
+                    "--all` removes it)")
                 continue
             if child.is_dir():
                 shutil.rmtree(child, ignore_errors=True)
@@ -277,11 +283,14 @@ def _sigterm_as_interrupt(signum, frame) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--profile", default="auto", help=f"one of auto, {', '.join(PROFILES)} (default auto: "
+    common.add_argument("--profile", default="auto",
+                        help=f"one of auto, {', '.join(PROFILES)} (default auto: "
                         "paper if JAX sees a GPU, else smoke)")
     common.add_argument("--file", default="pipeline.yaml", help="pipeline file (its dir is the repo root)")
     common.add_argument("--artifacts-dir", default=None, help="default: <root>/artifacts")
-    parser = argparse.ArgumentParser(prog="python -m gaphl.pipeline", description="The cached stage runner (DVC-like): run, status, clean; profiles "
+    parser = argparse.ArgumentParser(prog="python -m gaphl.pipeline",
+                                     description="The cached stage runner (DVC-like): run, status, "
+                                                 "clean; profiles "
                                      f"{', '.join(PROFILES)} and auto (pipeline.yaml).")
     sub = parser.add_subparsers(dest="command", required=True)
     helps = {"run": "bring stages up to date (cached ones are skipped)", "status": "cached / stale / missing "
@@ -291,11 +300,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         if name == "run":
             p.add_argument("--stage", action="append", default=[], help="stage name or NN (repeatable)")
             p.add_argument("--force", action="store_true", help="rerun the selected stages even if cached")
-            p.add_argument("--max-minutes", type=float, default=0.0, help="stop a resumable stage (stage 01) at a "
+            p.add_argument("--max-minutes", type=float, default=0.0,
+                           help="stop a resumable stage (stage 01) at a "
                            "checkpoint after this many minutes: exit 75, and the same command continues it")
-            p.add_argument("--publish", action="store_true", help="copy each stage's tables and figures into its "
-                           "publish_dir (pipeline.yaml; results/<profile>/); without it nothing under version "
-                           "control is written")
+            p.add_argument("--publish", action="store_true",
+                           help="copy each stage's tables and figures into its "
+                           "publish_dir (pipeline.yaml; results/<profile>/); without it nothing "
+                           "under version control is written")
         if name == "clean":
             p.add_argument("--all", action="store_true", help="remove all artifacts of the profile")
     args = parser.parse_args(argv)
@@ -304,7 +315,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         artifacts = pathlib.Path(args.artifacts_dir) if args.artifacts_dir else pipeline.root / "artifacts"
         profile = pick_profile(args.profile)
         if profile not in pipeline.profiles:
-            raise PipelineError(f"unknown profile {profile!r}; {pipeline.path} defines {sorted(pipeline.profiles)}")
+            raise PipelineError(f"unknown profile {profile!r}; {pipeline.path} defines "
+                                f"{sorted(pipeline.profiles)}")
         if args.command == "run":
             signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
             # The stage runs in its own session, so a closing terminal's SIGHUP reaches only the runner, which
@@ -312,9 +324,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             if signal.getsignal(signal.SIGHUP) is not signal.SIG_IGN:
                 signal.signal(signal.SIGHUP, _sigterm_as_interrupt)
             # A process started in the background of a non-interactive shell (`(make reproduce &)`, measured)
-            # inherits SIGINT as *ignored*, and Python then installs no KeyboardInterrupt handler: kill -INT would
-            # be lost and the stage would finish. Ask for it explicitly (the stages we launch then get the default
-            # disposition back at exec).
+            # inherits SIGINT as *ignored*, and Python then installs no KeyboardInterrupt handler: kill -INT
+            # would be lost and the stage would finish. Ask for it explicitly (the stages we launch then get
+            # the default disposition back at exec).
             signal.signal(signal.SIGINT, signal.default_int_handler)
             return cmd_run(pipeline, profile, artifacts, args.stage, args.force, publish_results=args.publish,
                            max_minutes=args.max_minutes)

@@ -12,7 +12,8 @@ from typing import Any
 
 import yaml
 
-# RUN_INFO_DIR: <artifact>/run_info/ (timings, host, TensorBoard), never hashed; PUBLISH_LIST: <artifact>/publish.json
+# RUN_INFO_DIR: <artifact>/run_info/ (timings, host, TensorBoard), never hashed;
+# PUBLISH_LIST: <artifact>/publish.json
 from gaphl.core.stage_io import PUBLISH_LIST, RUN_INFO_DIR
 
 PROFILES = ("smoke", "cpu", "gpu", "paper")
@@ -65,8 +66,8 @@ class Stage:
     line: int
     desc: str = ""
     resumable: bool = False
-    """The stage takes ``--checkpoint-dir DIR --resume`` (and ``--max-minutes``) and exits 75 when it stops at a
-    checkpoint: the runner gives it a checkpoint dir kept per cache key across calls (``.resume-<key>``)."""
+    """The stage takes ``--checkpoint-dir DIR --resume`` (and ``--max-minutes``) and exits 75 when it stops at
+    a checkpoint: the runner gives it a checkpoint dir kept per cache key across calls (``.resume-<key>``)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,7 +84,8 @@ class Pipeline:
         for stage in self.stages:
             if stage.name == name:
                 return stage
-        raise PipelineError(f"no stage named {name!r} in {self.path}; stages: {[s.name for s in self.stages]}")
+        raise PipelineError(f"no stage named {name!r} in {self.path}; stages: "
+                            f"{[s.name for s in self.stages]}")
 
 
 def _key_lines(node: yaml.Node, prefix: tuple[str, ...] = ()) -> dict[tuple[str, ...], int]:
@@ -161,7 +163,8 @@ def load_pipeline(path: str | os.PathLike) -> Pipeline:
             raise fail(f"stage {name!r} must be a mapping with cmd, deps, params, outs", *at)
         for key in spec:
             if key not in STAGE_KEYS:
-                raise fail(f"stage {name!r}: unknown key {key!r} (allowed: {', '.join(STAGE_KEYS)})", *at, key)
+                raise fail(f"stage {name!r}: unknown key {key!r} (allowed: {', '.join(STAGE_KEYS)})", *at,
+                           key)
         cmd = spec.get("cmd")
         if not isinstance(cmd, str) or not cmd.strip():
             raise fail(f"stage {name!r}: 'cmd' must be a non-empty string", *at, "cmd")
@@ -209,7 +212,8 @@ def load_pipeline(path: str | os.PathLike) -> Pipeline:
                 raise fail(f"stage {name!r}: dep {dep!r} must be a path inside the repo", *at, "deps", str(i))
         up_outs = [out for _, out in upstream]
         if len(set(up_outs)) != len(up_outs):
-            raise fail(f"stage {name!r}: two upstream outputs share a name {up_outs}; --<out>-dir would clash",
+            raise fail(f"stage {name!r}: two upstream outputs share a name {up_outs}; "
+                       "--<out>-dir would clash",
                        *at, "deps")
         script = _script_of(cmd)
         if script is not None and script not in lists["deps"]:
@@ -245,7 +249,8 @@ def load_pipeline(path: str | os.PathLike) -> Pipeline:
     for profile, overrides in profiles_raw.items():
         profile = str(profile)
         if profile == "auto":
-            raise fail("'auto' is reserved (it picks paper or smoke from the JAX platform)", "profiles", profile)
+            raise fail("'auto' is reserved (it picks paper or smoke from the JAX platform)", "profiles",
+                       profile)
         if not isinstance(overrides, dict | type(None)):
             raise fail(f"profile {profile!r} must be a mapping of dotted keys to values", "profiles", profile)
         for key, value in (overrides or {}).items():
@@ -282,7 +287,8 @@ def _same_kind(default: Any, value: Any) -> bool:
 def resolve_params(pipeline: Pipeline, stage: Stage, profile: str) -> dict[str, Any]:
     """The stage's ``{leaf: value}`` after applying the profile's overrides, in declaration order."""
     if profile not in pipeline.profiles:
-        raise PipelineError(f"unknown profile {profile!r}; {pipeline.path} defines {sorted(pipeline.profiles)}")
+        raise PipelineError(f"unknown profile {profile!r}; {pipeline.path} defines "
+                            f"{sorted(pipeline.profiles)}")
     overrides = pipeline.profiles[profile]
     resolved: dict[str, Any] = {}
     for ref in stage.params:

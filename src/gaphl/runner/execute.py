@@ -1,4 +1,5 @@
-"""Running one stage: its argv, its process group, the temp dir, the manifest and the rename into the cache."""
+"""Running one stage: its argv, its process group, the temp dir, the manifest and the
+rename into the cache."""
 
 from __future__ import annotations
 
@@ -36,7 +37,8 @@ from gaphl.runner.config import (
 )
 from gaphl.runner.hashing import file_records, tree_hash
 
-# RUN_INFO_DIR: <artifact>/run_info/ (timings, host, TensorBoard), never hashed; PUBLISH_LIST: <artifact>/publish.json
+# RUN_INFO_DIR: <artifact>/run_info/ (timings, host, TensorBoard), never hashed;
+# PUBLISH_LIST: <artifact>/publish.json
 
 
 def script_args_fields(script: pathlib.Path) -> list[str] | None:
@@ -48,7 +50,8 @@ def script_args_fields(script: pathlib.Path) -> list[str] | None:
         return None
     for node in tree.body:
         if isinstance(node, ast.ClassDef) and node.name == "Args":
-            return [n.target.id for n in node.body if isinstance(n, ast.AnnAssign) and isinstance(n.target, ast.Name)]
+            return [n.target.id for n in node.body if isinstance(n, ast.AnnAssign)
+                    and isinstance(n.target, ast.Name)]
     return None
 
 
@@ -62,9 +65,11 @@ def args_mismatches(pipeline: Pipeline, stage: Stage, profile: str) -> list[str]
         return []
     wanted = ["out_dir", *stage_inputs(resolve_params(pipeline, stage, profile)),
               *(f"{out}_dir" for _, out in stage.upstream)]
+    def source(name: str) -> str:
+        return "its upstream deps" if name.endswith("_dir") and name != "out_dir" else "pipeline.yaml params"
+
     return [f"{flag_name(name)}: {stage.script} has no Args field {name.split('.')[0]!r} (it comes from "
-            f"{'its upstream deps' if name.endswith('_dir') and name != 'out_dir' else 'pipeline.yaml params'}"
-            f"; rename one side)" for name in wanted if name.split(".")[0] not in fields]
+            f"{source(name)}; rename one side)" for name in wanted if name.split(".")[0] not in fields]
 
 
 def _git_sha(root: pathlib.Path) -> str | None:
@@ -98,7 +103,8 @@ def device_info() -> dict[str, Any]:
         except (OSError, subprocess.SubprocessError, json.JSONDecodeError, IndexError):
             info, out = None, None
         if info is None:
-            reason = (out.stderr.strip().splitlines() or ["no output"])[-1] if out is not None else "probe failed"
+            reason = (out.stderr.strip().splitlines()
+                      or ["no output"])[-1] if out is not None else "probe failed"
             info = {"backend": "unknown", "platform": "unknown", "device_kind": f"jax failed: {reason}",
                     "device_count": 0}
         _CACHE["_device"] = info
@@ -213,16 +219,18 @@ def run_stage(pipeline: Pipeline, state: StageState, profile: str, artifacts: pa
             returncode = proc.wait()
         wall_time_s = time.monotonic() - start
         if resume is not None and returncode == STOPPED_EXIT_CODE:
-            raise StageStopped(f"stage {stage.name} stopped at a checkpoint after {wall_time_s:.1f} s (exit 75); "
-                               f"nothing was cached; run the same command again to continue from {resume}")
+            raise StageStopped(f"stage {stage.name} stopped at a checkpoint after {wall_time_s:.1f} "
+                               "s (exit 75); nothing was cached; run the same command again to continue "
+                               f"from {resume}")
         if returncode != 0:
-            raise PipelineError(f"stage {stage.name} failed with exit code {returncode} after {wall_time_s:.1f} s "
-                                f"(log kept in {stage_root / FAILED_LOG_NAME}); no artifact was written and "
-                                f"the previous good one (if any) is still served")
+            raise PipelineError(f"stage {stage.name} failed with exit code {returncode} after "
+                                f"{wall_time_s:.1f} s (log kept in {stage_root / FAILED_LOG_NAME}); no "
+                                f"artifact was written and the previous good one (if any) is still served")
         missing = [out for out in stage.outs if not (tmp / out).exists()]
         if missing:
-            raise PipelineError(f"stage {stage.name} exited 0 but did not write its declared outputs {missing} "
-                                f"under --out-dir; fix the script or the 'outs' in {pipeline.path}:{stage.line}")
+            raise PipelineError(f"stage {stage.name} exited 0 but did not write its declared "
+                                f"outputs {missing} under --out-dir; fix the script or the 'outs' in "
+                                f"{pipeline.path}:{stage.line}")
         outputs = {}
         for out in stage.outs:
             records = file_records(tmp / out)
@@ -233,8 +241,10 @@ def run_stage(pipeline: Pipeline, state: StageState, profile: str, artifacts: pa
             "key": key,
             "key_parts": parts,
             "outputs": outputs,
-            # kept in the artifact, outside every hash: run_info/ (timings, host, TensorBoard), config, metrics
-            "unhashed": sorted(p.name for p in tmp.iterdir() if p.name not in stage.outs and p.name != LOG_NAME)
+            # kept in the artifact, outside every hash: run_info/ (timings, host,
+            # TensorBoard), config, metrics
+            "unhashed": sorted(p.name for p in tmp.iterdir() if p.name not in stage.outs
+                               and p.name != LOG_NAME)
                         + [LOG_NAME, MANIFEST_NAME, PARAMS_NAME],
             "argv": [str(a) for a in argv],
             "wall_time_s": round(wall_time_s, 3),

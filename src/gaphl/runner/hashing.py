@@ -1,4 +1,5 @@
-"""Content hashes of files and dirs, and a stage script's import closure inside a package dep (``ast``, nothing is imported)."""
+"""Content hashes of files and dirs, and a stage script's import closure inside a package
+dep (``ast``, nothing is imported)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,8 @@ from typing import Any
 
 from gaphl.core.fileio import sha256_file
 
-# RUN_INFO_DIR: <artifact>/run_info/ (timings, host, TensorBoard), never hashed; PUBLISH_LIST: <artifact>/publish.json
+# RUN_INFO_DIR: <artifact>/run_info/ (timings, host, TensorBoard), never hashed;
+# PUBLISH_LIST: <artifact>/publish.json
 
 
 def _walk_files(path: pathlib.Path) -> list[pathlib.Path]:

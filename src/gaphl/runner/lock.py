@@ -1,4 +1,5 @@
-"""The per-profile run lock (``artifacts/<profile>/.lock``) and the temp dirs that killed runners left behind."""
+"""The per-profile run lock (``artifacts/<profile>/.lock``) and the temp dirs that killed
+runners left behind."""
 
 from __future__ import annotations
 
@@ -17,7 +18,8 @@ from typing import Any
 from gaphl.runner.cache import _remove, stage_dir
 from gaphl.runner.config import _TEMP_DIR_RE, LOCK_NAME, LOCK_WAIT_S, Pipeline, PipelineError
 
-# RUN_INFO_DIR: <artifact>/run_info/ (timings, host, TensorBoard), never hashed; PUBLISH_LIST: <artifact>/publish.json
+# RUN_INFO_DIR: <artifact>/run_info/ (timings, host, TensorBoard), never hashed;
+# PUBLISH_LIST: <artifact>/publish.json
 
 
 class ProfileLocked(PipelineError):
@@ -30,7 +32,8 @@ class ProfileLocked(PipelineError):
 
 
 def describe_holder(holder: Mapping[str, Any]) -> str:
-    """``pid 123 (`python -m gaphl.pipeline run --profile smoke`, since 2025-01-01T10:00:00+00:00)``, one line."""
+    """``pid 123 (`python -m gaphl.pipeline run --profile smoke`, since
+    2025-01-01T10:00:00+00:00)``, one line."""
     if not holder.get("pid"):
         return "a process that has not written its details yet"
     cmd = str(holder.get("cmd", "?")).replace("\n", "\\n")
@@ -89,7 +92,8 @@ def release_profile_lock(fd: int) -> None:
 
 @contextlib.contextmanager
 def profile_lock(profile_dir: pathlib.Path, wait_s: float = LOCK_WAIT_S) -> Iterator[None]:
-    """``with profile_lock(artifacts / profile):`` holds the profile's run lock (see ``acquire_profile_lock``)."""
+    """``with profile_lock(artifacts / profile):`` holds the profile's run lock (see
+    ``acquire_profile_lock``)."""
     fd = acquire_profile_lock(profile_dir, wait_s)
     try:
         yield
@@ -107,7 +111,8 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
-def stale_temp_dirs(pipeline: Pipeline, profile: str, artifacts: pathlib.Path) -> list[tuple[str, pathlib.Path, int]]:
+def stale_temp_dirs(pipeline: Pipeline, profile: str,
+                    artifacts: pathlib.Path) -> list[tuple[str, pathlib.Path, int]]:
     """``(stage, dir, pid)`` of every ``.tmp-<key>-<pid>`` (and ``.trash-...-<pid>``) dir of the profile whose
     runner ``pid`` is no longer alive: left by a runner that was killed (SIGKILL, power loss)."""
     stale = []
@@ -126,7 +131,8 @@ def stale_temp_dirs(pipeline: Pipeline, profile: str, artifacts: pathlib.Path) -
 
 
 def sweep_stale_temp_dirs(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, log=print) -> int:
-    """Remove the ``stale_temp_dirs`` (one log line each); call with the profile lock held. Returns how many."""
+    """Remove the ``stale_temp_dirs`` (one log line each); call with the profile lock
+    held. Returns how many."""
     stale = stale_temp_dirs(pipeline, profile, artifacts)
     for stage_name, path, pid in stale:
         _remove(path)

@@ -1,6 +1,8 @@
-"""The one policy-rollout scan (brax's ``training.acting.generate_unroll``, for any env with a Brax-style ``step``).
+"""The one policy-rollout scan (brax's ``training.acting.generate_unroll``, for any env with a Brax-style
+``step``).
 
-Used by the eval stage's rollouts and gait trace (``gaphl.evaluation.rollout``) and stage 02's collection block.
+Used by the eval stage's rollouts and gait trace (``gaphl.evaluation.rollout``) and stage 02's collection
+block.
 """
 
 from __future__ import annotations
@@ -11,7 +13,8 @@ from typing import Any
 import jax
 
 
-def generate_unroll(env, state, policy: Callable[[Any, Any], jax.Array], xs=None, *, length: int | None = None,
+def generate_unroll(env, state, policy: Callable[[Any, Any], jax.Array], xs=None, *,
+                    length: int | None = None,
                     record: Callable[[Any, jax.Array], Any] | None = None,
                     set_input: Callable[[Any, Any], Any] | None = None):
     """Rolls ``policy`` out in ``env`` for one ``jax.lax.scan``: per step ``x`` of ``xs`` (or ``length`` steps
@@ -22,8 +25,9 @@ def generate_unroll(env, state, policy: Callable[[Any, Any], jax.Array], xs=None
         state = env.step(state, action)
         out = record(state, action)       # optional: the per-step record (a pytree), after the step
 
-    Returns ``(final state, records)``, each leaf of the records stacked along a new leading time axis [T, ...]
-    (``None`` without ``record``). jit-safe; batching is the env's (a vmapped ``step`` gives [T, N, ...]).
+    Returns ``(final state, records)``, each leaf of the records stacked along a new leading time axis [T,
+    ...] (``None`` without ``record``). jit-safe; batching is the env's (a vmapped ``step`` gives [T, N,
+    ...]).
     """
 
     def step(state, x):

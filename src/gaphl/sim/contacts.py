@@ -1,4 +1,5 @@
-"""Contact and foothold sensing of one env (pure JAX): what GaphlEnv reads off the stepped physics and the terrain.
+"""Contact and foothold sensing of one env (pure JAX): what GaphlEnv reads off the stepped physics and the
+terrain.
 
 | function | gives |
 | --- | --- |
@@ -9,7 +10,7 @@
 | :func:`sole_grid`, :func:`sole_unevenness` | 3 x 3 sole sample points; the depth below the highest one (``r_D``) |
 
 The lookup tables (geom -> foot, geom -> undesired index) are built once by GaphlEnv from the model.
-"""
+"""  # noqa: E501 (markdown table rows cannot wrap)
 
 from __future__ import annotations
 
@@ -22,9 +23,9 @@ from gaphl.sim.robot import constants as rc
 
 def contact_forces(data, foot_of_geom: np.ndarray, undesired_of_geom: np.ndarray, num_undesired: int
                    ) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """(foot force (2, 3) world, on the robot, N; undesired contact count ()) of an mjx ``data`` with pyramidal
-    cones and condim-3 contacts. ``foot_of_geom`` (ngeom,): 0 left, 1 right, -1 other; ``undesired_of_geom``
-    (ngeom,): index among the ``num_undesired`` undesired geoms, -1 other."""
+    """(foot force (2, 3) world, on the robot, N; undesired contact count ()) of an mjx ``data`` with
+    pyramidal cones and condim-3 contacts. ``foot_of_geom`` (ngeom,): 0 left, 1 right, -1 other;
+    ``undesired_of_geom`` (ngeom,): index among the ``num_undesired`` undesired geoms, -1 other."""
     c = data._impl.contact
     efc = data._impl.efc_force
     addr = c.efc_address
@@ -66,10 +67,12 @@ def foot_height(local: T.Terrain, foot_pos: jnp.ndarray) -> jnp.ndarray:
     return foot_pos[:, 2] - T.terrain_height_at(local, foot_pos[:, :2])
 
 
-def hold_dist_sq(local: T.Terrain, foot_xy: jnp.ndarray, search_m: float, search_points: int, edge_height_m: float
+def hold_dist_sq(local: T.Terrain, foot_xy: jnp.ndarray, search_m: float, search_points: int,
+                 edge_height_m: float
                  ) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """(2,) squared distance of each foot to its tread centre (see rewards.feet_hold) and (2,) 1.0 where a terrain
-    edge (a height step > ``edge_height_m``) lies within ``search_m`` of the foot (``search_points`` per direction)."""
+    """(2,) squared distance of each foot to its tread centre (see rewards.feet_hold) and (2,) 1.0 where a
+    terrain edge (a height step > ``edge_height_m``) lies within ``search_m`` of the foot (``search_points``
+    per direction)."""
     s = jnp.linspace(search_m / search_points, search_m, search_points)
     dirs = jnp.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
     pts = foot_xy[:, None, None, :] + dirs[None, :, None, :] * s[None, None, :, None]  # (2, 4, S, 2)
@@ -92,7 +95,8 @@ def sole_grid() -> np.ndarray:
 
 def sole_unevenness(local: T.Terrain, foot_xy: jnp.ndarray, foot_yaw: jnp.ndarray, sole_points: np.ndarray
                     ) -> jnp.ndarray:
-    """(2,) r_D: sum over the ``sole_points`` (``sole_grid``) of the depth below the highest (each clipped at 0.2 m)."""
+    """(2,) r_D: sum over the ``sole_points`` (``sole_grid``) of the depth below the
+    highest (each clipped at 0.2 m)."""
     o = jnp.asarray(sole_points)
     c, s = jnp.cos(foot_yaw)[:, None], jnp.sin(foot_yaw)[:, None]
     px = foot_xy[:, None, 0] + c * o[None, :, 0] - s * o[None, :, 1]

@@ -1,16 +1,17 @@
 """GaphlEnv: the MJX locomotion MDP of the paper's Sec. III with Brax's ``Env`` interface.
 
-One env = one robot on its own box terrain tile (``gaphl.sim.terrain``), whose K nearest boxes are copied into the
-MJX model's collision slots every control step (``gaphl.sim.scene``). ``reset(rng)`` / ``step(state, action)`` act on
-one env; called with a batch (``rng`` of shape (N, 2), ``action`` of shape (N, 32)) they ``jax.vmap`` themselves,
-which is what the trainer (``gaphl.rl.ppo``) calls.
+One env = one robot on its own box terrain tile (``gaphl.sim.terrain``), whose K nearest boxes are copied into
+the MJX model's collision slots every control step (``gaphl.sim.scene``). ``reset(rng)`` / ``step(state,
+action)`` act on one env; called with a batch (``rng`` of shape (N, 2), ``action`` of shape (N, 32)) they
+``jax.vmap`` themselves, which is what the trainer (``gaphl.rl.ppo``) calls.
 
-Timing: physics 0.005 s, decimation 4 (policy at 50 Hz), PD torques (``control.pd_torque``) every physics step,
-20 s episodes, commands resampled every 10 s (a ``standing_fraction`` of them zero).
+Timing: physics 0.005 s, decimation 4 (policy at 50 Hz), PD torques (``control.pd_torque``) every physics
+step, 20 s episodes, commands resampled every 10 s (a ``standing_fraction`` of them zero).
 
 Action (32,): ``q_target = q_default + action_scale_rad * a[:31]`` (:func:`joint_targets`); ``a[31]`` -> gait
-frequency (``gaphl.sim.gait``). Observations: ``o_pro``, ``o_pro_noisy``, ``o_pri``, ``height_gt``, ``height_noisy``,
-``o_his``; names, sizes and part order are ``gaphl.sim.observations`` (one layout for env, mirror and deploy).
+frequency (``gaphl.sim.gait``). Observations: ``o_pro``, ``o_pro_noisy``, ``o_pri``, ``height_gt``,
+``height_noisy``, ``o_his``; names, sizes and part order are ``gaphl.sim.observations`` (one layout for env,
+mirror and deploy).
 
 Step (:meth:`GaphlEnv._step`), a chain of named steps: ``_apply_action`` (action -> joint targets, gait clock)
 -> ``_advance_physics`` (randomized model, terrain slots, pushes, ``decimation`` PD physics steps) ->
@@ -23,21 +24,23 @@ done step carries the *new* episode's observation, the done step's reward/done/t
 terrain curriculum runs at that reset from the distance walked (:func:`update_terrain_level`); terrain type
 stays, the level persists in ``info["terrain_level"]``, the tile is regenerated.
 
-``State.info`` (per env): ``rng``, ``step_count``, ``command`` (3), ``command_fixed`` (bool: no resampling, keep
-the terrain at auto-reset: the eval stage), ``gait_phase``, ``gait_frequency_hz``, ``gait_filter_hz`` (N),
-``prev_action``, ``prev_prev_action``, ``prev_torque``, ``prev_base_lin_vel``, ``foot_air_time_s``,
+``State.info`` (per env): ``rng``, ``step_count``, ``command`` (3), ``command_fixed`` (bool: no resampling,
+keep the terrain at auto-reset: the eval stage), ``gait_phase``, ``gait_frequency_hz``, ``gait_filter_hz``
+(N), ``prev_action``, ``prev_prev_action``, ``prev_torque``, ``prev_base_lin_vel``, ``foot_air_time_s``,
 ``foot_contact_time_s``, ``terrain_type``, ``terrain_level``, ``box_pos``, ``box_half_size`` (MAX_BOXES, 3),
-``spawn_xy``, ``spawn_yaw_rad``, ``command_speed_sum``, ``height_offset_m``, ``history`` (H, 106), ``randomization``
-(``randomize.Randomization``), ``base_pos``, ``base_quat`` (wxyz), ``truncation``, ``episode_distance_m``
-(distance walked by the last finished episode, logged at its reset), and the ``CURRICULA`` keys.
-``State.metrics``: ``reward/<term>`` (scaled contribution, i.e. ``scale * raw * ctrl_dt``, times the penalty
-curriculum for negative scales), ``reward/termination``, ``terrain_level``, ``penalty_scale``, the
-``PROBE_METRICS`` and the ``MEASURE_METRICS``. The reward is ``finalize_reward``: the sum of the contributions
-(computed once, by ``rewards.compute_rewards``) clipped at 0, plus the termination penalty.
+``spawn_xy``, ``spawn_yaw_rad``, ``command_speed_sum``, ``height_offset_m``, ``history`` (H, 106),
+``randomization`` (``randomize.Randomization``), ``base_pos``, ``base_quat`` (wxyz), ``truncation``,
+``episode_distance_m`` (distance walked by the last finished episode, logged at its reset), and the
+``CURRICULA`` keys. ``State.metrics``: ``reward/<term>`` (scaled contribution, i.e. ``scale * raw * ctrl_dt``,
+times the penalty curriculum for negative scales), ``reward/termination``, ``terrain_level``,
+``penalty_scale``, the ``PROBE_METRICS`` and the ``MEASURE_METRICS``. The reward is ``finalize_reward``: the
+sum of the contributions (computed once, by ``rewards.compute_rewards``) clipped at 0, plus the termination
+penalty.
 
 Curricula (``CURRICULA``): named info terms the env owns, initialised at the first reset and kept across
-auto-resets; the trainer (``gaphl.rl.ppo``) writes them into ``info`` each iteration (:func:`set_curriculum` does
-the same for one state), the env reads them with :func:`curriculum`. The terrain curriculum (``terrain_level``) is the env's own, updated at auto-reset.
+auto-resets; the trainer (``gaphl.rl.ppo``) writes them into ``info`` each iteration (:func:`set_curriculum`
+does the same for one state), the env reads them with :func:`curriculum`. The terrain curriculum
+(``terrain_level``) is the env's own, updated at auto-reset.
 """
 
 from __future__ import annotations
@@ -61,7 +64,8 @@ from gaphl.sim.control import pd_demanded_torque, pd_torque
 from gaphl.sim.robot import constants as rc
 
 HISTORY_LENGTH = O.HISTORY_LENGTH
-NUM_LOCAL_BOXES = 64  # boxes nearest to the base used for height-map / foot queries (a tile has <= 25 in reach)
+# boxes nearest to the base used for height-map / foot queries (a tile has <= 25 in reach)
+NUM_LOCAL_BOXES = 64
 BODY_CONTACT_GEOMS = (
     "torso", "head", "left_shoulder", "left_upper_arm", "left_forearm", "left_hand",
     "right_shoulder", "right_upper_arm", "right_forearm", "right_hand",
@@ -71,13 +75,13 @@ PROBE_METRICS = (
     "probe/reward_unclipped", "probe/ang_vel_xy_sq", "probe/tracking_lin_vel", "probe/touchdowns",
     "probe/touchdown_air_time_s", "probe/episode_distance_m",
 )
-"""Walking probes in ``State.metrics`` (per env step): the weighted reward sum before the positive clip and the
-termination penalty (per step, dt included), raw |w_xy|^2 (rad^2/s^2), raw tracking_lin_vel (in [0, 1]),
+"""Walking probes in ``State.metrics`` (per env step): the weighted reward sum before the positive clip and
+the termination penalty (per step, dt included), raw |w_xy|^2 (rad^2/s^2), raw tracking_lin_vel (in [0, 1]),
 feet touching down this step and their summed air time (s), and the distance from spawn (m, meaningful on done
 steps: the distance walked by the episode that just ended)."""
 MEASURE_METRICS = ("measure/body_clearance_m", "measure/leg_contact_count")
-"""Measured safety quantities in ``State.metrics`` (per env step, 0 on a reset state), independent of any reward
-scale: the smallest clearance (m) of a torso/head/arm geom's bounding sphere above the terrain under it
+"""Measured safety quantities in ``State.metrics`` (per env step, 0 on a reset state), independent of any
+reward scale: the smallest clearance (m) of a torso/head/arm geom's bounding sphere above the terrain under it
 (``BODY_CONTACT_GEOMS``; below ``body_contact_margin_m`` the episode terminates), and the number of thigh/shin
 geoms touching the terrain (``UNDESIRED_CONTACT_GEOMS``: a knee hitting a step)."""
 CURRICULA: dict[str, str] = {
@@ -108,8 +112,9 @@ class EnvConfig:
     """|v_cmd_xy| and |yaw| below this count as a stand command (gait stance, air-time reward)."""
     command_curriculum: bool = False
     """Sample commands from ranges interpolated between the ``command_easy_*`` ranges (progress 0) and the
-    full ranges above (progress 1) by ``info["curriculum_progress"]``, which the trainer advances from measured
-    tracking and episode length (``gaphl.rl.ppo``, ``PPOConfig.curriculum``). Off: the full ranges always."""
+    full ranges above (progress 1) by ``info["curriculum_progress"]``, which the trainer advances from
+    measured tracking and episode length (``gaphl.rl.ppo``, ``PPOConfig.curriculum``). Off: the full ranges
+    always."""
     command_easy_vx_m_s: tuple[float, float] = (0.0, 1.0)
     """Forward-only speeds at progress 0 (walking forward is learnt first)."""
     command_easy_vy_m_s: tuple[float, float] = (-0.1, 0.1)
@@ -118,7 +123,8 @@ class EnvConfig:
     action_scale_rad: float = 0.25
     """Joint-target offset per unit action (rad): ``q_target = q_default + action_scale_rad * a[:31]``."""
     pd_gains: str = "stiff"
-    """PD gain table (``robot.constants.pd_gains``): "stiff" (stands with zero action) or "soft" (G1-like legs)."""
+    """PD gain table (``robot.constants.pd_gains``): "stiff" (stands with zero action) or
+    "soft" (G1-like legs)."""
     gait: gait.GaitConfig = field(default_factory=gait.GaitConfig)
     gait_action_enabled: bool = True
     """False: ignore a[31], f fixed at gait.nominal_frequency_hz ("STS w/o gait")."""
@@ -167,7 +173,8 @@ class EnvConfig:
     noise_height_offset_m: float = 0.03
     """Per-episode constant vertical offset U(+-), a camera calibration error."""
     height_dropout_prob: float = 0.02
-    """Per-cell probability that a cell is missing; it then reads the flat-ground value -STANDING_BASE_HEIGHT_M."""
+    """Per-cell probability that a cell is missing; it then reads the flat-ground value
+    -STANDING_BASE_HEIGHT_M."""
     # terminations
     min_base_height_m: float = terminations.FALL_MIN_BASE_HEIGHT_M
     """Base height above the terrain under it below which the robot has fallen."""
@@ -195,10 +202,10 @@ class EnvConfig:
     reward_times_dt: bool = True
     """Multiply the weighted sum by ctrl_dt, IsaacLab's convention (the paper's weights are IsaacLab's)."""
     only_positive_rewards: bool = True
-    """Clip the per-step weighted sum at 0 before the termination penalty (legged_gym's only_positive_rewards).
-    With the paper's penalty weights a randomly initialized humanoid earns about -9 per step, so without the
-    clip PPO learns to end episodes early: measured on the cpu profile, mean episode length fell from 40 to
-    12 steps in 300 iterations while the return 'improved' from -549 to -104."""
+    """Clip the per-step weighted sum at 0 before the termination penalty (legged_gym's
+    only_positive_rewards). With the paper's penalty weights a randomly initialized humanoid earns about -9
+    per step, so without the clip PPO learns to end episodes early: measured on the cpu profile, mean episode
+    length fell from 40 to 12 steps in 300 iterations while the return 'improved' from -549 to -104."""
     termination_penalty: float = -200.0
     """Added (times ctrl_dt when reward_times_dt) on the step an episode terminates (not on timeouts);
     IsaacLab's humanoid termination_penalty weight."""
@@ -223,11 +230,12 @@ def default_config() -> EnvConfig:
 
 # ---------------------------------------------------------------------------------------------------- action
 def joint_targets(action: jnp.ndarray, default_pose_rad, action_scale_rad: float) -> jnp.ndarray:
-    """PD joint targets (..., 31) from actions (..., 32): ``default_pose_rad + action_scale_rad * a[..., :31]``."""
+    """PD joint targets (..., 31) from actions (..., 32): ``default_pose_rad +
+    action_scale_rad * a[..., :31]``."""
     return default_pose_rad + action_scale_rad * action[..., O.ACTION_SLICES["joint_targets"]]
 
 
-# ---------------------------------------------------------------------------------------------------- curricula
+# -------------------------------------------------------------------------------------------------- curricula
 def curriculum(info: dict, name: str) -> jnp.ndarray:
     """The current value of the env curriculum ``name`` (a key of ``CURRICULA``) in a state's ``info``."""
     if name not in CURRICULA:
@@ -249,8 +257,8 @@ def update_terrain_level(
 
     Promote when the robot walked farther than half a tile from its spawn point; demote (if not promoted) when
     it walked less than half the distance its commands asked for over a full episode
-    (``0.5 * mean |v_cmd_xy| * episode_length_s``: an early fall demotes). A robot promoted past the last level
-    is sent to a random level (IsaacLab), and levels never go below 0.
+    (``0.5 * mean |v_cmd_xy| * episode_length_s``: an early fall demotes). A robot promoted past the last
+    level is sent to a random level (IsaacLab), and levels never go below 0.
     """
     up = distance_m > tile_size_m / 2
     down = (distance_m < 0.5 * mean_command_speed_m_s * episode_length_s) & ~up
@@ -269,7 +277,8 @@ class GaphlEnv(Env):
         cfg = self.cfg
         unknown = set(cfg.terrain_types) - set(T.TERRAIN_TYPES)
         if unknown:
-            raise ValueError(f"EnvConfig.terrain_types has unknown {sorted(unknown)}; choose from {T.TERRAIN_TYPES}")
+            raise ValueError(f"EnvConfig.terrain_types has unknown {sorted(unknown)}; choose from "
+                             f"{T.TERRAIN_TYPES}")
         if set(cfg.reward_scales) != set(R.REWARD_TERMS):
             missing = set(R.REWARD_TERMS) - set(cfg.reward_scales)
             extra = set(cfg.reward_scales) - set(R.REWARD_TERMS)
@@ -277,15 +286,18 @@ class GaphlEnv(Env):
         if cfg.plane_only and set(cfg.terrain_types) != {"flat"}:
             raise ValueError(f"EnvConfig.plane_only needs terrain_types=('flat',), got {cfg.terrain_types}")
         if cfg.hard_joint_limits not in ("all", "legs_waist"):
-            raise ValueError(f"EnvConfig.hard_joint_limits={cfg.hard_joint_limits!r}; choose 'all' or 'legs_waist'")
+            raise ValueError(f"EnvConfig.hard_joint_limits={cfg.hard_joint_limits!r}; choose 'all' or "
+                             "'legs_waist'")
         unlimited = tuple(rc.JOINT_NAMES[i] for i in rc.HEAD_JOINT_IDS + rc.ARM_JOINT_IDS) \
             if cfg.hard_joint_limits == "legs_waist" else ()
         model_kw = dict(leg_condim=cfg.leg_contact_condim, unlimited_joints=unlimited,
                         solver_iterations=cfg.solver_iterations, ls_iterations=cfg.ls_iterations)
         if cfg.plane_only:
-            self.mj_model, mjx_model = scene.load_scene(num_slots=0, floor_collides=True, floor_z_m=0.0, **model_kw)
+            self.mj_model, mjx_model = scene.load_scene(num_slots=0, floor_collides=True, floor_z_m=0.0,
+                                                        **model_kw)
         else:
-            self.mj_model, mjx_model = scene.load_scene(num_slots=cfg.num_slots, floor_collides=cfg.floor_collides,
+            self.mj_model, mjx_model = scene.load_scene(num_slots=cfg.num_slots,
+                                                        floor_collides=cfg.floor_collides,
                                                         **model_kw)
         self.num_slots = 0 if cfg.plane_only else cfg.num_slots
         self.kp, self.kd = rc.pd_gains(cfg.pd_gains)
@@ -303,7 +315,8 @@ class GaphlEnv(Env):
         # ctrl[i] = torque of canonical joint actuator_joint_index[i]
         self.actuator_joint_index = np.array([rc.JOINT_NAMES.index(m.joint(j).name) for j in act_joint])
         self.base_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, rc.BASE_BODY)
-        self.foot_bodies = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, n) for n in rc.FOOT_BODIES])
+        self.foot_bodies = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, n)
+                                     for n in rc.FOOT_BODIES])
         self.foot_sites = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, n) for n in rc.FOOT_SITES])
         gid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n)
         self.body_contact_geoms = np.array([gid(n) for n in BODY_CONTACT_GEOMS])
@@ -320,7 +333,8 @@ class GaphlEnv(Env):
         foot_geoms = np.isin(m.geom_bodyid, self.foot_bodies) & (m.geom_contype > 0)
         if m.opt.cone != mujoco.mjtCone.mjCONE_PYRAMIDAL or np.any(m.geom_condim[foot_geoms] != 3) or \
                 np.any(m.geom_condim[(m.geom_contype > 0) & (m.geom_bodyid == 0)] != 3):
-            raise ValueError("GaphlEnv decodes foot contact forces for pyramidal cones with condim-3 feet and terrain")
+            raise ValueError("GaphlEnv decodes foot contact forces for pyramidal cones with condim-3 "
+                             "feet and terrain")
         self.body_groups = randomize.BodyGroups.from_body_names([m.body(i).name for i in range(m.nbody)])
         self.default_pose = jnp.asarray(rc.DEFAULT_POSE_RAD)
         self.torque_limit = jnp.asarray(rc.TORQUE_LIMIT_NM)
@@ -333,11 +347,14 @@ class GaphlEnv(Env):
             base_height_target_m=cfg.base_height_target_m, arm_swing_gain=cfg.arm_swing_gain,
             standing_speed_threshold=cfg.standing_speed_threshold,
             stance_fraction=cfg.gait.stance_fraction, swing_height_m=cfg.swing_height_m,
-            foothold_needs_edge=cfg.foothold_needs_edge, gait_rewards_need_progress=cfg.gait_rewards_need_progress,
+            foothold_needs_edge=cfg.foothold_needs_edge,
+            gait_rewards_need_progress=cfg.gait_rewards_need_progress,
             waist_ids=rc.WAIST_JOINT_IDS + rc.HEAD_JOINT_IDS, arm_ids=rc.ARM_JOINT_IDS,
             hip_ids=rc.HIP_ROLL_YAW_JOINT_IDS,
-            arm_swing_pairs=((rc.JOINT_NAMES.index("left_shoulder_pitch"), rc.JOINT_NAMES.index("right_hip_pitch")),
-                             (rc.JOINT_NAMES.index("right_shoulder_pitch"), rc.JOINT_NAMES.index("left_hip_pitch"))),
+            arm_swing_pairs=((rc.JOINT_NAMES.index("left_shoulder_pitch"),
+                              rc.JOINT_NAMES.index("right_hip_pitch")),
+                             (rc.JOINT_NAMES.index("right_shoulder_pitch"),
+                              rc.JOINT_NAMES.index("left_hip_pitch"))),
         )
         scales = dict(cfg.reward_scales)
         if not cfg.gait_clock_enabled:
@@ -393,8 +410,10 @@ class GaphlEnv(Env):
                 bc(box_pos, (T.MAX_BOXES, 3), jnp.float32), bc(box_half_size, (T.MAX_BOXES, 3), jnp.float32),
                 bc(command, (3,), jnp.float32), bc(yaw_rad, (), jnp.float32), bc(fixed, (), bool))
         terrain = T.Terrain(jnp.asarray(box_pos, jnp.float32), jnp.asarray(box_half_size, jnp.float32))
-        return self._new_episode(rng, jnp.asarray(terrain_type, jnp.int32), jnp.asarray(level, jnp.int32), terrain,
-                                 jnp.asarray(command, jnp.float32), fixed, yaw_rad=jnp.asarray(yaw_rad, jnp.float32))
+        return self._new_episode(rng, jnp.asarray(terrain_type, jnp.int32), jnp.asarray(level, jnp.int32),
+                                 terrain,
+                                 jnp.asarray(command, jnp.float32), fixed,
+                                 yaw_rad=jnp.asarray(yaw_rad, jnp.float32))
 
     def step(self, state: State, action: jax.Array) -> State:
         """One control step (+ auto-reset). Batched if ``action`` is (N, 32)."""
@@ -410,8 +429,10 @@ class GaphlEnv(Env):
         hi = jnp.array([cfg.command_vx_m_s[1], cfg.command_vy_m_s[1], cfg.command_yaw_rad_s[1]])
         if not cfg.command_curriculum:
             return lo, hi
-        easy_lo = jnp.array([cfg.command_easy_vx_m_s[0], cfg.command_easy_vy_m_s[0], cfg.command_easy_yaw_rad_s[0]])
-        easy_hi = jnp.array([cfg.command_easy_vx_m_s[1], cfg.command_easy_vy_m_s[1], cfg.command_easy_yaw_rad_s[1]])
+        easy_lo = jnp.array([cfg.command_easy_vx_m_s[0], cfg.command_easy_vy_m_s[0],
+                             cfg.command_easy_yaw_rad_s[0]])
+        easy_hi = jnp.array([cfg.command_easy_vx_m_s[1], cfg.command_easy_vy_m_s[1],
+                             cfg.command_easy_yaw_rad_s[1]])
         p = jnp.clip(jnp.asarray(progress, jnp.float32), 0.0, 1.0)
         return easy_lo + p * (lo - easy_lo), easy_hi + p * (hi - easy_hi)
 
@@ -445,11 +466,14 @@ class GaphlEnv(Env):
             gait_sig = jnp.zeros(3)
         o_pro = O.assemble(O.O_PRO_LAYOUT, {
             "command": info["command"], "base_ang_vel": ang_vel, "projected_gravity": gravity,
-            "joint_pos_minus_default": q - self.default_pose, "joint_vel": qd, "previous_action": info["prev_action"],
+            "joint_pos_minus_default": q - self.default_pose, "joint_vel": qd,
+            "previous_action": info["prev_action"],
             "gait": gait_sig}, jnp.concatenate)
         o_pri = O.assemble(O.O_PRI_LAYOUT, {
-            "base_lin_vel": quat_rotate_inv(quat, data.qvel[0:3]), "joint_torque": torque, "joint_acc": joint_acc,
-            "foot_force": foot_force, "foot_height": foot_height, "base_height": base_height}, jnp.concatenate)
+            "base_lin_vel": quat_rotate_inv(quat, data.qvel[0:3]), "joint_torque": torque,
+            "joint_acc": joint_acc,
+            "foot_force": foot_force, "foot_height": foot_height, "base_height": base_height},
+                           jnp.concatenate)
         k = jax.random.split(key, 4)
         if cfg.observation_noise_enabled:
             sd = np.zeros(O.O_PRO_SIZE, np.float32)
@@ -516,12 +540,15 @@ class GaphlEnv(Env):
             "gait_phase": jnp.float32(0.0), "gait_frequency_hz": jnp.float32(f0),
             "gait_filter_hz": gait.init_filter(cfg.gait.filter_window, f0),
             "prev_action": zeros_a, "prev_prev_action": zeros_a, "prev_torque": jnp.zeros(rc.NUM_JOINTS),
-            "prev_base_lin_vel": jnp.zeros(3), "foot_air_time_s": jnp.zeros(2), "foot_contact_time_s": jnp.zeros(2),
-            "terrain_type": jnp.asarray(terrain_type, jnp.int32), "terrain_level": jnp.asarray(level, jnp.int32),
+            "prev_base_lin_vel": jnp.zeros(3), "foot_air_time_s": jnp.zeros(2),
+            "foot_contact_time_s": jnp.zeros(2),
+            "terrain_type": jnp.asarray(terrain_type, jnp.int32),
+            "terrain_level": jnp.asarray(level, jnp.int32),
             "box_pos": terrain.box_pos, "box_half_size": terrain.box_half_size, "spawn_xy": spawn_xy,
             "spawn_yaw_rad": yaw_rad,
             "command_speed_sum": jnp.float32(0.0),
-            "height_offset_m": (jax.random.uniform(k[7], (), minval=-1.0, maxval=1.0) * cfg.noise_height_offset_m
+            "height_offset_m": (jax.random.uniform(k[7], (), minval=-1.0, maxval=1.0)
+                                * cfg.noise_height_offset_m
                                 if cfg.observation_noise_enabled else jnp.float32(0.0)),
             "history": jnp.zeros((HISTORY_LENGTH, O.O_PRO_SIZE)), "randomization": dr,
             "base_pos": qpos[0:3], "base_quat": qpos[3:7], "truncation": jnp.float32(0.0),
@@ -536,7 +563,8 @@ class GaphlEnv(Env):
         foot_height = contacts.foot_height(local, foot_pos)
         base_height = qpos[2] - T.terrain_height_at(local, qpos[0:2])
         zj = jnp.zeros(rc.NUM_JOINTS)
-        obs, history = self._observe(data, info, height_gt, zj, zj, jnp.zeros((2, 3)), foot_height, base_height, k[8])
+        obs, history = self._observe(data, info, height_gt, zj, zj, jnp.zeros((2, 3)), foot_height,
+                                     base_height, k[8])
         # the first history is the first noisy observation repeated
         history = jnp.broadcast_to(obs["o_pro_noisy"], history.shape)
         obs["o_his"] = history.reshape(-1)
@@ -553,7 +581,8 @@ class GaphlEnv(Env):
         info = dict(state.info)
         rng, k_push, k_cmd, k_obs, k_reset, k_level = jax.random.split(info["rng"], 6)
         act = self._apply_action(action, info)
-        data, torque, torque_desired, dr = self._advance_physics(state.pipeline_state, info, act.q_target, k_push)
+        data, torque, torque_desired, dr = self._advance_physics(state.pipeline_state, info, act.q_target,
+                                                                 k_push)
         m = self._measure(data, info, act, torque, torque_desired)
         terminated, timeout = self._terminate(m, info)
         reward, total = self._reward(m.reward_inputs, terminated, info)
@@ -561,7 +590,8 @@ class GaphlEnv(Env):
         obs, info["history"] = self._observe(data, info, grid_heightmap(m.local, m.base_pos, m.yaw), m.torque,
                                              m.joint_acc, m.foot_force, m.foot_height, m.base_height, k_obs)
         metrics = self._step_metrics(total, m, terminated, info)
-        stepped = State(pipeline_state=data, obs=obs, reward=reward, done=(terminated | timeout).astype(jnp.float32),
+        stepped = State(pipeline_state=data, obs=obs, reward=reward,
+                        done=(terminated | timeout).astype(jnp.float32),
                         metrics=metrics, info=info)
         return self._auto_reset(stepped, k_reset, k_level)
 
@@ -580,19 +610,21 @@ class GaphlEnv(Env):
 
     def _advance_physics(self, data0, info: dict, q_target: jax.Array, key: jax.Array):
         """This env's model (randomization, terrain slots near the feet and base), the push schedule, then
-        ``decimation`` physics steps with PD torques. Returns (data, applied torque (31,), PD torque before the
-        limit (31,), the randomization with its push state advanced)."""
+        ``decimation`` physics steps with PD torques. Returns (data, applied torque (31,), PD torque before
+        the limit (31,), the randomization with its push state advanced)."""
         cfg = self.cfg
         dr = info["randomization"]
         model = randomize.apply_to_model(self.mjx_model, dr)
         if self.num_slots > 0:
             foot_xy = data0.site_xpos[self.foot_sites][:, :2]
             slot_pos, slot_size = scene.select_slots(T.Terrain(info["box_pos"], info["box_half_size"]),
-                                                     jnp.concatenate([foot_xy, data0.qpos[None, 0:2]]), self.num_slots)
+                                                     jnp.concatenate([foot_xy, data0.qpos[None, 0:2]]),
+                                                     self.num_slots)
             model = scene.apply_slots(model, slot_pos, slot_size)
         time_s = info["step_count"].astype(jnp.float32) * cfg.ctrl_dt_s
         dr, qvel, push_force = randomize.push_step(key, dr, time_s, data0.qvel, cfg.randomization)
-        data, torque, torque_desired = self._physics(model, data0.replace(qvel=qvel), q_target, dr, push_force)
+        data, torque, torque_desired = self._physics(model, data0.replace(qvel=qvel), q_target, dr,
+                                                     push_force)
         return data, torque, torque_desired, dr
 
     def _physics(self, model, data, q_target, dr, push_force):
@@ -620,8 +652,8 @@ class GaphlEnv(Env):
         base_pos, quat = qpos[0:3], qpos[3:7]
         yaw = quat_yaw(quat)
         local = self._local_terrain(T.Terrain(info["box_pos"], info["box_half_size"]), base_pos[:2])
-        foot_pos, foot_vel, foot_ang_vel, foot_yaw = contacts.feet_kinematics(data, self.foot_sites, self.foot_bodies,
-                                                                          self.base_body)
+        foot_pos, foot_vel, foot_ang_vel, foot_yaw = contacts.feet_kinematics(
+            data, self.foot_sites, self.foot_bodies, self.base_body)
         foot_force, n_undesired = contacts.contact_forces(data, self.foot_of_geom, self.undesired_of_geom,
                                                          len(self.undesired_geoms))
         foot_height = contacts.foot_height(local, foot_pos)
@@ -637,21 +669,25 @@ class GaphlEnv(Env):
         lin_vel_world = qvel[0:3]
         stance = gait.stance_mask(act.gait_phase, self._is_standing(info["command"]), cfg.gait)
         joint_acc = data.qacc[self.joint_dof_adr]
-        hold_dist_sq, near_edge = contacts.hold_dist_sq(local, foot_pos[:, :2], cfg.hold_search_m, cfg.hold_search_points,
+        hold_dist_sq, near_edge = contacts.hold_dist_sq(local, foot_pos[:, :2], cfg.hold_search_m,
+                                                        cfg.hold_search_points,
                                                        cfg.edge_height_m)
         geom_pos = data.geom_xpos[self.body_contact_geoms]
         body_clearance = (geom_pos[:, 2] - T.terrain_height_at(local, geom_pos[:, :2])
                           - jnp.asarray(self.body_contact_rbound))
         x = R.RewardInputs(
             command=info["command"], base_lin_vel_yaw=yaw_rotate_inv(yaw, lin_vel_world),
-            base_ang_vel=qvel[3:6], base_yaw_rate=jnp.dot(quat_rotate(quat, qvel[3:6]), jnp.array([0.0, 0.0, 1.0])),
+            base_ang_vel=qvel[3:6], base_yaw_rate=jnp.dot(quat_rotate(quat, qvel[3:6]),
+                                                          jnp.array([0.0, 0.0, 1.0])),
             base_lin_acc=(lin_vel_world - info["prev_base_lin_vel"]) / cfg.ctrl_dt_s,
             projected_gravity=gravity, base_height_over_feet_m=base_pos[2] - mean_feet_z,
             joint_pos=qpos[self.joint_qpos_adr], joint_vel=qvel[self.joint_dof_adr], joint_acc=joint_acc,
             torque=torque, torque_desired=torque_desired, prev_torque=info["prev_torque"], action=act.action,
             prev_action=info["prev_action"], prev_prev_action=info["prev_prev_action"],
-            gait_violation_hz=act.gait_violation_hz, stance=stance, foot_contact=contact, foot_force=foot_force,
-            foot_vel=foot_vel, foot_ang_vel=foot_ang_vel, foot_air_time_s=air, foot_contact_time_s=contact_time,
+            gait_violation_hz=act.gait_violation_hz, stance=stance, foot_contact=contact,
+            foot_force=foot_force,
+            foot_vel=foot_vel, foot_ang_vel=foot_ang_vel, foot_air_time_s=air,
+            foot_contact_time_s=contact_time,
             undesired_contact_count=n_undesired, hold_dist_sq_m2=hold_dist_sq,
             sole_unevenness_m=contacts.sole_unevenness(local, foot_pos[:, :2], foot_yaw, self._sole_offsets),
             foot_near_edge=near_edge, foot_height_m=foot_height, gait_phase=act.gait_phase,
@@ -660,12 +696,13 @@ class GaphlEnv(Env):
             base_pos=base_pos, quat=quat, yaw=yaw, local=local, lin_vel_world=lin_vel_world, gravity=gravity,
             base_height=base_height, foot_force=foot_force, foot_height=foot_height, contact=contact,
             prev_air_time_s=info["foot_air_time_s"], air_time_s=air, contact_time_s=contact_time,
-            joint_acc=joint_acc, torque=torque, body_clearance_m=body_clearance, leg_contact_count=n_undesired,
+            joint_acc=joint_acc, torque=torque, body_clearance_m=body_clearance,
+            leg_contact_count=n_undesired,
             finite=jnp.all(jnp.isfinite(qpos)) & jnp.all(jnp.isfinite(qvel)), reward_inputs=x)
 
     def _terminate(self, m: _Measured, info: dict) -> tuple[jnp.ndarray, jnp.ndarray]:
-        """(terminated, timeout), bools: a fall (base height or tilt), a torso/head/arm geom at the terrain, or
-        a non-finite state terminates; reaching ``episode_steps`` times out."""
+        """(terminated, timeout), bools: a fall (base height or tilt), a torso/head/arm geom at the terrain,
+        or a non-finite state terminates; reaching ``episode_steps`` times out."""
         cfg = self.cfg
         body_contact = jnp.any(m.body_clearance_m < cfg.body_contact_margin_m)
         fell = terminations.fallen(m.base_height, m.gravity, cfg.min_base_height_m, cfg.max_tilt_rad)
@@ -674,22 +711,25 @@ class GaphlEnv(Env):
         return terminated, timeout
 
     def _reward(self, x: R.RewardInputs, terminated, info: dict) -> tuple[jnp.ndarray, R.RewardTotal]:
-        """(the step's reward, the weighted terms): ``rewards.compute_rewards`` with the dt factor and the penalty
-        curriculum, then ``rewards.finalize_reward`` (NaN -> 0, clip, termination penalty)."""
+        """(the step's reward, the weighted terms): ``rewards.compute_rewards`` with the dt factor and the
+        penalty curriculum, then ``rewards.finalize_reward`` (NaN -> 0, clip, termination penalty)."""
         total = R.compute_rewards(x, self.reward_params, self.scales, dt_factor=R.reward_dt_factor(self.cfg),
                                         penalty_scale=curriculum(info, "penalty_scale"))
         return R.finalize_reward(total.total, terminated, self.cfg), total
 
     def _next_info(self, info: dict, rng, k_cmd, act: _Action, m: _Measured, dr, truncation) -> dict:
-        """``info`` of the continuing episode: counters, command resampling, gait clock, previous-step values."""
+        """``info`` of the continuing episode: counters, command resampling, gait clock,
+        previous-step values."""
         cfg = self.cfg
         step_count = info["step_count"] + 1
         resample = (step_count % cfg.command_resample_steps == 0) & ~info["command_fixed"]
         sampled = self._sample_command(k_cmd, curriculum(info, "curriculum_progress"))
         return {
-            **info, "rng": rng, "step_count": step_count, "command": jnp.where(resample, sampled, info["command"]),
+            **info, "rng": rng, "step_count": step_count,
+            "command": jnp.where(resample, sampled, info["command"]),
             "gait_phase": act.gait_phase, "gait_frequency_hz": act.gait_frequency_hz,
-            "gait_filter_hz": act.gait_filter_hz, "prev_action": act.action, "prev_prev_action": info["prev_action"],
+            "gait_filter_hz": act.gait_filter_hz, "prev_action": act.action,
+            "prev_prev_action": info["prev_action"],
             "prev_torque": m.torque, "prev_base_lin_vel": m.lin_vel_world, "foot_air_time_s": m.air_time_s,
             "foot_contact_time_s": m.contact_time_s, "randomization": dr,
             "command_speed_sum": info["command_speed_sum"] + jnp.linalg.norm(info["command"][:2]),
@@ -697,7 +737,8 @@ class GaphlEnv(Env):
         }
 
     def _step_metrics(self, total: R.RewardTotal, m: _Measured, terminated, info: dict) -> dict:
-        """``State.metrics`` of a step: reward contributions, curricula, walking probes, measured safety values."""
+        """``State.metrics`` of a step: reward contributions, curricula, walking probes,
+        measured safety values."""
         metrics = {f"reward/{n}": v for n, v in total.contributions.items()}
         metrics["reward/termination"] = R.termination_reward(terminated, self.cfg)
         metrics["terrain_level"] = info["terrain_level"].astype(jnp.float32)
@@ -717,8 +758,8 @@ class GaphlEnv(Env):
 
     def _auto_reset(self, stepped: State, k_reset, k_level) -> State:
         """Brax ``AutoResetWrapper`` semantics: a done env restarts in place (terrain curriculum from the
-        distance walked; the curricula, terrain type and, for fixed episodes, terrain/command/yaw carried over);
-        the returned state keeps the done step's reward, done, truncation and metrics."""
+        distance walked; the curricula, terrain type and, for fixed episodes, terrain/command/yaw carried
+        over); the returned state keeps the done step's reward, done, truncation and metrics."""
         cfg, info = self.cfg, stepped.info
         distance = jnp.linalg.norm(info["base_pos"][:2] - info["spawn_xy"])
         distance = jnp.where(jnp.isfinite(distance), distance, 0.0)
@@ -727,7 +768,8 @@ class GaphlEnv(Env):
         if cfg.curriculum_enabled:
             level = jnp.where(info["command_fixed"], level, update_terrain_level(
                 level, distance, mean_speed, k_level, cfg.episode_length_s))
-        fresh = self._new_episode(k_reset, info["terrain_type"], level, T.Terrain(info["box_pos"], info["box_half_size"]),
+        fresh = self._new_episode(k_reset, info["terrain_type"], level,
+                                  T.Terrain(info["box_pos"], info["box_half_size"]),
                                   info["command"], info["command_fixed"], yaw_rad=info["spawn_yaw_rad"],
                                   carry={"episode_distance_m": distance, **{n: info[n] for n in CURRICULA}})
         metrics = {**stepped.metrics, "probe/episode_distance_m": distance}
@@ -746,7 +788,8 @@ class _Action(NamedTuple):
     gait_phase: jax.Array  # () gait phase after this step
     gait_frequency_hz: jax.Array  # () post-processed gait frequency
     gait_filter_hz: jax.Array  # (N,) the frequency filter's buffer
-    gait_violation_hz: jax.Array  # () Hz by which the raw frequency left its range (0 without the gait action)
+    # () Hz by which the raw frequency left its range (0 without the gait action)
+    gait_violation_hz: jax.Array
 
 
 class _Measured(NamedTuple):
@@ -774,9 +817,10 @@ class _Measured(NamedTuple):
 
 
 def body_clearance_m(metrics: dict) -> jnp.ndarray:
-    """The success criterion's body clearance (``evaluation.judge_rollouts``) from a step's ``MEASURE_METRICS``:
-    -1 m while a thigh/shin touches the terrain, else the torso/head/arm bounding-sphere clearance (m). Measured,
-    so no reward scale can switch the check off."""
+    """The success criterion's body clearance (``evaluation.judge_rollouts``) from a step's
+    ``MEASURE_METRICS``:
+    -1 m while a thigh/shin touches the terrain, else the torso/head/arm bounding-sphere clearance (m).
+    Measured, so no reward scale can switch the check off."""
     return jnp.where(metrics["measure/leg_contact_count"] > 0, -1.0, metrics["measure/body_clearance_m"])
 
 
@@ -785,5 +829,6 @@ def grid_heightmap(local: T.Terrain, base_pos: jnp.ndarray, yaw: jnp.ndarray) ->
     return grid.clip_heights(T.heightmap(local, base_pos, yaw)).reshape(-1)
 
 
-__all__ = ["CURRICULA", "EnvConfig", "body_clearance_m", "GaphlEnv", "HISTORY_LENGTH", "MEASURE_METRICS", "curriculum",
+__all__ = ["CURRICULA", "EnvConfig", "body_clearance_m", "GaphlEnv", "HISTORY_LENGTH", "MEASURE_METRICS",
+           "curriculum",
            "default_config", "joint_targets", "quat_rotate_inv", "set_curriculum", "update_terrain_level"]

@@ -32,7 +32,8 @@ if TYPE_CHECKING:
     from gaphl.sim.env import GaphlEnv
 
 # the layout lives in gaphl.sim.observations; these names stay for older callers
-O_PRO_LAYOUT, O_PRI_LAYOUT, O_PRO_SIZE, O_PRI_SIZE = O.O_PRO_LAYOUT, O.O_PRI_LAYOUT, O.O_PRO_SIZE, O.O_PRI_SIZE
+O_PRO_LAYOUT, O_PRI_LAYOUT = O.O_PRO_LAYOUT, O.O_PRI_LAYOUT
+O_PRO_SIZE, O_PRI_SIZE = O.O_PRO_SIZE, O.O_PRI_SIZE
 O_PRO_SLICES, O_PRI_SLICES, layout_slices = O.O_PRO_SLICES, O.O_PRI_SLICES, O.layout_slices
 
 NJ = rc.NUM_JOINTS
@@ -67,7 +68,8 @@ def _concat(parts: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.
 def _part_maps() -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Mirror map of every named part of ``observations.O_PRO_LAYOUT`` and ``O_PRI_LAYOUT``."""
     return {
-        "command": _COMMAND, "base_ang_vel": _AXIAL, "projected_gravity": _POLAR, "joint_pos_minus_default": _joints(),
+        "command": _COMMAND, "base_ang_vel": _AXIAL, "projected_gravity": _POLAR,
+        "joint_pos_minus_default": _joints(),
         "joint_vel": _joints(), "previous_action": _action(), "gait": _GAIT,
         "base_lin_vel": _POLAR, "joint_torque": _joints(), "joint_acc": _joints(), "foot_force": _FEET_FORCE,
         "foot_height": _FEET_SCALAR, "base_height": _SCALAR,
@@ -75,11 +77,13 @@ def _part_maps() -> dict[str, tuple[np.ndarray, np.ndarray]]:
 
 
 def _layout_map(layout: O.Layout) -> tuple[np.ndarray, np.ndarray]:
-    """The layout's parts mirrored one by one, in its order; a part without a map (or of another size) raises."""
+    """The layout's parts mirrored one by one, in its order; a part without a map (or of
+    another size) raises."""
     maps = _part_maps()
     for name, size in layout:
         if name not in maps or len(maps[name][0]) != size:
-            raise KeyError(f"no mirror map of size {size} for observation part {name!r}; add one in gaphl/sim/mirror.py")
+            raise KeyError(f"no mirror map of size {size} for observation part {name!r}; add one in "
+                           "gaphl/sim/mirror.py")
     return _concat([maps[name] for name, _ in layout])
 
 
@@ -134,7 +138,8 @@ def mirror_obs(obs: dict[str, jnp.ndarray]) -> dict[str, jnp.ndarray]:
                 raise ValueError(f"o_his has {x.shape[-1]} entries, not a multiple of o_pro's {O_PRO_SIZE}")
             out[key] = _apply(x, _history_map(history_length))
         else:
-            raise KeyError(f"mirror_obs: no mirror map for observation key {key!r}; add one in gaphl/sim/mirror.py")
+            raise KeyError(f"mirror_obs: no mirror map for observation key {key!r}; add one in "
+                           "gaphl/sim/mirror.py")
     return out
 
 
@@ -172,13 +177,15 @@ def mirror_state(env: GaphlEnv, state: State) -> State:
 
     Physics state reflected (``mirror_qpos_qvel``; derived kinematics are recomputed by the next
     ``mjx.step``, only the foot sites used for slot selection are mirrored here); command, actions,
-    torques and history mirrored; gait phase shifted by 0.5; per-foot timers swapped; terrain boxes y-reflected.
+    torques and history mirrored; gait phase shifted by 0.5; per-foot timers swapped; terrain boxes
+    y-reflected.
     """
     info = dict(state.info)
     qpos, qvel = mirror_qpos_qvel(state.pipeline_state.qpos, state.pipeline_state.qvel,
                                          env.joint_qpos_adr, env.joint_dof_adr)
     ps = state.pipeline_state
-    site_xpos = ps.site_xpos.at[env.foot_sites].set(ps.site_xpos[env.foot_sites[::-1]]) * jnp.array([1.0, -1.0, 1.0])
+    flip_y = jnp.array([1.0, -1.0, 1.0])
+    site_xpos = ps.site_xpos.at[env.foot_sites].set(ps.site_xpos[env.foot_sites[::-1]]) * flip_y
     data = ps.replace(qpos=qpos, qvel=qvel, site_xpos=site_xpos)
     flip3 = jnp.array([1.0, -1.0, 1.0])
     info.update({
@@ -188,7 +195,8 @@ def mirror_state(env: GaphlEnv, state: State) -> State:
         "prev_prev_action": mirror_action(info["prev_prev_action"]),
         "prev_torque": mirror_joints(info["prev_torque"]),
         "prev_base_lin_vel": info["prev_base_lin_vel"] * flip3,
-        "foot_air_time_s": info["foot_air_time_s"][::-1], "foot_contact_time_s": info["foot_contact_time_s"][::-1],
+        "foot_air_time_s": info["foot_air_time_s"][::-1],
+        "foot_contact_time_s": info["foot_contact_time_s"][::-1],
         "box_pos": info["box_pos"] * flip3, "spawn_xy": info["spawn_xy"] * jnp.array([1.0, -1.0]),
         "history": mirror_obs({"o_his": info["history"].reshape(-1)})["o_his"].reshape(info["history"].shape),
         "base_pos": qpos[0:3], "base_quat": qpos[3:7], "spawn_yaw_rad": -info["spawn_yaw_rad"],

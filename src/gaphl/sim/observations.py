@@ -4,18 +4,18 @@ One module for the env (which builds the vectors in this order), the mirror maps
 part), the deploy bundle and runtime (which assemble ``o_pro`` on the robot) and the exporter. Pure Python and
 numpy, no JAX: the robot-side runtime imports it.
 
-| key            | size                       | content                                                     |
-| -------------- | -------------------------- | ----------------------------------------------------------- |
-| ``o_pro``        | ``O_PRO_SIZE`` = 106         | proprioception, ``O_PRO_LAYOUT`` order                      |
-| ``o_pro_noisy``  | 106                        | the same with sensor noise (what the student sees)          |
-| ``o_pri``        | ``O_PRI_SIZE`` = 74          | privileged state for the teacher/critic, ``O_PRI_LAYOUT``   |
-| ``height_gt``    | ``HEIGHT_MAP_SIZE`` = 425    | ground-truth height map, ``grid.HEIGHTMAP_SHAPE`` (25, 17) flattened |
-| ``height_noisy`` | 425                        | the same with noise, offset and dropout                     |
-| ``o_his``        | ``HISTORY_LENGTH`` x 106     | the last noisy ``o_pro`` frames, oldest first               |
+| key | size | content |
+| --- | --- | --- |
+| ``o_pro`` | ``O_PRO_SIZE`` = 106 | proprioception, ``O_PRO_LAYOUT`` order |
+| ``o_pro_noisy`` | 106 | the same with sensor noise (what the student sees) |
+| ``o_pri`` | ``O_PRI_SIZE`` = 74 | privileged state for the teacher/critic, ``O_PRI_LAYOUT`` |
+| ``height_gt`` | ``HEIGHT_MAP_SIZE`` = 425 | ground-truth height map, ``grid.HEIGHTMAP_SHAPE`` (25, 17) flattened |
+| ``height_noisy`` | 425 | the same with noise, offset and dropout |
+| ``o_his`` | ``HISTORY_LENGTH`` x 106 | the last noisy ``o_pro`` frames, oldest first |
 
 Action (``ACTION_SIZE`` = 32, ``ACTION_LAYOUT``): 31 joint-target offsets (times the env's
 ``action_scale_rad``, added to the default pose) then the gait-frequency action (``gaphl.sim.gait``).
-"""
+"""  # noqa: E501 (markdown table rows cannot wrap)
 
 from __future__ import annotations
 
@@ -30,24 +30,24 @@ from gaphl.sim.robot import constants as rc
 Layout = tuple[tuple[str, int], ...]
 
 HISTORY_LENGTH = 10
-"""Frames in ``o_his`` (0.2 s at 50 Hz): the paper does not give H; 10 frames cover a third of the slowest gait
-cycle's stance and keep the student's input at about 1k values."""
+"""Frames in ``o_his`` (0.2 s at 50 Hz): the paper does not give H; 10 frames cover a third of the slowest
+gait cycle's stance and keep the student's input at about 1k values."""
 
 O_PRO_LAYOUT: Layout = (
     ("command", 3), ("base_ang_vel", 3), ("projected_gravity", 3), ("joint_pos_minus_default", rc.NUM_JOINTS),
     ("joint_vel", rc.NUM_JOINTS), ("previous_action", rc.ACTION_DIM), ("gait", 3),
 )
-"""``o_pro`` parts: command (vx, vy m/s, yaw rad/s), base angular velocity (rad/s, base frame), gravity direction
-in the base frame, joint position minus the default pose (rad), joint velocity (rad/s), the previous action,
-gait signals (f Hz, sin 2 pi phi, cos 2 pi phi)."""
+"""``o_pro`` parts: command (vx, vy m/s, yaw rad/s), base angular velocity (rad/s, base frame), gravity
+direction in the base frame, joint position minus the default pose (rad), joint velocity (rad/s), the previous
+action, gait signals (f Hz, sin 2 pi phi, cos 2 pi phi)."""
 
 O_PRI_LAYOUT: Layout = (
     ("base_lin_vel", 3), ("joint_torque", rc.NUM_JOINTS), ("joint_acc", rc.NUM_JOINTS), ("foot_force", 6),
     ("foot_height", 2), ("base_height", 1),
 )
-"""``o_pri`` parts: base linear velocity (m/s, base frame), applied torque (N m), joint acceleration (rad/s^2),
-world contact force on [left, right] foot (N), sole height above the terrain under it (m), base height above
-the terrain under it (m)."""
+"""``o_pri`` parts: base linear velocity (m/s, base frame), applied torque (N m), joint acceleration
+(rad/s^2), world contact force on [left, right] foot (N), sole height above the terrain under it (m), base
+height above the terrain under it (m)."""
 
 ACTION_LAYOUT: Layout = (("joint_targets", rc.NUM_JOINTS), ("gait_frequency", 1))
 """Action parts: 31 joint-target offsets in ``robot.constants.JOINT_NAMES`` order, then the gait action."""
@@ -78,8 +78,8 @@ ACTION_SLICES = layout_slices(ACTION_LAYOUT)
 
 def assemble(layout: Layout, parts: Mapping[str, Any], concatenate: Callable = np.concatenate):
     """The flat vector of ``layout`` from its parts by name, each flattened to its size, in the layout's order
-    (``concatenate``: ``np.concatenate``, or ``jnp.concatenate`` in the env). A missing, unknown or mis-sized part
-    is an error naming it."""
+    (``concatenate``: ``np.concatenate``, or ``jnp.concatenate`` in the env). A missing, unknown or mis-sized
+    part is an error naming it."""
     if set(parts) != {name for name, _ in layout}:
         raise KeyError(f"parts {sorted(parts)} do not match the layout's {[name for name, _ in layout]}")
     flat = []

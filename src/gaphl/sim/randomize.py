@@ -118,7 +118,8 @@ def sample(
     first_push = _u(k[9], cfg.push_interval_s) if pushes_enabled else jnp.float32(jnp.inf)
     return nom.replace(
         body_mass=mass, body_ipos=com, body_inertia=inertia, geom_friction=friction, geom_solref=solref,
-        kp=nom.kp * _u(k[7], cfg.kp_scale, (rc.NUM_JOINTS,)), kd=nom.kd * _u(k[8], cfg.kd_scale, (rc.NUM_JOINTS,)),
+        kp=nom.kp * _u(k[7], cfg.kp_scale, (rc.NUM_JOINTS,)),
+        kd=nom.kd * _u(k[8], cfg.kd_scale, (rc.NUM_JOINTS,)),
         next_push_time_s=jnp.float32(first_push),
     )
 

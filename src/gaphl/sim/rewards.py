@@ -1,17 +1,18 @@
-"""Reward terms of the paper's Table "Reward Term", as pure functions with an explicit name -> (fn, scale) map.
+"""Reward terms of the paper's Table "Reward Term", as pure functions with an explicit name -> (fn, scale)
+map.
 
 Every term returns its *raw* value (a scalar per env) from a :class:`RewardInputs` built once per control
 step by env.py. :func:`compute_rewards` is the one place that weights and sums them: term k contributes
-``scale_k * raw_k * dt_factor`` (times ``penalty_scale`` when ``scale_k < 0``), and the total is the sum of the
-contributions. The env passes ``dt_factor = ctrl_dt_s`` (0.02 s) when ``EnvConfig.reward_times_dt`` (the
+``scale_k * raw_k * dt_factor`` (times ``penalty_scale`` when ``scale_k < 0``), and the total is the sum of
+the contributions. The env passes ``dt_factor = ctrl_dt_s`` (0.02 s) when ``EnvConfig.reward_times_dt`` (the
 default: IsaacLab's convention, whose weights the paper prints, so the scales are per second of walking) and 1
 otherwise; ``penalty_scale`` is its penalty curriculum. The env then clips the total at 0 and adds the
 termination penalty (:func:`finalize_reward`). The sign lives in the scale.
 
 Readings of ambiguous formulas (the table's printed form in brackets):
 
-- contact_swing_track [``-sum C̄ (1 - exp(|f|^2/50)) - sum C (1 - exp(|v_xy|^2/5))``, weight +0.5]: as printed the
-  exponents are positive, which would *reward* force in swing. Read with negative exponents:
+- contact_swing_track [``-sum C̄ (1 - exp(|f|^2/50)) - sum C (1 - exp(|v_xy|^2/5))``, weight +0.5]: as printed
+  the exponents are positive, which would *reward* force in swing. Read with negative exponents:
   ``-sum_i (1 - C_i)(1 - exp(-|F_i|^2/50)) - sum_i C_i (1 - exp(-|v_xy,i|^2/5))`` in [-2, 0] per foot pair:
   a swing foot (gait phase says swing) is punished for carrying force, a stance foot for moving. C_i is the
   stance indicator from the gait clock (gait.stance_mask). Forces in N, velocities in m/s.
@@ -24,11 +25,11 @@ Readings of ambiguous formulas (the table's printed form in brackets):
   frequency left [0.7, 1.3] (gait.clip_frequency); the negative scale punishes it (the printed ``-`` and ``-``
   would cancel into a bonus).
 - joint_{pos,vel,torque}_limits [``-n_lim``, 0.2/0.025/0.01]: raw ``n_lim`` >= 0 (IsaacLab's definitions:
-  rad outside the soft position range; rad/s above the soft velocity limit, clipped to 1 per joint; N m clipped
-  away by the torque limit), scales -0.2/-0.025/-0.01.
-- joint_deviation_{waist,arm,hip} [``-sum |theta - theta_def|^2``, 0.3/0.01/0.5]: raw ``sum (q - q_def)^2`` and
-  negative scales. Waist group = 3 waist + 2 head joints (the head has no other term and no task); hip group =
-  hip roll + hip yaw of both legs (IsaacLab G1); arm group = 14 arm joints.
+  rad outside the soft position range; rad/s above the soft velocity limit, clipped to 1 per joint; N m
+  clipped away by the torque limit), scales -0.2/-0.025/-0.01.
+- joint_deviation_{waist,arm,hip} [``-sum |theta - theta_def|^2``, 0.3/0.01/0.5]: raw ``sum (q - q_def)^2``
+  and negative scales. Waist group = 3 waist + 2 head joints (the head has no other term and no task); hip
+  group = hip roll + hip yaw of both legs (IsaacLab G1); arm group = 14 arm joints.
 - lin_acc_l2 [``|v_dot|^2``]: world-frame base linear acceleration by finite difference over one control step.
 - undesired_contacts [``n_coll``]: number of robot bodies other than the feet touching terrain (env.py).
 - feet_stumble: count of feet with horizontal contact force > 2 x vertical.
@@ -286,7 +287,8 @@ def feet_slide(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
 
 
 def feet_air_time(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
-    """IsaacLab biped air time: single stance -> min over feet of (air or contact) time, capped; 0 if standing."""
+    """IsaacLab biped air time: single stance -> min over feet of (air or contact) time,
+    capped; 0 if standing."""
     in_contact = x.foot_contact > 0.5
     in_mode_time = jnp.where(in_contact, x.foot_contact_time_s, x.foot_air_time_s)
     single_stance = jnp.sum(in_contact.astype(jnp.int32)) == 1
@@ -307,7 +309,8 @@ def feet_hold(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
 
 
 def feet_stair_flat(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
-    """sum over stance feet in contact of exp(-4 r_D) (only feet near an edge when ``foothold_needs_edge``)."""
+    """sum over stance feet in contact of exp(-4 r_D) (only feet near an edge when
+    ``foothold_needs_edge``)."""
     return jnp.sum(_foothold_gate(x, p) * x.stance * x.foot_contact * jnp.exp(-4.0 * x.sole_unevenness_m))
 
 
@@ -340,8 +343,8 @@ def low_speed(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
 
 
 def swing_height_target_m(gait_phase: jnp.ndarray, standing: jnp.ndarray, p: RewardParams) -> jnp.ndarray:
-    """(2,) clock-driven sole-height targets of [left, right]: ``h * sin(pi s)`` over a leg's swing (s in [0, 1)
-    from lift-off to touch-down), 0 in stance and for stand commands."""
+    """(2,) clock-driven sole-height targets of [left, right]: ``h * sin(pi s)`` over a leg's swing (s in [0,
+    1) from lift-off to touch-down), 0 in stance and for stand commands."""
     phases = jnp.stack([gait_phase, jnp.mod(gait_phase + 0.5, 1.0)])
     s = (phases - p.stance_fraction) / (1.0 - p.stance_fraction)
     target = jnp.where(s >= 0.0, p.swing_height_m * jnp.sin(jnp.pi * jnp.clip(s, 0.0, 1.0)), 0.0)
@@ -438,7 +441,8 @@ class RewardTotal(NamedTuple):
     total: jnp.ndarray
     """Sum of the contributions (before the env's clip and termination penalty)."""
     contributions: dict[str, jnp.ndarray]
-    """name -> ``scale * raw * dt_factor`` (times ``penalty_scale`` for negative scales), REWARD_TERMS order."""
+    """name -> ``scale * raw * dt_factor`` (times ``penalty_scale`` for negative scales),
+    REWARD_TERMS order."""
     raw: dict[str, jnp.ndarray]
     """name -> the term's raw value."""
 
@@ -448,8 +452,8 @@ def compute_rewards(
 ) -> RewardTotal:
     """Raw terms, their weighted contributions and the total (see the module docstring for the formula).
 
-    ``scales`` must name exactly the terms of REWARD_TERMS (a ``KeyError`` names the missing and unknown ones).
-    ``penalty_scale`` (a float or a traced scalar) multiplies only the terms with a negative scale.
+    ``scales`` must name exactly the terms of REWARD_TERMS (a ``KeyError`` names the missing and unknown
+    ones). ``penalty_scale`` (a float or a traced scalar) multiplies only the terms with a negative scale.
     """
     if set(scales) != set(REWARD_TERMS):
         missing, unknown = set(REWARD_TERMS) - set(scales), set(scales) - set(REWARD_TERMS)
@@ -460,9 +464,10 @@ def compute_rewards(
     return RewardTotal(sum(contributions.values()), contributions, raw)
 
 
-# ---------------------------------------------------------------------------------------------- the step's reward
+# ------------------------------------------------------------------------------------------ the step's reward
 def reward_dt_factor(cfg: EnvConfig) -> float:
-    """ctrl_dt_s when ``reward_times_dt`` (IsaacLab's convention), else 1: every weighted term is multiplied by it."""
+    """ctrl_dt_s when ``reward_times_dt`` (IsaacLab's convention), else 1: every weighted
+    term is multiplied by it."""
     return cfg.ctrl_dt_s if cfg.reward_times_dt else 1.0
 
 

@@ -18,8 +18,8 @@ Geom layout (fixed, checked by :func:`load_scene`): geom 0 is ``pit_floor`` (a p
 ``1 .. K`` are the slots, then the robot's geoms. Terrain geoms are in geom group
 ``constants.GEOM_GROUP_TERRAIN`` with contype=1, conaffinity=2; the robot's collision geoms have contype=2,
 conaffinity=1, so terrain never collides with terrain and the robot never with itself. Unused slots hold
-parked boxes (50 m below the floor). Terrain geoms use the material ``terrain`` (``mjx.ray`` needs a model with
-materials; see ``gaphl.perception.camera``).
+parked boxes (50 m below the floor). Terrain geoms use the material ``terrain`` (``mjx.ray`` needs a model
+with materials; see ``gaphl.perception.camera``).
 """
 
 from __future__ import annotations
@@ -137,12 +137,14 @@ def check_scene_layout(mj_model: mujoco.MjModel, num_slots: int) -> None:
     names = [mujoco.mj_id2name(mj_model, mujoco.mjtObj.mjOBJ_GEOM, i) for i in range(1 + num_slots)]
     expected = [FLOOR_GEOM_NAME] + [slot_geom_name(i) for i in range(num_slots)]
     if names != expected:
-        raise ValueError(f"scene geom layout {names} != {expected}; build the model with scene.build_scene_xml")
+        raise ValueError(f"scene geom layout {names} != {expected}; build the model with "
+                         "scene.build_scene_xml")
 
 
 def load_scene(num_slots: int = DEFAULT_NUM_SLOTS, robot_xml: str | None = None, floor_collides: bool = True,
                max_contact_points: int | None = None, max_geom_pairs: int | None = None,
-               floor_z_m: float = T.PIT_FLOOR_Z_M, leg_condim: int = 3, unlimited_joints: tuple[str, ...] = (),
+               floor_z_m: float = T.PIT_FLOOR_Z_M, leg_condim: int = 3,
+               unlimited_joints: tuple[str, ...] = (),
                solver_iterations: int | None = None, ls_iterations: int | None = None,
                ) -> tuple[mujoco.MjModel, mjx.Model]:
     """Compiles the scene (the committed Oli model unless ``robot_xml`` is given) for MuJoCo and MJX."""
@@ -204,7 +206,8 @@ def apply_slots_mj(mj_model: mujoco.MjModel, slot_pos: np.ndarray, slot_size: np
 
 
 def terrain_boxes_xml(terrain: T.Terrain, name_prefix: str = "terrain_box") -> str:
-    """MJCF ``<geom>`` lines for every non-parked box of a terrain (full-tile models for tests and figures)."""
+    """MJCF ``<geom>`` lines for every non-parked box of a terrain (full-tile models for
+    tests and figures)."""
     pos = np.asarray(terrain.box_pos)
     half = np.asarray(terrain.box_half_size)
     parked = np.asarray(T.is_parked(terrain))
@@ -214,7 +217,8 @@ def terrain_boxes_xml(terrain: T.Terrain, name_prefix: str = "terrain_box") -> s
         lines.append(
             f'<geom name="{name_prefix}_{i}" type="box" pos="{p[0]:.9g} {p[1]:.9g} {p[2]:.9g}" '
             f'size="{h[0]:.9g} {h[1]:.9g} {h[2]:.9g}" group="{rc.GEOM_GROUP_TERRAIN}" '
-            f'contype="{rc.TERRAIN_CONTYPE}" conaffinity="{rc.TERRAIN_CONAFFINITY}" material="{TERRAIN_MATERIAL}"/>'
+            f'contype="{rc.TERRAIN_CONTYPE}" conaffinity="{rc.TERRAIN_CONAFFINITY}" '
+            f'material="{TERRAIN_MATERIAL}"/>'
         )
     return "\n".join(lines)
 

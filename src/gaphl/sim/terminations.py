@@ -2,8 +2,8 @@
 (``gaphl.sim.env``), the success criterion (``gaphl.evaluation.protocol``) and the native-MuJoCo control loop
 (``gaphl.deploy.native_loop``: sim-to-sim and the play viewer).
 
-numpy in -> numpy out, JAX in -> JAX out (jit-safe); JAX is never imported here (``core.rotations.array_module``),
-so the numpy-only deploy side can use it.
+numpy in -> numpy out, JAX in -> JAX out (jit-safe); JAX is never imported here
+(``core.rotations.array_module``), so the numpy-only deploy side can use it.
 """
 
 from __future__ import annotations
@@ -11,7 +11,8 @@ from __future__ import annotations
 from gaphl.core.rotations import array_module
 
 FALL_MIN_BASE_HEIGHT_M = 0.45
-"""Fallen when the base is lower than this above the terrain under it (standing: about 0.84 m, robot.constants.STANDING_BASE_HEIGHT_M)."""
+"""Fallen when the base is lower than this above the terrain under it (standing: about 0.84 m,
+robot.constants.STANDING_BASE_HEIGHT_M)."""
 
 FALL_MAX_TILT_RAD = 1.0
 """Fallen when the base z axis is tilted more than this from world up (57 deg)."""
@@ -19,8 +20,8 @@ FALL_MAX_TILT_RAD = 1.0
 
 def fallen(base_height_above_terrain_m, projected_gravity, min_base_height_m=FALL_MIN_BASE_HEIGHT_M,
            max_tilt_rad=FALL_MAX_TILT_RAD):
-    """True where the robot has fallen: the base is lower than ``min_base_height_m`` above the terrain under it,
-    or its z axis is tilted more than ``max_tilt_rad`` from world up.
+    """True where the robot has fallen: the base is lower than ``min_base_height_m`` above the terrain under
+    it, or its z axis is tilted more than ``max_tilt_rad`` from world up.
 
     ``base_height_above_terrain_m`` [...] (m; ``inf`` where nothing is under the base), ``projected_gravity``
     [..., 3] the unit world gravity direction in the base frame (``rotations.projected_gravity``). The tilt

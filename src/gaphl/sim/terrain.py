@@ -3,8 +3,8 @@
 MJX's JAX backend cannot ray-cast or collide heightfields cheaply, so every terrain is a fixed-size list of
 ``MAX_BOXES`` axis-aligned boxes (a :class:`Terrain`: ``box_pos (M, 3)`` centres and ``box_half_size (M, 3)``
 half-extents, world frame, metres). A terrain is *data*: each environment keeps its own arrays in its state, a
-curriculum swaps them at reset inside ``jax.jit``/``vmap`` without recompiling, and ``gaphl.sim.scene`` copies the
-few boxes nearest to the robot into the MJX model's collision slots every control step.
+curriculum swaps them at reset inside ``jax.jit``/``vmap`` without recompiling, and ``gaphl.sim.scene`` copies
+the few boxes nearest to the robot into the MJX model's collision slots every control step.
 
 Geometry conventions (every generator follows them):
 
@@ -39,7 +39,7 @@ outer tread (the border ring) 1.25 m.
 
 Evaluation courses (:func:`eval_stairs`, :func:`eval_gap`) use the same format and the same apron idea: flat
 ground at z = 0 around a straight course that starts ``EVAL_RUNUP_M`` (1 m) from the spawn point.
-"""
+"""  # noqa: E501 (markdown table rows cannot wrap)
 
 from __future__ import annotations
 
@@ -91,7 +91,8 @@ MAX_BOXES = ROUGH_GRID * ROUGH_GRID + NUM_APRON_BOXES  # 260, the largest tile (
 
 
 class Terrain(NamedTuple):
-    """A terrain: ``MAX_BOXES`` axis-aligned boxes in the world frame (a JAX pytree; leading batch dims allowed).
+    """A terrain: ``MAX_BOXES`` axis-aligned boxes in the world frame (a JAX pytree; leading batch dims
+    allowed).
 
     box_pos: (..., M, 3) box centres, metres.
     box_half_size: (..., M, 3) half-extents, metres (parked boxes: ``PARK_HALF_SIZE_M``).
@@ -101,9 +102,9 @@ class Terrain(NamedTuple):
     box_half_size: jax.Array
 
 
-# --------------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------------------------------
 # Building blocks (pure jnp; all shapes static)
-# --------------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------------------------------
 
 
 def _column_boxes(x_min, x_max, y_min, y_max, top_z):
@@ -174,9 +175,9 @@ def _lerp(easy, hard, difficulty):
     return easy + (hard - easy) * difficulty
 
 
-# --------------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------------------------------
 # Curriculum tiles
-# --------------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------------------------------
 
 
 def _tile_flat(key, difficulty):
@@ -282,9 +283,9 @@ def tile_difficulty_params(terrain_type: str, level: int) -> dict[str, float]:
     raise ValueError(f"unknown terrain type {terrain_type!r}; expected one of {TERRAIN_TYPES}")
 
 
-# --------------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------------------------------
 # Scripted evaluation courses
-# --------------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------------------------------
 
 _DIRECTIONS = {"forward": (1.0, 0.0), "backward": (-1.0, 0.0), "left": (0.0, 1.0), "right": (0.0, -1.0)}
 
@@ -379,14 +380,15 @@ def eval_gap(width_m: float, direction: str = "forward") -> Terrain:
     """
     if width_m <= 0:
         raise ValueError(f"eval_gap needs width_m > 0, got {width_m}")
-    segments = [(-EVAL_RUNUP_M - 1.0, EVAL_RUNUP_M, 0.0), (EVAL_RUNUP_M + width_m, EVAL_RUNUP_M + width_m + 3.0, 0.0)]
+    segments = [(-EVAL_RUNUP_M - 1.0, EVAL_RUNUP_M, 0.0),
+                (EVAL_RUNUP_M + width_m, EVAL_RUNUP_M + width_m + 3.0, 0.0)]
     # beside the 4 m course (|t| > EVAL_HALF_WIDTH_M) the apron is ground, so the gap is a 4 m wide trench
     return _course_along(segments, direction)
 
 
-# --------------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------------------------------
 # Queries: height at points, height map
-# --------------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------------------------------
 
 
 def is_parked(terrain: Terrain) -> jax.Array:
@@ -409,7 +411,8 @@ def terrain_height_at(terrain: Terrain, xy: jax.Array) -> jax.Array:
 
 
 def heightmap_cells_world_xy(base_pos_xyz: jax.Array, base_yaw: jax.Array) -> jax.Array:
-    """World xy of the height-map cell centres for a base at ``base_pos_xyz`` (3,) with yaw (rad) -> (25, 17, 2)."""
+    """World xy of the height-map cell centres for a base at ``base_pos_xyz`` (3,) with
+    yaw (rad) -> (25, 17, 2)."""
     cells = jnp.asarray(grid.cell_centres_base_xy())
     c, s = jnp.cos(base_yaw), jnp.sin(base_yaw)
     wx = base_pos_xyz[0] + c * cells[..., 0] - s * cells[..., 1]
@@ -418,7 +421,8 @@ def heightmap_cells_world_xy(base_pos_xyz: jax.Array, base_yaw: jax.Array) -> ja
 
 
 def heightmap(terrain: Terrain, base_pos_xyz: jax.Array, base_yaw: jax.Array) -> jax.Array:
-    """Ground-truth egocentric height map (25, 17) per ``gaphl.sim.grid``: ``terrain_z - base_z`` at each cell.
+    """Ground-truth egocentric height map (25, 17) per ``gaphl.sim.grid``: ``terrain_z - base_z`` at each
+    cell.
 
     Args:
       terrain: Terrain with (M, 3) arrays (vmap for batches).

@@ -1,8 +1,10 @@
-"""Successive Teacher-Student PPO, laid out as brax's ``training/agents/ppo``: ``config`` (methods, PPOConfig),
-``losses`` (GAE, the PPO and L_rec losses), ``train`` (switch gate, curricula, TrainingState, the jitted iteration).
+"""Successive Teacher-Student PPO, laid out as brax's ``training/agents/ppo``: ``config`` (methods,
+PPOConfig), ``losses`` (GAE, the PPO and L_rec losses), ``train`` (switch gate, curricula, TrainingState, the
+jitted iteration).
 
-Call sites use one name, ``from gaphl.rl import ppo`` then ``ppo.PPOConfig``, ``ppo.make_train_iteration``: the public
-names of the three modules are re-exported here. The algorithm is described in ``gaphl.rl.ppo.train``.
+Call sites use one name, ``from gaphl.rl import ppo`` then ``ppo.PPOConfig``, ``ppo.make_train_iteration``:
+the public names of the three modules are re-exported here. The algorithm is described in
+``gaphl.rl.ppo.train``.
 """
 
 from gaphl.rl.ppo.config import METHODS, MirrorActionFn, MirrorObsFn, PPOConfig
@@ -39,7 +41,8 @@ from gaphl.rl.ppo.train import (
 )
 
 __all__ = ["GATE_CLOSED", "METHODS", "MirrorActionFn", "MirrorObsFn", "PPOConfig", "Rollout", "TrainingState",
-           "UpdateBatch", "acting_mean", "adapt_learning_rate", "clipped_value_loss", "curriculum_penalty_scale",
+           "UpdateBatch", "acting_mean", "adapt_learning_rate", "clipped_value_loss",
+           "curriculum_penalty_scale",
            "curriculum_update", "divergence_message", "gae", "gate_update", "gaussian_entropy", "gaussian_kl",
            "gaussian_log_prob", "init_training_state", "make_train_iteration", "mirror_loss", "normalize_obs",
            "num_student_envs", "num_teacher_only_envs", "ppo_loss", "ppo_param_keys", "reconstruction_loss",

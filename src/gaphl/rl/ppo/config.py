@@ -1,4 +1,5 @@
-"""PPO settings: the methods of one trainer and :class:`PPOConfig` (the brax layout: config, losses, train)."""
+"""PPO settings: the methods of one trainer and :class:`PPOConfig` (the brax layout:
+config, losses, train)."""
 
 from __future__ import annotations
 
@@ -69,7 +70,8 @@ class PPOConfig:
     cts_student_ratio: float = 0.25
     """`cts`: fixed student share from iteration 0."""
     penalty_scale_start: float = 0.1
-    """Penalty curriculum: factor on the negative reward terms at iteration 0 (rewards.penalty_curriculum_scale)."""
+    """Penalty curriculum: factor on the negative reward terms at iteration 0
+    (rewards.penalty_curriculum_scale)."""
     penalty_ramp_iterations: int = 2000
     """Iterations over which that factor rises linearly to 1 (0: the paper's weights from the start)."""
     curriculum: str = "iterations"
@@ -77,17 +79,19 @@ class PPOConfig:
     ``penalty_ramp_iterations``, the env's command ranges full from the start) or "performance": a progress
     p in [0, 1] rises by ``curriculum_step`` on every iteration whose rollout tracked well and survived
     (``curriculum_min_tracking``, ``curriculum_min_survival``); the penalty factor is
-    ``start + (1 - start) p`` and the env widens its command ranges with p (``info["curriculum_progress"]``)."""
+    ``start + (1 - start) p`` and the env widens its command ranges with p
+    (``info["curriculum_progress"]``)."""
     curriculum_step: float = 0.005
     """performance curriculum: progress added per qualifying iteration (0.005: at least 200 iterations)."""
     curriculum_min_tracking: float = 0.6
     """performance curriculum: mean raw tracking_lin_vel (exp(-4 |dv|^2) in [0, 1]) over the rollout."""
     curriculum_min_survival: float = 0.97
-    """performance curriculum: 1 - terminations per env over the rollout (0.97 at 24 steps ~ episodes of 16 s)."""
+    """performance curriculum: 1 - terminations per env over the rollout (0.97 at 24
+    steps ~ episodes of 16 s)."""
     gate_mode: str = "iterations"
-    """`sts` switch gate: "iterations" (opens at ``gate_start_iteration``, the paper) or "performance" (opens at
-    the first iteration >= ``gate_start_iteration`` with curriculum progress 1 and the teacher's mean terrain
-    level >= ``gate_min_terrain_level``; then ramps over ``gate_ramp_iterations``)."""
+    """`sts` switch gate: "iterations" (opens at ``gate_start_iteration``, the paper) or "performance" (opens
+    at the first iteration >= ``gate_start_iteration`` with curriculum progress 1 and the teacher's mean
+    terrain level >= ``gate_min_terrain_level``; then ramps over ``gate_ramp_iterations``)."""
     gate_min_terrain_level: float = 3.0
     """performance gate: teacher terrain level needed to open the gate."""
 
@@ -100,7 +104,8 @@ class PPOConfig:
                 f"num_minibatches = {self.num_minibatches}"
             )
         if self.curriculum not in ("iterations", "performance"):
-            raise ValueError(f"PPOConfig.curriculum={self.curriculum!r}; choose 'iterations' or 'performance'")
+            raise ValueError(f"PPOConfig.curriculum={self.curriculum!r}; choose 'iterations' or "
+                             "'performance'")
         if self.gate_mode not in ("iterations", "performance"):
             raise ValueError(f"PPOConfig.gate_mode={self.gate_mode!r}; choose 'iterations' or 'performance'")
         if not 0.0 <= self.max_student_ratio <= 1.0:

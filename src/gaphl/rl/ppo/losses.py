@@ -51,7 +51,8 @@ def gaussian_entropy(log_std, shape) -> jax.Array:
 
 
 def gaussian_kl(old_mean, old_log_std, new_mean, new_log_std) -> jax.Array:
-    """KL(old || new) of diagonal Gaussians summed over the last axis (rsl_rl's formula). (..., A) -> (...)."""
+    """KL(old || new) of diagonal Gaussians summed over the last axis (rsl_rl's formula).
+    (..., A) -> (...)."""
     old_std = jnp.exp(old_log_std) * jnp.ones_like(old_mean)
     new_std = jnp.exp(new_log_std) * jnp.ones_like(new_mean)
     return jnp.sum(
@@ -65,7 +66,8 @@ def gaussian_kl(old_mean, old_log_std, new_mean, new_log_std) -> jax.Array:
 def surrogate_loss(log_prob, old_log_prob, advantages, clip_epsilon: float) -> jax.Array:
     """PPO clipped surrogate, to minimize: ``-mean(min(r A, clip(r, 1-e, 1+e) A))``. Inputs (B,)."""
     ratio = jnp.exp(log_prob - old_log_prob)
-    return -jnp.mean(jnp.minimum(ratio * advantages, jnp.clip(ratio, 1 - clip_epsilon, 1 + clip_epsilon) * advantages))
+    return -jnp.mean(jnp.minimum(ratio * advantages,
+                                 jnp.clip(ratio, 1 - clip_epsilon, 1 + clip_epsilon) * advantages))
 
 
 def clipped_value_loss(values, old_values, targets, clip_epsilon: float) -> jax.Array:
@@ -76,7 +78,8 @@ def clipped_value_loss(values, old_values, targets, clip_epsilon: float) -> jax.
 
 def mirror_loss(mean_fn: Callable[[Mapping], jax.Array], obs: Mapping, mirror_obs_fn: MirrorObsFn,
                 mirror_action_fn: MirrorActionFn) -> jax.Array:
-    """``mean ||mean_fn(mirror_obs(obs)) - mirror_action(mean_fn(obs))||^2`` (sum over actions, mean over batch).
+    """``mean ||mean_fn(mirror_obs(obs)) - mirror_action(mean_fn(obs))||^2`` (sum over actions, mean over
+    batch).
 
     ``obs``: raw observation dict (B, D_k); ``mean_fn``: raw obs dict -> action mean (B, A). Zero for a
     policy that is equivariant under the mirror maps.
@@ -110,7 +113,8 @@ def normalize_obs(normalizer, obs: Mapping, cfg: PPOConfig) -> dict:
 # ----------------------------------------------------------------------------------------------
 # Acting and losses
 # ----------------------------------------------------------------------------------------------
-def acting_mean(net_cfg, cfg: PPOConfig, params, nobs: Mapping, is_student: jax.Array, stop_student_grad: bool = True):
+def acting_mean(net_cfg, cfg: PPOConfig, params, nobs: Mapping, is_student: jax.Array,
+                stop_student_grad: bool = True):
     """Action mean (B, A) of the acting path: student rows pi(z_S, o_pro_noisy), teacher rows pi(z_T, o_pro).
 
     With ``stop_student_grad`` z_S is a constant (PPO-S trains the head only); `baseline` has no teacher.
@@ -138,18 +142,22 @@ def ppo_loss(params, normalizer, batch: UpdateBatch, old_log_std: jax.Array, cfg
     log_std = params["log_std"]
     log_prob = gaussian_log_prob(mean, log_std, batch.action)
     surrogate = surrogate_loss(log_prob, batch.old_log_prob, batch.advantage, cfg.clip_epsilon)
-    v_loss = clipped_value_loss(networks.value(net_cfg, params, nobs), batch.old_value, batch.target, cfg.clip_epsilon)
+    v_loss = clipped_value_loss(networks.value(net_cfg, params, nobs), batch.old_value, batch.target,
+                                cfg.clip_epsilon)
     entropy = jnp.mean(gaussian_entropy(log_std, mean.shape))
     if cfg.mirror_loss_weight > 0 and mirror_obs_fn is not None:
         def mean_fn(raw_obs):
-            return acting_mean(net_cfg, cfg, params, normalize_obs(normalizer, raw_obs, cfg), batch.is_student)
+            return acting_mean(net_cfg, cfg, params, normalize_obs(normalizer, raw_obs, cfg),
+                               batch.is_student)
 
         m_loss = mirror_loss(mean_fn, batch.obs, mirror_obs_fn, mirror_action_fn)
     else:
         m_loss = jnp.float32(0.0)
-    kl_rows = gaussian_kl(batch.old_mean, old_log_std, jax.lax.stop_gradient(mean), jax.lax.stop_gradient(log_std))
+    kl_rows = gaussian_kl(batch.old_mean, old_log_std, jax.lax.stop_gradient(mean),
+                          jax.lax.stop_gradient(log_std))
     kl = jnp.mean(kl_rows)
-    total = surrogate + cfg.value_loss_coef * v_loss - cfg.entropy_coef * entropy + cfg.mirror_loss_weight * m_loss
+    total = (surrogate + cfg.value_loss_coef * v_loss - cfg.entropy_coef * entropy
+             + cfg.mirror_loss_weight * m_loss)
     # per acting path (NaN where the minibatch has no such rows): student rows also move with the student
     # encoder's L_rec updates, which the PPO learning rate does not control
     kl_teacher = _masked_mean(kl_rows, ~batch.is_student)
@@ -158,7 +166,8 @@ def ppo_loss(params, normalizer, batch: UpdateBatch, old_log_std: jax.Array, cfg
                    "kl_teacher": kl_teacher, "kl_student": kl_student}
 
 
-def reconstruction_loss(params, normalizer, obs: Mapping, cfg: PPOConfig, net_cfg: networks.NetworkConfig) -> jax.Array:
+def reconstruction_loss(params, normalizer, obs: Mapping, cfg: PPOConfig,
+                        net_cfg: networks.NetworkConfig) -> jax.Array:
     """L_rec = mean over samples of ||stop_grad(z_T) - z_S||^2 (sum over latent dims). obs: raw (B, D_k)."""
     nobs = normalize_obs(normalizer, obs, cfg)
     z_t = jax.lax.stop_gradient(networks.teacher_latent(net_cfg, params, nobs))

@@ -109,8 +109,8 @@ GATE_CLOSED = 2 ** 30
 
 
 def curriculum_update(progress, tracking, survival, cfg: PPOConfig) -> jax.Array:
-    """Next curriculum progress: ``min(1, p + step)`` if the rollout's mean raw tracking >= min_tracking and its
-    survival >= min_survival, else p (progress never falls back). Scalars; jit-safe."""
+    """Next curriculum progress: ``min(1, p + step)`` if the rollout's mean raw tracking >= min_tracking and
+    its survival >= min_survival, else p (progress never falls back). Scalars; jit-safe."""
     ok = (tracking >= cfg.curriculum_min_tracking) & (survival >= cfg.curriculum_min_survival)
     return jnp.where(ok, jnp.minimum(1.0, progress + cfg.curriculum_step), progress).astype(jnp.float32)
 
@@ -128,7 +128,8 @@ def gate_update(gate_open_iteration, iteration, progress, teacher_level, cfg: PP
     iteration >= gate_start_iteration; an open gate stays open."""
     ready = ((progress >= 1.0) & (teacher_level >= cfg.gate_min_terrain_level)
              & (iteration >= cfg.gate_start_iteration))
-    return jnp.where((gate_open_iteration >= GATE_CLOSED) & ready, iteration + 1, gate_open_iteration).astype(jnp.int32)
+    return jnp.where((gate_open_iteration >= GATE_CLOSED) & ready, iteration + 1,
+                     gate_open_iteration).astype(jnp.int32)
 
 
 def adapt_learning_rate(lr, kl, cfg: PPOConfig) -> jax.Array:
@@ -136,7 +137,8 @@ def adapt_learning_rate(lr, kl, cfg: PPOConfig) -> jax.Array:
     if cfg.desired_kl <= 0:
         return lr
     lr = jnp.where(kl > 2.0 * cfg.desired_kl, jnp.maximum(cfg.min_learning_rate, lr / cfg.lr_factor), lr)
-    lr = jnp.where((kl < 0.5 * cfg.desired_kl) & (kl > 0.0), jnp.minimum(cfg.max_learning_rate, lr * cfg.lr_factor), lr)
+    lr = jnp.where((kl < 0.5 * cfg.desired_kl) & (kl > 0.0),
+                   jnp.minimum(cfg.max_learning_rate, lr * cfg.lr_factor), lr)
     return lr
 
 
@@ -197,7 +199,8 @@ def _split(params: Mapping, keys) -> dict:
     return {k: params[k] for k in keys}
 
 
-def init_training_state(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig, key: jax.Array) -> TrainingState:
+def init_training_state(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
+                        key: jax.Array) -> TrainingState:
     """Reset the (batched) env and initialize networks, optimizers and normalizer.
 
     ``env.reset(keys (N, 2)) -> State`` and ``env.step(State, action (N, A)) -> State`` must be batched
@@ -207,10 +210,12 @@ def init_training_state(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig, ke
     env_state = env.reset(jax.random.split(k_env, cfg.num_envs))
     missing = [k for k in networks.ALL_OBS_KEYS if k not in env_state.obs]
     if missing:
-        raise KeyError(f"env observation dict lacks {missing}; it has {sorted(env_state.obs)} (see docs/architecture.md)")
+        raise KeyError(f"env observation dict lacks {missing}; it has {sorted(env_state.obs)} (see "
+                       "docs/architecture.md)")
     params = networks.init_params(net_cfg, env_state.obs, k_net)
     normalizer = running_statistics.init_state(
-        {k: jnp.zeros(env_state.obs[k].shape[-1:], jnp.float32) for k in networks.ALL_OBS_KEYS}, std_eps=cfg.obs_std_eps
+        {k: jnp.zeros(env_state.obs[k].shape[-1:], jnp.float32) for k in networks.ALL_OBS_KEYS},
+        std_eps=cfg.obs_std_eps
     )
     # std_eps is a pytree leaf of brax's state: as a Python float it comes back from the jitted iteration as a
     # float32 array, so the second call saw a new input signature and compiled the whole iteration again
@@ -250,8 +255,8 @@ def divergence_message(metrics: Mapping[str, Any]) -> str | None:
 # ----------------------------------------------------------------------------------------------
 @dataclasses.dataclass(frozen=True)
 class AllEnvs:
-    """Reductions over all envs: the plain ones of the one-device program (``axis_name=None``), else the per-device
-    partial results combined over ``axis_name`` (``gaphl.rl.parallel``)."""
+    """Reductions over all envs: the plain ones of the one-device program (``axis_name=None``), else the
+    per-device partial results combined over ``axis_name`` (``gaphl.rl.parallel``)."""
 
     axis_name: str | None = None
 
@@ -275,8 +280,8 @@ class AllEnvs:
 
 
 def write_curricula(env_state, penalty_scale, progress, num_local_envs: int):
-    """``env_state`` with this iteration's curricula (``gaphl.sim.env.CURRICULA``) in its info, where the env has
-    them: the penalty factor and the command-curriculum progress, one value per env."""
+    """``env_state`` with this iteration's curricula (``gaphl.sim.env.CURRICULA``) in its info, where the env
+    has them: the penalty factor and the command-curriculum progress, one value per env."""
     info = dict(env_state.info)
     for name, value in (("penalty_scale", penalty_scale), ("curriculum_progress", progress)):
         if name in info:
@@ -287,9 +292,11 @@ def write_curricula(env_state, penalty_scale, progress, num_local_envs: int):
 def loss_metrics(aux: Mapping[str, jax.Array], params) -> dict:
     """``loss/*``, the KL (mean, first minibatch, per acting path), the last learning rate, whether every
     parameter is finite and the action std, from the epochs' (num_epochs, num_minibatches) aux arrays."""
-    metrics = {f"loss/{k}": jnp.mean(aux[k]) for k in ("total", "surrogate", "value", "entropy", "mirror", "reconstruction")}
+    metrics = {f"loss/{k}": jnp.mean(aux[k])
+               for k in ("total", "surrogate", "value", "entropy", "mirror", "reconstruction")}
     metrics["kl"] = jnp.mean(aux["kl"])
-    metrics["params_finite"] = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(params)
+    metrics["params_finite"] = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x))
+                                                  for x in jax.tree_util.tree_leaves(params)
                                                    ])).astype(jnp.float32)
     metrics["kl/first_minibatch"] = aux["kl"][0, 0]  # before any update: 0 unless acting and loss disagree
     metrics["kl/teacher_rows"] = jnp.nanmean(aux["kl_teacher"])
@@ -298,11 +305,12 @@ def loss_metrics(aux: Mapping[str, jax.Array], params) -> dict:
     return metrics
 
 
-def rollout_metrics(envs: AllEnvs, reward, step_metrics: Mapping[str, jax.Array], episode: Mapping[str, jax.Array],
+def rollout_metrics(envs: AllEnvs, reward, step_metrics: Mapping[str, jax.Array],
+                    episode: Mapping[str, jax.Array],
                     env_state, is_student, num_envs: int, terrain_names=None) -> dict:
     """What the rollout did, reduced over all envs: ``reward_per_step``, the env's per-step ``reward/*`` and
-    ``probe/*`` means, terrain levels (teacher / student / all / per terrain type), completed episodes' return,
-    length and distance, air time per touchdown and ``probe/survival`` (1 - terminations per env)."""
+    ``probe/*`` means, terrain levels (teacher / student / all / per terrain type), completed episodes'
+    return, length and distance, air time per touchdown and ``probe/survival`` (1 - terminations per env)."""
     metrics = {"reward_per_step": envs.mean(reward)}
     metrics.update({k: envs.mean(v) for k, v in step_metrics.items()})
     if "terrain_level" in env_state.metrics:
@@ -323,7 +331,8 @@ def rollout_metrics(envs: AllEnvs, reward, step_metrics: Mapping[str, jax.Array]
         metrics["probe/air_time_s"] = jnp.where(
             n_td > 0, envs.sum(step_metrics["probe/touchdown_air_time_s"]) / jnp.maximum(n_td, 1.0), jnp.nan)
     metrics["probe/survival"] = 1.0 - envs.sum(episode["terminated"]) / num_envs
-    if terrain_names is not None and "terrain_type" in env_state.info and "terrain_level" in env_state.metrics:
+    if (terrain_names is not None and "terrain_type" in env_state.info
+            and "terrain_level" in env_state.metrics):
         ttype = env_state.info["terrain_type"]
         level = env_state.metrics["terrain_level"].astype(jnp.float32)
         for i, name in enumerate(terrain_names):
@@ -331,16 +340,18 @@ def rollout_metrics(envs: AllEnvs, reward, step_metrics: Mapping[str, jax.Array]
     return metrics
 
 
-def advance_curricula(progress, gate_open_iteration, iteration, metrics: Mapping[str, jax.Array], cfg: PPOConfig):
-    """(curriculum progress, gate-open iteration) after this iteration: the performance curriculum steps on the
-    rollout's tracking (``probe/tracking_lin_vel``) and survival, the performance gate on the progress and the
-    teacher's terrain level (``curriculum_update``, ``gate_update``); under "iterations" both stay."""
+def advance_curricula(progress, gate_open_iteration, iteration, metrics: Mapping[str, jax.Array],
+                      cfg: PPOConfig):
+    """(curriculum progress, gate-open iteration) after this iteration: the performance curriculum steps on
+    the rollout's tracking (``probe/tracking_lin_vel``) and survival, the performance gate on the progress and
+    the teacher's terrain level (``curriculum_update``, ``gate_update``); under "iterations" both stay."""
     if cfg.curriculum == "performance":
         progress = curriculum_update(progress, metrics.get("probe/tracking_lin_vel", jnp.float32(0.0)),
                                      metrics["probe/survival"], cfg)
     if cfg.gate_mode == "performance":
         teacher_level = metrics.get("terrain_level/teacher", jnp.float32(0.0))
-        gate_open_iteration = gate_update(gate_open_iteration, iteration, progress, jnp.nan_to_num(teacher_level), cfg)
+        gate_open_iteration = gate_update(gate_open_iteration, iteration, progress,
+                                          jnp.nan_to_num(teacher_level), cfg)
     return progress, gate_open_iteration
 
 
@@ -374,8 +385,9 @@ def make_train_iteration(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
     if axis_name is None and num_shards != 1:
         raise ValueError(f"num_shards={num_shards} needs an axis_name")
     if n_envs % num_shards or (T * (n_envs // num_shards)) % cfg.num_minibatches:
-        raise ValueError(f"num_envs = {n_envs} over {num_shards} devices: the device count must divide num_envs and "
-                         f"num_minibatches = {cfg.num_minibatches} must divide unroll_length * num_envs / devices")
+        raise ValueError(f"num_envs = {n_envs} over {num_shards} devices: the device count must divide "
+                         f"num_envs and num_minibatches = {cfg.num_minibatches} must divide unroll_length * "
+                         "num_envs / devices")
     n_local = n_envs // num_shards  # envs on this device (all of them without axis_name)
     local_batch = T * n_local
     mb_size = local_batch // cfg.num_minibatches
@@ -406,14 +418,16 @@ def make_train_iteration(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
             ep_ret = ep_ret + nstate.reward
             ep_len = ep_len + 1.0
             step_metrics = {k_: v_ for k_, v_ in nstate.metrics.items()
-                            if k_.startswith("reward/") or (k_.startswith("probe/") and k_ != "probe/episode_distance_m")}
+                            if k_.startswith("reward/")
+                            or (k_.startswith("probe/") and k_ != "probe/episode_distance_m")}
             episode = {"done": done, "return": ep_ret, "length": ep_len,
                        "terminated": done * (1.0 - truncation),
                        "distance": nstate.metrics.get("probe/episode_distance_m", jnp.zeros_like(done))}
             ep_ret = ep_ret * (1.0 - done)
             ep_len = ep_len * (1.0 - done)
             tr = Rollout(
-                obs={k_: obs[k_] for k_ in networks.ALL_OBS_KEYS}, action=action, mean=mean, log_prob=log_prob,
+                obs={k_: obs[k_] for k_ in networks.ALL_OBS_KEYS}, action=action, mean=mean,
+                log_prob=log_prob,
                 value=v, reward=nstate.reward, termination=done * (1.0 - truncation), truncation=truncation,
                 is_student=is_student,
             )
@@ -430,7 +444,8 @@ def make_train_iteration(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
         ppo_params = _split(params, keys)
 
         def loss_fn(pp):
-            return ppo_loss({**params, **pp}, normalizer, mb, old_log_std, cfg, net_cfg, mirror_obs_fn, mirror_action_fn)
+            return ppo_loss({**params, **pp}, normalizer, mb, old_log_std, cfg, net_cfg, mirror_obs_fn,
+                            mirror_action_fn)
 
         (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(ppo_params)
         if axis_name is not None:  # every device: the same gradient, KL (-> learning rate) and loss metrics
@@ -463,7 +478,8 @@ def make_train_iteration(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
 
     def epoch_step(carry, key, flat: UpdateBatch, old_log_std):
         perm = jax.random.permutation(key, local_batch)
-        shuffled = jax.tree_util.tree_map(lambda x: x[perm].reshape((cfg.num_minibatches, mb_size) + x.shape[1:]), flat)
+        shuffled = jax.tree_util.tree_map(
+            lambda x: x[perm].reshape((cfg.num_minibatches, mb_size) + x.shape[1:]), flat)
         return jax.lax.scan(functools.partial(minibatch_step, old_log_std=old_log_std), carry, shuffled)
 
     def train_iteration(state: TrainingState):
@@ -473,7 +489,8 @@ def make_train_iteration(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
         all_students = student_mask(state.iteration, cfg, gate_start)  # (N,) over the global env index
         is_student = local_rows(all_students)
         penalty_scale = curriculum_penalty_scale(state.iteration, state.curriculum_progress, cfg)
-        state = state.replace(env_state=write_curricula(state.env_state, penalty_scale, state.curriculum_progress,
+        state = state.replace(env_state=write_curricula(state.env_state, penalty_scale,
+                                                        state.curriculum_progress,
                                                         n_local))
         env_state, ep_ret, ep_len, data, bootstrap, step_metrics, episode = rollout(state, is_student, k_roll)
 
@@ -486,7 +503,8 @@ def make_train_iteration(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
             adv_std = jnp.sqrt(envs.mean(jnp.square(advantages - adv_mean)))
             advantages = (advantages - adv_mean) / (adv_std + 1e-8)
         upd = UpdateBatch(
-            obs=data.obs, action=data.action, old_mean=data.mean, old_log_prob=data.log_prob, old_value=data.value,
+            obs=data.obs, action=data.action, old_mean=data.mean, old_log_prob=data.log_prob,
+            old_value=data.value,
             target=targets, advantage=advantages, is_student=jnp.broadcast_to(is_student, (T, n_local)),
         )
         flat = jax.tree_util.tree_map(lambda x: x.reshape((local_batch,) + x.shape[2:]), upd)
@@ -495,8 +513,8 @@ def make_train_iteration(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
         carry, aux = jax.lax.scan(epoch, carry, jax.random.split(k_epochs, cfg.num_epochs))
         params, ppo_os, st_os, _ = carry
         # Normalizer warm-up: the first iterations only gather observation statistics (the rollout ran on an
-        # identity normalizer, whose raw inputs -- torques of 100 N m, joint velocities of 10 rad/s -- would make
-        # the first updates jump by a KL of ~10 and crash the adaptive learning rate to its floor).
+        # identity normalizer, whose raw inputs -- torques of 100 N m, joint velocities of 10 rad/s -- would
+        # make the first updates jump by a KL of ~10 and crash the adaptive learning rate to its floor).
         warm = state.iteration < cfg.normalizer_warmup_iterations
         keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(warm, b, a), new, old)
         params, ppo_os, st_os = (keep(params, state.params), keep(ppo_os, state.ppo_opt_state),
@@ -505,13 +523,17 @@ def make_train_iteration(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
         normalizer = running_statistics.update(state.normalizer, data.obs, pmap_axis_name=axis_name)
 
         metrics = {**loss_metrics(aux, params), "student_ratio": ratio, "penalty_scale": penalty_scale,
-                   "num_student_envs": jnp.sum(all_students), "action_std": jnp.mean(jnp.exp(params["log_std"]))}
-        metrics.update(rollout_metrics(envs, data.reward, step_metrics, episode, env_state, is_student, n_envs,
+                   "num_student_envs": jnp.sum(all_students),
+                   "action_std": jnp.mean(jnp.exp(params["log_std"]))}
+        metrics.update(rollout_metrics(envs, data.reward, step_metrics, episode, env_state, is_student,
+                                       n_envs,
                                        terrain_names))
-        progress, gate_open = advance_curricula(state.curriculum_progress, state.gate_open_iteration, state.iteration,
+        progress, gate_open = advance_curricula(state.curriculum_progress, state.gate_open_iteration,
+                                                state.iteration,
                                                 metrics, cfg)
         metrics["curriculum_progress"] = progress
-        metrics["gate_open_iteration"] = jnp.where(gate_open >= GATE_CLOSED, -1, gate_open).astype(jnp.float32)
+        metrics["gate_open_iteration"] = jnp.where(gate_open >= GATE_CLOSED, -1,
+                                                   gate_open).astype(jnp.float32)
 
         new_state = TrainingState(
             params=params, ppo_opt_state=ppo_os, student_opt_state=st_os, normalizer=normalizer,

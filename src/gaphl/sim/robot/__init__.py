@@ -19,7 +19,8 @@ _OLI_XML = pathlib.Path(__file__).with_name("oli.xml")
 def robot_xml_path() -> pathlib.Path:
     """Path of the committed robot MJCF (robot only: no floor, no terrain, no light)."""
     if not _OLI_XML.is_file():
-        raise FileNotFoundError(f"{_OLI_XML} is missing; regenerate it with `python -m gaphl.sim.robot.model`.")
+        raise FileNotFoundError(f"{_OLI_XML} is missing; regenerate it with `python -m "
+                                "gaphl.sim.robot.model`.")
     return _OLI_XML
 
 
@@ -36,9 +37,11 @@ def standalone_scene_xml(floor: str = "plane", floor_z_m: float = 0.0) -> str:
     contype=1, conaffinity=2, so it collides with the robot's collision geoms only.
     """
     c = rc
-    collide = f'group="{c.GEOM_GROUP_TERRAIN}" contype="{c.TERRAIN_CONTYPE}" conaffinity="{c.TERRAIN_CONAFFINITY}"'
+    collide = (f'group="{c.GEOM_GROUP_TERRAIN}" contype="{c.TERRAIN_CONTYPE}" '
+               f'conaffinity="{c.TERRAIN_CONAFFINITY}"')
     if floor == "plane":
-        floor_geom = f'<geom name="floor" type="plane" size="0 0 0.05" pos="0 0 {floor_z_m:.6g}" material="floor" {collide}/>'
+        floor_geom = (f'<geom name="floor" type="plane" size="0 0 0.05" pos="0 0 {floor_z_m:.6g}" '
+                      f'material="floor" {collide}/>')
     elif floor == "box":
         floor_geom = (
             f'<geom name="floor" type="box" size="10 10 0.25" pos="0 0 {floor_z_m - 0.25:.6g}" '

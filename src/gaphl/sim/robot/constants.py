@@ -25,7 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 
 # Actuated joints in the canonical order (policy action / observation order, deploy config order).
-LEFT_LEG = ("left_hip_pitch", "left_hip_roll", "left_hip_yaw", "left_knee", "left_ankle_pitch", "left_ankle_roll")
+LEFT_LEG = ("left_hip_pitch", "left_hip_roll", "left_hip_yaw", "left_knee", "left_ankle_pitch",
+            "left_ankle_roll")
 RIGHT_LEG = tuple(n.replace("left_", "right_") for n in LEFT_LEG)
 WAIST = ("waist_yaw", "waist_roll", "waist_pitch")
 HEAD = ("head_yaw", "head_pitch")
@@ -144,11 +145,12 @@ for _arr in (DEFAULT_POSE_RAD, KP_NM_PER_RAD, KD_NM_S_PER_RAD, TORQUE_LIMIT_NM, 
 
 # PD gain tables (nm/rad, nm s/rad per joint in JOINT_NAMES order), selected by ``EnvConfig.pd_gains``.
 # "stiff": the table's kp/kd above (stands with zero action for 5 s: tests/test_robot.py). "soft": G1-like leg
-# gains scaled to this robot's 55 kg (references: Playground g1 feetonly MJCF, IsaacLab unitree.py G1, unitree_rl_gym
-# g1_config.py: hip 100-150, knee 150-200, ankle 20-40 nm/rad), upper body unchanged. Why soft: with the initial
-# action noise (std x action scale 0.25 rad) a knee kp of 1000 asks 250 N m per sigma of a 200 N m motor, so a
-# fresh policy vibrates and pays ~9/s of motion penalties (results/train/walk.md). Every gain keeps the explicit
-# PD stable on its lightest link: kd * dt / armature < 2 at dt = 5 ms (tests/test_recipes.py checks it).
+# gains scaled to this robot's 55 kg (references: Playground g1 feetonly MJCF, IsaacLab unitree.py G1,
+# unitree_rl_gym g1_config.py: hip 100-150, knee 150-200, ankle 20-40 nm/rad), upper body unchanged. Why soft:
+# with the initial action noise (std x action scale 0.25 rad) a knee kp of 1000 asks 250 N m per sigma of a
+# 200 N m motor, so a fresh policy vibrates and pays ~9/s of motion penalties (results/train/walk.md). Every
+# gain keeps the explicit PD stable on its lightest link: kd * dt / armature < 2 at dt = 5 ms
+# (tests/test_recipes.py checks it).
 SOFT_LEG_GAINS: dict[str, tuple[float, float]] = {
     "hip_pitch": (150.0, 4.0), "hip_roll": (150.0, 4.0), "hip_yaw": (100.0, 3.0),
     "knee": (200.0, 6.0), "ankle_pitch": (40.0, 2.0), "ankle_roll": (20.0, 1.0),
