@@ -8,15 +8,20 @@ noise) and its mask, ground-truth height map, terrain type and level, command; 1
 Inputs:  ``--policies-dir`` (stage 01's ``policies/``; ``--policy-method`` picks the folder). Without it the
          stage fails, unless ``--zero-actions`` (development only: the robot just holds its default pose).
 Outputs (under ``--out-dir``):
-  ``dataset/depth.mcap``        frames, one typed JSON-schema channel per stream (``gaphl.perception.dataset``)
+  ``dataset/depth.mcap``        frames, one typed JSON-schema channel per stream
+                                (``gaphl.perception.dataset``)
   ``dataset/splits.json``       train/val/test episode ids and frame counts (split by episode)
-  ``dataset/checksums.json``    sha256 of depth.mcap (``gaphl.perception.dataset.load_dataset_dir`` verifies it)
-  ``dataset/depth_frames.png``  depth / raw map / ground truth on stairs, a gap, side-on stairs + random frames
-  ``config.json``, ``metrics.json`` (frames, raw-map coverage and error); ``run_info/timing.json`` (compile and
-  collection wall times, frames/s, device: never hashed, so a rebuild on the same inputs gives the same dataset)
+  ``dataset/checksums.json``    sha256 of depth.mcap (``gaphl.perception.dataset.load_dataset_dir`` verifies
+                                it)
+  ``dataset/depth_frames.png``  depth / raw map / ground truth on stairs, a gap, side-on stairs + random
+                                frames
+  ``config.json``, ``metrics.json`` (frames, raw-map coverage and error); ``run_info/timing.json`` (compile
+  and collection wall times, frames/s, device: never hashed, so a rebuild on the same inputs gives the same
+  dataset)
 
-The camera (``--camera.*``, ``--noise.*``, ``--augment.*``: ``gaphl.perception.camera``'s config dataclasses, nested one
-level) is written into the MCAP metadata (``config.rig``); stages 03-05 read it from there, never from a flag.
+The camera (``--camera.*``, ``--noise.*``, ``--augment.*``: ``gaphl.perception.camera``'s config dataclasses,
+nested one level) is written into the MCAP metadata (``config.rig``); stages 03-05 read it from there, never
+from a flag.
 
 Every env spawns on a random (type, level) tile (curriculum off, levels uniform over all 10) at a random point
 within ``--spawn-xy-range-m`` of its centre; every
@@ -77,7 +82,8 @@ class Args:
     spawn_xy_range_m: float = 2.0
     """Spawn x, y uniform in +-this around the tile centre (the env trains with +-0.25 m, on the flat spawn
     platform of most types: 1.25 m half-width for stairs, 1.0 m for gaps). +-2 m puts the 1.2 x 0.8 m map over
-    risers, gap edges and stones even for a policy that walks little; a spawn over a gap falls and respawns."""
+    risers, gap edges and stones even for a policy that walks little; a spawn over a gap falls and
+    respawns."""
     camera: CameraConfig = CameraConfig()
     """The depth camera (resolution, footprint, range): ``--camera.width-px`` etc."""
     noise: DepthNoiseConfig = DepthNoiseConfig()
@@ -96,10 +102,12 @@ def load_actor(args: Args):
     """(obs dict (N, D) -> action (N, 32), the policy's policy.json or {}); fails clearly without a policy."""
     if args.zero_actions:
         return lambda obs: jnp.zeros((obs["o_pro"].shape[0], 32)), {}
-    sio.require(args.actor in ("teacher", "student"), f"--actor must be teacher or student, not {args.actor!r}",
+    sio.require(args.actor in ("teacher", "student"),
+                f"--actor must be teacher or student, not {args.actor!r}",
                 fix="pass --actor teacher")
     sio.require(args.policies_dir is not None, "stage 02 needs a trained policy (--policies-dir, stage 01's "
-                "policies/; or --zero-actions for development runs)", fix=sio.rerun_command("02_collect_depth"))
+                "policies/; or --zero-actions for development runs)",
+                fix=sio.rerun_command("02_collect_depth"))
     folder = args.policies_dir / args.policy_method
     if args.policies_dir.is_dir() and not folder.is_dir():
         have = sorted(p.name for p in args.policies_dir.iterdir())
@@ -112,7 +120,8 @@ def load_actor(args: Args):
 
 def main(args: Args) -> None:
     for name in ("num_envs", "num_frames", "record_every_steps"):
-        sio.require(getattr(args, name) >= 1, f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}",
+        sio.require(getattr(args, name) >= 1,
+                    f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}",
                     fix=f"pass --{name.replace('_', '-')} 1")
     act, policy_config = load_actor(args)  # fail before any expensive setup
     out = sio.fresh_output_dir(args.out_dir / "dataset")
@@ -140,7 +149,8 @@ def main(args: Args) -> None:
 
     @jax.jit
     def block(state, key):
-        state, dones = acting.generate_unroll(env, state, lambda st, _: act(st.obs), length=args.record_every_steps,
+        state, dones = acting.generate_unroll(env, state, lambda st, _: act(st.obs),
+                                              length=args.record_every_steps,
                                               record=lambda st, _: st.done > 0)
         return state, jnp.any(dones, axis=0), take_frames(state, key)  # done: an episode ended in the block
 
@@ -149,10 +159,12 @@ def main(args: Args) -> None:
 
     # ---- rollout
     num_blocks = math.ceil(args.num_frames / n)
-    writer = dataset.DepthDatasetWriter(str(out / dataset.DATASET_FILE), (cam_cfg.height_px, cam_cfg.width_px),
+    writer = dataset.DepthDatasetWriter(str(out / dataset.DATASET_FILE),
+                                        (cam_cfg.height_px, cam_cfg.width_px),
                                         # no run-specific paths inside the hashed dataset (reproducible bytes)
-                                        config={"args": to_jsonable({k: v for k, v in dataclasses.asdict(args).items()
-                                                                     if k not in ("out_dir", "policies_dir")}),
+                                        config={"args": to_jsonable({
+                                                    k: v for k, v in dataclasses.asdict(args).items()
+                                                    if k not in ("out_dir", "policies_dir")}),
                                                 "camera": to_jsonable(cam_cfg),  # what stages 03-05 read
                                                 "rig": to_jsonable(dataclasses.asdict(rig))},
                                         terrain_type_names=T.TERRAIN_TYPES, compression=args.compression)
@@ -199,7 +211,8 @@ def main(args: Args) -> None:
             batch = {k: np.asarray(v)[:take] for k, v in batch.items()}
             bad = [k for k, v in batch.items() if v.dtype.kind == "f" and not np.all(np.isfinite(v))]
             if bad:
-                raise SystemExit(f"block {b}: non-finite values in {bad} (simulation diverged); check the policy")
+                raise SystemExit(f"block {b}: non-finite values in {bad} (simulation diverged); "
+                                 "check the policy")
             writer.write_batch(batch)
             written += take
             m = batch["height_mask"]
@@ -223,7 +236,8 @@ def main(args: Args) -> None:
     splits = dataset.split_episodes(back["episode_id"], (1.0 - val_f - test_f, val_f, test_f), seed=args.seed)
     fileio.write_json_atomic(out / dataset.SPLITS_FILE, {
         "episodes": splits,
-        "num_frames": {k: int(len(dataset.split_frame_indices(back["episode_id"], splits, k))) for k in splits},
+        "num_frames": {k: int(len(dataset.split_frame_indices(back["episode_id"], splits, k)))
+                       for k in splits},
         "fractions": {"train": 1.0 - val_f - test_f, "val": val_f, "test": test_f}, "seed": args.seed,
     }, sort_keys=True)
     sums = dataset.write_checksums(str(out))
@@ -233,7 +247,8 @@ def main(args: Args) -> None:
     figures.depth_frames(out / "depth_frames.png", env, rig, examples)
 
     timing = {"compile_s": compile_s, "collect_s": collect_s, "device": str(jax.devices()[0]),
-              "frames_per_s": frames_after_first / collect_s if collect_s > 0 and frames_after_first > 0 else None}
+              "frames_per_s": frames_after_first / collect_s if collect_s > 0 and frames_after_first > 0
+              else None}
     sio.write_run_info(args.out_dir, "timing", timing)
     metrics = {
         "num_frames": written, "num_episodes": int(len(np.unique(back["episode_id"]))), "num_envs": n,
@@ -246,8 +261,8 @@ def main(args: Args) -> None:
     }
     sio.write_metrics(args.out_dir, metrics)
     print(f"wrote {written} frames ({metrics['num_episodes']} episodes) to {out}; compile {compile_s:.0f} s, "
-          f"collection {collect_s:.1f} s; raw map {100 * metrics['raw_valid_cell_fraction']:.0f} % valid cells, "
-          f"{100 * metrics['raw_abs_err_m_valid_cells']:.1f} cm mean error", flush=True)
+          f"collection {collect_s:.1f} s; raw map {100 * metrics['raw_valid_cell_fraction']:.0f} % "
+          f"valid cells, {100 * metrics['raw_abs_err_m_valid_cells']:.1f} cm mean error", flush=True)
 
 
 if __name__ == "__main__":

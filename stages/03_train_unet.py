@@ -1,20 +1,24 @@
 """Stage 03: train the U-Net height-map reconstructor and its loss ablation (paper Sec. III-E, Table III).
 
-Inputs:  ``--dataset-dir`` = stage 02's ``dataset/`` (``depth.mcap`` + ``splits.json``, read by gaphl.dataset),
+Inputs:  ``--dataset-dir`` = stage 02's ``dataset/`` (``depth.mcap`` + ``splits.json``, read by
+         gaphl.dataset),
          or ``--synthetic-frames N`` (> 0) to train on ``gaphl.unet.synthetic_frames`` instead (no simulator).
 Outputs (under ``--out-dir``):
   ``unet/<variant>/``            self-describing U-Net folder (``gaphl.unet.load_unet``) of the first seed
   ``unet/<variant>/seed_<s>/``   every seed's folder when more than one seed is trained
   ``report/reconstruction.md``   test-split table (overall + per terrain type) beside the paper's numbers
   ``report/reconstruction.png``  depth / raw / reconstructed / ground truth / edge map: frontal stairs, gap,
-                                 side-facing stairs (titled by what the chosen frames really show: ``gaphl.unet_report``)
-  ``report/error_map.png``       mean |error| per cell of every variant and both baselines, occlusion rate per cell
+                                 side-facing stairs (titled by what the chosen frames really show:
+                                 ``gaphl.unet_report``)
+  ``report/error_map.png``       mean |error| per cell of every variant and both baselines, occlusion rate per
+                                 cell
   ``report/curves/``             ``<variant>_seed<s>.jsonl`` (loss and validation metrics per evaluation)
   ``config.json``, ``metrics.json``, ``publish.json``; ``run_info/`` (unhashed): TensorBoard logs, steps/s,
   single-frame inference latency
 The U-Net folder's metadata carries the dataset's camera (``extra.camera``), which stages 04/05 read.
-``publish.json`` lists the report, its two figures and ``run_info/latency.md`` (as ``reconstruction_latency.md``)
-for the runner's ``--publish`` (into ``unet.publish_dir``); ``--publish-dir DIR`` copies them when run by hand.
+``publish.json`` lists the report, its two figures and ``run_info/latency.md`` (as
+``reconstruction_latency.md``) for the runner's ``--publish`` (into ``unet.publish_dir``); ``--publish-dir
+DIR`` copies them when run by hand.
 """
 
 from __future__ import annotations
@@ -95,10 +99,12 @@ def load_splits(args: Args) -> tuple[dict[str, dict[str, np.ndarray]], tuple[str
         d = unet.synthetic_frames(np.random.default_rng(12345), args.synthetic_frames)
         n = args.synthetic_frames
         d["terrain_level"] = np.zeros(n, np.int32)
-        cut = {"train": slice(0, int(0.8 * n)), "val": slice(int(0.8 * n), int(0.9 * n)), "test": slice(int(0.9 * n), n)}
+        cut = {"train": slice(0, int(0.8 * n)), "val": slice(int(0.8 * n), int(0.9 * n)),
+               "test": slice(int(0.9 * n), n)}
         splits = {s: {k: v[c] for k, v in d.items()} for s, c in cut.items()}
         return splits, unet.SYNTHETIC_TERRAIN_TYPES, f"synthetic ({n} frames)", None
-    sio.require(args.dataset_dir is not None, "pass --dataset-dir (stage 02's dataset/) or --synthetic-frames N",
+    sio.require(args.dataset_dir is not None,
+                "pass --dataset-dir (stage 02's dataset/) or --synthetic-frames N",
                 fix=sio.rerun_command("03_train_unet"))
     frames, meta, episodes = sio.load_input(dataset.load_dataset_dir, args.dataset_dir, "02_collect_depth")
     sums = json.loads((args.dataset_dir / dataset.CHECKSUMS_FILE).read_text())
@@ -112,7 +118,8 @@ def load_splits(args: Args) -> tuple[dict[str, dict[str, np.ndarray]], tuple[str
     for name in ("train", "val", "test"):
         idx = dataset.split_frame_indices(frames["episode_id"], episodes, name)
         splits[name] = {k: v[idx] for k, v in columns.items()}
-    splits["test"]["depth_m"] = frames["depth_m"][dataset.split_frame_indices(frames["episode_id"], episodes, "test")]
+    test_idx = dataset.split_frame_indices(frames["episode_id"], episodes, "test")
+    splits["test"]["depth_m"] = frames["depth_m"][test_idx]
     names = tuple(meta["terrain_type_names"])
     max_type = int(frames["terrain_type"].max(initial=0))
     if len(names) <= max_type:  # unlabeled types: name them by their index
@@ -133,9 +140,11 @@ def validate_split(name: str, d: dict[str, np.ndarray], source: str) -> dict[str
     mask = (np.asarray(d["mask"]) > 0.5).astype(np.float32)
     raw = np.where(mask > 0, np.nan_to_num(np.asarray(d["raw_height"], np.float32), nan=0.0), 0.0)
     if not np.all(np.isfinite(raw)):
-        raise sio.ExpectedError(f"{source} split {name!r}: raw_height has inf on valid cells; re-run stage 02")
-    # heights in the policy's clipped range (grid.HEIGHT_RANGE_M); datasets from before the clip are mapped into
-    # it here (idempotent for newer ones). The raw map's calibration bias may push a valid cell just past a bound.
+        raise sio.ExpectedError(f"{source} split {name!r}: raw_height has inf on valid cells; "
+                                "re-run stage 02")
+    # heights in the policy's clipped range (grid.HEIGHT_RANGE_M); datasets from before the clip are mapped
+    # into it here (idempotent for newer ones). The raw map's calibration bias may push a valid cell just past
+    # a bound.
     raw = np.where(mask > 0, grid.clip_heights(raw), 0.0)
     out = dict(d)
     out.update(raw_height=raw.astype(np.float32), mask=mask,
@@ -193,7 +202,8 @@ def main(args: Args) -> None:
     # -------------------------------------------------------------------------------------------------
     # Report
     # -------------------------------------------------------------------------------------------------
-    latency = write_report(args, report_dir, source, splits, type_names, results, ctx, best_models, error_maps,
+    latency = write_report(args, report_dir, source, splits, type_names, results, ctx, best_models,
+                           error_maps,
                            export.onnx_latency_ms)
     if args.publish_dir:
         written = sio.publish(args.out_dir, Path(args.publish_dir))
@@ -211,7 +221,8 @@ def train_one(args: Args, config: unet.UNetConfig, splits: dict, seed: int, metr
     params = unet.init_params(config, init_key)
     schedule = optax.warmup_cosine_decay_schedule(0.0, args.learning_rate, max(1, args.num_steps // 20),
                                                   max(2, args.num_steps), args.learning_rate * 0.05)
-    optimizer = optax.chain(optax.clip_by_global_norm(1.0), optax.adamw(schedule, weight_decay=args.weight_decay))
+    optimizer = optax.chain(optax.clip_by_global_norm(1.0),
+                            optax.adamw(schedule, weight_decay=args.weight_decay))
     opt_state = optimizer.init(params)
     step_fn = unet.make_train_step(config, optimizer)
     train = {k: jnp.asarray(splits["train"][k]) for k in (*FIELDS, "edge_target")}
@@ -231,8 +242,8 @@ def train_one(args: Args, config: unet.UNetConfig, splits: dict, seed: int, metr
 
         A Python loop over one jitted step, not a ``lax.scan``: XLA:CPU runs the convolutions inside a while
         loop ~18x slower (measured on the 2-core CPU: 3.2 s vs 0.18 s per step); on a GPU the per-step
-        dispatch costs well under a millisecond. ``train`` is an argument of the jitted step, not a closure, so
-        the training split is not baked into the program as constants. Losses stay on the device until the
+        dispatch costs well under a millisecond. ``train`` is an argument of the jitted step, not a closure,
+        so the training split is not baked into the program as constants. Losses stay on the device until the
         chunk ends."""
         keys = jax.random.split(key, chunk)
         loss_sum, aux_sum = jnp.float32(0.0), None
@@ -240,7 +251,8 @@ def train_one(args: Args, config: unet.UNetConfig, splits: dict, seed: int, metr
             params, opt_state, loss, aux = train_step(params, opt_state, keys[i], train)
             loss_sum = loss_sum + loss
             aux_sum = aux if aux_sum is None else jax.tree_util.tree_map(jnp.add, aux_sum, aux)
-        return params, opt_state, loss_sum / num_active, jax.tree_util.tree_map(lambda x: x / num_active, aux_sum)
+        aux_mean = jax.tree_util.tree_map(lambda x: x / num_active, aux_sum)
+        return params, opt_state, loss_sum / num_active, aux_mean
 
     curve_dir = args.out_dir / "report" / "curves"
     curve_dir.mkdir(parents=True, exist_ok=True)
@@ -261,8 +273,8 @@ def train_one(args: Args, config: unet.UNetConfig, splits: dict, seed: int, metr
             done += n
             loss = float(loss)
             if not np.isfinite(loss):
-                raise SystemExit(f"03_train_unet: loss became {loss} at step {done} ({config.variant}, seed {seed}); "
-                                 f"lower --learning-rate")
+                raise SystemExit(f"03_train_unet: loss became {loss} at step {done} ({config.variant}, "
+                                 f"seed {seed}); lower --learning-rate")
             val = evaluate(metrics_fn, params, splits["val"], args.eval_batch_size)
             val_dice = unet.dice_from_sums(val["dice_intersection"].sum(), val["dice_sum_probs"].sum(),
                                            val["dice_sum_targets"].sum())

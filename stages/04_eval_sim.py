@@ -13,21 +13,23 @@ Outputs (under ``--out-dir``):
   ``eval/terrain_level.png``    terrain level during training for every method (the paper's Fig. 5)
   ``config.json``, ``metrics.json``
 
-Protocol (``gaphl.evaluation.protocol``): each rollout spawns at a random offset before a scripted course with a fixed
-command, nominal physics (no randomization, no pushes), and is judged by ``evaluation.judge_rollouts``:
+Protocol (``gaphl.evaluation.protocol``): each rollout spawns at a random offset before a scripted course with
+a fixed command, nominal physics (no randomization, no pushes), and is judged by
+``evaluation.judge_rollouts``:
 success = travelled ``distance_m`` along the command without a fall, an env termination (torso/head/arm
 contact), a thigh/shin contact with the terrain (a knee hitting a step), a joint-limit or sustained
 torque-limit violation. Policies are the deployable students (``Policy.student``) in two perception modes:
 
 * ``height_noisy``: the training distribution, the env's noisy ground-truth height map;
-* ``unet``: the deployed loop, all in MJX: under-base depth camera (``gaphl.perception.camera.capture``, legs occlude)
-  -> raw height map with holes -> U-Net height head -> policy. This goes beyond the paper's sim results.
+* ``unet``: the deployed loop, all in MJX: under-base depth camera (``gaphl.perception.camera.capture``, legs
+  occlude) -> raw height map with holes -> U-Net height head -> policy. This goes beyond the paper's sim
+  results.
 
 The depth camera of the ``unet`` mode is the one stage 02 collected the U-Net's data with, read from the U-Net
-folder (``gaphl.perception.unet.unet_camera``); there is no camera flag to disagree with it. Timings go to ``run_info/``
-(unhashed); ``eval/success.json`` holds settings but no paths, so a rebuild on the same inputs is byte-identical.
-``publish.json`` lists the table and figures for the runner's ``--publish`` (``eval.publish_dir``);
-``--publish-dir`` copies them when the stage is run by hand.
+folder (``gaphl.perception.unet.unet_camera``); there is no camera flag to disagree with it. Timings go to
+``run_info/`` (unhashed); ``eval/success.json`` holds settings but no paths, so a rebuild on the same inputs
+is byte-identical. ``publish.json`` lists the table and figures for the runner's ``--publish``
+(``eval.publish_dir``); ``--publish-dir`` copies them when the stage is run by hand.
 """
 
 from __future__ import annotations
@@ -74,8 +76,8 @@ class Args:
     scenarios: tuple[str, ...] = tuple(s.name for s in ALL_SCENARIOS)
     """Scenario names from gaphl.evaluation.protocol (FLAT_SCENARIOS + PAPER_SCENARIOS + EXTRA_SCENARIOS)."""
     actors: tuple[str, ...] = ("student",)
-    """Acting paths to judge: student (the deployable policy) and/or teacher (privileged; its cells are labelled
-    <method>_teacher and use the ground-truth height map, so modes do not apply to it)."""
+    """Acting paths to judge: student (the deployable policy) and/or teacher (privileged; its cells are
+    labelled <method>_teacher and use the ground-truth height map, so modes do not apply to it)."""
     modes: tuple[str, ...] = MODES
     """Perception modes: height_noisy (training distribution) and/or unet (depth -> U-Net -> policy)."""
     unet_variant: str = "ours"
@@ -92,12 +94,14 @@ class Args:
     """Length of the gait trace."""
     videos: bool = True
     """Render the first success and the first failure of every (scenario, method) cell (students: the first of
-    --modes; teachers: height_gt) to eval/videos/<scenario>__<method>__<mode>__{success,failure}.mp4 and a .png
-    contact sheet; skipped with one line when no headless GL backend works (gaphl.evaluation.video.pick_backend)."""
+    --modes; teachers: height_gt) to eval/videos/<scenario>__<method>__<mode>__{success,failure}.mp4 and a
+    .png contact sheet; skipped with one line when no headless GL backend works
+    (gaphl.evaluation.video.pick_backend)."""
     video_every: int = 2
     """Render every n-th control step (2 = 25 fps video, half the render time)."""
     video_max_cells: int = 0
-    """Render videos for at most this many (scenario, method) cells (0: all; the smoke profile renders one)."""
+    """Render videos for at most this many (scenario, method) cells (0: all; the smoke
+    profile renders one)."""
     publish_dir: Path | None = None
     """Copy success.md and the figures here after success (e.g. results/paper); None: don't."""
 
@@ -105,7 +109,8 @@ class Args:
 def main(args: Args) -> None:
     t_start = time.time()
     by_name = {s.name: s for s in ALL_SCENARIOS}
-    for flag, values, allowed in (("modes", args.modes, MODES), ("actors", args.actors, ("student", "teacher")),
+    for flag, values, allowed in (("modes", args.modes, MODES),
+                                  ("actors", args.actors, ("student", "teacher")),
                                   ("scenarios", args.scenarios, tuple(by_name))):
         bad = [v for v in values if v not in allowed]
         sio.require(not bad, f"unknown --{flag} {bad} (choose from {list(allowed)})",
@@ -116,7 +121,8 @@ def main(args: Args) -> None:
     # ---- inputs
     run_cmd = sio.rerun_command("04_eval_sim")
     sio.require(args.policies_dir is not None, "pass --policies-dir (stage 01's policies/)", fix=run_cmd)
-    sio.require(args.policies_dir.is_dir(), "policies folder missing (build it with stage 01)", args.policies_dir,
+    sio.require(args.policies_dir.is_dir(), "policies folder missing (build it with stage 01)",
+                args.policies_dir,
                 sio.rerun_command("01_train_teacher_student", args.policies_dir))
     methods = sorted(p.name for p in args.policies_dir.iterdir() if (p / "policy.json").is_file())
     sio.require(bool(methods), "no policy folder (<method>/policy.json) in", args.policies_dir,
@@ -126,7 +132,8 @@ def main(args: Args) -> None:
     unet_apply = unet_params = None
     cam_cfg = camera.CameraConfig()
     if "unet" in args.modes:
-        sio.require(args.unet_dir is not None, "the unet mode needs --unet-dir (stage 03's unet/)", fix=run_cmd)
+        sio.require(args.unet_dir is not None, "the unet mode needs --unet-dir (stage 03's unet/)",
+                    fix=run_cmd)
         unet_path = args.unet_dir / args.unet_variant
         unet_apply, unet_params, _ = sio.load_input(unet.load_unet, unet_path, "03_train_unet")
         cam_cfg = camera.CameraConfig(**(unet.unet_camera(unet_path) or {}))  # the camera of the U-Net's data
@@ -135,7 +142,8 @@ def main(args: Args) -> None:
     rng = np.random.default_rng(args.seed)
     base_env_cfg = env_lib.default_config()
     ctrl_dt = base_env_cfg.ctrl_dt_s
-    durations = [min(s.duration_s, args.max_duration_s) if args.max_duration_s > 0 else s.duration_s for s in scenarios]
+    durations = [min(s.duration_s, args.max_duration_s) if args.max_duration_s > 0 else s.duration_s
+                 for s in scenarios]
     num_steps = int(round(max(durations) / ctrl_dt))
     n = args.num_rollouts
     box_pos, box_half, command, direction, cell_of_env = [], [], [], [], []
@@ -159,14 +167,15 @@ def main(args: Args) -> None:
     cell_of_env = np.array(cell_of_env)
     reset_key, step_key = jax.random.split(jax.random.PRNGKey(args.seed))
     keys = jax.random.split(reset_key, len(cell_of_env))
-    print(f"[eval] {len(methods)} methods x {len(args.modes)} modes x {len(scenarios)} scenarios x {n} rollouts, "
-          f"{num_steps} control steps each", flush=True)
+    print(f"[eval] {len(methods)} methods x {len(args.modes)} modes x {len(scenarios)} scenarios x "
+          f"{n} rollouts, {num_steps} control steps each", flush=True)
 
     envs = {}
     cells = []
     timing: dict[str, float] = {}
     trace_envs = {}
-    runs = [(m, a, mode) for m in methods for a in args.actors for mode in (args.modes if a == "student" else ("height_gt",))
+    runs = [(m, a, mode) for m in methods for a in args.actors
+            for mode in (args.modes if a == "student" else ("height_gt",))
             if a == "student" or policies[m].has_teacher]
     videos_on = args.videos and video.pick_backend() is not None
     if args.videos and not videos_on:
@@ -215,7 +224,8 @@ def main(args: Args) -> None:
             if videos_on and mode in (args.modes[0], "height_gt") and (
                     args.video_max_cells <= 0 or video_cells < args.video_max_cells):
                 video_cells += 1
-                for f in er.write_cell_videos(out / "videos", label, mode, s, judged, recs, sel, steps_i, box_pos,
+                for f in er.write_cell_videos(out / "videos", label, mode, s, judged, recs, sel, steps_i,
+                                              box_pos,
                                            box_half, env, ctrl_dt, args.video_every):
                     print(f"[eval] video {f}", flush=True)
         print(f"[eval] {label} / {mode}: {len(cell_of_env)} envs x {num_steps} steps in {wall:.1f} s "
@@ -225,7 +235,8 @@ def main(args: Args) -> None:
                   for m in methods}
     settings = {k: v for k, v in to_jsonable(args).items() if not k.endswith("_dir")}  # no run-specific paths
     device = str(jax.devices()[0].device_kind)
-    write_json(out / "success.json", {"cells": cells, "provenance": provenance, "device": device, "args": settings})
+    write_json(out / "success.json",
+               {"cells": cells, "provenance": provenance, "device": device, "args": settings})
     (out / "success.md").write_text(protocol.success_table_markdown(cells, provenance, device))
     protocol.plot_success_bars(cells, out)
 
@@ -248,11 +259,13 @@ def main(args: Args) -> None:
     sio.write_run_info(args.out_dir, "timing", timing)
     sio.write_config(args.out_dir, args)
     sio.write_metrics(args.out_dir, metrics)
-    published = ("success.md", "success_height_noisy.png", "success_unet.png", "gait_trace.png", "gait_trace.json",
+    published = ("success.md", "success_height_noisy.png", "success_unet.png", "gait_trace.png",
+                 "gait_trace.json",
                  "terrain_level.png", "success.json")
     sio.write_publish_list(args.out_dir, {f"eval/{f}": f for f in published})
     if args.publish_dir is not None:
-        print(f"[eval] published {len(sio.publish(args.out_dir, args.publish_dir))} files to {args.publish_dir}",
+        print(f"[eval] published {len(sio.publish(args.out_dir, args.publish_dir))} files to "
+              f"{args.publish_dir}",
               flush=True)
 
 

@@ -1,23 +1,26 @@
 """Stage 05: Jetson-ready export of the student policy and the U-Net height head, plus a sim-to-sim check.
 
-Inputs:  ``--policies-dir`` = stage 01's ``policies/`` (``<method>/`` read by gaphl.rl.checkpoint.load_policy),
+Inputs:  ``--policies-dir`` = stage 01's ``policies/`` (``<method>/`` read by
+         gaphl.rl.checkpoint.load_policy),
          ``--unet-dir`` = stage 03's ``unet/`` (``<variant>/`` read by gaphl.perception.unet.load_unet).
 Outputs (under ``--out-dir``):
   ``deploy/``        the bundle: policy.onnx, policy_fp16.onnx, unet.onnx, unet_fp16.onnx (opset 17, batch 1,
                      normalization inside the policy graph, fp32 I/O), deploy.json (gaphl.deploy.bundle:
-                     the config, ``tensors`` = every ONNX input and output with name, shape, dtype, meaning and the
-                     action layout, and the checksums), checksums.sha256, build_trt.sh (trtexec commands for the
-                     Jetson Orin); all files 0644 (0755 build_trt.sh): the bundle is copied to the robot by others
+                     the config, ``tensors`` = every ONNX input and output with name, shape, dtype, meaning
+                     and the action layout, and the checksums), checksums.sha256, build_trt.sh (trtexec
+                     commands for the Jetson Orin); all files 0644 (0755 build_trt.sh): the bundle is copied
+                     to the robot by others
   ``sim2sim.json``   per course (flat, 15 cm stairs): distance walked, fall (runtime latency: run_info/)
   ``config.json``, ``metrics.json``  (parity errors fp32 vs JAX and fp16 vs fp32, sim-to-sim summary)
 
-Values that crossed a stage come from the inputs, not from flags: the action scale and PD gains from the policy
-folder's ``env_config`` (stage 01), the depth camera from the U-Net folder (stage 03, which copied it from the
-dataset of stage 02). An existing ``deploy`` dir is replaced whole (no stale file survives beside the checksums).
+Values that crossed a stage come from the inputs, not from flags: the action scale and PD gains from the
+policy folder's ``env_config`` (stage 01), the depth camera from the U-Net folder (stage 03, which copied it
+from the dataset of stage 02). An existing ``deploy`` dir is replaced whole (no stale file survives beside the
+checksums).
 
 Parity inputs: observations sampled from the policy's own normalizer statistics (mean + std * N(0, 1)) and
-U-Net frames from ``gaphl.perception.unet.synthetic_frames``; after sim-to-sim, the inputs the runtime actually fed on the
-first ticks are checked again against the JAX policy (``recorded_*`` metrics).
+U-Net frames from ``gaphl.perception.unet.synthetic_frames``; after sim-to-sim, the inputs the runtime
+actually fed on the first ticks are checked again against the JAX policy (``recorded_*`` metrics).
 """
 
 from __future__ import annotations
@@ -71,7 +74,8 @@ class Args:
 def main(args: Args) -> None:
     run_cmd = sio.rerun_command("05_export_deploy")
     sio.require(args.policies_dir is not None and args.unet_dir is not None,
-                "stage 05 needs --policies-dir (stage 01's policies/) and --unet-dir (stage 03's unet/)", fix=run_cmd)
+                "stage 05 needs --policies-dir (stage 01's policies/) and --unet-dir (stage 03's unet/)",
+                fix=run_cmd)
     out = args.out_dir
     out.mkdir(parents=True, exist_ok=True)
     bundle_dir = sio.fresh_output_dir(out / "deploy")
@@ -101,11 +105,13 @@ def main(args: Args) -> None:
                                   {k: policy.obs_mean[v] for k, v in obs_keys.items()},
                                   {k: policy.obs_std[v] for k, v in obs_keys.items()})
     unet_fn = export.unet_height_fn(apply_unet, unet_params)
-    policy_inputs = {k: (policy.obs_mean[v] + policy.obs_std[v] * rng.normal(size=(args.parity_rows, policy.obs_mean[v].size))
-                         ).astype(np.float32) for k, v in obs_keys.items()}
+    policy_inputs = {
+        k: (policy.obs_mean[v]
+            + policy.obs_std[v] * rng.normal(size=(args.parity_rows, policy.obs_mean[v].size))
+            ).astype(np.float32) for k, v in obs_keys.items()}
     frames = unet.synthetic_frames(rng, args.parity_rows)
-    unet_inputs = {"raw_height_m": np.nan_to_num(frames["raw_height"], nan=0.0).astype(np.float32),  # holes: 0
-                   "mask": frames["mask"].astype(np.float32)}
+    raw_height = np.nan_to_num(frames["raw_height"], nan=0.0).astype(np.float32)  # holes: 0
+    unet_inputs = {"raw_height_m": raw_height, "mask": frames["mask"].astype(np.float32)}
     t0 = time.time()
     sio.compiling("the ONNX export and parity checks (policy + U-Net)", "15 s")
     metrics = export.export_bundle(bundle_dir, cfg, policy_fn, unet_fn, policy_inputs, unet_inputs)
@@ -124,9 +130,11 @@ def main(args: Args) -> None:
     for course in args.sim_courses:
         sim_cfg = sim2sim.Sim2SimConfig(course=course, duration_s=args.sim_duration_s,
                                         command=(args.sim_command_vx_m_s, 0.0, 0.0))
-        res, rec = sim2sim.run_episode(rt, sim_cfg, record_ticks=args.recorded_ticks if recorded is None else 0)
+        res, rec = sim2sim.run_episode(rt, sim_cfg, record_ticks=args.recorded_ticks if recorded is None
+                                       else 0)
         recorded = recorded or rec
-        results[course] = {k: v for k, v in res.to_json_dict().items() if "latency" not in k}  # timings: run_info
+        # timings: run_info
+        results[course] = {k: v for k, v in res.to_json_dict().items() if "latency" not in k}
         timing[f"sim2sim_{course}"] = {k: v for k, v in res.to_json_dict().items() if "latency" in k}
         print(f"sim2sim {course}: " + json.dumps(res.to_json_dict()), flush=True)
     if recorded:
@@ -149,7 +157,8 @@ def main(args: Args) -> None:
     sio.write_run_info(out, "timing", timing)
     for path in sorted(bundle_dir.rglob("*")):  # world-readable: the bundle is copied to the robot by others
         os.chmod(path, 0o755 if path.is_dir() or path.suffix == ".sh" else 0o644)
-    print(f"deploy bundle: {bundle_dir} (deploy.json: config, tensors with the action layout, checksums)", flush=True)
+    print(f"deploy bundle: {bundle_dir} (deploy.json: config, tensors with the action layout, checksums)",
+          flush=True)
 
 
 if __name__ == "__main__":
