@@ -1,4 +1,5 @@
-"""Per-tick latency of the deploy runtime (depth -> raw map -> U-Net -> policy -> gait -> PD targets) on this CPU.
+"""Per-tick latency of the deploy runtime (depth -> raw map -> U-Net -> policy -> gait -> PD targets) on this
+CPU.
 
     python bench/deploy_latency.py --bundle-dir <stage 05 out>/deploy [--precision fp32|fp16] [--ticks 500]
 
@@ -49,7 +50,8 @@ def main(args: Args) -> None:
         for k in parts:
             parts[k].append(t[k] * 1e3)
     res = {"precision": args.precision, "threads": args.threads, "ticks": args.ticks,
-           "camera_px": [cfg.camera_width_px, cfg.camera_height_px], "cpu": platform.processor() or platform.machine()}
+           "camera_px": [cfg.camera_width_px, cfg.camera_height_px], "cpu": platform.processor()
+           or platform.machine()}
     for k, v in parts.items():
         a = np.asarray(v)
         res[k + "_ms"] = {"mean": float(a.mean()), "p50": float(np.percentile(a, 50)),

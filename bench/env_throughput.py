@@ -1,8 +1,9 @@
-"""Control steps per second of the full GaphlEnv (obs, rewards, randomization, auto-reset) vs bare MJX physics.
+"""Control steps per second of the full GaphlEnv (obs, rewards, randomization, auto-reset) vs bare MJX
+physics.
 
 Both run ``num_envs`` envs for ``num_steps`` control steps inside one jitted ``lax.scan``; bare physics is
-``decimation`` x ``mjx.step`` with PD torques and the terrain slots applied once (the work the env cannot avoid),
-on the same scene model. Prints a markdown table row; overhead = env time / physics time - 1.
+``decimation`` x ``mjx.step`` with PD torques and the terrain slots applied once (the work the env cannot
+avoid), on the same scene model. Prints a markdown table row; overhead = env time / physics time - 1.
 
     python bench/env_throughput.py --num-envs 4096 --num-steps 50
 """

@@ -55,8 +55,8 @@ class Args:
     max_contact_points: int = 16
     """culling value used by the max_contact_points variant row"""
     row_cuts: bool = True
-    """the row-cut table at --slot-sweep-envs envs: each EnvConfig setting that removes constraint rows, on its
-    own and together, on slots (K = num_slots) and on the plane-only flat model"""
+    """the row-cut table at --slot-sweep-envs envs: each EnvConfig setting that removes constraint rows, on
+    its own and together, on slots (K = num_slots) and on the plane-only flat model"""
     row_cut_labels: tuple[str, ...] = ()
     """only these rows of the row-cut table (labels of ROW_CUTS; empty: all)"""
     control_steps: int = 10
@@ -88,13 +88,15 @@ def _device_name() -> str:
 
 
 UNLIMITED_UPPER = tuple(rc.JOINT_NAMES[i] for i in rc.HEAD_JOINT_IDS + rc.ARM_JOINT_IDS)
-ROW_CUTS = (  # label, scene kwargs (EnvConfig: leg_contact_condim, hard_joint_limits, ls_iterations, plane_only)
+# label, scene kwargs (EnvConfig: leg_contact_condim, hard_joint_limits, ls_iterations, plane_only)
+ROW_CUTS = (
     ("default", {}),
     ("leg_contact_condim=1", {"leg_condim": 1}),
     ("hard_joint_limits=legs_waist", {"unlimited_joints": UNLIMITED_UPPER}),
     ("ls_iterations=5", {"ls_iterations": 5}),
     ("condim 1 + legs_waist", {"leg_condim": 1, "unlimited_joints": UNLIMITED_UPPER}),
-    ("condim 1 + legs_waist + ls 5", {"leg_condim": 1, "unlimited_joints": UNLIMITED_UPPER, "ls_iterations": 5}),
+    ("condim 1 + legs_waist + ls 5",
+     {"leg_condim": 1, "unlimited_joints": UNLIMITED_UPPER, "ls_iterations": 5}),
 )
 
 
@@ -104,7 +106,8 @@ def measure(num_envs: int, num_slots: int, args: Args, floor_collides: bool = Tr
     scene_kw = dict(scene_kw or {})
     if plane_only:
         num_slots, floor_collides, scene_kw["floor_z_m"] = 0, True, 0.0
-    mj_model, m = scene.load_scene(num_slots, floor_collides=floor_collides, max_contact_points=max_contact_points,
+    mj_model, m = scene.load_scene(num_slots, floor_collides=floor_collides,
+                                   max_contact_points=max_contact_points,
                                    **scene_kw)
     qadr = np.array([mj_model.jnt_qposadr[mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_JOINT, n)]
                      for n in rc.JOINT_NAMES])
@@ -120,7 +123,8 @@ def measure(num_envs: int, num_slots: int, args: Args, floor_collides: bool = Tr
 
     def init(ter):
         d = mjx.make_data(m)
-        ground = T.terrain_height_at(ter, jnp.zeros(2)) if num_slots > 0 else scene_kw.get("floor_z_m", T.PIT_FLOOR_Z_M)
+        ground = (T.terrain_height_at(ter, jnp.zeros(2)) if num_slots > 0
+                  else scene_kw.get("floor_z_m", T.PIT_FLOOR_Z_M))
         qpos = jnp.asarray(mj_model.qpos0).at[2].set(ground + rc.STANDING_BASE_HEIGHT_M + 0.01)
         qpos = qpos.at[qadr].set(default)
         return mjx.forward(m, d.replace(qpos=qpos))
@@ -162,7 +166,8 @@ def measure(num_envs: int, num_slots: int, args: Args, floor_collides: bool = Tr
     return {
         "num_envs": num_envs, "num_slots": num_slots, "floor_collides": floor_collides,
         "max_contact_points": max_contact_points, "label": label + (" (plane only)" if plane_only else ""),
-        "physics_steps_per_s": physics_steps / best, "control_steps_per_s": physics_steps / args.decimation / best,
+        "physics_steps_per_s": physics_steps / best,
+        "control_steps_per_s": physics_steps / args.decimation / best,
         "ncon_static": int(d0._impl.contact.dist.shape[1]), "nefc": int(d0._impl.efc_J.shape[1]),
         "active_contacts": float(np.mean(np.asarray(active))), "first_call_s": compile_s,
         "finite": bool(np.isfinite(base_z).all()),
@@ -177,19 +182,21 @@ def _row(r: dict) -> str:
         variant.append(f"max_contact_points={r['max_contact_points']}")
     if r.get("label"):
         variant.append(r["label"])
-    return (f"| {r['num_envs']} | {r['num_slots']} | {', '.join(variant) or '-'} | {r['physics_steps_per_s']:,.0f} | "
-            f"{r['control_steps_per_s']:,.0f} | {r['ncon_static']} | {r['nefc']} | {r['active_contacts']:.1f} | "
-            f"{r['first_call_s']:.0f} |")
+    return (f"| {r['num_envs']} | {r['num_slots']} | {', '.join(variant) or '-'} | "
+            f"{r['physics_steps_per_s']:,.0f} | {r['control_steps_per_s']:,.0f} | {r['ncon_static']} | "
+            f"{r['nefc']} | {r['active_contacts']:.1f} | {r['first_call_s']:.0f} |")
 
 
-HEADER = ("| envs | K slots | variant | physics steps/s | control steps/s | MJX contacts (static) | efc rows | "
-          "active contacts/env | first call s (compile) |\n|---|---|---|---|---|---|---|---|---|")
+HEADER = ("| envs | K slots | variant | physics steps/s | control steps/s | MJX contacts (static) "
+          "| efc rows | active contacts/env | first call s (compile) "
+          "|\n|---|---|---|---|---|---|---|---|---|")
 
 
 def main(args: Args) -> str:
     lines = [f"Device: {_device_name()}; jax {jax.__version__}, mujoco {mujoco.__version__}; "
-             f"dt {rc.PHYSICS_DT_S} s, decimation {args.decimation}, {args.control_steps} control steps per call, "
-             f"best of {args.repeats}, level {args.level}, types cycled over envs.", "", "### Steps/s vs envs", "",
+             f"dt {rc.PHYSICS_DT_S} s, decimation {args.decimation}, {args.control_steps} control "
+             f"steps per call, best of {args.repeats}, level {args.level}, types cycled over envs.", "",
+             "### Steps/s vs envs", "",
              HEADER]
     print("\n".join(lines), flush=True)
     for n in args.num_envs:
@@ -202,13 +209,17 @@ def main(args: Args) -> str:
             lines.append(_row(measure(args.slot_sweep_envs, k, args)))
             print(lines[-1], flush=True)
         if args.variants:
-            lines.append(_row(measure(args.slot_sweep_envs, args.num_slots, args, floor_collides=args.floor_collides,
+            lines.append(_row(measure(args.slot_sweep_envs, args.num_slots, args,
+                                      floor_collides=args.floor_collides,
                                       max_contact_points=args.max_contact_points)))
             print(lines[-1], flush=True)
     if args.row_cuts:
-        lines += ["", f"### Row cuts ({args.slot_sweep_envs} envs; ratio = physics steps/s over the first row of its "
-                  "block)", "", HEADER.replace("| first call s (compile) |", "| first call s (compile) | ratio |")
-                  .replace("|---|---|---|---|---|---|---|---|---|", "|---|---|---|---|---|---|---|---|---|---|")]
+        lines += ["", f"### Row cuts ({args.slot_sweep_envs} envs; ratio = physics steps/s over the "
+                      "first row of its "
+                  "block)", "", HEADER.replace("| first call s (compile) |",
+                                               "| first call s (compile) | ratio |")
+                  .replace("|---|---|---|---|---|---|---|---|---|",
+                           "|---|---|---|---|---|---|---|---|---|---|")]
         print("\n".join(lines[-4:]), flush=True)
         for plane in (False, True):
             base = None

@@ -114,8 +114,8 @@ def breakdown(num_slots: int, args: Args) -> list[str]:
     t_step = _time(lambda x: step(x, *slots), d, args.repeats)
     total = sum(t for _, t in rows)
     ncon, nefc = int(d._impl.contact.dist.shape[1]), int(d._impl.efc_J.shape[1])
-    out = [f"### K = {num_slots} slots ({'pit floor colliding' if floor else 'pit floor off'}): {ncon} candidate "
-           f"contacts, {nefc} efc rows, {active:.1f} active contacts/env; {n} envs", "",
+    out = [f"### K = {num_slots} slots ({'pit floor colliding' if floor else 'pit floor off'}): "
+           f"{ncon} candidate contacts, {nefc} efc rows, {active:.1f} active contacts/env; {n} envs", "",
            "| phase | ms per call | share of the phase sum |", "|---|---|---|"]
     out += [f"| {name} | {1e3 * t:.2f} | {100 * t / total:.0f} % |" for name, t in rows]
     out += [f"| sum of the phases | {1e3 * total:.2f} | 100 % |",

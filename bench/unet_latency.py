@@ -66,7 +66,8 @@ def main(args: Args) -> None:
                            unet.init_params(config, jax.random.PRNGKey(0))))
     device = jax.devices()[0]
     print(f"device: {device.platform} ({device.device_kind}), jax {jax.__version__}")
-    print("| model | params | batch | median ms | p99 ms | compile s |\n| --- | --- | --- | --- | --- | --- |")
+    print("| model | params | batch | median ms | p99 ms | compile s |\n| --- | --- | --- | --- "
+          "| --- | --- |")
     for name, apply_fn, params in models:
         n_params = sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(params))
         for b in args.batch_sizes:

@@ -56,7 +56,8 @@ def main() -> int:
     budget = min(rs[-1]["env_steps"] for rs in runs.values())
     points = [budget * (i + 1) / a.points for i in range(a.points)]
     lines = [f"# {a.title}", ""] + ([a.note, ""] if a.note else [])
-    desc = ", ".join(f"`{k}` ({len(v)} iterations, {v[-1]['env_steps']:,} env steps)" for k, v in runs.items())
+    desc = ", ".join(f"`{k}` ({len(v)} iterations, {v[-1]['env_steps']:,} env steps)"
+                     for k, v in runs.items())
     lines += [f"Runs: {desc}; "
               f"compared up to {budget:,.0f} env steps (the shortest run).", ""]
     head = ["env steps", "run", *[p[1] for p in PROBES]]
@@ -64,7 +65,8 @@ def main() -> int:
     for pt in points:
         for label, rs in runs.items():
             r = max((x for x in rs if x["env_steps"] <= pt), key=lambda x: x["env_steps"], default=rs[0])
-            lines.append("| " + " | ".join([f"{r['env_steps']:,}", label, *[fmt(value(r, k, f)) for k, _, f in PROBES]])
+            lines.append("| " + " | ".join([f"{r['env_steps']:,}", label,
+                                            *[fmt(value(r, k, f)) for k, _, f in PROBES]])
                          + " |")
     import matplotlib
 

@@ -2,8 +2,8 @@
 
     python scripts/gait_diag.py checkpoints/walk_flat_h100/policies/sts --vx 0.5 --seconds 6 --envs 8
 
-Rolls the policy's teacher (or ``--actor student``) out in the MJX env it was trained in (its policy.json's env
-config, on stage 04's flat course, nominal physics), with a fixed forward command, and prints per-second
+Rolls the policy's teacher (or ``--actor student``) out in the MJX env it was trained in (its policy.json's
+env config, on stage 04's flat course, nominal physics), with a fixed forward command, and prints per-second
 figures a person can compare against a walking gait (0.5 m/s, ~1 Hz per leg, swing ~8-10 cm). CPU is fine:
 one compile (~1-2 min on 2 cores), then a few seconds.
 """

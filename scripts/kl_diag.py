@@ -56,7 +56,8 @@ nobs = ppo.normalize_obs(state.normalizer, batch.obs, cfg)
 for k in networks.ALL_OBS_KEYS:
     v = np.asarray(nobs[k])
     print(
-        f"  normalized {k}: mean|x| {np.abs(v).mean():.2f} max {np.abs(v).max():.1f} frac|x|>5 {(np.abs(v) > 5).mean():.3f}"
+        f"  normalized {k}: mean|x| {np.abs(v).mean():.2f} max {np.abs(v).max():.1f} frac|x|>5 "
+        f"{(np.abs(v) > 5).mean():.3f}"
     )
 keys = ppo.ppo_param_keys(cfg)
 

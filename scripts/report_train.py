@@ -2,12 +2,13 @@
 
     python scripts/report_train.py artifacts/gpu_run/01 --out results/train/gpu.md --title "..." [--rows 12]
 
-Reads ``metrics.json`` and ``curves/<method>/metrics.jsonl`` (the curves), ``run_info/summary.json`` (device and
-wall time: ``methods[m].device_kind``, ``wall_s``) and ``run_info/<method>/timings.jsonl`` (``env_steps_per_s``;
-"compile + first iteration" = ``env_setup_s + compile_s + first_iteration_s`` of its first row). Older runs
-(committed under results/ and checkpoints/) kept these in ``metrics.json`` (``device``, ``wall_s``) and in the
-metrics rows (``env_steps_per_s``, ``compile_and_first_iteration_s``): read there when run_info/ lacks them.
-Copies ``curves/*.png`` beside ``--out`` (prefixed with the out file's stem). Every number comes from those files.
+Reads ``metrics.json`` and ``curves/<method>/metrics.jsonl`` (the curves), ``run_info/summary.json`` (device
+and wall time: ``methods[m].device_kind``, ``wall_s``) and ``run_info/<method>/timings.jsonl``
+(``env_steps_per_s``; "compile + first iteration" = ``env_setup_s + compile_s + first_iteration_s`` of its
+first row). Older runs (committed under results/ and checkpoints/) kept these in ``metrics.json`` (``device``,
+``wall_s``) and in the metrics rows (``env_steps_per_s``, ``compile_and_first_iteration_s``): read there when
+run_info/ lacks them. Copies ``curves/*.png`` beside ``--out`` (prefixed with the out file's stem). Every
+number comes from those files.
 """
 
 from __future__ import annotations
@@ -52,12 +53,14 @@ def device_and_wall(stage_out: Path, summary: dict) -> tuple[str | None, float |
 
 
 def method_speed(stage_out: Path, method: str, rows: list[dict]) -> tuple[float | None, float | None]:
-    """(median env steps/s, compile + first iteration s) of one method: run_info/<method>/timings.jsonl, else the
-    old metrics rows' ``env_steps_per_s`` / ``compile_and_first_iteration_s``."""
+    """(median env steps/s, compile + first iteration s) of one method: run_info/<method>/timings.jsonl, else
+    the old metrics rows' ``env_steps_per_s`` / ``compile_and_first_iteration_s``."""
     timings = read_jsonl(stage_out / "run_info" / method / "timings.jsonl")
-    sps = [t["env_steps_per_s"] for t in timings if _finite(t.get("env_steps_per_s")) and t["env_steps_per_s"] > 0]
+    sps = [t["env_steps_per_s"] for t in timings if _finite(t.get("env_steps_per_s"))
+           and t["env_steps_per_s"] > 0]
     if not sps:
-        sps = [r["env_steps_per_s"] for r in rows if _finite(r.get("env_steps_per_s")) and r["env_steps_per_s"] > 0]
+        sps = [r["env_steps_per_s"] for r in rows if _finite(r.get("env_steps_per_s"))
+               and r["env_steps_per_s"] > 0]
     parts = [timings[0].get(k) for k in ("env_setup_s", "compile_s", "first_iteration_s")] if timings else []
     if parts and all(_finite(p) for p in parts):
         compile_s = sum(parts)
@@ -73,7 +76,8 @@ def probe_table(rows: list[dict], picks: list[int]) -> list[str]:
         return []
     types = sorted({k.split("/", 1)[1] for r in rows for k in r if k.startswith("terrain_level/")} -
                    {"teacher", "student", "all"})
-    head = ["iteration", "env steps", "unclipped reward /s", "raw |w_xy|^2", "air time s", "tracking_lin_vel /s",
+    head = ["iteration", "env steps", "unclipped reward /s", "raw |w_xy|^2", "air time s",
+            "tracking_lin_vel /s",
             "episode distance m", "walked > 4 m", "survival /24 steps", "curriculum", "penalty factor",
             *[f"level {t}" for t in types]]
     out = ["Walking probes:", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -107,25 +111,28 @@ def main(argv: list[str] | None = None) -> int:
     if a.note:
         lines += [a.note, ""]
     device, wall_s = device_and_wall(a.stage_out, summary)
-    lines += [f"Device: `{device}`; stage wall time {fmt(wall_s, 0)} s; complete: {summary.get('complete')}.", ""]
+    lines += [f"Device: `{device}`; stage wall time {fmt(wall_s, 0)} s; complete: {summary.get('complete')}.",
+              ""]
     for method, s in summary["methods"].items():
         rows = read_jsonl(a.stage_out / "curves" / method / "metrics.jsonl")
         sps, compile_s = method_speed(a.stage_out, method, rows)
         lines += [f"## {method}", "",
-                  f"{s['iterations']} iterations, {s['env_steps']:,} env steps; env steps/s (training, incl. the "
-                  f"update) median {fmt(sps, 0)}; compile + first iteration "
+                  f"{s['iterations']} iterations, {s['env_steps']:,} env steps; env steps/s "
+                  f"(training, incl. the update) median {fmt(sps, 0)}; compile + first iteration "
                   f"{fmt(compile_s, 0)} s.", "",
-                  "| iteration | env steps | episode return | episode length (steps) | terrain level teacher | "
-                  "terrain level student | student share | KL | learning rate | action std |",
+                  "| iteration | env steps | episode return | episode length (steps) | terrain "
+                  "level teacher | terrain level student | student share | KL | learning rate | action std |",
                   "|---|---|---|---|---|---|---|---|---|---|"]
         n = len(rows)
-        picks = sorted({0, n - 1, *(round(i * (n - 1) / max(a.rows - 1, 1)) for i in range(a.rows))}) if n else []
+        picks = sorted({0, n - 1,
+                        *(round(i * (n - 1) / max(a.rows - 1, 1)) for i in range(a.rows))}) if n else []
         for i in picks:
             r = rows[i]
             lines.append(f"| {r['iteration']} | {r['env_steps']:,} | {fmt(r.get('episode_return'))} | "
                          f"{fmt(r.get('episode_length'), 1)} | {fmt(r.get('terrain_level/teacher'), 2)} | "
                          f"{fmt(r.get('terrain_level/student'), 2)} | {fmt(r.get('student_ratio'), 2)} | "
-                         f"{fmt(r.get('kl'), 4)} | {fmt(r.get('learning_rate'), 6)} | {fmt(r.get('action_std'), 3)} |")
+                         f"{fmt(r.get('kl'), 4)} | {fmt(r.get('learning_rate'), 6)} | "
+                         f"{fmt(r.get('action_std'), 3)} |")
         lines.append("")
         lines += probe_table(rows, picks)
     a.out.parent.mkdir(parents=True, exist_ok=True)
