@@ -19,6 +19,7 @@ params:
   train:    # stage 01_train_teacher_student (Args in stages/01_train_teacher_student.py; `ppo.*`: gaphl.rl.ppo.PPOConfig,
             # `network.*`: gaphl.rl.networks.NetworkConfig, nested in Args; their defaults there)
     seed: 0
+    recipe: paper           # gaphl.rl.recipes: the paper's Table rewards as printed; `walk` profiles: walk_flat_v2
     ppo.num_envs: 4096          # paper: 4096 parallel environments
     methods: [sts, cts, baseline, sts_nogait]   # paper Sec. IV-C: all four
     num_iterations: 8000    # paper: 8000 iterations per method
@@ -148,6 +149,21 @@ profiles:
     unet.publish_dir: results/gpu
     eval.num_rollouts: 64
     eval.publish_dir: results/gpu
+  walk:     # issue #23: the walking recipe on the plane, teacher first (gate by terrain level); a long stage 01 on a
+            # time-limited GPU: `python -m gaphl.pipeline run --profile walk --stage 01 --max-minutes 8`, again until
+            # it completes (exit 75 = stopped at a checkpoint); stages 02-05 then at the gpu profile's scale
+    train.recipe: walk_flat_v2
+    train.ppo.num_envs: 4096
+    train.methods: [sts]
+    train.num_iterations: 20000   # 200 M env steps at 4096 x 24 (the anchors walk within 150-300 M)
+    train.ppo.gate_start_iteration: 1000
+    train.ppo.gate_ramp_iterations: 300
+    train.checkpoint_every: 50
+    unet.seeds: [0]
+    unet.num_steps: 2000
+    unet.publish_dir: results/walk
+    eval.num_rollouts: 64
+    eval.publish_dir: results/walk
   cpu:      # the best a 2-core CPU does in about an hour: real (tiny) training, every stage at a small scale
     train.ppo.num_envs: 64
     train.methods: [sts]

@@ -16,7 +16,7 @@ import yaml
 # PUBLISH_LIST: <artifact>/publish.json
 from gaphl.core.stage_io import PUBLISH_LIST, RUN_INFO_DIR
 
-PROFILES = ("smoke", "cpu", "gpu", "paper")
+PROFILES = ("smoke", "cpu", "gpu", "paper", "walk")
 TOP_LEVEL_KEYS = ("params", "stages", "profiles")
 STAGE_KEYS = ("cmd", "deps", "params", "outs", "desc", "resumable")
 VERSIONED_PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "brax", "flax")
