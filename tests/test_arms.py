@@ -90,3 +90,10 @@ def test_two_arms_side_by_side_then_the_best_continues(tmp_path, monkeypatch):
     assert json.loads((back / "arms.json").read_text()) == state
     assert list((back / leader[0] / "ckpt" / "sts" / "transfer").glob("iter_*"))
     assert arms.report(back) == arms.report(work)  # the commands keep the paths they ran with
+    run_dir = tmp_path / "checkpoints" / "run"
+    saved = arms.save(work, leader[0], run_dir)
+    assert saved.name.startswith("ckpt_transfer_iter") and (run_dir / "policies" / "sts" / "policy.json").is_file()
+    again = tmp_path / "again"
+    arms.restore(run_dir, again, arms.Arm(leader[0], "walk_flat"))
+    assert arms.read_rows(again, arms.Arm(leader[0], "walk_flat")) == arms.read_rows(work, arms.Arm(leader[0], "x"))
+    assert list((again / leader[0] / "ckpt" / "sts" / "transfer").glob("iter_*"))

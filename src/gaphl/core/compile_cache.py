@@ -4,8 +4,8 @@ compiled).
 ``enable()`` points ``jax_compilation_cache_dir`` at ``$GAPHL_JAX_CACHE_DIR`` (else
 ``$JAX_COMPILATION_CACHE_DIR``, else ``~/.cache/gaphl/jax``; ``off`` disables it) and caches every program
 that took more than a second to compile. The cache is keyed by the program, the jax/XLA version and the
-device, so a stale entry is never used. On a time-limited GPU machine, scripts/gpu_session.sh packs this
-folder into $OUT and unpacks it at the next call (measured in results/train/walk.md).
+device, so a stale entry is never used. On a time-limited GPU machine, keep it in the machine's /tmp between
+back-to-back calls (GAPHL_JAX_CACHE_DIR=/tmp/...; measured in results/train/walk.md).
 """
 
 from __future__ import annotations

@@ -12,6 +12,8 @@ process (same seed, env count and budget, its own ``--recipe``) with ``1/K`` of 
     python -m gaphl.rl.arms report --work /tmp/ab --out results/train/walk_ab.md
     python -m gaphl.rl.arms pack --work /tmp/ab --out $OUT           # report, logs, policies, the best arm's checkpoint
     python -m gaphl.rl.arms unpack --files <files_at> --work artifacts/ab   # here: back into a work folder
+    python -m gaphl.rl.arms save --work artifacts/ab --arm walk_flat_v2 --dest checkpoints/walk_flat_v2_h100
+    python -m gaphl.rl.arms restore --src checkpoints/walk_flat_v2_h100 --work /tmp/ab --arm walk_flat_v2
 
 An arm is ``NAME`` (the recipe of that name) or ``NAME=RECIPE``. Flags after ``--`` go to every arm's stage 01.
 The report puts the arms' walking probes side by side at equal env steps: raw ``tracking_lin_vel`` on the
@@ -298,6 +300,58 @@ def unpack(files: Path, work: Path) -> None:
         blob.unlink()
 
 
+def save(work: Path, arm_name: str, dest: Path) -> Path:
+    """An arm -> a committed run folder ``dest`` (what the next session restores): its newest transfer checkpoint
+    as ``ckpt_transfer_iter<N>.tgz``, its policy folder, its metrics (gzip) and the arms' report. Replaces
+    what ``dest`` held (one checkpoint per run folder)."""
+    import gzip
+    import shutil
+
+    from gaphl.rl import checkpoint
+
+    arm = next((Arm(**a) for a in load_state(work)["arms"] if a["name"] == arm_name), None)
+    if arm is None:
+        raise SystemExit(f"arms save: no arm {arm_name!r} in {work}/arms.json")
+    d = arm_dirs(work, arm)
+    latest = checkpoint.latest_transfer_checkpoint(d["ckpt"] / METHOD)
+    if latest is None:
+        raise SystemExit(f"arms save: {arm_name} has no transfer checkpoint under {d['ckpt'] / METHOD}/transfer")
+    it = int(latest.name.split("_")[-1])
+    dest.mkdir(parents=True, exist_ok=True)
+    for old in dest.glob("ckpt_transfer_iter*.tgz"):
+        old.unlink()
+    with tarfile.open(dest / f"ckpt_transfer_iter{it}.tgz", "w:gz") as tar:
+        tar.add(latest, arcname=f"ckpt/{METHOD}/transfer/{latest.name}")
+    metrics = d["ckpt"] / METHOD / "metrics.jsonl"
+    (dest / "metrics.jsonl.gz").write_bytes(gzip.compress(metrics.read_bytes(), mtime=0))
+    policy = dest / "policies"
+    shutil.rmtree(policy, ignore_errors=True)
+    shutil.copytree(d["out"] / "policies", policy)
+    write_text_atomic(dest / "arms_report.md", report(work))
+    return dest / f"ckpt_transfer_iter{it}.tgz"
+
+
+def restore(src: Path, work: Path, arm: Arm) -> None:
+    """A committed run folder (``save``'s output) -> ``work/<arm>/`` so ``run --arms <arm>`` resumes it."""
+    import gzip
+    import shutil
+
+    d = arm_dirs(work, arm)
+    tgz = sorted(src.glob("ckpt_transfer_iter*.tgz"))
+    if not tgz:
+        raise SystemExit(f"arms restore: no ckpt_transfer_iter*.tgz in {src}")
+    d["base"].mkdir(parents=True, exist_ok=True)
+    with tarfile.open(tgz[-1]) as tar:
+        tar.extractall(d["base"], filter="data")
+    (d["ckpt"] / METHOD / "metrics.jsonl").write_bytes(gzip.decompress((src / "metrics.jsonl.gz").read_bytes()))
+    shutil.rmtree(d["out"] / "policies", ignore_errors=True)
+    shutil.copytree(src / "policies", d["out"] / "policies")
+    state = load_state(work)
+    if arm.name not in {a["name"] for a in state["arms"]}:
+        state["arms"].append(dataclasses.asdict(arm))
+    write_json_atomic(work / "arms.json", state)
+
+
 def _provenance(git_sha: str) -> dict:
     device = "cpu"
     try:
@@ -334,6 +388,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         p.add_argument("--out", type=Path, required=True)
     b = sub.add_parser("best", help="print the best-tracking arm's name and its policy folder")
     b.add_argument("--work", type=Path, required=True)
+    sv = sub.add_parser("save", help="an arm -> a committed run folder (transfer checkpoint, policy, metrics)")
+    sv.add_argument("--work", type=Path, required=True)
+    sv.add_argument("--arm", required=True)
+    sv.add_argument("--dest", type=Path, required=True)
+    rs = sub.add_parser("restore", help="a committed run folder -> <work>/<arm>/ (then `run` resumes it)")
+    rs.add_argument("--src", type=Path, required=True)
+    rs.add_argument("--work", type=Path, required=True)
+    rs.add_argument("--arm", required=True, help="NAME or NAME=RECIPE")
     u = sub.add_parser("unpack", help="a call's returned files (pack's output) -> a work folder")
     u.add_argument("--files", type=Path, required=True)
     u.add_argument("--work", type=Path, required=True)
@@ -344,6 +406,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             ap.error(f"no arms recorded in {a.work}/arms.json")
         best = keep_best(a.work, recorded, 1)[0]
         print(best.name, arm_dirs(a.work, best)["out"] / "policies")
+        return 0
+    if a.cmd == "save":
+        print(save(a.work, a.arm, a.dest))
+        return 0
+    if a.cmd == "restore":
+        restore(a.src, a.work, Arm.parse(a.arm))
         return 0
     if a.cmd == "unpack":
         unpack(a.files, a.work)

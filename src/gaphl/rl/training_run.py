@@ -146,8 +146,8 @@ def start_state(state: TrainingState, method: str, kind: str, source: Path | Non
         latest = checkpoint.latest_transfer_checkpoint(source)
         if latest is None:
             raise SystemExit("01_train_teacher_student: --init-from: no transfer checkpoint in "
-                             f"{source}/transfer; train that run first (bash scripts/gpu_session.sh walk "
-                             "walk_flat MINUTES)")
+                             f"{source}/transfer; train that run first (python -m gaphl.rl.arms run "
+                             "--arms walk_flat_v2 ..., or restore a committed run with arms restore)")
         state = checkpoint.restore_transfer_state(latest, state)
         meta = source / "recipe.json"
         recipe = json.loads(meta.read_text())["recipe"] if meta.is_file() else "?"
