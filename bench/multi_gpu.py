@@ -21,9 +21,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
-from gaphl.core.cli import params_to_argv  # noqa: E402
+from gaphl.core.cli import params_to_argv, split_passthrough  # noqa: E402
 from gaphl.core.fileio import write_text_atomic  # noqa: E402
-from gaphl.runner import config as runner_config  # noqa: E402
+from gaphl.runner.config import load_pipeline, resolve_params, stage_inputs  # noqa: E402
 
 STAGE = "01_train_teacher_student"
 REPORT = ROOT / "results" / "bench" / "multi_gpu.md"
@@ -31,9 +31,9 @@ REPORT = ROOT / "results" / "bench" / "multi_gpu.md"
 
 def stage_argv(profile: str = "gpu") -> list[str]:
     """The runner's stage-01 flags for ``profile`` (what `make stage STAGE=01 PROFILE=gpu` would pass)."""
-    pipeline = runner_config.load_pipeline(ROOT / "pipeline.yaml")
+    pipeline = load_pipeline(ROOT / "pipeline.yaml")
     stage = pipeline.stage(STAGE)
-    return params_to_argv(runner_config.stage_inputs(runner_config.resolve_params(pipeline, stage, profile)))
+    return params_to_argv(stage_inputs(resolve_params(pipeline, stage, profile)))
 
 
 def case_flags(case: str, per_device_envs: int, num_devices: int) -> list[str] | None:
@@ -102,11 +102,7 @@ def report(work: Path, per_device_envs: int, iterations: int) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    extra: list[str] = []
-    if "--" in argv:
-        i = argv.index("--")
-        argv, extra = argv[:i], argv[i + 1 :]
+    argv, extra = split_passthrough(argv)
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument(
         "cases", nargs="*", help="device counts and/or 'side' (default: 1 2 4 8 that fit, side on 4+)"

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 from gaphl.core.fileio import to_jsonable, write_json_atomic
@@ -29,7 +29,7 @@ write_json = write_json_atomic
 """``cli.write_json`` is :func:`gaphl.core.fileio.write_json_atomic` (kept: stages and
 the runner import it)."""
 
-__all__ = ["flag_name", "params_to_argv", "to_jsonable", "write_json"]
+__all__ = ["flag_name", "params_to_argv", "split_passthrough", "to_jsonable", "write_json"]
 
 
 def flag_name(field_name: str) -> str:
@@ -79,3 +79,15 @@ def params_to_argv(params: Mapping[str, Any]) -> list[str]:
         else:
             argv.extend([flag, _scalar_to_str(name, value)])
     return argv
+
+
+def split_passthrough(argv: Sequence[str] | None = None) -> tuple[list[str], list[str]]:
+    """``(own, passed_on)``: a command line split at its first ``--`` (``sys.argv[1:]`` when ``argv`` is
+    None); what follows ``--`` goes to the commands a driver starts (``gaphl.rl.arms``, ``bench/multi_gpu.py``)."""
+    import sys
+
+    args = list(sys.argv[1:] if argv is None else argv)
+    if "--" not in args:
+        return args, []
+    i = args.index("--")
+    return args[:i], args[i + 1:]

@@ -35,6 +35,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+from gaphl.core.cli import split_passthrough
 from gaphl.core.fileio import write_json_atomic, write_text_atomic
 
 ROOT = Path(__file__).resolve().parents[3]
@@ -366,11 +367,7 @@ def _provenance(git_sha: str) -> dict:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    extra: list[str] = []
-    if "--" in argv:
-        i = argv.index("--")
-        argv, extra = argv[:i], argv[i + 1:]
+    argv, extra = split_passthrough(argv)
     ap = argparse.ArgumentParser(prog="python -m gaphl.rl.arms", description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("run", help="train the arms side by side (resuming each from <work>/<arm>/)")
