@@ -83,7 +83,8 @@ def params_to_argv(params: Mapping[str, Any]) -> list[str]:
 
 def split_passthrough(argv: Sequence[str] | None = None) -> tuple[list[str], list[str]]:
     """``(own, passed_on)``: a command line split at its first ``--`` (``sys.argv[1:]`` when ``argv`` is
-    None); what follows ``--`` goes to the commands a driver starts (``gaphl.rl.arms``, ``bench/multi_gpu.py``)."""
+    None); what follows ``--`` goes to the commands a driver starts (``gaphl.rl.arms``,
+    ``bench/multi_gpu.py``)."""
     import sys
 
     args = list(sys.argv[1:] if argv is None else argv)
