@@ -43,8 +43,12 @@ STAGE01 = ROOT / "stages" / "01_train_teacher_student.py"
 GAIT_DIAG = ROOT / "scripts" / "gait_diag.py"
 EXIT_STOPPED_EARLY = 75  # training_run.EXIT_STOPPED_EARLY (not imported: this module stays free of JAX)
 METHOD = "sts"
-PROBES = (("probe/tracking_lin_vel", "tracking", "{:.3f}"), ("probe/episode_distance_m", "distance m", "{:.2f}"),
-          ("probe/touchdown_air_time_s", "air time s", "{:.3f}"), ("probe/survival", "survival", "{:.3f}"))
+PROBES = (
+    ("probe/tracking_lin_vel", "tracking", "{:.3f}"),
+    ("probe/episode_distance_m", "distance m", "{:.2f}"),
+    ("probe/touchdown_air_time_s", "air time s", "{:.3f}"),
+    ("probe/survival", "survival", "{:.3f}"),
+)
 """(metrics key, column, format) of the report's per-iteration table."""
 SCORE_KEY = "probe/tracking_lin_vel"
 SCORE_ROWS = 5
@@ -72,9 +76,24 @@ def arm_dirs(work: Path, arm: Arm) -> dict[str, Path]:
 
 def stage01_argv(work: Path, arm: Arm, minutes: float, seed: int, extra: Sequence[str]) -> list[str]:
     d = arm_dirs(work, arm)
-    return [sys.executable, str(STAGE01), "--out-dir", str(d["out"]), "--recipe", arm.recipe, "--methods", METHOD,
-            "--seed", str(seed), "--checkpoint-dir", str(d["ckpt"]), "--resume", "--max-minutes", str(minutes),
-            *extra]
+    return [
+        sys.executable,
+        str(STAGE01),
+        "--out-dir",
+        str(d["out"]),
+        "--recipe",
+        arm.recipe,
+        "--methods",
+        METHOD,
+        "--seed",
+        str(seed),
+        "--checkpoint-dir",
+        str(d["ckpt"]),
+        "--resume",
+        "--max-minutes",
+        str(minutes),
+        *extra,
+    ]
 
 
 def memory_fraction(num_arms: int) -> str:
@@ -113,8 +132,9 @@ def load_state(work: Path) -> dict:
     return json.loads(path.read_text()) if path.is_file() else {"arms": [], "calls": []}
 
 
-def run_arms(work: Path, arms: Sequence[Arm], minutes: float, seed: int, extra: Sequence[str],
-             provenance: dict) -> dict[str, int]:
+def run_arms(
+    work: Path, arms: Sequence[Arm], minutes: float, seed: int, extra: Sequence[str], provenance: dict
+) -> dict[str, int]:
     """Start every arm's stage 01 at once, wait for all; arm name -> exit status (0 done, 75 stopped at
     its --max-minutes checkpoint, else failed: its train.log says why)."""
     procs = {}
@@ -122,12 +142,19 @@ def run_arms(work: Path, arms: Sequence[Arm], minutes: float, seed: int, extra: 
         d = arm_dirs(work, arm)
         d["base"].mkdir(parents=True, exist_ok=True)
         argv = stage01_argv(work, arm, minutes, seed, extra)
-        env = {**os.environ, "XLA_PYTHON_CLIENT_MEM_FRACTION": memory_fraction(len(arms)),
-               "PYTHONUNBUFFERED": "1"}
+        env = {
+            **os.environ,
+            "XLA_PYTHON_CLIENT_MEM_FRACTION": memory_fraction(len(arms)),
+            "PYTHONUNBUFFERED": "1",
+        }
         log = open(d["log"], "a")  # noqa: SIM115 (closed after the process ends)
         log.write(f"== {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(argv)}\n")
         log.flush()
-        procs[arm.name] = (subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=ROOT), log, argv)
+        procs[arm.name] = (
+            subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=ROOT),
+            log,
+            argv,
+        )
         print(f"[arms] {arm.name}: recipe {arm.recipe}, log {d['log']}", flush=True)
     codes = {}
     for name, (proc, log, _) in procs.items():
@@ -137,10 +164,18 @@ def run_arms(work: Path, arms: Sequence[Arm], minutes: float, seed: int, extra: 
     state = load_state(work)
     known = {a["name"] for a in state["arms"]}
     state["arms"] += [dataclasses.asdict(a) for a in arms if a.name not in known]
-    state["calls"].append({**provenance, "arms": [a.name for a in arms], "minutes": minutes, "seed": seed,
-                           "extra": list(extra), "exit": codes,
-                           "commands": {n: " ".join(p[2]) for n, p in procs.items()},
-                           "env_steps": {a.name: (read_rows(work, a) or [{}])[-1].get("env_steps", 0) for a in arms}})
+    state["calls"].append(
+        {
+            **provenance,
+            "arms": [a.name for a in arms],
+            "minutes": minutes,
+            "seed": seed,
+            "extra": list(extra),
+            "exit": codes,
+            "commands": {n: " ".join(p[2]) for n, p in procs.items()},
+            "env_steps": {a.name: (read_rows(work, a) or [{}])[-1].get("env_steps", 0) for a in arms},
+        }
+    )
     write_json_atomic(work / "arms.json", state)
     return codes
 
@@ -154,8 +189,19 @@ def run_diag(work: Path, arms: Sequence[Arm], vx: float = 0.5) -> None:
         if not policy.is_dir():
             continue
         out = d["base"] / "gait_diag.json"
-        argv = [sys.executable, str(GAIT_DIAG), str(policy), "--vx", str(vx), "--seconds", "6", "--envs", "8",
-                "--json", str(out)]
+        argv = [
+            sys.executable,
+            str(GAIT_DIAG),
+            str(policy),
+            "--vx",
+            str(vx),
+            "--seconds",
+            "6",
+            "--envs",
+            "8",
+            "--json",
+            str(out),
+        ]
         env = {**os.environ, "XLA_PYTHON_CLIENT_MEM_FRACTION": memory_fraction(len(arms))}
         log = open(d["base"] / "gait_diag.log", "w")  # noqa: SIM115
         procs.append((subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=ROOT), log))
@@ -178,18 +224,27 @@ def report(work: Path, every: int = 0) -> str:
     rows = {a.name: read_rows(work, a) for a in arms}
     lines = ["# Recipe arms side by side (`python -m gaphl.rl.arms`)", ""]
     for i, call in enumerate(state["calls"], 1):
-        lines.append(f"- call {i}: {call.get('device', '?')}, commit {call.get('git_sha', '?')}, "
-                     f"{call['minutes']} min, arms {', '.join(call['arms'])}, seed {call['seed']}, "
-                     f"exit {call['exit']}, env steps after it {call['env_steps']}")
+        lines.append(
+            f"- call {i}: {call.get('device', '?')}, commit {call.get('git_sha', '?')}, "
+            f"{call['minutes']} min, arms {', '.join(call['arms'])}, seed {call['seed']}, "
+            f"exit {call['exit']}, env steps after it {call['env_steps']}"
+        )
     if state["calls"]:
         first = state["calls"][0]["commands"]
         lines += ["", "Commands (first call):", ""] + [f"- `{cmd}`" for cmd in first.values()]
-    lines += ["", "## Walking probes at equal env steps", "",
-              "Training-rollout probes of stage 01 (`probe/*`, on the training command distribution); one row per "
-              "logged iteration that every arm reached (an arm that was dropped by `--keep-best` ends earlier).", ""]
+    lines += [
+        "",
+        "## Walking probes at equal env steps",
+        "",
+        "Training-rollout probes of stage 01 (`probe/*`, on the training command distribution); one row per "
+        "logged iteration that every arm reached (an arm that was dropped by `--keep-best` ends earlier).",
+        "",
+    ]
     common = sorted(set.intersection(*[{r["env_steps"] for r in rs} for rs in rows.values()])) if rows else []
     every = every or max(1, len(common) // 20)
-    header = "| env steps (M) | " + " | ".join(f"{a.name}: {col}" for a in arms for _, col, _ in PROBES) + " |"
+    header = (
+        "| env steps (M) | " + " | ".join(f"{a.name}: {col}" for a in arms for _, col, _ in PROBES) + " |"
+    )
     lines += [header, "|" + "---|" * (1 + len(arms) * len(PROBES))]
     picked = common[::every] + ([common[-1]] if common and common[-1] not in common[::every] else [])
     for steps in picked:
@@ -198,15 +253,22 @@ def report(work: Path, every: int = 0) -> str:
             r = _at_steps(rows[a.name], steps) or {}
             cells += [fmt.format(r[k]) if r.get(k) is not None else "-" for k, _, fmt in PROBES]
         lines.append(f"| {steps / 1e6:.1f} | " + " | ".join(cells) + " |")
-    lines += ["", "## Where each arm stands", "",
-              "| arm | recipe | iterations | env steps (M) | score (tracking, last 5) | gait_diag 0.5 m/s: forward m/s "
-              "| step Hz | swing cm |", "|---|---|---|---|---|---|---|---|"]
+    lines += [
+        "",
+        "## Where each arm stands",
+        "",
+        "| arm | recipe | iterations | env steps (M) | score (tracking, last 5) | gait_diag 0.5 m/s: forward m/s "
+        "| step Hz | swing cm |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for a in arms:
         last = rows[a.name][-1] if rows[a.name] else {}
         diag = _read_diag(work, a)
-        lines.append(f"| {a.name} | {a.recipe} | {last.get('iteration', 0)} | {last.get('env_steps', 0) / 1e6:.1f} | "
-                     f"{score(rows[a.name]):.3f} | {diag.get('forward_speed_m_s', '-')} | "
-                     f"{diag.get('step_rate_hz', '-')} | {diag.get('swing_height_cm', '-')} |")
+        lines.append(
+            f"| {a.name} | {a.recipe} | {last.get('iteration', 0)} | {last.get('env_steps', 0) / 1e6:.1f} | "
+            f"{score(rows[a.name]):.3f} | {diag.get('forward_speed_m_s', '-')} | "
+            f"{diag.get('step_rate_hz', '-')} | {diag.get('swing_height_cm', '-')} |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -215,8 +277,11 @@ def _read_diag(work: Path, arm: Arm) -> dict:
     if not path.is_file():
         return {}
     d = json.loads(path.read_text())
-    pick = {"forward_speed_m_s": d.get("forward_speed_m_s"), "step_rate_hz": d.get("step_rate_hz"),
-            "swing_height_cm": d.get("swing_height_cm")}
+    pick = {
+        "forward_speed_m_s": d.get("forward_speed_m_s"),
+        "step_rate_hz": d.get("step_rate_hz"),
+        "swing_height_cm": d.get("swing_height_cm"),
+    }
     return {k: (f"{v:.3f}" if isinstance(v, float) else v) for k, v in pick.items() if v is not None}
 
 
@@ -262,16 +327,24 @@ def pack(work: Path, out: Path) -> list[Path]:
         tar.add(work / "arms.json", arcname="arms.json")
         for a in arms:
             d = arm_dirs(work, a)
-            for p in (d["log"], d["base"] / "gait_diag.json", d["base"] / "gait_diag.log",
-                      d["ckpt"] / METHOD / "metrics.jsonl", d["ckpt"] / METHOD / "recipe.json",
-                      d["out"] / "policies", d["out"] / "metrics.json"):
+            for p in (
+                d["log"],
+                d["base"] / "gait_diag.json",
+                d["base"] / "gait_diag.log",
+                d["ckpt"] / METHOD / "metrics.jsonl",
+                d["ckpt"] / METHOD / "recipe.json",
+                d["out"] / "policies",
+                d["out"] / "metrics.json",
+            ):
                 if p.exists():
                     tar.add(p, arcname=str(p.relative_to(work)))
     files.append(out / "arms.tgz")
     best = keep_best(work, arms, 1)[0] if arms else None
     if best is not None:
         latest = checkpoint.latest_transfer_checkpoint(arm_dirs(work, best)["ckpt"] / METHOD)
-        if latest is not None:  # the transfer checkpoint (no env batch): what --resume continues on another machine
+        if (
+            latest is not None
+        ):  # the transfer checkpoint (no env batch): what --resume continues on another machine
             blob = out / "best_ckpt.tgz"
             with tarfile.open(blob, "w:gz") as tar:
                 tar.add(latest, arcname=str(latest.relative_to(work)))
@@ -279,7 +352,7 @@ def pack(work: Path, out: Path) -> list[Path]:
             blob.unlink()
             for i in range(0, len(data), part_bytes):
                 part = out / f"best_ckpt.tgz.part{i // part_bytes:02d}"
-                part.write_bytes(data[i:i + part_bytes])
+                part.write_bytes(data[i : i + part_bytes])
                 files.append(part)
             write_text_atomic(out / "best_arm.txt", f"{best.name} {latest.name}\n")
             files.append(out / "best_arm.txt")
@@ -316,7 +389,9 @@ def save(work: Path, arm_name: str, dest: Path) -> Path:
     d = arm_dirs(work, arm)
     latest = checkpoint.latest_transfer_checkpoint(d["ckpt"] / METHOD)
     if latest is None:
-        raise SystemExit(f"arms save: {arm_name} has no transfer checkpoint under {d['ckpt'] / METHOD}/transfer")
+        raise SystemExit(
+            f"arms save: {arm_name} has no transfer checkpoint under {d['ckpt'] / METHOD}/transfer"
+        )
     it = int(latest.name.split("_")[-1])
     dest.mkdir(parents=True, exist_ok=True)
     for old in dest.glob("ckpt_transfer_iter*.tgz"):
@@ -344,7 +419,9 @@ def restore(src: Path, work: Path, arm: Arm) -> None:
     d["base"].mkdir(parents=True, exist_ok=True)
     with tarfile.open(tgz[-1]) as tar:
         tar.extractall(d["base"], filter="data")
-    (d["ckpt"] / METHOD / "metrics.jsonl").write_bytes(gzip.decompress((src / "metrics.jsonl.gz").read_bytes()))
+    (d["ckpt"] / METHOD / "metrics.jsonl").write_bytes(
+        gzip.decompress((src / "metrics.jsonl.gz").read_bytes())
+    )
     shutil.rmtree(d["out"] / "policies", ignore_errors=True)
     shutil.copytree(src / "policies", d["out"] / "policies")
     state = load_state(work)
@@ -356,14 +433,21 @@ def restore(src: Path, work: Path, arm: Arm) -> None:
 def _provenance(git_sha: str) -> dict:
     device = "cpu"
     try:
-        smi = subprocess.run(["nvidia-smi", "--query-gpu=name", "--format=csv,noheader"], capture_output=True,
-                             text=True, timeout=20)
+        smi = subprocess.run(
+            ["nvidia-smi", "--query-gpu=name", "--format=csv,noheader"],
+            capture_output=True,
+            text=True,
+            timeout=20,
+        )
         if smi.returncode == 0 and smi.stdout.strip():
             device = smi.stdout.strip().splitlines()[0]
     except (OSError, subprocess.TimeoutExpired):
         pass
-    return {"device": device, "git_sha": git_sha or os.environ.get("GAPHL_GIT_SHA", "unknown"),
-            "started": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
+    return {
+        "device": device,
+        "git_sha": git_sha or os.environ.get("GAPHL_GIT_SHA", "unknown"),
+        "started": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+    }
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -385,7 +469,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         p.add_argument("--out", type=Path, required=True)
     b = sub.add_parser("best", help="print the best-tracking arm's name and its policy folder")
     b.add_argument("--work", type=Path, required=True)
-    sv = sub.add_parser("save", help="an arm -> a committed run folder (transfer checkpoint, policy, metrics)")
+    sv = sub.add_parser(
+        "save", help="an arm -> a committed run folder (transfer checkpoint, policy, metrics)"
+    )
     sv.add_argument("--work", type=Path, required=True)
     sv.add_argument("--arm", required=True)
     sv.add_argument("--dest", type=Path, required=True)
@@ -428,8 +514,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         ap.error(f"no arms given and none recorded in {a.work}/arms.json")
     arms = keep_best(a.work, arms, a.keep_best)
     if a.keep_best:
-        print("[arms] scores: " + ", ".join(f"{x.name} {score(read_rows(a.work, x)):.3f}" for x in known or arms)
-              + f" -> continuing {[x.name for x in arms]}", flush=True)
+        print(
+            "[arms] scores: "
+            + ", ".join(f"{x.name} {score(read_rows(a.work, x)):.3f}" for x in known or arms)
+            + f" -> continuing {[x.name for x in arms]}",
+            flush=True,
+        )
     codes = run_arms(a.work, arms, a.minutes, a.seed, extra, _provenance(a.git_sha))
     if a.diag:
         run_diag(a.work, arms)
