@@ -1,4 +1,4 @@
-"""Recipe arms side by side on one device: an A/B (or A/B/C) of stage 01 in one call, then the winner carried on.
+"""Recipe arms side by side on one device: an A/B(/C) of stage 01 in one call, then the winner carried on.
 
 Device time is scarce, so arms that are compared must share one call and one GPU: each arm is its own stage-01
 process (same seed, env count and budget, its own ``--recipe``) with ``1/K`` of the GPU memory
@@ -6,19 +6,19 @@ process (same seed, env count and budget, its own ``--recipe``) with ``1/K`` of 
 (transfer checkpoints, metrics, policy folder), so the next call on a warm machine resumes it from ``/tmp``;
 ``--keep-best K`` continues only the K arms that track best so far.
 
-    python -m gaphl.rl.arms run --work /tmp/ab --arms walk_flat walk_flat_v2 walk_flat_v2_noclock --minutes 6 \\
-        --diag --report results/train/walk_ab.md -- --ppo.num-envs 4096 --checkpoint-every 50
+    python -m gaphl.rl.arms run --work /tmp/ab --arms walk_flat walk_flat_v2 walk_flat_v2_noclock \\
+        --minutes 6 --diag --report results/train/walk_ab.md -- --ppo.num-envs 4096 --checkpoint-every 50
     python -m gaphl.rl.arms run --work /tmp/ab --keep-best 1 --minutes 7 --diag ...
     python -m gaphl.rl.arms report --work /tmp/ab --out results/train/walk_ab.md
-    python -m gaphl.rl.arms pack --work /tmp/ab --out $OUT           # report, logs, policies, the best arm's checkpoint
+    python -m gaphl.rl.arms pack --work /tmp/ab --out $OUT   # report, logs, policies, best arm's checkpoint
     python -m gaphl.rl.arms unpack --files <files_at> --work artifacts/ab   # here: back into a work folder
     python -m gaphl.rl.arms save --work artifacts/ab --arm walk_flat_v2 --dest checkpoints/walk_flat_v2_h100
     python -m gaphl.rl.arms restore --src checkpoints/walk_flat_v2_h100 --work /tmp/ab --arm walk_flat_v2
 
-An arm is ``NAME`` (the recipe of that name) or ``NAME=RECIPE``. Flags after ``--`` go to every arm's stage 01.
-The report puts the arms' walking probes side by side at equal env steps: raw ``tracking_lin_vel`` on the
-training command distribution, episode distance, air time per touchdown and survival (``probe/*`` of stage 01's
-metrics), and, with ``--diag``, each policy's forward speed under a fixed 0.5 m/s command
+An arm is ``NAME`` (the recipe of that name) or ``NAME=RECIPE``. Flags after ``--`` go to every arm's
+stage 01. The report puts the arms' walking probes side by side at equal env steps: raw ``tracking_lin_vel``
+on the training command distribution, episode distance, air time per touchdown and survival (``probe/*`` of
+stage 01's metrics), and, with ``--diag``, each policy's forward speed under a fixed 0.5 m/s command
 (``scripts/gait_diag.py``).
 """
 
@@ -181,7 +181,8 @@ def run_arms(
 
 
 def run_diag(work: Path, arms: Sequence[Arm], vx: float = 0.5) -> None:
-    """scripts/gait_diag.py on every arm's policy folder at once (forward speed under a fixed ``vx`` command)."""
+    """scripts/gait_diag.py on every arm's policy folder at once (forward speed under a fixed ``vx``
+    command)."""
     procs = []
     for arm in arms:
         d = arm_dirs(work, arm)
@@ -257,7 +258,8 @@ def report(work: Path, every: int = 0) -> str:
         "",
         "## Where each arm stands",
         "",
-        "| arm | recipe | iterations | env steps (M) | score (tracking, last 5) | gait_diag 0.5 m/s: forward m/s "
+        "| arm | recipe | iterations | env steps (M) | score (tracking, last 5) "
+        "| gait_diag 0.5 m/s: forward m/s "
         "| step Hz | swing cm |",
         "|---|---|---|---|---|---|---|---|",
     ]
@@ -360,8 +362,9 @@ def pack(work: Path, out: Path) -> list[Path]:
 
 
 def unpack(files: Path, work: Path) -> None:
-    """The inverse of :func:`pack`: a call's returned files -> ``work`` (arms.json, logs, metrics, policies and
-    the best arm's transfer checkpoint), ready for ``run --work WORK`` on a fresh machine or for committing."""
+    """The inverse of :func:`pack`: a call's returned files -> ``work`` (arms.json, logs, metrics, policies
+    and the best arm's transfer checkpoint), ready for ``run --work WORK`` on a fresh machine or for
+    committing."""
     work.mkdir(parents=True, exist_ok=True)
     with tarfile.open(files / "arms.tgz") as tar:
         tar.extractall(work, filter="data")
@@ -375,7 +378,8 @@ def unpack(files: Path, work: Path) -> None:
 
 
 def save(work: Path, arm_name: str, dest: Path) -> Path:
-    """An arm -> a committed run folder ``dest`` (what the next session restores): its newest transfer checkpoint
+    """An arm -> a committed run folder ``dest`` (what the next session restores): its newest transfer
+    checkpoint
     as ``ckpt_transfer_iter<N>.tgz``, its policy folder, its metrics (gzip) and the arms' report. Replaces
     what ``dest`` held (one checkpoint per run folder)."""
     import gzip
