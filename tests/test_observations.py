@@ -50,3 +50,32 @@ def test_the_deploy_runtime_imports_without_jax():
 
 def test_observations_import_without_jax():
     assert _jax_modules_after_importing("gaphl.sim.observations") == 0
+
+
+def test_string_modes_are_literals_checked_at_runtime():
+    """core.modes.check_literals: a Literal-typed mode field refuses a value outside its choices, naming them."""
+    import dataclasses
+    from typing import Literal
+
+    import pytest
+
+    from gaphl.core.modes import check_literals
+
+    @dataclasses.dataclass
+    class Cfg:
+        mode: Literal["a", "b"] = "a"
+        other: str = "anything"
+
+        def __post_init__(self):
+            check_literals(self)
+
+    assert Cfg("b").mode == "b" and Cfg(other="zzz").other == "zzz"
+    with pytest.raises(ValueError, match=r"Cfg.mode='c'; choose one of \('a', 'b'\)"):
+        Cfg("c")
+    from gaphl.rl.ppo import PPOConfig
+    from gaphl.sim import env as env_lib
+
+    with pytest.raises(ValueError, match="PPOConfig.gate_mode='perf'"):
+        PPOConfig(gate_mode="perf")
+    with pytest.raises(ValueError, match="EnvConfig.pd_gains='medium'; choose one of \\('stiff', 'soft'\\)"):
+        dataclasses.replace(env_lib.default_config(), pd_gains="medium")

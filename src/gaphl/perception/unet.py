@@ -44,6 +44,7 @@ import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal, get_args
 
 import cv2
 import flax.linen as nn
@@ -53,9 +54,11 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from gaphl.core.modes import check_literals
 from gaphl.sim.grid import CELL_SIZE_M, HEIGHTMAP_SHAPE, cell_centres_base_xy
 
-VARIANTS = ("ours", "only_dice", "only_bce", "no_edge")
+Variant = Literal["ours", "only_dice", "only_bce", "no_edge"]
+VARIANTS: tuple[str, ...] = get_args(Variant)
 UNET_FORMAT_VERSION = 1
 CONFIG_FILE = "unet_config.json"
 PARAMS_FILE = "params.msgpack"
@@ -67,7 +70,7 @@ class UNetConfig:
 
     features: tuple[int, ...] = (16, 32, 64)
     """Channels per U-Net level, finest first; len = number of levels (down-samplings = len - 1)."""
-    variant: str = "ours"
+    variant: Variant = "ours"
     """Loss variant, one of VARIANTS; ``no_edge`` builds no edge head."""
     lambda_edge: float = 0.5
     """Weight of the edge loss (BCE and/or Dice) against the L1 height loss."""
@@ -85,8 +88,7 @@ class UNetConfig:
     0 = the paper's plain L1)."""
 
     def __post_init__(self) -> None:
-        if self.variant not in VARIANTS:
-            raise ValueError(f"UNetConfig.variant={self.variant!r}; expected one of {VARIANTS}")
+        check_literals(self)  # variant
         if len(self.features) < 1:
             raise ValueError("UNetConfig.features needs at least one level")
 

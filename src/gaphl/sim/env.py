@@ -46,7 +46,7 @@ does the same for one state), the env reads them with :func:`curriculum`. The te
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -55,6 +55,7 @@ import numpy as np
 from brax.envs.base import Env, State
 from mujoco import mjx
 
+from gaphl.core.modes import check_literals
 from gaphl.core.rotations import quat_rotate, quat_rotate_inv, quat_yaw, yaw_rotate_inv
 from gaphl.sim import contacts, gait, grid, randomize, scene, terminations
 from gaphl.sim import observations as O
@@ -93,6 +94,10 @@ CURRICULA: dict[str, str] = {
 """The curricula the env owns: ``info`` key -> what it does. Each starts at 1.0 and survives auto-resets."""
 
 
+HardJointLimits = Literal["all", "legs_waist"]
+"""EnvConfig.hard_joint_limits: which joints keep a hard range limit (a constraint row each)."""
+
+
 @dataclass(frozen=True)
 class EnvConfig:
     """Every setting of the MDP. ``default_config()`` returns the paper's."""
@@ -122,7 +127,7 @@ class EnvConfig:
     # action
     action_scale_rad: float = 0.25
     """Joint-target offset per unit action (rad): ``q_target = q_default + action_scale_rad * a[:31]``."""
-    pd_gains: str = "stiff"
+    pd_gains: rc.PdGains = "stiff"
     """PD gain table (``robot.constants.pd_gains``): "stiff" (stands with zero action) or
     "soft" (G1-like legs)."""
     gait: gait.GaitConfig = field(default_factory=gait.GaitConfig)
@@ -144,7 +149,7 @@ class EnvConfig:
     leg_contact_condim: int = 3
     """Thigh/shin contact dimension: 3 (friction, the paper's model) or 1 (frictionless: a quarter of their
     constraint rows; they only carry the undesired-contact signal and stop a knee passing a step)."""
-    hard_joint_limits: str = "all"
+    hard_joint_limits: HardJointLimits = "all"
     """"all": every joint has a hard range limit (one constraint row each); "legs_waist": arm, wrist and head
     limits dropped (16 rows), left to the joint_pos_limits penalty."""
     solver_iterations: int | None = None
@@ -209,6 +214,9 @@ class EnvConfig:
     termination_penalty: float = -200.0
     """Added (times ctrl_dt when reward_times_dt) on the step an episode terminates (not on timeouts);
     IsaacLab's humanoid termination_penalty weight."""
+
+    def __post_init__(self) -> None:
+        check_literals(self)  # pd_gains, hard_joint_limits
 
     @property
     def ctrl_dt_s(self) -> float:
@@ -285,9 +293,6 @@ class GaphlEnv(Env):
             raise KeyError(f"EnvConfig.reward_scales: missing {sorted(missing)}, unknown {sorted(extra)}")
         if cfg.plane_only and set(cfg.terrain_types) != {"flat"}:
             raise ValueError(f"EnvConfig.plane_only needs terrain_types=('flat',), got {cfg.terrain_types}")
-        if cfg.hard_joint_limits not in ("all", "legs_waist"):
-            raise ValueError(f"EnvConfig.hard_joint_limits={cfg.hard_joint_limits!r}; choose 'all' or "
-                             "'legs_waist'")
         unlimited = tuple(rc.JOINT_NAMES[i] for i in rc.HEAD_JOINT_IDS + rc.ARM_JOINT_IDS) \
             if cfg.hard_joint_limits == "legs_waist" else ()
         model_kw = dict(leg_condim=cfg.leg_contact_condim, unlimited_joints=unlimited,

@@ -5,10 +5,17 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable, Mapping
+from typing import Literal, get_args
 
 import jax
 
-METHODS = ("sts", "cts", "baseline", "sts_nogait")
+from gaphl.core.modes import check_literals
+
+Method = Literal["sts", "cts", "baseline", "sts_nogait"]
+METHODS: tuple[str, ...] = get_args(Method)
+Schedule = Literal["iterations", "performance"]
+"""How the penalty factor / command curriculum (``curriculum``) and the switch gate (``gate_mode``)
+advance."""
 MirrorObsFn = Callable[[Mapping[str, jax.Array]], dict]
 MirrorActionFn = Callable[[jax.Array], jax.Array]
 
@@ -17,7 +24,7 @@ MirrorActionFn = Callable[[jax.Array], jax.Array]
 class PPOConfig:
     """Trainer settings (defaults: rsl_rl / IsaacLab humanoid rough-terrain PPO)."""
 
-    method: str = "sts"
+    method: Method = "sts"
     """One of ``METHODS``."""
     num_envs: int = 4096
     """Parallel environments N."""
@@ -74,7 +81,7 @@ class PPOConfig:
     (rewards.penalty_curriculum_scale)."""
     penalty_ramp_iterations: int = 2000
     """Iterations over which that factor rises linearly to 1 (0: the paper's weights from the start)."""
-    curriculum: str = "iterations"
+    curriculum: Schedule = "iterations"
     """How the penalty factor (and the env's command curriculum) advance: "iterations" (linear over
     ``penalty_ramp_iterations``, the env's command ranges full from the start) or "performance": a progress
     p in [0, 1] rises by ``curriculum_step`` on every iteration whose rollout tracked well and survived
@@ -88,7 +95,7 @@ class PPOConfig:
     curriculum_min_survival: float = 0.97
     """performance curriculum: 1 - terminations per env over the rollout (0.97 at 24
     steps ~ episodes of 16 s)."""
-    gate_mode: str = "iterations"
+    gate_mode: Schedule = "iterations"
     """`sts` switch gate: "iterations" (opens at ``gate_start_iteration``, the paper) or "performance" (opens
     at the first iteration >= ``gate_start_iteration`` with curriculum progress 1 and the teacher's mean
     terrain level >= ``gate_min_terrain_level``; then ramps over ``gate_ramp_iterations``)."""
@@ -96,18 +103,12 @@ class PPOConfig:
     """performance gate: teacher terrain level needed to open the gate."""
 
     def __post_init__(self):
-        if self.method not in METHODS:
-            raise ValueError(f"PPOConfig.method={self.method!r}; choose one of {METHODS}")
+        check_literals(self)
         if (self.unroll_length * self.num_envs) % self.num_minibatches:
             raise ValueError(
                 f"unroll_length * num_envs = {self.unroll_length * self.num_envs} is not divisible by "
                 f"num_minibatches = {self.num_minibatches}"
             )
-        if self.curriculum not in ("iterations", "performance"):
-            raise ValueError(f"PPOConfig.curriculum={self.curriculum!r}; choose 'iterations' or "
-                             "'performance'")
-        if self.gate_mode not in ("iterations", "performance"):
-            raise ValueError(f"PPOConfig.gate_mode={self.gate_mode!r}; choose 'iterations' or 'performance'")
         if not 0.0 <= self.max_student_ratio <= 1.0:
             raise ValueError(f"student ratio must lie in [0, 1], got {self.max_student_ratio}")
 

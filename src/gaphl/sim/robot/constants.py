@@ -21,6 +21,7 @@ Generalized coordinates: ``qpos = [base pos (3), base quat wxyz (4), joints (31)
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal, get_args
 
 import numpy as np
 
@@ -172,7 +173,8 @@ def pd_gains(name: str) -> tuple[np.ndarray, np.ndarray]:
     raise ValueError(f"unknown PD gain table {name!r}; choose 'stiff' or 'soft'")
 
 
-PD_GAIN_TABLES = ("stiff", "soft")
+PdGains = Literal["stiff", "soft"]
+PD_GAIN_TABLES: tuple[str, ...] = get_args(PdGains)
 
 # Mirror maps: joint i of the mirrored robot is MIRROR_SIGN[i] * q[MIRROR_PERMUTATION[i]] of the original.
 MIRROR_PERMUTATION: tuple[int, ...] = tuple(JOINT_NAMES.index(_mirror_name(n)) for n in JOINT_NAMES)
