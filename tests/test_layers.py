@@ -20,7 +20,7 @@ ALLOWED_IMPORTS = {
 # the robot-side deploy runtime runs without JAX and without the training code: at module level it reaches only these
 DEPLOY_RUNTIME = {"gaphl.deploy.runtime", "gaphl.deploy.bundle"}
 DEPLOY_RUNTIME_MAY_REACH = {"gaphl", "gaphl.deploy", "gaphl.deploy.bundle", "gaphl.core", "gaphl.core.fileio",
-                            "gaphl.core.rotations", "gaphl.sim", "gaphl.sim.control"}
+                            "gaphl.core.rotations", "gaphl.core.layout", "gaphl.sim", "gaphl.sim.control"}
 # the one name each gaphl module is bound to where a file imports it as a module (issue #24, section 8); a module
 # not listed is bound to its own name (``from gaphl.sim import scene``)
 MODULE_ALIASES = {"gaphl.sim.terrain": "T", "gaphl.sim.robot.constants": "rc", "gaphl.sim.env": "env_lib",

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gaphl.core import rotations
+from gaphl.core import layout, rotations
 from gaphl.deploy.bundle import DeployConfig, load_bundle
 from gaphl.sim import control
 
@@ -122,14 +122,10 @@ def assemble_o_pro(cfg: DeployConfig, proprio: Proprio, prev_action: np.ndarray,
         "gait": (np.array([gait_frequency_hz, np.sin(ang), np.cos(ang)]) if cfg.gait_clock_observed
                  else np.zeros(3)),
     }
-    out = []
-    for name, size, scale in zip(cfg.o_pro_segment_names, cfg.o_pro_segment_sizes, cfg.o_pro_segment_scales,
-                                 strict=True):
-        seg = np.asarray(parts[name], np.float32).reshape(-1)
-        if seg.shape != (size,):
-            raise ValueError(f"o_pro segment {name!r}: got shape {seg.shape}, expected ({size},)")
-        out.append(np.float32(scale) * seg)
-    return np.concatenate(out).astype(np.float32)
+    scales = dict(zip(cfg.o_pro_segment_names, cfg.o_pro_segment_scales, strict=True))
+    scaled = {name: np.float32(scales[name]) * np.asarray(v, np.float32) for name, v in parts.items()}
+    o_pro_layout = tuple(zip(cfg.o_pro_segment_names, cfg.o_pro_segment_sizes, strict=True))
+    return layout.assemble(o_pro_layout, scaled).astype(np.float32)
 
 
 def push_history(history: np.ndarray, o_pro: np.ndarray, history_length: int) -> np.ndarray:

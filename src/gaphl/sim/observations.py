@@ -19,15 +19,13 @@ Action (``ACTION_SIZE`` = 32, ``ACTION_LAYOUT``): 31 joint-target offsets (times
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
-from typing import Any
-
-import numpy as np
-
+from gaphl.core import layout
+from gaphl.core.layout import Layout
 from gaphl.sim import grid
 from gaphl.sim.robot import constants as rc
 
-Layout = tuple[tuple[str, int], ...]
+# the one assembly by layout (env and deploy runtime): gaphl.core.layout
+assemble = layout.assemble
 
 HISTORY_LENGTH = 10
 """Frames in ``o_his`` (0.2 s at 50 Hz): the paper does not give H; 10 frames cover a third of the slowest
@@ -74,21 +72,6 @@ HEIGHT_MAP_SIZE = grid.NUM_CELLS  # 425
 O_PRO_SLICES = layout_slices(O_PRO_LAYOUT)
 O_PRI_SLICES = layout_slices(O_PRI_LAYOUT)
 ACTION_SLICES = layout_slices(ACTION_LAYOUT)
-
-
-def assemble(layout: Layout, parts: Mapping[str, Any], concatenate: Callable = np.concatenate):
-    """The flat vector of ``layout`` from its parts by name, each flattened to its size, in the layout's order
-    (``concatenate``: ``np.concatenate``, or ``jnp.concatenate`` in the env). A missing, unknown or mis-sized
-    part is an error naming it."""
-    if set(parts) != {name for name, _ in layout}:
-        raise KeyError(f"parts {sorted(parts)} do not match the layout's {[name for name, _ in layout]}")
-    flat = []
-    for name, size in layout:
-        seg = parts[name].reshape(-1)
-        if seg.shape != (size,):
-            raise ValueError(f"observation part {name!r}: shape {seg.shape}, the layout says ({size},)")
-        flat.append(seg)
-    return concatenate(flat)
 
 
 def observation_sizes(history_length: int = HISTORY_LENGTH) -> dict[str, tuple[int]]:
