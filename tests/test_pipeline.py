@@ -941,3 +941,9 @@ def test_a_resumable_stage_that_stops_at_a_checkpoint_continues_on_the_next_run(
     assert not resume[0].exists()
     rc, lines = go(1.0)
     assert rc == 0 and ran(lines) == []  # cached now
+
+
+def test_args_prints_a_stages_flags_for_a_profile(repo, capsys):
+    """`python -m gaphl.pipeline args --stage N`: the flags the runner would pass (to run the script by hand)."""
+    rc = pl.main(["args", "--file", str(repo / "pipeline.yaml"), "--profile", "gpu", "--stage", "a_gen"])
+    assert rc == 0 and capsys.readouterr().out.split() == ["--seed", "0", "--size", "5"]

@@ -5,10 +5,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import pathlib
+import shlex
 import shutil
 import signal
 import sys
 from collections.abc import Mapping, Sequence
+
+from gaphl.core.cli import params_to_argv
 
 # RUN_INFO_DIR: <artifact>/run_info/ (timings, host, TensorBoard), never hashed;
 # PUBLISH_LIST: <artifact>/publish.json
@@ -34,6 +37,7 @@ from gaphl.runner.config import (
     StageStopped,
     load_pipeline,
     resolve_params,
+    stage_inputs,
 )
 from gaphl.runner.execute import RESUME_PREFIX, args_mismatches, device_info, run_stage
 from gaphl.runner.lock import ProfileLocked, describe_holder, profile_lock, sweep_stale_temp_dirs
@@ -230,6 +234,16 @@ def cmd_status(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, log=pr
     return 0
 
 
+def cmd_args(pipeline: Pipeline, profile: str, stage: str, log=print) -> int:
+    """One line: the stage's parameter flags under ``profile``, shell-quoted (no --out-dir, no upstream dirs),
+    e.g. ``python stages/03_train_unet.py --out-dir D --dataset-dir X
+    $(python -m gaphl.pipeline args --profile paper --stage 03)``."""
+    (name,) = select_stages(pipeline, [stage])
+    params = stage_inputs(resolve_params(pipeline, pipeline.stage(name), profile))
+    log(shlex.join(params_to_argv(params)))
+    return 0
+
+
 def cmd_clean(pipeline: Pipeline, profile: str, artifacts: pathlib.Path, remove_all: bool, log=print) -> int:
     """Remove temp dirs and every artifact that ``latest`` does not point to (``--all``: everything).
 
@@ -294,7 +308,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                                      f"{', '.join(PROFILES)} and auto (pipeline.yaml).")
     sub = parser.add_subparsers(dest="command", required=True)
     helps = {"run": "bring stages up to date (cached ones are skipped)", "status": "cached / stale / missing "
-             "per stage", "clean": "remove temp dirs and artifacts that 'latest' does not point to"}
+             "per stage", "clean": "remove temp dirs and artifacts that 'latest' does not point to",
+             "args": "print the flags the runner passes one stage under the profile (to run its script by "
+             "hand)"}
     for name, help_text in helps.items():
         p = sub.add_parser(name, parents=[common], help=help_text)
         if name == "run":
@@ -309,6 +325,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                            "under version control is written")
         if name == "clean":
             p.add_argument("--all", action="store_true", help="remove all artifacts of the profile")
+        if name == "args":
+            p.add_argument("--stage", required=True, help="stage name or NN")
     args = parser.parse_args(argv)
     try:
         pipeline = load_pipeline(args.file)
@@ -330,6 +348,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             signal.signal(signal.SIGINT, signal.default_int_handler)
             return cmd_run(pipeline, profile, artifacts, args.stage, args.force, publish_results=args.publish,
                            max_minutes=args.max_minutes)
+        if args.command == "args":
+            return cmd_args(pipeline, profile, args.stage)
         if args.command == "status":
             return cmd_status(pipeline, profile, artifacts)
         return cmd_clean(pipeline, profile, artifacts, args.all)
