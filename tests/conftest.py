@@ -17,6 +17,15 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
+def pytest_configure(config):
+    """Keep the collection order below across xdist workers. pytest-xdist >= 3.7 reorders the files of
+    `--dist loadfile` by test count, most first (its default `--loadscope-reorder`): that queued the smoke
+    module (8 tests) behind the bigger modules and started the suite's longest item about 3 minutes late
+    (measured cold on the 2-core CPU, 16:03 in all)."""
+    if hasattr(config.option, "loadscopereorder"):
+        config.option.loadscopereorder = False
+
+
 def pytest_collection_modifyitems(config, items):
     """Start the long smoke-pipeline module first, so with `-n 2 --dist loadfile` the rest of the suite runs
     on the other worker beside it instead of after it."""
