@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import pathlib
+import shutil
 import subprocess
 import sys
 
@@ -26,6 +27,14 @@ def _runner(artifacts: pathlib.Path, timeout_s: float, *extra: str) -> subproces
     return subprocess.run(
         [sys.executable, "-m", "gaphl.pipeline", "run", "--profile", "smoke", "--artifacts-dir", str(artifacts),
          *extra], cwd=REPO, capture_output=True, text=True, timeout=timeout_s)
+
+
+def _start(artifacts: pathlib.Path, log: pathlib.Path, *extra: str) -> subprocess.Popen:
+    """``_runner`` without waiting, stdout and stderr into ``log`` (no pipe to fill while another runner is read)."""
+    with open(log, "w") as f:
+        return subprocess.Popen(
+            [sys.executable, "-m", "gaphl.pipeline", "run", "--profile", "smoke", "--artifacts-dir", str(artifacts),
+             *extra], cwd=REPO, stdout=f, stderr=subprocess.STDOUT, text=True)
 
 
 def _git_status() -> str | None:
@@ -157,22 +166,36 @@ def test_second_run_is_a_full_cache_hit(smoke):
     assert " $ " not in proc.stdout, "a stage re-ran although nothing changed:\n" + proc.stdout[-3000:]
 
 
-def test_forced_rebuild_of_stages_02_to_05_reproduces_their_output_hashes(smoke):
+def test_forced_rebuild_of_stages_02_to_05_reproduces_their_output_hashes(smoke, tmp_path):
     """Same inputs -> byte-identical outputs (no wall time, pid, temp path or host inside a hashed output), so
-    a rebuild leaves everything downstream cached. Stage 01 is checked in test_reproducible.py (slow)."""
-    stages = STAGES[1:]
+    a rebuild leaves everything downstream cached. Stage 01 is checked in test_reproducible.py (slow).
 
-    def hashes() -> dict[str, dict]:
-        return {s: json.loads((smoke / s / "latest" / "manifest.json").read_text())["outputs"] for s in stages}
+    The rebuild runs as two runners at once, each on its own copy of the artifacts: 02 + 03, and 04 + 05 (they
+    read only 01's and 03's outputs, cached in the copy). On the 2-core CPU this module is the suite's critical
+    path and the rest of the suite is done by now, so the second core takes half of the rebuild. A plain run on
+    each copy afterwards must rebuild nothing (on the first: 02 and 03 reproduced, so 04 and 05 stay cached)."""
+    groups = (STAGES[1:3], STAGES[3:])
 
-    before = hashes()
-    proc = _runner(smoke.parent, 1800, *[a for s in stages for a in ("--stage", s)], "--force")
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    after = hashes()
-    for stage in stages:
+    def hashes(root: pathlib.Path, stages) -> dict[str, dict]:
+        return {s: json.loads((root / s / "latest" / "manifest.json").read_text())["outputs"] for s in stages}
+
+    before = hashes(smoke, STAGES[1:])
+    runs = []  # (copy, its stages, its runner)
+    for i, group in enumerate(groups):
+        copy = tmp_path / f"copy{i}"
+        shutil.copytree(smoke.parent, copy, symlinks=True)
+        args = [a for s in group for a in ("--stage", s)]
+        runs.append((copy, group, _start(copy, tmp_path / f"rebuild{i}.log", *args, "--force")))
+    after = {}
+    for i, (copy, group, proc) in enumerate(runs):
+        assert proc.wait(timeout=1800) == 0, (tmp_path / f"rebuild{i}.log").read_text()[-6000:]
+        after.update(hashes(copy / "smoke", group))
+    for stage in STAGES[1:]:
         for out, record in before[stage].items():
             changed = sorted(f for f in record["files"] if after[stage][out]["files"].get(f, {}).get("sha256")
                              != record["files"][f]["sha256"])
             assert after[stage][out]["sha256"] == record["sha256"], f"{stage}/{out} changed: {changed}"
-    proc = _runner(smoke.parent, 600)
-    assert proc.returncode == 0 and " $ " not in proc.stdout, proc.stdout[-3000:]
+    procs = [_start(copy, tmp_path / f"again{i}.log") for i, (copy, _, _) in enumerate(runs)]
+    for i, proc in enumerate(procs):
+        out = (tmp_path / f"again{i}.log")
+        assert proc.wait(timeout=600) == 0 and " $ " not in out.read_text(), out.read_text()[-3000:]
