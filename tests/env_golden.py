@@ -1,15 +1,16 @@
 """The env's golden rollout: 8 control steps of 4 envs from fixed keys and fixed actions, recorded by the code
 before the step was split into named steps (``tests/fixtures/env_golden.npz``); ``test_env.py`` replays it.
 
-The batch covers every branch of the step: env 0 starts rolled 1.4 rad so it falls on the first step (termination,
-auto-reset with the curriculum), env 1 starts 3 steps before its timeout (truncation), env 2 runs at a
-penalty scale of 0.3, env 3 on stairs; the types are (flat, stairs_up, stairs_down, gaps) at level 5.
+The batch covers every branch of the step: env 0 starts rolled 1.4 rad so it falls on the first step
+(termination, auto-reset with the curriculum), env 1 starts 3 steps before its timeout (truncation), env 2
+runs at a penalty scale of 0.3, env 3 on stairs; the types are (flat, stairs_up, stairs_down, gaps) at level
+5.
 
 Regenerate (only when a behaviour change is intended): ``PYTHONPATH=src python tests/env_golden.py``.
 
 Tolerances (:data:`TOLERANCES`, :func:`assert_matches`) come from the physics, not from one machine. Another
-CPU's XLA fuses and orders float32 operations differently; contact dynamics amplify that rounding over 8 steps.
-Measured by perturbing qvel by one float32 ulp (relative 6e-8, Gaussian) before every step, 4 seeds
+CPU's XLA fuses and orders float32 operations differently; contact dynamics amplify that rounding over 8
+steps. Measured by perturbing qvel by one float32 ulp (relative 6e-8, Gaussian) before every step, 4 seeds
 (``python tests/env_golden.py --sensitivity``), the largest deviation after 8 steps was: positions 3.6e-6 m,
 velocities 1.2e-4 rad/s, applied torque 1.4e-3 N m, joint acceleration and contact force see the table below,
 rewards 2e-6 per step. A second 2-core machine differed from the recording by 1.7e-6 in qpos, this one by
@@ -41,23 +42,26 @@ CLOCK = (0.0, 1e-6)  # contact timers (multiples of ctrl_dt: a contact flip move
 
 TOLERANCES: dict[str, tuple[float, float]] = {
     "done": EXACT, "info/truncation": EXACT, "info/step_count": EXACT, "info/terrain_level": EXACT,
-    "info/terrain_type": EXACT, "metrics/terrain_level": EXACT, "info/command": EXACT, "info/command_fixed": EXACT,
+    "info/terrain_type": EXACT, "metrics/terrain_level": EXACT, "info/command": EXACT,
+    "info/command_fixed": EXACT,
     "info/command_speed_sum": EXACT, "info/box_pos": EXACT, "info/box_half_size": EXACT, "info/rng": EXACT,
     "info/spawn_xy": EXACT, "info/spawn_yaw_rad": EXACT, "info/height_offset_m": EXACT,
     "info/penalty_scale": EXACT, "metrics/penalty_scale": EXACT, "info/curriculum_progress": EXACT,
     "info/prev_action": EXACT, "info/prev_prev_action": EXACT, "metrics/reward/termination": EXACT,
     "metrics/probe/touchdowns": EXACT,
-    "info/foot_air_time_s": CLOCK, "info/foot_contact_time_s": CLOCK, "metrics/probe/touchdown_air_time_s": CLOCK,
+    "info/foot_air_time_s": CLOCK, "info/foot_contact_time_s": CLOCK,
+    "metrics/probe/touchdown_air_time_s": CLOCK,
     "info/gait_phase": CLOCK, "info/gait_frequency_hz": CLOCK, "info/gait_filter_hz": CLOCK,
     "qpos": KINEMATIC, "info/base_pos": KINEMATIC, "info/base_quat": KINEMATIC, "obs/height_gt": KINEMATIC,
-    "obs/height_noisy": KINEMATIC, "info/episode_distance_m": KINEMATIC, "metrics/probe/episode_distance_m": KINEMATIC,
+    "obs/height_noisy": KINEMATIC, "info/episode_distance_m": KINEMATIC,
+    "metrics/probe/episode_distance_m": KINEMATIC,
     "qvel": VELOCITY, "obs/o_pro": VELOCITY, "obs/o_pro_noisy": VELOCITY, "obs/o_his": VELOCITY,
     "info/history": VELOCITY, "info/prev_base_lin_vel": VELOCITY,
     "info/prev_torque": (1e-4, 2e-2),  # N m: ulp spread 1.4e-3
     "reward": REWARD,
 }
-"""key -> (rtol, atol); ``metrics/reward/*`` and ``metrics/probe/*`` not named here are REWARD, ``obs/o_pri`` is
-checked per part (:data:`O_PRI_TOLERANCES`)."""
+"""key -> (rtol, atol); ``metrics/reward/*`` and ``metrics/probe/*`` not named here are REWARD, ``obs/o_pri``
+is checked per part (:data:`O_PRI_TOLERANCES`)."""
 
 O_PRI_TOLERANCES: dict[str, tuple[float, float]] = {
     "base_lin_vel": VELOCITY,
@@ -74,7 +78,8 @@ def tolerance(key: str) -> tuple[float, float]:
         return TOLERANCES[key]
     if key.startswith(("metrics/reward/", "metrics/probe/")):
         return REWARD
-    raise KeyError(f"tests/env_golden.py: no tolerance for {key!r}; add it to TOLERANCES with its measured spread")
+    raise KeyError(f"tests/env_golden.py: no tolerance for {key!r}; add it to TOLERANCES with its "
+                   "measured spread")
 
 
 def assert_matches(got: dict[str, np.ndarray], want: dict[str, np.ndarray]) -> None:
@@ -84,7 +89,8 @@ def assert_matches(got: dict[str, np.ndarray], want: dict[str, np.ndarray]) -> N
         if name == "obs/o_pri":
             for part, sl in O.layout_slices(O.O_PRI_LAYOUT).items():
                 rtol, atol = O_PRI_TOLERANCES[part]
-                np.testing.assert_allclose(g[..., sl], w[..., sl], rtol=rtol, atol=atol, err_msg=f"{name}[{part}]")
+                np.testing.assert_allclose(g[..., sl], w[..., sl], rtol=rtol, atol=atol,
+                                           err_msg=f"{name}[{part}]")
             continue
         rtol, atol = tolerance(name)
         if (rtol, atol) == EXACT:
@@ -97,15 +103,19 @@ def rollout(env, reset_from, step, action_offset: float = 0.0) -> dict[str, np.n
     """{name: array stacked over steps} of obs, reward, done, metrics and the float/int info leaves
     (``action_offset`` is added to every action: the tolerance test's behaviour change)."""
     zeros = jnp.zeros((T.MAX_BOXES, 3))
-    state = reset_from(jax.random.split(jax.random.PRNGKey(11), N_ENVS), jnp.asarray([0, 1, 2, 3]), 5, zeros, zeros,
+    state = reset_from(jax.random.split(jax.random.PRNGKey(11), N_ENVS), jnp.asarray([0, 1, 2, 3]), 5, zeros,
+                       zeros,
                        jnp.zeros(3), 0.0, False)
     data = state.pipeline_state
     state = state.replace(
-        pipeline_state=data.replace(qpos=data.qpos.at[0, 3:7].set(jnp.array([np.cos(0.7), np.sin(0.7), 0.0, 0.0]))),
+        pipeline_state=data.replace(qpos=data.qpos.at[0,
+                                                      3:7].set(jnp.array([np.cos(0.7), np.sin(0.7), 0.0,
+                                                                          0.0]))),
         info={**state.info,
               "step_count": state.info["step_count"].at[1].set(env.cfg.episode_steps - 3),
               "penalty_scale": state.info["penalty_scale"].at[2].set(0.3)})
-    actions = 0.5 * jax.random.normal(jax.random.PRNGKey(12), (N_STEPS, N_ENVS, env.action_size)) + action_offset
+    actions = 0.5 * jax.random.normal(jax.random.PRNGKey(12),
+                                      (N_STEPS, N_ENVS, env.action_size)) + action_offset
     rows: dict[str, list] = {}
     for t in range(N_STEPS):
         state = step(state, actions[t])

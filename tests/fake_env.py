@@ -45,7 +45,8 @@ class PointMassEnv:
     def _reset_one(self, key, level):
         k_cmd, k_obs, k_next = jax.random.split(key, 3)
         ps = {
-            "pos": jnp.zeros(2), "vel": jnp.zeros(2), "cmd": jax.random.uniform(k_cmd, (2,), minval=-1.0, maxval=1.0),
+            "pos": jnp.zeros(2), "vel": jnp.zeros(2),
+            "cmd": jax.random.uniform(k_cmd, (2,), minval=-1.0, maxval=1.0),
             "prev_action": jnp.zeros(ACT), "t": jnp.float32(0.0), "level": jnp.float32(level),
             "his": jnp.zeros((self.history_length, O_PRO)), "rng": k_next, "err_sum": jnp.float32(0.0),
         }
@@ -53,7 +54,8 @@ class PointMassEnv:
         ps["his"] = his
         zero = jnp.float32(0.0)
         metrics = {"reward/tracking": zero, "reward/action_rate": zero, "terrain_level": ps["level"]}
-        return State(pipeline_state=ps, obs=obs, reward=zero, done=zero, metrics=metrics, info={"truncation": zero})
+        return State(pipeline_state=ps, obs=obs, reward=zero, done=zero, metrics=metrics,
+                     info={"truncation": zero})
 
     def _step_one(self, state: State, action):
         ps = dict(state.pipeline_state)
@@ -79,11 +81,13 @@ class PointMassEnv:
         obs, his = self._obs(ps, k_obs)
         ps["his"] = his
         metrics = {"reward/tracking": r_track, "reward/action_rate": r_rate, "terrain_level": ps["level"]}
-        stepped = State(pipeline_state=ps, obs=obs, reward=reward, done=done.astype(jnp.float32), metrics=metrics,
+        stepped = State(pipeline_state=ps, obs=obs, reward=reward, done=done.astype(jnp.float32),
+                        metrics=metrics,
                         info={"truncation": jnp.logical_and(timeout, ~terminated).astype(jnp.float32)})
         fresh = self._reset_one(k_reset, new_level)
         fresh = fresh.replace(reward=stepped.reward, done=stepped.done, info=stepped.info,
-                              metrics={**fresh.metrics, "reward/tracking": r_track, "reward/action_rate": r_rate})
+                              metrics={**fresh.metrics, "reward/tracking": r_track,
+                                       "reward/action_rate": r_rate})
         return jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), fresh, stepped)
 
     # ------------------------------------------------------------ batched
@@ -107,7 +111,8 @@ def mirror_obs(obs):
     return {
         "o_pro": flip_pro(obs["o_pro"]), "o_pro_noisy": flip_pro(obs["o_pro_noisy"]),
         "o_pri": obs["o_pri"].at[..., 1].multiply(-1.0).at[..., 3].multiply(-1.0),
-        "height_gt": flip_height(obs["height_gt"]), "height_noisy": flip_height(obs["height_noisy"]), "o_his": his_m,
+        "height_gt": flip_height(obs["height_gt"]), "height_noisy": flip_height(obs["height_noisy"]),
+        "o_his": his_m,
     }
 
 
@@ -115,7 +120,8 @@ def mirror_action(a):
     return a.at[..., 1].multiply(-1.0)
 
 
-def make_env(num_envs: int, gait_action_enabled: bool = True, gait_clock_enabled: bool = True, recipe: str = "paper"):
+def make_env(num_envs: int, gait_action_enabled: bool = True, gait_clock_enabled: bool = True,
+             recipe: str = "paper"):
     """Stage 01 ``--env-factory fake_env:make_env`` hook (the gait flags have no effect here)."""
     del num_envs, gait_action_enabled, gait_clock_enabled, recipe
     return PointMassEnv(), mirror_obs, mirror_action

@@ -1,4 +1,5 @@
-"""gaphl.sim.acting.generate_unroll, the one rollout scan: order of set_input -> policy -> step -> record, by hand."""
+"""gaphl.sim.acting.generate_unroll, the one rollout scan: order of set_input -> policy
+-> step -> record, by hand."""
 
 import jax
 import jax.numpy as jnp

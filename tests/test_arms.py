@@ -9,9 +9,12 @@ import pytest
 from gaphl.rl import arms
 
 ROOT = arms.ROOT
-TINY = ["--env-factory", "fake_env:make_env", "--ppo.num-envs", "4", "--ppo.unroll-length", "4", "--ppo.num-epochs",
-        "1", "--ppo.num-minibatches", "2", "--log-every", "1", "--num-iterations", "3", "--checkpoint-every", "1",
-        "--network.pri-encoder-hidden", "8", "--network.pro-encoder-hidden", "8", "--network.per-encoder-hidden", "8",
+TINY = ["--env-factory", "fake_env:make_env", "--ppo.num-envs", "4", "--ppo.unroll-length", "4",
+        "--ppo.num-epochs",
+        "1", "--ppo.num-minibatches", "2", "--log-every", "1", "--num-iterations", "3", "--checkpoint-every",
+        "1",
+        "--network.pri-encoder-hidden", "8", "--network.pro-encoder-hidden", "8",
+        "--network.per-encoder-hidden", "8",
         "--network.head-hidden", "8", "--network.critic-hidden", "8", "--network.pri-latent-dim", "4",
         "--network.per-latent-dim", "4"]
 
@@ -31,7 +34,8 @@ def test_arm_parsing_memory_share_and_argv(tmp_path):
 def _write_rows(work, name, tracking):
     path = work / name / "ckpt" / "sts" / "metrics.jsonl"
     path.parent.mkdir(parents=True)
-    path.write_text("".join(json.dumps({"iteration": i + 1, "env_steps": 96 * (i + 1), "probe/tracking_lin_vel": t})
+    path.write_text("".join(json.dumps({"iteration": i + 1, "env_steps": 96 * (i + 1),
+                                        "probe/tracking_lin_vel": t})
                             + "\n" for i, t in enumerate(tracking)))
 
 
@@ -46,7 +50,8 @@ def test_score_is_the_mean_of_the_last_five_and_keep_best_ranks(tmp_path, capsys
     assert arms.keep_best(tmp_path, [a, b, c], 2) == [b, a]
     assert arms.keep_best(tmp_path, [a, b, c], 0) == [a, b, c]
     (tmp_path / "arms.json").write_text(json.dumps({"arms": [{"name": "a", "recipe": "walk_flat"},
-                                                             {"name": "b", "recipe": "walk_flat_v2"}], "calls": []}))
+                                                             {"name": "b", "recipe": "walk_flat_v2"}],
+                                                    "calls": []}))
     assert arms.main(["best", "--work", str(tmp_path)]) == 0
     assert capsys.readouterr().out.split() == ["b", str(tmp_path / "b" / "01" / "policies")]
 
@@ -92,8 +97,10 @@ def test_two_arms_side_by_side_then_the_best_continues(tmp_path, monkeypatch):
     assert arms.report(back) == arms.report(work)  # the commands keep the paths they ran with
     run_dir = tmp_path / "checkpoints" / "run"
     saved = arms.save(work, leader[0], run_dir)
-    assert saved.name.startswith("ckpt_transfer_iter") and (run_dir / "policies" / "sts" / "policy.json").is_file()
+    assert saved.name.startswith("ckpt_transfer_iter") and (
+        run_dir / "policies" / "sts" / "policy.json").is_file()
     again = tmp_path / "again"
     arms.restore(run_dir, again, arms.Arm(leader[0], "walk_flat"))
-    assert arms.read_rows(again, arms.Arm(leader[0], "walk_flat")) == arms.read_rows(work, arms.Arm(leader[0], "x"))
+    assert arms.read_rows(again,
+                          arms.Arm(leader[0], "walk_flat")) == arms.read_rows(work, arms.Arm(leader[0], "x"))
     assert list((again / leader[0] / "ckpt" / "sts" / "transfer").glob("iter_*"))

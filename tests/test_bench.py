@@ -16,7 +16,8 @@ def _load(name):
 
 def test_multi_gpu_case_flags_and_report(tmp_path):
     mg = _load("multi_gpu")
-    assert mg.case_flags("2", 4096, 4) == ["--methods", "sts", "--ppo.num-envs", "8192", "--devices-per-method", "2"]
+    assert mg.case_flags("2", 4096, 4) == ["--methods", "sts", "--ppo.num-envs", "8192",
+                                           "--devices-per-method", "2"]
     assert mg.case_flags("8", 4096, 4) is None  # the host has 4
     assert mg.case_flags("side", 1024, 4)[-2:] == ["--ppo.num-envs", "1024"]
     for n, sps in (("1", 100_000.0), ("2", 180_000.0)):

@@ -24,7 +24,8 @@ def _quat_from_euler(roll, pitch, yaw):
     return q.astype(np.float32)
 
 
-# ---------------------------------------------------------------------------------------------------- pure math
+# ----------------------------------------------------------------------------------------------------
+# pure math
 
 
 def test_intrinsics_give_paper_footprint_at_standing_height():
@@ -48,7 +49,8 @@ def test_site_extrinsics_match_downward_convention():
 def test_heights_are_clipped_to_the_policy_range():
     lo, hi = grid.HEIGHT_RANGE_M
     assert (lo, hi) == (-1.5, 0.5)
-    np.testing.assert_allclose(grid.clip_heights(np.array([-2.84, -0.84, 0.7], np.float32)), [-1.5, -0.84, 0.5])
+    np.testing.assert_allclose(grid.clip_heights(np.array([-2.84, -0.84, 0.7], np.float32)),
+                               [-1.5, -0.84, 0.5])
     np.testing.assert_allclose(np.asarray(grid.clip_heights(jnp.array([-3.0, 0.1]))), [-1.5, 0.1])
     # a pit (2 m below the terrain) and a tread seen by the camera: the pit cell reads the floor of the range
     pts = np.array([[0.0, 0.0, -2.84], [0.3, 0.0, -0.64]], np.float32)
@@ -86,7 +88,8 @@ def test_single_point_lands_in_hand_computed_cell():
 
 
 def _flat_ground_depth(base_z, quat):
-    """Analytic depth of the plane z = 0 seen by the camera of a base at (0, 0, base_z) with orientation quat."""
+    """Analytic depth of the plane z = 0 seen by the camera of a base at (0, 0, base_z)
+    with orientation quat."""
     base_mat = camera.quat_to_mat(quat.astype(np.float64))
     cam_p = np.array([0, 0, base_z]) + base_mat @ CAM_POS
     cam_m = base_mat @ CAM_MAT
@@ -127,7 +130,8 @@ def test_depth_noise_statistics_and_dropouts():
     assert abs(left.std() - 0.011) < 0.0015 and abs(left.mean() - 2.0) < 0.002
     assert 0.07 < (noisy[:, 2:30] == 0).mean() < 0.13  # random dropout
     assert (noisy[:, 31:33] == 0).all()  # both sides of the edge dropped
-    clean = camera.apply_depth_noise(jax.random.PRNGKey(0), depth, camera.DepthNoiseConfig(0, 0, 0, 0, 0.05, 0))
+    clean = camera.apply_depth_noise(jax.random.PRNGKey(0), depth,
+                                     camera.DepthNoiseConfig(0, 0, 0, 0, 0.05, 0))
     np.testing.assert_array_equal(np.asarray(clean), np.asarray(depth))
 
 
@@ -152,7 +156,8 @@ def _scene(boxes: T.Terrain, joint_qpos: dict[str, float], base_pos, base_quat):
     spec = mujoco.MjSpec.from_file(str(robot_xml_path()))
     parked = np.asarray(T.is_parked(boxes))
     for i in np.nonzero(~parked)[0]:
-        spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=np.asarray(boxes.box_half_size[i], float),
+        spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX,
+                                size=np.asarray(boxes.box_half_size[i], float),
                                 pos=np.asarray(boxes.box_pos[i], float), group=rc.GEOM_GROUP_TERRAIN,
                                 rgba=[0.5, 0.5, 0.5, 1])
     spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_PLANE, size=[50, 50, 1], pos=[0, 0, T.PIT_FLOOR_Z_M],
@@ -175,7 +180,8 @@ def _mj_ray_depth(m, d, geomgroup=None):
     norms = np.linalg.norm(rays, axis=-1)
     gg = None if geomgroup is None else np.asarray(geomgroup, np.uint8)
     geomid = np.zeros(1, np.int32)
-    dist = np.array([mujoco.mj_ray(m, d, cam_p, cam_m @ (r / n), gg, 1, base, geomid) for r, n in zip(rays, norms, strict=True)])
+    dist = np.array([mujoco.mj_ray(m, d, cam_p, cam_m @ (r / n), gg, 1, base, geomid)
+                     for r, n in zip(rays, norms, strict=True)])
     depth = dist / norms
     ok = (dist >= 0) & (depth >= CFG.min_depth_m) & (depth <= CFG.max_depth_m)
     return np.where(ok, depth, 0.0).reshape(INTR.height_px, INTR.width_px)
@@ -199,7 +205,8 @@ def render_fn():
         mx = mjx.put_model(m)
         dx = mjx.put_data(m, d)
         base = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, rc.BASE_BODY)
-        fn = jax.jit(lambda dx_, t: camera.render_depth(mx, dx_, CFG, INTR, CAM_POS, CAM_MAT, base, geomgroup, t))
+        fn = jax.jit(lambda dx_,
+                     t: camera.render_depth(mx, dx_, CFG, INTR, CAM_POS, CAM_MAT, base, geomgroup, t))
         return np.asarray(fn(dx, with_terrain))
 
     return render
@@ -249,9 +256,11 @@ def test_stairs_without_legs_match_ground_truth_off_edges(render_fn, stairs):
     # cells whose centre and 4 corners lie on one tread (no riser inside the cell)
     corners = [(0, 0), (1, 1), (1, -1), (-1, 1), (-1, -1)]
     heights = [np.asarray(T.heightmap(stairs, jnp.asarray(base + [0.0249 * cx * np.cos(0.3) - 0.0249 * cy
-                                                                         * np.sin(0.3), 0.0249 * cx * np.sin(0.3)
+                                                                         * np.sin(0.3),
+                                                                  0.0249 * cx * np.sin(0.3)
                                                                          + 0.0249 * cy * np.cos(0.3), 0.0],
-                                                                        jnp.float32), 0.3)) for cx, cy in corners]
+                                                                        jnp.float32), 0.3))
+               for cx, cy in corners]
     uniform = np.ptp(np.stack(heights), axis=0) < 1e-6
     assert uniform.sum() > 300 and np.ptp(gt) > 0.2  # the window spans at least one riser
     # holes: a riser hides a strip of the lower tread behind it, and the lateral footprint shrinks to

@@ -1,5 +1,6 @@
 """Pit carving (``CameraConfig.pit_carve_depth_m``): a hole that a ray passed through well below the ground
-reads as a pit (the clip floor), hand-computed on two points; off by default (the old raw map, bit for bit)."""
+reads as a pit (the clip floor), hand-computed on two points; off by default (the old raw map, bit for
+bit)."""
 
 import jax.numpy as jnp
 import numpy as np
@@ -39,7 +40,8 @@ def test_carving_is_off_by_default_and_set_from_the_config():
     assert m.sum() == 2 and not m[16, 8]
     assert camera.intrinsics_from_config(camera.CameraConfig()).carve_below_camera_m == 0.0
     cfg = camera.CameraConfig(pit_carve_depth_m=0.3)
-    assert camera.intrinsics_from_config(cfg).carve_below_camera_m == pytest.approx(cfg.nominal_camera_height_m + 0.3)
+    assert camera.intrinsics_from_config(cfg).carve_below_camera_m == pytest.approx(
+        cfg.nominal_camera_height_m + 0.3)
 
 
 def test_depth_to_heightmap_carves_a_pit_under_a_level_camera():
@@ -48,7 +50,8 @@ def test_depth_to_heightmap_carves_a_pit_under_a_level_camera():
     pos, mat = camera.default_extrinsics((0.0, 0.0, -0.1))
     depth = np.full((8, 16), 2.8, np.float32)          # every pixel sees a floor 2.8 m below the lens
     h, m = camera.depth_to_heightmap(depth, intr, pos, mat, np.array([1.0, 0, 0, 0], np.float32))
-    h0, m0 = camera.depth_to_heightmap(depth, camera.intrinsics_from_config(camera.CameraConfig(16, 8)), pos, mat,
+    h0, m0 = camera.depth_to_heightmap(depth, camera.intrinsics_from_config(camera.CameraConfig(16, 8)), pos,
+                                       mat,
                                        np.array([1.0, 0, 0, 0], np.float32))
     assert m.sum() > m0.sum()                           # holes between the sparse far returns become pits
     np.testing.assert_allclose(h[m & ~m0], grid.HEIGHT_RANGE_M[0])

@@ -11,7 +11,8 @@ from gaphl.rl import checkpoint, networks
 
 CFG = networks.NetworkConfig(pri_encoder_hidden=(8,), pro_encoder_hidden=(8,), per_encoder_hidden=(8,),
                              pri_latent_dim=3, per_latent_dim=5, head_hidden=(8,), critic_hidden=(8,))
-SIZES = {"o_pro": 106, "o_pro_noisy": 106, "o_pri": 74, "height_gt": 425, "height_noisy": 425, "o_his": 2 * 106}
+SIZES = {"o_pro": 106, "o_pro_noisy": 106, "o_pri": 74, "height_gt": 425, "height_noisy": 425,
+         "o_his": 2 * 106}
 
 
 def _setup(method="sts"):
@@ -25,7 +26,8 @@ def _setup(method="sts"):
 
 def test_policy_round_trip_reproduces_student_and_teacher(tmp_path):
     obs, params, mean, std = _setup()
-    folder = checkpoint.write_policy(tmp_path / "policies" / "sts", params, mean, std, CFG, "sts", obs_clip=10.0,
+    folder = checkpoint.write_policy(tmp_path / "policies" / "sts", params, mean, std, CFG, "sts",
+                                     obs_clip=10.0,
                                      extra={"iteration": 7})
     policy = checkpoint.load_policy(folder)
     assert policy.config["iteration"] == 7 and policy.config["history_length"] == 2
@@ -39,7 +41,8 @@ def test_policy_round_trip_reproduces_student_and_teacher(tmp_path):
 
 def test_baseline_policy_has_no_teacher(tmp_path):
     obs, params, mean, std = _setup()
-    policy = checkpoint.load_policy(checkpoint.write_policy(tmp_path / "b", params, mean, std, CFG, "baseline", 10.0))
+    policy = checkpoint.load_policy(checkpoint.write_policy(tmp_path / "b", params, mean, std, CFG,
+                                                            "baseline", 10.0))
     assert policy.student(obs).shape == (3, 32)
     with pytest.raises(ValueError, match="no teacher"):
         policy.teacher(obs)
@@ -92,8 +95,8 @@ def test_training_state_with_zero_size_leaves_round_trips(tmp_path):
 
 
 def test_warm_start_from_policy_and_transfer_round_trip(tmp_path):
-    """A policy folder warm-starts a fresh TrainingState (networks, normalizer, counters); a transfer checkpoint
-    restores everything but the env batch."""
+    """A policy folder warm-starts a fresh TrainingState (networks, normalizer, counters); a transfer
+    checkpoint restores everything but the env batch."""
     from gaphl.rl import ppo
     from tests import fake_env
 
@@ -102,15 +105,18 @@ def test_warm_start_from_policy_and_transfer_round_trip(tmp_path):
     net = networks.NetworkConfig(pri_encoder_hidden=(8,), pro_encoder_hidden=(8,), per_encoder_hidden=(8,),
                                  head_hidden=(8,), critic_hidden=(8,), pri_latent_dim=4, per_latent_dim=4)
     trained = ppo.init_training_state(env, cfg, net, jax.random.PRNGKey(1))
-    trained = trained.replace(iteration=jnp.int32(7), env_steps=jnp.int32(112), curriculum_progress=jnp.float32(0.4))
+    trained = trained.replace(iteration=jnp.int32(7), env_steps=jnp.int32(112),
+                              curriculum_progress=jnp.float32(0.4))
     norm = trained.normalizer.replace(mean={k: v + 1.5 for k, v in trained.normalizer.mean.items()},
                                       std={k: v * 2.0 for k, v in trained.normalizer.std.items()})
     trained = trained.replace(normalizer=norm)
-    folder = checkpoint.write_policy(tmp_path / "sts", trained.params, norm.mean, norm.std, net, "sts", cfg.obs_clip,
+    folder = checkpoint.write_policy(tmp_path / "sts", trained.params, norm.mean, norm.std, net, "sts",
+                                     cfg.obs_clip,
                                      extra={"iteration": 7, "env_steps": 112})
     fresh = ppo.init_training_state(env, cfg, net, jax.random.PRNGKey(2))
     warm = checkpoint.warm_start_from_policy(folder, fresh)
-    for a, b in zip(jax.tree_util.tree_leaves(warm.params), jax.tree_util.tree_leaves(trained.params), strict=True):
+    for a, b in zip(jax.tree_util.tree_leaves(warm.params), jax.tree_util.tree_leaves(trained.params),
+                    strict=True):
         np.testing.assert_allclose(a, b)
     k = next(iter(norm.mean))
     np.testing.assert_allclose(warm.normalizer.mean[k], norm.mean[k])

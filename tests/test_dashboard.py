@@ -23,7 +23,8 @@ def _rows() -> list[dict]:
             "terrain_level/flat": 1.0 * it, "terrain_level/gaps": None,  # 5, 0
             "reward/tracking_lin_vel": 0.01, "probe/tracking_lin_vel": 0.5,
             "probe/air_time_s": None,  # the all-None panel
-            "action_std": 1.0 - 0.1 * it, "learning_rate": 1e-3 / it, "kl": [0.02, 0.0, 0.01, 0.01, 0.005][it - 1],
+            "action_std": 1.0 - 0.1 * it, "learning_rate": 1e-3 / it,
+            "kl": [0.02, 0.0, 0.01, 0.01, 0.005][it - 1],
             "student_ratio": 0.1 * (it - 1), "curriculum_progress": 0.2 * it, "penalty_scale": 0.1,
             "probe/episode_distance_m": None, "probe/reward_unclipped": 0.02,
         })
@@ -34,12 +35,14 @@ def _rows() -> list[dict]:
 
 def _panels(text: str) -> dict[str, str]:
     """Panel title -> its HTML."""
-    return {m[1]: m[0] for m in re.finditer(r'<section class="panel"><h2>(.*?)</h2>.*?</section>', text, re.S)}
+    return {m[1]: m[0] for m in re.finditer(r'<section class="panel"><h2>(.*?)</h2>.*?</section>', text,
+                                            re.S)}
 
 
 def _polyline_points(panel_html: str) -> dict[str, int]:
     """Series key -> number of points of its polyline."""
-    return {m[1]: len(m[2].split()) for m in re.finditer(r'<polyline data-series="([^"]+)"[^>]* points="([^"]*)"',
+    return {m[1]: len(m[2].split())
+            for m in re.finditer(r'<polyline data-series="([^"]+)"[^>]* points="([^"]*)"',
                                                           panel_html)}
 
 
@@ -80,11 +83,13 @@ def test_polyline_points_follow_the_values(tmp_path):
     pts = [tuple(map(float, p.split(","))) for p in m[1].split()]
     xs, ys = zip(*pts, strict=True)
     assert xs[0] < xs[1] < xs[2] and math.isclose(xs[1] - xs[0], xs[2] - xs[1], abs_tol=0.11)  # evenly spaced
-    assert ys[0] < ys[1] < ys[2] and math.isclose(ys[1] - ys[0], ys[2] - ys[1], abs_tol=0.11)  # SVG y points down
+    # SVG y points down
+    assert ys[0] < ys[1] < ys[2] and math.isclose(ys[1] - ys[0], ys[2] - ys[1], abs_tol=0.11)
 
 
 def test_unknown_eta_empty_rows_and_escaping(tmp_path):
-    text = dashboard.write_dashboard(tmp_path / "r.html", [], "<b>run & co</b>", eta_s=float("nan")).read_text()
+    text = dashboard.write_dashboard(tmp_path / "r.html", [], "<b>run & co</b>",
+                                     eta_s=float("nan")).read_text()
     assert "ETA -" in text and "iteration -" in text
     assert "&lt;b&gt;run &amp; co&lt;/b&gt;" in text and "<b>run" not in text
     assert text.count("no data yet") >= len(TITLES) and "<polyline" not in text

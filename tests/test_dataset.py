@@ -1,5 +1,5 @@
-"""MCAP depth dataset: exact round trip, Foxglove-readable channels, format 1 files still read, clear errors on
-damaged files, checksums, episode splits."""
+"""MCAP depth dataset: exact round trip, Foxglove-readable channels, format 1 files still read, clear errors
+on damaged files, checksums, episode splits."""
 
 import base64
 import json
@@ -133,7 +133,8 @@ def test_iter_batches_covers_indices_once():
     frames = _frames(7)
     seen = np.concatenate([b["sim_time_ns"] for b in dataset.iter_batches(frames, np.arange(7), 3, seed=0)])
     assert sorted(seen.tolist()) == frames["sim_time_ns"].tolist()
-    assert [len(b["episode_id"]) for b in dataset.iter_batches(frames, np.arange(7), 3, drop_last=True)] == [3, 3]
+    assert [len(b["episode_id"])
+            for b in dataset.iter_batches(frames, np.arange(7), 3, drop_last=True)] == [3, 3]
 
 
 def test_load_dataset_dir(written):
@@ -153,7 +154,8 @@ def _summary_topics(path: str) -> dict[str, tuple[str, str, str]]:
 
     with open(path, "rb") as f:
         summary = make_reader(f).get_summary()
-    return {c.topic: (summary.schemas[c.schema_id].name, summary.schemas[c.schema_id].encoding, c.message_encoding)
+    return {c.topic: (summary.schemas[c.schema_id].name, summary.schemas[c.schema_id].encoding,
+                      c.message_encoding)
             for c in summary.channels.values()}
 
 
@@ -193,12 +195,14 @@ def test_raw_images_decode_like_foxglove(written):
         msgs = _messages(path, topic)
         assert len(msgs) == 7
         m = msgs[2]
-        assert (m["encoding"], m["height"], m["width"], m["step"]) == (enc, shape[0], shape[1], shape[1] * 4), topic
+        assert (m["encoding"], m["height"], m["width"], m["step"]) == (enc, shape[0], shape[1],
+                                                                       shape[1] * 4), topic
         assert m["frame_id"] == f"env0{topic}" and m["timestamp"] == {"sec": 1, "nsec": 434_567_891}
         np.testing.assert_array_equal(_pixels(m, dtype), frames[field][2], err_msg=topic)
     mask = _messages(path, "/height_mask")[2]
     assert (mask["encoding"], mask["step"]) == ("mono8", w)
-    np.testing.assert_array_equal(_pixels(mask, "u1"), np.where(frames["height_mask"][2], 255, 0))  # white = valid
+    # white = valid
+    np.testing.assert_array_equal(_pixels(mask, "u1"), np.where(frames["height_mask"][2], 255, 0))
 
 
 def test_preview_images_show_heights_as_grey_levels(written):
@@ -249,7 +253,8 @@ def _write_format_1(path: str, frames: dict[str, np.ndarray], format_version: st
     with open(path, "wb") as f:
         w = Writer(f, compression=CompressionType.ZSTD, enable_data_crcs=True)
         w.start(profile="", library="gaphl")
-        schema = {name: w.register_schema(name, "jsonschema", json.dumps({"title": name, "type": "object"}).encode())
+        schema = {name: w.register_schema(name, "jsonschema",
+                                          json.dumps({"title": name, "type": "object"}).encode())
                   for name in ("foxglove.RawImage", "foxglove.PoseInFrame", "gaphl.DepthFrameInfo")}
         images = {"/depth": ("depth_m", "32FC1", "<f4"), "/height_raw": ("height_raw", "32FC1", "<f4"),
                   "/height_mask": ("height_mask", "mono8", "u1"), "/height_gt": ("height_gt", "32FC1", "<f4")}
@@ -266,7 +271,8 @@ def _write_format_1(path: str, frames: dict[str, np.ndarray], format_version: st
 
             for topic, (field, enc, dtype) in images.items():
                 a = frames[field][i].astype(dtype)  # the mask: bool -> 0/1
-                add(topic, {"timestamp": stamp, "frame_id": f"env0{topic}", "width": a.shape[1], "height": a.shape[0],
+                add(topic, {"timestamp": stamp, "frame_id": f"env0{topic}", "width": a.shape[1],
+                            "height": a.shape[0],
                             "encoding": enc, "step": a.shape[1] * a.itemsize,
                             "data": base64.b64encode(a.tobytes()).decode()})
             pos, q = frames["base_pos_m"][i].tolist(), frames["base_quat_wxyz"][i].tolist()
@@ -274,11 +280,13 @@ def _write_format_1(path: str, frames: dict[str, np.ndarray], format_version: st
                 "position": dict(zip("xyz", pos, strict=True)),
                 "orientation": {"x": q[1], "y": q[2], "z": q[3], "w": q[0]}}})
             add("/frame_info", {"frame_index": i, "episode_id": int(frames["episode_id"][i]),
-                                "env_id": int(frames["env_id"][i]), "terrain_type": int(frames["terrain_type"][i]),
+                                "env_id": int(frames["env_id"][i]),
+                                "terrain_type": int(frames["terrain_type"][i]),
                                 "terrain_type_name": "a", "terrain_level": int(frames["terrain_level"][i]),
                                 "command": frames["command"][i].tolist()})
         w.add_metadata(dataset.METADATA_NAME, {
-            "format_version": format_version, "num_frames": str(n), "depth_shape": json.dumps(list(DEPTH_SHAPE)),
+            "format_version": format_version, "num_frames": str(n),
+            "depth_shape": json.dumps(list(DEPTH_SHAPE)),
             "terrain_type_names": json.dumps(["a"] * 6), "config": json.dumps({"old": True})})
         w.finish()
 

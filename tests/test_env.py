@@ -43,7 +43,8 @@ def test_observation_sizes(sim):
     for key, shape in env.observation_size.items():
         assert state.obs[key].shape == (N, *shape), key
     # standing on flat ground at z = 0: the height map reads about -base height everywhere
-    np.testing.assert_allclose(state.obs["height_gt"], np.broadcast_to(-state.info["base_pos"][:, 2:3], (N, 425)), atol=1e-5)
+    np.testing.assert_allclose(state.obs["height_gt"],
+                               np.broadcast_to(-state.info["base_pos"][:, 2:3], (N, 425)), atol=1e-5)
     assert set(k for k in state.metrics if k.startswith("reward/")) == (
         {f"reward/{n}" for n in R.REWARD_TERMS} | {"reward/termination"})
 
@@ -113,14 +114,16 @@ def test_mirrored_action_from_mirrored_state_gives_mirrored_state(sim):
         assert not bool(jnp.any(pair.done))
         mirrored = mirror.mirror_obs({k_: pair.obs[k_][0] for k_ in ("o_pro", "o_pri", "height_gt")})
         got = pair.obs["o_pro"][1]
-        for name, atol in (("command", 1e-6), ("projected_gravity", 1e-3), ("joint_pos_minus_default", 1e-3), ("previous_action", 1e-6),
+        for name, atol in (("command", 1e-6), ("projected_gravity", 1e-3), ("joint_pos_minus_default", 1e-3),
+                           ("previous_action", 1e-6),
                            ("gait", 1e-5), ("base_ang_vel", 0.01), ("joint_vel", 0.02)):
             np.testing.assert_allclose(mirrored["o_pro"][s[name]], got[s[name]], atol=atol, err_msg=name)
         np.testing.assert_allclose(mirrored["height_gt"], pair.obs["height_gt"][1], atol=1e-2)
         sp = mirror.O_PRI_SLICES
         pri_a, pri_b = mirrored["o_pri"], pair.obs["o_pri"][1]
         np.testing.assert_allclose(pri_a[sp["foot_height"]], pri_b[sp["foot_height"]], atol=0.01)
-    np.testing.assert_allclose(pair.info["base_pos"][1], pair.info["base_pos"][0] * jnp.array([1, -1, 1]), atol=5e-3)
+    np.testing.assert_allclose(pair.info["base_pos"][1], pair.info["base_pos"][0] * jnp.array([1, -1, 1]),
+                               atol=5e-3)
 
 
 def test_curriculum_promotion_demotion():
@@ -133,9 +136,11 @@ def test_curriculum_promotion_demotion():
     stay = env_lib.update_terrain_level(lvl, jnp.float32(3.0), jnp.float32(0.2), key, 20.0)
     assert int(stay) == 3  # 3 m >= 0.5 * 0.2 * 20 = 2 m and < 4 m
     assert int(env_lib.update_terrain_level(jnp.int32(0), jnp.float32(0.0), jnp.float32(1.0), key, 20.0)) == 0
-    top = jax.vmap(lambda k: env_lib.update_terrain_level(jnp.int32(9), jnp.float32(5.0), jnp.float32(1.0), k, 20.0))(
+    top = jax.vmap(lambda k: env_lib.update_terrain_level(jnp.int32(9), jnp.float32(5.0), jnp.float32(1.0), k,
+                                                          20.0))(
         jax.random.split(key, 64))
-    assert int(top.min()) >= 0 and int(top.max()) <= 9 and len(set(np.asarray(top).tolist())) > 3  # random level
+    # random level
+    assert int(top.min()) >= 0 and int(top.max()) <= 9 and len(set(np.asarray(top).tolist())) > 3
 
 
 def test_randomization_ranges():
@@ -149,11 +154,13 @@ def test_randomization_ranges():
     groups = randomize.BodyGroups(base=1, waist=(2,), legs=(3,))
     cfg = randomize.RandomizationConfig()
     kp, kd = np.full(31, 100.0, np.float32), np.full(31, 2.0, np.float32)
-    dr = jax.vmap(lambda k: randomize.sample(k, M, groups, kp, kd, cfg))(jax.random.split(jax.random.PRNGKey(0), 256))
+    dr = jax.vmap(lambda k: randomize.sample(k, M, groups, kp, kd,
+                                             cfg))(jax.random.split(jax.random.PRNGKey(0), 256))
     assert float(dr.body_mass[:, 1].min()) >= 6.0 and float(dr.body_mass[:, 1].max()) <= 10.0
     assert float(dr.body_mass[:, 2].min()) >= 0.9 and float(dr.body_mass[:, 3].max()) <= 2.2
     np.testing.assert_array_equal(dr.body_mass[:, 0], 0.0)
-    assert float(jnp.abs(dr.body_ipos[:, 1]).max()) <= 0.03 and float(jnp.abs(dr.body_ipos[:, 2]).max()) == 0.0
+    assert float(jnp.abs(dr.body_ipos[:,
+                                      1]).max()) <= 0.03 and float(jnp.abs(dr.body_ipos[:, 2]).max()) == 0.0
     f = dr.geom_friction[:, :, 0]
     assert float(f.min()) >= 0.4 and float(f.max()) <= 1.25
     assert bool(jnp.all(f == f[:, :1]))  # one coefficient per env on every geom
@@ -162,11 +169,16 @@ def test_randomization_ranges():
     assert float(dr.next_push_time_s.min()) >= 5.0 and float(dr.next_push_time_s.max()) <= 10.0
     # a push fires once its time has come: velocity kick and a held force
     one = jax.tree_util.tree_map(lambda x: x[0], dr)
-    new, qvel, force = randomize.push_step(jax.random.PRNGKey(1), one, one.next_push_time_s, jnp.zeros(6), cfg)
-    assert float(jnp.abs(qvel[:2]).max()) > 0 and float(jnp.abs(qvel[:2]).max()) <= 0.5 and float(qvel[2]) == 0.0
-    assert float(jnp.abs(force).max()) > 0 and float(new.next_push_time_s) >= float(one.next_push_time_s) + 5.0
-    _, qvel2, force2 = randomize.push_step(jax.random.PRNGKey(2), new, one.next_push_time_s + 1.0, jnp.zeros(6), cfg)
-    assert float(jnp.abs(qvel2).max()) == 0.0 and float(jnp.abs(force2).max()) == 0.0  # force over after 0.2 s
+    new, qvel, force = randomize.push_step(jax.random.PRNGKey(1), one, one.next_push_time_s, jnp.zeros(6),
+                                           cfg)
+    assert float(jnp.abs(qvel[:2]).max()) > 0 and float(jnp.abs(qvel[:2]).max()) <= 0.5 and float(
+        qvel[2]) == 0.0
+    assert float(jnp.abs(force).max()) > 0 and float(new.next_push_time_s) >= float(
+        one.next_push_time_s) + 5.0
+    _, qvel2, force2 = randomize.push_step(jax.random.PRNGKey(2), new, one.next_push_time_s + 1.0,
+                                           jnp.zeros(6), cfg)
+    # force over after 0.2 s
+    assert float(jnp.abs(qvel2).max()) == 0.0 and float(jnp.abs(force2).max()) == 0.0
 
 
 def test_finalize_reward_clips_at_zero_then_adds_the_termination_penalty():
@@ -179,7 +191,8 @@ def test_finalize_reward_clips_at_zero_then_adds_the_termination_penalty():
 
 
 def test_penalty_scale_multiplies_only_negative_terms_and_survives_resets(sim):
-    """info["penalty_scale"] (written by the trainer's penalty curriculum) scales the negative-weight terms."""
+    """info["penalty_scale"] (written by the trainer's penalty curriculum) scales the
+    negative-weight terms."""
     env, reset_from, step = sim
     state = flat_batch(reset_from, [0.5, 0.0, 0.0])
     np.testing.assert_array_equal(state.info["penalty_scale"], 1.0)  # eval / standalone default
@@ -215,11 +228,13 @@ def test_step_matches_the_golden_rollout(sim):
     want = dict(np.load(env_golden.GOLDEN_PATH))
     assert set(want) <= set(got)  # keys added since (MEASURE_METRICS) are checked by their own tests
     assert want["done"].sum() >= 2 and want["metrics/reward/termination"].min() < 0  # a fall and a timeout
-    env_golden.assert_matches(got, want)  # per-quantity tolerances measured from float32 rounding (env_golden)
+    # per-quantity tolerances measured from float32 rounding (env_golden)
+    env_golden.assert_matches(got, want)
 
 
 def test_golden_tolerances_catch_a_small_behaviour_change(sim):
-    """The golden tolerances are not vacuous: 1e-3 added to every action (0.25 mrad of joint target) fails them."""
+    """The golden tolerances are not vacuous: 1e-3 added to every action (0.25 mrad of
+    joint target) fails them."""
     from tests import env_golden
 
     env, reset_from, step = sim

@@ -119,7 +119,8 @@ def test_env_termination_is_a_fall_and_distance_is_taken_before_the_reset():
     terminated = np.zeros((1, 100), dtype=bool)
     terminated[0, 40] = True
     tr["base_pos_m"][0, 40:, 0] = 0.0  # auto-reset puts the robot back at the start
-    out = protocol.judge_rollouts(**tr, criteria=protocol.SuccessCriteria(distance_m=1.0), terminated=terminated)
+    out = protocol.judge_rollouts(**tr, criteria=protocol.SuccessCriteria(distance_m=1.0),
+                                  terminated=terminated)
     assert out["reason"][0] == protocol.FALL
     assert out["distance_m"][0] == pytest.approx(39 * 0.02)
 
@@ -135,7 +136,8 @@ def test_success_table_lists_every_cell():
 def test_gait_trace_title_says_what_the_trace_covers():
     series = {"time_s": [0.0, 0.5], "base_x_m": [0.0, 0.25], "command_yaw_rad_s": [0.0, 0.0], "method": "sts"}
     assert protocol.gait_trace_title(series) == (
-        "gait trace (sts): 1 s, 0.2 m along the flat -> stairs up -> turn -> stairs down course, no turn commanded yet")
+        "gait trace (sts): 1 s, 0.2 m along the flat -> stairs up -> turn -> stairs down course, no turn "
+        "commanded yet")
     assert " 0.0 m " in protocol.gait_trace_title({**series, "base_x_m": [0.0, -0.004]})  # not "-0.0 m"
     series["command_yaw_rad_s"] = [0.0, 0.5]
     assert protocol.gait_trace_title(series).endswith("course")

@@ -83,7 +83,8 @@ def test_conv_net_export_parity_and_trt_ops():
     params = net.init(jax.random.key(1), jnp.zeros((1, 25, 17, 1)))
     fn = lambda x: net.apply(params, x)
     model = export.export_function(fn, {"x": (1, 25, 17, 1)}, ["height"], "conv")
-    assert export.op_types(model) <= {"Conv", "Elu", "MaxPool", "Resize", "Slice", "Concat", "Transpose", "Squeeze",
+    assert export.op_types(model) <= {"Conv", "Elu", "MaxPool", "Resize", "Slice", "Concat", "Transpose",
+                                      "Squeeze",
                                       "Reshape", "Gather", "Identity"}
     x = np.random.default_rng(2).normal(size=(1, 25, 17, 1)).astype(np.float32)
     (y,) = export.run_onnx(model, {"x": x})

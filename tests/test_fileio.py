@@ -1,4 +1,5 @@
-"""gaphl.core.fileio: atomic writes leave the old file or the new one, never a partial one; sha256 of known bytes."""
+"""gaphl.core.fileio: atomic writes leave the old file or the new one, never a partial
+one; sha256 of known bytes."""
 
 import dataclasses
 import hashlib
@@ -43,7 +44,8 @@ def test_write_json_atomic_converts_numpy_dataclass_tuple_path(tmp_path):
     p = fileio.write_json_atomic(tmp_path / "m.json", obj)
     text = p.read_text()
     assert text.endswith("}\n")
-    assert json.loads(text) == {"b": 0.5, "a": [0, 1, 2], "cfg": {"scale": 0.25, "shape": [2, 3]}, "where": "x/y"}
+    assert json.loads(text) == {"b": 0.5, "a": [0, 1, 2], "cfg": {"scale": 0.25, "shape": [2, 3]},
+                                "where": "x/y"}
     assert list(json.loads(text)) == ["b", "a", "cfg", "where"]  # insertion order kept by default
     fileio.write_json_atomic(p, {"b": 1, "a": 2}, sort_keys=True)
     assert p.read_text() == '{\n  "a": 2,\n  "b": 1\n}\n'

@@ -1,4 +1,5 @@
-"""The library is grouped by concern and layered (issues #16, #24): module-level and lazy imports, read with ast."""
+"""The library is grouped by concern and layered (issues #16, #24): module-level and lazy
+imports, read with ast."""
 
 import ast
 import pathlib
@@ -13,19 +14,23 @@ ALLOWED_IMPORTS = {
     "sim": {"core"},  # robot, terrain, scene, the env and its MDP terms
     "perception": {"sim", "core"},  # depth camera, dataset, U-Net
     "rl": {"sim", "core"},  # PPO, networks, checkpoints, recipes, the training loop
-    "deploy": {"perception", "rl", "sim", "core"},  # export (rl: networks, lazily); runtime: see DEPLOY_RUNTIME
-    "evaluation": {"deploy", "perception", "rl", "sim", "core"},  # the protocol, rollouts, figures, video, play
+    # export (rl: networks, lazily); runtime: see DEPLOY_RUNTIME
+    "deploy": {"perception", "rl", "sim", "core"},
+    # the protocol, rollouts, figures, video, play
+    "evaluation": {"deploy", "perception", "rl", "sim", "core"},
     "runner": {"core"},  # the cached stage runner knows nothing of the robot
 }
-# the robot-side deploy runtime runs without JAX and without the training code: at module level it reaches only these
+# the robot-side deploy runtime runs without JAX and without the training code: at module
+# level it reaches only these
 DEPLOY_RUNTIME = {"gaphl.deploy.runtime", "gaphl.deploy.bundle"}
 DEPLOY_RUNTIME_MAY_REACH = {"gaphl", "gaphl.deploy", "gaphl.deploy.bundle", "gaphl.core", "gaphl.core.fileio",
                             "gaphl.core.rotations", "gaphl.core.layout", "gaphl.sim", "gaphl.sim.control"}
-# the one name each gaphl module is bound to where a file imports it as a module (issue #24, section 8); a module
-# not listed is bound to its own name (``from gaphl.sim import scene``)
+# the one name each gaphl module is bound to where a file imports it as a module (issue #24, section 8); a
+# module not listed is bound to its own name (``from gaphl.sim import scene``)
 MODULE_ALIASES = {"gaphl.sim.terrain": "T", "gaphl.sim.robot.constants": "rc", "gaphl.sim.env": "env_lib",
                   "gaphl.sim.rewards": "R", "gaphl.sim.observations": "O", "gaphl.core.stage_io": "sio",
-                  "gaphl.deploy.bundle": "B", "gaphl.evaluation.rollout": "er", "gaphl.rl.training_run": "run",
+                  "gaphl.deploy.bundle": "B", "gaphl.evaluation.rollout": "er",
+                  "gaphl.rl.training_run": "run",
                   "gaphl.pipeline": "pl"}
 
 
@@ -53,7 +58,8 @@ def _imports(path: pathlib.Path, name: str, lazy: bool = False) -> set[str]:
         elif isinstance(node, ast.ImportFrom):
             base = node.module or ""
             if node.level:
-                base = ".".join(package.split(".")[: len(package.split(".")) - node.level + 1] + ([base] if base else []))
+                base = ".".join(package.split(".")[: len(package.split(".")) - node.level
+                                                   + 1] + ([base] if base else []))
             if base.startswith("gaphl"):
                 out |= {f"{base}.{a.name}" for a in node.names} | {base}
     return out
@@ -65,7 +71,8 @@ def _files() -> dict[str, pathlib.Path]:
 
 def _graph(lazy: bool = False) -> dict[str, set[str]]:
     files = _files()
-    return {name: {m for m in _imports(path, name, lazy) if m in files and m != name} for name, path in files.items()}
+    return {name: {m for m in _imports(path, name, lazy) if m in files and m != name}
+            for name, path in files.items()}
 
 
 def _reachable(graph, start) -> set[str]:
@@ -86,14 +93,16 @@ def test_import_graph_is_acyclic():
 
 
 def test_every_module_lives_in_a_group():
-    """One place per module: nothing beside the groups at the top of the package but the runner's entry point."""
+    """One place per module: nothing beside the groups at the top of the package but the
+    runner's entry point."""
     loose = sorted(m for m in _files() if group_of(m) not in ALLOWED_IMPORTS and m != "gaphl")
     assert not loose, f"modules outside the groups {sorted(ALLOWED_IMPORTS)}: {loose}"
 
 
 def test_groups_import_only_the_groups_they_may():
     bad = sorted(f"{m} -> {d}" for m, deps in _graph(lazy=True).items() for d in deps
-                 if group_of(d) not in {None, group_of(m)} and group_of(d) not in ALLOWED_IMPORTS[group_of(m)])
+                 if group_of(d) not in {None, group_of(m)}
+                 and group_of(d) not in ALLOWED_IMPORTS[group_of(m)])
     assert not bad, f"imports across groups that ALLOWED_IMPORTS does not allow: {bad}"
 
 
@@ -112,7 +121,8 @@ def test_deploy_runtime_does_not_import_training_code():
 
 
 def _module_bindings(path: pathlib.Path, modules: set[str]):
-    """(module, local name) for every ``import gaphl.x as y`` / ``from gaphl.p import m [as y]`` of a module."""
+    """(module, local name) for every ``import gaphl.x as y`` / ``from gaphl.p import m
+    [as y]`` of a module."""
     for node in ast.walk(ast.parse(path.read_text())):
         if isinstance(node, ast.Import):
             yield from ((a.name, a.asname) for a in node.names if a.name in modules and a.asname)

@@ -73,7 +73,8 @@ def test_o_pri_feet_swap_and_height_map_flip():
     np.testing.assert_allclose(m[s["foot_height"]], [0.2, 0.1])
     np.testing.assert_allclose(m[s["base_height"]], [0.8])
     h = np.arange(grid.NUM_CELLS, dtype=np.float32)
-    hm = np.asarray(mirror.mirror_obs({"height_gt": jnp.asarray(h)})["height_gt"]).reshape(grid.HEIGHTMAP_SHAPE)
+    hm = np.asarray(mirror.mirror_obs({"height_gt": jnp.asarray(h)})["height_gt"]).reshape(
+        grid.HEIGHTMAP_SHAPE)
     h2 = h.reshape(grid.HEIGHTMAP_SHAPE)
     assert hm[3, 0] == h2[3, 16] and hm[0, 8] == h2[0, 8]  # left edge <- right edge, centre column fixed
 

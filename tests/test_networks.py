@@ -13,7 +13,8 @@ CFG = networks.NetworkConfig(pri_encoder_hidden=(8,), pro_encoder_hidden=(8,), p
 
 
 def _obs(batch=(2,), his=7 * 106):
-    sizes = {"o_pro": 106, "o_pro_noisy": 106, "o_pri": 74, "height_gt": 425, "height_noisy": 425, "o_his": his}
+    sizes = {"o_pro": 106, "o_pro_noisy": 106, "o_pri": 74, "height_gt": 425, "height_noisy": 425,
+             "o_his": his}
     return {k: jnp.ones(batch + (d,)) for k, d in sizes.items()}
 
 
@@ -39,14 +40,18 @@ def test_output_shapes_and_batch_dims():
 def test_student_ignores_privileged_inputs():
     obs = _obs()
     params = networks.init_params(CFG, obs, jax.random.PRNGKey(2))
-    changed = {**obs, "o_pri": obs["o_pri"] * 5.0, "height_gt": obs["height_gt"] - 3.0, "o_pro": obs["o_pro"] * 0}
-    assert jnp.array_equal(networks.student_mean(CFG, params, obs), networks.student_mean(CFG, params, changed))
-    assert not jnp.array_equal(networks.teacher_mean(CFG, params, obs), networks.teacher_mean(CFG, params, changed))
+    changed = {**obs, "o_pri": obs["o_pri"] * 5.0, "height_gt": obs["height_gt"] - 3.0,
+               "o_pro": obs["o_pro"] * 0}
+    assert jnp.array_equal(networks.student_mean(CFG, params, obs),
+                           networks.student_mean(CFG, params, changed))
+    assert not jnp.array_equal(networks.teacher_mean(CFG, params, obs),
+                               networks.teacher_mean(CFG, params, changed))
 
 
 def test_config_json_round_trip_and_unknown_keys():
     d = CFG.to_json_dict()
-    assert networks.NetworkConfig.from_json_dict({k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}) == CFG
+    assert networks.NetworkConfig.from_json_dict({k: list(v) if isinstance(v, tuple) else v
+                                                  for k, v in d.items()}) == CFG
     with pytest.raises(ValueError, match="unknown keys"):
         networks.NetworkConfig.from_json_dict({**d, "dropout": 0.1})
 
@@ -62,5 +67,7 @@ def test_head_output_layer_init_scale():
     # truncated normal of std s/sqrt(256): the sample std of 256 x 32 draws is within 10 % of it
     assert float(jnp.std(k_big)) == pytest.approx(1.0 / 16.0, rel=0.1)
     assert float(jnp.std(k_small)) == pytest.approx(0.01 / 16.0, rel=0.1)
-    assert jnp.array_equal(p_big["head"]["params"]["Dense_0"]["kernel"], p_small["head"]["params"]["Dense_0"]["kernel"])
-    assert jnp.array_equal(p_big["critic"]["params"]["Dense_1"]["kernel"], p_small["critic"]["params"]["Dense_1"]["kernel"])
+    assert jnp.array_equal(p_big["head"]["params"]["Dense_0"]["kernel"],
+                           p_small["head"]["params"]["Dense_0"]["kernel"])
+    assert jnp.array_equal(p_big["critic"]["params"]["Dense_1"]["kernel"],
+                           p_small["critic"]["params"]["Dense_1"]["kernel"])

@@ -1,4 +1,5 @@
-"""gaphl.sim.observations: the one layout of observations and actions (sizes by hand from the robot's 31 joints)."""
+"""gaphl.sim.observations: the one layout of observations and actions (sizes by hand from
+the robot's 31 joints)."""
 
 
 from gaphl.deploy import export
@@ -27,7 +28,8 @@ def test_mirror_and_deploy_use_the_same_layout():
     assert tuple(zip(cfg.o_pro_segment_names, cfg.o_pro_segment_sizes, strict=True)) == O.O_PRO_LAYOUT
     assert cfg.o_pro_dim == O.O_PRO_SIZE
     assert [n for n, _ in O.O_PRO_LAYOUT] == ["command", "base_ang_vel", "projected_gravity",
-                                              "joint_pos_minus_default", "joint_vel", "previous_action", "gait"]
+                                              "joint_pos_minus_default", "joint_vel", "previous_action",
+                                              "gait"]
 
 
 def _jax_modules_after_importing(modules: str) -> list[str]:
@@ -53,7 +55,8 @@ def test_observations_import_without_jax():
 
 
 def test_string_modes_are_literals_checked_at_runtime():
-    """core.modes.check_literals: a Literal-typed mode field refuses a value outside its choices, naming them."""
+    """core.modes.check_literals: a Literal-typed mode field refuses a value outside its
+    choices, naming them."""
     import dataclasses
     from typing import Literal
 

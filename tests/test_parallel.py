@@ -1,5 +1,5 @@
-"""Data-parallel PPO (gaphl.rl.parallel): two CPU devices give the one-device update to float tolerance; the device
-groups and the child-process queue that run stage 01's methods side by side.
+"""Data-parallel PPO (gaphl.rl.parallel): two CPU devices give the one-device update to float tolerance; the
+device groups and the child-process queue that run stage 01's methods side by side.
 
 The device count of the CPU backend is fixed when jax initializes, so the comparison runs in a fresh
 interpreter with ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` (this pytest worker may have imported
@@ -61,7 +61,8 @@ print(json.dumps({"err": err, "moved": moved, "metrics": metrics, "shards": shar
 @pytest.fixture(scope="module")
 def result():
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu",
-           "PYTHONPATH": os.pathsep.join([str(ROOT / "tests"), str(ROOT / "src"), os.environ.get("PYTHONPATH", "")])}
+           "PYTHONPATH": os.pathsep.join([str(ROOT / "tests"), str(ROOT / "src"),
+                                          os.environ.get("PYTHONPATH", "")])}
     r = subprocess.run([sys.executable, "-c", SCRIPT], env=env, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     return json.loads(r.stdout.strip().splitlines()[-1])
@@ -82,7 +83,8 @@ def test_two_devices_agree_on_every_decision_metric(result):
         # curriculum inputs and terrain levels
         assert it["num_student_envs"] == [5.0, 5.0]
         assert it["learning_rate"][0] == it["learning_rate"][1]
-        for k in ("kl", "kl/teacher_rows", "kl/student_rows", "loss/total", "loss/reconstruction", "probe/survival",
+        for k in ("kl", "kl/teacher_rows", "kl/student_rows", "loss/total", "loss/reconstruction",
+                  "probe/survival",
                   "reward/tracking", "terrain_level/teacher", "terrain_level/student", "penalty_scale"):
             x, y = it[k]
             assert y == pytest.approx(x, rel=1e-4, abs=1e-7), k
@@ -98,7 +100,8 @@ def test_device_groups_give_each_child_its_own_devices():
     assert parallel.device_groups("gpu", 4, 2, {"CUDA_VISIBLE_DEVICES": "2,3,5,7"}) == [
         {"CUDA_VISIBLE_DEVICES": "2,3"}, {"CUDA_VISIBLE_DEVICES": "5,7"}]
     assert parallel.device_groups("gpu", 3, 1, {}) == [{"CUDA_VISIBLE_DEVICES": str(i)} for i in range(3)]
-    assert parallel.device_groups("gpu", 1, 1, {}) == [] and parallel.device_groups("gpu", 3, 2, {}) == []  # < 2 groups
+    # < 2 groups
+    assert parallel.device_groups("gpu", 1, 1, {}) == [] and parallel.device_groups("gpu", 3, 2, {}) == []
     cpu = parallel.device_groups("cpu", 2, 1, {"XLA_FLAGS": "--xla_force_host_platform_device_count=2 --foo"})
     assert cpu == [{"XLA_FLAGS": "--foo --xla_force_host_platform_device_count=1"}] * 2
     assert parallel.device_groups("tpu", 8, 1, {}) == []
@@ -110,8 +113,10 @@ def test_run_on_device_groups_queues_commands_over_the_groups(tmp_path):
 
     code = ("import os, sys, time; g = os.environ['GROUP']; p = os.path.join(sys.argv[1], 'busy_' + g); "
             "assert not os.path.exists(p), 'group ' + g + ' twice'; open(p, 'w').close(); time.sleep(0.3); "
-            "os.remove(p); open(os.path.join(sys.argv[1], sys.argv[2]), 'w').write(g); sys.exit(int(sys.argv[3]))")
-    cmds = {name: [sys.executable, "-c", code, str(tmp_path), name, rc] for name, rc in (("a", "0"), ("b", "75"),
+            "os.remove(p); open(os.path.join(sys.argv[1], sys.argv[2]), 'w').write(g); "
+            "sys.exit(int(sys.argv[3]))")
+    cmds = {name: [sys.executable, "-c", code, str(tmp_path), name, rc]
+            for name, rc in (("a", "0"), ("b", "75"),
                                                                                             ("c", "3"))}
     codes = parallel.run_on_device_groups(cmds, [{"GROUP": "0"}, {"GROUP": "1"}], poll_s=0.05)
     assert codes == {"a": 0, "b": 75, "c": 3}

@@ -1,5 +1,5 @@
-"""gaphl.evaluation.play: scripted keys drive the command the deploy runtime feeds the policy; reset, terrain cycling,
-the headless fallback and --record.
+"""gaphl.evaluation.play: scripted keys drive the command the deploy runtime feeds the policy; reset, terrain
+cycling, the headless fallback and --record.
 
 The bundle is real (deploy.json, checksums, ONNX files loaded by DeployRuntime) but its two networks are
 hand-written ONNX graphs (policy: action = 0.1 tanh(o_pro W); U-Net: height = raw height), built with
@@ -33,14 +33,17 @@ def write_fake_bundle(folder):
          helper.make_tensor_value_info(n_height, f32, [1, 425]),
          helper.make_tensor_value_info(n_pro, f32, [1, cfg.o_pro_dim])],
         [helper.make_tensor_value_info(cfg.policy_output_names[0], f32, [1, 32])],
-        initializer=[helper.make_tensor("w", f32, w.shape, w.ravel()), helper.make_tensor("scale", f32, [], [0.1])])
+        initializer=[helper.make_tensor("w", f32, w.shape, w.ravel()),
+                     helper.make_tensor("scale", f32, [], [0.1])])
     n_raw, n_mask = cfg.unet_input_names
     unet = helper.make_graph(
         [helper.make_node("Identity", [n_raw], [cfg.unet_output_names[0]])], "fake_unet",
-        [helper.make_tensor_value_info(n_raw, f32, [1, 25, 17]), helper.make_tensor_value_info(n_mask, f32, [1, 25, 17])],
+        [helper.make_tensor_value_info(n_raw, f32, [1, 25, 17]),
+         helper.make_tensor_value_info(n_mask, f32, [1, 25, 17])],
         [helper.make_tensor_value_info(cfg.unet_output_names[0], f32, [1, 25, 17])])
     folder.mkdir(parents=True, exist_ok=True)
-    for graph, names in ((policy, (cfg.policy_onnx, cfg.policy_fp16_onnx)), (unet, (cfg.unet_onnx, cfg.unet_fp16_onnx))):
+    for graph, names in ((policy, (cfg.policy_onnx, cfg.policy_fp16_onnx)),
+                         (unet, (cfg.unet_onnx, cfg.unet_fp16_onnx))):
         model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", export.ONNX_OPSET)])
         model.ir_version = 8
         onnx.checker.check_model(model)
@@ -75,7 +78,8 @@ def test_resolve_bundle_accepts_bundle_and_stage05_folder_and_explains_policy_fo
 def test_keys_change_the_command_the_policy_sees(loop):
     out = loop.tick()
     np.testing.assert_allclose(out.o_pro[:3], [0.5, 0.0, 0.0], atol=1e-6)  # o_pro starts with the command
-    script = {3: [play.KEY_UP, play.KEY_UP], 6: [play.KEY_LEFT], 9: [play.KEY_DOWN, play.KEY_RIGHT, play.KEY_RIGHT],
+    script = {3: [play.KEY_UP, play.KEY_UP], 6: [play.KEY_LEFT],
+              9: [play.KEY_DOWN, play.KEY_RIGHT, play.KEY_RIGHT],
               12: [ord("x")]}  # an unbound key changes nothing
     expected = {2: (0.5, 0.0), 5: (0.7, 0.0), 8: (0.7, 0.1), 11: (0.6, -0.1), 14: (0.6, -0.1)}
     seen = {}
@@ -98,7 +102,8 @@ def test_command_keys_saturate(loop):
     for _ in range(40):
         loop.handle_key(play.KEY_UP)
         loop.handle_key(play.KEY_RIGHT)
-    assert loop.command[0] == pytest.approx(play.VX_LIMIT_M_S) and loop.command[2] == pytest.approx(-play.YAW_LIMIT_RAD_S)
+    assert loop.command[0] == pytest.approx(play.VX_LIMIT_M_S) and loop.command[2] == pytest.approx(
+        -play.YAW_LIMIT_RAD_S)
 
 
 def test_reset_restores_spawn_and_runtime_state(loop):

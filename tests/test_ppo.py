@@ -1,4 +1,5 @@
-"""S-TS PPO: GAE and losses against hand-computed numbers, the switch gate, gradient routing, mirror loss, resume."""
+"""S-TS PPO: GAE and losses against hand-computed numbers, the switch gate, gradient
+routing, mirror loss, resume."""
 
 import dataclasses
 import math
@@ -15,7 +16,8 @@ SMALL_NET = networks.NetworkConfig(
     pri_encoder_hidden=(16,), pro_encoder_hidden=(16,), per_encoder_hidden=(16,), pri_latent_dim=4,
     per_latent_dim=4, head_hidden=(16,), critic_hidden=(16,),
 )
-SMALL_PPO = ppo.PPOConfig(method="sts", num_envs=8, normalizer_warmup_iterations=0, unroll_length=4, num_epochs=2, num_minibatches=2,
+SMALL_PPO = ppo.PPOConfig(method="sts", num_envs=8, normalizer_warmup_iterations=0, unroll_length=4,
+                          num_epochs=2, num_minibatches=2,
                           gate_start_iteration=1000)
 
 
@@ -40,7 +42,8 @@ def test_gae_matches_hand_computed_values():
 def test_surrogate_and_value_loss_hand_computed():
     log_prob = jnp.log(jnp.array([1.5, 0.5, 1.0]))
     # clipped ratio terms: min(1.5, 1.2) * 1 = 1.2; min(-0.5, -0.8) = -0.8; 1 * 2 = 2 -> mean 0.8
-    assert float(ppo.surrogate_loss(log_prob, jnp.zeros(3), jnp.array([1.0, -1.0, 2.0]), 0.2)) == pytest.approx(-0.8, rel=1e-6)
+    assert float(ppo.surrogate_loss(log_prob, jnp.zeros(3), jnp.array([1.0, -1.0, 2.0]),
+                                    0.2)) == pytest.approx(-0.8, rel=1e-6)
     # v=1, old .5 -> clipped .7: max(1, 1.69); v=0, old .5 -> clipped .3: max(0, .09) -> mean .89
     v = ppo.clipped_value_loss(jnp.array([1.0, 0.0]), jnp.array([0.5, 0.5]), jnp.array([2.0, 0.0]), 0.2)
     assert float(v) == pytest.approx(0.89, rel=1e-6)
@@ -68,7 +71,8 @@ def test_adaptive_learning_rate_follows_rsl_rl_rule():
 
 # ---------------------------------------------------------------- switch gate
 def test_gate_split_per_iteration():
-    cfg = ppo.PPOConfig(method="sts", num_envs=8, gate_start_iteration=10, gate_ramp_iterations=10, student_ratio_max=0.5)
+    cfg = ppo.PPOConfig(method="sts", num_envs=8, gate_start_iteration=10, gate_ramp_iterations=10,
+                        student_ratio_max=0.5)
     expected = {0: (0.0, 0), 9: (0.0, 0), 10: (0.0, 0), 15: (0.25, 2), 20: (0.5, 4), 100: (0.5, 4)}
     for k, (lam, n_s) in expected.items():
         assert float(ppo.student_ratio(k, cfg)) == pytest.approx(lam)
@@ -108,10 +112,13 @@ def _batch(state, is_student):
     obs = {k: v for k, v in state.env_state.obs.items()}
     n = obs["o_pro"].shape[0]
     key = jax.random.PRNGKey(3)
-    obs = {k: v + 0.1 * jax.random.normal(jax.random.fold_in(key, i), v.shape) for i, (k, v) in enumerate(obs.items())}
+    obs = {k: v + 0.1 * jax.random.normal(jax.random.fold_in(key, i), v.shape)
+           for i, (k, v) in enumerate(obs.items())}
     return ppo.UpdateBatch(
-        obs=obs, action=jax.random.normal(key, (n, 32)), old_mean=jnp.zeros((n, 32)), old_log_prob=jnp.full((n,), -40.0),
-        old_value=jnp.zeros(n), target=jnp.linspace(-1, 1, n), advantage=jnp.linspace(1, -0.5, n), is_student=is_student,
+        obs=obs, action=jax.random.normal(key, (n, 32)), old_mean=jnp.zeros((n, 32)),
+        old_log_prob=jnp.full((n,), -40.0),
+        old_value=jnp.zeros(n), target=jnp.linspace(-1, 1, n), advantage=jnp.linspace(1, -0.5, n),
+        is_student=is_student,
     )
 
 
@@ -133,7 +140,8 @@ def test_ppo_loss_never_trains_student_encoder_and_rec_trains_only_it(init_state
     n = _norms(g_ppo)
     assert n["student"] == 0.0
     assert n["teacher"] > 0 and n["head"] > 0 and n["critic"] > 0 and n["log_std"] > 0
-    g_rec = jax.grad(lambda p: ppo.reconstruction_loss(p, st.normalizer, batch.obs, SMALL_PPO, SMALL_NET))(st.params)
+    g_rec = jax.grad(lambda p: ppo.reconstruction_loss(p, st.normalizer, batch.obs, SMALL_PPO,
+                                                       SMALL_NET))(st.params)
     n = _norms(g_rec)
     assert n["student"] > 0
     assert n["teacher"] == 0.0 and n["head"] == 0.0 and n["critic"] == 0.0 and n["log_std"] == 0.0
@@ -142,7 +150,8 @@ def test_ppo_loss_never_trains_student_encoder_and_rec_trains_only_it(init_state
 def test_baseline_ppo_trains_student_encoder(init_state):
     cfg = dataclasses.replace(SMALL_PPO, method="baseline")
     batch = _batch(init_state, jnp.ones(8, bool))
-    g = jax.grad(lambda p: ppo.ppo_loss(p, init_state.normalizer, batch, p["log_std"], cfg, SMALL_NET)[0])(init_state.params)
+    g = jax.grad(lambda p: ppo.ppo_loss(p, init_state.normalizer, batch, p["log_std"], cfg,
+                                        SMALL_NET)[0])(init_state.params)
     n = _norms(g)
     assert n["student"] > 0 and n["teacher"] == 0.0
 
@@ -153,7 +162,9 @@ def train_fn(env):
 
 
 def _equal(a, b):
-    return jax.tree_util.tree_all(jax.tree_util.tree_map(lambda x, y: bool(np.array_equal(np.asarray(x), np.asarray(y))), a, b))
+    return jax.tree_util.tree_all(jax.tree_util.tree_map(lambda x,
+                                                         y: bool(np.array_equal(np.asarray(x),
+                                                                                np.asarray(y))), a, b))
 
 
 def test_update_with_lambda_zero_changes_student_only_through_rec(env, train_fn, init_state):
@@ -165,7 +176,8 @@ def test_update_with_lambda_zero_changes_student_only_through_rec(env, train_fn,
     cfg0 = dataclasses.replace(SMALL_PPO, student_learning_rate=0.0)
     new0, _ = jax.jit(ppo.make_train_iteration(env, cfg0, SMALL_NET, mirror_obs, mirror_action))(init_state)
     assert _equal(new0.params["student"], init_state.params["student"])
-    assert _equal(new0.params["teacher"], new.params["teacher"]) and _equal(new0.params["head"], new.params["head"])
+    assert _equal(new0.params["teacher"],
+                  new.params["teacher"]) and _equal(new0.params["head"], new.params["head"])
 
 
 # ---------------------------------------------------------------- mirror loss
@@ -175,7 +187,9 @@ def test_mirror_loss_zero_for_symmetric_and_hand_value_for_asymmetric(init_state
 
     def symmetric(o):  # a_0 invariant, a_1 odd in the mirrored coordinate (command y), rest 0
         a = jnp.zeros(o["o_pro"].shape[:-1] + (32,))
-        return a.at[..., 0].set(o["o_pro"][..., 0] + o["height_gt"].sum(-1)).at[..., 1].set(3.0 * o["o_pro"][..., 1])
+        return a.at[..., 0].set(o["o_pro"][...,
+                                           0] + o["height_gt"].sum(-1)).at[...,
+                                                                           1].set(3.0 * o["o_pro"][..., 1])
 
     assert float(ppo.mirror_loss(symmetric, obs, mirror_obs, mirror_action)) == pytest.approx(0.0, abs=1e-6)
 
@@ -193,9 +207,11 @@ def test_mirror_loss_zero_for_symmetric_network(init_state):
     head["params"][last] = {"kernel": jnp.zeros_like(head["params"][last]["kernel"]), "bias": bias}
     params = {**st.params, "head": head}
     batch = _batch(st, jnp.arange(8) >= 5)
-    _, aux = ppo.ppo_loss(params, st.normalizer, batch, params["log_std"], SMALL_PPO, SMALL_NET, mirror_obs, mirror_action)
+    _, aux = ppo.ppo_loss(params, st.normalizer, batch, params["log_std"], SMALL_PPO, SMALL_NET, mirror_obs,
+                          mirror_action)
     assert float(aux["mirror"]) == 0.0
-    _, aux = ppo.ppo_loss(st.params, st.normalizer, batch, st.params["log_std"], SMALL_PPO, SMALL_NET, mirror_obs, mirror_action)
+    _, aux = ppo.ppo_loss(st.params, st.normalizer, batch, st.params["log_std"], SMALL_PPO, SMALL_NET,
+                          mirror_obs, mirror_action)
     assert float(aux["mirror"]) > 0.0
 
 
@@ -231,7 +247,8 @@ def test_normalizer_warmup_iteration_changes_only_the_normalizer():
     assert all(jax.tree_util.tree_leaves(same))
     assert int(new.normalizer.count) > int(state.normalizer.count)
     newer, _ = step(new)  # iteration 1 trains
-    changed = jax.tree_util.tree_map(lambda a, b: bool(jnp.any(a != b)), newer.params["head"], new.params["head"])
+    changed = jax.tree_util.tree_map(lambda a, b: bool(jnp.any(a != b)), newer.params["head"],
+                                     new.params["head"])
     assert any(jax.tree_util.tree_leaves(changed))
 
 
@@ -267,7 +284,8 @@ def test_train_iteration_reports_kl_diagnostics(train_fn, init_state):
 def test_divergence_message_by_hand():
     assert ppo.divergence_message({"loss/total": 0.3, "params_finite": 1.0, "episode_return": None}) is None
     assert "loss/total = nan" in ppo.divergence_message({"loss/total": float("nan"), "params_finite": 1.0})
-    assert "loss/total = None" in ppo.divergence_message({"loss/total": None, "params_finite": 1.0})  # jsonable NaN
+    # jsonable NaN
+    assert "loss/total = None" in ppo.divergence_message({"loss/total": None, "params_finite": 1.0})
     assert "parameters" in ppo.divergence_message({"loss/total": 0.3, "params_finite": 0.0})
 
 
@@ -282,8 +300,8 @@ def test_train_iteration_flags_nan_parameters(train_fn, init_state):
 
 
 def test_train_iteration_compiles_once():
-    """The state returned by the jitted iteration has the input's signature (no second compile); a Python float
-    leaf (the normalizer's std_eps) used to make the second call compile the whole iteration again."""
+    """The state returned by the jitted iteration has the input's signature (no second compile); a Python
+    float leaf (the normalizer's std_eps) used to make the second call compile the whole iteration again."""
     from tests import fake_env
 
     env, mo, ma = fake_env.make_env(num_envs=4)

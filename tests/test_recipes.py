@@ -21,7 +21,8 @@ def _params(**kw):
 def test_swing_height_target_follows_the_clock():
     p = _params(swing_height_m=0.1, stance_fraction=0.5)
     # phase 0.75: left leg mid-swing (s = 0.5 -> h), right leg (phase 0.25) in stance
-    np.testing.assert_allclose(R.swing_height_target_m(jnp.float32(0.75), jnp.bool_(False), p), [0.1, 0.0], atol=1e-6)
+    np.testing.assert_allclose(R.swing_height_target_m(jnp.float32(0.75), jnp.bool_(False), p), [0.1, 0.0],
+                               atol=1e-6)
     # phase 0.625: left at s = 0.25 -> h sin(pi/4)
     np.testing.assert_allclose(R.swing_height_target_m(jnp.float32(0.625), jnp.bool_(False), p),
                                [0.1 * math.sin(math.pi / 4), 0.0], atol=1e-6)
@@ -47,7 +48,8 @@ def test_alive_and_paper_terms():
 
 
 def test_foothold_terms_gated_by_edges():
-    x = make(stance=[1.0, 1.0], foot_contact=[1.0, 1.0], hold_dist_sq_m2=[0.0, 0.0], sole_unevenness_m=[0.0, 0.0],
+    x = make(stance=[1.0, 1.0], foot_contact=[1.0, 1.0], hold_dist_sq_m2=[0.0, 0.0],
+             sole_unevenness_m=[0.0, 0.0],
              foot_near_edge=[1.0, 0.0])
     assert float(R.feet_hold(x, PARAMS)) == pytest.approx(2.0)  # paper: every stance foot
     gated = _params(foothold_needs_edge=True)
@@ -83,8 +85,10 @@ def test_performance_gate_opens_once_and_ramps():
 def test_soft_gains_are_stable_explicit_pd():
     kp, kd = rc.pd_gains("soft")
     legs = list(rc.LEG_JOINT_IDS)
-    assert kp[rc.JOINT_NAMES.index("left_knee")] == 200.0 and kp[rc.JOINT_NAMES.index("right_ankle_pitch")] == 40.0
-    np.testing.assert_array_equal(kp[list(rc.UPPER_BODY_JOINT_IDS)], rc.KP_NM_PER_RAD[list(rc.UPPER_BODY_JOINT_IDS)])
+    assert kp[rc.JOINT_NAMES.index("left_knee")] == 200.0 and kp[
+        rc.JOINT_NAMES.index("right_ankle_pitch")] == 40.0
+    np.testing.assert_array_equal(kp[list(rc.UPPER_BODY_JOINT_IDS)],
+                                  rc.KP_NM_PER_RAD[list(rc.UPPER_BODY_JOINT_IDS)])
     assert np.all(kp[legs] <= rc.KP_NM_PER_RAD[legs])
     # kd dt / I < 2 with I the joint's armature alone (the lightest possible link)
     for name in ("soft", "stiff"):
@@ -99,12 +103,14 @@ def test_recipes_presets_and_flag_conflicts():
     assert paper.env.only_positive_rewards and paper.env.pd_gains == "stiff"
     assert paper.env.reward_scales == R.default_scales()
     assert not flat.env.only_positive_rewards and flat.env.plane_only and flat.env.terrain_types == ("flat",)
-    stairs = sum(t.startswith("pyramid_stairs") for t in terrain.env.terrain_types) / len(terrain.env.terrain_types)
+    stairs = sum(t.startswith("pyramid_stairs")
+                 for t in terrain.env.terrain_types) / len(terrain.env.terrain_types)
     assert stairs >= 0.4 and terrain.env.initial_level_max == 2 and not terrain.env.plane_only
     cfg = recipes.apply(flat, "ppo", ppo.PPOConfig(), ppo.PPOConfig())
     assert cfg.curriculum == "performance" and cfg.gate_mode == "performance"
     with pytest.raises(ValueError, match="contradicts recipe 'walk_flat'"):
-        recipes.apply(flat, "ppo", ppo.PPOConfig(curriculum="iterations", penalty_scale_start=0.5), ppo.PPOConfig())
+        recipes.apply(flat, "ppo", ppo.PPOConfig(curriculum="iterations", penalty_scale_start=0.5),
+                      ppo.PPOConfig())
     with pytest.raises(ValueError, match="unknown recipe"):
         recipes.get("run_fast")
 
@@ -120,10 +126,12 @@ def test_env_config_round_trips_through_json():
 
 def test_forward_progress_by_hand():
     cmd = [0.5, 0.0, 0.0]
-    assert float(R.forward_progress(make(command=cmd, base_lin_vel_yaw=[0.0, 0.3, 0.0]), PARAMS)) == 0.0  # sideways
+    # sideways
+    assert float(R.forward_progress(make(command=cmd, base_lin_vel_yaw=[0.0, 0.3, 0.0]), PARAMS)) == 0.0
     assert float(R.forward_progress(make(command=cmd, base_lin_vel_yaw=[0.25, 0.0, 0.0]), PARAMS)) == \
         pytest.approx(0.5)
-    assert float(R.forward_progress(make(command=cmd, base_lin_vel_yaw=[0.9, 0.0, 0.0]), PARAMS)) == 1.0  # capped
+    # capped
+    assert float(R.forward_progress(make(command=cmd, base_lin_vel_yaw=[0.9, 0.0, 0.0]), PARAMS)) == 1.0
     assert float(R.forward_progress(make(command=cmd, base_lin_vel_yaw=[-0.3, 0.0, 0.0]), PARAMS)) == 0.0
     # diagonal command (0.3, 0.4): |c| = 0.5; v = (0.3, 0) -> along = 0.3 * 0.6 = 0.18 -> 0.36
     x = make(command=[0.3, 0.4, 0.0], base_lin_vel_yaw=[0.3, 0.0, 0.0])
@@ -136,9 +144,11 @@ def test_marching_in_place_earns_no_gait_reward_when_gated():
     feet_swing_height / feet_air_time; walking at half the command earns half."""
     p = _params(swing_height_m=0.1, swing_height_sigma_m=0.05, gait_rewards_need_progress=True)
     march = dict(command=[0.5, 0.0, 0.0], gait_phase=0.75, foot_height_m=[0.1, 0.0])
-    assert float(R.feet_swing_height(make(**march), _params(swing_height_m=0.1))) == pytest.approx(1.0)  # ungated
+    # ungated
+    assert float(R.feet_swing_height(make(**march), _params(swing_height_m=0.1))) == pytest.approx(1.0)
     assert float(R.feet_swing_height(make(**march), p)) == 0.0
-    assert float(R.feet_swing_height(make(**march, base_lin_vel_yaw=[0.25, 0.0, 0.0]), p)) == pytest.approx(0.5)
+    assert float(R.feet_swing_height(make(**march, base_lin_vel_yaw=[0.25, 0.0, 0.0]),
+                                     p)) == pytest.approx(0.5)
     # single stance, air 0.3 s / contact 0.2 s -> min 0.2, times progress 0.5
     air = dict(command=[0.5, 0.0, 0.0], foot_contact=[1.0, 0.0], foot_contact_time_s=[0.2, 0.0],
                foot_air_time_s=[0.0, 0.3])
@@ -150,7 +160,8 @@ def test_low_speed_is_humanoid_gyms_form():
     fn = R.REWARD_TERMS["low_speed"][0]
     c = [0.6, 0.0, 0.0]
     assert float(fn(make(command=c, base_lin_vel_yaw=[0.1, 0, 0]), PARAMS)) == -1.0  # < 0.3
-    assert float(fn(make(command=c, base_lin_vel_yaw=[0.5, 0, 0]), PARAMS)) == pytest.approx(1.2)  # in [0.3, 0.72]
+    # in [0.3, 0.72]
+    assert float(fn(make(command=c, base_lin_vel_yaw=[0.5, 0, 0]), PARAMS)) == pytest.approx(1.2)
     assert float(fn(make(command=c, base_lin_vel_yaw=[0.9, 0, 0]), PARAMS)) == 0.0  # faster than 1.2 x
     assert float(fn(make(command=c, base_lin_vel_yaw=[-0.4, 0, 0]), PARAMS)) == -2.0  # wrong sign
     assert float(fn(make(command=[-0.6, 0, 0], base_lin_vel_yaw=[-0.5, 0, 0]), PARAMS)) == pytest.approx(1.2)

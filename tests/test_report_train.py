@@ -1,6 +1,6 @@
 """scripts/report_train.py on tiny hand-made stage-01 folders: the run_info/ layout (device and wall time in
-run_info/summary.json, steps/s and setup times in run_info/<method>/timings.jsonl) and the old one (all of it in
-metrics.json and the metrics rows, as in the runs committed under results/ and checkpoints/)."""
+run_info/summary.json, steps/s and setup times in run_info/<method>/timings.jsonl) and the old one (all of it
+in metrics.json and the metrics rows, as in the runs committed under results/ and checkpoints/)."""
 
 import importlib.util
 import json
@@ -23,7 +23,8 @@ def _write(path: Path, obj) -> None:
 
 
 def _rows(n: int, **extra_first) -> list[dict]:
-    rows = [{"iteration": i, "env_steps": 16 * i, "episode_return": 0.5 * i, "kl": 0.01} for i in range(1, n + 1)]
+    rows = [{"iteration": i, "env_steps": 16 * i, "episode_return": 0.5 * i, "kl": 0.01}
+            for i in range(1, n + 1)]
     rows[0].update(extra_first)
     return rows
 
@@ -45,10 +46,11 @@ def test_new_layout_reads_run_info(tmp_path):
     text = md.read_text()
     assert "Device: `NVIDIA H100 80GB HBM3`; stage wall time 125 s; complete: True." in text
     # median of 100, 300, 200 = 200; 10.0 + 20.5 + 1.5 = 32 s
-    assert ("3 iterations, 48 env steps; env steps/s (training, incl. the update) median 200; compile + first "
-            "iteration 32 s.") in text
+    assert ("3 iterations, 48 env steps; env steps/s (training, incl. the update) median 200; "
+            "compile + first iteration 32 s.") in text
     assert "| 3 | 48 | 1.500 |" in text
-    assert (tmp_path / "res" / "run_reward.png").read_bytes() == b"png" and "![reward](run_reward.png)" in text
+    assert (
+        tmp_path / "res" / "run_reward.png").read_bytes() == b"png" and "![reward](run_reward.png)" in text
 
 
 def test_old_layout_falls_back_to_metrics_json_and_the_rows(tmp_path):

@@ -1,10 +1,10 @@
-"""Same seed and inputs -> the same artifact hashes: stage 01 (slow; stages 02-05 are checked on the smoke run's own
-artifacts in tests/test_smoke_pipeline.py, which is part of `make test`).
+"""Same seed and inputs -> the same artifact hashes: stage 01 (slow; stages 02-05 are checked on the smoke
+run's own artifacts in tests/test_smoke_pipeline.py, which is part of `make test`).
 
 A forced rebuild of stage 01 at smoke size must give byte-identical ``policies/`` and ``curves/``: nothing
-run-specific (wall times, steps/s, host, TensorBoard event-file names) may sit in a declared output; those go to
-the stage's ``run_info/``, which the runner keeps unhashed. Equal output hashes mean every downstream key is
-unchanged, so stages 02-05 stay cached after the rebuild.
+run-specific (wall times, steps/s, host, TensorBoard event-file names) may sit in a declared output; those go
+to the stage's ``run_info/``, which the runner keeps unhashed. Equal output hashes mean every downstream key
+is unchanged, so stages 02-05 stay cached after the rebuild.
 """
 
 from __future__ import annotations
@@ -23,8 +23,10 @@ STAGE = "01_train_teacher_student"
 
 
 def _run_stage01(artifacts: pathlib.Path, *extra: str) -> dict:
-    proc = subprocess.run([sys.executable, "-m", "gaphl.pipeline", "run", "--profile", "smoke", "--artifacts-dir",
-                           str(artifacts), "--stage", STAGE, *extra], cwd=REPO, capture_output=True, text=True,
+    proc = subprocess.run([sys.executable, "-m", "gaphl.pipeline", "run", "--profile", "smoke",
+                           "--artifacts-dir",
+                           str(artifacts), "--stage", STAGE, *extra], cwd=REPO, capture_output=True,
+                          text=True,
                           timeout=2400)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return json.loads((artifacts / "smoke" / STAGE / "latest" / "manifest.json").read_text())

@@ -45,12 +45,14 @@ def test_tracking_terms():
     x = make(command=[1.0, 0.2, 0.5], base_lin_vel_yaw=[0.5, 0.0, 9.0], base_yaw_rate=0.0)
     assert val("tracking_lin_vel", x) == pytest.approx(math.exp(-4 * (0.25 + 0.04)), rel=1e-5)
     assert val("tracking_ang_vel", x) == pytest.approx(math.exp(-4 * 0.25), rel=1e-5)
-    assert val("base_height", make(base_height_over_feet_m=0.75)) == pytest.approx(math.exp(-200 * 0.0025), rel=1e-5)
+    assert val("base_height",
+               make(base_height_over_feet_m=0.75)) == pytest.approx(math.exp(-200 * 0.0025), rel=1e-5)
 
 
 def test_contact_swing_track_punishes_swing_force_and_stance_motion():
     # left in stance moving at (1, 2) m/s; right in swing carrying (0, 0, 10) N
-    x = make(stance=[1.0, 0.0], foot_vel=[[1.0, 2.0, 7.0], [9.0, 9.0, 9.0]], foot_force=[[100.0, 0, 0], [0, 0, 10.0]])
+    x = make(stance=[1.0, 0.0], foot_vel=[[1.0, 2.0, 7.0], [9.0, 9.0, 9.0]],
+             foot_force=[[100.0, 0, 0], [0, 0, 10.0]])
     expected = -(1 - math.exp(-100 / 50)) - (1 - math.exp(-5 / 5))
     assert val("contact_swing_track", x) == pytest.approx(expected, rel=1e-5)
     assert val("contact_swing_track", make(stance=[1.0, 1.0])) == 0.0
@@ -64,7 +66,8 @@ def test_natural_swing_arm_contralateral_target():
     qd = np.zeros(NJ, np.float32)
     qd[0] = 1.0  # left hip pitch -> right shoulder velocity target 0.5; actual 0
     x = make(joint_pos=q, joint_vel=qd)
-    assert val("natural_swing_arm", x) == pytest.approx(math.exp(-0.01 / 0.02) + math.exp(-0.25 / 0.1), rel=1e-5)
+    assert val("natural_swing_arm", x) == pytest.approx(math.exp(-0.01 / 0.02) + math.exp(-0.25 / 0.1),
+                                                        rel=1e-5)
 
 
 def test_regularization_terms():
@@ -134,18 +137,22 @@ def test_foot_terms():
 
 def test_feet_air_time_biped():
     # right in the air for 0.3 s, left on the ground for 0.2 s: min = 0.2
-    x = make(command=[0.5, 0, 0], foot_contact=[1.0, 0.0], foot_contact_time_s=[0.2, 0.0], foot_air_time_s=[0.0, 0.3])
+    x = make(command=[0.5, 0, 0], foot_contact=[1.0, 0.0], foot_contact_time_s=[0.2, 0.0],
+             foot_air_time_s=[0.0, 0.3])
     assert val("feet_air_time", x) == pytest.approx(0.2)
-    x = make(command=[0.5, 0, 0], foot_contact=[1.0, 0.0], foot_contact_time_s=[0.9, 0.0], foot_air_time_s=[0.0, 0.7])
+    x = make(command=[0.5, 0, 0], foot_contact=[1.0, 0.0], foot_contact_time_s=[0.9, 0.0],
+             foot_air_time_s=[0.0, 0.7])
     assert val("feet_air_time", x) == pytest.approx(0.5)  # cap
     x = make(command=[0.5, 0, 0], foot_contact=[1.0, 1.0], foot_contact_time_s=[0.9, 0.6])
     assert val("feet_air_time", x) == 0.0  # double stance
-    x = make(command=[0.05, 0, 0], foot_contact=[1.0, 0.0], foot_contact_time_s=[0.2, 0.0], foot_air_time_s=[0.0, 0.3])
+    x = make(command=[0.05, 0, 0], foot_contact=[1.0, 0.0], foot_contact_time_s=[0.2, 0.0],
+             foot_air_time_s=[0.0, 0.3])
     assert val("feet_air_time", x) == 0.0  # standing command
 
 
 def test_feet_hold_and_stair_flat():
-    x = make(stance=[1.0, 1.0], foot_contact=[1.0, 0.0], hold_dist_sq_m2=[0.01, 0.0], sole_unevenness_m=[0.1, 0.0])
+    x = make(stance=[1.0, 1.0], foot_contact=[1.0, 0.0], hold_dist_sq_m2=[0.01, 0.0],
+             sole_unevenness_m=[0.1, 0.0])
     assert val("feet_hold", x) == pytest.approx(math.exp(-1.0), rel=1e-5)  # right not in contact
     assert val("feet_stair_flat", x) == pytest.approx(math.exp(-0.4), rel=1e-5)
 
@@ -174,7 +181,8 @@ def test_compute_rewards_dt_factor_scales_all_and_penalty_scale_only_negative_te
 def test_paper_weights_signs():
     s = R.default_scales()
     assert s["tracking_lin_vel"] == 1.0 and s["joint_pos_limits"] == -0.2 and s["gait_action_limit"] == -0.25
-    assert s["joint_deviation_hip"] == -0.5 and s["feet_stair_flat"] == 0.25 and s["undesired_contacts"] == -1.5
+    assert s["joint_deviation_hip"] == -0.5 and s["feet_stair_flat"] == 0.25 and s[
+        "undesired_contacts"] == -1.5
     assert len(R.PAPER_TERMS) == 27 and all(s[n] == 0.0 for n in set(s) - set(R.PAPER_TERMS))
 
 
@@ -184,5 +192,6 @@ def test_penalty_curriculum_scale_by_hand():
     assert float(f(50, 0.1, 100)) == pytest.approx(0.1 + 0.9 * 0.5)   # 0.55
     assert float(f(100, 0.1, 100)) == pytest.approx(1.0)
     assert float(f(5000, 0.1, 100)) == pytest.approx(1.0)
-    assert float(f(0, 0.1, 0)) == 1.0                                  # ramp 0: the paper's weights throughout
+    # ramp 0: the paper's weights throughout
+    assert float(f(0, 0.1, 0)) == 1.0
     assert float(jax.jit(lambda k: f(k, 0.2, 10))(jnp.int32(5))) == pytest.approx(0.6)

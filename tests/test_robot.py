@@ -57,7 +57,9 @@ def test_mass_and_standing_height(scene):
     np.testing.assert_allclose(d.site_xmat[cam].reshape(3, 3)[:, 2], [0, 0, -1], atol=1e-6)
     np.testing.assert_allclose(d.site_xmat[cam].reshape(3, 3)[:, 0], [1, 0, 0], atol=1e-6)
     assert abs(d.site_xpos[cam][2] - rc.DEPTH_CAMERA_HEIGHT_M) < 1e-3
-    assert np.all(rc.JOINT_RANGE_RAD[:, 0] < rc.DEFAULT_POSE_RAD) and np.all(rc.DEFAULT_POSE_RAD < rc.JOINT_RANGE_RAD[:, 1])
+    assert np.all(rc.JOINT_RANGE_RAD[:,
+                                     0] < rc.DEFAULT_POSE_RAD) and np.all(
+                                         rc.DEFAULT_POSE_RAD < rc.JOINT_RANGE_RAD[:, 1])
 
 
 def test_collision_filtering(scene):
@@ -68,7 +70,8 @@ def test_collision_filtering(scene):
             continue
         if m.geom_group[g] == rc.GEOM_GROUP_ROBOT_COLLISION:
             assert (m.geom_contype[g], m.geom_conaffinity[g]) == (2, 1)
-            assert int(m.geom_type[g]) in (int(mujoco.mjtGeom.mjGEOM_SPHERE), int(mujoco.mjtGeom.mjGEOM_CAPSULE))
+            assert int(m.geom_type[g]) in (int(mujoco.mjtGeom.mjGEOM_SPHERE),
+                                           int(mujoco.mjtGeom.mjGEOM_CAPSULE))
         else:
             assert m.geom_group[g] == rc.GEOM_GROUP_ROBOT_BODY
             assert (m.geom_contype[g], m.geom_conaffinity[g]) == (0, 0)
@@ -120,7 +123,8 @@ def _drift_native(m, seconds):
     d = _standing_data(m)
     z = []
     for _ in range(int(round(seconds / m.opt.timestep))):
-        d.ctrl[:] = pd_torque(d.qpos[7:], d.qvel[6:], rc.DEFAULT_POSE_RAD, rc.KP_NM_PER_RAD, rc.KD_NM_S_PER_RAD,
+        d.ctrl[:] = pd_torque(d.qpos[7:], d.qvel[6:], rc.DEFAULT_POSE_RAD, rc.KP_NM_PER_RAD,
+                              rc.KD_NM_S_PER_RAD,
                               rc.TORQUE_LIMIT_NM)
         mujoco.mj_step(m, d)
         z.append(d.qpos[2])

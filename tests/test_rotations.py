@@ -1,4 +1,5 @@
-"""gaphl.core.rotations and gaphl.sim.control against hand-computed rotations and torques, in numpy and in JAX."""
+"""gaphl.core.rotations and gaphl.sim.control against hand-computed rotations and
+torques, in numpy and in JAX."""
 
 import math
 
@@ -24,7 +25,8 @@ def test_rotating_x_by_90_deg_about_z(xp):
     assert float(rotations.quat_yaw(q)) == pytest.approx(math.pi / 2, abs=1e-6)
     np.testing.assert_allclose(rotations.yaw_rotate_inv(xp.float32(math.pi / 2), xp.asarray([0, 2.0, 3.0])),
                                [2, 0, 3], atol=1e-6)
-    assert isinstance(rotations.quat_rotate(q, xp.asarray([1.0, 0, 0])), np.ndarray if xp is np else jnp.ndarray)
+    assert isinstance(rotations.quat_rotate(q, xp.asarray([1.0, 0, 0])), np.ndarray if xp is np
+                      else jnp.ndarray)
 
 
 def test_quat_to_mat_matches_mujoco_and_normalises():
@@ -52,8 +54,8 @@ def test_array_module_follows_the_inputs():
 
 @pytest.mark.parametrize("xp", [np, jnp])
 def test_pd_torque_by_hand(xp):
-    """kp 100, kd 2: joint 0 at 0.1 rad short of target moving at 1 rad/s -> 100*0.1 - 2*1 = 8 N m; joint 1 asks
-    100*0.5 = 50 N m, clipped to its 20 N m limit."""
+    """kp 100, kd 2: joint 0 at 0.1 rad short of target moving at 1 rad/s -> 100*0.1 - 2*1 = 8 N m; joint 1
+    asks 100*0.5 = 50 N m, clipped to its 20 N m limit."""
     q, qd, tgt = xp.asarray([0.0, 0.0]), xp.asarray([1.0, 0.0]), xp.asarray([0.1, 0.5])
     kp, kd, lim = xp.asarray([100.0, 100.0]), xp.asarray([2.0, 2.0]), xp.asarray([30.0, 20.0])
     np.testing.assert_allclose(control.pd_demanded_torque(q, qd, tgt, kp, kd), [8.0, 50.0], rtol=1e-6)

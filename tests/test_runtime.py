@@ -1,5 +1,5 @@
-"""The numpy runtime: pure pieces against hand values / gaphl.sim.gait, a tick on a real exported bundle, a short
-sim-to-sim episode, and the observation assembly against GaphlEnv for the same state."""
+"""The numpy runtime: pure pieces against hand values / gaphl.sim.gait, a tick on a real exported bundle, a
+short sim-to-sim episode, and the observation assembly against GaphlEnv for the same state."""
 
 import dataclasses
 
@@ -35,11 +35,13 @@ def test_projected_gravity_hand_values():
 def test_gait_post_processing_equals_gaphl_gait(cfg):
     g = gait.GaitConfig()
     buf_np = runtime.initial_state(cfg).gait_buffer_hz
-    buf_j, phase_np, phase_j = gait.init_filter(g.filter_window, g.nominal_frequency_hz), 0.0, jnp.float32(0.0)
+    buf_j, phase_np, phase_j = gait.init_filter(g.filter_window,
+                                                g.nominal_frequency_hz), 0.0, jnp.float32(0.0)
     for a in (0.5, 3.0, -3.0, 0.1, -0.2, 1.0):  # includes clipped values on both sides
         phase_np, f_np, buf_np = runtime.post_process_gait(cfg, a, buf_np, phase_np)
         phase_j, f_j, buf_j, _ = gait.process_gait_action(jnp.float32(a), buf_j, phase_j, cfg.ctrl_dt_s, g)
-        assert phase_np == pytest.approx(float(phase_j), abs=1e-6) and f_np == pytest.approx(float(f_j), abs=1e-6)
+        assert phase_np == pytest.approx(float(phase_j),
+                                         abs=1e-6) and f_np == pytest.approx(float(f_j), abs=1e-6)
     # hand value for the first step: f_raw = 1.15, buffer [1, 1, 1, 1.15] -> 1.0375 Hz, phase 0.02075
     p, f, b = runtime.post_process_gait(cfg, 0.5, runtime.initial_state(cfg).gait_buffer_hz, 0.0)
     assert f == pytest.approx(1.0375) and p == pytest.approx(0.02075)
@@ -77,7 +79,8 @@ def test_assemble_o_pro_layout_and_targets(cfg):
     a = np.zeros(32, np.float32)
     a[3] = 1.0
     t = runtime.action_to_targets(cfg, a)
-    assert t[3] == pytest.approx(cfg.default_pose_rad[3] + 0.25) and t[0] == pytest.approx(cfg.default_pose_rad[0])
+    assert t[3] == pytest.approx(cfg.default_pose_rad[3] + 0.25) and t[0] == pytest.approx(
+        cfg.default_pose_rad[0])
     tau = runtime.pd_torque(cfg, t, np.asarray(cfg.default_pose_rad), np.zeros(31))
     assert tau[3] == pytest.approx(min(cfg.kp_nm_per_rad[3] * 0.25, cfg.torque_limit_nm[3]))
 
@@ -90,9 +93,12 @@ def bundle(tmp_path_factory):
     out = tmp_path_factory.mktemp("bundle")
     cfg = export.default_deploy_config(history_length=H, action_scale_rad=0.25,
                                        camera_config=camera.CameraConfig(width_px=16, height_px=8))
-    net_cfg = networks.NetworkConfig(pri_encoder_hidden=(16,), pro_encoder_hidden=(16,), per_encoder_hidden=(16,),
-                                     head_hidden=(16,), critic_hidden=(8,), pri_latent_dim=8, per_latent_dim=8)
-    dims = {"o_pro": 106, "o_pro_noisy": 106, "o_pri": 74, "height_gt": 425, "height_noisy": 425, "o_his": H * 106}
+    net_cfg = networks.NetworkConfig(pri_encoder_hidden=(16,), pro_encoder_hidden=(16,),
+                                     per_encoder_hidden=(16,),
+                                     head_hidden=(16,), critic_hidden=(8,), pri_latent_dim=8,
+                                     per_latent_dim=8)
+    dims = {"o_pro": 106, "o_pro_noisy": 106, "o_pri": 74, "height_gt": 425, "height_noisy": 425,
+            "o_his": H * 106}
     params = networks.init_params(net_cfg, {k: jnp.zeros((d,)) for k, d in dims.items()}, jax.random.key(0))
     rng = np.random.default_rng(0)
     mean = {k: (0.1 * rng.normal(size=d)).astype(np.float32) for k, d in dims.items()}
@@ -133,7 +139,8 @@ def test_runtime_tick_matches_jax_and_advances_state(bundle):
     # flat ground 0.8 m below a level camera: depth 0.8 everywhere
     depth = np.full((intr.height_px, intr.width_px), 0.8, np.float32)
     pro = runtime.Proprio(command=np.array([0.5, 0, 0]), base_ang_vel_rad_s=np.zeros(3),
-                          base_quat_wxyz=np.array([1.0, 0, 0, 0]), joint_pos_rad=np.asarray(cfg.default_pose_rad),
+                          base_quat_wxyz=np.array([1.0, 0, 0, 0]),
+                          joint_pos_rad=np.asarray(cfg.default_pose_rad),
                           joint_vel_rad_s=np.zeros(31))
     o1 = rt.step(depth, pro)
     # raw map: ground is 0.8 m below the camera, which is DEPTH_CAMERA_BELOW_BASE_M below the base
@@ -157,7 +164,8 @@ def test_sim2sim_runs_briefly_on_both_courses(bundle):
     out, *_ = bundle
     rt = runtime.DeployRuntime(out)
     for course in sim2sim.COURSES:
-        res, rec = sim2sim.run_episode(rt, sim2sim.Sim2SimConfig(course=course, duration_s=0.4), record_ticks=2)
+        res, rec = sim2sim.run_episode(rt, sim2sim.Sim2SimConfig(course=course, duration_s=0.4),
+                                       record_ticks=2)
         assert 1 <= res.num_ticks <= 20 and np.isfinite(res.distance_m)
         assert len(rec) == 2 and rec[0]["depth_m"].shape == (8, 16)
         assert 0.0 < res.mean_valid_cell_fraction <= 1.0  # the camera sees the ground
@@ -167,9 +175,11 @@ def test_sim2sim_runs_briefly_on_both_courses(bundle):
 def test_observation_assembly_equals_env(cfg):
     from gaphl.sim import env as env_lib
 
-    ecfg = dataclasses.replace(env_lib.default_config(), observation_noise_enabled=False, randomization_enabled=False)
+    ecfg = dataclasses.replace(env_lib.default_config(), observation_noise_enabled=False,
+                               randomization_enabled=False)
     env = env_lib.GaphlEnv(ecfg)
-    dcfg = dataclasses.replace(cfg, history_length=env_lib.HISTORY_LENGTH, action_scale_rad=(ecfg.action_scale_rad,) * 31)
+    dcfg = dataclasses.replace(cfg, history_length=env_lib.HISTORY_LENGTH,
+                               action_scale_rad=(ecfg.action_scale_rad,) * 31)
     state = jax.jit(env.reset)(jax.random.key(0))
     action = 0.3 * jnp.sin(jnp.arange(32.0))
     state = jax.jit(env.step)(state, action)

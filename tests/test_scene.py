@@ -60,7 +60,8 @@ def test_build_scene_rejects_a_robot_with_its_own_floor():
 
 
 def test_select_slots_picks_nearest_boxes():
-    ter = T.generate_tile(jax.random.PRNGKey(0), T.TERRAIN_TYPES.index("pyramid_stairs_down"), T.NUM_LEVELS - 1)
+    ter = T.generate_tile(jax.random.PRNGKey(0), T.TERRAIN_TYPES.index("pyramid_stairs_down"), T.NUM_LEVELS
+                          - 1)
     pos, size = scene.select_slots(ter, jnp.array([1.70, 0.0]), 3)
     # east strips of rings 2 (x 1.55..1.85, the point is on it), then rings 1 and 3 (both 0.15 m away)
     lo_x = np.asarray(pos[:, 0] - size[:, 0])
@@ -192,9 +193,9 @@ def test_plane_only_model_matches_slotted_model_on_flat_ground():
 
 
 def test_row_cut_settings_shrink_the_solver_as_counted():
-    """Constraint rows per setting (MJX sizes its solver by every candidate contact): pyramidal condim 3 = 4 rows
-    per contact, condim 1 = 1; each hard-limited joint 1 row. 4 slots x 12 robot collision geoms (4 capsules with
-    2 box contacts each, 8 spheres) = 64 contacts."""
+    """Constraint rows per setting (MJX sizes its solver by every candidate contact): pyramidal condim 3 = 4
+    rows per contact, condim 1 = 1; each hard-limited joint 1 row. 4 slots x 12 robot collision geoms (4
+    capsules with 2 box contacts each, 8 spheres) = 64 contacts."""
     legs_waist_free = tuple(rc.JOINT_NAMES[i] for i in rc.HEAD_JOINT_IDS + rc.ARM_JOINT_IDS)
 
     def sizes(**kw):

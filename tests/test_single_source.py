@@ -15,16 +15,20 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 # value -> (owner file, regex of a definition)
 DEFINITIONS = {
-    "camera width 64 px": ("src/gaphl/perception/camera.py", r"width_px\s*:\s*(int\s*=\s*)?64\b|width_px\s*=\s*64\b"),
-    "action scale": ("src/gaphl/sim/env.py", r"action_scale_rad\s*:\s*(float\s*=\s*)?\d|action_scale_rad\s*=\s*\d"),
-    "fall height 0.45 m": ("src/gaphl/sim/terminations.py", r"(?i)base_height\w*\s*(:\s*float\s*=|:|=)\s*0\.45\b"),
+    "camera width 64 px": ("src/gaphl/perception/camera.py",
+                           r"width_px\s*:\s*(int\s*=\s*)?64\b|width_px\s*=\s*64\b"),
+    "action scale": ("src/gaphl/sim/env.py",
+                     r"action_scale_rad\s*:\s*(float\s*=\s*)?\d|action_scale_rad\s*=\s*\d"),
+    "fall height 0.45 m": ("src/gaphl/sim/terminations.py",
+                           r"(?i)base_height\w*\s*(:\s*float\s*=|:|=)\s*0\.45\b"),
     "fall tilt 1.0 rad": ("src/gaphl/sim/terminations.py", r"(?i)tilt\w*\s*(:\s*float\s*=|:|=)\s*1\.0\b"),
     "PD law": ("src/gaphl/sim/control.py", r"kp\w*\)?\s*\*\s*\(\s*q_target\w*\s*-\s*q\w*\)\s*-\s*"),
     "sha256_file": ("src/gaphl/core/fileio.py", r"^def sha256_file\("),
     "atomic JSON/text write": ("src/gaphl/core/fileio.py", r"^def (write_json\w*|\w*atomic\w*)\("),
     "quaternion helpers": ("src/gaphl/core/rotations.py",
                            r"^def (quat_\w+|\w*_quat|yaw_rotate\w*|\w*_yaw|projected_gravity)\(|arctan2\(2"),
-    "o_pro layout": ("src/gaphl/sim/observations.py", r"\(\s*\"joint_vel\"\s*,\s*(31|rc\.NUM_JOINTS|NJ)\s*\)"),
+    "o_pro layout": ("src/gaphl/sim/observations.py",
+                     r"\(\s*\"joint_vel\"\s*,\s*(31|rc\.NUM_JOINTS|NJ)\s*\)"),
 }
 
 # (value, file): copies in files this change does not own; each line says what replaces it
@@ -32,8 +36,10 @@ NOT_YET_FIXED: set[tuple[str, str]] = set()
 
 # a name that matches a pattern but is not a copy of the value
 NOT_A_COPY = {
-    ("atomic JSON/text write", "src/gaphl/rl/training_run.py"),  # write_jsonl: JSON lines through fileio.write_text_atomic
-    ("quaternion helpers", "src/gaphl/sim/mirror.py"),  # mirror_quat_wxyz: the left-right mirror map of a quaternion
+    # write_jsonl: JSON lines through fileio.write_text_atomic
+    ("atomic JSON/text write", "src/gaphl/rl/training_run.py"),
+    # mirror_quat_wxyz: the left-right mirror map of a quaternion
+    ("quaternion helpers", "src/gaphl/sim/mirror.py"),
 }
 
 

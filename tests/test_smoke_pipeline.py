@@ -25,27 +25,32 @@ STAGES = ("01_train_teacher_student", "02_collect_depth", "03_train_unet", "04_e
 
 def _runner(artifacts: pathlib.Path, timeout_s: float, *extra: str) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "gaphl.pipeline", "run", "--profile", "smoke", "--artifacts-dir", str(artifacts),
+        [sys.executable, "-m", "gaphl.pipeline", "run", "--profile", "smoke", "--artifacts-dir",
+         str(artifacts),
          *extra], cwd=REPO, capture_output=True, text=True, timeout=timeout_s)
 
 
 def _start(artifacts: pathlib.Path, log: pathlib.Path, *extra: str) -> subprocess.Popen:
-    """``_runner`` without waiting, stdout and stderr into ``log`` (no pipe to fill while another runner is read)."""
+    """``_runner`` without waiting, stdout and stderr into ``log`` (no pipe to fill while
+    another runner is read)."""
     with open(log, "w") as f:
         return subprocess.Popen(
-            [sys.executable, "-m", "gaphl.pipeline", "run", "--profile", "smoke", "--artifacts-dir", str(artifacts),
+            [sys.executable, "-m", "gaphl.pipeline", "run", "--profile", "smoke", "--artifacts-dir",
+             str(artifacts),
              *extra], cwd=REPO, stdout=f, stderr=subprocess.STDOUT, text=True)
 
 
 def _git_status() -> str | None:
     """``git status --porcelain`` of the repo (None outside a git checkout)."""
-    proc = subprocess.run(["git", "status", "--porcelain", "--untracked-files=all"], cwd=REPO, capture_output=True,
+    proc = subprocess.run(["git", "status", "--porcelain", "--untracked-files=all"], cwd=REPO,
+                          capture_output=True,
                           text=True)
     return proc.stdout if proc.returncode == 0 else None
 
 
 def _results_files() -> dict[str, int]:
-    return {p.relative_to(REPO).as_posix(): p.stat().st_mtime_ns for p in (REPO / "results").rglob("*") if p.is_file()}
+    return {p.relative_to(REPO).as_posix(): p.stat().st_mtime_ns for p in (REPO / "results").rglob("*")
+            if p.is_file()}
 
 
 @pytest.fixture(scope="session")
@@ -54,7 +59,8 @@ def smoke_run(tmp_path_factory) -> tuple[pathlib.Path, subprocess.CompletedProce
     before = {"git": _git_status(), "results": _results_files()}
     proc = _runner(artifacts, timeout_s=2400)
     if proc.returncode != 0:
-        pytest.fail(f"smoke pipeline failed (rc {proc.returncode}):\n{proc.stdout[-6000:]}\n{proc.stderr[-6000:]}")
+        pytest.fail("smoke pipeline failed (rc "
+                    f"{proc.returncode}):\n{proc.stdout[-6000:]}\n{proc.stderr[-6000:]}")
     after = {"git": _git_status(), "results": _results_files()}
     return artifacts / "smoke", proc, before, after
 
@@ -66,7 +72,8 @@ def smoke(smoke_run) -> pathlib.Path:
 
 def test_smoke_run_writes_nothing_under_version_control(smoke_run):
     _, _, before, after = smoke_run
-    assert after["results"] == before["results"], "the smoke run wrote into results/ (tracked) without --publish"
+    assert after["results"] == before["results"], ("the smoke run wrote into results/ (tracked) "
+                                                   "without --publish")
     if before["git"] is not None:  # other edits may be in progress; the run itself must add no change
         assert after["git"] == before["git"]
 
@@ -100,7 +107,8 @@ def test_stage01_writes_a_loadable_student_policy(smoke):
     assert action.shape == (2, 32) and np.all(np.isfinite(action))
     assert (out / "curves" / "sts" / "metrics.jsonl").is_file()
     html = (out / "curves" / "sts" / "report.html").read_text()  # the training dashboard
-    for title in ("return", "episode length", "terrain level", "velocity tracking", "air time", "action std", "learning rate", "KL",
+    for title in ("return", "episode length", "terrain level", "velocity tracking", "air time", "action std",
+                  "learning rate", "KL",
                   "student share", "env steps/s"):
         assert title.lower() in html.lower(), title
 
@@ -135,11 +143,13 @@ def test_stage04_writes_the_success_table_and_figures(smoke):
     assert {c["scenario"] for c in cells} == names
     assert {c["mode"] for c in cells} == {"height_noisy", "unet"}
     assert all(c["n"] == 2 and 0.0 <= c["ci_low"] <= c["ratio"] <= c["ci_high"] <= 1.0 for c in cells)
-    for f in ("success.md", "success_height_noisy.png", "success_unet.png", "gait_trace.png", "terrain_level.png"):
+    for f in ("success.md", "success_height_noisy.png", "success_unet.png", "gait_trace.png",
+              "terrain_level.png"):
         assert (out / f).is_file(), f
     from gaphl.evaluation import video
 
-    if video.pick_backend() is not None:  # one cell's first failure (smoke: video_max_cells 1): MP4 + contact sheet
+    # one cell's first failure (smoke: video_max_cells 1): MP4 + contact sheet
+    if video.pick_backend() is not None:
         assert list((out / "videos").glob("*.mp4")) and list((out / "videos").glob("*.png"))
 
 
@@ -151,7 +161,8 @@ def test_stage05_bundle_carries_the_dataset_camera_and_describes_its_tensors(smo
     cfg = B.load_bundle(out / "deploy")
     _, meta, _ = dataset.load_dataset_dir(_out(smoke, "02_collect_depth") / "dataset")
     camera = meta["config"]["camera"]  # stage 02 -> dataset metadata -> U-Net folder -> deploy.json
-    assert (cfg.camera_width_px, cfg.camera_height_px) == (camera["width_px"], camera["height_px"]) == (64, 32)
+    assert (cfg.camera_width_px, cfg.camera_height_px) == (camera["width_px"],
+                                                           camera["height_px"]) == (64, 32)
     tensors = json.loads((out / "deploy" / "deploy.json").read_text())["tensors"]
     action = tensors[cfg.policy_onnx]["outputs"]["action"]
     assert action["shape"] == [1, 32] and set(action["layout"]) == {"[0:31]", "[31]"}
@@ -171,9 +182,10 @@ def test_forced_rebuild_of_stages_02_to_05_reproduces_their_output_hashes(smoke,
     a rebuild leaves everything downstream cached. Stage 01 is checked in test_reproducible.py (slow).
 
     The rebuild runs as two runners at once, each on its own copy of the artifacts: 02 + 03, and 04 + 05 (they
-    read only 01's and 03's outputs, cached in the copy). On the 2-core CPU this module is the suite's critical
-    path and the rest of the suite is done by now, so the second core takes half of the rebuild. A plain run on
-    each copy afterwards must rebuild nothing (on the first: 02 and 03 reproduced, so 04 and 05 stay cached)."""
+    read only 01's and 03's outputs, cached in the copy). On the 2-core CPU this module is the suite's
+    critical path and the rest of the suite is done by now, so the second core takes half of the rebuild. A
+    plain run on each copy afterwards must rebuild nothing (on the first: 02 and 03 reproduced, so 04 and 05
+    stay cached)."""
     groups = (STAGES[1:3], STAGES[3:])
 
     def hashes(root: pathlib.Path, stages) -> dict[str, dict]:

@@ -1,4 +1,5 @@
-"""Stage 02 end to end: fails clearly without a policy; a smoke collection writes a valid, verified dataset."""
+"""Stage 02 end to end: fails clearly without a policy; a smoke collection writes a
+valid, verified dataset."""
 
 import json
 import os
@@ -60,7 +61,8 @@ def test_smoke_collection_writes_verified_dataset(tmp_path):
     assert np.all(frames["height_gt"][:, 12, 8] < -0.5)
     assert (frames["depth_m"] > 0).mean() > 0.5
     metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["num_frames"] == 30 and metrics["mcap_sha256"] == fileio.sha256_file(str(d / dataset.DATASET_FILE))
+    assert metrics["num_frames"] == 30 and metrics["mcap_sha256"] == fileio.sha256_file(
+        str(d / dataset.DATASET_FILE))
     assert (d / "depth_frames.png").stat().st_size > 10_000
     # a damaged file is rejected by the checksum before it is parsed
     with open(d / dataset.DATASET_FILE, "r+b") as f:

@@ -1,5 +1,5 @@
-"""Stage 03 end to end on a tiny synthetic MCAP dataset written with gaphl.perception.dataset's writer: outputs, report,
-publishing, the saved U-Net folders, and a clear error on a corrupted dataset."""
+"""Stage 03 end to end on a tiny synthetic MCAP dataset written with gaphl.perception.dataset's writer:
+outputs, report, publishing, the saved U-Net folders, and a clear error on a corrupted dataset."""
 
 import json
 import os
@@ -30,7 +30,8 @@ def _write_dataset(folder: Path, num_frames: int = 96, frames_per_episode: int =
         "height_mask": d["mask"] > 0,
         "height_gt": d["gt_height"],
         "base_pos_m": np.zeros((num_frames, 3), np.float32) + [0, 0, 0.9],
-        "base_quat_wxyz": np.stack([np.cos(yaw / 2), 0 * yaw, 0 * yaw, np.sin(yaw / 2)], axis=1).astype(np.float32),
+        "base_quat_wxyz": np.stack([np.cos(yaw / 2), 0 * yaw, 0 * yaw, np.sin(yaw / 2)],
+                                   axis=1).astype(np.float32),
         "command": np.zeros((num_frames, 3), np.float32),
         "episode_id": episode,
         "env_id": episode % 2,
@@ -112,7 +113,8 @@ def test_validate_split_maps_heights_into_the_policy_range():
     """Datasets from before the height clip (pits at -2.8 m) are mapped into grid.HEIGHT_RANGE_M at load."""
     import importlib.util
 
-    spec = importlib.util.spec_from_file_location("gaphl_stage03_under_test", ROOT / "stages" / "03_train_unet.py")
+    spec = importlib.util.spec_from_file_location("gaphl_stage03_under_test",
+                                                  ROOT / "stages" / "03_train_unet.py")
     stage03 = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = stage03  # dataclasses look their module up there
     spec.loader.exec_module(stage03)

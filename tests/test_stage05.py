@@ -1,4 +1,5 @@
-"""Stage 05 end to end on smoke artifacts: a random-weight policy folder and U-Net folder -> bundle + sim2sim."""
+"""Stage 05 end to end on smoke artifacts: a random-weight policy folder and U-Net folder
+-> bundle + sim2sim."""
 
 import json
 import subprocess
@@ -22,10 +23,14 @@ HISTORY = 3
 
 def write_smoke_policy(folder: Path, seed: int = 0) -> Path:
     """A tiny random student/teacher policy folder with a non-trivial normalizer (o_his = HISTORY x 106)."""
-    net_cfg = networks.NetworkConfig(pri_encoder_hidden=(16,), pro_encoder_hidden=(32,), per_encoder_hidden=(16,),
-                                     head_hidden=(32,), critic_hidden=(8,), pri_latent_dim=8, per_latent_dim=8)
-    dims = {"o_pro": 106, "o_pro_noisy": 106, "o_pri": 74, "height_gt": 425, "height_noisy": 425, "o_his": HISTORY * 106}
-    params = networks.init_params(net_cfg, {k: jnp.zeros((d,)) for k, d in dims.items()}, jax.random.key(seed))
+    net_cfg = networks.NetworkConfig(pri_encoder_hidden=(16,), pro_encoder_hidden=(32,),
+                                     per_encoder_hidden=(16,),
+                                     head_hidden=(32,), critic_hidden=(8,), pri_latent_dim=8,
+                                     per_latent_dim=8)
+    dims = {"o_pro": 106, "o_pro_noisy": 106, "o_pri": 74, "height_gt": 425, "height_noisy": 425,
+            "o_his": HISTORY * 106}
+    params = networks.init_params(net_cfg, {k: jnp.zeros((d,)) for k, d in dims.items()},
+                                  jax.random.key(seed))
     rng = np.random.default_rng(seed)
     mean = {k: (0.1 * rng.normal(size=d)).astype(np.float32) for k, d in dims.items()}
     mean["height_gt"] = mean["height_noisy"] = np.full(425, -0.85, np.float32)
@@ -74,7 +79,8 @@ def test_stage_parity_metrics_within_tolerance(stage_out):
 def test_stage_sim2sim_ran_both_courses(stage_out):
     s = json.loads((stage_out / "sim2sim.json").read_text())
     assert set(s["results"]) == {"flat", "stairs"}
-    timing = json.loads((stage_out / "run_info" / "timing.json").read_text())  # latencies: run_info (unhashed)
+    # latencies: run_info (unhashed)
+    timing = json.loads((stage_out / "run_info" / "timing.json").read_text())
     for course, r in s["results"].items():
         assert 1 <= r["num_ticks"] <= 50 and np.isfinite(r["distance_m"])
         assert not any("latency" in k for k in r)

@@ -48,7 +48,8 @@ def test_every_type_and_level_gives_finite_boxes_inside_the_tile(all_tiles):
         body = slice(0, T.MAX_BOXES - T.NUM_APRON_BOXES)
         assert (lo[body][tile, :2] >= -T.TILE_HALF_M - 1e-5).all(), (name, lv)
         assert (hi[body][tile, :2] <= T.TILE_HALF_M + 1e-5).all(), (name, lv)
-        np.testing.assert_allclose(lo[body][tile, 2], T.PIT_FLOOR_Z_M, atol=1e-5)  # columns stand on the floor
+        # columns stand on the floor
+        np.testing.assert_allclose(lo[body][tile, 2], T.PIT_FLOOR_Z_M, atol=1e-5)
         # the apron frames the tile at z = 0
         apron_top = hi[-T.NUM_APRON_BOXES:, 2]
         np.testing.assert_allclose(apron_top, 0.0, atol=1e-6)
@@ -169,7 +170,8 @@ def test_heightmap_axes_follow_the_grid_convention():
 
 def test_eval_courses():
     h = 0.20
-    for direction, (ux, uy) in (("forward", (1, 0)), ("backward", (-1, 0)), ("left", (0, 1)), ("right", (0, -1))):
+    for direction, (ux, uy) in (("forward", (1, 0)), ("backward", (-1, 0)), ("left", (0, 1)),
+                                ("right", (0, -1))):
         ter = T.eval_stairs(h, 5, 0.3, direction)
         at = lambda s, t=0.0, ter=ter, ux=ux, uy=uy: height(ter, ux * s - uy * t, uy * s + ux * t)
         assert at(0.0) == pytest.approx(0.0, abs=1e-6)
@@ -211,6 +213,8 @@ def test_ray_distance_matches_mj_ray_for_slanted_rays(all_tiles):
         origins = np.concatenate([rng.uniform(-3, 3, (64, 2)), rng.uniform(1.5, 2.5, (64, 1))], axis=1)
         dirs = np.concatenate([rng.uniform(-0.7, 0.7, (64, 2)), -np.ones((64, 1))], axis=1)
         dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-        got = np.asarray(T.ray_distance(ter, jnp.asarray(origins, jnp.float32), jnp.asarray(dirs, jnp.float32)))
-        ref = np.array([mujoco.mj_ray(m, d, o, v, group, 1, -1, geomid) for o, v in zip(origins, dirs, strict=True)])
+        got = np.asarray(T.ray_distance(ter, jnp.asarray(origins, jnp.float32),
+                                        jnp.asarray(dirs, jnp.float32)))
+        ref = np.array([mujoco.mj_ray(m, d, o, v, group, 1, -1, geomid)
+                        for o, v in zip(origins, dirs, strict=True)])
         np.testing.assert_allclose(got, ref, atol=1e-3, err_msg=name)

@@ -1,5 +1,5 @@
-"""gaphl.rl.training_run (stage 01's bookkeeping) against hand-computed values: steps/s and ETA, the progress line,
-the start choice, the per-iteration log on resume, the policy metadata and the method summary, the child
+"""gaphl.rl.training_run (stage 01's bookkeeping) against hand-computed values: steps/s and ETA, the progress
+line, the start choice, the per-iteration log on resume, the policy metadata and the method summary, the child
 command line (nested configs as dotted flags). No JAX program is compiled."""
 
 import dataclasses
@@ -38,15 +38,17 @@ def test_progress_line_formats_numbers_and_dashes_missing_ones():
          "student_ratio": 0.25, "kl": 0.012345, "learning_rate": 0.000123, "probe/tracking_lin_vel": 0.5,
          "probe/air_time_s": None, "probe/episode_distance_m": 3.14159}
     line = run.progress_line("sts", 20, 8000, 123456.7, m, eta_min=12.345, checkpoint_min=0.04)
-    assert line == ("[sts] it 20/8000 | 123,457 steps/s | ep_return 1.235 | level T 2.50 S - | lambda 0.250 | "
-                    "kl 0.0123 lr 1.23e-04 | track 0.50 air - s dist 3.14 m | ETA 12.3 min, next checkpoint 0.0 min")
+    assert line == ("[sts] it 20/8000 | 123,457 steps/s | ep_return 1.235 | level T 2.50 S - | "
+                    "lambda 0.250 | kl 0.0123 lr 1.23e-04 | track 0.50 air - s dist 3.14 m | ETA 12.3 min, "
+                    "next checkpoint 0.0 min")
 
 
 def test_setup_line_names_the_measured_estimate():
     gpu = run.setup_line("cts", 4096, 1, "gpu", custom_env=False, cache_dir=None)
     assert gpu.startswith("[cts] building the env for 4096 envs on 1 gpu device(s)")
     assert run.SETUP_ESTIMATES["gpu"] in gpu and "cache (off)" in gpu
-    assert "a custom env (--env-factory)" in run.setup_line("sts", 4, 1, "cpu", custom_env=True, cache_dir="/c")
+    assert "a custom env (--env-factory)" in run.setup_line("sts", 4, 1, "cpu", custom_env=True,
+                                                            cache_dir="/c")
     assert "no measured estimate for this platform" in run.setup_line("sts", 4, 1, "tpu", False, "/c")
 
 
@@ -66,14 +68,16 @@ def test_choose_start_prefers_resume_then_a_newer_transfer_then_init_from_then_t
     _fake_checkpoint(ckpt / "transfer" / "iter_00000002")
     assert run.choose_start(ckpt, True, init, pol, "sts") == ("resume", full)  # as new as the transfer one
     assert run.choose_start(ckpt, False, init, pol, "sts") == ("transfer", init / "sts")  # no --resume
-    _fake_checkpoint(ckpt / "transfer" / "iter_00000003")  # carried from another machine without the env batch
+    # carried from another machine without the env batch
+    _fake_checkpoint(ckpt / "transfer" / "iter_00000003")
     assert run.choose_start(ckpt, True, init, pol, "sts") == ("transfer", ckpt)
 
 
 def test_start_state_fresh_keeps_the_state_and_a_missing_transfer_says_how_to_make_it(tmp_path):
     state = object()
     assert run.start_state(state, "sts", "fresh", None) is state
-    with pytest.raises(SystemExit, match=r"no transfer checkpoint in .*walk_flat/sts/transfer; train that run"):
+    with pytest.raises(SystemExit,
+                       match=r"no transfer checkpoint in .*walk_flat/sts/transfer; train that run"):
         run.start_state(state, "sts", "transfer", tmp_path / "walk_flat" / "sts")
 
 
@@ -85,8 +89,10 @@ def test_iteration_log_continues_the_run_log_and_keeps_timings_apart(tmp_path):
     log_path.write_text("".join(json.dumps(r) + "\n" for r in old))
     with run.IterationLog(log_path, info, start_iteration=2, title="t", ctrl_dt_s=0.02) as log:
         # resumed at iteration 2: row 3 (not in the checkpoint) is dropped, wall_s (an old log's key) too
-        assert log.rows == [{"iteration": 1, "env_steps": 16, "loss": 1.0}, {"iteration": 2, "env_steps": 32, "loss": 0.5}]
-        log.add({"iteration": 3, "env_steps": 48, "loss": 0.25}, {"iteration": 3, "wall_s": 7.5, "env_steps_per_s": 8.0})
+        assert log.rows == [{"iteration": 1, "env_steps": 16, "loss": 1.0},
+                            {"iteration": 2, "env_steps": 32, "loss": 0.5}]
+        log.add({"iteration": 3, "env_steps": 48, "loss": 0.25},
+                {"iteration": 3, "wall_s": 7.5, "env_steps_per_s": 8.0})
         log.tensorboard(3)
         log.write_dashboard(eta_s=60.0)
     assert [json.loads(x)["loss"] for x in log_path.read_text().splitlines()] == [1.0, 0.5, 0.25]
@@ -99,14 +105,16 @@ def test_iteration_log_continues_the_run_log_and_keeps_timings_apart(tmp_path):
     assert [r["iteration"] for r in rows] == [1, 2, 3] and not any("wall_s" in r for r in rows)
     assert "wall 0.1 min" in (info / "report.html").read_text()  # 7.5 s: the live one keeps its timings
     assert "wall -" in (curves / "report.html").read_text()  # the cached one has none
-    assert run.with_timings([{"iteration": 1, "a": 1}, {"iteration": 2}], [{"iteration": 2, "wall_s": 3.0}]) == [
+    assert run.with_timings([{"iteration": 1, "a": 1}, {"iteration": 2}],
+                            [{"iteration": 2, "wall_s": 3.0}]) == [
         {"iteration": 1, "a": 1}, {"iteration": 2, "wall_s": 3.0}]
 
 
 def test_jsonable_metrics_and_reproducible_rows():
     assert run.jsonable_metrics({"a": np.float32(0.5), "b": float("nan"), "c": np.inf, "d": 3}) == {
         "a": 0.5, "b": None, "c": None, "d": 3.0}
-    assert run.reproducible({"iteration": 4, "wall_s": 1.0, "compile_s": 2.0, "kl": 0.1}) == {"iteration": 4, "kl": 0.1}
+    assert run.reproducible({"iteration": 4, "wall_s": 1.0, "compile_s": 2.0,
+                             "kl": 0.1}) == {"iteration": 4, "kl": 0.1}
 
 
 def test_policy_metadata_and_method_result():
@@ -115,11 +123,14 @@ def test_policy_metadata_and_method_result():
         "iteration": 3, "env_steps": 48, "seed": 7, "recipe": "walk_flat",
         "env_config": {"gains": [1.0, 2.0], "dir": "x"}}
     device = SimpleNamespace(device_kind="NVIDIA H100 80GB HBM3")
-    timings = [{"iteration": 1, "env_steps_per_s": 100.0}, {"iteration": 2}, {"iteration": 3, "env_steps_per_s": 250.0}]
+    timings = [{"iteration": 1, "env_steps_per_s": 100.0}, {"iteration": 2},
+               {"iteration": 3, "env_steps_per_s": 250.0}]
     last = {"episode_return": 1.5, "student_ratio": 0.5, "kl": 0.01}
-    r = run.method_result(state, 4, last, timings, {"env_setup_s": 1.0, "compile_s": 2.0}, [device], 12.0, True)
+    r = run.method_result(state, 4, last, timings, {"env_setup_s": 1.0, "compile_s": 2.0}, [device], 12.0,
+                          True)
     assert r["summary"] == {"iterations": 3, "env_steps": 48, "complete": False, "episode_return": 1.5,
-                            "episode_length": None, "terrain_level/teacher": None, "terrain_level/student": None,
+                            "episode_length": None, "terrain_level/teacher": None,
+                            "terrain_level/student": None,
                             "terrain_level/all": None, "student_ratio": 0.5}
     assert r["timing"]["env_steps_per_s"] == 250.0 and r["timing"]["device_kind"] == "NVIDIA H100 80GB HBM3"
     assert (r["timing"]["env_setup_s"], r["timing"]["compile_s"], r["timing"]["wall_s"]) == (1.0, 2.0, 12.0)

@@ -24,9 +24,10 @@ def tiny_params():
 def test_bce_with_logits_hand_computed():
     logits = jnp.array([0.0, 2.0, -3.0, 40.0])
     targets = jnp.array([1.0, 0.0, 0.0, 1.0])
-    # -log sigmoid(0) = log 2; -log(1 - sigmoid(2)) = 2 + log(1 + e^-2); -log(1 - sigmoid(-3)) = log(1 + e^-3);
-    # -log sigmoid(40) = log(1 + e^-40) ~ 0 (no overflow)
-    expected = (math.log(2) + 2 + math.log1p(math.exp(-2)) + math.log1p(math.exp(-3)) + math.log1p(math.exp(-40))) / 4
+    # -log sigmoid(0) = log 2; -log(1 - sigmoid(2)) = 2 + log(1 + e^-2); -log(1 - sigmoid(-3)) = log(1 +
+    # e^-3); -log sigmoid(40) = log(1 + e^-40) ~ 0 (no overflow)
+    expected = (math.log(2) + 2
+                + math.log1p(math.exp(-2)) + math.log1p(math.exp(-3)) + math.log1p(math.exp(-40))) / 4
     assert float(unet.bce_with_logits(logits, targets)) == pytest.approx(expected, rel=1e-6)
     assert float(unet.bce_probabilities(jax.nn.sigmoid(logits), targets)) == pytest.approx(expected, rel=1e-4)
 
@@ -49,7 +50,8 @@ def test_dice_hand_computed_and_empty_edges_without_nan():
     both = unet.dice_loss_probabilities(jnp.concatenate([p, jnp.array([[0.0, 0.0, 0.0, 0.5]])]),
                                         jnp.concatenate([t, empty]))
     assert float(both) == pytest.approx(1 - 2 / 3.5, rel=1e-6)
-    assert float(unet.dice_from_sums(jnp.array(0.5), jnp.array(1.5), jnp.array(1.0))) == pytest.approx(1 - 2 / 3.5)
+    assert float(unet.dice_from_sums(jnp.array(0.5), jnp.array(1.5),
+                                     jnp.array(1.0))) == pytest.approx(1 - 2 / 3.5)
 
 
 def test_unet_loss_variants_combine_terms():
@@ -61,9 +63,12 @@ def test_unet_loss_variants_combine_terms():
     expected = {"ours": 0.2 + 0.5 * (bce + dice), "only_dice": 0.2 + 0.5 * dice, "only_bce": 0.2 + 0.5 * bce,
                 "no_edge": 0.2}
     for variant, value in expected.items():
-        total, aux = unet.unet_loss(pred, logits, gt, target, lambda_edge=0.5, variant=variant, height_scale_m=0.1)
+        total, aux = unet.unet_loss(pred, logits, gt, target, lambda_edge=0.5, variant=variant,
+                                    height_scale_m=0.1)
         assert float(total) == pytest.approx(value, rel=1e-5), variant
-        assert float(aux["l1"]) == pytest.approx(0.2, rel=1e-5) and float(aux["bce"]) == pytest.approx(bce, rel=1e-5)
+        assert float(aux["l1"]) == pytest.approx(0.2,
+                                                 rel=1e-5) and float(aux["bce"]) == pytest.approx(bce,
+                                                                                                  rel=1e-5)
     with pytest.raises(ValueError, match="variant"):
         unet.unet_loss(pred, logits, gt, target, lambda_edge=0.5, variant="both", height_scale_m=0.1)
 
@@ -72,7 +77,8 @@ def test_height_edge_weight_is_a_weighted_l1():
     gt = jnp.zeros((1, *HEIGHTMAP_SHAPE))
     target = jnp.zeros_like(gt).at[0, 3, :].set(1.0)          # 17 edge cells of 425
     pred = gt.at[0, 3, :].set(0.1)                            # 10 cm error on the edge cells only
-    # plain: 17 * 1.0 / 425 = 0.04 (normalized units); weight 2 on edges: 3 * 17 * 1.0 / (408 + 3 * 17) = 51 / 459
+    # plain: 17 * 1.0 / 425 = 0.04 (normalized units); weight 2 on edges: 3 * 17 * 1.0 /
+    # (408 + 3 * 17) = 51 / 459
     _, plain = unet.unet_loss(pred, gt, gt, target, lambda_edge=0.0, variant="no_edge", height_scale_m=0.1)
     _, weighted = unet.unet_loss(pred, gt, gt, target, lambda_edge=0.0, variant="no_edge", height_scale_m=0.1,
                                  height_edge_weight=2.0)
@@ -82,7 +88,8 @@ def test_height_edge_weight_is_a_weighted_l1():
 
 # ---------------------------------------------------------------------------------------------- edges
 def _staircase() -> np.ndarray:
-    """Steps of 10 cm between ix 11|12 and 17|18, a 3 cm bump (below threshold) between iy 3|4, base at -0.9."""
+    """Steps of 10 cm between ix 11|12 and 17|18, a 3 cm bump (below threshold) between
+    iy 3|4, base at -0.9."""
     h = np.full(HEIGHTMAP_SHAPE, -0.9, np.float32)
     h[12:] += 0.10
     h[18:] += 0.10
@@ -105,7 +112,8 @@ def test_edge_detector_marks_both_sides_of_each_stair_riser():
 def test_jax_sobel_matches_opencv_and_soft_edges_follow_targets():
     rng = np.random.default_rng(1)
     frames = unet.synthetic_frames(rng, 6)["gt_height"]
-    np.testing.assert_allclose(np.asarray(unet.sobel_jump(jnp.asarray(frames))), unet.sobel_jump_numpy(frames),
+    np.testing.assert_allclose(np.asarray(unet.sobel_jump(jnp.asarray(frames))),
+                               unet.sobel_jump_numpy(frames),
                                atol=1e-5)
     h = _staircase()[None]
     soft = np.asarray(unet.soft_edge_probability(jnp.asarray(h), unet.UNetConfig()))
@@ -129,16 +137,19 @@ def test_apply_shapes_ignores_hole_values_and_normalizes(tiny_params):
     assert np.all(np.isfinite(np.asarray(h0)))
     for raw in (raw_zero, raw_junk):
         np.testing.assert_allclose(np.asarray(apply_fn(tiny_params, raw, mask)[0]), np.asarray(h0), atol=1e-6)
-    # centre = mean of valid cells: rows 0-11 at -0.7, rows 12-17 at -0.5 valid -> (12 * -0.7 + 6 * -0.5) / 18;
-    # no valid cell -> default_centre_m; input = (raw - centre) / 0.1 on valid cells, 0 in holes
+    # centre = mean of valid cells: rows 0-11 at -0.7, rows 12-17 at -0.5 valid -> (12 * -0.7 + 6 * -0.5) /
+    # 18; no valid cell -> default_centre_m; input = (raw - centre) / 0.1 on valid cells, 0 in holes
     raw = jnp.full((2, *HEIGHTMAP_SHAPE), -0.5).at[:, :12].set(-0.7)
     m = jnp.ones((2, *HEIGHTMAP_SHAPE)).at[0, 18:].set(0.0).at[1].set(0.0)
     x, centre = unet.normalize_input(raw, m, TINY)
     c0 = (12 * -0.7 + 6 * -0.5) / 18
-    assert float(centre[0, 0, 0]) == pytest.approx(c0, abs=1e-5) and float(centre[1, 0, 0]) == pytest.approx(-0.9)
+    assert float(centre[0, 0, 0]) == pytest.approx(c0,
+                                                   abs=1e-5) and float(centre[1, 0, 0]) == pytest.approx(-0.9)
     assert float(x[0, 0, 0, 0]) == pytest.approx((-0.7 - c0) / 0.1, abs=1e-4) and float(x[0, 20, 0, 0]) == 0.0
     assert float(jnp.abs(x[1]).sum()) == 0.0 and float(x[0, 20, 0, 1]) == 0.0 and float(x[0, 0, 0, 1]) == 1.0
-    assert unet.UNetConfig().padded_shape == (28, 20) and unet.UNetConfig(features=(8, 16, 32, 64)).padded_shape == (32, 24)
+    assert unet.UNetConfig().padded_shape == (28,
+                                              20) and unet.UNetConfig(features=(8, 16, 32,
+                                                                                64)).padded_shape == (32, 24)
 
 
 def test_no_edge_variant_has_no_edge_head():
@@ -157,7 +168,8 @@ def test_save_load_round_trip_and_clear_errors(tmp_path, tiny_params):
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # temp folder renamed away
     apply2, params2, config2 = unet.load_unet(folder)
     assert config2 == TINY
-    np.testing.assert_array_equal(np.asarray(apply2(params2, raw, mask)[0]), np.asarray(apply_fn(tiny_params, raw, mask)[0]))
+    np.testing.assert_array_equal(np.asarray(apply2(params2, raw, mask)[0]),
+                                  np.asarray(apply_fn(tiny_params, raw, mask)[0]))
     (folder / unet.PARAMS_FILE).write_bytes(b"not msgpack")
     with pytest.raises(ValueError, match="params.msgpack"):
         unet.load_unet(folder)
@@ -170,7 +182,8 @@ def test_a_few_training_steps_lower_the_loss():
     rng = np.random.default_rng(0)
     d = unet.synthetic_frames(rng, 32)
     batch = {"raw_height": jnp.asarray(np.nan_to_num(d["raw_height"])), "mask": jnp.asarray(d["mask"]),
-             "gt_height": jnp.asarray(d["gt_height"]), "edge_target": jnp.asarray(unet.edge_targets(d["gt_height"]))}
+             "gt_height": jnp.asarray(d["gt_height"]),
+             "edge_target": jnp.asarray(unet.edge_targets(d["gt_height"]))}
     optimizer = optax.adam(3e-3)
     params = unet.init_params(TINY, jax.random.PRNGKey(1))
     opt_state = optimizer.init(params)

@@ -21,7 +21,8 @@ def test_nearest_fill_takes_the_nearest_valid_cell():
     # distance > 1: [3, _, _, 7] -> [3, 3, 7, 7]; a frame with no valid cell -> the empty value
     row = np.array([[[3.0, 0, 0, 7]], [[0, 0, 0, 0]]], np.float32)
     row_mask = np.array([[[1, 0, 0, 1]], [[0, 0, 0, 0]]], np.float32)
-    np.testing.assert_allclose(unet_analysis.nearest_fill(row, row_mask, -0.9), [[[3, 3, 7, 7]], [[-0.9] * 4]], rtol=1e-6)
+    np.testing.assert_allclose(unet_analysis.nearest_fill(row, row_mask, -0.9),
+                               [[[3, 3, 7, 7]], [[-0.9] * 4]], rtol=1e-6)
 
 
 def test_base_plane_is_the_median_of_the_valid_cells():
@@ -36,7 +37,8 @@ def test_near_edge_cells_dilate_within_each_frame():
     edge = np.zeros((2, 5, 5), np.float32)
     edge[0, 2, 2] = 1.0
     near = unet_analysis.near_edge_cells(edge, width_cells=1)
-    assert near[0].sum() == 9 and near[0, 1:4, 1:4].all() and not near[1].any()  # 3x3 block, frame 2 untouched
+    # 3x3 block, frame 2 untouched
+    assert near[0].sum() == 9 and near[0, 1:4, 1:4].all() and not near[1].any()
     assert unet_analysis.near_edge_cells(edge, width_cells=2)[0].sum() == 25
     np.testing.assert_array_equal(unet_analysis.near_edge_cells(edge, width_cells=0), edge > 0)
 
@@ -46,7 +48,8 @@ def test_group_sums_pool_to_a_cell_weighted_mae():
     pred = np.array([[[0.01, 0.02, 0.03, 0.04]], [[0.10, 0.0, 0.0, 0.0]]])
     mask = np.array([[[1, 1, 0, 0]], [[0, 1, 1, 1]]])
     near = np.array([[[1, 0, 0, 0]], [[0, 0, 0, 0]]], bool)
-    raw = np.array([[[0.0, 0.2, 0.0, 0.0]], [[0.0, 0.0, 0.0, 0.05]]])  # one visible cell 20 cm off: an artifact
+    # one visible cell 20 cm off: an artifact
+    raw = np.array([[[0.0, 0.2, 0.0, 0.0]], [[0.0, 0.0, 0.0, 0.05]]])
     groups = unet_analysis.cell_groups(mask, near, raw, gt, artifact_threshold_m=0.1)
     np.testing.assert_array_equal(groups["artifact"], [[[0, 1, 0, 0]], [[0, 0, 0, 0]]])
     sums = unet_analysis.cell_error_sums(pred, gt, groups)
@@ -79,7 +82,8 @@ def test_paired_test_hand_computed():
 
 
 def test_ordering_tests_sort_by_mean_and_pair_neighbours():
-    per_frame = {"x": np.full((2, 3), 3.0), "y": np.full((2, 3), 1.0), "z": np.array([[2.0, 2.1, 1.9], [2, 2, 2]])}
+    per_frame = {"x": np.full((2, 3), 3.0), "y": np.full((2, 3), 1.0),
+                 "z": np.array([[2.0, 2.1, 1.9], [2, 2, 2]])}
     rows = unet_analysis.ordering_tests(per_frame)
     assert [(r["better"], r["worse"]) for r in rows] == [("y", "z"), ("z", "x")]
     assert rows[0]["num_pairs"] == 6 and rows[0]["mean_diff"] == pytest.approx(-1.0)
@@ -88,7 +92,8 @@ def test_ordering_tests_sort_by_mean_and_pair_neighbours():
 def test_offset_free_mae_removes_the_frame_median():
     gt = np.zeros((1, 1, 5))
     pred = np.array([[[0.02, 0.02, 0.02, 0.02, 0.12]]])   # a 2 cm offset everywhere + one 10 cm bump
-    np.testing.assert_allclose(unet_analysis.offset_free_mae_cm(pred, gt), [10 / 5])  # offset gone, the bump stays
+    # offset gone, the bump stays
+    np.testing.assert_allclose(unet_analysis.offset_free_mae_cm(pred, gt), [10 / 5])
 
 
 def test_breakdown_over_two_seeds_renders_the_ordering_and_the_baselines():
@@ -100,7 +105,8 @@ def test_breakdown_over_two_seeds_renders_the_ordering_and_the_baselines():
     gt[:, 15:] = -1.2                                           # a 30 cm drop ahead
     mask = (rng.random(gt.shape) > 0.3).astype(np.float32)
     d = {"gt_height": gt, "raw_height": np.where(mask > 0, gt, 0.0), "mask": mask,
-         "edge_target": np.zeros_like(gt), "terrain_type": np.arange(n) % 2, "terrain_level": np.arange(n) % 3}
+         "edge_target": np.zeros_like(gt), "terrain_type": np.arange(n) % 2,
+         "terrain_level": np.arange(n) % 3}
     d["edge_target"][:, 14:16] = 1.0
     ctx = unet_report.breakdown_context(d, 1, -0.9)
     results = {}
@@ -115,12 +121,14 @@ def test_breakdown_over_two_seeds_renders_the_ordering_and_the_baselines():
     b = unet_report.summarize_breakdown(results, d, ctx, ("flat", "gaps"))
     assert b["groups"]["all"]["ours"]["all"][0] == pytest.approx(1.05, rel=1e-4)   # mean of 1.0 and 1.1 cm
     assert b["groups"]["all"]["ours"]["all"][1] == pytest.approx(0.05, rel=1e-3)   # std over the two seeds
-    assert b["groups"]["all"]["nearest_fill"]["visible"][0] == pytest.approx(0.0, abs=1e-6)  # raw = truth there
+    # raw = truth there
+    assert b["groups"]["all"]["nearest_fill"]["visible"][0] == pytest.approx(0.0, abs=1e-6)
     assert [(r["better"], r["worse"], r["num_pairs"]) for r in b["ordering"]] == [("ours", "no_edge", 2 * n)]
     assert b["ordering"][0]["p_wilcoxon"] < 1e-3
     assert b["offset_free_mae_cm"]["ours"][0] == pytest.approx(0.0, abs=1e-4)     # a pure offset
     text = "\n".join(unet_report.render_breakdown(b, 1, 2))
-    assert "| Ours | w/o edge branch |" in text and "| yes |" in text and "level 2" in text and "type gaps" in text
+    assert "| Ours | w/o edge branch |" in text and "| yes |" in text
+    assert "level 2" in text and "type gaps" in text
 
 
 def test_summarize_one_seed_is_the_value_of_all_frames_not_the_mean_of_unequal_batches():

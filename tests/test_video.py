@@ -1,4 +1,5 @@
-"""gaphl.evaluation.video: headless rendering of a recorded qpos sequence -> MP4 and a contact sheet (no MJX, ~10 s)."""
+"""gaphl.evaluation.video: headless rendering of a recorded qpos sequence -> MP4 and a
+contact sheet (no MJX, ~10 s)."""
 
 import cv2
 import numpy as np
@@ -46,7 +47,8 @@ def orange_pixels(frame_rgb: np.ndarray) -> int:
 def test_render_model_skips_parked_boxes(flat_model):
     import mujoco
 
-    names = [mujoco.mj_id2name(flat_model, mujoco.mjtObj.mjOBJ_GEOM, i) or "" for i in range(flat_model.ngeom)]
+    names = [mujoco.mj_id2name(flat_model, mujoco.mjtObj.mjOBJ_GEOM, i) or ""
+             for i in range(flat_model.ngeom)]
     assert sum(n.startswith("terrain_box") for n in names) == 1
     assert flat_model.vis.global_.offwidth >= W and flat_model.vis.global_.offheight >= H
 
@@ -79,7 +81,8 @@ def test_mp4_opens_with_frame_count_size_and_robot(standing_mp4):
 
 def test_every_subsamples_frames_and_keeps_real_time(backend, flat_model, tmp_path):
     qpos = np.tile(video.standing_qpos(flat_model), (10, 1))
-    path = video.render_rollout(flat_model, qpos, tmp_path / "sub.mp4", fps=50, every=5, width=160, height=120)
+    path = video.render_rollout(flat_model, qpos, tmp_path / "sub.mp4", fps=50, every=5, width=160,
+                                height=120)
     frames, fps = video.read_mp4(path)
     assert frames.shape == (2, 120, 160, 3) and fps == pytest.approx(10.0)
 
