@@ -18,13 +18,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+from gaphl.core.cli import params_to_argv, split_passthrough
+from gaphl.core.fileio import write_text_atomic
+from gaphl.runner.config import load_pipeline, resolve_params, stage_inputs
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "src"))
-
-from gaphl.core.cli import params_to_argv, split_passthrough  # noqa: E402
-from gaphl.core.fileio import write_text_atomic  # noqa: E402
-from gaphl.runner.config import load_pipeline, resolve_params, stage_inputs  # noqa: E402
-
 STAGE = "01_train_teacher_student"
 REPORT = ROOT / "results" / "bench" / "multi_gpu.md"
 

@@ -26,8 +26,10 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import gzip
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tarfile
@@ -382,9 +384,6 @@ def save(work: Path, arm_name: str, dest: Path) -> Path:
     checkpoint
     as ``ckpt_transfer_iter<N>.tgz``, its policy folder, its metrics (gzip) and the arms' report. Replaces
     what ``dest`` held (one checkpoint per run folder)."""
-    import gzip
-    import shutil
-
     from gaphl.rl import checkpoint
 
     arm = next((Arm(**a) for a in load_state(work)["arms"] if a["name"] == arm_name), None)
@@ -413,9 +412,6 @@ def save(work: Path, arm_name: str, dest: Path) -> Path:
 
 def restore(src: Path, work: Path, arm: Arm) -> None:
     """A committed run folder (``save``'s output) -> ``work/<arm>/`` so ``run --arms <arm>`` resumes it."""
-    import gzip
-    import shutil
-
     d = arm_dirs(work, arm)
     tgz = sorted(src.glob("ckpt_transfer_iter*.tgz"))
     if not tgz:

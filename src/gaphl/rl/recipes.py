@@ -94,7 +94,7 @@ def _walk_v2_env(clock: bool = True, **kw) -> env_lib.EnvConfig:
                                reward_scales=_walk_v2_scales(clock))
 
 
-GAIT_SHAPING_TERMS = ("feet_air_time", "feet_swing_height", "natural_swing_arm")
+GAIT_SHAPING_TERMS = R.PROGRESS_GATED_TERMS
 """The positive-valued gait-shaping terms whose weights tracking must exceed twice over in the v2 recipes."""
 
 _FLAT = {"plane_only": True, "terrain_types": ("flat",), "initial_level_max": 0, "curriculum_enabled": False}

@@ -321,9 +321,8 @@ def forward_progress(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
     asked to move. Marching in place scores 0, walking at the command 1."""
     cmd = x.command[:2]
     speed = jnp.linalg.norm(cmd)
-    along = jnp.dot(x.base_lin_vel_yaw[:2], cmd) / jnp.maximum(speed, 1e-6)
-    moving = speed > p.standing_speed_threshold
-    return jnp.where(moving, jnp.clip(along / jnp.maximum(speed, 1e-6), 0.0, 1.0), 1.0)
+    share = jnp.dot(x.base_lin_vel_yaw[:2], cmd) / jnp.maximum(speed, 1e-6) ** 2  # (v . c / |c|) / |c|
+    return jnp.where(speed > p.standing_speed_threshold, jnp.clip(share, 0.0, 1.0), 1.0)
 
 
 def _progress_gate(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
