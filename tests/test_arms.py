@@ -25,6 +25,9 @@ def test_arm_parsing_memory_share_and_argv(tmp_path):
     with pytest.raises(ValueError, match="NAME=RECIPE"):
         arms.Arm.parse("=walk_flat")
     assert arms.memory_fraction(3) == "0.300" and arms.memory_fraction(1) == "0.900"
+    assert arms.memory_fraction(2, gpu_share=0.6) == "0.300"  # room left for stages 02-03 on the same GPU
+    with pytest.raises(ValueError, match="gpu_share"):
+        arms.memory_fraction(1, gpu_share=1.5)
     argv = arms.stage01_argv(tmp_path, arms.Arm("b", "walk_flat"), 6.0, 7, ["--ppo.num-envs", "4096"])
     assert argv[argv.index("--recipe") + 1] == "walk_flat" and argv[argv.index("--seed") + 1] == "7"
     assert argv[argv.index("--checkpoint-dir") + 1] == str(tmp_path / "b" / "ckpt") and "--resume" in argv

@@ -98,9 +98,12 @@ def stage01_argv(work: Path, arm: Arm, minutes: float, seed: int, extra: Sequenc
     ]
 
 
-def memory_fraction(num_arms: int) -> str:
-    """Each arm's share of the GPU memory, with 10 % left to the driver and the other processes' overhead."""
-    return f"{0.9 / max(num_arms, 1):.3f}"
+def memory_fraction(num_arms: int, gpu_share: float = 0.9) -> str:
+    """Each arm's share of the GPU memory: ``gpu_share`` split evenly. The default leaves 10 % to the driver
+    and the other processes' overhead; less leaves room for another job on the same GPU: stages 02-03)."""
+    if not 0.0 < gpu_share <= 1.0:
+        raise ValueError(f"gpu_share must be in (0, 1], got {gpu_share}")
+    return f"{gpu_share / max(num_arms, 1):.3f}"
 
 
 def read_rows(work: Path, arm: Arm) -> list[dict]:
@@ -135,7 +138,13 @@ def load_state(work: Path) -> dict:
 
 
 def run_arms(
-    work: Path, arms: Sequence[Arm], minutes: float, seed: int, extra: Sequence[str], provenance: dict
+    work: Path,
+    arms: Sequence[Arm],
+    minutes: float,
+    seed: int,
+    extra: Sequence[str],
+    provenance: dict,
+    gpu_share: float = 0.9,
 ) -> dict[str, int]:
     """Start every arm's stage 01 at once, wait for all; arm name -> exit status (0 done, 75 stopped at
     its --max-minutes checkpoint, else failed: its train.log says why)."""
@@ -146,7 +155,7 @@ def run_arms(
         argv = stage01_argv(work, arm, minutes, seed, extra)
         env = {
             **os.environ,
-            "XLA_PYTHON_CLIENT_MEM_FRACTION": memory_fraction(len(arms)),
+            "XLA_PYTHON_CLIENT_MEM_FRACTION": memory_fraction(len(arms), gpu_share),
             "PYTHONUNBUFFERED": "1",
         }
         log = open(d["log"], "a")  # noqa: SIM115 (closed after the process ends)
@@ -171,6 +180,7 @@ def run_arms(
             **provenance,
             "arms": [a.name for a in arms],
             "minutes": minutes,
+            "gpu_share": gpu_share,
             "seed": seed,
             "extra": list(extra),
             "exit": codes,
@@ -182,7 +192,7 @@ def run_arms(
     return codes
 
 
-def run_diag(work: Path, arms: Sequence[Arm], vx: float = 0.5) -> None:
+def run_diag(work: Path, arms: Sequence[Arm], vx: float = 0.5, gpu_share: float = 0.9) -> None:
     """scripts/gait_diag.py on every arm's policy folder at once (forward speed under a fixed ``vx``
     command)."""
     procs = []
@@ -205,7 +215,7 @@ def run_diag(work: Path, arms: Sequence[Arm], vx: float = 0.5) -> None:
             "--json",
             str(out),
         ]
-        env = {**os.environ, "XLA_PYTHON_CLIENT_MEM_FRACTION": memory_fraction(len(arms))}
+        env = {**os.environ, "XLA_PYTHON_CLIENT_MEM_FRACTION": memory_fraction(len(arms), gpu_share)}
         log = open(d["base"] / "gait_diag.log", "w")  # noqa: SIM115
         procs.append((subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=ROOT), log))
     for proc, log in procs:
@@ -462,6 +472,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     r.add_argument("--keep-best", type=int, default=0, help="continue only the K best-tracking arms (0: all)")
     r.add_argument("--diag", action="store_true", help="gait_diag every trained arm's policy afterwards")
     r.add_argument("--git-sha", default="")
+    r.add_argument(
+        "--gpu-share", type=float, default=0.9, help="GPU memory all arms together may take (split evenly)"
+    )
     r.add_argument("--report", type=Path, help="also write the report here")
     for name in ("report", "pack"):
         p = sub.add_parser(name)
@@ -520,9 +533,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             + f" -> continuing {[x.name for x in arms]}",
             flush=True,
         )
-    codes = run_arms(a.work, arms, a.minutes, a.seed, extra, _provenance(a.git_sha))
+    codes = run_arms(a.work, arms, a.minutes, a.seed, extra, _provenance(a.git_sha), a.gpu_share)
     if a.diag:
-        run_diag(a.work, arms)
+        run_diag(a.work, arms, gpu_share=a.gpu_share)
     if a.report:
         write_text_atomic(a.report, report(a.work))
     print(report(a.work), flush=True)
