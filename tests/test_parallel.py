@@ -16,7 +16,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
-SCRIPT = r"""
+# Not a raw string: a backslash at a line's end joins the next line (the script itself has no backslashes).
+SCRIPT = """
 import json, sys
 import jax, jax.numpy as jnp, numpy as np
 from fake_env import PointMassEnv, mirror_action, mirror_obs
@@ -45,7 +46,8 @@ def rel(x, y):  # max |x - y| relative to the leaf's scale (max |x|, at least 1)
     return float(np.max(np.abs(x - y)) / max(1.0, float(np.max(np.abs(x))))) if x.size else 0.0
 
 err = {name: max(jax.tree_util.tree_leaves(jax.tree_util.tree_map(rel, getattr(a, name), getattr(b, name))))
-       for name in ("params", "ppo_opt_state", "student_opt_state", "normalizer", "env_state", "episode_return")}
+       for name in ("params", "ppo_opt_state", "student_opt_state", "normalizer", "env_state", \
+"episode_return")}
 moved = max(jax.tree_util.tree_leaves(jax.tree_util.tree_map(rel, s0.params, a.params)))
 try:
     parallel.DataParallel(env, ppo.PPOConfig(num_envs=9, unroll_length=4, num_minibatches=1), net,
@@ -53,7 +55,8 @@ try:
     bad = ""
 except ValueError as e:
     bad = str(e)
-print(json.dumps({"err": err, "moved": moved, "metrics": metrics, "shards": shards, "one_mesh": one.mesh is None,
+print(json.dumps({"err": err, "moved": moved, "metrics": metrics, "shards": shards, \
+"one_mesh": one.mesh is None,
                   "iteration": int(b.iteration), "env_steps": int(b.env_steps), "bad": bad}))
 """
 

@@ -37,7 +37,9 @@ def repo(tmp_path: pathlib.Path) -> pathlib.Path:
     return root
 
 
-def run(root: pathlib.Path, *stages: str, force: bool = False, profile: str = "smoke") -> tuple[int, list[str]]:
+def run(
+    root: pathlib.Path, *stages: str, force: bool = False, profile: str = "smoke"
+) -> tuple[int, list[str]]:
     lines: list[str] = []
     pipeline = pl.load_pipeline(root / "pipeline.yaml")
     rc = pl.cmd_run(pipeline, profile, root / "artifacts", stages, force=force, log=lines.append)
@@ -108,7 +110,8 @@ def test_first_run_builds_all_and_second_run_is_a_cache_hit(repo):
     assert rc == 0 and ran(lines) == STAGES
     # smoke: size 3, seed 0 -> values 0 1 2; b scales by 2 -> 0 2 4; c sums -> 6.
     assert (latest(repo, "a_gen") / "data" / "values.txt").read_text() == "0 1 2\n"
-    assert json.loads((latest(repo, "c_report") / "report.json").read_text()) == {"title": "fixture", "sum": 6.0}
+    assert json.loads((latest(repo, "c_report") / "report.json").read_text()) == {
+        "title": "fixture", "sum": 6.0}
     rc, lines = run(repo)
     assert rc == 0 and ran(lines) == []
     assert sum("cached" in line for line in lines if line.startswith("[")) == 3
@@ -132,7 +135,8 @@ def test_manifest_records_key_parts_params_and_output_hashes(repo):
     assert parts["upstream"] == {"data": a_manifest["outputs"]["data"]["sha256"]}
     file_sha = hashlib.sha256(b"0 2 4\n").hexdigest()
     assert manifest["outputs"]["mid"]["files"]["values.txt"]["sha256"] == file_sha
-    assert manifest["outputs"]["mid"]["sha256"] == hashlib.sha256(f"values.txt\0{file_sha}\n".encode()).hexdigest()
+    assert manifest["outputs"]["mid"]["sha256"] == hashlib.sha256(
+        f"values.txt\0{file_sha}\n".encode()).hexdigest()
     assert {"wall_time_s", "host", "device", "git_sha"} <= set(manifest)
     assert manifest["device"]["backend"] == "cpu"
     assert (artifact / "stage.log").read_text().startswith("b_mid started")
@@ -279,10 +283,10 @@ def test_ctrl_c_removes_the_temp_dir_and_keeps_the_previous_artifact(repo, sig):
         if "b_mid started" in line:
             break
     time.sleep(0.2)
-    # The runner answers within its 10 s grace for the stage. Twice, under the full 2-worker `make test` on a
-    # loaded 2-core box, the first signal was lost and the 30 s stage finished (cause not found; the runner now
-    # installs its SIGINT handler explicitly). A user presses Ctrl-C again, so resend up to 3 times: a runner
-    # that ignores the signal still fails this test.
+    # The runner answers within its 10 s grace for the stage. Twice, under the full 2-worker `make test`
+    # on a loaded 2-core box, the first signal was lost and the 30 s stage finished (cause not found; the
+    # runner now installs its SIGINT handler explicitly). A user presses Ctrl-C again, so resend up to 3
+    # times: a runner that ignores the signal still fails this test.
     for _ in range(3):
         proc.send_signal(sig)
         try:
@@ -314,7 +318,8 @@ def test_flags_missing_from_the_scripts_args_stop_the_run_before_launch(repo):
         "    out_dir: pathlib.Path\n    mid_dir: pathlib.Path\n    heading: str = 'x'\n")
     pipeline = pl.load_pipeline(repo / "pipeline.yaml")
     assert pl.args_mismatches(pipeline, pipeline.stage("c_report"), "smoke") == [
-        "--title: stages/c_report.py has no Args field 'title' (it comes from pipeline.yaml params; rename one side)"]
+        "--title: stages/c_report.py has no Args field 'title' "
+        "(it comes from pipeline.yaml params; rename one side)"]
     rc, lines = run(repo)
     assert rc == 1 and ran(lines) == ["a_gen", "b_mid"]
     assert "cannot run: the runner's flags do not match the script's Args" in lines[-1]
@@ -335,10 +340,12 @@ GOOD = (FIXTURE / "pipeline.yaml").read_text()
         ("    outs: [mid]", "    outs: [mid]\n    output: [x]", "unknown key 'output'", "    output: [x]"),
         ("deps: [stages/a_gen.py, lib]", "deps: [stages/a_gen.py, lib, c_report/report.json]",
          "a_gen -> c_report -> b_mid -> a_gen", "  a_gen:"),
-        ("lib, b_mid/mid]", "lib, b_mid/middle]", "dep 'b_mid/middle' names an output that stage 'b_mid' does "
-         "not declare", None),
-        ("    gen.size: 3", "    gen.sise: 3", "profile 'smoke': unknown param 'gen.sise'", "    gen.sise: 3"),
-        ("    gen.size: 3", "    gen.size: three", "does not match the type of params.gen.size", "    gen.size"),
+        ("lib, b_mid/mid]", "lib, b_mid/middle]",
+         "dep 'b_mid/middle' names an output that stage 'b_mid' does not declare", None),
+        ("    gen.size: 3", "    gen.sise: 3", "profile 'smoke': unknown param 'gen.sise'",
+         "    gen.sise: 3"),
+        ("    gen.size: 3", "    gen.size: three", "does not match the type of params.gen.size",
+         "    gen.size"),
         ("params: [mid, gen.seed]", "params: [mid, gen.sed]", "unknown param 'gen.sed'", None),
         ("params: [report]", "params: [reports]", "unknown group 'reports'", None),
         ("deps: [stages/c_report.py, lib, b_mid/mid]", "deps: [lib, b_mid/mid]",
@@ -361,7 +368,8 @@ def test_bad_pipeline_files_name_the_problem_and_line(tmp_path, old, new, messag
 def test_unknown_profile_and_stage_are_errors(repo, capsys):
     assert pl.main(["status", "--profile", "laptop", "--file", str(repo / "pipeline.yaml")]) == 1
     assert "unknown profile 'laptop'" in capsys.readouterr().err
-    assert pl.main(["run", "--profile", "smoke", "--stage", "z_none", "--file", str(repo / "pipeline.yaml")]) == 1
+    assert pl.main(
+        ["run", "--profile", "smoke", "--stage", "z_none", "--file", str(repo / "pipeline.yaml")]) == 1
     assert "--stage 'z_none' matches no stage" in capsys.readouterr().err
 
 
@@ -386,9 +394,11 @@ def test_clean_keeps_latest_and_removes_superseded_artifacts(repo):
 
 def test_status_runs_on_the_real_pipeline(tmp_path):
     out = subprocess.run([sys.executable, "-m", "gaphl.pipeline", "status", "--profile", "smoke",
-                          "--artifacts-dir", str(tmp_path)], cwd=REPO, capture_output=True, text=True, timeout=60)
+                          "--artifacts-dir", str(tmp_path)],
+                         cwd=REPO, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
-    names = ["01_train_teacher_student", "02_collect_depth", "03_train_unet", "04_eval_sim", "05_export_deploy"]
+    names = ["01_train_teacher_student", "02_collect_depth", "03_train_unet", "04_eval_sim",
+             "05_export_deploy"]
     lines = [line.split() for line in out.stdout.splitlines()[1:]]
     assert [line[0] for line in lines] == names
     for line in lines:
@@ -479,20 +489,23 @@ CLOSURE_FILES = {
         (args.out_dir / "out.txt").write_text(f"{gaphl.deploy.runtime.TICKS + args.seed}\\n")
         """,
     "src/gaphl/__init__.py": '"""A fake gaphl."""\n',
-    "src/gaphl/env.py": "from . import robot\nfrom .robot import constants\n\nSTEP = constants.N + len(robot.__name__)\n",
+    "src/gaphl/env.py": "from . import robot\nfrom .robot import constants\n\n"
+                        "STEP = constants.N + len(robot.__name__)\n",
     "src/gaphl/robot/__init__.py": "from gaphl.robot.constants import N  # noqa: F401\n",
     "src/gaphl/robot/constants.py": "N = 3\n",
     "src/gaphl/robot/body.xml": "<mujoco/>\n",
     "src/gaphl/robot/README.md": "docs, read by no code\n",
     "src/gaphl/deploy/__init__.py": "",
-    "src/gaphl/deploy/runtime.py": "from .. import env\nfrom ..robot import N  # N is a name, not a module\n\n"
+    "src/gaphl/deploy/runtime.py": "from .. import env\n"
+                                   "from ..robot import N  # N is a name, not a module\n\n"
                                    "TICKS = env.STEP * N\n",
     "src/gaphl/late.py": "",
     "src/gaphl/unused.py": "",
 }
-CLOSURE_A = ["src/gaphl/__init__.py", "src/gaphl/env.py", "src/gaphl/robot/__init__.py", "src/gaphl/robot/body.xml",
-             "src/gaphl/robot/constants.py"]
-CLOSURE_B = sorted([*CLOSURE_A, "src/gaphl/deploy/__init__.py", "src/gaphl/deploy/runtime.py", "src/gaphl/late.py"])
+CLOSURE_A = ["src/gaphl/__init__.py", "src/gaphl/env.py", "src/gaphl/robot/__init__.py",
+             "src/gaphl/robot/body.xml", "src/gaphl/robot/constants.py"]
+CLOSURE_B = sorted([*CLOSURE_A, "src/gaphl/deploy/__init__.py", "src/gaphl/deploy/runtime.py",
+                    "src/gaphl/late.py"])
 
 
 @pytest.fixture
@@ -510,7 +523,8 @@ def test_import_closure_follows_absolute_relative_and_function_level_imports(clo
     closure_b = pl.import_closure(closure_repo, "stages/b_deploy.py", "src/gaphl")
     assert list(closure_a) == CLOSURE_A  # sorted; README.md (docs) and unused.py are in neither
     assert list(closure_b) == CLOSURE_B
-    assert closure_a["src/gaphl/env.py"] == hashlib.sha256((closure_repo / "src/gaphl/env.py").read_bytes()).hexdigest()
+    assert closure_a["src/gaphl/env.py"] == hashlib.sha256(
+        (closure_repo / "src/gaphl/env.py").read_bytes()).hexdigest()
 
 
 def test_editing_a_module_one_stage_does_not_import_keeps_that_stage_cached(closure_repo):
@@ -537,7 +551,8 @@ def test_editing_a_module_one_stage_does_not_import_keeps_that_stage_cached(clos
     with open(closure_repo / "src/gaphl/env.py", "a") as f:
         f.write("from gaphl import unused\n")  # a new import joins both closures
     assert status(closure_repo)["a_train"].reason == ("changed: imports.src/gaphl/env.py, "
-                                                      "imports.src/gaphl/robot/body.xml, imports.src/gaphl/unused.py")
+                                                      "imports.src/gaphl/robot/body.xml, "
+                                                      "imports.src/gaphl/unused.py")
     rc, lines = run(closure_repo)
     assert rc == 0 and ran(lines) == ["a_train", "b_deploy"]
 
@@ -608,7 +623,8 @@ def test_clean_refuses_and_status_names_the_holder_while_a_run_holds_the_lock(re
     try:
         assert proc.stdout.readline() == "locked\n"
         for extra in ([], ["--all"]):
-            assert pl.main(["clean", "--profile", "smoke", "--file", str(repo / "pipeline.yaml"), *extra]) == 3
+            assert pl.main(
+                ["clean", "--profile", "smoke", "--file", str(repo / "pipeline.yaml"), *extra]) == 3
             assert f"is locked by pid {proc.pid} (" in capsys.readouterr().err
         assert sorted(p.relative_to(repo) for p in (repo / "artifacts").rglob("*")) == before
         assert pl.main(["status", "--profile", "smoke", "--file", str(repo / "pipeline.yaml")]) == 0
@@ -653,8 +669,8 @@ def test_status_and_run_remove_temp_dirs_whose_runner_is_gone(repo):
     lines: list[str] = []
     pipeline = pl.load_pipeline(repo / "pipeline.yaml")
     assert pl.cmd_status(pipeline, "smoke", repo / "artifacts", log=lines.append) == 0
-    assert lines[0] == f"[b_mid] removed stale temp dir {gone} (its runner, pid {gone.name.rsplit('-', 1)[1]}, " \
-                       "is no longer running)"
+    assert lines[0] == (f"[b_mid] removed stale temp dir {gone} "
+                        f"(its runner, pid {gone.name.rsplit('-', 1)[1]}, is no longer running)")
     assert lines[1].startswith("profile smoke") and not gone.exists() and alive.exists()
     assert not [p for p in b_dir.iterdir() if p.name.startswith(".trash-")]
 
@@ -688,7 +704,8 @@ parser = argparse.ArgumentParser()
 parser.add_argument("--out-dir", type=pathlib.Path, required=True)
 parser.add_argument("--sleep-s", type=float, required=True)
 args = parser.parse_args()
-helper_code = ("import signal, time; signal.signal(signal.SIGINT, signal.SIG_IGN); print('ready', flush=True); "
+helper_code = \
+("import signal, time; signal.signal(signal.SIGINT, signal.SIG_IGN); print('ready', flush=True); "
                "time.sleep(60)")  # deaf to Ctrl-C: only the runner's SIGKILL to the group stops it
 helper = subprocess.Popen([sys.executable, "-c", helper_code], stdout=subprocess.PIPE, text=True)
 assert helper.stdout.readline() == "ready\\n"
@@ -765,7 +782,8 @@ def test_a_runner_killed_by_sigkill_takes_its_stage_along_and_status_sweeps_the_
     lines: list[str] = []
     pipeline = pl.load_pipeline(artifacts.parent / "pipeline.yaml")
     assert pl.cmd_status(pipeline, "smoke", artifacts, log=lines.append) == 0
-    assert lines[0] == f"[spawn] removed stale temp dir {tmp} (its runner, pid {runner.pid}, is no longer running)"
+    assert lines[0] == (f"[spawn] removed stale temp dir {tmp} "
+                        f"(its runner, pid {runner.pid}, is no longer running)")
     assert not tmp.exists()
 
 
@@ -783,7 +801,8 @@ import time
 
 
 def _publishing_repo(repo: pathlib.Path) -> pathlib.Path:
-    """The fixture with a c_report that writes run_info/ (a wall clock) and publish.json, and a publish_dir."""
+    """The fixture with a c_report that writes run_info/ (a wall clock) and publish.json, and a
+    publish_dir."""
     (repo / "stages" / "c_report.py").write_text(_REPORT_WITH_RUN_INFO)
     data = yaml.safe_load((repo / "pipeline.yaml").read_text())
     data["params"]["report"]["publish_dir"] = "results/fx"
@@ -833,7 +852,8 @@ def test_closing_summary_lists_every_output_through_latest(repo):
     assert rc == 0
     start = lines.index("results:")
     shown = lines[start + 1:start + 4]
-    assert [line.split(":")[0].strip() for line in shown] == ["a_gen/data", "b_mid/mid", "c_report/report.json"]
+    assert [line.split(":")[0].strip() for line in shown] == [
+        "a_gen/data", "b_mid/mid", "c_report/report.json"]
     assert shown[2].endswith(str(pathlib.Path("smoke") / "c_report" / "latest" / "report.json"))
 
 
@@ -885,7 +905,8 @@ def test_a_stage_that_runs_is_introduced_by_its_desc(repo):
 # ---------------------------------------------------------------------------------------------------
 # resumable stages (exit 75 = stopped at a checkpoint)
 # ---------------------------------------------------------------------------------------------------
-RESUMABLE_STAGE = '''"""Counts to --steps, one step per call when --max-minutes is set (then exit 75), keeping the count in
+RESUMABLE_STAGE = '''\
+"""Counts to --steps, one step per call when --max-minutes is set (then exit 75), keeping the count in
 --checkpoint-dir; writes out/count.txt when done."""
 import argparse
 import pathlib
@@ -916,17 +937,20 @@ def test_a_resumable_stage_that_stops_at_a_checkpoint_continues_on_the_next_run(
     (root / "stages").mkdir(parents=True)
     (root / "stages" / "r.py").write_text(RESUMABLE_STAGE)
     (root / "pipeline.yaml").write_text(
-        "params:\n  r:\n    steps: 3\nstages:\n  r_train:\n    cmd: python stages/r.py\n    deps: [stages/r.py]\n"
-        "    params: [r]\n    outs: [out]\n    resumable: true\nprofiles:\n  smoke: {}\n")
+        "params:\n  r:\n    steps: 3\nstages:\n  r_train:\n    cmd: python stages/r.py\n"
+        "    deps: [stages/r.py]\n    params: [r]\n    outs: [out]\n    resumable: true\n"
+        "profiles:\n  smoke: {}\n")
     pipeline = pl.load_pipeline(root / "pipeline.yaml")
     assert pipeline.stage("r_train").resumable
 
     def go(max_minutes):
         lines = []
-        return pl.cmd_run(pipeline, "smoke", root / "artifacts", (), log=lines.append, max_minutes=max_minutes), lines
+        return pl.cmd_run(pipeline, "smoke", root / "artifacts", (), log=lines.append,
+                          max_minutes=max_minutes), lines
 
     rc, lines = go(1.0)
-    assert rc == 75 and any("stopped at a checkpoint" in x and "run the same command again" in x for x in lines)
+    assert rc == 75 and any("stopped at a checkpoint" in x and "run the same command again" in x
+                            for x in lines)
     stage_root = root / "artifacts" / "smoke" / "r_train"
     resume = [p for p in stage_root.iterdir() if p.name.startswith(".resume-")]
     assert len(resume) == 1 and (resume[0] / "count").read_text() == "1"
@@ -944,6 +968,7 @@ def test_a_resumable_stage_that_stops_at_a_checkpoint_continues_on_the_next_run(
 
 
 def test_args_prints_a_stages_flags_for_a_profile(repo, capsys):
-    """`python -m gaphl.pipeline args --stage N`: the flags the runner would pass (to run the script by hand)."""
+    """`python -m gaphl.pipeline args --stage N`: the flags the runner would pass (to run the script by
+    hand)."""
     rc = pl.main(["args", "--file", str(repo / "pipeline.yaml"), "--profile", "gpu", "--stage", "a_gen"])
     assert rc == 0 and capsys.readouterr().out.split() == ["--seed", "0", "--size", "5"]

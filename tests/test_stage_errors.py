@@ -1,10 +1,11 @@
-"""Expected failures of the stage entry points are one line: what is wrong, which path, the command that fixes it.
+"""Expected failures of the stage entry points are one line: what is wrong, which path, the command that
+fixes it.
 
-Each case runs the real command as a subprocess (the stages' ``gaphl.core.stage_io.run`` wrapper) on inputs that are
-missing, corrupt or in the way, and checks that stderr is exactly one ``error: ...`` line with exit code 2 (the
-runner's own errors: exit 1) and no traceback. Where the fix is cheap (``rm`` of a file in the way) it is run and
-the same command then gets past that problem. All of these fail before any JAX compile (~5 s each, mostly the
-jax / mujoco import).
+Each case runs the real command as a subprocess (the stages' ``gaphl.core.stage_io.run`` wrapper) on inputs
+that are missing, corrupt or in the way, and checks that stderr is exactly one ``error: ...`` line with exit
+code 2 (the runner's own errors: exit 1) and no traceback. Where the fix is cheap (``rm`` of a file in the
+way) it is run and the same command then gets past that problem. All of these fail before any JAX compile
+(~5 s each, mostly the jax / mujoco import).
 """
 
 from __future__ import annotations
@@ -40,7 +41,8 @@ def _one_line_error(proc: subprocess.CompletedProcess, code: int = 2) -> str:
 
 
 def _corrupt_policy(folder: Path) -> Path:
-    """A policy folder with a valid policy.json but a weights file that is not an npz (numpy's pickle path)."""
+    """A policy folder with a valid policy.json but a weights file that is not an npz (numpy's pickle
+    path)."""
     folder.mkdir(parents=True)
     (folder / "policy.json").write_text(json.dumps({"format": checkpoint.POLICY_FORMAT}))
     (folder / "weights.npz").write_bytes(b"not an npz archive")
@@ -49,15 +51,16 @@ def _corrupt_policy(folder: Path) -> Path:
 
 
 def test_stage04_missing_policies_dir_is_one_line_naming_stage01(tmp_path):
-    line = _one_line_error(_stage("04_eval_sim", "--out-dir", tmp_path / "out", "--policies-dir", tmp_path / "nope",
-                                  "--unet-dir", tmp_path / "nope"))
+    line = _one_line_error(_stage("04_eval_sim", "--out-dir", tmp_path / "out",
+                                  "--policies-dir", tmp_path / "nope", "--unet-dir", tmp_path / "nope"))
     assert f"policies folder missing (build it with stage 01): {tmp_path / 'nope'};" in line
     assert RERUN.search(line).group(2) == "01_train_teacher_student"
 
 
 def test_stage04_corrupt_policy_is_one_line_without_numpys_pickle_hint(tmp_path):
     _corrupt_policy(tmp_path / "policies" / "sts")
-    line = _one_line_error(_stage("04_eval_sim", "--out-dir", tmp_path / "out", "--policies-dir", tmp_path / "policies",
+    line = _one_line_error(_stage("04_eval_sim", "--out-dir", tmp_path / "out",
+                                  "--policies-dir", tmp_path / "policies",
                                   "--unet-dir", tmp_path / "nope", "--modes", "height_noisy"))
     assert "input is incomplete or corrupt" in line and str(tmp_path / "policies" / "sts") in line
     assert RERUN.search(line).groups()[1:] == ("01_train_teacher_student", " --force")
@@ -65,8 +68,8 @@ def test_stage04_corrupt_policy_is_one_line_without_numpys_pickle_hint(tmp_path)
 
 def test_stage04_unknown_mode_is_one_line_with_the_valid_flag(tmp_path):
     line = _one_line_error(_stage("04_eval_sim", "--out-dir", tmp_path / "out", "--modes", "lidar"))
-    assert line == "error: unknown --modes ['lidar'] (choose from ['height_noisy', 'unet']); fix: pass --modes " \
-                   "height_noisy unet"
+    assert line == ("error: unknown --modes ['lidar'] (choose from ['height_noisy', 'unet']); "
+                    "fix: pass --modes height_noisy unet")
 
 
 def test_stage05_unknown_flag_is_one_line_pointing_at_help(tmp_path):
@@ -81,7 +84,8 @@ def test_stage05_deploy_as_a_plain_file_is_refused_and_the_printed_rm_fixes_it(t
     (out / "deploy").write_text("in the way")
     argv = ("--out-dir", out, "--policies-dir", tmp_path / "policies", "--unet-dir", tmp_path / "unet")
     line = _one_line_error(_stage("05_export_deploy", *argv))
-    assert line == f"error: output path exists and is not a directory: {out / 'deploy'}; fix: rm {out / 'deploy'}"
+    assert line == (f"error: output path exists and is not a directory: {out / 'deploy'}; "
+                    f"fix: rm {out / 'deploy'}")
     subprocess.run(shlex.split(line.split("fix: ")[1]), check=True)  # the printed fix, as printed
     line = _one_line_error(_stage("05_export_deploy", *argv))  # past that problem: now the missing policy
     assert "input missing (build it with stage 01_train_teacher_student)" in line
@@ -98,7 +102,8 @@ def test_stage05_replaces_an_existing_deploy_dir_so_no_stale_file_survives(tmp_p
 
 
 def test_stage03_nonexistent_dataset_dir_names_stage02_not_a_checksum_file(tmp_path):
-    line = _one_line_error(_stage("03_train_unet", "--out-dir", tmp_path / "out", "--dataset-dir", tmp_path / "none"))
+    line = _one_line_error(_stage("03_train_unet", "--out-dir", tmp_path / "out",
+                                  "--dataset-dir", tmp_path / "none"))
     assert line == (f"error: input missing (build it with stage 02_collect_depth): {tmp_path / 'none'}; fix: "
                     "python -m gaphl.pipeline run --profile smoke --stage 02_collect_depth")
     assert "checksum" not in line
@@ -117,7 +122,8 @@ def test_stage03_corrupt_dataset_is_one_line_with_a_forced_rebuild(tmp_path):
 def test_stage02_missing_policy_folder_is_one_line(tmp_path):
     line = _one_line_error(_stage("02_collect_depth", "--out-dir", tmp_path / "out", "--policies-dir",
                                   tmp_path / "policies"))
-    assert f"input missing (build it with stage 01_train_teacher_student): {tmp_path / 'policies' / 'sts'}" in line
+    assert ("input missing (build it with stage 01_train_teacher_student): "
+            f"{tmp_path / 'policies' / 'sts'}") in line
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -134,8 +140,8 @@ def test_printed_rerun_commands_name_real_stages_with_the_runners_syntax():
     from gaphl import pipeline as pl
     from gaphl.core import stage_io as sio
 
-    command = sio.rerun_command("02_collect_depth", ROOT / "artifacts" / "cpu" / "02_collect_depth" / "k" / "dataset",
-                                     force=True)
+    command = sio.rerun_command("02_collect_depth",
+                                ROOT / "artifacts" / "cpu" / "02_collect_depth" / "k" / "dataset", force=True)
     assert command == "python -m gaphl.pipeline run --profile cpu --stage 02_collect_depth --force"
     pipeline = pl.load_pipeline(ROOT / "pipeline.yaml")
     assert pl.select_stages(pipeline, [shlex.split(command)[7]]) == ["02_collect_depth"]
