@@ -112,9 +112,27 @@ def _script_of(cmd: str) -> str | None:
     return None
 
 
-def load_pipeline(path: str | os.PathLike) -> Pipeline:
-    """Parse and validate pipeline.yaml; raise ``PipelineError`` naming the problem, key and line."""
-    path = pathlib.Path(path).resolve()
+@dataclasses.dataclass(frozen=True)
+class _Locator:
+    """Builds the ``PipelineError`` of a problem at a key path of one pipeline file,
+    ``<path>:<line>: message``, with the line of the longest prefix of the key path the file has (none if
+    no prefix is there)."""
+
+    path: pathlib.Path
+    lines: Mapping[tuple[str, ...], int]
+
+    def fail(self, message: str, *key_path: str) -> PipelineError:
+        line = None
+        for n in range(len(key_path), 0, -1):
+            if tuple(key_path[:n]) in self.lines:
+                line = self.lines[tuple(key_path[:n])]
+                break
+        where = f"{self.path}:{line}" if line is not None else str(self.path)
+        return PipelineError(f"{where}: {message}")
+
+
+def _read_pipeline_yaml(path: pathlib.Path) -> tuple[Any, _Locator]:
+    """The parsed YAML of the pipeline file and the locator of its keys' lines."""
     if not path.is_file():
         raise PipelineError(f"{path}: pipeline file not found (run from the repo root or pass --file)")
     text = path.read_text()
@@ -123,107 +141,129 @@ def load_pipeline(path: str | os.PathLike) -> Pipeline:
         data = yaml.safe_load(text)
     except yaml.YAMLError as err:
         raise PipelineError(f"{path}: not valid YAML: {err}") from err
-    lines = _key_lines(node) if node is not None else {}
+    return data, _Locator(path, _key_lines(node) if node is not None else {})
 
-    def fail(message: str, *key_path: str) -> PipelineError:
-        line = None
-        for n in range(len(key_path), 0, -1):
-            if tuple(key_path[:n]) in lines:
-                line = lines[tuple(key_path[:n])]
-                break
-        where = f"{path}:{line}" if line is not None else str(path)
-        return PipelineError(f"{where}: {message}")
 
+def _check_top_level(data: Any, where: _Locator) -> None:
     if not isinstance(data, dict):
-        raise fail("top level must be a mapping with keys params, stages, profiles")
+        raise where.fail("top level must be a mapping with keys params, stages, profiles")
     for key in data:
         if key not in TOP_LEVEL_KEYS:
-            raise fail(f"unknown top-level key {key!r} (allowed: {', '.join(TOP_LEVEL_KEYS)})", str(key))
-    params_raw = data.get("params") or {}
-    stages_raw = data.get("stages") or {}
-    profiles_raw = data.get("profiles") or {}
+            raise where.fail(f"unknown top-level key {key!r} (allowed: {', '.join(TOP_LEVEL_KEYS)})",
+                             str(key))
+
+
+def _parse_params(params_raw: Any, where: _Locator) -> dict[str, dict[str, Any]]:
+    """``params``: groups of flat ``{leaf: value}`` mappings."""
     if not isinstance(params_raw, dict):
-        raise fail("'params' must map group names to {leaf: value} mappings", "params")
+        raise where.fail("'params' must map group names to {leaf: value} mappings", "params")
     for group, leaves in params_raw.items():
         if not isinstance(leaves, dict | type(None)):
-            raise fail(f"params group {group!r} must be a mapping of leaf names to values", "params", group)
+            raise where.fail(f"params group {group!r} must be a mapping of leaf names to values", "params",
+                             group)
         for leaf, value in (leaves or {}).items():
             if isinstance(value, dict):
-                raise fail(f"param {group}.{leaf}: nested mappings are not supported", "params", group, leaf)
-    params = {str(g): dict(leaves or {}) for g, leaves in params_raw.items()}
+                raise where.fail(f"param {group}.{leaf}: nested mappings are not supported", "params", group,
+                                 leaf)
+    return {str(g): dict(leaves or {}) for g, leaves in params_raw.items()}
 
-    if not isinstance(stages_raw, dict) or not stages_raw:
-        raise fail("'stages' must be a non-empty mapping of stage names", "stages")
-    stage_names = [str(s) for s in stages_raw]
-    raw_stages: dict[str, Stage] = {}
-    for name, spec in stages_raw.items():
-        name = str(name)
-        at = ("stages", name)
-        if not isinstance(spec, dict):
-            raise fail(f"stage {name!r} must be a mapping with cmd, deps, params, outs", *at)
-        for key in spec:
-            if key not in STAGE_KEYS:
-                raise fail(f"stage {name!r}: unknown key {key!r} (allowed: {', '.join(STAGE_KEYS)})", *at,
-                           key)
-        cmd = spec.get("cmd")
-        if not isinstance(cmd, str) or not cmd.strip():
-            raise fail(f"stage {name!r}: 'cmd' must be a non-empty string", *at, "cmd")
-        lists = {}
-        for key in ("deps", "params", "outs"):
-            value = spec.get(key) or []
-            if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
-                raise fail(f"stage {name!r}: {key!r} must be a list of strings", *at, key)
-            lists[key] = tuple(value)
-        if not lists["outs"]:
-            raise fail(f"stage {name!r}: declares no 'outs'", *at)
-        for i, out in enumerate(lists["outs"]):
-            if "/" in out or out in (MANIFEST_NAME, PARAMS_NAME, LOG_NAME, RUN_INFO_DIR, PUBLISH_LIST) \
-                    or out.startswith("."):
-                raise fail(f"stage {name!r}: output name {out!r} must be a plain name, not a path or "
-                           f"a reserved file", *at, "outs", str(i))
-        seen_leaves: dict[str, str] = {}
-        for i, ref in enumerate(lists["params"]):
-            group, _, leaf = ref.partition(".")
-            if group not in params:
-                raise fail(f"stage {name!r}: param {ref!r} names unknown group {group!r} "
-                           f"(groups under params: {sorted(params)})", *at, "params", str(i))
-            leaves = [leaf] if leaf else list(params[group])
-            if leaf and leaf not in params[group]:
-                raise fail(f"stage {name!r}: unknown param {ref!r} (params.{group} has "
-                           f"{sorted(params[group])})", *at, "params", str(i))
-            for leaf_name in leaves:
-                if leaf_name in seen_leaves and seen_leaves[leaf_name] != group:
-                    raise fail(f"stage {name!r}: leaf name {leaf_name!r} comes from both "
-                               f"{seen_leaves[leaf_name]!r} and {group!r}; argv would be ambiguous",
-                               *at, "params", str(i))
-                seen_leaves[leaf_name] = group
-        upstream = []
-        for i, dep in enumerate(lists["deps"]):
-            head, _, out = dep.partition("/")
-            if head in stage_names:
-                up_spec = stages_raw[head] if isinstance(stages_raw[head], dict) else {}
-                if not out or out not in (up_spec.get("outs") or []):
-                    raise fail(f"stage {name!r}: dep {dep!r} names an output that stage {head!r} does not "
-                               f"declare (its outs: {up_spec.get('outs') or []})", *at, "deps", str(i))
-                if head == name:
-                    raise fail(f"stage {name!r} depends on its own output {dep!r}", *at, "deps", str(i))
-                upstream.append((head, out))
-            elif pathlib.PurePosixPath(dep).is_absolute() or ".." in pathlib.PurePosixPath(dep).parts:
-                raise fail(f"stage {name!r}: dep {dep!r} must be a path inside the repo", *at, "deps", str(i))
-        up_outs = [out for _, out in upstream]
-        if len(set(up_outs)) != len(up_outs):
-            raise fail(f"stage {name!r}: two upstream outputs share a name {up_outs}; "
-                       "--<out>-dir would clash",
-                       *at, "deps")
-        script = _script_of(cmd)
-        if script is not None and script not in lists["deps"]:
-            raise fail(f"stage {name!r}: its script {script!r} must be listed in its deps", *at, "deps")
-        raw_stages[name] = Stage(name=name, cmd=cmd, deps=lists["deps"], params=lists["params"],
-                                 outs=lists["outs"], upstream=tuple(upstream), script=script,
-                                 line=lines.get(at, 0), desc=str(spec.get("desc") or ""),
-                                 resumable=bool(spec.get("resumable", False)))
 
-    # Topological order (upstream first), stable in declaration order; report a cycle by its path.
+def _stage_fields(name: str, spec: Any, where: _Locator) -> tuple[str, dict[str, tuple[str, ...]]]:
+    """A stage's ``cmd`` and its ``deps``/``params``/``outs`` lists, after checking its keys, their types and
+    that every output is a plain, unreserved name."""
+    at = ("stages", name)
+    if not isinstance(spec, dict):
+        raise where.fail(f"stage {name!r} must be a mapping with cmd, deps, params, outs", *at)
+    for key in spec:
+        if key not in STAGE_KEYS:
+            raise where.fail(f"stage {name!r}: unknown key {key!r} (allowed: {', '.join(STAGE_KEYS)})", *at,
+                             key)
+    cmd = spec.get("cmd")
+    if not isinstance(cmd, str) or not cmd.strip():
+        raise where.fail(f"stage {name!r}: 'cmd' must be a non-empty string", *at, "cmd")
+    lists = {}
+    for key in ("deps", "params", "outs"):
+        value = spec.get(key) or []
+        if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+            raise where.fail(f"stage {name!r}: {key!r} must be a list of strings", *at, key)
+        lists[key] = tuple(value)
+    if not lists["outs"]:
+        raise where.fail(f"stage {name!r}: declares no 'outs'", *at)
+    for i, out in enumerate(lists["outs"]):
+        if "/" in out or out in (MANIFEST_NAME, PARAMS_NAME, LOG_NAME, RUN_INFO_DIR, PUBLISH_LIST) \
+                or out.startswith("."):
+            raise where.fail(f"stage {name!r}: output name {out!r} must be a plain name, not a path or "
+                             f"a reserved file", *at, "outs", str(i))
+    return cmd, lists
+
+
+def _check_stage_params(name: str, refs: tuple[str, ...], params: Mapping[str, Mapping[str, Any]],
+                        where: _Locator) -> None:
+    """Every ``group`` or ``group.leaf`` a stage names exists, and no leaf name comes from two groups."""
+    at = ("stages", name)
+    seen_leaves: dict[str, str] = {}
+    for i, ref in enumerate(refs):
+        group, _, leaf = ref.partition(".")
+        if group not in params:
+            raise where.fail(f"stage {name!r}: param {ref!r} names unknown group {group!r} "
+                             f"(groups under params: {sorted(params)})", *at, "params", str(i))
+        leaves = [leaf] if leaf else list(params[group])
+        if leaf and leaf not in params[group]:
+            raise where.fail(f"stage {name!r}: unknown param {ref!r} (params.{group} has "
+                             f"{sorted(params[group])})", *at, "params", str(i))
+        for leaf_name in leaves:
+            if leaf_name in seen_leaves and seen_leaves[leaf_name] != group:
+                raise where.fail(f"stage {name!r}: leaf name {leaf_name!r} comes from both "
+                                 f"{seen_leaves[leaf_name]!r} and {group!r}; argv would be ambiguous",
+                                 *at, "params", str(i))
+            seen_leaves[leaf_name] = group
+
+
+def _stage_upstream(name: str, deps: tuple[str, ...], stages_raw: Mapping[Any, Any], stage_names: list[str],
+                    where: _Locator) -> tuple[tuple[str, str], ...]:
+    """The ``(stage, out)`` pairs among a stage's deps (each a declared output of another stage, with distinct
+    out names); every other dep must be a path inside the repo."""
+    at = ("stages", name)
+    upstream = []
+    for i, dep in enumerate(deps):
+        head, _, out = dep.partition("/")
+        if head in stage_names:
+            up_spec = stages_raw[head] if isinstance(stages_raw[head], dict) else {}
+            if not out or out not in (up_spec.get("outs") or []):
+                raise where.fail(f"stage {name!r}: dep {dep!r} names an output that stage {head!r} does not "
+                                 f"declare (its outs: {up_spec.get('outs') or []})", *at, "deps", str(i))
+            if head == name:
+                raise where.fail(f"stage {name!r} depends on its own output {dep!r}", *at, "deps", str(i))
+            upstream.append((head, out))
+        elif pathlib.PurePosixPath(dep).is_absolute() or ".." in pathlib.PurePosixPath(dep).parts:
+            raise where.fail(f"stage {name!r}: dep {dep!r} must be a path inside the repo", *at, "deps",
+                             str(i))
+    up_outs = [out for _, out in upstream]
+    if len(set(up_outs)) != len(up_outs):
+        raise where.fail(f"stage {name!r}: two upstream outputs share a name {up_outs}; "
+                         "--<out>-dir would clash",
+                         *at, "deps")
+    return tuple(upstream)
+
+
+def _parse_stage(name: str, spec: Any, stages_raw: Mapping[Any, Any], stage_names: list[str],
+                 params: Mapping[str, Mapping[str, Any]], where: _Locator) -> Stage:
+    """One validated stage of ``stages`` (``stage_names``: all of them as strings; its upstream stages need
+    not be parsed yet)."""
+    cmd, lists = _stage_fields(name, spec, where)
+    _check_stage_params(name, lists["params"], params, where)
+    upstream = _stage_upstream(name, lists["deps"], stages_raw, stage_names, where)
+    script = _script_of(cmd)
+    if script is not None and script not in lists["deps"]:
+        raise where.fail(f"stage {name!r}: its script {script!r} must be listed in its deps", "stages", name,
+                         "deps")
+    return Stage(name=name, cmd=cmd, deps=lists["deps"], params=lists["params"], outs=lists["outs"],
+                 upstream=upstream, script=script, line=where.lines.get(("stages", name), 0),
+                 desc=str(spec.get("desc") or ""), resumable=bool(spec.get("resumable", False)))
+
+
+def _topological_order(stages: Mapping[str, Stage], where: _Locator) -> list[Stage]:
+    """The stages upstream first, stable in declaration order; a cycle is reported by its path."""
     ordered: list[Stage] = []
     state: dict[str, str] = {}
 
@@ -232,38 +272,62 @@ def load_pipeline(path: str | os.PathLike) -> Pipeline:
             return
         if state.get(name) == "visiting":
             cycle = trail[trail.index(name):] + [name]
-            raise fail(f"dependency cycle (x -> y: x needs y's output): {' -> '.join(cycle)}",
-                       "stages", name)
+            raise where.fail(f"dependency cycle (x -> y: x needs y's output): {' -> '.join(cycle)}",
+                             "stages", name)
         state[name] = "visiting"
-        for up, _ in raw_stages[name].upstream:
+        for up, _ in stages[name].upstream:
             visit(up, [*trail, name])
         state[name] = "done"
-        ordered.append(raw_stages[name])
+        ordered.append(stages[name])
 
-    for name in stage_names:
+    for name in stages:
         visit(name, [])
+    return ordered
 
+
+def _parse_profiles(profiles_raw: Any, params: Mapping[str, Mapping[str, Any]],
+                    where: _Locator) -> dict[str, dict[str, Any]]:
+    """``profiles``: per profile, ``{group.leaf: value}`` overrides of declared params of a matching type."""
     if not isinstance(profiles_raw, dict):
-        raise fail("'profiles' must map profile names to {group.leaf: value} overrides", "profiles")
+        raise where.fail("'profiles' must map profile names to {group.leaf: value} overrides", "profiles")
     profiles: dict[str, dict[str, Any]] = {}
     for profile, overrides in profiles_raw.items():
         profile = str(profile)
         if profile == "auto":
-            raise fail("'auto' is reserved (it picks paper or smoke from the JAX platform)", "profiles",
-                       profile)
+            raise where.fail("'auto' is reserved (it picks paper or smoke from the JAX platform)", "profiles",
+                             profile)
         if not isinstance(overrides, dict | type(None)):
-            raise fail(f"profile {profile!r} must be a mapping of dotted keys to values", "profiles", profile)
+            raise where.fail(f"profile {profile!r} must be a mapping of dotted keys to values", "profiles",
+                             profile)
         for key, value in (overrides or {}).items():
             group, _, leaf = str(key).partition(".")
             if group not in params or leaf not in params[group]:
-                raise fail(f"profile {profile!r}: unknown param {key!r} (declare it under params.{group} "
-                           "first)", "profiles", profile, str(key))
+                raise where.fail(f"profile {profile!r}: unknown param {key!r} (declare it under "
+                                 f"params.{group} first)", "profiles", profile, str(key))
             default = params[group][leaf]
             if not _same_kind(default, value):
-                raise fail(f"profile {profile!r}: {key} = {value!r} ({type(value).__name__}) does not match "
-                           f"the type of params.{key} = {default!r} ({type(default).__name__})",
-                           "profiles", profile, str(key))
+                raise where.fail(f"profile {profile!r}: {key} = {value!r} ({type(value).__name__}) does not "
+                                 f"match the type of params.{key} = {default!r} ({type(default).__name__})",
+                                 "profiles", profile, str(key))
         profiles[profile] = dict(overrides or {})
+    return profiles
+
+
+def load_pipeline(path: str | os.PathLike) -> Pipeline:
+    """Parse and validate pipeline.yaml; raise ``PipelineError`` naming the problem, key and line."""
+    path = pathlib.Path(path).resolve()
+    data, where = _read_pipeline_yaml(path)
+    _check_top_level(data, where)
+    params = _parse_params(data.get("params") or {}, where)
+    stages_raw = data.get("stages") or {}
+    if not isinstance(stages_raw, dict) or not stages_raw:
+        raise where.fail("'stages' must be a non-empty mapping of stage names", "stages")
+    stage_names = [str(s) for s in stages_raw]
+    stages: dict[str, Stage] = {}
+    for name, spec in stages_raw.items():
+        stages[str(name)] = _parse_stage(str(name), spec, stages_raw, stage_names, params, where)
+    ordered = _topological_order(stages, where)
+    profiles = _parse_profiles(data.get("profiles") or {}, params, where)
     return Pipeline(path=path, root=path.parent, params=params, stages=tuple(ordered), profiles=profiles)
 
 

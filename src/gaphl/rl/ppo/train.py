@@ -5,8 +5,9 @@ Built from Brax's training building blocks (``compute_gae``, ``running_statistic
 on jax >= 0.10. One call of the jitted :func:`make_train_iteration` result is one PPO iteration:
 
     rollout (lax.scan over ``unroll_length`` env steps, teacher/student selected per env)
-    -> GAE -> epochs (lax.scan) -> minibatches (lax.scan) -> {PPO step, L_rec step}
-    -> observation-normalizer update (used from the next iteration on).
+    -> GAE (update_batch) -> epochs (update_epochs, lax.scan) -> minibatches (lax.scan of minibatch_step)
+    -> {PPO step (ppo_step), L_rec step (reconstruction_step)}
+    -> observation-normalizer update (used from the next iteration on) -> metrics, curricula and gate.
 
 Policy distribution: a plain Gaussian with a learned state-independent std (rsl_rl), no tanh; the
 env scales/clips actions. Adaptive-KL learning rate as in rsl_rl: per minibatch the KL between the
@@ -355,6 +356,221 @@ def advance_curricula(progress, gate_open_iteration, iteration, metrics: Mapping
     return progress, gate_open_iteration
 
 
+def local_rows(x, axis_name: str | None, num_local_envs: int):
+    """This device's rows of an array over all envs (N, ...): ``[i n_local, (i + 1) n_local)`` on device i of
+    ``axis_name``; all of them without one."""
+    if axis_name is None:
+        return x
+    return jax.lax.dynamic_slice_in_dim(x, jax.lax.axis_index(axis_name) * num_local_envs, num_local_envs,
+                                        axis=0)
+
+
+@flax.struct.dataclass
+class RolloutResult:
+    """What :func:`rollout` hands on: this device's env state and running episode counters after the last
+    step, the experience, the critic's value of the last observation (the GAE bootstrap), and per step the
+    env's ``reward/*``/``probe/*`` metrics and the episode ends (``done``, ``return``, ``length``,
+    ``terminated``, ``distance``); leading dims [T, N_local]."""
+
+    env_state: Any
+    episode_return: jax.Array  # (N_local,)
+    episode_length: jax.Array  # (N_local,)
+    data: Rollout
+    bootstrap_value: jax.Array  # (N_local,)
+    step_metrics: dict
+    episode: dict
+
+
+def rollout(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig, params, normalizer, env_state,
+            episode_return, episode_length, is_student, key, axis_name: str | None = None) -> RolloutResult:
+    """``cfg.unroll_length`` env steps (lax.scan) of this device's envs with the behaviour policy, each env
+    acting on its path (``is_student`` (N_local,)). The action noise is drawn for all ``cfg.num_envs`` envs
+    and sliced (``local_rows``), so a sharded rollout equals the one-device rollout."""
+    num_local_envs = is_student.shape[0]
+
+    def step(carry, k):
+        env_state, ep_ret, ep_len = carry
+        obs = env_state.obs
+        nobs = normalize_obs(normalizer, obs, cfg)
+        mean = acting_mean(net_cfg, cfg, params, nobs, is_student)
+        std = jnp.exp(params["log_std"])
+        noise = jax.random.normal(k, (cfg.num_envs,) + mean.shape[1:])
+        action = mean + std * local_rows(noise, axis_name, num_local_envs)
+        log_prob = gaussian_log_prob(mean, params["log_std"], action)
+        v = networks.value(net_cfg, params, nobs)
+        nstate = env.step(env_state, action)
+        truncation = nstate.info["truncation"].astype(jnp.float32)
+        done = nstate.done.astype(jnp.float32)
+        ep_ret = ep_ret + nstate.reward
+        ep_len = ep_len + 1.0
+        step_metrics = {k_: v_ for k_, v_ in nstate.metrics.items()
+                        if k_.startswith("reward/")
+                        or (k_.startswith("probe/") and k_ != "probe/episode_distance_m")}
+        episode = {"done": done, "return": ep_ret, "length": ep_len,
+                   "terminated": done * (1.0 - truncation),
+                   "distance": nstate.metrics.get("probe/episode_distance_m", jnp.zeros_like(done))}
+        ep_ret = ep_ret * (1.0 - done)
+        ep_len = ep_len * (1.0 - done)
+        tr = Rollout(
+            obs={k_: obs[k_] for k_ in networks.ALL_OBS_KEYS}, action=action, mean=mean,
+            log_prob=log_prob,
+            value=v, reward=nstate.reward, termination=done * (1.0 - truncation), truncation=truncation,
+            is_student=is_student,
+        )
+        return (nstate, ep_ret, ep_len), (tr, step_metrics, episode)
+
+    (env_state, ep_ret, ep_len), (data, step_metrics, episode) = jax.lax.scan(
+        step, (env_state, episode_return, episode_length), jax.random.split(key, cfg.unroll_length)
+    )
+    bootstrap = networks.value(net_cfg, params, normalize_obs(normalizer, env_state.obs, cfg))
+    return RolloutResult(env_state=env_state, episode_return=ep_ret, episode_length=ep_len, data=data,
+                         bootstrap_value=bootstrap, step_metrics=step_metrics, episode=episode)
+
+
+def standardized_advantages(advantages, envs: AllEnvs) -> jax.Array:
+    """Advantages minus their mean over the whole (global) rollout, divided by their std (+ 1e-8)."""
+    if envs.axis_name is None:
+        return (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+    adv_mean = envs.mean(advantages)
+    adv_std = jnp.sqrt(envs.mean(jnp.square(advantages - adv_mean)))
+    return (advantages - adv_mean) / (adv_std + 1e-8)
+
+
+def update_batch(data: Rollout, bootstrap_value, is_student, cfg: PPOConfig, envs: AllEnvs) -> UpdateBatch:
+    """The rollout as one flat batch of T * N_local samples: GAE value targets and advantages
+    (standardized under ``cfg.normalize_advantages``) next to the behaviour policy's actions, means,
+    log-probs and values."""
+    targets, advantages = gae(data.reward, data.value, bootstrap_value, data.termination, data.truncation,
+                              cfg.discount, cfg.gae_lambda)
+    if cfg.normalize_advantages:
+        advantages = standardized_advantages(advantages, envs)
+    num_steps, num_local_envs = data.reward.shape
+    upd = UpdateBatch(
+        obs=data.obs, action=data.action, old_mean=data.mean, old_log_prob=data.log_prob,
+        old_value=data.value,
+        target=targets, advantage=advantages,
+        is_student=jnp.broadcast_to(is_student, (num_steps, num_local_envs)),
+    )
+    return jax.tree_util.tree_map(lambda x: x.reshape((num_steps * num_local_envs,) + x.shape[2:]), upd)
+
+
+def all_devices_ppo_terms(grads, loss, aux: Mapping[str, jax.Array], is_student, envs: AllEnvs):
+    """(grads, loss, aux) of one minibatch averaged over the devices, so every device takes the same step
+    and adapts the learning rate to the same KL. The per-path KLs (NaN on a device without such rows) are
+    weighted by each device's row count of that path."""
+    grads = envs.tree_mean(grads)
+    weights = {"kl_teacher": jnp.sum(~is_student), "kl_student": jnp.sum(is_student)}
+    path_kl = {}
+    for k_, w_ in weights.items():
+        n_all = jax.lax.psum(w_, envs.axis_name)
+        s_all = jax.lax.psum(jnp.where(w_ > 0, aux[k_], 0.0) * w_, envs.axis_name)
+        path_kl[k_] = jnp.where(n_all > 0, s_all / jnp.maximum(n_all, 1), jnp.nan)
+    aux = {**envs.tree_mean({k_: v_ for k_, v_ in aux.items() if k_ not in path_kl}), **path_kl}
+    loss = envs.tree_mean(loss)
+    return grads, loss, aux
+
+
+def ppo_step(params, ppo_opt_state, normalizer, mb: UpdateBatch, old_log_std, cfg: PPOConfig,
+             net_cfg: networks.NetworkConfig, mirror_obs_fn: MirrorObsFn | None,
+             mirror_action_fn: MirrorActionFn | None, envs: AllEnvs):
+    """One PPO optimizer step of the param groups ``ppo_param_keys`` on minibatch ``mb``, at the learning
+    rate adapted to the minibatch's KL: (params, PPO optimizer state, total loss, loss aux with
+    ``learning_rate``)."""
+    ppo_params = _split(params, ppo_param_keys(cfg))
+
+    def loss_fn(pp):
+        return ppo_loss({**params, **pp}, normalizer, mb, old_log_std, cfg, net_cfg, mirror_obs_fn,
+                        mirror_action_fn)
+
+    (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(ppo_params)
+    if envs.axis_name is not None:
+        grads, loss, aux = all_devices_ppo_terms(grads, loss, aux, mb.is_student, envs)
+    lr = adapt_learning_rate(ppo_opt_state.hyperparams["learning_rate"], aux["kl"], cfg)
+    ppo_opt_state = ppo_opt_state._replace(hyperparams={**ppo_opt_state.hyperparams, "learning_rate": lr})
+    updates, ppo_opt_state = _ppo_optimizer(cfg).update(grads, ppo_opt_state, ppo_params)
+    new_params = {**params, **optax.apply_updates(ppo_params, updates)}
+    return new_params, ppo_opt_state, loss, {**aux, "learning_rate": lr}
+
+
+def reconstruction_step(params, student_opt_state, normalizer, obs: Mapping, cfg: PPOConfig,
+                        net_cfg: networks.NetworkConfig, envs: AllEnvs):
+    """One L_rec optimizer step of the student encoder (its own Adam) on a minibatch's raw ``obs``:
+    (student encoder params, student optimizer state, L_rec)."""
+    def rec_fn(sp):
+        return reconstruction_loss({**params, "student": sp}, normalizer, obs, cfg, net_cfg)
+
+    rec, g_s = jax.value_and_grad(rec_fn)(params["student"])
+    rec, g_s = envs.tree_mean(rec), envs.tree_mean(g_s)
+    s_updates, student_opt_state = _student_optimizer(cfg).update(g_s, student_opt_state, params["student"])
+    return optax.apply_updates(params["student"], s_updates), student_opt_state, rec
+
+
+def minibatch_step(carry, mb: UpdateBatch, *, old_log_std, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
+                   mirror_obs_fn: MirrorObsFn | None, mirror_action_fn: MirrorActionFn | None,
+                   envs: AllEnvs):
+    """The lax.scan body over minibatches: the PPO step and, with a teacher, the L_rec step (both from the
+    params before this minibatch). ``carry = (params, ppo_opt_state, student_opt_state, normalizer)``."""
+    params, ppo_os, st_os, normalizer = carry
+    new_params, ppo_os, loss, aux = ppo_step(params, ppo_os, normalizer, mb, old_log_std, cfg, net_cfg,
+                                             mirror_obs_fn, mirror_action_fn, envs)
+    if cfg.uses_teacher:
+        student, st_os, rec = reconstruction_step(params, st_os, normalizer, mb.obs, cfg, net_cfg, envs)
+        new_params["student"] = student
+    else:
+        rec = jnp.float32(0.0)
+    aux = {**aux, "total": loss, "reconstruction": rec}
+    return (new_params, ppo_os, st_os, normalizer), aux
+
+
+def shuffled_minibatches(batch: UpdateBatch, key, num_minibatches: int) -> UpdateBatch:
+    """``batch`` in a random order (``key``), cut into leading dims
+    (num_minibatches, size / num_minibatches)."""
+    size = batch.advantage.shape[0]
+    perm = jax.random.permutation(key, size)
+    return jax.tree_util.tree_map(
+        lambda x: x[perm].reshape((num_minibatches, size // num_minibatches) + x.shape[1:]), batch)
+
+
+def update_epochs(params, ppo_opt_state, student_opt_state, normalizer, batch: UpdateBatch, key,
+                  cfg: PPOConfig, net_cfg: networks.NetworkConfig, mirror_obs_fn: MirrorObsFn | None,
+                  mirror_action_fn: MirrorActionFn | None, envs: AllEnvs):
+    """``cfg.num_epochs`` passes (lax.scan) over ``batch``, each in ``cfg.num_minibatches`` freshly shuffled
+    minibatches (lax.scan of ``minibatch_step``): (params, PPO and student optimizer states, the losses' aux
+    as (num_epochs, num_minibatches) arrays)."""
+    step = functools.partial(minibatch_step, old_log_std=params["log_std"], cfg=cfg, net_cfg=net_cfg,
+                             mirror_obs_fn=mirror_obs_fn, mirror_action_fn=mirror_action_fn, envs=envs)
+
+    def epoch(carry, k):
+        return jax.lax.scan(step, carry, shuffled_minibatches(batch, k, cfg.num_minibatches))
+
+    carry = (params, ppo_opt_state, student_opt_state, normalizer)
+    carry, aux = jax.lax.scan(epoch, carry, jax.random.split(key, cfg.num_epochs))
+    params, ppo_opt_state, student_opt_state, _ = carry
+    return params, ppo_opt_state, student_opt_state, aux
+
+
+def unless_warming_up(updated, previous, iteration, cfg: PPOConfig):
+    """``updated`` (a pytree), or ``previous`` during the normalizer warm-up: the first
+    ``cfg.normalizer_warmup_iterations`` iterations only gather observation statistics (the rollout ran on an
+    identity normalizer, whose raw inputs -- torques of 100 N m, joint velocities of 10 rad/s -- would make
+    the first updates jump by a KL of ~10 and crash the adaptive learning rate to its floor)."""
+    warm = iteration < cfg.normalizer_warmup_iterations
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(warm, b, a), updated, previous)
+
+
+def iteration_metrics(aux: Mapping[str, jax.Array], params, ratio, penalty_scale, all_students,
+                      ro: RolloutResult, is_student, envs: AllEnvs, num_envs: int,
+                      terrain_names=None) -> dict:
+    """The update's (``loss_metrics``, action std) and the rollout's (``rollout_metrics``) metrics with the
+    iteration's acting split (``student_ratio``, ``num_student_envs``) and ``penalty_scale``."""
+    metrics = {**loss_metrics(aux, params), "student_ratio": ratio, "penalty_scale": penalty_scale,
+               "num_student_envs": jnp.sum(all_students),
+               "action_std": jnp.mean(jnp.exp(params["log_std"]))}
+    metrics.update(rollout_metrics(envs, ro.data.reward, ro.step_metrics, ro.episode, ro.env_state,
+                                   is_student, num_envs, terrain_names))
+    return metrics
+
+
 def make_train_iteration(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
                          mirror_obs_fn: MirrorObsFn | None = None,
                          mirror_action_fn: MirrorActionFn | None = None,
@@ -377,11 +593,7 @@ def make_train_iteration(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
     """
     if (mirror_obs_fn is None) != (mirror_action_fn is None):
         raise ValueError("pass both mirror_obs_fn and mirror_action_fn, or neither")
-    ppo_opt = _ppo_optimizer(cfg)
-    student_opt = _student_optimizer(cfg)
-    keys = ppo_param_keys(cfg)
     n_envs, T = cfg.num_envs, cfg.unroll_length
-    batch_size = T * n_envs
     if axis_name is None and num_shards != 1:
         raise ValueError(f"num_shards={num_shards} needs an axis_name")
     if n_envs % num_shards or (T * (n_envs // num_shards)) % cfg.num_minibatches:
@@ -389,156 +601,41 @@ def make_train_iteration(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
                          f"num_envs and num_minibatches = {cfg.num_minibatches} must divide unroll_length * "
                          "num_envs / devices")
     n_local = n_envs // num_shards  # envs on this device (all of them without axis_name)
-    local_batch = T * n_local
-    mb_size = local_batch // cfg.num_minibatches
     terrain_names = getattr(env, "terrain_type_names", None)
-
     envs = AllEnvs(axis_name)
-
-    def local_rows(x):  # this device's rows of an array over all envs (N, ...)
-        if axis_name is None:
-            return x
-        return jax.lax.dynamic_slice_in_dim(x, jax.lax.axis_index(axis_name) * n_local, n_local, axis=0)
-
-    def rollout(state: TrainingState, is_student, key):
-        params, normalizer = state.params, state.normalizer
-
-        def step(carry, k):
-            env_state, ep_ret, ep_len = carry
-            obs = env_state.obs
-            nobs = normalize_obs(normalizer, obs, cfg)
-            mean = acting_mean(net_cfg, cfg, params, nobs, is_student)
-            std = jnp.exp(params["log_std"])
-            action = mean + std * local_rows(jax.random.normal(k, (n_envs,) + mean.shape[1:]))
-            log_prob = gaussian_log_prob(mean, params["log_std"], action)
-            v = networks.value(net_cfg, params, nobs)
-            nstate = env.step(env_state, action)
-            truncation = nstate.info["truncation"].astype(jnp.float32)
-            done = nstate.done.astype(jnp.float32)
-            ep_ret = ep_ret + nstate.reward
-            ep_len = ep_len + 1.0
-            step_metrics = {k_: v_ for k_, v_ in nstate.metrics.items()
-                            if k_.startswith("reward/")
-                            or (k_.startswith("probe/") and k_ != "probe/episode_distance_m")}
-            episode = {"done": done, "return": ep_ret, "length": ep_len,
-                       "terminated": done * (1.0 - truncation),
-                       "distance": nstate.metrics.get("probe/episode_distance_m", jnp.zeros_like(done))}
-            ep_ret = ep_ret * (1.0 - done)
-            ep_len = ep_len * (1.0 - done)
-            tr = Rollout(
-                obs={k_: obs[k_] for k_ in networks.ALL_OBS_KEYS}, action=action, mean=mean,
-                log_prob=log_prob,
-                value=v, reward=nstate.reward, termination=done * (1.0 - truncation), truncation=truncation,
-                is_student=is_student,
-            )
-            return (nstate, ep_ret, ep_len), (tr, step_metrics, episode)
-
-        (env_state, ep_ret, ep_len), (data, step_metrics, episode) = jax.lax.scan(
-            step, (state.env_state, state.episode_return, state.episode_length), jax.random.split(key, T)
-        )
-        bootstrap = networks.value(net_cfg, params, normalize_obs(normalizer, env_state.obs, cfg))
-        return env_state, ep_ret, ep_len, data, bootstrap, step_metrics, episode
-
-    def minibatch_step(carry, mb: UpdateBatch, old_log_std):
-        params, ppo_os, st_os, normalizer = carry
-        ppo_params = _split(params, keys)
-
-        def loss_fn(pp):
-            return ppo_loss({**params, **pp}, normalizer, mb, old_log_std, cfg, net_cfg, mirror_obs_fn,
-                            mirror_action_fn)
-
-        (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(ppo_params)
-        if axis_name is not None:  # every device: the same gradient, KL (-> learning rate) and loss metrics
-            grads = envs.tree_mean(grads)
-            # per-path KL (NaN on a device without such rows): weighted by each device's row count
-            weights = {"kl_teacher": jnp.sum(~mb.is_student), "kl_student": jnp.sum(mb.is_student)}
-            path_kl = {}
-            for k_, w_ in weights.items():
-                n_all = jax.lax.psum(w_, axis_name)
-                s_all = jax.lax.psum(jnp.where(w_ > 0, aux[k_], 0.0) * w_, axis_name)
-                path_kl[k_] = jnp.where(n_all > 0, s_all / jnp.maximum(n_all, 1), jnp.nan)
-            aux = {**envs.tree_mean({k_: v_ for k_, v_ in aux.items() if k_ not in path_kl}), **path_kl}
-            loss = envs.tree_mean(loss)
-        lr = adapt_learning_rate(ppo_os.hyperparams["learning_rate"], aux["kl"], cfg)
-        ppo_os = ppo_os._replace(hyperparams={**ppo_os.hyperparams, "learning_rate": lr})
-        updates, ppo_os = ppo_opt.update(grads, ppo_os, ppo_params)
-        new_params = {**params, **optax.apply_updates(ppo_params, updates)}
-        if cfg.uses_teacher:
-            def rec_fn(sp):
-                return reconstruction_loss({**params, "student": sp}, normalizer, mb.obs, cfg, net_cfg)
-
-            rec, g_s = jax.value_and_grad(rec_fn)(params["student"])
-            rec, g_s = envs.tree_mean(rec), envs.tree_mean(g_s)
-            s_updates, st_os = student_opt.update(g_s, st_os, params["student"])
-            new_params["student"] = optax.apply_updates(params["student"], s_updates)
-        else:
-            rec = jnp.float32(0.0)
-        aux = {**aux, "total": loss, "reconstruction": rec, "learning_rate": lr}
-        return (new_params, ppo_os, st_os, normalizer), aux
-
-    def epoch_step(carry, key, flat: UpdateBatch, old_log_std):
-        perm = jax.random.permutation(key, local_batch)
-        shuffled = jax.tree_util.tree_map(
-            lambda x: x[perm].reshape((cfg.num_minibatches, mb_size) + x.shape[1:]), flat)
-        return jax.lax.scan(functools.partial(minibatch_step, old_log_std=old_log_std), carry, shuffled)
 
     def train_iteration(state: TrainingState):
         key, k_roll, k_epochs = jax.random.split(state.key, 3)
         gate_start = state.gate_open_iteration if cfg.gate_mode == "performance" else None
         ratio = student_ratio(state.iteration, cfg, gate_start)
         all_students = student_mask(state.iteration, cfg, gate_start)  # (N,) over the global env index
-        is_student = local_rows(all_students)
+        is_student = local_rows(all_students, axis_name, n_local)
         penalty_scale = curriculum_penalty_scale(state.iteration, state.curriculum_progress, cfg)
-        state = state.replace(env_state=write_curricula(state.env_state, penalty_scale,
-                                                        state.curriculum_progress,
-                                                        n_local))
-        env_state, ep_ret, ep_len, data, bootstrap, step_metrics, episode = rollout(state, is_student, k_roll)
+        env_state = write_curricula(state.env_state, penalty_scale, state.curriculum_progress, n_local)
 
-        targets, advantages = gae(data.reward, data.value, bootstrap, data.termination, data.truncation,
-                                  cfg.discount, cfg.gae_lambda)
-        if cfg.normalize_advantages and axis_name is None:
-            advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
-        elif cfg.normalize_advantages:  # the statistics of the whole (global) rollout
-            adv_mean = envs.mean(advantages)
-            adv_std = jnp.sqrt(envs.mean(jnp.square(advantages - adv_mean)))
-            advantages = (advantages - adv_mean) / (adv_std + 1e-8)
-        upd = UpdateBatch(
-            obs=data.obs, action=data.action, old_mean=data.mean, old_log_prob=data.log_prob,
-            old_value=data.value,
-            target=targets, advantage=advantages, is_student=jnp.broadcast_to(is_student, (T, n_local)),
-        )
-        flat = jax.tree_util.tree_map(lambda x: x.reshape((local_batch,) + x.shape[2:]), upd)
-        carry = (state.params, state.ppo_opt_state, state.student_opt_state, state.normalizer)
-        epoch = functools.partial(epoch_step, flat=flat, old_log_std=state.params["log_std"])
-        carry, aux = jax.lax.scan(epoch, carry, jax.random.split(k_epochs, cfg.num_epochs))
-        params, ppo_os, st_os, _ = carry
-        # Normalizer warm-up: the first iterations only gather observation statistics (the rollout ran on an
-        # identity normalizer, whose raw inputs -- torques of 100 N m, joint velocities of 10 rad/s -- would
-        # make the first updates jump by a KL of ~10 and crash the adaptive learning rate to its floor).
-        warm = state.iteration < cfg.normalizer_warmup_iterations
-        keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(warm, b, a), new, old)
-        params, ppo_os, st_os = (keep(params, state.params), keep(ppo_os, state.ppo_opt_state),
-                                 keep(st_os, state.student_opt_state))
+        ro = rollout(env, cfg, net_cfg, state.params, state.normalizer, env_state, state.episode_return,
+                     state.episode_length, is_student, k_roll, axis_name)
+        batch = update_batch(ro.data, ro.bootstrap_value, is_student, cfg, envs)
+        params, ppo_os, st_os, aux = update_epochs(state.params, state.ppo_opt_state, state.student_opt_state,
+                                                   state.normalizer, batch, k_epochs, cfg, net_cfg,
+                                                   mirror_obs_fn, mirror_action_fn, envs)
+        params, ppo_os, st_os = unless_warming_up(
+            (params, ppo_os, st_os), (state.params, state.ppo_opt_state, state.student_opt_state),
+            state.iteration, cfg)
+        normalizer = running_statistics.update(state.normalizer, ro.data.obs, pmap_axis_name=axis_name)
 
-        normalizer = running_statistics.update(state.normalizer, data.obs, pmap_axis_name=axis_name)
-
-        metrics = {**loss_metrics(aux, params), "student_ratio": ratio, "penalty_scale": penalty_scale,
-                   "num_student_envs": jnp.sum(all_students),
-                   "action_std": jnp.mean(jnp.exp(params["log_std"]))}
-        metrics.update(rollout_metrics(envs, data.reward, step_metrics, episode, env_state, is_student,
-                                       n_envs,
-                                       terrain_names))
+        metrics = iteration_metrics(aux, params, ratio, penalty_scale, all_students, ro, is_student,
+                                    envs, n_envs, terrain_names)
         progress, gate_open = advance_curricula(state.curriculum_progress, state.gate_open_iteration,
-                                                state.iteration,
-                                                metrics, cfg)
+                                                state.iteration, metrics, cfg)
         metrics["curriculum_progress"] = progress
         metrics["gate_open_iteration"] = jnp.where(gate_open >= GATE_CLOSED, -1,
                                                    gate_open).astype(jnp.float32)
 
         new_state = TrainingState(
             params=params, ppo_opt_state=ppo_os, student_opt_state=st_os, normalizer=normalizer,
-            iteration=state.iteration + 1, env_steps=state.env_steps + batch_size, key=key,
-            env_state=env_state, episode_return=ep_ret, episode_length=ep_len,
+            iteration=state.iteration + 1, env_steps=state.env_steps + T * n_envs, key=key,
+            env_state=ro.env_state, episode_return=ro.episode_return, episode_length=ro.episode_length,
             curriculum_progress=progress, gate_open_iteration=gate_open,
         )
         return new_state, metrics
