@@ -26,7 +26,8 @@ from a flag.
 Every env spawns on a random (type, level) tile (curriculum off, levels uniform over all 10) at a random point
 within ``--spawn-xy-range-m`` of its centre; every
 ``--reset-every-steps`` control steps all envs respawn on new random tiles, so 100 envs see ~2 tiles each per
-10k frames. A new episode id starts at every respawn and at every fall (the env's auto-reset).
+10k frames. A new episode id starts at every respawn and at every fall (the env's auto-reset). The jitted
+collection block and the loop around it: ``gaphl.perception.collection``.
 """
 
 from __future__ import annotations
@@ -36,23 +37,19 @@ import gaphl.core.quiet_mjx  # noqa: F401  (first: drops mujoco.mjx's "Failed to
 # isort: on
 
 import dataclasses
-import math
 import os
-import time
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gaphl.core import fileio
 from gaphl.core import stage_io as sio
 from gaphl.core.cli import to_jsonable
 from gaphl.evaluation import figures
-from gaphl.perception import camera, dataset
+from gaphl.perception import camera, collection, dataset
 from gaphl.perception.camera import CameraConfig, DepthNoiseConfig, HeightmapAugmentConfig
 from gaphl.rl import checkpoint, recipes
-from gaphl.sim import acting, grid
 from gaphl.sim import terrain as T
 from gaphl.sim.env import GaphlEnv
 
@@ -135,30 +132,9 @@ def main(args: Args) -> None:
     cam_cfg, aug = args.camera, args.augment
     rig = camera.make_rig(env.mj_model, cam_cfg, args.noise)
     n = args.num_envs
-
-    # ---- one jitted block: record_every_steps control steps, then a frame of every env
-    def take_frames(state, key):
-        ps, info = state.pipeline_state, state.info
-        tiles = T.Terrain(info["box_pos"], info["box_half_size"])
-        shots = jax.vmap(lambda d, t, k: camera.capture(rig, env.mjx_model, d, t, k, aug))(
-            ps, tiles, jax.random.split(key, n))
-        yaw = jax.vmap(lambda q: camera.yaw_of_mat(camera.quat_to_mat(q)))(shots["base_quat_wxyz"])
-        gt = grid.clip_heights(jax.vmap(T.heightmap)(tiles, shots["base_pos_m"], yaw))  # the policy's range
-        return {**shots, "height_gt": gt, "command": info["command"], "terrain_type": info["terrain_type"],
-                "terrain_level": info["terrain_level"]}
-
-    @jax.jit
-    def block(state, key):
-        state, dones = acting.generate_unroll(env, state, lambda st, _: act(st.obs),
-                                              length=args.record_every_steps,
-                                              record=lambda st, _: st.done > 0)
-        return state, jnp.any(dones, axis=0), take_frames(state, key)  # done: an episode ended in the block
-
-    reset = jax.jit(env.reset)
-    key = jax.random.PRNGKey(args.seed)
+    block = collection.make_block(env, rig, act, n, args.record_every_steps, aug)  # steps, then frames
 
     # ---- rollout
-    num_blocks = math.ceil(args.num_frames / n)
     writer = dataset.DepthDatasetWriter(str(out / dataset.DATASET_FILE),
                                         (cam_cfg.height_px, cam_cfg.width_px),
                                         # no run-specific paths inside the hashed dataset (reproducible bytes)
@@ -168,93 +144,28 @@ def main(args: Args) -> None:
                                                 "camera": to_jsonable(cam_cfg),  # what stages 03-05 read
                                                 "rig": to_jsonable(dataclasses.asdict(rig))},
                                         terrain_type_names=T.TERRAIN_TYPES, compression=args.compression)
-    episode_id = np.arange(n, dtype=np.int64)
-    next_episode = n
-    written = 0
-    stats = {"valid_cells": 0.0, "abs_err_sum": 0.0, "abs_err_count": 0.0, "depth_valid": 0.0}
-    examples: dict[int, dict] = {}
-    steps_per_block = args.record_every_steps
     sio.compiling(f"the collection step ({n} envs x {args.record_every_steps} control steps + camera)",
                   "3 min")
-    t_compile = time.perf_counter()
-    key, k0 = jax.random.split(key)
-    state = reset(jax.random.split(k0, n))
-    t_collect = None
-    try:
-        for b in range(num_blocks):
-            if args.reset_every_steps and b > 0 and (b * steps_per_block) % args.reset_every_steps == 0:
-                key, kr = jax.random.split(key)
-                state = reset(jax.random.split(kr, n))
-                episode_id = np.arange(next_episode, next_episode + n, dtype=np.int64)
-                next_episode += n
-            key, kb = jax.random.split(key)
-            state, done, frames = block(state, kb)
-            frames = jax.device_get(frames)
-            done = np.asarray(done)
-            if b == 0:
-                t_collect = time.perf_counter()
-                compile_s = t_collect - t_compile
-            if done.any():
-                episode_id[done] = np.arange(next_episode, next_episode + done.sum())
-                next_episode += int(done.sum())
-            take = min(n, args.num_frames - written)
-            step_index = (b + 1) * steps_per_block
-            batch = {
-                "depth_m": frames["depth_m"], "height_raw": frames["height_raw"],
-                "height_mask": frames["height_mask"], "height_gt": frames["height_gt"],
-                "base_pos_m": frames["base_pos_m"], "base_quat_wxyz": frames["base_quat_wxyz"],
-                "command": frames["command"], "episode_id": episode_id.copy(), "env_id": np.arange(n),
-                "terrain_type": frames["terrain_type"].astype(np.int64),
-                "terrain_level": frames["terrain_level"].astype(np.int64),
-                "sim_time_ns": np.full(n, int(round(step_index * env.cfg.ctrl_dt_s * 1e9)), np.int64),
-            }
-            batch = {k: np.asarray(v)[:take] for k, v in batch.items()}
-            bad = [k for k, v in batch.items() if v.dtype.kind == "f" and not np.all(np.isfinite(v))]
-            if bad:
-                raise SystemExit(f"block {b}: non-finite values in {bad} (simulation diverged); "
-                                 "check the policy")
-            writer.write_batch(batch)
-            written += take
-            m = batch["height_mask"]
-            stats["valid_cells"] += float(m.mean()) * take
-            stats["abs_err_sum"] += float(np.abs(batch["height_raw"] - batch["height_gt"])[m].sum())
-            stats["abs_err_count"] += float(m.sum())
-            stats["depth_valid"] += float((batch["depth_m"] > 0).mean()) * take
-            for i in range(take):
-                examples.setdefault(int(batch["terrain_type"][i]), {k: v[i] for k, v in batch.items()})
-        writer.close()
-    except BaseException:
-        writer.abort()
-        raise
-    jax.block_until_ready(state.obs["o_pro"])
-    collect_s = time.perf_counter() - t_collect
-    frames_after_first = written - min(n, args.num_frames)
+    got = collection.collect(writer, env, block, jax.random.PRNGKey(args.seed), n, args.num_frames,
+                             args.record_every_steps, args.reset_every_steps)
+    written, compile_s, collect_s = got.num_frames, got.compile_s, got.collect_s
 
     # ---- splits and checksums
     back, _ = dataset.read_dataset(str(out / dataset.DATASET_FILE))  # validates the file we just wrote
-    test_f, val_f = args.test_fraction, args.val_fraction
-    splits = dataset.split_episodes(back["episode_id"], (1.0 - val_f - test_f, val_f, test_f), seed=args.seed)
-    fileio.write_json_atomic(out / dataset.SPLITS_FILE, {
-        "episodes": splits,
-        "num_frames": {k: int(len(dataset.split_frame_indices(back["episode_id"], splits, k)))
-                       for k in splits},
-        "fractions": {"train": 1.0 - val_f - test_f, "val": val_f, "test": test_f}, "seed": args.seed,
-    }, sort_keys=True)
+    dataset.write_splits(str(out), back["episode_id"], args.val_fraction, args.test_fraction, args.seed)
     sums = dataset.write_checksums(str(out))
 
     # ---- figure
     sio.compiling("the scripted camera shots of depth_frames.png (reset on 3 courses + capture)", "1 min")
-    figures.depth_frames(out / "depth_frames.png", env, rig, examples)
+    figures.depth_frames(out / "depth_frames.png", env, rig, got.examples)
 
     timing = {"compile_s": compile_s, "collect_s": collect_s, "device": str(jax.devices()[0]),
-              "frames_per_s": frames_after_first / collect_s if collect_s > 0 and frames_after_first > 0
-              else None}
+              "frames_per_s": got.frames_after_first / collect_s
+              if collect_s > 0 and got.frames_after_first > 0 else None}
     sio.write_run_info(args.out_dir, "timing", timing)
     metrics = {
         "num_frames": written, "num_episodes": int(len(np.unique(back["episode_id"]))), "num_envs": n,
-        "raw_valid_cell_fraction": stats["valid_cells"] / written,
-        "raw_abs_err_m_valid_cells": stats["abs_err_sum"] / max(stats["abs_err_count"], 1.0),
-        "depth_valid_pixel_fraction": stats["depth_valid"] / written,
+        **got.quality_metrics(),
         "frames_per_terrain_type": {T.TERRAIN_TYPES[t]: int((back["terrain_type"] == t).sum())
                                     for t in range(T.NUM_TERRAIN_TYPES)},
         "mcap_bytes": os.path.getsize(out / dataset.DATASET_FILE), "mcap_sha256": sums[dataset.DATASET_FILE],

@@ -443,6 +443,20 @@ def split_frame_indices(episode_ids: np.ndarray, splits: dict[str, list[int]], n
     return np.nonzero(np.isin(np.asarray(episode_ids), np.asarray(splits[name], np.int64)))[0]
 
 
+def write_splits(dataset_dir: str, episode_ids: np.ndarray, val_fraction: float, test_fraction: float,
+                 seed: int) -> dict[str, list[int]]:
+    """Split the episodes (``split_episodes``, train = the rest) into ``<dataset_dir>/splits.json`` with each
+    split's frame count, the fractions and the seed; returns the splits."""
+    fractions = {"train": 1.0 - val_fraction - test_fraction, "val": val_fraction, "test": test_fraction}
+    splits = split_episodes(episode_ids, tuple(fractions.values()), seed=seed)
+    fileio.write_json_atomic(os.path.join(dataset_dir, SPLITS_FILE), {
+        "episodes": splits,
+        "num_frames": {k: int(len(split_frame_indices(episode_ids, splits, k))) for k in splits},
+        "fractions": fractions, "seed": seed,
+    }, sort_keys=True)
+    return splits
+
+
 def load_splits(dataset_dir: str) -> dict[str, list[int]]:
     """Read ``<dataset_dir>/splits.json`` -> {"train"|"val"|"test": episode ids}."""
     path = os.path.join(dataset_dir, SPLITS_FILE)
