@@ -256,6 +256,17 @@ def predict(apply_fn, params, d: dict, batch_size: int) -> np.ndarray:
     return np.concatenate(out)
 
 
+def score_frames(apply_fn, metrics_fn, params, d: dict, groups: dict, batch_size: int
+                 ) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """(per-frame metrics of ``evaluate`` + "cells" (each frame's error sums per cell group, ``groups`` of
+    ``breakdown_context``) and "offset_free_mae_cm", the predicted heights (N, 25, 17) m) of one model."""
+    frames = evaluate(metrics_fn, params, d, batch_size)
+    pred = predict(apply_fn, params, d, batch_size)
+    frames["cells"] = unet_analysis.cell_error_sums(pred, d["gt_height"], groups)
+    frames["offset_free_mae_cm"] = unet_analysis.offset_free_mae_cm(pred, d["gt_height"])
+    return frames, pred
+
+
 def breakdown_context(d: dict, near_edge_width_cells: int, empty_value_m: float) -> dict:
     """The test split's cell groups and the two baselines' per-frame error sums and per-frame MAE (cm)."""
     groups = unet_analysis.cell_groups(d["mask"],
