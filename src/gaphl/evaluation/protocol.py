@@ -25,10 +25,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from pathlib import Path
 
 import numpy as np
 
-from gaphl.core.fileio import save_figure_atomic
+from gaphl.core.fileio import save_figure_atomic, write_json_atomic
 from gaphl.core.stage_io import say_if_empty
 from gaphl.sim import terminations
 
@@ -274,6 +275,23 @@ def success_table_markdown(cells: list[dict], provenance: dict, device: str) -> 
                      + " | ".join(str(c["reasons"][n]) for n in REASON_NAMES.values())
                      + f" | {c['mean_distance_m']:.2f} |")
     return "\n".join(lines) + "\n"
+
+
+def cell_line(c: dict) -> str:
+    """One cell's summary as one console line: method, mode, scenario, successes / n = ratio [95 % CI],
+    mean distance, failure reasons."""
+    return (f"{c['method']:11s} {c['mode']:12s} {c['scenario']:28s} {c['successes']:4d}/{c['n']:<4d} "
+            f"= {c['ratio']:.3f} [{c['ci_low']:.3f}, {c['ci_high']:.3f}]  "
+            f"dist {c['mean_distance_m']:.2f} m  reasons {c['reasons']}")
+
+
+def write_success(out_dir, cells: list[dict], provenance: dict, device: str, settings: dict) -> None:
+    """Stage 04's tables: ``success.json`` (cells, provenance, device, settings), ``success.md``
+    (``success_table_markdown``) and the bar charts ``success_<mode>.png`` in ``out_dir``."""
+    write_json_atomic(Path(out_dir) / "success.json",
+                      {"cells": cells, "provenance": provenance, "device": device, "args": settings})
+    (Path(out_dir) / "success.md").write_text(success_table_markdown(cells, provenance, device))
+    plot_success_bars(cells, out_dir)
 
 
 def plot_success_bars(cells: list[dict], out_dir) -> list:

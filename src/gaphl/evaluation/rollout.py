@@ -1,6 +1,7 @@
-"""Stage 04's rollouts in MJX: scripted courses, the batched rollout (optionally through the depth camera and
-the U-Net), the first success / failure videos of a cell, and the adaptive-gait trace
-(``gaphl.evaluation.protocol`` judges and tabulates; this module produces the per-step records it judges)."""
+"""Stage 04's rollouts in MJX: scripted courses, the batch of envs (scenarios x rollouts), the batched rollout
+(optionally through the depth camera and the U-Net), one cell's judgement, the first success / failure
+videos of a cell, and the adaptive-gait trace (``gaphl.evaluation.protocol`` judges and tabulates; this
+module produces the per-step records it judges and picks a cell's envs and steps out of them)."""
 
 from __future__ import annotations
 
@@ -11,13 +12,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gaphl.core import rotations
+from gaphl.core import fileio, rotations
 from gaphl.evaluation import protocol, video
 from gaphl.perception import camera
 from gaphl.rl import recipes
 from gaphl.sim import acting, control
 from gaphl.sim import env as env_lib
 from gaphl.sim import terrain as T
+from gaphl.sim.robot import constants as rc
 
 
 def scenario_terrain(s: protocol.Scenario, stair_steps: int) -> T.Terrain:
@@ -32,6 +34,68 @@ def scenario_terrain(s: protocol.Scenario, stair_steps: int) -> T.Terrain:
     if s.terrain == "gap":
         return T.eval_gap(s.gap_width_m, direction="forward" if s.command_vx_m_s >= 0 else "backward")
     raise ValueError(f"unknown scenario terrain {s.terrain!r} (flat, stairs, side_stairs, gap)")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)  # arrays: no field-wise ==
+class ScenarioBatch:
+    """One batch of N = scenarios x rollouts envs: env ``e`` runs scenario ``cell_of_env[e]`` on its course,
+    shifted by a random start offset (``box_pos``, ``box_half`` (N, M, 3), ``command`` (N, 3): JAX arrays;
+    ``direction`` (N, 2) the unit travel direction, ``cell_of_env`` (N,): numpy). Scenario ``i`` is judged
+    over its first ``steps[i]`` control steps; the rollout runs ``num_steps`` (the longest)."""
+
+    box_pos: jax.Array
+    box_half: jax.Array
+    command: jax.Array
+    direction: np.ndarray
+    cell_of_env: np.ndarray
+    steps: tuple[int, ...]
+    num_steps: int
+
+    @property
+    def num_envs(self) -> int:
+        return len(self.cell_of_env)
+
+
+def scenario_batch(scenarios: list[protocol.Scenario], num_rollouts: int, stair_steps: int,
+                   rng: np.random.Generator, max_duration_s: float, ctrl_dt_s: float) -> ScenarioBatch:
+    """``num_rollouts`` envs per scenario (in order); each course shifted along the travel direction and
+    laterally by uniform offsets in +-``start_offset_m`` (drawn from ``rng``, two per env). A scenario lasts
+    its ``duration_s``, at most ``max_duration_s`` (0: no cap)."""
+    durations = [min(s.duration_s, max_duration_s) if max_duration_s > 0 else s.duration_s for s in scenarios]
+    box_pos, box_half, command, direction, cell_of_env = [], [], [], [], []
+    for i, s in enumerate(scenarios):
+        ter = scenario_terrain(s, stair_steps)
+        d = np.array([s.command_vx_m_s, s.command_vy_m_s], np.float64)
+        d = d / np.linalg.norm(d)
+        for _ in range(num_rollouts):
+            # random start: shift the course along the travel direction (+-start_offset) and laterally
+            along, lateral = rng.uniform(-s.start_offset_m, s.start_offset_m, 2)
+            shift = along * d + lateral * np.array([-d[1], d[0]])
+            box_pos.append(np.asarray(ter.box_pos) - np.array([shift[0], shift[1], 0.0], np.float32))
+            box_half.append(np.asarray(ter.box_half_size))
+            command.append([s.command_vx_m_s, s.command_vy_m_s, 0.0])
+            direction.append(d)
+            cell_of_env.append(i)
+    return ScenarioBatch(box_pos=jnp.asarray(np.stack(box_pos), jnp.float32),
+                         box_half=jnp.asarray(np.stack(box_half), jnp.float32),
+                         command=jnp.asarray(np.array(command), jnp.float32),
+                         direction=np.stack(direction), cell_of_env=np.array(cell_of_env),
+                         steps=tuple(int(round(d / ctrl_dt_s)) for d in durations),
+                         num_steps=int(round(max(durations) / ctrl_dt_s)))
+
+
+def policy_envs(policies: dict, cam_cfg: camera.CameraConfig
+                ) -> dict[str, tuple[env_lib.GaphlEnv, camera.DepthRig]]:
+    """method -> (env, depth camera rig) of the MDP its policy was trained in (``policy_env_config`` of its
+    ``config``); one env and rig per distinct MDP among the policies."""
+    by_config, out = {}, {}
+    for method, policy in policies.items():
+        env_cfg = policy_env_config(policy.config)
+        if repr(env_cfg) not in by_config:
+            env = env_lib.GaphlEnv(env_cfg)
+            by_config[repr(env_cfg)] = (env, camera.make_rig(env.mj_model, cam_cfg))
+        out[method] = by_config[repr(env_cfg)]
+    return out
 
 
 def make_rollout(env: env_lib.GaphlEnv, policy_fn, mode: str, unet_apply, unet_params, rig, num_steps: int):
@@ -87,6 +151,32 @@ def make_rollout(env: env_lib.GaphlEnv, policy_fn, mode: str, unet_apply, unet_p
     return jax.jit(rollout)
 
 
+def judge_cell(recs: dict, batch: ScenarioBatch, index: int, s: protocol.Scenario, distance_scale: float,
+               ctrl_dt_s: float, label: str, mode: str) -> tuple[dict, dict]:
+    """Judge scenario ``index``'s envs of one run over their first ``batch.steps[index]`` control steps
+    (success distance ``s.distance_m * distance_scale``) -> (the cell's summary: ``protocol.summarize`` +
+    scenario, method (``label``), mode, mean distance and gait frequency; ``protocol.judge_rollouts``'
+    per-rollout arrays)."""
+    sel, steps = batch.cell_of_env == index, batch.steps[index]
+    crit = protocol.SuccessCriteria(distance_m=s.distance_m * distance_scale, ctrl_dt_s=ctrl_dt_s)
+    judged = protocol.judge_rollouts(
+        base_pos_m=recs["base_pos_m"][sel, :steps],
+        base_height_above_terrain_m=recs["base_height_above_terrain_m"][sel, :steps],
+        projected_gravity=recs["projected_gravity"][sel, :steps],
+        body_clearance_m=recs["body_clearance_m"][sel, :steps],
+        joint_pos_rad=recs["joint_pos_rad"][sel, :steps],
+        joint_range_rad=np.asarray(rc.JOINT_RANGE_RAD),
+        demanded_torque_nm=recs["demanded_torque_nm"][sel, :steps],
+        torque_limit_nm=np.asarray(rc.TORQUE_LIMIT_NM),
+        direction_xy=batch.direction[sel], criteria=crit,
+        terminated=recs["terminated"][sel, :steps])
+    summary = protocol.summarize(judged["success"], judged["reason"])
+    summary.update(scenario=s.name, method=label, mode=mode,
+                   mean_distance_m=float(np.mean(judged["distance_m"])),
+                   mean_gait_frequency_hz=float(np.mean(recs["gait_frequency_hz"][sel, :steps])))
+    return summary, judged
+
+
 def write_cell_videos(folder: Path, label: str, mode: str, s: protocol.Scenario, judged: dict, recs: dict,
                       sel: np.ndarray, steps: int, box_pos, box_half, env, ctrl_dt: float,
                       every: int) -> list[Path]:
@@ -130,6 +220,30 @@ def write_cell_videos(folder: Path, label: str, mode: str, s: protocol.Scenario,
                                    every=every)
         written += [mp4, video.contact_sheet(mp4, folder / f"{stem}.png")]
     return written
+
+
+class CellVideos:
+    """Stage 04's videos: the first success and failure (``write_cell_videos``) of every cell whose mode is
+    ``first_mode`` (students) or ``height_gt`` (teachers), for at most ``max_cells`` cells (0: all); off,
+    with one line saying so, when ``enabled`` but no headless GL backend works."""
+
+    def __init__(self, folder: Path, enabled: bool, first_mode: str, max_cells: int, every: int):
+        self.folder, self.first_mode, self.max_cells, self.every = folder, first_mode, max_cells, every
+        self.on = enabled and video.pick_backend() is not None
+        if enabled and not self.on:
+            print(f"[eval] {video.NO_BACKEND_MESSAGE}", flush=True)
+        self.cells = 0
+
+    def write(self, label: str, mode: str, batch: ScenarioBatch, index: int, s: protocol.Scenario,
+              judged: dict, recs: dict, env, ctrl_dt_s: float) -> None:
+        """The videos of scenario ``index``'s cell of one run, if it gets any; one line per file."""
+        if not self.on or mode not in (self.first_mode, "height_gt") or 0 < self.max_cells <= self.cells:
+            return
+        self.cells += 1
+        for f in write_cell_videos(self.folder, label, mode, s, judged, recs, batch.cell_of_env == index,
+                                   batch.steps[index], batch.box_pos, batch.box_half, env, ctrl_dt_s,
+                                   self.every):
+            print(f"[eval] video {f}", flush=True)
 
 
 def gait_trace_course(stair_steps: int, duration_s: float, ctrl_dt_s: float):
@@ -185,3 +299,14 @@ def gait_trace(env: env_lib.GaphlEnv, policy_fn, ter: T.Terrain, cmd: np.ndarray
             "base_x_m": np.asarray(rec["base_pos_m"][:, 0]).tolist(),
             "base_z_m": np.asarray(rec["base_pos_m"][:, 2]).tolist(),
             "done": np.asarray(rec["done"]).astype(bool).tolist()}
+
+
+def write_gait_trace(out_dir: Path, env: env_lib.GaphlEnv, policy_fn, method: str, stair_steps: int,
+                     duration_s: float, ctrl_dt_s: float, seed: int) -> None:
+    """The adaptive-gait trace of one policy (``gait_trace`` on ``gait_trace_course``) ->
+    ``gait_trace.json`` (its series and the method) and ``gait_trace.png`` in ``out_dir``."""
+    ter, cmd = gait_trace_course(stair_steps, duration_s, ctrl_dt_s)
+    series = gait_trace(env, policy_fn, ter, cmd, seed)
+    series["method"] = method
+    fileio.write_json_atomic(out_dir / "gait_trace.json", series)
+    protocol.plot_gait_trace(series, out_dir / "gait_trace.png")
