@@ -9,7 +9,7 @@ terrain.
 | :func:`hold_dist_sq` | distance of each foot to its tread centre and whether an edge is in reach (``rewards.feet_hold``) |
 | :func:`sole_grid`, :func:`sole_unevenness` | 3 x 3 sole sample points; the depth below the highest one (``r_D``) |
 
-The lookup tables (geom -> foot, geom -> undesired index) are built once by GaphlEnv from the model.
+The lookup tables (geom -> foot, geom -> undesired index) are built once from the model (``model_ids``).
 """  # noqa: E501 (markdown table rows cannot wrap)
 
 from __future__ import annotations

@@ -16,8 +16,17 @@ mirror and deploy).
 Step (:meth:`GaphlEnv._step`), a chain of named steps: ``_apply_action`` (action -> joint targets, gait clock)
 -> ``_advance_physics`` (randomized model, terrain slots, pushes, ``decimation`` PD physics steps) ->
 ``_measure`` (every quantity the rest reads, incl. the reward inputs) -> ``_terminate`` -> ``_reward``
-(``rewards.compute_rewards`` + :func:`finalize_reward`) -> ``_next_info`` / ``_observe`` / ``_step_metrics``
--> ``_auto_reset``.
+(``rewards.compute_rewards`` + :func:`finalize_reward`) -> ``_next_info`` / ``_observe`` /
+``state_metrics.step_metrics`` -> ``_auto_reset``.
+
+The class keeps the Brax interface, the resets and that chain; what they use lives by responsibility, in pure
+functions: :func:`check_config` and :func:`load_model` (config checks, the scene the config asks for),
+:func:`initial_info` (``State.info`` of a fresh episode) and :func:`next_terrain_level` (the auto-reset's
+terrain curriculum) here; the id tables in ``gaphl.sim.model_ids``; commands in ``gaphl.sim.commands``; the
+spawn pose in ``gaphl.sim.spawn``; an episode's randomization in ``randomize.for_episode``; the env's model
+and PD physics steps in ``gaphl.sim.physics``; the observation dict and its noise in ``gaphl.sim.sensors``;
+the reward parameters and scales in ``rewards.reward_params`` / ``rewards.reward_scales``; ``State.metrics``
+in ``gaphl.sim.state_metrics``.
 
 Auto-reset: ``step`` resets a done env in place (Brax ``AutoResetWrapper`` semantics: the returned state of a
 done step carries the *new* episode's observation, the done step's reward/done/truncation and metrics). The
@@ -31,11 +40,11 @@ keep the terrain at auto-reset: the eval stage), ``gait_phase``, ``gait_frequenc
 ``spawn_xy``, ``spawn_yaw_rad``, ``command_speed_sum``, ``height_offset_m``, ``history`` (H, 106),
 ``randomization`` (``randomize.Randomization``), ``base_pos``, ``base_quat`` (wxyz), ``truncation``,
 ``episode_distance_m`` (distance walked by the last finished episode, logged at its reset), and the
-``CURRICULA`` keys. ``State.metrics``: ``reward/<term>`` (scaled contribution, i.e. ``scale * raw * ctrl_dt``,
-times the penalty curriculum for negative scales), ``reward/termination``, ``terrain_level``,
-``penalty_scale``, the ``PROBE_METRICS`` and the ``MEASURE_METRICS``. The reward is ``finalize_reward``: the
-sum of the contributions (computed once, by ``rewards.compute_rewards``) clipped at 0, plus the termination
-penalty.
+``CURRICULA`` keys. ``State.metrics`` (``gaphl.sim.state_metrics``): ``reward/<term>`` (scaled contribution,
+i.e. ``scale * raw * ctrl_dt``, times the penalty curriculum for negative scales), ``reward/termination``,
+``terrain_level``, ``penalty_scale``, the ``PROBE_METRICS`` and the ``MEASURE_METRICS``. The reward is
+``finalize_reward``: the sum of the contributions (computed once, by ``rewards.compute_rewards``) clipped at
+0, plus the termination penalty.
 
 Curricula (``CURRICULA``): named info terms the env owns, initialised at the first reset and kept across
 auto-resets; the trainer (``gaphl.rl.ppo``) writes them into ``info`` each iteration (:func:`set_curriculum`
@@ -51,40 +60,34 @@ from typing import Literal, NamedTuple
 import jax
 import jax.numpy as jnp
 import mujoco
-import numpy as np
 from brax.envs.base import Env, State
 from mujoco import mjx
 
 from gaphl.core.modes import check_literals
 from gaphl.core.rotations import quat_rotate, quat_rotate_inv, quat_yaw, yaw_rotate_inv
-from gaphl.sim import contacts, gait, grid, randomize, scene, terminations
+from gaphl.sim import (
+    commands,
+    contacts,
+    gait,
+    grid,
+    model_ids,
+    physics,
+    randomize,
+    scene,
+    sensors,
+    spawn,
+    state_metrics,
+    terminations,
+)
 from gaphl.sim import observations as O
 from gaphl.sim import rewards as R
 from gaphl.sim import terrain as T
-from gaphl.sim.control import pd_demanded_torque, pd_torque
 from gaphl.sim.robot import constants as rc
+from gaphl.sim.state_metrics import MEASURE_METRICS, PROBE_METRICS, body_clearance_m
 
 HISTORY_LENGTH = O.HISTORY_LENGTH
 # boxes nearest to the base used for height-map / foot queries (a tile has <= 25 in reach)
 NUM_LOCAL_BOXES = 64
-BODY_CONTACT_GEOMS = (
-    "torso", "head", "left_shoulder", "left_upper_arm", "left_forearm", "left_hand",
-    "right_shoulder", "right_upper_arm", "right_forearm", "right_hand",
-)
-UNDESIRED_CONTACT_GEOMS = ("left_thigh", "left_shin", "right_thigh", "right_shin")
-PROBE_METRICS = (
-    "probe/reward_unclipped", "probe/ang_vel_xy_sq", "probe/tracking_lin_vel", "probe/touchdowns",
-    "probe/touchdown_air_time_s", "probe/episode_distance_m",
-)
-"""Walking probes in ``State.metrics`` (per env step): the weighted reward sum before the positive clip and
-the termination penalty (per step, dt included), raw |w_xy|^2 (rad^2/s^2), raw tracking_lin_vel (in [0, 1]),
-feet touching down this step and their summed air time (s), and the distance from spawn (m, meaningful on done
-steps: the distance walked by the episode that just ended)."""
-MEASURE_METRICS = ("measure/body_clearance_m", "measure/leg_contact_count")
-"""Measured safety quantities in ``State.metrics`` (per env step, 0 on a reset state), independent of any
-reward scale: the smallest clearance (m) of a torso/head/arm geom's bounding sphere above the terrain under it
-(``BODY_CONTACT_GEOMS``; below ``body_contact_margin_m`` the episode terminates), and the number of thigh/shin
-geoms touching the terrain (``UNDESIRED_CONTACT_GEOMS``: a knee hitting a step)."""
 CURRICULA: dict[str, str] = {
     "penalty_scale": "factor on every negative-scale reward term (1: full penalties); the trainer's penalty "
                      "curriculum (gaphl.rl.ppo) sets it; 1 in eval and standalone use",
@@ -236,6 +239,39 @@ def default_config() -> EnvConfig:
     return EnvConfig()
 
 
+def check_config(cfg: EnvConfig) -> None:
+    """What the dataclass cannot check alone (GaphlEnv runs it first): known terrain types, a scale for
+    exactly every reward term (KeyError), flat terrain for ``plane_only`` (ValueError)."""
+    unknown = set(cfg.terrain_types) - set(T.TERRAIN_TYPES)
+    if unknown:
+        raise ValueError(f"EnvConfig.terrain_types has unknown {sorted(unknown)}; choose from "
+                         f"{T.TERRAIN_TYPES}")
+    if set(cfg.reward_scales) != set(R.REWARD_TERMS):
+        missing = set(R.REWARD_TERMS) - set(cfg.reward_scales)
+        extra = set(cfg.reward_scales) - set(R.REWARD_TERMS)
+        raise KeyError(f"EnvConfig.reward_scales: missing {sorted(missing)}, unknown {sorted(extra)}")
+    if cfg.plane_only and set(cfg.terrain_types) != {"flat"}:
+        raise ValueError(f"EnvConfig.plane_only needs terrain_types=('flat',), got {cfg.terrain_types}")
+
+
+# ---------------------------------------------------------------------------------------------------- model
+def load_model(cfg: EnvConfig) -> tuple[mujoco.MjModel, mjx.Model]:
+    """The scene ``cfg`` asks for (``scene.load_scene``): ``num_slots`` box slots, or the floor plane at z = 0
+    alone (``plane_only``); leg contact condim, the hard joint limits kept, solver iterations; timestep
+    ``physics_dt_s``. Returns (MjModel, mjx.Model)."""
+    unlimited = tuple(rc.JOINT_NAMES[i] for i in rc.HEAD_JOINT_IDS + rc.ARM_JOINT_IDS) \
+        if cfg.hard_joint_limits == "legs_waist" else ()
+    model_kw = dict(leg_condim=cfg.leg_contact_condim, unlimited_joints=unlimited,
+                    solver_iterations=cfg.solver_iterations, ls_iterations=cfg.ls_iterations)
+    if cfg.plane_only:
+        mj_model, mjx_model = scene.load_scene(num_slots=0, floor_collides=True, floor_z_m=0.0, **model_kw)
+    else:
+        mj_model, mjx_model = scene.load_scene(num_slots=cfg.num_slots, floor_collides=cfg.floor_collides,
+                                               **model_kw)
+    mj_model.opt.timestep = cfg.physics_dt_s
+    return mj_model, mjx_model.tree_replace({"opt.timestep": jnp.float32(cfg.physics_dt_s)})
+
+
 # ---------------------------------------------------------------------------------------------------- action
 def joint_targets(action: jnp.ndarray, default_pose_rad, action_scale_rad: float) -> jnp.ndarray:
     """PD joint targets (..., 31) from actions (..., 32): ``default_pose_rad +
@@ -276,6 +312,51 @@ def update_terrain_level(
     return jnp.maximum(new, 0)
 
 
+def next_terrain_level(info: dict, key: jax.Array, cfg: EnvConfig) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """(distance walked from spawn (), m, 0 if not finite; the next episode's terrain level) at the
+    auto-reset of one env's finished episode: :func:`update_terrain_level` from the distance and the mean
+    command speed, unless the curriculum is off or the episode is fixed (``info["command_fixed"]``)."""
+    distance = jnp.linalg.norm(info["base_pos"][:2] - info["spawn_xy"])
+    distance = jnp.where(jnp.isfinite(distance), distance, 0.0)
+    mean_speed = info["command_speed_sum"] / info["step_count"].astype(jnp.float32)
+    level = info["terrain_level"]
+    if cfg.curriculum_enabled:
+        level = jnp.where(info["command_fixed"], level, update_terrain_level(
+            level, distance, mean_speed, key, cfg.episode_length_s))
+    return distance, level
+
+
+# ------------------------------------------------------------------------------------------------ State.info
+def initial_info(k_rng: jax.Array, k_offset: jax.Array, terrain_type, level, terrain: T.Terrain, command,
+                 fixed, spawn_xy, yaw_rad, dr: randomize.Randomization, qpos: jnp.ndarray, cfg: EnvConfig,
+                 carry: dict | None = None) -> dict:
+    """``State.info`` of a fresh episode (keys: module docstring): counters, timers and previous values at 0,
+    the gait clock at the nominal frequency, the episode's height-map offset (``k_offset``), the curricula at
+    1, then ``carry`` (auto-reset: the curricula and the last episode's distance) over them. ``qpos``: the
+    spawn configuration (base position, wxyz quaternion first); ``history`` is a placeholder the first
+    observation fills."""
+    f0 = cfg.gait.nominal_frequency_hz
+    zeros_a = jnp.zeros(rc.ACTION_DIM)
+    info = {
+        "rng": k_rng, "step_count": jnp.int32(0), "command": command, "command_fixed": jnp.asarray(fixed),
+        "gait_phase": jnp.float32(0.0), "gait_frequency_hz": jnp.float32(f0),
+        "gait_filter_hz": gait.init_filter(cfg.gait.filter_window, f0),
+        "prev_action": zeros_a, "prev_prev_action": zeros_a, "prev_torque": jnp.zeros(rc.NUM_JOINTS),
+        "prev_base_lin_vel": jnp.zeros(3), "foot_air_time_s": jnp.zeros(2),
+        "foot_contact_time_s": jnp.zeros(2), "terrain_type": jnp.asarray(terrain_type, jnp.int32),
+        "terrain_level": jnp.asarray(level, jnp.int32), "box_pos": terrain.box_pos,
+        "box_half_size": terrain.box_half_size, "spawn_xy": spawn_xy, "spawn_yaw_rad": yaw_rad,
+        "command_speed_sum": jnp.float32(0.0),
+        "height_offset_m": sensors.episode_height_offset_m(k_offset, cfg),
+        "history": jnp.zeros((HISTORY_LENGTH, O.O_PRO_SIZE)), "randomization": dr,
+        "base_pos": qpos[0:3], "base_quat": qpos[3:7], "truncation": jnp.float32(0.0),
+        "episode_distance_m": jnp.float32(0.0), **{name: jnp.float32(1.0) for name in CURRICULA},
+    }
+    if carry is not None:
+        info.update(carry)
+    return info
+
+
 # ---------------------------------------------------------------------------------------------------- env
 class GaphlEnv(Env):
     """The GA-PHL locomotion env (see module docstring)."""
@@ -283,94 +364,22 @@ class GaphlEnv(Env):
     def __init__(self, config: EnvConfig | None = None):
         self.cfg = config or default_config()
         cfg = self.cfg
-        unknown = set(cfg.terrain_types) - set(T.TERRAIN_TYPES)
-        if unknown:
-            raise ValueError(f"EnvConfig.terrain_types has unknown {sorted(unknown)}; choose from "
-                             f"{T.TERRAIN_TYPES}")
-        if set(cfg.reward_scales) != set(R.REWARD_TERMS):
-            missing = set(R.REWARD_TERMS) - set(cfg.reward_scales)
-            extra = set(cfg.reward_scales) - set(R.REWARD_TERMS)
-            raise KeyError(f"EnvConfig.reward_scales: missing {sorted(missing)}, unknown {sorted(extra)}")
-        if cfg.plane_only and set(cfg.terrain_types) != {"flat"}:
-            raise ValueError(f"EnvConfig.plane_only needs terrain_types=('flat',), got {cfg.terrain_types}")
-        unlimited = tuple(rc.JOINT_NAMES[i] for i in rc.HEAD_JOINT_IDS + rc.ARM_JOINT_IDS) \
-            if cfg.hard_joint_limits == "legs_waist" else ()
-        model_kw = dict(leg_condim=cfg.leg_contact_condim, unlimited_joints=unlimited,
-                        solver_iterations=cfg.solver_iterations, ls_iterations=cfg.ls_iterations)
-        if cfg.plane_only:
-            self.mj_model, mjx_model = scene.load_scene(num_slots=0, floor_collides=True, floor_z_m=0.0,
-                                                        **model_kw)
-        else:
-            self.mj_model, mjx_model = scene.load_scene(num_slots=cfg.num_slots,
-                                                        floor_collides=cfg.floor_collides,
-                                                        **model_kw)
+        check_config(cfg)
+        self.mj_model, self.mjx_model = load_model(cfg)
         self.num_slots = 0 if cfg.plane_only else cfg.num_slots
         self.kp, self.kd = rc.pd_gains(cfg.pd_gains)
-        self.mj_model.opt.timestep = cfg.physics_dt_s
-        mjx_model = mjx_model.tree_replace({"opt.timestep": jnp.float32(cfg.physics_dt_s)})
-        self.mjx_model = mjx_model
-        m = self.mj_model
-
-        def jid(name):
-            return mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name)
-
-        self.joint_qpos_adr = np.array([m.jnt_qposadr[jid(n)] for n in rc.JOINT_NAMES])
-        self.joint_dof_adr = np.array([m.jnt_dofadr[jid(n)] for n in rc.JOINT_NAMES])
-        act_joint = [m.actuator_trnid[i, 0] for i in range(m.nu)]
-        # ctrl[i] = torque of canonical joint actuator_joint_index[i]
-        self.actuator_joint_index = np.array([rc.JOINT_NAMES.index(m.joint(j).name) for j in act_joint])
-        self.base_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, rc.BASE_BODY)
-        self.foot_bodies = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, n)
-                                     for n in rc.FOOT_BODIES])
-        self.foot_sites = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, n) for n in rc.FOOT_SITES])
-        gid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n)
-        self.body_contact_geoms = np.array([gid(n) for n in BODY_CONTACT_GEOMS])
-        self.body_contact_rbound = np.asarray(m.geom_rbound[self.body_contact_geoms], np.float32)
-        self.undesired_geoms = np.array([gid(n) for n in UNDESIRED_CONTACT_GEOMS])
-        # geom -> foot index (0 left, 1 right, -1 other), geom -> undesired index
-        foot_of_geom = -np.ones(m.ngeom, np.int32)
-        for f, body in enumerate(self.foot_bodies):
-            foot_of_geom[(m.geom_bodyid == body) & (m.geom_contype > 0)] = f
-        self.foot_of_geom = foot_of_geom
-        undesired_of_geom = -np.ones(m.ngeom, np.int32)
-        undesired_of_geom[self.undesired_geoms] = np.arange(len(self.undesired_geoms))
-        self.undesired_of_geom = undesired_of_geom
-        foot_geoms = np.isin(m.geom_bodyid, self.foot_bodies) & (m.geom_contype > 0)
-        if m.opt.cone != mujoco.mjtCone.mjCONE_PYRAMIDAL or np.any(m.geom_condim[foot_geoms] != 3) or \
-                np.any(m.geom_condim[(m.geom_contype > 0) & (m.geom_bodyid == 0)] != 3):
-            raise ValueError("GaphlEnv decodes foot contact forces for pyramidal cones with condim-3 "
-                             "feet and terrain")
-        self.body_groups = randomize.BodyGroups.from_body_names([m.body(i).name for i in range(m.nbody)])
+        self.ids = model_ids.model_ids(self.mj_model)
+        # the id tables other modules read off the env (mirror, evaluation.rollout, bench, tests)
+        self.joint_qpos_adr, self.joint_dof_adr = self.ids.joint_qpos_adr, self.ids.joint_dof_adr
+        self.actuator_joint_index, self.foot_sites = self.ids.actuator_joint_index, self.ids.foot_sites
         self.default_pose = jnp.asarray(rc.DEFAULT_POSE_RAD)
         self.torque_limit = jnp.asarray(rc.TORQUE_LIMIT_NM)
-        lo, hi = rc.JOINT_RANGE_RAD[:, 0], rc.JOINT_RANGE_RAD[:, 1]
-        mid, half = (lo + hi) / 2, (hi - lo) / 2 * cfg.soft_joint_limit_factor
-        self.reward_params = R.RewardParams(
-            default_pose_rad=np.asarray(rc.DEFAULT_POSE_RAD),
-            joint_pos_soft_lower_rad=mid - half, joint_pos_soft_upper_rad=mid + half,
-            joint_vel_soft_limit_rad_s=np.asarray(rc.VELOCITY_LIMIT_RAD_S) * cfg.soft_joint_limit_factor,
-            base_height_target_m=cfg.base_height_target_m, arm_swing_gain=cfg.arm_swing_gain,
-            standing_speed_threshold=cfg.standing_speed_threshold,
-            stance_fraction=cfg.gait.stance_fraction, swing_height_m=cfg.swing_height_m,
-            foothold_needs_edge=cfg.foothold_needs_edge,
-            gait_rewards_need_progress=cfg.gait_rewards_need_progress,
-            waist_ids=rc.WAIST_JOINT_IDS + rc.HEAD_JOINT_IDS, arm_ids=rc.ARM_JOINT_IDS,
-            hip_ids=rc.HIP_ROLL_YAW_JOINT_IDS,
-            arm_swing_pairs=((rc.JOINT_NAMES.index("left_shoulder_pitch"),
-                              rc.JOINT_NAMES.index("right_hip_pitch")),
-                             (rc.JOINT_NAMES.index("right_shoulder_pitch"),
-                              rc.JOINT_NAMES.index("left_hip_pitch"))),
-        )
-        scales = dict(cfg.reward_scales)
-        if not cfg.gait_clock_enabled:
-            scales.update({k: 0.0 for k in R.CLOCK_TERMS})
-        self.scales = scales
+        self.reward_params, self.scales = R.reward_params(cfg), R.reward_scales(cfg)
         self.terrain_type_ids = jnp.asarray([T.TERRAIN_TYPES.index(t) for t in cfg.terrain_types], jnp.int32)
         self.terrain_type_names = T.TERRAIN_TYPES  # metric names of info["terrain_type"] ids (gaphl.rl.ppo)
         # a reference data at the default pose (reset starts from it and runs kinematics only)
-        data = mjx.make_data(mjx_model)
-        qpos0 = jnp.asarray(m.qpos0, jnp.float32).at[self.joint_qpos_adr].set(self.default_pose)
-        self._data0 = data.replace(qpos=qpos0)
+        qpos0 = jnp.asarray(self.mj_model.qpos0, jnp.float32).at[self.joint_qpos_adr].set(self.default_pose)
+        self._data0 = mjx.make_data(self.mjx_model).replace(qpos=qpos0)
         self._sole_offsets = contacts.sole_grid()
 
     # ------------------------------------------------------------------ Brax interface
@@ -416,8 +425,7 @@ class GaphlEnv(Env):
                 bc(command, (3,), jnp.float32), bc(yaw_rad, (), jnp.float32), bc(fixed, (), bool))
         terrain = T.Terrain(jnp.asarray(box_pos, jnp.float32), jnp.asarray(box_half_size, jnp.float32))
         return self._new_episode(rng, jnp.asarray(terrain_type, jnp.int32), jnp.asarray(level, jnp.int32),
-                                 terrain,
-                                 jnp.asarray(command, jnp.float32), fixed,
+                                 terrain, jnp.asarray(command, jnp.float32), fixed,
                                  yaw_rad=jnp.asarray(yaw_rad, jnp.float32))
 
     def step(self, state: State, action: jax.Array) -> State:
@@ -427,79 +435,13 @@ class GaphlEnv(Env):
         return self._step(state, action)
 
     # ------------------------------------------------------------------ pieces
-    def command_ranges(self, progress) -> tuple[jnp.ndarray, jnp.ndarray]:
-        """(low (3,), high (3,)) of the command ranges at curriculum ``progress`` in [0, 1] (vx, vy, yaw)."""
-        cfg = self.cfg
-        lo = jnp.array([cfg.command_vx_m_s[0], cfg.command_vy_m_s[0], cfg.command_yaw_rad_s[0]])
-        hi = jnp.array([cfg.command_vx_m_s[1], cfg.command_vy_m_s[1], cfg.command_yaw_rad_s[1]])
-        if not cfg.command_curriculum:
-            return lo, hi
-        easy_lo = jnp.array([cfg.command_easy_vx_m_s[0], cfg.command_easy_vy_m_s[0],
-                             cfg.command_easy_yaw_rad_s[0]])
-        easy_hi = jnp.array([cfg.command_easy_vx_m_s[1], cfg.command_easy_vy_m_s[1],
-                             cfg.command_easy_yaw_rad_s[1]])
-        p = jnp.clip(jnp.asarray(progress, jnp.float32), 0.0, 1.0)
-        return easy_lo + p * (lo - easy_lo), easy_hi + p * (hi - easy_hi)
-
-    def _sample_command(self, key: jax.Array, progress=1.0) -> jnp.ndarray:
-        cfg = self.cfg
-        k = jax.random.split(key, 4)
-        lo, hi = self.command_ranges(progress)
-        cmd = jax.random.uniform(k[0], (3,), minval=lo, maxval=hi)
-        stand = jax.random.uniform(k[1]) < cfg.standing_fraction
-        return jnp.where(stand, 0.0, cmd)
-
-    def _is_standing(self, command: jnp.ndarray) -> jnp.ndarray:
-        thr = self.cfg.standing_speed_threshold
-        return (jnp.linalg.norm(command[:2]) < thr) & (jnp.abs(command[2]) < thr)
-
-    def _local_terrain(self, terrain: T.Terrain, xy: jnp.ndarray) -> T.Terrain:
-        pos, half = scene.select_slots(terrain, xy, NUM_LOCAL_BOXES)
-        return T.Terrain(pos, half)
-
-    def _observe(self, data, info: dict, height_gt: jnp.ndarray, torque: jnp.ndarray, joint_acc: jnp.ndarray,
-                 foot_force: jnp.ndarray, foot_height: jnp.ndarray, base_height: jnp.ndarray, key: jax.Array):
-        """Observation dict and the new history (H, 106)."""
-        cfg = self.cfg
-        quat = data.qpos[3:7]
-        q = data.qpos[self.joint_qpos_adr]
-        qd = data.qvel[self.joint_dof_adr]
-        ang_vel = data.qvel[3:6]
-        gravity = quat_rotate_inv(quat, jnp.array([0.0, 0.0, -1.0]))
-        gait_sig = gait.gait_signals(info["gait_phase"], info["gait_frequency_hz"])
-        if not cfg.gait_clock_enabled:
-            gait_sig = jnp.zeros(3)
-        o_pro = O.assemble(O.O_PRO_LAYOUT, {
-            "command": info["command"], "base_ang_vel": ang_vel, "projected_gravity": gravity,
-            "joint_pos_minus_default": q - self.default_pose, "joint_vel": qd,
-            "previous_action": info["prev_action"],
-            "gait": gait_sig}, jnp.concatenate)
-        o_pri = O.assemble(O.O_PRI_LAYOUT, {
-            "base_lin_vel": quat_rotate_inv(quat, data.qvel[0:3]), "joint_torque": torque,
-            "joint_acc": joint_acc,
-            "foot_force": foot_force, "foot_height": foot_height, "base_height": base_height},
-                           jnp.concatenate)
-        k = jax.random.split(key, 4)
-        if cfg.observation_noise_enabled:
-            sd = np.zeros(O.O_PRO_SIZE, np.float32)
-            sl = O.O_PRO_SLICES
-            sd[sl["base_ang_vel"]] = cfg.noise_ang_vel_rad_s
-            sd[sl["projected_gravity"]] = cfg.noise_gravity
-            sd[sl["joint_pos_minus_default"]] = cfg.noise_joint_pos_rad
-            sd[sl["joint_vel"]] = cfg.noise_joint_vel_rad_s
-            o_pro_noisy = o_pro + jnp.asarray(sd) * jax.random.normal(k[0], o_pro.shape)
-            drop = jax.random.uniform(k[1], height_gt.shape) < cfg.height_dropout_prob
-            height_noisy = height_gt + info["height_offset_m"] + cfg.noise_height_m * jax.random.normal(
-                k[2], height_gt.shape)
-            height_noisy = jnp.where(drop, -rc.STANDING_BASE_HEIGHT_M, height_noisy)
-        else:
-            o_pro_noisy, height_noisy = o_pro, height_gt
-        history = jnp.concatenate([info["history"][1:], o_pro_noisy[None]], axis=0)
-        obs = {
-            "o_pro": o_pro, "o_pro_noisy": o_pro_noisy, "o_pri": o_pri, "height_gt": height_gt,
-            "height_noisy": height_noisy, "o_his": history.reshape(-1),
-        }
-        return obs, history
+    def _observe(self, data, info: dict, height_gt, torque, joint_acc, foot_force, foot_height, base_height,
+                 key: jax.Array):
+        """Observation dict and the new history (H, 106): ``sensors.observe`` with this env's ids."""
+        return sensors.observe(data, info, height_gt, torque, joint_acc, foot_force, foot_height, base_height,
+                               key, joint_qpos_adr=self.ids.joint_qpos_adr,
+                               joint_dof_adr=self.ids.joint_dof_adr, default_pose_rad=self.default_pose,
+                               cfg=self.cfg)
 
     def _new_episode(self, key, terrain_type, level, terrain: T.Terrain | None, command, fixed,
                      yaw_rad=None, carry: dict | None = None) -> State:
@@ -514,72 +456,35 @@ class GaphlEnv(Env):
         else:
             terrain = generated
         progress = (carry or {}).get("curriculum_progress", jnp.float32(1.0))
-        sampled = self._sample_command(k[1], progress)
+        sampled = commands.sample_command(k[1], cfg, progress)
         command = sampled if command is None else jnp.where(fixed, command, sampled)
-        yaw_random = jax.random.uniform(k[2], (), minval=-jnp.pi, maxval=jnp.pi)
-        yaw_rad = jnp.where(fixed, jnp.float32(0.0) if yaw_rad is None else yaw_rad, yaw_random)
-        spawn_xy = jax.random.uniform(k[3], (2,), minval=-cfg.spawn_xy_noise_m, maxval=cfg.spawn_xy_noise_m)
-        spawn_xy = jnp.where(fixed, 0.0, spawn_xy)
-        ground_z = T.terrain_height_at(self._local_terrain(terrain, spawn_xy), spawn_xy)
-        base_pos = jnp.concatenate([spawn_xy, (ground_z + rc.STANDING_BASE_HEIGHT_M + 0.01)[None]])
-        quat = jnp.array([jnp.cos(yaw_rad / 2), 0.0, 0.0, jnp.sin(yaw_rad / 2)])
-        q = self.default_pose
-        if cfg.randomization_enabled:
-            noise = jax.random.uniform(k[4], q.shape, minval=-1.0, maxval=1.0) * cfg.initial_joint_noise_rad
-            q = q + jnp.where(fixed, 0.0, noise)
-        qpos = self._data0.qpos.at[0:3].set(base_pos).at[3:7].set(quat).at[self.joint_qpos_adr].set(q)
+        yaw_rad, spawn_xy = spawn.spawn_yaw_xy(k[2], k[3], fixed, yaw_rad, cfg.spawn_xy_noise_m)
+        base_pos, quat = spawn.base_pose(spawn_xy, yaw_rad,
+                                         T.terrain_height_at(local_terrain(terrain, spawn_xy), spawn_xy))
+        q = spawn.initial_joint_pos_rad(k[4], self.default_pose, fixed, cfg.initial_joint_noise_rad,
+                                        cfg.randomization_enabled)
+        qpos = self._data0.qpos.at[0:3].set(base_pos).at[3:7].set(quat).at[self.ids.joint_qpos_adr].set(q)
         qvel = jnp.zeros_like(self._data0.qvel)
         data = mjx.kinematics(self.mjx_model, self._data0.replace(qpos=qpos, qvel=qvel))
         data = mjx.com_pos(self.mjx_model, data)
-        if cfg.randomization_enabled:
-            dr = randomize.sample(k[5], self.mjx_model, self.body_groups, self.kp, self.kd,
-                                  cfg.randomization, pushes_enabled=cfg.pushes_enabled)
-            nom = randomize.nominal(self.mjx_model, self.kp, self.kd)
-            dr = jax.tree_util.tree_map(lambda a, b: jnp.where(fixed, a, b), nom, dr)
-        else:
-            dr = randomize.nominal(self.mjx_model, self.kp, self.kd)
-        f0 = cfg.gait.nominal_frequency_hz
-        zeros_a = jnp.zeros(rc.ACTION_DIM)
-        info = {
-            "rng": k[6], "step_count": jnp.int32(0), "command": command, "command_fixed": jnp.asarray(fixed),
-            "gait_phase": jnp.float32(0.0), "gait_frequency_hz": jnp.float32(f0),
-            "gait_filter_hz": gait.init_filter(cfg.gait.filter_window, f0),
-            "prev_action": zeros_a, "prev_prev_action": zeros_a, "prev_torque": jnp.zeros(rc.NUM_JOINTS),
-            "prev_base_lin_vel": jnp.zeros(3), "foot_air_time_s": jnp.zeros(2),
-            "foot_contact_time_s": jnp.zeros(2),
-            "terrain_type": jnp.asarray(terrain_type, jnp.int32),
-            "terrain_level": jnp.asarray(level, jnp.int32),
-            "box_pos": terrain.box_pos, "box_half_size": terrain.box_half_size, "spawn_xy": spawn_xy,
-            "spawn_yaw_rad": yaw_rad,
-            "command_speed_sum": jnp.float32(0.0),
-            "height_offset_m": (jax.random.uniform(k[7], (), minval=-1.0, maxval=1.0)
-                                * cfg.noise_height_offset_m
-                                if cfg.observation_noise_enabled else jnp.float32(0.0)),
-            "history": jnp.zeros((HISTORY_LENGTH, O.O_PRO_SIZE)), "randomization": dr,
-            "base_pos": qpos[0:3], "base_quat": qpos[3:7], "truncation": jnp.float32(0.0),
-            "episode_distance_m": jnp.float32(0.0),
-            **{name: jnp.float32(1.0) for name in CURRICULA},
-        }
-        if carry is not None:
-            info.update(carry)
-        local = self._local_terrain(terrain, qpos[0:2])
+        dr = randomize.for_episode(k[5], self.mjx_model, self.ids.body_groups, self.kp, self.kd,
+                                   cfg.randomization, enabled=cfg.randomization_enabled,
+                                   pushes_enabled=cfg.pushes_enabled, nominal_where=fixed)
+        info = initial_info(k[6], k[7], terrain_type, level, terrain, command, fixed, spawn_xy, yaw_rad, dr,
+                            qpos, cfg, carry)
+        local = local_terrain(terrain, qpos[0:2])
         height_gt = grid_heightmap(local, qpos[0:3], yaw_rad)
-        foot_pos = data.site_xpos[self.foot_sites]
-        foot_height = contacts.foot_height(local, foot_pos)
+        foot_height = contacts.foot_height(local, data.site_xpos[self.ids.foot_sites])
         base_height = qpos[2] - T.terrain_height_at(local, qpos[0:2])
         zj = jnp.zeros(rc.NUM_JOINTS)
         obs, history = self._observe(data, info, height_gt, zj, zj, jnp.zeros((2, 3)), foot_height,
                                      base_height, k[8])
         # the first history is the first noisy observation repeated
-        history = jnp.broadcast_to(obs["o_pro_noisy"], history.shape)
-        obs["o_his"] = history.reshape(-1)
-        info["history"] = history
-        metrics = {f"reward/{n}": jnp.float32(0.0) for n in (*R.REWARD_TERMS, "termination")}
-        metrics["terrain_level"] = info["terrain_level"].astype(jnp.float32)
-        metrics["penalty_scale"] = curriculum(info, "penalty_scale")
-        metrics.update({k: jnp.float32(0.0) for k in (*PROBE_METRICS, *MEASURE_METRICS)})
+        info["history"] = jnp.broadcast_to(obs["o_pro_noisy"], history.shape)
+        obs["o_his"] = info["history"].reshape(-1)
         return State(pipeline_state=data, obs=obs, reward=jnp.float32(0.0), done=jnp.float32(0.0),
-                     metrics=metrics, info=info)
+                     metrics=state_metrics.reset_metrics(info["terrain_level"],
+                                                         curriculum(info, "penalty_scale")), info=info)
 
     def _step(self, state: State, action: jax.Array) -> State:
         """One control step of one env: action -> physics -> measure -> terminate -> reward -> reset."""
@@ -594,7 +499,10 @@ class GaphlEnv(Env):
         info = self._next_info(info, rng, k_cmd, act, m, dr, truncation=(timeout & ~terminated))
         obs, info["history"] = self._observe(data, info, grid_heightmap(m.local, m.base_pos, m.yaw), m.torque,
                                              m.joint_acc, m.foot_force, m.foot_height, m.base_height, k_obs)
-        metrics = self._step_metrics(total, m, terminated, info)
+        metrics = state_metrics.step_metrics(total, R.termination_reward(terminated, self.cfg),
+                                             info["terrain_level"], curriculum(info, "penalty_scale"),
+                                             m.contact, m.prev_air_time_s, m.body_clearance_m,
+                                             m.leg_contact_count)
         stepped = State(pipeline_state=data, obs=obs, reward=reward,
                         done=(terminated | timeout).astype(jnp.float32),
                         metrics=metrics, info=info)
@@ -619,48 +527,26 @@ class GaphlEnv(Env):
         the limit (31,), the randomization with its push state advanced)."""
         cfg = self.cfg
         dr = info["randomization"]
-        model = randomize.apply_to_model(self.mjx_model, dr)
-        if self.num_slots > 0:
-            foot_xy = data0.site_xpos[self.foot_sites][:, :2]
-            slot_pos, slot_size = scene.select_slots(T.Terrain(info["box_pos"], info["box_half_size"]),
-                                                     jnp.concatenate([foot_xy, data0.qpos[None, 0:2]]),
-                                                     self.num_slots)
-            model = scene.apply_slots(model, slot_pos, slot_size)
+        model = physics.env_model(self.mjx_model, dr, T.Terrain(info["box_pos"], info["box_half_size"]),
+                                  data0, self.ids.foot_sites, self.num_slots)
         time_s = info["step_count"].astype(jnp.float32) * cfg.ctrl_dt_s
         dr, qvel, push_force = randomize.push_step(key, dr, time_s, data0.qvel, cfg.randomization)
-        data, torque, torque_desired = self._physics(model, data0.replace(qvel=qvel), q_target, dr,
-                                                     push_force)
+        data, torque, torque_desired = physics.pd_steps(model, data0.replace(qvel=qvel), q_target, dr.kp,
+                                                        dr.kd, push_force, self.ids, self.torque_limit,
+                                                        cfg.decimation)
         return data, torque, torque_desired, dr
-
-    def _physics(self, model, data, q_target, dr, push_force):
-        """``decimation`` physics steps with PD torques each step. Returns (data, applied torque, desired)."""
-        kp, kd = dr.kp, dr.kd
-        xfrc = jnp.zeros_like(data.xfrc_applied).at[self.base_body, 0:3].set(push_force)
-        data = data.replace(xfrc_applied=xfrc)
-        act_idx = jnp.asarray(self.actuator_joint_index)
-
-        def substep(d, _):
-            q = d.qpos[self.joint_qpos_adr]
-            qd = d.qvel[self.joint_dof_adr]
-            desired = pd_demanded_torque(q, qd, q_target, kp, kd)
-            tau = pd_torque(q, qd, q_target, kp, kd, self.torque_limit)
-            d = mjx.step(model, d.replace(ctrl=tau[act_idx]))
-            return d, (tau, desired)
-
-        data, (tau, desired) = jax.lax.scan(substep, data, None, length=self.cfg.decimation)
-        return data, tau[-1], desired[-1]
 
     def _measure(self, data, info: dict, act: _Action, torque, torque_desired) -> _Measured:
         """Every quantity the termination, reward, observation and metrics read, from the stepped physics."""
-        cfg = self.cfg
+        cfg, ids = self.cfg, self.ids
         qpos, qvel = data.qpos, data.qvel
         base_pos, quat = qpos[0:3], qpos[3:7]
         yaw = quat_yaw(quat)
-        local = self._local_terrain(T.Terrain(info["box_pos"], info["box_half_size"]), base_pos[:2])
+        local = local_terrain(T.Terrain(info["box_pos"], info["box_half_size"]), base_pos[:2])
         foot_pos, foot_vel, foot_ang_vel, foot_yaw = contacts.feet_kinematics(
-            data, self.foot_sites, self.foot_bodies, self.base_body)
-        foot_force, n_undesired = contacts.contact_forces(data, self.foot_of_geom, self.undesired_of_geom,
-                                                         len(self.undesired_geoms))
+            data, ids.foot_sites, ids.foot_bodies, ids.base_body)
+        foot_force, n_undesired = contacts.contact_forces(data, ids.foot_of_geom, ids.undesired_of_geom,
+                                                         len(ids.undesired_geoms))
         foot_height = contacts.foot_height(local, foot_pos)
         contact = (foot_force[:, 2] > cfg.contact_force_threshold_n).astype(jnp.float32)
         air = jnp.where(contact > 0, 0.0, info["foot_air_time_s"] + cfg.ctrl_dt_s)
@@ -672,21 +558,22 @@ class GaphlEnv(Env):
                                 jnp.mean(feet_z))
         gravity = quat_rotate_inv(quat, jnp.array([0.0, 0.0, -1.0]))
         lin_vel_world = qvel[0:3]
-        stance = gait.stance_mask(act.gait_phase, self._is_standing(info["command"]), cfg.gait)
-        joint_acc = data.qacc[self.joint_dof_adr]
+        standing = commands.is_standing(info["command"], cfg.standing_speed_threshold)
+        stance = gait.stance_mask(act.gait_phase, standing, cfg.gait)
+        joint_acc = data.qacc[ids.joint_dof_adr]
         hold_dist_sq, near_edge = contacts.hold_dist_sq(local, foot_pos[:, :2], cfg.hold_search_m,
                                                         cfg.hold_search_points,
                                                        cfg.edge_height_m)
-        geom_pos = data.geom_xpos[self.body_contact_geoms]
+        geom_pos = data.geom_xpos[ids.body_contact_geoms]
         body_clearance = (geom_pos[:, 2] - T.terrain_height_at(local, geom_pos[:, :2])
-                          - jnp.asarray(self.body_contact_rbound))
+                          - jnp.asarray(ids.body_contact_rbound_m))
         x = R.RewardInputs(
             command=info["command"], base_lin_vel_yaw=yaw_rotate_inv(yaw, lin_vel_world),
             base_ang_vel=qvel[3:6], base_yaw_rate=jnp.dot(quat_rotate(quat, qvel[3:6]),
                                                           jnp.array([0.0, 0.0, 1.0])),
             base_lin_acc=(lin_vel_world - info["prev_base_lin_vel"]) / cfg.ctrl_dt_s,
             projected_gravity=gravity, base_height_over_feet_m=base_pos[2] - mean_feet_z,
-            joint_pos=qpos[self.joint_qpos_adr], joint_vel=qvel[self.joint_dof_adr], joint_acc=joint_acc,
+            joint_pos=qpos[ids.joint_qpos_adr], joint_vel=qvel[ids.joint_dof_adr], joint_acc=joint_acc,
             torque=torque, torque_desired=torque_desired, prev_torque=info["prev_torque"], action=act.action,
             prev_action=info["prev_action"], prev_prev_action=info["prev_prev_action"],
             gait_violation_hz=act.gait_violation_hz, stance=stance, foot_contact=contact,
@@ -728,7 +615,7 @@ class GaphlEnv(Env):
         cfg = self.cfg
         step_count = info["step_count"] + 1
         resample = (step_count % cfg.command_resample_steps == 0) & ~info["command_fixed"]
-        sampled = self._sample_command(k_cmd, curriculum(info, "curriculum_progress"))
+        sampled = commands.sample_command(k_cmd, cfg, curriculum(info, "curriculum_progress"))
         return {
             **info, "rng": rng, "step_count": step_count,
             "command": jnp.where(resample, sampled, info["command"]),
@@ -741,38 +628,12 @@ class GaphlEnv(Env):
             "base_pos": m.base_pos, "base_quat": m.quat, "truncation": truncation.astype(jnp.float32),
         }
 
-    def _step_metrics(self, total: R.RewardTotal, m: _Measured, terminated, info: dict) -> dict:
-        """``State.metrics`` of a step: reward contributions, curricula, walking probes,
-        measured safety values."""
-        metrics = {f"reward/{n}": v for n, v in total.contributions.items()}
-        metrics["reward/termination"] = R.termination_reward(terminated, self.cfg)
-        metrics["terrain_level"] = info["terrain_level"].astype(jnp.float32)
-        metrics["penalty_scale"] = curriculum(info, "penalty_scale")
-        touchdown = (m.contact > 0) & (m.prev_air_time_s > 0)
-        metrics.update({
-            "probe/reward_unclipped": jnp.where(jnp.isfinite(total.total), total.total, 0.0),
-            "probe/ang_vel_xy_sq": total.raw["ang_vel_xy_l2"],
-            "probe/tracking_lin_vel": total.raw["tracking_lin_vel"],
-            "probe/touchdowns": jnp.sum(touchdown.astype(jnp.float32)),
-            "probe/touchdown_air_time_s": jnp.sum(jnp.where(touchdown, m.prev_air_time_s, 0.0)),
-            "probe/episode_distance_m": jnp.float32(0.0),
-            "measure/body_clearance_m": jnp.min(m.body_clearance_m),
-            "measure/leg_contact_count": m.leg_contact_count,
-        })
-        return metrics
-
     def _auto_reset(self, stepped: State, k_reset, k_level) -> State:
         """Brax ``AutoResetWrapper`` semantics: a done env restarts in place (terrain curriculum from the
         distance walked; the curricula, terrain type and, for fixed episodes, terrain/command/yaw carried
         over); the returned state keeps the done step's reward, done, truncation and metrics."""
-        cfg, info = self.cfg, stepped.info
-        distance = jnp.linalg.norm(info["base_pos"][:2] - info["spawn_xy"])
-        distance = jnp.where(jnp.isfinite(distance), distance, 0.0)
-        mean_speed = info["command_speed_sum"] / info["step_count"].astype(jnp.float32)
-        level = info["terrain_level"]
-        if cfg.curriculum_enabled:
-            level = jnp.where(info["command_fixed"], level, update_terrain_level(
-                level, distance, mean_speed, k_level, cfg.episode_length_s))
+        info = stepped.info
+        distance, level = next_terrain_level(info, k_level, self.cfg)
         fresh = self._new_episode(k_reset, info["terrain_type"], level,
                                   T.Terrain(info["box_pos"], info["box_half_size"]),
                                   info["command"], info["command_fixed"], yaw_rad=info["spawn_yaw_rad"],
@@ -815,18 +676,16 @@ class _Measured(NamedTuple):
     contact_time_s: jax.Array  # (2,)
     joint_acc: jax.Array  # (31,) rad/s^2
     torque: jax.Array  # (31,) applied torque of the last physics step, N m
-    body_clearance_m: jax.Array  # (10,) BODY_CONTACT_GEOMS bounding-sphere clearance above the terrain, m
-    leg_contact_count: jax.Array  # () UNDESIRED_CONTACT_GEOMS touching the terrain
+    body_clearance_m: jax.Array  # (10,) model_ids.BODY_CONTACT_GEOMS bounding-sphere clearance, m
+    leg_contact_count: jax.Array  # () model_ids.UNDESIRED_CONTACT_GEOMS touching the terrain
     finite: jax.Array  # () bool, qpos and qvel finite
     reward_inputs: R.RewardInputs
 
 
-def body_clearance_m(metrics: dict) -> jnp.ndarray:
-    """The success criterion's body clearance (``evaluation.judge_rollouts``) from a step's
-    ``MEASURE_METRICS``:
-    -1 m while a thigh/shin touches the terrain, else the torso/head/arm bounding-sphere clearance (m).
-    Measured, so no reward scale can switch the check off."""
-    return jnp.where(metrics["measure/leg_contact_count"] > 0, -1.0, metrics["measure/body_clearance_m"])
+def local_terrain(terrain: T.Terrain, xy: jnp.ndarray) -> T.Terrain:
+    """The ``NUM_LOCAL_BOXES`` boxes of ``terrain`` nearest to ``xy`` (2,): what the height map and the
+    foot queries read."""
+    return T.Terrain(*scene.select_slots(terrain, xy, NUM_LOCAL_BOXES))
 
 
 def grid_heightmap(local: T.Terrain, base_pos: jnp.ndarray, yaw: jnp.ndarray) -> jnp.ndarray:
@@ -835,5 +694,6 @@ def grid_heightmap(local: T.Terrain, base_pos: jnp.ndarray, yaw: jnp.ndarray) ->
 
 
 __all__ = ["CURRICULA", "EnvConfig", "body_clearance_m", "GaphlEnv", "HISTORY_LENGTH", "MEASURE_METRICS",
+           "PROBE_METRICS",
            "curriculum",
            "default_config", "joint_targets", "quat_rotate_inv", "set_curriculum", "update_terrain_level"]

@@ -124,6 +124,19 @@ def sample(
     )
 
 
+def for_episode(
+    key: jax.Array, model, groups: BodyGroups, kp: np.ndarray, kd: np.ndarray, cfg: RandomizationConfig, *,
+    enabled: bool, pushes_enabled: bool, nominal_where: jnp.ndarray,
+) -> Randomization:
+    """A new episode's parameters: :func:`sample` when ``enabled``, the :func:`nominal` ones where
+    ``nominal_where`` (a traced bool: the eval's fixed episodes) or when not ``enabled``."""
+    if not enabled:
+        return nominal(model, kp, kd)
+    dr = sample(key, model, groups, kp, kd, cfg, pushes_enabled=pushes_enabled)
+    nom = nominal(model, kp, kd)
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(nominal_where, a, b), nom, dr)
+
+
 def apply_to_model(model, dr: Randomization):
     """The model with this env's physical parameters (cheap: replaces array leaves)."""
     return model.tree_replace({

@@ -55,6 +55,8 @@ import flax.struct
 import jax.numpy as jnp
 import numpy as np
 
+from gaphl.sim.robot import constants as rc
+
 if TYPE_CHECKING:
     from gaphl.sim.env import EnvConfig
 
@@ -461,6 +463,39 @@ def compute_rewards(
     contributions = {name: scales[name] * value * dt_factor * (penalty_scale if scales[name] < 0 else 1.0)
                      for name, value in raw.items()}
     return RewardTotal(sum(contributions.values()), contributions, raw)
+
+
+# ------------------------------------------------------------------------------------- the env's parameters
+def reward_params(cfg: EnvConfig) -> RewardParams:
+    """The terms' robot constants under ``cfg``: soft joint limits (``soft_joint_limit_factor`` of the range
+    about its middle, of the velocity limit), targets and gates from the config, the joint index groups."""
+    lo, hi = rc.JOINT_RANGE_RAD[:, 0], rc.JOINT_RANGE_RAD[:, 1]
+    mid, half = (lo + hi) / 2, (hi - lo) / 2 * cfg.soft_joint_limit_factor
+    return RewardParams(
+        default_pose_rad=np.asarray(rc.DEFAULT_POSE_RAD),
+        joint_pos_soft_lower_rad=mid - half, joint_pos_soft_upper_rad=mid + half,
+        joint_vel_soft_limit_rad_s=np.asarray(rc.VELOCITY_LIMIT_RAD_S) * cfg.soft_joint_limit_factor,
+        base_height_target_m=cfg.base_height_target_m, arm_swing_gain=cfg.arm_swing_gain,
+        standing_speed_threshold=cfg.standing_speed_threshold,
+        stance_fraction=cfg.gait.stance_fraction, swing_height_m=cfg.swing_height_m,
+        foothold_needs_edge=cfg.foothold_needs_edge,
+        gait_rewards_need_progress=cfg.gait_rewards_need_progress,
+        waist_ids=rc.WAIST_JOINT_IDS + rc.HEAD_JOINT_IDS, arm_ids=rc.ARM_JOINT_IDS,
+        hip_ids=rc.HIP_ROLL_YAW_JOINT_IDS,
+        arm_swing_pairs=((rc.JOINT_NAMES.index("left_shoulder_pitch"),
+                          rc.JOINT_NAMES.index("right_hip_pitch")),
+                         (rc.JOINT_NAMES.index("right_shoulder_pitch"),
+                          rc.JOINT_NAMES.index("left_hip_pitch"))),
+    )
+
+
+def reward_scales(cfg: EnvConfig) -> dict[str, float]:
+    """name -> scale the env weights the terms with: ``cfg.reward_scales``, the :data:`CLOCK_TERMS` at 0
+    without the gait clock (``gait_clock_enabled`` False)."""
+    scales = dict(cfg.reward_scales)
+    if not cfg.gait_clock_enabled:
+        scales.update({k: 0.0 for k in CLOCK_TERMS})
+    return scales
 
 
 # ------------------------------------------------------------------------------------------ the step's reward
