@@ -155,11 +155,25 @@ def test_the_checker_sees_a_cycle():
 
 
 def test_stage_files_and_the_env_step_stay_short():
-    """Issue #16: every stage reads top to bottom in under 300 lines; GaphlEnv._step is under 40."""
+    """Issue #24: every stage reads top to bottom in under 200 lines; GaphlEnv is under 300 lines and its
+    _step under 40."""
     for stage in sorted((ROOT / "stages").glob("[0-9][0-9]_*.py")):
         n = len(stage.read_text().splitlines())
-        assert n < 300, f"{stage.name} has {n} lines; move reusable logic into src/gaphl"
+        assert n < 200, f"{stage.name} has {n} lines; move reusable logic into src/gaphl"
     tree = ast.parse((SRC / "gaphl" / "sim" / "env.py").read_text())
-    step = next(f for c in tree.body if isinstance(c, ast.ClassDef) and c.name == "GaphlEnv"
-                for f in c.body if isinstance(f, ast.FunctionDef) and f.name == "_step")
+    env = next(c for c in tree.body if isinstance(c, ast.ClassDef) and c.name == "GaphlEnv")
+    assert env.end_lineno - env.lineno + 1 < 300, "GaphlEnv: move a responsibility into its own sim/ module"
+    step = next(f for f in env.body if isinstance(f, ast.FunctionDef) and f.name == "_step")
     assert step.end_lineno - step.lineno + 1 < 40
+
+
+def test_no_function_in_the_library_is_over_120_lines():
+    """Issue #24: a function that does not fit on two screens is several functions."""
+    long = []
+    for path in sorted((SRC / "gaphl").rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                n = node.end_lineno - node.lineno + 1
+                if n > 120:
+                    long.append(f"{path.relative_to(SRC)}:{node.lineno} {node.name} ({n} lines)")
+    assert not long, long
