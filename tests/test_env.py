@@ -208,14 +208,22 @@ def test_penalty_scale_multiplies_only_negative_terms_and_survives_resets(sim):
 
 
 def test_step_keeps_the_state_pytree_of_reset(sim):
-    """A scan over env.step (the trainer's rollout) needs reset and step to return the same pytree."""
+    """A scan over env.step (the trainer's rollout) needs reset and step to return the same pytree, and a
+    jitted block of steps called on its own output (stage 02's collection, stage 04's rollout) compiles once
+    only if every leaf keeps its type, weak typing included (a weak-typed ``reward/low_speed`` metric once cost
+    stage 02 a second 56 s compile)."""
     env, _, _ = sim
     keys = jax.random.split(jax.random.PRNGKey(0), N)
     s0 = jax.eval_shape(env.reset, keys)
     s1 = jax.eval_shape(env.step, s0, jax.ShapeDtypeStruct((N, env.action_size), jnp.float32))
     assert jax.tree_util.tree_structure(s0) == jax.tree_util.tree_structure(s1)
-    assert [(x.shape, x.dtype) for x in jax.tree_util.tree_leaves(s0)] == \
-        [(x.shape, x.dtype) for x in jax.tree_util.tree_leaves(s1)]
+
+    def types(tree):
+        return {jax.tree_util.keystr(path): (x.shape, x.dtype, x.weak_type)
+                for path, x in jax.tree_util.tree_leaves_with_path(tree)}
+
+    t0, t1 = types(s0), types(s1)
+    assert {k: (v, t1[k]) for k, v in t0.items() if t1[k] != v} == {}
 
 
 def test_step_matches_the_golden_rollout(sim):

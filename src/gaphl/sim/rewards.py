@@ -459,7 +459,9 @@ def compute_rewards(
     if set(scales) != set(REWARD_TERMS):
         missing, unknown = set(REWARD_TERMS) - set(scales), set(scales) - set(REWARD_TERMS)
         raise KeyError(f"reward scales: missing {sorted(missing)}, unknown {sorted(unknown)}")
-    raw = {name: fn(x, p) for name, (fn, _) in REWARD_TERMS.items()}
+    # float32, not weak-typed (a term built from Python constants, e.g. low_speed, is weak): the step's
+    # output state then has its input's types, so a jitted loop over it compiles once
+    raw = {name: jnp.asarray(fn(x, p), jnp.float32) for name, (fn, _) in REWARD_TERMS.items()}
     contributions = {name: scales[name] * value * dt_factor * (penalty_scale if scales[name] < 0 else 1.0)
                      for name, value in raw.items()}
     return RewardTotal(sum(contributions.values()), contributions, raw)
