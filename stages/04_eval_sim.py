@@ -149,15 +149,11 @@ def main(args: Args) -> None:
             if a == "student" or policies[m].has_teacher]
     videos = er.CellVideos(out / "videos", args.videos, args.modes[0], args.video_max_cells, args.video_every)
     envs, cells, timing = er.policy_envs(policies, cam_cfg), [], {}  # one env and camera rig per MDP
+    rollouts = er.Rollouts(unet_apply, unet_params, batch, keys, step_key)  # one program per MDP, actor
     for method, actor, mode in runs:
-        env, rig = envs[method]
         label = method if actor == "student" else f"{method}_teacher"
-        policy_fn = policies[method].student if actor == "student" else policies[method].teacher
-        t0 = time.time()
-        rollout = er.make_rollout(env, policy_fn, mode, unet_apply, unet_params, rig, batch.num_steps)
-        sio.compiling(f"the {mode} rollout of {label} ({batch.num_envs} envs x {batch.num_steps} steps)",
-                      "2 min" if mode == "unet" else "1.5 min")
-        recs = jax.device_get(rollout(keys, batch.box_pos, batch.box_half, batch.command, step_key))
+        t0, (env, rig) = time.time(), envs[method]
+        recs = rollouts.run(env, rig, policies[method], actor, mode == "unet", label)
         timing[f"{label}/{mode}_s"] = wall = time.time() - t0
         for i, s in enumerate(scenarios):
             summary, judged = er.judge_cell(recs, batch, i, s, args.distance_scale, ctrl_dt, label, mode)
@@ -176,8 +172,8 @@ def main(args: Args) -> None:
     trace_methods = [m for m in methods if policies[m].config.get("method") != "sts_nogait"]
     if args.trace and trace_methods:  # first gait-enabled method, its student
         m = "sts" if "sts" in trace_methods else trace_methods[0]
-        er.write_gait_trace(out, envs[m][0], policies[m].student, m, args.stair_steps, args.trace_duration_s,
-                            ctrl_dt, args.seed)
+        er.write_gait_trace(out, rollouts, *envs[m], policies[m], m, args.stair_steps, args.trace_duration_s,
+                            ctrl_dt)
         metrics["gait_trace_method"] = m
     if args.curves_dir is not None and args.curves_dir.is_dir():
         protocol.plot_terrain_levels(args.curves_dir, out / "terrain_level.png")

@@ -48,6 +48,33 @@ def test_baseline_policy_has_no_teacher(tmp_path):
         policy.teacher(obs)
 
 
+def test_actor_takes_the_policy_numbers_as_an_argument(tmp_path):
+    """Policy.actor: fn(arrays, obs) is student / teacher; two policies of one shape share the key (one
+    compiled program in stage 04), and one jitted fn gives each policy its own actions."""
+    obs, params, mean, std = _setup()
+    a = checkpoint.load_policy(checkpoint.write_policy(tmp_path / "a", params, mean, std, CFG, "sts", 10.0))
+    params_b = jax.tree_util.tree_map(lambda x: 1.5 * x, params)
+    b = checkpoint.load_policy(checkpoint.write_policy(tmp_path / "b", params_b, mean, std, CFG, "cts", 10.0))
+    key_a, fn, arrays_a = a.actor("student")
+    key_b, _, arrays_b = b.actor("student")
+    assert key_a == key_b and key_a != a.actor("teacher")[0]
+    # weights as arguments, not constants XLA folds in: equal up to float32 rounding (measured 1.7e-9 on
+    # actions of 1e-3, i.e. a few ulp)
+    jitted, tol = jax.jit(fn), {"rtol": 1e-5, "atol": 1e-7}
+    np.testing.assert_allclose(jitted(arrays_a, obs), jax.jit(a.student)(obs), **tol)
+    np.testing.assert_allclose(jitted(arrays_b, obs), jax.jit(b.student)(obs), **tol)
+    assert not np.allclose(a.student(obs), b.student(obs), **tol)  # the two really differ
+    key_t, fn_t, arrays_t = a.actor("teacher")
+    np.testing.assert_allclose(jax.jit(fn_t)(arrays_t, obs), jax.jit(a.teacher)(obs), **tol)
+    baseline = checkpoint.load_policy(checkpoint.write_policy(tmp_path / "c", params, mean, std, CFG,
+                                                              "baseline", 10.0))
+    assert baseline.actor("student")[0] != key_a  # no teacher weights: another shape
+    with pytest.raises(ValueError, match="no teacher"):
+        baseline.actor("teacher")
+    with pytest.raises(ValueError, match="student or teacher"):
+        a.actor("critic")
+
+
 def test_bad_policy_folders_fail_clearly(tmp_path):
     with pytest.raises(FileNotFoundError, match="policy.json"):
         checkpoint.load_policy(tmp_path / "nothing")

@@ -209,9 +209,9 @@ def test_penalty_scale_multiplies_only_negative_terms_and_survives_resets(sim):
 
 def test_step_keeps_the_state_pytree_of_reset(sim):
     """A scan over env.step (the trainer's rollout) needs reset and step to return the same pytree, and a
-    jitted block of steps called on its own output (stage 02's collection, stage 04's rollout) compiles once
-    only if every leaf keeps its type, weak typing included (a weak-typed ``reward/low_speed`` metric once cost
-    stage 02 a second 56 s compile)."""
+    jitted block of steps called on its own output (stage 02's collection) compiles once only if every leaf
+    keeps its type, weak typing included (a weak-typed ``reward/low_speed`` metric once cost stage 02 a
+    second 56 s compile)."""
     env, _, _ = sim
     keys = jax.random.split(jax.random.PRNGKey(0), N)
     s0 = jax.eval_shape(env.reset, keys)

@@ -143,6 +143,9 @@ def test_stage04_writes_the_success_table_and_figures(smoke):
     assert {c["scenario"] for c in cells} == names
     assert {c["mode"] for c in cells} == {"height_noisy", "unet"}
     assert all(c["n"] == 2 and 0.0 <= c["ci_low"] <= c["ratio"] <= c["ci_high"] <= 1.0 for c in cells)
+    # one compiled rollout serves both modes (policy, U-Net and mode are its arguments)
+    log = (_out(smoke, "04_eval_sim") / "stage.log").read_text()
+    assert log.count("compiling the student rollout") == 1, log
     for f in ("success.md", "success_height_noisy.png", "success_unet.png", "gait_trace.png",
               "terrain_level.png"):
         assert (out / f).is_file(), f

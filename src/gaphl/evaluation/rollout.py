@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from gaphl.core import fileio, rotations
+from gaphl.core import stage_io as sio
 from gaphl.evaluation import protocol, video
 from gaphl.perception import camera
 from gaphl.rl import recipes
@@ -98,17 +99,20 @@ def policy_envs(policies: dict, cam_cfg: camera.CameraConfig
     return out
 
 
-def make_rollout(env: env_lib.GaphlEnv, policy_fn, mode: str, unet_apply, unet_params, rig, num_steps: int):
-    """jit(rollout)(keys (N,2), box_pos (N,M,3), box_half (N,M,3), command (N,3), step_key (2,)) -> per-step
-    records ``{name: [N, T, ...]}``."""
+def make_rollout(env: env_lib.GaphlEnv, actor, unet_apply, rig):
+    """jit(rollout)(actor_arrays, unet_params, use_unet () bool, keys (N,2), box_pos (N,M,3),
+    box_half (N,M,3), commands (N,T,3), step_key (2,)) -> per-step records ``{name: [N, T, ...]}``
+    (``commands[:, t]``: the command during step t; fixed for the scenarios, scripted for the gait trace).
+
+    ``actor(actor_arrays, obs)`` is a policy's action mean (``checkpoint.Policy.actor``); with ``use_unet``
+    the policy sees the U-Net's reconstruction from the depth camera instead of the env's ``height_noisy``.
+    Policy, U-Net weights and mode are arguments, so one compiled program serves every (method, mode) of
+    one env and actor shape (``unet_apply`` None: no U-Net in the program, ``use_unet`` must be False)."""
     cfg = env.cfg
     kp, kd = jnp.asarray(env.kp), jnp.asarray(env.kd)
     qadr, dadr = jnp.asarray(env.joint_qpos_adr), jnp.asarray(env.joint_dof_adr)
 
-    def perceive(state, key):
-        if mode != "unet":
-            return state.obs
-
+    def through_unet(state, key, unet_params):
         def one(data, box_pos, box_half, k):
             return camera.capture(rig, env.mjx_model, data, T.Terrain(box_pos, box_half), k)
         keys = jax.random.split(key, state.obs["o_pro"].shape[0])
@@ -116,10 +120,15 @@ def make_rollout(env: env_lib.GaphlEnv, policy_fn, mode: str, unet_apply, unet_p
         height, _ = unet_apply(unet_params, frame["height_raw"], frame["height_mask"])
         return {**state.obs, "height_noisy": height.reshape(height.shape[0], -1)}
 
-    def rollout(keys, box_pos, box_half, command, step_key):
+    def perceive(state, key, unet_params, use_unet):
+        if unet_apply is None:
+            return state.obs
+        return jax.lax.cond(use_unet, lambda: through_unet(state, key, unet_params), lambda: state.obs)
+
+    def rollout(actor_arrays, unet_params, use_unet, keys, box_pos, box_half, commands, step_key):
         """``keys`` reset the envs; ``step_key`` (a key of its own, never one of ``keys``) drives the
         per-step sensor noise."""
-        state = env.reset_with_terrain(keys, box_pos, box_half, command)
+        state = env.reset_with_terrain(keys, box_pos, box_half, commands[:, 0])
 
         def record(nxt, action):
             data = nxt.pipeline_state
@@ -140,15 +149,49 @@ def make_rollout(env: env_lib.GaphlEnv, policy_fn, mode: str, unet_apply, unet_p
                 "joint_pos_rad": q,
                 "demanded_torque_nm": control.pd_demanded_torque(q, qd, q_target, kp, kd),
                 "terminated": (nxt.done > 0) & (nxt.info["truncation"] == 0),
+                "done": nxt.done > 0,  # an episode ended (terminated or truncated)
                 "gait_frequency_hz": nxt.info["gait_frequency_hz"],
                 "base_quat_wxyz": quat,  # with base_pos_m and joint_pos_rad: the full qpos (videos)
             }
 
-        _, recs = acting.generate_unroll(env, state, lambda st, key: policy_fn(perceive(st, key)),
-                                         jax.random.split(step_key, num_steps), record=record)
+        def set_command(st, x):
+            return st.replace(info={**st.info, "command": x[0]})
+
+        def policy(st, x):
+            return actor(actor_arrays, perceive(st, x[1], unet_params, use_unet))
+
+        steps = (jnp.swapaxes(commands, 0, 1), jax.random.split(step_key, commands.shape[1]))
+        _, recs = acting.generate_unroll(env, state, policy, steps, record=record, set_input=set_command)
         return jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), recs)  # [N, T, ...]
 
     return jax.jit(rollout)
+
+
+class Rollouts:
+    """Stage 04's rollouts of one ``ScenarioBatch`` (reset ``keys``, sensor-noise ``step_key``): one compiled
+    ``make_rollout`` program per (env, actor shape), reused by every method and mode that fits it."""
+
+    def __init__(self, unet_apply, unet_params, batch: ScenarioBatch, keys: jax.Array, step_key: jax.Array):
+        self.unet_apply, self.unet_params = unet_apply, unet_params
+        self.batch, self.keys, self.step_key = batch, keys, step_key
+        self.programs = {}
+
+    def run(self, env: env_lib.GaphlEnv, rig, policy, actor: str, use_unet: bool, label: str,
+            course: tuple | None = None) -> dict:
+        """The records (numpy, ``make_rollout``) of ``policy``'s ``actor`` (student / teacher) in ``env``
+        on the batch's scenarios, or on ``course`` = (box_pos, box_half, commands (N, T, 3)) for the batch's
+        N envs (a course as long as the scenarios reuses their program)."""
+        key, fn, arrays = policy.actor(actor)
+        b = self.batch
+        if course is None:
+            course = (b.box_pos, b.box_half, jnp.repeat(b.command[:, None], b.num_steps, axis=1))
+        steps = course[2].shape[1]
+        if (id(env), key, steps) not in self.programs:
+            self.programs[id(env), key, steps] = make_rollout(env, fn, self.unet_apply, rig)
+            sio.compiling(f"the {actor} rollout of {label}'s MDP, for every mode ({b.num_envs} envs x "
+                          f"{steps} steps)", "2 min")
+        rollout = self.programs[id(env), key, steps]
+        return jax.device_get(rollout(arrays, self.unet_params, use_unet, self.keys, *course, self.step_key))
 
 
 def judge_cell(recs: dict, batch: ScenarioBatch, index: int, s: protocol.Scenario, distance_scale: float,
@@ -272,41 +315,31 @@ def policy_env_config(policy_config: dict) -> env_lib.EnvConfig:
                                curriculum_enabled=False)
 
 
-def gait_trace(env: env_lib.GaphlEnv, policy_fn, ter: T.Terrain, cmd: np.ndarray, seed: int) -> dict:
-    """One env on the trace course with a time-varying command -> per-step series (lists)."""
-    cmd = jnp.asarray(cmd)
-
-    @jax.jit
-    def run(key):
-        state = env.reset_with_terrain(key[None], ter.box_pos[None], ter.box_half_size[None], cmd[:1])
-
-        def set_command(state, c):
-            return state.replace(info={**state.info, "command": c[None]})
-
-        def record(nxt, _action):
-            return {"gait_frequency_hz": nxt.info["gait_frequency_hz"][0],
-                    "base_pos_m": nxt.info["base_pos"][0],
-                    "done": nxt.done[0]}
-
-        return acting.generate_unroll(env, state, lambda st, _c: policy_fn(st.obs), cmd, record=record,
-                                      set_input=set_command)[1]
-
-    rec = jax.device_get(run(jax.random.PRNGKey(seed)))
+def gait_trace(rollouts: Rollouts, env: env_lib.GaphlEnv, rig, policy, ter: T.Terrain,
+               cmd: np.ndarray) -> dict:
+    """``policy``'s student on the trace course with the time-varying command ``cmd`` [T, 3] ->
+    per-step series (lists) of the batch's first env (every env of the batch runs the course, each with its
+    own reset and sensor noise: one program with the scenarios when the course lasts as long as they do)."""
+    n = rollouts.batch.num_envs
+    course = (jnp.broadcast_to(ter.box_pos, (n, *ter.box_pos.shape)),
+              jnp.broadcast_to(ter.box_half_size, (n, *ter.box_half_size.shape)),
+              jnp.broadcast_to(jnp.asarray(cmd), (n, *cmd.shape)))
+    rec = rollouts.run(env, rig, policy, "student", False, "the gait trace", course)
     t = np.arange(len(cmd)) * env.cfg.ctrl_dt_s
     return {"time_s": t.tolist(), "command_vx_m_s": np.asarray(cmd[:, 0]).tolist(),
             "command_yaw_rad_s": np.asarray(cmd[:, 2]).tolist(),
-            "gait_frequency_hz": np.asarray(rec["gait_frequency_hz"]).tolist(),
-            "base_x_m": np.asarray(rec["base_pos_m"][:, 0]).tolist(),
-            "base_z_m": np.asarray(rec["base_pos_m"][:, 2]).tolist(),
-            "done": np.asarray(rec["done"]).astype(bool).tolist()}
+            "gait_frequency_hz": rec["gait_frequency_hz"][0].tolist(),
+            "base_x_m": rec["base_pos_m"][0, :, 0].tolist(),
+            "base_z_m": rec["base_pos_m"][0, :, 2].tolist(),
+            "done": rec["done"][0].astype(bool).tolist()}
 
 
-def write_gait_trace(out_dir: Path, env: env_lib.GaphlEnv, policy_fn, method: str, stair_steps: int,
-                     duration_s: float, ctrl_dt_s: float, seed: int) -> None:
+def write_gait_trace(out_dir: Path, rollouts: Rollouts, env: env_lib.GaphlEnv, rig, policy, method: str,
+                     stair_steps: int, duration_s: float, ctrl_dt_s: float) -> None:
     """The adaptive-gait trace of one policy (``gait_trace`` on ``gait_trace_course``) ->
     ``gait_trace.json`` (its series and the method) and ``gait_trace.png`` in ``out_dir``."""
     ter, cmd = gait_trace_course(stair_steps, duration_s, ctrl_dt_s)
-    series = gait_trace(env, policy_fn, ter, cmd, seed)
+    series = gait_trace(rollouts, env, rig, policy, ter, cmd)
     series["method"] = method
     fileio.write_json_atomic(out_dir / "gait_trace.json", series)
     protocol.plot_gait_trace(series, out_dir / "gait_trace.png")

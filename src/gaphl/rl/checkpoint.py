@@ -294,6 +294,25 @@ class Policy:
         return networks.teacher_mean(self.net_cfg, self.params,
                                      self.normalize({k: obs[k] for k in networks.TEACHER_KEYS}))
 
+    def actor(self, kind: str) -> tuple[tuple, Any, dict]:
+        """The ``kind`` (student / teacher) action mean with this policy's numbers as an argument, so that one
+        compiled program serves every policy of the same shape: (key, fn, arrays) with ``fn(arrays, raw obs)
+        == self.student(obs)`` (or ``teacher``). Policies with equal ``key`` (kind, network config, obs clip,
+        array shapes) give the same ``fn`` program."""
+        if kind not in ("student", "teacher"):
+            raise ValueError(f"actor kind {kind!r}: student or teacher")
+        if kind == "teacher" and not self.has_teacher:
+            raise ValueError(f"policy method {self.config['method']!r} has no teacher")
+        arrays = {"params": self.params, "obs_mean": self.obs_mean, "obs_std": self.obs_std}
+        shapes = tuple((jax.tree_util.keystr(p), np.shape(x))
+                       for p, x in jax.tree_util.tree_leaves_with_path(arrays))
+        key = (kind, json.dumps(self.net_cfg.to_json_dict(), sort_keys=True), self.obs_clip, shapes)
+        skeleton = dataclasses.replace(self, params={}, obs_mean={}, obs_std={})
+
+        def fn(a: dict, obs: Mapping[str, jax.Array]) -> jax.Array:
+            return getattr(dataclasses.replace(skeleton, **a), kind)(obs)
+        return key, fn, arrays
+
 
 def load_policy(path: str | os.PathLike) -> Policy:
     """Load a policy folder written by :func:`write_policy`."""

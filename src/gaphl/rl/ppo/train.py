@@ -208,7 +208,8 @@ def init_training_state(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
     and auto-resetting; ``State.obs`` is the observation dict of architecture.md with leading dim N.
     """
     key, k_env, k_net = jax.random.split(key, 3)
-    env_state = env.reset(jax.random.split(k_env, cfg.num_envs))
+    # jitted: op by op, the batched MJX reset took a minute on a 2-core CPU (13 s to compile)
+    env_state = jax.jit(env.reset)(jax.random.split(k_env, cfg.num_envs))
     missing = [k for k in networks.ALL_OBS_KEYS if k not in env_state.obs]
     if missing:
         raise KeyError(f"env observation dict lacks {missing}; it has {sorted(env_state.obs)} (see "
