@@ -31,17 +31,20 @@ def depth_frames(path: Path, env, rig: camera.DepthRig, examples: dict[int, dict
               ("gap 40 cm", T.eval_gap(0.40), (near, 0.0)),
               ("stairs 15 cm (side-on)", T.eval_stairs_sideways(0.15, 6), (0.0, near))]
     rows = []
-    capture = jax.jit(lambda d, t, k: camera.capture(rig, env.mjx_model, d, t, k, None))
-    for title, tile, xy in scenes:
+
+    @jax.jit  # one program for the three shots (op by op, they took about a minute on the CPU, every run)
+    def shoot(tile: T.Terrain, xy: jax.Array) -> tuple[dict, jax.Array]:
         st = env.reset_with_terrain(jax.random.PRNGKey(0), tile.box_pos, tile.box_half_size, jnp.zeros(3),
                                     0.0)
         ps = st.pipeline_state
-        ps = mjx.kinematics(env.mjx_model, ps.replace(qpos=ps.qpos.at[0:2].set(jnp.asarray(xy, jnp.float32))))
-        shot = jax.device_get(capture(ps, tile, jax.random.PRNGKey(1)))
-        q = shot["base_quat_wxyz"]
-        gt = np.asarray(grid.clip_heights(T.heightmap(tile, jnp.asarray(shot["base_pos_m"]),
-                                                            camera.yaw_of_mat(camera.quat_to_mat(q)))))
-        rows.append((title, shot["depth_m"], shot["height_raw"], shot["height_mask"], gt))
+        ps = mjx.kinematics(env.mjx_model, ps.replace(qpos=ps.qpos.at[0:2].set(xy)))
+        shot = camera.capture(rig, env.mjx_model, ps, tile, jax.random.PRNGKey(1), None)
+        yaw = camera.yaw_of_mat(camera.quat_to_mat(shot["base_quat_wxyz"]))
+        return shot, grid.clip_heights(T.heightmap(tile, shot["base_pos_m"], yaw))
+
+    for title, tile, xy in scenes:
+        shot, gt = jax.device_get(shoot(tile, jnp.asarray(xy, jnp.float32)))
+        rows.append((title, shot["depth_m"], shot["height_raw"], shot["height_mask"], np.asarray(gt)))
     for t, ex in sorted(examples.items()):
         rows.append((f"recorded: {T.TERRAIN_TYPES[t]} L{ex['terrain_level']}", ex["depth_m"],
                      ex["height_raw"],
