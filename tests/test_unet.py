@@ -170,6 +170,10 @@ def test_save_load_round_trip_and_clear_errors(tmp_path, tiny_params):
     assert config2 == TINY
     np.testing.assert_array_equal(np.asarray(apply2(params2, raw, mask)[0]),
                                   np.asarray(apply_fn(tiny_params, raw, mask)[0]))
+    other = unet.save_unet(tmp_path / "wider", unet.init_params(unet.UNetConfig(features=(8, 32)),
+                                                                jax.random.PRNGKey(0)), TINY)
+    with pytest.raises(ValueError, match="does not match the network"):  # weights of another config
+        unet.load_unet(other)
     (folder / unet.PARAMS_FILE).write_bytes(b"not msgpack")
     with pytest.raises(ValueError, match="params.msgpack"):
         unet.load_unet(folder)

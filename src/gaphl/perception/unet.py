@@ -413,12 +413,19 @@ def load_unet(path: str | os.PathLike) -> tuple[ApplyFn, dict, UNetConfig]:
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
         raise ValueError(
             f"U-Net folder {path}: corrupt {CONFIG_FILE} ({e}); re-run stage 03_train_unet") from e
-    template = init_params(config, jax.random.PRNGKey(0))
+    # shapes only (eval_shape): a real init runs every initializer op by op, seconds on the CPU per load
+    template = jax.eval_shape(lambda: init_params(config, jax.random.PRNGKey(0)))
     try:
         params = flax.serialization.from_bytes(template, params_file.read_bytes())
     except Exception as e:  # msgpack raises several types
         raise ValueError(f"U-Net folder {path}: corrupt {PARAMS_FILE} ({type(e).__name__}: {e}); "
                          f"re-run stage 03_train_unet") from e
+    def shapes(tree):
+        return {jax.tree_util.keystr(k): np.shape(v) for k, v in jax.tree_util.tree_leaves_with_path(tree)}
+
+    if shapes(params) != shapes(template):
+        raise ValueError(f"U-Net folder {path}: {PARAMS_FILE} does not match the network of {CONFIG_FILE}; "
+                         "re-run stage 03_train_unet")
     if not all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(params)):
         raise ValueError(f"U-Net folder {path}: {PARAMS_FILE} contains NaN/inf weights; retrain (stage 03)")
     return make_apply_fn(config), params, config

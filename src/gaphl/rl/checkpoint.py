@@ -184,15 +184,18 @@ def _nonempty_leaves(tree: Any) -> dict[str, np.ndarray]:
 # ----------------------------------------------------------------------------------------------
 # Policy folders
 # ----------------------------------------------------------------------------------------------
-def _flatten(tree: Mapping, prefix: str = "") -> dict[str, np.ndarray]:
-    out = {}
+def _named_leaves(tree: Mapping, prefix: str = ""):
+    """(``a/b/c`` name, leaf) of a nested mapping, depth first."""
     for k, v in tree.items():
         name = f"{prefix}{k}"
         if isinstance(v, Mapping):
-            out.update(_flatten(v, name + "/"))
+            yield from _named_leaves(v, name + "/")
         else:
-            out[name] = np.asarray(v, np.float32)
-    return out
+            yield name, v
+
+
+def _flatten(tree: Mapping) -> dict[str, np.ndarray]:
+    return {name: np.asarray(v, np.float32) for name, v in _named_leaves(tree)}
 
 
 def _unflatten(flat: Mapping[str, np.ndarray]) -> dict:
@@ -344,11 +347,12 @@ def load_policy(path: str | os.PathLike) -> Policy:
     obs_std = {k: norm[f"{k}/std"] for k in networks.ALL_OBS_KEYS}
     # Check the weights against the config: rebuild the tree from the config and compare shapes.
     sizes = config["obs_sizes"]
-    ref = networks.init_params(net_cfg, {k: jnp.zeros((sizes[k],)) for k in networks.ALL_OBS_KEYS},
-                               jax.random.PRNGKey(0))
+    # shapes only (eval_shape): a real init runs every initializer op by op, seconds on the CPU per load
+    ref = jax.eval_shape(lambda: networks.init_params(
+        net_cfg, {k: jnp.zeros((sizes[k],)) for k in networks.ALL_OBS_KEYS}, jax.random.PRNGKey(0)))
     if not params.get("teacher"):
         ref.pop("teacher")
-    ref_shapes = {k: v.shape for k, v in _flatten(ref).items()}
+    ref_shapes = {k: tuple(v.shape) for k, v in _named_leaves(ref)}
     got_shapes = {k: v.shape for k, v in weights.items()}
     if ref_shapes != got_shapes:
         diff = sorted(set(ref_shapes.items()) ^ set(got_shapes.items()))[:4]
