@@ -214,18 +214,26 @@ def init_training_state(env, cfg: PPOConfig, net_cfg: networks.NetworkConfig,
     if missing:
         raise KeyError(f"env observation dict lacks {missing}; it has {sorted(env_state.obs)} (see "
                        "docs/architecture.md)")
-    params = networks.init_params(net_cfg, env_state.obs, k_net)
-    normalizer = running_statistics.init_state(
-        {k: jnp.zeros(env_state.obs[k].shape[-1:], jnp.float32) for k in networks.ALL_OBS_KEYS},
-        std_eps=cfg.obs_std_eps
-    )
-    # std_eps is a pytree leaf of brax's state: as a Python float it comes back from the jitted iteration as a
-    # float32 array, so the second call saw a new input signature and compiled the whole iteration again
-    normalizer = normalizer.replace(std_eps=jnp.float32(cfg.obs_std_eps))
+
+    @jax.jit  # one program: op by op, the initializers and optimizer states cost seconds on the CPU
+    def init_learner(obs, k_net):
+        params = networks.init_params(net_cfg, obs, k_net)
+        normalizer = running_statistics.init_state(
+            {k: jnp.zeros(obs[k].shape[-1:], jnp.float32) for k in networks.ALL_OBS_KEYS},
+            std_eps=cfg.obs_std_eps
+        )
+        # std_eps is a pytree leaf of brax's state: as a Python float it comes back from the jitted iteration
+        # as a float32 array, so the second call saw a new input signature and compiled the whole iteration
+        # again
+        normalizer = normalizer.replace(std_eps=jnp.float32(cfg.obs_std_eps))
+        return (params, _ppo_optimizer(cfg).init(_split(params, ppo_param_keys(cfg))),
+                _student_optimizer(cfg).init(params["student"]), normalizer)
+
+    params, ppo_opt_state, student_opt_state, normalizer = init_learner(env_state.obs, k_net)
     return TrainingState(
         params=params,
-        ppo_opt_state=_ppo_optimizer(cfg).init(_split(params, ppo_param_keys(cfg))),
-        student_opt_state=_student_optimizer(cfg).init(params["student"]),
+        ppo_opt_state=ppo_opt_state,
+        student_opt_state=student_opt_state,
         normalizer=normalizer,
         iteration=jnp.int32(0),
         env_steps=jnp.int32(0),
