@@ -46,10 +46,12 @@ VENV_FLAGS ?= $(shell $(PYTHON) -c "import jax" >/dev/null 2>&1 && echo --system
 
 setup: $(STAMP)
 
+# --no-compile: no bytecode for every installed file (68 s -> 40 s on the 2-core CPU); Python writes it for the
+# modules a process imports, once.
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; v = sys.version_info; sys.exit(0 if v >= (3, 11) else f"gaphl needs Python >= 3.11, but $(PYTHON) is {v.major}.{v.minor}; run: make setup PYTHON=python3.11")'
 	@test -x $(VENV)/bin/python || { echo "creating $(VENV) with $$($(PYTHON) --version) $(VENV_FLAGS)"; $(PYTHON) -m venv $(VENV_FLAGS) $(VENV); }
-	$(VENV)/bin/python -m pip install -e ".[dev]"
+	$(VENV)/bin/python -m pip install --no-compile -e ".[dev]"
 	@touch $@
 
 # pytest exit code 5 = no tests collected: not a failure for an empty selection.

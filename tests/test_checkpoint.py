@@ -68,7 +68,7 @@ def test_actor_takes_the_policy_numbers_as_an_argument(tmp_path):
     np.testing.assert_allclose(jax.jit(fn_t)(arrays_t, obs), jax.jit(a.teacher)(obs), **tol)
     baseline = checkpoint.load_policy(checkpoint.write_policy(tmp_path / "c", params, mean, std, CFG,
                                                               "baseline", 10.0))
-    assert baseline.actor("student")[0] != key_a  # no teacher weights: another shape
+    assert baseline.actor("student")[0] == key_a  # no teacher weights, but the student does not read them
     with pytest.raises(ValueError, match="no teacher"):
         baseline.actor("teacher")
     with pytest.raises(ValueError, match="student or teacher"):

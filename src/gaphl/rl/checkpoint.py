@@ -300,13 +300,17 @@ class Policy:
     def actor(self, kind: str) -> tuple[tuple, Any, dict]:
         """The ``kind`` (student / teacher) action mean with this policy's numbers as an argument, so that one
         compiled program serves every policy of the same shape: (key, fn, arrays) with ``fn(arrays, raw obs)
-        == self.student(obs)`` (or ``teacher``). Policies with equal ``key`` (kind, network config, obs clip,
-        array shapes) give the same ``fn`` program."""
+        == self.student(obs)`` (or ``teacher``); ``arrays`` holds only the weights and statistics that actor
+        reads (a baseline without a teacher shares its student's program). Policies with equal ``key``
+        (kind, network config, obs clip, array shapes) give the same ``fn`` program."""
         if kind not in ("student", "teacher"):
             raise ValueError(f"actor kind {kind!r}: student or teacher")
         if kind == "teacher" and not self.has_teacher:
             raise ValueError(f"policy method {self.config['method']!r} has no teacher")
-        arrays = {"params": self.params, "obs_mean": self.obs_mean, "obs_std": self.obs_std}
+        keys = networks.STUDENT_KEYS if kind == "student" else networks.TEACHER_KEYS
+        arrays = {"params": {k: self.params[k] for k in (kind, "head")},  # what the actor reads, no more
+                  "obs_mean": {k: self.obs_mean[k] for k in keys},
+                  "obs_std": {k: self.obs_std[k] for k in keys}}
         shapes = tuple((jax.tree_util.keystr(p), np.shape(x))
                        for p, x in jax.tree_util.tree_leaves_with_path(arrays))
         key = (kind, json.dumps(self.net_cfg.to_json_dict(), sort_keys=True), self.obs_clip, shapes)
