@@ -22,9 +22,9 @@ FORCE ?=
 PUBLISH ?=
 # pytest-xdist workers for `make test` (0 = in-process). Files are distributed whole (--dist loadfile), so
 # a module's session-scoped MJX fixtures compile once. The suite is dominated by one long test module (the
-# smoke pipeline, ~11-13 min cold on 2 cores) that runs its stages as subprocesses; tests/conftest.py starts
+# smoke pipeline, ~10 min cold on 2 cores) that runs its stages as subprocesses; tests/conftest.py starts
 # it first (and turns off xdist's reordering of files by test count), so 2 workers let the rest of the suite
-# run beside it (measured: 14:29 from a fresh clone, cold, setup included; see README, Development).
+# run beside it (measured: 11:34 and 12:05 from a fresh clone, cold, setup included; README, Development).
 PYTEST_WORKERS ?= 2
 PYTEST_DIST ?= loadfile
 # extra pytest arguments, e.g. make test PYTEST_ARGS=tests/test_pipeline.py

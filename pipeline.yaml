@@ -108,7 +108,7 @@ stages:
     outs: [deploy]
 
 profiles:
-  smoke:    # 17.5 min on a 2-core CPU, 6 min with a warm JAX cache (README, Profiles): every stage end to end, no results
+  smoke:    # ~8 min on a 2-core CPU, ~4 with a warm JAX cache (README, Profiles): every stage end to end, no results
     train.ppo.num_envs: 8
     train.methods: [sts]
     train.num_iterations: 3

@@ -145,7 +145,7 @@ def main(args: Args) -> None:
                                                 "rig": to_jsonable(dataclasses.asdict(rig))},
                                         terrain_type_names=T.TERRAIN_TYPES, compression=args.compression)
     sio.compiling(f"the collection step ({n} envs x {args.record_every_steps} control steps + camera)",
-                  "3 min")
+                  "1.5-2 min")
     got = collection.collect(writer, env, block, jax.random.PRNGKey(args.seed), n, args.num_frames,
                              args.record_every_steps, args.reset_every_steps)
     written, compile_s, collect_s = got.num_frames, got.compile_s, got.collect_s
@@ -156,7 +156,7 @@ def main(args: Args) -> None:
     sums = dataset.write_checksums(str(out))
 
     # ---- figure
-    sio.compiling("the scripted camera shots of depth_frames.png (reset on 3 courses + capture)", "1 min")
+    sio.compiling("the scripted camera shots of depth_frames.png (reset on 3 courses + capture)", "10 s")
     figures.depth_frames(out / "depth_frames.png", env, rig, got.examples)
 
     timing = {"compile_s": compile_s, "collect_s": collect_s, "device": str(jax.devices()[0]),
