@@ -77,7 +77,7 @@ status: $(SETUP)
 	$(PY) -m gaphl.pipeline status --profile $(PROFILE)
 
 lint: $(SETUP)
-	$(PY) -m ruff check src tests stages bench
+	$(PY) -m ruff check .
 
 # Removes caches and artifacts that no `latest` points to; the latest good artifacts are kept
 # (remove those with `python -m gaphl.pipeline clean --profile P --all`).

@@ -2,8 +2,9 @@
 
 usage: PYTHONPATH=src python results/experiments/2026-12-18_unet_cpu_settings/compare.py \
          BASE_RUN:BASE_DATASET OTHER_RUN:OTHER_DATASET ...   (run = a stage-03 out dir, dataset = stage 02's)
-Per-frame MAE (cm, all cells) of each run's unet/<variant>/ on its own dataset's test split, paired to the first
-run's frames (the datasets must hold the same frames: same stage-02 seed and size), Wilcoxon signed-rank.
+Per-frame MAE (cm, all cells) of each run's unet/<variant>/ on its own dataset's test split, paired to the
+first run's frames (the datasets must hold the same frames: same stage-02 seed and size), Wilcoxon
+signed-rank.
 """
 
 import json
@@ -21,7 +22,8 @@ def per_frame_mae(run: Path, data: Path) -> tuple[str, np.ndarray]:
     frames, _, episodes = dataset.load_dataset_dir(str(data))
     idx = dataset.split_frame_indices(frames["episode_id"], episodes, "test")
     mask = frames["height_mask"][idx].astype(np.float32)
-    d = {"raw_height": np.where(mask > 0, grid.clip_heights(frames["height_raw"][idx]), 0.0).astype(np.float32),
+    raw = np.where(mask > 0, grid.clip_heights(frames["height_raw"][idx]), 0.0).astype(np.float32)
+    d = {"raw_height": raw,
          "mask": mask, "gt_height": grid.clip_heights(frames["height_gt"][idx])}
     variant = json.loads((run / "config.json").read_text())["variants"][0]
     apply_fn, params, _ = unet.load_unet(run / "unet" / variant)
@@ -31,7 +33,8 @@ def per_frame_mae(run: Path, data: Path) -> tuple[str, np.ndarray]:
 
 runs = [tuple(Path(p) for p in a.split(":")) for a in sys.argv[1:]]
 _, base = per_frame_mae(*runs[0])
-print(f"| run | variant | test MAE cm | diff vs {runs[0][0].name} cm | p Wilcoxon |\n| --- | --- | --- | --- | --- |")
+print(f"| run | variant | test MAE cm | diff vs {runs[0][0].name} cm | p Wilcoxon |")
+print("| --- | --- | --- | --- | --- |")
 for run, data in runs:
     variant, mae = per_frame_mae(run, data)
     r = unet_analysis.paired_test(mae, base)
