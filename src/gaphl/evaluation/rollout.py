@@ -179,8 +179,8 @@ class Rollouts:
     def run(self, env: env_lib.GaphlEnv, rig, policy, actor: str, use_unet: bool, label: str,
             course: tuple | None = None) -> dict:
         """The records (numpy, ``make_rollout``) of ``policy``'s ``actor`` (student / teacher) in ``env``
-        on the batch's scenarios, or on ``course`` = (box_pos, box_half, commands (N, T, 3)) for the batch's
-        N envs (a course as long as the scenarios reuses their program)."""
+        on the batch's scenarios, or on ``course`` = (box_pos, box_half, commands (n, T, 3)) for the batch's
+        first n envs (n = N and T = the scenarios' steps: their program)."""
         key, fn, arrays = policy.actor(actor)
         b = self.batch
         if course is None:
@@ -188,10 +188,11 @@ class Rollouts:
         steps = course[2].shape[1]
         if (id(env), key, steps) not in self.programs:
             self.programs[id(env), key, steps] = make_rollout(env, fn, self.unet_apply, rig)
-            sio.compiling(f"the {actor} rollout of {label}'s MDP, for every mode ({b.num_envs} envs x "
-                          f"{steps} steps)", "2 min")
+            sio.compiling(f"the {actor} rollout of {label} ({course[2].shape[0]} envs x {steps} steps; one "
+                          "program for every method and mode of this MDP)", "2 min")
         rollout = self.programs[id(env), key, steps]
-        return jax.device_get(rollout(arrays, self.unet_params, use_unet, self.keys, *course, self.step_key))
+        keys = self.keys[:course[2].shape[0]]  # a course for fewer envs: the first envs' reset keys
+        return jax.device_get(rollout(arrays, self.unet_params, use_unet, keys, *course, self.step_key))
 
 
 def judge_cell(recs: dict, batch: ScenarioBatch, index: int, s: protocol.Scenario, distance_scale: float,
@@ -318,9 +319,10 @@ def policy_env_config(policy_config: dict) -> env_lib.EnvConfig:
 def gait_trace(rollouts: Rollouts, env: env_lib.GaphlEnv, rig, policy, ter: T.Terrain,
                cmd: np.ndarray) -> dict:
     """``policy``'s student on the trace course with the time-varying command ``cmd`` [T, 3] ->
-    per-step series (lists) of the batch's first env (every env of the batch runs the course, each with its
-    own reset and sensor noise: one program with the scenarios when the course lasts as long as they do)."""
-    n = rollouts.batch.num_envs
+    per-step series (lists) of the batch's first env. When the course lasts as long as the scenarios, every
+    env of the batch runs it (their compiled program, no second compile); otherwise one env does (a program
+    of its own either way, and no records of envs nobody reads)."""
+    n = rollouts.batch.num_envs if len(cmd) == rollouts.batch.num_steps else 1
     course = (jnp.broadcast_to(ter.box_pos, (n, *ter.box_pos.shape)),
               jnp.broadcast_to(ter.box_half_size, (n, *ter.box_half_size.shape)),
               jnp.broadcast_to(jnp.asarray(cmd), (n, *cmd.shape)))
