@@ -174,6 +174,9 @@ class Rollouts:
     def __init__(self, unet_apply, unet_params, batch: ScenarioBatch, keys: jax.Array, step_key: jax.Array):
         self.unet_apply, self.unet_params = unet_apply, unet_params
         self.batch, self.keys, self.step_key = batch, keys, step_key
+        # the scenarios as a course: each env's fixed command at every step
+        self.scenarios = (batch.box_pos, batch.box_half,
+                          jnp.repeat(batch.command[:, None], batch.num_steps, axis=1))
         self.programs = {}
 
     def run(self, env: env_lib.GaphlEnv, rig, policy, actor: str, use_unet: bool, label: str,
@@ -182,16 +185,14 @@ class Rollouts:
         on the batch's scenarios, or on ``course`` = (box_pos, box_half, commands (n, T, 3)) for the batch's
         first n envs (n = N and T = the scenarios' steps: their program)."""
         key, fn, arrays = policy.actor(actor)
-        b = self.batch
-        if course is None:
-            course = (b.box_pos, b.box_half, jnp.repeat(b.command[:, None], b.num_steps, axis=1))
-        steps = course[2].shape[1]
+        course = self.scenarios if course is None else course
+        n, steps = course[2].shape[:2]
         if (id(env), key, steps) not in self.programs:
             self.programs[id(env), key, steps] = make_rollout(env, fn, self.unet_apply, rig)
-            sio.compiling(f"the {actor} rollout of {label} ({course[2].shape[0]} envs x {steps} steps; one "
-                          "program for every method and mode of this MDP)", "2 min")
+            sio.compiling(f"the {actor} rollout of {label} ({n} envs x {steps} steps; one program for every "
+                          "method and mode of this MDP)", "2 min")
         rollout = self.programs[id(env), key, steps]
-        keys = self.keys[:course[2].shape[0]]  # a course for fewer envs: the first envs' reset keys
+        keys = self.keys[:n]  # a course for fewer envs: the first envs' reset keys
         return jax.device_get(rollout(arrays, self.unet_params, use_unet, keys, *course, self.step_key))
 
 

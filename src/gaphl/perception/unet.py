@@ -420,6 +420,7 @@ def load_unet(path: str | os.PathLike) -> tuple[ApplyFn, dict, UNetConfig]:
     except Exception as e:  # msgpack raises several types
         raise ValueError(f"U-Net folder {path}: corrupt {PARAMS_FILE} ({type(e).__name__}: {e}); "
                          f"re-run stage 03_train_unet") from e
+
     def shapes(tree):
         return {jax.tree_util.keystr(k): np.shape(v) for k, v in jax.tree_util.tree_leaves_with_path(tree)}
 
