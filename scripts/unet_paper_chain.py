@@ -1,0 +1,132 @@
+"""The paper-scale U-Net run (issue #32) on whatever machine there is, as a chain of resumable calls.
+
+1. Stage 02 at the paper profile's flags (10 k frames, 100 envs) with ``--policies-dir`` (default the
+   committed ``checkpoints/walk_flat_h100/policies``) into ``<work-dir>/02`` (written to a temp dir, renamed
+   when done; skipped when it is there).
+2. Stage 03 at the paper profile's flags on that dataset, with ``--checkpoint-dir <work-dir>/03_checkpoints
+   --resume --max-minutes M``, called again while it exits 75 (stopped at a checkpoint: every finished
+   (variant, seed) and the running one's last evaluation are kept). Each call rebuilds the report from the
+   finished runs and publishes it (``--publish-dir``), saying which runs are missing.
+
+The stages run from a git worktree of ``--commit`` (default HEAD) under ``<work-dir>/code/<sha>``, never from
+the shared checkout, so edits that others make there meanwhile do not reach the running chain, and the report
+names the commit it ran. Re-running the same command continues from what is on disk (a second copy while
+one runs exits at once: a lock); a later commit continues the same checkpoint folder as long as the settings
+match (stage 03 refuses otherwise). The flags of both stages come from ``python -m gaphl.pipeline args
+--profile paper`` of that commit.
+The stages run in this script's process group, so ``kill -STOP -<pgid>`` pauses the whole chain and
+``kill -CONT -<pgid>`` continues it (a pause only shortens the current call's ``--max-minutes``; the stopping
+rule counts steps, not time). The pgid is written to ``--pgid-file``.
+
+Usage (detached, survives the shell; the command a later session re-runs to carry on):
+    setsid nice -n 10 .venv/bin/python scripts/unet_paper_chain.py >> artifacts/bg/unet.log 2>&1 < /dev/null &
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import fcntl
+import os
+import shlex
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+STOPPED = 75  # a resumable stage stopped at a checkpoint (gaphl.runner.config.STOPPED_EXIT_CODE)
+
+
+def log(msg: str) -> None:
+    stamp = datetime.datetime.now().isoformat(timespec="seconds")
+    print(f"[chain {stamp}] {msg}", flush=True)
+
+
+def worktree(commit: str, code_root: Path) -> Path:
+    """A detached git worktree of ``commit`` under ``code_root/<sha>`` (made once)."""
+    sha = subprocess.run(["git", "rev-parse", commit], cwd=ROOT, capture_output=True, text=True,
+                         check=True).stdout.strip()
+    tree = code_root / sha[:12]
+    if not (tree / "pipeline.yaml").is_file():
+        code_root.mkdir(parents=True, exist_ok=True)
+        subprocess.run(["git", "worktree", "add", "--detach", str(tree), sha], cwd=ROOT, check=True)
+    return tree
+
+
+def code_env(tree: Path) -> dict[str, str]:
+    return {**os.environ, "PYTHONPATH": str(tree / "src"), "PYTHONUNBUFFERED": "1"}
+
+
+def profile_args(tree: Path, stage: str, profile: str) -> list[str]:
+    argv = [sys.executable, "-m", "gaphl.pipeline", "args", "--profile", profile, "--stage", stage]
+    out = subprocess.run(argv, cwd=tree, env=code_env(tree), capture_output=True, text=True, check=True)
+    return out.stdout.split()
+
+
+def call(tree: Path, argv: list[str]) -> int:
+    log(f"$ (cd {tree}) " + shlex.join(argv))
+    # same process group: STOP/CONT of the group reach it
+    return subprocess.call(argv, cwd=tree, env=code_env(tree))
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--work-dir", type=Path, default=ROOT / "artifacts" / "bg" / "unet_paper")
+    # (absolute paths throughout: the stages run with the worktree as their cwd)
+    p.add_argument("--policies-dir", type=Path, default=ROOT / "checkpoints" / "walk_flat_h100" / "policies")
+    p.add_argument("--profile", default="paper")
+    p.add_argument("--commit", default="HEAD", help="the code the stages run (a git worktree of it)")
+    p.add_argument("--max-minutes", type=float, default=40.0, help="per stage-03 call")
+    p.add_argument("--publish-dir", default="results/paper", help="'' to publish nothing")
+    p.add_argument("--pgid-file", type=Path, default=ROOT / "artifacts" / "bg" / "unet.pgid")
+    a = p.parse_args()
+    a.work_dir = a.work_dir.resolve()
+    if os.getpgrp() != os.getpid():
+        os.setpgrp()  # its own group, so the pgid names this chain and its stages only
+    a.work_dir.mkdir(parents=True, exist_ok=True)
+    lock = (a.work_dir / "chain.lock").open("w")
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        log(f"another chain holds {a.work_dir / 'chain.lock'}; pgid in {a.pgid_file}")
+        return 3
+    a.pgid_file.parent.mkdir(parents=True, exist_ok=True)
+    a.pgid_file.write_text(f"{os.getpgrp()}\n")
+    log(f"pgid {os.getpgrp()} (pause: kill -STOP -{os.getpgrp()}; continue: kill -CONT -{os.getpgrp()})")
+
+    tree = worktree(a.commit, a.work_dir / "code")
+    log(f"code: {tree} (commit {tree.name})")
+    collect = a.work_dir / "02"
+    if not (collect / "dataset" / "checksums.json").is_file():
+        tmp = a.work_dir / ".02-tmp"
+        shutil.rmtree(tmp, ignore_errors=True)
+        policies = str(a.policies_dir.resolve())
+        rc = call(tree, [sys.executable, "stages/02_collect_depth.py", "--out-dir", str(tmp),
+                         "--policies-dir", policies, *profile_args(tree, "02", a.profile)])
+        if rc != 0:
+            log(f"stage 02 failed (exit {rc}); re-run this command after fixing it")
+            return rc
+        shutil.rmtree(collect, ignore_errors=True)
+        os.replace(tmp, collect)
+    log(f"dataset: {collect / 'dataset'}")
+
+    publish = ["--publish-dir", str(ROOT / a.publish_dir)] if a.publish_dir else []
+    while True:
+        t0 = time.monotonic()
+        rc = call(tree, [sys.executable, "stages/03_train_unet.py", "--out-dir", str(a.work_dir / "03"),
+                         "--dataset-dir", str(collect / "dataset"), "--checkpoint-dir",
+                         str(a.work_dir / "03_checkpoints"), "--resume", "--max-minutes", str(a.max_minutes),
+                         *publish, *profile_args(tree, "03", a.profile)])
+        log(f"stage 03 exited {rc} after {(time.monotonic() - t0) / 60:.1f} min")
+        if rc == 0:
+            log("complete: every (variant, seed) is trained and the report is final")
+            return 0
+        if rc != STOPPED:
+            log("stage 03 failed; re-run this command after fixing it (finished runs are kept)")
+            return rc
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
