@@ -48,7 +48,9 @@ params:
     lambda_edge: 0.5
     height_edge_weight: 0.0 # L1 weight 1 + this on edge cells (0 = the paper's plain L1; results/paper/reconstruction_settings.md)
     near_edge_width_cells: 1  # error breakdown: near-edge = within this many cells of an edge-target cell
-    num_steps: 4000         # x batch 128 = ~60 epochs of the paper's 8.3k training frames; ~3 ms/step on an H100 (est.)
+    num_steps: 4000         # step cap: x batch 128 = ~60 epochs of the paper's 8.3k training frames; ~3 ms/step on an H100 (est.)
+    plateau_rel_improvement: 0.01   # stopping rule: stop a run when the best val MAE of the last quarter of its steps ...
+    plateau_window_fraction: 0.25   # ... is not 1 % below the best before (from 4 evaluations on; 0: train to the cap)
     batch_size: 128
     learning_rate: 0.002
     eval_every: 250         # the validation curve in report/curves/ (flattening = converged)
@@ -93,6 +95,7 @@ stages:
     deps: [stages/03_train_unet.py, src/gaphl, 02_collect_depth/dataset]
     params: [unet]
     outs: [unet, report]
+    resumable: true   # run by run (gaphl.perception.unet_runs): finished (variant, seed) kept per cache key; --max-minutes -> exit 75
   04_eval_sim:
     desc: success rates / terrain levels of every policy in sim, with the ground-truth and U-Net height maps
     cmd: python stages/04_eval_sim.py

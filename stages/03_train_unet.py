@@ -13,8 +13,15 @@ Outputs (under ``--out-dir``):
   ``report/error_map.png``       mean |error| per cell of every variant and both baselines, occlusion rate per
                                  cell
   ``report/curves/``             ``<variant>_seed<s>.jsonl`` (loss and validation metrics per evaluation)
+  ``report/curves.png``          validation MAE over the steps of every run
   ``config.json``, ``metrics.json``, ``publish.json``; ``run_info/`` (unhashed): TensorBoard logs, steps/s,
-  single-frame inference latency
+  single-frame inference latency, ``reconstruction_published.md`` (the report + the machine, commit, command)
+Run by run (``gaphl.perception.unet_runs``): each (variant, seed) is finished into ``--checkpoint-dir``
+(default ``<out-dir>/checkpoints``, removed when complete; the runner passes its per-cache-key resume dir,
+pipeline.yaml ``resumable: true``) as it goes; with ``--resume`` the finished ones are taken from there and a
+stopped one continues from its last evaluation. ``--max-minutes`` stops at the next evaluation: the report of
+the finished runs (naming the missing ones) is written and the stage exits 75, so the runner caches nothing
+and ``python -m gaphl.pipeline run --stage 03 --max-minutes M`` again continues.
 The U-Net folder's metadata carries the dataset's camera (``extra.camera``), which stages 04/05 read.
 ``publish.json`` lists the report, its two figures and ``run_info/latency.md`` (as
 ``reconstruction_latency.md``) for the runner's ``--publish`` (into ``unet.publish_dir``); ``--publish-dir
@@ -25,18 +32,15 @@ metrics, tables and figures: ``gaphl.perception.unet_report``.
 from __future__ import annotations
 
 import dataclasses
-import json
+import shutil
 from pathlib import Path
 
 import numpy as np
 
 from gaphl.core import stage_io as sio
 from gaphl.deploy import export
-from gaphl.perception import dataset, unet, unet_training
-from gaphl.perception.unet_analysis import mean_error_map_cm
-from gaphl.perception.unet_report import FIELDS, breakdown_context, score_frames, summarize, write_report
-from gaphl.sim import grid
-from gaphl.sim.grid import HEIGHTMAP_SHAPE
+from gaphl.perception import unet, unet_runs, unet_training
+from gaphl.perception.unet_report import breakdown_context, write_report
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,119 +81,95 @@ class Args:
     """Frames per evaluation batch (the per-batch spread gives the table's +- with one seed)."""
     near_edge_width_cells: int = 1
     """Error breakdown: a cell is near-edge within this many cells (Chebyshev) of an edge-target cell."""
+    plateau_rel_improvement: float = 0.0
+    """Stopping rule: stop a run when its best val MAE of the last ``plateau_window_fraction`` of the steps is
+    not this much (relative) below the best before (checked from 4 evaluations on; 0: train to num_steps)."""
+    plateau_window_fraction: float = 0.25
+    """The stopping rule's window, a fraction of the steps run so far."""
     publish_dir: str = ""
     """If non-empty, copy the report (reconstruction.md, its figures, the latency) into this folder."""
+    checkpoint_dir: Path | None = None
+    """Finished runs and the running one's state (gaphl.perception.unet_runs); default
+    <out-dir>/checkpoints."""
+    resume: bool = False
+    """Take the finished runs from --checkpoint-dir and continue a stopped one (else start over)."""
+    max_minutes: float = 0.0
+    """Stop at the next evaluation after this many minutes, write the report of the finished runs, exit 75."""
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Data
-# ----------------------------------------------------------------------------------------------------------
+# the Args that do not change what a finished run holds (not part of the checkpoint folder's identity)
+NOT_IDENTITY = ("out_dir", "checkpoint_dir", "resume", "max_minutes", "publish_dir", "variants", "seeds",
+                "near_edge_width_cells")
 
 
-def load_splits(args: Args) -> tuple[dict[str, dict[str, np.ndarray]], tuple[str, ...], str, dict | None]:
-    """-> ({split: columns (``gaphl.perception.unet_training``)}, terrain type names, the data's name (no
-    path: ``stage 02 dataset <mcap sha256 prefix>``), the dataset's camera or None)."""
-    if args.synthetic_frames > 0:
-        splits, names = unet_training.synthetic_splits(args.synthetic_frames)
-        return splits, names, f"synthetic ({args.synthetic_frames} frames)", None
-    sio.require(args.dataset_dir is not None,
-                "pass --dataset-dir (stage 02's dataset/) or --synthetic-frames N",
-                fix=sio.rerun_command("03_train_unet"))
-    frames, meta, episodes = sio.load_input(dataset.load_dataset_dir, args.dataset_dir, "02_collect_depth")
-    sums = json.loads((args.dataset_dir / dataset.CHECKSUMS_FILE).read_text())
-    splits, names = unet_training.dataset_splits(frames, meta, episodes)
-    camera_meta = (meta.get("config") or {}).get("camera")
-    return splits, names, f"stage 02 dataset {sums[dataset.DATASET_FILE][:12]}", camera_meta
-
-
-def validate_split(name: str, d: dict[str, np.ndarray], source: str) -> dict[str, np.ndarray]:
-    """Check shapes / finiteness, zero the holes; raise naming the split, the field and the fix."""
-    for k in FIELDS:
-        if k not in d or d[k].shape[1:] != HEIGHTMAP_SHAPE:
-            raise sio.ExpectedError(f"{source} split {name!r}: field {k!r} missing or not (N, 25, 17); "
-                             f"re-run stage 02_collect_depth")
-    if len(d["gt_height"]) == 0:
-        raise sio.ExpectedError(f"{source} split {name!r} is empty; collect more episodes in stage 02")
-    if not np.all(np.isfinite(d["gt_height"])):
-        raise sio.ExpectedError(f"{source} split {name!r}: gt_height has NaN/inf; re-run stage 02")
-    mask = (np.asarray(d["mask"]) > 0.5).astype(np.float32)
-    raw = np.where(mask > 0, np.nan_to_num(np.asarray(d["raw_height"], np.float32), nan=0.0), 0.0)
-    if not np.all(np.isfinite(raw)):
-        raise sio.ExpectedError(f"{source} split {name!r}: raw_height has inf on valid cells; "
-                                "re-run stage 02")
-    # heights in the policy's clipped range (grid.HEIGHT_RANGE_M); datasets from before the clip are mapped
-    # into it here (idempotent for newer ones). The raw map's calibration bias may push a valid cell just past
-    # a bound.
-    raw = np.where(mask > 0, grid.clip_heights(raw), 0.0)
-    out = dict(d)
-    out.update(raw_height=raw.astype(np.float32), mask=mask,
-               gt_height=grid.clip_heights(np.asarray(d["gt_height"], np.float32)))
-    return out
-
-
-def main(args: Args) -> None:
+def main(args: Args) -> int:
     for v in args.variants:
         sio.require(v in unet.VARIANTS, f"unknown --variants {v!r} (choose from {unet.VARIANTS})",
                     fix="pass --variants " + " ".join(unet.VARIANTS))
+    over_budget = unet_runs.deadline(args.max_minutes)
     args.out_dir.mkdir(parents=True, exist_ok=True)
     sio.write_config(args.out_dir, args)
     report_dir = sio.fresh_output_dir(args.out_dir / "report")
-    raw_splits, type_names, source, camera_meta = load_splits(args)
-    splits = {s: validate_split(s, raw_splits[s], source) for s in ("train", "val", "test")}
-    for d in splits.values():
-        d["edge_target"] = unet.edge_targets(d["gt_height"], args.edge_jump_threshold_m)
+    splits, type_names, source, camera_meta = unet_training.load_splits(
+        args.dataset_dir, args.synthetic_frames, args.edge_jump_threshold_m)
     print("frames: " + ", ".join(f"{s} {len(d['gt_height'])}" for s, d in splits.items())
           + f"; edge cells {100 * splits['train']['edge_target'].mean():.1f} %")
-
-    test = splits["test"]
-    ctx = breakdown_context(test, args.near_edge_width_cells, float(np.mean(splits["train"]["gt_height"])))
-    results: dict[str, dict] = {}  # variant -> {"per_seed": [per-frame metrics + "cells" of each seed]}
-    best_models: dict[str, tuple] = {}
-    error_maps: dict[str, np.ndarray] = {}
-    # ---- ALGO LOGIC: every (variant, seed) trained, tested on the test split and saved
-    for variant in args.variants:
-        config = unet.UNetConfig(features=args.features, variant=variant, lambda_edge=args.lambda_edge,
-                                 height_scale_m=args.height_scale_m,
-                                 default_centre_m=float(np.mean(splits["train"]["gt_height"])),
-                                 edge_jump_threshold_m=args.edge_jump_threshold_m,
-                                 height_edge_weight=args.height_edge_weight)
-        apply_fn, metrics_fn = unet.make_apply_fn(config), unet.make_metrics_fn(config)
-        per_seed = []
-        for seed in args.seeds:
-            params = unet_training.train(
-                config, splits, seed, metrics_fn, num_steps=args.num_steps, batch_size=args.batch_size,
-                learning_rate=args.learning_rate, weight_decay=args.weight_decay,
-                flip_augment=args.flip_augment, eval_every=args.eval_every,
-                eval_batch_size=args.eval_batch_size,
-                curve_path=report_dir / "curves" / f"{variant}_seed{seed}.jsonl",
-                run_info_dir=sio.run_info_dir(args.out_dir))
-            frames, pred = score_frames(apply_fn, metrics_fn, params, test, ctx["groups"],
-                                        args.eval_batch_size)
-            extra = {"variant": variant, "seed": seed, "test_mae_cm": float(frames["mae_cm"].mean()),
-                     "dataset": source, "num_steps": args.num_steps, "camera": camera_meta}
-            if seed == args.seeds[0]:
-                unet.save_unet(args.out_dir / "unet" / variant, params, config, extra)
-                best_models[variant] = (apply_fn, params, config)
-                error_maps[variant] = mean_error_map_cm(pred, test["gt_height"])
-            if len(args.seeds) > 1:
-                unet.save_unet(args.out_dir / "unet" / variant / f"seed_{seed}", params, config, extra)
-            per_seed.append(frames)
-            t = summarize([frames], np.ones(len(frames["mae_cm"]), bool), len(frames["mae_cm"]))
-            print(f"[{variant} seed {seed}] test MAE {t['mae_cm'][0]:.2f} cm  BCE {t['bce'][0]:.3f}  "
-                  f"Dice {t['dice'][0]:.2f}e-2")
-        results[variant] = {"per_seed": per_seed}
+    centre_m = float(np.mean(splits["train"]["gt_height"]))
+    ctx = breakdown_context(splits["test"], args.near_edge_width_cells, centre_m)
+    configs = {v: unet.UNetConfig(features=args.features, variant=v, lambda_edge=args.lambda_edge,
+                                  height_scale_m=args.height_scale_m, default_centre_m=centre_m,
+                                  edge_jump_threshold_m=args.edge_jump_threshold_m,
+                                  height_edge_weight=args.height_edge_weight) for v in args.variants}
+    identity = {k: v for k, v in dataclasses.asdict(args).items() if k not in NOT_IDENTITY}
+    checkpoint_dir = args.checkpoint_dir or args.out_dir / "checkpoints"
+    store = unet_runs.RunStore(checkpoint_dir, {**identity, "dataset": source}, resume=args.resume)
+    train_kwargs = {k: getattr(args, k) for k in (
+        "num_steps", "batch_size", "learning_rate", "weight_decay", "flip_augment", "eval_every",
+        "eval_batch_size", "plateau_rel_improvement", "plateau_window_fraction")}
+    # ---- ALGO LOGIC: every (variant, seed) trained (or taken from the checkpoint folder), tested and saved
+    finished, missing = unet_runs.train_runs(
+        store, args.variants, args.seeds, configs, splits, ctx,
+        {**train_kwargs, "run_info_dir": sio.run_info_dir(args.out_dir)}, args.eval_batch_size,
+        {"dataset": source, "num_steps": args.num_steps, "camera": camera_meta}, over_budget)
+    if not finished:
+        print(f"--max-minutes reached before any run finished; {len(missing)} runs left in {checkpoint_dir}")
+        return unet_runs.STOPPED_EXIT_CODE
+    # ---- the declared outputs, from the finished runs: U-Net folders (a variant's first finished seed at
+    # unet/<variant>/, every seed under seed_<s>/ when several are asked for) and the curves
+    results, best_models, error_maps = {}, {}, {}
+    sio.fresh_output_dir(args.out_dir / "unet")
+    for run in finished:
+        folder = args.out_dir / "unet" / run.variant
+        if run.variant not in best_models:
+            shutil.copytree(run.unet_dir, folder, dirs_exist_ok=True)
+            best_models[run.variant] = unet.load_unet(folder)
+            error_maps[run.variant] = run.error_map()
+        if len(args.seeds) > 1:
+            shutil.copytree(run.unet_dir, folder / f"seed_{run.seed}")
+        results.setdefault(run.variant, {"per_seed": []})["per_seed"].append(run.frames())
+        curve = report_dir / "curves" / f"{unet_runs.run_name(run.variant, run.seed)}.jsonl"
+        curve.parent.mkdir(exist_ok=True)
+        curve.write_text(run.curve_text())
 
     # -------------------------------------------------------------------------------------------------
     # Report
     # -------------------------------------------------------------------------------------------------
+    runs = {"finished": [r.summary() for r in finished], "missing": [unet_runs.run_name(*m) for m in missing]}
     latency = write_report(args, report_dir, source, splits, type_names, results, ctx, best_models,
-                           error_maps, export.onnx_latency_ms)
+                           error_maps, export.onnx_latency_ms, runs)
     if args.publish_dir:
         written = sio.publish(args.out_dir, Path(args.publish_dir))
         print(f"published {', '.join(str(p) for p in written)}")
     print(f"report: {report_dir / 'reconstruction.md'} (figures beside it); single-frame inference median "
           f"{latency['jax']['median_ms']:.2f} ms (jax, {latency['jax']['device']}), "
           f"{latency['onnxruntime_cpu']['median_ms']:.2f} ms (onnxruntime CPU)", flush=True)
+    if missing:
+        print(f"stopped with {len(finished)} of {len(finished) + len(missing)} runs finished; the same "
+              f"command with --resume --checkpoint-dir {checkpoint_dir} continues", flush=True)
+        return unet_runs.STOPPED_EXIT_CODE
+    if args.checkpoint_dir is None:
+        shutil.rmtree(checkpoint_dir, ignore_errors=True)  # not a declared output; only needed to resume
+    return 0
 
 
 if __name__ == "__main__":

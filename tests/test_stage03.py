@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from gaphl.core import fileio
-from gaphl.perception import dataset, unet
+from gaphl.perception import dataset, unet, unet_training
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--features", "8", "16", "--num-steps", "20", "--eval-every", "10", "--batch-size", "16",
@@ -76,7 +76,10 @@ def test_stage03_end_to_end_on_a_tiny_mcap(tmp_path, dataset_dir):
     report = (out / "report" / "reconstruction.md").read_text()
     assert "| Ours |" in report and "| w/o edge branch |" in report and "2.64 ± 0.12" in report
     assert (out / "report" / "reconstruction.png").stat().st_size > 10_000
-    assert (pub / "reconstruction.md").read_text() == report
+    published = (pub / "reconstruction.md").read_text()
+    assert published.startswith(report) and "## This run" in published and "Commit:" in published
+    assert "2 of 2 (variant, seed) runs finished" in report and (pub / "reconstruction_curves.png").is_file()
+    assert not (out / "checkpoints").exists()  # the default checkpoint folder goes once complete
     assert (pub / "reconstruction.png").is_file() and (pub / "error_map.png").is_file()
     assert "onnxruntime" in (pub / "reconstruction_latency.md").read_text()
     assert "## Where the error is" in report and "nearest-valid fill" in report
@@ -111,20 +114,13 @@ def test_stage03_corrupted_dataset_fails_with_a_clear_message(tmp_path, dataset_
 
 def test_validate_split_maps_heights_into_the_policy_range():
     """Datasets from before the height clip (pits at -2.8 m) are mapped into grid.HEIGHT_RANGE_M at load."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("gaphl_stage03_under_test",
-                                                  ROOT / "stages" / "03_train_unet.py")
-    stage03 = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = stage03  # dataclasses look their module up there
-    spec.loader.exec_module(stage03)
     gt = np.full((1, 25, 17), -0.84, np.float32)
     gt[0, :5] = -2.84                       # a pit
     raw = gt.copy()
     mask = np.ones_like(gt)
     mask[0, -1] = 0.0                       # a hole
     raw[0, -1] = -7.0                       # whatever a hole holds is zeroed
-    out = stage03.validate_split("train", {"raw_height": raw, "mask": mask, "gt_height": gt}, "test")
+    out = unet_training.validate_split("train", {"raw_height": raw, "mask": mask, "gt_height": gt}, "test")
     np.testing.assert_allclose(out["gt_height"][0, :5], -1.5)
     np.testing.assert_allclose(out["gt_height"][0, 5:], -0.84, rtol=1e-6)
     np.testing.assert_allclose(out["raw_height"][0, :5], -1.5)

@@ -5,6 +5,7 @@ the single-frame inference latency (a timing: it goes to run_info/)."""
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -416,16 +417,95 @@ def latency_markdown(latency: dict, config) -> str:
         "Paper: about 11 ms per frame on a Jetson Orin NX (50 Hz control loop).", ""])
 
 
+def render_runs(runs: dict, args) -> list[str]:
+    """Markdown lines: the training runs (steps, what stopped each, best step) and the missing ones."""
+    n_all = len(runs["finished"]) + len(runs["missing"])
+    rule = (f"stop when the best validation MAE of the last {100 * args.plateau_window_fraction:.0f} % of "
+            f"the steps is not {100 * args.plateau_rel_improvement:.1f} % below the best before (checked "
+            f"every {args.eval_every} steps from step {4 * args.eval_every}), capped at {args.num_steps} "
+            "steps"
+            if args.plateau_rel_improvement > 0 else f"{args.num_steps} steps")
+    lines = ["", "## Training runs", "",
+             f"{len(runs['finished'])} of {n_all} (variant, seed) runs finished. Stopping rule: {rule}; the "
+             "weights of the best validation MAE are kept. Learning rate: warm-up 5 %, cosine decay over the "
+             "step cap.", "", "| run | steps | stopped by | best val MAE cm | at step |",
+             "| --- | --- | --- | --- | --- |"]
+    for r in runs["finished"]:
+        lines.append(f"| {PAPER_NAMES[r['variant']]} seed {r['seed']} | {r['steps']} | {r['stopped_by']} | "
+                     f"{r['best_val_mae_cm']:.2f} | {r['best_step']} |")
+    if runs["missing"]:
+        lines += ["", f"**Missing runs ({len(runs['missing'])}):** {', '.join(runs['missing'])}. The tables "
+                      "above are over the finished runs only (a variant's ± is over its finished seeds). "
+                      "Continue with the same command (`--resume` and the same `--checkpoint-dir`, or "
+                      "`python -m gaphl.pipeline run --stage 03 --max-minutes M`)."]
+    return lines + ["", "![validation curves](curves.png)"]
+
+
+def curves_figure(path, curves_dir) -> None:
+    """Validation MAE over the steps of every run (one line per (variant, seed) curve file)."""
+    import json
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4), constrained_layout=True)
+    for i, f in enumerate(sorted(Path(curves_dir).glob("*.jsonl"))):
+        rows = [json.loads(x) for x in f.read_text().splitlines() if x.strip()]
+        variant = f.stem.rsplit("_seed", 1)[0]
+        ax.plot([r["step"] for r in rows], [r["val_mae_cm"] for r in rows], marker=".",
+                color=f"C{list(PAPER_NAMES).index(variant) if variant in PAPER_NAMES else i}",
+                label=f"{PAPER_NAMES.get(variant, variant)} seed {f.stem.rsplit('_seed', 1)[1]}")
+    ax.set_xlabel("optimizer step")
+    ax.set_ylabel("validation MAE (cm)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    sio.save_figure(fig, path, dpi=110)
+
+
+def provenance_markdown(runs: dict) -> str:
+    """The published report's last section: the machine, the commit and the command of this call
+    (run-specific, so only in the published copy, never in the hashed report)."""
+    import os
+    import platform
+    import shlex
+    import subprocess
+    import sys
+
+    repo = Path(__file__).resolve().parents[3]  # the checkout (or worktree) this code runs from
+
+    def git(*cmd: str) -> str:
+        try:
+            return subprocess.run(["git", *cmd], cwd=repo, capture_output=True, text=True,
+                                  timeout=30).stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            return ""
+
+    info = Path("/proc/cpuinfo")
+    cpu = next((line.split(":", 1)[1].strip() for line in info.read_text().splitlines()
+                if line.startswith("model name")), "") if info.is_file() else platform.processor()
+    dev = jax.devices()[0]
+    dirty = " (with uncommitted changes)" if git("status", "--porcelain", "--untracked-files=no") else ""
+    return "\n".join([
+        "", "## This run", "",
+        f"- Machine: {dev.platform} ({dev.device_kind}); {os.cpu_count()} CPU cores "
+        f"({cpu or 'unknown CPU'}); host {platform.node()}.",
+        f"- Commit: {git('rev-parse', 'HEAD') or 'unknown'}{dirty}.",
+        f"- Command (from the repository root): `python "
+        f"{shlex.join([os.path.relpath(os.path.abspath(sys.argv[0]), repo), *sys.argv[1:]])}`",
+        f"- Runs finished: {len(runs['finished'])} of {len(runs['finished']) + len(runs['missing'])}.", ""])
+
+
 def write_report(args, report_dir, source: str, splits: dict, type_names: tuple[str, ...], results: dict,
-                 ctx: dict,
-                 best_models: dict, error_maps: dict, onnx_latency) -> dict:
+                 ctx: dict, best_models: dict, error_maps: dict, onnx_latency, runs: dict) -> dict:
     """Stage 03's report: tables, breakdown, figures, metrics.json, latency (run_info/), publish.json ->
     latency.
 
-    ``results``: variant -> {"per_seed": [per-frame metrics + "cells"]}; ``best_models``: variant ->
-    (apply_fn, params, config) of the first seed; ``error_maps``: variant -> its mean error per cell (25, 17)
-    cm; ``onnx_latency(apply_fn, params, config)`` times the exported height head
-    (``gaphl.deploy.export``)."""
+    ``results``: variant -> {"per_seed": [per-frame metrics + "cells"]} of its finished runs;
+    ``best_models``: variant -> (apply_fn, params, config) of its first finished seed; ``error_maps``: variant
+    -> its mean error per cell (25, 17) cm; ``onnx_latency(apply_fn, params, config)`` times the exported
+    height head (``gaphl.deploy.export``); ``runs``: {"finished": [run summaries], "missing": [names]}."""
     out_dir, test = args.out_dir, splits["test"]
     terrain = test["terrain_type"]
     table = {v: summarize(r["per_seed"], np.ones_like(terrain, bool), args.eval_batch_size)
@@ -433,21 +513,26 @@ def write_report(args, report_dir, source: str, splits: dict, type_names: tuple[
     per_type = {v: {type_names[t]: summarize(r["per_seed"], terrain == t, args.eval_batch_size)
                     for t in np.unique(terrain)} for v, r in results.items()}
     breakdown = summarize_breakdown(results, test, ctx, type_names)
-    first = best_models[args.variants[0]]
+    first = best_models[next(v for v in args.variants if v in best_models)]
     latency = {"jax": cpu_latency_ms(*first), "onnxruntime_cpu": onnx_latency(*first)}
     sio.write_run_info(out_dir, "latency", latency)
     (sio.run_info_dir(out_dir) / "latency.md").write_text(latency_markdown(latency, first[2]))
     report = render_report(args, source, splits, table, per_type)
-    report += "\n".join(render_breakdown(breakdown, args.near_edge_width_cells, len(args.seeds))) + "\n"
+    report += "\n".join(render_breakdown(breakdown, args.near_edge_width_cells,
+                                         min(len(r["per_seed"]) for r in results.values())))
+    report += "\n" + "\n".join(render_runs(runs, args)) + "\n"
     (report_dir / "reconstruction.md").write_text(report)
+    curves_figure(report_dir / "curves.png", report_dir / "curves")
+    (sio.run_info_dir(out_dir) / "reconstruction_published.md").write_text(report + provenance_markdown(runs))
     reconstruction_figure(report_dir / "reconstruction.png", test, type_names, *first)
     error_map_figure(report_dir / "error_map.png", {**error_maps, **ctx["baseline_maps"]},
                      ctx["groups"]["occluded"].mean(axis=0))
     sio.write_metrics(out_dir, {"variants": table, "per_terrain": per_type, "breakdown": breakdown,
                                      "num_frames": {s: int(len(d["gt_height"])) for s, d in splits.items()},
-                                     "dataset": source})
-    sio.write_publish_list(out_dir, {"report/reconstruction.md": "reconstruction.md",
+                                     "dataset": source, "runs": runs, "complete": not runs["missing"]})
+    sio.write_publish_list(out_dir, {"run_info/reconstruction_published.md": "reconstruction.md",
                                           "report/reconstruction.png": "reconstruction.png",
                                           "report/error_map.png": "error_map.png",
+                                          "report/curves.png": "reconstruction_curves.png",
                                           "run_info/latency.md": "reconstruction_latency.md"})
     return latency

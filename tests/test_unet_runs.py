@@ -1,0 +1,81 @@
+"""Stage 03 run by run (gaphl.perception.unet_runs, issue #32): the stopping rule, the saved training state,
+and a run stopped mid-training and between runs that, resumed, gives exactly the uninterrupted result."""
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from gaphl.core import stage_io as sio
+from gaphl.perception import unet, unet_runs, unet_training
+from gaphl.perception.unet_report import breakdown_context
+
+
+def test_plateau_rule_compares_the_last_quarter_with_the_best_before():
+    rule = unet_training.plateaued
+    steps = [100, 200, 300, 400]
+    assert not rule(steps[:3], [5.0, 4.0, 4.0], 100, 0.01, 0.25)  # fewer than 4 evaluations: never
+    # at 400 the window is (300, 400]: 3.97 is not 1 % below the best before (4.0)
+    assert rule(steps, [5.0, 4.0, 4.0, 3.97], 100, 0.01, 0.25)
+    assert not rule(steps, [5.0, 4.0, 4.0, 3.95], 100, 0.01, 0.25)  # 1.25 % better: go on
+    assert not rule(steps, [5.0, 4.0, 4.0, 4.5], 100, 0.0, 0.25)  # rule off
+    # a longer run: at 800 the window is (600, 800]
+    assert rule([100 * i for i in range(1, 9)], [9, 8, 7, 6, 5, 4, 4.1, 3.99], 100, 0.01, 0.25)
+
+
+def test_progress_round_trip_and_a_state_of_another_network_is_refused(tmp_path):
+    state = {"w": jax.numpy.arange(6.0).reshape(2, 3), "n": (jax.numpy.int32(3), jax.random.PRNGKey(1))}
+    unet_training.save_progress(tmp_path / "p.npz", state, {"done": 7})
+    back, meta = unet_training.load_progress(tmp_path / "p.npz", state)
+    assert meta == {"done": 7}
+    for a, b in zip(jax.tree_util.tree_leaves(back), jax.tree_util.tree_leaves(state), strict=True):
+        np.testing.assert_array_equal(a, b)
+        assert a.dtype == b.dtype
+    with pytest.raises(ValueError, match="does not fit"):
+        unet_training.load_progress(tmp_path / "p.npz", {"w": jax.numpy.zeros((3, 3)), "n": state["n"]})
+    assert [p.name for p in tmp_path.iterdir()] == ["p.npz"]  # no temp file left
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    splits, _ = unet_training.synthetic_splits(60)
+    for d in splits.values():
+        d["edge_target"] = unet.edge_targets(d["gt_height"])
+    config = unet.UNetConfig(features=(8, 16), variant="ours")
+    ctx = breakdown_context(splits["test"], 1, float(np.mean(splits["train"]["gt_height"])))
+    return splits, {"ours": config}, ctx
+
+
+def _train_runs(tiny, root, over_budget, run_info, resume=True):
+    splits, configs, ctx = tiny
+    store = unet_runs.RunStore(root, {"num_steps": 4}, resume=resume)
+    kwargs = {"num_steps": 4, "batch_size": 8, "learning_rate": 2e-3, "weight_decay": 1e-4,
+              "flip_augment": True, "eval_every": 2, "eval_batch_size": 8, "run_info_dir": run_info}
+    return unet_runs.train_runs(store, ["ours"], [0, 1], configs, splits, ctx, kwargs, 8, {}, over_budget)
+
+
+def test_a_stopped_run_resumes_to_the_uninterrupted_result(tmp_path, tiny):
+    full, missing = _train_runs(tiny, tmp_path / "full", lambda: False, tmp_path / "ri")
+    assert not missing and [r.seed for r in full] == [0, 1]
+    assert not list((tmp_path / "full" / "progress").iterdir())
+
+    root = tmp_path / "stopped"
+    done, missing = _train_runs(tiny, root, lambda: True, tmp_path / "ri")  # stops at seed 0's step 2
+    assert not done and missing == [("ours", 0), ("ours", 1)]
+    assert (root / "progress" / "ours_seed0.npz").is_file()
+    done, missing = _train_runs(tiny, root, lambda: True, tmp_path / "ri")  # finishes seed 0, stops before 1
+    assert [r.seed for r in done] == [0] and missing == [("ours", 1)]
+    summary = (root / "runs" / "ours_seed0" / "summary.json").stat().st_mtime_ns
+    done, missing = _train_runs(tiny, root, lambda: False, tmp_path / "ri")
+    assert not missing and (root / "runs" / "ours_seed0" / "summary.json").stat().st_mtime_ns == summary
+    for a, b in zip(full, done, strict=True):
+        assert a.curve_text() == b.curve_text()
+        np.testing.assert_array_equal(a.frames()["mae_cm"], b.frames()["mae_cm"])
+        assert (a.unet_dir / unet.PARAMS_FILE).read_bytes() == (b.unet_dir / unet.PARAMS_FILE).read_bytes()
+    assert json.loads((root / "runs" / "ours_seed1" / "summary.json").read_text())["steps"] == 4
+
+    with pytest.raises(sio.ExpectedError, match="num_steps"):  # other settings: not continued
+        unet_runs.RunStore(root, {"num_steps": 8}, resume=True)
+    unet_runs.RunStore(root, {"num_steps": 8}, resume=False)  # without --resume: starts over
+    assert not list((root / "runs").iterdir())
