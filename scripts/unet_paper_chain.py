@@ -3,10 +3,14 @@
 1. Stage 02 at the paper profile's flags (10 k frames, 100 envs) with ``--policies-dir`` (default the
    committed ``checkpoints/walk_flat_h100/policies``) into ``<work-dir>/02`` (written to a temp dir, renamed
    when done; skipped when it is there).
-2. Stage 03 at the paper profile's flags on that dataset, with ``--checkpoint-dir <work-dir>/03_checkpoints
-   --resume --max-minutes M``, called again while it exits 75 (stopped at a checkpoint: every finished
-   (variant, seed) and the running one's last evaluation are kept). Each call rebuilds the report from the
-   finished runs and publishes it (``--publish-dir``), saying which runs are missing.
+   The same collection again with only the paper's noise terms on (``scripts/unet_camera_terms.py flags``)
+   into ``<work-dir>/02_paper_terms``: the same frames, the second test set of issue #32 item 3.
+2. Stage 03 at the paper profile's flags on the first dataset, with ``--checkpoint-dir
+   <work-dir>/03_checkpoints --resume --max-minutes M``, called again while it exits 75 (stopped at a
+   checkpoint: every finished (variant, seed) and the running one's last evaluation are kept). Each call
+   rebuilds the report from the finished runs and publishes it (``--publish-dir``), saying which runs are
+   missing; then
+   ``scripts/unet_camera_terms.py eval`` writes ``<publish-dir>/reconstruction_camera_terms.md`` from them.
 
 The stages run from a git worktree of ``--commit`` (default HEAD) under ``<work-dir>/code/<sha>``, never from
 the shared checkout, so edits that others make there meanwhile do not reach the running chain, and the report
@@ -98,19 +102,23 @@ def main() -> int:
 
     tree = worktree(a.commit, a.work_dir / "code")
     log(f"code: {tree} (commit {tree.name})")
-    collect = a.work_dir / "02"
-    if not (collect / "dataset" / "checksums.json").is_file():
-        tmp = a.work_dir / ".02-tmp"
+    collect, paper_terms = a.work_dir / "02", a.work_dir / "02_paper_terms"
+    terms = subprocess.run([sys.executable, "scripts/unet_camera_terms.py", "flags"], cwd=tree,
+                           env=code_env(tree), capture_output=True, text=True, check=True).stdout.split()
+    for folder, extra in ((collect, []), (paper_terms, terms)):
+        if (folder / "dataset" / "checksums.json").is_file():
+            continue
+        tmp = a.work_dir / f".{folder.name}-tmp"
         shutil.rmtree(tmp, ignore_errors=True)
         policies = str(a.policies_dir.resolve())
         rc = call(tree, [sys.executable, "stages/02_collect_depth.py", "--out-dir", str(tmp),
-                         "--policies-dir", policies, *profile_args(tree, "02", a.profile)])
+                         "--policies-dir", policies, *profile_args(tree, "02", a.profile), *extra])
         if rc != 0:
             log(f"stage 02 failed (exit {rc}); re-run this command after fixing it")
             return rc
-        shutil.rmtree(collect, ignore_errors=True)
-        os.replace(tmp, collect)
-    log(f"dataset: {collect / 'dataset'}")
+        shutil.rmtree(folder, ignore_errors=True)
+        os.replace(tmp, folder)
+    log(f"datasets: {collect / 'dataset'}, {paper_terms / 'dataset'}")
 
     publish = ["--publish-dir", str(ROOT / a.publish_dir)] if a.publish_dir else []
     while True:
@@ -120,6 +128,11 @@ def main() -> int:
                          str(a.work_dir / "03_checkpoints"), "--resume", "--max-minutes", str(a.max_minutes),
                          *publish, *profile_args(tree, "03", a.profile)])
         log(f"stage 03 exited {rc} after {(time.monotonic() - t0) / 60:.1f} min")
+        if rc in (0, STOPPED) and a.publish_dir:
+            call(tree, [sys.executable, "scripts/unet_camera_terms.py", "eval", "--checkpoint-dir",
+                        str(a.work_dir / "03_checkpoints"), "--dataset-dir", str(collect / "dataset"),
+                        "--paper-terms-dataset-dir", str(paper_terms / "dataset"), "--out",
+                        str(ROOT / a.publish_dir / "reconstruction_camera_terms.md")])
         if rc == 0:
             log("complete: every (variant, seed) is trained and the report is final")
             return 0

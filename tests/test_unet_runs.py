@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from gaphl.core import stage_io as sio
-from gaphl.perception import unet, unet_runs, unet_training
+from gaphl.perception import unet, unet_camera_terms, unet_runs, unet_training
+from gaphl.perception.camera import DepthNoiseConfig, HeightmapAugmentConfig
 from gaphl.perception.unet_report import breakdown_context
 
 
@@ -74,8 +75,31 @@ def test_a_stopped_run_resumes_to_the_uninterrupted_result(tmp_path, tiny):
         np.testing.assert_array_equal(a.frames()["mae_cm"], b.frames()["mae_cm"])
         assert (a.unet_dir / unet.PARAMS_FILE).read_bytes() == (b.unet_dir / unet.PARAMS_FILE).read_bytes()
     assert json.loads((root / "runs" / "ours_seed1" / "summary.json").read_text())["steps"] == 4
+    assert [(r.variant, r.seed) for r in unet_runs.list_finished(root)] == [("ours", 0), ("ours", 1)]
+
+    # the camera-terms evaluation of finished runs (issue #32, item 3) agrees with the stored test metrics
+    test = tiny[0]["test"]
+    res = unet_camera_terms.evaluate_runs(full, {"a": test, "b": test}, batch_size=8)
+    assert res["runs"]["ours_seed0"]["b"]["mae_cm"] == pytest.approx(float(full[0].frames()["mae_cm"].mean()),
+                                                                     rel=1e-5)
+    page = unet_camera_terms.render(res, {"a": "full", "b": "paper"}, {"a": 4.0, "b": 2.0}, ["# t"])
+    assert "| Ours | 0, 1 |" in page and "| nearest-valid fill of the raw map | - |" in page
 
     with pytest.raises(sio.ExpectedError, match="num_steps"):  # other settings: not continued
         unet_runs.RunStore(root, {"num_steps": 8}, resume=True)
     unet_runs.RunStore(root, {"num_steps": 8}, resume=False)  # without --resume: starts over
     assert not list((root / "runs").iterdir())
+
+
+def test_every_camera_noise_term_is_classified_and_the_paper_terms_set_turns_off_only_ours():
+    fields = {f"noise.{k}" for k in DepthNoiseConfig.__dataclass_fields__}
+    fields |= {f"augment.{k}" for k in HeightmapAugmentConfig.__dataclass_fields__}
+    fields.remove("noise.edge_threshold_m")  # what counts as an edge pixel: a setting of the edge dropout
+    assert set(unet_camera_terms.NOISE_TERMS) == fields  # a new term must say whose it is
+    flags = unet_camera_terms.paper_terms_only_flags()
+    assert flags[1::2] == ["0"] * (len(flags) // 2)
+    off = set(flags[::2])
+    assert "--augment.height-bias-std-m" in off and "--noise.edge-dropout-prob" in off
+    assert not off & {"--augment.extrinsic-pos-std-m", "--augment.extrinsic-rot-std-rad",
+                      "--augment.cell-dropout-prob"}
+    assert unet_camera_terms.term_value("augment.height_bias_std_m") == 0.02

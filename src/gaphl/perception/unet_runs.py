@@ -132,6 +132,15 @@ class RunStore:
         return FinishedRun(variant, seed, final)
 
 
+def list_finished(root: Path) -> list[FinishedRun]:
+    """Every finished run in a checkpoint folder, by variant then seed."""
+    out = []
+    for summary in sorted(Path(root).glob(f"runs/*/{SUMMARY_FILE}")):
+        meta = json.loads(summary.read_text())
+        out.append(FinishedRun(meta["variant"], int(meta["seed"]), summary.parent))
+    return sorted(out, key=lambda r: (unet.VARIANTS.index(r.variant), r.seed))
+
+
 def train_runs(store: RunStore, variants: Sequence[str], seeds: Sequence[int], configs: dict, splits: dict,
                ctx: dict, train_kwargs: dict, eval_batch_size: int, extra: dict,
                over_budget: Callable[[], bool]) -> tuple[list[FinishedRun], list[tuple[str, int]]]:
