@@ -114,6 +114,10 @@ class DeployConfig:
     # provenance
     source_policy: str
     source_unet: str
+    camera_carve_below_camera_m: float = 0.0
+    """Pit carving of the raw map (``CameraIntrinsics.carve_below_camera_m`` = nominal camera height +
+    ``CameraConfig.pit_carve_depth_m`` of the camera the U-Net was trained with): a hole that a ray crossed
+    this far below the camera reads as a pit; 0 = off (bundles written before the field load as off)."""
     schema_version: int = SCHEMA_VERSION
 
     def __post_init__(self) -> None:

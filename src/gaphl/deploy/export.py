@@ -304,6 +304,7 @@ def default_deploy_config(
         camera_cy_px=float(intr.cy_px),
         camera_min_depth_m=float(cam_cfg.min_depth_m),
         camera_max_depth_m=float(cam_cfg.max_depth_m),
+        camera_carve_below_camera_m=float(intr.carve_below_camera_m),
         camera_pos_in_base_m=cam_pos,
         camera_rot_in_base=tup(camera.DOWNWARD_CAM_MAT_BASE),
         policy_onnx="policy.onnx",

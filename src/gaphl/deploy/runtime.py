@@ -166,12 +166,13 @@ def pd_torque(cfg: DeployConfig, q_target_rad: np.ndarray, q_rad: np.ndarray,
 
 
 def camera_intrinsics(cfg: DeployConfig):
-    """gaphl.perception.camera.CameraIntrinsics from the bundle."""
+    """gaphl.perception.camera.CameraIntrinsics from the bundle (pit carving included)."""
     from gaphl.perception.camera import CameraIntrinsics
 
     return CameraIntrinsics(fx_px=cfg.camera_fx_px, fy_px=cfg.camera_fy_px, cx_px=cfg.camera_cx_px,
                             cy_px=cfg.camera_cy_px, width_px=cfg.camera_width_px,
-                            height_px=cfg.camera_height_px)
+                            height_px=cfg.camera_height_px,
+                            carve_below_camera_m=cfg.camera_carve_below_camera_m)
 
 
 # ---------------------------------------------------------------------------------------------------------
