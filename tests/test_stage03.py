@@ -59,11 +59,18 @@ def dataset_dir(tmp_path_factory) -> Path:
     return folder
 
 
-@pytest.mark.slow
-def test_stage03_end_to_end_on_a_tiny_mcap(tmp_path, dataset_dir):
-    out, pub = tmp_path / "out", tmp_path / "results" / "smoke"
-    r = _run("--out-dir", str(out), "--dataset-dir", str(dataset_dir), "--publish-dir", str(pub), *TINY)
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory, dataset_dir) -> Path:
+    root = tmp_path_factory.mktemp("s03")
+    r = _run("--out-dir", str(root / "out"), "--dataset-dir", str(dataset_dir), "--publish-dir",
+             str(root / "results" / "smoke"), *TINY)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    return root
+
+
+@pytest.mark.slow
+def test_stage03_end_to_end_on_a_tiny_mcap(uninterrupted, dataset_dir):
+    out, pub = uninterrupted / "out", uninterrupted / "results" / "smoke"
     metrics = json.loads((out / "metrics.json").read_text())
     assert set(metrics["variants"]) == {"ours", "no_edge"}
     n_test = metrics["num_frames"]["test"]
@@ -95,6 +102,30 @@ def test_stage03_end_to_end_on_a_tiny_mcap(tmp_path, dataset_dir):
     height, _ = apply_fn(params, frames["height_raw"][idx], frames["height_mask"][idx].astype(np.float32))
     mae_cm = 100 * np.abs(np.asarray(height) - frames["height_gt"][idx]).mean()
     assert mae_cm == pytest.approx(metrics["variants"]["ours"]["mae_cm"][0], rel=0.05)  # one test batch
+
+
+@pytest.mark.slow
+def test_stage03_stopped_by_max_minutes_reports_what_is_missing_and_resumes_to_the_same_outputs(
+        tmp_path, dataset_dir, uninterrupted):
+    """The stage as the runner calls a resumable stage: --checkpoint-dir --resume [--max-minutes]."""
+    out, ckpt = tmp_path / "out", tmp_path / "ckpt"
+    argv = ["--out-dir", str(out), "--dataset-dir", str(dataset_dir), "--checkpoint-dir", str(ckpt),
+            "--resume", *TINY]
+    r = _run(*argv, "--max-minutes", "1e-6")  # one evaluation's steps (10 of ours' 20), then exit 75
+    assert r.returncode == 75 and "state saved" in r.stdout, r.stdout[-3000:] + r.stderr[-3000:]
+    r = _run(*argv, "--max-minutes", "1e-6")  # finishes ours, stops before no_edge: a report of one run
+    assert r.returncode == 75, r.stdout[-3000:] + r.stderr[-3000:]
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert not metrics["complete"] and metrics["runs"]["missing"] == ["no_edge_seed0"]
+    assert "**Missing runs (1):** no_edge_seed0" in (out / "report" / "reconstruction.md").read_text()
+    r = _run(*argv)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    full = uninterrupted / "out"
+    assert (out / "report" / "reconstruction.md").read_text() == (full / "report" / "reconstruction.md"
+                                                                  ).read_text()
+    for rel in ("unet/ours/params.msgpack", "unet/no_edge/params.msgpack", "report/curves/ours_seed0.jsonl"):
+        assert (out / rel).read_bytes() == (full / rel).read_bytes(), rel
+    assert ckpt.is_dir()  # a checkpoint folder that was passed in is the caller's (the runner removes it)
 
 
 def test_stage03_corrupted_dataset_fails_with_a_clear_message(tmp_path, dataset_dir):
