@@ -9,8 +9,12 @@
    <work-dir>/03_checkpoints --resume --max-minutes M``, called again while it exits 75 (stopped at a
    checkpoint: every finished (variant, seed) and the running one's last evaluation are kept). Each call
    rebuilds the report from the finished runs and publishes it (``--publish-dir``), saying which runs are
-   missing; then
-   ``scripts/unet_camera_terms.py eval`` writes ``<publish-dir>/reconstruction_camera_terms.md`` from them.
+   missing; then ``scripts/unet_camera_terms.py eval`` writes ``<publish-dir>/reconstruction_camera_terms.md``
+   from them.
+3. Once that is complete, the next setting (``--next-pit-carve-depth-m``, default 0.3 m; 0: none): stage 02
+   with pit carving on into ``<work-dir>/02_pit_carving``, then stage 03 of the full model (variant ``ours``,
+   the paper's seeds and settings) on it into ``<work-dir>/03_pit_carving``, published to
+   ``--next-publish-dir``.
 
 The stages run from a git worktree of ``--commit`` (default HEAD) under ``<work-dir>/code/<sha>``, never from
 the shared checkout, so edits that others make there meanwhile do not reach the running chain, and the report
@@ -84,6 +88,9 @@ def main() -> int:
     p.add_argument("--commit", default="HEAD", help="the code the stages run (a git worktree of it)")
     p.add_argument("--max-minutes", type=float, default=40.0, help="per stage-03 call")
     p.add_argument("--publish-dir", default="results/paper", help="'' to publish nothing")
+    p.add_argument("--next-pit-carve-depth-m", type=float, default=0.3,
+                   help="then the next setting: Ours x seeds with pit carving on (0: none)")
+    p.add_argument("--next-publish-dir", default="results/experiments/2026-12-21_unet_paper_pit_carving")
     p.add_argument("--pgid-file", type=Path, default=ROOT / "artifacts" / "bg" / "unet.pgid")
     a = p.parse_args()
     a.work_dir = a.work_dir.resolve()
@@ -102,39 +109,72 @@ def main() -> int:
 
     tree = worktree(a.commit, a.work_dir / "code")
     log(f"code: {tree} (commit {tree.name})")
-    collect, paper_terms = a.work_dir / "02", a.work_dir / "02_paper_terms"
     terms = subprocess.run([sys.executable, "scripts/unet_camera_terms.py", "flags"], cwd=tree,
                            env=code_env(tree), capture_output=True, text=True, check=True).stdout.split()
-    for folder, extra in ((collect, []), (paper_terms, terms)):
-        if (folder / "dataset" / "checksums.json").is_file():
-            continue
-        tmp = a.work_dir / f".{folder.name}-tmp"
-        shutil.rmtree(tmp, ignore_errors=True)
-        policies = str(a.policies_dir.resolve())
-        rc = call(tree, [sys.executable, "stages/02_collect_depth.py", "--out-dir", str(tmp),
-                         "--policies-dir", policies, *profile_args(tree, "02", a.profile), *extra])
-        if rc != 0:
-            log(f"stage 02 failed (exit {rc}); re-run this command after fixing it")
+    main_data, paper_terms = a.work_dir / "02", a.work_dir / "02_paper_terms"
+    for folder, extra in ((main_data, []), (paper_terms, terms)):
+        if (rc := collect(tree, a, folder, extra)) != 0:
             return rc
-        shutil.rmtree(folder, ignore_errors=True)
-        os.replace(tmp, folder)
-    log(f"datasets: {collect / 'dataset'}, {paper_terms / 'dataset'}")
 
-    publish = ["--publish-dir", str(ROOT / a.publish_dir)] if a.publish_dir else []
+    def camera_terms() -> None:
+        call(tree, [sys.executable, "scripts/unet_camera_terms.py", "eval", "--checkpoint-dir",
+                    str(a.work_dir / "03_checkpoints"), "--dataset-dir", str(main_data / "dataset"),
+                    "--paper-terms-dataset-dir", str(paper_terms / "dataset"), "--out",
+                    str(ROOT / a.publish_dir / "reconstruction_camera_terms.md")])
+
+    rc = train(tree, a, main_data, "03", a.publish_dir, {}, after=camera_terms if a.publish_dir else None)
+    if rc != 0 or a.next_pit_carve_depth_m <= 0:
+        return rc
+    # the next setting (issue #32: a paper-size run short of the paper's MAE starts the next setting's run):
+    # the full model with pit carving on, the paper's other settings unchanged
+    carve = a.work_dir / "02_pit_carving"
+    if (rc := collect(tree, a, carve, ["--camera.pit-carve-depth-m", str(a.next_pit_carve_depth_m)])) != 0:
+        return rc
+    return train(tree, a, carve, "03_pit_carving", a.next_publish_dir, {"--variants": ["ours"]})
+
+
+def collect(tree: Path, a, folder: Path, extra: list[str]) -> int:
+    """Stage 02 at the profile's flags (+ ``extra``) into ``folder`` unless it is there (temp dir, rename)."""
+    if (folder / "dataset" / "checksums.json").is_file():
+        return 0
+    tmp = a.work_dir / f".{folder.name}-tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    rc = call(tree, [sys.executable, "stages/02_collect_depth.py", "--out-dir", str(tmp), "--policies-dir",
+                     str(a.policies_dir.resolve()), *profile_args(tree, "02", a.profile), *extra])
+    if rc != 0:
+        log(f"stage 02 failed (exit {rc}); re-run this command after fixing it")
+        return rc
+    shutil.rmtree(folder, ignore_errors=True)
+    os.replace(tmp, folder)
+    log(f"dataset: {folder / 'dataset'}")
+    return 0
+
+
+def train(tree: Path, a, data: Path, name: str, publish_dir: str, overrides: dict[str, list[str]],
+          after=None) -> int:
+    """Stage 03 on ``data``'s dataset into ``<work-dir>/<name>`` (checkpoints ``<name>_checkpoints``) with the
+    profile's flags (``overrides`` replace some), called again while it exits 75; ``after()`` after each
+    call that wrote a report. -> 0 when complete, else the failing exit code."""
+    flags: dict[str, list[str]] = {}
+    for tok in profile_args(tree, "03", a.profile):
+        if tok.startswith("--"):
+            key = tok
+            flags[key] = []
+        else:
+            flags[key].append(tok)
+    flags.update(overrides)
+    publish = ["--publish-dir", str(ROOT / publish_dir)] if publish_dir else []
     while True:
         t0 = time.monotonic()
-        rc = call(tree, [sys.executable, "stages/03_train_unet.py", "--out-dir", str(a.work_dir / "03"),
-                         "--dataset-dir", str(collect / "dataset"), "--checkpoint-dir",
-                         str(a.work_dir / "03_checkpoints"), "--resume", "--max-minutes", str(a.max_minutes),
-                         *publish, *profile_args(tree, "03", a.profile)])
-        log(f"stage 03 exited {rc} after {(time.monotonic() - t0) / 60:.1f} min")
-        if rc in (0, STOPPED) and a.publish_dir:
-            call(tree, [sys.executable, "scripts/unet_camera_terms.py", "eval", "--checkpoint-dir",
-                        str(a.work_dir / "03_checkpoints"), "--dataset-dir", str(collect / "dataset"),
-                        "--paper-terms-dataset-dir", str(paper_terms / "dataset"), "--out",
-                        str(ROOT / a.publish_dir / "reconstruction_camera_terms.md")])
+        rc = call(tree, [sys.executable, "stages/03_train_unet.py", "--out-dir", str(a.work_dir / name),
+                         "--dataset-dir", str(data / "dataset"), "--checkpoint-dir",
+                         str(a.work_dir / f"{name}_checkpoints"), "--resume", "--max-minutes",
+                         str(a.max_minutes), *publish, *(t for k, v in flags.items() for t in (k, *v))])
+        log(f"stage 03 ({name}) exited {rc} after {(time.monotonic() - t0) / 60:.1f} min")
+        if rc in (0, STOPPED) and after is not None:
+            after()
         if rc == 0:
-            log("complete: every (variant, seed) is trained and the report is final")
+            log(f"{name} complete: every (variant, seed) is trained and the report is final")
             return 0
         if rc != STOPPED:
             log("stage 03 failed; re-run this command after fixing it (finished runs are kept)")
