@@ -3,13 +3,13 @@ terrain.
 
 | function | gives |
 | --- | --- |
-| :func:`contact_forces` | world contact force on each foot (decoded from the constraint forces) and the undesired-contact count |
+| :func:`contact_forces` | world contact force on each foot and the undesired-contact count, from ``cfrc_ext`` |
 | :func:`feet_kinematics` | foot site positions, linear and angular velocities, yaw |
 | :func:`foot_height` | sole height above the terrain under each foot |
 | :func:`hold_dist_sq` | distance of each foot to its tread centre and whether an edge is in reach (``rewards.feet_hold``) |
 | :func:`sole_grid`, :func:`sole_unevenness` | 3 x 3 sole sample points; the depth below the highest one (``r_D``) |
 
-The lookup tables (geom -> foot, geom -> undesired index) are built once from the model (``model_ids``).
+The body ids (feet, undesired-contact bodies) are looked up once from the model (``model_ids``).
 """  # noqa: E501 (markdown table rows cannot wrap)
 
 from __future__ import annotations
@@ -20,35 +20,20 @@ import numpy as np
 from gaphl.sim import terrain as T
 from gaphl.sim.robot import constants as rc
 
+UNDESIRED_CONTACT_FORCE_N = 1.0
+"""An undesired-contact body (thigh, shin) touches something when its external force exceeds this, N."""
 
-def contact_forces(data, foot_of_geom: np.ndarray, undesired_of_geom: np.ndarray, num_undesired: int
+
+def contact_forces(cfrc_ext: jnp.ndarray, foot_bodies: np.ndarray, undesired_bodies: np.ndarray
                    ) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """(foot force (2, 3) world, on the robot, N; undesired contact count ()) of an mjx ``data`` with
-    pyramidal cones and condim-3 contacts. ``foot_of_geom`` (ngeom,): 0 left, 1 right, -1 other;
-    ``undesired_of_geom`` (ngeom,): index among the ``num_undesired`` undesired geoms, -1 other."""
-    c = data._impl.contact
-    efc = data._impl.efc_force
-    addr = c.efc_address
-    valid = addr >= 0
-    a = jnp.where(valid, addr, 0)
-    p = efc[a[:, None] + jnp.arange(4)[None, :]]  # (C, 4) pyramid
-    fn = jnp.sum(p, axis=-1)
-    ft1 = (p[:, 0] - p[:, 1]) * c.friction[:, 0]
-    ft2 = (p[:, 2] - p[:, 3]) * c.friction[:, 1]
-    f_local = jnp.stack([fn, ft1, ft2], axis=-1) * valid[:, None]
-    f_world = jnp.einsum("ci,cij->cj", f_local, c.frame)  # force of geom1 on geom2
-    g1, g2 = c.geom[:, 0], c.geom[:, 1]
-    foot2 = jnp.asarray(foot_of_geom)[g2]
-    foot1 = jnp.asarray(foot_of_geom)[g1]
-    force = jnp.zeros((2, 3))
-    for f in range(2):
-        w = (foot2 == f).astype(jnp.float32) - (foot1 == f).astype(jnp.float32)
-        force = force.at[f].set(jnp.sum(w[:, None] * f_world, axis=0))
-    active = valid & (c.dist < 0.0)
-    und = jnp.maximum(jnp.asarray(undesired_of_geom)[g1], jnp.asarray(undesired_of_geom)[g2])
-    mask = active & (und >= 0)
-    hit = jnp.zeros(num_undesired).at[jnp.where(mask, und, 0)].max(mask.astype(jnp.float32))
-    return force, jnp.sum(hit)
+    """(foot force (2, 3) world, on the robot, N; undesired contact count ()) from ``cfrc_ext`` (nbody, 6):
+    the external spatial force on each body ([torque, force], world orientation), which both physics
+    backends compute (``native.require_cfrc_ext``). A foot's force is the sum of its contact forces (feet
+    carry no applied force); an undesired body (one geom each, ``model_ids.UNDESIRED_CONTACT_GEOMS``) counts
+    when its force exceeds ``UNDESIRED_CONTACT_FORCE_N``."""
+    foot_force = cfrc_ext[jnp.asarray(foot_bodies), 3:6]
+    undesired = jnp.linalg.norm(cfrc_ext[jnp.asarray(undesired_bodies), 3:6], axis=-1)
+    return foot_force, jnp.sum(undesired > UNDESIRED_CONTACT_FORCE_N).astype(jnp.float32)
 
 
 def feet_kinematics(data, foot_sites: np.ndarray, foot_bodies: np.ndarray, base_body: int):
@@ -105,4 +90,5 @@ def sole_unevenness(local: T.Terrain, foot_xy: jnp.ndarray, foot_yaw: jnp.ndarra
     return jnp.sum(jnp.clip(jnp.max(h, axis=-1, keepdims=True) - h, 0.0, 0.2), axis=-1)
 
 
-__all__ = ["contact_forces", "feet_kinematics", "foot_height", "hold_dist_sq", "sole_grid", "sole_unevenness"]
+__all__ = ["UNDESIRED_CONTACT_FORCE_N", "contact_forces",
+           "feet_kinematics", "foot_height", "hold_dist_sq", "sole_grid", "sole_unevenness"]

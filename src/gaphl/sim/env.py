@@ -13,25 +13,28 @@ frequency (``gaphl.sim.gait``). Observations: ``o_pro``, ``o_pro_noisy``, ``o_pr
 ``height_noisy``, ``o_his``; names, sizes and part order are ``gaphl.sim.observations`` (one layout for env,
 mirror and deploy).
 
-Step (:meth:`GaphlEnv._step`), a chain of named steps: ``_apply_action`` (action -> joint targets, gait clock)
--> ``_advance_physics`` (randomized model, terrain slots, pushes, ``decimation`` PD physics steps) ->
-``_measure`` (every quantity the rest reads, incl. the reward inputs) -> ``_terminate`` -> ``_reward``
-(``rewards.compute_rewards`` + :func:`finalize_reward`) -> ``_next_info`` / ``_observe`` /
-``state_metrics.step_metrics`` -> ``_auto_reset``.
+Step (:meth:`GaphlEnv.step`), a batch-level chain of named steps: ``_pre_physics`` (vmapped per env:
+``_apply_action`` (action -> joint targets, gait clock), the push schedule, the model fields (randomization,
+terrain slots)) -> the physics backend's batched step (``gaphl.sim.physics``: ``mjx`` or ``native``, the one
+seam between the backends) -> ``_post_physics`` (vmapped: ``_measure`` (every quantity the rest reads, incl.
+the reward inputs) -> ``_terminate`` -> ``_reward`` (``rewards.compute_rewards`` + ``finalize_reward``) ->
+``_next_info`` / ``_observe`` / ``state_metrics.step_metrics``) -> ``_reset_done`` (new episodes for the done
+envs only).
 
 The class keeps the Brax interface, the resets and that chain; what they use lives by responsibility, in pure
 functions: :func:`check_config` and :func:`load_model` (config checks, the scene the config asks for),
 :func:`initial_info` (``State.info`` of a fresh episode) and :func:`next_terrain_level` (the auto-reset's
 terrain curriculum) here; the id tables in ``gaphl.sim.model_ids``; commands in ``gaphl.sim.commands``; the
-spawn pose in ``gaphl.sim.spawn``; an episode's randomization in ``randomize.for_episode``; the env's model
-and PD physics steps in ``gaphl.sim.physics``; the observation dict and its noise in ``gaphl.sim.sensors``;
-the reward parameters and scales in ``rewards.reward_params`` / ``rewards.reward_scales``; ``State.metrics``
-in ``gaphl.sim.state_metrics``.
+spawn pose in ``gaphl.sim.spawn``; an episode's randomization in ``randomize.for_episode``; the model fields
+and PD physics steps in ``gaphl.sim.physics`` (MJX) and ``gaphl.sim.native`` (``mujoco.batch``); the
+observation dict and its noise in ``gaphl.sim.sensors``; the reward parameters and scales in
+``rewards.reward_params`` / ``rewards.reward_scales``; ``State.metrics`` in ``gaphl.sim.state_metrics``.
 
-Auto-reset: ``step`` resets a done env in place (Brax ``AutoResetWrapper`` semantics: the returned state of a
-done step carries the *new* episode's observation, the done step's reward/done/truncation and metrics). The
-terrain curriculum runs at that reset from the distance walked (:func:`update_terrain_level`); terrain type
-stays, the level persists in ``info["terrain_level"]``, the tile is regenerated.
+Auto-reset: ``step`` resets the done envs in place, and only those (Brax ``AutoResetWrapper`` semantics: the
+returned state of a done step carries the *new* episode's observation, the done step's reward/done/truncation
+and metrics). The terrain curriculum runs at that reset from the distance walked
+(:func:`update_terrain_level`); terrain type stays, the level persists in ``info["terrain_level"]``, the tile
+is regenerated.
 
 ``State.info`` (per env): ``rng``, ``step_count``, ``command`` (3), ``command_fixed`` (bool: no resampling,
 keep the terrain at auto-reset: the eval stage), ``gait_phase``, ``gait_frequency_hz``, ``gait_filter_hz``
@@ -71,6 +74,7 @@ from gaphl.sim import (
     gait,
     grid,
     model_ids,
+    native,
     physics,
     randomize,
     scene,
@@ -312,12 +316,17 @@ def update_terrain_level(
     return jnp.maximum(new, 0)
 
 
+def episode_distance_m(info: dict) -> jnp.ndarray:
+    """() distance of one env's base from its spawn point in the xy plane, m (0 if not finite)."""
+    distance = jnp.linalg.norm(info["base_pos"][:2] - info["spawn_xy"])
+    return jnp.where(jnp.isfinite(distance), distance, 0.0)
+
+
 def next_terrain_level(info: dict, key: jax.Array, cfg: EnvConfig) -> tuple[jnp.ndarray, jnp.ndarray]:
     """(distance walked from spawn (), m, 0 if not finite; the next episode's terrain level) at the
     auto-reset of one env's finished episode: :func:`update_terrain_level` from the distance and the mean
     command speed, unless the curriculum is off or the episode is fixed (``info["command_fixed"]``)."""
-    distance = jnp.linalg.norm(info["base_pos"][:2] - info["spawn_xy"])
-    distance = jnp.where(jnp.isfinite(distance), distance, 0.0)
+    distance = episode_distance_m(info)
     mean_speed = info["command_speed_sum"] / info["step_count"].astype(jnp.float32)
     level = info["terrain_level"]
     if cfg.curriculum_enabled:
@@ -361,7 +370,10 @@ def initial_info(k_rng: jax.Array, k_offset: jax.Array, terrain_type, level, ter
 class GaphlEnv(Env):
     """The GA-PHL locomotion env (see module docstring)."""
 
-    def __init__(self, config: EnvConfig | None = None):
+    def __init__(self, config: EnvConfig | None = None, backend: str = "mjx", native_threads: int = 0):
+        """``backend``: the physics under the env (``physics.BACKENDS``): "mjx" (any JAX device) or "native"
+        (``mujoco.batch`` on ``native_threads`` host threads, 0: all CPUs). The MDP is the config's alone:
+        a policy trained on one backend runs on the other."""
         self.cfg = config or default_config()
         cfg = self.cfg
         check_config(cfg)
@@ -369,6 +381,7 @@ class GaphlEnv(Env):
         self.num_slots = 0 if cfg.plane_only else cfg.num_slots
         self.kp, self.kd = rc.pd_gains(cfg.pd_gains)
         self.ids = model_ids.model_ids(self.mj_model)
+        native.require_cfrc_ext(self.mj_model)  # contacts.contact_forces reads cfrc_ext on both backends
         # the id tables other modules read off the env (mirror, evaluation.rollout, bench, tests)
         self.joint_qpos_adr, self.joint_dof_adr = self.ids.joint_qpos_adr, self.ids.joint_dof_adr
         self.actuator_joint_index, self.foot_sites = self.ids.actuator_joint_index, self.ids.foot_sites
@@ -381,6 +394,9 @@ class GaphlEnv(Env):
         qpos0 = jnp.asarray(self.mj_model.qpos0, jnp.float32).at[self.joint_qpos_adr].set(self.default_pose)
         self._data0 = mjx.make_data(self.mjx_model).replace(qpos=qpos0)
         self._sole_offsets = contacts.sole_grid()
+        native_kw = {"nthread": native_threads} if backend == "native" else {}
+        self.physics = physics.make_backend(backend, self.mj_model, self.mjx_model, self.ids,
+                                            self.torque_limit, cfg.decimation, **native_kw)
 
     # ------------------------------------------------------------------ Brax interface
     @property
@@ -393,7 +409,8 @@ class GaphlEnv(Env):
 
     @property
     def backend(self) -> str:
-        return "mjx"
+        """The physics backend's name (``physics.BACKENDS``)."""
+        return self.physics.name
 
     def reset(self, rng: jax.Array) -> State:
         """New episode(s) on a curriculum tile: rng (2,) -> one env; (N, 2) -> N envs (vmapped)."""
@@ -429,10 +446,17 @@ class GaphlEnv(Env):
                                  yaw_rad=jnp.asarray(yaw_rad, jnp.float32))
 
     def step(self, state: State, action: jax.Array) -> State:
-        """One control step (+ auto-reset). Batched if ``action`` is (N, 32)."""
-        if action.ndim > 1:
-            return jax.vmap(self.step)(state, action)
-        return self._step(state, action)
+        """One control step (+ auto-reset) of N envs (``action`` (N, 32)): the batch-level chain
+        ``_pre_physics`` (vmapped) -> the backend's physics step (``physics.Backend.step``, the seam) ->
+        ``_post_physics`` (vmapped) -> ``_reset_done``. A single env's state and (32,) action step as a batch
+        of one."""
+        if action.ndim == 1:
+            one = self.step(jax.tree_util.tree_map(lambda x: x[None], state), action[None])
+            return jax.tree_util.tree_map(lambda x: x[0], one)
+        pre = jax.vmap(self._pre_physics)(state, action)
+        out = self.physics.step(pre.physics)
+        stepped = jax.vmap(self._post_physics)(state, pre, out)
+        return self._reset_done(stepped, pre.k_reset, pre.k_level)
 
     # ------------------------------------------------------------------ pieces
     def _observe(self, data, info: dict, height_gt, torque, joint_acc, foot_force, foot_height, base_height,
@@ -486,27 +510,62 @@ class GaphlEnv(Env):
                      metrics=state_metrics.reset_metrics(info["terrain_level"],
                                                          curriculum(info, "penalty_scale")), info=info)
 
-    def _step(self, state: State, action: jax.Array) -> State:
-        """One control step of one env: action -> physics -> measure -> terminate -> reward -> reset."""
-        info = dict(state.info)
+    def _pre_physics(self, state: State, action: jax.Array) -> _Pre:
+        """One env, before the physics: the step's keys, the action (joint targets, gait clock), the model
+        fields (randomization, terrain slots near the feet and base), the push schedule."""
+        info = state.info
         rng, k_push, k_cmd, k_obs, k_reset, k_level = jax.random.split(info["rng"], 6)
         act = self._apply_action(action, info)
-        data, torque, torque_desired, dr = self._advance_physics(state.pipeline_state, info, act.q_target,
-                                                                 k_push)
-        m = self._measure(data, info, act, torque, torque_desired)
+        cfg, data0 = self.cfg, state.pipeline_state
+        time_s = info["step_count"].astype(jnp.float32) * cfg.ctrl_dt_s
+        dr, qvel, push_force = randomize.push_step(k_push, info["randomization"], time_s, data0.qvel,
+                                                   cfg.randomization)
+        fields = physics.model_fields(dr, T.Terrain(info["box_pos"], info["box_half_size"]), data0,
+                                      self.ids.foot_sites, self.num_slots)
+        inp = physics.PhysicsInput(data0.replace(qvel=qvel), fields, act.q_target, dr.kp, dr.kd, push_force)
+        return _Pre(act, inp, dr, rng, k_cmd, k_obs, k_reset, k_level)
+
+    def _post_physics(self, state: State, pre: _Pre, out: physics.PhysicsOutput) -> State:
+        """One env, after the physics: measure -> terminate -> reward -> next info -> observe -> metrics.
+        The returned state is the done step's (``_reset_done`` restarts it)."""
+        info, act, data = dict(state.info), pre.act, out.data
+        m = self._measure(data, info, act, out.torque, out.torque_desired)
         terminated, timeout = self._terminate(m, info)
         reward, total = self._reward(m.reward_inputs, terminated, info)
-        info = self._next_info(info, rng, k_cmd, act, m, dr, truncation=(timeout & ~terminated))
+        info = self._next_info(info, pre.rng, pre.k_cmd, act, m, pre.dr, truncation=(timeout & ~terminated))
         obs, info["history"] = self._observe(data, info, grid_heightmap(m.local, m.base_pos, m.yaw), m.torque,
-                                             m.joint_acc, m.foot_force, m.foot_height, m.base_height, k_obs)
+                                             m.joint_acc, m.foot_force, m.foot_height, m.base_height,
+                                             pre.k_obs)
         metrics = state_metrics.step_metrics(total, R.termination_reward(terminated, self.cfg),
                                              info["terrain_level"], curriculum(info, "penalty_scale"),
                                              m.contact, m.prev_air_time_s, m.body_clearance_m,
                                              m.leg_contact_count)
-        stepped = State(pipeline_state=data, obs=obs, reward=reward,
-                        done=(terminated | timeout).astype(jnp.float32),
-                        metrics=metrics, info=info)
-        return self._auto_reset(stepped, k_reset, k_level)
+        metrics["probe/episode_distance_m"] = episode_distance_m(info)
+        done = (terminated | timeout).astype(jnp.float32)
+        return State(pipeline_state=data, obs=obs, reward=reward, done=done, metrics=metrics, info=info)
+
+    def reset_chunk(self, num_envs: int) -> int:
+        """Envs restarted per pass of :meth:`_reset_done`'s loop: a sixteenth of the batch (at least 1)."""
+        return max(1, num_envs // 16)
+
+    def _reset_done(self, stepped: State, k_reset: jax.Array, k_level: jax.Array) -> State:
+        """Brax ``AutoResetWrapper`` semantics, for the done envs only: a loop restarts them
+        :meth:`reset_chunk` at a time (:meth:`_restart`), so a step without a done env builds no episode."""
+        done = stepped.done > 0
+        n = done.shape[0]
+        chunk = min(n, self.reset_chunk(n))
+
+        def restart_some(carry):
+            st, todo = carry
+            idx = jnp.nonzero(todo, size=chunk, fill_value=n)[0]  # n: no env (dropped below)
+            take = jnp.minimum(idx, n - 1)
+            fresh = jax.vmap(self._restart)(jax.tree_util.tree_map(lambda x: x[take], st), k_reset[take],
+                                            k_level[take])
+            st = jax.tree_util.tree_map(lambda x, f: x.at[idx].set(f, mode="drop"), st, fresh)
+            return st, todo.at[idx].set(False, mode="drop")
+
+        state, _ = jax.lax.while_loop(lambda c: jnp.any(c[1]), restart_some, (stepped, done))
+        return state
 
     # ------------------------------------------------------------------ the steps of _step, in order
     def _apply_action(self, action: jax.Array, info: dict) -> _Action:
@@ -521,21 +580,6 @@ class GaphlEnv(Env):
             violation = jnp.float32(0.0)
         return _Action(action, q_target, phase, f_hz, f_buf, violation)
 
-    def _advance_physics(self, data0, info: dict, q_target: jax.Array, key: jax.Array):
-        """This env's model (randomization, terrain slots near the feet and base), the push schedule, then
-        ``decimation`` physics steps with PD torques. Returns (data, applied torque (31,), PD torque before
-        the limit (31,), the randomization with its push state advanced)."""
-        cfg = self.cfg
-        dr = info["randomization"]
-        model = physics.env_model(self.mjx_model, dr, T.Terrain(info["box_pos"], info["box_half_size"]),
-                                  data0, self.ids.foot_sites, self.num_slots)
-        time_s = info["step_count"].astype(jnp.float32) * cfg.ctrl_dt_s
-        dr, qvel, push_force = randomize.push_step(key, dr, time_s, data0.qvel, cfg.randomization)
-        data, torque, torque_desired = physics.pd_steps(model, data0.replace(qvel=qvel), q_target, dr.kp,
-                                                        dr.kd, push_force, self.ids, self.torque_limit,
-                                                        cfg.decimation)
-        return data, torque, torque_desired, dr
-
     def _measure(self, data, info: dict, act: _Action, torque, torque_desired) -> _Measured:
         """Every quantity the termination, reward, observation and metrics read, from the stepped physics."""
         cfg, ids = self.cfg, self.ids
@@ -545,8 +589,8 @@ class GaphlEnv(Env):
         local = local_terrain(T.Terrain(info["box_pos"], info["box_half_size"]), base_pos[:2])
         foot_pos, foot_vel, foot_ang_vel, foot_yaw = contacts.feet_kinematics(
             data, ids.foot_sites, ids.foot_bodies, ids.base_body)
-        foot_force, n_undesired = contacts.contact_forces(data, ids.foot_of_geom, ids.undesired_of_geom,
-                                                         len(ids.undesired_geoms))
+        foot_force, n_undesired = contacts.contact_forces(physics.data_field(data, "cfrc_ext"),
+                                                         ids.foot_bodies, ids.undesired_bodies)
         foot_height = contacts.foot_height(local, foot_pos)
         contact = (foot_force[:, 2] > cfg.contact_force_threshold_n).astype(jnp.float32)
         air = jnp.where(contact > 0, 0.0, info["foot_air_time_s"] + cfg.ctrl_dt_s)
@@ -628,22 +672,18 @@ class GaphlEnv(Env):
             "base_pos": m.base_pos, "base_quat": m.quat, "truncation": truncation.astype(jnp.float32),
         }
 
-    def _auto_reset(self, stepped: State, k_reset, k_level) -> State:
-        """Brax ``AutoResetWrapper`` semantics: a done env restarts in place (terrain curriculum from the
-        distance walked; the curricula, terrain type and, for fixed episodes, terrain/command/yaw carried
-        over); the returned state keeps the done step's reward, done, truncation and metrics."""
+    def _restart(self, stepped: State, k_reset, k_level) -> State:
+        """One done env restarted in place (terrain curriculum from the distance walked; the curricula,
+        terrain type and, for fixed episodes, terrain/command/yaw carried over); the returned state keeps the
+        done step's reward, done, truncation and metrics."""
         info = stepped.info
         distance, level = next_terrain_level(info, k_level, self.cfg)
         fresh = self._new_episode(k_reset, info["terrain_type"], level,
                                   T.Terrain(info["box_pos"], info["box_half_size"]),
                                   info["command"], info["command_fixed"], yaw_rad=info["spawn_yaw_rad"],
                                   carry={"episode_distance_m": distance, **{n: info[n] for n in CURRICULA}})
-        metrics = {**stepped.metrics, "probe/episode_distance_m": distance}
-        stepped = stepped.replace(metrics=metrics)
-        fresh = fresh.replace(reward=stepped.reward, done=stepped.done, metrics=metrics,
-                              info={**fresh.info, "truncation": info["truncation"]})
-        done = stepped.done > 0
-        return jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), fresh, stepped)
+        return fresh.replace(reward=stepped.reward, done=stepped.done, metrics=stepped.metrics,
+                             info={**fresh.info, "truncation": info["truncation"]})
 
 
 class _Action(NamedTuple):
@@ -656,6 +696,19 @@ class _Action(NamedTuple):
     gait_filter_hz: jax.Array  # (N,) the frequency filter's buffer
     # () Hz by which the raw frequency left its range (0 without the gait action)
     gait_violation_hz: jax.Array
+
+
+class _Pre(NamedTuple):
+    """What ``GaphlEnv._pre_physics`` hands to the physics and to ``_post_physics`` (one env)."""
+
+    act: _Action
+    physics: physics.PhysicsInput
+    dr: randomize.Randomization  # with the push schedule advanced
+    rng: jax.Array  # the continuing episode's key
+    k_cmd: jax.Array
+    k_obs: jax.Array
+    k_reset: jax.Array
+    k_level: jax.Array
 
 
 class _Measured(NamedTuple):

@@ -1,8 +1,8 @@
 """The env's id tables: every body, site, geom, joint and actuator index GaphlEnv reads, looked up by name in
 the compiled scene once (numpy, never traced).
 
-:func:`model_ids` builds a :class:`ModelIds` from an ``mujoco.MjModel`` and checks the contact model the
-foot-force decoding (``contacts.contact_forces``) assumes: pyramidal cones, condim-3 feet and terrain.
+:func:`model_ids` builds a :class:`ModelIds` from an ``mujoco.MjModel`` and checks that each undesired-contact
+geom has a body of its own (``contacts.contact_forces`` reads forces per body).
 """
 
 from __future__ import annotations
@@ -37,14 +37,13 @@ class ModelIds:
     body_contact_geoms: np.ndarray  # (10,) BODY_CONTACT_GEOMS
     body_contact_rbound_m: np.ndarray  # (10,) float32 bounding-sphere radius of each, m
     undesired_geoms: np.ndarray  # (4,) UNDESIRED_CONTACT_GEOMS
-    foot_of_geom: np.ndarray  # (ngeom,) int32: 0 left foot, 1 right foot, -1 other
-    undesired_of_geom: np.ndarray  # (ngeom,) int32: index into undesired_geoms, -1 other
+    undesired_bodies: np.ndarray  # (4,) their bodies
     body_groups: randomize.BodyGroups  # the randomized body groups
 
 
 def model_ids(m: mujoco.MjModel) -> ModelIds:
-    """The id tables of a scene (``scene.load_scene``); ValueError if its contacts are not pyramidal with
-    condim-3 feet and terrain."""
+    """The id tables of a scene (``scene.load_scene``); ValueError if an undesired-contact geom shares its
+    body with another colliding geom."""
 
     def jid(name):
         return mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name)
@@ -56,16 +55,11 @@ def model_ids(m: mujoco.MjModel) -> ModelIds:
     foot_bodies = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, n) for n in rc.FOOT_BODIES])
     body_contact_geoms = np.array([gid(n) for n in BODY_CONTACT_GEOMS])
     undesired_geoms = np.array([gid(n) for n in UNDESIRED_CONTACT_GEOMS])
-    foot_of_geom = -np.ones(m.ngeom, np.int32)
-    for f, body in enumerate(foot_bodies):
-        foot_of_geom[(m.geom_bodyid == body) & (m.geom_contype > 0)] = f
-    undesired_of_geom = -np.ones(m.ngeom, np.int32)
-    undesired_of_geom[undesired_geoms] = np.arange(len(undesired_geoms))
-    foot_geoms = np.isin(m.geom_bodyid, foot_bodies) & (m.geom_contype > 0)
-    if m.opt.cone != mujoco.mjtCone.mjCONE_PYRAMIDAL or np.any(m.geom_condim[foot_geoms] != 3) or \
-            np.any(m.geom_condim[(m.geom_contype > 0) & (m.geom_bodyid == 0)] != 3):
-        raise ValueError("GaphlEnv decodes foot contact forces for pyramidal cones with condim-3 "
-                         "feet and terrain")
+    undesired_bodies = m.geom_bodyid[undesired_geoms]
+    if len(set(undesired_bodies.tolist())) != len(undesired_bodies) or \
+            any(np.sum((m.geom_bodyid == body) & (m.geom_contype > 0)) != 1 for body in undesired_bodies):
+        raise ValueError(f"each of {UNDESIRED_CONTACT_GEOMS} must be the only colliding geom of its body "
+                         "(the undesired-contact count reads the bodies' external forces)")
     return ModelIds(
         joint_qpos_adr=np.array([m.jnt_qposadr[jid(n)] for n in rc.JOINT_NAMES]),
         joint_dof_adr=np.array([m.jnt_dofadr[jid(n)] for n in rc.JOINT_NAMES]),
@@ -75,7 +69,7 @@ def model_ids(m: mujoco.MjModel) -> ModelIds:
         foot_sites=np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, n) for n in rc.FOOT_SITES]),
         body_contact_geoms=body_contact_geoms,
         body_contact_rbound_m=np.asarray(m.geom_rbound[body_contact_geoms], np.float32),
-        undesired_geoms=undesired_geoms, foot_of_geom=foot_of_geom, undesired_of_geom=undesired_of_geom,
+        undesired_geoms=undesired_geoms, undesired_bodies=undesired_bodies,
         body_groups=randomize.BodyGroups.from_body_names([m.body(i).name for i in range(m.nbody)]),
     )
 
