@@ -49,8 +49,8 @@ params:
     height_edge_weight: 0.0 # L1 weight 1 + this on edge cells (0 = the paper's plain L1; results/paper/reconstruction_settings.md)
     near_edge_width_cells: 1  # error breakdown: near-edge = within this many cells of an edge-target cell
     num_steps: 4000         # step cap: x batch 128 = ~60 epochs of the paper's 8.3k training frames; ~3 ms/step on an H100 (est.)
-    plateau_rel_improvement: 0.01   # stopping rule: stop a run when the best val MAE of the last quarter of its steps ...
-    plateau_window_fraction: 0.25   # ... is not 1 % below the best before (from 4 evaluations on; 0: train to the cap)
+    plateau_rel_improvement: 0.01   # stopping rule: stop a run when the best val MAE of its last 1000 steps ...
+    plateau_window_fraction: 0.25   # ... (a quarter of num_steps) is not 1 % below the best before (0: train to the cap)
     batch_size: 128
     learning_rate: 0.002
     eval_every: 250         # the validation curve in report/curves/ (flattening = converged)

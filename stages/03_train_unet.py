@@ -82,10 +82,11 @@ class Args:
     near_edge_width_cells: int = 1
     """Error breakdown: a cell is near-edge within this many cells (Chebyshev) of an edge-target cell."""
     plateau_rel_improvement: float = 0.0
-    """Stopping rule: stop a run when its best val MAE of the last ``plateau_window_fraction`` of the steps is
-    not this much (relative) below the best before (checked from 4 evaluations on; 0: train to num_steps)."""
+    """Stopping rule: stop a run when its best val MAE of the last ``plateau_window_fraction * num_steps``
+    steps is not this much (relative) below the best before (checked at every evaluation; 0: train to
+    num_steps)."""
     plateau_window_fraction: float = 0.25
-    """The stopping rule's window, a fraction of the steps run so far."""
+    """The stopping rule's window, a fraction of num_steps (the step cap)."""
     publish_dir: str = ""
     """If non-empty, copy the report (reconstruction.md, its figures, the latency) into this folder."""
     checkpoint_dir: Path | None = None

@@ -13,16 +13,18 @@ from gaphl.perception.camera import DepthNoiseConfig, HeightmapAugmentConfig
 from gaphl.perception.unet_report import breakdown_context
 
 
-def test_plateau_rule_compares_the_last_quarter_with_the_best_before():
+def test_plateau_rule_compares_the_last_window_with_the_best_before():
     rule = unet_training.plateaued
     steps = [100, 200, 300, 400]
-    assert not rule(steps[:3], [5.0, 4.0, 4.0], 100, 0.01, 0.25)  # fewer than 4 evaluations: never
+    assert not rule(steps[:1], [5.0], 100, 0.01)  # nothing before the window: never
     # at 400 the window is (300, 400]: 3.97 is not 1 % below the best before (4.0)
-    assert rule(steps, [5.0, 4.0, 4.0, 3.97], 100, 0.01, 0.25)
-    assert not rule(steps, [5.0, 4.0, 4.0, 3.95], 100, 0.01, 0.25)  # 1.25 % better: go on
-    assert not rule(steps, [5.0, 4.0, 4.0, 4.5], 100, 0.0, 0.25)  # rule off
-    # a longer run: at 800 the window is (600, 800]
-    assert rule([100 * i for i in range(1, 9)], [9, 8, 7, 6, 5, 4, 4.1, 3.99], 100, 0.01, 0.25)
+    assert rule(steps, [5.0, 4.0, 4.0, 3.97], 100, 0.01)
+    assert not rule(steps, [5.0, 4.0, 4.0, 3.95], 100, 0.01)  # 1.25 % better: go on
+    assert not rule(steps, [5.0, 4.0, 4.0, 4.5], 100, 0.0)  # rule off
+    # a fixed window of 300 steps: at 800 it is (500, 800], the best before is 5 (step 500), 3.99 is better
+    maes = [9, 8, 7, 6, 5, 4, 4.1, 3.99]
+    assert not rule([100 * i for i in range(1, 9)], maes, 300, 0.01)
+    assert rule([100 * i for i in range(1, 9)], maes, 200, 0.01)  # (600, 800]: 3.99 vs 4.0
 
 
 def test_progress_round_trip_and_a_state_of_another_network_is_refused(tmp_path):

@@ -420,10 +420,11 @@ def latency_markdown(latency: dict, config) -> str:
 def render_runs(runs: dict, args) -> list[str]:
     """Markdown lines: the training runs (steps, what stopped each, best step) and the missing ones."""
     n_all = len(runs["finished"]) + len(runs["missing"])
-    rule = (f"stop when the best validation MAE of the last {100 * args.plateau_window_fraction:.0f} % of "
-            f"the steps is not {100 * args.plateau_rel_improvement:.1f} % below the best before (checked "
-            f"every {args.eval_every} steps from step {4 * args.eval_every}), capped at {args.num_steps} "
-            "steps"
+    window = args.plateau_window_fraction * args.num_steps
+    rule = (f"stop when the best validation MAE of the last {window:g} steps "
+            f"({100 * args.plateau_window_fraction:.0f} % of the cap) is not "
+            f"{100 * args.plateau_rel_improvement:.1f} % below the best before (checked every "
+            f"{args.eval_every} steps), capped at {args.num_steps} steps"
             if args.plateau_rel_improvement > 0 else f"{args.num_steps} steps")
     lines = ["", "## Training runs", "",
              f"{len(runs['finished'])} of {n_all} (variant, seed) runs finished. Stopping rule: {rule}; the "

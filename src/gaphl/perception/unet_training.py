@@ -130,15 +130,17 @@ class Stopped(Exception):
     """The time budget ran out at an evaluation; the run's state is saved in its progress file."""
 
 
-def plateaued(steps: list[int], val_mae: list[float], eval_every: int, rel_improvement: float,
-              window_fraction: float) -> bool:
-    """The stopping rule, checked after each evaluation: stop at step ``s`` (>= 4 evaluations) when the best
-    validation MAE of the last ``window_fraction * s`` steps is not ``rel_improvement`` (relative) below the
-    best before them. ``rel_improvement`` <= 0: never (train to the step cap)."""
+def plateaued(steps: list[int], val_mae: list[float], window_steps: float, rel_improvement: float) -> bool:
+    """The stopping rule, checked after each evaluation: stop at step ``s`` when the best validation MAE of
+    the last ``window_steps`` steps is not ``rel_improvement`` (relative) below the best before them (once
+    there are evaluations on both sides). ``rel_improvement`` <= 0: never (train to the step cap).
+
+    A window of fixed length (a fraction of the step cap, ``train``), not of the steps so far: a window that
+    grows with the run is a few hundred steps long early on, where one noisy evaluation stops it."""
     s = steps[-1]
-    if rel_improvement <= 0 or s < 4 * eval_every:
+    if rel_improvement <= 0:
         return False
-    cut = s - window_fraction * s
+    cut = s - window_steps
     old = [m for t, m in zip(steps, val_mae, strict=True) if t <= cut]
     new = [m for t, m in zip(steps, val_mae, strict=True) if t > cut]
     return bool(old and new) and min(new) > (1.0 - rel_improvement) * min(old)
@@ -220,7 +222,8 @@ def train(config: unet.UNetConfig, splits: Splits, seed: int, metrics_fn, *, num
     every ``eval_every`` steps -> (the best-validation-MAE params, the curve rows (step, loss and its terms,
     val MAE / BCE / Dice), a summary: steps run, what stopped it, best step and its val MAE).
 
-    Stops at ``num_steps`` or when ``plateaued`` (the learning-rate schedule spans ``num_steps`` either way).
+    Stops at ``num_steps`` or when ``plateaued`` over a window of ``plateau_window_fraction * num_steps``
+    steps (the learning-rate schedule spans ``num_steps`` either way).
     With ``progress_path``: continues from the state saved there, saves it after every evaluation, and raises
     ``Stopped`` there once ``over_budget()`` is true. Under ``run_info_dir`` (unhashed): TensorBoard logs
     (``tb/<variant>_seed<s>``) and ``steps_per_s_<variant>_seed<s>.jsonl``. Raises SystemExit when the loss
@@ -276,8 +279,8 @@ def train(config: unet.UNetConfig, splits: Splits, seed: int, metrics_fn, *, num
                 state["best_params"] = params
             print(f"[{name}] step {done}/{num_steps} loss {loss:.4f} val MAE {row['val_mae_cm']:.2f} cm  "
                   f"{steps_per_s:.1f} steps/s", flush=True)
-            if plateaued([r["step"] for r in rows], [r["val_mae_cm"] for r in rows], eval_every,
-                         plateau_rel_improvement, plateau_window_fraction):
+            if plateaued([r["step"] for r in rows], [r["val_mae_cm"] for r in rows],
+                         plateau_window_fraction * num_steps, plateau_rel_improvement):
                 stopped_by = "plateau"
                 break
             if progress_path is not None and done < num_steps:
