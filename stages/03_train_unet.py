@@ -147,7 +147,8 @@ def main(args: Args) -> int:
             error_maps[run.variant] = run.error_map()
         if len(args.seeds) > 1:
             shutil.copytree(run.unet_dir, folder / f"seed_{run.seed}")
-        results.setdefault(run.variant, {"per_seed": []})["per_seed"].append(run.frames())
+        results.setdefault(run.variant, {"per_seed": [], "seeds": []})["per_seed"].append(run.frames())
+        results[run.variant]["seeds"].append(run.seed)
         curve = report_dir / "curves" / f"{unet_runs.run_name(run.variant, run.seed)}.jsonl"
         curve.parent.mkdir(exist_ok=True)
         curve.write_text(run.curve_text())

@@ -129,6 +129,10 @@ def test_breakdown_over_two_seeds_renders_the_ordering_and_the_baselines():
     text = "\n".join(unet_report.render_breakdown(b, 1, 2))
     assert "| Ours | w/o edge branch |" in text and "| yes |" in text
     assert "level 2" in text and "type gaps" in text
+    # a partial run (issue #32): ours has seeds 0, 1, no_edge only seed 1; the ordering pairs seed 1 only
+    results["no_edge"] = {"per_seed": results["no_edge"]["per_seed"][1:], "seeds": [1]}
+    b = unet_report.summarize_breakdown(results, d, ctx, ("flat", "gaps"))
+    assert b["ordering_seeds"] == [1] and b["ordering"][0]["num_pairs"] == n
 
 
 def test_summarize_one_seed_is_the_value_of_all_frames_not_the_mean_of_unequal_batches():

@@ -52,7 +52,8 @@ def summarize(per_seed: list[dict], select: np.ndarray, batch_size: int) -> dict
     return out
 
 
-def render_report(args, source: str, splits: dict, table: dict, per_type: dict) -> str:
+def render_report(args, source: str, splits: dict, table: dict, per_type: dict,
+                  seeds_per_variant: dict[str, int] | None = None) -> str:
     """The markdown report of stage 03 (``args``: its Args; ``source``: which data, with no run-specific
     path).
 
@@ -60,7 +61,10 @@ def render_report(args, source: str, splits: dict, table: dict, per_type: dict) 
     def pm(x: list[float], digits: int = 2) -> str:
         return f"{x[0]:.{digits}f} ± {x[1]:.{digits}f}"
 
-    spread = "seeds" if len(args.seeds) > 1 else f"test batches of {args.eval_batch_size} frames"
+    batches = f"test batches of {args.eval_batch_size} frames"
+    counts = set((seeds_per_variant or {}).values()) or {len(args.seeds)}
+    spread = ("seeds" if min(counts) > 1 else batches) if len(counts) == 1 else (
+        f"the finished seeds of each variant ({batches} where it has one)")
     lines = [
         "# Height-map reconstruction: loss ablation (paper Table III)", "",
         f"Data: {source}; frames train {len(splits['train']['gt_height'])}, val "
@@ -292,7 +296,9 @@ def group_table(cell_sums: list[dict], select: np.ndarray | None = None) -> dict
 def summarize_breakdown(results: dict, d: dict, ctx: dict, type_names: tuple[str, ...]) -> dict:
     """Everything the report's breakdown sections show, JSON-ready (also written to metrics.json).
 
-    ``results``: variant -> {"per_seed": [frame metrics + "cells": cell_error_sums], ...}."""
+    ``results``: variant -> {"per_seed": [frame metrics + "cells": cell_error_sums], "seeds": [their seeds]
+    (default 0, 1, ...)}. The ordering test pairs the seeds every variant has (a partial run may have more
+    seeds of one variant than of another)."""
     terrain, level = np.asarray(d["terrain_type"]), np.asarray(d["terrain_level"])
     rows = {v: [f["cells"] for f in r["per_seed"]] for v, r in results.items()}
     rows.update({k: [s] for k, s in ctx["baselines"].items()})
@@ -305,7 +311,11 @@ def summarize_breakdown(results: dict, d: dict, ctx: dict, type_names: tuple[str
                                for g in unet_analysis.GROUPS},
            "frames_per_slice": {name: int(len(terrain) if sel is None else sel.sum())
                                 for name, sel in slices.items()}}
-    mae = {v: np.stack([f["mae_cm"] for f in r["per_seed"]]) for v, r in results.items()}
+    seeds = {v: list(r.get("seeds", range(len(r["per_seed"])))) for v, r in results.items()}
+    common = sorted(set.intersection(*(set(s) for s in seeds.values())))
+    mae = {v: np.stack([f["mae_cm"] for f, s in zip(r["per_seed"], seeds[v], strict=True) if s in common])
+           for v, r in results.items()} if common else {}
+    out["ordering_seeds"] = common
     off = {v: [float(f["offset_free_mae_cm"].mean()) for f in r["per_seed"]] for v, r in results.items()}
     off.update({k: [float(v.mean())] for k, v in ctx["baseline_offset_free"].items()})
     out["offset_free_mae_cm"] = {v: [float(np.mean(x)), float(np.std(x))] for v, x in off.items()}
@@ -365,9 +375,9 @@ def render_breakdown(b: dict, width_cells: int, num_seeds: int) -> list[str]:
             f"{t['all'][0]:.2f} / {t['occluded'][0]:.2f}" for t in rows.values()) + " |")
     if b["ordering"]:
         lines += ["", "## Is the MAE ordering significant?", "",
-                  "Adjacent variants in the order of their mean test MAE; per-frame MAE paired over seeds x "
-                  f"test frames ({b['ordering'][0]['num_pairs']} pairs). p < 0.05 (Wilcoxon signed-rank, "
-                  "two-sided) = told apart.",
+                  "Adjacent variants in the order of their mean test MAE; per-frame MAE paired over seeds "
+                  f"{b.get('ordering_seeds', [])} x test frames ({b['ordering'][0]['num_pairs']} pairs). "
+                  "p < 0.05 (Wilcoxon signed-rank, two-sided) = told apart.",
                   "", "| better | worse | mean diff cm | p Wilcoxon | p paired t | told apart |",
                   "| --- | --- | --- | --- | --- | --- |"]
         for r in b["ordering"]:
@@ -518,7 +528,8 @@ def write_report(args, report_dir, source: str, splits: dict, type_names: tuple[
     latency = {"jax": cpu_latency_ms(*first), "onnxruntime_cpu": onnx_latency(*first)}
     sio.write_run_info(out_dir, "latency", latency)
     (sio.run_info_dir(out_dir) / "latency.md").write_text(latency_markdown(latency, first[2]))
-    report = render_report(args, source, splits, table, per_type)
+    report = render_report(args, source, splits, table, per_type,
+                           {v: len(r["per_seed"]) for v, r in results.items()})
     report += "\n".join(render_breakdown(breakdown, args.near_edge_width_cells,
                                          min(len(r["per_seed"]) for r in results.values())))
     report += "\n" + "\n".join(render_runs(runs, args)) + "\n"
