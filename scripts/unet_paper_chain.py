@@ -16,8 +16,9 @@
    the paper's seeds and settings) on it into ``<work-dir>/03_pit_carving``, published to
    ``--next-publish-dir``.
 
-The stages run from a git worktree of ``--commit`` (default HEAD) under ``<work-dir>/code/<sha>``, never from
-the shared checkout, so edits that others make there meanwhile do not reach the running chain, and the report
+The stages run from a git worktree of ``--commit`` (default HEAD) under ``<work-dir>/code/<sha>`` (stage 02
+from the one that collected the first dataset, ``collect_commit.txt``: the same rollouts), never from the
+shared checkout, so edits that others make there meanwhile do not reach the running chain, and the report
 names the commit it ran. Re-running the same command continues from what is on disk (a second copy while
 one runs exits at once: a lock); a later commit continues the same checkpoint folder as long as the settings
 match (stage 03 refuses otherwise). The flags of both stages come from ``python -m gaphl.pipeline args
@@ -86,6 +87,9 @@ def main() -> int:
     p.add_argument("--policies-dir", type=Path, default=ROOT / "checkpoints" / "walk_flat_h100" / "policies")
     p.add_argument("--profile", default="paper")
     p.add_argument("--commit", default="HEAD", help="the code the stages run (a git worktree of it)")
+    p.add_argument("--collect-commit", default="",
+                   help="the code stage 02 runs (default: the one that collected <work-dir>/02, recorded in "
+                   "collect_commit.txt, else --commit), so that every dataset holds the same rollouts")
     p.add_argument("--max-minutes", type=float, default=40.0, help="per stage-03 call")
     p.add_argument("--publish-dir", default="results/paper", help="'' to publish nothing")
     p.add_argument("--next-pit-carve-depth-m", type=float, default=0.3,
@@ -108,12 +112,18 @@ def main() -> int:
     log(f"pgid {os.getpgrp()} (pause: kill -STOP -{os.getpgrp()}; continue: kill -CONT -{os.getpgrp()})")
 
     tree = worktree(a.commit, a.work_dir / "code")
-    log(f"code: {tree} (commit {tree.name})")
+    record = a.work_dir / "collect_commit.txt"
+    recorded = record.read_text().strip() if record.is_file() else a.commit
+    collect_tree = worktree(a.collect_commit or recorded, a.work_dir / "code")
+    if not record.is_file():
+        record.write_text(subprocess.run(["git", "rev-parse", "HEAD"], cwd=collect_tree, capture_output=True,
+                                         text=True, check=True).stdout)
+    log(f"code: {tree} (commit {tree.name}); stage 02: {collect_tree}")
     terms = subprocess.run([sys.executable, "scripts/unet_camera_terms.py", "flags"], cwd=tree,
                            env=code_env(tree), capture_output=True, text=True, check=True).stdout.split()
     main_data, paper_terms = a.work_dir / "02", a.work_dir / "02_paper_terms"
     for folder, extra in ((main_data, []), (paper_terms, terms)):
-        if (rc := collect(tree, a, folder, extra)) != 0:
+        if (rc := collect(collect_tree, a, folder, extra)) != 0:
             return rc
 
     def camera_terms() -> None:
@@ -128,7 +138,7 @@ def main() -> int:
     # the next setting (issue #32: a paper-size run short of the paper's MAE starts the next setting's run):
     # the full model with pit carving on, the paper's other settings unchanged
     carve = a.work_dir / "02_pit_carving"
-    if (rc := collect(tree, a, carve, ["--camera.pit-carve-depth-m", str(a.next_pit_carve_depth_m)])) != 0:
+    if (rc := collect(collect_tree, a, carve, ["--camera.pit-carve-depth-m", str(a.next_pit_carve_depth_m)])):
         return rc
     return train(tree, a, carve, "03_pit_carving", a.next_publish_dir, {"--variants": ["ours"]})
 
