@@ -19,6 +19,7 @@ params:
   train:    # stage 01_train_teacher_student (Args in stages/01_train_teacher_student.py; `ppo.*`: gaphl.rl.ppo.PPOConfig,
             # `network.*`: gaphl.rl.networks.NetworkConfig, nested in Args; their defaults there)
     seed: 0
+    backend: mjx            # physics: mjx (any JAX device) or native (mujoco.batch on the host CPU; profile cpu_native)
     recipe: paper           # gaphl.rl.recipes: the paper's Table rewards as printed; `walk` profiles: walk_flat_v2
     ppo.num_envs: 4096          # paper: 4096 parallel environments
     methods: [sts, cts, baseline, sts_nogait]   # paper Sec. IV-C: all four
@@ -30,6 +31,14 @@ params:
     ppo.penalty_scale_start: 0.1     # penalty curriculum (not in the paper): negative terms x0.1 at first ...
     ppo.penalty_ramp_iterations: 2000   # ... rising linearly to the paper's weights (rewards.penalty_curriculum_scale)
     ppo.unroll_length: 24
+    ppo.num_epochs: 5                # rsl_rl / IsaacLab: 5 epochs x 4 minibatches (the cpu_native profile: 2 x 2)
+    ppo.num_minibatches: 4
+    ppo.mirror_loss_weight: 0.1
+    network.pri_encoder_hidden: [256, 128]
+    network.pro_encoder_hidden: [512, 256]
+    network.per_encoder_hidden: [256, 128]
+    network.head_hidden: [512, 256, 128]
+    network.critic_hidden: [512, 256, 128]
     checkpoint_every: 500
     log_every: 10
   collect:  # stage 02_collect_depth (owner: stage 02 author)
@@ -185,6 +194,34 @@ profiles:
     unet.publish_dir: results/cpu
     eval.num_rollouts: 16
     eval.publish_dir: results/cpu
+  cpu_native:   # issue #31: stage 01 on a 2-core CPU with the native backend (mujoco.batch) and the lean CPU learner;
+                # the CPU screen of the walking recipes (scripts/cpu_screen.py) trains every arm with these settings
+    train.recipe: walk_flat_v2
+    train.backend: native
+    train.ppo.num_envs: 64
+    train.methods: [sts]
+    train.num_iterations: 6511        # 10 M env steps at 64 x 24 (the screen's first mark is 5 M)
+    train.ppo.num_epochs: 2           # CPU learner: 2 epochs x 2 minibatches of 768 (default 5 x 4): ...
+    train.ppo.num_minibatches: 2      # ... 2,813 env steps/s against 936 with the default learner (results/bench/cpu.md)
+    train.ppo.mirror_loss_weight: 0.1 # kept (the default): the symmetry loss stays part of the recipe on every backend
+    train.network.pri_encoder_hidden: [128, 64]     # half-width networks (defaults 256 128 / 512 256 / 256 128 /
+    train.network.pro_encoder_hidden: [256, 128]    # 512 256 128 / 512 256 128)
+    train.network.per_encoder_hidden: [128, 64]
+    train.network.head_hidden: [256, 128, 64]
+    train.network.critic_hidden: [256, 128, 64]
+    train.ppo.gate_start_iteration: 1000
+    train.ppo.gate_ramp_iterations: 300
+    train.checkpoint_every: 100
+    collect.num_envs: 16
+    collect.num_frames: 2000
+    unet.seeds: [0]
+    unet.features: [8, 16]
+    unet.num_steps: 600
+    unet.batch_size: 64
+    unet.eval_every: 200
+    unet.publish_dir: ""
+    eval.num_rollouts: 16
+    eval.publish_dir: ""
   paper:    # the paper's scale (Sec. IV): the values under params are already paper-scale
     train.ppo.num_envs: 4096
     collect.num_envs: 100

@@ -36,6 +36,7 @@ import os
 import shutil
 import time
 from pathlib import Path
+from typing import Literal
 
 from gaphl.core import compile_cache
 from gaphl.core import stage_io as sio
@@ -81,6 +82,12 @@ class Args:
     """Stop cleanly at a checkpoint after this many minutes of training (0: no limit)."""
     log_every: int = 10
     """Print a progress line every this many iterations."""
+    backend: Literal["mjx", "native"] = "mjx"
+    """The env's physics (gaphl.sim.physics): mjx (MJX on any JAX device; the GPU path) or native (MuJoCo's
+    own mujoco.batch on the host CPU's threads: results/bench/cpu.md). The policy folder is the same for
+    both."""
+    native_threads: int = 0
+    """Threads of the native backend's mujoco.batch (0: all CPUs)."""
     env_factory: str = ""
     """'' = GaphlEnv (gaphl.rl.trainer.gaphl_env); else 'module:function' returning (batched env,
     mirror_obs_fn, mirror_action_fn), called as f(num_envs=, gait_action_enabled=, gait_clock_enabled=)
@@ -133,7 +140,8 @@ def main(args: Args) -> int:
                 checkpoint_every=args.checkpoint_every, log_every=args.log_every,
                 max_minutes=args.max_minutes,
                 devices_per_method=args.devices_per_method, custom_env=bool(args.env_factory),
-                t_start=t_start)
+                t_start=t_start, backend=args.backend,
+                native_threads=args.native_threads)
             if args.worker:
                 write_json_atomic(sio.run_info_dir(out_dir) / method / "summary.json", results[method])
             if results[method]["stopped_early"]:

@@ -121,9 +121,9 @@ def mirror_action(a):
 
 
 def make_env(num_envs: int, gait_action_enabled: bool = True, gait_clock_enabled: bool = True,
-             recipe: str = "paper"):
-    """Stage 01 ``--env-factory fake_env:make_env`` hook (the gait flags have no effect here)."""
-    del num_envs, gait_action_enabled, gait_clock_enabled, recipe
+             recipe: str = "paper", backend: str = "mjx"):
+    """Stage 01 ``--env-factory fake_env:make_env`` hook (the gait flags and the backend have no effect)."""
+    del num_envs, gait_action_enabled, gait_clock_enabled, recipe, backend
     return PointMassEnv(), mirror_obs, mirror_action
 
 
@@ -136,7 +136,7 @@ class NaNRewardEnv(PointMassEnv):
 
 
 def make_nan_env(num_envs: int, gait_action_enabled: bool = True, gait_clock_enabled: bool = True,
-                 recipe: str = "paper"):
+                 recipe: str = "paper", backend: str = "mjx"):
     """Stage 01 ``--env-factory fake_env:make_nan_env`` hook."""
-    del num_envs, gait_action_enabled, gait_clock_enabled, recipe
+    del num_envs, gait_action_enabled, gait_clock_enabled, recipe, backend
     return NaNRewardEnv(), mirror_obs, mirror_action

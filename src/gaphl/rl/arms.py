@@ -440,7 +440,7 @@ def restore(src: Path, work: Path, arm: Arm) -> None:
     write_json_atomic(work / "arms.json", state)
 
 
-def _provenance(git_sha: str) -> dict:
+def provenance(git_sha: str) -> dict:
     device = "cpu"
     try:
         smi = subprocess.run(
@@ -533,7 +533,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             + f" -> continuing {[x.name for x in arms]}",
             flush=True,
         )
-    codes = run_arms(a.work, arms, a.minutes, a.seed, extra, _provenance(a.git_sha), a.gpu_share)
+    codes = run_arms(a.work, arms, a.minutes, a.seed, extra, provenance(a.git_sha), a.gpu_share)
     if a.diag:
         run_diag(a.work, arms, gpu_share=a.gpu_share)
     if a.report:

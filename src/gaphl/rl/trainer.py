@@ -25,26 +25,30 @@ from gaphl.rl import checkpoint, networks, parallel, ppo, recipes
 from gaphl.rl import training_run as run
 
 EnvFactory = Callable[..., tuple[Any, ppo.MirrorObsFn, ppo.MirrorActionFn]]
-"""``f(num_envs=, gait_action_enabled=, gait_clock_enabled=, recipe=) -> (batched env, mirror_obs_fn,
-mirror_action_fn)``: :func:`gaphl_env`, or a test's fake env (stage 01's ``--env-factory``)."""
+"""``f(num_envs=, gait_action_enabled=, gait_clock_enabled=, recipe=, backend=) -> (batched env,
+mirror_obs_fn, mirror_action_fn)``: :func:`gaphl_env`, or a test's fake env (stage 01's ``--env-factory``)."""
 
 
-def gaphl_env(num_envs: int, gait_action_enabled: bool, gait_clock_enabled: bool, recipe: str = "paper"):
-    """GaphlEnv with the recipe's config (gait flags for `sts_nogait`) and gaphl.sim.mirror's maps."""
+def gaphl_env(num_envs: int, gait_action_enabled: bool, gait_clock_enabled: bool, recipe: str = "paper",
+              backend: str = "mjx", native_threads: int = 0):
+    """GaphlEnv with the recipe's config (gait flags for `sts_nogait`) on the physics ``backend``
+    (``gaphl.sim.physics.BACKENDS``; ``native_threads`` for "native") and gaphl.sim.mirror's maps."""
     from gaphl.sim import env as env_lib
     from gaphl.sim import mirror
 
     del num_envs  # GaphlEnv vmaps itself over the batch of reset keys
     env_cfg = dataclasses.replace(recipes.get(recipe).env, gait_action_enabled=gait_action_enabled,
                                   gait_clock_enabled=gait_clock_enabled)
-    return env_lib.GaphlEnv(env_cfg), mirror.mirror_obs, mirror.mirror_action
+    env = env_lib.GaphlEnv(env_cfg, backend=backend, native_threads=native_threads)
+    return env, mirror.mirror_obs, mirror.mirror_action
 
 
 def learn(method: str, ppo_cfg: ppo.PPOConfig, net_cfg: networks.NetworkConfig, *, factory: EnvFactory,
           recipe: str,
           seed: int, num_iterations: int, out_dir: Path, ckpt_dir: Path, start: tuple[str, Path | None],
           checkpoint_every: int, log_every: int, max_minutes: float = 0.0, devices_per_method: int = 1,
-          custom_env: bool = False, t_start: float | None = None) -> dict:
+          custom_env: bool = False, t_start: float | None = None, backend: str = "mjx",
+          native_threads: int = 0) -> dict:
     """Train ``method`` and write ``<out_dir>/policies/<method>``, ``<out_dir>/curves/<method>`` and
     ``run_info/<method>``; returns {"summary", "timing", "stopped_early"} (``training_run.method_result``).
 
@@ -53,6 +57,7 @@ def learn(method: str, ppo_cfg: ppo.PPOConfig, net_cfg: networks.NetworkConfig, 
     that count), prints a progress line every ``log_every`` iterations, checkpoints into ``ckpt_dir`` every
     ``checkpoint_every`` (and at the end; ``recipe.json`` beside them names the env) and stops at a checkpoint
     once ``max_minutes`` (> 0) have passed since ``t_start`` (default: now; the wall times count from it too).
+    ``backend``: the env's physics (``gaphl.sim.physics.BACKENDS``; "native" steps on the host CPU).
     """
     t_start = time.time() if t_start is None else t_start
     curves_dir, info_dir = out_dir / "curves" / method, sio.run_info_dir(out_dir) / method
@@ -64,7 +69,8 @@ def learn(method: str, ppo_cfg: ppo.PPOConfig, net_cfg: networks.NetworkConfig, 
           flush=True)
     t_setup = time.time()
     env, mirror_obs_fn, mirror_action_fn = factory(num_envs=ppo_cfg.num_envs, gait_action_enabled=gait,
-                                                   gait_clock_enabled=gait, recipe=recipe)
+                                                   gait_clock_enabled=gait, recipe=recipe,
+                                                   **run.backend_kwargs(backend, native_threads))
     dp = parallel.DataParallel(env, ppo_cfg, net_cfg, mirror_obs_fn, mirror_action_fn, devices=devices)
 
     # ---- init, resume or warm start

@@ -79,6 +79,12 @@ def method_env_config(recipe: str, method: str) -> EnvConfig:
     return dataclasses.replace(recipes.get(recipe).env, gait_action_enabled=gait, gait_clock_enabled=gait)
 
 
+def backend_kwargs(backend: str, native_threads: int) -> dict:
+    """The env factory's physics arguments: ``backend`` always, the thread count only for "native" (a test's
+    fake env takes ``backend`` alone)."""
+    return {"backend": backend, **({"native_threads": native_threads} if backend == "native" else {})}
+
+
 def load_factory(spec: str, default: Callable) -> Callable:
     """``default`` for '', else the function named by 'module:function'."""
     if not spec:
