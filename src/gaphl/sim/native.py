@@ -96,7 +96,7 @@ class NativePhysics:
                  decimation: int, nthread: int = 0):
         require_cfrc_ext(mj_model)
         self.model = copy.copy(mj_model)
-        self.model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_AUTORESET
+        self.model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_AUTORESET | mujoco.mjtDisableBit.mjDSBL_MIDPHASE
         # the compiler's "inertial frame = body frame" shortcut would ignore a randomized body_ipos (the
         # base's centre-of-mass offset); MJX always places the inertial frame at body_ipos
         self.model.body_sameframe[:] = mujoco.mjtSameFrame.mjSAMEFRAME_NONE
