@@ -16,6 +16,8 @@ resets, checkpoints and parity tests are the same for both backends; the batch i
 - Derived fields are one physics step behind the state (``Batch.step(stage=NONE)``, as ``mjx.step``).
 - Contact forces: ``cfrc_ext``, which MuJoCo and MJX compute only for models with an acceleration-stage force
   sensor (the robot's accelerometer): :func:`require_cfrc_ext` refuses a model without one.
+- Midphase off: the world body's bounding-volume hierarchy is built at compile time and would not follow
+  the collision slots' boxes written through ``expand('geom_pos')`` (MJX has no midphase).
 - Inertial frames: ``body_sameframe`` is cleared (the compiler's shortcut would ignore a randomized
   ``body_ipos``; MJX has no such shortcut).
 - Faults: MuJoCo's auto-reset to ``qpos0`` on a bad ``qacc`` is disabled (``mjDSBL_AUTORESET``); a simulation
@@ -96,7 +98,9 @@ class NativePhysics:
                  decimation: int, nthread: int = 0):
         require_cfrc_ext(mj_model)
         self.model = copy.copy(mj_model)
-        self.model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_AUTORESET | mujoco.mjtDisableBit.mjDSBL_MIDPHASE
+        # midphase off: the world body's static BVH would not follow the slots' expanded geom_pos (MJX has none)
+        self.model.opt.disableflags |= (mujoco.mjtDisableBit.mjDSBL_AUTORESET
+                                        | mujoco.mjtDisableBit.mjDSBL_MIDPHASE)
         # the compiler's "inertial frame = body frame" shortcut would ignore a randomized body_ipos (the
         # base's centre-of-mass offset); MJX always places the inertial frame at body_ipos
         self.model.body_sameframe[:] = mujoco.mjtSameFrame.mjSAMEFRAME_NONE
