@@ -98,7 +98,7 @@ class NativePhysics:
                  decimation: int, nthread: int = 0):
         require_cfrc_ext(mj_model)
         self.model = copy.copy(mj_model)
-        # midphase off: the world body's static BVH would not follow the slots' expanded geom_pos (MJX has none)
+        # midphase off: the world body's static BVH would not follow the slots' expanded geom_pos
         self.model.opt.disableflags |= (mujoco.mjtDisableBit.mjDSBL_AUTORESET
                                         | mujoco.mjtDisableBit.mjDSBL_MIDPHASE)
         # the compiler's "inertial frame = body frame" shortcut would ignore a randomized body_ipos (the
