@@ -1,0 +1,190 @@
+"""The native physics backend (``gaphl.sim.native``, ``mujoco.batch``) against MJX from the same states.
+
+- The env's golden rollout (tests/env_golden.py: 4 envs on flat, stairs up, stairs down and gaps at level 5,
+  a fall, a timeout with its reset, a penalty scale) on the native backend, held to the golden's own float32
+  tolerances: positions, velocities, observations, every reward term, terminations. Measured native vs the
+  MJX recording: qpos 9.1e-7, qvel 7.4e-5, foot force 0.054 N of 2 kN, rewards 9e-8 (MJX vs itself 3.0e-7,
+  3.5e-5, 0.005 N). A 1 % change of one knee's gain fails it.
+- The plane model (the walking recipes' physics) at the seam itself: 50 control steps of a scripted leg
+  motion, each backend on its own trajectory (warm start included), within the tolerances below; a 1 % knee
+  gain change fails them.
+- A blown-up simulation ends its episode as terminated and is reset; the others go on.
+
+One MJX env, the golden rollout's compiled reset and both compiled steps are shared by the module.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from gaphl.rl import recipes
+from gaphl.sim import env as env_lib
+from gaphl.sim import native, physics
+from gaphl.sim.robot import constants as rc
+from tests import env_golden
+
+LEFT_KNEE = rc.JOINT_NAMES.index("left_knee")
+# the plane motion's tolerances over 50 control steps: native vs MJX measured 2.3e-6 (m, rad) and 1.8e-4 rad/s
+# at most; a 1 % higher left-knee kp moves them by 3.3e-3 and 5.1e-2 (tolerances 43x / 28x the parity,
+# 33x / 10x below the gain change)
+PLANE_QPOS_ATOL, PLANE_QVEL_ATOL = 1e-4, 5e-3
+
+
+@pytest.fixture(scope="module")
+def golden_envs():
+    mjx_env = env_lib.GaphlEnv(env_lib.default_config())
+    native_env = env_lib.GaphlEnv(env_lib.default_config(), backend="native")
+    return mjx_env, native_env, jax.jit(mjx_env.reset_from), jax.jit(native_env.step)
+
+
+def with_knee_gain(physics_obj, factor: float):
+    """The native backend's host step with the left knee's kp scaled (no recompile: the callback looks the
+    method up at every call). Returns the original to restore."""
+    original = physics_obj.host_step
+
+    def scaled(state, fields, q_target, kp, kd, push_force):
+        kp = np.array(kp)
+        kp[:, LEFT_KNEE] *= factor
+        return original(state, fields, q_target, kp, kd, push_force)
+
+    physics_obj.host_step = scaled
+    return original
+
+
+def test_native_reproduces_the_golden_rollout(golden_envs):
+    mjx_env, native_env, reset_from, native_step = golden_envs
+    want = dict(np.load(env_golden.GOLDEN_PATH))
+    got = env_golden.rollout(native_env, reset_from, native_step)
+    assert want["done"].sum() >= 2  # the fall and the timeout, each reset
+    env_golden.assert_matches(got, want)
+
+
+def test_native_golden_parity_catches_a_one_percent_knee_gain(golden_envs):
+    mjx_env, native_env, reset_from, native_step = golden_envs
+    want = dict(np.load(env_golden.GOLDEN_PATH))
+    original = with_knee_gain(native_env.physics, 1.01)
+    try:
+        got = env_golden.rollout(native_env, reset_from, native_step)
+    finally:
+        native_env.physics.host_step = original
+    with pytest.raises(AssertionError):
+        env_golden.assert_matches(got, want)
+
+
+def test_a_blown_up_simulation_is_terminated_and_reset(golden_envs):
+    """NaN velocities in one env: MuJoCo would reset it to qpos0 silently; here its episode ends as
+    terminated (the termination penalty is paid), it restarts finite, the fault is counted, the other envs
+    step on."""
+    mjx_env, native_env, reset_from, native_step = golden_envs
+    zeros = jnp.zeros((env_golden.T.MAX_BOXES, 3))
+    state = reset_from(jax.random.split(jax.random.PRNGKey(3), 4), 0, 0, zeros, zeros, jnp.zeros(3), 0.0,
+                       False)
+    data = state.pipeline_state
+    state = state.replace(pipeline_state=data.replace(qvel=data.qvel.at[1].set(jnp.nan)))
+    faults = native_env.physics.faults
+    nxt = native_step(state, jnp.zeros((4, 32)))
+    assert native_env.physics.faults == faults + 1
+    assert nxt.done.tolist() == [0.0, 1.0, 0.0, 0.0]
+    assert float(nxt.metrics["reward/termination"][1]) < 0 and np.isfinite(np.asarray(nxt.reward)).all()
+    assert int(nxt.info["step_count"][1]) == 0 and np.isfinite(np.asarray(nxt.pipeline_state.qpos)).all()
+    np.testing.assert_array_equal(np.asarray(nxt.info["step_count"]), [1, 0, 1, 1])
+
+
+@pytest.fixture(scope="module")
+def plane():
+    cfg = recipes.get("walk_flat_v2").env
+    env = env_lib.GaphlEnv(cfg)
+    nat = native.NativePhysics(env.mj_model, env.mjx_model, env.ids, env.torque_limit, cfg.decimation)
+    n = 2
+    qpos = jnp.broadcast_to(env._data0.qpos, (n, env.mj_model.nq))
+    qpos = qpos.at[:, 2].set(rc.STANDING_BASE_HEIGHT_M + 0.005).at[1, 0].set(0.3)
+    data = jax.jit(jax.vmap(lambda q: mjx.kinematics(env.mjx_model, env._data0.replace(qpos=q))))(qpos)
+    m = env.mjx_model
+    fields = physics.ModelFields(m.body_mass, m.body_ipos, m.body_inertia,
+                                 m.geom_friction.at[:, 0].set(0.7), m.geom_solref,
+                                 jnp.zeros((0, 3)), jnp.zeros((0, 3)))
+    fields = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n, *x.shape)), fields)
+    fields = fields._replace(body_mass=fields.body_mass.at[1, env.ids.base_body].add(2.0))
+    return env, nat, jax.jit(env.physics.step), data, fields
+
+
+def plane_motion(physics_step, env, data, fields, steps: int = 50):
+    """(qpos, qvel) after each of ``steps`` control steps of a 1 Hz leg motion (0.3 rad on the hip pitches and
+    knees) under the default gains; each call continues from its own output (warm start included)."""
+    n = data.qpos.shape[0]
+    kp, kd = (jnp.broadcast_to(jnp.asarray(g, jnp.float32), (n, rc.NUM_JOINTS)) for g in env_lib.rc.pd_gains(
+        env.cfg.pd_gains))
+    legs = np.zeros(rc.NUM_JOINTS, np.float32)
+    legs[[rc.JOINT_NAMES.index(j) for j in ("left_hip_pitch", "left_knee", "right_hip_pitch",
+                                           "right_knee")]] = (-0.3, 0.3, 0.3, -0.3)
+    out = []
+    for t in range(steps):
+        q_target = env.default_pose + jnp.sin(2 * np.pi * t * env.cfg.ctrl_dt_s) * jnp.asarray(legs)
+        inp = physics.PhysicsInput(data, fields, jnp.broadcast_to(q_target, (n, rc.NUM_JOINTS)), kp, kd,
+                                   jnp.zeros((n, 3)))
+        data = physics_step(inp).data
+        out.append((np.asarray(data.qpos), np.asarray(data.qvel)))
+    return out
+
+
+def test_plane_scripted_motion_matches_mjx_for_50_steps(plane):
+    env, nat, mjx_step, data, fields = plane
+    want = plane_motion(mjx_step, env, data, fields)
+    got = plane_motion(nat.step, env, data, fields)
+    for (gq, gv), (wq, wv) in zip(got, want, strict=True):
+        np.testing.assert_allclose(gq, wq, atol=PLANE_QPOS_ATOL, rtol=0)
+        np.testing.assert_allclose(gv, wv, atol=PLANE_QVEL_ATOL, rtol=0)
+    assert np.abs(want[-1][0][:, 7:] - want[0][0][:, 7:]).max() > 0.1  # the legs really moved
+
+
+def test_plane_parity_catches_a_one_percent_knee_gain(plane):
+    env, nat, mjx_step, data, fields = plane
+    want = plane_motion(mjx_step, env, data, fields)
+    original = with_knee_gain(nat, 1.01)
+    try:
+        got = plane_motion(nat.step, env, data, fields)
+    finally:
+        nat.host_step = original
+    q_err = max(np.abs(g[0] - w[0]).max() for g, w in zip(got, want, strict=True))
+    v_err = max(np.abs(g[1] - w[1]).max() for g, w in zip(got, want, strict=True))
+    assert q_err > PLANE_QPOS_ATOL and v_err > PLANE_QVEL_ATOL
+
+
+def test_foot_force_from_cfrc_ext_is_the_sum_of_its_contact_forces():
+    """The env's foot force (``cfrc_ext`` of the foot body) equals the contact forces MuJoCo reports for that
+    foot's contacts (``mj_contactForce``, rotated to the world, signed as the force on the foot)."""
+    env = env_lib.GaphlEnv(dataclasses.replace(recipes.get("walk_flat_v2").env))
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = np.asarray(env._data0.qpos)
+    d.qpos[2] = rc.STANDING_BASE_HEIGHT_M - 0.01  # feet pressed into the plane
+    for _ in range(3):
+        mujoco.mj_step(m, d)
+    want = np.zeros((2, 3))
+    for i in range(d.ncon):
+        c = d.contact[i]
+        f6 = np.zeros(6)
+        mujoco.mj_contactForce(m, d, i, f6)
+        f_world = c.frame.reshape(3, 3).T @ f6[:3]  # force of geom1 on geom2, world
+        for f, body in enumerate(env.ids.foot_bodies):
+            want[f] += f_world * (int(m.geom_bodyid[c.geom2] == body) - int(m.geom_bodyid[c.geom1] == body))
+    got, n_undesired = env_lib.contacts.contact_forces(jnp.asarray(d.cfrc_ext), env.ids.foot_bodies,
+                                                      env.ids.undesired_bodies)
+    assert want[:, 2].min() > 50.0  # both feet carry weight
+    np.testing.assert_allclose(np.asarray(got), want, rtol=1e-5, atol=1e-3)
+    assert float(n_undesired) == 0.0
+
+
+def test_a_model_without_an_acceleration_sensor_is_refused():
+    env = env_lib.GaphlEnv(recipes.get("walk_flat_v2").env)
+    m = env.mj_model
+    m2 = mujoco.MjModel.from_xml_string("<mujoco><worldbody><body><freejoint/><geom size='0.1'/></body>"
+                                        "</worldbody></mujoco>")
+    native.require_cfrc_ext(m)
+    with pytest.raises(ValueError, match="accelerometer"):
+        native.require_cfrc_ext(m2)
