@@ -43,6 +43,7 @@ params:
     log_every: 10
   collect:  # stage 02_collect_depth (owner: stage 02 author)
     seed: 0
+    backend: mjx            # physics: mjx or native (mujoco.batch; profile cpu_native)
     num_envs: 100           # paper: 100 parallel environments, 10,000 frames at 10 Hz
     num_frames: 10000       # paper: 10,000 frames
     record_every_steps: 5   # 10 Hz at the 50 Hz control rate
@@ -66,6 +67,7 @@ params:
     publish_dir: results/paper   # report, its figures and the latency note -> results/paper/
   eval:     # stage 04_eval_sim (Args in stages/04_eval_sim.py; protocol in gaphl.evaluation.protocol)
     seed: 0
+    backend: mjx            # physics: mjx or native (mujoco.batch; profile cpu_native)
     num_rollouts: 256       # per (scenario, method, mode) cell; paper protocol: >= 256
     modes: [height_noisy, unet]   # training-distribution height map, and the full depth -> U-Net loop
     unet_variant: ours
@@ -212,6 +214,7 @@ profiles:
     train.ppo.gate_start_iteration: 1000
     train.ppo.gate_ramp_iterations: 300
     train.checkpoint_every: 100
+    collect.backend: native
     collect.num_envs: 16
     collect.num_frames: 2000
     unet.seeds: [0]
@@ -220,6 +223,7 @@ profiles:
     unet.batch_size: 64
     unet.eval_every: 200
     unet.publish_dir: ""
+    eval.backend: native
     eval.num_rollouts: 16
     eval.publish_dir: ""
   paper:    # the paper's scale (Sec. IV): the values under params are already paper-scale

@@ -39,6 +39,7 @@ import gaphl.core.quiet_mjx  # noqa: F401  (first: drops mujoco.mjx's "Failed to
 import dataclasses
 import os
 from pathlib import Path
+from typing import Literal
 
 import jax
 import jax.numpy as jnp
@@ -68,6 +69,9 @@ class Args:
     """Development only: roll out zero actions (default pose) instead of a policy."""
     seed: int = 0
     """RNG seed (terrains, commands, noise)."""
+    backend: Literal["mjx", "native"] = "mjx"
+    """The env's physics (gaphl.sim.physics): mjx or native (mujoco.batch on the host CPU; same MDP, same
+    outputs within float32 rounding)."""
     num_envs: int = 100
     """Parallel environments (paper: 100)."""
     num_frames: int = 10_000
@@ -128,7 +132,7 @@ def main(args: Args) -> None:
     # the MDP the policy was trained in (gains, action scale: policy.json), on every terrain type and level
     env_cfg = recipes.eval_env_config(recipes.policy_env_config(policy_config))
     env = GaphlEnv(dataclasses.replace(env_cfg, curriculum_enabled=False, initial_level_max=T.NUM_LEVELS - 1,
-                                       spawn_xy_noise_m=args.spawn_xy_range_m))
+                                       spawn_xy_noise_m=args.spawn_xy_range_m), backend=args.backend)
     cam_cfg, aug = args.camera, args.augment
     rig = camera.make_rig(env.mj_model, cam_cfg, args.noise)
     n = args.num_envs

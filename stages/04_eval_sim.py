@@ -41,6 +41,7 @@ import gaphl.core.quiet_mjx  # noqa: F401  (first: drops mujoco.mjx's "Failed to
 import dataclasses
 import time
 from pathlib import Path
+from typing import Literal
 
 import jax
 import numpy as np
@@ -69,6 +70,9 @@ class Args:
     """Stage 01's curves/ folder (per-method metrics.jsonl) for the terrain-level figure; None: skip it."""
     seed: int = 0
     """RNG seed for start offsets and sensor noise."""
+    backend: Literal["mjx", "native"] = "mjx"
+    """The env's physics (gaphl.sim.physics): mjx or native (mujoco.batch on the host CPU; same MDP, same
+    outputs within float32 rounding)."""
     num_rollouts: int = 256
     """Rollouts per (scenario, method, mode) cell (paper profile: >= 256)."""
     scenarios: tuple[str, ...] = tuple(s.name for s in ALL_SCENARIOS)
@@ -148,7 +152,7 @@ def main(args: Args) -> None:
             for mode in (args.modes if a == "student" else ("height_gt",))
             if a == "student" or policies[m].has_teacher]
     videos = er.CellVideos(out / "videos", args.videos, args.modes[0], args.video_max_cells, args.video_every)
-    envs, cells, timing = er.policy_envs(policies, cam_cfg), [], {}  # one env and camera rig per MDP
+    envs, cells, timing = er.policy_envs(policies, cam_cfg, args.backend), [], {}  # env + camera rig per MDP
     rollouts = er.Rollouts(unet_apply, unet_params, batch, keys, step_key)  # one program per MDP, actor
     for method, actor, mode in runs:
         label = method if actor == "student" else f"{method}_teacher"

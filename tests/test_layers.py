@@ -155,16 +155,17 @@ def test_the_checker_sees_a_cycle():
 
 
 def test_stage_files_and_the_env_step_stay_short():
-    """Issue #24: every stage reads top to bottom in under 200 lines; GaphlEnv is under 300 lines and its
-    _step under 40."""
+    """Issue #24: every stage reads top to bottom in under 200 lines; GaphlEnv is under 300 lines and each
+    link of its step chain (step, _pre_physics, _post_physics, _reset_done) under 40."""
     for stage in sorted((ROOT / "stages").glob("[0-9][0-9]_*.py")):
         n = len(stage.read_text().splitlines())
         assert n < 200, f"{stage.name} has {n} lines; move reusable logic into src/gaphl"
     tree = ast.parse((SRC / "gaphl" / "sim" / "env.py").read_text())
     env = next(c for c in tree.body if isinstance(c, ast.ClassDef) and c.name == "GaphlEnv")
     assert env.end_lineno - env.lineno + 1 < 300, "GaphlEnv: move a responsibility into its own sim/ module"
-    step = next(f for f in env.body if isinstance(f, ast.FunctionDef) and f.name == "_step")
-    assert step.end_lineno - step.lineno + 1 < 40
+    chain = {f.name: f.end_lineno - f.lineno + 1 for f in env.body if isinstance(f, ast.FunctionDef)
+             and f.name in ("step", "_pre_physics", "_post_physics", "_reset_done")}
+    assert len(chain) == 4 and max(chain.values()) < 40, chain
 
 
 def test_no_function_in_the_library_is_over_120_lines():

@@ -1,9 +1,11 @@
-"""GaphlEnv: the MJX locomotion MDP of the paper's Sec. III with Brax's ``Env`` interface.
+"""GaphlEnv: the locomotion MDP of the paper's Sec. III with Brax's ``Env`` interface, on MJX or on native
+MuJoCo (``GaphlEnv(cfg, backend="mjx" | "native")``, ``gaphl.sim.physics``).
 
 One env = one robot on its own box terrain tile (``gaphl.sim.terrain``), whose K nearest boxes are copied into
-the MJX model's collision slots every control step (``gaphl.sim.scene``). ``reset(rng)`` / ``step(state,
-action)`` act on one env; called with a batch (``rng`` of shape (N, 2), ``action`` of shape (N, 32)) they
-``jax.vmap`` themselves, which is what the trainer (``gaphl.rl.ppo``) calls.
+the model's collision slots every control step (``gaphl.sim.scene``). ``reset(rng)`` / ``step(state,
+action)`` act on a batch (``rng`` of shape (N, 2), ``action`` of shape (N, 32); ``reset`` vmaps itself,
+``step`` is a batch-level chain around the backend's batched physics), which is what the trainer
+(``gaphl.rl.ppo``) calls; one env's (2,) key and (32,) action are a batch of one.
 
 Timing: physics 0.005 s, decimation 4 (policy at 50 Hz), PD torques (``control.pd_torque``) every physics
 step, 20 s episodes, commands resampled every 10 s (a ``standing_fraction`` of them zero).
@@ -67,12 +69,13 @@ from brax.envs.base import Env, State
 from mujoco import mjx
 
 from gaphl.core.modes import check_literals
-from gaphl.core.rotations import quat_rotate, quat_rotate_inv, quat_yaw, yaw_rotate_inv
+from gaphl.core.rotations import quat_rotate_inv
 from gaphl.sim import (
     commands,
     contacts,
     gait,
     grid,
+    measure,
     model_ids,
     native,
     physics,
@@ -86,12 +89,12 @@ from gaphl.sim import (
 from gaphl.sim import observations as O
 from gaphl.sim import rewards as R
 from gaphl.sim import terrain as T
+from gaphl.sim.measure import Measured, local_terrain
 from gaphl.sim.robot import constants as rc
 from gaphl.sim.state_metrics import MEASURE_METRICS, PROBE_METRICS, body_clearance_m
 
 HISTORY_LENGTH = O.HISTORY_LENGTH
-# boxes nearest to the base used for height-map / foot queries (a tile has <= 25 in reach)
-NUM_LOCAL_BOXES = 64
+NUM_LOCAL_BOXES = measure.NUM_LOCAL_BOXES
 CURRICULA: dict[str, str] = {
     "penalty_scale": "factor on every negative-scale reward term (1: full penalties); the trainer's penalty "
                      "curriculum (gaphl.rl.ppo) sets it; 1 in eval and standalone use",
@@ -580,63 +583,12 @@ class GaphlEnv(Env):
             violation = jnp.float32(0.0)
         return _Action(action, q_target, phase, f_hz, f_buf, violation)
 
-    def _measure(self, data, info: dict, act: _Action, torque, torque_desired) -> _Measured:
-        """Every quantity the termination, reward, observation and metrics read, from the stepped physics."""
-        cfg, ids = self.cfg, self.ids
-        qpos, qvel = data.qpos, data.qvel
-        base_pos, quat = qpos[0:3], qpos[3:7]
-        yaw = quat_yaw(quat)
-        local = local_terrain(T.Terrain(info["box_pos"], info["box_half_size"]), base_pos[:2])
-        foot_pos, foot_vel, foot_ang_vel, foot_yaw = contacts.feet_kinematics(
-            data, ids.foot_sites, ids.foot_bodies, ids.base_body)
-        foot_force, n_undesired = contacts.contact_forces(physics.data_field(data, "cfrc_ext"),
-                                                         ids.foot_bodies, ids.undesired_bodies)
-        foot_height = contacts.foot_height(local, foot_pos)
-        contact = (foot_force[:, 2] > cfg.contact_force_threshold_n).astype(jnp.float32)
-        air = jnp.where(contact > 0, 0.0, info["foot_air_time_s"] + cfg.ctrl_dt_s)
-        contact_time = jnp.where(contact > 0, info["foot_contact_time_s"] + cfg.ctrl_dt_s, 0.0)
-        base_height = base_pos[2] - T.terrain_height_at(local, base_pos[:2])
-        feet_z = foot_pos[:, 2]
-        n_contact = jnp.sum(contact)
-        mean_feet_z = jnp.where(n_contact > 0, jnp.sum(contact * feet_z) / jnp.maximum(n_contact, 1.0),
-                                jnp.mean(feet_z))
-        gravity = quat_rotate_inv(quat, jnp.array([0.0, 0.0, -1.0]))
-        lin_vel_world = qvel[0:3]
-        standing = commands.is_standing(info["command"], cfg.standing_speed_threshold)
-        stance = gait.stance_mask(act.gait_phase, standing, cfg.gait)
-        joint_acc = data.qacc[ids.joint_dof_adr]
-        hold_dist_sq, near_edge = contacts.hold_dist_sq(local, foot_pos[:, :2], cfg.hold_search_m,
-                                                        cfg.hold_search_points,
-                                                       cfg.edge_height_m)
-        geom_pos = data.geom_xpos[ids.body_contact_geoms]
-        body_clearance = (geom_pos[:, 2] - T.terrain_height_at(local, geom_pos[:, :2])
-                          - jnp.asarray(ids.body_contact_rbound_m))
-        x = R.RewardInputs(
-            command=info["command"], base_lin_vel_yaw=yaw_rotate_inv(yaw, lin_vel_world),
-            base_ang_vel=qvel[3:6], base_yaw_rate=jnp.dot(quat_rotate(quat, qvel[3:6]),
-                                                          jnp.array([0.0, 0.0, 1.0])),
-            base_lin_acc=(lin_vel_world - info["prev_base_lin_vel"]) / cfg.ctrl_dt_s,
-            projected_gravity=gravity, base_height_over_feet_m=base_pos[2] - mean_feet_z,
-            joint_pos=qpos[ids.joint_qpos_adr], joint_vel=qvel[ids.joint_dof_adr], joint_acc=joint_acc,
-            torque=torque, torque_desired=torque_desired, prev_torque=info["prev_torque"], action=act.action,
-            prev_action=info["prev_action"], prev_prev_action=info["prev_prev_action"],
-            gait_violation_hz=act.gait_violation_hz, stance=stance, foot_contact=contact,
-            foot_force=foot_force,
-            foot_vel=foot_vel, foot_ang_vel=foot_ang_vel, foot_air_time_s=air,
-            foot_contact_time_s=contact_time,
-            undesired_contact_count=n_undesired, hold_dist_sq_m2=hold_dist_sq,
-            sole_unevenness_m=contacts.sole_unevenness(local, foot_pos[:, :2], foot_yaw, self._sole_offsets),
-            foot_near_edge=near_edge, foot_height_m=foot_height, gait_phase=act.gait_phase,
-        )
-        return _Measured(
-            base_pos=base_pos, quat=quat, yaw=yaw, local=local, lin_vel_world=lin_vel_world, gravity=gravity,
-            base_height=base_height, foot_force=foot_force, foot_height=foot_height, contact=contact,
-            prev_air_time_s=info["foot_air_time_s"], air_time_s=air, contact_time_s=contact_time,
-            joint_acc=joint_acc, torque=torque, body_clearance_m=body_clearance,
-            leg_contact_count=n_undesired,
-            finite=jnp.all(jnp.isfinite(qpos)) & jnp.all(jnp.isfinite(qvel)), reward_inputs=x)
+    def _measure(self, data, info: dict, act: _Action, torque, torque_desired) -> Measured:
+        """Every quantity the termination, reward, observation and metrics read (``measure.measure``)."""
+        return measure.measure(data, info, act, torque, torque_desired, self.ids, self.cfg,
+                               self._sole_offsets)
 
-    def _terminate(self, m: _Measured, info: dict) -> tuple[jnp.ndarray, jnp.ndarray]:
+    def _terminate(self, m: Measured, info: dict) -> tuple[jnp.ndarray, jnp.ndarray]:
         """(terminated, timeout), bools: a fall (base height or tilt), a torso/head/arm geom at the terrain,
         or a non-finite state terminates; reaching ``episode_steps`` times out."""
         cfg = self.cfg
@@ -653,7 +605,7 @@ class GaphlEnv(Env):
                                         penalty_scale=curriculum(info, "penalty_scale"))
         return R.finalize_reward(total.total, terminated, self.cfg), total
 
-    def _next_info(self, info: dict, rng, k_cmd, act: _Action, m: _Measured, dr, truncation) -> dict:
+    def _next_info(self, info: dict, rng, k_cmd, act: _Action, m: Measured, dr, truncation) -> dict:
         """``info`` of the continuing episode: counters, command resampling, gait clock,
         previous-step values."""
         cfg = self.cfg
@@ -709,36 +661,6 @@ class _Pre(NamedTuple):
     k_obs: jax.Array
     k_reset: jax.Array
     k_level: jax.Array
-
-
-class _Measured(NamedTuple):
-    """What ``GaphlEnv._measure`` reads off the stepped physics (one env)."""
-
-    base_pos: jax.Array  # (3,) world, m
-    quat: jax.Array  # (4,) base orientation, wxyz
-    yaw: jax.Array  # () heading, rad
-    local: T.Terrain  # the NUM_LOCAL_BOXES boxes nearest the base
-    lin_vel_world: jax.Array  # (3,) base linear velocity, world, m/s
-    gravity: jax.Array  # (3,) gravity direction in the base frame
-    base_height: jax.Array  # () base height above the terrain under it, m
-    foot_force: jax.Array  # (2, 3) world contact force on each foot, N
-    foot_height: jax.Array  # (2,) sole height above the terrain under it, m
-    contact: jax.Array  # (2,) 1.0 where the foot's vertical force exceeds contact_force_threshold_n
-    prev_air_time_s: jax.Array  # (2,) air time before this step
-    air_time_s: jax.Array  # (2,)
-    contact_time_s: jax.Array  # (2,)
-    joint_acc: jax.Array  # (31,) rad/s^2
-    torque: jax.Array  # (31,) applied torque of the last physics step, N m
-    body_clearance_m: jax.Array  # (10,) model_ids.BODY_CONTACT_GEOMS bounding-sphere clearance, m
-    leg_contact_count: jax.Array  # () model_ids.UNDESIRED_CONTACT_GEOMS touching the terrain
-    finite: jax.Array  # () bool, qpos and qvel finite
-    reward_inputs: R.RewardInputs
-
-
-def local_terrain(terrain: T.Terrain, xy: jnp.ndarray) -> T.Terrain:
-    """The ``NUM_LOCAL_BOXES`` boxes of ``terrain`` nearest to ``xy`` (2,): what the height map and the
-    foot queries read."""
-    return T.Terrain(*scene.select_slots(terrain, xy, NUM_LOCAL_BOXES))
 
 
 def grid_heightmap(local: T.Terrain, base_pos: jnp.ndarray, yaw: jnp.ndarray) -> jnp.ndarray:

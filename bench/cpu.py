@@ -1,0 +1,204 @@
+"""CPU throughput of the env and of training, MJX against the native backend (results/bench/cpu.md, #31).
+
+Sections (``--sections``; each prints its markdown table as it goes, ``--out`` writes them all):
+
+- ``env``: env control steps/s (the whole ``GaphlEnv.step``: actions, physics, rewards, observations,
+  resets) of a jitted 50-step scan with random actions, MJX vs native, on the plane model (walk_flat_v2) and
+  on 4 terrain slots (walk_terrain_v2), at each ``--num-envs``; one row per env count, the ratio as ``12x``.
+- ``jax``: the env's own JAX time per env step with the physics stubbed out (the backend returns its input),
+  before (every env rebuilds a fresh episode every step and a select keeps the done ones, the old
+  auto-reset) and after (``GaphlEnv._reset_done``: only the done envs).
+- ``train``: stage 01's jitted PPO iteration (rollout + update) in env steps/s for both backends, with the
+  default learner and with pipeline.yaml's ``cpu_native`` learner, split into the rollout (the same env
+  steps under the policy's mean action, no update) and the update.
+
+Run it on an idle machine (pause background jobs); the load average before and after goes into the header.
+
+    python bench/cpu.py --out results/bench/cpu.md
+    python bench/cpu.py --sections env --num-envs 16 64 256
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import subprocess
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import tyro
+
+from gaphl.core.fileio import write_text_atomic
+from gaphl.rl import networks, ppo, recipes
+from gaphl.runner.config import load_pipeline, resolve_params, stage_inputs
+from gaphl.sim import env as env_lib
+from gaphl.sim import mirror, physics
+
+ROOT = Path(__file__).resolve().parents[1]
+MODELS = {"plane (walk_flat_v2)": "walk_flat_v2", "4 slots (walk_terrain_v2)": "walk_terrain_v2"}
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    sections: tuple[str, ...] = ("env", "jax", "train")
+    num_envs: tuple[int, ...] = (16, 64, 256)
+    """env counts of the env section"""
+    steps: int = 50
+    """control steps per timed scan"""
+    train_envs: int = 64
+    train_iterations: int = 3
+    """timed PPO iterations after two untimed ones (the compile)"""
+    out: str = ""
+
+
+def timed_scan(env, n: int, steps: int, reps: int = 2) -> float:
+    """Env steps/s of a jitted ``steps``-step scan of ``env.step`` with random actions (after one untimed
+    call)."""
+    state = jax.jit(env.reset)(jax.random.split(jax.random.PRNGKey(0), n))
+
+    @jax.jit
+    def roll(state, key):
+        def body(s, k):
+            return env.step(s, 0.3 * jax.random.normal(k, (n, env.action_size))), None
+        return jax.lax.scan(body, state, jax.random.split(key, steps))[0]
+
+    state = roll(state, jax.random.PRNGKey(1))
+    jax.block_until_ready(state.reward)
+    t0 = time.perf_counter()
+    for r in range(reps):
+        state = roll(state, jax.random.PRNGKey(2 + r))
+    jax.block_until_ready(state.reward)
+    return n * steps * reps / (time.perf_counter() - t0)
+
+
+def section_env(args: Args) -> list[str]:
+    lines = ["| model | envs | MJX env steps/s | native env steps/s | native / MJX |",
+             "|---|---|---|---|---|"]
+    for label, recipe in MODELS.items():
+        for n in args.num_envs:
+            r = {b: timed_scan(env_lib.GaphlEnv(recipes.get(recipe).env, backend=b), n, args.steps)
+                 for b in ("mjx", "native")}
+            lines.append(f"| {label} | {n} | {r['mjx']:,.0f} | {r['native']:,.0f} | "
+                         f"{r['native'] / r['mjx']:.1f}x |")
+            print(lines[-1], flush=True)
+    return lines
+
+
+class _NoPhysics:
+    """A stand-in backend that returns its input: what is left is the env's own JAX code."""
+
+    name = "none"
+
+    def step(self, inp: physics.PhysicsInput) -> physics.PhysicsOutput:
+        zeros = jnp.zeros_like(inp.q_target)
+        return physics.PhysicsOutput(inp.data, zeros, zeros)
+
+
+class _ResetAllEnv(env_lib.GaphlEnv):
+    """The old auto-reset: a fresh episode for every env at every step, a select keeps the done ones."""
+
+    def _reset_done(self, stepped, k_reset, k_level):
+        fresh = jax.vmap(self._restart)(stepped, k_reset, k_level)
+        done = stepped.done > 0
+        return jax.tree_util.tree_map(
+            lambda a, b: jnp.where(done.reshape(done.shape + (1,) * (a.ndim - 1)), a, b), fresh, stepped)
+
+
+def section_jax(args: Args) -> list[str]:
+    lines = ["| env JAX code, physics stubbed (plane, 64 envs) | µs per env step |", "|---|---|"]
+    for label, cls in (("before: every env rebuilds an episode every step", _ResetAllEnv),
+                       ("after: only the done envs (`_reset_done`)", env_lib.GaphlEnv)):
+        env = cls(recipes.get("walk_flat_v2").env)
+        env.physics = _NoPhysics()
+        lines.append(f"| {label} | {1e6 / timed_scan(env, 64, args.steps):.1f} |")
+        print(lines[-1], flush=True)
+    return lines
+
+
+def cpu_learner() -> tuple[dict, dict]:
+    """(PPOConfig fields, NetworkConfig fields) of pipeline.yaml's cpu_native profile."""
+    pipeline = load_pipeline(ROOT / "pipeline.yaml")
+    params = stage_inputs(resolve_params(pipeline, pipeline.stage("01_train_teacher_student"), "cpu_native"))
+    ppo_kw = {k[4:]: v for k, v in params.items() if k.startswith("ppo.") and k[4:] in
+              ("num_epochs", "num_minibatches", "mirror_loss_weight")}
+    net_kw = {k[8:]: tuple(v) for k, v in params.items() if k.startswith("network.")}
+    return ppo_kw, net_kw
+
+
+def train_case(backend: str, learner: str, args: Args) -> dict:
+    recipe = recipes.get("walk_flat_v2")
+    env = env_lib.GaphlEnv(recipe.env, backend=backend)
+    ppo_kw, net_kw = cpu_learner() if learner == "cpu_native" else ({}, {})
+    cfg = recipes.apply(recipe, "ppo", ppo.PPOConfig(num_envs=args.train_envs, **ppo_kw), ppo.PPOConfig())
+    net = recipes.apply(recipe, "network", networks.NetworkConfig(**net_kw), networks.NetworkConfig())
+    state = ppo.init_training_state(env, cfg, net, jax.random.PRNGKey(0))
+    it = jax.jit(ppo.make_train_iteration(env, cfg, net, mirror.mirror_obs, mirror.mirror_action),
+                 donate_argnums=0)
+    for _ in range(2):
+        state, m = it(state)
+        jax.block_until_ready(m["kl"])
+    t0 = time.perf_counter()
+    for _ in range(args.train_iterations):
+        state, m = it(state)
+    jax.block_until_ready(m["kl"])
+    iteration_s = (time.perf_counter() - t0) / args.train_iterations
+
+    n = args.train_envs
+    zeros, teacher = jnp.zeros(n), jnp.zeros(n, bool)
+
+    @jax.jit
+    def rollout(params, normalizer, env_state, key):  # the iteration's rollout alone: same env, same policy
+        return ppo.rollout(env, cfg, net, params, normalizer, env_state, zeros, zeros, teacher, key).env_state
+
+    key = jax.random.PRNGKey(5)
+    es = rollout(state.params, state.normalizer, state.env_state, key)
+    jax.block_until_ready(es.reward)
+    t0 = time.perf_counter()
+    for _ in range(args.train_iterations):
+        es = rollout(state.params, state.normalizer, es, key)
+    jax.block_until_ready(es.reward)
+    rollout_s = (time.perf_counter() - t0) / args.train_iterations
+    steps = args.train_envs * cfg.unroll_length
+    return {"steps_per_s": steps / iteration_s, "iteration_s": iteration_s, "rollout_s": rollout_s,
+            "update_s": max(0.0, iteration_s - rollout_s)}
+
+
+def section_train(args: Args) -> list[str]:
+    lines = ["| backend | learner | training env steps/s | iteration s | rollout s | update s |",
+             "|---|---|---|---|---|---|"]
+    for backend in ("mjx", "native"):
+        for learner in ("default", "cpu_native"):
+            r = train_case(backend, learner, args)
+            lines.append(f"| {backend} | {learner} | {r['steps_per_s']:,.0f} | {r['iteration_s']:.3f} | "
+                         f"{r['rollout_s']:.3f} | {r['update_s']:.3f} |")
+            print(lines[-1], flush=True)
+    return lines
+
+
+def header(args: Args) -> list[str]:
+    sha = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
+                         text=True).stdout.strip()
+    return [f"Machine: {os.cpu_count()} CPU cores, jax {jax.__version__} on {jax.devices()[0].platform}; "
+            f"commit {sha}; load average at start {os.getloadavg()[0]:.2f}; "
+            f"`python bench/cpu.py --sections {' '.join(args.sections)}`", ""]
+
+
+SECTIONS = {"env": section_env, "jax": section_jax, "train": section_train}
+
+
+def main(args: Args) -> str:
+    lines = header(args)
+    print("\n".join(lines), flush=True)
+    for name in args.sections:
+        lines += [f"### {name}", "", *SECTIONS[name](args), ""]
+    lines.append(f"Load average at the end: {os.getloadavg()[0]:.2f}")
+    text = "\n".join(lines) + "\n"
+    if args.out:
+        write_text_atomic(args.out, text)
+    return text
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))

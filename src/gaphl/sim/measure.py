@@ -1,0 +1,115 @@
+"""What the env reads off the stepped physics, one env at a time (pure JAX): :func:`measure`.
+
+Everything after the physics seam reads these quantities (terminations, rewards, observations, metrics), so
+they are computed once, from the backend-neutral fields of the stepped ``mjx.Data`` (``qpos``, ``qvel``,
+``qacc``, site and geom poses, ``cvel``, ``subtree_com``, ``cfrc_ext``: ``gaphl.sim.native.DATA_FIELDS``),
+whichever backend stepped it.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from gaphl.core.rotations import quat_rotate, quat_rotate_inv, quat_yaw, yaw_rotate_inv
+from gaphl.sim import commands, contacts, gait, physics, scene
+from gaphl.sim import rewards as R
+from gaphl.sim import terrain as T
+from gaphl.sim.model_ids import ModelIds
+
+NUM_LOCAL_BOXES = 64
+"""Boxes nearest to the base used for height-map / foot queries (a tile has <= 25 in reach)."""
+
+
+class Measured(NamedTuple):
+    """What :func:`measure` reads off the stepped physics (one env)."""
+
+    base_pos: jax.Array  # (3,) world, m
+    quat: jax.Array  # (4,) base orientation, wxyz
+    yaw: jax.Array  # () heading, rad
+    local: T.Terrain  # the NUM_LOCAL_BOXES boxes nearest the base
+    lin_vel_world: jax.Array  # (3,) base linear velocity, world, m/s
+    gravity: jax.Array  # (3,) gravity direction in the base frame
+    base_height: jax.Array  # () base height above the terrain under it, m
+    foot_force: jax.Array  # (2, 3) world contact force on each foot, N
+    foot_height: jax.Array  # (2,) sole height above the terrain under it, m
+    contact: jax.Array  # (2,) 1.0 where the foot's vertical force exceeds contact_force_threshold_n
+    prev_air_time_s: jax.Array  # (2,) air time before this step
+    air_time_s: jax.Array  # (2,)
+    contact_time_s: jax.Array  # (2,)
+    joint_acc: jax.Array  # (31,) rad/s^2
+    torque: jax.Array  # (31,) applied torque of the last physics step, N m
+    body_clearance_m: jax.Array  # (10,) model_ids.BODY_CONTACT_GEOMS bounding-sphere clearance, m
+    leg_contact_count: jax.Array  # () model_ids.UNDESIRED_CONTACT_GEOMS touching the terrain
+    finite: jax.Array  # () bool, qpos and qvel finite
+    reward_inputs: R.RewardInputs
+
+
+def local_terrain(terrain: T.Terrain, xy: jnp.ndarray) -> T.Terrain:
+    """The ``NUM_LOCAL_BOXES`` boxes of ``terrain`` nearest to ``xy`` (2,): what the height map and the
+    foot queries read."""
+    return T.Terrain(*scene.select_slots(terrain, xy, NUM_LOCAL_BOXES))
+
+
+
+def measure(data, info: dict, act, torque, torque_desired, ids: ModelIds, cfg, sole_offsets) -> Measured:
+    """One env's :class:`Measured` from the stepped physics ``data``, its ``info`` before the step, the
+    action ``act`` (``GaphlEnv._apply_action``'s) and the last physics step's torques; ``cfg`` is the
+    ``EnvConfig``."""
+    qpos, qvel = data.qpos, data.qvel
+    base_pos, quat = qpos[0:3], qpos[3:7]
+    yaw = quat_yaw(quat)
+    local = local_terrain(T.Terrain(info["box_pos"], info["box_half_size"]), base_pos[:2])
+    foot_pos, foot_vel, foot_ang_vel, foot_yaw = contacts.feet_kinematics(
+        data, ids.foot_sites, ids.foot_bodies, ids.base_body)
+    foot_force, n_undesired = contacts.contact_forces(physics.data_field(data, "cfrc_ext"),
+                                                     ids.foot_bodies, ids.undesired_bodies)
+    foot_height = contacts.foot_height(local, foot_pos)
+    contact = (foot_force[:, 2] > cfg.contact_force_threshold_n).astype(jnp.float32)
+    air = jnp.where(contact > 0, 0.0, info["foot_air_time_s"] + cfg.ctrl_dt_s)
+    contact_time = jnp.where(contact > 0, info["foot_contact_time_s"] + cfg.ctrl_dt_s, 0.0)
+    base_height = base_pos[2] - T.terrain_height_at(local, base_pos[:2])
+    feet_z = foot_pos[:, 2]
+    n_contact = jnp.sum(contact)
+    mean_feet_z = jnp.where(n_contact > 0, jnp.sum(contact * feet_z) / jnp.maximum(n_contact, 1.0),
+                            jnp.mean(feet_z))
+    gravity = quat_rotate_inv(quat, jnp.array([0.0, 0.0, -1.0]))
+    lin_vel_world = qvel[0:3]
+    standing = commands.is_standing(info["command"], cfg.standing_speed_threshold)
+    stance = gait.stance_mask(act.gait_phase, standing, cfg.gait)
+    joint_acc = data.qacc[ids.joint_dof_adr]
+    hold_dist_sq, near_edge = contacts.hold_dist_sq(local, foot_pos[:, :2], cfg.hold_search_m,
+                                                    cfg.hold_search_points,
+                                                   cfg.edge_height_m)
+    geom_pos = data.geom_xpos[ids.body_contact_geoms]
+    body_clearance = (geom_pos[:, 2] - T.terrain_height_at(local, geom_pos[:, :2])
+                      - jnp.asarray(ids.body_contact_rbound_m))
+    x = R.RewardInputs(
+        command=info["command"], base_lin_vel_yaw=yaw_rotate_inv(yaw, lin_vel_world),
+        base_ang_vel=qvel[3:6], base_yaw_rate=jnp.dot(quat_rotate(quat, qvel[3:6]),
+                                                      jnp.array([0.0, 0.0, 1.0])),
+        base_lin_acc=(lin_vel_world - info["prev_base_lin_vel"]) / cfg.ctrl_dt_s,
+        projected_gravity=gravity, base_height_over_feet_m=base_pos[2] - mean_feet_z,
+        joint_pos=qpos[ids.joint_qpos_adr], joint_vel=qvel[ids.joint_dof_adr], joint_acc=joint_acc,
+        torque=torque, torque_desired=torque_desired, prev_torque=info["prev_torque"], action=act.action,
+        prev_action=info["prev_action"], prev_prev_action=info["prev_prev_action"],
+        gait_violation_hz=act.gait_violation_hz, stance=stance, foot_contact=contact,
+        foot_force=foot_force,
+        foot_vel=foot_vel, foot_ang_vel=foot_ang_vel, foot_air_time_s=air,
+        foot_contact_time_s=contact_time,
+        undesired_contact_count=n_undesired, hold_dist_sq_m2=hold_dist_sq,
+        sole_unevenness_m=contacts.sole_unevenness(local, foot_pos[:, :2], foot_yaw, sole_offsets),
+        foot_near_edge=near_edge, foot_height_m=foot_height, gait_phase=act.gait_phase,
+    )
+    return Measured(
+        base_pos=base_pos, quat=quat, yaw=yaw, local=local, lin_vel_world=lin_vel_world, gravity=gravity,
+        base_height=base_height, foot_force=foot_force, foot_height=foot_height, contact=contact,
+        prev_air_time_s=info["foot_air_time_s"], air_time_s=air, contact_time_s=contact_time,
+        joint_acc=joint_acc, torque=torque, body_clearance_m=body_clearance,
+        leg_contact_count=n_undesired,
+        finite=jnp.all(jnp.isfinite(qpos)) & jnp.all(jnp.isfinite(qvel)), reward_inputs=x)
+
+
+__all__ = ["Measured", "NUM_LOCAL_BOXES", "local_terrain", "measure"]
