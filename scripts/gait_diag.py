@@ -32,12 +32,13 @@ def main() -> None:
     ap.add_argument("--envs", type=int, default=8)
     ap.add_argument("--actor", choices=("teacher", "student"), default="teacher")
     ap.add_argument("--json", help="also write the figures here")
+    ap.add_argument("--backend", choices=("mjx", "native"), default="mjx", help="the env's physics")
     a = ap.parse_args()
     compile_cache.enable()
 
     policy = checkpoint.load_policy(a.policy_dir)
     cfg = er.policy_env_config(policy.config)  # the env stage 04 judges this policy in
-    env = env_lib.GaphlEnv(cfg)
+    env = env_lib.GaphlEnv(cfg, backend=a.backend)
     act = policy.teacher if a.actor == "teacher" else policy.student
     ter = T.eval_flat(length_m=max(20.0, 2 * a.vx * a.seconds))
     steps = int(round(a.seconds / cfg.ctrl_dt_s))

@@ -50,6 +50,8 @@ PROBES = (
     ("probe/episode_distance_m", "distance m", "{:.2f}"),
     ("probe/touchdown_air_time_s", "air time s", "{:.3f}"),
     ("probe/survival", "survival", "{:.3f}"),
+    ("episode_length", "episode steps", "{:.0f}"),
+    ("action_std", "action std", "{:.3f}"),
 )
 """(metrics key, column, format) of the report's per-iteration table."""
 SCORE_KEY = "probe/tracking_lin_vel"
