@@ -76,10 +76,11 @@ def test_native_golden_parity_catches_a_one_percent_knee_gain(golden_envs):
         env_golden.assert_matches(got, want)
 
 
-def test_a_blown_up_simulation_is_terminated_and_reset(golden_envs):
+def test_a_blown_up_simulation_is_terminated_and_reset(golden_envs, tmp_path, monkeypatch, capfd):
     """NaN velocities in one env: MuJoCo would reset it to qpos0 silently; here its episode ends as
-    terminated (the termination penalty is paid), it restarts finite, the fault is counted, the other envs
-    step on."""
+    terminated (the termination penalty is paid), it restarts finite, the fault is counted and reported, the
+    other envs step on."""
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes its warnings to MUJOCO_LOG.TXT in the working directory
     mjx_env, native_env, reset_from, native_step = golden_envs
     zeros = jnp.zeros((env_golden.T.MAX_BOXES, 3))
     state = reset_from(jax.random.split(jax.random.PRNGKey(3), 4), 0, 0, zeros, zeros, jnp.zeros(3), 0.0,
@@ -93,6 +94,7 @@ def test_a_blown_up_simulation_is_terminated_and_reset(golden_envs):
     assert float(nxt.metrics["reward/termination"][1]) < 0 and np.isfinite(np.asarray(nxt.reward)).all()
     assert int(nxt.info["step_count"][1]) == 0 and np.isfinite(np.asarray(nxt.pipeline_state.qpos)).all()
     np.testing.assert_array_equal(np.asarray(nxt.info["step_count"]), [1, 0, 1, 1])
+    assert "simulation(s) [1] blew up" in capfd.readouterr().err
 
 
 @pytest.fixture(scope="module")

@@ -23,12 +23,13 @@ resets, checkpoints and parity tests are the same for both backends; the batch i
 - Faults: MuJoCo's auto-reset to ``qpos0`` on a bad ``qacc`` is disabled (``mjDSBL_AUTORESET``); a simulation
   that raises ``SimulationError`` or adds a warning in a call comes back with a NaN ``qpos``, which the env
   terminates and resets like any non-finite state (``GaphlEnv._terminate``); :attr:`NativePhysics.faults`
-  counts them.
+  counts them and each is reported on stderr.
 """
 
 from __future__ import annotations
 
 import copy
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -152,7 +153,11 @@ class NativePhysics:
             except mj_batch.SimulationError as e:
                 faulted[e.ids] = True
         faulted |= s.new_warnings()
-        self.faults += int(faulted.sum())
+        if faulted.any():
+            self.faults += int(faulted.sum())
+            print(f"[native] simulation(s) {np.flatnonzero(faulted).tolist()} blew up (MuJoCo error or "
+                  f"warning; MUJOCO_LOG.TXT has MuJoCo's words): terminated and reset; {self.faults} in this "
+                  "run", file=sys.stderr, flush=True)
         out = {k: np.asarray(v, np.float32) for k, v in {**s.state, **s.derived}.items()}
         out["qpos"][faulted] = np.nan
         return out, tau.astype(np.float32), desired.astype(np.float32)
