@@ -8,6 +8,8 @@ Sections (``--sections``; each prints its markdown table as it goes, ``--out`` w
 - ``jax``: the env's own JAX time per env step with the physics stubbed out (the backend returns its input),
   before (every env rebuilds a fresh episode every step and a select keeps the done ones, the old
   auto-reset) and after (``GaphlEnv._reset_done``: only the done envs).
+- ``callback``: the cost of the native step's ordered ``io_callback`` per control step, out of the jitted
+  scan and back (the alternative, a host loop around two jitted halves, pays two dispatches per step).
 - ``train``: stage 01's jitted PPO iteration (rollout + update) in env steps/s for both backends, with the
   default learner and with pipeline.yaml's ``cpu_native`` learner, split into the rollout (the same env
   steps under the policy's mean action, no update) and the update.
@@ -42,7 +44,7 @@ MODELS = {"plane (walk_flat_v2)": "walk_flat_v2", "4 slots (walk_terrain_v2)": "
 
 @dataclasses.dataclass(frozen=True)
 class Args:
-    sections: tuple[str, ...] = ("env", "jax", "train")
+    sections: tuple[str, ...] = ("env", "jax", "callback", "train")
     num_envs: tuple[int, ...] = (16, 64, 256)
     """env counts of the env section"""
     steps: int = 50
@@ -185,7 +187,40 @@ def header(args: Args) -> list[str]:
             f"`python bench/cpu.py --sections {' '.join(args.sections)}`", ""]
 
 
-SECTIONS = {"env": section_env, "jax": section_jax, "train": section_train}
+def section_callback(args: Args) -> list[str]:
+    """What the native step pays for leaving XLA: an ordered ``io_callback`` per control step inside the
+    jitted scan, carrying a (64, 38) and a (64, 37) array out and back, against the same scan without it."""
+    from jax.experimental import io_callback
+
+    q, v = jnp.zeros((64, 38)), jnp.zeros((64, 37))
+
+    def host(q, v):
+        return q + 1.0, v
+
+    def scan(use_callback: bool):
+        @jax.jit
+        def run(q, v):
+            def body(c, _):
+                q, v = c
+                if use_callback:
+                    q, v = io_callback(host, (jax.ShapeDtypeStruct(q.shape, q.dtype),
+                                              jax.ShapeDtypeStruct(v.shape, v.dtype)), q, v, ordered=True)
+                else:
+                    q = q + 1.0
+                return (q, v), None
+            return jax.lax.scan(body, (q, v), None, length=1000)[0]
+        jax.block_until_ready(run(q, v))
+        t0 = time.perf_counter()
+        jax.block_until_ready(run(q, v))
+        return (time.perf_counter() - t0) / 1000 * 1e6
+
+    with_cb, without = scan(True), scan(False)
+    return ["| per control step (1000-step jitted scan) | µs |", "|---|---|",
+            f"| ordered io_callback out to numpy and back | {with_cb:.1f} |",
+            f"| the same scan without it | {without:.1f} |"]
+
+
+SECTIONS = {"env": section_env, "jax": section_jax, "train": section_train, "callback": section_callback}
 
 
 def main(args: Args) -> str:

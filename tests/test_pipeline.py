@@ -407,7 +407,7 @@ def test_status_runs_on_the_real_pipeline(tmp_path):
 
 def test_real_pipeline_declares_the_contracted_stages_and_profiles():
     pipeline = pl.load_pipeline(REPO / "pipeline.yaml")
-    assert set(pipeline.profiles) == {"smoke", "cpu", "gpu", "paper", "walk"}
+    assert set(pipeline.profiles) == {"smoke", "cpu", "cpu_native", "gpu", "paper", "walk"}
     assert pipeline.stage("02_collect_depth").upstream == (("01_train_teacher_student", "policies"),)
     assert pipeline.stage("03_train_unet").upstream == (("02_collect_depth", "dataset"),)
     assert set(pipeline.stage("05_export_deploy").upstream) == {("01_train_teacher_student", "policies"),
@@ -419,7 +419,7 @@ def test_real_pipeline_declares_the_contracted_stages_and_profiles():
         assert "src/gaphl" in stage.deps and stage.script in stage.deps
 
 
-@pytest.mark.parametrize("profile", ["smoke", "cpu", "gpu", "paper", "walk"])
+@pytest.mark.parametrize("profile", ["smoke", "cpu", "cpu_native", "gpu", "paper", "walk"])
 def test_real_stage_scripts_accept_every_flag_the_runner_passes(profile):
     pipeline = pl.load_pipeline(REPO / "pipeline.yaml")
     problems = {s.name: pl.args_mismatches(pipeline, s, profile) for s in pipeline.stages}
