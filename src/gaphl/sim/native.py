@@ -47,11 +47,11 @@ from gaphl.sim.physics import PhysicsInput, PhysicsOutput, data_field, replace_d
 STATE_FIELDS = ("qpos", "qvel", "qacc_warmstart", "time")
 """The simulation state loaded from the env at every call (everything else of ``mj_step``'s input is set by
 the call: ctrl every physics step, xfrc_applied)."""
-DATA_FIELDS = ("qpos", "qvel", "qacc_warmstart", "time", "ctrl", "xfrc_applied", "qacc", "xpos", "xquat",
-               "xmat", "xipos", "ximat", "geom_xpos", "geom_xmat", "site_xpos", "site_xmat", "subtree_com",
-               "cvel", "actuator_force", "sensordata", "cfrc_ext")
-"""The ``mjx.Data`` fields a native step writes back (the env, the camera and the evaluation read only
-these); other fields keep the values of the episode's reset."""
+DATA_FIELDS = ("qpos", "qvel", "qacc_warmstart", "time", "ctrl", "qacc", "xpos", "xquat", "xmat", "geom_xpos",
+               "geom_xmat", "site_xpos", "site_xmat", "subtree_com", "cvel", "cfrc_ext")
+"""The ``mjx.Data`` fields a native step writes back: what the env (``gaphl.sim.measure``, the observations),
+the depth camera (base pose, robot geoms for its rays) and the evaluation read; other fields keep the values
+of the episode's reset (each field copied back costs time on every step)."""
 _MODEL_FIELDS = ("body_mass", "body_ipos", "body_inertia", "geom_friction", "geom_solref")
 _FORCE_SENSORS = (mujoco.mjtSensor.mjSENS_ACCELEROMETER, mujoco.mjtSensor.mjSENS_FORCE,
                   mujoco.mjtSensor.mjSENS_TORQUE, mujoco.mjtSensor.mjSENS_FRAMELINACC,
@@ -158,7 +158,7 @@ class NativePhysics:
             print(f"[native] simulation(s) {np.flatnonzero(faulted).tolist()} blew up (MuJoCo error or "
                   f"warning; MUJOCO_LOG.TXT has MuJoCo's words): terminated and reset; {self.faults} in this "
                   "run", file=sys.stderr, flush=True)
-        out = {k: np.asarray(v, np.float32) for k, v in {**s.state, **s.derived}.items()}
+        out = {k: np.asarray(s.state[k] if k in s.state else s.derived[k], np.float32) for k in DATA_FIELDS}
         out["qpos"][faulted] = np.nan
         return out, tau.astype(np.float32), desired.astype(np.float32)
 
