@@ -34,6 +34,7 @@ import tyro
 
 from gaphl.core.fileio import write_text_atomic
 from gaphl.rl import networks, ppo, recipes
+from gaphl.rl.ppo import train as ppo_train
 from gaphl.runner.config import load_pipeline, resolve_params, stage_inputs
 from gaphl.sim import env as env_lib
 from gaphl.sim import mirror, physics
@@ -151,8 +152,9 @@ def train_case(backend: str, learner: str, args: Args) -> dict:
     zeros, teacher = jnp.zeros(n), jnp.zeros(n, bool)
 
     @jax.jit
-    def rollout(params, normalizer, env_state, key):  # the iteration's rollout alone: same env, same policy
-        return ppo.rollout(env, cfg, net, params, normalizer, env_state, zeros, zeros, teacher, key).env_state
+    def rollout(params, normalizer, env_state, key):  # the rollout alone: same env, same policy
+        out = ppo_train.rollout(env, cfg, net, params, normalizer, env_state, zeros, zeros, teacher, key)
+        return out.env_state
 
     key = jax.random.PRNGKey(5)
     es = rollout(state.params, state.normalizer, state.env_state, key)
