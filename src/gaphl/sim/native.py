@@ -76,7 +76,7 @@ class _Sims:
         self.batch = b = mj_batch.Batch(model, nsim, nthread)
         self.state = {name: b.bind(name) for name in STATE_FIELDS + ("ctrl", "xfrc_applied")}
         self.model = {name: b.expand(name) for name in _MODEL_FIELDS}
-        self.slots = {name: b.expand(name) for name in ("geom_pos", "geom_size", "geom_rbound", "geom_aabb")}
+        self.slots = {name: b.expand(name) for name in scene.SLOT_GEOM_FIELDS}
         self.derived = {name: b.bind(name) for name in DATA_FIELDS if name not in self.state}
         self.warnings = self._warning_count()
 
@@ -129,14 +129,11 @@ class NativePhysics:
             s.state[k][...] = np.reshape(state[k], s.state[k].shape)
         for k in _MODEL_FIELDS:
             s.model[k][...] = fields[k]
-        num_slots = fields["slot_pos"].shape[1]
-        if num_slots:
-            sl = slice(scene.FIRST_SLOT_GEOM_ID, scene.FIRST_SLOT_GEOM_ID + num_slots)
-            size = np.asarray(fields["slot_size"], np.float64)
-            s.slots["geom_pos"][:, sl] = fields["slot_pos"]
-            s.slots["geom_size"][:, sl] = size
-            s.slots["geom_rbound"][:, sl] = np.linalg.norm(size, axis=-1)
-            s.slots["geom_aabb"][:, sl] = np.concatenate([np.zeros_like(size), size], axis=-1)
+        if fields["slot_pos"].shape[1]:
+            sl, slot_fields = scene.slot_geom_fields(np.asarray(fields["slot_pos"], np.float64),
+                                                     np.asarray(fields["slot_size"], np.float64))
+            for name, v in slot_fields.items():
+                s.slots[name][:, sl] = v
         xfrc = s.state["xfrc_applied"]
         xfrc[...] = 0.0
         xfrc[:, self.ids.base_body, 0:3] = push_force

@@ -1,7 +1,8 @@
 """Domain randomization (paper Sec. IV-B): per-env physical parameters kept in the env state.
 
-Randomized per episode (sampled at reset, applied to the shared ``mjx.Model`` inside ``step`` with
-``model.tree_replace``, so a vmapped env carries one parameter set per env without batching the model):
+Randomized per episode (sampled at reset, carried in the env state and handed to the physics backend every
+step as ``physics.ModelFields``, so a vmapped env carries one parameter set per env without batching the
+model):
 
 - mass: base (pelvis) mass + U(base_mass_add_kg); waist (waist links + torso) and leg link masses x U(scale);
 - base centre of mass offset U(+-base_com_offset_m) per axis; base inertia x U(scale);
@@ -135,14 +136,6 @@ def for_episode(
     dr = sample(key, model, groups, kp, kd, cfg, pushes_enabled=pushes_enabled)
     nom = nominal(model, kp, kd)
     return jax.tree_util.tree_map(lambda a, b: jnp.where(nominal_where, a, b), nom, dr)
-
-
-def apply_to_model(model, dr: Randomization):
-    """The model with this env's physical parameters (cheap: replaces array leaves)."""
-    return model.tree_replace({
-        "body_mass": dr.body_mass, "body_ipos": dr.body_ipos, "body_inertia": dr.body_inertia,
-        "geom_friction": dr.geom_friction, "geom_solref": dr.geom_solref,
-    })
 
 
 def push_step(

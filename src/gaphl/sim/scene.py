@@ -32,6 +32,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from gaphl.core.rotations import array_module
 from gaphl.sim import terrain as T
 from gaphl.sim.robot import constants as rc
 
@@ -178,31 +179,38 @@ def select_slots(terrain: T.Terrain, query_xy: jax.Array, num_slots: int) -> tup
     return terrain.box_pos[idx], terrain.box_half_size[idx]
 
 
+SLOT_GEOM_FIELDS = ("geom_pos", "geom_size", "geom_rbound", "geom_aabb")
+"""The model fields a slot update writes (:func:`slot_geom_fields`)."""
+
+
+def slot_geom_fields(slot_pos, slot_size) -> tuple[slice, dict]:
+    """(the slots' geom ids as a slice, {``SLOT_GEOM_FIELDS``: their K rows}) for K boxes (``(..., K, 3)``
+    centres and half-sizes; numpy in -> numpy out, JAX in -> JAX out): what every model
+    that steps the slots (MJX, a native MjModel, the native batch) writes."""
+    xp = array_module(slot_pos, slot_size)
+    k = slot_pos.shape[-2]
+    return slice(FIRST_SLOT_GEOM_ID, FIRST_SLOT_GEOM_ID + k), {
+        "geom_pos": slot_pos, "geom_size": slot_size, "geom_rbound": xp.linalg.norm(slot_size, axis=-1),
+        # the local-frame box: centre 0, half-size
+        "geom_aabb": xp.concatenate([xp.zeros_like(slot_size), slot_size], axis=-1),
+    }
+
+
 def apply_slots(mjx_model: mjx.Model, slot_pos: jax.Array, slot_size: jax.Array) -> mjx.Model:
     """Writes K boxes into the model's slots: geom_pos, geom_size and the derived geom_rbound, geom_aabb.
 
     slot_pos, slot_size: (K, 3) (K must equal the model's slot count). Call inside the per-env function;
     under vmap the four fields become per-env.
     """
-    k = slot_pos.shape[0]
-    sl = slice(FIRST_SLOT_GEOM_ID, FIRST_SLOT_GEOM_ID + k)
-    aabb = jnp.concatenate([jnp.zeros_like(slot_size), slot_size], axis=-1)  # local-frame centre, half-size
-    return mjx_model.replace(
-        geom_pos=mjx_model.geom_pos.at[sl].set(slot_pos),
-        geom_size=mjx_model.geom_size.at[sl].set(slot_size),
-        geom_rbound=mjx_model.geom_rbound.at[sl].set(jnp.linalg.norm(slot_size, axis=-1)),
-        geom_aabb=mjx_model.geom_aabb.at[sl].set(aabb),
-    )
+    sl, fields = slot_geom_fields(slot_pos, slot_size)
+    return mjx_model.replace(**{name: getattr(mjx_model, name).at[sl].set(v) for name, v in fields.items()})
 
 
 def apply_slots_mj(mj_model: mujoco.MjModel, slot_pos: np.ndarray, slot_size: np.ndarray) -> None:
     """In-place numpy twin of :func:`apply_slots` for a native ``mujoco.MjModel`` (sim-to-sim, viewers)."""
-    k = len(slot_pos)
-    sl = slice(FIRST_SLOT_GEOM_ID, FIRST_SLOT_GEOM_ID + k)
-    mj_model.geom_pos[sl] = slot_pos
-    mj_model.geom_size[sl] = slot_size
-    mj_model.geom_rbound[sl] = np.linalg.norm(slot_size, axis=-1)
-    mj_model.geom_aabb[sl] = np.concatenate([np.zeros_like(slot_size), slot_size], axis=-1)
+    sl, fields = slot_geom_fields(np.asarray(slot_pos), np.asarray(slot_size))
+    for name, v in fields.items():
+        getattr(mj_model, name)[sl] = v
 
 
 def terrain_boxes_xml(terrain: T.Terrain, name_prefix: str = "terrain_box") -> str:
