@@ -34,7 +34,7 @@ import tyro
 
 from gaphl.core.fileio import write_text_atomic
 from gaphl.rl import networks, ppo, recipes
-from gaphl.rl.ppo import train as ppo_train
+from gaphl.rl.ppo import train
 from gaphl.runner.config import load_pipeline, resolve_params, stage_inputs
 from gaphl.sim import env as env_lib
 from gaphl.sim import mirror, physics
@@ -153,7 +153,7 @@ def train_case(backend: str, learner: str, args: Args) -> dict:
 
     @jax.jit
     def rollout(params, normalizer, env_state, key):  # the rollout alone: same env, same policy
-        out = ppo_train.rollout(env, cfg, net, params, normalizer, env_state, zeros, zeros, teacher, key)
+        out = train.rollout(env, cfg, net, params, normalizer, env_state, zeros, zeros, teacher, key)
         return out.env_state
 
     key = jax.random.PRNGKey(5)
