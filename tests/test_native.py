@@ -190,3 +190,36 @@ def test_a_model_without_an_acceleration_sensor_is_refused():
     native.require_cfrc_ext(m)
     with pytest.raises(ValueError, match="accelerometer"):
         native.require_cfrc_ext(m2)
+
+
+def test_a_depth_frame_on_native_matches_mjx_within_a_millimetre(golden_envs):
+    """Stage 02's camera (``camera.capture``) with the robot's rays through each backend (``mujoco.batch``'s
+    ``ray`` vs ``mjx.ray``) from the same states: the noise-free frames agree within 1 mm (measured 7e-6 m),
+    and the legs really occlude the ground in them (a quarter of the pixels)."""
+    from gaphl.perception import camera
+
+    mjx_env, native_env, reset_from, _ = golden_envs
+    zeros = jnp.zeros((env_golden.T.MAX_BOXES, 3))
+    state = reset_from(jax.random.split(jax.random.PRNGKey(5), 4), 0, 0, zeros, zeros, jnp.zeros(3), 0.0,
+                       False)
+    qpos = state.pipeline_state.qpos
+    swing = {"left_hip_pitch": -0.6, "right_knee": 1.0, "left_knee": 0.4}
+    for name, q in swing.items():
+        qpos = qpos.at[:, 7 + rc.JOINT_NAMES.index(name)].add(q)
+    qpos = qpos.at[1, 3:7].set(jnp.array([0.995, 0.03, -0.05, 0.08]))  # one base tilted (not normalized)
+    data = state.pipeline_state.replace(qpos=qpos)
+    terrain = env_golden.T.Terrain(state.info["box_pos"], state.info["box_half_size"])
+    rig = camera.make_rig(mjx_env.mj_model)
+    keys = jax.random.split(jax.random.PRNGKey(0), 4)
+
+    class NoRobot:
+        def ray(self, data, pnt, vec, geomgroup, bodyexclude):
+            return -jnp.ones(pnt.shape[:2])
+
+    frames = {name: jax.jit(lambda d, t, k, p=p: camera.capture(rig, p, d, t, k))(data, terrain, keys)
+              for name, p in (("mjx", mjx_env.physics), ("native", native_env.physics), ("none", NoRobot()))}
+    want, got = np.asarray(frames["mjx"]["depth_clean_m"]), np.asarray(frames["native"]["depth_clean_m"])
+    np.testing.assert_allclose(got, want, atol=1e-3, rtol=0)
+    legs = np.abs(want - np.asarray(frames["none"]["depth_clean_m"])) > 0.05
+    assert legs.mean(axis=(1, 2)).min() > 0.1  # in every env the legs hide some of the ground (measured 0.25)
+    np.testing.assert_array_equal(frames["native"]["height_mask"], frames["mjx"]["height_mask"])

@@ -12,7 +12,6 @@ import jax
 import jax.numpy as jnp
 import matplotlib
 import numpy as np
-from mujoco import mjx
 
 from gaphl.core import stage_io as sio
 from gaphl.perception import camera
@@ -37,8 +36,9 @@ def depth_frames(path: Path, env, rig: camera.DepthRig, examples: dict[int, dict
         st = env.reset_with_terrain(jax.random.PRNGKey(0), tile.box_pos, tile.box_half_size, jnp.zeros(3),
                                     0.0)
         ps = st.pipeline_state
-        ps = mjx.kinematics(env.mjx_model, ps.replace(qpos=ps.qpos.at[0:2].set(xy)))
-        shot = camera.capture(rig, env.mjx_model, ps, tile, jax.random.PRNGKey(1), None)
+        one = jax.tree_util.tree_map(lambda x: x[None], (ps.replace(qpos=ps.qpos.at[0:2].set(xy)), tile))
+        shot = camera.capture(rig, env.physics, *one, jax.random.PRNGKey(1)[None], None)
+        shot = jax.tree_util.tree_map(lambda x: x[0], shot)
         yaw = camera.yaw_of_mat(camera.quat_to_mat(shot["base_quat_wxyz"]))
         return shot, grid.clip_heights(T.heightmap(tile, shot["base_pos_m"], yaw))
 

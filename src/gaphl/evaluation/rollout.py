@@ -113,10 +113,9 @@ def make_rollout(env: env_lib.GaphlEnv, actor, unet_apply, rig):
     qadr, dadr = jnp.asarray(env.joint_qpos_adr), jnp.asarray(env.joint_dof_adr)
 
     def through_unet(state, key, unet_params):
-        def one(data, box_pos, box_half, k):
-            return camera.capture(rig, env.mjx_model, data, T.Terrain(box_pos, box_half), k)
         keys = jax.random.split(key, state.obs["o_pro"].shape[0])
-        frame = jax.vmap(one)(state.pipeline_state, state.info["box_pos"], state.info["box_half_size"], keys)
+        frame = camera.capture(rig, env.physics, state.pipeline_state,
+                               T.Terrain(state.info["box_pos"], state.info["box_half_size"]), keys)
         height, _ = unet_apply(unet_params, frame["height_raw"], frame["height_mask"])
         return {**state.obs, "height_noisy": height.reshape(height.shape[0], -1)}
 

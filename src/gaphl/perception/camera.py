@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
+from typing import Protocol
 
 import jax
 import jax.numpy as jnp
@@ -271,6 +272,15 @@ def ray_distances_to_depth(dist, inv_norm, cfg: CameraConfig, intr: CameraIntrin
     return jnp.where(ok, depth, 0.0).astype(jnp.float32).reshape(intr.height_px, intr.width_px)
 
 
+def with_terrain_hits(dist, terrain: T.Terrain | None, cam_pos_w, vecs):
+    """Ray lengths (R,) (-1 = miss) with the boxes and pit floor of ``terrain`` ((M, 3) arrays) hit too."""
+    if terrain is None:
+        return dist
+    dist_t = T.ray_distance(terrain, jnp.broadcast_to(cam_pos_w, vecs.shape), vecs)  # inf = miss
+    best = jnp.minimum(jnp.where(dist < 0, jnp.inf, dist), dist_t)
+    return jnp.where(jnp.isinf(best), -1.0, best)
+
+
 def render_depth(
     m,
     d,
@@ -282,29 +292,24 @@ def render_depth(
     geomgroup: Sequence[int] = (),
     terrain: T.Terrain | None = None,
 ):
-    """Noise-free depth image (H, W) of one MJX state: ``mjx.ray`` vmapped over the pixels.
+    """Noise-free depth image (H, W) of one MJX state at the poses it holds (``d.xpos``, ``d.geom_xpos``).
 
     Rays hit the model geoms selected by ``geomgroup`` (MuJoCo's 6-group mask; empty = all) except those of
     ``base_body_id`` (the camera's own body), so the legs occlude the ground. If ``terrain`` ((M, 3) arrays)
     is given, rays also hit all its boxes and the pit floor through ``terrain.ray_distance``: use it with
     ``geomgroup=ROBOT_GEOMGROUP`` because the model's collision slots hold only the boxes nearest the feet,
     while the camera sees the whole 2 m x 1 m footprint. jit/vmap-able (static: cfg, intr, ids, geomgroup).
+    :func:`capture` takes the env's frames through the physics backend instead.
     """
-    from mujoco import mjx  # local: numpy-only users of this module (deploy runtime) never load mjx
-
     cam_pos_w, cam_mat_w = camera_pose_world(
         d.xpos[base_body_id], d.xmat[base_body_id], jnp.asarray(cam_pos_base_m), jnp.asarray(cam_mat_base)
     )
     vecs, inv_norm = ray_dirs_world(intr, cam_mat_w)
-    dist, _ = jax.vmap(
-        lambda v: mjx.ray(m, d, cam_pos_w, v, geomgroup=tuple(geomgroup), flg_static=True,
-                          bodyexclude=base_body_id)
-    )(vecs)
-    if terrain is not None:
-        dist_t = T.ray_distance(terrain, jnp.broadcast_to(cam_pos_w, vecs.shape), vecs)  # inf = miss
-        best = jnp.minimum(jnp.where(dist < 0, jnp.inf, dist), dist_t)
-        dist = jnp.where(jnp.isinf(best), -1.0, best)
-    return ray_distances_to_depth(dist, inv_norm, cfg, intr)
+    from gaphl.sim import physics  # local: numpy-only users of this module (deploy runtime) never load mjx
+
+    dist = physics.mjx_ray_distances(m, d, jnp.broadcast_to(cam_pos_w, vecs.shape), vecs, tuple(geomgroup),
+                                     base_body_id)
+    return ray_distances_to_depth(with_terrain_hits(dist, terrain, cam_pos_w, vecs), inv_norm, cfg, intr)
 
 
 def extrinsics_from_model(mj_model) -> tuple[np.ndarray, np.ndarray]:
@@ -432,33 +437,54 @@ CAPTURE_NUM_BOXES = 64
 identical depth to the full 260-box tile on all six terrain types at level 9, up to the tile edge)."""
 
 
-def capture(rig: DepthRig, mjx_model, data, terrain: T.Terrain, key,
+class RobotRays(Protocol):
+    """What :func:`capture` needs of a physics backend (``gaphl.sim.physics``)."""
+
+    def ray(self, data, pnt, vec, geomgroup: Sequence[int], bodyexclude: int) -> jax.Array:
+        """(N, R) ray lengths (-1 = miss) from ``pnt`` along ``vec`` (N, R, 3) to the geoms of N env states
+        placed by their ``qpos``."""
+
+
+def capture(rig: DepthRig, physics: RobotRays, data, terrain: T.Terrain, keys,
             augment: HeightmapAugmentConfig | None = None) -> dict:
-    """One simulated frame of one env (vmap over envs with ``mjx_model`` unbatched).
+    """One simulated frame of each of N envs (every leaf batched; ``keys`` (N, 2)).
 
-    Depth is ray-cast against the robot's geoms (``mjx.ray``, camera body excluded) and the full terrain tile,
-    then corrupted by ``rig.noise``; the raw map is projected with the nominal extrinsics (``augment=None``,
-    the deploy-time function) or with the calibration/bias/dropout augmentation. The base pose is the one the
-    kinematics of ``data`` were computed for (``data.xpos``/``data.xquat`` of the base body), the pose the
-    camera saw. Returns ``depth_m`` (H, W) noisy, ``depth_clean_m`` (H, W), ``height_raw`` (25, 17),
-    ``height_mask`` (25, 17) bool, ``base_pos_m`` (3,), ``base_quat_wxyz`` (4,).
+    The frame is of the state ``data.qpos`` (the camera at the base pose of the free joint, the robot's geoms
+    where that ``qpos`` places them): depth is ray-cast against the robot's geoms through the physics
+    backend (``physics.ray``: ``mjx.ray`` or ``mujoco.batch``'s ``ray``, camera body excluded) and against the
+    full terrain tile (``terrain.ray_distance``), then corrupted by ``rig.noise``; the raw map is projected
+    with the nominal extrinsics (``augment=None``, the deploy-time function) or with the
+    calibration/bias/dropout augmentation. Returns, per env, ``depth_m`` (H, W) noisy, ``depth_clean_m``
+    (H, W), ``height_raw`` (25, 17), ``height_mask`` (25, 17) bool, ``base_pos_m`` (3,), ``base_quat_wxyz``
+    (4,).
     """
-    k_noise, k_aug = jax.random.split(key)
-    if terrain.box_pos.shape[0] > CAPTURE_NUM_BOXES:  # cast the nearest boxes only: 4x fewer ray-box tests
-        from gaphl.sim import scene  # scene imports mujoco/mjx; keep camera's numpy path free of it
-
-        terrain = T.Terrain(*scene.select_slots(terrain, data.xpos[rig.base_body_id, None, :2],
-                                                          CAPTURE_NUM_BOXES))
     pos = jnp.asarray(rig.cam_pos_base_m, jnp.float32)
     mat = jnp.asarray(rig.cam_mat_base, jnp.float32)
-    clean = render_depth(mjx_model, data, rig.camera, rig.intrinsics, pos, mat, rig.base_body_id,
-                         geomgroup=ROBOT_GEOMGROUP, terrain=terrain)
-    noisy = apply_depth_noise(k_noise, clean, rig.noise)
-    base_pos = data.xpos[rig.base_body_id]
-    base_quat = data.xquat[rig.base_body_id]
-    if augment is None:
-        height, mask = depth_to_heightmap(noisy, rig.intrinsics, pos, mat, base_quat)
-    else:
-        height, mask = raw_heightmap_augmented(k_aug, noisy, rig.intrinsics, pos, mat, base_quat, augment)
-    return {"depth_m": noisy, "depth_clean_m": clean, "height_raw": height, "height_mask": mask,
-            "base_pos_m": base_pos, "base_quat_wxyz": base_quat}
+    base_pos, base_quat = data.qpos[:, 0:3], data.qpos[:, 3:7]  # the base's free joint
+    base_quat = base_quat / jnp.linalg.norm(base_quat, axis=-1, keepdims=True)  # as kinematics normalize it
+
+    def rays(p, q):
+        cam_pos_w, cam_mat_w = camera_pose_world(p, quat_to_mat(q), pos, mat)
+        return (cam_pos_w, *ray_dirs_world(rig.intrinsics, cam_mat_w))
+
+    cam_pos_w, vecs, inv_norm = jax.vmap(rays)(base_pos, base_quat)
+    robot = physics.ray(data, jnp.broadcast_to(cam_pos_w[:, None], vecs.shape), vecs, ROBOT_GEOMGROUP,
+                        rig.base_body_id)
+
+    def frame(dist, cam_pos_w, vecs, inv_norm, base_pos, base_quat, terrain, key):
+        k_noise, k_aug = jax.random.split(key)
+        if terrain.box_pos.shape[0] > CAPTURE_NUM_BOXES:  # the nearest boxes only: 4x fewer ray-box tests
+            from gaphl.sim import scene  # scene imports mujoco/mjx; keep camera's numpy path free of it
+
+            terrain = T.Terrain(*scene.select_slots(terrain, base_pos[None, :2], CAPTURE_NUM_BOXES))
+        dist = with_terrain_hits(dist, terrain, cam_pos_w, vecs)
+        clean = ray_distances_to_depth(dist, inv_norm, rig.camera, rig.intrinsics)
+        noisy = apply_depth_noise(k_noise, clean, rig.noise)
+        if augment is None:
+            height, mask = depth_to_heightmap(noisy, rig.intrinsics, pos, mat, base_quat)
+        else:
+            height, mask = raw_heightmap_augmented(k_aug, noisy, rig.intrinsics, pos, mat, base_quat, augment)
+        return {"depth_m": noisy, "depth_clean_m": clean, "height_raw": height, "height_mask": mask,
+                "base_pos_m": base_pos, "base_quat_wxyz": base_quat}
+
+    return jax.vmap(frame)(robot, cam_pos_w, vecs, inv_norm, base_pos, base_quat, terrain, keys)

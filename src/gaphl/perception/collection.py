@@ -34,8 +34,7 @@ def make_block(env, rig: camera.DepthRig, act: Callable, num_envs: int, record_e
     def take_frames(state, key):
         ps, info = state.pipeline_state, state.info
         tiles = T.Terrain(info["box_pos"], info["box_half_size"])
-        shots = jax.vmap(lambda d, t, k: camera.capture(rig, env.mjx_model, d, t, k, augment))(
-            ps, tiles, jax.random.split(key, num_envs))
+        shots = camera.capture(rig, env.physics, ps, tiles, jax.random.split(key, num_envs), augment)
         yaw = jax.vmap(lambda q: camera.yaw_of_mat(camera.quat_to_mat(q)))(shots["base_quat_wxyz"])
         gt = grid.clip_heights(jax.vmap(T.heightmap)(tiles, shots["base_pos_m"], yaw))  # the policy's range
         return {**shots, "height_gt": gt, "command": info["command"], "terrain_type": info["terrain_type"],

@@ -159,6 +159,23 @@ class NativePhysics:
         out["qpos"][faulted] = np.nan
         return out, tau.astype(np.float32), desired.astype(np.float32)
 
+    def host_ray(self, qpos, pnt, vec, geomgroup: tuple[int, ...], bodyexclude: int) -> np.ndarray:
+        """numpy in, numpy out: (N, R) ray lengths (-1 = miss) of ``Batch.ray`` (``mj_ray`` per ray after
+        ``mj_kinematics`` of each simulation's loaded ``qpos``; the next :meth:`host_step` reloads the
+        state)."""
+        s = self.sims(len(qpos))
+        s.state["qpos"][...] = qpos
+        dist, _ = s.batch.ray(np.asarray(pnt), np.asarray(vec), geomgroup=np.asarray(geomgroup, np.uint8),
+                              flg_static=True, bodyexclude=bodyexclude)
+        return dist.astype(np.float32)
+
+    def ray(self, data: mjx.Data, pnt: jax.Array, vec: jax.Array, geomgroup: tuple[int, ...],
+            bodyexclude: int) -> jax.Array:
+        """``physics.Backend.ray`` on the host (an ordered ``io_callback`` to :meth:`host_ray`)."""
+        out = jax.ShapeDtypeStruct(pnt.shape[:2], jnp.float32)
+        return io_callback(lambda q, p, v: self.host_ray(q, p, v, geomgroup, bodyexclude), out, data.qpos,
+                           pnt, vec, ordered=True)
+
     def step(self, inp: PhysicsInput) -> PhysicsOutput:
         n = inp.q_target.shape[0]
         shapes = {k: jax.ShapeDtypeStruct((n, *shape), dtype) for k, (shape, dtype) in self._shapes.items()}

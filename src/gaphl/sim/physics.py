@@ -74,6 +74,13 @@ class Backend(Protocol):
     def step(self, inp: PhysicsInput) -> PhysicsOutput:
         """``decimation`` PD physics steps of N envs (every leaf of ``inp`` has a leading env axis)."""
 
+    def ray(self, data: mjx.Data, pnt: jax.Array, vec: jax.Array, geomgroup: tuple[int, ...],
+            bodyexclude: int) -> jax.Array:
+        """(N, R) lengths of the rays from ``pnt`` along the unit ``vec`` (N, R, 3) to the model geoms of
+        ``geomgroup`` (MuJoCo's 6-group mask; the world body's included), ``bodyexclude``'s geoms ignored,
+        with every env's geoms placed by its ``qpos`` (its kinematics recomputed); -1 = miss. The depth
+        camera's robot rays (``gaphl.perception.camera.capture``)."""
+
 
 _IMPL_FIELDS = ("cfrc_ext",)  # fields the env reads from mjx.Data._impl
 
@@ -150,6 +157,23 @@ class MjxPhysics:
                             x.push_force, self.ids, self.torque_limit_nm, self.decimation)
         return jax.vmap(one)(inp)
 
+    def ray(self, data: mjx.Data, pnt: jax.Array, vec: jax.Array, geomgroup: tuple[int, ...],
+            bodyexclude: int) -> jax.Array:
+        """:meth:`Backend.ray`: ``mjx.kinematics`` of each env's ``qpos``, then :func:`mjx_ray_distances`."""
+        def one(d, p, v):
+            return mjx_ray_distances(self.mjx_model, mjx.kinematics(self.mjx_model, d), p, v, geomgroup,
+                                     bodyexclude)
+        return jax.vmap(one)(data, pnt, vec)
+
+
+def mjx_ray_distances(m: mjx.Model, d: mjx.Data, pnt: jax.Array, vec: jax.Array, geomgroup: tuple[int, ...],
+                      bodyexclude: int) -> jax.Array:
+    """(R,) lengths of one env's rays from ``pnt`` along the unit ``vec`` (R, 3) to the geoms of
+    ``geomgroup`` (empty = all) at the poses ``d`` holds, ``bodyexclude``'s ignored; -1 = miss
+    (``mjx.ray`` per ray)."""
+    return jax.vmap(lambda p, v: mjx.ray(m, d, p, v, geomgroup=geomgroup, flg_static=True,
+                                         bodyexclude=bodyexclude)[0])(pnt, vec)
+
 
 def make_backend(name: str, mj_model, mjx_model: mjx.Model, ids: ModelIds, torque_limit_nm, decimation: int,
                  **native_kw) -> Backend:
@@ -163,4 +187,5 @@ def make_backend(name: str, mj_model, mjx_model: mjx.Model, ids: ModelIds, torqu
 
 
 __all__ = ["BACKENDS", "Backend", "ModelFields", "MjxPhysics", "PhysicsInput", "PhysicsOutput",
-           "apply_fields", "data_field", "make_backend", "model_fields", "pd_steps", "replace_data_fields"]
+           "apply_fields", "data_field", "make_backend", "mjx_ray_distances", "model_fields", "pd_steps",
+           "replace_data_fields"]
