@@ -2,9 +2,11 @@
 
 :class:`NativePhysics` answers ``gaphl.sim.physics``' seam (``step(PhysicsInput) -> PhysicsOutput``) on the
 host: a ``jax.experimental.io_callback`` hands the N envs' state and model fields to :meth:`host_step`, which
-loads them into the batch's state rows and expanded model fields, runs ``decimation`` physics steps with the
-torque-limited PD law (``control.pd_torque``, numpy) before each, and copies the stepped state and the derived
-fields (:data:`DATA_FIELDS`) back into the envs' ``mjx.Data``. The env state stays in JAX, so the env's
+loads them into the batch's state rows and expanded model fields, runs ``decimation`` physics steps in one
+``Batch.step`` with the torque-limited PD law (``control.pd_torque``) in MuJoCo's own position actuators
+(:func:`pd_actuators`: the law at every physics step, in C), and copies the stepped state and the derived
+fields (:data:`DATA_FIELDS`) back into the envs' ``mjx.Data``. The robot rays of the depth camera go through
+``Batch.ray`` (:meth:`NativePhysics.ray`). The env state stays in JAX, so the env's
 resets, checkpoints and parity tests are the same for both backends; the batch is a stepper, not a store.
 
 - Precision: the batch runs in float64, the env state is float32 between control steps (as MJX is
@@ -40,7 +42,6 @@ from mujoco import batch as mj_batch
 from mujoco import mjx
 
 from gaphl.sim import scene
-from gaphl.sim.control import pd_demanded_torque
 from gaphl.sim.model_ids import ModelIds
 from gaphl.sim.physics import PhysicsInput, PhysicsOutput, data_field, replace_data_fields
 
@@ -53,9 +54,30 @@ DATA_FIELDS = ("qpos", "qvel", "qacc_warmstart", "time", "ctrl", "qacc", "xpos",
 the depth camera (base pose, robot geoms for its rays) and the evaluation read; other fields keep the values
 of the episode's reset (each field copied back costs time on every step)."""
 _MODEL_FIELDS = ("body_mass", "body_ipos", "body_inertia", "geom_friction", "geom_solref")
+_PD_FIELDS = ("actuator_gainprm", "actuator_biasprm")  # each env's kp, kd in its position actuators
+_PD_OUT = ("actuator_force", "actuator_length", "actuator_velocity")
 _FORCE_SENSORS = (mujoco.mjtSensor.mjSENS_ACCELEROMETER, mujoco.mjtSensor.mjSENS_FORCE,
                   mujoco.mjtSensor.mjSENS_TORQUE, mujoco.mjtSensor.mjSENS_FRAMELINACC,
                   mujoco.mjtSensor.mjSENS_FRAMEANGACC)
+
+
+def pd_actuators(model: mujoco.MjModel, torque_limit_nm: np.ndarray) -> None:
+    """Turn ``model``'s joint motors into the torque-limited PD law (``control.pd_torque``) in place: position
+    actuators ``force = clip(kp (ctrl - q) - kd qd, -limit, limit)`` with ``ctrl`` the joint target and each
+    env's kp, kd written into ``actuator_gainprm`` / ``actuator_biasprm``; then MuJoCo applies the law at
+    every physics step and one ``Batch.step(nstep=decimation)`` runs a control step (a Python loop over
+    the physics steps cost a batch call each, about a quarter of the step)."""
+    gear = model.actuator_gear
+    if not (np.all(model.actuator_trntype == mujoco.mjtTrn.mjTRN_JOINT) and np.all(gear[:, 0] == 1)
+            and np.all(gear[:, 1:] == 0)):
+        raise ValueError("the native backend's PD actuators need joint motors with gear 1")
+    model.actuator_gaintype[:] = mujoco.mjtGain.mjGAIN_FIXED
+    model.actuator_biastype[:] = mujoco.mjtBias.mjBIAS_AFFINE
+    model.actuator_gainprm[:] = 0.0
+    model.actuator_biasprm[:] = 0.0
+    model.actuator_ctrllimited[:] = 0
+    model.actuator_forcelimited[:] = 1
+    model.actuator_forcerange[:] = np.stack([-torque_limit_nm, torque_limit_nm], axis=-1)
 
 
 def require_cfrc_ext(mj_model: mujoco.MjModel) -> None:
@@ -75,7 +97,8 @@ class _Sims:
     def __init__(self, model: mujoco.MjModel, nsim: int, nthread: int):
         self.batch = b = mj_batch.Batch(model, nsim, nthread)
         self.state = {name: b.bind(name) for name in STATE_FIELDS + ("ctrl", "xfrc_applied")}
-        self.model = {name: b.expand(name) for name in _MODEL_FIELDS}
+        self.model = {name: b.expand(name) for name in _MODEL_FIELDS + _PD_FIELDS}
+        self.pd = {name: b.bind(name) for name in _PD_OUT}
         self.slots = {name: b.expand(name) for name in scene.SLOT_GEOM_FIELDS}
         self.derived = {name: b.bind(name) for name in DATA_FIELDS if name not in self.state}
         self.warnings = self._warning_count()
@@ -107,6 +130,7 @@ class NativePhysics:
         self.model.body_sameframe[:] = mujoco.mjtSameFrame.mjSAMEFRAME_NONE
         self.ids, self.decimation, self.nthread = ids, decimation, nthread
         self.torque_limit_nm = np.asarray(torque_limit_nm, np.float64)
+        pd_actuators(self.model, self.torque_limit_nm[ids.actuator_joint_index])
         self.faults = 0
         self._sims: dict[int, _Sims] = {}
         # result shapes (per env) of every DATA_FIELDS leaf, from the env's mjx.Data layout
@@ -137,18 +161,17 @@ class NativePhysics:
         xfrc = s.state["xfrc_applied"]
         xfrc[...] = 0.0
         xfrc[:, self.ids.base_body, 0:3] = push_force
-        qt, kp, kd = (np.asarray(x, np.float64) for x in (q_target, kp, kd))
+        act = self.ids.actuator_joint_index
+        s.state["ctrl"][...] = np.asarray(q_target)[:, act]
+        kp, kd = np.asarray(kp)[:, act], np.asarray(kd)[:, act]
+        s.model["actuator_gainprm"][:, :, 0] = kp
+        s.model["actuator_biasprm"][:, :, 1] = -kp
+        s.model["actuator_biasprm"][:, :, 2] = -kd
         faulted = np.zeros(n, bool)
-        for _ in range(self.decimation):
-            q = s.state["qpos"][:, self.ids.joint_qpos_adr]
-            qd = s.state["qvel"][:, self.ids.joint_dof_adr]
-            desired = pd_demanded_torque(q, qd, qt, kp, kd)
-            tau = np.clip(desired, -self.torque_limit_nm, self.torque_limit_nm)
-            s.state["ctrl"][...] = tau[:, self.ids.actuator_joint_index]
-            try:
-                s.batch.step()
-            except mj_batch.SimulationError as e:
-                faulted[e.ids] = True
+        try:
+            s.batch.step(nstep=self.decimation)
+        except mj_batch.SimulationError as e:
+            faulted[e.ids] = True
         faulted |= s.new_warnings()
         if faulted.any():
             self.faults += int(faulted.sum())
@@ -157,7 +180,13 @@ class NativePhysics:
                   "run", file=sys.stderr, flush=True)
         out = {k: np.asarray(s.state[k] if k in s.state else s.derived[k], np.float32) for k in DATA_FIELDS}
         out["qpos"][faulted] = np.nan
-        return out, tau.astype(np.float32), desired.astype(np.float32)
+        # the last physics step's actuator fields (derived: one substep behind, at the state it stepped from)
+        force = s.pd["actuator_force"]
+        desired = (kp * (s.state["ctrl"] - s.pd["actuator_length"]) - kd * s.pd["actuator_velocity"])
+        out["ctrl"] = force.astype(np.float32)  # as MJX's ctrl: the applied torques
+        tau, tau_desired = np.zeros((n, len(act)), np.float32), np.zeros((n, len(act)), np.float32)
+        tau[:, act], tau_desired[:, act] = force, desired
+        return out, tau, tau_desired
 
     def host_ray(self, qpos, pnt, vec, geomgroup: tuple[int, ...], bodyexclude: int) -> np.ndarray:
         """numpy in, numpy out: (N, R) ray lengths (-1 = miss) of ``Batch.ray`` (``mj_ray`` per ray after

@@ -9,7 +9,7 @@ pipelines under one ``Env``; MuJoCo Playground's ``impl='jax'|'warp'``.
 | backend | what steps | where |
 | --- | --- | --- |
 | ``mjx`` (:class:`MjxPhysics`) | ``mjx.step`` vmapped over envs, the PD law in JAX every physics step | any JAX device |
-| ``native`` (``gaphl.sim.native.NativePhysics``) | ``mujoco.batch.Batch`` on a C thread pool, the PD law in numpy every physics step | the host CPU |
+| ``native`` (``gaphl.sim.native.NativePhysics``) | ``mujoco.batch.Batch`` on a C thread pool, the PD law in its position actuators every physics step | the host CPU |
 
 Both read the same per-env model fields (:class:`ModelFields`: the randomized parameters and the K terrain
 boxes of the collision slots), apply the same torque-limited PD law (``control.pd_torque``) before every one of
