@@ -10,6 +10,8 @@ Sections (``--sections``; each prints its markdown table as it goes, ``--out`` w
   auto-reset) and after (``GaphlEnv._reset_done``: only the done envs).
 - ``callback``: the cost of the native step's ordered ``io_callback`` per control step, out of the jitted
   scan and back (the alternative, a host loop around two jitted halves, pays two dispatches per step).
+- ``eval``: stage 04's rollout of one cell (``gaphl.evaluation.rollout``, the program stage 04 runs) on each
+  backend, with the privileged height map and through the depth camera and a U-Net.
 - ``train``: stage 01's jitted PPO iteration (rollout + update) in env steps/s for both backends, with the
   default learner and with pipeline.yaml's ``cpu_native`` learner, split into the rollout (the same env
   steps under the policy's mean action, no update) and the update.
@@ -30,10 +32,14 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import tyro
 
 from gaphl.core.fileio import write_text_atomic
-from gaphl.rl import networks, ppo, recipes
+from gaphl.evaluation import protocol
+from gaphl.evaluation import rollout as er
+from gaphl.perception import camera, unet
+from gaphl.rl import checkpoint, networks, ppo, recipes
 from gaphl.rl.ppo import train
 from gaphl.runner.config import load_pipeline, resolve_params, stage_inputs
 from gaphl.sim import env as env_lib
@@ -53,6 +59,9 @@ class Args:
     train_envs: int = 64
     train_iterations: int = 3
     """timed PPO iterations after two untimed ones (the compile)"""
+    eval_policy: str = "checkpoints/walk_flat_h100/policies/sts"
+    """the policy folder of the eval section"""
+    eval_rollouts: int = 64
     out: str = ""
 
 
@@ -222,7 +231,45 @@ def section_callback(args: Args) -> list[str]:
             f"| the same scan without it | {without:.1f} |"]
 
 
-SECTIONS = {"env": section_env, "jax": section_jax, "train": section_train, "callback": section_callback}
+def eval_cell_s(backend: str, use_unet: bool, args: Args) -> tuple[float, float]:
+    """(first call incl. compile, second call) seconds of stage 04's rollout of one cell: the teacher (or,
+    with the U-Net, the student through depth camera -> U-Net) of ``--eval-policy`` on ``flat_forward_0.5``,
+    ``--eval-rollouts`` envs for the scenario's full duration."""
+    policy = checkpoint.load_policy(Path(args.eval_policy))
+    scenario = next(s for s in protocol.ALL_SCENARIOS if s.name == "flat_forward_0.5")
+    ctrl_dt = env_lib.default_config().ctrl_dt_s
+    batch = er.scenario_batch([scenario], args.eval_rollouts, 6, np.random.default_rng(0), 0.0, ctrl_dt)
+    unet_apply = unet_params = None
+    if use_unet:
+        net = unet.UNetConfig()
+        unet_apply = unet.make_apply_fn(net)
+        unet_params = unet.init_params(net, jax.random.PRNGKey(0))
+    keys = jax.random.split(jax.random.PRNGKey(0), batch.num_envs)
+    rollouts = er.Rollouts(unet_apply, unet_params, batch, keys, jax.random.PRNGKey(1))
+    (env, rig), = er.policy_envs({"sts": policy}, camera.CameraConfig(), backend).values()
+    actor = "student" if use_unet else "teacher"
+    times = []
+    for _ in range(2):
+        t0 = time.perf_counter()
+        rollouts.run(env, rig, policy, actor, use_unet, actor)
+        times.append(time.perf_counter() - t0)
+    return times[0], times[1]
+
+
+def section_eval(args: Args) -> list[str]:
+    lines = [f"| stage 04 cell ({args.eval_rollouts} rollouts of flat_forward_0.5) | backend | first call "
+             "(compile + run) s | run s |", "|---|---|---|---|"]
+    for label, use_unet in (("teacher, privileged height map", False),
+                            ("student through depth camera -> U-Net (untrained weights)", True)):
+        for backend in ("mjx", "native"):
+            first, run = eval_cell_s(backend, use_unet, args)
+            lines.append(f"| {label} | {backend} | {first:.1f} | {run:.1f} |")
+            print(lines[-1], flush=True)
+    return lines
+
+
+SECTIONS = {"env": section_env, "jax": section_jax, "train": section_train, "callback": section_callback,
+            "eval": section_eval}
 
 
 def main(args: Args) -> str:
