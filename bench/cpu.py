@@ -236,7 +236,7 @@ def eval_cell_s(backend: str, use_unet: bool, args: Args) -> tuple[float, float]
     with the U-Net, the student through depth camera -> U-Net) of ``--eval-policy`` on ``flat_forward_0.5``,
     ``--eval-rollouts`` envs for the scenario's full duration."""
     policy = checkpoint.load_policy(Path(args.eval_policy))
-    scenario = next(s for s in protocol.ALL_SCENARIOS if s.name == "flat_forward_0.5")
+    scenario = next(s for s in protocol.FLAT_SCENARIOS if s.name == "flat_forward_0.5")
     ctrl_dt = env_lib.default_config().ctrl_dt_s
     batch = er.scenario_batch([scenario], args.eval_rollouts, 6, np.random.default_rng(0), 0.0, ctrl_dt)
     unet_apply = unet_params = None
