@@ -218,3 +218,29 @@ def test_ray_distance_matches_mj_ray_for_slanted_rays(all_tiles):
         ref = np.array([mujoco.mj_ray(m, d, o, v, group, 1, -1, geomid)
                         for o, v in zip(origins, dirs, strict=True)])
         np.testing.assert_allclose(got, ref, atol=1e-3, err_msg=name)
+
+
+def test_the_local_boxes_hold_every_box_in_reach(all_tiles):
+    """``measure.local_terrain`` (the env's height map and foot queries) keeps NUM_LOCAL_BOXES boxes: on every
+    type and level no point has more boxes within LOCAL_REACH_M, so the local height map equals the full
+    tile's (heights at 4,000 random points per tile)."""
+    from gaphl.sim import measure
+
+    @jax.jit
+    def check(tile, key):
+        xy = jax.random.uniform(key, (4000, 2), minval=-4.0, maxval=4.0)
+        gap = jnp.abs(xy[:, None] - tile.box_pos[None, :, :2]) - tile.box_half_size[None, :, :2]
+        gap = jnp.maximum(gap, 0.0)
+        near = (jnp.linalg.norm(gap, axis=-1) <= measure.LOCAL_REACH_M) & ~T.is_parked(tile)[None]
+        offsets = jax.random.uniform(jax.random.fold_in(key, 1), (4000, 2), minval=-0.9, maxval=0.9)
+        local = jax.vmap(lambda p: measure.local_terrain(tile, p))(xy)
+        h_local = jax.vmap(T.terrain_height_at)(local, xy + offsets)
+        h_full = T.terrain_height_at(tile, xy + offsets)
+        return jnp.max(jnp.sum(near, axis=1)), jnp.max(jnp.abs(h_local - h_full))
+
+    worst = 0
+    for (name, lv), tile in all_tiles.items():
+        count, err = check(tile, jax.random.PRNGKey(lv))
+        worst = max(worst, int(count))
+        assert float(err) == 0.0, (name, lv)
+    assert 25 <= worst <= measure.NUM_LOCAL_BOXES  # rough at its densest: 37 measured

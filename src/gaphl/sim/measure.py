@@ -19,8 +19,14 @@ from gaphl.sim import rewards as R
 from gaphl.sim import terrain as T
 from gaphl.sim.model_ids import ModelIds
 
-NUM_LOCAL_BOXES = 64
-"""Boxes nearest to the base used for height-map / foot queries (a tile has <= 25 in reach)."""
+NUM_LOCAL_BOXES = 40
+"""Boxes nearest to the base (xy footprint distance) that the height map and the foot queries read. Every tile
+has at most 37 boxes within LOCAL_REACH_M of any point (rough at level 9; tests/test_terrain.py), so they see
+every box they can touch: the height map's cells lie within 0.72 m of the base, a foot's queries within its
+0.3 m hold search. (64 before: the height map's 425 cells x K boxes are most of the env's per-step flops.)"""
+LOCAL_REACH_M = 1.3
+"""How far from the base the local boxes are complete: the height map's half-diagonal (0.72 m) plus a foot's
+horizontal reach from the base with its hold search."""
 
 
 class Measured(NamedTuple):
@@ -112,4 +118,4 @@ def measure(data, info: dict, act, torque, torque_desired, ids: ModelIds, cfg, s
         finite=jnp.all(jnp.isfinite(qpos)) & jnp.all(jnp.isfinite(qvel)), reward_inputs=x)
 
 
-__all__ = ["Measured", "NUM_LOCAL_BOXES", "local_terrain", "measure"]
+__all__ = ["LOCAL_REACH_M", "Measured", "NUM_LOCAL_BOXES", "local_terrain", "measure"]
