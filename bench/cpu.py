@@ -62,6 +62,9 @@ class Args:
     eval_policy: str = "checkpoints/walk_flat_h100/policies/sts"
     """the policy folder of the eval section"""
     eval_rollouts: int = 64
+    eval_seconds: tuple[float, ...] = (12.0, 2.0)
+    """simulated seconds of the eval section's rollouts: privileged, through the camera (the MJX camera cell
+    is timed over a shorter rollout and scaled to the scenario's 12 s: rollout time is linear in steps)"""
     out: str = ""
 
 
@@ -231,14 +234,14 @@ def section_callback(args: Args) -> list[str]:
             f"| the same scan without it | {without:.1f} |"]
 
 
-def eval_cell_s(backend: str, use_unet: bool, args: Args) -> tuple[float, float]:
+def eval_cell_s(backend: str, use_unet: bool, args: Args, seconds: float) -> tuple[float, float]:
     """(first call incl. compile, second call) seconds of stage 04's rollout of one cell: the teacher (or,
     with the U-Net, the student through depth camera -> U-Net) of ``--eval-policy`` on ``flat_forward_0.5``,
-    ``--eval-rollouts`` envs for the scenario's full duration."""
+    ``--eval-rollouts`` envs for ``seconds`` of simulated time."""
     policy = checkpoint.load_policy(Path(args.eval_policy))
     scenario = next(s for s in protocol.FLAT_SCENARIOS if s.name == "flat_forward_0.5")
     ctrl_dt = env_lib.default_config().ctrl_dt_s
-    batch = er.scenario_batch([scenario], args.eval_rollouts, 6, np.random.default_rng(0), 0.0, ctrl_dt)
+    batch = er.scenario_batch([scenario], args.eval_rollouts, 6, np.random.default_rng(0), seconds, ctrl_dt)
     unet_apply = unet_params = None
     if use_unet:
         net = unet.UNetConfig()
@@ -257,13 +260,15 @@ def eval_cell_s(backend: str, use_unet: bool, args: Args) -> tuple[float, float]
 
 
 def section_eval(args: Args) -> list[str]:
-    lines = [f"| stage 04 cell ({args.eval_rollouts} rollouts of flat_forward_0.5) | backend | first call "
-             "(compile + run) s | run s |", "|---|---|---|---|"]
-    for label, use_unet in (("teacher, privileged height map", False),
-                            ("student through depth camera -> U-Net (untrained weights)", True)):
+    lines = [f"| stage 04 cell ({args.eval_rollouts} rollouts of flat_forward_0.5) | backend | simulated s | "
+             "first call (compile + run) s | run s | run s per 12 s cell |", "|---|---|---|---|---|---|"]
+    cases = (("teacher, privileged height map", False),
+             ("student through depth camera -> U-Net (untrained weights)", True))
+    for (label, use_unet), seconds in zip(cases, args.eval_seconds, strict=True):
         for backend in ("mjx", "native"):
-            first, run = eval_cell_s(backend, use_unet, args)
-            lines.append(f"| {label} | {backend} | {first:.1f} | {run:.1f} |")
+            first, run = eval_cell_s(backend, use_unet, args, seconds)
+            lines.append(f"| {label} | {backend} | {seconds:g} | {first:.1f} | {run:.1f} | "
+                         f"{run * 12.0 / seconds:.1f} |")
             print(lines[-1], flush=True)
     return lines
 
