@@ -10,7 +10,8 @@
   gain change fails them.
 - A blown-up simulation ends its episode as terminated and is reset; the others go on.
 
-One MJX env, the golden rollout's compiled reset and both compiled steps are shared by the module.
+One MJX env, the golden rollout's compiled reset and the native step are shared by the module; MJX's side
+of the plane motion is a recording (``PLANE_GOLDEN_PATH``).
 """
 
 import dataclasses
@@ -97,11 +98,19 @@ def test_a_blown_up_simulation_is_terminated_and_reset(golden_envs, tmp_path, mo
     assert "simulation(s) [1] blew up" in capfd.readouterr().err
 
 
-@pytest.fixture(scope="module")
-def plane():
+PLANE_GOLDEN_PATH = env_golden.GOLDEN_PATH.parent / "plane_motion_mjx.npz"
+"""MJX's side of the plane motion (qpos, qvel after each control step), recorded by ``python -m
+tests.test_native --record`` (one MJX compile of the physics step: about 80 s of the suite's CPU if done at
+every run). MJX drift is caught by the env's own golden test (tests/test_env.py); re-record with it."""
+
+
+def plane_setup(backend: str = "native"):
+    """(env, physics, start data, model fields) of the plane model: 2 envs standing 5 mm above the plane,
+    the second 0.3 m forward with 2 kg more on the base; friction 0.7."""
     cfg = recipes.get("walk_flat_v2").env
     env = env_lib.GaphlEnv(cfg)
-    nat = native.NativePhysics(env.mj_model, env.mjx_model, env.ids, env.torque_limit, cfg.decimation)
+    phys = (native.NativePhysics(env.mj_model, env.mjx_model, env.ids, env.torque_limit, cfg.decimation)
+            if backend == "native" else env.physics)
     n = 2
     qpos = jnp.broadcast_to(env._data0.qpos, (n, env.mj_model.nq))
     qpos = qpos.at[:, 2].set(rc.STANDING_BASE_HEIGHT_M + 0.005).at[1, 0].set(0.3)
@@ -112,7 +121,14 @@ def plane():
                                  jnp.zeros((0, 3)), jnp.zeros((0, 3)))
     fields = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n, *x.shape)), fields)
     fields = fields._replace(body_mass=fields.body_mass.at[1, env.ids.base_body].add(2.0))
-    return env, nat, jax.jit(env.physics.step), data, fields
+    return env, phys, data, fields
+
+
+@pytest.fixture(scope="module")
+def plane():
+    env, nat, data, fields = plane_setup()
+    recorded = np.load(PLANE_GOLDEN_PATH)
+    return env, nat, data, fields, list(zip(recorded["qpos"], recorded["qvel"], strict=True))
 
 
 def plane_motion(physics_step, env, data, fields, steps: int = 50):
@@ -135,8 +151,7 @@ def plane_motion(physics_step, env, data, fields, steps: int = 50):
 
 
 def test_plane_scripted_motion_matches_mjx_for_50_steps(plane):
-    env, nat, mjx_step, data, fields = plane
-    want = plane_motion(mjx_step, env, data, fields)
+    env, nat, data, fields, want = plane
     got = plane_motion(nat.step, env, data, fields)
     for (gq, gv), (wq, wv) in zip(got, want, strict=True):
         np.testing.assert_allclose(gq, wq, atol=PLANE_QPOS_ATOL, rtol=0)
@@ -145,8 +160,7 @@ def test_plane_scripted_motion_matches_mjx_for_50_steps(plane):
 
 
 def test_plane_parity_catches_a_one_percent_knee_gain(plane):
-    env, nat, mjx_step, data, fields = plane
-    want = plane_motion(mjx_step, env, data, fields)
+    env, nat, data, fields, want = plane
     original = with_knee_gain(nat, 1.01)
     try:
         got = plane_motion(nat.step, env, data, fields)
@@ -223,3 +237,15 @@ def test_a_depth_frame_on_native_matches_mjx_within_a_millimetre(golden_envs):
     legs = np.abs(want - np.asarray(frames["none"]["depth_clean_m"])) > 0.05
     assert legs.mean(axis=(1, 2)).min() > 0.1  # in every env the legs hide some of the ground (measured 0.25)
     np.testing.assert_array_equal(frames["native"]["height_mask"], frames["mjx"]["height_mask"])
+
+
+if __name__ == "__main__":
+    import sys
+
+    if "--record" not in sys.argv:
+        sys.exit("usage: python -m tests.test_native --record  (writes the MJX side of the plane motion)")
+    env, mjx_physics, data, fields = plane_setup("mjx")
+    motion = plane_motion(jax.jit(mjx_physics.step), env, data, fields)
+    np.savez_compressed(PLANE_GOLDEN_PATH, qpos=np.stack([q for q, _ in motion]),
+                        qvel=np.stack([v for _, v in motion]))
+    print(f"wrote {PLANE_GOLDEN_PATH}: {len(motion)} control steps of {data.qpos.shape[0]} envs")
