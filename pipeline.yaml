@@ -123,13 +123,6 @@ stages:
 
 profiles:
   smoke:    # ~8 min on a 2-core CPU, ~4 with a warm JAX cache (README, Profiles): every stage end to end, no results
-    # the native backend (mujoco.batch on the host): on a CPU its programs compile in about half the time of
-    # MJX's (results/bench/cpu.md, stage 04 cell: 67 s against 172 s), and compiling is most of a smoke run;
-    # MJX's env, training iteration and camera stay tested on their own (tests/test_env.py, test_ppo.py,
-    # test_native.py's parity), and `--profile auto` picks paper (MJX) on a GPU
-    train.backend: native
-    collect.backend: native
-    eval.backend: native
     train.ppo.num_envs: 8
     train.methods: [sts]
     train.num_iterations: 3
