@@ -42,6 +42,7 @@ from mujoco import batch as mj_batch
 from mujoco import mjx
 
 from gaphl.sim import scene
+from gaphl.sim.control import pd_demanded_torque
 from gaphl.sim.model_ids import ModelIds
 from gaphl.sim.physics import PhysicsInput, PhysicsOutput, data_field, replace_data_fields
 
@@ -182,7 +183,8 @@ class NativePhysics:
         out["qpos"][faulted] = np.nan
         # the last physics step's actuator fields (derived: one substep behind, at the state it stepped from)
         force = s.pd["actuator_force"]
-        desired = (kp * (s.state["ctrl"] - s.pd["actuator_length"]) - kd * s.pd["actuator_velocity"])
+        q, qd = s.pd["actuator_length"], s.pd["actuator_velocity"]  # gear 1: the joints' q, qd
+        desired = pd_demanded_torque(q, qd, s.state["ctrl"], kp, kd)
         out["ctrl"] = force.astype(np.float32)  # as MJX's ctrl: the applied torques
         tau, tau_desired = np.zeros((n, len(act)), np.float32), np.zeros((n, len(act)), np.float32)
         tau[:, act], tau_desired[:, act] = force, desired
