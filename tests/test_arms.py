@@ -1,5 +1,6 @@
 """gaphl.rl.arms: recipe arms side by side (the fake env on the CPU), scores, keep-best, report and pack."""
 
+import io
 import json
 import os
 import tarfile
@@ -84,9 +85,9 @@ def test_two_arms_side_by_side_then_the_best_continues(tmp_path, monkeypatch):
     assert len(leader) == 1 and state["calls"][1]["env_steps"][leader[0]] > first[leader[0]]
     files = arms.pack(work, tmp_path / "out")
     names = sorted(f.name for f in files)
-    assert names[:3] == ["arms.tgz", "arms_report.md", "arms_report.png"] and "best_arm.txt" in names
+    assert names[:3] == ["arms.tgz.part00", "arms_report.md", "arms_report.png"] and "best_arm.txt" in names
     assert len(files) <= 8 and all(f.stat().st_size <= 16 * 2**20 for f in files)
-    with tarfile.open(tmp_path / "out" / "arms.tgz") as tar:
+    with tarfile.open(fileobj=io.BytesIO(arms.join_parts(tmp_path / "out", "arms.tgz"))) as tar:
         assert "arms.json" in tar.getnames()
     parts = sorted((tmp_path / "out").glob("best_ckpt.tgz.part*"))
     blob = tmp_path / "best.tgz"
@@ -107,3 +108,19 @@ def test_two_arms_side_by_side_then_the_best_continues(tmp_path, monkeypatch):
     assert arms.read_rows(again,
                           arms.Arm(leader[0], "walk_flat")) == arms.read_rows(work, arms.Arm(leader[0], "x"))
     assert list((again / leader[0] / "ckpt" / "sts" / "transfer").glob("iter_*"))
+
+
+def test_split_parts_cut_at_15_mib_and_join_back(tmp_path, monkeypatch):
+    """A 25-byte blob at 10 bytes a part -> parts of 10, 10, 5 bytes; join_parts gives the bytes back, and a
+    whole file is read as it is (calls before the split returned arms.tgz whole)."""
+    monkeypatch.setattr(arms, "PART_BYTES", 10)
+    blob = tmp_path / "x.tgz"
+    blob.write_bytes(bytes(range(25)))
+    parts = arms.split_parts(blob)
+    assert [p.name for p in parts] == ["x.tgz.part00", "x.tgz.part01", "x.tgz.part02"]
+    assert [p.stat().st_size for p in parts] == [10, 10, 5] and not blob.exists()
+    assert arms.join_parts(tmp_path, "x.tgz") == bytes(range(25))
+    (tmp_path / "y.tgz").write_bytes(b"whole")
+    assert arms.join_parts(tmp_path, "y.tgz") == b"whole" and arms.join_parts(tmp_path, "z.tgz") is None
+    with pytest.raises(SystemExit, match="no arms.tgz"):
+        arms.unpack(tmp_path / "nothing", tmp_path / "w")

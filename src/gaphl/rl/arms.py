@@ -28,6 +28,7 @@ import argparse
 import dataclasses
 import gzip
 import json
+import io
 import os
 import shutil
 import subprocess
@@ -326,6 +327,28 @@ def plot(work: Path, out_png: Path) -> None:
     plt.close(fig)
 
 
+PART_BYTES = 15 * 2**20  # a device call returns files of at most 16 MiB each
+
+
+def split_parts(blob: Path) -> list[Path]:
+    """``blob`` -> ``<blob>.part00``, ``.part01``, ... of at most :data:`PART_BYTES` each; ``blob`` is removed."""
+    data = blob.read_bytes()
+    blob.unlink()
+    parts = []
+    for i in range(0, max(len(data), 1), PART_BYTES):
+        parts.append(blob.with_name(f"{blob.name}.part{i // PART_BYTES:02d}"))
+        parts[-1].write_bytes(data[i : i + PART_BYTES])
+    return parts
+
+
+def join_parts(files: Path, name: str) -> bytes | None:
+    """The inverse of :func:`split_parts`: ``files/name`` whole, or its parts in order; None when neither."""
+    if (files / name).exists():
+        return (files / name).read_bytes()
+    parts = sorted(files.glob(f"{name}.part*"))
+    return b"".join(p.read_bytes() for p in parts) if parts else None
+
+
 def pack(work: Path, out: Path) -> list[Path]:
     """What comes back from a device call (<= 8 files of <= 16 MiB): report + figure, the arms' policies,
     metrics and logs in one archive, and the best arm's newest transfer checkpoint in 15 MiB parts
@@ -354,7 +377,7 @@ def pack(work: Path, out: Path) -> list[Path]:
             ):
                 if p.exists():
                     tar.add(p, arcname=str(p.relative_to(work)))
-    files.append(out / "arms.tgz")
+    files += split_parts(out / "arms.tgz")
     best = keep_best(work, arms, 1)[0] if arms else None
     if best is not None:
         latest = checkpoint.latest_transfer_checkpoint(arm_dirs(work, best)["ckpt"] / METHOD)
@@ -364,12 +387,7 @@ def pack(work: Path, out: Path) -> list[Path]:
             blob = out / "best_ckpt.tgz"
             with tarfile.open(blob, "w:gz") as tar:
                 tar.add(latest, arcname=str(latest.relative_to(work)))
-            data, part_bytes = blob.read_bytes(), 15 * 2**20
-            blob.unlink()
-            for i in range(0, len(data), part_bytes):
-                part = out / f"best_ckpt.tgz.part{i // part_bytes:02d}"
-                part.write_bytes(data[i : i + part_bytes])
-                files.append(part)
+            files += split_parts(blob)
             write_text_atomic(out / "best_arm.txt", f"{best.name} {latest.name}\n")
             files.append(out / "best_arm.txt")
     return files
@@ -380,15 +398,13 @@ def unpack(files: Path, work: Path) -> None:
     and the best arm's transfer checkpoint), ready for ``run --work WORK`` on a fresh machine or for
     committing."""
     work.mkdir(parents=True, exist_ok=True)
-    with tarfile.open(files / "arms.tgz") as tar:
-        tar.extractall(work, filter="data")
-    parts = sorted(files.glob("best_ckpt.tgz.part*"))
-    if parts:
-        blob = work / ".best_ckpt.tgz"
-        blob.write_bytes(b"".join(p.read_bytes() for p in parts))
-        with tarfile.open(blob) as tar:
-            tar.extractall(work, filter="data")
-        blob.unlink()
+    if join_parts(files, "arms.tgz") is None:
+        raise SystemExit(f"arms unpack: no arms.tgz (or arms.tgz.part*) in {files}")
+    for name in ("arms.tgz", "best_ckpt.tgz"):
+        data = join_parts(files, name)
+        if data is not None:
+            with tarfile.open(fileobj=io.BytesIO(data), mode="r:gz") as tar:
+                tar.extractall(work, filter="data")
 
 
 def save(work: Path, arm_name: str, dest: Path) -> Path:
