@@ -3,9 +3,9 @@ full-noise test split and on the same frames collected with only the paper's noi
 gaphl.perception.unet_camera_terms says which terms are whose).
 
     python scripts/unet_camera_terms.py flags     # stage 02's flags for the paper-terms dataset
-    python scripts/unet_camera_terms.py eval --checkpoint-dir artifacts/bg/unet_paper/03_checkpoints \\
-        --dataset-dir artifacts/bg/unet_paper/02/dataset \\
-        --paper-terms-dataset-dir artifacts/bg/unet_paper/02_paper_terms/dataset \\
+    python scripts/unet_camera_terms.py eval --checkpoint-dir artifacts/bg/unet_paper_walk/03_checkpoints \\
+        --dataset-dir artifacts/bg/unet_paper_walk/02/dataset \\
+        --paper-terms-dataset-dir artifacts/bg/unet_paper_walk/02_paper_terms/dataset \\
         --out results/paper/reconstruction_camera_terms.md
 
 Both datasets come from stage 02 with the same seed and flags apart from the noise terms, so their test splits

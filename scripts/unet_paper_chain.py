@@ -1,7 +1,8 @@
 """The paper-scale U-Net run (issue #32) on whatever machine there is, as a chain of resumable calls.
 
 1. Stage 02 at the paper profile's flags (10 k frames, 100 envs) with ``--policies-dir`` (default the
-   committed ``checkpoints/walk_flat_h100/policies``) into ``<work-dir>/02`` (written to a temp dir, renamed
+   committed ``checkpoints/walk_flat_v2_noclock_h100/policies``, the first policy that walks; its teacher
+   rolls out) into ``<work-dir>/02`` (written to a temp dir, renamed
    when done; skipped when it is there).
    The same collection again with only the paper's noise terms on (``scripts/unet_camera_terms.py flags``)
    into ``<work-dir>/02_paper_terms``: the same frames, the second test set of issue #32 item 3.
@@ -82,9 +83,10 @@ def call(tree: Path, argv: list[str]) -> int:
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--work-dir", type=Path, default=ROOT / "artifacts" / "bg" / "unet_paper")
+    p.add_argument("--work-dir", type=Path, default=ROOT / "artifacts" / "bg" / "unet_paper_walk")
     # (absolute paths throughout: the stages run with the worktree as their cwd)
-    p.add_argument("--policies-dir", type=Path, default=ROOT / "checkpoints" / "walk_flat_h100" / "policies")
+    p.add_argument("--policies-dir", type=Path,
+                   default=ROOT / "checkpoints" / "walk_flat_v2_noclock_h100" / "policies")
     p.add_argument("--profile", default="paper")
     p.add_argument("--commit", default="HEAD", help="the code the stages run (a git worktree of it)")
     p.add_argument("--collect-commit", default="",
