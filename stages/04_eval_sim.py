@@ -21,9 +21,9 @@ thigh/shin contact with the terrain (a knee hitting a step), a joint-limit or su
 violation. Policies are the deployable students (``Policy.student``) in two perception modes:
 
 * ``height_noisy``: the training distribution, the env's noisy ground-truth height map;
-* ``unet``: the deployed loop, all in MJX: under-base depth camera (``gaphl.perception.camera.capture``, legs
-  occlude) -> raw height map with holes -> U-Net height head -> policy. This goes beyond the paper's sim
-  results.
+* ``unet``: the deployed loop, all inside the env (either backend): under-base depth camera
+  (``gaphl.perception.camera.capture``, legs occlude) -> raw height map with holes -> U-Net height head ->
+  policy. This goes beyond the paper's sim results.
 
 The depth camera of the ``unet`` mode is the one stage 02 collected the U-Net's data with, read from the U-Net
 folder (``gaphl.perception.unet.unet_camera``); there is no camera flag to disagree with it. Timings go to

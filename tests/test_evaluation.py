@@ -129,8 +129,9 @@ def test_success_table_lists_every_cell():
     cells = [dict(scenario="s1", method=m, mode="height_noisy", successes=k, n=4, ratio=k / 4, ci_low=0.1,
                   ci_high=0.9, reasons={n: 0 for n in protocol.REASON_NAMES.values()}, mean_distance_m=1.0)
              for m, k in (("sts", 3), ("cts", 1))]
-    md = protocol.success_table_markdown(cells, {"sts": {"iteration": 5}}, "cpu")
+    md = protocol.success_table_markdown(cells, {"sts": {"iteration": 5}}, "cpu", "native")
     assert "3/4 = 0.75" in md and "1/4 = 0.25" in md and "| s1 |" in md
+    assert "Device: cpu, physics: native." in md
 
 
 def test_gait_trace_title_says_what_the_trace_covers():

@@ -244,15 +244,17 @@ def summarize(success: np.ndarray, reason: np.ndarray, confidence: float = 0.95)
 # ----------------------------------------------------------------------------------------------
 # Reports and figures (used by stage 04)
 # ----------------------------------------------------------------------------------------------
-def success_table_markdown(cells: list[dict], provenance: dict, device: str) -> str:
-    """Markdown table scenario x (method, mode) of success ratio with 95 % Wilson interval."""
+def success_table_markdown(cells: list[dict], provenance: dict, device: str, backend: str = "mjx") -> str:
+    """Markdown table scenario x (method, mode) of success ratio with 95 % Wilson interval; ``backend``: the
+    env's physics the rollouts ran on (gaphl.sim.physics)."""
     scenarios = list(dict.fromkeys(c["scenario"] for c in cells))
     columns = list(dict.fromkeys((c["method"], c["mode"]) for c in cells))
     by = {(c["scenario"], c["method"], c["mode"]): c for c in cells}
     lines = ["# Success ratios (stage 04_eval_sim)", "",
-             f"Device: {device}. Each cell: successes / rollouts = ratio [95 % Wilson interval]. Modes: "
-             "`height_noisy` = the env's noisy ground-truth height map (training distribution); "
-             "`unet` = depth camera -> raw height map -> U-Net -> policy, all in MJX. Criterion: "
+             f"Device: {device}, physics: {backend}. Each cell: successes / rollouts = ratio [95 % Wilson "
+             "interval]. Modes: `height_noisy` = the env's noisy ground-truth height map (training "
+             "distribution); `unet` = depth camera -> raw height map -> U-Net -> policy, all in the env "
+             "loop. Criterion: "
              "gaphl.evaluation.protocol.", "",
              "Policies: " + ", ".join(f"`{m}` (iteration {p.get('iteration')}, "
                                       f"{p.get('env_steps')} env steps)"
@@ -290,7 +292,8 @@ def write_success(out_dir, cells: list[dict], provenance: dict, device: str, set
     (``success_table_markdown``) and the bar charts ``success_<mode>.png`` in ``out_dir``."""
     write_json_atomic(Path(out_dir) / "success.json",
                       {"cells": cells, "provenance": provenance, "device": device, "args": settings})
-    (Path(out_dir) / "success.md").write_text(success_table_markdown(cells, provenance, device))
+    (Path(out_dir) / "success.md").write_text(
+        success_table_markdown(cells, provenance, device, settings.get("backend", "mjx")))
     plot_success_bars(cells, out_dir)
 
 

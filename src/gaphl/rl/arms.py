@@ -27,8 +27,8 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import gzip
-import json
 import io
+import json
 import os
 import shutil
 import subprocess
@@ -331,7 +331,7 @@ PART_BYTES = 15 * 2**20  # a device call returns files of at most 16 MiB each
 
 
 def split_parts(blob: Path) -> list[Path]:
-    """``blob`` -> ``<blob>.part00``, ``.part01``, ... of at most :data:`PART_BYTES` each; ``blob`` is removed."""
+    """``blob`` -> ``<blob>.part00``, ``.part01`` ... of at most :data:`PART_BYTES` each; removes ``blob``."""
     data = blob.read_bytes()
     blob.unlink()
     parts = []
