@@ -108,6 +108,12 @@ def test_two_arms_side_by_side_then_the_best_continues(tmp_path, monkeypatch):
     assert arms.read_rows(again,
                           arms.Arm(leader[0], "walk_flat")) == arms.read_rows(work, arms.Arm(leader[0], "x"))
     assert list((again / leader[0] / "ckpt" / "sts" / "transfer").glob("iter_*"))
+    # --every-checkpoint: both arms' transfer checkpoints come back (two arms carried on side by side)
+    every = arms.pack(work, tmp_path / "out_all", every_checkpoint=True)
+    assert len(every) <= 8 and all(f.stat().st_size <= 16 * 2**20 for f in every)
+    arms.unpack(tmp_path / "out_all", tmp_path / "all_back")
+    for name in ("a", "b"):
+        assert list((tmp_path / "all_back" / name / "ckpt" / "sts" / "transfer").glob("iter_*")), name
 
 
 def test_split_parts_cut_at_15_mib_and_join_back(tmp_path, monkeypatch):

@@ -168,7 +168,8 @@ def test_low_speed_is_humanoid_gyms_form():
     assert float(fn(make(command=[0.08, 0, 0], base_lin_vel_yaw=[0.0, 0, 0]), PARAMS)) == 0.0  # |c_x| <= 0.1
 
 
-@pytest.mark.parametrize("name", ["walk_flat_v2", "walk_flat_v2_noclock", "walk_terrain_v2"])
+@pytest.mark.parametrize("name", ["walk_flat_v2", "walk_flat_v2_noclock", "walk_terrain_v2",
+                                  "walk_terrain_v2_noclock"])
 def test_v2_recipes_pay_tracking_twice_the_gait_shaping(name):
     env = recipes.get(name).env
     s = env.reward_scales

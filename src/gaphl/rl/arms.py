@@ -349,10 +349,11 @@ def join_parts(files: Path, name: str) -> bytes | None:
     return b"".join(p.read_bytes() for p in parts) if parts else None
 
 
-def pack(work: Path, out: Path) -> list[Path]:
+def pack(work: Path, out: Path, every_checkpoint: bool = False) -> list[Path]:
     """What comes back from a device call (<= 8 files of <= 16 MiB): report + figure, the arms' policies,
-    metrics and logs in one archive, and the best arm's newest transfer checkpoint in 15 MiB parts
-    (``cat best_ckpt.tgz.part* | tar xzf - -C <work>`` restores it where ``run`` resumes it)."""
+    metrics and logs in one archive, and the best arm's newest transfer checkpoint (``every_checkpoint``:
+    every arm's), both in 15 MiB parts (``unpack`` joins them and restores the checkpoints where ``run``
+    resumes them)."""
     from gaphl.rl import checkpoint
 
     out.mkdir(parents=True, exist_ok=True)
@@ -379,17 +380,20 @@ def pack(work: Path, out: Path) -> list[Path]:
                     tar.add(p, arcname=str(p.relative_to(work)))
     files += split_parts(out / "arms.tgz")
     best = keep_best(work, arms, 1)[0] if arms else None
-    if best is not None:
-        latest = checkpoint.latest_transfer_checkpoint(arm_dirs(work, best)["ckpt"] / METHOD)
-        if (
-            latest is not None
-        ):  # the transfer checkpoint (no env batch): what --resume continues on another machine
-            blob = out / "best_ckpt.tgz"
-            with tarfile.open(blob, "w:gz") as tar:
-                tar.add(latest, arcname=str(latest.relative_to(work)))
-            files += split_parts(blob)
-            write_text_atomic(out / "best_arm.txt", f"{best.name} {latest.name}\n")
-            files.append(out / "best_arm.txt")
+    # the transfer checkpoints (no env batch): what --resume continues on another machine
+    chosen = arms if every_checkpoint else [best] if best is not None else []
+    latest = {a.name: checkpoint.latest_transfer_checkpoint(arm_dirs(work, a)["ckpt"] / METHOD)
+              for a in chosen}
+    latest = {name: path for name, path in latest.items() if path is not None}
+    if latest:
+        blob = out / "best_ckpt.tgz"
+        with tarfile.open(blob, "w:gz") as tar:
+            for path in latest.values():
+                tar.add(path, arcname=str(path.relative_to(work)))
+        files += split_parts(blob)
+    if best is not None and best.name in latest:
+        write_text_atomic(out / "best_arm.txt", f"{best.name} {latest[best.name].name}\n")
+        files.append(out / "best_arm.txt")
     return files
 
 
@@ -498,6 +502,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         p = sub.add_parser(name)
         p.add_argument("--work", type=Path, required=True)
         p.add_argument("--out", type=Path, required=True)
+        if name == "pack":
+            p.add_argument("--every-checkpoint", action="store_true",
+                           help="return every arm's newest transfer checkpoint, not only the best arm's")
     b = sub.add_parser("best", help="print the best-tracking arm's name and its policy folder")
     b.add_argument("--work", type=Path, required=True)
     sv = sub.add_parser(
@@ -536,7 +543,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(a.out.read_text())
         return 0
     if a.cmd == "pack":
-        for f in pack(a.work, a.out):
+        for f in pack(a.work, a.out, a.every_checkpoint):
             print(f"{f}  {f.stat().st_size / 2**20:.1f} MiB")
         return 0
     known = [Arm(**x) for x in load_state(a.work)["arms"]]

@@ -34,7 +34,8 @@ walk_flat (the anchors' sources in results/train/walk.md):
 
 ``walk_flat_v2_noclock`` is the same without the clock-following terms (``feet_swing_height``,
 ``contact_swing_track`` at 0), as IsaacLab's and mjlab's G1 recipes walk without one; the policy still sees
-the clock and sets the gait frequency. ``walk_terrain_v2`` is walk_terrain with v2's rewards.
+the clock and sets the gait frequency. ``walk_terrain_v2`` (``_noclock``) is walk_terrain with v2's (noclock's)
+rewards: the climbing phase that continues ``checkpoints/walk_flat_v2_noclock_h100``.
 
 A recipe fixes the fields it names; stage 01 refuses a flag that contradicts them (see :func:`apply`).
 """  # noqa: E501 (markdown table rows cannot wrap)
@@ -132,6 +133,11 @@ RECIPES: dict[str, Recipe] = {
     "walk_terrain_v2": Recipe(
         "walk_terrain_v2", "climbing phase with walk_flat_v2's rewards (continue from walk_flat_v2)",
         _walk_v2_env(terrain_types=STAIRS_WEIGHTED_TERRAINS, initial_level_max=2), _WALK_PPO, _WALK_NET),
+    "walk_terrain_v2_noclock": Recipe(
+        "walk_terrain_v2_noclock", "climbing phase with walk_flat_v2_noclock's rewards (continue from "
+                                   "checkpoints/walk_flat_v2_noclock_h100, the first policy that walks)",
+        _walk_v2_env(clock=False, terrain_types=STAIRS_WEIGHTED_TERRAINS, initial_level_max=2),
+        _WALK_PPO, _WALK_NET),
 }
 
 
