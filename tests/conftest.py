@@ -1,11 +1,19 @@
-"""Test-session setup: JAX persistent compilation cache outside the repo, CPU-only, quiet logs.
+"""Test-session setup: JAX persistent compilation cache outside the repo, CPU-only, quiet logs, fast compiles.
 
 MJX jit compiles cost 30-60 s each on a CI CPU; the persistent cache makes re-runs cheap and the
 session-scoped fixtures in the test modules make each env compile once per session.
+
+The suite compiles dozens of programs and runs each for a few steps, so it compiles with XLA's CPU backend
+optimization level 0 (``TEST_XLA_FLAGS``; the stages that the smoke test starts inherit it): measured on the
+2-core CPU for the env step of 8 envs, compile 45 -> 35 s on the plane and 56 -> 38 s on terrain, the first
+reset 18 -> 10 s, a step 2.5x slower (20 -> 52 ms). The programs compute the same functions (no fast-math
+either way); a user's run keeps XLA's default. A ``XLA_FLAGS`` already set wins.
 """
 
 import os
 
+TEST_XLA_FLAGS = "--xla_backend_optimization_level=0"
+os.environ.setdefault("XLA_FLAGS", TEST_XLA_FLAGS)
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.expanduser("~/.cache/gaphl/jax_cache"))
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")

@@ -16,7 +16,9 @@ velocities 1.2e-4 rad/s, applied torque 1.4e-3 N m, joint acceleration and conta
 rewards 2e-6 per step. A second 2-core machine differed from the recording by 1.7e-6 in qpos, this one by
 1.2e-4 in qvel and 0.04 N in o_pri: the same sizes. Each tolerance is >= 10 x the measured spread and still
 catches a 1e-3 change of the actions (``test_env.py``). Values the physics does not touch (done flags, step
-counts, terrain, commands, the actions themselves) compare exactly.
+counts, RNG keys) compare exactly; the float32 values computed outside the physics (terrain boxes,
+commands, spawn pose, curricula, the actions drawn from keys) within rounding (:data:`ROUNDING`: one ulp
+under another fusion).
 """
 
 from __future__ import annotations
@@ -38,16 +40,19 @@ EXACT = (0.0, 0.0)
 KINEMATIC = (1e-5, 5e-5)  # m, rad: ulp spread 3.6e-6
 VELOCITY = (1e-5, 2e-3)  # m/s, rad/s: ulp spread 1.2e-4
 REWARD = (1e-4, 1e-5)  # per-step reward and probe values: ulp spread 2e-6 (ang_vel_xy_sq 2.5e-4 at 26: rtol)
+ROUNDING = (1e-6, 1e-7)  # float32 arithmetic outside the physics (terrain boxes, commands, spawn, curricula):
+# one ulp apart under another fusion (XLA's optimization level 0 in the test suite: 6e-8 m, 1.5e-8 m/s)
 CLOCK = (0.0, 1e-6)  # contact timers (multiples of ctrl_dt: a contact flip moves them 0.02 s), the gait clock
 
 TOLERANCES: dict[str, tuple[float, float]] = {
     "done": EXACT, "info/truncation": EXACT, "info/step_count": EXACT, "info/terrain_level": EXACT,
-    "info/terrain_type": EXACT, "metrics/terrain_level": EXACT, "info/command": EXACT,
+    "info/terrain_type": EXACT, "metrics/terrain_level": EXACT, "info/command": ROUNDING,
     "info/command_fixed": EXACT,
-    "info/command_speed_sum": EXACT, "info/box_pos": EXACT, "info/box_half_size": EXACT, "info/rng": EXACT,
-    "info/spawn_xy": EXACT, "info/spawn_yaw_rad": EXACT, "info/height_offset_m": EXACT,
-    "info/penalty_scale": EXACT, "metrics/penalty_scale": EXACT, "info/curriculum_progress": EXACT,
-    "info/prev_action": EXACT, "info/prev_prev_action": EXACT, "metrics/reward/termination": EXACT,
+    "info/command_speed_sum": ROUNDING, "info/box_pos": ROUNDING, "info/box_half_size": ROUNDING,
+    "info/rng": EXACT,
+    "info/spawn_xy": ROUNDING, "info/spawn_yaw_rad": ROUNDING, "info/height_offset_m": ROUNDING,
+    "info/penalty_scale": ROUNDING, "metrics/penalty_scale": ROUNDING, "info/curriculum_progress": ROUNDING,
+    "info/prev_action": ROUNDING, "info/prev_prev_action": ROUNDING, "metrics/reward/termination": ROUNDING,
     "metrics/probe/touchdowns": EXACT,
     "info/foot_air_time_s": CLOCK, "info/foot_contact_time_s": CLOCK,
     "metrics/probe/touchdown_air_time_s": CLOCK,

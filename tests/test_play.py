@@ -162,3 +162,42 @@ def test_native_loop_checks_decimation_spawns_and_detects_falls(loop):
     assert not native.fallen()
     d.qpos[0] = np.nan
     assert native.fallen()
+
+
+def test_native_loop_steps_the_bundles_pd_law_in_mujocos_actuators(bundle_dir):
+    """The loop steps a PD copy of its model (gaphl.sim.mujoco_pd, the env's native stepping code): MuJoCo's
+    actuator force at a state equals the deploy runtime's torque-limited PD law there, saturation included;
+    the model it was given is left as it was."""
+    import mujoco
+
+    from gaphl.deploy.runtime import pd_torque
+
+    runtime = DeployRuntime(bundle_dir)
+    given = video.render_model_with_terrain(np.zeros((0, 3)), np.zeros((0, 3)))
+    motors = given.actuator_gaintype.copy()
+    native = native_loop.NativeLoop(given, runtime)
+    np.testing.assert_array_equal(given.actuator_gaintype, motors)
+    native.reset()
+    d, cfg = native.data, runtime.cfg
+    rng = np.random.default_rng(0)
+    d.qpos[native.joint_qpos] += rng.uniform(-0.2, 0.2, len(native.joint_qpos))
+    d.qvel[native.joint_dof] = rng.uniform(-3.0, 3.0, len(native.joint_dof))
+    target = np.asarray(cfg.default_pose_rad) + rng.uniform(-0.3, 0.3, len(native.joint_qpos))
+    target[0] += 50.0  # far past the torque limit: clipped at it
+    d.ctrl[native.act_of_joint] = target
+    mujoco.mj_forward(native.model, d)
+    want = pd_torque(cfg, target, d.qpos[native.joint_qpos], d.qvel[native.joint_dof])
+    assert want[0] == pytest.approx(cfg.torque_limit_nm[0])
+    np.testing.assert_allclose(d.actuator_force[native.act_of_joint], want, rtol=1e-9, atol=1e-9)
+
+
+def test_a_blown_up_tick_is_a_fall_not_a_jump_back_to_qpos0(loop):
+    """MuJoCo's auto-reset is off in the loop's model: a tick from a huge joint velocity ends with a NaN qpos
+    and a fall (before, MuJoCo reset such a simulation to qpos0 silently: a standing robot at the origin)."""
+    native = loop.native
+    native.reset(loop.spawn_z_m)
+    native.data.qvel[:] = 1e30
+    tick = native.tick((0.5, 0.0, 0.0))
+    assert tick.fell and not np.all(np.isfinite(native.data.qpos))
+    native.reset(loop.spawn_z_m)
+    assert not native.tick((0.5, 0.0, 0.0)).fell

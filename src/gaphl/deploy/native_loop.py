@@ -12,8 +12,12 @@ Per control tick (``runtime.cfg.ctrl_dt_s``): the under-base depth image is ray-
 ``mujoco.mj_multiRay`` from the camera pose given by the *bundle's* extrinsics (rays hit every geom except the
 pelvis, so the legs occlude the ground as on the robot); the proprioception is read from ``qpos``/``qvel``
 (base orientation = the base quaternion, local angular velocity = ``qvel[3:6]``); ``DeployRuntime.step``
-returns PD targets, and the torque-limited PD law (``runtime.pd_torque``, the bundle's gains) runs at every
-physics step (``model.opt.timestep``, the robot's motor loop in sim). A fall is
+returns PD targets, and the torque-limited PD law (``runtime.pd_torque``'s, with the bundle's gains and
+limits) runs at every physics step (``model.opt.timestep``, the robot's motor loop in sim) in MuJoCo's
+position actuators: the stepping code of the env's native backend (``gaphl.sim.mujoco_pd``: the loop steps a
+PD copy of the model it is given, ``loop.model``, one ``mj_step(nstep=decimation)`` per tick, MuJoCo's
+auto-reset off). A tick in which MuJoCo raises a warning (a blow-up) leaves a NaN ``qpos``: a fall, never a
+silent jump back to ``qpos0``. A fall is
 :func:`gaphl.sim.terminations.fallen` on the base height above the terrain (a ray straight down onto the
 terrain geoms; nothing under the base: no fall) and the base orientation, or a non-finite ``qpos``.
 
@@ -29,8 +33,8 @@ import mujoco
 import numpy as np
 
 from gaphl.core import rotations
-from gaphl.deploy.runtime import DeployRuntime, Proprio, TickOutput, pd_torque
-from gaphl.sim import terminations
+from gaphl.deploy.runtime import DeployRuntime, Proprio, TickOutput
+from gaphl.sim import mujoco_pd, terminations
 from gaphl.sim.robot import constants as rc
 
 
@@ -119,11 +123,17 @@ class NativeLoop:
                  fall_min_base_height_m: float = terminations.FALL_MIN_BASE_HEIGHT_M,
                  fall_max_tilt_rad: float = terminations.FALL_MAX_TILT_RAD):
         cfg = runtime.cfg
+        self.act_of_joint = np.array([model.actuator(name).id for name in cfg.joint_names])
+        if len(set(self.act_of_joint.tolist())) != model.nu:
+            raise ValueError(f"the model has {model.nu} actuators; the bundle drives {len(self.act_of_joint)}")
+        per_actuator = np.zeros((3, model.nu))  # torque limit, kp, kd in actuator order
+        per_actuator[:, self.act_of_joint] = (cfg.torque_limit_nm, cfg.kp_nm_per_rad, cfg.kd_nm_s_per_rad)
+        model = mujoco_pd.pd_model(model, per_actuator[0])
+        mujoco_pd.set_pd_gains(model.actuator_gainprm, model.actuator_biasprm, per_actuator[1], per_actuator[2])
         self.model, self.data, self.runtime = model, mujoco.MjData(model), runtime
         self.fall_min_base_height_m, self.fall_max_tilt_rad = fall_min_base_height_m, fall_max_tilt_rad
         self.joint_qpos = joint_qpos_addresses(model, cfg.joint_names)
         self.joint_dof = np.array([model.jnt_dofadr[model.joint(name).id] for name in cfg.joint_names])
-        self.act_of_joint = np.array([model.actuator(name).id for name in cfg.joint_names])
         self.base_id = model.body(rc.BASE_BODY).id
         self.decimation = control_decimation(cfg.ctrl_dt_s, float(model.opt.timestep))
         self.caster = DepthRayCaster(model, runtime, self.base_id)
@@ -158,10 +168,11 @@ class NativeLoop:
         t0 = time.perf_counter()
         out = self.runtime.step(depth, proprio)
         runtime_s = time.perf_counter() - t0
-        for _ in range(self.decimation):
-            d.ctrl[self.act_of_joint] = pd_torque(self.runtime.cfg, out.q_target_rad, d.qpos[self.joint_qpos],
-                                                  d.qvel[self.joint_dof])
-            mujoco.mj_step(m, d)
+        d.ctrl[self.act_of_joint] = out.q_target_rad  # the PD actuators' targets (gaphl.sim.mujoco_pd)
+        warnings = mujoco_pd.warning_count(d)
+        mujoco.mj_step(m, d, nstep=self.decimation)
+        if mujoco_pd.warning_count(d) > warnings:  # a blow-up (auto-reset is off): a fall, not a reset
+            d.qpos[:] = np.nan
         return Tick(out=out, depth_m=depth, runtime_s=runtime_s, fell=self.fallen())
 
     def base_height_above_terrain_m(self) -> float:

@@ -4,8 +4,8 @@
 host: a ``jax.experimental.io_callback`` hands the N envs' state and model fields to :meth:`host_step`, which
 loads them into the batch's state rows and expanded model fields, runs ``decimation`` physics steps in one
 ``Batch.step`` with the torque-limited PD law (``control.pd_torque``) in MuJoCo's own position actuators
-(:func:`pd_actuators`: the law at every physics step, in C), and copies the stepped state and the derived
-fields (:data:`DATA_FIELDS`) back into the envs' ``mjx.Data``. The robot rays of the depth camera go through
+(``gaphl.sim.mujoco_pd``: the law at every physics step, in C; the deploy loop steps the same way), and
+copies the stepped state and the derived fields (:data:`DATA_FIELDS`) back into the envs' ``mjx.Data``. The robot rays of the depth camera go through
 ``Batch.ray`` (:meth:`NativePhysics.ray`). The env state stays in JAX, so the env's
 resets, checkpoints and parity tests are the same for both backends; the batch is a stepper, not a store.
 
@@ -30,7 +30,6 @@ resets, checkpoints and parity tests are the same for both backends; the batch i
 
 from __future__ import annotations
 
-import copy
 import sys
 
 import jax
@@ -43,6 +42,7 @@ from mujoco import mjx
 
 from gaphl.sim import scene
 from gaphl.sim.control import pd_demanded_torque
+from gaphl.sim.mujoco_pd import pd_model, set_pd_gains
 from gaphl.sim.model_ids import ModelIds
 from gaphl.sim.physics import PhysicsInput, PhysicsOutput, data_field, replace_data_fields
 
@@ -60,25 +60,6 @@ _PD_OUT = ("actuator_force", "actuator_length", "actuator_velocity")
 _FORCE_SENSORS = (mujoco.mjtSensor.mjSENS_ACCELEROMETER, mujoco.mjtSensor.mjSENS_FORCE,
                   mujoco.mjtSensor.mjSENS_TORQUE, mujoco.mjtSensor.mjSENS_FRAMELINACC,
                   mujoco.mjtSensor.mjSENS_FRAMEANGACC)
-
-
-def pd_actuators(model: mujoco.MjModel, torque_limit_nm: np.ndarray) -> None:
-    """Turn ``model``'s joint motors into the torque-limited PD law (``control.pd_torque``) in place: position
-    actuators ``force = clip(kp (ctrl - q) - kd qd, -limit, limit)`` with ``ctrl`` the joint target and each
-    env's kp, kd written into ``actuator_gainprm`` / ``actuator_biasprm``; then MuJoCo applies the law at
-    every physics step and one ``Batch.step(nstep=decimation)`` runs a control step (a Python loop over
-    the physics steps cost a batch call each, about a quarter of the step)."""
-    gear = model.actuator_gear
-    if not (np.all(model.actuator_trntype == mujoco.mjtTrn.mjTRN_JOINT) and np.all(gear[:, 0] == 1)
-            and np.all(gear[:, 1:] == 0)):
-        raise ValueError("the native backend's PD actuators need joint motors with gear 1")
-    model.actuator_gaintype[:] = mujoco.mjtGain.mjGAIN_FIXED
-    model.actuator_biastype[:] = mujoco.mjtBias.mjBIAS_AFFINE
-    model.actuator_gainprm[:] = 0.0
-    model.actuator_biasprm[:] = 0.0
-    model.actuator_ctrllimited[:] = 0
-    model.actuator_forcelimited[:] = 1
-    model.actuator_forcerange[:] = np.stack([-torque_limit_nm, torque_limit_nm], axis=-1)
 
 
 def require_cfrc_ext(mj_model: mujoco.MjModel) -> None:
@@ -122,16 +103,15 @@ class NativePhysics:
     def __init__(self, mj_model: mujoco.MjModel, mjx_model: mjx.Model, ids: ModelIds, torque_limit_nm,
                  decimation: int, nthread: int = 0):
         require_cfrc_ext(mj_model)
-        self.model = copy.copy(mj_model)
+        self.ids, self.decimation, self.nthread = ids, decimation, nthread
+        self.torque_limit_nm = np.asarray(torque_limit_nm, np.float64)
+        # the PD law in position actuators, auto-reset off (gaphl.sim.mujoco_pd, shared with the deploy loop)
+        self.model = pd_model(mj_model, self.torque_limit_nm[ids.actuator_joint_index])
         # midphase off: the world body's static BVH would not follow the slots' expanded geom_pos
-        self.model.opt.disableflags |= (mujoco.mjtDisableBit.mjDSBL_AUTORESET
-                                        | mujoco.mjtDisableBit.mjDSBL_MIDPHASE)
+        self.model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_MIDPHASE
         # the compiler's "inertial frame = body frame" shortcut would ignore a randomized body_ipos (the
         # base's centre-of-mass offset); MJX always places the inertial frame at body_ipos
         self.model.body_sameframe[:] = mujoco.mjtSameFrame.mjSAMEFRAME_NONE
-        self.ids, self.decimation, self.nthread = ids, decimation, nthread
-        self.torque_limit_nm = np.asarray(torque_limit_nm, np.float64)
-        pd_actuators(self.model, self.torque_limit_nm[ids.actuator_joint_index])
         self.faults = 0
         self._sims: dict[int, _Sims] = {}
         # result shapes (per env) of every DATA_FIELDS leaf, from the env's mjx.Data layout
@@ -165,9 +145,7 @@ class NativePhysics:
         act = self.ids.actuator_joint_index
         s.state["ctrl"][...] = np.asarray(q_target)[:, act]
         kp, kd = np.asarray(kp)[:, act], np.asarray(kd)[:, act]
-        s.model["actuator_gainprm"][:, :, 0] = kp
-        s.model["actuator_biasprm"][:, :, 1] = -kp
-        s.model["actuator_biasprm"][:, :, 2] = -kd
+        set_pd_gains(s.model["actuator_gainprm"], s.model["actuator_biasprm"], kp, kd)
         faulted = np.zeros(n, bool)
         try:
             s.batch.step(nstep=self.decimation)
