@@ -125,11 +125,13 @@ class NativeLoop:
         cfg = runtime.cfg
         self.act_of_joint = np.array([model.actuator(name).id for name in cfg.joint_names])
         if len(set(self.act_of_joint.tolist())) != model.nu:
-            raise ValueError(f"the model has {model.nu} actuators; the bundle drives {len(self.act_of_joint)}")
+            raise ValueError(f"the model has {model.nu} actuators; the bundle drives "
+                             f"{len(self.act_of_joint)}")
         per_actuator = np.zeros((3, model.nu))  # torque limit, kp, kd in actuator order
         per_actuator[:, self.act_of_joint] = (cfg.torque_limit_nm, cfg.kp_nm_per_rad, cfg.kd_nm_s_per_rad)
         model = mujoco_pd.pd_model(model, per_actuator[0])
-        mujoco_pd.set_pd_gains(model.actuator_gainprm, model.actuator_biasprm, per_actuator[1], per_actuator[2])
+        mujoco_pd.set_pd_gains(model.actuator_gainprm, model.actuator_biasprm, per_actuator[1],
+                               per_actuator[2])
         self.model, self.data, self.runtime = model, mujoco.MjData(model), runtime
         self.fall_min_base_height_m, self.fall_max_tilt_rad = fall_min_base_height_m, fall_max_tilt_rad
         self.joint_qpos = joint_qpos_addresses(model, cfg.joint_names)

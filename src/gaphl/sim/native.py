@@ -5,9 +5,10 @@ host: a ``jax.experimental.io_callback`` hands the N envs' state and model field
 loads them into the batch's state rows and expanded model fields, runs ``decimation`` physics steps in one
 ``Batch.step`` with the torque-limited PD law (``control.pd_torque``) in MuJoCo's own position actuators
 (``gaphl.sim.mujoco_pd``: the law at every physics step, in C; the deploy loop steps the same way), and
-copies the stepped state and the derived fields (:data:`DATA_FIELDS`) back into the envs' ``mjx.Data``. The robot rays of the depth camera go through
-``Batch.ray`` (:meth:`NativePhysics.ray`). The env state stays in JAX, so the env's
-resets, checkpoints and parity tests are the same for both backends; the batch is a stepper, not a store.
+copies the stepped state and the derived fields (:data:`DATA_FIELDS`) back into the envs' ``mjx.Data``. The
+robot rays of the depth camera go through ``Batch.ray`` (:meth:`NativePhysics.ray`). The env state stays in
+JAX, so the env's resets, checkpoints and parity tests are the same for both backends; the batch is a
+stepper, not a store.
 
 - Precision: the batch runs in float64, the env state is float32 between control steps (as MJX is
   throughout).
@@ -42,8 +43,8 @@ from mujoco import mjx
 
 from gaphl.sim import scene
 from gaphl.sim.control import pd_demanded_torque
-from gaphl.sim.mujoco_pd import pd_model, set_pd_gains
 from gaphl.sim.model_ids import ModelIds
+from gaphl.sim.mujoco_pd import pd_model, set_pd_gains
 from gaphl.sim.physics import PhysicsInput, PhysicsOutput, data_field, replace_data_fields
 
 STATE_FIELDS = ("qpos", "qvel", "qacc_warmstart", "time")
