@@ -132,7 +132,7 @@ profiles:
     train.ppo.penalty_ramp_iterations: 2
     train.checkpoint_every: 3
     train.log_every: 1
-    collect.num_envs: 2
+    collect.num_envs: 8    # 25 blocks of 5 steps for the 200 frames (2 envs: 100 blocks, 20-28 s in make test)
     unet.variants: [ours, no_edge]
     unet.seeds: [0]
     unet.features: [8, 16]
