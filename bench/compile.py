@@ -18,7 +18,9 @@ import time
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ["JAX_ENABLE_COMPILATION_CACHE"] = "false"
 
+# isort: off
 import gaphl.core.quiet_mjx  # noqa: E402, F401  (first: drops mujoco.mjx's "Failed to import warp" lines)
+# isort: on
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
