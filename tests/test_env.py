@@ -66,7 +66,7 @@ def test_random_actions_200_steps_every_terrain_no_nan(sim, types):
             assert bool(jnp.all(jnp.isfinite(x))), name
         assert bool(jnp.all(jnp.isfinite(state.reward)))
     assert bool(jnp.all(state.info["terrain_type"] == jnp.asarray(types)))  # type persists across resets
-    assert dones >= 0
+    assert dones > 0  # full-range random actions fall within 200 steps: the resets above were exercised
 
 
 def test_zero_action_stands_for_2_s(sim):
