@@ -59,7 +59,7 @@ class Args:
     train_envs: int = 64
     train_iterations: int = 3
     """timed PPO iterations after two untimed ones (the compile)"""
-    eval_policy: str = "checkpoints/walk_flat_h100/policies/sts"
+    eval_policy: str = "checkpoints/walk_flat_student_h200/policies/sts"
     """the policy folder of the eval section"""
     eval_rollouts: int = 64
     eval_seconds: tuple[float, ...] = (12.0, 2.0)

@@ -1,6 +1,6 @@
 """What a policy's legs do on flat ground: speed, step rate, swing height, contact flicker, gait frequency.
 
-    python scripts/gait_diag.py checkpoints/walk_flat_h100/policies/sts --vx 0.5 --seconds 6 --envs 8
+    python scripts/gait_diag.py checkpoints/walk_flat_student_h200/policies/sts --vx 0.5 --seconds 6 --envs 8
 
 Rolls the policy's teacher (or ``--actor student``) out in the MJX env it was trained in (its policy.json's
 env config, on stage 04's flat course, nominal physics), with a fixed forward command, and prints per-second

@@ -108,6 +108,16 @@ def test_two_arms_side_by_side_then_the_best_continues(tmp_path, monkeypatch):
     assert arms.read_rows(again,
                           arms.Arm(leader[0], "walk_flat")) == arms.read_rows(work, arms.Arm(leader[0], "x"))
     assert list((again / leader[0] / "ckpt" / "sts" / "transfer").glob("iter_*"))
+    # a checkpoint-only folder restores (the policy comes with the next call); a policy-only one has no .tgz
+    slim = tmp_path / "checkpoints" / "slim"
+    arms.save(work, leader[0], slim, policy=False)
+    assert not (slim / "policies").exists() and list(slim.glob("ckpt_transfer_iter*.tgz"))
+    arms.restore(slim, tmp_path / "again_slim", arms.Arm(leader[0], "walk_flat"))
+    assert list((tmp_path / "again_slim" / leader[0] / "ckpt" / "sts" / "transfer").glob("iter_*"))
+    assert arms.save(work, leader[0], slim, checkpoint_tgz=False) == slim / "policies"
+    assert not list(slim.glob("ckpt_transfer_iter*.tgz")) and (slim / "policies" / "sts").is_dir()
+    with pytest.raises(SystemExit, match="no ckpt_transfer"):
+        arms.restore(slim, tmp_path / "again_none", arms.Arm(leader[0], "walk_flat"))
     # --every-checkpoint: both arms' transfer checkpoints come back (two arms carried on side by side)
     every = arms.pack(work, tmp_path / "out_all", every_checkpoint=True)
     assert len(every) <= 8 and all(f.stat().st_size <= 16 * 2**20 for f in every)

@@ -411,34 +411,42 @@ def unpack(files: Path, work: Path) -> None:
                 tar.extractall(work, filter="data")
 
 
-def save(work: Path, arm_name: str, dest: Path) -> Path:
+def save(work: Path, arm_name: str, dest: Path, checkpoint_tgz: bool = True, policy: bool = True) -> Path:
     """An arm -> a committed run folder ``dest`` (what the next session restores): its newest transfer
-    checkpoint
-    as ``ckpt_transfer_iter<N>.tgz``, its policy folder, its metrics (gzip) and the arms' report. Replaces
-    what ``dest`` held (one checkpoint per run folder)."""
+    checkpoint as ``ckpt_transfer_iter<N>.tgz``, its policy folder, its metrics (gzip) and the arms' report.
+    Replaces what ``dest`` held (one checkpoint per run folder). The device call carries the whole tracked
+    tree (64 MiB with the wheels), so a run folder may leave out the checkpoint (a finished policy nobody
+    resumes: ``checkpoint_tgz=False``) or the policy folder (the checkpoint holds the same networks and the
+    next call writes the policy again: ``policy=False``); returns the checkpoint, or the policy folder."""
     from gaphl.rl import checkpoint
 
+    if not (checkpoint_tgz or policy):
+        raise SystemExit("arms save: nothing to save (both the checkpoint and the policy left out)")
     arm = next((Arm(**a) for a in load_state(work)["arms"] if a["name"] == arm_name), None)
     if arm is None:
         raise SystemExit(f"arms save: no arm {arm_name!r} in {work}/arms.json")
     d = arm_dirs(work, arm)
     latest = checkpoint.latest_transfer_checkpoint(d["ckpt"] / METHOD)
-    if latest is None:
+    if checkpoint_tgz and latest is None:
         raise SystemExit(
             f"arms save: {arm_name} has no transfer checkpoint under {d['ckpt'] / METHOD}/transfer"
         )
-    it = int(latest.name.split("_")[-1])
+    if policy and not (d["out"] / "policies").is_dir():
+        raise SystemExit(f"arms save: {arm_name} has no policy folder {d['out'] / 'policies'}")
     dest.mkdir(parents=True, exist_ok=True)
     for old in dest.glob("ckpt_transfer_iter*.tgz"):
         old.unlink()
-    with tarfile.open(dest / f"ckpt_transfer_iter{it}.tgz", "w:gz") as tar:
-        tar.add(latest, arcname=f"ckpt/{METHOD}/transfer/{latest.name}")
+    shutil.rmtree(dest / "policies", ignore_errors=True)
     metrics = d["ckpt"] / METHOD / "metrics.jsonl"
     (dest / "metrics.jsonl.gz").write_bytes(gzip.compress(metrics.read_bytes(), mtime=0))
-    policy = dest / "policies"
-    shutil.rmtree(policy, ignore_errors=True)
-    shutil.copytree(d["out"] / "policies", policy)
     write_text_atomic(dest / "arms_report.md", report(work))
+    if policy:
+        shutil.copytree(d["out"] / "policies", dest / "policies")
+    if not checkpoint_tgz:
+        return dest / "policies"
+    it = int(latest.name.split("_")[-1])
+    with tarfile.open(dest / f"ckpt_transfer_iter{it}.tgz", "w:gz") as tar:
+        tar.add(latest, arcname=f"ckpt/{METHOD}/transfer/{latest.name}")
     return dest / f"ckpt_transfer_iter{it}.tgz"
 
 
@@ -455,7 +463,8 @@ def restore(src: Path, work: Path, arm: Arm) -> None:
         gzip.decompress((src / "metrics.jsonl.gz").read_bytes())
     )
     shutil.rmtree(d["out"] / "policies", ignore_errors=True)
-    shutil.copytree(src / "policies", d["out"] / "policies")
+    if (src / "policies").is_dir():  # a checkpoint-only folder: the first call writes the policy again
+        shutil.copytree(src / "policies", d["out"] / "policies")
     state = load_state(work)
     if arm.name not in {a["name"] for a in state["arms"]}:
         state["arms"].append(dataclasses.asdict(arm))
@@ -513,6 +522,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     sv.add_argument("--work", type=Path, required=True)
     sv.add_argument("--arm", required=True)
     sv.add_argument("--dest", type=Path, required=True)
+    sv.add_argument("--no-checkpoint", action="store_true",
+                    help="leave the transfer checkpoint out (a finished policy; keeps the carried tree small)")
+    sv.add_argument("--no-policy", action="store_true",
+                    help="leave the policy folder out (the checkpoint holds the same networks)")
     rs = sub.add_parser("restore", help="a committed run folder -> <work>/<arm>/ (then `run` resumes it)")
     rs.add_argument("--src", type=Path, required=True)
     rs.add_argument("--work", type=Path, required=True)
@@ -529,7 +542,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(best.name, arm_dirs(a.work, best)["out"] / "policies")
         return 0
     if a.cmd == "save":
-        print(save(a.work, a.arm, a.dest))
+        print(save(a.work, a.arm, a.dest, checkpoint_tgz=not a.no_checkpoint, policy=not a.no_policy))
         return 0
     if a.cmd == "restore":
         restore(a.src, a.work, Arm.parse(a.arm))
