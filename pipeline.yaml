@@ -133,6 +133,10 @@ profiles:
     train.checkpoint_every: 3
     train.log_every: 1
     collect.num_envs: 8    # 25 blocks of 5 steps for the 200 frames (2 envs: 100 blocks, 20-28 s in make test)
+    collect.backend: native   # stages 02 and 04 on the CPU's fast backend (alone on 2 cores: 57 / 49 s against
+    eval.backend: native      # MJX's 122 / 112 s); stage 01 stays on MJX, the training path a GPU runs. The
+                              # backend seam is the env's physics step, tested on both (tests/test_native.py);
+                              # stages 02 and 04 on MJX: the slow tier and the gpu / paper profiles
     unet.variants: [ours, no_edge]
     unet.seeds: [0]
     unet.features: [8, 16]

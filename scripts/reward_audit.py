@@ -1,7 +1,8 @@
 """What each recipe's reward pays a behaviour: per term, per second, under a fixed forward command.
 
-    python scripts/reward_audit.py checkpoints/walk_flat_student_h200/policies/sts --recipes walk_flat walk_flat_v2 \\
-        walk_flat_v2_noclock --vx 0.5 --seconds 4 --envs 4 --json results/train/reward_audit_it341.json
+    python scripts/reward_audit.py checkpoints/walk_flat_student_h200/policies/sts \\
+        --recipes walk_flat walk_flat_v2 walk_flat_v2_noclock --vx 0.5 --seconds 4 --envs 4 \\
+        --json results/train/reward_audit_it341.json
 
 Two behaviours side by side in one batch, in the MDP the policy was trained in (its policy.json's env config,
 on stage 04's flat course, nominal physics), scored by each recipe's reward terms (its ``reward_scales``,

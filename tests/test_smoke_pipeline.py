@@ -214,3 +214,26 @@ def test_forced_rebuild_of_stages_02_to_05_reproduces_their_output_hashes(smoke,
     for i, proc in enumerate(procs):
         out = (tmp_path / f"again{i}.log")
         assert proc.wait(timeout=600) == 0 and " $ " not in out.read_text(), out.read_text()[-3000:]
+
+
+@pytest.mark.slow
+def test_stages_02_and_04_on_mjx_from_the_smoke_outputs(smoke, tmp_path):
+    """The smoke profile runs stages 02 and 04 on the native backend (the CPU's fast one); their MJX path, the
+    one a GPU runs, from the same policies and U-Net: a dataset that reads back, and a success table."""
+    from gaphl.perception import dataset
+
+    def stage(name: str, *argv) -> None:
+        proc = subprocess.run([sys.executable, str(REPO / "stages" / f"{name}.py"), *map(str, argv)],
+                              cwd=REPO, capture_output=True, text=True, timeout=1800)
+        assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+
+    policies = _out(smoke, "01_train_teacher_student") / "policies"
+    stage("02_collect_depth", "--out-dir", tmp_path / "02", "--backend", "mjx", "--num-envs", "2",
+          "--num-frames", "20", "--policies-dir", policies)
+    frames, _, _ = dataset.load_dataset_dir(tmp_path / "02" / "dataset")
+    assert frames["depth_m"].shape[0] == 20 and np.isfinite(frames["height_gt"]).all()
+    stage("04_eval_sim", "--out-dir", tmp_path / "04", "--backend", "mjx", "--policies-dir", policies,
+          "--unet-dir", _out(smoke, "03_train_unet") / "unet", "--scenarios", "flat_forward_0.5",
+          "--num-rollouts", "2", "--max-duration-s", "1.0", "--no-trace", "--video-max-cells", "0")
+    cells = json.loads((tmp_path / "04" / "eval" / "success.json").read_text())["cells"]
+    assert {c["mode"] for c in cells} == {"height_noisy", "unet"} and all(c["n"] == 2 for c in cells)

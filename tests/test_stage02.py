@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import stage_cli
 
 from gaphl.core import fileio
 from gaphl.perception import dataset
@@ -26,14 +27,15 @@ def _run(*argv: str, timeout_s: float = 1800) -> subprocess.CompletedProcess:
 
 
 def test_without_policy_fails_clearly(tmp_path):
-    r = _run("--out-dir", str(tmp_path / "out"))
+    r = stage_cli.run_in_process(SCRIPT, "--out-dir", str(tmp_path / "out"))
     assert r.returncode != 0
     assert "needs a trained policy" in r.stderr and "--policies-dir" in r.stderr
 
 
 def test_missing_policy_method_names_folder(tmp_path):
     (tmp_path / "policies" / "cts").mkdir(parents=True)
-    r = _run("--out-dir", str(tmp_path / "out"), "--policies-dir", str(tmp_path / "policies"))
+    r = stage_cli.run_in_process(SCRIPT, "--out-dir", str(tmp_path / "out"), "--policies-dir",
+                                 str(tmp_path / "policies"))
     assert r.returncode != 0
     assert "policies/sts" in r.stderr and "cts" in r.stderr
 

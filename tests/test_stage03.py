@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import stage_cli
 
 from gaphl.core import fileio
 from gaphl.perception import dataset, unet, unet_training
@@ -47,8 +48,11 @@ def _write_dataset(folder: Path, num_frames: int = 96, frames_per_episode: int =
     dataset.write_checksums(str(folder))
 
 
+SCRIPT = ROOT / "stages" / "03_train_unet.py"
+
+
 def _run(*argv: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, str(ROOT / "stages" / "03_train_unet.py"), *argv],
+    return subprocess.run([sys.executable, str(SCRIPT), *argv],
                           capture_output=True, text=True, timeout=900, cwd=ROOT)
 
 
@@ -136,10 +140,12 @@ def test_stage03_corrupted_dataset_fails_with_a_clear_message(tmp_path, dataset_
     data = bytearray((broken / dataset.DATASET_FILE).read_bytes())
     data[len(data) // 2] ^= 0xFF
     (broken / dataset.DATASET_FILE).write_bytes(bytes(data))
-    r = _run("--out-dir", str(tmp_path / "out"), "--dataset-dir", str(broken), *TINY)
+    # in process (tests/stage_cli.py): the command's early errors without a fresh interpreter's imports
+    r = stage_cli.run_in_process(SCRIPT, "--out-dir", str(tmp_path / "out"), "--dataset-dir", str(broken),
+                                 *TINY)
     assert r.returncode != 0
     assert "depth.mcap" in r.stderr and "02" in r.stderr, r.stderr[-2000:]
-    r = _run("--out-dir", str(tmp_path / "out2"), "--variants", "dice_only")
+    r = stage_cli.run_in_process(SCRIPT, "--out-dir", str(tmp_path / "out2"), "--variants", "dice_only")
     assert r.returncode != 0 and "unknown --variants" in r.stderr
 
 

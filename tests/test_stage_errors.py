@@ -1,11 +1,13 @@
 """Expected failures of the stage entry points are one line: what is wrong, which path, the command that
 fixes it.
 
-Each case runs the real command as a subprocess (the stages' ``gaphl.core.stage_io.run`` wrapper) on inputs
-that are missing, corrupt or in the way, and checks that stderr is exactly one ``error: ...`` line with exit
-code 2 (the runner's own errors: exit 1) and no traceback. Where the fix is cheap (``rm`` of a file in the
-way) it is run and the same command then gets past that problem. All of these fail before any JAX compile
-(~5 s each, mostly the jax / mujoco import).
+Each case runs the stage's command (the stage file as ``__main__`` with its argv, through the stages'
+``gaphl.core.stage_io.run`` wrapper) on inputs that are missing, corrupt or in the way, and checks that stderr
+is exactly one ``error: ...`` line with exit code 2 (the runner's own errors: exit 1) and no traceback. Where
+the fix is cheap (``rm`` of a file in the way) it is run and the same command then gets past that problem.
+All of these fail before any JAX compile. They run in this process (``runpy``), since a fresh interpreter
+spends 6-10 s importing jax, mujoco.mjx and jax2onnx for each (about 150 s of the suite on 2 cores);
+``test_the_real_command_line_exits_2_with_one_line`` runs one case as a subprocess, the way a user types it.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import stage_cli
 
 from gaphl.perception import dataset
 from gaphl.rl import checkpoint
@@ -26,9 +29,12 @@ ROOT = Path(__file__).resolve().parents[1]
 RERUN = re.compile(r"fix: (python -m gaphl\.pipeline run --profile smoke --stage (\d\d_\w+)( --force)?)$")
 
 
+def _subprocess_stage(name: str, *argv: str) -> subprocess.CompletedProcess:
+    return stage_cli.run_subprocess(ROOT / "stages" / f"{name}.py", *argv)
+
+
 def _stage(name: str, *argv: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, str(ROOT / "stages" / f"{name}.py"), *map(str, argv)], cwd=ROOT,
-                          capture_output=True, text=True, timeout=300)
+    return stage_cli.run_in_process(ROOT / "stages" / f"{name}.py", *argv)
 
 
 def _one_line_error(proc: subprocess.CompletedProcess, code: int = 2) -> str:
@@ -70,6 +76,13 @@ def test_stage04_unknown_mode_is_one_line_with_the_valid_flag(tmp_path):
     line = _one_line_error(_stage("04_eval_sim", "--out-dir", tmp_path / "out", "--modes", "lidar"))
     assert line == ("error: unknown --modes ['lidar'] (choose from ['height_noisy', 'unet']); "
                     "fix: pass --modes height_noisy unet")
+
+
+def test_the_real_command_line_exits_2_with_one_line(tmp_path):
+    """The in-process runs above stand for this: a fresh interpreter, the stage file, its exit status."""
+    proc = _subprocess_stage("04_eval_sim", "--out-dir", tmp_path / "out", "--modes", "lidar")
+    assert _one_line_error(proc) == _one_line_error(_stage("04_eval_sim", "--out-dir", tmp_path / "out",
+                                                           "--modes", "lidar"))
 
 
 def test_stage05_unknown_flag_is_one_line_pointing_at_help(tmp_path):
@@ -146,3 +159,14 @@ def test_printed_rerun_commands_name_real_stages_with_the_runners_syntax():
     pipeline = pl.load_pipeline(ROOT / "pipeline.yaml")
     assert pl.select_stages(pipeline, [shlex.split(command)[7]]) == ["02_collect_depth"]
     assert "cpu" in pipeline.profiles
+
+
+def test_a_usage_box_with_an_ascii_separator_is_one_line_too():
+    """rich draws tyro's box separator with ASCII dashes on a stream it does not trust with UTF-8."""
+    from gaphl.core import stage_io
+
+    box = ("╭─ Unrecognized options ─────────╮\n│ Unrecognized options: --y, 2   │\n"
+           "│ ------------------------------ │\n│ For full helptext, run s.py --help │\n"
+           "╰────────────────────────────────╯\n")
+    assert stage_io._usage_error_line(box) == "Unrecognized options: --y, 2; fix: see `s.py --help`"
+    assert stage_io._usage_error_line(box.replace("-" * 30, "─" * 30)) == stage_io._usage_error_line(box)

@@ -144,7 +144,8 @@ def run(main: Callable[[Any], int | None], args_type: type, argv: list[str] | No
 def _usage_error_line(text: str) -> str:
     """tyro's boxed usage error -> ``<its lines joined>; fix: <the --help line it names>``."""
     rows = [line.strip().strip("│╭╮╰╯").strip(" ─") for line in text.splitlines()]
-    rows = [row for row in rows if row]
+    # a separator row: rich draws it with "─", or with ASCII "-" on a stream it does not trust with UTF-8
+    rows = [row for row in rows if row and not set(row) <= set("-─+|")]
     script = next((row.split()[-2] for row in rows if row.endswith("--help") and len(row.split()) > 1), None)
     body = [row for row in rows if "helptext" not in row and "--help" not in row]
     title = body[0] if body else "bad command line"

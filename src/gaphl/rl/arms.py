@@ -523,7 +523,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     sv.add_argument("--arm", required=True)
     sv.add_argument("--dest", type=Path, required=True)
     sv.add_argument("--no-checkpoint", action="store_true",
-                    help="leave the transfer checkpoint out (a finished policy; keeps the carried tree small)")
+                    help="leave the transfer checkpoint out (a finished policy; keeps the carry small)")
     sv.add_argument("--no-policy", action="store_true",
                     help="leave the policy folder out (the checkpoint holds the same networks)")
     rs = sub.add_parser("restore", help="a committed run folder -> <work>/<arm>/ (then `run` resumes it)")
