@@ -163,10 +163,10 @@ def test_printed_rerun_commands_name_real_stages_with_the_runners_syntax():
 
 def test_a_usage_box_with_an_ascii_separator_is_one_line_too():
     """rich draws tyro's box separator with ASCII dashes on a stream it does not trust with UTF-8."""
-    from gaphl.core import stage_io
+    from gaphl.core import stage_io as sio
 
     box = ("╭─ Unrecognized options ─────────╮\n│ Unrecognized options: --y, 2   │\n"
            "│ ------------------------------ │\n│ For full helptext, run s.py --help │\n"
            "╰────────────────────────────────╯\n")
-    assert stage_io._usage_error_line(box) == "Unrecognized options: --y, 2; fix: see `s.py --help`"
-    assert stage_io._usage_error_line(box.replace("-" * 30, "─" * 30)) == stage_io._usage_error_line(box)
+    assert sio._usage_error_line(box) == "Unrecognized options: --y, 2; fix: see `s.py --help`"
+    assert sio._usage_error_line(box.replace("-" * 30, "─" * 30)) == sio._usage_error_line(box)
