@@ -69,6 +69,8 @@ def test_stage_writes_a_valid_bundle(stage_out):
 def test_stage_parity_metrics_within_tolerance(stage_out):
     m = json.loads((stage_out / "metrics.json").read_text())
     assert m["policy_fp32_max_abs_err"] <= 1e-5 and m["unet_fp32_max_abs_err"] <= 1e-5
+    for net in ("policy", "unet"):  # the bound the stage checked: 1e-5 + 1e-4 x the largest |output|
+        assert 1e-5 < m[f"{net}_fp32_tolerance"] < 1e-5 + 1e-4 * 10.0, m
     assert m["policy_fp32_vs_checkpoint_max_abs_err"] <= 1e-5
     assert m["recorded_policy_fp32_vs_jax_max_abs_err"] <= 1e-5
     assert m["recorded_unet_fp32_vs_jax_max_abs_err"] <= 1e-5

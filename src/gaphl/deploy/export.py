@@ -238,7 +238,13 @@ POLICY_OUTPUT_NAMES = ("action",)
 UNET_INPUT_NAMES = ("raw_height_m", "mask")
 UNET_OUTPUT_NAMES = ("height_m",)
 FP32_PARITY_TOLERANCE_ABS = 1e-5
-"""ONNX fp32 vs JAX, max |difference| on the recorded inputs (actions and metres)."""
+"""ONNX fp32 vs JAX, max |difference| on the recorded inputs (actions and metres): this plus
+``FP32_PARITY_TOLERANCE_REL`` x the largest |output| of those rows."""
+FP32_PARITY_TOLERANCE_REL = 1e-4
+"""Two float32 implementations of the same convolution sum in another order: their difference grows with the
+outputs' magnitude and the terms summed (the paper-size U-Net, features 16/32/64, 1.5 m heights: 4.1e-5 m
+between XLA and onnxruntime; the smoke U-Net under 1e-5). About 800 float32 epsilons; an export bug (a
+wrong layout, op or weight) shows as 1e-2 and more."""
 FP16_TOLERANCE_ABS = 5e-2
 """fp16 ONNX vs fp32 ONNX on the recorded inputs: actions (policy space, ~[-1, 1]) and height (m)."""
 
@@ -341,8 +347,8 @@ def export_bundle(
     i.e. normalization already wrapped (see :func:`normalized`).
     unet_fn(raw_height_m (1, 25, 17), mask (1, 25, 17) float) -> height_m (1, 25, 17): the height head only.
     policy_inputs / unet_inputs: recorded batches (N, ...) keyed by the input names; every row is checked.
-    Raises ValueError if the fp32 parity exceeds FP32_PARITY_TOLERANCE_ABS or fp16 exceeds
-    cfg.fp16_tolerance_abs.
+    Raises ValueError if the fp32 parity exceeds FP32_PARITY_TOLERANCE_ABS + _REL x max |output| or fp16
+    exceeds cfg.fp16_tolerance_abs.
     """
     import json
 
@@ -376,19 +382,23 @@ def export_bundle(
                                        ("unet", unet_fn, unet, unet16, unet_inputs)):
         names = list(inputs)
         n = len(next(iter(inputs.values())))
-        err32 = err16 = 0.0
+        err32 = err16 = scale = 0.0
         for i in range(n):
             row = {k: np.asarray(inputs[k][i:i + 1], np.float32) for k in names}
             ref = np.asarray(jax.jit(fn)(*[row[k] for k in names]))
             (y32,) = run_onnx(m32, row)
             (y16,) = run_onnx(m16, row)
             err32, err16 = max(err32, _max_abs(y32, ref)), max(err16, _max_abs(y16, y32))
+            scale = max(scale, float(np.max(np.abs(ref))))
+        tol32 = FP32_PARITY_TOLERANCE_ABS + FP32_PARITY_TOLERANCE_REL * scale
         metrics[f"{name}_fp32_max_abs_err"] = err32
+        metrics[f"{name}_fp32_tolerance"] = tol32
         metrics[f"{name}_fp16_max_abs_err"] = err16
         metrics[f"{name}_parity_rows"] = n
-        if err32 > FP32_PARITY_TOLERANCE_ABS:
-            raise ValueError(f"{name}.onnx fp32 differs from JAX by {err32:.3g} > "
-                             f"{FP32_PARITY_TOLERANCE_ABS}")
+        if err32 > tol32:
+            raise ValueError(f"{name}.onnx fp32 differs from JAX by {err32:.3g} > {tol32:.3g} "
+                             f"({FP32_PARITY_TOLERANCE_ABS} + {FP32_PARITY_TOLERANCE_REL} x max |output| "
+                             f"{scale:.3g})")
         if err16 > cfg.fp16_tolerance_abs:
             raise ValueError(f"{name}_fp16.onnx differs from fp32 by {err16:.3g} > {cfg.fp16_tolerance_abs}")
     for m in (pol16, unet16):
