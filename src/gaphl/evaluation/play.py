@@ -36,6 +36,7 @@ from typing import Annotated
 import numpy as np
 import tyro
 
+import gaphl.core.quiet_mjx  # noqa: F401  (first of gaphl: drops mujoco.mjx's "Failed to import warp" lines)
 from gaphl.core import rotations
 from gaphl.deploy import native_loop, sim2sim
 from gaphl.deploy.runtime import DeployRuntime, TickOutput
