@@ -77,7 +77,21 @@ def test_joint_limit_margin():
     tr["joint_pos_rad"][0, 10, 1] = 1.04  # within the 0.05 margin
     assert _judge(tr)["success"][0]
     tr["joint_pos_rad"][0, 10, 1] = 1.06
-    assert _judge(tr)["reason"][0] == protocol.JOINT_LIMIT
+    out = _judge(tr)
+    assert out["reason"][0] == protocol.JOINT_LIMIT and out["joint_limit_joint"][0] == 1
+    tr["joint_pos_rad"][0, 10, 0] = -9.0  # two joints out at the failing step: the lower index is named
+    assert _judge(tr)["joint_limit_joint"][0] == 0
+    assert _judge(_traj())["joint_limit_joint"][0] == -1  # a success names none
+
+
+def test_joint_limit_counts_name_the_joints_most_first():
+    from gaphl.evaluation import rollout
+    from gaphl.sim.robot import constants as rc
+
+    counts = rollout.joint_limit_counts(np.array([-1, 3, 0, 3, -1, 3, 0, 7]))
+    assert counts == {rc.JOINT_NAMES[3]: 3, rc.JOINT_NAMES[0]: 2, rc.JOINT_NAMES[7]: 1}
+    assert list(counts) == [rc.JOINT_NAMES[3], rc.JOINT_NAMES[0], rc.JOINT_NAMES[7]]
+    assert rollout.joint_limit_counts(np.array([-1, -1])) == {}
 
 
 def test_sustained_torque_saturation_only():

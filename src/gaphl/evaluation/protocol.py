@@ -149,7 +149,9 @@ def judge_rollouts(
         checks). Counted as ``FALL``; the env auto-resets then, so the distance is taken one step earlier.
 
     Returns dict with ``success`` [B] bool, ``reason`` [B] int (REASON_NAMES), ``distance_m`` [B] (progress
-    along the direction at the end or at the first failure), ``steps_to_goal`` [B] (-1 if never reached).
+    along the direction at the end or at the first failure), ``steps_to_goal`` [B] (-1 if never reached),
+    ``joint_limit_joint`` [B] (for a JOINT_LIMIT failure the first joint index out of its range then, else
+    -1).
     """
     base_pos_m = np.asarray(base_pos_m, dtype=np.float64)
     b, t, _ = base_pos_m.shape
@@ -193,12 +195,17 @@ def judge_rollouts(
             reason[i] = fail_codes[0] if fail_codes.size else SUCCESS
             if reason[i] == SUCCESS:
                 steps_to_goal[i] = first[i]
+    # which joint left its range (the lowest index among those out at the failing step): the "why" of a
+    # joint-limit failure, -1 for every other outcome
+    at_fail = (q < lo - margin) | (q > hi + margin)  # [B, T, J]
+    limit_joint = np.where(reason == JOINT_LIMIT,
+                           at_fail[np.arange(b), np.minimum(first, t - 1)].argmax(axis=-1), -1)
     end = np.minimum(first, t - 1)
     if terminated is not None:  # the step of an env termination already shows the reset robot
         end = np.where((reason != SUCCESS) & (reason != TIMEOUT), np.maximum(end - 1, 0), end)
     distance = progress[np.arange(b), end]
     return {"success": reason == SUCCESS, "reason": reason, "distance_m": distance,
-            "steps_to_goal": steps_to_goal}
+            "steps_to_goal": steps_to_goal, "joint_limit_joint": limit_joint}
 
 
 def wilson_interval(successes: int, trials: int, confidence: float = 0.95) -> tuple[float, float]:
@@ -284,7 +291,8 @@ def cell_line(c: dict) -> str:
     mean distance, failure reasons."""
     return (f"{c['method']:11s} {c['mode']:12s} {c['scenario']:28s} {c['successes']:4d}/{c['n']:<4d} "
             f"= {c['ratio']:.3f} [{c['ci_low']:.3f}, {c['ci_high']:.3f}]  "
-            f"dist {c['mean_distance_m']:.2f} m  reasons {c['reasons']}")
+            f"dist {c['mean_distance_m']:.2f} m  reasons {c['reasons']}"
+            + (f"  joint limit at {c['joint_limit_joints']}" if c.get("joint_limit_joints") else ""))
 
 
 def write_success(out_dir, cells: list[dict], provenance: dict, device: str, settings: dict) -> None:

@@ -217,8 +217,16 @@ def judge_cell(recs: dict, batch: ScenarioBatch, index: int, s: protocol.Scenari
     summary = protocol.summarize(judged["success"], judged["reason"])
     summary.update(scenario=s.name, method=label, mode=mode,
                    mean_distance_m=float(np.mean(judged["distance_m"])),
-                   mean_gait_frequency_hz=float(np.mean(recs["gait_frequency_hz"][sel, :steps])))
+                   mean_gait_frequency_hz=float(np.mean(recs["gait_frequency_hz"][sel, :steps])),
+                   joint_limit_joints=joint_limit_counts(judged["joint_limit_joint"]))
     return summary, judged
+
+
+def joint_limit_counts(joint_index: np.ndarray) -> dict[str, int]:
+    """``judge_rollouts``' joint_limit_joint -> {joint name: rollouts that failed on it}, most first."""
+    idx, counts = np.unique(np.asarray(joint_index)[np.asarray(joint_index) >= 0], return_counts=True)
+    order = np.argsort(-counts, kind="stable")
+    return {rc.JOINT_NAMES[int(idx[k])]: int(counts[k]) for k in order}
 
 
 def write_cell_videos(folder: Path, label: str, mode: str, s: protocol.Scenario, judged: dict, recs: dict,
