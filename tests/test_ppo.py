@@ -59,6 +59,23 @@ def test_gaussian_log_prob_entropy_kl_hand_computed():
     assert float(kl[0]) == pytest.approx(math.log(2.0) + 2.0 / 8.0 - 0.5, abs=1e-5)
 
 
+def test_the_learning_rate_follows_the_teacher_rows_kl_when_asked():
+    """lr_kl_rows="teacher": the teacher rows' KL (0.002 -> the rate rises) although the mean is 0.05; a
+    minibatch without teacher rows (NaN) falls back to the mean; "all" and baseline follow the mean."""
+    aux = {"kl": jnp.float32(0.05), "kl_teacher": jnp.float32(0.002), "kl_student": jnp.float32(0.2)}
+    teacher = ppo.PPOConfig(lr_kl_rows="teacher")
+    assert float(ppo.kl_for_learning_rate(aux, teacher)) == pytest.approx(0.002)
+    assert float(ppo.adapt_learning_rate(1e-5, ppo.kl_for_learning_rate(aux, teacher), teacher)) == \
+        pytest.approx(1.5e-5)
+    assert float(ppo.kl_for_learning_rate({**aux, "kl_teacher": jnp.float32(jnp.nan)}, teacher)) == \
+        pytest.approx(0.05)
+    assert float(ppo.kl_for_learning_rate(aux, ppo.PPOConfig())) == pytest.approx(0.05)
+    assert float(ppo.kl_for_learning_rate(aux, ppo.PPOConfig(lr_kl_rows="teacher", method="baseline"))) == \
+        pytest.approx(0.05)
+    with pytest.raises(ValueError):
+        ppo.PPOConfig(lr_kl_rows="students")
+
+
 def test_adaptive_learning_rate_follows_rsl_rl_rule():
     cfg = ppo.PPOConfig(num_envs=8, learning_rate=1e-3)
     assert float(ppo.adapt_learning_rate(1e-3, 0.03, cfg)) == pytest.approx(1e-3 / 1.5)

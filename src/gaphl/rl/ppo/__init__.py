@@ -32,6 +32,7 @@ from gaphl.rl.ppo.train import (
                                  divergence_message,
                                  gate_update,
                                  init_training_state,
+                                 kl_for_learning_rate,
                                  make_train_iteration,
                                  num_student_envs,
                                  num_teacher_only_envs,
@@ -44,6 +45,7 @@ __all__ = ["GATE_CLOSED", "METHODS", "MirrorActionFn", "MirrorObsFn", "PPOConfig
            "UpdateBatch", "acting_mean", "adapt_learning_rate", "clipped_value_loss",
            "curriculum_penalty_scale",
            "curriculum_update", "divergence_message", "gae", "gate_update", "gaussian_entropy", "gaussian_kl",
-           "gaussian_log_prob", "init_training_state", "make_train_iteration", "mirror_loss", "normalize_obs",
+           "gaussian_log_prob", "init_training_state", "kl_for_learning_rate",
+           "make_train_iteration", "mirror_loss", "normalize_obs",
            "num_student_envs", "num_teacher_only_envs", "ppo_loss", "ppo_param_keys", "reconstruction_loss",
            "student_mask", "student_ratio", "surrogate_loss"]

@@ -13,6 +13,8 @@ from gaphl.core.modes import check_literals
 
 Method = Literal["sts", "cts", "baseline", "sts_nogait"]
 METHODS: tuple[str, ...] = get_args(Method)
+LrKlRows = Literal["all", "teacher"]
+"""Which rows' KL adapts the PPO learning rate (``PPOConfig.lr_kl_rows``)."""
 Schedule = Literal["iterations", "performance"]
 """How the penalty factor / command curriculum (``curriculum``) and the switch gate (``gate_mode``)
 advance."""
@@ -52,6 +54,13 @@ class PPOConfig:
     """Adaptive-KL target; <= 0 disables the adaptation."""
     lr_factor: float = 1.5
     """Multiplicative learning-rate step of the KL adaptation."""
+    lr_kl_rows: LrKlRows = "all"
+    """Whose KL adapts the learning rate: ``all`` rows of the minibatch (rsl_rl), or the ``teacher``-driven
+    rows once the gate has let students act (all rows where a minibatch has none, and for ``baseline``).
+    The student rows' KL also moves with the student encoder's L_rec steps between the PPO steps, which the
+    PPO learning rate does not control: walk_flat_student_h200 / walk_terrain_h200 after the gate opened had
+    student-row KL 0.07-0.33 at the 1e-5 floor while the teacher rows' was 0.002-0.004, so under ``all``
+    the rate sat at the floor for 700 iterations (20x below its pre-gate 1.7e-4 .. 5e-5)."""
     min_learning_rate: float = 1e-5
     """Lower bound of the adapted learning rate."""
     max_learning_rate: float = 1e-2

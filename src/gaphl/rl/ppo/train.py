@@ -133,6 +133,14 @@ def gate_update(gate_open_iteration, iteration, progress, teacher_level, cfg: PP
                      gate_open_iteration).astype(jnp.int32)
 
 
+def kl_for_learning_rate(aux: Mapping[str, jax.Array], cfg: PPOConfig) -> jax.Array:
+    """The KL that :func:`adapt_learning_rate` follows (``cfg.lr_kl_rows``): the minibatch's mean KL, or its
+    teacher rows' (NaN when it has none: then the mean; ``baseline`` has no teacher rows)."""
+    if cfg.lr_kl_rows == "all" or cfg.method == "baseline":
+        return aux["kl"]
+    return jnp.where(jnp.isnan(aux["kl_teacher"]), aux["kl"], aux["kl_teacher"])
+
+
 def adapt_learning_rate(lr, kl, cfg: PPOConfig) -> jax.Array:
     """rsl_rl adaptive schedule: lr / f if kl > 2 kl*, lr * f if 0 < kl < kl* / 2, clipped to the bounds."""
     if cfg.desired_kl <= 0:
@@ -494,7 +502,7 @@ def ppo_step(params, ppo_opt_state, normalizer, mb: UpdateBatch, old_log_std, cf
     (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(ppo_params)
     if envs.axis_name is not None:
         grads, loss, aux = all_devices_ppo_terms(grads, loss, aux, mb.is_student, envs)
-    lr = adapt_learning_rate(ppo_opt_state.hyperparams["learning_rate"], aux["kl"], cfg)
+    lr = adapt_learning_rate(ppo_opt_state.hyperparams["learning_rate"], kl_for_learning_rate(aux, cfg), cfg)
     ppo_opt_state = ppo_opt_state._replace(hyperparams={**ppo_opt_state.hyperparams, "learning_rate": lr})
     updates, ppo_opt_state = _ppo_optimizer(cfg).update(grads, ppo_opt_state, ppo_params)
     new_params = {**params, **optax.apply_updates(ppo_params, updates)}
