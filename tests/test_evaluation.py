@@ -85,13 +85,13 @@ def test_joint_limit_margin():
 
 
 def test_joint_limit_counts_name_the_joints_most_first():
-    from gaphl.evaluation import rollout
+    from gaphl.evaluation import rollout as er
     from gaphl.sim.robot import constants as rc
 
-    counts = rollout.joint_limit_counts(np.array([-1, 3, 0, 3, -1, 3, 0, 7]))
+    counts = er.joint_limit_counts(np.array([-1, 3, 0, 3, -1, 3, 0, 7]))
     assert counts == {rc.JOINT_NAMES[3]: 3, rc.JOINT_NAMES[0]: 2, rc.JOINT_NAMES[7]: 1}
     assert list(counts) == [rc.JOINT_NAMES[3], rc.JOINT_NAMES[0], rc.JOINT_NAMES[7]]
-    assert rollout.joint_limit_counts(np.array([-1, -1])) == {}
+    assert er.joint_limit_counts(np.array([-1, -1])) == {}
 
 
 def test_sustained_torque_saturation_only():
