@@ -12,7 +12,8 @@ on jax >= 0.10. One call of the jitted :func:`make_train_iteration` result is on
 Policy distribution: a plain Gaussian with a learned state-independent std (rsl_rl), no tanh; the
 env scales/clips actions. Adaptive-KL learning rate as in rsl_rl: per minibatch the KL between the
 behaviour policy and the current policy is measured and the PPO learning rate divided / multiplied by
-1.5 when it is above ``2 * desired_kl`` / below ``desired_kl / 2``.
+1.5 when it is above ``2 * desired_kl`` / below ``desired_kl / 2`` (the KL of every row, or with
+``lr_kl_rows="teacher"`` of the teacher-driven rows: :func:`kl_for_learning_rate`).
 
 Methods (one trainer, ``PPOConfig.method``):
 
