@@ -170,7 +170,8 @@ def judge_rollouts(
     q = np.asarray(joint_pos_rad)
     lo, hi = np.asarray(joint_range_rad)[:, 0], np.asarray(joint_range_rad)[:, 1]
     margin = criteria.joint_limit_margin_rad
-    joint_violation = np.any((q < lo - margin) | (q > hi + margin), axis=-1)
+    out_of_range = (q < lo - margin) | (q > hi + margin)  # [B, T, J]
+    joint_violation = out_of_range.any(axis=-1)
     saturated = np.any(np.abs(np.asarray(demanded_torque_nm)) > np.asarray(torque_limit_nm), axis=-1)
     max_run_steps = int(math.floor(criteria.max_torque_saturation_s / criteria.ctrl_dt_s))
     # torque violation at step i: the saturation run ending at i is longer than allowed.
@@ -195,12 +196,10 @@ def judge_rollouts(
             reason[i] = fail_codes[0] if fail_codes.size else SUCCESS
             if reason[i] == SUCCESS:
                 steps_to_goal[i] = first[i]
+    end = np.minimum(first, t - 1)
     # which joint left its range (the lowest index among those out at the failing step): the "why" of a
     # joint-limit failure, -1 for every other outcome
-    at_fail = (q < lo - margin) | (q > hi + margin)  # [B, T, J]
-    limit_joint = np.where(reason == JOINT_LIMIT,
-                           at_fail[np.arange(b), np.minimum(first, t - 1)].argmax(axis=-1), -1)
-    end = np.minimum(first, t - 1)
+    limit_joint = np.where(reason == JOINT_LIMIT, out_of_range[np.arange(b), end].argmax(axis=-1), -1)
     if terminated is not None:  # the step of an env termination already shows the reset robot
         end = np.where((reason != SUCCESS) & (reason != TIMEOUT), np.maximum(end - 1, 0), end)
     distance = progress[np.arange(b), end]

@@ -224,7 +224,8 @@ def judge_cell(recs: dict, batch: ScenarioBatch, index: int, s: protocol.Scenari
 
 def joint_limit_counts(joint_index: np.ndarray) -> dict[str, int]:
     """``judge_rollouts``' joint_limit_joint -> {joint name: rollouts that failed on it}, most first."""
-    idx, counts = np.unique(np.asarray(joint_index)[np.asarray(joint_index) >= 0], return_counts=True)
+    joint_index = np.asarray(joint_index)
+    idx, counts = np.unique(joint_index[joint_index >= 0], return_counts=True)
     order = np.argsort(-counts, kind="stable")
     return {rc.JOINT_NAMES[int(idx[k])]: int(counts[k]) for k in order}
 
