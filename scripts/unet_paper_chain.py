@@ -12,10 +12,16 @@
    rebuilds the report from the finished runs and publishes it (``--publish-dir``), saying which runs are
    missing; then ``scripts/unet_camera_terms.py eval`` writes ``<publish-dir>/reconstruction_camera_terms.md``
    from them.
-3. Once that is complete, the next setting (``--next-pit-carve-depth-m``, default 0.3 m; 0: none): stage 02
-   with pit carving on into ``<work-dir>/02_pit_carving``, then stage 03 of the full model (variant ``ours``,
-   the paper's seeds and settings) on it into ``<work-dir>/03_pit_carving``, published to
-   ``--next-publish-dir``.
+3. The next settings (issue #32: a paper-size run short of the paper's MAE starts the next setting's run),
+   each the full model (variant ``ours``) with the paper's other settings, into its own checkpoint folder:
+   ``more_frames`` (stage 02 again with seed 1 for ``--more-frames`` more frames on the native backend, the
+   CPU's (about twice as fast; the backends agree by the parity tests), ``<work-dir>/02_more``,
+   all of them training frames beside the first dataset's train split, ``--extra-train-dataset-dirs``;
+   validation and test stay the first dataset's, so the comparison with the table's Ours is paired on the
+   same 991 test frames; the measured train / validation gap of Ours seed 0, 3.65 vs 5.24 cm, says the
+   10 k frames limit it) and ``pit_carving`` (``--next-pit-carve-depth-m``, stage 02 with pit carving on,
+   ``<work-dir>/02_pit_carving``). ``--steps`` orders them, e.g. ``more_frames:0 table pit_carving
+   more_frames`` (``:0`` = seed 0 only; a later step with every seed continues the same folder).
 
 The stages run from a git worktree of ``--commit`` (default HEAD) under ``<work-dir>/code/<sha>`` (stage 02
 from the one that collected the first dataset, ``collect_commit.txt``: the same rollouts), never from the
@@ -94,8 +100,15 @@ def main() -> int:
                    "collect_commit.txt, else --commit), so that every dataset holds the same rollouts")
     p.add_argument("--max-minutes", type=float, default=40.0, help="per stage-03 call")
     p.add_argument("--publish-dir", default="results/paper", help="'' to publish nothing")
+    p.add_argument("--steps", nargs="+", default=["more_frames:0", "table", "pit_carving", "more_frames"],
+                   help="what to run, in order: table (the 4 variants x 3 seeds), more_frames, pit_carving; "
+                   "NAME:0,1 = those seeds only (each step is skipped when complete)")
+    p.add_argument("--more-frames", type=int, default=20_000,
+                   help="more_frames: the second collection's frame count (all training frames)")
+    p.add_argument("--more-frames-publish-dir",
+                   default="results/experiments/2026-12-22_unet_paper_more_frames")
     p.add_argument("--next-pit-carve-depth-m", type=float, default=0.3,
-                   help="then the next setting: Ours x seeds with pit carving on (0: none)")
+                   help="pit_carving: the carve depth (0: skip the step)")
     p.add_argument("--next-publish-dir", default="results/experiments/2026-12-21_unet_paper_pit_carving")
     p.add_argument("--pgid-file", type=Path, default=ROOT / "artifacts" / "bg" / "unet.pgid")
     a = p.parse_args()
@@ -134,15 +147,45 @@ def main() -> int:
                     "--paper-terms-dataset-dir", str(paper_terms / "dataset"), "--out",
                     str(ROOT / a.publish_dir / "reconstruction_camera_terms.md")])
 
-    rc = train(tree, a, main_data, "03", a.publish_dir, {}, after=camera_terms if a.publish_dir else None)
-    if rc != 0 or a.next_pit_carve_depth_m <= 0:
+    steps = {"table": lambda seeds: train(tree, a, main_data, "03", a.publish_dir, {},
+                                          after=camera_terms if a.publish_dir else None),
+             "more_frames": lambda seeds: more_frames(tree, collect_tree, a, main_data, seeds),
+             "pit_carving": lambda seeds: pit_carving(tree, collect_tree, a, seeds)}
+    for step in a.steps:
+        name, _, seeds = step.partition(":")
+        if name not in steps:
+            log(f"unknown step {name!r} (choose from {sorted(steps)})")
+            return 2
+        log(f"step {step}")
+        if (rc := steps[name](seeds.split(",") if seeds else [])) != 0:
+            return rc
+    return 0
+
+
+def ours(seeds: list[str]) -> dict[str, list[str]]:
+    """Stage-03 overrides of a next setting: the full model only, at ``seeds`` (default the profile's)."""
+    return {"--variants": ["ours"], **({"--seeds": seeds} if seeds else {})}
+
+
+def more_frames(tree: Path, collect_tree: Path, a, main_data: Path, seeds: list[str]) -> int:
+    """The data-size setting: ``--more-frames`` frames of a second collection (seed 1) join the training
+    split; validation and test stay the first dataset's."""
+    more = a.work_dir / "02_more"
+    if (rc := collect(collect_tree, a, more, ["--seed", "1", "--num-frames", str(a.more_frames), "--backend",
+                                              "native"])):
         return rc
-    # the next setting (issue #32: a paper-size run short of the paper's MAE starts the next setting's run):
-    # the full model with pit carving on, the paper's other settings unchanged
+    return train(tree, a, main_data, "03_more_frames", a.more_frames_publish_dir,
+                 {**ours(seeds), "--extra-train-dataset-dirs": [str(more / "dataset")]})
+
+
+def pit_carving(tree: Path, collect_tree: Path, a, seeds: list[str]) -> int:
+    """The pit-carving setting: a dataset collected with ``--camera.pit-carve-depth-m``."""
+    if a.next_pit_carve_depth_m <= 0:
+        return 0
     carve = a.work_dir / "02_pit_carving"
     if (rc := collect(collect_tree, a, carve, ["--camera.pit-carve-depth-m", str(a.next_pit_carve_depth_m)])):
         return rc
-    return train(tree, a, carve, "03_pit_carving", a.next_publish_dir, {"--variants": ["ours"]})
+    return train(tree, a, carve, "03_pit_carving", a.next_publish_dir, ours(seeds))
 
 
 def collect(tree: Path, a, folder: Path, extra: list[str]) -> int:

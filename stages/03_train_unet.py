@@ -49,6 +49,10 @@ class Args:
     """Output folder (the runner's temp dir)."""
     dataset_dir: Path | None = None
     """Stage 02's dataset folder (depth.mcap + splits.json)."""
+    extra_train_dataset_dirs: tuple[Path, ...] = ()
+    """More stage-02 dataset folders (the same camera) whose every frame joins the training split; validation
+    and test stay --dataset-dir's. A departure from the paper's 10 k frames (README, "Departures from the
+    paper"): the training-set size setting of issue #32. Default none (the paper)."""
     synthetic_frames: int = 0
     """If > 0: ignore --dataset-dir and use this many synthetic frames (split 80/10/10), for tests."""
     variants: tuple[str, ...] = ("ours", "only_dice", "only_bce", "no_edge")
@@ -100,7 +104,7 @@ class Args:
 
 # the Args that do not change what a finished run holds (not part of the checkpoint folder's identity)
 NOT_IDENTITY = ("out_dir", "checkpoint_dir", "resume", "max_minutes", "publish_dir", "variants", "seeds",
-                "near_edge_width_cells")
+                "near_edge_width_cells", "extra_train_dataset_dirs")  # extra data: by checksum, in "dataset"
 
 
 def main(args: Args) -> int:
@@ -112,7 +116,7 @@ def main(args: Args) -> int:
     sio.write_config(args.out_dir, args)
     report_dir = sio.fresh_output_dir(args.out_dir / "report")
     splits, type_names, source, camera_meta = unet_training.load_splits(
-        args.dataset_dir, args.synthetic_frames, args.edge_jump_threshold_m)
+        args.dataset_dir, args.synthetic_frames, args.edge_jump_threshold_m, args.extra_train_dataset_dirs)
     print("frames: " + ", ".join(f"{s} {len(d['gt_height'])}" for s, d in splits.items())
           + f"; edge cells {100 * splits['train']['edge_target'].mean():.1f} %")
     centre_m = float(np.mean(splits["train"]["gt_height"]))

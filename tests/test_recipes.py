@@ -43,7 +43,8 @@ def test_feet_swing_height_reward():
 def test_alive_and_paper_terms():
     assert float(R.REWARD_TERMS["alive"][0](make(), PARAMS)) == 1.0
     assert len(R.PAPER_TERMS) == 27
-    assert set(R.REWARD_TERMS) - set(R.PAPER_TERMS) == {"feet_swing_height", "alive", "low_speed"}
+    assert set(R.REWARD_TERMS) - set(R.PAPER_TERMS) == {
+        "feet_swing_height", "alive", "low_speed", "foot_clearance"}
     assert all(R.default_scales()[n] == 0.0 for n in R.EXTRA_TERMS)
 
 
@@ -169,7 +170,7 @@ def test_low_speed_is_humanoid_gyms_form():
 
 
 @pytest.mark.parametrize("name", ["walk_flat_v2", "walk_flat_v2_noclock", "walk_terrain_v2",
-                                  "walk_terrain_v2_noclock"])
+                                  "walk_terrain_v2_noclock", "walk_terrain_v3_noclock"])
 def test_v2_recipes_pay_tracking_twice_the_gait_shaping(name):
     env = recipes.get(name).env
     s = env.reward_scales
@@ -182,3 +183,16 @@ def test_v2_recipes_pay_tracking_twice_the_gait_shaping(name):
     # the v2 config survives the policy folder's JSON
     back = recipes.env_config_from_dict(json.loads(json.dumps(recipes.env_config_to_dict(env))))
     assert back == env
+
+
+def test_walk_terrain_v3_is_v2_noclock_with_foot_clearance_only():
+    v2, v3 = recipes.get("walk_terrain_v2_noclock"), recipes.get("walk_terrain_v3_noclock")
+    assert v3.env.reward_scales["foot_clearance"] == recipes.FOOT_CLEARANCE_SCALE < 0
+    assert v2.env.reward_scales["foot_clearance"] == 0.0
+    assert dataclasses.replace(v3.env, reward_scales=v2.env.reward_scales) == v2.env
+    assert v3.ppo == v2.ppo and v3.network == v2.network
+    # an older policy folder's env config (no foot_clearance key, no clearance_height_m) loads with it off
+    old = recipes.env_config_to_dict(v2.env)
+    old.pop("clearance_height_m")
+    old["reward_scales"] = {k: v for k, v in old["reward_scales"].items() if k != "foot_clearance"}
+    assert recipes.env_config_from_dict(old) == v2.env

@@ -135,6 +135,18 @@ def test_foot_terms():
     assert val("feet_slide", x) == pytest.approx(0.5 + 0.25 * 2.0)
 
 
+def test_foot_clearance_punishes_a_low_foot_that_moves_forward():
+    # left: 0.15 m/s (half of v_ref 0.3) at 4 cm (0.6 of h_c 0.1 m short) -> 0.5 * 0.36; right: 1 m/s at
+    # 12 cm (higher than h_c) -> 0
+    x = make(command=[0.5, 0, 0], foot_vel=[[0.09, 0.12, -1.0], [1.0, 0.0, 0.0]], foot_height_m=[0.04, 0.12])
+    assert val("foot_clearance", x) == pytest.approx(0.5 * 0.36, rel=1e-5)
+    # a planted foot (no horizontal speed) at 0 m is not punished; one dragged at 1 m/s on the ground is (1)
+    x = make(command=[0.5, 0, 0], foot_vel=[[0.0, 0.0, 0.3], [1.0, 0.0, 0.0]], foot_height_m=[0.0, 0.0])
+    assert val("foot_clearance", x) == pytest.approx(1.0)
+    x = make(command=[0.05, 0, 0], foot_vel=[[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]], foot_height_m=[0.0, 0.0])
+    assert val("foot_clearance", x) == 0.0  # stand command
+
+
 def test_feet_air_time_biped():
     # right in the air for 0.3 s, left on the ground for 0.2 s: min = 0.2
     x = make(command=[0.5, 0, 0], foot_contact=[1.0, 0.0], foot_contact_time_s=[0.2, 0.0],

@@ -12,6 +12,7 @@ import pytest
 import stage_cli
 
 from gaphl.core import fileio
+from gaphl.core import stage_io as sio
 from gaphl.perception import dataset, unet, unet_training
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -19,8 +20,9 @@ TINY = ["--features", "8", "16", "--num-steps", "20", "--eval-every", "10", "--b
         "--eval-batch-size", "32", "--variants", "ours", "no_edge", "--seeds", "0"]
 
 
-def _write_dataset(folder: Path, num_frames: int = 96, frames_per_episode: int = 8) -> None:
-    rng = np.random.default_rng(0)
+def _write_dataset(folder: Path, num_frames: int = 96, frames_per_episode: int = 8, seed: int = 0,
+                   config: dict | None = None) -> None:
+    rng = np.random.default_rng(seed)
     d = unet.synthetic_frames(rng, num_frames)
     yaw = d["yaw_rad"]
     folder.mkdir(parents=True)
@@ -40,7 +42,7 @@ def _write_dataset(folder: Path, num_frames: int = 96, frames_per_episode: int =
         "terrain_level": np.zeros(num_frames, np.int64),
         "sim_time_ns": np.arange(num_frames, dtype=np.int64) * 100_000_000,
     }
-    with dataset.DepthDatasetWriter(str(folder / dataset.DATASET_FILE), depth_shape=(4, 8),
+    with dataset.DepthDatasetWriter(str(folder / dataset.DATASET_FILE), depth_shape=(4, 8), config=config,
                                     terrain_type_names=unet.SYNTHETIC_TERRAIN_TYPES) as w:
         w.write_batch(batch)
     splits = dataset.split_episodes(episode, (0.7, 0.15, 0.15), seed=0)
@@ -163,3 +165,26 @@ def test_validate_split_maps_heights_into_the_policy_range():
     np.testing.assert_allclose(out["raw_height"][0, :5], -1.5)
     np.testing.assert_array_equal(out["raw_height"][0, -1], 0.0)
     np.testing.assert_allclose(out["raw_height"][0, 5:-1], -0.84, rtol=1e-6)
+
+
+def test_extra_training_datasets_join_the_training_split_only(tmp_path, dataset_dir):
+    """--extra-train-dataset-dirs: every frame of another dataset joins train; val and test stay the main
+    dataset's; the data's name carries both checksums; a dataset of another camera is refused."""
+    base, _, base_source, _ = unet_training.load_splits(dataset_dir, 0, 0.04)
+    extra = tmp_path / "extra" / "dataset"
+    _write_dataset(extra, num_frames=40, frames_per_episode=4, seed=1)
+    both, names, source, _ = unet_training.load_splits(dataset_dir, 0, 0.04, (extra,))
+    assert len(both["train"]["gt_height"]) == len(base["train"]["gt_height"]) + 40
+    for split in ("val", "test"):
+        np.testing.assert_array_equal(both[split]["gt_height"], base[split]["gt_height"])
+    n = len(base["train"]["gt_height"])
+    alone, _, _, _ = unet_training.load_splits(extra, 0, 0.04)
+    every = np.concatenate([alone[s]["gt_height"] for s in ("train", "val", "test")])
+    np.testing.assert_array_equal(both["train"]["gt_height"][n:], every)
+    assert both["train"]["edge_target"].shape == both["train"]["gt_height"].shape
+    sha = json.loads((extra / dataset.CHECKSUMS_FILE).read_text())[dataset.DATASET_FILE][:12]
+    assert source == f"{base_source} + {sha} (train)" and names == tuple(unet.SYNTHETIC_TERRAIN_TYPES)
+    other = tmp_path / "other" / "dataset"
+    _write_dataset(other, num_frames=16, seed=2, config={"camera": {"footprint_x_m": 1.0}})
+    with pytest.raises(sio.ExpectedError, match="its camera differs"):
+        unet_training.load_splits(dataset_dir, 0, 0.04, (other,))

@@ -66,6 +66,19 @@ def test_group_sums_pool_to_a_cell_weighted_mae():
     np.testing.assert_allclose(unet_analysis.mean_error_map_cm(pred, gt), [[5.5, 1.0, 1.5, 2.0]])
 
 
+def test_pit_cells_are_the_ground_truth_at_the_clip_floor():
+    """pit = gt at grid.HEIGHT_RANGE_M[0] (-1.5 m: no support); support = the rest; they pool separately."""
+    gt = np.array([[[-1.5, -1.4995, -1.49, -0.84]]])
+    pred = np.array([[[-0.84, -1.5, -1.5, -0.80]]])
+    groups = unet_analysis.cell_groups(np.ones_like(gt), np.zeros(gt.shape, bool), gt, gt)
+    np.testing.assert_array_equal(groups["pit"], [[[1, 1, 0, 0]]])
+    np.testing.assert_array_equal(groups["support"], ~groups["pit"])
+    sums = unet_analysis.cell_error_sums(pred, gt, groups)
+    # pit: (66 + 0.05) cm / 2 cells; support: (1 + 4) cm / 2
+    assert unet_analysis.pooled_mae_cm(sums, "pit") == pytest.approx(66.05 / 2)
+    assert unet_analysis.pooled_mae_cm(sums, "support") == pytest.approx(5 / 2)
+
+
 def test_paired_test_hand_computed():
     b = np.zeros(6)
     a = np.arange(1.0, 7.0)            # every difference positive: exact two-sided Wilcoxon p = 2 / 2^6

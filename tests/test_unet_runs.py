@@ -87,6 +87,18 @@ def test_a_stopped_run_resumes_to_the_uninterrupted_result(tmp_path, tiny):
     page = unet_camera_terms.render(res, {"a": "full", "b": "paper"}, {"a": 4.0, "b": 2.0}, ["# t"])
     assert "| Ours | 0, 1 |" in page and "| nearest-valid fill of the raw map | - |" in page
 
+    # a run finished before the pit / support groups existed gets them scored from its weights, the rest kept
+    npz = root / "runs" / "ours_seed1" / "test_frames.npz"
+    with np.load(npz) as z:
+        before = {k: z[k] for k in z.files}
+    np.savez(npz, **{k: v for k, v in before.items() if not k.startswith(("cells/pit", "cells/support"))})
+    assert done[1].missing_groups() == ["pit", "support"]
+    again, _ = _train_runs(tiny, root, lambda: False, tmp_path / "ri")
+    assert again[1].missing_groups() == []
+    with np.load(npz) as z:
+        for k, v in before.items():
+            np.testing.assert_allclose(z[k], v, rtol=1e-6, err_msg=k)
+
     with pytest.raises(sio.ExpectedError, match="num_steps"):  # other settings: not continued
         unet_runs.RunStore(root, {"num_steps": 8}, resume=True)
     unet_runs.RunStore(root, {"num_steps": 8}, resume=False)  # without --resume: starts over

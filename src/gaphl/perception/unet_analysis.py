@@ -9,7 +9,8 @@ Pure numpy/scipy functions on (N, 25, 17) maps in the grid's convention (``terra
   reconstructing.
 * Cell groups: occluded (mask 0) vs visible, artifact (visible, but the raw value is off by > 10 cm: the
   camera sees the robot's own legs as terrain), near-edge (within ``width`` cells of an edge target cell,
-  Chebyshev) vs flat.
+  Chebyshev) vs flat, pit (the ground truth at the clip floor ``grid.HEIGHT_RANGE_M[0]``: no support, a pit
+  under stepping stones or a gap) vs support.
 * ``cell_error_sums``: per-frame sums of |error| and cell counts per group, so any set of frames (a terrain
   type, a level, a seed) pools to a cell-weighted MAE with ``pooled_mae_cm``.
 * ``paired_test``: the Wilcoxon signed-rank test (and a paired t-test) of two variants' per-frame MAE,
@@ -21,8 +22,11 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage, stats
 
-GROUPS = ("all", "occluded", "visible", "artifact", "near_edge", "flat")
+from gaphl.sim import grid
+
+GROUPS = ("all", "occluded", "visible", "artifact", "near_edge", "flat", "pit", "support")
 ARTIFACT_THRESHOLD_M = 0.1  # a visible cell whose raw value is this far from the truth (legs, edge mixing)
+PIT_TOLERANCE_M = 1e-3  # a ground-truth cell this close to the clip floor is a pit (no support)
 
 
 def nearest_fill(raw_height_m: np.ndarray, mask: np.ndarray, empty_value_m: float) -> np.ndarray:
@@ -73,12 +77,14 @@ def cell_groups(mask: np.ndarray, near_edge: np.ndarray, raw_height_m: np.ndarra
                 artifact_threshold_m: float = ARTIFACT_THRESHOLD_M) -> dict[str, np.ndarray]:
     """Boolean (N, 25, 17) selections of ``GROUPS``: all, occluded (mask 0), visible, artifact (visible but
     ``|raw - gt| > artifact_threshold_m``: a leg or foot seen by the camera, a cell straddling a step),
-    near_edge, flat (not near an edge)."""
+    near_edge, flat (not near an edge), pit (``gt_m`` at the clip floor ``grid.HEIGHT_RANGE_M[0]``: no
+    support), support (the rest)."""
     visible = np.asarray(mask) > 0.5
     near = np.asarray(near_edge, bool)
     artifact = visible & (np.abs(np.asarray(raw_height_m) - np.asarray(gt_m)) > artifact_threshold_m)
+    pit = np.asarray(gt_m) <= grid.HEIGHT_RANGE_M[0] + PIT_TOLERANCE_M
     return {"all": np.ones_like(visible), "occluded": ~visible, "visible": visible, "artifact": artifact,
-            "near_edge": near, "flat": ~near}
+            "near_edge": near, "flat": ~near, "pit": pit, "support": ~pit}
 
 
 def cell_error_sums(pred_m: np.ndarray, gt_m: np.ndarray,

@@ -13,6 +13,7 @@ import numpy as np
 
 from gaphl.core import stage_io as sio
 from gaphl.perception import unet, unet_analysis
+from gaphl.sim import grid
 from gaphl.sim.grid import HEIGHTMAP_SHAPE
 
 FIELDS = ("raw_height", "mask", "gt_height")  # the U-Net's inputs and target, as stage 03's splits name them
@@ -344,13 +345,21 @@ def render_breakdown(b: dict, width_cells: int, num_seeds: int) -> list[str]:
              f"within {width_cells} cell(s) of an edge-target cell ({cpf['near_edge']:.0f} per frame); flat "
              "= the rest. Artifact = visible cells whose raw value is > "
              f"{100 * unet_analysis.ARTIFACT_THRESHOLD_M:.0f} cm off the truth (the camera sees the legs; "
-             f"{cpf['artifact']:.0f} per frame). The nearest-fill row's visible column is the raw "
-             "map's own error.", "",
-             "| Model | all | occluded | visible | artifact | near-edge | flat |",
-             "| --- | --- | --- | --- | --- | --- | --- |"]
+             f"{cpf['artifact']:.0f} per frame). Pit = the ground truth at the clip floor "
+             f"({grid.HEIGHT_RANGE_M[0]:.1f} m: no support, the pit under stepping stones or a gap; "
+             f"{cpf['pit']:.0f} per frame), support = the rest. The nearest-fill row's visible column is "
+             "the raw map's own error.", "",
+             "| Model | all | occluded | visible | artifact | near-edge | flat | pit | support |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for v, t in b["groups"]["all"].items():
         lines.append(f"| {name(v)} | "
                      + " | ".join(f"{t[g][0]:.2f} ± {t[g][1]:.2f}" for g in unet_analysis.GROUPS) + " |")
+    if "ours" in b["groups"]["all"]:
+        t, share = b["groups"]["all"]["ours"], cpf["pit"] / grid.NUM_CELLS
+        pit_cm, support_cm = share * t["pit"][0], (1 - share) * t["support"][0]
+        lines += ["", f"Of Ours' {t['all'][0]:.2f} cm, the pit cells ({100 * share:.1f} % of the cells) "
+                      f"carry {pit_cm:.2f} cm and the support cells {support_cm:.2f} cm (a group's share of "
+                      "the all-cells MAE)."]
     lines += ["", "Offset-free MAE (a diagnostic: each frame's median error removed first, so a constant "
                   "offset of the "
               "whole frame, such as the camera's per-frame calibration bias, does not count): " + "; ".join(

@@ -32,7 +32,7 @@ import numpy as np
 from gaphl.core import fileio
 from gaphl.core import stage_io as sio
 from gaphl.perception import unet, unet_training
-from gaphl.perception.unet_analysis import mean_error_map_cm
+from gaphl.perception.unet_analysis import GROUPS, mean_error_map_cm
 from gaphl.perception.unet_report import score_frames
 
 STOPPED_EXIT_CODE = 75  # EX_TEMPFAIL, as stage 01: stopped at a checkpoint, call again (gaphl.runner)
@@ -69,6 +69,12 @@ class FinishedRun:
             frames["cells"] = {k.split("/", 1)[1]: z[k] for k in z.files if k.startswith("cells/")}
         return frames
 
+    def missing_groups(self) -> list[str]:
+        """The cell groups of ``unet_analysis.GROUPS`` its ``test_frames.npz`` has no sums of (a run finished
+        by an older version of the breakdown)."""
+        with np.load(self.folder / "test_frames.npz") as z:
+            return [g for g in GROUPS if f"cells/{g}_sum" not in z.files]
+
     def error_map(self) -> np.ndarray:
         with np.load(self.folder / "test_frames.npz") as z:
             return z["error_map_cm"]
@@ -102,6 +108,19 @@ class RunStore:
         for stale in self.runs.glob(".*"):  # a run killed while being moved into place
             shutil.rmtree(stale, ignore_errors=True)
         fileio.write_json_atomic(ident_file, identity)
+
+    def rescore(self, run: FinishedRun, test: dict, groups: dict, batch_size: int) -> FinishedRun:
+        """Score ``run``'s saved U-Net on ``test`` again and rewrite its ``test_frames.npz`` (atomic) with the
+        cell sums of every group in ``groups``: a run finished before a group existed gets it, the same
+        weights give the same per-frame metrics."""
+        apply_fn, params, config = unet.load_unet(run.unet_dir)
+        frames, _ = score_frames(apply_fn, unet.make_metrics_fn(config), params, test, groups, batch_size)
+        arrays = {f"frames/{k}": v for k, v in frames.items() if k != "cells"}
+        arrays.update({f"cells/{k}": v for k, v in frames["cells"].items()})
+        error_map = run.error_map()
+        fileio.write_atomic(run.folder / "test_frames.npz",
+                            lambda tmp: np.savez(tmp, error_map_cm=error_map, **arrays))
+        return run
 
     def finished(self, variant: str, seed: int) -> FinishedRun | None:
         folder = self.runs / run_name(variant, seed)
@@ -155,6 +174,10 @@ def train_runs(store: RunStore, variants: Sequence[str], seeds: Sequence[int], c
     for seed in seeds:
         for variant in variants:
             run = store.finished(variant, seed)
+            if run is not None and run.missing_groups():
+                print(f"[{variant} seed {seed}] scoring the finished run's cell groups "
+                      f"{', '.join(run.missing_groups())} (finished before they existed)", flush=True)
+                run = store.rescore(run, splits["test"], ctx["groups"], eval_batch_size)
             if run is None and not stopped:
                 stopped = trained and over_budget()  # every call trains at least one evaluation's steps
             if run is None and not stopped:

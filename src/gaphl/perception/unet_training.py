@@ -98,23 +98,55 @@ def validate_split(name: str, d: dict[str, np.ndarray], source: str) -> dict[str
     return out
 
 
-def load_splits(dataset_dir: Path | None, synthetic_frames: int, edge_jump_threshold_m: float
+def _load_stage02(dataset_dir: Path) -> tuple[Splits, tuple[str, ...], str, dict | None]:
+    """One stage-02 dataset folder -> (its train/val/test columns, terrain type names, its name ``stage 02
+    dataset <mcap sha256 prefix>``, its camera or None)."""
+    frames, meta, episodes = sio.load_input(dataset.load_dataset_dir, dataset_dir, "02_collect_depth")
+    sums = json.loads((Path(dataset_dir) / dataset.CHECKSUMS_FILE).read_text())
+    raw, names = dataset_splits(frames, meta, episodes)
+    return raw, names, f"stage 02 dataset {sums[dataset.DATASET_FILE][:12]}", (meta.get("config") or {}).get(
+        "camera")
+
+
+def add_training_frames(raw: Splits, names: tuple[str, ...], camera_meta: dict | None, extra_dir: Path
+                        ) -> tuple[str, tuple[str, ...]]:
+    """Append every frame of the stage-02 dataset ``extra_dir`` (all its splits) to ``raw["train"]``; its
+    camera must be ``camera_meta`` (frames of another camera would train another sensor). -> (its name, the
+    longer of the two type-name lists)."""
+    more, more_names, source, camera = _load_stage02(extra_dir)
+    sio.require(camera == camera_meta, f"--extra-train-dataset-dirs {extra_dir}: its camera differs from "
+                "--dataset-dir's, so its frames would train another sensor", extra_dir,
+                fix="collect it with the same stage-02 camera flags")
+    shared = min(len(names), len(more_names))
+    sio.require(names[:shared] == more_names[:shared], f"--extra-train-dataset-dirs {extra_dir}: terrain "
+                f"types {more_names} do not match {names}", extra_dir, fix="collect it with the same code")
+    train = raw["train"]
+    for part in ("train", "val", "test"):
+        for k in train:
+            train[k] = np.concatenate([train[k], more[part][k]])
+    return source, max(names, more_names, key=len)
+
+
+def load_splits(dataset_dir: Path | None, synthetic_frames: int, edge_jump_threshold_m: float,
+                extra_train_dirs: tuple[Path, ...] = ()
                 ) -> tuple[Splits, tuple[str, ...], str, dict | None]:
     """Stage 02's dataset folder (or ``synthetic_frames`` > 0 synthetic frames) -> (validated splits with
     ``edge_target``, terrain type names, the data's name (no path: ``stage 02 dataset <mcap sha256
-    prefix>``), the dataset's camera or None)."""
+    prefix>``, ``+ <prefix> (train)`` per extra folder), the dataset's camera or None). Every frame of the
+    ``extra_train_dirs`` datasets joins the training split (validation and test stay ``dataset_dir``'s)."""
     if synthetic_frames > 0:
+        sio.require(not extra_train_dirs, "--extra-train-dataset-dirs needs a --dataset-dir, not "
+                    "--synthetic-frames", fix="drop one of them")
         raw, names = synthetic_splits(synthetic_frames)
         source, camera_meta = f"synthetic ({synthetic_frames} frames)", None
     else:
         sio.require(dataset_dir is not None,
                     "pass --dataset-dir (stage 02's dataset/) or --synthetic-frames N",
                     fix=sio.rerun_command("03_train_unet"))
-        frames, meta, episodes = sio.load_input(dataset.load_dataset_dir, dataset_dir, "02_collect_depth")
-        sums = json.loads((Path(dataset_dir) / dataset.CHECKSUMS_FILE).read_text())
-        raw, names = dataset_splits(frames, meta, episodes)
-        source = f"stage 02 dataset {sums[dataset.DATASET_FILE][:12]}"
-        camera_meta = (meta.get("config") or {}).get("camera")
+        raw, names, source, camera_meta = _load_stage02(dataset_dir)
+        for extra in extra_train_dirs:
+            more_source, names = add_training_frames(raw, names, camera_meta, extra)
+            source += " + " + more_source.removeprefix("stage 02 dataset ") + " (train)"
     splits = {s: validate_split(s, raw[s], source) for s in ("train", "val", "test")}
     for d in splits.values():
         d["edge_target"] = unet.edge_targets(d["gt_height"], edge_jump_threshold_m)

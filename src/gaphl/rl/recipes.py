@@ -37,6 +37,13 @@ walk_flat (the anchors' sources in results/train/walk.md):
 the clock and sets the gait frequency. ``walk_terrain_v2`` (``_noclock``) is walk_terrain with v2's (noclock's)
 rewards: the climbing phase that continues ``checkpoints/walk_flat_v2_noclock_h100``.
 
+``walk_terrain_v3_noclock`` (continue from ``checkpoints/walk_terrain_h200``) adds ``foot_clearance`` -1.0
+(target 0.10 m above the terrain under the sole): 120 M env steps of walk_terrain_v2_noclock left stairs up at
+mean level 0.38 (risers ~6 cm) while stairs down reached 1.67, and stage 04's stairs20 failures are ankle
+pitch with the toes on the tread's edge and body contact at the first risers (results/train/walk.md): the
+policy shuffles (air time 0.09 s) and stubs the riser. mjlab v1's G1 recipe shapes clearance with a penalty
+(foot_clearance -2.0, foot_swing_height -0.25; ../shared/anchors/walking-recipes.md).
+
 A recipe fixes the fields it names; stage 01 refuses a flag that contradicts them (see :func:`apply`).
 """  # noqa: E501 (markdown table rows cannot wrap)
 
@@ -95,6 +102,17 @@ def _walk_v2_env(clock: bool = True, **kw) -> env_lib.EnvConfig:
                                reward_scales=_walk_v2_scales(clock))
 
 
+FOOT_CLEARANCE_SCALE = -1.0
+"""walk_terrain_v3's foot_clearance weight: a foot dragged at >= 0.3 m/s on the ground costs 1.0 /s, half the
+tracking weight (2.0); a 10 cm lift costs nothing."""
+
+
+def _walk_v3_env(**kw) -> env_lib.EnvConfig:
+    cfg = _walk_v2_env(clock=False, **kw)
+    scales = {**cfg.reward_scales, "foot_clearance": FOOT_CLEARANCE_SCALE}
+    return dataclasses.replace(cfg, reward_scales=scales)
+
+
 GAIT_SHAPING_TERMS = R.PROGRESS_GATED_TERMS
 """The positive-valued gait-shaping terms whose weights tracking must exceed twice over in the v2 recipes."""
 
@@ -138,6 +156,11 @@ RECIPES: dict[str, Recipe] = {
                                    "checkpoints/walk_flat_v2_noclock_h100, the first policy that walks)",
         _walk_v2_env(clock=False, terrain_types=STAIRS_WEIGHTED_TERRAINS, initial_level_max=2),
         _WALK_PPO, _WALK_NET),
+    "walk_terrain_v3_noclock": Recipe(
+        "walk_terrain_v3_noclock", "walk_terrain_v2_noclock + foot_clearance (a foot carried forward lower "
+                                   "than 10 cm over the terrain is punished; continue from "
+                                   "checkpoints/walk_terrain_h200)",
+        _walk_v3_env(terrain_types=STAIRS_WEIGHTED_TERRAINS, initial_level_max=2), _WALK_PPO, _WALK_NET),
 }
 
 

@@ -209,6 +209,9 @@ class EnvConfig:
     (rewards.forward_progress): nothing for stepping in place."""
     swing_height_m: float = 0.08
     """Peak sole clearance of the clock's swing trajectory (rewards.feet_swing_height)."""
+    clearance_height_m: float = 0.10
+    """A horizontally moving sole lower than this above the terrain under it is punished
+    (rewards.foot_clearance; mjlab's G1 target 0.1 m)."""
     # rewards
     base_height_target_m: float = rc.STANDING_BASE_HEIGHT_M - 0.02
     arm_swing_gain: float = 1.0

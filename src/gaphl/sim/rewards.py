@@ -40,6 +40,12 @@ Readings of ambiguous formulas (the table's printed form in brackets):
   axis-aligned) the midpoint between the nearest terrain edges (height jump > ``edge_height_m``) on either
   side of the foot, an edge not found within the search range counting at that range; env.py gives the
   squared distance. Summed over feet that are in stance (clock) and in contact.
+- foot_clearance (not in the paper; the walking recipes' terrain phase): ``sum_i min(|v_xy,i| / v_ref, 1) *
+  (max(h_c - h_i, 0) / h_c)^2`` with ``h_i`` the sole height above the terrain under it, ``h_c =
+  clearance_height_m``, ``v_ref = clearance_speed_m_s``: a foot that moves horizontally lower than ``h_c``
+  is punished (up to 1 per foot), a planted foot (no horizontal speed) or one lifted higher is not; zero for
+  stand commands. mjlab v1's G1 recipe shapes clearance with such a penalty (foot_clearance -2.0, target
+  0.1 m; ../shared/anchors/walking-recipes.md); ours is one-sided, so lifting higher over a riser is free.
 - feet_stair_flat [``exp(-4 r_D)``]: ``r_D`` = unevenness under the sole = sum over a 3 x 3 grid of sole
   points of the depth below the highest of them, each clipped at 0.2 m (a sole hanging over a stair edge or
   a gap scores low). Summed over feet in stance and in contact.
@@ -115,6 +121,10 @@ class RewardParams:
     """feet_swing_height: peak sole clearance of the clock's swing trajectory (Playground G1: 0.08-0.12 m)."""
     swing_height_sigma_m: float = 0.05
     """feet_swing_height: tolerance of the swing-height tracking, exp(-sum err^2 / sigma^2)."""
+    clearance_height_m: float = 0.10
+    """foot_clearance: a horizontally moving sole lower than this above the terrain under it is punished."""
+    clearance_speed_m_s: float = 0.3
+    """foot_clearance: horizontal foot speed at which the penalty is in full (linear below)."""
     foothold_needs_edge: bool = False
     """feet_hold / feet_stair_flat pay only feet with a terrain edge within the hold search range (on flat
     ground they would pay a motionless robot in full: results/train/walk.md)."""
@@ -360,6 +370,15 @@ def feet_swing_height(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
     return jnp.exp(-jnp.sum(jnp.square(err)) / p.swing_height_sigma_m ** 2) * _progress_gate(x, p)
 
 
+def foot_clearance(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
+    """sum_i min(|v_xy,i| / v_ref, 1) * (max(h_c - h_i, 0) / h_c)^2, 0 for stand commands: a foot carried
+    forward lower than ``clearance_height_m`` above the terrain under it (a shuffle that stubs a riser)."""
+    moving = jnp.minimum(jnp.linalg.norm(x.foot_vel[:, :2], axis=-1) / p.clearance_speed_m_s, 1.0)
+    low = jnp.square(jnp.maximum(p.clearance_height_m - x.foot_height_m, 0.0) / p.clearance_height_m)
+    standing = jnp.linalg.norm(x.command[:2]) <= p.standing_speed_threshold
+    return jnp.where(standing, 0.0, jnp.sum(moving * low))
+
+
 def alive(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
     """1 per step alive (legged_gym / Playground ``alive``)."""
     return jnp.ones_like(x.base_yaw_rate)
@@ -398,9 +417,10 @@ REWARD_TERMS: dict[str, tuple[Term, float]] = {
     "feet_swing_height": (feet_swing_height, 0.0),
     "alive": (alive, 0.0),
     "low_speed": (low_speed, 0.0),
+    "foot_clearance": (foot_clearance, 0.0),
 }
 
-EXTRA_TERMS: tuple[str, ...] = ("feet_swing_height", "alive", "low_speed")
+EXTRA_TERMS: tuple[str, ...] = ("feet_swing_height", "alive", "low_speed", "foot_clearance")
 """Terms beyond the paper's table (scale 0 in the paper preset; the walking recipes set them)."""
 
 PAPER_TERMS: tuple[str, ...] = tuple(n for n in REWARD_TERMS if n not in EXTRA_TERMS)
@@ -480,7 +500,7 @@ def reward_params(cfg: EnvConfig) -> RewardParams:
         base_height_target_m=cfg.base_height_target_m, arm_swing_gain=cfg.arm_swing_gain,
         standing_speed_threshold=cfg.standing_speed_threshold,
         stance_fraction=cfg.gait.stance_fraction, swing_height_m=cfg.swing_height_m,
-        foothold_needs_edge=cfg.foothold_needs_edge,
+        clearance_height_m=cfg.clearance_height_m, foothold_needs_edge=cfg.foothold_needs_edge,
         gait_rewards_need_progress=cfg.gait_rewards_need_progress,
         waist_ids=rc.WAIST_JOINT_IDS + rc.HEAD_JOINT_IDS, arm_ids=rc.ARM_JOINT_IDS,
         hip_ids=rc.HIP_ROLL_YAW_JOINT_IDS,
