@@ -3,7 +3,7 @@
 # 2662, 261.7 M env steps, mean terrain level 0.93 but stairs up 0.38, lr-kl-rows teacher since 1991):
 #   walk_terrain       = walk_terrain_v2_noclock (the same run, on: the control)
 #   walk_terrain_clear = walk_terrain_v3_noclock (+ foot_clearance -1.0, 10 cm over the terrain under the
-#                        sole: stairs up stayed at level 0.38 over 120 M env steps and stage 04's stairs20
+#                        sole: stairs up stayed at level 0.38 over 134 M env steps and stage 04's stairs20
 #                        failures are ankle pitch / body contact at the first riser: the feet shuffle)
 # Session 13 ran walk_terrain beside walk_terrain_v2 (swing-height terms back): no difference (levels 0.93 /
 # 0.90, stairs up 0.38 / 0.38), so that arm is dropped. Checked on the CPU: both arms resume from the
