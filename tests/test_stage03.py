@@ -188,3 +188,29 @@ def test_extra_training_datasets_join_the_training_split_only(tmp_path, dataset_
     _write_dataset(other, num_frames=16, seed=2, config={"camera": {"footprint_x_m": 1.0}})
     with pytest.raises(sio.ExpectedError, match="its camera differs"):
         unet_training.load_splits(dataset_dir, 0, 0.04, (other,))
+
+
+def test_fit_gap_script_scores_every_split_with_the_saved_unet(tmp_path, dataset_dir):
+    """scripts/unet_fit_gap.py: per split the MAE of the saved U-Net, the pit / support split of it."""
+    import importlib.util
+
+    import jax
+
+    spec = importlib.util.spec_from_file_location("unet_fit_gap", ROOT / "scripts" / "unet_fit_gap.py")
+    fit_gap = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(fit_gap)
+    config = unet.UNetConfig(features=(8, 16), variant="ours", default_centre_m=-0.8)
+    unet.save_unet(tmp_path / "unet", unet.init_params(config, jax.random.PRNGKey(0)), config)
+    rows = fit_gap.fit_table(tmp_path / "unet", dataset_dir, max_frames=1000, batch_size=16)
+    splits, _, _, _ = unet_training.load_splits(dataset_dir, 0, 0.04)
+    assert [r["split"] for r in rows] == ["train", "val", "test"]
+    apply_fn, params, _ = unet.load_unet(tmp_path / "unet")
+    for r in rows:
+        d = splits[r["split"]]
+        assert r["frames"] == len(d["gt_height"]) and sum(r["types"].values()) == r["frames"]
+        pred, _ = apply_fn(params, d["raw_height"], d["mask"])
+        err = 100 * np.abs(np.asarray(pred) - d["gt_height"])
+        pit = d["gt_height"] <= -1.499
+        assert r["mae_cm"] == pytest.approx(float(err.mean()), rel=1e-4)
+        assert r["support_mae_cm"] == pytest.approx(float(err[~pit].mean()), rel=1e-4)
+        assert r["pit_cells"] == pytest.approx(float(pit.mean()))
