@@ -24,6 +24,26 @@ from gaphl.sim import env as env_lib
 from gaphl.sim import terrain as T
 
 
+def swing_apex_m(foot_z_m: np.ndarray, in_air: np.ndarray, alive: np.ndarray) -> np.ndarray:
+    """Apex sole height of every completed air phase (lift-off to touch-down, both while alive): ``foot_z_m``
+    and ``in_air`` (T, N, 2), ``alive`` (T, N) -> (K,) metres."""
+    apex = []
+    T, N, F = foot_z_m.shape
+    for i in range(N):
+        for f in range(F):
+            start = None
+            for t in range(T):
+                if not alive[t, i]:
+                    break
+                if in_air[t, i, f] and start is None:
+                    start = t
+                elif not in_air[t, i, f] and start is not None:
+                    if start > 0:  # an air phase already under way at t = 0 is not a whole step
+                        apex.append(foot_z_m[start:t, i, f].max())
+                    start = None
+    return np.asarray(apex, np.float64)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("policy_dir")
@@ -57,7 +77,8 @@ def main() -> None:
             nxt = env.step(state, action)
             info = nxt.info
             return nxt, {"base_pos": info["base_pos"], "done": nxt.done, "gait_hz": info["gait_frequency_hz"],
-                         "action": action, "foot_air_time_s": info["foot_air_time_s"]}
+                         "action": action, "foot_air_time_s": info["foot_air_time_s"],
+                         "foot_z_m": nxt.pipeline_state.site_xpos[..., env.foot_sites, 2]}
 
         return jax.lax.scan(step, state, None, length=steps)[1]
 
@@ -83,6 +104,11 @@ def main() -> None:
     out["air_time_at_touchdown_s_mean"] = float(air_at_td.mean()) if air_at_td.size else 0.0
     out["air_time_at_touchdown_s_p90"] = float(np.percentile(air_at_td, 90)) if air_at_td.size else 0.0
     out["both_feet_air_share"] = float((~c).all(-1)[alive].mean())
+    # the course's top is z = 0, so a foot site's z is its sole height above the ground
+    apex = swing_apex_m(np.asarray(rec["foot_z_m"]), ~c, alive)
+    out["swing_height_cm"] = float(100 * apex.mean()) if apex.size else 0.0
+    out["swing_height_cm_p90"] = float(100 * np.percentile(apex, 90)) if apex.size else 0.0
+    out["forward_speed_m_s"], out["step_rate_hz"] = out["speed_m_s_mean"], out["touchdowns_per_foot_s"]
     print(json.dumps(out, indent=1))
     if a.json:
         with open(a.json, "w") as f:

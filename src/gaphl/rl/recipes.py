@@ -38,11 +38,12 @@ the clock and sets the gait frequency. ``walk_terrain_v2`` (``_noclock``) is wal
 rewards: the climbing phase that continues ``checkpoints/walk_flat_v2_noclock_h100``.
 
 ``walk_terrain_v3_noclock`` (continue from ``checkpoints/walk_terrain_h200``) adds ``foot_clearance`` -1.0
-(target 0.10 m above the terrain under the sole): 134 M env steps of terrain (walk_terrain_v2_noclock) left stairs up at
-mean level 0.38 (risers ~6 cm) while stairs down reached 1.67, and stage 04's stairs20 failures are ankle
-pitch with the toes on the tread's edge and body contact at the first risers (results/train/walk.md): the
-policy shuffles (air time 0.09 s) and stubs the riser. mjlab v1's G1 recipe shapes clearance with a penalty
-(foot_clearance -2.0, foot_swing_height -0.25; ../shared/anchors/walking-recipes.md).
+(target 0.10 m above the terrain under the sole): 134 M env steps of terrain (walk_terrain_v2_noclock) left
+stairs up at mean level 0.38 (risers ~6 cm) while stairs down reached 1.67, and stage 04's stairs20 failures
+are ankle pitch with the toes on the tread's edge and body contact at the first risers
+(results/train/walk.md): the policy shuffles (swing apex 2.9 cm, air time 0.11 s: scripts/gait_diag.py) and
+stubs the riser. mjlab v1's G1 recipe shapes clearance with a penalty (foot_clearance -2.0, foot_swing_height
+-0.25; ../shared/anchors/walking-recipes.md).
 
 A recipe fixes the fields it names; stage 01 refuses a flag that contradicts them (see :func:`apply`).
 """  # noqa: E501 (markdown table rows cannot wrap)
