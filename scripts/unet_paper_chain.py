@@ -20,8 +20,9 @@
    validation and test stay the first dataset's, so the comparison with the table's Ours is paired on the
    same 991 test frames; the measured train / validation gap of Ours seed 0, 3.65 vs 5.24 cm, says the
    10 k frames limit it) and ``pit_carving`` (``--next-pit-carve-depth-m``, stage 02 with pit carving on,
-   ``<work-dir>/02_pit_carving``). ``--steps`` orders them, e.g. ``more_frames:0 table pit_carving
-   more_frames`` (``:0`` = seed 0 only; a later step with every seed continues the same folder).
+   ``<work-dir>/02_pit_carving``). ``--steps`` orders them (``NAME:0`` = seed 0 only; a later step with
+   every seed continues the same folder); the default runs every setting's seed 0 first: ``more_frames:0
+   table:0 pit_carving:0 table pit_carving more_frames``.
 
 The stages run from a git worktree of ``--commit`` (default HEAD) under ``<work-dir>/code/<sha>`` (stage 02
 from the one that collected the first dataset, ``collect_commit.txt``: the same rollouts), never from the
@@ -100,7 +101,8 @@ def main() -> int:
                    "collect_commit.txt, else --commit), so that every dataset holds the same rollouts")
     p.add_argument("--max-minutes", type=float, default=40.0, help="per stage-03 call")
     p.add_argument("--publish-dir", default="results/paper", help="'' to publish nothing")
-    p.add_argument("--steps", nargs="+", default=["more_frames:0", "table", "pit_carving", "more_frames"],
+    p.add_argument("--steps", nargs="+",
+                   default=["more_frames:0", "table:0", "pit_carving:0", "table", "pit_carving", "more_frames"],
                    help="what to run, in order: table (the 4 variants x 3 seeds), more_frames, pit_carving; "
                    "NAME:0,1 = those seeds only (each step is skipped when complete)")
     p.add_argument("--more-frames", type=int, default=20_000,
@@ -147,7 +149,8 @@ def main() -> int:
                     "--paper-terms-dataset-dir", str(paper_terms / "dataset"), "--out",
                     str(ROOT / a.publish_dir / "reconstruction_camera_terms.md")])
 
-    steps = {"table": lambda seeds: train(tree, a, main_data, "03", a.publish_dir, {},
+    steps = {"table": lambda seeds: train(tree, a, main_data, "03", a.publish_dir,
+                                          {"--seeds": seeds} if seeds else {},
                                           after=camera_terms if a.publish_dir else None),
              "more_frames": lambda seeds: more_frames(tree, collect_tree, a, main_data, seeds),
              "pit_carving": lambda seeds: pit_carving(tree, collect_tree, a, seeds)}
