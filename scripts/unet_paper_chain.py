@@ -102,7 +102,8 @@ def main() -> int:
     p.add_argument("--max-minutes", type=float, default=40.0, help="per stage-03 call")
     p.add_argument("--publish-dir", default="results/paper", help="'' to publish nothing")
     p.add_argument("--steps", nargs="+",
-                   default=["more_frames:0", "table:0", "pit_carving:0", "table", "pit_carving", "more_frames"],
+                   default=["more_frames:0", "table:0", "pit_carving:0", "table", "pit_carving",
+                            "more_frames"],
                    help="what to run, in order: table (the 4 variants x 3 seeds), more_frames, pit_carving; "
                    "NAME:0,1 = those seeds only (each step is skipped when complete)")
     p.add_argument("--more-frames", type=int, default=20_000,
