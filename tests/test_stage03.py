@@ -91,6 +91,7 @@ def test_stage03_end_to_end_on_a_tiny_mcap(uninterrupted, dataset_dir):
     assert (out / "report" / "reconstruction.png").stat().st_size > 10_000
     published = (pub / "reconstruction.md").read_text()
     assert published.startswith(report) and "## This run" in published and "Commit:" in published
+    assert "trained at: Ours seed 0 " in published and "commit" not in json.dumps(metrics["runs"])
     assert "2 of 2 (variant, seed) runs finished" in report and (pub / "reconstruction_curves.png").is_file()
     assert not (out / "checkpoints").exists()  # the default checkpoint folder goes once complete
     assert (pub / "reconstruction.png").is_file() and (pub / "error_map.png").is_file()

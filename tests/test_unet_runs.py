@@ -10,7 +10,7 @@ import pytest
 from gaphl.core import stage_io as sio
 from gaphl.perception import unet, unet_camera_terms, unet_runs, unet_training
 from gaphl.perception.camera import DepthNoiseConfig, HeightmapAugmentConfig
-from gaphl.perception.unet_report import breakdown_context
+from gaphl.perception.unet_report import breakdown_context, code_commit
 
 
 def test_plateau_rule_compares_the_last_window_with_the_best_before():
@@ -76,7 +76,8 @@ def test_a_stopped_run_resumes_to_the_uninterrupted_result(tmp_path, tiny):
         assert a.curve_text() == b.curve_text()
         np.testing.assert_array_equal(a.frames()["mae_cm"], b.frames()["mae_cm"])
         assert (a.unet_dir / unet.PARAMS_FILE).read_bytes() == (b.unet_dir / unet.PARAMS_FILE).read_bytes()
-    assert json.loads((root / "runs" / "ours_seed1" / "summary.json").read_text())["steps"] == 4
+    seed1 = json.loads((root / "runs" / "ours_seed1" / "summary.json").read_text())
+    assert seed1["steps"] == 4 and seed1["commit"] == code_commit()  # the code it was trained with ("" without git)
     assert [(r.variant, r.seed) for r in unet_runs.list_finished(root)] == [("ours", 0), ("ours", 1)]
 
     # the camera-terms evaluation of finished runs (issue #32, item 3) agrees with the stored test metrics

@@ -484,23 +484,36 @@ def curves_figure(path, curves_dir) -> None:
     sio.save_figure(fig, path, dpi=110)
 
 
+_REPO = Path(__file__).resolve().parents[3]  # the checkout (or worktree) this code runs from
+
+
+def git(*cmd: str) -> str:
+    """``git cmd`` in the checkout this code runs from ('' when there is no git or no checkout)."""
+    import subprocess
+
+    try:
+        return subprocess.run(["git", *cmd], cwd=_REPO, capture_output=True, text=True,
+                              timeout=30).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return ""
+
+
+def code_commit() -> str:
+    """The commit of the code that runs (with ``+dirty`` for uncommitted changes to tracked files), or ''."""
+    sha = git("rev-parse", "HEAD")
+    return sha + ("+dirty" if sha and git("status", "--porcelain", "--untracked-files=no") else "")
+
+
 def provenance_markdown(runs: dict) -> str:
-    """The published report's last section: the machine, the commit and the command of this call
-    (run-specific, so only in the published copy, never in the hashed report)."""
+    """The published report's last section: the machine, the commit and the command of this call, the commit
+    each finished run was trained at (run-specific, so only in the published copy, never in the hashed
+    report)."""
     import os
     import platform
     import shlex
-    import subprocess
     import sys
 
-    repo = Path(__file__).resolve().parents[3]  # the checkout (or worktree) this code runs from
-
-    def git(*cmd: str) -> str:
-        try:
-            return subprocess.run(["git", *cmd], cwd=repo, capture_output=True, text=True,
-                                  timeout=30).stdout.strip()
-        except (OSError, subprocess.SubprocessError):
-            return ""
+    repo = _REPO
 
     info = Path("/proc/cpuinfo")
     cpu = next((line.split(":", 1)[1].strip() for line in info.read_text().splitlines()
@@ -514,7 +527,10 @@ def provenance_markdown(runs: dict) -> str:
         f"- Commit: {git('rev-parse', 'HEAD') or 'unknown'}{dirty}.",
         f"- Command (from the repository root): `python "
         f"{shlex.join([os.path.relpath(os.path.abspath(sys.argv[0]), repo), *sys.argv[1:]])}`",
-        f"- Runs finished: {len(runs['finished'])} of {len(runs['finished']) + len(runs['missing'])}.", ""])
+        f"- Runs finished: {len(runs['finished'])} of {len(runs['finished']) + len(runs['missing'])}; "
+        "trained at: " + "; ".join(f"{PAPER_NAMES[r['variant']]} seed {r['seed']} "
+                                   f"{(r.get('commit') or 'not recorded')[:12]}" for r in runs["finished"])
+        + ".", ""])
 
 
 def write_report(args, report_dir, source: str, splits: dict, type_names: tuple[str, ...], results: dict,
@@ -548,9 +564,12 @@ def write_report(args, report_dir, source: str, splits: dict, type_names: tuple[
     reconstruction_figure(report_dir / "reconstruction.png", test, type_names, *first)
     error_map_figure(report_dir / "error_map.png", {**error_maps, **ctx["baseline_maps"]},
                      ctx["groups"]["occluded"].mean(axis=0))
+    # the commit a run was trained at is provenance (the published copy), not part of the hashed outputs
+    hashed_runs = {**runs, "finished": [{k: v for k, v in r.items() if k != "commit"}
+                                        for r in runs["finished"]]}
     sio.write_metrics(out_dir, {"variants": table, "per_terrain": per_type, "breakdown": breakdown,
-                                     "num_frames": {s: int(len(d["gt_height"])) for s, d in splits.items()},
-                                     "dataset": source, "runs": runs, "complete": not runs["missing"]})
+                                "num_frames": {s: int(len(d["gt_height"])) for s, d in splits.items()},
+                                "dataset": source, "runs": hashed_runs, "complete": not runs["missing"]})
     sio.write_publish_list(out_dir, {"run_info/reconstruction_published.md": "reconstruction.md",
                                           "report/reconstruction.png": "reconstruction.png",
                                           "report/error_map.png": "error_map.png",

@@ -33,7 +33,7 @@ from gaphl.core import fileio
 from gaphl.core import stage_io as sio
 from gaphl.perception import unet, unet_training
 from gaphl.perception.unet_analysis import GROUPS, mean_error_map_cm
-from gaphl.perception.unet_report import score_frames
+from gaphl.perception.unet_report import code_commit, score_frames
 
 STOPPED_EXIT_CODE = 75  # EX_TEMPFAIL, as stage 01: stopped at a checkpoint, call again (gaphl.runner)
 IDENTITY_FILE = "identity.json"
@@ -196,7 +196,8 @@ def train_runs(store: RunStore, variants: Sequence[str], seeds: Sequence[int], c
                     meta = {"variant": variant, "seed": seed, "test_mae_cm": float(frames["mae_cm"].mean()),
                             **extra}
                     run = store.save_run(variant, seed, params, configs[variant], meta, frames,
-                                         mean_error_map_cm(pred, splits["test"]["gt_height"]), rows, summary)
+                                         mean_error_map_cm(pred, splits["test"]["gt_height"]), rows,
+                                         {**summary, "commit": code_commit()})
                     print(f"[{variant} seed {seed}] test MAE {meta['test_mae_cm']:.2f} cm after "
                           f"{summary['steps']} steps ({summary['stopped_by']}); saved {run.folder}",
                           flush=True)
