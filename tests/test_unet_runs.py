@@ -77,7 +77,7 @@ def test_a_stopped_run_resumes_to_the_uninterrupted_result(tmp_path, tiny):
         np.testing.assert_array_equal(a.frames()["mae_cm"], b.frames()["mae_cm"])
         assert (a.unet_dir / unet.PARAMS_FILE).read_bytes() == (b.unet_dir / unet.PARAMS_FILE).read_bytes()
     seed1 = json.loads((root / "runs" / "ours_seed1" / "summary.json").read_text())
-    assert seed1["steps"] == 4 and seed1["commit"] == code_commit()  # the code it was trained with ("" without git)
+    assert seed1["steps"] == 4 and seed1["commit"] == code_commit()  # its code ("" without git)
     assert [(r.variant, r.seed) for r in unet_runs.list_finished(root)] == [("ours", 0), ("ours", 1)]
 
     # the camera-terms evaluation of finished runs (issue #32, item 3) agrees with the stored test metrics
