@@ -20,9 +20,11 @@
    validation and test stay the first dataset's, so the comparison with the table's Ours is paired on the
    same 991 test frames; the measured train / validation gap of Ours seed 0, 3.65 vs 5.24 cm, says the
    10 k frames limit it) and ``pit_carving`` (``--next-pit-carve-depth-m``, stage 02 with pit carving on,
-   ``<work-dir>/02_pit_carving``). ``--steps`` orders them (``NAME:0`` = seed 0 only; a later step with
-   every seed continues the same folder); the default runs every setting's seed 0 first: ``more_frames:0
-   table:0 pit_carving:0 table pit_carving more_frames``.
+   ``<work-dir>/02_pit_carving``), and ``more_frames_pit_carving`` (both: the pit-carving dataset plus a
+   second collection with pit carving on, ``<work-dir>/02_more_pit_carving``). ``--steps`` orders them
+   (``NAME:0`` = seed 0 only; a later step with every seed continues the same folder); the default runs every
+   setting's seed 0 first: ``more_frames:0 table:0 pit_carving:0 more_frames_pit_carving:0 table pit_carving
+   more_frames more_frames_pit_carving``.
 
 The stages run from a git worktree of ``--commit`` (default HEAD) under ``<work-dir>/code/<sha>`` (stage 02
 from the one that collected the first dataset, ``collect_commit.txt``: the same rollouts), never from the
@@ -102,14 +104,17 @@ def main() -> int:
     p.add_argument("--max-minutes", type=float, default=40.0, help="per stage-03 call")
     p.add_argument("--publish-dir", default="results/paper", help="'' to publish nothing")
     p.add_argument("--steps", nargs="+",
-                   default=["more_frames:0", "table:0", "pit_carving:0", "table", "pit_carving",
-                            "more_frames"],
-                   help="what to run, in order: table (the 4 variants x 3 seeds), more_frames, pit_carving; "
+                   default=["more_frames:0", "table:0", "pit_carving:0", "more_frames_pit_carving:0", "table",
+                            "pit_carving", "more_frames", "more_frames_pit_carving"],
+                   help="what to run, in order: table (the 4 variants x 3 seeds), more_frames, pit_carving, "
+                   "more_frames_pit_carving; "
                    "NAME:0,1 = those seeds only (each step is skipped when complete)")
     p.add_argument("--more-frames", type=int, default=20_000,
                    help="more_frames: the second collection's frame count (all training frames)")
     p.add_argument("--more-frames-publish-dir",
                    default="results/experiments/2026-12-22_unet_paper_more_frames")
+    p.add_argument("--both-publish-dir",
+                   default="results/experiments/2026-12-22_unet_paper_more_frames_pit_carving")
     p.add_argument("--next-pit-carve-depth-m", type=float, default=0.3,
                    help="pit_carving: the carve depth (0: skip the step)")
     p.add_argument("--next-publish-dir", default="results/experiments/2026-12-21_unet_paper_pit_carving")
@@ -154,7 +159,8 @@ def main() -> int:
                                           {"--seeds": seeds} if seeds else {},
                                           after=camera_terms if a.publish_dir else None),
              "more_frames": lambda seeds: more_frames(tree, collect_tree, a, main_data, seeds),
-             "pit_carving": lambda seeds: pit_carving(tree, collect_tree, a, seeds)}
+             "pit_carving": lambda seeds: pit_carving(tree, collect_tree, a, seeds),
+             "more_frames_pit_carving": lambda seeds: more_frames_pit_carving(tree, collect_tree, a, seeds)}
     for step in a.steps:
         name, _, seeds = step.partition(":")
         if name not in steps:
@@ -171,15 +177,24 @@ def ours(seeds: list[str]) -> dict[str, list[str]]:
     return {"--variants": ["ours"], **({"--seeds": seeds} if seeds else {})}
 
 
+def more_data(collect_tree: Path, a, folder: Path, extra: list[str]) -> int:
+    """The second collection of the data-size settings (seed 1, ``--more-frames`` frames, native backend)."""
+    return collect(collect_tree, a, folder, ["--seed", "1", "--num-frames", str(a.more_frames), "--backend",
+                                             "native", *extra])
+
+
 def more_frames(tree: Path, collect_tree: Path, a, main_data: Path, seeds: list[str]) -> int:
     """The data-size setting: ``--more-frames`` frames of a second collection (seed 1) join the training
     split; validation and test stay the first dataset's."""
     more = a.work_dir / "02_more"
-    if (rc := collect(collect_tree, a, more, ["--seed", "1", "--num-frames", str(a.more_frames), "--backend",
-                                              "native"])):
+    if (rc := more_data(collect_tree, a, more, [])):
         return rc
     return train(tree, a, main_data, "03_more_frames", a.more_frames_publish_dir,
                  {**ours(seeds), "--extra-train-dataset-dirs": [str(more / "dataset")]})
+
+
+def carve_flags(a) -> list[str]:
+    return ["--camera.pit-carve-depth-m", str(a.next_pit_carve_depth_m)]
 
 
 def pit_carving(tree: Path, collect_tree: Path, a, seeds: list[str]) -> int:
@@ -187,9 +202,21 @@ def pit_carving(tree: Path, collect_tree: Path, a, seeds: list[str]) -> int:
     if a.next_pit_carve_depth_m <= 0:
         return 0
     carve = a.work_dir / "02_pit_carving"
-    if (rc := collect(collect_tree, a, carve, ["--camera.pit-carve-depth-m", str(a.next_pit_carve_depth_m)])):
+    if (rc := collect(collect_tree, a, carve, carve_flags(a))):
         return rc
     return train(tree, a, carve, "03_pit_carving", a.next_publish_dir, ours(seeds))
+
+
+def more_frames_pit_carving(tree: Path, collect_tree: Path, a, seeds: list[str]) -> int:
+    """Both settings at once: the pit-carving dataset plus a second collection with pit carving on."""
+    if a.next_pit_carve_depth_m <= 0:
+        return 0
+    carve, more = a.work_dir / "02_pit_carving", a.work_dir / "02_more_pit_carving"
+    if (rc := collect(collect_tree, a, carve, carve_flags(a))) or (rc := more_data(collect_tree, a, more,
+                                                                                    carve_flags(a))):
+        return rc
+    return train(tree, a, carve, "03_more_frames_pit_carving", a.both_publish_dir,
+                 {**ours(seeds), "--extra-train-dataset-dirs": [str(more / "dataset")]})
 
 
 def collect(tree: Path, a, folder: Path, extra: list[str]) -> int:
