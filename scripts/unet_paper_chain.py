@@ -250,6 +250,14 @@ def train(tree: Path, a, data: Path, name: str, publish_dir: str, overrides: dic
             flags[key].append(tok)
     flags.update(overrides)
     publish = ["--publish-dir", str(ROOT / publish_dir)] if publish_dir else []
+    # a step that completed with these flags is not called again (its report and published pages stay as they
+    # were written; delete the marker to rebuild them)
+    marker = a.work_dir / f"{name}.complete"
+    done_before = marker.read_text().splitlines() if marker.is_file() else []
+    key = shlex.join(t for k, v in sorted(flags.items()) for t in (k, *v))
+    if key in done_before:
+        log(f"{name}: complete with these settings ({marker}); skipped")
+        return 0
     while True:
         t0 = time.monotonic()
         rc = call(tree, [sys.executable, "stages/03_train_unet.py", "--out-dir", str(a.work_dir / name),
@@ -261,6 +269,7 @@ def train(tree: Path, a, data: Path, name: str, publish_dir: str, overrides: dic
             after()
         if rc == 0:
             log(f"{name} complete: every (variant, seed) is trained and the report is final")
+            marker.write_text("".join(f"{line}\n" for line in [*done_before, key]))
             return 0
         if rc != STOPPED:
             log("stage 03 failed; re-run this command after fixing it (finished runs are kept)")
