@@ -108,7 +108,6 @@ def main() -> None:
     apex = swing_apex_m(np.asarray(rec["foot_z_m"]), ~c, alive)
     out["swing_height_cm"] = float(100 * apex.mean()) if apex.size else 0.0
     out["swing_height_cm_p90"] = float(100 * np.percentile(apex, 90)) if apex.size else 0.0
-    out["forward_speed_m_s"], out["step_rate_hz"] = out["speed_m_s_mean"], out["touchdowns_per_foot_s"]
     print(json.dumps(out, indent=1))
     if a.json:
         with open(a.json, "w") as f:

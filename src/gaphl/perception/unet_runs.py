@@ -174,9 +174,9 @@ def train_runs(store: RunStore, variants: Sequence[str], seeds: Sequence[int], c
     for seed in seeds:
         for variant in variants:
             run = store.finished(variant, seed)
-            if run is not None and run.missing_groups():
+            if run is not None and (absent := run.missing_groups()):
                 print(f"[{variant} seed {seed}] scoring the finished run's cell groups "
-                      f"{', '.join(run.missing_groups())} (finished before they existed)", flush=True)
+                      f"{', '.join(absent)} (finished before they existed)", flush=True)
                 run = store.rescore(run, splits["test"], ctx["groups"], eval_batch_size)
             if run is None and not stopped:
                 stopped = trained and over_budget()  # every call trains at least one evaluation's steps

@@ -121,9 +121,8 @@ def add_training_frames(raw: Splits, names: tuple[str, ...], camera_meta: dict |
     sio.require(names[:shared] == more_names[:shared], f"--extra-train-dataset-dirs {extra_dir}: terrain "
                 f"types {more_names} do not match {names}", extra_dir, fix="collect it with the same code")
     train = raw["train"]
-    for part in ("train", "val", "test"):
-        for k in train:
-            train[k] = np.concatenate([train[k], more[part][k]])
+    for k in train:
+        train[k] = np.concatenate([train[k], *(more[part][k] for part in ("train", "val", "test"))])
     return source, max(names, more_names, key=len)
 
 

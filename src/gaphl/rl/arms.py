@@ -295,8 +295,8 @@ def _read_diag(work: Path, arm: Arm) -> dict:
         return {}
     d = json.loads(path.read_text())
     pick = {
-        "forward_speed_m_s": d.get("forward_speed_m_s"),
-        "step_rate_hz": d.get("step_rate_hz"),
+        "forward_speed_m_s": d.get("speed_m_s_mean"),
+        "step_rate_hz": d.get("touchdowns_per_foot_s"),
         "swing_height_cm": d.get("swing_height_cm"),
     }
     return {k: (f"{v:.3f}" if isinstance(v, float) else v) for k, v in pick.items() if v is not None}
