@@ -22,9 +22,10 @@
    10 k frames limit it) and ``pit_carving`` (``--next-pit-carve-depth-m``, stage 02 with pit carving on,
    ``<work-dir>/02_pit_carving``), and ``more_frames_pit_carving`` (both: the pit-carving dataset plus a
    second collection with pit carving on, ``<work-dir>/02_more_pit_carving``). ``--steps`` orders them
-   (``NAME:0`` = seed 0 only; a later step with every seed continues the same folder); the default runs every
-   setting's seed 0 first: ``more_frames:0 table:0 pit_carving:0 more_frames_pit_carving:0 table pit_carving
-   more_frames more_frames_pit_carving``.
+   (``NAME:0`` = seed 0 only; a later step with every seed continues the same folder). Each setting's seed 0
+   ran in session 13 (results/experiments/); the default now is ``table_more_frames_pit_carving``: Table III
+   (the four variants x 3 seeds, seed-major) at the best of them, into its own checkpoint folder and
+   ``--table-publish-dir``.
 
 The stages run from a git worktree of ``--commit`` (default HEAD) under ``<work-dir>/code/<sha>`` (stage 02
 from the one that collected the first dataset, ``collect_commit.txt``: the same rollouts), never from the
@@ -33,6 +34,13 @@ names the commit it ran. Re-running the same command continues from what is on d
 one runs exits at once: a lock); a later commit continues the same checkpoint folder as long as the settings
 match (stage 03 refuses otherwise). The flags of both stages come from ``python -m gaphl.pipeline args
 --profile paper`` of that commit.
+Finished runs outlive the checkout (issue #32: a later session continues them; ``artifacts/`` does not survive
+a fresh clone): after every stage-03 call the chain copies each checkpoint folder's ``identity.json``, its
+finished runs and the running run's last evaluation into ``--keep-dir`` (default
+``checkpoints/unet_paper``, tracked: commit it), and before a step trains it copies back what the work dir
+lacks (``--keep-now`` only copies, for a commit while the chain runs). Beside them it keeps each dataset's
+``checksums.json``: a recollected dataset that differs from the kept one is an error naming both
+(the kept runs were trained on other frames), never a silent mix.
 The stages run in this script's process group, so ``kill -STOP -<pgid>`` pauses the whole chain and
 ``kill -CONT -<pgid>`` continues it (a pause only shortens the current call's ``--max-minutes``; the stopping
 rule counts steps, not time). The pgid is written to ``--pgid-file``.
@@ -104,10 +112,10 @@ def main() -> int:
     p.add_argument("--max-minutes", type=float, default=40.0, help="per stage-03 call")
     p.add_argument("--publish-dir", default="results/paper", help="'' to publish nothing")
     p.add_argument("--steps", nargs="+",
-                   default=["more_frames:0", "table:0", "pit_carving:0", "more_frames_pit_carving:0", "table",
-                            "pit_carving", "more_frames", "more_frames_pit_carving"],
+                   default=["table_more_frames_pit_carving"],
                    help="what to run, in order: table (the 4 variants x 3 seeds), more_frames, pit_carving, "
-                   "more_frames_pit_carving; "
+                   "more_frames_pit_carving, table_more_frames_pit_carving (the 4 variants x 3 seeds at the "
+                   "best setting); "
                    "NAME:0,1 = those seeds only (each step is skipped when complete)")
     p.add_argument("--more-frames", type=int, default=20_000,
                    help="more_frames: the second collection's frame count (all training frames)")
@@ -118,12 +126,23 @@ def main() -> int:
     p.add_argument("--next-pit-carve-depth-m", type=float, default=0.3,
                    help="pit_carving: the carve depth (0: skip the step)")
     p.add_argument("--next-publish-dir", default="results/experiments/2026-12-21_unet_paper_pit_carving")
+    p.add_argument("--keep-dir", default="checkpoints/unet_paper",
+                   help="tracked copy of the finished runs and dataset checksums ('' to keep none)")
+    p.add_argument("--table-publish-dir",
+                   default="results/experiments/2026-12-22_unet_paper_table_more_frames_pit_carving")
+    p.add_argument("--keep-now", action="store_true",
+                   help="only copy every checkpoint folder of the work dir into --keep-dir (e.g. before a "
+                   "commit while the chain runs; files are written whole) and exit")
     p.add_argument("--pgid-file", type=Path, default=ROOT / "artifacts" / "bg" / "unet.pgid")
     a = p.parse_args()
     a.work_dir = a.work_dir.resolve()
     if os.getpgrp() != os.getpid():
         os.setpgrp()  # its own group, so the pgid names this chain and its stages only
     a.work_dir.mkdir(parents=True, exist_ok=True)
+    if a.keep_now:
+        for folder in sorted(a.work_dir.glob("*_checkpoints")):
+            keep_runs(a, folder.name.removesuffix("_checkpoints"), back=False)
+        return 0
     lock = (a.work_dir / "chain.lock").open("w")
     try:
         fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -160,7 +179,9 @@ def main() -> int:
                                           after=camera_terms if a.publish_dir else None),
              "more_frames": lambda seeds: more_frames(tree, collect_tree, a, main_data, seeds),
              "pit_carving": lambda seeds: pit_carving(tree, collect_tree, a, seeds),
-             "more_frames_pit_carving": lambda seeds: more_frames_pit_carving(tree, collect_tree, a, seeds)}
+             "more_frames_pit_carving": lambda seeds: more_frames_pit_carving(tree, collect_tree, a, seeds),
+             "table_more_frames_pit_carving":
+                 lambda seeds: more_frames_pit_carving(tree, collect_tree, a, seeds, table=True)}
     for step in a.steps:
         name, _, seeds = step.partition(":")
         if name not in steps:
@@ -207,22 +228,26 @@ def pit_carving(tree: Path, collect_tree: Path, a, seeds: list[str]) -> int:
     return train(tree, a, carve, "03_pit_carving", a.next_publish_dir, ours(seeds))
 
 
-def more_frames_pit_carving(tree: Path, collect_tree: Path, a, seeds: list[str]) -> int:
-    """Both settings at once: the pit-carving dataset plus a second collection with pit carving on."""
+def more_frames_pit_carving(tree: Path, collect_tree: Path, a, seeds: list[str], table: bool = False) -> int:
+    """Both settings at once: the pit-carving dataset plus a second collection with pit carving on (the full
+    model; ``table``: the four variants, Table III at this setting)."""
     if a.next_pit_carve_depth_m <= 0:
         return 0
     carve, more = a.work_dir / "02_pit_carving", a.work_dir / "02_more_pit_carving"
     if (rc := collect(collect_tree, a, carve, carve_flags(a))) or (rc := more_data(collect_tree, a, more,
                                                                                     carve_flags(a))):
         return rc
-    return train(tree, a, carve, "03_more_frames_pit_carving", a.both_publish_dir,
-                 {**ours(seeds), "--extra-train-dataset-dirs": [str(more / "dataset")]})
+    extra = {"--extra-train-dataset-dirs": [str(more / "dataset")]}
+    if table:
+        return train(tree, a, carve, "03_table_more_frames_pit_carving", a.table_publish_dir,
+                     {**({"--seeds": seeds} if seeds else {}), **extra})
+    return train(tree, a, carve, "03_more_frames_pit_carving", a.both_publish_dir, {**ours(seeds), **extra})
 
 
 def collect(tree: Path, a, folder: Path, extra: list[str]) -> int:
     """Stage 02 at the profile's flags (+ ``extra``) into ``folder`` unless it is there (temp dir, rename)."""
     if (folder / "dataset" / "checksums.json").is_file():
-        return 0
+        return check_kept_dataset(a, folder)
     tmp = a.work_dir / f".{folder.name}-tmp"
     shutil.rmtree(tmp, ignore_errors=True)
     rc = call(tree, [sys.executable, "stages/02_collect_depth.py", "--out-dir", str(tmp), "--policies-dir",
@@ -233,7 +258,61 @@ def collect(tree: Path, a, folder: Path, extra: list[str]) -> int:
     shutil.rmtree(folder, ignore_errors=True)
     os.replace(tmp, folder)
     log(f"dataset: {folder / 'dataset'}")
+    return check_kept_dataset(a, folder)
+
+
+def check_kept_dataset(a, folder: Path) -> int:
+    """Compare ``folder``'s dataset checksums with the kept ones (keep them when none are): 0 when they agree
+    or nothing is kept, else 4 with the reason logged."""
+    if not a.keep_dir:
+        return 0
+    kept = ROOT / a.keep_dir / "datasets" / f"{folder.name}.checksums.json"
+    mine = (folder / "dataset" / "checksums.json").read_text()
+    if not kept.is_file():
+        kept.parent.mkdir(parents=True, exist_ok=True)
+        kept.write_text(mine)
+        return 0
+    if kept.read_text() != mine:
+        log(f"dataset {folder / 'dataset'} differs from the one the kept runs were trained on ({kept}): "
+            "the collection did not reproduce its frames; move the kept folder aside (its runs stay valid "
+            "for their own data) or collect with the recorded commit (collect_commit.txt)")
+        return 4
     return 0
+
+
+def keep_runs(a, name: str, back: bool) -> None:
+    """Copy checkpoint folder ``<work-dir>/<name>_checkpoints`` to ``<keep-dir>/<name>`` (``back``: the
+    other way): its identity, every finished run the target lacks (run folders are written whole, by a
+    rename) and the progress files of runs not finished there; a kept progress file of a run that finished
+    is dropped."""
+    if not a.keep_dir:
+        return
+    work, kept = a.work_dir / f"{name}_checkpoints", ROOT / a.keep_dir / name
+    src, dst = (kept, work) if back else (work, kept)
+    if not (src / "identity.json").is_file():
+        return
+    for sub in ("runs", "progress"):
+        (dst / sub).mkdir(parents=True, exist_ok=True)
+    if not (dst / "identity.json").is_file() or not back:
+        shutil.copy2(src / "identity.json", dst / "identity.json")
+    for run in sorted((src / "runs").glob("[!.]*")):
+        if not (dst / "runs" / run.name / "summary.json").is_file():
+            tmp = dst / "runs" / f".{run.name}-copy"
+            shutil.rmtree(tmp, ignore_errors=True)
+            shutil.copytree(run, tmp)
+            shutil.rmtree(dst / "runs" / run.name, ignore_errors=True)
+            os.replace(tmp, dst / "runs" / run.name)
+            log(f"{'restored' if back else 'kept'} {run.name} of {name} -> {dst}")
+    for prog in sorted((src / "progress").glob("*.npz")):
+        newer_there = back and (dst / "progress" / prog.name).is_file()
+        if (dst / "runs" / prog.stem / "summary.json").is_file() or newer_there:
+            continue  # finished there, or the work dir's own state is newer
+        shutil.copy2(prog, dst / "progress" / f".{prog.name}")
+        os.replace(dst / "progress" / f".{prog.name}", dst / "progress" / prog.name)
+    if not back:  # the kept progress is the work dir's: none for a run that finished
+        for prog in (dst / "progress").glob("*.npz"):
+            if not (src / "progress" / prog.name).is_file():
+                prog.unlink()
 
 
 def train(tree: Path, a, data: Path, name: str, publish_dir: str, overrides: dict[str, list[str]],
@@ -258,6 +337,7 @@ def train(tree: Path, a, data: Path, name: str, publish_dir: str, overrides: dic
     if key in done_before:
         log(f"{name}: complete with these settings ({marker}); skipped")
         return 0
+    keep_runs(a, name, back=True)
     while True:
         t0 = time.monotonic()
         rc = call(tree, [sys.executable, "stages/03_train_unet.py", "--out-dir", str(a.work_dir / name),
@@ -265,6 +345,7 @@ def train(tree: Path, a, data: Path, name: str, publish_dir: str, overrides: dic
                          str(a.work_dir / f"{name}_checkpoints"), "--resume", "--max-minutes",
                          str(a.max_minutes), *publish, *(t for k, v in flags.items() for t in (k, *v))])
         log(f"stage 03 ({name}) exited {rc} after {(time.monotonic() - t0) / 60:.1f} min")
+        keep_runs(a, name, back=False)
         if rc in (0, STOPPED) and after is not None:
             after()
         if rc == 0:

@@ -1,0 +1,67 @@
+"""scripts/unet_paper_chain.py's kept copy: finished runs and the running run's state outlive the work dir
+(a fresh clone has no ``artifacts/``); a recollected dataset unlike the kept one stops the chain."""
+
+import argparse
+import importlib.util
+import json
+import shutil
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+spec = importlib.util.spec_from_file_location("unet_paper_chain", ROOT / "scripts" / "unet_paper_chain.py")
+chain = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(chain)
+
+
+def _run(folder: Path, variant: str, seed: int) -> None:
+    (folder / "unet").mkdir(parents=True)
+    (folder / "unet" / "params.msgpack").write_bytes(b"w" * 10)
+    (folder / "summary.json").write_text(json.dumps({"variant": variant, "seed": seed}))
+
+
+def test_keep_then_restore_round_trip(tmp_path):
+    a = argparse.Namespace(work_dir=tmp_path / "work", keep_dir=str(tmp_path / "kept"))
+    ck = a.work_dir / "03_x_checkpoints"
+    (ck / "progress").mkdir(parents=True)
+    (ck / "identity.json").write_text('{"num_steps": 4000}')
+    _run(ck / "runs" / "ours_seed0", "ours", 0)
+    (ck / "progress" / "ours_seed1.npz").write_bytes(b"state-1")
+    chain.keep_runs(a, "03_x", back=False)
+    kept = tmp_path / "kept" / "03_x"
+    assert (kept / "runs" / "ours_seed0" / "unet" / "params.msgpack").read_bytes() == b"w" * 10
+    assert (kept / "progress" / "ours_seed1.npz").read_bytes() == b"state-1"
+    assert not list((kept / "runs").glob(".*"))  # no temp folder left
+
+    # a fresh clone: the work dir is gone; the kept copy comes back
+
+    shutil.rmtree(a.work_dir)
+    chain.keep_runs(a, "03_x", back=True)
+    assert json.loads((ck / "identity.json").read_text()) == {"num_steps": 4000}
+    assert (ck / "runs" / "ours_seed0" / "summary.json").is_file()
+    assert (ck / "progress" / "ours_seed1.npz").read_bytes() == b"state-1"
+
+    # the work dir's own, newer state is not overwritten by the kept one on restore
+    (ck / "progress" / "ours_seed1.npz").write_bytes(b"state-2")
+    chain.keep_runs(a, "03_x", back=True)
+    assert (ck / "progress" / "ours_seed1.npz").read_bytes() == b"state-2"
+
+    # seed 1 finishes: kept gets the run, and its stale progress file goes
+    _run(ck / "runs" / "ours_seed1", "ours", 1)
+    (ck / "progress" / "ours_seed1.npz").unlink()
+    chain.keep_runs(a, "03_x", back=False)
+    assert (kept / "runs" / "ours_seed1" / "summary.json").is_file()
+    assert list((kept / "progress").glob("*.npz")) == []
+
+
+def test_kept_dataset_checksums(tmp_path):
+    a = argparse.Namespace(work_dir=tmp_path / "work", keep_dir=str(tmp_path / "kept"))
+    folder = a.work_dir / "02"
+    (folder / "dataset").mkdir(parents=True)
+    (folder / "dataset" / "checksums.json").write_text('{"frames.mcap": "abc"}')
+    assert chain.check_kept_dataset(a, folder) == 0  # first time: kept
+    assert (tmp_path / "kept" / "datasets" / "02.checksums.json").read_text() == '{"frames.mcap": "abc"}'
+    assert chain.check_kept_dataset(a, folder) == 0  # the same frames again
+    (folder / "dataset" / "checksums.json").write_text('{"frames.mcap": "abd"}')
+    assert chain.check_kept_dataset(a, folder) == 4  # a collection that did not reproduce them
+    a.keep_dir = ""
+    assert chain.check_kept_dataset(a, folder) == 0  # nothing kept, nothing checked
