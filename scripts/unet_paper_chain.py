@@ -1,9 +1,12 @@
 """The paper-scale U-Net run (issue #32) on whatever machine there is, as a chain of resumable calls.
 
-1. Stage 02 at the paper profile's flags (10 k frames, 100 envs) with ``--policies-dir`` (default the
-   committed ``checkpoints/walk_flat_v2_noclock_h100/policies``, the first policy that walks; its teacher
-   rolls out) into ``<work-dir>/02`` (written to a temp dir, renamed
-   when done; skipped when it is there).
+1. Stage 02 at the paper profile's flags (10 k frames, 100 envs) with the current best policy (its teacher
+   rolls out) into ``<work-dir>/02`` (written to a temp dir, renamed when done; skipped when it is there).
+   The policy: ``--policies-dir`` if given, else the policy folder written from the transfer checkpoint of
+   ``--policy-run`` (default the committed ``checkpoints/walk_terrain_h200``, iteration 2662, which walks
+   on flat ground and crosses part of the terrain; session 13's runs used ``walk_flat_v2_noclock_h100``):
+   ``arms restore`` and stage 01 resumed with no further iteration (native backend, 16 envs), into
+   ``<work-dir>/policy``.
    The same collection again with only the paper's noise terms on (``scripts/unet_camera_terms.py flags``)
    into ``<work-dir>/02_paper_terms``: the same frames, the second test set of issue #32 item 3.
 2. Stage 03 at the paper profile's flags on the first dataset, with ``--checkpoint-dir
@@ -102,8 +105,12 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--work-dir", type=Path, default=ROOT / "artifacts" / "bg" / "unet_paper_walk")
     # (absolute paths throughout: the stages run with the worktree as their cwd)
-    p.add_argument("--policies-dir", type=Path,
-                   default=ROOT / "checkpoints" / "walk_flat_v2_noclock_h100" / "policies")
+    p.add_argument("--policies-dir", type=Path, default=None,
+                   help="a policy folder to collect with (default: written from --policy-run)")
+    p.add_argument("--policy-run", type=Path, default=ROOT / "checkpoints" / "walk_terrain_h200",
+                   help="a committed run folder (arms save) whose transfer checkpoint gives the policy")
+    p.add_argument("--policy-recipe", default="walk_terrain_v2_noclock",
+                   help="--policy-run's recipe (the policy folder's env config)")
     p.add_argument("--profile", default="paper")
     p.add_argument("--commit", default="HEAD", help="the code the stages run (a git worktree of it)")
     p.add_argument("--collect-commit", default="",
@@ -161,6 +168,8 @@ def main() -> int:
         record.write_text(subprocess.run(["git", "rev-parse", "HEAD"], cwd=collect_tree, capture_output=True,
                                          text=True, check=True).stdout)
     log(f"code: {tree} (commit {tree.name}); stage 02: {collect_tree}")
+    if a.policies_dir is None and (rc := export_policy(collect_tree, a)):
+        return rc
     terms = subprocess.run([sys.executable, "scripts/unet_camera_terms.py", "flags"], cwd=tree,
                            env=code_env(tree), capture_output=True, text=True, check=True).stdout.split()
     main_data, paper_terms = a.work_dir / "02", a.work_dir / "02_paper_terms"
@@ -242,6 +251,34 @@ def more_frames_pit_carving(tree: Path, collect_tree: Path, a, seeds: list[str],
         return train(tree, a, carve, "03_table_more_frames_pit_carving", a.table_publish_dir,
                      {**({"--seeds": seeds} if seeds else {}), **extra})
     return train(tree, a, carve, "03_more_frames_pit_carving", a.both_publish_dir, {**ours(seeds), **extra})
+
+
+def export_policy(tree: Path, a) -> int:
+    """``<work-dir>/policy/policies``: the policy folder of ``--policy-run``'s transfer checkpoint (stage 01
+    resumed from it for no further iteration; the networks and normalizer as saved), unless it is there; sets
+    ``a.policies_dir``."""
+    out = a.work_dir / "policy"
+    a.policies_dir = out / "01" / "policies"
+    if (a.policies_dir / "sts" / "policy.json").is_file():
+        return 0
+    shutil.rmtree(out, ignore_errors=True)
+    arm = f"policy={a.policy_recipe}"
+    rc = call(tree, [sys.executable, "-m", "gaphl.rl.arms", "restore", "--src", str(a.policy_run.resolve()),
+                     "--work", str(out / "arms"), "--arm", arm])
+    meta = sorted((out / "arms" / "policy" / "ckpt" / "sts" / "transfer").glob("iter_*"))
+    if rc or not meta:
+        log(f"no transfer checkpoint restored from {a.policy_run} (exit {rc})")
+        return rc or 4
+    iteration = int(meta[-1].name.removeprefix("iter_"))
+    rc = call(tree, [sys.executable, "stages/01_train_teacher_student.py", "--out-dir", str(out / "01"),
+                     "--recipe", a.policy_recipe, "--methods", "sts", "--checkpoint-dir",
+                     str(out / "arms" / "policy" / "ckpt"), "--resume", "--backend", "native",
+                     "--ppo.num-envs", "16", "--num-iterations", str(iteration)])
+    if rc or not (a.policies_dir / "sts" / "policy.json").is_file():
+        log(f"stage 01 wrote no policy from {a.policy_run} (exit {rc})")
+        return rc or 4
+    log(f"policy: {a.policies_dir} ({a.policy_run.name}, iteration {iteration})")
+    return 0
 
 
 def collect(tree: Path, a, folder: Path, extra: list[str]) -> int:
