@@ -38,8 +38,8 @@ one runs exits at once: a lock); a later commit continues the same checkpoint fo
 match (stage 03 refuses otherwise). The flags of both stages come from ``python -m gaphl.pipeline args
 --profile paper`` of that commit.
 Finished runs outlive the checkout (issue #32: a later session continues them; ``artifacts/`` does not survive
-a fresh clone): after every stage-03 call the chain copies each checkpoint folder's ``identity.json``, its
-finished runs and the running run's last evaluation into ``--keep-dir`` (default
+a fresh clone): after every stage-03 call the chain copies each checkpoint folder's ``identity.json`` and its
+finished runs (about 0.9 MB each; not the running run's state) into ``--keep-dir`` (default
 ``checkpoints/unet_paper``, tracked: commit it), and before a step trains it copies back what the work dir
 lacks (``--keep-now`` only copies, for a commit while the chain runs). Beside them it keeps each dataset's
 ``checksums.json``: a recollected dataset that differs from the kept one is an error naming both
@@ -319,17 +319,17 @@ def check_kept_dataset(a, folder: Path) -> int:
 
 def keep_runs(a, name: str, back: bool) -> None:
     """Copy checkpoint folder ``<work-dir>/<name>_checkpoints`` to ``<keep-dir>/<name>`` (``back``: the
-    other way): its identity, every finished run the target lacks (run folders are written whole, by a
-    rename) and the progress files of runs not finished there; a kept progress file of a run that finished
-    is dropped."""
+    other way): its identity and every finished run the target lacks (run folders are written whole, by a
+    rename). Not the running run's progress file (2.8 MB, four copies of the weights): the kept folder travels
+    with every device call's working tree (64 MiB in all), so a session that ends mid-run loses that run's
+    steps since its start."""
     if not a.keep_dir:
         return
     work, kept = a.work_dir / f"{name}_checkpoints", ROOT / a.keep_dir / name
     src, dst = (kept, work) if back else (work, kept)
     if not (src / "identity.json").is_file():
         return
-    for sub in ("runs", "progress"):
-        (dst / sub).mkdir(parents=True, exist_ok=True)
+    (dst / "runs").mkdir(parents=True, exist_ok=True)
     if not (dst / "identity.json").is_file() or not back:
         shutil.copy2(src / "identity.json", dst / "identity.json")
     for run in sorted((src / "runs").glob("[!.]*")):
@@ -340,16 +340,6 @@ def keep_runs(a, name: str, back: bool) -> None:
             shutil.rmtree(dst / "runs" / run.name, ignore_errors=True)
             os.replace(tmp, dst / "runs" / run.name)
             log(f"{'restored' if back else 'kept'} {run.name} of {name} -> {dst}")
-    for prog in sorted((src / "progress").glob("*.npz")):
-        newer_there = back and (dst / "progress" / prog.name).is_file()
-        if (dst / "runs" / prog.stem / "summary.json").is_file() or newer_there:
-            continue  # finished there, or the work dir's own state is newer
-        shutil.copy2(prog, dst / "progress" / f".{prog.name}")
-        os.replace(dst / "progress" / f".{prog.name}", dst / "progress" / prog.name)
-    if not back:  # the kept progress is the work dir's: none for a run that finished
-        for prog in (dst / "progress").glob("*.npz"):
-            if not (src / "progress" / prog.name).is_file():
-                prog.unlink()
 
 
 def train(tree: Path, a, data: Path, name: str, publish_dir: str, overrides: dict[str, list[str]],

@@ -25,32 +25,27 @@ def test_keep_then_restore_round_trip(tmp_path):
     (ck / "progress").mkdir(parents=True)
     (ck / "identity.json").write_text('{"num_steps": 4000}')
     _run(ck / "runs" / "ours_seed0", "ours", 0)
+    (ck / "runs" / ".ours_seed1.tmp").mkdir()  # a run being written: not kept
     (ck / "progress" / "ours_seed1.npz").write_bytes(b"state-1")
     chain.keep_runs(a, "03_x", back=False)
     kept = tmp_path / "kept" / "03_x"
     assert (kept / "runs" / "ours_seed0" / "unet" / "params.msgpack").read_bytes() == b"w" * 10
-    assert (kept / "progress" / "ours_seed1.npz").read_bytes() == b"state-1"
-    assert not list((kept / "runs").glob(".*"))  # no temp folder left
+    assert sorted(p.name for p in (kept / "runs").iterdir()) == ["ours_seed0"]
+    assert not (kept / "progress").exists()  # the running run's state does not travel
 
     # a fresh clone: the work dir is gone; the kept copy comes back
-
     shutil.rmtree(a.work_dir)
     chain.keep_runs(a, "03_x", back=True)
     assert json.loads((ck / "identity.json").read_text()) == {"num_steps": 4000}
     assert (ck / "runs" / "ours_seed0" / "summary.json").is_file()
-    assert (ck / "progress" / "ours_seed1.npz").read_bytes() == b"state-1"
 
-    # the work dir's own, newer state is not overwritten by the kept one on restore
-    (ck / "progress" / "ours_seed1.npz").write_bytes(b"state-2")
+    # a finished run the work dir has is not copied over; a new one is kept
+    (ck / "runs" / "ours_seed0" / "unet" / "params.msgpack").write_bytes(b"v" * 10)
     chain.keep_runs(a, "03_x", back=True)
-    assert (ck / "progress" / "ours_seed1.npz").read_bytes() == b"state-2"
-
-    # seed 1 finishes: kept gets the run, and its stale progress file goes
+    assert (ck / "runs" / "ours_seed0" / "unet" / "params.msgpack").read_bytes() == b"v" * 10
     _run(ck / "runs" / "ours_seed1", "ours", 1)
-    (ck / "progress" / "ours_seed1.npz").unlink()
     chain.keep_runs(a, "03_x", back=False)
     assert (kept / "runs" / "ours_seed1" / "summary.json").is_file()
-    assert list((kept / "progress").glob("*.npz")) == []
 
 
 def test_kept_dataset_checksums(tmp_path):
