@@ -41,9 +41,10 @@ Finished runs outlive the checkout (issue #32: a later session continues them; `
 a fresh clone): after every stage-03 call the chain copies each checkpoint folder's ``identity.json`` and its
 finished runs (about 0.9 MB each; not the running run's state) into ``--keep-dir`` (default
 ``checkpoints/unet_paper``, tracked: commit it), and before a step trains it copies back what the work dir
-lacks (``--keep-now`` only copies, for a commit while the chain runs). Beside them it keeps each dataset's
-``checksums.json``: a recollected dataset that differs from the kept one is an error naming both
-(the kept runs were trained on other frames), never a silent mix.
+lacks (``--keep-now`` only copies, for a commit while the chain runs). Beside them it keeps
+``collect_commit.txt`` (a fresh clone collects with that commit) and each dataset's ``checksums.json``: a
+recollected dataset that differs from the kept one is an error naming both (the kept runs were trained on
+other frames), never a silent mix.
 The stages run in this script's process group, so ``kill -STOP -<pgid>`` pauses the whole chain and
 ``kill -CONT -<pgid>`` continues it (a pause only shortens the current call's ``--max-minutes``; the stopping
 rule counts steps, not time). The pgid is written to ``--pgid-file``.
@@ -162,11 +163,17 @@ def main() -> int:
 
     tree = worktree(a.commit, a.work_dir / "code")
     record = a.work_dir / "collect_commit.txt"
+    kept_record = ROOT / a.keep_dir / "collect_commit.txt" if a.keep_dir else None
+    if not record.is_file() and kept_record is not None and kept_record.is_file():
+        shutil.copy2(kept_record, record)  # a fresh clone: the commit the kept runs' data came from
     recorded = record.read_text().strip() if record.is_file() else a.commit
     collect_tree = worktree(a.collect_commit or recorded, a.work_dir / "code")
     if not record.is_file():
         record.write_text(subprocess.run(["git", "rev-parse", "HEAD"], cwd=collect_tree, capture_output=True,
                                          text=True, check=True).stdout)
+    if kept_record is not None and not kept_record.is_file():
+        kept_record.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(record, kept_record)
     log(f"code: {tree} (commit {tree.name}); stage 02: {collect_tree}")
     if a.policies_dir is None and (rc := export_policy(collect_tree, a)):
         return rc
