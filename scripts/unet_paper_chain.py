@@ -191,7 +191,7 @@ def main() -> int:
                     str(ROOT / a.publish_dir / "reconstruction_camera_terms.md")])
 
     steps = {"table": lambda seeds: train(tree, a, main_data, "03", a.publish_dir,
-                                          {"--seeds": seeds} if seeds else {},
+                                          seed_flags(seeds),
                                           after=camera_terms if a.publish_dir else None),
              "more_frames": lambda seeds: more_frames(tree, collect_tree, a, main_data, seeds),
              "pit_carving": lambda seeds: pit_carving(tree, collect_tree, a, seeds),
@@ -209,9 +209,14 @@ def main() -> int:
     return 0
 
 
+def seed_flags(seeds: list[str]) -> dict[str, list[str]]:
+    """Stage-03 override of the seeds (none: the profile's)."""
+    return {"--seeds": seeds} if seeds else {}
+
+
 def ours(seeds: list[str]) -> dict[str, list[str]]:
     """Stage-03 overrides of a next setting: the full model only, at ``seeds`` (default the profile's)."""
-    return {"--variants": ["ours"], **({"--seeds": seeds} if seeds else {})}
+    return {"--variants": ["ours"], **seed_flags(seeds)}
 
 
 def more_data(collect_tree: Path, a, folder: Path, extra: list[str]) -> int:
@@ -256,7 +261,7 @@ def more_frames_pit_carving(tree: Path, collect_tree: Path, a, seeds: list[str],
     extra = {"--extra-train-dataset-dirs": [str(more / "dataset")]}
     if table:
         return train(tree, a, carve, "03_table_more_frames_pit_carving", a.table_publish_dir,
-                     {**({"--seeds": seeds} if seeds else {}), **extra})
+                     {**seed_flags(seeds), **extra})
     return train(tree, a, carve, "03_more_frames_pit_carving", a.both_publish_dir, {**ours(seeds), **extra})
 
 
@@ -272,11 +277,11 @@ def export_policy(tree: Path, a) -> int:
     arm = f"policy={a.policy_recipe}"
     rc = call(tree, [sys.executable, "-m", "gaphl.rl.arms", "restore", "--src", str(a.policy_run.resolve()),
                      "--work", str(out / "arms"), "--arm", arm])
-    meta = sorted((out / "arms" / "policy" / "ckpt" / "sts" / "transfer").glob("iter_*"))
-    if rc or not meta:
+    saved = sorted((out / "arms" / "policy" / "ckpt" / "sts" / "transfer").glob("iter_*"))
+    if rc or not saved:
         log(f"no transfer checkpoint restored from {a.policy_run} (exit {rc})")
         return rc or 4
-    iteration = int(meta[-1].name.removeprefix("iter_"))
+    iteration = int(saved[-1].name.removeprefix("iter_"))
     rc = call(tree, [sys.executable, "stages/01_train_teacher_student.py", "--out-dir", str(out / "01"),
                      "--recipe", a.policy_recipe, "--methods", "sts", "--checkpoint-dir",
                      str(out / "arms" / "policy" / "ckpt"), "--resume", "--backend", "native",

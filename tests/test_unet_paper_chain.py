@@ -1,5 +1,6 @@
-"""scripts/unet_paper_chain.py's kept copy: finished runs and the running run's state outlive the work dir
-(a fresh clone has no ``artifacts/``); a recollected dataset unlike the kept one stops the chain."""
+"""scripts/unet_paper_chain.py's kept copy: finished runs outlive the work dir (a fresh clone has no
+``artifacts/``), the running run's state does not travel; a recollected dataset unlike the kept one stops the
+chain."""
 
 import argparse
 import importlib.util
