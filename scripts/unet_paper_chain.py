@@ -28,7 +28,10 @@
    (``NAME:0`` = seed 0 only; a later step with every seed continues the same folder). Each setting's seed 0
    ran in session 13 (results/experiments/); the default now is ``table_more_frames_pit_carving``: Table III
    (the four variants x 3 seeds, seed-major) at the best of them, into its own checkpoint folder and
-   ``--table-publish-dir``.
+   ``--table-publish-dir``. ``level_channel`` is the full model at that setting with the network's level
+   channel (``UNetConfig.level_channel``: the frame's absolute level, which carries the base-height prior
+   against the camera's per-frame offset), paired with the table's Ours on the same test frames;
+   ``table_level_channel`` the table at it.
 
 The stages run from a git worktree of ``--commit`` (default HEAD) under ``<work-dir>/code/<sha>`` (stage 02
 from the one that collected the first dataset, ``collect_commit.txt``: the same rollouts), never from the
@@ -123,7 +126,8 @@ def main() -> int:
                    default=["table_more_frames_pit_carving"],
                    help="what to run, in order: table (the 4 variants x 3 seeds), more_frames, pit_carving, "
                    "more_frames_pit_carving, table_more_frames_pit_carving (the 4 variants x 3 seeds at the "
-                   "best setting); "
+                   "best setting), level_channel (the full model at it with the level channel), "
+                   "table_level_channel (the table at it); "
                    "NAME:0,1 = those seeds only (each step is skipped when complete)")
     p.add_argument("--more-frames", type=int, default=20_000,
                    help="more_frames: the second collection's frame count (all training frames)")
@@ -138,6 +142,9 @@ def main() -> int:
                    help="tracked copy of the finished runs and dataset checksums ('' to keep none)")
     p.add_argument("--table-publish-dir",
                    default="results/experiments/2026-12-22_unet_paper_table_more_frames_pit_carving")
+    p.add_argument("--level-publish-dir", default="results/experiments/2026-12-22_unet_paper_level_channel")
+    p.add_argument("--table-level-publish-dir",
+                   default="results/experiments/2026-12-22_unet_paper_table_level_channel")
     p.add_argument("--keep-now", action="store_true",
                    help="only copy every checkpoint folder of the work dir into --keep-dir (e.g. before a "
                    "commit while the chain runs; files are written whole) and exit")
@@ -197,7 +204,10 @@ def main() -> int:
              "pit_carving": lambda seeds: pit_carving(tree, collect_tree, a, seeds),
              "more_frames_pit_carving": lambda seeds: more_frames_pit_carving(tree, collect_tree, a, seeds),
              "table_more_frames_pit_carving":
-                 lambda seeds: more_frames_pit_carving(tree, collect_tree, a, seeds, table=True)}
+                 lambda seeds: more_frames_pit_carving(tree, collect_tree, a, seeds, table=True),
+             "level_channel": lambda seeds: more_frames_pit_carving(tree, collect_tree, a, seeds, level=True),
+             "table_level_channel":
+                 lambda seeds: more_frames_pit_carving(tree, collect_tree, a, seeds, table=True, level=True)}
     for step in a.steps:
         name, _, seeds = step.partition(":")
         if name not in steps:
@@ -249,20 +259,24 @@ def pit_carving(tree: Path, collect_tree: Path, a, seeds: list[str]) -> int:
     return train(tree, a, carve, "03_pit_carving", a.next_publish_dir, ours(seeds))
 
 
-def more_frames_pit_carving(tree: Path, collect_tree: Path, a, seeds: list[str], table: bool = False) -> int:
+def more_frames_pit_carving(tree: Path, collect_tree: Path, a, seeds: list[str], table: bool = False,
+                            level: bool = False) -> int:
     """Both settings at once: the pit-carving dataset plus a second collection with pit carving on (the full
-    model; ``table``: the four variants, Table III at this setting)."""
+    model; ``table``: the four variants, Table III at this setting; ``level``: with the network's level
+    channel, ``--level-channel``)."""
     if a.next_pit_carve_depth_m <= 0:
         return 0
     carve, more = a.work_dir / "02_pit_carving", a.work_dir / "02_more_pit_carving"
     if (rc := collect(collect_tree, a, carve, carve_flags(a))) or (rc := more_data(collect_tree, a, more,
                                                                                     carve_flags(a))):
         return rc
-    extra = {"--extra-train-dataset-dirs": [str(more / "dataset")]}
+    extra = {"--extra-train-dataset-dirs": [str(more / "dataset")], **({"--level-channel": []} if level else {})}
+    name = "level_channel" if level else "more_frames_pit_carving"
+    publish = {(False, False): a.both_publish_dir, (True, False): a.table_publish_dir,
+               (False, True): a.level_publish_dir, (True, True): a.table_level_publish_dir}[table, level]
     if table:
-        return train(tree, a, carve, "03_table_more_frames_pit_carving", a.table_publish_dir,
-                     {**seed_flags(seeds), **extra})
-    return train(tree, a, carve, "03_more_frames_pit_carving", a.both_publish_dir, {**ours(seeds), **extra})
+        return train(tree, a, carve, f"03_table_{name}", publish, {**seed_flags(seeds), **extra})
+    return train(tree, a, carve, f"03_{name}", publish, {**ours(seeds), **extra})
 
 
 def export_policy(tree: Path, a) -> int:

@@ -69,6 +69,10 @@ class Args:
     """Sobel height-jump threshold of the edge targets (metres)."""
     height_edge_weight: float = 0.0
     """L1 weight of edge-target cells is 1 + this (0: the paper's plain L1; gaphl.unet.UNetConfig)."""
+    level_channel: bool = False
+    """Give the network the frame's absolute level as a third input channel (gaphl.unet.UNetConfig; issue
+    #32: the per-frame offset of the camera model that centring hides). Default off (the paper names no
+    normalization)."""
     num_steps: int = 4000
     """Optimizer steps per (variant, seed)."""
     batch_size: int = 64
@@ -105,6 +109,16 @@ class Args:
 # the Args that do not change what a finished run holds (not part of the checkpoint folder's identity)
 NOT_IDENTITY = ("out_dir", "checkpoint_dir", "resume", "max_minutes", "publish_dir", "variants", "seeds",
                 "near_edge_width_cells", "extra_train_dataset_dirs")  # extra data: by checksum, in "dataset"
+# settings added after checkpoint folders were written: at these values (their defaults) they are left out of
+# the identity, so that those folders continue
+ADDED_AT_DEFAULT = {"level_channel": False}
+
+
+def run_identity(args: Args) -> dict:
+    """The settings every run of a checkpoint folder shares (``unet_runs.RunStore``'s identity, less the
+    dataset)."""
+    return {k: v for k, v in dataclasses.asdict(args).items()
+            if k not in NOT_IDENTITY and not (k in ADDED_AT_DEFAULT and v == ADDED_AT_DEFAULT[k])}
 
 
 def main(args: Args) -> int:
@@ -124,8 +138,9 @@ def main(args: Args) -> int:
     configs = {v: unet.UNetConfig(features=args.features, variant=v, lambda_edge=args.lambda_edge,
                                   height_scale_m=args.height_scale_m, default_centre_m=centre_m,
                                   edge_jump_threshold_m=args.edge_jump_threshold_m,
-                                  height_edge_weight=args.height_edge_weight) for v in args.variants}
-    identity = {k: v for k, v in dataclasses.asdict(args).items() if k not in NOT_IDENTITY}
+                                  height_edge_weight=args.height_edge_weight,
+                                  level_channel=args.level_channel) for v in args.variants}
+    identity = run_identity(args)
     checkpoint_dir = args.checkpoint_dir or args.out_dir / "checkpoints"
     store = unet_runs.RunStore(checkpoint_dir, {**identity, "dataset": source}, resume=args.resume)
     train_kwargs = {k: getattr(args, k) for k in (

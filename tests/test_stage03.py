@@ -3,6 +3,7 @@ outputs, report, publishing, the saved U-Net folders, and a clear error on a cor
 
 import json
 import os
+import runpy
 import subprocess
 import sys
 from pathlib import Path
@@ -215,3 +216,13 @@ def test_fit_gap_script_scores_every_split_with_the_saved_unet(tmp_path, dataset
         assert r["mae_cm"] == pytest.approx(float(err.mean()), rel=1e-4)
         assert r["support_mae_cm"] == pytest.approx(float(err[~pit].mean()), rel=1e-4)
         assert r["pit_cells"] == pytest.approx(float(pit.mean()))
+
+
+def test_a_setting_added_later_keeps_older_checkpoint_folders_at_its_default(tmp_path):
+    """``level_channel`` joined the Args after checkpoint folders were written: off, it is not in the identity
+    (those folders continue); on, it is (a folder trained without it refuses to continue)."""
+    ns = runpy.run_path(str(Path(__file__).resolve().parents[1] / "stages" / "03_train_unet.py"))
+    off = ns["run_identity"](ns["Args"](out_dir=tmp_path))
+    on = ns["run_identity"](ns["Args"](out_dir=tmp_path, level_channel=True))
+    assert "level_channel" not in off and on["level_channel"] is True
+    assert {k: v for k, v in on.items() if k != "level_channel"} == off

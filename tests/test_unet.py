@@ -1,6 +1,7 @@
 """U-Net math against hand-computed values (BCE, Dice incl. empty edges, loss variants, Sobel edge targets),
 the network's input handling, the model folder round trip and a short training run that lowers the loss."""
 
+import json
 import math
 
 import jax
@@ -150,6 +151,33 @@ def test_apply_shapes_ignores_hole_values_and_normalizes(tiny_params):
     assert unet.UNetConfig().padded_shape == (28,
                                               20) and unet.UNetConfig(features=(8, 16, 32,
                                                                                 64)).padded_shape == (32, 24)
+
+
+def test_level_channel_carries_the_frame_level_and_old_folders_load(tmp_path):
+    # raw map: every cell at -0.85 m, default_centre_m -0.9, scale 0.1 -> level (-0.85 + 0.9) / 0.1 = 0.5
+    # everywhere (holes too); a frame with no valid cell has centre = default -> level 0
+    config = unet.UNetConfig(features=(8, 16), level_channel=True)
+    raw = jnp.full((2, *HEIGHTMAP_SHAPE), -0.85)
+    m = jnp.ones((2, *HEIGHTMAP_SHAPE)).at[0, :3].set(0.0).at[1].set(0.0)
+    x, _ = unet.normalize_input(raw, m, config)
+    assert x.shape == (2, *HEIGHTMAP_SHAPE, 3) and config.input_channels == 3
+    np.testing.assert_allclose(np.asarray(x[0, ..., 2]), 0.5, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(x[1, ..., 2]), 0.0, atol=1e-6)
+    assert unet.normalize_input(raw, m, TINY)[0].shape[-1] == 2
+    # the level moves the output: the same centred map at two levels gives two maps (not only a shift)
+    params = unet.init_params(config, jax.random.PRNGKey(1))
+    apply_fn = unet.make_apply_fn(config)
+    ones = jnp.ones((1, *HEIGHTMAP_SHAPE))
+    lo, hi = (apply_fn(params, jnp.full((1, *HEIGHTMAP_SHAPE), z), ones)[0] for z in (-0.9, -0.6))
+    assert float(jnp.std((hi - 0.3) - lo)) > 1e-4
+    folder = unet.save_unet(tmp_path / "level", params, config)
+    assert unet.load_unet(folder)[2].level_channel
+    # a folder written before the setting existed (no key in its config) loads as level_channel False
+    old = unet.save_unet(tmp_path / "old", unet.init_params(TINY, jax.random.PRNGKey(0)), TINY)
+    meta = json.loads((old / unet.CONFIG_FILE).read_text())
+    del meta["config"]["level_channel"]
+    (old / unet.CONFIG_FILE).write_text(json.dumps(meta))
+    assert not unet.load_unet(old)[2].level_channel
 
 
 def test_no_edge_variant_has_no_edge_head():

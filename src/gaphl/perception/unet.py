@@ -11,8 +11,9 @@ normalization itself, so callers pass the camera's map as is.
 
 Normalization (inside the network, export-friendly): ``centre_m`` = mean of the valid cells of the frame
 (``default_centre_m`` when none is valid); network input channel 0 = ``(raw - centre_m) / height_scale_m`` on
-valid cells and 0 (the constant fill) on holes; channel 1 = the mask. The height head predicts
-``(height - centre_m) / height_scale_m``.
+valid cells and 0 (the constant fill) on holes; channel 1 = the mask; with ``level_channel`` a channel 2, constant
+over the grid, ``(centre_m - default_centre_m) / height_scale_m`` (the absolute level that centring removes).
+The height head predicts ``(height - centre_m) / height_scale_m``.
 
 The 25 x 17 map is zero-padded (mask 0 = "not measured") to a multiple of ``2 ** (levels - 1)`` and the
 outputs cropped back; down-sampling is a stride-2 convolution, up-sampling a nearest-neighbour repeat
@@ -86,11 +87,22 @@ class UNetConfig:
     height_edge_weight: float = 0.0
     """L1 height loss: an edge-target cell weighs 1 + this, the others 1 (weighted mean;
     0 = the paper's plain L1)."""
+    level_channel: bool = False
+    """Add the frame centre's absolute level, ``(centre - default_centre_m) / height_scale_m``, as a constant
+    third input channel. The map is ``terrain_z - base_z``, so that level is (minus) the base height over the
+    ground plus the camera's per-frame offset: centring alone hides it, and with it the network can weigh the
+    base-height prior against the offset (issue #32). False = the centred map and mask only (the paper names
+    no normalization)."""
 
     def __post_init__(self) -> None:
         check_literals(self)  # variant
         if len(self.features) < 1:
             raise ValueError("UNetConfig.features needs at least one level")
+
+    @property
+    def input_channels(self) -> int:
+        """Channels of the network input: the centred map, the mask (and the level)."""
+        return 3 if self.level_channel else 2
 
     @property
     def edge_head(self) -> bool:
@@ -113,7 +125,8 @@ def _pad_widths(config: UNetConfig) -> tuple[tuple[int, int], tuple[int, int]]:
 
 def normalize_input(raw_height_m: jax.Array, mask: jax.Array,
                     config: UNetConfig) -> tuple[jax.Array, jax.Array]:
-    """Raw map + mask (B, 25, 17) -> network input (B, 25, 17, 2) and the per-frame centre (B, 1, 1), metres.
+    """Raw map + mask (B, 25, 17) -> network input (B, 25, 17, ``input_channels``) and the per-frame centre
+    (B, 1, 1), metres.
 
     Holes (mask < 0.5, any value incl. NaN) become the constant 0 after centring.
     """
@@ -123,7 +136,11 @@ def normalize_input(raw_height_m: jax.Array, mask: jax.Array,
     centre = jnp.where(count > 0, jnp.sum(raw, axis=(1, 2), keepdims=True) / jnp.maximum(count, 1.0),
                        config.default_centre_m)
     x = jnp.where(valid, (raw - centre) / config.height_scale_m, 0.0)
-    return jnp.stack([x, valid.astype(raw.dtype)], axis=-1), centre
+    channels = [x, valid.astype(raw.dtype)]
+    if config.level_channel:
+        level = (centre - config.default_centre_m) / config.height_scale_m
+        channels.append(jnp.broadcast_to(level, x.shape))
+    return jnp.stack(channels, axis=-1), centre
 
 
 class _ConvBlock(nn.Module):
@@ -136,7 +153,7 @@ class _ConvBlock(nn.Module):
 
 
 class UNet(nn.Module):
-    """U-Net over the normalized (B, 25, 17, 2) input -> (height_norm (B, 25, 17),
+    """U-Net over the normalized (B, 25, 17, input_channels) input -> (height_norm (B, 25, 17),
     edge_logits (B, 25, 17))."""
 
     config: UNetConfig
@@ -186,7 +203,7 @@ def make_apply_fn(config: UNetConfig) -> ApplyFn:
 
 def init_params(config: UNetConfig, rng: jax.Array) -> dict:
     """Fresh parameters for ``config``."""
-    dummy = jnp.zeros((1, *HEIGHTMAP_SHAPE, 2), jnp.float32)
+    dummy = jnp.zeros((1, *HEIGHTMAP_SHAPE, config.input_channels), jnp.float32)
     return UNet(config).init(rng, dummy)["params"]
 
 
@@ -370,7 +387,8 @@ def save_unet(path: str | os.PathLike, params: dict, config: UNetConfig, extra: 
             "normalization": {"centre": "mean of valid raw cells, default_centre_m if none",
                               "height_scale_m": config.height_scale_m,
                               "default_centre_m": config.default_centre_m,
-                              "hole_fill_normalized": 0.0},
+                              "hole_fill_normalized": 0.0,
+                              "level_channel": config.level_channel},
             "outputs": {"height_m": list(HEIGHTMAP_SHAPE), "edge_logits": list(HEIGHTMAP_SHAPE)},
             "extra": extra or {},
         }
