@@ -191,15 +191,11 @@ def main() -> int:
         if (rc := collect(collect_tree, a, folder, extra)) != 0:
             return rc
 
-    def camera_terms() -> None:
-        call(tree, [sys.executable, "scripts/unet_camera_terms.py", "eval", "--checkpoint-dir",
-                    str(a.work_dir / "03_checkpoints"), "--dataset-dir", str(main_data / "dataset"),
-                    "--paper-terms-dataset-dir", str(paper_terms / "dataset"), "--out",
-                    str(ROOT / a.publish_dir / "reconstruction_camera_terms.md")])
-
+    a.paper_terms_flags = terms
     steps = {"table": lambda seeds: train(tree, a, main_data, "03", a.publish_dir,
                                           seed_flags(seeds),
-                                          after=camera_terms if a.publish_dir else None),
+                                          after=camera_terms(tree, a, "03", main_data, paper_terms,
+                                                             a.publish_dir)),
              "more_frames": lambda seeds: more_frames(tree, collect_tree, a, main_data, seeds),
              "pit_carving": lambda seeds: pit_carving(tree, collect_tree, a, seeds),
              "more_frames_pit_carving": lambda seeds: more_frames_pit_carving(tree, collect_tree, a, seeds),
@@ -270,13 +266,34 @@ def more_frames_pit_carving(tree: Path, collect_tree: Path, a, seeds: list[str],
     if (rc := collect(collect_tree, a, carve, carve_flags(a))) or (rc := more_data(collect_tree, a, more,
                                                                                     carve_flags(a))):
         return rc
-    extra = {"--extra-train-dataset-dirs": [str(more / "dataset")], **({"--level-channel": []} if level else {})}
+    extra = {"--extra-train-dataset-dirs": [str(more / "dataset")]}
+    if level:
+        extra["--level-channel"] = []
     name = "level_channel" if level else "more_frames_pit_carving"
     publish = {(False, False): a.both_publish_dir, (True, False): a.table_publish_dir,
                (False, True): a.level_publish_dir, (True, True): a.table_level_publish_dir}[table, level]
-    if table:
-        return train(tree, a, carve, f"03_table_{name}", publish, {**seed_flags(seeds), **extra})
+    if table:  # with the second test set of item 3: the carved frames again with only the paper's terms
+        carve_terms = a.work_dir / "02_pit_carving_paper_terms"
+        if (rc := collect(collect_tree, a, carve_terms, [*carve_flags(a), *a.paper_terms_flags])):
+            return rc
+        return train(tree, a, carve, f"03_table_{name}", publish, {**seed_flags(seeds), **extra},
+                     after=camera_terms(tree, a, f"03_table_{name}", carve, carve_terms, publish))
     return train(tree, a, carve, f"03_{name}", publish, {**ours(seeds), **extra})
+
+
+def camera_terms(tree: Path, a, name: str, data: Path, terms_data: Path, publish_dir: str):
+    """The ``after`` of a table step: ``scripts/unet_camera_terms.py eval`` of ``<name>_checkpoints``'s
+    finished runs on ``data``'s test split and on ``terms_data``'s (the same frames with only the paper's
+    noise terms) into ``<publish_dir>/reconstruction_camera_terms.md`` (None when nothing is published)."""
+    if not publish_dir:
+        return None
+
+    def run() -> None:
+        call(tree, [sys.executable, "scripts/unet_camera_terms.py", "eval", "--checkpoint-dir",
+                    str(a.work_dir / f"{name}_checkpoints"), "--dataset-dir", str(data / "dataset"),
+                    "--paper-terms-dataset-dir", str(terms_data / "dataset"), "--out",
+                    str(ROOT / publish_dir / "reconstruction_camera_terms.md")])
+    return run
 
 
 def export_policy(tree: Path, a) -> int:

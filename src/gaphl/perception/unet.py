@@ -11,8 +11,8 @@ normalization itself, so callers pass the camera's map as is.
 
 Normalization (inside the network, export-friendly): ``centre_m`` = mean of the valid cells of the frame
 (``default_centre_m`` when none is valid); network input channel 0 = ``(raw - centre_m) / height_scale_m`` on
-valid cells and 0 (the constant fill) on holes; channel 1 = the mask; with ``level_channel`` a channel 2, constant
-over the grid, ``(centre_m - default_centre_m) / height_scale_m`` (the absolute level that centring removes).
+valid cells and 0 (the constant fill) on holes; channel 1 = the mask; with ``level_channel`` a channel 2,
+constant over the grid, ``(centre_m - default_centre_m) / height_scale_m`` (the level that centring removes).
 The height head predicts ``(height - centre_m) / height_scale_m``.
 
 The 25 x 17 map is zero-padded (mask 0 = "not measured") to a multiple of ``2 ** (levels - 1)`` and the
