@@ -26,12 +26,14 @@
    ``<work-dir>/02_pit_carving``), and ``more_frames_pit_carving`` (both: the pit-carving dataset plus a
    second collection with pit carving on, ``<work-dir>/02_more_pit_carving``). ``--steps`` orders them
    (``NAME:0`` = seed 0 only; a later step with every seed continues the same folder). Each setting's seed 0
-   ran in session 13 (results/experiments/); the default now is ``table_more_frames_pit_carving``: Table III
-   (the four variants x 3 seeds, seed-major) at the best of them, into its own checkpoint folder and
-   ``--table-publish-dir``. ``level_channel`` is the full model at that setting with the network's level
-   channel (``UNetConfig.level_channel``: the frame's absolute level, which carries the base-height prior
-   against the camera's per-frame offset), paired with the table's Ours on the same test frames;
-   ``table_level_channel`` the table at it.
+   ran in session 13 (results/experiments/); ``table_more_frames_pit_carving`` is Table III (the four
+   variants x 3 seeds, seed-major) at the best of them, into its own checkpoint folder and
+   ``--table-publish-dir`` (session 14; 3 of its 12 runs). ``level_channel`` is the full model at that
+   setting with the network's level channel (``UNetConfig.level_channel``: the frame's absolute level, which
+   carries the base-height prior against the camera's per-frame offset), paired with that table's Ours on the
+   same test frames; ``table_level_channel``, the default since session 15, the table at it (continuing the
+   level_channel folder), with its camera-terms page (a second carved test set with only the paper's terms,
+   ``<work-dir>/02_pit_carving_paper_terms``).
 
 The stages run from a git worktree of ``--commit`` (default HEAD) under ``<work-dir>/code/<sha>`` (stage 02
 from the one that collected the first dataset, ``collect_commit.txt``: the same rollouts), never from the
@@ -123,7 +125,7 @@ def main() -> int:
     p.add_argument("--max-minutes", type=float, default=40.0, help="per stage-03 call")
     p.add_argument("--publish-dir", default="results/paper", help="'' to publish nothing")
     p.add_argument("--steps", nargs="+",
-                   default=["table_more_frames_pit_carving"],
+                   default=["table_level_channel"],
                    help="what to run, in order: table (the 4 variants x 3 seeds), more_frames, pit_carving, "
                    "more_frames_pit_carving, table_more_frames_pit_carving (the 4 variants x 3 seeds at the "
                    "best setting), level_channel (the full model at it with the level channel), "
@@ -276,8 +278,11 @@ def more_frames_pit_carving(tree: Path, collect_tree: Path, a, seeds: list[str],
         carve_terms = a.work_dir / "02_pit_carving_paper_terms"
         if (rc := collect(collect_tree, a, carve_terms, [*carve_flags(a), *a.paper_terms_flags])):
             return rc
-        return train(tree, a, carve, f"03_table_{name}", publish, {**seed_flags(seeds), **extra},
-                     after=camera_terms(tree, a, f"03_table_{name}", carve, carve_terms, publish))
+        # (the level-channel table continues the level_channel step's folder: variants and seeds are not
+        # part of a checkpoint folder's identity, so its Ours seed 0 is the table's)
+        folder = "03_level_channel" if level else f"03_table_{name}"
+        return train(tree, a, carve, folder, publish, {**seed_flags(seeds), **extra},
+                     after=camera_terms(tree, a, folder, carve, carve_terms, publish))
     return train(tree, a, carve, f"03_{name}", publish, {**ours(seeds), **extra})
 
 
