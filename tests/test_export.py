@@ -106,3 +106,19 @@ def test_build_trt_script_has_one_trtexec_per_engine():
     assert s.count("--onnx=") == 3
     assert "--onnx=policy.onnx --saveEngine=policy_trtfp16.engine --fp16" in s
     assert "sha256sum -c checksums.sha256" in s
+
+
+def test_level_channel_unet_exports_with_the_same_two_inputs():
+    """The level channel is built inside the graph: raw map + mask in, onnxruntime = jax (1e-5 m)."""
+    from gaphl.perception import unet
+
+    config = unet.UNetConfig(features=(8, 16), level_channel=True)
+    params = unet.init_params(config, jax.random.PRNGKey(3))
+    fn = export.unet_height_fn(unet.make_apply_fn(config), params)
+    names = export.UNET_INPUT_NAMES  # (raw height, mask)
+    model = export.export_function(fn, {n: (1, 25, 17) for n in names}, ["height_m"], "unet_level")
+    rng = np.random.default_rng(4)
+    raw = (-0.8 + 0.05 * rng.normal(size=(1, 25, 17))).astype(np.float32)
+    mask = (rng.uniform(size=(1, 25, 17)) > 0.3).astype(np.float32)
+    (y,) = export.run_onnx(model, dict(zip(names, (raw, mask))))
+    np.testing.assert_allclose(y, np.asarray(fn(raw, mask)), atol=1e-5, rtol=0)
