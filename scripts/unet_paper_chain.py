@@ -3,8 +3,9 @@
 1. Stage 02 at the paper profile's flags (10 k frames, 100 envs) with the current best policy (its teacher
    rolls out) into ``<work-dir>/02`` (written to a temp dir, renamed when done; skipped when it is there).
    The policy: ``--policies-dir`` if given, else the policy folder written from the transfer checkpoint of
-   ``--policy-run`` (default the committed ``checkpoints/walk_terrain_h200``, iteration 2662, which walks
-   on flat ground and crosses part of the terrain; session 13's runs used ``walk_flat_v2_noclock_h100``):
+   ``--policy-run`` (default ``checkpoints/walk_terrain_h200`` as committed at the collect commit, in its
+   worktree: iteration 2662, which walks on flat ground and crosses part of the terrain; HEAD may hold a
+   later policy; session 13's runs used ``walk_flat_v2_noclock_h100``):
    ``arms restore`` and stage 01 resumed with no further iteration (native backend, 16 envs), into
    ``<work-dir>/policy``.
    The same collection again with only the paper's noise terms on (``scripts/unet_camera_terms.py flags``)
@@ -113,8 +114,10 @@ def main() -> int:
     # (absolute paths throughout: the stages run with the worktree as their cwd)
     p.add_argument("--policies-dir", type=Path, default=None,
                    help="a policy folder to collect with (default: written from --policy-run)")
-    p.add_argument("--policy-run", type=Path, default=ROOT / "checkpoints" / "walk_terrain_h200",
-                   help="a committed run folder (arms save) whose transfer checkpoint gives the policy")
+    p.add_argument("--policy-run", type=Path, default=None,
+                   help="a run folder (arms save) whose transfer checkpoint gives the policy (default: "
+                   "checkpoints/walk_terrain_h200 as committed at the collect commit, iteration 2662; HEAD's "
+                   "folder may hold a later checkpoint)")
     p.add_argument("--policy-recipe", default="walk_terrain_v2_noclock",
                    help="--policy-run's recipe (the policy folder's env config)")
     p.add_argument("--profile", default="paper")
@@ -184,6 +187,8 @@ def main() -> int:
         kept_record.parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(record, kept_record)
     log(f"code: {tree} (commit {tree.name}); stage 02: {collect_tree}")
+    if a.policy_run is None:  # the run as committed with the code that collects: the same rollouts
+        a.policy_run = collect_tree / "checkpoints" / "walk_terrain_h200"
     if a.policies_dir is None and (rc := export_policy(collect_tree, a)):
         return rc
     terms = subprocess.run([sys.executable, "scripts/unet_camera_terms.py", "flags"], cwd=tree,
