@@ -34,7 +34,10 @@
    carries the base-height prior against the camera's per-frame offset), paired with that table's Ours on the
    same test frames; ``table_level_channel``, the default since session 15, the table at it (continuing the
    level_channel folder), with its camera-terms page (a second carved test set with only the paper's terms,
-   ``<work-dir>/02_pit_carving_paper_terms``).
+   ``<work-dir>/02_pit_carving_paper_terms``). ``level_more_frames``: the full model at the level-channel
+   setting with a third carved collection (seed 2, ``--more-frames-2`` frames) in the training split too
+   (the level-channel run fits its training frames at 2.60 cm against 3.60 on test: the pits, 10.3 vs 15.9
+   cm, are overfit).
 
 The stages run from a git worktree of ``--commit`` (default HEAD) under ``<work-dir>/code/<sha>`` (stage 02
 from the one that collected the first dataset, ``collect_commit.txt``: the same rollouts), never from the
@@ -132,7 +135,8 @@ def main() -> int:
                    help="what to run, in order: table (the 4 variants x 3 seeds), more_frames, pit_carving, "
                    "more_frames_pit_carving, table_more_frames_pit_carving (the 4 variants x 3 seeds at the "
                    "best setting), level_channel (the full model at it with the level channel), "
-                   "table_level_channel (the table at it); "
+                   "table_level_channel (the table at it), level_more_frames (the full model at it with "
+                   "--more-frames-2 more carved training frames); "
                    "NAME:0,1 = those seeds only (each step is skipped when complete)")
     p.add_argument("--more-frames", type=int, default=20_000,
                    help="more_frames: the second collection's frame count (all training frames)")
@@ -150,6 +154,10 @@ def main() -> int:
     p.add_argument("--level-publish-dir", default="results/experiments/2026-12-22_unet_paper_level_channel")
     p.add_argument("--table-level-publish-dir",
                    default="results/experiments/2026-12-22_unet_paper_table_level_channel")
+    p.add_argument("--more-frames-2", type=int, default=60_000,
+                   help="level_more_frames: the third collection's frame count (seed 2, all training frames)")
+    p.add_argument("--level-more-frames-publish-dir",
+                   default="results/experiments/2026-12-22_unet_paper_level_more_frames")
     p.add_argument("--keep-now", action="store_true",
                    help="only copy every checkpoint folder of the work dir into --keep-dir (e.g. before a "
                    "commit while the chain runs; files are written whole) and exit")
@@ -209,6 +217,7 @@ def main() -> int:
              "table_more_frames_pit_carving":
                  lambda seeds: more_frames_pit_carving(tree, collect_tree, a, seeds, table=True),
              "level_channel": lambda seeds: more_frames_pit_carving(tree, collect_tree, a, seeds, level=True),
+             "level_more_frames": lambda seeds: level_more_frames(tree, collect_tree, a, seeds),
              "table_level_channel":
                  lambda seeds: more_frames_pit_carving(tree, collect_tree, a, seeds, table=True, level=True)}
     for step in a.steps:
@@ -304,6 +313,22 @@ def camera_terms(tree: Path, a, name: str, data: Path, terms_data: Path, publish
                     "--paper-terms-dataset-dir", str(terms_data / "dataset"), "--out",
                     str(ROOT / publish_dir / "reconstruction_camera_terms.md")])
     return run
+
+
+def level_more_frames(tree: Path, collect_tree: Path, a, seeds: list[str]) -> int:
+    """The level-channel setting with a third collection (seed 2, ``--more-frames-2`` carved frames, native
+    backend) in the training split beside the second: the full model; validation and test stay the carved
+    dataset's (paired with ``level_channel``)."""
+    carve, more = a.work_dir / "02_pit_carving", a.work_dir / "02_more_pit_carving"
+    more2 = a.work_dir / "02_more2_pit_carving"
+    third = ["--seed", "2", "--num-frames", str(a.more_frames_2), "--backend", "native", *carve_flags(a)]
+    if ((rc := collect(collect_tree, a, carve, carve_flags(a))) or (rc := more_data(collect_tree, a, more,
+                                                                                     carve_flags(a)))
+            or (rc := collect(collect_tree, a, more2, third))):
+        return rc
+    extra = [str(more / "dataset"), str(more2 / "dataset")]
+    return train(tree, a, carve, "03_level_more_frames", a.level_more_frames_publish_dir,
+                 {**ours(seeds), "--extra-train-dataset-dirs": extra, "--level-channel": []})
 
 
 def export_policy(tree: Path, a) -> int:
