@@ -32,12 +32,14 @@
    ``--table-publish-dir`` (session 14; 3 of its 12 runs). ``level_channel`` is the full model at that
    setting with the network's level channel (``UNetConfig.level_channel``: the frame's absolute level, which
    carries the base-height prior against the camera's per-frame offset), paired with that table's Ours on the
-   same test frames; ``table_level_channel``, the default since session 15, the table at it (continuing the
+   same test frames; ``table_level_channel`` the table at it (continuing the
    level_channel folder), with its camera-terms page (a second carved test set with only the paper's terms,
    ``<work-dir>/02_pit_carving_paper_terms``). ``level_more_frames``: the full model at the level-channel
    setting with a third carved collection (seed 2, ``--more-frames-2`` frames) in the training split too
    (the level-channel run fits its training frames at 2.60 cm against 3.60 on test: the pits, 10.3 vs 15.9
-   cm, are overfit).
+   cm, are overfit). ``level_more_frames_8000steps``: the same at an 8000-step cap (with 88 k training
+   frames the 4000 x 128 samples see each frame about 6 times; the runs end at the cap with the validation
+   MAE still falling), the default's first step since session 15, then ``table_level_channel``.
 
 The stages run from a git worktree of ``--commit`` (default HEAD) under ``<work-dir>/code/<sha>`` (stage 02
 from the one that collected the first dataset, ``collect_commit.txt``: the same rollouts), never from the
@@ -131,12 +133,13 @@ def main() -> int:
     p.add_argument("--max-minutes", type=float, default=40.0, help="per stage-03 call")
     p.add_argument("--publish-dir", default="results/paper", help="'' to publish nothing")
     p.add_argument("--steps", nargs="+",
-                   default=["table_level_channel"],
+                   default=["level_more_frames_8000steps:0", "table_level_channel"],
                    help="what to run, in order: table (the 4 variants x 3 seeds), more_frames, pit_carving, "
                    "more_frames_pit_carving, table_more_frames_pit_carving (the 4 variants x 3 seeds at the "
                    "best setting), level_channel (the full model at it with the level channel), "
                    "table_level_channel (the table at it), level_more_frames (the full model at it with "
-                   "--more-frames-2 more carved training frames); "
+                   "--more-frames-2 more carved training frames), level_more_frames_8000steps (the same, "
+                   "an 8000-step cap); "
                    "NAME:0,1 = those seeds only (each step is skipped when complete)")
     p.add_argument("--more-frames", type=int, default=20_000,
                    help="more_frames: the second collection's frame count (all training frames)")
@@ -218,6 +221,8 @@ def main() -> int:
                  lambda seeds: more_frames_pit_carving(tree, collect_tree, a, seeds, table=True),
              "level_channel": lambda seeds: more_frames_pit_carving(tree, collect_tree, a, seeds, level=True),
              "level_more_frames": lambda seeds: level_more_frames(tree, collect_tree, a, seeds),
+             "level_more_frames_8000steps":
+                 lambda seeds: level_more_frames(tree, collect_tree, a, seeds, num_steps=8000),
              "table_level_channel":
                  lambda seeds: more_frames_pit_carving(tree, collect_tree, a, seeds, table=True, level=True)}
     for step in a.steps:
@@ -315,10 +320,11 @@ def camera_terms(tree: Path, a, name: str, data: Path, terms_data: Path, publish
     return run
 
 
-def level_more_frames(tree: Path, collect_tree: Path, a, seeds: list[str]) -> int:
+def level_more_frames(tree: Path, collect_tree: Path, a, seeds: list[str], num_steps: int = 0) -> int:
     """The level-channel setting with a third collection (seed 2, ``--more-frames-2`` carved frames, native
     backend) in the training split beside the second: the full model; validation and test stay the carved
-    dataset's (paired with ``level_channel``)."""
+    dataset's (paired with ``level_channel``). ``num_steps``: another step cap than the profile's (its own
+    checkpoint folder, ``03_level_more_frames_<N>steps``)."""
     carve, more = a.work_dir / "02_pit_carving", a.work_dir / "02_more_pit_carving"
     more2 = a.work_dir / "02_more2_pit_carving"
     third = ["--seed", "2", "--num-frames", str(a.more_frames_2), "--backend", "native", *carve_flags(a)]
@@ -326,9 +332,13 @@ def level_more_frames(tree: Path, collect_tree: Path, a, seeds: list[str]) -> in
                                                                                      carve_flags(a)))
             or (rc := collect(collect_tree, a, more2, third))):
         return rc
-    extra = [str(more / "dataset"), str(more2 / "dataset")]
-    return train(tree, a, carve, "03_level_more_frames", a.level_more_frames_publish_dir,
-                 {**ours(seeds), "--extra-train-dataset-dirs": extra, "--level-channel": []})
+    flags = {**ours(seeds), "--extra-train-dataset-dirs": [str(more / "dataset"), str(more2 / "dataset")],
+             "--level-channel": []}
+    if num_steps:
+        return train(tree, a, carve, f"03_level_more_frames_{num_steps}steps",
+                     f"{a.level_more_frames_publish_dir}_{num_steps}steps",
+                     {**flags, "--num-steps": [str(num_steps)]})
+    return train(tree, a, carve, "03_level_more_frames", a.level_more_frames_publish_dir, flags)
 
 
 def export_policy(tree: Path, a) -> int:
