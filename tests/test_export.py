@@ -120,5 +120,5 @@ def test_level_channel_unet_exports_with_the_same_two_inputs():
     rng = np.random.default_rng(4)
     raw = (-0.8 + 0.05 * rng.normal(size=(1, 25, 17))).astype(np.float32)
     mask = (rng.uniform(size=(1, 25, 17)) > 0.3).astype(np.float32)
-    (y,) = export.run_onnx(model, dict(zip(names, (raw, mask))))
+    (y,) = export.run_onnx(model, dict(zip(names, (raw, mask), strict=True)))
     np.testing.assert_allclose(y, np.asarray(fn(raw, mask)), atol=1e-5, rtol=0)

@@ -25,7 +25,8 @@ def test_group_mae_is_cell_pooled_in_cm_and_episodes_are_averaged_first():
     run = _run([1.0, 3.0], [0.5, 1.5])
     assert paired.group_mae_cm(run, "pit", np.array([True, True])) == 10.0
     assert paired.group_mae_cm(run, "pit", np.array([False, True])) == 15.0
-    np.testing.assert_allclose(paired.episode_means(np.array([1.0, 3.0, 5.0]), np.array([7, 7, 2])), [5.0, 2.0])
+    means = paired.episode_means(np.array([1.0, 3.0, 5.0]), np.array([7, 7, 2]))
+    np.testing.assert_allclose(means, [5.0, 2.0])  # episodes in sorted order: 2, then 7
     a, b = _run([2.0, 2.0, 4.0, 4.0], [0.1] * 4), _run([1.0, 1.5, 3.0, 3.5], [0.1] * 4)
     rows = paired.paired_rows(a, b, np.array([0, 0, 1, 1]), np.array([0, 0, 1, 1]), ["flat", "rough"])
     assert rows[0].startswith("| all cells | 4 | 3.00 | 2.25 | -0.75 |") and "(2 episodes)" in rows[0]
