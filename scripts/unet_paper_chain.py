@@ -283,11 +283,10 @@ def more_frames_pit_carving(tree: Path, collect_tree: Path, a, seeds: list[str],
     channel, ``--level-channel``)."""
     if a.next_pit_carve_depth_m <= 0:
         return 0
-    carve, more = a.work_dir / "02_pit_carving", a.work_dir / "02_more_pit_carving"
-    if (rc := collect(collect_tree, a, carve, carve_flags(a))) or (rc := more_data(collect_tree, a, more,
-                                                                                    carve_flags(a))):
+    carve = a.work_dir / "02_pit_carving"
+    if (rc := collect_carved(collect_tree, a, [(a.work_dir / "02_more_pit_carving", "1", a.more_frames)])):
         return rc
-    extra = {"--extra-train-dataset-dirs": [str(more / "dataset")]}
+    extra = {"--extra-train-dataset-dirs": [str(a.work_dir / "02_more_pit_carving" / "dataset")]}
     if level:
         extra["--level-channel"] = []
     name = "level_channel" if level else "more_frames_pit_carving"
@@ -303,6 +302,19 @@ def more_frames_pit_carving(tree: Path, collect_tree: Path, a, seeds: list[str],
         return train(tree, a, carve, folder, publish, {**seed_flags(seeds), **extra},
                      after=camera_terms(tree, a, folder, carve, carve_terms, publish))
     return train(tree, a, carve, f"03_{name}", publish, {**ours(seeds), **extra})
+
+
+def collect_carved(collect_tree: Path, a, more: list[tuple[Path, str, int]]) -> int:
+    """The pit-carving dataset (``<work-dir>/02_pit_carving``, the profile's seed and size) and each further
+    carved training collection ``(folder, seed, frames)`` (native backend) -> the first failing exit code,
+    else 0."""
+    if (rc := collect(collect_tree, a, a.work_dir / "02_pit_carving", carve_flags(a))):
+        return rc
+    for folder, seed, frames in more:
+        flags = ["--seed", seed, "--num-frames", str(frames), "--backend", "native", *carve_flags(a)]
+        if (rc := collect(collect_tree, a, folder, flags)):
+            return rc
+    return 0
 
 
 def camera_terms(tree: Path, a, name: str, data: Path, terms_data: Path, publish_dir: str):
@@ -325,14 +337,14 @@ def level_more_frames(tree: Path, collect_tree: Path, a, seeds: list[str], num_s
     backend) in the training split beside the second: the full model; validation and test stay the carved
     dataset's (paired with ``level_channel``). ``num_steps``: another step cap than the profile's (its own
     checkpoint folder, ``03_level_more_frames_<N>steps``)."""
-    carve, more = a.work_dir / "02_pit_carving", a.work_dir / "02_more_pit_carving"
-    more2 = a.work_dir / "02_more2_pit_carving"
-    third = ["--seed", "2", "--num-frames", str(a.more_frames_2), "--backend", "native", *carve_flags(a)]
-    if ((rc := collect(collect_tree, a, carve, carve_flags(a))) or (rc := more_data(collect_tree, a, more,
-                                                                                     carve_flags(a)))
-            or (rc := collect(collect_tree, a, more2, third))):
+    if a.next_pit_carve_depth_m <= 0:
+        return 0
+    carve = a.work_dir / "02_pit_carving"
+    more = [(a.work_dir / "02_more_pit_carving", "1", a.more_frames),
+            (a.work_dir / "02_more2_pit_carving", "2", a.more_frames_2)]
+    if (rc := collect_carved(collect_tree, a, more)):
         return rc
-    flags = {**ours(seeds), "--extra-train-dataset-dirs": [str(more / "dataset"), str(more2 / "dataset")],
+    flags = {**ours(seeds), "--extra-train-dataset-dirs": [str(folder / "dataset") for folder, _, _ in more],
              "--level-channel": []}
     if num_steps:
         return train(tree, a, carve, f"03_level_more_frames_{num_steps}steps",

@@ -8,6 +8,7 @@ import onnx
 import pytest
 
 from gaphl.deploy import export
+from gaphl.perception import unet
 
 
 class _MLP(nn.Module):
@@ -110,8 +111,6 @@ def test_build_trt_script_has_one_trtexec_per_engine():
 
 def test_level_channel_unet_exports_with_the_same_two_inputs():
     """The level channel is built inside the graph: raw map + mask in, onnxruntime = jax (1e-5 m)."""
-    from gaphl.perception import unet
-
     config = unet.UNetConfig(features=(8, 16), level_channel=True)
     params = unet.init_params(config, jax.random.PRNGKey(3))
     fn = export.unet_height_fn(unet.make_apply_fn(config), params)
