@@ -39,7 +39,9 @@
    (the level-channel run fits its training frames at 2.60 cm against 3.60 on test: the pits, 10.3 vs 15.9
    cm, are overfit). ``level_more_frames_8000steps``: the same at an 8000-step cap (with 88 k training
    frames the 4000 x 128 samples see each frame about 6 times; the runs end at the cap with the validation
-   MAE still falling), the default's first step since session 15, then ``table_level_channel``.
+   MAE still falling), the default's first step since session 15; any ``level_more_frames_<N>steps`` is the
+   same at an N-step cap (session 16: 16000, the 8000-step run ended at its cap with validation falling), and
+   ``table_level_more_frames_<N>steps`` the table at it (continuing that folder).
 
 The stages run from a git worktree of ``--commit`` (default HEAD) under ``<work-dir>/code/<sha>`` (stage 02
 from the one that collected the first dataset, ``collect_commit.txt``: the same rollouts), never from the
@@ -69,7 +71,9 @@ from __future__ import annotations
 import argparse
 import datetime
 import fcntl
+import functools
 import os
+import re
 import shlex
 import shutil
 import subprocess
@@ -133,13 +137,13 @@ def main() -> int:
     p.add_argument("--max-minutes", type=float, default=40.0, help="per stage-03 call")
     p.add_argument("--publish-dir", default="results/paper", help="'' to publish nothing")
     p.add_argument("--steps", nargs="+",
-                   default=["level_more_frames_8000steps:0", "table_level_channel"],
+                   default=["level_more_frames_8000steps:0", "level_more_frames_16000steps:0"],
                    help="what to run, in order: table (the 4 variants x 3 seeds), more_frames, pit_carving, "
                    "more_frames_pit_carving, table_more_frames_pit_carving (the 4 variants x 3 seeds at the "
                    "best setting), level_channel (the full model at it with the level channel), "
                    "table_level_channel (the table at it), level_more_frames (the full model at it with "
-                   "--more-frames-2 more carved training frames), level_more_frames_8000steps (the same, "
-                   "an 8000-step cap); "
+                   "--more-frames-2 more carved training frames), level_more_frames_<N>steps (the same, "
+                   "an N-step cap), table_level_more_frames_<N>steps (the table at it, in its folder); "
                    "NAME:0,1 = those seeds only (each step is skipped when complete)")
     p.add_argument("--more-frames", type=int, default=20_000,
                    help="more_frames: the second collection's frame count (all training frames)")
@@ -221,12 +225,13 @@ def main() -> int:
                  lambda seeds: more_frames_pit_carving(tree, collect_tree, a, seeds, table=True),
              "level_channel": lambda seeds: more_frames_pit_carving(tree, collect_tree, a, seeds, level=True),
              "level_more_frames": lambda seeds: level_more_frames(tree, collect_tree, a, seeds),
-             "level_more_frames_8000steps":
-                 lambda seeds: level_more_frames(tree, collect_tree, a, seeds, num_steps=8000),
              "table_level_channel":
                  lambda seeds: more_frames_pit_carving(tree, collect_tree, a, seeds, table=True, level=True)}
     for step in a.steps:
         name, _, seeds = step.partition(":")
+        if (cap := step_cap(name)) is not None:
+            steps[name] = functools.partial(level_more_frames, tree, collect_tree, a, table=cap[0],
+                                            num_steps=cap[1])
         if name not in steps:
             log(f"unknown step {name!r} (choose from {sorted(steps)})")
             return 2
@@ -234,6 +239,13 @@ def main() -> int:
         if (rc := steps[name](seeds.split(",") if seeds else [])) != 0:
             return rc
     return 0
+
+
+def step_cap(name: str) -> tuple[bool, int] | None:
+    """``level_more_frames_<N>steps`` -> (False, N); ``table_level_more_frames_<N>steps`` -> (True, N) (the
+    four variants x the profile's seeds at that setting); anything else -> None."""
+    match = re.fullmatch(r"(table_)?level_more_frames_([1-9][0-9]*)steps", name)
+    return None if match is None else (match.group(1) is not None, int(match.group(2)))
 
 
 def seed_flags(seeds: list[str]) -> dict[str, list[str]]:
@@ -332,11 +344,15 @@ def camera_terms(tree: Path, a, name: str, data: Path, terms_data: Path, publish
     return run
 
 
-def level_more_frames(tree: Path, collect_tree: Path, a, seeds: list[str], num_steps: int = 0) -> int:
+def level_more_frames(tree: Path, collect_tree: Path, a, seeds: list[str], num_steps: int = 0,
+                      table: bool = False) -> int:
     """The level-channel setting with a third collection (seed 2, ``--more-frames-2`` carved frames, native
     backend) in the training split beside the second: the full model; validation and test stay the carved
     dataset's (paired with ``level_channel``). ``num_steps``: another step cap than the profile's (its own
-    checkpoint folder, ``03_level_more_frames_<N>steps``)."""
+    checkpoint folder, ``03_level_more_frames_<N>steps``); ``table`` (with ``num_steps``): the four variants
+    at it, continuing that folder (its Ours seed 0 is the table's), published to
+    ``<--table-level-publish-dir's parent>/2026-12-22_unet_paper_table_level_more_frames_<N>steps`` with its
+    camera-terms page."""
     if a.next_pit_carve_depth_m <= 0:
         return 0
     carve = a.work_dir / "02_pit_carving"
@@ -347,9 +363,18 @@ def level_more_frames(tree: Path, collect_tree: Path, a, seeds: list[str], num_s
     flags = {**ours(seeds), "--extra-train-dataset-dirs": [str(folder / "dataset") for folder, _, _ in more],
              "--level-channel": []}
     if num_steps:
-        return train(tree, a, carve, f"03_level_more_frames_{num_steps}steps",
-                     f"{a.level_more_frames_publish_dir}_{num_steps}steps",
-                     {**flags, "--num-steps": [str(num_steps)]})
+        folder = f"03_level_more_frames_{num_steps}steps"
+        flags["--num-steps"] = [str(num_steps)]
+        if not table:
+            return train(tree, a, carve, folder, f"{a.level_more_frames_publish_dir}_{num_steps}steps", flags)
+        del flags["--variants"]
+        publish = str(Path(a.table_level_publish_dir).parent
+                      / f"2026-12-22_unet_paper_table_level_more_frames_{num_steps}steps")
+        carve_terms = a.work_dir / "02_pit_carving_paper_terms"
+        if (rc := collect(collect_tree, a, carve_terms, [*carve_flags(a), *a.paper_terms_flags])):
+            return rc
+        return train(tree, a, carve, folder, publish, flags,
+                     after=camera_terms(tree, a, folder, carve, carve_terms, publish))
     return train(tree, a, carve, "03_level_more_frames", a.level_more_frames_publish_dir, flags)
 
 

@@ -61,3 +61,37 @@ def test_kept_dataset_checksums(tmp_path):
     assert chain.check_kept_dataset(a, folder) == 4  # a collection that did not reproduce them
     a.keep_dir = ""
     assert chain.check_kept_dataset(a, folder) == 0  # nothing kept, nothing checked
+
+
+def test_step_cap_names():
+    assert chain.step_cap("level_more_frames_16000steps") == (False, 16000)
+    assert chain.step_cap("table_level_more_frames_8000steps") == (True, 8000)
+    assert chain.step_cap("level_more_frames_0steps") is None
+    assert chain.step_cap("level_more_frames") is None
+    assert chain.step_cap("table_level_channel") is None
+
+
+def test_level_more_frames_table_continues_the_capped_folder(tmp_path, monkeypatch):
+    calls = []
+    monkeypatch.setattr(chain, "collect",
+                        lambda tree, a, folder, extra: calls.append(("collect", folder.name)) or 0)
+    monkeypatch.setattr(chain, "train", lambda tree, a, data, name, publish, flags, after=None:
+                        calls.append(("train", name, publish, flags, after is not None)) or 0)
+    a = argparse.Namespace(work_dir=tmp_path, next_pit_carve_depth_m=0.3, more_frames=20, more_frames_2=60,
+                           level_more_frames_publish_dir="results/experiments/x_level_more_frames",
+                           table_level_publish_dir="results/experiments/x_table_level_channel",
+                           paper_terms_flags=["--paper-terms"])
+    assert chain.level_more_frames(tmp_path, tmp_path, a, [], num_steps=16000) == 0
+    ours_run = calls[-1]
+    assert ours_run[1:3] == ("03_level_more_frames_16000steps",
+                             "results/experiments/x_level_more_frames_16000steps")
+    assert ours_run[3]["--variants"] == ["ours"] and ours_run[3]["--num-steps"] == ["16000"]
+    calls.clear()
+    assert chain.level_more_frames(tmp_path, tmp_path, a, [], num_steps=16000, table=True) == 0
+    table_run = calls[-1]
+    assert ("collect", "02_pit_carving_paper_terms") in calls
+    assert table_run[1:3] == ("03_level_more_frames_16000steps",
+                              "results/experiments/2026-12-22_unet_paper_table_level_more_frames_16000steps")
+    assert "--variants" not in table_run[3] and "--seeds" not in table_run[3]
+    assert table_run[3]["--level-channel"] == [] and len(table_run[3]["--extra-train-dataset-dirs"]) == 2
+    assert table_run[4]  # the camera-terms page follows
