@@ -55,7 +55,7 @@ from gaphl.rl import checkpoint
 from gaphl.sim import env as env_lib
 
 MODES = ("height_noisy", "unet")
-ALL_SCENARIOS = protocol.FLAT_SCENARIOS + protocol.PAPER_SCENARIOS + protocol.EXTRA_SCENARIOS
+ALL_SCENARIOS = protocol.NAMED_SCENARIOS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,7 +76,9 @@ class Args:
     num_rollouts: int = 256
     """Rollouts per (scenario, method, mode) cell (paper profile: >= 256)."""
     scenarios: tuple[str, ...] = tuple(s.name for s in ALL_SCENARIOS)
-    """Scenario names from gaphl.evaluation.protocol (FLAT_SCENARIOS + PAPER_SCENARIOS + EXTRA_SCENARIOS)."""
+    """Scenario names from gaphl.evaluation.protocol (FLAT_SCENARIOS + PAPER_SCENARIOS + EXTRA_SCENARIOS), or
+    ladder cells ``stairs<H cm>_<forward|backward>_<v>`` / ``gap<W cm>_forward_<v>``
+    (protocol.scenario_named)."""
     actors: tuple[str, ...] = ("student",)
     """Acting paths to judge: student (the deployable policy) and/or teacher (privileged; its cells are
     labelled <method>_teacher and use the ground-truth height map, so modes do not apply to it)."""
@@ -110,14 +112,16 @@ class Args:
 
 def main(args: Args) -> None:
     t_start = time.time()
-    by_name = {s.name: s for s in ALL_SCENARIOS}
     for flag, values, allowed in (("modes", args.modes, MODES),
-                                  ("actors", args.actors, ("student", "teacher")),
-                                  ("scenarios", args.scenarios, tuple(by_name))):
+                                  ("actors", args.actors, ("student", "teacher"))):
         bad = [v for v in values if v not in allowed]
         sio.require(not bad, f"unknown --{flag} {bad} (choose from {list(allowed)})",
                     fix=f"pass --{flag} {' '.join(allowed)}")
-    scenarios = [by_name[s] for s in args.scenarios]
+    bad = [s for s in args.scenarios if protocol.scenario_named(s) is None]
+    sio.require(not bad, f"unknown --scenarios {bad} (choose from {[s.name for s in ALL_SCENARIOS]}, or a "
+                "ladder cell such as stairs10_forward_0.5 or gap30_forward_0.5)",
+                fix=f"pass --scenarios {' '.join(s.name for s in ALL_SCENARIOS)}")
+    scenarios = [protocol.scenario_named(s) for s in args.scenarios]
     out = sio.fresh_output_dir(args.out_dir / "eval")
 
     # ---- inputs

@@ -161,3 +161,15 @@ def test_gait_trace_title_says_what_the_trace_covers():
 def test_terrain_level_plot_says_so_when_empty(tmp_path):
     assert protocol.plot_terrain_levels(tmp_path, tmp_path / "levels.png") is False
     assert (tmp_path / "levels.png").stat().st_size > 0
+
+
+def test_scenario_named_registered_and_ladder_cells():
+    assert protocol.scenario_named("stairs20_forward_0.5") is protocol.PAPER_SCENARIOS[1]
+    s = protocol.scenario_named("stairs10_forward_0.5")
+    assert (s.terrain, s.step_height_m, s.command_vx_m_s, s.distance_m) == ("stairs", 0.10, 0.5, 3.0)
+    s = protocol.scenario_named("stairs7_backward_0.3")
+    assert (s.step_height_m, s.command_vx_m_s) == (0.07, -0.3)
+    s = protocol.scenario_named("gap25_forward_0.5")
+    assert (s.terrain, s.gap_width_m, s.command_vx_m_s) == ("gap", 0.25, 0.5)
+    for bad in ("gap25_backward_0.5", "stairs0_forward_0.5", "stairs10_forward_0", "stairs10_up_0.5", "walk"):
+        assert protocol.scenario_named(bad) is None, bad

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -105,6 +106,31 @@ EXTRA_SCENARIOS: tuple[Scenario, ...] = (
     Scenario("side_stairs15_lateral_0.3", "side_stairs", step_height_m=0.15, command_vy_m_s=0.3,
              distance_m=1.5),
 )
+
+
+NAMED_SCENARIOS: tuple[Scenario, ...] = FLAT_SCENARIOS + PAPER_SCENARIOS + EXTRA_SCENARIOS
+_LADDER_NAME = re.compile(r"(stairs|gap)([1-9][0-9]?)_(forward|backward)_([0-9]+(?:\.[0-9]+)?)")
+
+
+def scenario_named(name: str) -> Scenario | None:
+    """A registered cell by name, else a ladder cell parsed from ``stairs<H cm>_<forward|backward>_<v m/s>``
+    or ``gap<W cm>_forward_<v m/s>`` (the paper's cells' geometry and judging at another riser height or gap
+    width: how far below the paper's cell a policy stands), else None. A parsed name that is also registered
+    gives the registered cell."""
+    for s in NAMED_SCENARIOS:
+        if s.name == name:
+            return s
+    match = _LADDER_NAME.fullmatch(name)
+    if match is None:
+        return None
+    kind, direction = match.group(1), match.group(3)
+    size_cm, speed = int(match.group(2)), float(match.group(4))
+    if speed <= 0 or (kind == "gap" and direction == "backward"):
+        return None
+    vx = speed if direction == "forward" else -speed
+    if kind == "stairs":
+        return Scenario(name, "stairs", step_height_m=size_cm / 100, command_vx_m_s=vx)
+    return Scenario(name, "gap", gap_width_m=size_cm / 100, command_vx_m_s=vx)
 
 
 def longest_run(mask: np.ndarray) -> np.ndarray:
