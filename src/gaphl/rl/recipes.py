@@ -114,6 +114,20 @@ def _walk_v3_env(**kw) -> env_lib.EnvConfig:
     return dataclasses.replace(cfg, reward_scales=scales)
 
 
+JOINT_POS_LIMITS_SCALE = -1.0
+"""walk_terrain_v4_limits' joint_pos_limits weight (the default -0.2): the anchors' dof_pos_limits -1.0
+(IsaacLab G1 and mjlab G1, soft factor 0.9; ../shared/anchors/walking-recipes.md); stage 04's stairs cells
+from 12 cm up fail by the ankle-pitch joint limit, not by falls (results/train/walk.md, session 16)."""
+
+
+def _walk_v4_env(limits: bool = False, **kw) -> env_lib.EnvConfig:
+    cfg = dataclasses.replace(_walk_v3_env(**kw), heading_command=True)
+    if limits:
+        cfg = dataclasses.replace(cfg, reward_scales={**cfg.reward_scales,
+                                                      "joint_pos_limits": JOINT_POS_LIMITS_SCALE})
+    return cfg
+
+
 GAIT_SHAPING_TERMS = R.PROGRESS_GATED_TERMS
 """The positive-valued gait-shaping terms whose weights tracking must exceed twice over in the v2 recipes."""
 
@@ -162,6 +176,16 @@ RECIPES: dict[str, Recipe] = {
                                    "than 10 cm over the terrain is punished; continue from "
                                    "checkpoints/walk_terrain_h200)",
         _walk_v3_env(terrain_types=STAIRS_WEIGHTED_TERRAINS, initial_level_max=2), _WALK_PPO, _WALK_NET),
+    "walk_terrain_v4_noclock": Recipe(
+        "walk_terrain_v4_noclock", "walk_terrain_v3_noclock with heading commands (IsaacLab's: the yaw rate "
+                                   "steers to a drawn heading, so the terrain curriculum's distance rule can "
+                                   "promote; continue from checkpoints/walk_terrain_clear_h100)",
+        _walk_v4_env(terrain_types=STAIRS_WEIGHTED_TERRAINS, initial_level_max=2), _WALK_PPO, _WALK_NET),
+    "walk_terrain_v4_limits_noclock": Recipe(
+        "walk_terrain_v4_limits_noclock", "walk_terrain_v4_noclock + joint_pos_limits -1.0 (the anchors' "
+                                          "weight; stage 04's stairs end at the ankle-pitch limit)",
+        _walk_v4_env(limits=True, terrain_types=STAIRS_WEIGHTED_TERRAINS, initial_level_max=2), _WALK_PPO,
+        _WALK_NET),
 }
 
 

@@ -2,7 +2,13 @@
 command curriculum, the draw at reset and every ``command_resample_s``, and the stand-command test.
 
 A drawn command is uniform in the ranges of :func:`command_ranges`, and zero (stand still) with probability
-``EnvConfig.standing_fraction``.
+``EnvConfig.standing_fraction``. With ``EnvConfig.heading_command`` (IsaacLab's ``UniformVelocityCommand``
+with ``heading_command=True``, ``rel_heading_envs=1.0``: ``isaaclab_tasks/.../locomotion/velocity/
+velocity_env_cfg.py``) a target heading is drawn with it and the yaw-rate component is, at every control step,
+the P controller ``clip(heading_control_stiffness * wrap(target - yaw), yaw range)``
+(:func:`steer_to_heading`): the robot turns to a heading, then walks straight, so the distance it covers grows
+with the episode as the terrain curriculum's rule assumes (a constant yaw rate walks a circle of radius v /
+w).
 """
 
 from __future__ import annotations
@@ -40,10 +46,36 @@ def sample_command(key: jax.Array, cfg: EnvConfig, progress=1.0) -> jnp.ndarray:
     return jnp.where(stand, 0.0, cmd)
 
 
+def sample_heading_rad(key: jax.Array) -> jnp.ndarray:
+    """A target heading () uniform in [-pi, pi) (IsaacLab's ``ranges.heading``), rad."""
+    return jax.random.uniform(key, (), minval=-jnp.pi, maxval=jnp.pi)
+
+
+def wrap_to_pi(angle_rad: jnp.ndarray) -> jnp.ndarray:
+    """An angle into [-pi, pi)."""
+    return (angle_rad + jnp.pi) % (2 * jnp.pi) - jnp.pi
+
+
+def steer_to_heading(command: jnp.ndarray, heading_target_rad, yaw_rad, cfg: EnvConfig, progress=1.0,
+                     active=True) -> jnp.ndarray:
+    """``command`` (3,) with its yaw rate from the heading controller when ``cfg.heading_command`` and
+    ``active`` (traced bool: not a fixed command) and the command moves (a stand command, all zero, stays
+    zero): ``clip(cfg.heading_control_stiffness * wrap(target - yaw), yaw range at progress)``. Unchanged
+    otherwise."""
+    if not cfg.heading_command:
+        return command
+    lo, hi = command_ranges(cfg, progress)
+    error = wrap_to_pi(jnp.asarray(heading_target_rad) - jnp.asarray(yaw_rad))
+    yaw_rate = jnp.clip(cfg.heading_control_stiffness * error, lo[2], hi[2])
+    moving = jnp.any(command[:2] != 0.0)
+    return jnp.where(jnp.asarray(active) & moving, command.at[2].set(yaw_rate), command)
+
+
 def is_standing(command: jnp.ndarray, threshold: float) -> jnp.ndarray:
     """Bool (): a stand command, |v_cmd_xy| and |yaw rate| both below ``threshold``
     (``EnvConfig.standing_speed_threshold``)."""
     return (jnp.linalg.norm(command[:2]) < threshold) & (jnp.abs(command[2]) < threshold)
 
 
-__all__ = ["command_ranges", "is_standing", "sample_command"]
+__all__ = ["command_ranges", "is_standing", "sample_command", "sample_heading_rad", "steer_to_heading",
+           "wrap_to_pi"]

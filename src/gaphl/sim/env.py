@@ -42,7 +42,8 @@ is regenerated.
 keep the terrain at auto-reset: the eval stage), ``gait_phase``, ``gait_frequency_hz``, ``gait_filter_hz``
 (N), ``prev_action``, ``prev_prev_action``, ``prev_torque``, ``prev_base_lin_vel``, ``foot_air_time_s``,
 ``foot_contact_time_s``, ``terrain_type``, ``terrain_level``, ``box_pos``, ``box_half_size`` (MAX_BOXES, 3),
-``spawn_xy``, ``spawn_yaw_rad``, ``command_speed_sum``, ``height_offset_m``, ``history`` (H, 106),
+``spawn_xy``, ``spawn_yaw_rad``, ``heading_target_rad`` (``EnvConfig.heading_command``'s target; 0 when
+off), ``command_speed_sum``, ``height_offset_m``, ``history`` (H, 106),
 ``randomization`` (``randomize.Randomization``), ``base_pos``, ``base_quat`` (wxyz), ``truncation``,
 ``episode_distance_m`` (distance walked by the last finished episode, logged at its reset), and the
 ``CURRICULA`` keys. ``State.metrics`` (``gaphl.sim.state_metrics``): ``reward/<term>`` (scaled contribution,
@@ -123,6 +124,15 @@ class EnvConfig:
     command_yaw_rad_s: tuple[float, float] = (-1.0, 1.0)
     standing_fraction: float = 0.1
     """Fraction of sampled commands that are zero (stand still)."""
+    heading_command: bool = False
+    """Heading commands (IsaacLab's ``heading_command=True``): with every sampled command a target heading
+    uniform in [-pi, pi) is drawn and the yaw-rate component follows it, ``clip(heading_control_stiffness *
+    wrap(target - yaw), yaw range)``, at every control step (``commands.steer_to_heading``). Off (the paper's
+    preset): the sampled yaw rate is held for the whole resampling period, which walks circles of radius
+    v / w; a perfect command follower is then promoted by the terrain curriculum in 34 % of episodes and
+    demoted in 59 % (75 % / 12 % with heading commands; results/train/walk.md, session 16)."""
+    heading_control_stiffness: float = 0.5
+    """Yaw rate per rad of heading error, 1/s (IsaacLab's velocity_env_cfg)."""
     standing_speed_threshold: float = 0.1
     """|v_cmd_xy| and |yaw| below this count as a stand command (gait stance, air-time reward)."""
     command_curriculum: bool = False
@@ -361,7 +371,7 @@ def initial_info(k_rng: jax.Array, k_offset: jax.Array, terrain_type, level, ter
         "foot_contact_time_s": jnp.zeros(2), "terrain_type": jnp.asarray(terrain_type, jnp.int32),
         "terrain_level": jnp.asarray(level, jnp.int32), "box_pos": terrain.box_pos,
         "box_half_size": terrain.box_half_size, "spawn_xy": spawn_xy, "spawn_yaw_rad": yaw_rad,
-        "command_speed_sum": jnp.float32(0.0),
+        "heading_target_rad": jnp.float32(0.0), "command_speed_sum": jnp.float32(0.0),
         "height_offset_m": sensors.episode_height_offset_m(k_offset, cfg),
         "history": jnp.zeros((HISTORY_LENGTH, O.O_PRO_SIZE)), "randomization": dr,
         "base_pos": qpos[0:3], "base_quat": qpos[3:7], "truncation": jnp.float32(0.0),
@@ -489,6 +499,8 @@ class GaphlEnv(Env):
         sampled = commands.sample_command(k[1], cfg, progress)
         command = sampled if command is None else jnp.where(fixed, command, sampled)
         yaw_rad, spawn_xy = spawn.spawn_yaw_xy(k[2], k[3], fixed, yaw_rad, cfg.spawn_xy_noise_m)
+        heading_target = commands.sample_heading_rad(jax.random.fold_in(k[1], 1))
+        command = commands.steer_to_heading(command, heading_target, yaw_rad, cfg, progress, active=~fixed)
         base_pos, quat = spawn.base_pose(spawn_xy, yaw_rad,
                                          T.terrain_height_at(local_terrain(terrain, spawn_xy), spawn_xy))
         q = spawn.initial_joint_pos_rad(k[4], self.default_pose, fixed, cfg.initial_joint_noise_rad,
@@ -502,6 +514,8 @@ class GaphlEnv(Env):
                                    pushes_enabled=cfg.pushes_enabled, nominal_where=fixed)
         info = initial_info(k[6], k[7], terrain_type, level, terrain, command, fixed, spawn_xy, yaw_rad, dr,
                             qpos, cfg, carry)
+        if cfg.heading_command:
+            info["heading_target_rad"] = heading_target
         local = local_terrain(terrain, qpos[0:2])
         height_gt = grid_heightmap(local, qpos[0:3], yaw_rad)
         foot_height = contacts.foot_height(local, data.site_xpos[self.ids.foot_sites])
@@ -614,10 +628,15 @@ class GaphlEnv(Env):
         cfg = self.cfg
         step_count = info["step_count"] + 1
         resample = (step_count % cfg.command_resample_steps == 0) & ~info["command_fixed"]
-        sampled = commands.sample_command(k_cmd, cfg, curriculum(info, "curriculum_progress"))
+        progress = curriculum(info, "curriculum_progress")
+        command = jnp.where(resample, commands.sample_command(k_cmd, cfg, progress), info["command"])
+        heading_target = jnp.where(resample, commands.sample_heading_rad(jax.random.fold_in(k_cmd, 1)),
+                                   info["heading_target_rad"])
+        command = commands.steer_to_heading(command, heading_target, m.yaw, cfg, progress,
+                                            active=~info["command_fixed"])
         return {
-            **info, "rng": rng, "step_count": step_count,
-            "command": jnp.where(resample, sampled, info["command"]),
+            **info, "rng": rng, "step_count": step_count, "command": command,
+            "heading_target_rad": heading_target if cfg.heading_command else info["heading_target_rad"],
             "gait_phase": act.gait_phase, "gait_frequency_hz": act.gait_frequency_hz,
             "gait_filter_hz": act.gait_filter_hz, "prev_action": act.action,
             "prev_prev_action": info["prev_action"],

@@ -1,0 +1,148 @@
+"""Can a policy earn its next curriculum level? Full training episodes on one tile type, level by level.
+
+    python scripts/curriculum_probe.py artifacts/ab5/walk_terrain_clear/01/policies/sts \\
+        --terrain pyramid_stairs_up --levels 0 1 2 3 4 --envs-per-level 8 --vx 0.5 --backend native
+
+Rolls the policy's teacher (or ``--actor student``) out on the curriculum's own tiles
+(``terrain.generate_tile`` at each level, spawned at the tile centre with a random yaw, nominal physics) for
+one whole training episode (the env config's ``episode_length_s``) under a fixed forward command, and judges
+each episode by the curriculum's rule (``env.update_terrain_level``, IsaacLab's ``terrain_levels_vel``):
+promoted when the base ends farther than half a tile (4 m) from its spawn point, demoted when it walked less
+than half the commanded distance. Per level it prints the promoted / demoted / fallen shares, the distance
+from the spawn point and the base's highest rise above its start (stairs up: 6 risers to climb). CPU is fine:
+one compile, then about a minute per 1000 control steps of 40 envs on 2 cores.
+
+``--commands training`` replaces the fixed command by the training episode itself (``GaphlEnv.reset_from``
+with ``fixed`` False: the env draws the tile at the level, the spawn, the domain randomization, the pushes and
+its commands, resampled every ``command_resample_s``), judged against each episode's own mean commanded speed
+as the env's rule is; ``--heading on|off`` sets ``EnvConfig.heading_command`` for it (the drawn yaw rate held,
+or steered to a drawn heading): the promotion odds of the policy itself under either command distribution.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gaphl.core import compile_cache
+from gaphl.evaluation import rollout as er
+from gaphl.rl import checkpoint
+from gaphl.sim import env as env_lib
+from gaphl.sim import terrain as T
+
+
+def first_end_step(done: np.ndarray) -> np.ndarray:
+    """(N,) the step of each env's first done before the last step, else the last step (``done`` (T, N))."""
+    done = np.asarray(done, bool)
+    return np.where(done[:-1].any(0), done[:-1].argmax(0), done.shape[0] - 1)
+
+
+def judge_episodes(base_xy_m: np.ndarray, done: np.ndarray, command_speed_m_s: float, episode_length_s: float,
+                   tile_size_m: float = T.TILE_SIZE_M) -> dict[str, np.ndarray]:
+    """The curriculum's verdict on N episodes: ``base_xy_m`` (T, N, 2), the base before control step t,
+    ``done`` (T, N), the episode ended by step t (then ``base_xy_m[t + 1]`` is the next episode's) -> per env
+    ``distance_m`` (from the first position to the one before the first done step), ``fell`` (a done before
+    the last step), ``promoted`` (distance > half a tile), ``demoted`` (not promoted and distance <
+    half the commanded distance: ``0.5 * v * episode_length_s``)."""
+    done = np.asarray(done, bool)
+    steps, n = done.shape
+    fell = done[:-1].any(0)
+    end = first_end_step(done)
+    xy = np.asarray(base_xy_m, np.float64)
+    distance = np.linalg.norm(xy[end, np.arange(n)] - xy[0], axis=-1)
+    promoted = distance > tile_size_m / 2
+    demoted = ~promoted & (distance < 0.5 * command_speed_m_s * episode_length_s)
+    return {"distance_m": distance, "fell": fell, "promoted": promoted, "demoted": demoted, "end_step": end}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("policy_dir")
+    ap.add_argument("--terrain", default="pyramid_stairs_up", choices=T.TERRAIN_TYPES)
+    ap.add_argument("--levels", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    ap.add_argument("--envs-per-level", type=int, default=8)
+    ap.add_argument("--vx", type=float, default=0.5, help="commanded forward speed (m/s)")
+    ap.add_argument("--seconds", type=float, default=0.0, help="episode length (0: the env config's)")
+    ap.add_argument("--actor", choices=("teacher", "student"), default="teacher")
+    ap.add_argument("--backend", choices=("mjx", "native"), default="native", help="the env's physics")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--commands", choices=("fixed", "training"), default="fixed",
+                    help="fixed: --vx forward on the tile at the centre; training: the env's own episode")
+    ap.add_argument("--heading", choices=("policy", "on", "off"), default="policy",
+                    help="EnvConfig.heading_command for --commands training (policy: as trained)")
+    ap.add_argument("--json", help="also write the per-level figures here")
+    a = ap.parse_args()
+    compile_cache.enable()
+
+    policy = checkpoint.load_policy(a.policy_dir)
+    cfg = er.policy_env_config(policy.config)
+    if a.heading != "policy":
+        cfg = dataclasses.replace(cfg, heading_command=a.heading == "on")
+    env = env_lib.GaphlEnv(cfg, backend=a.backend)
+    act = policy.teacher if a.actor == "teacher" else policy.student
+    seconds = a.seconds or cfg.episode_length_s
+    steps = int(round(seconds / cfg.ctrl_dt_s))
+    type_index = T.TERRAIN_TYPES.index(a.terrain)
+    levels = np.repeat(np.asarray(a.levels, np.int32), a.envs_per_level)
+    n = levels.size
+
+    @jax.jit
+    def run(key):
+        k_tile, k_yaw, k_reset = jax.random.split(key, 3)
+        tiles = jax.vmap(lambda k, lv: T.generate_tile(k, type_index, lv))(jax.random.split(k_tile, n),
+                                                                           jnp.asarray(levels))
+        yaw = jax.random.uniform(k_yaw, (n,), minval=-jnp.pi, maxval=jnp.pi)
+        command = jnp.broadcast_to(jnp.array([a.vx, 0.0, 0.0], jnp.float32), (n, 3))
+        fixed = a.commands == "fixed"  # fixed: the given tile and command (reset_with_terrain's episode)
+        type_level = (0, 0) if fixed else (type_index, jnp.asarray(levels))
+        state = env.reset_from(jax.random.split(k_reset, n), *type_level, tiles.box_pos, tiles.box_half_size,
+                               command, yaw, fixed)
+
+        def step(state, _):
+            nxt = env.step(state, act(state.obs))
+            return nxt, {"base_pos": state.info["base_pos"], "done": nxt.done,
+                         "speed": jnp.linalg.norm(state.info["command"][:, :2], axis=-1)}
+
+        return jax.lax.scan(step, state, None, length=steps)[1]
+
+    rec = jax.device_get(run(jax.random.PRNGKey(a.seed)))
+    pos = np.asarray(rec["base_pos"])                               # (T, N, 3)
+    speed = a.vx
+    if a.commands == "training":
+        upto = np.arange(steps)[:, None] <= first_end_step(rec["done"])[None]
+        speed = (rec["speed"] * upto).sum(0) / upto.sum(0)
+    verdict = judge_episodes(pos[..., :2], rec["done"], speed, seconds)
+    rise_m = np.array([pos[: verdict["end_step"][i] + 1, i, 2].max() - pos[0, i, 2] for i in range(n)])
+    rows = []
+    commands = (f"command {a.vx} m/s forward" if a.commands == "fixed" else
+                f"training commands (heading_command {cfg.heading_command})")
+    print(f"{a.terrain}, {a.actor}, {commands}, {seconds:.0f} s episodes, {a.envs_per_level} "
+          f"envs a level, backend {a.backend}")
+    print("| level | geometry | promoted | demoted | fell | distance m (mean, min) | base rise m (mean) |")
+    print("|---|---|---|---|---|---|---|")
+    for level in a.levels:
+        m = levels == level
+        geometry = ", ".join(f"{k} {v:.3f}" for k, v in T.tile_difficulty_params(a.terrain, level).items())
+        row = {"level": level, "geometry": geometry, "envs": int(m.sum()),
+               **{k: float(verdict[k][m].mean()) for k in ("promoted", "demoted", "fell")},
+               "distance_m_mean": float(verdict["distance_m"][m].mean()),
+               "distance_m_min": float(verdict["distance_m"][m].min()),
+               "base_rise_m_mean": float(rise_m[m].mean())}
+        rows.append(row)
+        print(f"| {level} | {geometry or '-'} | {row['promoted']:.2f} | {row['demoted']:.2f} | "
+              f"{row['fell']:.2f} | {row['distance_m_mean']:.2f}, {row['distance_m_min']:.2f} | "
+              f"{row['base_rise_m_mean']:.3f} |")
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump({"terrain": a.terrain, "actor": a.actor, "commands": a.commands,
+                       "heading_command": cfg.heading_command, "command_vx_m_s": a.vx, "seconds": seconds,
+                       "backend": a.backend, "policy_dir": a.policy_dir, "levels": rows}, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
