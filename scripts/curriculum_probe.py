@@ -17,6 +17,8 @@ with ``fixed`` False: the env draws the tile at the level, the spawn, the domain
 its commands, resampled every ``command_resample_s``), judged against each episode's own mean commanded speed
 as the env's rule is; ``--heading on|off`` sets ``EnvConfig.heading_command`` for it (the drawn yaw rate held,
 or steered to a drawn heading): the promotion odds of the policy itself under either command distribution.
+``--stochastic`` samples the actions as the trainer's rollouts do (the mean plus the policy's ``log_std``
+noise), where the default rolls out the action mean (the deployed policy).
 """
 
 from __future__ import annotations
@@ -75,6 +77,8 @@ def main() -> None:
                     help="fixed: --vx forward on the tile at the centre; training: the env's own episode")
     ap.add_argument("--heading", choices=("policy", "on", "off"), default="policy",
                     help="EnvConfig.heading_command for --commands training (policy: as trained)")
+    ap.add_argument("--stochastic", action="store_true",
+                    help="sample actions with the policy's exploration noise (the trainer's rollouts)")
     ap.add_argument("--json", help="also write the per-level figures here")
     a = ap.parse_args()
     compile_cache.enable()
@@ -93,7 +97,7 @@ def main() -> None:
 
     @jax.jit
     def run(key):
-        k_tile, k_yaw, k_reset = jax.random.split(key, 3)
+        k_tile, k_yaw, k_reset, k_noise_all = jax.random.split(key, 4)
         tiles = jax.vmap(lambda k, lv: T.generate_tile(k, type_index, lv))(jax.random.split(k_tile, n),
                                                                            jnp.asarray(levels))
         yaw = jax.random.uniform(k_yaw, (n,), minval=-jnp.pi, maxval=jnp.pi)
@@ -103,12 +107,15 @@ def main() -> None:
         state = env.reset_from(jax.random.split(k_reset, n), *type_level, tiles.box_pos, tiles.box_half_size,
                                command, yaw, fixed)
 
-        def step(state, _):
-            nxt = env.step(state, act(state.obs))
+        def step(state, k_noise):
+            action = act(state.obs)
+            if a.stochastic:
+                action = action + jnp.exp(policy.params["log_std"]) * jax.random.normal(k_noise, action.shape)
+            nxt = env.step(state, action)
             return nxt, {"base_pos": state.info["base_pos"], "done": nxt.done,
                          "speed": jnp.linalg.norm(state.info["command"][:, :2], axis=-1)}
 
-        return jax.lax.scan(step, state, None, length=steps)[1]
+        return jax.lax.scan(step, state, jax.random.split(k_noise_all, steps))[1]
 
     rec = jax.device_get(run(jax.random.PRNGKey(a.seed)))
     pos = np.asarray(rec["base_pos"])                               # (T, N, 3)
@@ -121,6 +128,7 @@ def main() -> None:
     rows = []
     commands = (f"command {a.vx} m/s forward" if a.commands == "fixed" else
                 f"training commands (heading_command {cfg.heading_command})")
+    commands += ", sampled actions" if a.stochastic else ", action means"
     print(f"{a.terrain}, {a.actor}, {commands}, {seconds:.0f} s episodes, {a.envs_per_level} "
           f"envs a level, backend {a.backend}")
     print("| level | geometry | promoted | demoted | fell | distance m (mean, min) | base rise m (mean) |")
@@ -140,7 +148,8 @@ def main() -> None:
     if a.json:
         with open(a.json, "w") as f:
             json.dump({"terrain": a.terrain, "actor": a.actor, "commands": a.commands,
-                       "heading_command": cfg.heading_command, "command_vx_m_s": a.vx, "seconds": seconds,
+                       "heading_command": cfg.heading_command, "stochastic": a.stochastic,
+                       "command_vx_m_s": a.vx, "seconds": seconds,
                        "backend": a.backend, "policy_dir": a.policy_dir, "levels": rows}, f, indent=1)
 
 
