@@ -54,7 +54,9 @@ Finished runs outlive the checkout (issue #32: a later session continues them; `
 a fresh clone): after every stage-03 call the chain copies each checkpoint folder's ``identity.json`` and its
 finished runs (about 0.9 MB each; not the running run's state) into ``--keep-dir`` (default
 ``checkpoints/unet_paper``, tracked: commit it), and before a step trains it copies back what the work dir
-lacks (``--keep-now`` only copies, for a commit while the chain runs). Beside them it keeps
+lacks (``--keep-now`` only copies, for a commit while the chain runs; ``--keep-now --keep-progress`` also the
+running run's progress file, 2.8 MB, for a session that ends mid-run: a 16000-step run is longer than a
+session's CPU, and the next session continues it from there; the chain removes it once the run finishes). Beside them it keeps
 ``collect_commit.txt`` (a fresh clone collects with that commit) and each dataset's ``checksums.json``: a
 recollected dataset that differs from the kept one is an error naming both (the kept runs were trained on
 other frames), never a silent mix.
@@ -72,6 +74,7 @@ import argparse
 import datetime
 import fcntl
 import functools
+import json
 import os
 import re
 import shlex
@@ -79,7 +82,10 @@ import shutil
 import subprocess
 import sys
 import time
+import zipfile
 from pathlib import Path
+
+import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 STOPPED = 75  # a resumable stage stopped at a checkpoint (gaphl.runner.config.STOPPED_EXIT_CODE)
@@ -168,6 +174,9 @@ def main() -> int:
     p.add_argument("--keep-now", action="store_true",
                    help="only copy every checkpoint folder of the work dir into --keep-dir (e.g. before a "
                    "commit while the chain runs; files are written whole) and exit")
+    p.add_argument("--keep-progress", action="store_true",
+                   help="with --keep-now: also the running runs' progress files (2.8 MB each; for a session "
+                   "that ends mid-run: the next continues the run); a kept one goes once its run finishes")
     p.add_argument("--pgid-file", type=Path, default=ROOT / "artifacts" / "bg" / "unet.pgid")
     a = p.parse_args()
     a.work_dir = a.work_dir.resolve()
@@ -442,12 +451,46 @@ def check_kept_dataset(a, folder: Path) -> int:
     return 0
 
 
+def progress_steps(path: Path) -> int:
+    """The steps a stage-03 progress file (``unet_training.save_progress``) has done; -1 if none or
+    unreadable (a corrupt file is neither kept nor restored)."""
+    try:
+        with np.load(path) as z:
+            return int(json.loads(bytes(z["meta_json"]).decode())["done"])
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile):
+        return -1
+
+
+def keep_progress(src: Path, dst: Path, back: bool, carry: bool) -> None:
+    """The running runs' progress files (``<folder>/progress/<run>.npz``, 2.8 MB each: four copies of the
+    weights) between a work checkpoint folder and its kept copy. Kept only when ``carry`` (``--keep-now
+    --keep-progress``: a session that ends mid-run commits it, so the next one continues the run instead of
+    restarting it), because the kept folder travels with every device call's 64 MiB working tree; restored
+    (``back``) when the target has neither the finished run nor a progress file as far on; a kept progress
+    file whose run is finished there is removed."""
+    for f in sorted((src / "progress").glob("[!.]*.npz")) if (back or carry) else []:
+        target = dst / "progress" / f.name
+        if (dst / "runs" / f.stem / "summary.json").is_file() or progress_steps(target) >= progress_steps(f):
+            continue
+        target.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(f, target.with_name(f".{f.name}-copy"))
+        os.replace(target.with_name(f".{f.name}-copy"), target)
+        log(f"{'restored' if back else 'kept'} the progress of {f.stem} ({progress_steps(f)} steps) -> "
+            f"{target}")
+    kept = src if back else dst
+    for f in sorted((kept / "progress").glob("[!.]*.npz")):
+        if (kept / "runs" / f.stem / "summary.json").is_file():
+            f.unlink()
+            log(f"{f}: its run is finished; progress file removed")
+    if (kept / "progress").is_dir() and not any((kept / "progress").iterdir()):
+        (kept / "progress").rmdir()
+
+
 def keep_runs(a, name: str, back: bool) -> None:
     """Copy checkpoint folder ``<work-dir>/<name>_checkpoints`` to ``<keep-dir>/<name>`` (``back``: the
     other way): its identity and every finished run the target lacks (run folders are written whole, by a
-    rename). Not the running run's progress file (2.8 MB, four copies of the weights): the kept folder travels
-    with every device call's working tree (64 MiB in all), so a session that ends mid-run loses that run's
-    steps since its start."""
+    rename), and the running runs' progress files as ``keep_progress`` says (only with
+    ``a.keep_progress``)."""
     if not a.keep_dir:
         return
     work, kept = a.work_dir / f"{name}_checkpoints", ROOT / a.keep_dir / name
@@ -465,6 +508,7 @@ def keep_runs(a, name: str, back: bool) -> None:
             shutil.rmtree(dst / "runs" / run.name, ignore_errors=True)
             os.replace(tmp, dst / "runs" / run.name)
             log(f"{'restored' if back else 'kept'} {run.name} of {name} -> {dst}")
+    keep_progress(src, dst, back, carry=getattr(a, "keep_progress", False))
 
 
 def train(tree: Path, a, data: Path, name: str, publish_dir: str, overrides: dict[str, list[str]],

@@ -1,12 +1,14 @@
 """scripts/unet_paper_chain.py's kept copy: finished runs outlive the work dir (a fresh clone has no
-``artifacts/``), the running run's state does not travel; a recollected dataset unlike the kept one stops the
-chain."""
+``artifacts/``), the running run's state travels only when asked (``--keep-progress``); a recollected dataset
+unlike the kept one stops the chain."""
 
 import argparse
 import importlib.util
 import json
 import shutil
 from pathlib import Path
+
+import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 spec = importlib.util.spec_from_file_location("unet_paper_chain", ROOT / "scripts" / "unet_paper_chain.py")
@@ -95,3 +97,44 @@ def test_level_more_frames_table_continues_the_capped_folder(tmp_path, monkeypat
     assert "--variants" not in table_run[3] and "--seeds" not in table_run[3]
     assert table_run[3]["--level-channel"] == [] and len(table_run[3]["--extra-train-dataset-dirs"]) == 2
     assert table_run[4]  # the camera-terms page follows
+
+
+def _progress(path: Path, done: int) -> None:
+    from gaphl.perception import unet_training
+    unet_training.save_progress(path, {"w": np.full(3, float(done))}, {"done": done})
+
+
+def test_running_run_progress_travels_only_when_asked(tmp_path):
+    a = argparse.Namespace(work_dir=tmp_path / "work", keep_dir=str(tmp_path / "kept"), keep_progress=False)
+    ck, kept = a.work_dir / "03_x_checkpoints", tmp_path / "kept" / "03_x"
+    (ck / "progress").mkdir(parents=True)
+    (ck / "identity.json").write_text('{"num_steps": 16000}')
+    _progress(ck / "progress" / "ours_seed0.npz", 3250)
+    chain.keep_runs(a, "03_x", back=False)
+    assert not (kept / "progress").exists()                      # the chain's own copies leave it
+    a.keep_progress = True                                        # --keep-now --keep-progress
+    chain.keep_runs(a, "03_x", back=False)
+    assert chain.progress_steps(kept / "progress" / "ours_seed0.npz") == 3250
+
+    # a fresh clone continues from the kept state; a work dir that is farther keeps its own
+    shutil.rmtree(a.work_dir)
+    a.keep_progress = False
+    chain.keep_runs(a, "03_x", back=True)
+    assert chain.progress_steps(ck / "progress" / "ours_seed0.npz") == 3250
+    _progress(ck / "progress" / "ours_seed0.npz", 4000)
+    chain.keep_runs(a, "03_x", back=True)
+    assert chain.progress_steps(ck / "progress" / "ours_seed0.npz") == 4000
+
+    # a corrupt kept file is not restored
+    (kept / "progress" / "ours_seed1.npz").write_bytes(b"not an npz")
+    assert chain.progress_steps(kept / "progress" / "ours_seed1.npz") == -1
+    chain.keep_runs(a, "03_x", back=True)
+    assert not (ck / "progress" / "ours_seed1.npz").exists()
+    (kept / "progress" / "ours_seed1.npz").unlink()
+
+    # the run finishes: the chain's next copy keeps the run and drops the kept progress file
+    (ck / "progress" / "ours_seed0.npz").unlink()
+    _run(ck / "runs" / "ours_seed0", "ours", 0)
+    chain.keep_runs(a, "03_x", back=False)
+    assert (kept / "runs" / "ours_seed0" / "summary.json").is_file()
+    assert not (kept / "progress").exists()
