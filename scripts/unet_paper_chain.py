@@ -56,10 +56,10 @@ finished runs (about 0.9 MB each; not the running run's state) into ``--keep-dir
 ``checkpoints/unet_paper``, tracked: commit it), and before a step trains it copies back what the work dir
 lacks (``--keep-now`` only copies, for a commit while the chain runs; ``--keep-now --keep-progress`` also the
 running run's progress file, 2.8 MB, for a session that ends mid-run: a 16000-step run is longer than a
-session's CPU, and the next session continues it from there; the chain removes it once the run finishes). Beside them it keeps
-``collect_commit.txt`` (a fresh clone collects with that commit) and each dataset's ``checksums.json``: a
-recollected dataset that differs from the kept one is an error naming both (the kept runs were trained on
-other frames), never a silent mix.
+session's CPU, and the next session continues it from there; the chain removes it once the run finishes).
+Beside them it keeps ``collect_commit.txt`` (a fresh clone collects with that commit) and each dataset's
+``checksums.json``: a recollected dataset that differs from the kept one is an error naming both (the kept
+runs were trained on other frames), never a silent mix.
 The stages run in this script's process group, so ``kill -STOP -<pgid>`` pauses the whole chain and
 ``kill -CONT -<pgid>`` continues it (a pause only shortens the current call's ``--max-minutes``; the stopping
 rule counts steps, not time). The pgid is written to ``--pgid-file``.
@@ -123,7 +123,7 @@ def call(tree: Path, argv: list[str]) -> int:
     return subprocess.call(argv, cwd=tree, env=code_env(tree))
 
 
-def main() -> int:
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--work-dir", type=Path, default=ROOT / "artifacts" / "bg" / "unet_paper_walk")
     # (absolute paths throughout: the stages run with the worktree as their cwd)
@@ -178,8 +178,13 @@ def main() -> int:
                    help="with --keep-now: also the running runs' progress files (2.8 MB each; for a session "
                    "that ends mid-run: the next continues the run); a kept one goes once its run finishes")
     p.add_argument("--pgid-file", type=Path, default=ROOT / "artifacts" / "bg" / "unet.pgid")
-    a = p.parse_args()
+    a = p.parse_args(argv)
     a.work_dir = a.work_dir.resolve()
+    return a
+
+
+def main() -> int:
+    a = parse_args()
     if os.getpgrp() != os.getpid():
         os.setpgrp()  # its own group, so the pgid names this chain and its stages only
     a.work_dir.mkdir(parents=True, exist_ok=True)
