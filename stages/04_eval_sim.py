@@ -55,7 +55,7 @@ from gaphl.rl import checkpoint
 from gaphl.sim import env as env_lib
 
 MODES = ("height_noisy", "unet")
-ALL_SCENARIOS = protocol.NAMED_SCENARIOS
+SCENARIO_NAMES = tuple(s.name for s in protocol.NAMED_SCENARIOS)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,10 +75,9 @@ class Args:
     outputs within float32 rounding)."""
     num_rollouts: int = 256
     """Rollouts per (scenario, method, mode) cell (paper profile: >= 256)."""
-    scenarios: tuple[str, ...] = tuple(s.name for s in ALL_SCENARIOS)
-    """Scenario names from gaphl.evaluation.protocol (FLAT_SCENARIOS + PAPER_SCENARIOS + EXTRA_SCENARIOS), or
-    ladder cells ``stairs<H cm>_<forward|backward>_<v>`` / ``gap<W cm>_forward_<v>``
-    (protocol.scenario_named)."""
+    scenarios: tuple[str, ...] = SCENARIO_NAMES
+    """Scenario names from gaphl.evaluation.protocol (FLAT_, PAPER_ and EXTRA_SCENARIOS), or ladder cells
+    ``stairs<H cm>_<forward|backward>_<v>`` / ``gap<W cm>_forward_<v>`` (protocol.scenario_named)."""
     actors: tuple[str, ...] = ("student",)
     """Acting paths to judge: student (the deployable policy) and/or teacher (privileged; its cells are
     labelled <method>_teacher and use the ground-truth height map, so modes do not apply to it)."""
@@ -117,11 +116,10 @@ def main(args: Args) -> None:
         bad = [v for v in values if v not in allowed]
         sio.require(not bad, f"unknown --{flag} {bad} (choose from {list(allowed)})",
                     fix=f"pass --{flag} {' '.join(allowed)}")
-    bad = [s for s in args.scenarios if protocol.scenario_named(s) is None]
-    sio.require(not bad, f"unknown --scenarios {bad} (choose from {[s.name for s in ALL_SCENARIOS]}, or a "
-                "ladder cell such as stairs10_forward_0.5 or gap30_forward_0.5)",
-                fix=f"pass --scenarios {' '.join(s.name for s in ALL_SCENARIOS)}")
     scenarios = [protocol.scenario_named(s) for s in args.scenarios]
+    bad = [name for name, s in zip(args.scenarios, scenarios, strict=True) if s is None]
+    sio.require(not bad, f"unknown --scenarios {bad} (choose from {list(SCENARIO_NAMES)}, or a ladder cell "
+                "such as stairs10_forward_0.5 or gap30_forward_0.5)", fix="pass --scenarios flat_forward_0.5")
     out = sio.fresh_output_dir(args.out_dir / "eval")
 
     # ---- inputs
@@ -136,8 +134,7 @@ def main(args: Args) -> None:
                 for m in methods}
     unet_apply, unet_params, cam_cfg = None, None, camera.CameraConfig()  # without the unet mode
     if "unet" in args.modes:
-        sio.require(args.unet_dir is not None, "the unet mode needs --unet-dir (stage 03's unet/)",
-                    fix=run_cmd)
+        sio.require(args.unet_dir is not None, "the unet mode needs --unet-dir (stage 03 unet/)", fix=run_cmd)
         unet_path = args.unet_dir / args.unet_variant
         unet_apply, unet_params, _ = sio.load_input(unet.load_unet, unet_path, "03_train_unet")
         cam_cfg = camera.CameraConfig(**(unet.unet_camera(unet_path) or {}))  # the camera of the U-Net's data

@@ -78,6 +78,15 @@ def test_stage04_unknown_mode_is_one_line_with_the_valid_flag(tmp_path):
                     "fix: pass --modes height_noisy unet")
 
 
+def test_stage04_unknown_scenario_is_one_line_naming_the_ladder_cells(tmp_path):
+    line = _one_line_error(_stage("04_eval_sim", "--out-dir", tmp_path / "out", "--scenarios",
+                                  "flat_forward_0.5", "stairs10_sideways_0.5"))
+    assert line.startswith("error: unknown --scenarios ['stairs10_sideways_0.5'] "
+                           "(choose from ['flat_forward_0.5',")
+    assert line.endswith("or a ladder cell such as stairs10_forward_0.5 or gap30_forward_0.5); "
+                         "fix: pass --scenarios flat_forward_0.5")
+
+
 def test_the_real_command_line_exits_2_with_one_line(tmp_path):
     """The in-process runs above stand for this: a fresh interpreter, the stage file, its exit status."""
     proc = _subprocess_stage("04_eval_sim", "--out-dir", tmp_path / "out", "--modes", "lidar")
