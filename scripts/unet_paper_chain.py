@@ -42,6 +42,9 @@
    MAE still falling), the default's first step since session 15; any ``level_more_frames_<N>steps`` is the
    same at an N-step cap (session 16: 16000, the 8000-step run ended at its cap with validation falling), and
    ``table_level_more_frames_<N>steps`` the table at it (continuing that folder).
+   ``level_stones<K>k_<N>steps`` (session 17): that at an N-step cap plus K k carved frames of stepping stones
+   only (seed 3; the stones are the one type the 8000-step model fits far better on its training frames than
+   on test), the default's third step.
 
 The stages run from a git worktree of ``--commit`` (default HEAD) under ``<work-dir>/code/<sha>`` (stage 02
 from the one that collected the first dataset, ``collect_commit.txt``: the same rollouts), never from the
@@ -143,13 +146,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--max-minutes", type=float, default=40.0, help="per stage-03 call")
     p.add_argument("--publish-dir", default="results/paper", help="'' to publish nothing")
     p.add_argument("--steps", nargs="+",
-                   default=["level_more_frames_8000steps:0", "level_more_frames_16000steps:0"],
+                   default=["level_more_frames_8000steps:0", "level_more_frames_16000steps:0",
+                            "level_stones60k_16000steps:0"],
                    help="what to run, in order: table (the 4 variants x 3 seeds), more_frames, pit_carving, "
                    "more_frames_pit_carving, table_more_frames_pit_carving (the 4 variants x 3 seeds at the "
                    "best setting), level_channel (the full model at it with the level channel), "
                    "table_level_channel (the table at it), level_more_frames (the full model at it with "
                    "--more-frames-2 more carved training frames), level_more_frames_<N>steps (the same, "
-                   "an N-step cap), table_level_more_frames_<N>steps (the table at it, in its folder); "
+                   "an N-step cap), table_level_more_frames_<N>steps (the table at it, in its folder), "
+                   "level_stones<K>k_<N>steps (that plus K k frames of stepping stones only); "
                    "NAME:0,1 = those seeds only (each step is skipped when complete)")
     p.add_argument("--more-frames", type=int, default=20_000,
                    help="more_frames: the second collection's frame count (all training frames)")
@@ -246,6 +251,8 @@ def main() -> int:
         if (cap := step_cap(name)) is not None:
             steps[name] = functools.partial(level_more_frames, tree, collect_tree, a, table=cap[0],
                                             num_steps=cap[1])
+        if (stones := stones_step(name)) is not None:
+            steps[name] = functools.partial(level_stones, tree, collect_tree, a, *stones)
         if name not in steps:
             log(f"unknown step {name!r} (choose from {sorted(steps)})")
             return 2
@@ -260,6 +267,55 @@ def step_cap(name: str) -> tuple[bool, int] | None:
     four variants x the profile's seeds at that setting); anything else -> None."""
     match = re.fullmatch(r"(table_)?level_more_frames_([1-9][0-9]*)steps", name)
     return None if match is None else (match.group(1) is not None, int(match.group(2)))
+
+
+def stones_step(name: str) -> tuple[int, int] | None:
+    """``level_stones<K>k_<N>steps`` -> (K * 1000 frames, N steps); anything else -> None."""
+    match = re.fullmatch(r"level_stones([1-9][0-9]*)k_([1-9][0-9]*)steps", name)
+    return None if match is None else (1000 * int(match.group(1)), int(match.group(2)))
+
+
+def level_stones(tree: Path, collect_tree: Path, a, stone_frames: int, num_steps: int,
+                 seeds: list[str]) -> int:
+    """``level_more_frames`` at an N-step cap plus a fourth carved training collection of stepping stones only
+    (seed 3, ``stone_frames`` frames, stage 02 ``--terrain-types stepping_stones``): the full model. Why: at
+    8000 steps the stones are the one type the model fits far better on its training frames than on test
+    (4.9 against 10.3 cm; `scripts/unet_gross_errors.py`), and they carry 1.3 of the 3.19 cm. Stage 02's
+    terrain flag is younger than the collect commit, so this collection runs at the chain's ``--commit``,
+    recorded beside its checksums (``<keep-dir>/datasets/<folder>.commit.txt``) and reused from there in a
+    fresh clone: the same frames again."""
+    if a.next_pit_carve_depth_m <= 0:
+        return 0
+    more = [(a.work_dir / "02_more_pit_carving", "1", a.more_frames),
+            (a.work_dir / "02_more2_pit_carving", "2", a.more_frames_2)]
+    if (rc := collect_carved(collect_tree, a, more)):
+        return rc
+    stones = a.work_dir / f"02_stones{stone_frames // 1000}k_pit_carving"
+    stones_tree = pinned_tree(a, stones.name, tree)
+    if (rc := collect(stones_tree, a, stones, ["--seed", "3", "--num-frames", str(stone_frames), "--backend",
+                                               "native", "--terrain-types", "stepping_stones",
+                                               *carve_flags(a)])):
+        return rc
+    name = f"level_stones{stone_frames // 1000}k_{num_steps}steps"
+    flags = {**ours(seeds), "--level-channel": [], "--num-steps": [str(num_steps)],
+             "--extra-train-dataset-dirs": [str(f / "dataset") for f in (*(m for m, _, _ in more), stones)]}
+    publish = str(Path(a.level_more_frames_publish_dir).parent / f"2026-12-22_unet_paper_{name}")
+    return train(tree, a, a.work_dir / "02_pit_carving", f"03_{name}", publish, flags)
+
+
+def pinned_tree(a, folder_name: str, default: Path) -> Path:
+    """The worktree of the commit recorded for a collection, ``<keep-dir>/datasets/<folder_name>.commit.txt``,
+    else ``default``, whose commit is recorded there."""
+    if not a.keep_dir:
+        return default
+    record = ROOT / a.keep_dir / "datasets" / f"{folder_name}.commit.txt"
+    if record.is_file():
+        return worktree(record.read_text().strip(), a.work_dir / "code")
+    record.parent.mkdir(parents=True, exist_ok=True)
+    sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=default, capture_output=True, text=True,
+                         check=True).stdout
+    record.write_text(sha)
+    return default
 
 
 def seed_flags(seeds: list[str]) -> dict[str, list[str]]:

@@ -80,6 +80,9 @@ class Args:
     """Control steps between frames: 5 x 20 ms = 10 Hz (paper)."""
     reset_every_steps: int = 250
     """Control steps after which all envs respawn on new random tiles (0: never)."""
+    terrain_types: tuple[str, ...] = T.TERRAIN_TYPES
+    """Tile types the envs respawn on, each drawn equally often (the paper: all; a type named twice is drawn
+    twice as often): e.g. ``--terrain-types stepping_stones`` for a training collection of one type."""
     spawn_xy_range_m: float = 2.0
     """Spawn x, y uniform in +-this around the tile centre (the env trains with +-0.25 m, on the flat spawn
     platform of most types: 1.25 m half-width for stairs, 1.0 m for gaps). +-2 m puts the 1.2 x 0.8 m map over
@@ -124,6 +127,9 @@ def main(args: Args) -> None:
         sio.require(getattr(args, name) >= 1,
                     f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}",
                     fix=f"pass --{name.replace('_', '-')} 1")
+    bad = sorted(set(args.terrain_types) - set(T.TERRAIN_TYPES)) or ([] if args.terrain_types else ["(none)"])
+    sio.require(not bad, f"unknown --terrain-types {bad} (choose from {list(T.TERRAIN_TYPES)})",
+                fix=f"pass --terrain-types {' '.join(T.TERRAIN_TYPES)}")
     act, policy_config = load_actor(args)  # fail before any expensive setup
     out = sio.fresh_output_dir(args.out_dir / "dataset")
     sio.write_config(args.out_dir, args)
@@ -131,8 +137,9 @@ def main(args: Args) -> None:
     # ---- env, camera rig, policy
     # the MDP the policy was trained in (gains, action scale: policy.json), on every terrain type and level
     env_cfg = recipes.eval_env_config(recipes.policy_env_config(policy_config))
-    env = GaphlEnv(dataclasses.replace(env_cfg, curriculum_enabled=False, initial_level_max=T.NUM_LEVELS - 1,
-                                       spawn_xy_noise_m=args.spawn_xy_range_m), backend=args.backend)
+    env_cfg = dataclasses.replace(env_cfg, curriculum_enabled=False, initial_level_max=T.NUM_LEVELS - 1,
+                                  spawn_xy_noise_m=args.spawn_xy_range_m, terrain_types=args.terrain_types)
+    env = GaphlEnv(env_cfg, backend=args.backend)
     cam_cfg, aug = args.camera, args.augment
     rig = camera.make_rig(env.mj_model, cam_cfg, args.noise)
     n = args.num_envs

@@ -141,6 +141,14 @@ def test_stage03_corrupt_dataset_is_one_line_with_a_forced_rebuild(tmp_path):
     assert RERUN.search(line).groups()[1:] == ("02_collect_depth", " --force")
 
 
+def test_stage02_unknown_terrain_type_is_one_line_with_the_valid_flag(tmp_path):
+    line = _one_line_error(_stage("02_collect_depth", "--out-dir", tmp_path / "out", "--zero-actions",
+                                  "--terrain-types", "stepping_stones", "lava"))
+    assert line == ("error: unknown --terrain-types ['lava'] (choose from ['flat', 'rough', "
+                    "'stepping_stones', 'gaps', 'pyramid_stairs_up', 'pyramid_stairs_down']); fix: pass "
+                    "--terrain-types flat rough stepping_stones gaps pyramid_stairs_up pyramid_stairs_down")
+
+
 def test_stage02_missing_policy_folder_is_one_line(tmp_path):
     line = _one_line_error(_stage("02_collect_depth", "--out-dir", tmp_path / "out", "--policies-dir",
                                   tmp_path / "policies"))

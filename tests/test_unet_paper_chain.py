@@ -99,6 +99,44 @@ def test_level_more_frames_table_continues_the_capped_folder(tmp_path, monkeypat
     assert table_run[4]  # the camera-terms page follows
 
 
+def test_level_stones_adds_a_stones_only_collection_at_a_pinned_commit(tmp_path, monkeypatch):
+    assert chain.stones_step("level_stones60k_16000steps") == (60_000, 16000)
+    assert chain.stones_step("level_stones0k_16000steps") is None
+    assert chain.stones_step("level_more_frames_16000steps") is None
+    calls = []
+    monkeypatch.setattr(chain, "collect", lambda tree, a, folder, extra:
+                        calls.append(("collect", tree.name, folder.name, extra)) or 0)
+    monkeypatch.setattr(chain, "train", lambda tree, a, data, name, publish, flags, after=None:
+                        calls.append(("train", name, publish, flags)) or 0)
+    monkeypatch.setattr(chain, "worktree", lambda commit, root: root / commit[:12])
+    a = argparse.Namespace(work_dir=tmp_path / "work", keep_dir=str(tmp_path / "kept"),
+                           next_pit_carve_depth_m=0.3, more_frames=20, more_frames_2=60,
+                           level_more_frames_publish_dir="results/experiments/x_level_more_frames")
+    head = tmp_path / "code" / "head"
+    head.mkdir(parents=True)
+    sha = chain.subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True,
+                               check=True).stdout
+    monkeypatch.setattr(chain.subprocess, "run", lambda *args, **kw: argparse.Namespace(stdout=sha))
+    assert chain.level_stones(head, tmp_path / "code" / "collect", a, 60_000, 16000, ["0"]) == 0
+    stones = [c for c in calls if c[0] == "collect" and c[2] == "02_stones60k_pit_carving"]
+    assert len(stones) == 1 and stones[0][1] == "head"           # the chain's commit, not the collect one
+    extra = stones[0][3]
+    assert extra[extra.index("--terrain-types") + 1] == "stepping_stones"
+    assert extra[extra.index("--seed") + 1] == "3" and extra[extra.index("--num-frames") + 1] == "60000"
+    record = tmp_path / "kept" / "datasets" / "02_stones60k_pit_carving.commit.txt"
+    assert record.read_text() == sha
+    run = calls[-1]
+    assert run[1:3] == ("03_level_stones60k_16000steps",
+                        "results/experiments/2026-12-22_unet_paper_level_stones60k_16000steps")
+    assert run[3]["--num-steps"] == ["16000"] and run[3]["--level-channel"] == []
+    assert [Path(d).parent.name for d in run[3]["--extra-train-dataset-dirs"]] == [
+        "02_more_pit_carving", "02_more2_pit_carving", "02_stones60k_pit_carving"]
+    # a fresh clone collects the stones again at the recorded commit
+    calls.clear()
+    assert chain.level_stones(head, tmp_path / "code" / "collect", a, 60_000, 16000, ["0"]) == 0
+    assert [c[1] for c in calls if c[0] == "collect" and c[2] == "02_stones60k_pit_carving"] == [sha[:12]]
+
+
 def _progress(path: Path, done: int) -> None:
     from gaphl.perception import unet_training
     unet_training.save_progress(path, {"w": np.full(3, float(done))}, {"done": done})
