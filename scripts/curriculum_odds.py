@@ -35,15 +35,16 @@ def odds(cfg: env_lib.EnvConfig, key: jax.Array, num_episodes: int = 20_000, tra
         k_yaw, k_cmd, k_run = jax.random.split(k, 3)
         yaw = jax.random.uniform(k_yaw, (), minval=-jnp.pi, maxval=jnp.pi)
         command = commands.sample_command(k_cmd, cfg, progress)
-        target = commands.sample_heading_rad(jax.random.fold_in(k_cmd, 1))
+        command, target = commands.follow_heading(jax.random.fold_in(k_cmd, 1), True, command, 0.0, yaw, cfg,
+                                                  progress)
 
         def step(carry, t):
             xy, yaw, command, target, speed_sum = carry
             k_t = jax.random.fold_in(k_run, t)
             new = (t > 0) & (t % resample == 0)
             command = jnp.where(new, commands.sample_command(k_t, cfg, progress), command)
-            target = jnp.where(new, commands.sample_heading_rad(jax.random.fold_in(k_t, 1)), target)
-            command = commands.steer_to_heading(command, target, yaw, cfg, progress)
+            command, target = commands.follow_heading(jax.random.fold_in(k_t, 1), new, command, target, yaw,
+                                                      cfg, progress)
             v_world = yaw_rotate_inv(-yaw, jnp.array([command[0], command[1], 0.0]))[:2]
             xy = xy + tracking * v_world * dt
             yaw = yaw + tracking * command[2] * dt

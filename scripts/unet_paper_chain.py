@@ -110,6 +110,12 @@ def worktree(commit: str, code_root: Path) -> Path:
     return tree
 
 
+def tree_commit(tree: Path) -> str:
+    """The commit a worktree holds (``git rev-parse HEAD`` there, with its newline)."""
+    return subprocess.run(["git", "rev-parse", "HEAD"], cwd=tree, capture_output=True, text=True,
+                          check=True).stdout
+
+
 def code_env(tree: Path) -> dict[str, str]:
     return {**os.environ, "PYTHONPATH": str(tree / "src"), "PYTHONUNBUFFERED": "1"}
 
@@ -215,8 +221,7 @@ def main() -> int:
     recorded = record.read_text().strip() if record.is_file() else a.commit
     collect_tree = worktree(a.collect_commit or recorded, a.work_dir / "code")
     if not record.is_file():
-        record.write_text(subprocess.run(["git", "rev-parse", "HEAD"], cwd=collect_tree, capture_output=True,
-                                         text=True, check=True).stdout)
+        record.write_text(tree_commit(collect_tree))
     if kept_record is not None and not kept_record.is_file():
         kept_record.parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(record, kept_record)
@@ -286,8 +291,7 @@ def level_stones(tree: Path, collect_tree: Path, a, stone_frames: int, num_steps
     fresh clone: the same frames again."""
     if a.next_pit_carve_depth_m <= 0:
         return 0
-    more = [(a.work_dir / "02_more_pit_carving", "1", a.more_frames),
-            (a.work_dir / "02_more2_pit_carving", "2", a.more_frames_2)]
+    more = level_collections(a)
     if (rc := collect_carved(collect_tree, a, more)):
         return rc
     stones = a.work_dir / f"02_stones{stone_frames // 1000}k_pit_carving"
@@ -312,9 +316,7 @@ def pinned_tree(a, folder_name: str, default: Path) -> Path:
     if record.is_file():
         return worktree(record.read_text().strip(), a.work_dir / "code")
     record.parent.mkdir(parents=True, exist_ok=True)
-    sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=default, capture_output=True, text=True,
-                         check=True).stdout
-    record.write_text(sha)
+    record.write_text(tree_commit(default))
     return default
 
 
@@ -386,6 +388,13 @@ def more_frames_pit_carving(tree: Path, collect_tree: Path, a, seeds: list[str],
     return train(tree, a, carve, f"03_{name}", publish, {**ours(seeds), **extra})
 
 
+def level_collections(a) -> list[tuple[Path, str, int]]:
+    """The carved training collections beside the pit-carving dataset of the ``level_more_frames`` settings:
+    ``(folder, seed, frames)`` of the second (seed 1) and the third (seed 2)."""
+    return [(a.work_dir / "02_more_pit_carving", "1", a.more_frames),
+            (a.work_dir / "02_more2_pit_carving", "2", a.more_frames_2)]
+
+
 def collect_carved(collect_tree: Path, a, more: list[tuple[Path, str, int]]) -> int:
     """The pit-carving dataset (``<work-dir>/02_pit_carving``, the profile's seed and size) and each further
     carved training collection ``(folder, seed, frames)`` (native backend) -> the first failing exit code,
@@ -426,8 +435,7 @@ def level_more_frames(tree: Path, collect_tree: Path, a, seeds: list[str], num_s
     if a.next_pit_carve_depth_m <= 0:
         return 0
     carve = a.work_dir / "02_pit_carving"
-    more = [(a.work_dir / "02_more_pit_carving", "1", a.more_frames),
-            (a.work_dir / "02_more2_pit_carving", "2", a.more_frames_2)]
+    more = level_collections(a)
     if (rc := collect_carved(collect_tree, a, more)):
         return rc
     flags = {**ours(seeds), "--extra-train-dataset-dirs": [str(folder / "dataset") for folder, _, _ in more],
@@ -529,15 +537,15 @@ def keep_progress(src: Path, dst: Path, back: bool, carry: bool) -> None:
     restarting it), because the kept folder travels with every device call's 64 MiB working tree; restored
     (``back``) when the target has neither the finished run nor a progress file as far on; a kept progress
     file whose run is finished there is removed."""
-    for f in sorted((src / "progress").glob("[!.]*.npz")) if (back or carry) else []:
-        target = dst / "progress" / f.name
-        if (dst / "runs" / f.stem / "summary.json").is_file() or progress_steps(target) >= progress_steps(f):
+    for f in sorted((src / "progress").glob("[!.]*.npz")) if back or carry else []:
+        target, steps = dst / "progress" / f.name, progress_steps(f)
+        if (dst / "runs" / f.stem / "summary.json").is_file() or progress_steps(target) >= steps:
             continue
         target.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy2(f, target.with_name(f".{f.name}-copy"))
-        os.replace(target.with_name(f".{f.name}-copy"), target)
-        log(f"{'restored' if back else 'kept'} the progress of {f.stem} ({progress_steps(f)} steps) -> "
-            f"{target}")
+        tmp = target.with_name(f".{f.name}-copy")
+        shutil.copy2(f, tmp)
+        os.replace(tmp, target)
+        log(f"{'restored' if back else 'kept'} the progress of {f.stem} ({steps} steps) -> {target}")
     kept = src if back else dst
     for f in sorted((kept / "progress").glob("[!.]*.npz")):
         if (kept / "runs" / f.stem / "summary.json").is_file():

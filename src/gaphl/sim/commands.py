@@ -71,11 +71,22 @@ def steer_to_heading(command: jnp.ndarray, heading_target_rad, yaw_rad, cfg: Env
     return jnp.where(jnp.asarray(active) & moving, command.at[2].set(yaw_rate), command)
 
 
+def follow_heading(key: jax.Array, redraw, command: jnp.ndarray, heading_target_rad, yaw_rad, cfg: EnvConfig,
+                   progress=1.0, active=True) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """One control step of the heading command: a new target from ``key`` where ``redraw`` (traced bool: a
+    command was drawn), then :func:`steer_to_heading` -> (command, target). Without
+    ``cfg.heading_command`` (the paper's preset) both come back unchanged and nothing is drawn."""
+    if not cfg.heading_command:
+        return command, jnp.asarray(heading_target_rad, jnp.float32)
+    target = jnp.where(redraw, sample_heading_rad(key), heading_target_rad)
+    return steer_to_heading(command, target, yaw_rad, cfg, progress, active), target
+
+
 def is_standing(command: jnp.ndarray, threshold: float) -> jnp.ndarray:
     """Bool (): a stand command, |v_cmd_xy| and |yaw rate| both below ``threshold``
     (``EnvConfig.standing_speed_threshold``)."""
     return (jnp.linalg.norm(command[:2]) < threshold) & (jnp.abs(command[2]) < threshold)
 
 
-__all__ = ["command_ranges", "is_standing", "sample_command", "sample_heading_rad", "steer_to_heading",
-           "wrap_to_pi"]
+__all__ = ["command_ranges", "follow_heading", "is_standing", "sample_command", "sample_heading_rad",
+           "steer_to_heading", "wrap_to_pi"]

@@ -499,8 +499,8 @@ class GaphlEnv(Env):
         sampled = commands.sample_command(k[1], cfg, progress)
         command = sampled if command is None else jnp.where(fixed, command, sampled)
         yaw_rad, spawn_xy = spawn.spawn_yaw_xy(k[2], k[3], fixed, yaw_rad, cfg.spawn_xy_noise_m)
-        heading_target = commands.sample_heading_rad(jax.random.fold_in(k[1], 1))
-        command = commands.steer_to_heading(command, heading_target, yaw_rad, cfg, progress, active=~fixed)
+        command, heading_target = commands.follow_heading(jax.random.fold_in(k[1], 1), True, command, 0.0,
+                                                          yaw_rad, cfg, progress, active=~fixed)
         base_pos, quat = spawn.base_pose(spawn_xy, yaw_rad,
                                          T.terrain_height_at(local_terrain(terrain, spawn_xy), spawn_xy))
         q = spawn.initial_joint_pos_rad(k[4], self.default_pose, fixed, cfg.initial_joint_noise_rad,
@@ -514,8 +514,7 @@ class GaphlEnv(Env):
                                    pushes_enabled=cfg.pushes_enabled, nominal_where=fixed)
         info = initial_info(k[6], k[7], terrain_type, level, terrain, command, fixed, spawn_xy, yaw_rad, dr,
                             qpos, cfg, carry)
-        if cfg.heading_command:
-            info["heading_target_rad"] = heading_target
+        info["heading_target_rad"] = heading_target
         local = local_terrain(terrain, qpos[0:2])
         height_gt = grid_heightmap(local, qpos[0:3], yaw_rad)
         foot_height = contacts.foot_height(local, data.site_xpos[self.ids.foot_sites])
@@ -630,13 +629,12 @@ class GaphlEnv(Env):
         resample = (step_count % cfg.command_resample_steps == 0) & ~info["command_fixed"]
         progress = curriculum(info, "curriculum_progress")
         command = jnp.where(resample, commands.sample_command(k_cmd, cfg, progress), info["command"])
-        heading_target = jnp.where(resample, commands.sample_heading_rad(jax.random.fold_in(k_cmd, 1)),
-                                   info["heading_target_rad"])
-        command = commands.steer_to_heading(command, heading_target, m.yaw, cfg, progress,
-                                            active=~info["command_fixed"])
+        command, heading_target = commands.follow_heading(jax.random.fold_in(k_cmd, 1), resample, command,
+                                                          info["heading_target_rad"], m.yaw, cfg, progress,
+                                                          active=~info["command_fixed"])
         return {
             **info, "rng": rng, "step_count": step_count, "command": command,
-            "heading_target_rad": heading_target if cfg.heading_command else info["heading_target_rad"],
+            "heading_target_rad": heading_target,
             "gait_phase": act.gait_phase, "gait_frequency_hz": act.gait_frequency_hz,
             "gait_filter_hz": act.gait_filter_hz, "prev_action": act.action,
             "prev_prev_action": info["prev_action"],
