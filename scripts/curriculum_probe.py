@@ -19,6 +19,10 @@ as the env's rule is; ``--heading on|off`` sets ``EnvConfig.heading_command`` fo
 or steered to a drawn heading): the promotion odds of the policy itself under either command distribution.
 ``--stochastic`` samples the actions as the trainer's rollouts do (the mean plus the policy's ``log_std``
 noise), where the default rolls out the action mean (the deployed policy).
+
+Beside the verdict, the stage-04 safety judge the curriculum does not apply: the share of episodes in which a
+joint went past its hard stop by more than stage 04's ``joint_limit_margin_rad`` (0.05 rad) before the
+episode's end, the worst overshoot and the joint and stop that failed most (``right_ankle_pitch>hi``).
 """
 
 from __future__ import annotations
@@ -32,10 +36,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from gaphl.core import compile_cache
+from gaphl.evaluation import protocol
 from gaphl.evaluation import rollout as er
 from gaphl.rl import checkpoint
 from gaphl.sim import env as env_lib
 from gaphl.sim import terrain as T
+from gaphl.sim.robot import constants as rc
 
 
 def first_end_step(done: np.ndarray) -> np.ndarray:
@@ -60,6 +66,57 @@ def judge_episodes(base_xy_m: np.ndarray, done: np.ndarray, command_speed_m_s: f
     promoted = distance > tile_size_m / 2
     demoted = ~promoted & (distance < 0.5 * command_speed_m_s * episode_length_s)
     return {"distance_m": distance, "fell": fell, "promoted": promoted, "demoted": demoted, "end_step": end}
+
+
+def past_stops(joint_pos_rad: np.ndarray, joint_range_rad: np.ndarray, end_step: np.ndarray,
+               margin_rad: float) -> dict[str, np.ndarray]:
+    """``joint_pos_rad`` (T, N, J) against ``joint_range_rad`` (J, 2) up to each env's ``end_step`` (N,) ->
+    ``overshoot_rad`` (N,) the largest distance past a stop (0 if never past one), ``past_stop`` (N,) it
+    exceeds ``margin_rad`` (stage 04's joint-limit failure), ``stop`` (N,) the joint and stop of the largest
+    overshoot (``<joint>>hi`` / ``<joint><lo``; "" when not past a stop)."""
+    q = np.asarray(joint_pos_rad, np.float64)
+    lo, hi = np.asarray(joint_range_rad, np.float64).T
+    steps = np.arange(q.shape[0])[:, None] <= np.asarray(end_step)[None]       # (T, N)
+    over = np.maximum(lo - q, q - hi) * steps[..., None]                       # (T, N, J), 0 after the end
+    over = np.maximum(over, 0.0)
+    worst = over.max(axis=(0, 2))
+    joint = over.max(axis=0).argmax(axis=-1)
+    t_worst = over.max(axis=2).argmax(axis=0)
+    upper = q[t_worst, np.arange(q.shape[1]), joint] > hi[joint]
+    stop = np.array([f"{rc.JOINT_NAMES[j]}{'>hi' if u else '<lo'}" if w > 0 else ""
+                     for j, u, w in zip(joint, upper, worst, strict=True)])
+    return {"overshoot_rad": worst, "past_stop": worst > margin_rad, "stop": stop}
+
+
+def most_common(names: np.ndarray) -> str:
+    """The most frequent name (the first of a tie, in order of appearance); "" for none."""
+    names = [str(x) for x in names]
+    return max(names, key=lambda x: (names.count(x), -names.index(x))) if names else ""
+
+
+def level_table(terrain: str, level_list: list[int], levels: np.ndarray, per_env: dict) -> list[dict]:
+    """Print the per-level markdown table of the per-env figures (the verdict, the rise, the stops) and
+    return its rows."""
+    print("| level | geometry | promoted | demoted | fell | distance m (mean, min) | base rise m (mean) "
+          "| past a stop (> 0.05 rad) | overshoot rad (mean) | stop most passed |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    rows = []
+    for level in level_list:
+        m = levels == level
+        geometry = ", ".join(f"{k} {v:.3f}" for k, v in T.tile_difficulty_params(terrain, level).items())
+        row = {"level": level, "geometry": geometry, "envs": int(m.sum()),
+               **{k: float(per_env[k][m].mean()) for k in ("promoted", "demoted", "fell", "past_stop")},
+               "distance_m_mean": float(per_env["distance_m"][m].mean()),
+               "distance_m_min": float(per_env["distance_m"][m].min()),
+               "base_rise_m_mean": float(per_env["rise_m"][m].mean()),
+               "overshoot_rad_mean": float(per_env["overshoot_rad"][m].mean()),
+               "stop_most_passed": most_common(per_env["stop"][m & per_env["past_stop"]])}
+        rows.append(row)
+        print(f"| {level} | {geometry or '-'} | {row['promoted']:.2f} | {row['demoted']:.2f} | "
+              f"{row['fell']:.2f} | {row['distance_m_mean']:.2f}, {row['distance_m_min']:.2f} | "
+              f"{row['base_rise_m_mean']:.3f} | {row['past_stop']:.2f} | {row['overshoot_rad_mean']:.3f} | "
+              f"{row['stop_most_passed'] or '-'} |")
+    return rows
 
 
 def main() -> None:
@@ -113,6 +170,7 @@ def main() -> None:
                 action = action + jnp.exp(policy.params["log_std"]) * jax.random.normal(k_noise, action.shape)
             nxt = env.step(state, action)
             return nxt, {"base_pos": state.info["base_pos"], "done": nxt.done,
+                         "joint_pos": nxt.pipeline_state.qpos[:, env.joint_qpos_adr],
                          "speed": jnp.linalg.norm(state.info["command"][:, :2], axis=-1)}
 
         return jax.lax.scan(step, state, jax.random.split(k_noise_all, steps))[1]
@@ -125,26 +183,14 @@ def main() -> None:
         speed = (rec["speed"] * upto).sum(0) / upto.sum(0)
     verdict = judge_episodes(pos[..., :2], rec["done"], speed, seconds)
     rise_m = np.array([pos[: verdict["end_step"][i] + 1, i, 2].max() - pos[0, i, 2] for i in range(n)])
-    rows = []
+    stops = past_stops(rec["joint_pos"], rc.JOINT_RANGE_RAD, verdict["end_step"],
+                       protocol.SuccessCriteria().joint_limit_margin_rad)
     commands = (f"command {a.vx} m/s forward" if a.commands == "fixed" else
                 f"training commands (heading_command {cfg.heading_command})")
     commands += ", sampled actions" if a.stochastic else ", action means"
     print(f"{a.terrain}, {a.actor}, {commands}, {seconds:.0f} s episodes, {a.envs_per_level} "
           f"envs a level, backend {a.backend}")
-    print("| level | geometry | promoted | demoted | fell | distance m (mean, min) | base rise m (mean) |")
-    print("|---|---|---|---|---|---|---|")
-    for level in a.levels:
-        m = levels == level
-        geometry = ", ".join(f"{k} {v:.3f}" for k, v in T.tile_difficulty_params(a.terrain, level).items())
-        row = {"level": level, "geometry": geometry, "envs": int(m.sum()),
-               **{k: float(verdict[k][m].mean()) for k in ("promoted", "demoted", "fell")},
-               "distance_m_mean": float(verdict["distance_m"][m].mean()),
-               "distance_m_min": float(verdict["distance_m"][m].min()),
-               "base_rise_m_mean": float(rise_m[m].mean())}
-        rows.append(row)
-        print(f"| {level} | {geometry or '-'} | {row['promoted']:.2f} | {row['demoted']:.2f} | "
-              f"{row['fell']:.2f} | {row['distance_m_mean']:.2f}, {row['distance_m_min']:.2f} | "
-              f"{row['base_rise_m_mean']:.3f} |")
+    rows = level_table(a.terrain, a.levels, levels, {**verdict, **stops, "rise_m": rise_m})
     if a.json:
         with open(a.json, "w") as f:
             json.dump({"terrain": a.terrain, "actor": a.actor, "commands": a.commands,

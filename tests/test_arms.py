@@ -60,6 +60,26 @@ def test_score_is_the_mean_of_the_last_five_and_keep_best_ranks(tmp_path, capsys
     assert capsys.readouterr().out.split() == ["b", str(tmp_path / "b" / "01" / "policies")]
 
 
+def test_the_report_shows_each_arms_terrain_levels(tmp_path):
+    rows = [{"iteration": i, "env_steps": 96 * i, "terrain_level/all": lv,
+             "terrain_level/pyramid_stairs_up": 2 * lv}
+            for i, lv in enumerate([9.0, 1.0, 2.0, 3.0, 4.0, 5.0], 1)]
+    rows.insert(3, {"iteration": 99, "env_steps": 1})  # a row without levels is skipped, not counted as 0
+    assert arms.last_mean(rows, "terrain_level/all") == "3.00"  # (1 + 2 + 3 + 4 + 5) / 5
+    assert arms.last_mean(rows, "terrain_level/all", n=2) == "4.50"
+    assert arms.last_mean(rows, "terrain_level/pyramid_stairs_up") == "6.00"
+    assert arms.last_mean(rows, "terrain_level/gaps") == "-"
+    path = tmp_path / "a" / "ckpt" / "sts" / "metrics.jsonl"
+    path.parent.mkdir(parents=True)
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    (tmp_path / "arms.json").write_text(json.dumps({"arms": [{"name": "a", "recipe": "walk_flat"}],
+                                                    "calls": []}))
+    line = next(x for x in arms.report(tmp_path).splitlines() if x.startswith("| a |"))
+    assert "| 3.00 | 6.00 |" in line
+    arms.plot(tmp_path, tmp_path / "r.png")
+    assert (tmp_path / "r.png").stat().st_size > 0
+
+
 @pytest.mark.slow
 def test_two_arms_side_by_side_then_the_best_continues(tmp_path, monkeypatch):
     """Two recipe arms of the fake env in one call (own processes, own state), a report with both at equal env

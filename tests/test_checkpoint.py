@@ -1,5 +1,6 @@
 """Training checkpoints (atomic, pruned) and self-describing policy folders."""
 
+import dataclasses
 import json
 
 import jax
@@ -155,3 +156,27 @@ def test_warm_start_from_policy_and_transfer_round_trip(tmp_path):
     assert float(back.curriculum_progress) == pytest.approx(0.4) and int(back.iteration) == 7
     np.testing.assert_allclose(back.normalizer.mean[k], norm.mean[k])
     assert back.env_state is fresh.env_state
+
+
+def test_the_transfer_checkpoint_carries_the_terrain_levels(tmp_path):
+    """curriculum.npz beside the transfer state: every env's terrain type and level, read back as saved; none
+    for an env without a terrain curriculum; a malformed file is an error naming it."""
+    from types import SimpleNamespace
+
+    from gaphl.rl.ppo import TrainingState
+
+    info = {"terrain_type": jnp.array([1, 4, 4], jnp.int32), "terrain_level": jnp.array([0, 6, 9], jnp.int32)}
+    state = SimpleNamespace(env_state=SimpleNamespace(info=info))
+    np.testing.assert_array_equal(checkpoint.curriculum_arrays(state)["terrain_level"], [0, 6, 9])
+    assert checkpoint.curriculum_arrays(SimpleNamespace(env_state=SimpleNamespace(info={}))) is None
+    assert "env_state" in {f.name for f in dataclasses.fields(TrainingState)}
+    path = checkpoint.save_training_state(tmp_path / "transfer", {"w": jnp.ones(2)}, 3,
+                                          extra=checkpoint.curriculum_arrays(state))
+    back = checkpoint.transfer_curriculum(path)
+    np.testing.assert_array_equal(back["terrain_type"], [1, 4, 4])
+    np.testing.assert_array_equal(back["terrain_level"], [0, 6, 9])
+    assert checkpoint.transfer_curriculum(checkpoint.save_training_state(tmp_path / "t2", {"w": jnp.ones(2)},
+                                                                         3)) is None  # older checkpoints
+    np.savez(path / checkpoint.CURRICULUM_FILE, terrain_type=np.zeros(3, np.int32))
+    with pytest.raises(ValueError, match="curriculum.npz: expected terrain_type and terrain_level"):
+        checkpoint.transfer_curriculum(path)

@@ -32,3 +32,20 @@ def test_judge_episodes_by_hand():
                              tile_size_m=8.0)
     assert w["demoted"].tolist() == [False, True, False]   # 3.0 < 0.5 * 0.4 * 20 = 4; 2.4 < 0 is not
     assert probe.first_end_step(done).tolist() == [4, 4, 3]
+
+
+def test_past_stops_by_hand():
+    from gaphl.sim.robot import constants as rc
+
+    j = rc.JOINT_NAMES.index("right_ankle_pitch")
+    lo, hi = (float(x) for x in rc.JOINT_RANGE_RAD[j])
+    q = np.zeros((4, 3, len(rc.JOINT_NAMES)))
+    q[1, 0, j] = hi + 0.08                       # env 0: 0.08 rad past the upper stop at step 1
+    q[2, 1, j] = lo - 0.03                       # env 1: 0.03 past the lower one: within stage 04's margin
+    q[3, 2, j] = hi + 0.30                       # env 2: past it only after its episode ended (step 2)
+    out = probe.past_stops(q, rc.JOINT_RANGE_RAD, end_step=np.array([3, 3, 2]), margin_rad=0.05)
+    np.testing.assert_allclose(out["overshoot_rad"], [0.08, 0.03, 0.0], atol=1e-6)
+    assert out["past_stop"].tolist() == [True, False, False]
+    assert out["stop"].tolist() == ["right_ankle_pitch>hi", "right_ankle_pitch<lo", ""]
+    assert probe.most_common(np.array(["a<lo", "b>hi", "b>hi", "a<lo", "c>hi"])) == "a<lo"  # tie: the first
+    assert probe.most_common(np.array([], dtype=str)) == ""

@@ -277,3 +277,36 @@ def test_joint_targets_by_hand():
     np.testing.assert_allclose(q[:, 0], 0.35, rtol=1e-6)
     np.testing.assert_allclose(q[:, 1:], 0.1, rtol=1e-6)
     assert q.shape == (2, 31)
+
+
+def test_a_joint_past_its_hard_stop_terminates_only_when_asked():
+    """``terminate_past_joint_stop``: more than JOINT_STOP_MARGIN_RAD past a hard stop ends the episode (stage
+    04's joint-limit failure); off (the paper's preset) it does not, and nothing else changes."""
+    from types import SimpleNamespace
+
+    from gaphl.sim import terminations
+
+    def measured(overshoot_rad):  # standing, upright, nothing at the terrain: only the stop can end it
+        return SimpleNamespace(body_clearance_m=jnp.ones(10), base_height=jnp.float32(0.84),
+                               gravity=jnp.array([0.0, 0.0, -1.0]), finite=jnp.bool_(True),
+                               joint_stop_overshoot_rad=jnp.float32(overshoot_rad))
+
+    info = {"step_count": jnp.int32(3)}
+    margin = terminations.JOINT_STOP_MARGIN_RAD
+    on = env_lib.GaphlEnv.__new__(env_lib.GaphlEnv)
+    on.cfg = dataclasses.replace(env_lib.default_config(), terminate_past_joint_stop=True)
+    off = env_lib.GaphlEnv.__new__(env_lib.GaphlEnv)
+    off.cfg = env_lib.default_config()
+    assert not off.cfg.terminate_past_joint_stop
+    assert bool(on._terminate(measured(margin + 0.01), info)[0])
+    assert not bool(on._terminate(measured(margin - 0.01), info)[0])
+    assert not bool(off._terminate(measured(margin + 0.5), info)[0])
+
+
+def test_the_step_measures_the_share_past_a_hard_stop(sim):
+    env, reset_from, step = sim
+    state = flat_batch(reset_from, [0.0, 0.0, 0.0])
+    assert "measure/past_joint_stop" in state.metrics
+    state = step(state, jnp.zeros((N, env.action_size)))
+    # standing: inside every range
+    np.testing.assert_array_equal(state.metrics["measure/past_joint_stop"], 0.0)

@@ -79,9 +79,12 @@ def test_joint_limit_margin():
     tr["joint_pos_rad"][0, 10, 1] = 1.06
     out = _judge(tr)
     assert out["reason"][0] == protocol.JOINT_LIMIT and out["joint_limit_joint"][0] == 1
+    assert out["joint_limit_side"][0] == 1  # 1.06 > 1.0 + 0.05: past the upper stop
     tr["joint_pos_rad"][0, 10, 0] = -9.0  # two joints out at the failing step: the lower index is named
-    assert _judge(tr)["joint_limit_joint"][0] == 0
+    out = _judge(tr)
+    assert out["joint_limit_joint"][0] == 0 and out["joint_limit_side"][0] == -1  # -9 is below its range
     assert _judge(_traj())["joint_limit_joint"][0] == -1  # a success names none
+    assert _judge(_traj())["joint_limit_side"][0] == 0
 
 
 def test_joint_limit_counts_name_the_joints_most_first():
@@ -92,6 +95,8 @@ def test_joint_limit_counts_name_the_joints_most_first():
     assert counts == {rc.JOINT_NAMES[3]: 3, rc.JOINT_NAMES[0]: 2, rc.JOINT_NAMES[7]: 1}
     assert list(counts) == [rc.JOINT_NAMES[3], rc.JOINT_NAMES[0], rc.JOINT_NAMES[7]]
     assert er.joint_limit_counts(np.array([-1, -1])) == {}
+    sided = er.joint_limit_counts(np.array([3, 3, 3, -1]), np.array([1, -1, 1, 0]))  # the stop is named
+    assert sided == {rc.JOINT_NAMES[3] + ">hi": 2, rc.JOINT_NAMES[3] + "<lo": 1}
 
 
 def test_sustained_torque_saturation_only():

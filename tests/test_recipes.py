@@ -196,3 +196,14 @@ def test_walk_terrain_v3_is_v2_noclock_with_foot_clearance_only():
     old.pop("clearance_height_m")
     old["reward_scales"] = {k: v for k, v in old["reward_scales"].items() if k != "foot_clearance"}
     assert recipes.env_config_from_dict(old) == v2.env
+
+
+def test_walk_terrain_v5_is_v4_limits_with_the_stop_termination_only():
+    v4, v5 = recipes.get("walk_terrain_v4_limits_noclock"), recipes.get("walk_terrain_v5_stop_noclock")
+    assert v5.env.terminate_past_joint_stop and not v4.env.terminate_past_joint_stop
+    assert not recipes.get("paper").env.terminate_past_joint_stop  # the paper's preset only penalizes
+    assert dataclasses.replace(v5.env, terminate_past_joint_stop=False) == v4.env
+    assert v5.ppo == v4.ppo and v5.network == v4.network
+    old = recipes.env_config_to_dict(v4.env)  # a policy folder from before the flag loads with it off
+    old.pop("terminate_past_joint_stop")
+    assert recipes.env_config_from_dict(old) == v4.env

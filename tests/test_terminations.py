@@ -52,3 +52,17 @@ def test_fallen_on_jax_matches_numpy_and_jits():
     np.testing.assert_array_equal(np.asarray(out), [c[2] for c in CASES])
     per_env = jax.vmap(terminations.fallen, in_axes=(0, 0, None, None))(h, g, 0.45, 1.0)  # the env's call
     np.testing.assert_array_equal(np.asarray(per_env), [c[2] for c in CASES])
+
+
+def test_joint_stop_overshoot_by_hand_on_numpy_and_jax():
+    import jax.numpy as jnp
+
+    rng = np.array([[-0.9, 0.5], [0.0, 2.0]])           # an ankle pitch and a knee, rad
+    q = np.array([[0.56, 1.0],                          # 0.06 past the ankle's upper stop
+                  [-0.93, -0.2],                        # 0.03 past its lower one; the knee 0.2 past 0
+                  [0.0, 1.0]])                          # inside both
+    want = np.array([[0.06, 0.0], [0.03, 0.2], [0.0, 0.0]])
+    np.testing.assert_allclose(terminations.joint_stop_overshoot(q, rng), want, atol=1e-12)
+    out = terminations.joint_stop_overshoot(jnp.asarray(q, jnp.float32), jnp.asarray(rng, jnp.float32))
+    np.testing.assert_allclose(np.asarray(out), want, atol=1e-6)
+    assert terminations.JOINT_STOP_MARGIN_RAD == 0.05   # stage 04's margin: 0.06 fails, 0.03 does not

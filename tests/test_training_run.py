@@ -183,3 +183,41 @@ def test_plot_curves_writes_both_figures_and_no_temp_file(tmp_path):
     run.plot_curves(tmp_path, {"sts": [{"iteration": 1, "episode_return": 2.0, "terrain_level/teacher": 1.0}],
                                "baseline": []})
     assert sorted(p.name for p in tmp_path.iterdir()) == ["reward.png", "terrain_level.png"]
+
+
+def test_continue_curriculum_resets_the_envs_at_the_saved_levels(capsys):
+    """Env i goes on at saved pair i mod N_saved (another num_envs keeps the distribution); an env without a
+    curriculum, or without one of the saved types, keeps its fresh episodes and says why."""
+    import dataclasses as dc
+    from types import SimpleNamespace
+
+    import jax
+    import jax.numpy as jnp
+
+    def reset_from(keys, types, levels, box_pos, box_half, command, yaw, fixed):  # jitted by the caller
+        return {"types": types, "levels": levels, "fixed": fixed, "envs": jnp.int32(keys.shape[0])}
+
+    @dc.dataclass(frozen=True)
+    class State:
+        episode_length: jax.Array
+        key: jax.Array
+        env_state: object = "fresh"
+
+        def replace(self, **kw):
+            return dc.replace(self, **kw)
+
+    env = SimpleNamespace(cfg=SimpleNamespace(curriculum_enabled=True), terrain_type_ids=jnp.array([1, 4, 5]),
+                          reset_from=reset_from)
+    saved = {"terrain_type": np.array([4, 1], np.int32), "terrain_level": np.array([6, 2], np.int32)}
+    state = State(jnp.zeros(5), jax.random.PRNGKey(0))
+    out = run.continue_curriculum(state, env, saved, "sts").env_state
+    assert np.asarray(out["types"]).tolist() == [4, 1, 4, 1, 4]  # env i <- saved pair i mod 2
+    assert np.asarray(out["levels"]).tolist() == [6, 2, 6, 2, 6]
+    assert not bool(out["fixed"]) and int(out["envs"]) == 5  # new tiles drawn at those levels, one key each
+    assert "mean 4.40 over 5 envs (2 saved)" in capsys.readouterr().out  # (6 + 2 + 6 + 2 + 6) / 5
+    other_types = SimpleNamespace(cfg=env.cfg, terrain_type_ids=jnp.array([0]), reset_from=reset_from)
+    assert run.continue_curriculum(state, other_types, saved, "sts") is state
+    flat = SimpleNamespace(cfg=SimpleNamespace(curriculum_enabled=False),
+                           terrain_type_ids=env.terrain_type_ids, reset_from=reset_from)
+    assert run.continue_curriculum(state, flat, saved, "sts") is state
+    assert capsys.readouterr().out.count("fresh levels") == 2

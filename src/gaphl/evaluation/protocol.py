@@ -64,7 +64,7 @@ class SuccessCriteria:
     contact_margin_m: float = 0.0
     """Body contact if a non-foot body point is closer than this to the terrain surface
     (<= 0: penetration)."""
-    joint_limit_margin_rad: float = 0.05
+    joint_limit_margin_rad: float = terminations.JOINT_STOP_MARGIN_RAD
     """Joint-limit violation if a joint leaves its range by more than this."""
     max_torque_saturation_s: float = 0.5
     """Torque-limit violation if some joint's demanded torque exceeds its limit longer than this."""
@@ -177,7 +177,7 @@ def judge_rollouts(
     Returns dict with ``success`` [B] bool, ``reason`` [B] int (REASON_NAMES), ``distance_m`` [B] (progress
     along the direction at the end or at the first failure), ``steps_to_goal`` [B] (-1 if never reached),
     ``joint_limit_joint`` [B] (for a JOINT_LIMIT failure the first joint index out of its range then, else
-    -1).
+    -1), ``joint_limit_side`` [B] (+1: that joint passed its upper stop, -1: its lower, 0: no such failure).
     """
     base_pos_m = np.asarray(base_pos_m, dtype=np.float64)
     b, t, _ = base_pos_m.shape
@@ -194,9 +194,9 @@ def judge_rollouts(
         fall = fall | np.asarray(terminated, dtype=bool)
     contact = np.asarray(body_clearance_m) < criteria.contact_margin_m
     q = np.asarray(joint_pos_rad)
-    lo, hi = np.asarray(joint_range_rad)[:, 0], np.asarray(joint_range_rad)[:, 1]
-    margin = criteria.joint_limit_margin_rad
-    out_of_range = (q < lo - margin) | (q > hi + margin)  # [B, T, J]
+    hi = np.asarray(joint_range_rad)[:, 1]
+    overshoot = terminations.joint_stop_overshoot(q, np.asarray(joint_range_rad))  # [B, T, J] rad
+    out_of_range = overshoot > criteria.joint_limit_margin_rad
     joint_violation = out_of_range.any(axis=-1)
     saturated = np.any(np.abs(np.asarray(demanded_torque_nm)) > np.asarray(torque_limit_nm), axis=-1)
     max_run_steps = int(math.floor(criteria.max_torque_saturation_s / criteria.ctrl_dt_s))
@@ -226,11 +226,14 @@ def judge_rollouts(
     # which joint left its range (the lowest index among those out at the failing step): the "why" of a
     # joint-limit failure, -1 for every other outcome
     limit_joint = np.where(reason == JOINT_LIMIT, out_of_range[np.arange(b), end].argmax(axis=-1), -1)
+    # and which stop it passed: +1 the upper (q > hi + margin), -1 the lower, 0 for every other outcome
+    q_end = q[np.arange(b), end, np.maximum(limit_joint, 0)]
+    limit_side = np.where(limit_joint < 0, 0, np.where(q_end > hi[np.maximum(limit_joint, 0)], 1, -1))
     if terminated is not None:  # the step of an env termination already shows the reset robot
         end = np.where((reason != SUCCESS) & (reason != TIMEOUT), np.maximum(end - 1, 0), end)
     distance = progress[np.arange(b), end]
     return {"success": reason == SUCCESS, "reason": reason, "distance_m": distance,
-            "steps_to_goal": steps_to_goal, "joint_limit_joint": limit_joint}
+            "steps_to_goal": steps_to_goal, "joint_limit_joint": limit_joint, "joint_limit_side": limit_side}
 
 
 def wilson_interval(successes: int, trials: int, confidence: float = 0.95) -> tuple[float, float]:

@@ -218,16 +218,21 @@ def judge_cell(recs: dict, batch: ScenarioBatch, index: int, s: protocol.Scenari
     summary.update(scenario=s.name, method=label, mode=mode,
                    mean_distance_m=float(np.mean(judged["distance_m"])),
                    mean_gait_frequency_hz=float(np.mean(recs["gait_frequency_hz"][sel, :steps])),
-                   joint_limit_joints=joint_limit_counts(judged["joint_limit_joint"]))
+                   joint_limit_joints=joint_limit_counts(judged["joint_limit_joint"],
+                                                         judged["joint_limit_side"]))
     return summary, judged
 
 
-def joint_limit_counts(joint_index: np.ndarray) -> dict[str, int]:
-    """``judge_rollouts``' joint_limit_joint -> {joint name: rollouts that failed on it}, most first."""
+def joint_limit_counts(joint_index: np.ndarray, side: np.ndarray | None = None) -> dict[str, int]:
+    """``judge_rollouts``' joint_limit_joint -> {joint name: rollouts that failed on it}, most first; with its
+    ``joint_limit_side`` the name says the stop: ``right_ankle_pitch>hi`` (past the upper), ``...<lo``."""
     joint_index = np.asarray(joint_index)
-    idx, counts = np.unique(joint_index[joint_index >= 0], return_counts=True)
-    order = np.argsort(-counts, kind="stable")
-    return {rc.JOINT_NAMES[int(idx[k])]: int(counts[k]) for k in order}
+    side = np.zeros_like(joint_index) if side is None else np.asarray(side)
+    keys = [(int(j), int(sd)) for j, sd in zip(joint_index, side, strict=True) if j >= 0]
+    names = [rc.JOINT_NAMES[j] + {1: ">hi", -1: "<lo", 0: ""}[sd] for j, sd in keys]
+    uniq, counts = np.unique(np.asarray(names, dtype=object), return_counts=True) if names else ([], [])
+    order = sorted(range(len(uniq)), key=lambda k: (-counts[k], names.index(uniq[k])))
+    return {str(uniq[k]): int(counts[k]) for k in order}
 
 
 def write_cell_videos(folder: Path, label: str, mode: str, s: protocol.Scenario, judged: dict, recs: dict,

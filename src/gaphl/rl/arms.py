@@ -55,6 +55,9 @@ PROBES = (
     ("action_std", "action std", "{:.3f}"),
 )
 """(metrics key, column, format) of the report's per-iteration table."""
+LEVEL_KEYS = (("terrain_level/all", "terrain level"), ("terrain_level/pyramid_stairs_up", "stairs-up level"))
+"""(metrics key, label) of the curriculum columns and panel: the mean level of the terrain curriculum (0-9)
+over all envs and over the stairs-up tiles, the skill the paper's stairs cells ask for."""
 SCORE_KEY = "probe/tracking_lin_vel"
 SCORE_ROWS = 5
 """An arm's score: the mean raw tracking of its last SCORE_ROWS logged iterations (the flat acceptance asks
@@ -274,19 +277,27 @@ def report(work: Path, every: int = 0) -> str:
         "## Where each arm stands",
         "",
         "| arm | recipe | iterations | env steps (M) | score (tracking, last 5) "
-        "| gait_diag 0.5 m/s: forward m/s "
-        "| step Hz | swing cm |",
-        "|---|---|---|---|---|---|---|---|",
+        + "".join(f"| {label} (last {SCORE_ROWS}) " for _, label in LEVEL_KEYS)
+        + "| gait_diag 0.5 m/s: forward m/s | step Hz | swing cm |",
+        "|---|---|---|---|---|" + "---|" * len(LEVEL_KEYS) + "---|---|---|",
     ]
     for a in arms:
         last = rows[a.name][-1] if rows[a.name] else {}
         diag = _read_diag(work, a)
         lines.append(
             f"| {a.name} | {a.recipe} | {last.get('iteration', 0)} | {last.get('env_steps', 0) / 1e6:.1f} | "
-            f"{score(rows[a.name]):.3f} | {diag.get('forward_speed_m_s', '-')} | "
+            f"{score(rows[a.name]):.3f} | "
+            + "".join(f"{last_mean(rows[a.name], key)} | " for key, _ in LEVEL_KEYS)
+            + f"{diag.get('forward_speed_m_s', '-')} | "
             f"{diag.get('step_rate_hz', '-')} | {diag.get('swing_height_cm', '-')} |"
         )
     return "\n".join(lines) + "\n"
+
+
+def last_mean(rows: Sequence[dict], key: str, n: int = SCORE_ROWS) -> str:
+    """The mean of ``key`` over the last ``n`` logged rows that have it, 2 decimals; "-" if none has it."""
+    vals = [r[key] for r in rows if r.get(key) is not None][-n:]
+    return f"{sum(vals) / len(vals):.2f}" if vals else "-"
 
 
 def _read_diag(work: Path, arm: Arm) -> dict:
@@ -303,7 +314,8 @@ def _read_diag(work: Path, arm: Arm) -> dict:
 
 
 def plot(work: Path, out_png: Path) -> None:
-    """Tracking and episode distance against env steps, one line per arm."""
+    """Tracking, episode distance and the terrain levels (all: solid, stairs up: dashed) against env steps,
+    one colour per arm."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -312,13 +324,18 @@ def plot(work: Path, out_png: Path) -> None:
     from gaphl.core.fileio import save_figure_atomic
 
     state = load_state(work)
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    for a in (Arm(**x) for x in state["arms"]):
+    fig, axes = plt.subplots(1, 3, figsize=(16, 4))
+    for i, a in enumerate(Arm(**x) for x in state["arms"]):
         rs = read_rows(work, a)
         steps = [r["env_steps"] / 1e6 for r in rs]
-        for ax, key in zip(axes, ("probe/tracking_lin_vel", "probe/episode_distance_m"), strict=True):
-            ax.plot(steps, [float("nan") if r.get(key) is None else r[key] for r in rs], label=a.name)
-    for ax, title in zip(axes, ("raw tracking_lin_vel", "episode distance (m)"), strict=True):
+        panels = [(axes[0], "probe/tracking_lin_vel", "-"), (axes[1], "probe/episode_distance_m", "-")]
+        panels += [(axes[2], key, ls) for (key, _), ls in zip(LEVEL_KEYS, ("-", "--"), strict=True)]
+        for ax, key, ls in panels:
+            ax.plot(steps, [float("nan") if r.get(key) is None else r[key] for r in rs], ls=ls, color=f"C{i}",
+                    label=a.name if ls == "-" else None)
+    titles = ("raw tracking_lin_vel", "episode distance (m)",
+              "terrain level: all (solid), stairs up (dashed)")
+    for ax, title in zip(axes, titles, strict=True):
         ax.set_xlabel("env steps (M)")
         ax.set_title(title)
         ax.grid(alpha=0.3)

@@ -62,8 +62,10 @@ def _checkpointer():
     return ocp.StandardCheckpointer()
 
 
-def save_training_state(ckpt_dir: str | os.PathLike, state: Any, iteration: int, keep: int = 2) -> Path:
-    """Save ``state`` to ``ckpt_dir/iter_<iteration>`` atomically; keep the newest ``keep`` checkpoints."""
+def save_training_state(ckpt_dir: str | os.PathLike, state: Any, iteration: int, keep: int = 2,
+                        extra: Mapping[str, np.ndarray] | None = None) -> Path:
+    """Save ``state`` to ``ckpt_dir/iter_<iteration>`` atomically; keep the newest ``keep`` checkpoints.
+    ``extra``: arrays written beside it as ``curriculum.npz`` (inside the same atomic rename)."""
     ckpt_dir = Path(ckpt_dir).absolute()
     ckpt_dir.mkdir(parents=True, exist_ok=True)
     final = ckpt_dir / f"iter_{iteration:08d}"
@@ -72,6 +74,8 @@ def save_training_state(ckpt_dir: str | os.PathLike, state: Any, iteration: int,
     ckptr.save(tmp / "state", _nonempty_leaves(jax.device_get(state)))
     ckptr.wait_until_finished()
     ckptr.close()
+    if extra:
+        np.savez(tmp / CURRICULUM_FILE, **{k: np.asarray(v) for k, v in extra.items()})
     (tmp / "meta.json").write_text(json.dumps({"iteration": int(iteration)}))
     if final.exists():
         shutil.rmtree(final)
@@ -129,6 +133,36 @@ ENV_FIELDS = ("env_state", "episode_return", "episode_length")
 """TrainingState fields that belong to the env batch (left out of transfer checkpoints)."""
 
 
+CURRICULUM_FILE = "curriculum.npz"
+"""Beside a transfer checkpoint's state: every env's terrain type and level at the save (``terrain_type``,
+``terrain_level`` (N,) int32), so a run carried to another machine goes on at the levels it had earned
+(:func:`transfer_curriculum`) instead of restarting the terrain curriculum."""
+
+
+def curriculum_arrays(state: Any) -> dict[str, np.ndarray] | None:
+    """The env batch's terrain types and levels (host numpy), None for an env without a terrain curriculum."""
+    info = getattr(getattr(state, "env_state", None), "info", None) or {}
+    if "terrain_type" not in info or "terrain_level" not in info:
+        return None
+    return {k: np.asarray(jax.device_get(info[k]), np.int32) for k in ("terrain_type", "terrain_level")}
+
+
+def transfer_curriculum(path: str | os.PathLike) -> dict[str, np.ndarray] | None:
+    """The :data:`CURRICULUM_FILE` of transfer checkpoint ``path`` (None if it has none: older checkpoints);
+    a file that does not hold two equal-length int arrays is an error naming it."""
+    f = Path(path) / CURRICULUM_FILE
+    if not f.is_file():
+        return None
+    with np.load(f) as z:
+        out = {k: np.asarray(z[k]) for k in z.files}
+    types, levels = out.get("terrain_type"), out.get("terrain_level")
+    if set(out) != {"terrain_type", "terrain_level"} or types.shape != levels.shape or types.ndim != 1 \
+            or types.size == 0:
+        raise ValueError(f"{f}: expected terrain_type and terrain_level, (N,) each; got "
+                         f"{ {k: v.shape for k, v in out.items()} }")
+    return out
+
+
 def _transfer_part(state: Any) -> dict:
     return {f.name: getattr(state, f.name) for f in dataclasses.fields(state) if f.name not in ENV_FIELDS}
 
@@ -137,8 +171,10 @@ def save_transfer_state(ckpt_dir: str | os.PathLike, state: Any, iteration: int,
     """Save the env-independent part of a TrainingState (networks, optimizers incl. the adapted learning rate,
     normalizer, counters, RNG key, curricula) to ``ckpt_dir/transfer/iter_<iteration>``: a few MB instead of
     the full state's env batch, so it travels between machines and can start another recipe's env
-    (:func:`restore_transfer_state`). Atomic like :func:`save_training_state`."""
-    return save_training_state(Path(ckpt_dir) / "transfer", _transfer_part(state), iteration, keep=keep)
+    (:func:`restore_transfer_state`), plus the env batch's terrain levels (:data:`CURRICULUM_FILE`). Atomic
+    like :func:`save_training_state`."""
+    return save_training_state(Path(ckpt_dir) / "transfer", _transfer_part(state), iteration, keep=keep,
+                               extra=curriculum_arrays(state))
 
 
 def latest_transfer_checkpoint(ckpt_dir: str | os.PathLike) -> Path | None:

@@ -128,6 +128,10 @@ def _walk_v4_env(limits: bool = False, **kw) -> env_lib.EnvConfig:
     return cfg
 
 
+def _walk_v5_env(**kw) -> env_lib.EnvConfig:
+    return dataclasses.replace(_walk_v4_env(limits=True, **kw), terminate_past_joint_stop=True)
+
+
 GAIT_SHAPING_TERMS = R.PROGRESS_GATED_TERMS
 """The positive-valued gait-shaping terms whose weights tracking must exceed twice over in the v2 recipes."""
 
@@ -179,13 +183,19 @@ RECIPES: dict[str, Recipe] = {
     "walk_terrain_v4_noclock": Recipe(
         "walk_terrain_v4_noclock", "walk_terrain_v3_noclock with heading commands (IsaacLab's: the yaw rate "
                                    "steers to a drawn heading, so the terrain curriculum's distance rule can "
-                                   "promote; continue from checkpoints/walk_terrain_clear_h100)",
+                                   "promote; continued from checkpoints/walk_terrain_clear_h100)",
         _walk_v4_env(terrain_types=STAIRS_WEIGHTED_TERRAINS, initial_level_max=2), _WALK_PPO, _WALK_NET),
     "walk_terrain_v4_limits_noclock": Recipe(
         "walk_terrain_v4_limits_noclock", "walk_terrain_v4_noclock + joint_pos_limits -1.0 (the anchors' "
                                           "weight; stage 04's stairs end at the ankle-pitch limit)",
         _walk_v4_env(limits=True, terrain_types=STAIRS_WEIGHTED_TERRAINS, initial_level_max=2), _WALK_PPO,
         _WALK_NET),
+    "walk_terrain_v5_stop_noclock": Recipe(
+        "walk_terrain_v5_stop_noclock",
+        "walk_terrain_v4_limits_noclock + a joint more than 0.05 rad past its hard stop ends the episode "
+        "(stage 04's joint-limit failure, judged in training: the v4 teacher passes a stop in 62-100 % of "
+        "its stairs-up training episodes; continue from checkpoints/walk_terrain_head_h100)",
+        _walk_v5_env(terrain_types=STAIRS_WEIGHTED_TERRAINS, initial_level_max=2), _WALK_PPO, _WALK_NET),
 }
 
 

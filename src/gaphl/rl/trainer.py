@@ -75,7 +75,7 @@ def learn(method: str, ppo_cfg: ppo.PPOConfig, net_cfg: networks.NetworkConfig, 
 
     # ---- init, resume or warm start
     state = ppo.init_training_state(env, ppo_cfg, net_cfg, jax.random.PRNGKey(seed))
-    state = run.start_state(state, method, *start)
+    state = run.start_state(state, method, *start, env=env)
     env_cfg = run.method_env_config(recipe, method)
     env_cfg_dict = recipes.env_config_to_dict(env_cfg)
     write_json_atomic(ckpt_dir / "recipe.json", {"recipe": recipe, "env": env_cfg_dict})

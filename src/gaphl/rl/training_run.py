@@ -142,8 +142,11 @@ def choose_start(ckpt_dir: Path, resume: bool, init_from: Path | None, init_from
     return "fresh", None
 
 
-def start_state(state: TrainingState, method: str, kind: str, source: Path | None) -> TrainingState:
-    """``state`` (fresh, this recipe's env) restored from ``choose_start``'s choice, saying so on stdout."""
+def start_state(state: TrainingState, method: str, kind: str, source: Path | None,
+                env: Any = None) -> TrainingState:
+    """``state`` (fresh, this recipe's env) restored from ``choose_start``'s choice, saying so on stdout. From
+    a transfer checkpoint with ``env`` given, the env batch goes on at the checkpoint's terrain levels
+    (:func:`continue_curriculum`)."""
     if kind == "resume":
         state = checkpoint.restore_training_state(source, state)
         print(f"[{method}] resumed from {source} (iteration {int(state.iteration)})", flush=True)
@@ -159,11 +162,42 @@ def start_state(state: TrainingState, method: str, kind: str, source: Path | Non
         recipe = json.loads(meta.read_text())["recipe"] if meta.is_file() else "?"
         print(f"[{method}] initialized from {latest} (recipe {recipe}, iteration {int(state.iteration)}; "
               f"fresh episodes)", flush=True)
+        saved = checkpoint.transfer_curriculum(latest)
+        if env is not None and saved is not None:
+            state = continue_curriculum(state, env, saved, method)
     elif kind == "policy":
         state = checkpoint.warm_start_from_policy(source, state)
         print(f"[{method}] warm start from {source} (iteration {int(state.iteration)}; fresh optimizers and "
               f"curricula)", flush=True)
     return state
+
+
+def continue_curriculum(state: TrainingState, env: Any, saved: dict, method: str) -> TrainingState:
+    """``state`` with its env batch reset on new tiles at the saved terrain types and levels
+    (``checkpoint.transfer_curriculum``; env i takes saved pair i mod N_saved, so another num_envs keeps the
+    distribution), saying so; unchanged, saying why, when this env has no terrain curriculum or lacks one
+    of the saved types (another recipe's terrain mix)."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from gaphl.sim import terrain as T
+
+    cfg, types, levels = getattr(env, "cfg", None), saved["terrain_type"], saved["terrain_level"]
+    allowed = set(np.asarray(getattr(env, "terrain_type_ids", [])).tolist())
+    if not getattr(cfg, "curriculum_enabled", False) or not set(types.tolist()) <= allowed:
+        print(f"[{method}] the checkpoint's terrain levels do not fit this env (no terrain curriculum, or "
+              f"other terrain types); fresh levels", flush=True)
+        return state
+    n = int(state.episode_length.shape[0])
+    idx = np.arange(n) % types.size
+    keys = jax.random.split(jax.random.fold_in(state.key, 0x7E55), n)
+    zeros = jnp.zeros((T.MAX_BOXES, 3))
+    env_state = jax.jit(env.reset_from)(keys, jnp.asarray(types[idx]), jnp.asarray(levels[idx]), zeros, zeros,
+                                        jnp.zeros(3), 0.0, False)
+    print(f"[{method}] terrain levels carried over from the checkpoint: mean {levels[idx].mean():.2f} over "
+          f"{n} envs ({types.size} saved)", flush=True)
+    return state.replace(env_state=env_state)
 
 
 # ---- what each iteration logs

@@ -207,6 +207,10 @@ class EnvConfig:
     """Base tilt from world up above which the robot has fallen."""
     body_contact_margin_m: float = 0.0
     """A torso/head/arm geom whose bounding sphere dips below terrain + margin terminates the episode."""
+    terminate_past_joint_stop: bool = False
+    """Terminate when a joint is more than ``terminations.JOINT_STOP_MARGIN_RAD`` past its hard stop: stage
+    04's joint-limit failure, judged in training too (off in the paper's preset, which only penalizes the
+    soft range through ``joint_pos_limits``)."""
     # feet
     contact_force_threshold_n: float = 5.0
     hold_search_m: float = 0.3
@@ -558,7 +562,7 @@ class GaphlEnv(Env):
         metrics = state_metrics.step_metrics(total, R.termination_reward(terminated, self.cfg),
                                              info["terrain_level"], curriculum(info, "penalty_scale"),
                                              m.contact, m.prev_air_time_s, m.body_clearance_m,
-                                             m.leg_contact_count)
+                                             m.leg_contact_count, m.joint_stop_overshoot_rad)
         metrics["probe/episode_distance_m"] = episode_distance_m(info)
         done = (terminated | timeout).astype(jnp.float32)
         return State(pipeline_state=data, obs=obs, reward=reward, done=done, metrics=metrics, info=info)
@@ -606,11 +610,14 @@ class GaphlEnv(Env):
 
     def _terminate(self, m: Measured, info: dict) -> tuple[jnp.ndarray, jnp.ndarray]:
         """(terminated, timeout), bools: a fall (base height or tilt), a torso/head/arm geom at the terrain,
-        or a non-finite state terminates; reaching ``episode_steps`` times out."""
+        a non-finite state or (``terminate_past_joint_stop``) a joint past its hard stop terminates; reaching
+        ``episode_steps`` times out."""
         cfg = self.cfg
         body_contact = jnp.any(m.body_clearance_m < cfg.body_contact_margin_m)
         fell = terminations.fallen(m.base_height, m.gravity, cfg.min_base_height_m, cfg.max_tilt_rad)
-        terminated = fell | body_contact | ~m.finite
+        past_stop = cfg.terminate_past_joint_stop & (
+            m.joint_stop_overshoot_rad > terminations.JOINT_STOP_MARGIN_RAD)
+        terminated = fell | body_contact | ~m.finite | past_stop
         timeout = info["step_count"] + 1 >= cfg.episode_steps
         return terminated, timeout
 

@@ -14,10 +14,11 @@ import jax
 import jax.numpy as jnp
 
 from gaphl.core.rotations import quat_rotate, quat_rotate_inv, quat_yaw, yaw_rotate_inv
-from gaphl.sim import commands, contacts, gait, physics, scene
+from gaphl.sim import commands, contacts, gait, physics, scene, terminations
 from gaphl.sim import rewards as R
 from gaphl.sim import terrain as T
 from gaphl.sim.model_ids import ModelIds
+from gaphl.sim.robot import constants as rc
 
 NUM_LOCAL_BOXES = 40
 """Boxes nearest to the base (xy footprint distance) that the height map and the foot queries read. Every tile
@@ -49,6 +50,7 @@ class Measured(NamedTuple):
     torque: jax.Array  # (31,) applied torque of the last physics step, N m
     body_clearance_m: jax.Array  # (10,) model_ids.BODY_CONTACT_GEOMS bounding-sphere clearance, m
     leg_contact_count: jax.Array  # () model_ids.UNDESIRED_CONTACT_GEOMS touching the terrain
+    joint_stop_overshoot_rad: jax.Array  # () the largest distance of a joint past its hard stop (0 inside)
     finite: jax.Array  # () bool, qpos and qvel finite
     reward_inputs: R.RewardInputs
 
@@ -115,6 +117,8 @@ def measure(data, info: dict, act, torque, torque_desired, ids: ModelIds, cfg, s
         prev_air_time_s=info["foot_air_time_s"], air_time_s=air, contact_time_s=contact_time,
         joint_acc=joint_acc, torque=torque, body_clearance_m=body_clearance,
         leg_contact_count=n_undesired,
+        joint_stop_overshoot_rad=jnp.max(terminations.joint_stop_overshoot(
+            x.joint_pos, jnp.asarray(rc.JOINT_RANGE_RAD, x.joint_pos.dtype))),
         finite=jnp.all(jnp.isfinite(qpos)) & jnp.all(jnp.isfinite(qvel)), reward_inputs=x)
 
 

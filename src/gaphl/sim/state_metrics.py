@@ -12,6 +12,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from gaphl.sim import rewards as R
+from gaphl.sim.terminations import JOINT_STOP_MARGIN_RAD
 
 PROBE_METRICS = (
     "probe/reward_unclipped", "probe/ang_vel_xy_sq", "probe/tracking_lin_vel", "probe/touchdowns",
@@ -21,11 +22,13 @@ PROBE_METRICS = (
 the termination penalty (per step, dt included), raw |w_xy|^2 (rad^2/s^2), raw tracking_lin_vel (in [0, 1]),
 feet touching down this step and their summed air time (s), and the distance from spawn (m, meaningful on done
 steps: the distance walked by the episode that just ended; the env's auto-reset writes it)."""
-MEASURE_METRICS = ("measure/body_clearance_m", "measure/leg_contact_count")
+MEASURE_METRICS = ("measure/body_clearance_m", "measure/leg_contact_count", "measure/past_joint_stop")
 """Measured safety quantities in ``State.metrics`` (per env step, 0 on a reset state), independent of any
 reward scale: the smallest clearance (m) of a torso/head/arm geom's bounding sphere above the terrain under it
 (``model_ids.BODY_CONTACT_GEOMS``; below ``body_contact_margin_m`` the episode terminates), and the number of
-thigh/shin geoms touching the terrain (``model_ids.UNDESIRED_CONTACT_GEOMS``: a knee hitting a step)."""
+thigh/shin geoms touching the terrain (``model_ids.UNDESIRED_CONTACT_GEOMS``: a knee hitting a step), and 1
+where a joint is more than ``terminations.JOINT_STOP_MARGIN_RAD`` past its hard stop (stage 04's joint-limit
+failure; its mean over a rollout is the share of env steps past a stop)."""
 
 
 def reset_metrics(terrain_level: jnp.ndarray, penalty_scale: jnp.ndarray) -> dict[str, jnp.ndarray]:
@@ -40,10 +43,12 @@ def reset_metrics(terrain_level: jnp.ndarray, penalty_scale: jnp.ndarray) -> dic
 
 def step_metrics(total: R.RewardTotal, termination_reward: jnp.ndarray, terrain_level: jnp.ndarray,
                  penalty_scale: jnp.ndarray, foot_contact: jnp.ndarray, prev_air_time_s: jnp.ndarray,
-                 body_clearance_m: jnp.ndarray, leg_contact_count: jnp.ndarray) -> dict[str, jnp.ndarray]:
+                 body_clearance_m: jnp.ndarray, leg_contact_count: jnp.ndarray,
+                 joint_stop_overshoot_rad: jnp.ndarray) -> dict[str, jnp.ndarray]:
     """The metrics of a step: the weighted terms ``total``, the termination reward, the curricula, the walking
     probes (a touchdown: a foot in contact (2,) after ``prev_air_time_s`` (2,) > 0 in the air) and the
-    measured clearances (10,) m and thigh/shin contact count (). ``probe/episode_distance_m`` is 0 here."""
+    measured clearances (10,) m, thigh/shin contact count () and largest joint overshoot past a hard stop ()
+    rad. ``probe/episode_distance_m`` is 0 here."""
     metrics = {f"reward/{n}": v for n, v in total.contributions.items()}
     metrics["reward/termination"] = termination_reward
     metrics["terrain_level"] = terrain_level.astype(jnp.float32)
@@ -58,6 +63,7 @@ def step_metrics(total: R.RewardTotal, termination_reward: jnp.ndarray, terrain_
         "probe/episode_distance_m": jnp.float32(0.0),
         "measure/body_clearance_m": jnp.min(body_clearance_m),
         "measure/leg_contact_count": leg_contact_count,
+        "measure/past_joint_stop": (joint_stop_overshoot_rad > JOINT_STOP_MARGIN_RAD).astype(jnp.float32),
     })
     return metrics
 

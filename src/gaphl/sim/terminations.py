@@ -1,6 +1,6 @@
-"""When a robot has fallen: the thresholds and the one fall predicate, shared by the env's termination
-(``gaphl.sim.env``), the success criterion (``gaphl.evaluation.protocol``) and the native-MuJoCo control loop
-(``gaphl.deploy.native_loop``: sim-to-sim and the play viewer).
+"""When a robot has fallen or passed a joint's hard stop: the thresholds and the predicates, shared by the
+env's termination (``gaphl.sim.env``), the success criterion (``gaphl.evaluation.protocol``) and the
+native-MuJoCo control loop (``gaphl.deploy.native_loop``: sim-to-sim and the play viewer).
 
 numpy in -> numpy out, JAX in -> JAX out (jit-safe); JAX is never imported here
 (``core.rotations.array_module``), so the numpy-only deploy side can use it.
@@ -32,3 +32,18 @@ def fallen(base_height_above_terrain_m, projected_gravity, min_base_height_m=FAL
     too_low = base_height_above_terrain_m < min_base_height_m
     tilted = projected_gravity[..., 2] > -xp.cos(max_tilt_rad)
     return too_low | tilted
+
+
+JOINT_STOP_MARGIN_RAD = 0.05
+"""A joint more than this past its hard stop (its MJCF range; the joint limit is a soft constraint, so a
+loaded joint can go past it) has violated the safety constraint: stage 04's joint-limit failure, and with
+``EnvConfig.terminate_past_joint_stop`` the env's termination."""
+
+
+def joint_stop_overshoot(joint_pos_rad, joint_range_rad):
+    """[..., J] rad past the nearer hard stop (0 inside the range): ``joint_pos_rad`` [..., J] against
+    ``joint_range_rad`` [J, 2] (lower, upper)."""
+    xp = array_module(joint_pos_rad, joint_range_rad)
+    lo, hi = joint_range_rad[..., 0], joint_range_rad[..., 1]
+    return xp.maximum(xp.maximum(lo - joint_pos_rad, joint_pos_rad - hi), 0.0)
+
