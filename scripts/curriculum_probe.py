@@ -40,6 +40,7 @@ from gaphl.evaluation import protocol
 from gaphl.evaluation import rollout as er
 from gaphl.rl import checkpoint
 from gaphl.sim import env as env_lib
+from gaphl.sim import terminations
 from gaphl.sim import terrain as T
 from gaphl.sim.robot import constants as rc
 
@@ -75,10 +76,9 @@ def past_stops(joint_pos_rad: np.ndarray, joint_range_rad: np.ndarray, end_step:
     exceeds ``margin_rad`` (stage 04's joint-limit failure), ``stop`` (N,) the joint and stop of the largest
     overshoot (``<joint>>hi`` / ``<joint><lo``; "" when not past a stop)."""
     q = np.asarray(joint_pos_rad, np.float64)
-    lo, hi = np.asarray(joint_range_rad, np.float64).T
+    hi = np.asarray(joint_range_rad, np.float64)[:, 1]
     steps = np.arange(q.shape[0])[:, None] <= np.asarray(end_step)[None]       # (T, N)
-    over = np.maximum(lo - q, q - hi) * steps[..., None]                       # (T, N, J), 0 after the end
-    over = np.maximum(over, 0.0)
+    over = terminations.joint_stop_overshoot(q, np.asarray(joint_range_rad, np.float64)) * steps[..., None]
     worst = over.max(axis=(0, 2))
     joint = over.max(axis=0).argmax(axis=-1)
     t_worst = over.max(axis=2).argmax(axis=0)
