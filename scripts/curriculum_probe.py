@@ -30,13 +30,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+from collections import Counter
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from gaphl.core import compile_cache
-from gaphl.evaluation import protocol
 from gaphl.evaluation import rollout as er
 from gaphl.rl import checkpoint
 from gaphl.sim import env as env_lib
@@ -90,8 +90,8 @@ def past_stops(joint_pos_rad: np.ndarray, joint_range_rad: np.ndarray, end_step:
 
 def most_common(names: np.ndarray) -> str:
     """The most frequent name (the first of a tie, in order of appearance); "" for none."""
-    names = [str(x) for x in names]
-    return max(names, key=lambda x: (names.count(x), -names.index(x))) if names else ""
+    top = Counter(str(x) for x in names).most_common(1)
+    return top[0][0] if top else ""
 
 
 def level_table(terrain: str, level_list: list[int], levels: np.ndarray, per_env: dict) -> list[dict]:
@@ -184,7 +184,7 @@ def main() -> None:
     verdict = judge_episodes(pos[..., :2], rec["done"], speed, seconds)
     rise_m = np.array([pos[: verdict["end_step"][i] + 1, i, 2].max() - pos[0, i, 2] for i in range(n)])
     stops = past_stops(rec["joint_pos"], rc.JOINT_RANGE_RAD, verdict["end_step"],
-                       protocol.SuccessCriteria().joint_limit_margin_rad)
+                       terminations.JOINT_STOP_MARGIN_RAD)
     commands = (f"command {a.vx} m/s forward" if a.commands == "fixed" else
                 f"training commands (heading_command {cfg.heading_command})")
     commands += ", sampled actions" if a.stochastic else ", action means"

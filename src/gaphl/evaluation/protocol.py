@@ -227,8 +227,8 @@ def judge_rollouts(
     # joint-limit failure, -1 for every other outcome
     limit_joint = np.where(reason == JOINT_LIMIT, out_of_range[np.arange(b), end].argmax(axis=-1), -1)
     # and which stop it passed: +1 the upper (q > hi + margin), -1 the lower, 0 for every other outcome
-    q_end = q[np.arange(b), end, np.maximum(limit_joint, 0)]
-    limit_side = np.where(limit_joint < 0, 0, np.where(q_end > hi[np.maximum(limit_joint, 0)], 1, -1))
+    j = np.maximum(limit_joint, 0)
+    limit_side = np.where(limit_joint < 0, 0, np.where(q[np.arange(b), end, j] > hi[j], 1, -1))
     if terminated is not None:  # the step of an env termination already shows the reset robot
         end = np.where((reason != SUCCESS) & (reason != TIMEOUT), np.maximum(end - 1, 0), end)
     distance = progress[np.arange(b), end]

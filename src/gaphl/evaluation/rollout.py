@@ -6,6 +6,7 @@ module produces the per-step records it judges and picks a cell's envs and steps
 from __future__ import annotations
 
 import dataclasses
+from collections import Counter
 from pathlib import Path
 
 import jax
@@ -228,11 +229,9 @@ def joint_limit_counts(joint_index: np.ndarray, side: np.ndarray | None = None) 
     ``joint_limit_side`` the name says the stop: ``right_ankle_pitch>hi`` (past the upper), ``...<lo``."""
     joint_index = np.asarray(joint_index)
     side = np.zeros_like(joint_index) if side is None else np.asarray(side)
-    keys = [(int(j), int(sd)) for j, sd in zip(joint_index, side, strict=True) if j >= 0]
-    names = [rc.JOINT_NAMES[j] + {1: ">hi", -1: "<lo", 0: ""}[sd] for j, sd in keys]
-    uniq, counts = np.unique(np.asarray(names, dtype=object), return_counts=True) if names else ([], [])
-    order = sorted(range(len(uniq)), key=lambda k: (-counts[k], names.index(uniq[k])))
-    return {str(uniq[k]): int(counts[k]) for k in order}
+    names = [rc.JOINT_NAMES[int(j)] + {1: ">hi", -1: "<lo", 0: ""}[int(sd)]
+             for j, sd in zip(joint_index, side, strict=True) if j >= 0]
+    return dict(Counter(names).most_common())  # ties in the order of first appearance
 
 
 def write_cell_videos(folder: Path, label: str, mode: str, s: protocol.Scenario, judged: dict, recs: dict,

@@ -124,9 +124,14 @@ def read_rows(work: Path, arm: Arm) -> list[dict]:
     return rows
 
 
+def last_values(rows: Sequence[dict], key: str, n: int = SCORE_ROWS) -> list[float]:
+    """``key`` of the last ``n`` logged rows that have it."""
+    return [r[key] for r in rows if r.get(key) is not None][-n:]
+
+
 def score(rows: Sequence[dict]) -> float:
     """Mean SCORE_KEY over the last SCORE_ROWS rows that have it (-inf without any)."""
-    vals = [r[SCORE_KEY] for r in rows if r.get(SCORE_KEY) is not None][-SCORE_ROWS:]
+    vals = last_values(rows, SCORE_KEY)
     return sum(vals) / len(vals) if vals else float("-inf")
 
 
@@ -296,7 +301,7 @@ def report(work: Path, every: int = 0) -> str:
 
 def last_mean(rows: Sequence[dict], key: str, n: int = SCORE_ROWS) -> str:
     """The mean of ``key`` over the last ``n`` logged rows that have it, 2 decimals; "-" if none has it."""
-    vals = [r[key] for r in rows if r.get(key) is not None][-n:]
+    vals = last_values(rows, key, n)
     return f"{sum(vals) / len(vals):.2f}" if vals else "-"
 
 
