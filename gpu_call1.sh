@@ -7,7 +7,9 @@
 #   walk_terrain_lim  = walk_terrain_v4_limits_noclock (the control: the same recipe goes on)
 # results/train/walk.md, session 18. Checked on the CPU: v5 resumes from the checkpoint (native, 16 envs).
 # From session 18 on a transfer checkpoint carries every env's terrain level (curriculum.npz); 5121's
-# predates that, so its envs start at levels 0-2 again (about 300 iterations to climb back, session 18).
+# predates that, so the run folder carries one rebuilt from its logged per-type means (session 19,
+# scripts/curriculum_from_metrics.py: mean level 5.32), which `arms restore` puts into the checkpoint: the
+# arms start near the levels they had earned instead of at 0-2 (about 300 iterations to climb, session 18).
 # usage: bash gpu_call1.sh MINUTES   (carry [".whl", "artifacts/gpu_src"]; timeout 590)
 M="${1:-7.5}"
 rm -rf src stages tests scripts && tar xzf artifacts/gpu_src/head.tgz || exit 2

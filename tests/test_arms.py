@@ -160,3 +160,30 @@ def test_split_parts_cut_at_15_mib_and_join_back(tmp_path, monkeypatch):
     assert arms.join_parts(tmp_path, "y.tgz") == b"whole" and arms.join_parts(tmp_path, "z.tgz") is None
     with pytest.raises(SystemExit, match="no arms.tgz"):
         arms.unpack(tmp_path / "nothing", tmp_path / "w")
+
+
+def test_restore_places_a_run_folders_curriculum_where_the_checkpoint_has_none(tmp_path):
+    """``_place_curriculum``: the run folder's curriculum.npz goes into a transfer checkpoint without one; one
+    that has its own keeps it; a malformed file is an error before anything is copied."""
+    import numpy as np
+
+    from gaphl.rl import checkpoint
+
+    run, transfer = tmp_path / "run", tmp_path / "transfer" / "iter_00000005"
+    run.mkdir()
+    transfer.mkdir(parents=True)
+    np.savez(run / "curriculum.npz", terrain_type=np.array([4, 5], np.int32),
+             terrain_level=np.array([6, 7], np.int32))
+    arms._place_curriculum(run, transfer)
+    np.testing.assert_array_equal(checkpoint.transfer_curriculum(transfer)["terrain_level"], [6, 7])
+    np.savez(run / "curriculum.npz", terrain_type=np.array([1], np.int32),
+             terrain_level=np.array([2], np.int32))
+    arms._place_curriculum(run, transfer)  # the checkpoint's own file wins
+    np.testing.assert_array_equal(checkpoint.transfer_curriculum(transfer)["terrain_level"], [6, 7])
+    arms._place_curriculum(run, None)  # nothing restored: nothing to do
+    other = tmp_path / "other" / "iter_00000005"
+    other.mkdir(parents=True)
+    np.savez(run / "curriculum.npz", terrain_type=np.array([1], np.int32))
+    with pytest.raises(ValueError, match="expected terrain_type and terrain_level"):
+        arms._place_curriculum(run, other)
+    assert not (other / "curriculum.npz").exists()

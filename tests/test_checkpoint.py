@@ -180,3 +180,22 @@ def test_the_transfer_checkpoint_carries_the_terrain_levels(tmp_path):
     np.savez(path / checkpoint.CURRICULUM_FILE, terrain_type=np.zeros(3, np.int32))
     with pytest.raises(ValueError, match="curriculum.npz: expected terrain_type and terrain_level"):
         checkpoint.transfer_curriculum(path)
+
+
+def test_curriculum_rebuilt_from_logged_level_means():
+    """By hand: types by i mod 3 over 12 envs -> 4 flat, 8 stairs-up envs; flat mean 1.5 -> two at 1, two at
+    2; stairs-up 6.25 -> 2 of 8 at 7, six at 6 (the means come back exactly); a mean above the last level
+    clips to 9; a type without a mean is an error."""
+    from gaphl.sim import terrain as T
+
+    out = checkpoint.curriculum_from_level_means(("flat", "pyramid_stairs_up", "pyramid_stairs_up"),
+                                                 {"flat": 1.5, "pyramid_stairs_up": 6.25, "gaps": 3.0}, 12)
+    flat, up = T.TERRAIN_TYPES.index("flat"), T.TERRAIN_TYPES.index("pyramid_stairs_up")
+    np.testing.assert_array_equal(out["terrain_type"], [flat, up, up] * 4)
+    assert out["terrain_type"].dtype == np.int32 and out["terrain_level"].dtype == np.int32
+    assert sorted(out["terrain_level"][out["terrain_type"] == flat]) == [1, 1, 2, 2]
+    assert sorted(out["terrain_level"][out["terrain_type"] == up]) == [6] * 6 + [7] * 2
+    top = checkpoint.curriculum_from_level_means(("rough",), {"rough": 9.7}, 3)
+    np.testing.assert_array_equal(top["terrain_level"], [9, 9, 9])
+    with pytest.raises(ValueError, match=r"no mean level for \['gaps'\]"):
+        checkpoint.curriculum_from_level_means(("flat", "gaps"), {"flat": 1.0}, 4)

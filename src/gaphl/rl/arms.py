@@ -474,6 +474,8 @@ def save(work: Path, arm_name: str, dest: Path, checkpoint_tgz: bool = True, pol
 
 def restore(src: Path, work: Path, arm: Arm) -> None:
     """A committed run folder (``save``'s output) -> ``work/<arm>/`` so ``run --arms <arm>`` resumes it."""
+    from gaphl.rl import checkpoint
+
     d = arm_dirs(work, arm)
     tgz = sorted(src.glob("ckpt_transfer_iter*.tgz"))
     if not tgz:
@@ -481,6 +483,7 @@ def restore(src: Path, work: Path, arm: Arm) -> None:
     d["base"].mkdir(parents=True, exist_ok=True)
     with tarfile.open(tgz[-1]) as tar:
         tar.extractall(d["base"], filter="data")
+    _place_curriculum(src, checkpoint.latest_transfer_checkpoint(d["ckpt"] / METHOD))
     (d["ckpt"] / METHOD / "metrics.jsonl").write_bytes(
         gzip.decompress((src / "metrics.jsonl.gz").read_bytes())
     )
@@ -491,6 +494,20 @@ def restore(src: Path, work: Path, arm: Arm) -> None:
     if arm.name not in {a["name"] for a in state["arms"]}:
         state["arms"].append(dataclasses.asdict(arm))
     write_json_atomic(work / "arms.json", state)
+
+
+def _place_curriculum(src: Path, transfer: Path | None) -> None:
+    """A run folder's own ``curriculum.npz`` (rebuilt by ``scripts/curriculum_from_metrics.py`` for a
+    checkpoint that predates the file) into the restored transfer checkpoint that lacks one; the
+    checkpoint's own file wins."""
+    from gaphl.rl import checkpoint
+
+    f = src / checkpoint.CURRICULUM_FILE
+    if transfer is None or not f.is_file() or (transfer / checkpoint.CURRICULUM_FILE).is_file():
+        return
+    checkpoint.transfer_curriculum(f.parent)  # a malformed file is an error here, not on the device
+    shutil.copy2(f, transfer / checkpoint.CURRICULUM_FILE)
+    print(f"arms restore: terrain levels from {f} (the checkpoint predates its own)", flush=True)
 
 
 def provenance(git_sha: str) -> dict:

@@ -39,7 +39,7 @@ import os
 import re
 import shutil
 import tempfile
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -161,6 +161,34 @@ def transfer_curriculum(path: str | os.PathLike) -> dict[str, np.ndarray] | None
         raise ValueError(f"{f}: expected terrain_type and terrain_level, (N,) each; got "
                          f"{ {k: v.shape for k, v in out.items()} }")
     return out
+
+
+def curriculum_from_level_means(terrain_types: Sequence[str], level_means: Mapping[str, float], num_envs: int,
+                                seed: int = 0) -> dict[str, np.ndarray]:
+    """:data:`CURRICULUM_FILE`'s arrays rebuilt from logged per-type mean levels (``terrain_level/<type>`` of
+    a metrics row), for a transfer checkpoint that predates the file: env i on ``terrain_types[i mod K]`` (the
+    env draws its type uniformly from that tuple, so a repeated type keeps its weight), and on each type the
+    levels floor(m) and floor(m) + 1 in the shares that give its mean m (rounded to whole envs), in a seeded
+    order. Only the means are logged, so the spread within a type is not restored: the curriculum demotes the
+    envs placed above what the policy can do within one episode. A type without a mean is an error."""
+    from gaphl.sim import terrain as T
+
+    missing = sorted({t for t in terrain_types if t not in level_means})
+    if missing or num_envs < 1:
+        raise ValueError(f"curriculum_from_level_means: no mean level for {missing}" if missing
+                         else f"curriculum_from_level_means: num_envs {num_envs} < 1")
+    names = [terrain_types[i % len(terrain_types)] for i in range(num_envs)]
+    types = np.asarray([T.TERRAIN_TYPES.index(t) for t in names], np.int32)
+    levels = np.zeros(num_envs, np.int32)
+    rng = np.random.default_rng(seed)
+    for name in dict.fromkeys(terrain_types):
+        envs = np.flatnonzero(np.asarray(names) == name)
+        mean = float(np.clip(level_means[name], 0, T.NUM_LEVELS - 1))
+        low = int(np.floor(mean))
+        n_high = int(round((mean - low) * envs.size))
+        levels[envs] = low
+        levels[rng.permutation(envs)[:n_high]] = min(low + 1, T.NUM_LEVELS - 1)
+    return {"terrain_type": types, "terrain_level": levels}
 
 
 def _transfer_part(state: Any) -> dict:
