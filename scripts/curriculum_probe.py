@@ -70,11 +70,14 @@ def judge_episodes(base_xy_m: np.ndarray, done: np.ndarray, command_speed_m_s: f
 
 
 def past_stops(joint_pos_rad: np.ndarray, joint_range_rad: np.ndarray, end_step: np.ndarray,
-               margin_rad: float) -> dict[str, np.ndarray]:
+               margin_rad: float, joint_target_rad: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """``joint_pos_rad`` (T, N, J) against ``joint_range_rad`` (J, 2) up to each env's ``end_step`` (N,) ->
     ``overshoot_rad`` (N,) the largest distance past a stop (0 if never past one), ``past_stop`` (N,) it
     exceeds ``margin_rad`` (stage 04's joint-limit failure), ``stop`` (N,) the joint and stop of the largest
-    overshoot (``<joint>>hi`` / ``<joint><lo``; "" when not past a stop)."""
+    overshoot (``<joint>>hi`` / ``<joint><lo``; "" when not past a stop). With the PD targets of the same
+    steps, ``joint_target_rad`` (T, N, J), also ``commanded`` (N,): at that step the joint's target lay past
+    the same stop, so the policy drove the joint into it (else the load pushed it there against a target
+    inside the range; False when not past a stop)."""
     q = np.asarray(joint_pos_rad, np.float64)
     hi = np.asarray(joint_range_rad, np.float64)[:, 1]
     steps = np.arange(q.shape[0])[:, None] <= np.asarray(end_step)[None]       # (T, N)
@@ -85,7 +88,12 @@ def past_stops(joint_pos_rad: np.ndarray, joint_range_rad: np.ndarray, end_step:
     upper = q[t_worst, np.arange(q.shape[1]), joint] > hi[joint]
     stop = np.array([f"{rc.JOINT_NAMES[j]}{'>hi' if u else '<lo'}" if w > 0 else ""
                      for j, u, w in zip(joint, upper, worst, strict=True)])
-    return {"overshoot_rad": worst, "past_stop": worst > margin_rad, "stop": stop}
+    out = {"overshoot_rad": worst, "past_stop": worst > margin_rad, "stop": stop}
+    if joint_target_rad is not None:
+        lo = np.asarray(joint_range_rad, np.float64)[:, 0]
+        target = np.asarray(joint_target_rad, np.float64)[t_worst, np.arange(q.shape[1]), joint]
+        out["commanded"] = (worst > 0) & np.where(upper, target > hi[joint], target < lo[joint])
+    return out
 
 
 def most_common(names: np.ndarray) -> str:
@@ -98,8 +106,8 @@ def level_table(terrain: str, level_list: list[int], levels: np.ndarray, per_env
     """Print the per-level markdown table of the per-env figures (the verdict, the rise, the stops) and
     return its rows."""
     print("| level | geometry | promoted | demoted | fell | distance m (mean, min) | base rise m (mean) "
-          "| past a stop (> 0.05 rad) | overshoot rad (mean) | stop most passed |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "| past a stop (> 0.05 rad) | overshoot rad (mean) | stop most passed | of those, target past it |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     rows = []
     for level in level_list:
         m = levels == level
@@ -111,11 +119,14 @@ def level_table(terrain: str, level_list: list[int], levels: np.ndarray, per_env
                "base_rise_m_mean": float(per_env["rise_m"][m].mean()),
                "overshoot_rad_mean": float(per_env["overshoot_rad"][m].mean()),
                "stop_most_passed": most_common(per_env["stop"][m & per_env["past_stop"]])}
+        past = m & per_env["past_stop"]
+        row["target_past_stop"] = float(per_env["commanded"][past].mean()) if past.any() else None
         rows.append(row)
         print(f"| {level} | {geometry or '-'} | {row['promoted']:.2f} | {row['demoted']:.2f} | "
               f"{row['fell']:.2f} | {row['distance_m_mean']:.2f}, {row['distance_m_min']:.2f} | "
               f"{row['base_rise_m_mean']:.3f} | {row['past_stop']:.2f} | {row['overshoot_rad_mean']:.3f} | "
-              f"{row['stop_most_passed'] or '-'} |")
+              f"{row['stop_most_passed'] or '-'} | "
+              f"{'-' if row['target_past_stop'] is None else format(row['target_past_stop'], '.2f')} |")
     return rows
 
 
@@ -136,6 +147,8 @@ def main() -> None:
                     help="EnvConfig.heading_command for --commands training (policy: as trained)")
     ap.add_argument("--stochastic", action="store_true",
                     help="sample actions with the policy's exploration noise (the trainer's rollouts)")
+    ap.add_argument("--joint-limit-timeconst-s", type=float, default=0.0,
+                    help="EnvConfig.joint_limit_timeconst_s of the rollouts (0: as trained)")
     ap.add_argument("--json", help="also write the per-level figures here")
     a = ap.parse_args()
     compile_cache.enable()
@@ -144,6 +157,8 @@ def main() -> None:
     cfg = er.policy_env_config(policy.config)
     if a.heading != "policy":
         cfg = dataclasses.replace(cfg, heading_command=a.heading == "on")
+    if a.joint_limit_timeconst_s:
+        cfg = dataclasses.replace(cfg, joint_limit_timeconst_s=a.joint_limit_timeconst_s)
     env = env_lib.GaphlEnv(cfg, backend=a.backend)
     act = policy.teacher if a.actor == "teacher" else policy.student
     seconds = a.seconds or cfg.episode_length_s
@@ -171,6 +186,8 @@ def main() -> None:
             nxt = env.step(state, action)
             return nxt, {"base_pos": state.info["base_pos"], "done": nxt.done,
                          "joint_pos": nxt.pipeline_state.qpos[:, env.joint_qpos_adr],
+                         "joint_target": env_lib.joint_targets(action, env.default_pose,
+                                                               cfg.action_scale_rad),
                          "speed": jnp.linalg.norm(state.info["command"][:, :2], axis=-1)}
 
         return jax.lax.scan(step, state, jax.random.split(k_noise_all, steps))[1]
@@ -184,7 +201,7 @@ def main() -> None:
     verdict = judge_episodes(pos[..., :2], rec["done"], speed, seconds)
     rise_m = np.array([pos[: verdict["end_step"][i] + 1, i, 2].max() - pos[0, i, 2] for i in range(n)])
     stops = past_stops(rec["joint_pos"], rc.JOINT_RANGE_RAD, verdict["end_step"],
-                       terminations.JOINT_STOP_MARGIN_RAD)
+                       terminations.JOINT_STOP_MARGIN_RAD, rec["joint_target"])
     commands = (f"command {a.vx} m/s forward" if a.commands == "fixed" else
                 f"training commands (heading_command {cfg.heading_command})")
     commands += ", sampled actions" if a.stochastic else ", action means"
@@ -196,7 +213,8 @@ def main() -> None:
             json.dump({"terrain": a.terrain, "actor": a.actor, "commands": a.commands,
                        "heading_command": cfg.heading_command, "stochastic": a.stochastic,
                        "command_vx_m_s": a.vx, "seconds": seconds,
-                       "backend": a.backend, "policy_dir": a.policy_dir, "levels": rows}, f, indent=1)
+                       "backend": a.backend, "policy_dir": a.policy_dir,
+                       "joint_limit_timeconst_s": cfg.joint_limit_timeconst_s, "levels": rows}, f, indent=1)
 
 
 if __name__ == "__main__":

@@ -47,5 +47,11 @@ def test_past_stops_by_hand():
     np.testing.assert_allclose(out["overshoot_rad"], [0.08, 0.03, 0.0], atol=1e-6)
     assert out["past_stop"].tolist() == [True, False, False]
     assert out["stop"].tolist() == ["right_ankle_pitch>hi", "right_ankle_pitch<lo", ""]
+    target = np.zeros_like(q)
+    target[1, 0, j] = hi + 0.2                   # env 0: the target past the same stop at its worst step
+    target[2, 1, j] = lo + 0.1                   # env 1: inside the range: the load pushed it past
+    target[3, 2, j] = hi + 0.5                   # env 2: never past a stop within its episode
+    out = probe.past_stops(q, rc.JOINT_RANGE_RAD, np.array([3, 3, 2]), 0.05, joint_target_rad=target)
+    assert out["commanded"].tolist() == [True, False, False]
     assert probe.most_common(np.array(["a<lo", "b>hi", "b>hi", "a<lo", "c>hi"])) == "a<lo"  # tie: the first
     assert probe.most_common(np.array([], dtype=str)) == ""

@@ -172,6 +172,11 @@ class EnvConfig:
     hard_joint_limits: HardJointLimits = "all"
     """"all": every joint has a hard range limit (one constraint row each); "legs_waist": arm, wrist and head
     limits dropped (16 rows), left to the joint_pos_limits penalty."""
+    joint_limit_timeconst_s: float = 0.02
+    """Solref time constant (s) of the joint-range constraints, the hard stops: 0.02 is MuJoCo's default and
+    the model's. A stop is a spring of it: a static 60 Nm at the ankle-pitch stop holds that joint 0.049 rad
+    past it at 0.02 s, 0.012 rad at 0.01 s, the stiffest MuJoCo steps at the 5 ms timestep (it clamps the
+    constant to two timesteps; results/train/walk.md, session 19)."""
     solver_iterations: int | None = None
     """MuJoCo solver iterations (None: the robot model's 3)."""
     ls_iterations: int | None = None
@@ -274,6 +279,8 @@ def check_config(cfg: EnvConfig) -> None:
         missing = set(R.REWARD_TERMS) - set(cfg.reward_scales)
         extra = set(cfg.reward_scales) - set(R.REWARD_TERMS)
         raise KeyError(f"EnvConfig.reward_scales: missing {sorted(missing)}, unknown {sorted(extra)}")
+    if not cfg.joint_limit_timeconst_s > 0:
+        raise ValueError(f"EnvConfig.joint_limit_timeconst_s must be > 0, got {cfg.joint_limit_timeconst_s}")
     if cfg.plane_only and set(cfg.terrain_types) != {"flat"}:
         raise ValueError(f"EnvConfig.plane_only needs terrain_types=('flat',), got {cfg.terrain_types}")
 
@@ -286,7 +293,8 @@ def load_model(cfg: EnvConfig) -> tuple[mujoco.MjModel, mjx.Model]:
     unlimited = tuple(rc.JOINT_NAMES[i] for i in rc.HEAD_JOINT_IDS + rc.ARM_JOINT_IDS) \
         if cfg.hard_joint_limits == "legs_waist" else ()
     model_kw = dict(leg_condim=cfg.leg_contact_condim, unlimited_joints=unlimited,
-                    solver_iterations=cfg.solver_iterations, ls_iterations=cfg.ls_iterations)
+                    solver_iterations=cfg.solver_iterations, ls_iterations=cfg.ls_iterations,
+                    joint_limit_timeconst_s=cfg.joint_limit_timeconst_s)
     if cfg.plane_only:
         mj_model, mjx_model = scene.load_scene(num_slots=0, floor_collides=True, floor_z_m=0.0, **model_kw)
     else:

@@ -147,8 +147,11 @@ def load_scene(num_slots: int = DEFAULT_NUM_SLOTS, robot_xml: str | None = None,
                floor_z_m: float = T.PIT_FLOOR_Z_M, leg_condim: int = 3,
                unlimited_joints: tuple[str, ...] = (),
                solver_iterations: int | None = None, ls_iterations: int | None = None,
+               joint_limit_timeconst_s: float | None = None,
                ) -> tuple[mujoco.MjModel, mjx.Model]:
-    """Compiles the scene (the committed Oli model unless ``robot_xml`` is given) for MuJoCo and MJX."""
+    """Compiles the scene (the committed Oli model unless ``robot_xml`` is given) for MuJoCo and MJX;
+    ``joint_limit_timeconst_s``: the solref time constant of every joint-range constraint (None: the model's,
+    MuJoCo's default 0.02 s), set before MJX copies the model so both backends step the same stops."""
     if robot_xml is None:
         from gaphl.sim.robot import robot_xml as _robot_xml
 
@@ -157,6 +160,8 @@ def load_scene(num_slots: int = DEFAULT_NUM_SLOTS, robot_xml: str | None = None,
                           leg_condim, unlimited_joints, solver_iterations, ls_iterations)
     mj_model = mujoco.MjModel.from_xml_string(xml)
     check_scene_layout(mj_model, num_slots)
+    if joint_limit_timeconst_s is not None:
+        mj_model.jnt_solref[mj_model.jnt_limited.astype(bool), 0] = joint_limit_timeconst_s
     return mj_model, mjx.put_model(mj_model)
 
 
