@@ -83,14 +83,15 @@ class Args:
     labelled <method>_teacher and use the ground-truth height map, so modes do not apply to it)."""
     modes: tuple[str, ...] = MODES
     """Perception modes: height_noisy (training distribution) and/or unet (depth -> U-Net -> policy)."""
-    unet_variant: str = "ours"
-    """U-Net folder under --unet-dir used by the unet mode."""
+    unet_variant: str = "ours"  # the U-Net folder under --unet-dir that the unet mode uses
     max_duration_s: float = 0.0
     """Cap on every scenario's duration (0: the scenario's own; smoke profile shortens it)."""
     distance_scale: float = 1.0
     """Scale on every scenario's success distance (smoke profile shortens it with the duration)."""
     stair_steps: int = 6
     """Risers per flight of the stair courses."""
+    joint_limit_timeconst_s: float = 0.0
+    """Hard-stop solref time constant (s) of every env (EnvConfig.joint_limit_timeconst_s); 0: the policy's"""
     trace: bool = True
     """Record the gait-adaptation trace (flat -> stairs up -> turn -> stairs down) of the first method."""
     trace_duration_s: float = 24.0
@@ -103,8 +104,7 @@ class Args:
     video_every: int = 2
     """Render every n-th control step (2 = 25 fps video, half the render time)."""
     video_max_cells: int = 0
-    """Render videos for at most this many (scenario, method) cells (0: all; the smoke
-    profile renders one)."""
+    """Render videos for at most this many (scenario, method) cells (0: all; the smoke profile: one)."""
     publish_dir: Path | None = None
     """Copy success.md and the figures here after success (e.g. results/paper); None: don't."""
 
@@ -153,7 +153,8 @@ def main(args: Args) -> None:
             for mode in (args.modes if a == "student" else ("height_gt",))
             if a == "student" or policies[m].has_teacher]
     videos = er.CellVideos(out / "videos", args.videos, args.modes[0], args.video_max_cells, args.video_every)
-    envs, cells, timing = er.policy_envs(policies, cam_cfg, args.backend), [], {}  # env + camera rig per MDP
+    envs = er.policy_envs(policies, cam_cfg, args.backend, args.joint_limit_timeconst_s)  # env + rig per MDP
+    cells, timing = [], {}
     rollouts = er.Rollouts(unet_apply, unet_params, batch, keys, step_key)  # one program per MDP, actor
     for method, actor, mode in runs:
         label = method if actor == "student" else f"{method}_teacher"

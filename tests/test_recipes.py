@@ -207,3 +207,16 @@ def test_walk_terrain_v5_is_v4_limits_with_the_stop_termination_only():
     old = recipes.env_config_to_dict(v4.env)  # a policy folder from before the flag loads with it off
     old.pop("terminate_past_joint_stop")
     assert recipes.env_config_from_dict(old) == v4.env
+
+
+def test_walk_terrain_v6_is_v4_limits_with_stiff_stops_and_v6_stop_adds_the_termination():
+    v4 = recipes.get("walk_terrain_v4_limits_noclock")
+    v6, v6s = recipes.get("walk_terrain_v6_stiff_noclock"), recipes.get("walk_terrain_v6_stiff_stop_noclock")
+    assert v4.env.joint_limit_timeconst_s == 0.02 == recipes.get("paper").env.joint_limit_timeconst_s
+    assert v6.env.joint_limit_timeconst_s == 0.01 == v6s.env.joint_limit_timeconst_s
+    assert dataclasses.replace(v6.env, joint_limit_timeconst_s=0.02) == v4.env
+    assert dataclasses.replace(v6s.env, terminate_past_joint_stop=False) == v6.env
+    assert v6.ppo == v6s.ppo == v4.ppo and v6.network == v4.network
+    old = recipes.env_config_to_dict(v4.env)  # a policy folder from before the field loads with 0.02
+    old.pop("joint_limit_timeconst_s")
+    assert recipes.env_config_from_dict(old) == v4.env

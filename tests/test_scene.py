@@ -235,3 +235,31 @@ def test_frictionless_shin_still_touches_a_step():
     mujoco.mj_forward(m, d)
     hits = [i for i in range(d.ncon) if shin in (d.contact[i].geom1, d.contact[i].geom2)]
     assert hits and all(d.contact[i].dist < 0 and d.contact[i].dim == 1 for i in hits)
+
+
+def test_joint_limit_timeconst_sets_every_stop_for_both_backends_and_stiffens_it():
+    """``joint_limit_timeconst_s`` writes the solref of the limited joints only (the free joint keeps its
+    own), into the MJX model too; a static 60 Nm at the ankle-pitch stop (gravity off, the base held)
+    holds the joint 0.049 rad past it at 0.02 s (MuJoCo's default) and 0.012 rad at 0.01 s (recipes.py)."""
+    mj, mjx_model = scene.load_scene(num_slots=0, floor_collides=False, joint_limit_timeconst_s=0.01)
+    limited = mj.jnt_limited.astype(bool)
+    assert limited.sum() == len(rc.JOINT_NAMES) and np.all(mj.jnt_solref[limited, 0] == 0.01)
+    assert np.all(mj.jnt_solref[~limited, 0] == 0.02)
+    np.testing.assert_allclose(np.asarray(mjx_model.jnt_solref)[limited, 0], 0.01)
+
+    def past_stop(timeconst_s):
+        m, _ = scene.load_scene(num_slots=0, floor_collides=False, joint_limit_timeconst_s=timeconst_s)
+        m.opt.gravity[:] = 0
+        j = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "right_ankle_pitch")
+        d = mujoco.MjData(m)
+        lo, adr = m.jnt_range[j, 0], m.jnt_qposadr[j]
+        d.qpos[adr] = lo
+        base = d.qpos[:7].copy()
+        for _ in range(400):
+            d.qfrc_applied[m.jnt_dofadr[j]] = -60.0
+            mujoco.mj_step(m, d)
+            d.qpos[:7], d.qvel[:6] = base, 0.0
+        return lo - d.qpos[adr]
+
+    assert past_stop(0.02) == pytest.approx(0.049, abs=0.004)
+    assert past_stop(0.01) == pytest.approx(0.012, abs=0.002)

@@ -86,13 +86,16 @@ def scenario_batch(scenarios: list[protocol.Scenario], num_rollouts: int, stair_
                          num_steps=int(round(max(durations) / ctrl_dt_s)))
 
 
-def policy_envs(policies: dict, cam_cfg: camera.CameraConfig, backend: str = "mjx"
-                ) -> dict[str, tuple[env_lib.GaphlEnv, camera.DepthRig]]:
+def policy_envs(policies: dict, cam_cfg: camera.CameraConfig, backend: str = "mjx",
+                joint_limit_timeconst_s: float = 0.0) -> dict[str, tuple[env_lib.GaphlEnv, camera.DepthRig]]:
     """method -> (env, depth camera rig) of the MDP its policy was trained in (``policy_env_config`` of its
-    ``config``) on the physics ``backend``; one env and rig per distinct MDP among the policies."""
+    ``config``) on the physics ``backend``; one env and rig per distinct MDP among the policies.
+    ``joint_limit_timeconst_s`` > 0 replaces that MDP's hard-stop stiffness (``EnvConfig``'s field)."""
     by_config, out = {}, {}
     for method, policy in policies.items():
         env_cfg = policy_env_config(policy.config)
+        if joint_limit_timeconst_s:
+            env_cfg = dataclasses.replace(env_cfg, joint_limit_timeconst_s=joint_limit_timeconst_s)
         if repr(env_cfg) not in by_config:
             env = env_lib.GaphlEnv(env_cfg, backend=backend)
             by_config[repr(env_cfg)] = (env, camera.make_rig(env.mj_model, cam_cfg))

@@ -132,6 +132,20 @@ def _walk_v5_env(**kw) -> env_lib.EnvConfig:
     return dataclasses.replace(_walk_v4_env(limits=True, **kw), terminate_past_joint_stop=True)
 
 
+STIFF_STOP_TIMECONST_S = 0.01
+"""The v6 recipes' hard-stop time constant (``EnvConfig.joint_limit_timeconst_s``; MuJoCo's default 0.02): the
+stiffest MuJoCo steps at the 5 ms timestep. At 0.02 the stops give under body-weight loads: a static 60 Nm
+holds the ankle pitch 0.049 rad past its stop (0.012 at 0.01), and the 5121 teacher passes a stop by more
+than stage 04's 0.05 rad in 62-100 % of its stairs-up training episodes with the PD target inside the range
+in 80-100 % of them (the load, not the policy, drives the joint there); at 0.01 in 0-31 %, with the same
+promotion odds (results/train/walk.md, session 19)."""
+
+
+def _walk_v6_env(stop: bool = False, **kw) -> env_lib.EnvConfig:
+    return dataclasses.replace(_walk_v4_env(limits=True, **kw),
+                               joint_limit_timeconst_s=STIFF_STOP_TIMECONST_S, terminate_past_joint_stop=stop)
+
+
 GAIT_SHAPING_TERMS = R.PROGRESS_GATED_TERMS
 """The positive-valued gait-shaping terms whose weights tracking must exceed twice over in the v2 recipes."""
 
@@ -196,6 +210,17 @@ RECIPES: dict[str, Recipe] = {
         "(stage 04's joint-limit failure, judged in training: the v4 teacher passes a stop in 62-100 % of "
         "its stairs-up training episodes; continue from checkpoints/walk_terrain_head_h100)",
         _walk_v5_env(terrain_types=STAIRS_WEIGHTED_TERRAINS, initial_level_max=2), _WALK_PPO, _WALK_NET),
+    "walk_terrain_v6_stiff_noclock": Recipe(
+        "walk_terrain_v6_stiff_noclock",
+        "walk_terrain_v4_limits_noclock with hard stops of 0.01 s (MuJoCo's default 0.02 s gives 0.05 rad "
+        "under the robot's loads: stage 04 judged the stops' give; continue from "
+        "checkpoints/walk_terrain_head_h100)",
+        _walk_v6_env(terrain_types=STAIRS_WEIGHTED_TERRAINS, initial_level_max=2), _WALK_PPO, _WALK_NET),
+    "walk_terrain_v6_stiff_stop_noclock": Recipe(
+        "walk_terrain_v6_stiff_stop_noclock",
+        "walk_terrain_v6_stiff_noclock + a joint more than 0.05 rad past its (stiff) stop ends the episode",
+        _walk_v6_env(stop=True, terrain_types=STAIRS_WEIGHTED_TERRAINS, initial_level_max=2), _WALK_PPO,
+        _WALK_NET),
 }
 
 
