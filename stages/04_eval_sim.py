@@ -71,8 +71,7 @@ class Args:
     seed: int = 0
     """RNG seed for start offsets and sensor noise."""
     backend: Literal["mjx", "native"] = "mjx"
-    """The env's physics (gaphl.sim.physics): mjx or native (mujoco.batch on the host CPU; same MDP, same
-    outputs within float32 rounding)."""
+    """Physics (gaphl.sim.physics): mjx or native (mujoco.batch on the CPU; same MDP, agree to float32)."""
     num_rollouts: int = 256
     """Rollouts per (scenario, method, mode) cell (paper profile: >= 256)."""
     scenarios: tuple[str, ...] = SCENARIO_NAMES
