@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gaphl.core.fileio import write_json_atomic
+from gaphl.core.fileio import write_atomic, write_json_atomic
 from gaphl.rl import checkpoint, recipes
 
 
@@ -61,9 +61,7 @@ def main() -> None:
     iteration = checkpoint_iteration(args.run)
     means = level_means(args.run, iteration, types)
     out = checkpoint.curriculum_from_level_means(types, means, args.num_envs, args.seed)
-    tmp = args.run / (checkpoint.CURRICULUM_FILE + ".tmp.npz")
-    np.savez(tmp, **out)
-    tmp.replace(args.run / checkpoint.CURRICULUM_FILE)
+    write_atomic(args.run / checkpoint.CURRICULUM_FILE, lambda tmp: np.savez(tmp, **out))
     write_json_atomic(args.run / "curriculum_provenance.json", {
         "source": f"metrics.jsonl.gz, iteration {iteration}: terrain_level/<type> (teacher envs' means)",
         "recipe": args.recipe, "num_envs": args.num_envs, "seed": args.seed, "level_means": means,
