@@ -22,7 +22,8 @@ noise), where the default rolls out the action mean (the deployed policy).
 
 Beside the verdict, the stage-04 safety judge the curriculum does not apply: the share of episodes in which a
 joint went past its hard stop by more than stage 04's ``joint_limit_margin_rad`` (0.05 rad) before the
-episode's end, the worst overshoot and the joint and stop that failed most (``right_ankle_pitch>hi``).
+episode's end, the worst overshoot and the joint and stop that failed most (``right_ankle_pitch>hi``), and
+the share of episodes in which a thigh or shin touched the terrain (stage 04's leg body-contact failure).
 """
 
 from __future__ import annotations
@@ -96,6 +97,12 @@ def past_stops(joint_pos_rad: np.ndarray, joint_range_rad: np.ndarray, end_step:
     return out
 
 
+def touched_before_end(touch: np.ndarray, end_step: np.ndarray) -> np.ndarray:
+    """(N,) a thigh/shin touched the terrain at some step up to each env's ``end_step`` (``touch`` (T, N))."""
+    touch = np.asarray(touch, bool)
+    return (touch & (np.arange(touch.shape[0])[:, None] <= np.asarray(end_step)[None])).any(0)
+
+
 def most_common(names: np.ndarray) -> str:
     """The most frequent name (the first of a tie, in order of appearance); "" for none."""
     top = Counter(str(x) for x in names).most_common(1)
@@ -106,14 +113,16 @@ def level_table(terrain: str, level_list: list[int], levels: np.ndarray, per_env
     """Print the per-level markdown table of the per-env figures (the verdict, the rise, the stops) and
     return its rows."""
     print("| level | geometry | promoted | demoted | fell | distance m (mean, min) | base rise m (mean) "
-          "| past a stop (> 0.05 rad) | overshoot rad (mean) | stop most passed | of those, target past it |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+          "| past a stop (> 0.05 rad) | overshoot rad (mean) | stop most passed | of those, target past it "
+          "| leg contact |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     rows = []
     for level in level_list:
         m = levels == level
         geometry = ", ".join(f"{k} {v:.3f}" for k, v in T.tile_difficulty_params(terrain, level).items())
         row = {"level": level, "geometry": geometry, "envs": int(m.sum()),
-               **{k: float(per_env[k][m].mean()) for k in ("promoted", "demoted", "fell", "past_stop")},
+               **{k: float(per_env[k][m].mean()) for k in ("promoted", "demoted", "fell", "past_stop",
+                                                            "leg_contact")},
                "distance_m_mean": float(per_env["distance_m"][m].mean()),
                "distance_m_min": float(per_env["distance_m"][m].min()),
                "base_rise_m_mean": float(per_env["rise_m"][m].mean()),
@@ -126,7 +135,8 @@ def level_table(terrain: str, level_list: list[int], levels: np.ndarray, per_env
               f"{row['fell']:.2f} | {row['distance_m_mean']:.2f}, {row['distance_m_min']:.2f} | "
               f"{row['base_rise_m_mean']:.3f} | {row['past_stop']:.2f} | {row['overshoot_rad_mean']:.3f} | "
               f"{row['stop_most_passed'] or '-'} | "
-              f"{'-' if row['target_past_stop'] is None else format(row['target_past_stop'], '.2f')} |")
+              f"{'-' if row['target_past_stop'] is None else format(row['target_past_stop'], '.2f')} | "
+              f"{row['leg_contact']:.2f} |")
     return rows
 
 
@@ -188,7 +198,8 @@ def main() -> None:
                          "joint_pos": nxt.pipeline_state.qpos[:, env.joint_qpos_adr],
                          "joint_target": env_lib.joint_targets(action, env.default_pose,
                                                                cfg.action_scale_rad),
-                         "speed": jnp.linalg.norm(state.info["command"][:, :2], axis=-1)}
+                         "speed": jnp.linalg.norm(state.info["command"][:, :2], axis=-1),
+                         "leg_contact": nxt.metrics["measure/leg_contact_count"] > 0}
 
         return jax.lax.scan(step, state, jax.random.split(k_noise_all, steps))[1]
 
@@ -207,7 +218,9 @@ def main() -> None:
     commands += ", sampled actions" if a.stochastic else ", action means"
     print(f"{a.terrain}, {a.actor}, {commands}, {seconds:.0f} s episodes, {a.envs_per_level} "
           f"envs a level, backend {a.backend}")
-    rows = level_table(a.terrain, a.levels, levels, {**verdict, **stops, "rise_m": rise_m})
+    legs = touched_before_end(rec["leg_contact"], verdict["end_step"])
+    per_env = {**verdict, **stops, "rise_m": rise_m, "leg_contact": legs}
+    rows = level_table(a.terrain, a.levels, levels, per_env)
     if a.json:
         with open(a.json, "w") as f:
             json.dump({"terrain": a.terrain, "actor": a.actor, "commands": a.commands,

@@ -55,3 +55,10 @@ def test_past_stops_by_hand():
     assert out["commanded"].tolist() == [True, False, False]
     assert probe.most_common(np.array(["a<lo", "b>hi", "b>hi", "a<lo", "c>hi"])) == "a<lo"  # tie: the first
     assert probe.most_common(np.array([], dtype=str)) == ""
+
+
+def test_touched_before_end_by_hand():
+    touch = np.zeros((4, 3), bool)
+    touch[1, 0] = True                           # env 0: a shin at step 1, inside its episode
+    touch[3, 2] = True                           # env 2: only after its episode ended at step 2
+    assert probe.touched_before_end(touch, np.array([3, 3, 2])).tolist() == [True, False, False]

@@ -289,7 +289,8 @@ def test_a_joint_past_its_hard_stop_terminates_only_when_asked():
     def measured(overshoot_rad):  # standing, upright, nothing at the terrain: only the stop can end it
         return SimpleNamespace(body_clearance_m=jnp.ones(10), base_height=jnp.float32(0.84),
                                gravity=jnp.array([0.0, 0.0, -1.0]), finite=jnp.bool_(True),
-                               joint_stop_overshoot_rad=jnp.float32(overshoot_rad))
+                               joint_stop_overshoot_rad=jnp.float32(overshoot_rad),
+                               leg_contact_count=jnp.float32(0.0))
 
     info = {"step_count": jnp.int32(3)}
     margin = terminations.JOINT_STOP_MARGIN_RAD
@@ -301,6 +302,28 @@ def test_a_joint_past_its_hard_stop_terminates_only_when_asked():
     assert bool(on._terminate(measured(margin + 0.01), info)[0])
     assert not bool(on._terminate(measured(margin - 0.01), info)[0])
     assert not bool(off._terminate(measured(margin + 0.5), info)[0])
+
+
+def test_a_thigh_or_shin_at_the_terrain_terminates_only_when_asked():
+    """``terminate_leg_contact``: one thigh/shin contact ends the episode (stage 04's leg body-contact
+    failure); off (the paper's preset) it does not."""
+    from types import SimpleNamespace
+
+    def measured(leg_contacts):  # standing, upright, inside every range: only the leg contact can end it
+        return SimpleNamespace(body_clearance_m=jnp.ones(10), base_height=jnp.float32(0.84),
+                               gravity=jnp.array([0.0, 0.0, -1.0]), finite=jnp.bool_(True),
+                               joint_stop_overshoot_rad=jnp.float32(0.0),
+                               leg_contact_count=jnp.float32(leg_contacts))
+
+    info = {"step_count": jnp.int32(3)}
+    on = env_lib.GaphlEnv.__new__(env_lib.GaphlEnv)
+    on.cfg = dataclasses.replace(env_lib.default_config(), terminate_leg_contact=True)
+    off = env_lib.GaphlEnv.__new__(env_lib.GaphlEnv)
+    off.cfg = env_lib.default_config()
+    assert not off.cfg.terminate_leg_contact
+    assert bool(on._terminate(measured(1), info)[0])
+    assert not bool(on._terminate(measured(0), info)[0])
+    assert not bool(off._terminate(measured(2), info)[0])
 
 
 def test_the_step_measures_the_share_past_a_hard_stop(sim):

@@ -144,6 +144,35 @@ def test_env_termination_is_a_fall_and_distance_is_taken_before_the_reset():
     assert out["distance_m"][0] == pytest.approx(39 * 0.02)
 
 
+def test_body_contact_says_the_part_and_whether_the_robot_walked_on():
+    """Three rollouts (1 m/s, goal 1.0 m at step 50): a shin graze at step 20 that it walks through, an arm
+    contact at step 20 followed by a fall at step 30, and a shin contact at step 45 with the fall at step 50,
+    the goal's step (safety first: not walked on)."""
+    tr = {k: (np.repeat(v, 3, axis=0) if k not in ("joint_range_rad", "torque_limit_nm", "direction_xy")
+              else v) for k, v in _traj().items()}
+    leg = np.zeros((3, 100), bool)
+    tr["body_clearance_m"][0, 20] = -1.0
+    leg[0, 20] = True
+    tr["body_clearance_m"][1, 20:25] = -0.01
+    tr["base_height_above_terrain_m"][1, 30:] = 0.3
+    tr["body_clearance_m"][2, 45] = -1.0
+    leg[2, 45] = True
+    tr["base_height_above_terrain_m"][2, 50:] = 0.3
+    out = protocol.judge_rollouts(**tr, criteria=protocol.SuccessCriteria(distance_m=1.0), leg_contact=leg)
+    assert list(out["reason"]) == [protocol.BODY_CONTACT] * 3
+    assert list(out["contact_part"]) == [1, 2, 1]
+    assert list(out["walked_on"]) == [True, False, False]
+    assert protocol.contact_part_counts(out["contact_part"]) == {"leg": 2, "upper_body": 1}
+    clean = _judge(_traj())
+    assert clean["contact_part"][0] == 0 and not clean["walked_on"][0]
+    cell = dict(scenario="s1", method="sts", mode="height_noisy", successes=0, n=3, ratio=0.0, ci_low=0.0,
+                ci_high=0.5, reasons={**{n: 0 for n in protocol.REASON_NAMES.values()}, "body_contact": 3},
+                mean_distance_m=0.5, body_contact_parts={"leg": 2, "upper_body": 1}, body_contact_walked_on=1)
+    md = protocol.success_table_markdown([cell], {}, "cpu", "native")
+    assert "| s1 | sts | height_noisy | 3 | 2 | 1 | 1 |" in md
+    assert "body contact {'leg': 2, 'upper_body': 1}, 1 walked on" in protocol.cell_line(cell)
+
+
 def test_success_table_lists_every_cell():
     cells = [dict(scenario="s1", method=m, mode="height_noisy", successes=k, n=4, ratio=k / 4, ci_low=0.1,
                   ci_high=0.9, reasons={n: 0 for n in protocol.REASON_NAMES.values()}, mean_distance_m=1.0)

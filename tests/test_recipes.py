@@ -220,3 +220,20 @@ def test_walk_terrain_v6_is_v4_limits_with_stiff_stops_and_v6_stop_adds_the_term
     old = recipes.env_config_to_dict(v4.env)  # a policy folder from before the field loads with 0.02
     old.pop("joint_limit_timeconst_s")
     assert recipes.env_config_from_dict(old) == v4.env
+
+
+def test_walk_terrain_v7_judges_leg_contacts_by_termination_or_by_a_5x_penalty():
+    v6s = recipes.get("walk_terrain_v6_stiff_stop_noclock")
+    leg, pen = recipes.get("walk_terrain_v7_leg_noclock"), recipes.get("walk_terrain_v7_legpen_noclock")
+    assert leg.env.terminate_leg_contact and not pen.env.terminate_leg_contact
+    assert not v6s.env.terminate_leg_contact
+    assert not recipes.get("paper").env.terminate_leg_contact
+    assert dataclasses.replace(leg.env, terminate_leg_contact=False) == v6s.env
+    tracking = pen.env.reward_scales["tracking_lin_vel"]
+    assert pen.env.reward_scales["undesired_contacts"] == -10.0 == -5 * tracking
+    assert v6s.env.reward_scales["undesired_contacts"] == -1.5
+    assert dataclasses.replace(pen.env, reward_scales=v6s.env.reward_scales) == v6s.env
+    assert leg.ppo == pen.ppo == v6s.ppo and leg.network == pen.network == v6s.network
+    old = recipes.env_config_to_dict(v6s.env)  # a policy folder from before the flag loads with it off
+    old.pop("terminate_leg_contact")
+    assert recipes.env_config_from_dict(old) == v6s.env

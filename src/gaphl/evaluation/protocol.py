@@ -8,8 +8,10 @@ from its start, in the world frame) before the time limit, and at no control ste
 
 * ``fall``: the base is lower than ``min_base_height_m`` above the terrain under it, or its tilt (angle
   between the base z-axis and world up, from the projected gravity) exceeds ``max_tilt_rad``;
-* ``body_contact``: a body other than the feet and shins (torso, head, arms, thighs, knees) is within
-  ``contact_margin_m`` of the terrain surface under it — on stairs this is "a knee hitting a step";
+* ``body_contact``: a thigh or shin (knee included) touches the terrain — on stairs "a knee hitting a
+  step" — or a torso, head or arm geom's bounding sphere is within ``contact_margin_m`` of the terrain
+  surface under it; the judge says which (``contact_part``: leg or upper body) and whether the rollout
+  reached the goal afterwards without a fall (``walked_on``), so a report can tell a graze from a crash;
 * ``joint_limit``: a joint position leaves its range by more than ``joint_limit_margin_rad`` (the hard stop);
 * ``torque_limit``: the PD law demanded more than the torque limit on some joint for more than
   ``max_torque_saturation_s`` in a row (brief saturation is normal, sustained saturation is not).
@@ -158,6 +160,7 @@ def judge_rollouts(
     direction_xy: np.ndarray,
     criteria: SuccessCriteria,
     terminated: np.ndarray | None = None,
+    leg_contact: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     """Judge B recorded rollouts of T control steps.
 
@@ -173,11 +176,14 @@ def judge_rollouts(
       criteria: thresholds.
       terminated: [B, T] bool, optional: the env ended the episode at this step (its own fall / torso-contact
         checks). Counted as ``FALL``; the env auto-resets then, so the distance is taken one step earlier.
+      leg_contact: [B, T] bool, optional: a thigh/shin touched the terrain at this step (part of
+        ``body_clearance_m``'s contact); it names the part of a body-contact failure.
 
     Returns dict with ``success`` [B] bool, ``reason`` [B] int (REASON_NAMES), ``distance_m`` [B] (progress
     along the direction at the end or at the first failure), ``steps_to_goal`` [B] (-1 if never reached),
     ``joint_limit_joint`` [B] (for a JOINT_LIMIT failure the first joint index out of its range then, else
-    -1), ``joint_limit_side`` [B] (+1: that joint passed its upper stop, -1: its lower, 0: no such failure).
+    -1), ``joint_limit_side`` [B] (+1: that joint passed its upper stop, -1: its lower, 0: no such failure),
+    and :func:`contact_detail`'s ``contact_part`` [B] and ``walked_on`` [B].
     """
     base_pos_m = np.asarray(base_pos_m, dtype=np.float64)
     b, t, _ = base_pos_m.shape
@@ -233,7 +239,37 @@ def judge_rollouts(
         end = np.where((reason != SUCCESS) & (reason != TIMEOUT), np.maximum(end - 1, 0), end)
     distance = progress[np.arange(b), end]
     return {"success": reason == SUCCESS, "reason": reason, "distance_m": distance,
-            "steps_to_goal": steps_to_goal, "joint_limit_joint": limit_joint, "joint_limit_side": limit_side}
+            "steps_to_goal": steps_to_goal, "joint_limit_joint": limit_joint, "joint_limit_side": limit_side,
+            **contact_detail(reason, first, reached, fall, leg_contact)}
+
+
+CONTACT_PARTS = {0: "", 1: "leg", 2: "upper_body"}
+"""``contact_part`` codes: 0 no body-contact failure, 1 a thigh/shin, 2 a torso/head/arm geom (or the part
+was not recorded)."""
+
+
+def contact_detail(reason: np.ndarray, first: np.ndarray, reached: np.ndarray, fall: np.ndarray,
+                   leg_contact: np.ndarray | None) -> dict[str, np.ndarray]:
+    """What a body-contact failure was: ``contact_part`` [B] (:data:`CONTACT_PARTS`; 2 where ``leg_contact``
+    [B, T] is None) and ``walked_on`` [B] (the rollout reached the goal after the contact step ``first`` [B]
+    and before any ``fall`` [B, T] (env terminations included): a graze the robot walked through, not a
+    crash). ``reached`` [B, T]: progress at or past the goal distance."""
+    b, t = reached.shape
+    is_contact = reason == BODY_CONTACT
+    step = np.minimum(first, t - 1)
+    on_leg = np.zeros(b, bool) if leg_contact is None else np.asarray(leg_contact, bool)[np.arange(b), step]
+    part = np.where(is_contact, np.where(on_leg, 1, 2), 0)
+    after = np.arange(t)[None, :] > first[:, None]
+    goal_step = np.where((reached & after).any(axis=1), (reached & after).argmax(axis=1), t)
+    fall_step = np.where((fall & after).any(axis=1), (fall & after).argmax(axis=1), t)
+    walked_on = is_contact & (goal_step < t) & (goal_step < fall_step)
+    return {"contact_part": part, "walked_on": walked_on}
+
+
+def contact_part_counts(part: np.ndarray) -> dict[str, int]:
+    """``contact_part`` [B] -> {"leg": n, "upper_body": n} (body-contact failures by part)."""
+    part = np.asarray(part)
+    return {name: int(np.sum(part == code)) for code, name in CONTACT_PARTS.items() if code}
 
 
 def wilson_interval(successes: int, trials: int, confidence: float = 0.95) -> tuple[float, float]:
@@ -311,7 +347,24 @@ def success_table_markdown(cells: list[dict], provenance: dict, device: str, bac
         lines.append(f"| {c['scenario']} | {c['method']} | {c['mode']} | "
                      + " | ".join(str(c["reasons"][n]) for n in REASON_NAMES.values())
                      + f" | {c['mean_distance_m']:.2f} |")
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines + _contact_table(cells)) + "\n"
+
+
+def _contact_table(cells: list[dict]) -> list[str]:
+    """The body-contact failures of each cell by part, and how many of them reached the goal afterwards
+    without a fall (a graze walked through); empty when no cell recorded the part or none failed so."""
+    rows = [c for c in cells if c.get("body_contact_parts") and c["reasons"].get("body_contact")]
+    if not rows:
+        return []
+    lines = ["", "Body-contact failures by part (leg: a thigh or shin touched the terrain; upper body: a "
+             "torso, head or arm geom reached it), and how many of them reached the goal afterwards without "
+             "a fall:", "", "| scenario | method | mode | body_contact | leg | upper body | walked on |",
+             "|---|---|---|---|---|---|---|"]
+    for c in rows:
+        p = c["body_contact_parts"]
+        lines.append(f"| {c['scenario']} | {c['method']} | {c['mode']} | {c['reasons']['body_contact']} | "
+                     f"{p.get('leg', 0)} | {p.get('upper_body', 0)} | {c['body_contact_walked_on']} |")
+    return lines
 
 
 def cell_line(c: dict) -> str:
@@ -320,7 +373,9 @@ def cell_line(c: dict) -> str:
     return (f"{c['method']:11s} {c['mode']:12s} {c['scenario']:28s} {c['successes']:4d}/{c['n']:<4d} "
             f"= {c['ratio']:.3f} [{c['ci_low']:.3f}, {c['ci_high']:.3f}]  "
             f"dist {c['mean_distance_m']:.2f} m  reasons {c['reasons']}"
-            + (f"  joint limit at {c['joint_limit_joints']}" if c.get("joint_limit_joints") else ""))
+            + (f"  joint limit at {c['joint_limit_joints']}" if c.get("joint_limit_joints") else "")
+            + (f"  body contact {c['body_contact_parts']}, {c['body_contact_walked_on']} walked on"
+               if c["reasons"].get("body_contact") and "body_contact_parts" in c else ""))
 
 
 def write_success(out_dir, cells: list[dict], provenance: dict, device: str, settings: dict) -> None:

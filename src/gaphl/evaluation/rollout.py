@@ -149,6 +149,7 @@ def make_rollout(env: env_lib.GaphlEnv, actor, unet_apply, rig):
                 "projected_gravity": gravity,
                 # measured by the env (no reward scale can switch it off): -1 m during a thigh/shin contact
                 "body_clearance_m": env_lib.body_clearance_m(nxt.metrics),
+                "leg_contact": nxt.metrics["measure/leg_contact_count"] > 0,  # which part (judge_rollouts)
                 "joint_pos_rad": q,
                 "demanded_torque_nm": control.pd_demanded_torque(q, qd, q_target, kp, kd),
                 "terminated": (nxt.done > 0) & (nxt.info["truncation"] == 0),
@@ -217,13 +218,16 @@ def judge_cell(recs: dict, batch: ScenarioBatch, index: int, s: protocol.Scenari
         demanded_torque_nm=recs["demanded_torque_nm"][sel, :steps],
         torque_limit_nm=np.asarray(rc.TORQUE_LIMIT_NM),
         direction_xy=batch.direction[sel], criteria=crit,
-        terminated=recs["terminated"][sel, :steps])
+        terminated=recs["terminated"][sel, :steps],
+        leg_contact=recs["leg_contact"][sel, :steps] if "leg_contact" in recs else None)
     summary = protocol.summarize(judged["success"], judged["reason"])
     summary.update(scenario=s.name, method=label, mode=mode,
                    mean_distance_m=float(np.mean(judged["distance_m"])),
                    mean_gait_frequency_hz=float(np.mean(recs["gait_frequency_hz"][sel, :steps])),
                    joint_limit_joints=joint_limit_counts(judged["joint_limit_joint"],
-                                                         judged["joint_limit_side"]))
+                                                         judged["joint_limit_side"]),
+                   body_contact_parts=protocol.contact_part_counts(judged["contact_part"]),
+                   body_contact_walked_on=int(np.sum(judged["walked_on"])))
     return summary, judged
 
 

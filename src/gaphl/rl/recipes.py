@@ -146,6 +146,22 @@ def _walk_v6_env(stop: bool = False, **kw) -> env_lib.EnvConfig:
                                joint_limit_timeconst_s=STIFF_STOP_TIMECONST_S, terminate_past_joint_stop=stop)
 
 
+LEG_CONTACT_SCALE = -10.0
+"""walk_terrain_v7_legpen's undesired_contacts weight (the paper's -1.5): 5x the tracking weight, against a
+thigh/shin at the terrain, stage 04's main failure after the stiff stops: every body-contact failure of the
+5735 stop-arm teacher is a leg (thigh/shin), and it walked on to the goal in 80-100 % of them
+(stairs15_backward, stairs20 0.5 and 0.8, gap40: results/train/walk.md, session 20); at -1.5 a graze of
+five steps costs about four steps of tracking."""
+
+
+def _walk_v7_env(terminate: bool, **kw) -> env_lib.EnvConfig:
+    cfg = _walk_v6_env(stop=True, **kw)
+    if terminate:
+        return dataclasses.replace(cfg, terminate_leg_contact=True)
+    scales = {**cfg.reward_scales, "undesired_contacts": LEG_CONTACT_SCALE}
+    return dataclasses.replace(cfg, reward_scales=scales)
+
+
 GAIT_SHAPING_TERMS = R.PROGRESS_GATED_TERMS
 """The positive-valued gait-shaping terms whose weights tracking must exceed twice over in the v2 recipes."""
 
@@ -220,6 +236,20 @@ RECIPES: dict[str, Recipe] = {
         "walk_terrain_v6_stiff_stop_noclock",
         "walk_terrain_v6_stiff_noclock + a joint more than 0.05 rad past its (stiff) stop ends the episode",
         _walk_v6_env(stop=True, terrain_types=STAIRS_WEIGHTED_TERRAINS, initial_level_max=2), _WALK_PPO,
+        _WALK_NET),
+    "walk_terrain_v7_leg_noclock": Recipe(
+        "walk_terrain_v7_leg_noclock",
+        "walk_terrain_v6_stiff_stop_noclock + a thigh or shin at the terrain ends the episode (stage 04's "
+        "leg body-contact failure, judged in training; continue from "
+        "checkpoints/walk_terrain_stiff_stop_h100)",
+        _walk_v7_env(terminate=True, terrain_types=STAIRS_WEIGHTED_TERRAINS, initial_level_max=2), _WALK_PPO,
+        _WALK_NET),
+    "walk_terrain_v7_legpen_noclock": Recipe(
+        "walk_terrain_v7_legpen_noclock",
+        "walk_terrain_v6_stiff_stop_noclock with undesired_contacts at -10 (the paper's -1.5): a thigh or "
+        "shin at the terrain costs 5x the tracking weight; continue from "
+        "checkpoints/walk_terrain_stiff_stop_h100",
+        _walk_v7_env(terminate=False, terrain_types=STAIRS_WEIGHTED_TERRAINS, initial_level_max=2), _WALK_PPO,
         _WALK_NET),
 }
 

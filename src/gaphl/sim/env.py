@@ -216,6 +216,10 @@ class EnvConfig:
     """Terminate when a joint is more than ``terminations.JOINT_STOP_MARGIN_RAD`` past its hard stop: stage
     04's joint-limit failure, judged in training too (off in the paper's preset, which only penalizes the
     soft range through ``joint_pos_limits``)."""
+    terminate_leg_contact: bool = False
+    """Terminate when a thigh or shin touches the terrain (``model_ids.UNDESIRED_CONTACT_GEOMS``): stage 04's
+    leg body-contact failure, judged in training too (off in the paper's preset, which only penalizes it
+    through ``undesired_contacts``)."""
     # feet
     contact_force_threshold_n: float = 5.0
     hold_search_m: float = 0.3
@@ -618,10 +622,12 @@ class GaphlEnv(Env):
 
     def _terminate(self, m: Measured, info: dict) -> tuple[jnp.ndarray, jnp.ndarray]:
         """(terminated, timeout), bools: a fall (base height or tilt), a torso/head/arm geom at the terrain,
-        a non-finite state or (``terminate_past_joint_stop``) a joint past its hard stop terminates; reaching
-        ``episode_steps`` times out."""
+        a non-finite state, (``terminate_past_joint_stop``) a joint past its hard stop or
+        (``terminate_leg_contact``) a thigh/shin at the terrain terminates; reaching ``episode_steps`` times
+        out."""
         cfg = self.cfg
         body_contact = jnp.any(m.body_clearance_m < cfg.body_contact_margin_m)
+        body_contact = body_contact | (cfg.terminate_leg_contact & (m.leg_contact_count > 0))
         fell = terminations.fallen(m.base_height, m.gravity, cfg.min_base_height_m, cfg.max_tilt_rad)
         past_stop = cfg.terminate_past_joint_stop & (
             m.joint_stop_overshoot_rad > terminations.JOINT_STOP_MARGIN_RAD)
