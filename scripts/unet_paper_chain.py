@@ -160,7 +160,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    "table_level_channel (the table at it), level_more_frames (the full model at it with "
                    "--more-frames-2 more carved training frames), level_more_frames_<N>steps (the same, "
                    "an N-step cap), table_level_more_frames_<N>steps (the table at it, in its folder), "
-                   "level_stones<K>k_<N>steps (that plus K k frames of stepping stones only); "
+                   "level_stones<K>k_<N>steps (that plus K k frames of stepping stones only), "
+                   "table_level_stones<K>k_<N>steps (the table at it, in its folder); "
                    "NAME:0,1 = those seeds only (each step is skipped when complete)")
     p.add_argument("--more-frames", type=int, default=20_000,
                    help="more_frames: the second collection's frame count (all training frames)")
@@ -257,7 +258,7 @@ def main() -> int:
             steps[name] = functools.partial(level_more_frames, tree, collect_tree, a, table=cap[0],
                                             num_steps=cap[1])
         if (stones := stones_step(name)) is not None:
-            steps[name] = functools.partial(level_stones, tree, collect_tree, a, *stones)
+            steps[name] = functools.partial(level_stones, tree, collect_tree, a, *stones[1:], table=stones[0])
         if name not in steps:
             log(f"unknown step {name!r} (choose from {sorted(steps)})")
             return 2
@@ -274,21 +275,25 @@ def step_cap(name: str) -> tuple[bool, int] | None:
     return None if match is None else (match.group(1) is not None, int(match.group(2)))
 
 
-def stones_step(name: str) -> tuple[int, int] | None:
-    """``level_stones<K>k_<N>steps`` -> (K * 1000 frames, N steps); anything else -> None."""
-    match = re.fullmatch(r"level_stones([1-9][0-9]*)k_([1-9][0-9]*)steps", name)
-    return None if match is None else (1000 * int(match.group(1)), int(match.group(2)))
+def stones_step(name: str) -> tuple[bool, int, int] | None:
+    """``level_stones<K>k_<N>steps`` -> (False, K * 1000 frames, N steps); ``table_level_stones<K>k_<N>steps``
+    -> (True, ...) (the four variants x the profile's seeds at that setting); anything else -> None."""
+    match = re.fullmatch(r"(table_)?level_stones([1-9][0-9]*)k_([1-9][0-9]*)steps", name)
+    return None if match is None else (match.group(1) is not None, 1000 * int(match.group(2)),
+                                       int(match.group(3)))
 
 
 def level_stones(tree: Path, collect_tree: Path, a, stone_frames: int, num_steps: int,
-                 seeds: list[str]) -> int:
+                 seeds: list[str], table: bool = False) -> int:
     """``level_more_frames`` at an N-step cap plus a fourth carved training collection of stepping stones only
     (seed 3, ``stone_frames`` frames, stage 02 ``--terrain-types stepping_stones``): the full model. Why: at
     8000 steps the stones are the one type the model fits far better on its training frames than on test
     (4.9 against 10.3 cm; `scripts/unet_gross_errors.py`), and they carry 1.3 of the 3.19 cm. Stage 02's
     terrain flag is younger than the collect commit, so this collection runs at the chain's ``--commit``,
     recorded beside its checksums (``<keep-dir>/datasets/<folder>.commit.txt``) and reused from there in a
-    fresh clone: the same frames again."""
+    fresh clone: the same frames again. ``table``: the four variants at it, continuing the same folder (its
+    Ours seed 0 is the table's), published to ``2026-12-22_unet_paper_table_<name>`` with its camera-terms
+    page."""
     if a.next_pit_carve_depth_m <= 0:
         return 0
     more = level_collections(a)
@@ -303,8 +308,17 @@ def level_stones(tree: Path, collect_tree: Path, a, stone_frames: int, num_steps
     name = f"level_stones{stone_frames // 1000}k_{num_steps}steps"
     flags = {**ours(seeds), "--level-channel": [], "--num-steps": [str(num_steps)],
              "--extra-train-dataset-dirs": [str(f / "dataset") for f in (*(m for m, _, _ in more), stones)]}
-    publish = str(Path(a.level_more_frames_publish_dir).parent / f"2026-12-22_unet_paper_{name}")
-    return train(tree, a, a.work_dir / "02_pit_carving", f"03_{name}", publish, flags)
+    carve = a.work_dir / "02_pit_carving"
+    if not table:
+        publish = str(Path(a.level_more_frames_publish_dir).parent / f"2026-12-22_unet_paper_{name}")
+        return train(tree, a, carve, f"03_{name}", publish, flags)
+    del flags["--variants"]
+    publish = str(Path(a.level_more_frames_publish_dir).parent / f"2026-12-22_unet_paper_table_{name}")
+    carve_terms = a.work_dir / "02_pit_carving_paper_terms"
+    if (rc := collect(collect_tree, a, carve_terms, [*carve_flags(a), *a.paper_terms_flags])):
+        return rc
+    return train(tree, a, carve, f"03_{name}", publish, flags,
+                 after=camera_terms(tree, a, f"03_{name}", carve, carve_terms, publish))
 
 
 def pinned_tree(a, folder_name: str, default: Path) -> Path:

@@ -100,14 +100,15 @@ def test_level_more_frames_table_continues_the_capped_folder(tmp_path, monkeypat
 
 
 def test_level_stones_adds_a_stones_only_collection_at_a_pinned_commit(tmp_path, monkeypatch):
-    assert chain.stones_step("level_stones60k_16000steps") == (60_000, 16000)
+    assert chain.stones_step("level_stones60k_16000steps") == (False, 60_000, 16000)
+    assert chain.stones_step("table_level_stones60k_32000steps") == (True, 60_000, 32000)
     assert chain.stones_step("level_stones0k_16000steps") is None
     assert chain.stones_step("level_more_frames_16000steps") is None
     calls = []
     monkeypatch.setattr(chain, "collect", lambda tree, a, folder, extra:
                         calls.append(("collect", tree.name, folder.name, extra)) or 0)
     monkeypatch.setattr(chain, "train", lambda tree, a, data, name, publish, flags, after=None:
-                        calls.append(("train", name, publish, flags)) or 0)
+                        calls.append(("train", name, publish, flags, after is not None)) or 0)
     monkeypatch.setattr(chain, "worktree", lambda commit, root: root / commit[:12])
     a = argparse.Namespace(work_dir=tmp_path / "work", keep_dir=str(tmp_path / "kept"),
                            next_pit_carve_depth_m=0.3, more_frames=20, more_frames_2=60,
@@ -135,6 +136,16 @@ def test_level_stones_adds_a_stones_only_collection_at_a_pinned_commit(tmp_path,
     calls.clear()
     assert chain.level_stones(head, tmp_path / "code" / "collect", a, 60_000, 16000, ["0"]) == 0
     assert [c[1] for c in calls if c[0] == "collect" and c[2] == "02_stones60k_pit_carving"] == [sha[:12]]
+    # the table: all four variants in the same folder, the paper-terms test set and its page after it
+    calls.clear()
+    a.paper_terms_flags = ["--paper-terms"]
+    assert chain.level_stones(head, tmp_path / "code" / "collect", a, 60_000, 16000, [], table=True) == 0
+    terms = ("collect", "collect", "02_pit_carving_paper_terms", [*chain.carve_flags(a), "--paper-terms"])
+    assert terms in calls
+    table = calls[-1]
+    assert table[1:3] == ("03_level_stones60k_16000steps",
+                          "results/experiments/2026-12-22_unet_paper_table_level_stones60k_16000steps")
+    assert "--variants" not in table[3] and "--seeds" not in table[3] and table[4]
 
 
 def _progress(path: Path, done: int) -> None:
