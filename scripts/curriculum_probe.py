@@ -23,7 +23,9 @@ noise), where the default rolls out the action mean (the deployed policy).
 Beside the verdict, the stage-04 safety judge the curriculum does not apply: the share of episodes in which a
 joint went past its hard stop by more than stage 04's ``joint_limit_margin_rad`` (0.05 rad) before the
 episode's end, the worst overshoot and the joint and stop that failed most (``right_ankle_pitch>hi``), and
-the share of episodes in which a thigh or shin touched the terrain (stage 04's leg body-contact failure).
+the share of episodes in which a thigh or shin touched the terrain (stage 04's leg body-contact failure). A
+stop passed at the step an env's stop termination ended the episode counts too (the env's measure of that
+step; its joint record is the reset robot's), so "fell" then includes those episodes.
 """
 
 from __future__ import annotations
@@ -199,7 +201,9 @@ def main() -> None:
                          "joint_target": env_lib.joint_targets(action, env.default_pose,
                                                                cfg.action_scale_rad),
                          "speed": jnp.linalg.norm(state.info["command"][:, :2], axis=-1),
-                         "leg_contact": nxt.metrics["measure/leg_contact_count"] > 0}
+                         "leg_contact": nxt.metrics["measure/leg_contact_count"] > 0,
+                         # the terminal step's metrics survive the auto-reset, its joints do not
+                         "past_stop": nxt.metrics["measure/past_joint_stop"] > 0}
 
         return jax.lax.scan(step, state, jax.random.split(k_noise_all, steps))[1]
 
@@ -218,6 +222,7 @@ def main() -> None:
     commands += ", sampled actions" if a.stochastic else ", action means"
     print(f"{a.terrain}, {a.actor}, {commands}, {seconds:.0f} s episodes, {a.envs_per_level} "
           f"envs a level, backend {a.backend}")
+    stops["past_stop"] = stops["past_stop"] | touched_before_end(rec["past_stop"], verdict["end_step"])
     legs = touched_before_end(rec["leg_contact"], verdict["end_step"])
     per_env = {**verdict, **stops, "rise_m": rise_m, "leg_contact": legs}
     rows = level_table(a.terrain, a.levels, levels, per_env)

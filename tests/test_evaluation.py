@@ -173,6 +173,28 @@ def test_body_contact_says_the_part_and_whether_the_robot_walked_on():
     assert "body contact {'leg': 2, 'upper_body': 1}, 1 walked on" in protocol.cell_line(cell)
 
 
+def test_an_env_termination_for_a_judged_cause_is_that_cause_not_a_fall():
+    """The env ends the episode at step 40 past a stop (rollout 0: joint 1 was 0.03 rad past its upper stop
+    at step 39, the record at 40 shows the reset robot) or at a leg contact (rollout 1); rollout 2 is a
+    termination without such a cause: a fall, as before."""
+    tr = {k: (np.repeat(v, 3, axis=0) if k not in ("joint_range_rad", "torque_limit_nm", "direction_xy")
+              else v) for k, v in _traj().items()}
+    terminated = np.zeros((3, 100), bool)
+    terminated[:, 40] = True
+    tr["joint_pos_rad"][0, 39, 1] = 1.03
+    past, leg = np.zeros((3, 100), bool), np.zeros((3, 100), bool)
+    past[0, 40] = True
+    leg[1, 40] = True
+    tr["body_clearance_m"][1, 40] = -1.0
+    explained = terminated & (past | leg)
+    out = protocol.judge_rollouts(**tr, criteria=protocol.SuccessCriteria(distance_m=1.0),
+                                  terminated=terminated, leg_contact=leg, past_stop=past, explained=explained)
+    assert list(out["reason"]) == [protocol.JOINT_LIMIT, protocol.BODY_CONTACT, protocol.FALL]
+    assert out["joint_limit_joint"][0] == 1 and out["joint_limit_side"][0] == 1
+    assert list(out["contact_part"]) == [0, 1, 0] and not out["walked_on"].any()
+    np.testing.assert_allclose(out["distance_m"], 39 * 0.02)
+
+
 def test_success_table_lists_every_cell():
     cells = [dict(scenario="s1", method=m, mode="height_noisy", successes=k, n=4, ratio=k / 4, ci_low=0.1,
                   ci_high=0.9, reasons={n: 0 for n in protocol.REASON_NAMES.values()}, mean_distance_m=1.0)

@@ -161,6 +161,8 @@ def judge_rollouts(
     criteria: SuccessCriteria,
     terminated: np.ndarray | None = None,
     leg_contact: np.ndarray | None = None,
+    past_stop: np.ndarray | None = None,
+    explained: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     """Judge B recorded rollouts of T control steps.
 
@@ -178,6 +180,10 @@ def judge_rollouts(
         checks). Counted as ``FALL``; the env auto-resets then, so the distance is taken one step earlier.
       leg_contact: [B, T] bool, optional: a thigh/shin touched the terrain at this step (part of
         ``body_clearance_m``'s contact); it names the part of a body-contact failure.
+      past_stop: [B, T] bool, optional: the env measured a joint more than the margin past its stop at this
+        step (its terminal step's metrics survive its auto-reset; ``joint_pos_rad`` there is the reset robot).
+      explained: [B, T] bool, optional: the env's termination at this step had a cause judged here (a stop
+        passed, a leg contact): not a fall; that cause's own check fails the rollout.
 
     Returns dict with ``success`` [B] bool, ``reason`` [B] int (REASON_NAMES), ``distance_m`` [B] (progress
     along the direction at the end or at the first failure), ``steps_to_goal`` [B] (-1 if never reached),
@@ -196,22 +202,19 @@ def judge_rollouts(
     gravity = gravity / np.maximum(np.linalg.norm(gravity, axis=-1, keepdims=True), 1e-9)
     fall = terminations.fallen(np.asarray(base_height_above_terrain_m), gravity, criteria.min_base_height_m,
                                criteria.max_tilt_rad)
-    if terminated is not None:
-        fall = fall | np.asarray(terminated, dtype=bool)
+    ended = np.zeros_like(fall) if terminated is None else np.asarray(terminated, dtype=bool)
+    fall = fall | (ended & ~(np.zeros_like(fall) if explained is None else np.asarray(explained, bool)))
     contact = np.asarray(body_clearance_m) < criteria.contact_margin_m
     q = np.asarray(joint_pos_rad)
     hi = np.asarray(joint_range_rad)[:, 1]
     overshoot = terminations.joint_stop_overshoot(q, np.asarray(joint_range_rad))  # [B, T, J] rad
     out_of_range = overshoot > criteria.joint_limit_margin_rad
     joint_violation = out_of_range.any(axis=-1)
+    if past_stop is not None:
+        joint_violation = joint_violation | np.asarray(past_stop, bool)
     saturated = np.any(np.abs(np.asarray(demanded_torque_nm)) > np.asarray(torque_limit_nm), axis=-1)
-    max_run_steps = int(math.floor(criteria.max_torque_saturation_s / criteria.ctrl_dt_s))
-    # torque violation at step i: the saturation run ending at i is longer than allowed.
-    run = np.zeros(b, dtype=np.int64)
-    torque_violation = np.zeros((b, t), dtype=bool)
-    for i in range(t):
-        run = np.where(saturated[:, i], run + 1, 0)
-        torque_violation[:, i] = run > max_run_steps
+    torque_violation = _saturation_too_long(
+        saturated, int(math.floor(criteria.max_torque_saturation_s / criteria.ctrl_dt_s)))
 
     reached = progress >= criteria.distance_m
     events = np.stack([reached, fall, contact, joint_violation, torque_violation], axis=-1)  # [B, T, 5]
@@ -229,18 +232,42 @@ def judge_rollouts(
             if reason[i] == SUCCESS:
                 steps_to_goal[i] = first[i]
     end = np.minimum(first, t - 1)
-    # which joint left its range (the lowest index among those out at the failing step): the "why" of a
-    # joint-limit failure, -1 for every other outcome
-    limit_joint = np.where(reason == JOINT_LIMIT, out_of_range[np.arange(b), end].argmax(axis=-1), -1)
+    # which joint left its range (the lowest index among those out at the failing step; at an env's stop
+    # termination, whose record is the reset robot, the joint farthest past a stop the step before, -1 if
+    # none was yet): the "why" of a joint-limit failure, -1 for every other outcome
+    limit_joint, at_step = _failing_joint(out_of_range, overshoot, end)
+    limit_joint = np.where(reason == JOINT_LIMIT, limit_joint, -1)
     # and which stop it passed: +1 the upper (q > hi + margin), -1 the lower, 0 for every other outcome
     j = np.maximum(limit_joint, 0)
-    limit_side = np.where(limit_joint < 0, 0, np.where(q[np.arange(b), end, j] > hi[j], 1, -1))
+    limit_side = np.where(limit_joint < 0, 0, np.where(q[np.arange(b), at_step, j] > hi[j], 1, -1))
     if terminated is not None:  # the step of an env termination already shows the reset robot
         end = np.where((reason != SUCCESS) & (reason != TIMEOUT), np.maximum(end - 1, 0), end)
     distance = progress[np.arange(b), end]
     return {"success": reason == SUCCESS, "reason": reason, "distance_m": distance,
             "steps_to_goal": steps_to_goal, "joint_limit_joint": limit_joint, "joint_limit_side": limit_side,
-            **contact_detail(reason, first, reached, fall, leg_contact)}
+            **contact_detail(reason, first, reached, fall | ended, leg_contact)}
+
+
+def _saturation_too_long(saturated: np.ndarray, max_run_steps: int) -> np.ndarray:
+    """[B, T]: the saturation run of ``saturated`` [B, T] ending at each step is longer than allowed."""
+    run = np.zeros(saturated.shape[0], dtype=np.int64)
+    too_long = np.zeros(saturated.shape, dtype=bool)
+    for i in range(saturated.shape[1]):
+        run = np.where(saturated[:, i], run + 1, 0)
+        too_long[:, i] = run > max_run_steps
+    return too_long
+
+
+def _failing_joint(out_of_range: np.ndarray, overshoot: np.ndarray,
+                   end: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(the joint of a joint-limit failure [B], the step it is read at [B]): the lowest joint out of range at
+    ``end``; where none is (an env's stop termination: the record shows the reset robot), the joint farthest
+    past a stop at ``end - 1``, or -1."""
+    rows = np.arange(end.shape[0])
+    now = out_of_range[rows, end]
+    before = overshoot[rows, np.maximum(end - 1, 0)]
+    joint = np.where(now.any(-1), now.argmax(-1), np.where(before.max(-1) > 0, before.argmax(-1), -1))
+    return joint, np.where(now.any(-1), end, np.maximum(end - 1, 0))
 
 
 CONTACT_PARTS = {0: "", 1: "leg", 2: "upper_body"}
@@ -252,8 +279,8 @@ def contact_detail(reason: np.ndarray, first: np.ndarray, reached: np.ndarray, f
                    leg_contact: np.ndarray | None) -> dict[str, np.ndarray]:
     """What a body-contact failure was: ``contact_part`` [B] (:data:`CONTACT_PARTS`; 2 where ``leg_contact``
     [B, T] is None) and ``walked_on`` [B] (the rollout reached the goal after the contact step ``first`` [B]
-    and before any ``fall`` [B, T] (env terminations included): a graze the robot walked through, not a
-    crash). ``reached`` [B, T]: progress at or past the goal distance."""
+    and before any ``fall`` [B, T] from that step on (env terminations included): a graze the robot walked
+    through, not a crash). ``reached`` [B, T]: progress at or past the goal distance."""
     b, t = reached.shape
     is_contact = reason == BODY_CONTACT
     step = np.minimum(first, t - 1)
@@ -261,7 +288,8 @@ def contact_detail(reason: np.ndarray, first: np.ndarray, reached: np.ndarray, f
     part = np.where(is_contact, np.where(on_leg, 1, 2), 0)
     after = np.arange(t)[None, :] > first[:, None]
     goal_step = np.where((reached & after).any(axis=1), (reached & after).argmax(axis=1), t)
-    fall_step = np.where((fall & after).any(axis=1), (fall & after).argmax(axis=1), t)
+    from_contact = np.arange(t)[None, :] >= first[:, None]  # an env termination at the contact step ends it
+    fall_step = np.where((fall & from_contact).any(axis=1), (fall & from_contact).argmax(axis=1), t)
     walked_on = is_contact & (goal_step < t) & (goal_step < fall_step)
     return {"contact_part": part, "walked_on": walked_on}
 

@@ -141,6 +141,7 @@ def make_rollout(env: env_lib.GaphlEnv, actor, unet_apply, rig):
             terrain = T.Terrain(nxt.info["box_pos"], nxt.info["box_half_size"])
             ground = jax.vmap(T.terrain_height_at)(terrain, base[:, :2])
             quat = nxt.info["base_quat"]
+            past_stop = nxt.metrics["measure/past_joint_stop"] > 0
             gravity = jax.vmap(rotations.quat_rotate_inv,
                                in_axes=(0, None))(quat, jnp.array([0.0, 0.0, -1.0]))
             return {
@@ -150,6 +151,12 @@ def make_rollout(env: env_lib.GaphlEnv, actor, unet_apply, rig):
                 # measured by the env (no reward scale can switch it off): -1 m during a thigh/shin contact
                 "body_clearance_m": env_lib.body_clearance_m(nxt.metrics),
                 "leg_contact": nxt.metrics["measure/leg_contact_count"] > 0,  # which part (judge_rollouts)
+                # the terminal step's metrics survive the auto-reset (its joint record does not): a stop
+                # passed there, and whether the env ended the episode for a cause the judge counts itself
+                "past_stop": past_stop,
+                "terminated_explained": (nxt.done > 0) & (
+                    (cfg.terminate_past_joint_stop & past_stop)
+                    | (cfg.terminate_leg_contact & (nxt.metrics["measure/leg_contact_count"] > 0))),
                 "joint_pos_rad": q,
                 "demanded_torque_nm": control.pd_demanded_torque(q, qd, q_target, kp, kd),
                 "terminated": (nxt.done > 0) & (nxt.info["truncation"] == 0),
@@ -219,7 +226,9 @@ def judge_cell(recs: dict, batch: ScenarioBatch, index: int, s: protocol.Scenari
         torque_limit_nm=np.asarray(rc.TORQUE_LIMIT_NM),
         direction_xy=batch.direction[sel], criteria=crit,
         terminated=recs["terminated"][sel, :steps],
-        leg_contact=recs["leg_contact"][sel, :steps] if "leg_contact" in recs else None)
+        leg_contact=recs["leg_contact"][sel, :steps] if "leg_contact" in recs else None,
+        past_stop=recs["past_stop"][sel, :steps] if "past_stop" in recs else None,
+        explained=recs["terminated_explained"][sel, :steps] if "terminated_explained" in recs else None)
     summary = protocol.summarize(judged["success"], judged["reason"])
     summary.update(scenario=s.name, method=label, mode=mode,
                    mean_distance_m=float(np.mean(judged["distance_m"])),
