@@ -8,7 +8,7 @@
 #                         at -10 instead of the paper's -1.5: 5x the tracking weight)
 # Why (results/train/walk.md, session 20): after the stiff stops, stage 04's failures of the 5735 policy are
 # body contact, every one of them a thigh or shin (none of the torso/arms), and the robot walked on to the goal
-# in 80-100 % of the teacher's (stairs20_forward_0.5: 101 leg contacts, 81 walked on; 0.8: 121, 113): the
+# in 80-100 % of the teacher's (stairs20_forward_0.5: 102 leg contacts, 81 walked on; 0.8: 121, 113): the
 # policy grazes the stair noses with its shins and training hardly pays for it (-1.5 a contact step).
 # usage: bash gpu_call1.sh MINUTES   (carry [".whl", "artifacts/gpu_src"]; timeout 590)
 M="${1:-7.5}"
