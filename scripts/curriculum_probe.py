@@ -100,7 +100,8 @@ def past_stops(joint_pos_rad: np.ndarray, joint_range_rad: np.ndarray, end_step:
 
 
 def touched_before_end(touch: np.ndarray, end_step: np.ndarray) -> np.ndarray:
-    """(N,) a thigh/shin touched the terrain at some step up to each env's ``end_step`` (``touch`` (T, N))."""
+    """(N,) ``touch`` (T, N) (a thigh/shin at the terrain, a stop passed) at some step up to each env's
+    ``end_step``."""
     touch = np.asarray(touch, bool)
     return (touch & (np.arange(touch.shape[0])[:, None] <= np.asarray(end_step)[None])).any(0)
 

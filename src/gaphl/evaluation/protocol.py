@@ -202,8 +202,9 @@ def judge_rollouts(
     gravity = gravity / np.maximum(np.linalg.norm(gravity, axis=-1, keepdims=True), 1e-9)
     fall = terminations.fallen(np.asarray(base_height_above_terrain_m), gravity, criteria.min_base_height_m,
                                criteria.max_tilt_rad)
-    ended = np.zeros_like(fall) if terminated is None else np.asarray(terminated, dtype=bool)
-    fall = fall | (ended & ~(np.zeros_like(fall) if explained is None else np.asarray(explained, bool)))
+    ended, explained = (np.zeros_like(fall) if x is None else np.asarray(x, bool)
+                        for x in (terminated, explained))
+    fall = fall | (ended & ~explained)
     contact = np.asarray(body_clearance_m) < criteria.contact_margin_m
     q = np.asarray(joint_pos_rad)
     hi = np.asarray(joint_range_rad)[:, 1]

@@ -154,9 +154,8 @@ def make_rollout(env: env_lib.GaphlEnv, actor, unet_apply, rig):
                 # the terminal step's metrics survive the auto-reset (its joint record does not): a stop
                 # passed there, and whether the env ended the episode for a cause the judge counts itself
                 "past_stop": past_stop,
-                "terminated_explained": (nxt.done > 0) & (
-                    (cfg.terminate_past_joint_stop & past_stop)
-                    | (cfg.terminate_leg_contact & (nxt.metrics["measure/leg_contact_count"] > 0))),
+                "terminated_explained": (nxt.done > 0) & env_lib.judged_termination(
+                    cfg, past_stop, nxt.metrics["measure/leg_contact_count"] > 0),
                 "joint_pos_rad": q,
                 "demanded_torque_nm": control.pd_demanded_torque(q, qd, q_target, kp, kd),
                 "terminated": (nxt.done > 0) & (nxt.info["truncation"] == 0),

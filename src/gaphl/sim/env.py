@@ -627,11 +627,10 @@ class GaphlEnv(Env):
         out."""
         cfg = self.cfg
         body_contact = jnp.any(m.body_clearance_m < cfg.body_contact_margin_m)
-        body_contact = body_contact | (cfg.terminate_leg_contact & (m.leg_contact_count > 0))
         fell = terminations.fallen(m.base_height, m.gravity, cfg.min_base_height_m, cfg.max_tilt_rad)
-        past_stop = cfg.terminate_past_joint_stop & (
-            m.joint_stop_overshoot_rad > terminations.JOINT_STOP_MARGIN_RAD)
-        terminated = fell | body_contact | ~m.finite | past_stop
+        judged = judged_termination(cfg, m.joint_stop_overshoot_rad > terminations.JOINT_STOP_MARGIN_RAD,
+                                    m.leg_contact_count > 0)
+        terminated = fell | body_contact | ~m.finite | judged
         timeout = info["step_count"] + 1 >= cfg.episode_steps
         return terminated, timeout
 
@@ -709,7 +708,15 @@ def grid_heightmap(local: T.Terrain, base_pos: jnp.ndarray, yaw: jnp.ndarray) ->
     return grid.clip_heights(T.heightmap(local, base_pos, yaw)).reshape(-1)
 
 
+def judged_termination(cfg: EnvConfig, past_stop: jnp.ndarray, leg_contact: jnp.ndarray) -> jnp.ndarray:
+    """The terminations whose cause stage 04 judges itself: (``terminate_past_joint_stop``) a joint more than
+    ``terminations.JOINT_STOP_MARGIN_RAD`` past its stop, (``terminate_leg_contact``) a thigh/shin at the
+    terrain. The env's termination rule and the evaluation's reading of it (``measure/past_joint_stop``,
+    ``measure/leg_contact_count`` of the terminal step) both call this."""
+    return (cfg.terminate_past_joint_stop & past_stop) | (cfg.terminate_leg_contact & leg_contact)
+
+
 __all__ = ["CURRICULA", "EnvConfig", "body_clearance_m", "GaphlEnv", "HISTORY_LENGTH", "MEASURE_METRICS",
-           "PROBE_METRICS",
+           "PROBE_METRICS", "judged_termination",
            "curriculum",
            "default_config", "joint_targets", "quat_rotate_inv", "set_curriculum", "update_terrain_level"]
