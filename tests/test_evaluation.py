@@ -106,6 +106,18 @@ def test_sustained_torque_saturation_only():
     tr["demanded_torque_nm"][0, 10:36, 0] = 60.0  # 26 steps: violation at step 35
     out = _judge(tr)
     assert out["reason"][0] == protocol.TORQUE_LIMIT
+    assert out["torque_limit_joint"][0] == 0 and out["joint_limit_joint"][0] == -1
+
+
+def test_torque_failure_names_the_joint_saturated_longest_in_the_failing_run():
+    tr = _traj()
+    tr["demanded_torque_nm"][0, 10:36, 2] = -60.0  # joint 2 saturated for 26 steps: the failure, at step 35
+    tr["demanded_torque_nm"][0, 30:36, 1] = 55.0  # joint 1 only for the last 6 of them
+    tr["demanded_torque_nm"][0, 0:9, 0] = 70.0  # joint 0 before the run (outside its 26-step window)
+    out = _judge(tr)
+    assert out["reason"][0] == protocol.TORQUE_LIMIT and out["torque_limit_joint"][0] == 2
+    assert out["distance_m"][0] == pytest.approx(35 * 0.02)
+    assert _judge(_traj())["torque_limit_joint"][0] == -1  # a success names none
 
 
 def test_timeout_when_too_slow():

@@ -189,7 +189,8 @@ def judge_rollouts(
     along the direction at the end or at the first failure), ``steps_to_goal`` [B] (-1 if never reached),
     ``joint_limit_joint`` [B] (for a JOINT_LIMIT failure the first joint index out of its range then, else
     -1), ``joint_limit_side`` [B] (+1: that joint passed its upper stop, -1: its lower, 0: no such failure),
-    and :func:`contact_detail`'s ``contact_part`` [B] and ``walked_on`` [B].
+    ``torque_limit_joint`` [B] (for a TORQUE_LIMIT failure the joint saturated longest in the run that
+    failed it, else -1) and :func:`contact_detail`'s ``contact_part`` [B] and ``walked_on`` [B].
     """
     base_pos_m = np.asarray(base_pos_m, dtype=np.float64)
     b, t, _ = base_pos_m.shape
@@ -213,26 +214,20 @@ def judge_rollouts(
     joint_violation = out_of_range.any(axis=-1)
     if past_stop is not None:
         joint_violation = joint_violation | np.asarray(past_stop, bool)
-    saturated = np.any(np.abs(np.asarray(demanded_torque_nm)) > np.asarray(torque_limit_nm), axis=-1)
-    torque_violation = _saturation_too_long(
-        saturated, int(math.floor(criteria.max_torque_saturation_s / criteria.ctrl_dt_s)))
+    saturated = np.abs(np.asarray(demanded_torque_nm)) > np.asarray(torque_limit_nm)  # [B, T, J]
+    max_run = int(math.floor(criteria.max_torque_saturation_s / criteria.ctrl_dt_s))
+    torque_violation = _saturation_too_long(saturated.any(axis=-1), max_run)
 
     reached = progress >= criteria.distance_m
     events = np.stack([reached, fall, contact, joint_violation, torque_violation], axis=-1)  # [B, T, 5]
     any_event = events.any(axis=-1)
     first = np.where(any_event.any(axis=1), any_event.argmax(axis=1), t)  # [B]
-    reason = np.full(b, TIMEOUT, dtype=np.int64)
-    steps_to_goal = np.full(b, -1, dtype=np.int64)
-    codes = np.array([SUCCESS, FALL, BODY_CONTACT, JOINT_LIMIT, TORQUE_LIMIT])
-    for i in range(b):
-        if first[i] < t:
-            ev = events[i, first[i]]
-            # A failure on the same step as reaching the goal counts as a failure (safety first).
-            fail_codes = codes[1:][ev[1:]]
-            reason[i] = fail_codes[0] if fail_codes.size else SUCCESS
-            if reason[i] == SUCCESS:
-                steps_to_goal[i] = first[i]
     end = np.minimum(first, t - 1)
+    # the failures at the first event (one on the same step as reaching the goal fails it: safety first)
+    fail = events[np.arange(b), end, 1:]  # [B, 4]
+    fail_codes = np.array([FALL, BODY_CONTACT, JOINT_LIMIT, TORQUE_LIMIT])[fail.argmax(axis=-1)]
+    reason = np.where(first >= t, TIMEOUT, np.where(fail.any(axis=-1), fail_codes, SUCCESS)).astype(np.int64)
+    steps_to_goal = np.where(reason == SUCCESS, first, -1).astype(np.int64)
     # which joint left its range (the lowest index among those out at the failing step; at an env's stop
     # termination, whose record is the reset robot, the joint farthest past a stop the step before, -1 if
     # none was yet): the "why" of a joint-limit failure, -1 for every other outcome
@@ -241,11 +236,13 @@ def judge_rollouts(
     # and which stop it passed: +1 the upper (q > hi + margin), -1 the lower, 0 for every other outcome
     j = np.maximum(limit_joint, 0)
     limit_side = np.where(limit_joint < 0, 0, np.where(q[np.arange(b), at_step, j] > hi[j], 1, -1))
+    torque_joint = np.where(reason == TORQUE_LIMIT, _saturating_joint(saturated, end, max_run), -1)
     if terminated is not None:  # the step of an env termination already shows the reset robot
         end = np.where((reason != SUCCESS) & (reason != TIMEOUT), np.maximum(end - 1, 0), end)
     distance = progress[np.arange(b), end]
     return {"success": reason == SUCCESS, "reason": reason, "distance_m": distance,
             "steps_to_goal": steps_to_goal, "joint_limit_joint": limit_joint, "joint_limit_side": limit_side,
+            "torque_limit_joint": torque_joint,
             **contact_detail(reason, first, reached, fall | ended, leg_contact)}
 
 
@@ -257,6 +254,16 @@ def _saturation_too_long(saturated: np.ndarray, max_run_steps: int) -> np.ndarra
         run = np.where(saturated[:, i], run + 1, 0)
         too_long[:, i] = run > max_run_steps
     return too_long
+
+
+def _saturating_joint(saturated: np.ndarray, end: np.ndarray, max_run_steps: int) -> np.ndarray:
+    """[B]: the joint of ``saturated`` [B, T, J] saturated on the most of the ``max_run_steps + 1`` steps up
+    to and including ``end`` [B] (the run that made a torque-limit failure); ties go to the lowest index."""
+    counts = np.concatenate([np.zeros_like(saturated[:, :1], dtype=np.int64),
+                             np.cumsum(saturated, axis=1, dtype=np.int64)], axis=1)  # [B, T + 1, J]
+    rows = np.arange(end.shape[0])
+    window = counts[rows, end + 1] - counts[rows, np.maximum(end - max_run_steps, 0)]
+    return window.argmax(axis=-1)
 
 
 def _failing_joint(out_of_range: np.ndarray, overshoot: np.ndarray,
@@ -403,6 +410,7 @@ def cell_line(c: dict) -> str:
             f"= {c['ratio']:.3f} [{c['ci_low']:.3f}, {c['ci_high']:.3f}]  "
             f"dist {c['mean_distance_m']:.2f} m  reasons {c['reasons']}"
             + (f"  joint limit at {c['joint_limit_joints']}" if c.get("joint_limit_joints") else "")
+            + (f"  torque limit at {c['torque_limit_joints']}" if c.get("torque_limit_joints") else "")
             + (f"  body contact {c['body_contact_parts']}, {c['body_contact_walked_on']} walked on"
                if c["reasons"].get("body_contact") and "body_contact_parts" in c else ""))
 

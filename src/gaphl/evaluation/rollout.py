@@ -234,14 +234,16 @@ def judge_cell(recs: dict, batch: ScenarioBatch, index: int, s: protocol.Scenari
                    mean_gait_frequency_hz=float(np.mean(recs["gait_frequency_hz"][sel, :steps])),
                    joint_limit_joints=joint_limit_counts(judged["joint_limit_joint"],
                                                          judged["joint_limit_side"]),
+                   torque_limit_joints=joint_limit_counts(judged["torque_limit_joint"]),
                    body_contact_parts=protocol.contact_part_counts(judged["contact_part"]),
                    body_contact_walked_on=int(np.sum(judged["walked_on"])))
     return summary, judged
 
 
 def joint_limit_counts(joint_index: np.ndarray, side: np.ndarray | None = None) -> dict[str, int]:
-    """``judge_rollouts``' joint_limit_joint -> {joint name: rollouts that failed on it}, most first; with its
-    ``joint_limit_side`` the name says the stop: ``right_ankle_pitch>hi`` (past the upper), ``...<lo``."""
+    """``judge_rollouts``' joint_limit_joint (or torque_limit_joint) -> {joint name: rollouts that failed on
+    it}, most first; with its ``joint_limit_side`` the name says the stop: ``right_ankle_pitch>hi`` (past the
+    upper), ``...<lo``."""
     joint_index = np.asarray(joint_index)
     side = np.zeros_like(joint_index) if side is None else np.asarray(side)
     names = [rc.JOINT_NAMES[int(j)] + {1: ">hi", -1: "<lo", 0: ""}[int(sd)]

@@ -162,6 +162,21 @@ def _walk_v7_env(terminate: bool, **kw) -> env_lib.EnvConfig:
     return dataclasses.replace(cfg, reward_scales=scales)
 
 
+TORQUE_LIMITS_SCALE = -0.1
+"""The v8 recipes' joint_torque_limits weight (the paper's -0.01 per N m the limits clip away): both v7 arms
+fail stage 04's stairs10 and gap40 cells by sustained torque saturation (more than 0.5 s), which the 5735
+policy they came from did not: stairs10 teacher 99 / 109 of 128 against 128, the saturated joint an ankle
+pitch (29 and 19 rollouts) or the waist pitch (gap40, 29); at -0.01 the term averaged 0.6 % of tracking in
+training. At -0.1 a 10 N m excess costs half the tracking weight a step (results/train/walk.md, session
+21)."""
+
+
+def _walk_v8_env(terminate: bool, **kw) -> env_lib.EnvConfig:
+    cfg = _walk_v7_env(terminate, **kw)
+    return dataclasses.replace(cfg, reward_scales={**cfg.reward_scales,
+                                                   "joint_torque_limits": TORQUE_LIMITS_SCALE})
+
+
 GAIT_SHAPING_TERMS = R.PROGRESS_GATED_TERMS
 """The positive-valued gait-shaping terms whose weights tracking must exceed twice over in the v2 recipes."""
 
@@ -250,6 +265,19 @@ RECIPES: dict[str, Recipe] = {
         "shin at the terrain costs 5x the tracking weight; continue from "
         "checkpoints/walk_terrain_stiff_stop_h100",
         _walk_v7_env(terminate=False, terrain_types=STAIRS_WEIGHTED_TERRAINS, initial_level_max=2), _WALK_PPO,
+        _WALK_NET),
+    "walk_terrain_v8_leg_torque_noclock": Recipe(
+        "walk_terrain_v8_leg_torque_noclock",
+        "walk_terrain_v7_leg_noclock with joint_torque_limits at -0.1 (the paper's -0.01): sustained torque "
+        "saturation, the v7 arms' new stage-04 failure, paid for; continue from "
+        "checkpoints/walk_terrain_stiff_stop_h100",
+        _walk_v8_env(terminate=True, terrain_types=STAIRS_WEIGHTED_TERRAINS, initial_level_max=2), _WALK_PPO,
+        _WALK_NET),
+    "walk_terrain_v8_legpen_torque_noclock": Recipe(
+        "walk_terrain_v8_legpen_torque_noclock",
+        "walk_terrain_v7_legpen_noclock with joint_torque_limits at -0.1 (the paper's -0.01); continue from "
+        "checkpoints/walk_terrain_stiff_stop_h100",
+        _walk_v8_env(terminate=False, terrain_types=STAIRS_WEIGHTED_TERRAINS, initial_level_max=2), _WALK_PPO,
         _WALK_NET),
 }
 
