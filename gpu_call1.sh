@@ -6,10 +6,14 @@
 #   walk_terrain_legpen_torque = walk_terrain_v8_legpen_torque_noclock (v7_legpen: undesired_contacts -10; and
 #                                joint_torque_limits at -0.1)
 # Why (results/train/walk.md, session 21): the v7 arms (session 21, 5735 -> 6385 / 6384, 627.7 M env steps)
-# did not beat 5735 in stage 04: the leg termination lifted the teacher's stairs20 (16 -> 33 and 6 -> 12 of
-# 128) but both arms now fail stairs10 and gap40 by sustained torque saturation (an ankle pitch, the waist
-# pitch), which 5735 did not; the term that pays for it averaged 0.6 % of tracking. Each v8 arm is compared
-# with its v7 arm at equal env steps from the same start.
+# did not beat 5735 in stage 04 (successes of 768, teacher / student: 489 / 449 for 5735, 473 / 418 leg,
+# 448 / 448 legpen): the leg termination took the teacher's gap40 leg contacts from 22 to 0 and lifted its
+# stairs20 (16 -> 33 and 6 -> 12 of 128), but its failures moved to sustained torque saturation (70 rollouts
+# against 9: the waist pitch at gap40, an ankle pitch on stairs10), which training paid 0.6 % of tracking
+# for. Each v8 arm is compared with its v7 arm at equal env steps from the same start.
+# Beside the arms: gpu_unet_side.sh (issue #32's table on this machine's own collections, 0.2 of the memory);
+# its stop and pack take ~15 s more, so the calls' minutes are 7.3, 8.8, 9.0 (session 21: 478 / 567 / 583 s
+# wall at 7.5 / 9.0 / 9.3).
 # usage: bash gpu_call1.sh MINUTES   (carry [".whl", "artifacts/gpu_src"]; timeout 590)
 M="${1:-7.5}"
 rm -rf src stages tests scripts && tar xzf artifacts/gpu_src/head.tgz || exit 2
@@ -23,10 +27,12 @@ if [ ! -f /tmp/ab/arms.json ]; then
     python3 -m gaphl.rl.arms restore --src checkpoints/walk_terrain_stiff_stop_h100 --work /tmp/ab --arm "$a" || exit 4
   done
 fi
+bash gpu_unet_side.sh start  # issue #32 beside the arms (0.2 of the GPU memory; the arms take 0.7)
 GAPHL_JAX_CACHE_DIR=/tmp/ab/jax_cache python3 -m gaphl.rl.arms run --work /tmp/ab --arms $ARMS \
-    --minutes "$M" --gpu-share 0.9 --git-sha "$SHA" -- \
+    --minutes "$M" --gpu-share 0.7 --git-sha "$SHA" -- \
     --ppo.num-envs 4096 --num-iterations 20000 --ppo.unroll-length 24 --checkpoint-every 50 --log-every 10 \
     --ppo.gate-start-iteration 1000 --ppo.gate-ramp-iterations 300 --ppo.gate-min-terrain-level 0 \
     --ppo.lr-kl-rows teacher
 echo arms_rc=$?
+bash gpu_unet_side.sh stop
 python3 -m gaphl.rl.arms pack --work /tmp/ab --out $OUT --every-checkpoint; ls -la $OUT

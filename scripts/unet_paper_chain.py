@@ -110,6 +110,17 @@ def worktree(commit: str, code_root: Path) -> Path:
     return tree
 
 
+def code_tree(a, commit: str) -> Path:
+    """The code a stage runs: a git worktree of ``commit`` (:func:`worktree`), or with ``--code-here`` this
+    checkout itself (a device machine's copy has no git history)."""
+    return ROOT if getattr(a, "code_here", "") else worktree(commit, a.work_dir / "code")
+
+
+def code_commit(a, tree: Path) -> str:
+    """The commit ``tree`` holds, with its newline: ``--code-here``'s SHA, else :func:`tree_commit`."""
+    return f"{a.code_here}\n" if getattr(a, "code_here", "") else tree_commit(tree)
+
+
 def tree_commit(tree: Path) -> str:
     """The commit a worktree holds (``git rev-parse HEAD`` there, with its newline)."""
     return subprocess.run(["git", "rev-parse", "HEAD"], cwd=tree, capture_output=True, text=True,
@@ -117,7 +128,10 @@ def tree_commit(tree: Path) -> str:
 
 
 def code_env(tree: Path) -> dict[str, str]:
-    return {**os.environ, "PYTHONPATH": str(tree / "src"), "PYTHONUNBUFFERED": "1"}
+    """The stages' environment: ``tree``'s package first, then whatever PYTHONPATH held (a device machine's
+    wheels are installed into a --target folder named there)."""
+    path = [str(tree / "src"), *filter(None, os.environ.get("PYTHONPATH", "").split(os.pathsep))]
+    return {**os.environ, "PYTHONPATH": os.pathsep.join(path), "PYTHONUNBUFFERED": "1"}
 
 
 def profile_args(tree: Path, stage: str, profile: str) -> list[str]:
@@ -191,8 +205,19 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="with --keep-now: also the running runs' progress files (2.8 MB each; for a session "
                    "that ends mid-run: the next continues the run); a kept one goes once its run finishes")
     p.add_argument("--pgid-file", type=Path, default=ROOT / "artifacts" / "bg" / "unet.pgid")
+    p.add_argument("--code-here", default="", metavar="SHA",
+                   help="run every stage from this checkout, which holds commit SHA, not from git worktrees "
+                   "(a device machine's copy has no git history: artifacts/gpu_src/SHA); needs --policy-run "
+                   "or --policies-dir, and a --keep-dir and --work-dir of its own (its datasets are this "
+                   "machine's collections)")
+    p.add_argument("--collect-flags", default="",
+                   help="more stage-02 flags for every collection, e.g. '--compression none' where the "
+                   "zstandard package is missing")
+    p.add_argument("--stones-publish-tag", default="2026-12-22_unet_paper",
+                   help="the level_stones steps publish to results/experiments/<tag>_[table_]<step>")
     a = p.parse_args(argv)
     a.work_dir = a.work_dir.resolve()
+    a.collect_flags = shlex.split(a.collect_flags)
     return a
 
 
@@ -215,15 +240,18 @@ def main() -> int:
     a.pgid_file.write_text(f"{os.getpgrp()}\n")
     log(f"pgid {os.getpgrp()} (pause: kill -STOP -{os.getpgrp()}; continue: kill -CONT -{os.getpgrp()})")
 
-    tree = worktree(a.commit, a.work_dir / "code")
+    if a.code_here and a.policy_run is None and a.policies_dir is None:
+        log("--code-here needs --policy-run or --policies-dir (no git history to take the default from)")
+        return 2
+    tree = code_tree(a, a.commit)
     record = a.work_dir / "collect_commit.txt"
     kept_record = ROOT / a.keep_dir / "collect_commit.txt" if a.keep_dir else None
     if not record.is_file() and kept_record is not None and kept_record.is_file():
         shutil.copy2(kept_record, record)  # a fresh clone: the commit the kept runs' data came from
     recorded = record.read_text().strip() if record.is_file() else a.commit
-    collect_tree = worktree(a.collect_commit or recorded, a.work_dir / "code")
+    collect_tree = code_tree(a, a.collect_commit or recorded)
     if not record.is_file():
-        record.write_text(tree_commit(collect_tree))
+        record.write_text(code_commit(a, collect_tree))
     if kept_record is not None and not kept_record.is_file():
         kept_record.parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(record, kept_record)
@@ -307,14 +335,15 @@ def level_stones(tree: Path, collect_tree: Path, a, stone_frames: int, num_steps
                                                *carve_flags(a)])):
         return rc
     name = f"level_stones{stone_frames // 1000}k_{num_steps}steps"
+    tag = getattr(a, "stones_publish_tag", "2026-12-22_unet_paper")
     flags = {**ours(seeds), "--level-channel": [], "--num-steps": [str(num_steps)],
              "--extra-train-dataset-dirs": [str(f / "dataset") for f in (*(m for m, _, _ in more), stones)]}
     carve = a.work_dir / "02_pit_carving"
     if not table:
-        publish = str(Path(a.level_more_frames_publish_dir).parent / f"2026-12-22_unet_paper_{name}")
+        publish = str(Path(a.level_more_frames_publish_dir).parent / f"{tag}_{name}")
         return train(tree, a, carve, f"03_{name}", publish, flags)
     del flags["--variants"]
-    publish = str(Path(a.level_more_frames_publish_dir).parent / f"2026-12-22_unet_paper_table_{name}")
+    publish = str(Path(a.level_more_frames_publish_dir).parent / f"{tag}_table_{name}")
     carve_terms = a.work_dir / "02_pit_carving_paper_terms"
     if (rc := collect(collect_tree, a, carve_terms, [*carve_flags(a), *a.paper_terms_flags])):
         return rc
@@ -329,9 +358,9 @@ def pinned_tree(a, folder_name: str, default: Path) -> Path:
         return default
     record = ROOT / a.keep_dir / "datasets" / f"{folder_name}.commit.txt"
     if record.is_file():
-        return worktree(record.read_text().strip(), a.work_dir / "code")
+        return code_tree(a, record.read_text().strip())
     record.parent.mkdir(parents=True, exist_ok=True)
-    record.write_text(tree_commit(default))
+    record.write_text(code_commit(a, default))
     return default
 
 
@@ -506,7 +535,8 @@ def collect(tree: Path, a, folder: Path, extra: list[str]) -> int:
     tmp = a.work_dir / f".{folder.name}-tmp"
     shutil.rmtree(tmp, ignore_errors=True)
     rc = call(tree, [sys.executable, "stages/02_collect_depth.py", "--out-dir", str(tmp), "--policies-dir",
-                     str(a.policies_dir.resolve()), *profile_args(tree, "02", a.profile), *extra])
+                     str(a.policies_dir.resolve()), *profile_args(tree, "02", a.profile), *extra,
+                     *getattr(a, "collect_flags", [])])
     if rc != 0:
         log(f"stage 02 failed (exit {rc}); re-run this command after fixing it")
         return rc

@@ -187,3 +187,43 @@ def test_running_run_progress_travels_only_when_asked(tmp_path):
     chain.keep_runs(a, "03_x", back=False)
     assert (kept / "runs" / "ours_seed0" / "summary.json").is_file()
     assert not (kept / "progress").exists()
+
+
+def test_code_here_runs_this_checkout_without_git(tmp_path, monkeypatch):
+    """A device machine's copy has no git history: with --code-here every stage runs from the checkout, the
+    records name the given SHA, stage 02 gets --collect-flags, and the stones pages carry their own tag."""
+    def no_git(*args, **kw):
+        raise AssertionError("git called in --code-here mode")
+    monkeypatch.setattr(chain, "worktree", no_git)
+    monkeypatch.setattr(chain.subprocess, "run", no_git)
+    monkeypatch.setattr(chain, "profile_args", lambda tree, stage, profile: ["--num-frames", "10"])
+    argvs = []
+
+    def fake_stage(tree, argv):
+        argvs.append((tree, argv))
+        out = Path(argv[argv.index("--out-dir") + 1])
+        (out / "dataset").mkdir(parents=True)
+        (out / "dataset" / "checksums.json").write_text(json.dumps({"depth.mcap": str(len(argvs))}))
+        return 0
+    monkeypatch.setattr(chain, "call", fake_stage)
+    trained = []
+    monkeypatch.setattr(chain, "train", lambda tree, a, data, name, publish, flags, after=None:
+                        trained.append((tree, name, publish)) or 0)
+    sha = "f" * 40
+    a = argparse.Namespace(work_dir=tmp_path / "work", keep_dir=str(tmp_path / "kept"), code_here=sha,
+                           next_pit_carve_depth_m=0.3, more_frames=20, more_frames_2=60, profile="paper",
+                           level_more_frames_publish_dir="results/experiments/x_level_more_frames",
+                           stones_publish_tag="2026-12-25_unet_paper_gpu",
+                           collect_flags=["--compression", "none"], policies_dir=tmp_path / "policies")
+    a.work_dir.mkdir()
+    assert chain.code_tree(a, "HEAD") == chain.ROOT
+    assert chain.level_stones(chain.ROOT, chain.ROOT, a, 60_000, 16000, ["0"]) == 0
+    assert len(argvs) == 4 and all(tree == chain.ROOT for tree, _ in argvs)  # 3 carved + the stones
+    assert all(argv[-2:] == ["--compression", "none"] for _, argv in argvs)
+    stones = argvs[-1][1]
+    assert stones[stones.index("--terrain-types") + 1] == "stepping_stones"
+    assert (tmp_path / "kept" / "datasets" / "02_stones60k_pit_carving.commit.txt").read_text() == sha + "\n"
+    assert trained == [(chain.ROOT, "03_level_stones60k_16000steps",
+                        "results/experiments/2026-12-25_unet_paper_gpu_level_stones60k_16000steps")]
+    # the datasets' checksums were kept: the same collection again is checked against them, not redone
+    assert chain.level_stones(chain.ROOT, chain.ROOT, a, 60_000, 16000, ["0"]) == 0 and len(argvs) == 4

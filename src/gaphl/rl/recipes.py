@@ -163,12 +163,12 @@ def _walk_v7_env(terminate: bool, **kw) -> env_lib.EnvConfig:
 
 
 TORQUE_LIMITS_SCALE = -0.1
-"""The v8 recipes' joint_torque_limits weight (the paper's -0.01 per N m the limits clip away): both v7 arms
-fail stage 04's stairs10 and gap40 cells by sustained torque saturation (more than 0.5 s), which the 5735
-policy they came from did not: stairs10 teacher 99 / 109 of 128 against 128, the saturated joint an ankle
-pitch (29 and 19 rollouts) or the waist pitch (gap40, 29); at -0.01 the term averaged 0.6 % of tracking in
-training. At -0.1 a 10 N m excess costs half the tracking weight a step (results/train/walk.md, session
-21)."""
+"""The v8 recipes' joint_torque_limits weight (the paper's -0.01 per N m the limits clip away): with leg
+contacts judged in training (v7) stage 04's failures moved to sustained torque saturation (more than 0.5 s):
+the leg-termination arm's teacher fails 70 of its 768 rollouts so (gap40 35, the waist pitch; stairs10 29, an
+ankle pitch; its gap40 leg contacts went from 22 to 0), the penalty arm's 19, the 5735 policy they came from
+9; at -0.01 the term averaged 0.6 % of tracking in training. At -0.1 a 10 N m excess costs half the tracking
+weight a step (results/train/walk.md, session 21)."""
 
 
 def _walk_v8_env(terminate: bool, **kw) -> env_lib.EnvConfig:

@@ -1,0 +1,28 @@
+# The U-Net side job of a device call (issue #32): scripts/unet_paper_chain.py's Table III at the stones setting
+# (table_level_stones60k_32000steps: 4 variants x seeds 0-2, 32000 steps each, on this machine's own
+# collections of the 5735 policy, --code-here: a device copy has no git history), beside the walking arms of
+# gpu_call1.sh on 0.2 of the GPU memory. /tmp/u survives back-to-back calls: each call's `start` continues it.
+# The device image lacks zstandard: stage 02 writes uncompressed MCAP (--compression none).
+# usage: bash gpu_unet_side.sh start | stop   (stop: the chain's group ended, the finished runs and the running
+#        run's progress copied into artifacts/unet_gpu_keep, that and the published pages into $OUT/unet_gpu.tgz)
+W=/tmp/u; KEEP=artifacts/unet_gpu_keep; TAG=2026-12-25_unet_paper_gpu
+SHA="$(cat artifacts/gpu_src/SHA)"
+CHAIN=(python3 scripts/unet_paper_chain.py --code-here "$SHA" --work-dir $W --keep-dir $KEEP --pgid-file $W/pgid
+       --policy-run checkpoints/walk_terrain_stiff_stop_h100 --policy-recipe walk_terrain_v6_stiff_stop_noclock
+       --collect-flags "--compression none" --stones-publish-tag $TAG --max-minutes 2
+       --publish-dir "" --steps table_level_stones60k_32000steps)
+mkdir -p $W
+if [ "$1" = start ]; then
+  [ -d $W/keep ] && rm -rf $KEEP && cp -r $W/keep $KEEP  # the previous call's kept runs
+  XLA_PYTHON_CLIENT_MEM_FRACTION=0.2 GAPHL_JAX_CACHE_DIR=$W/jax_cache setsid "${CHAIN[@]}" >> $W/chain.log 2>&1 \
+      < /dev/null &
+  echo "unet side job started (log $W/chain.log)"
+elif [ "$1" = stop ]; then
+  [ -f $W/pgid ] && kill -TERM -"$(cat $W/pgid)" 2>/dev/null; sleep 3
+  [ -f $W/pgid ] && kill -KILL -"$(cat $W/pgid)" 2>/dev/null
+  "${CHAIN[@]}" --keep-now --keep-progress >> $W/chain.log 2>&1
+  rm -rf $W/keep && cp -r $KEEP $W/keep 2>/dev/null
+  tail -5 $W/chain.log
+  tar czf $OUT/unet_gpu.tgz --ignore-failed-read $KEEP results/experiments/${TAG}_* -C $W chain.log
+  ls -la $OUT/unet_gpu.tgz
+fi
