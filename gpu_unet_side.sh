@@ -11,6 +11,9 @@ CHAIN=(python3 scripts/unet_paper_chain.py --code-here "$SHA" --work-dir $W --ke
        --policy-run checkpoints/walk_terrain_stiff_stop_h100 --policy-recipe walk_terrain_v6_stiff_stop_noclock
        --collect-flags "--compression none" --stones-publish-tag $TAG --max-minutes 2
        --publish-dir "" --steps table_level_stones60k_32000steps)
+# a local rehearsal: UNET_SIDE_EXTRA="--profile smoke --more-frames 64 --more-frames-2 64 --steps
+# table_level_stones1k_40steps" OUT=/tmp/out bash gpu_unet_side.sh start (later flags win)
+read -r -a EXTRA <<< "${UNET_SIDE_EXTRA:-}"; CHAIN+=("${EXTRA[@]}")
 mkdir -p $W
 if [ "$1" = start ]; then
   [ -d $W/keep ] && rm -rf $KEEP && cp -r $W/keep $KEEP  # the previous call's kept runs

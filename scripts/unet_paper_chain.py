@@ -255,7 +255,7 @@ def main() -> int:
     if kept_record is not None and not kept_record.is_file():
         kept_record.parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(record, kept_record)
-    log(f"code: {tree} (commit {tree.name}); stage 02: {collect_tree}")
+    log(f"code: {tree} (commit {a.code_here or tree.name}); stage 02: {collect_tree}")
     if a.policy_run is None:  # the run as committed with the code that collects: the same rollouts
         a.policy_run = collect_tree / "checkpoints" / "walk_terrain_h200"
     if a.policies_dir is None and (rc := export_policy(collect_tree, a)):
