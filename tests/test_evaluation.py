@@ -216,6 +216,20 @@ def test_success_table_lists_every_cell():
     assert "Device: cpu, physics: native." in md
 
 
+def test_success_table_names_the_failing_joints():
+    reasons = {n: 0 for n in protocol.REASON_NAMES.values()}
+    cell = dict(scenario="stairs10_forward_0.5", method="sts_teacher", mode="height_gt", successes=97, n=128,
+                ratio=97 / 128, ci_low=0.7, ci_high=0.8,
+                reasons={**reasons, "joint_limit": 2, "torque_limit": 29},
+                mean_distance_m=2.7, joint_limit_joints={"right_ankle_pitch>hi": 2},
+                torque_limit_joints={"right_ankle_pitch": 28, "left_ankle_pitch": 1})
+    md = protocol.success_table_markdown([cell], {}, "cpu", "native")
+    assert ("| stairs10_forward_0.5 | sts_teacher | height_gt | 2 | right_ankle_pitch>hi 2 | 29 | "
+            "right_ankle_pitch 28, left_ankle_pitch 1 |") in md
+    clean = dict(cell, reasons=reasons, joint_limit_joints={}, torque_limit_joints={})
+    assert "by joint" not in protocol.success_table_markdown([clean], {}, "cpu", "native")
+
+
 def test_gait_trace_title_says_what_the_trace_covers():
     series = {"time_s": [0.0, 0.5], "base_x_m": [0.0, 0.25], "command_yaw_rad_s": [0.0, 0.0], "method": "sts"}
     assert protocol.gait_trace_title(series) == (

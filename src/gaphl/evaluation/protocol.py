@@ -383,7 +383,7 @@ def success_table_markdown(cells: list[dict], provenance: dict, device: str, bac
         lines.append(f"| {c['scenario']} | {c['method']} | {c['mode']} | "
                      + " | ".join(str(c["reasons"][n]) for n in REASON_NAMES.values())
                      + f" | {c['mean_distance_m']:.2f} |")
-    return "\n".join(lines + _contact_table(cells)) + "\n"
+    return "\n".join(lines + _contact_table(cells) + _joint_table(cells)) + "\n"
 
 
 def _contact_table(cells: list[dict]) -> list[str]:
@@ -400,6 +400,26 @@ def _contact_table(cells: list[dict]) -> list[str]:
         p = c["body_contact_parts"]
         lines.append(f"| {c['scenario']} | {c['method']} | {c['mode']} | {c['reasons']['body_contact']} | "
                      f"{p.get('leg', 0)} | {p.get('upper_body', 0)} | {c['body_contact_walked_on']} |")
+    return lines
+
+
+def _joint_table(cells: list[dict]) -> list[str]:
+    """The joints of each cell's joint-limit failures (``right_ankle_pitch>hi``: past its upper stop) and
+    torque-limit failures (the joint saturated longest in the failing run), rollouts each, most first; empty
+    when no cell failed so."""
+    def names(counts: dict | None) -> str:
+        return ", ".join(f"{name} {n}" for name, n in (counts or {}).items())
+    rows = [c for c in cells if c.get("joint_limit_joints") or c.get("torque_limit_joints")]
+    if not rows:
+        return []
+    lines = ["", "Joint-limit and torque-limit failures by joint (rollouts):", "",
+             "| scenario | method | mode | joint_limit | at | torque_limit | at |",
+             "|---|---|---|---|---|---|---|"]
+    for c in rows:
+        r = c["reasons"]
+        lines.append(f"| {c['scenario']} | {c['method']} | {c['mode']} | {r.get('joint_limit', 0)} | "
+                     f"{names(c.get('joint_limit_joints'))} | {r.get('torque_limit', 0)} | "
+                     f"{names(c.get('torque_limit_joints'))} |")
     return lines
 
 
