@@ -1,7 +1,8 @@
 # The U-Net side job of a device call (issue #32): scripts/unet_paper_chain.py's Table III at the stones setting
 # (table_level_stones60k_32000steps: 4 variants x seeds 0-2, 32000 steps each, on this machine's own
 # collections of the 5735 policy, --code-here: a device copy has no git history), beside the walking arms of
-# gpu_call1.sh on 0.2 of the GPU memory. /tmp/u survives back-to-back calls: each call's `start` continues it.
+# gpu_call1.sh on 0.12 of the GPU memory (its training split lives there: ~150 k frames, an estimated 1-2 GB).
+# /tmp/u survives back-to-back calls: each call's `start` continues it.
 # The device image lacks zstandard: stage 02 writes uncompressed MCAP (--compression none).
 # usage: bash gpu_unet_side.sh start | stop   (stop: the chain's group ended, the finished runs and the running
 #        run's progress copied into artifacts/unet_gpu_keep, that and the published pages into $OUT/unet_gpu.tgz)
@@ -17,7 +18,7 @@ read -r -a EXTRA <<< "${UNET_SIDE_EXTRA:-}"; CHAIN+=("${EXTRA[@]}")
 mkdir -p $W
 if [ "$1" = start ]; then
   [ -d $W/keep ] && rm -rf $KEEP && cp -r $W/keep $KEEP  # the previous call's kept runs
-  XLA_PYTHON_CLIENT_MEM_FRACTION=0.2 GAPHL_JAX_CACHE_DIR=$W/jax_cache setsid "${CHAIN[@]}" >> $W/chain.log 2>&1 \
+  XLA_PYTHON_CLIENT_MEM_FRACTION=0.12 GAPHL_JAX_CACHE_DIR=$W/jax_cache setsid "${CHAIN[@]}" >> $W/chain.log 2>&1 \
       < /dev/null &
   echo "unet side job started (log $W/chain.log)"
 elif [ "$1" = stop ]; then
