@@ -239,11 +239,13 @@ def test_walk_terrain_v7_judges_leg_contacts_by_termination_or_by_a_5x_penalty()
     assert recipes.env_config_from_dict(old) == v6s.env
 
 
-def test_walk_terrain_v8_is_v7_with_10x_the_torque_limit_penalty():
-    for v7_name, v8_name in (("walk_terrain_v7_leg_noclock", "walk_terrain_v8_leg_torque_noclock"),
-                             ("walk_terrain_v7_legpen_noclock", "walk_terrain_v8_legpen_torque_noclock")):
-        v7, v8 = recipes.get(v7_name), recipes.get(v8_name)
-        assert v7.env.reward_scales["joint_torque_limits"] == -0.01  # the paper's weight
+def test_walk_terrain_v8_is_its_source_with_10x_the_torque_limit_penalty():
+    for src_name, v8_name in (("walk_terrain_v7_leg_noclock", "walk_terrain_v8_leg_torque_noclock"),
+                              ("walk_terrain_v6_stiff_stop_noclock", "walk_terrain_v8_torque_noclock")):
+        src, v8 = recipes.get(src_name), recipes.get(v8_name)
+        assert src.env.reward_scales["joint_torque_limits"] == -0.01  # the paper's weight
         assert v8.env.reward_scales["joint_torque_limits"] == pytest.approx(-0.1)
-        assert dataclasses.replace(v8.env, reward_scales=v7.env.reward_scales) == v7.env
-        assert v8.ppo == v7.ppo and v8.network == v7.network
+        assert dataclasses.replace(v8.env, reward_scales=src.env.reward_scales) == src.env
+        assert v8.ppo == src.ppo and v8.network == src.network
+    assert recipes.get("walk_terrain_v8_leg_torque_noclock").env.terminate_leg_contact
+    assert not recipes.get("walk_terrain_v8_torque_noclock").env.terminate_leg_contact

@@ -171,8 +171,8 @@ ankle pitch; its gap40 leg contacts went from 22 to 0), the penalty arm's 19, th
 weight a step (results/train/walk.md, session 21)."""
 
 
-def _walk_v8_env(terminate: bool, **kw) -> env_lib.EnvConfig:
-    cfg = _walk_v7_env(terminate, **kw)
+def _walk_v8_env(terminate_leg: bool, **kw) -> env_lib.EnvConfig:
+    cfg = _walk_v7_env(terminate=True, **kw) if terminate_leg else _walk_v6_env(stop=True, **kw)
     return dataclasses.replace(cfg, reward_scales={**cfg.reward_scales,
                                                    "joint_torque_limits": TORQUE_LIMITS_SCALE})
 
@@ -271,14 +271,15 @@ RECIPES: dict[str, Recipe] = {
         "walk_terrain_v7_leg_noclock with joint_torque_limits at -0.1 (the paper's -0.01): sustained torque "
         "saturation, the v7 arms' new stage-04 failure, paid for; continue from "
         "checkpoints/walk_terrain_stiff_stop_h100",
-        _walk_v8_env(terminate=True, terrain_types=STAIRS_WEIGHTED_TERRAINS, initial_level_max=2), _WALK_PPO,
-        _WALK_NET),
-    "walk_terrain_v8_legpen_torque_noclock": Recipe(
-        "walk_terrain_v8_legpen_torque_noclock",
-        "walk_terrain_v7_legpen_noclock with joint_torque_limits at -0.1 (the paper's -0.01); continue from "
+        _walk_v8_env(terminate_leg=True, terrain_types=STAIRS_WEIGHTED_TERRAINS, initial_level_max=2),
+        _WALK_PPO, _WALK_NET),
+    "walk_terrain_v8_torque_noclock": Recipe(
+        "walk_terrain_v8_torque_noclock",
+        "walk_terrain_v6_stiff_stop_noclock (the 5735 policy's recipe) with joint_torque_limits at -0.1 (the "
+        "paper's -0.01): the leg termination's control arm; continue from "
         "checkpoints/walk_terrain_stiff_stop_h100",
-        _walk_v8_env(terminate=False, terrain_types=STAIRS_WEIGHTED_TERRAINS, initial_level_max=2), _WALK_PPO,
-        _WALK_NET),
+        _walk_v8_env(terminate_leg=False, terrain_types=STAIRS_WEIGHTED_TERRAINS, initial_level_max=2),
+        _WALK_PPO, _WALK_NET),
 }
 
 
