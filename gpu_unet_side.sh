@@ -1,6 +1,7 @@
 # The U-Net side job of a device call (issue #32): scripts/unet_paper_chain.py's Table III at the stones setting
 # (table_level_stones60k_32000steps: 4 variants x seeds 0-2, 32000 steps each, on this machine's own
-# collections of the 5735 policy, --code-here: a device copy has no git history), beside the walking arms of
+# collections of the 5735 policy, --code-here: a device copy has no git history; then Ours seed 0 at
+# --lambda-edge 2, level_stones60k_32000steps_edge2, for the BCE), beside the walking arms of
 # gpu_call1.sh on 0.12 of the GPU memory (its training split lives there: ~150 k frames, an estimated 1-2 GB).
 # /tmp/u survives back-to-back calls: each call's `start` continues it.
 # The device image lacks zstandard: stage 02 writes uncompressed MCAP (--compression none).
@@ -12,7 +13,7 @@ SHA="$(cat artifacts/gpu_src/SHA)"
 CHAIN=(python3 scripts/unet_paper_chain.py --code-here "$SHA" --work-dir $W --keep-dir $KEEP --pgid-file $W/pgid
        --policy-run checkpoints/walk_terrain_stiff_stop_h100 --policy-recipe walk_terrain_v6_stiff_stop_noclock
        --collect-flags "--compression none" --stones-publish-tag $TAG --max-minutes 2
-       --publish-dir "" --steps table_level_stones60k_32000steps)
+       --publish-dir "" --steps table_level_stones60k_32000steps level_stones60k_32000steps_edge2:0)
 # a local rehearsal: UNET_SIDE_EXTRA="--profile smoke --more-frames 64 --more-frames-2 64 --steps
 # table_level_stones1k_40steps" OUT=/tmp/out bash gpu_unet_side.sh start (later flags win)
 read -r -a EXTRA <<< "${UNET_SIDE_EXTRA:-}"; CHAIN+=("${EXTRA[@]}")

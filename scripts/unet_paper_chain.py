@@ -287,7 +287,8 @@ def main() -> int:
             steps[name] = functools.partial(level_more_frames, tree, collect_tree, a, table=cap[0],
                                             num_steps=cap[1])
         if (stones := stones_step(name)) is not None:
-            steps[name] = functools.partial(level_stones, tree, collect_tree, a, *stones[1:], table=stones[0])
+            steps[name] = functools.partial(level_stones, tree, collect_tree, a, *stones[1:], table=stones[0],
+                                            edge=stones_edge(name))
         if name not in steps:
             log(f"unknown step {name!r} (choose from {sorted(steps)})")
             return 2
@@ -304,16 +305,26 @@ def step_cap(name: str) -> tuple[bool, int] | None:
     return None if match is None else (match.group(1) is not None, int(match.group(2)))
 
 
+STONES_STEP = r"(table_)?level_stones([1-9][0-9]*)k_([1-9][0-9]*)steps(?:_edge([0-9]+(?:p[0-9]+)?))?"
+
+
 def stones_step(name: str) -> tuple[bool, int, int] | None:
     """``level_stones<K>k_<N>steps`` -> (False, K * 1000 frames, N steps); ``table_level_stones<K>k_<N>steps``
-    -> (True, ...) (the four variants x the profile's seeds at that setting); anything else -> None."""
-    match = re.fullmatch(r"(table_)?level_stones([1-9][0-9]*)k_([1-9][0-9]*)steps", name)
+    -> (True, ...) (the four variants x the profile's seeds at that setting); either with ``_edge<L>`` (L
+    like 2 or 1p5) the same at ``--lambda-edge`` L (:func:`stones_edge`); anything else -> None."""
+    match = re.fullmatch(STONES_STEP, name)
     return None if match is None else (match.group(1) is not None, 1000 * int(match.group(2)),
                                        int(match.group(3)))
 
 
+def stones_edge(name: str) -> str:
+    """A stones step's ``_edge<L>`` token (``"1p5"``), '' without one (the profile's lambda_edge)."""
+    match = re.fullmatch(STONES_STEP, name)
+    return "" if match is None or match.group(4) is None else match.group(4)
+
+
 def level_stones(tree: Path, collect_tree: Path, a, stone_frames: int, num_steps: int,
-                 seeds: list[str], table: bool = False) -> int:
+                 seeds: list[str], table: bool = False, edge: str = "") -> int:
     """``level_more_frames`` at an N-step cap plus a fourth carved training collection of stepping stones only
     (seed 3, ``stone_frames`` frames, stage 02 ``--terrain-types stepping_stones``): the full model. Why: at
     8000 steps the stones are the one type the model fits far better on its training frames than on test
@@ -322,7 +333,9 @@ def level_stones(tree: Path, collect_tree: Path, a, stone_frames: int, num_steps
     recorded beside its checksums (``<keep-dir>/datasets/<folder>.commit.txt``) and reused from there in a
     fresh clone: the same frames again. ``table``: the four variants at it, continuing the same folder (its
     Ours seed 0 is the table's), published to ``2026-12-22_unet_paper_table_<name>`` with its camera-terms
-    page."""
+    page. ``edge`` (``"2"``, ``"1p5"``): the same at that ``--lambda-edge``, in its own folder
+    (``..._edge<edge>``): issue #32's BCE, whose occluded cells carry half of it (section 7 of
+    results/paper/reconstruction_settings.md)."""
     if a.next_pit_carve_depth_m <= 0:
         return 0
     more = level_collections(a)
@@ -334,10 +347,11 @@ def level_stones(tree: Path, collect_tree: Path, a, stone_frames: int, num_steps
                                                "native", "--terrain-types", "stepping_stones",
                                                *carve_flags(a)])):
         return rc
-    name = f"level_stones{stone_frames // 1000}k_{num_steps}steps"
+    name = f"level_stones{stone_frames // 1000}k_{num_steps}steps" + (f"_edge{edge}" if edge else "")
     tag = getattr(a, "stones_publish_tag", "2026-12-22_unet_paper")
     flags = {**ours(seeds), "--level-channel": [], "--num-steps": [str(num_steps)],
-             "--extra-train-dataset-dirs": [str(f / "dataset") for f in (*(m for m, _, _ in more), stones)]}
+             "--extra-train-dataset-dirs": [str(f / "dataset") for f in (*(m for m, _, _ in more), stones)],
+             **({"--lambda-edge": [edge.replace("p", ".")]} if edge else {})}
     carve = a.work_dir / "02_pit_carving"
     if not table:
         publish = str(Path(a.level_more_frames_publish_dir).parent / f"{tag}_{name}")

@@ -227,3 +227,26 @@ def test_code_here_runs_this_checkout_without_git(tmp_path, monkeypatch):
                         "results/experiments/2026-12-25_unet_paper_gpu_level_stones60k_16000steps")]
     # the datasets' checksums were kept: the same collection again is checked against them, not redone
     assert chain.level_stones(chain.ROOT, chain.ROOT, a, 60_000, 16000, ["0"]) == 0 and len(argvs) == 4
+
+
+def test_stones_step_at_another_lambda_edge_trains_in_its_own_folder(tmp_path, monkeypatch):
+    assert chain.stones_step("level_stones60k_32000steps_edge2") == (False, 60_000, 32000)
+    assert chain.stones_step("table_level_stones60k_32000steps_edge1p5") == (True, 60_000, 32000)
+    assert chain.stones_edge("table_level_stones60k_32000steps_edge1p5") == "1p5"
+    assert chain.stones_edge("level_stones60k_32000steps") == ""
+    assert chain.stones_step("level_stones60k_32000steps_edge") is None
+    monkeypatch.setattr(chain, "collect", lambda tree, a, folder, extra: 0)
+    trained = []
+    monkeypatch.setattr(chain, "train", lambda tree, a, data, name, publish, flags, after=None:
+                        trained.append((name, publish, flags)) or 0)
+    a = argparse.Namespace(work_dir=tmp_path / "work", keep_dir="", next_pit_carve_depth_m=0.3,
+                           more_frames=20, more_frames_2=60,
+                           level_more_frames_publish_dir="results/experiments/x")
+    assert chain.level_stones(chain.ROOT, chain.ROOT, a, 60_000, 32000, ["0"], edge="1p5") == 0
+    name, publish, flags = trained[0]
+    assert name == "03_level_stones60k_32000steps_edge1p5"
+    assert publish == "results/experiments/2026-12-22_unet_paper_level_stones60k_32000steps_edge1p5"
+    assert flags["--lambda-edge"] == ["1.5"] and flags["--variants"] == ["ours"]
+    trained.clear()
+    assert chain.level_stones(chain.ROOT, chain.ROOT, a, 60_000, 32000, ["0"]) == 0
+    assert "--lambda-edge" not in trained[0][2]  # the profile's
