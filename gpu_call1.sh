@@ -12,7 +12,7 @@
 # against 9: the waist pitch at gap40, an ankle pitch on stairs10), which training paid 0.6 % of tracking
 # for. walk_terrain_leg_torque against session 21's walk_terrain_leg at equal env steps says what the torque
 # term does; against walk_terrain_torque what the leg termination does with it.
-# Beside the arms: gpu_unet_side.sh (issue #32's table on this machine's own collections, 0.12 of the memory);
+# Beside the arms: gpu_unet_side.sh (issue #32's table on this machine's own collections, at most 0.08 of the memory);
 # its stop and pack take ~15 s more, so the calls' minutes are 7.3, 8.8, 9.0 (session 21: 478 / 567 / 583 s
 # wall at 7.5 / 9.0 / 9.3).
 # usage: bash gpu_call1.sh MINUTES   (carry [".whl", "artifacts/gpu_src"]; timeout 590)
@@ -28,9 +28,11 @@ if [ ! -f /tmp/ab/arms.json ]; then
     python3 -m gaphl.rl.arms restore --src checkpoints/walk_terrain_stiff_stop_h100 --work /tmp/ab --arm "$a" || exit 4
   done
 fi
-bash gpu_unet_side.sh start  # issue #32 beside the arms (0.12 of the GPU memory; the arms take 0.78, 0.39 each: 31 GB)
+# issue #32 beside the arms, started once the arms hold their memory (0.45 each, as in every call so far; the
+# side job allocates on demand, at most 0.08)
+( sleep 60; bash gpu_unet_side.sh start ) &
 GAPHL_JAX_CACHE_DIR=/tmp/ab/jax_cache python3 -m gaphl.rl.arms run --work /tmp/ab --arms $ARMS \
-    --minutes "$M" --gpu-share 0.78 --git-sha "$SHA" -- \
+    --minutes "$M" --gpu-share 0.9 --git-sha "$SHA" -- \
     --ppo.num-envs 4096 --num-iterations 20000 --ppo.unroll-length 24 --checkpoint-every 50 --log-every 10 \
     --ppo.gate-start-iteration 1000 --ppo.gate-ramp-iterations 300 --ppo.gate-min-terrain-level 0 \
     --ppo.lr-kl-rows teacher

@@ -2,7 +2,8 @@
 # (table_level_stones60k_32000steps: 4 variants x seeds 0-2, 32000 steps each, on this machine's own
 # collections of the 5735 policy, --code-here: a device copy has no git history; then Ours seed 0 at
 # --lambda-edge 2, level_stones60k_32000steps_edge2, for the BCE), beside the walking arms of
-# gpu_call1.sh on 0.12 of the GPU memory (its training split lives there: ~150 k frames, an estimated 1-2 GB).
+# gpu_call1.sh, allocating GPU memory on demand up to 0.08 of it (its training split lives there: ~150 k frames,
+# an estimated 1-2 GB), so it never takes the arms' preallocated 0.9.
 # /tmp/u survives back-to-back calls: each call's `start` continues it.
 # The device image lacks zstandard: stage 02 writes uncompressed MCAP (--compression none).
 # usage: bash gpu_unet_side.sh start | stop   (stop: the chain's group ended, the finished runs and the running
@@ -20,8 +21,8 @@ read -r -a EXTRA <<< "${UNET_SIDE_EXTRA:-}"; CHAIN+=("${EXTRA[@]}")
 mkdir -p $W
 if [ "$1" = start ]; then
   [ -d $W/keep ] && rm -rf $KEEP && cp -r $W/keep $KEEP  # the previous call's kept runs
-  XLA_PYTHON_CLIENT_MEM_FRACTION=0.12 GAPHL_JAX_CACHE_DIR=$W/jax_cache setsid "${CHAIN[@]}" >> $W/chain.log 2>&1 \
-      < /dev/null &
+  XLA_PYTHON_CLIENT_PREALLOCATE=false XLA_PYTHON_CLIENT_MEM_FRACTION=0.08 GAPHL_JAX_CACHE_DIR=$W/jax_cache \
+      setsid "${CHAIN[@]}" >> $W/chain.log 2>&1 < /dev/null &
   echo "unet side job started (log $W/chain.log)"
 elif [ "$1" = stop ]; then
   [ -f $W/pgid ] && kill -TERM -"$(cat $W/pgid)" 2>/dev/null; sleep 3
