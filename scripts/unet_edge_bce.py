@@ -24,6 +24,7 @@ import jax
 import numpy as np
 
 from gaphl.perception import unet, unet_training
+from gaphl.perception.unet_report import predict_batched
 
 EPS = 1e-7  # the probability clip of unet.frame_metrics
 
@@ -69,15 +70,7 @@ def predict_edges(apply_fn, params, config: unet.UNetConfig, d: dict, batch_size
     def probs(p, r, m):
         height, logits = apply_fn(p, r, m)
         return jax.nn.sigmoid(logits) if config.edge_head else unet.soft_edge_probability(height, config)
-    f = jax.jit(probs)
-    out = []
-    for start in range(0, len(d["gt_height"]), batch_size):
-        raw, mask = d["raw_height"][start:start + batch_size], d["mask"][start:start + batch_size]
-        pad = batch_size - len(raw)
-        if pad:
-            raw, mask = (np.concatenate([a, np.repeat(a[-1:], pad, 0)]) for a in (raw, mask))
-        out.append(np.asarray(f(params, raw, mask))[: batch_size - pad])
-    return np.concatenate(out)
+    return predict_batched(jax.jit(probs), params, d, batch_size)
 
 
 def main() -> None:

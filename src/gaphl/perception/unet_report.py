@@ -251,7 +251,12 @@ BASELINE_NAMES = {"nearest_fill": "nearest-valid fill of the raw map",
 
 def predict(apply_fn, params, d: dict, batch_size: int) -> np.ndarray:
     """Predicted heights (N, 25, 17) metres of ``d``'s raw maps (fixed-size batches, last one padded)."""
-    f = jax.jit(lambda p, r, m: apply_fn(p, r, m)[0])
+    return predict_batched(jax.jit(lambda p, r, m: apply_fn(p, r, m)[0]), params, d, batch_size)
+
+
+def predict_batched(f, params, d: dict, batch_size: int) -> np.ndarray:
+    """``f(params, raw, mask)`` (jitted, per-frame outputs) over ``d``'s raw maps in fixed-size batches (the
+    last one padded with its last frame, so one program serves every batch) -> the N frames' outputs."""
     n, out = len(d["gt_height"]), []
     for start in range(0, n, batch_size):
         raw, mask = d["raw_height"][start:start + batch_size], d["mask"][start:start + batch_size]
