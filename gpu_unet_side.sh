@@ -8,7 +8,8 @@
 # The device image lacks zstandard: stage 02 writes uncompressed MCAP (--compression none).
 # usage: bash gpu_unet_side.sh start | stop   (stop: the chain's group ended, the finished runs and the running
 #        run's progress copied into artifacts/unet_gpu_keep, that and the published pages into $OUT/unet_gpu.tgz.part00...;
-#        here: cat unet_gpu.tgz.part* | tar xz)
+#        here, from the repo root: cat <files_at>/unet_gpu.tgz.part* | tar xz: the kept runs and the log land in
+#        artifacts/unet_gpu_keep, the pages in results/experiments/)
 W=/tmp/u; KEEP=artifacts/unet_gpu_keep; TAG=2026-12-25_unet_paper_gpu
 SHA="$(cat artifacts/gpu_src/SHA)"
 CHAIN=(python3 scripts/unet_paper_chain.py --code-here "$SHA" --work-dir $W --keep-dir $KEEP --pgid-file $W/pgid
@@ -30,7 +31,8 @@ elif [ "$1" = stop ]; then
   "${CHAIN[@]}" --keep-now --keep-progress >> $W/chain.log 2>&1
   rm -rf $W/keep && cp -r $KEEP $W/keep 2>/dev/null
   tail -5 $W/chain.log
-  tar czf $W/unet_gpu.tgz --ignore-failed-read $KEEP results/experiments/${TAG}_* -C $W chain.log
+  mkdir -p $KEEP && cp $W/chain.log $KEEP/chain.log
+  tar czf $W/unet_gpu.tgz --ignore-failed-read $KEEP results/experiments/${TAG}_*
   split -b 15M -d -a 2 $W/unet_gpu.tgz $OUT/unet_gpu.tgz.part  # files over 15 MiB do not come back
   ls -la $OUT/unet_gpu.tgz.part*
 fi
