@@ -20,7 +20,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from gaphl.rl import arms as arms_lib
+from gaphl.rl import arms
 
 ROOT = Path(__file__).resolve().parents[3]
 CELLS = ("flat_forward_0.5", "stairs15_backward_0.5", "stairs20_forward_0.5", "stairs20_forward_0.8",
@@ -86,12 +86,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--baseline", action="append", default=[], metavar="NAME=DIR",
                     help="a stage-04 folder judged before (e.g. the kept policy's) as a first column")
     a = ap.parse_args(argv)
-    arms = [arms_lib.Arm(**x) for x in arms_lib.load_state(a.work)["arms"]]
-    if not arms:
+    recorded = [arms.Arm(**x) for x in arms.load_state(a.work)["arms"]]
+    if not recorded:
         ap.error(f"no arms recorded in {a.work}/arms.json (run `python -m gaphl.rl.arms unpack` first)")
     results = {name: load_cells(Path(d)) for name, _, d in (b.partition("=") for b in a.baseline)}
-    for arm in arms:
-        policies = arms_lib.arm_dirs(a.work, arm)["out"] / "policies"
+    for arm in recorded:
+        policies = arms.arm_dirs(a.work, arm)["out"] / "policies"
         for sub, unet_dir in (("04", None), ("04_unet", a.unet_dir)):
             if sub == "04_unet" and unet_dir is None:
                 continue
