@@ -50,3 +50,12 @@ def test_main_reads_judged_arms_without_running_stage04(tmp_path, monkeypatch, c
     monkeypatch.setattr(arms_eval.subprocess, "call", lambda *a, **k: pytest.fail("stage 04 ran again"))
     assert arms_eval.main(["--work", str(work)]) == 0
     assert "| flat_forward_0.5 | - / 7 |" in capsys.readouterr().out
+
+
+def test_baseline_can_be_a_kept_success_json(tmp_path):
+    path = tmp_path / "kept_eval.json"
+    path.write_text(json.dumps({"cells": [_cell("gap40_forward_0.5", "sts", 3)]}))
+    assert arms_eval.load_cells(path)[0]["successes"] == 3
+    (tmp_path / "04").mkdir()
+    (tmp_path / "04" / "success.json").write_text(path.read_text())
+    assert arms_eval.load_cells(tmp_path / "04") == arms_eval.load_cells(path)

@@ -8,7 +8,8 @@ into ``<work>/<arm>/04_unet``; an arm whose stage-04 folder holds a ``success.js
 it prints one table, successes of each cell as teacher / student per arm, and the totals of the six cells,
 the torque-limit failures and the leg contacts (results/train/walk.md, session 21, by hand before this).
 
-    python -m gaphl.rl.arms_eval --work artifacts/ab9 [--baseline NAME=<a stage-04 folder>] \
+    python -m gaphl.rl.arms_eval --work artifacts/ab9 \
+        --baseline 5735=results/train/walk_terrain_stiff_stop_h100_eval_128.json \
         [--unet-dir artifacts/bg/unet_paper_walk/03_level_stones60k_32000steps/unet]
 """
 
@@ -72,8 +73,11 @@ def comparison_table(results: dict[str, list[dict]]) -> str:
 
 
 def load_cells(folder: Path) -> list[dict]:
-    """A stage-04 output folder (or its eval/) -> its success.json's cells."""
-    path = folder / "eval" / "success.json" if (folder / "eval").is_dir() else folder / "success.json"
+    """A stage-04 output folder (or its eval/, or a success.json kept elsewhere) -> its cells."""
+    if folder.is_file():
+        path = folder
+    else:
+        path = folder / "eval" / "success.json" if (folder / "eval").is_dir() else folder / "success.json"
     return json.loads(path.read_text())["cells"]
 
 
@@ -83,8 +87,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--num-rollouts", type=int, default=128)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--unet-dir", type=Path, default=None, help="also the full loop (stage 03's unet/)")
-    ap.add_argument("--baseline", action="append", default=[], metavar="NAME=DIR",
-                    help="a stage-04 folder judged before (e.g. the kept policy's) as a first column")
+    ap.add_argument("--baseline", action="append", default=[], metavar="NAME=PATH",
+                    help="a stage-04 folder or success.json judged before (e.g. the kept policy's, "
+                    "results/train/walk_terrain_stiff_stop_h100_eval_128.json) as a first column")
     a = ap.parse_args(argv)
     recorded = [arms.Arm(**x) for x in arms.load_state(a.work)["arms"]]
     if not recorded:
