@@ -167,8 +167,10 @@ TORQUE_LIMITS_SCALE = -0.1
 contacts judged in training (v7) stage 04's failures moved to sustained torque saturation (more than 0.5 s):
 the leg-termination arm's teacher fails 70 of its 768 rollouts so (gap40 35, the waist pitch; stairs10 29, an
 ankle pitch; its gap40 leg contacts went from 22 to 0), the penalty arm's 19, the 5735 policy they came from
-9; at -0.01 the term averaged 0.6 % of tracking in training. At -0.1 a 10 N m excess costs half the tracking
-weight a step (results/train/walk.md, session 21)."""
+9; at -0.01 the term averaged 0.6 % of tracking in training, and the failing joint is 17 (ankle pitch) to 30 N
+m (waist pitch) past its 60 N m limit across the failing run (scripts/torque_excess.py): 0.17-0.31 a step
+against 2.0 of tracking. At -0.1 a 10 N m excess costs half the tracking weight a step (results/train/walk.md,
+session 21)."""
 
 
 def _walk_v8_env(terminate_leg: bool, **kw) -> env_lib.EnvConfig:
