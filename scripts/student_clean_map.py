@@ -17,7 +17,6 @@ import argparse
 import dataclasses
 from pathlib import Path
 
-import jax
 import numpy as np
 
 from gaphl.evaluation import protocol
@@ -40,8 +39,7 @@ def main() -> None:
     scenarios = [protocol.scenario_named(s) for s in a.scenarios]
     ctrl_dt = env_lib.default_config().ctrl_dt_s
     batch = er.scenario_batch(scenarios, a.num_rollouts, 6, np.random.default_rng(a.seed), 0.0, ctrl_dt)
-    reset_key, step_key = jax.random.split(jax.random.PRNGKey(a.seed))
-    rollouts = er.Rollouts(None, None, batch, jax.random.split(reset_key, batch.num_envs), step_key)
+    rollouts = er.Rollouts.seeded(batch, a.seed)
     noisy_cfg = er.policy_env_config(policy.config)
     for label, cfg in (("noisy map (stage 04)", noisy_cfg),
                        ("clean map", dataclasses.replace(noisy_cfg, **CLEAN_MAP))):

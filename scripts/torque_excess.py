@@ -17,7 +17,6 @@ import argparse
 import math
 from pathlib import Path
 
-import jax
 import numpy as np
 
 from gaphl.evaluation import protocol
@@ -33,17 +32,16 @@ def failing_run_excess(demanded_nm: np.ndarray, limit_nm: np.ndarray, joint: int
     """One rollout's [T, J] demanded torques and its failing ``joint`` -> (mean and max excess of that joint
     over its limit across the first run of more than ``max_run_steps`` steps in which some joint saturated (N
     m, 0 where it was within), the demand's sign at the run's end, the share of the run the joint itself
-    saturated). The run is the one ``protocol.judge_rollouts`` fails (any joint past its limit)."""
-    over = (np.abs(demanded_nm) > limit_nm).any(axis=-1)
-    run = 0
-    for t, o in enumerate(over):
-        run = run + 1 if o else 0
-        if run > max_run_steps:
-            seg = demanded_nm[t - max_run_steps:t + 1, joint]
-            excess = np.maximum(np.abs(seg) - limit_nm[joint], 0.0)
-            return (float(excess.mean()), float(excess.max()), float(np.sign(seg[-1])),
-                    float(np.mean(np.abs(seg) > limit_nm[joint])))
-    raise ValueError("no saturation run longer than the criterion: not a torque-limit failure")
+    saturated). The run is the one ``protocol.judge_rollouts`` fails (``protocol.saturation_too_long``)."""
+    saturated = (np.abs(demanded_nm) > limit_nm).any(axis=-1)
+    too_long = protocol.saturation_too_long(saturated[None], max_run_steps)[0]
+    if not too_long.any():
+        raise ValueError("no saturation run longer than the criterion: not a torque-limit failure")
+    t = int(too_long.argmax())
+    seg = demanded_nm[t - max_run_steps:t + 1, joint]
+    excess = np.maximum(np.abs(seg) - limit_nm[joint], 0.0)
+    return (float(excess.mean()), float(excess.max()), float(np.sign(seg[-1])),
+            float(np.mean(np.abs(seg) > limit_nm[joint])))
 
 
 def main() -> None:
@@ -58,9 +56,8 @@ def main() -> None:
     scenarios = [protocol.scenario_named(s) for s in a.scenarios]
     ctrl_dt = env_lib.default_config().ctrl_dt_s
     batch = er.scenario_batch(scenarios, a.num_rollouts, 6, np.random.default_rng(a.seed), 0.0, ctrl_dt)
-    reset_key, step_key = jax.random.split(jax.random.PRNGKey(a.seed))
     env, rig = er.policy_envs(policies, camera.CameraConfig(), "native", 0.0)["sts"]
-    rollouts = er.Rollouts(None, None, batch, jax.random.split(reset_key, batch.num_envs), step_key)
+    rollouts = er.Rollouts.seeded(batch, a.seed)
     label, mode = ("sts_teacher", "height_gt") if a.actor == "teacher" else ("sts", "height_noisy")
     recs = rollouts.run(env, rig, policies["sts"], a.actor, False, label)
     limit = np.asarray(rc.TORQUE_LIMIT_NM)

@@ -142,8 +142,6 @@ def main(args: Args) -> None:
     ctrl_dt = env_lib.default_config().ctrl_dt_s
     batch = er.scenario_batch(scenarios, args.num_rollouts, args.stair_steps,
                               np.random.default_rng(args.seed), args.max_duration_s, ctrl_dt)
-    reset_key, step_key = jax.random.split(jax.random.PRNGKey(args.seed))
-    keys = jax.random.split(reset_key, batch.num_envs)
     print(f"[eval] {len(methods)} methods x {len(args.modes)} modes x {len(scenarios)} scenarios x "
           f"{args.num_rollouts} rollouts, {batch.num_steps} control steps each", flush=True)
 
@@ -154,7 +152,7 @@ def main(args: Args) -> None:
     videos = er.CellVideos(out / "videos", args.videos, args.modes[0], args.video_max_cells, args.video_every)
     envs = er.policy_envs(policies, cam_cfg, args.backend, args.joint_limit_timeconst_s)  # env + rig per MDP
     cells, timing = [], {}
-    rollouts = er.Rollouts(unet_apply, unet_params, batch, keys, step_key)  # one program per MDP, actor
+    rollouts = er.Rollouts.seeded(batch, args.seed, unet_apply, unet_params)  # one program per MDP, actor
     for method, actor, mode in runs:
         label = method if actor == "student" else f"{method}_teacher"
         t0, (env, rig) = time.time(), envs[method]

@@ -216,7 +216,7 @@ def judge_rollouts(
         joint_violation = joint_violation | np.asarray(past_stop, bool)
     saturated = np.abs(np.asarray(demanded_torque_nm)) > np.asarray(torque_limit_nm)  # [B, T, J]
     max_run = int(math.floor(criteria.max_torque_saturation_s / criteria.ctrl_dt_s))
-    torque_violation = _saturation_too_long(saturated.any(axis=-1), max_run)
+    torque_violation = saturation_too_long(saturated.any(axis=-1), max_run)
 
     reached = progress >= criteria.distance_m
     events = np.stack([reached, fall, contact, joint_violation, torque_violation], axis=-1)  # [B, T, 5]
@@ -246,7 +246,7 @@ def judge_rollouts(
             **contact_detail(reason, first, reached, fall | ended, leg_contact)}
 
 
-def _saturation_too_long(saturated: np.ndarray, max_run_steps: int) -> np.ndarray:
+def saturation_too_long(saturated: np.ndarray, max_run_steps: int) -> np.ndarray:
     """[B, T]: the saturation run of ``saturated`` [B, T] ending at each step is longer than allowed."""
     run = np.zeros(saturated.shape[0], dtype=np.int64)
     too_long = np.zeros(saturated.shape, dtype=bool)

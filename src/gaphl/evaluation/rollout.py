@@ -181,6 +181,13 @@ class Rollouts:
     """Stage 04's rollouts of one ``ScenarioBatch`` (reset ``keys``, sensor-noise ``step_key``): one compiled
     ``make_rollout`` program per (env, actor shape), reused by every method and mode that fits it."""
 
+    @classmethod
+    def seeded(cls, batch: ScenarioBatch, seed: int, unet_apply=None, unet_params=None) -> Rollouts:
+        """Stage 04's keys for ``seed``: one reset key per env and one sensor-noise key, from
+        ``PRNGKey(seed)``, so every tool that rolls out a batch with the same seed replays stage 04's."""
+        reset_key, step_key = jax.random.split(jax.random.PRNGKey(seed))
+        return cls(unet_apply, unet_params, batch, jax.random.split(reset_key, batch.num_envs), step_key)
+
     def __init__(self, unet_apply, unet_params, batch: ScenarioBatch, keys: jax.Array, step_key: jax.Array):
         self.unet_apply, self.unet_params = unet_apply, unet_params
         self.batch, self.keys, self.step_key = batch, keys, step_key
