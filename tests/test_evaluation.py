@@ -4,6 +4,8 @@ import numpy as np
 import pytest
 
 from gaphl.evaluation import protocol
+from gaphl.evaluation import rollout as er
+from gaphl.rl import recipes
 
 J = 3
 RANGE = np.array([[-1.0, 1.0]] * J)
@@ -255,3 +257,13 @@ def test_scenario_named_registered_and_ladder_cells():
     assert (s.terrain, s.gap_width_m, s.command_vx_m_s) == ("gap", 0.25, 0.5)
     for bad in ("gap25_backward_0.5", "stairs0_forward_0.5", "stairs10_forward_0", "stairs10_up_0.5", "walk"):
         assert protocol.scenario_named(bad) is None, bad
+
+
+def test_the_judged_env_keeps_the_training_mdp_but_not_the_terminations_the_judge_counts_itself():
+    trained = recipes.get("walk_terrain_v8_leg_torque_noclock").env
+    assert trained.terminate_leg_contact and trained.terminate_past_joint_stop
+    judged = er.policy_env_config({"env_config": recipes.env_config_to_dict(trained)})
+    assert not judged.terminate_leg_contact and not judged.terminate_past_joint_stop
+    assert not judged.curriculum_enabled
+    assert judged.reward_scales == trained.reward_scales
+    assert judged.joint_limit_timeconst_s == trained.joint_limit_timeconst_s == 0.01

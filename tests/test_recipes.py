@@ -249,3 +249,11 @@ def test_walk_terrain_v8_is_its_source_with_10x_the_torque_limit_penalty():
         assert v8.ppo == src.ppo and v8.network == src.network
     assert recipes.get("walk_terrain_v8_leg_torque_noclock").env.terminate_leg_contact
     assert not recipes.get("walk_terrain_v8_torque_noclock").env.terminate_leg_contact
+
+
+def test_walk_terrain_v8_student08_is_v8_leg_torque_with_the_student_on_08_of_the_envs():
+    src = recipes.get("walk_terrain_v8_leg_torque_noclock")
+    arm = recipes.get("walk_terrain_v8_leg_torque_student08_noclock")
+    assert arm.env == src.env and arm.network == src.network
+    assert "student_ratio_max" not in src.ppo and ppo.PPOConfig().student_ratio_max == 0.5
+    assert arm.ppo == {**src.ppo, "student_ratio_max": 0.8}

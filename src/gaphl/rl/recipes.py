@@ -179,6 +179,14 @@ def _walk_v8_env(terminate_leg: bool, **kw) -> env_lib.EnvConfig:
                                                    "joint_torque_limits": TORQUE_LIMITS_SCALE})
 
 
+STUDENT_RATIO_MAX_HIGH = 0.8
+"""walk_terrain_v8_leg_torque_student08's final student share lambda (the default 0.5; the paper's lambda_k
+ranges over [0, 1]): the 5735 student trails its teacher by 40 rollouts of 768 in stage 04, 43 on the
+15 cm stairs backward alone, and not for its map's noise (with the three noise terms at 0 it gains 1 of 128
+there: scripts/student_clean_map.py, results/train/walk.md, session 21); more of the rollouts are the
+student's own."""
+
+
 GAIT_SHAPING_TERMS = R.PROGRESS_GATED_TERMS
 """The positive-valued gait-shaping terms whose weights tracking must exceed twice over in the v2 recipes."""
 
@@ -282,6 +290,13 @@ RECIPES: dict[str, Recipe] = {
         "checkpoints/walk_terrain_stiff_stop_h100",
         _walk_v8_env(terminate_leg=False, terrain_types=STAIRS_WEIGHTED_TERRAINS, initial_level_max=2),
         _WALK_PPO, _WALK_NET),
+    "walk_terrain_v8_leg_torque_student08_noclock": Recipe(
+        "walk_terrain_v8_leg_torque_student08_noclock",
+        "walk_terrain_v8_leg_torque_noclock with the student on 0.8 of the envs (lambda max; 0.5 before): the "
+        "student, the deployed actor, trails the teacher not for its map's noise; continue from "
+        "checkpoints/walk_terrain_leg_torque_h100",
+        _walk_v8_env(terminate_leg=True, terrain_types=STAIRS_WEIGHTED_TERRAINS, initial_level_max=2),
+        {**_WALK_PPO, "student_ratio_max": STUDENT_RATIO_MAX_HIGH}, _WALK_NET),
 }
 
 
