@@ -5,10 +5,11 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
 
-from gaphl.deploy import export, runtime, sim2sim
+from gaphl.deploy import export, native_loop, runtime, sim2sim
 from gaphl.perception import camera, unet
 from gaphl.rl import networks
 from gaphl.sim import gait
@@ -169,6 +170,8 @@ def test_sim2sim_runs_briefly_on_both_courses(bundle):
         assert 1 <= res.num_ticks <= 20 and np.isfinite(res.distance_m)
         assert len(rec) == 2 and rec[0]["depth_m"].shape == (8, 16)
         assert 0.0 < res.mean_valid_cell_fraction <= 1.0  # the camera sees the ground
+        assert abs(res.lateral_m) < 0.5 and abs(res.yaw_deg) < 45.0  # 0.4 s from the spawn pose, facing +x
+        assert 0.0 <= res.leg_contact_s <= res.time_s
 
 
 @pytest.mark.slow  # compiles GaphlEnv reset + step (MJX), minutes on the CI CPU
@@ -197,3 +200,15 @@ def test_observation_assembly_equals_env(cfg):
     o_pro = runtime.assemble_o_pro(dcfg, proprio(state), np.asarray(action), f_hz, phase)
     np.testing.assert_allclose(o_pro, np.asarray(state.obs["o_pro"]), atol=1e-5)
     np.testing.assert_allclose(phase, float(state.info["gait_phase"]), atol=1e-6)
+
+
+def test_leg_contact_is_a_thigh_or_shin_at_the_terrain_not_a_foot(bundle):
+    out, *_ = bundle
+    rt = runtime.DeployRuntime(out)
+    loop = native_loop.NativeLoop(mujoco.MjModel.from_xml_string(sim2sim.course_model_xml("flat")), rt)
+    loop.reset()
+    ticks = [loop.tick((0.0, 0.0, 0.0)) for _ in range(5)]  # standing: the soles on the ground
+    assert loop.data.ncon > 0 and not loop.leg_on_terrain() and not any(t.leg_contact for t in ticks)
+    loop.data.qpos[2] = 0.25  # the pelvis 25 cm above the ground: the thighs and shins through it
+    mujoco.mj_forward(loop.model, loop.data)
+    assert loop.leg_on_terrain()

@@ -108,6 +108,9 @@ class Tick:
     """Wall time of ``runtime.step`` (s)."""
     fell: bool
     """The robot has fallen after this tick's physics steps (:meth:`NativeLoop.fallen`)."""
+    leg_contact: bool = False
+    """A thigh or shin touches the terrain after this tick's physics steps
+    (:meth:`NativeLoop.leg_on_terrain`)."""
 
 
 class NativeLoop:
@@ -141,6 +144,8 @@ class NativeLoop:
         self.caster = DepthRayCaster(model, runtime, self.base_id)
         self._terrain_group = np.zeros(6, np.uint8)
         self._terrain_group[rc.GEOM_GROUP_TERRAIN] = 1
+        self._leg_geoms = np.array([model.geom(name).id for name in rc.LEG_CONTACT_GEOMS])
+        self._terrain_geom = model.geom_group == rc.GEOM_GROUP_TERRAIN
 
     def reset(self, base_z_m: float = rc.STANDING_BASE_HEIGHT_M) -> None:
         """Robot to the spawn pose (:func:`spawn_qpos`, zero velocity), kinematics
@@ -175,7 +180,15 @@ class NativeLoop:
         mujoco.mj_step(m, d, nstep=self.decimation)
         if mujoco_pd.warning_count(d) > warnings:  # a blow-up (auto-reset is off): a fall, not a reset
             d.qpos[:] = np.nan
-        return Tick(out=out, depth_m=depth, runtime_s=runtime_s, fell=self.fallen())
+        return Tick(out=out, depth_m=depth, runtime_s=runtime_s, fell=self.fallen(),
+                    leg_contact=self.leg_on_terrain())
+
+    def leg_on_terrain(self) -> bool:
+        """A contact of a thigh or shin geom (``rc.LEG_CONTACT_GEOMS``) with a terrain geom (group
+        ``rc.GEOM_GROUP_TERRAIN``) in the current state: stage 04's leg contact."""
+        pairs = self.data.contact.geom[:self.data.ncon]
+        leg, terrain = np.isin(pairs, self._leg_geoms), self._terrain_geom[pairs]
+        return bool(np.any((leg[:, 0] & terrain[:, 1]) | (leg[:, 1] & terrain[:, 0])))
 
     def base_height_above_terrain_m(self) -> float:
         """Distance from the base straight down to the terrain geoms (m); ``inf`` when nothing is under it."""

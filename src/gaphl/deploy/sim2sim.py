@@ -8,7 +8,10 @@ Courses: ``"flat"`` (one large box, top at z = 0) and ``"stairs"`` (``terrain.ev
 platform, down). The robot spawns at the origin facing +x in the default pose with the feet on the ground.
 Reported per episode: forward distance walked (base x displacement), whether it fell (base less than
 ``fall_base_height_m`` above the terrain under it, or tilted more than ``fall_tilt_rad``), the time of the
-fall, and the per-tick runtime latency.
+fall, the per-tick runtime latency, and the leg contacts (how long a thigh or shin touched the terrain, and
+where the first one was: the stage-04 failure that a deploy episode does not end on), and the drift: the
+base's sideways displacement and heading at the end (a robot that turns off the 4 m wide stairs walks no
+farther forward, and does not fall).
 
 The terrain/scene builders import jax (terrain data are JAX arrays); the control loop itself does not.
 """
@@ -20,6 +23,7 @@ import dataclasses
 import mujoco
 import numpy as np
 
+from gaphl.core import rotations
 from gaphl.deploy import native_loop
 from gaphl.deploy.runtime import DeployRuntime
 from gaphl.sim import terminations
@@ -59,6 +63,14 @@ class Sim2SimResult:
     mean_gait_frequency_hz: float
     mean_valid_cell_fraction: float
     """Mean fraction of raw height-map cells the camera measured."""
+    leg_contact_s: float = 0.0
+    """Time with a thigh or shin at the terrain (control ticks x ``ctrl_dt_s``): stage 04's leg contact."""
+    first_leg_contact_x_m: float | None = None
+    """Base x displacement at the first tick with a leg contact; None: none."""
+    lateral_m: float = 0.0
+    """Base y displacement from the spawn point (m), at the end or at the fall: the drift off the course."""
+    yaw_deg: float = 0.0
+    """Base heading at the end or at the fall (deg, 0 = the spawn heading; the command's yaw rate is held)."""
 
     def to_json_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -94,9 +106,9 @@ def run_episode(runtime: DeployRuntime, sim_cfg: Sim2SimConfig, model: mujoco.Mj
     loop = native_loop.NativeLoop(model, runtime, sim_cfg.fall_base_height_m, sim_cfg.fall_tilt_rad)
     loop.reset()  # origin, facing +x, standing height: the feet on the courses' ground at z = 0
     data = loop.data
-    x0 = float(data.qpos[0])
+    x0, y0 = float(data.qpos[0]), float(data.qpos[1])
     num_ticks = int(round(sim_cfg.duration_s / cfg.ctrl_dt_s))
-    latencies, freqs, valid, recorded = [], [], [], []
+    latencies, freqs, valid, recorded, leg_x = [], [], [], [], []
     fell = False
     tick = 0
     for tick in range(num_ticks):
@@ -105,6 +117,8 @@ def run_episode(runtime: DeployRuntime, sim_cfg: Sim2SimConfig, model: mujoco.Mj
         latencies.append(step.runtime_s)
         freqs.append(runtime.state.gait_frequency_hz)
         valid.append(float(np.mean(out.mask)))
+        if step.leg_contact:
+            leg_x.append(float(data.qpos[0]) - x0)
         if tick < record_ticks:
             recorded.append({"o_his": out.o_his, "height": out.height_m.reshape(-1), "o_pro": out.o_pro,
                              "action": out.action, "height_m": out.height_m, "raw_height_m": out.raw_height_m,
@@ -113,7 +127,8 @@ def run_episode(runtime: DeployRuntime, sim_cfg: Sim2SimConfig, model: mujoco.Mj
             fell = True
             break
     lat_ms = np.asarray(latencies) * 1e3
-    x_end = float(data.qpos[0]) if np.isfinite(data.qpos[0]) else x0
+    finite = bool(np.all(np.isfinite(data.qpos[:7])))
+    x_end = float(data.qpos[0]) if finite else x0
     result = Sim2SimResult(
         course=sim_cfg.course,
         distance_m=x_end - x0,
@@ -124,5 +139,9 @@ def run_episode(runtime: DeployRuntime, sim_cfg: Sim2SimConfig, model: mujoco.Mj
         tick_latency_ms_p99=float(np.percentile(lat_ms, 99)),
         mean_gait_frequency_hz=float(np.mean(freqs)),
         mean_valid_cell_fraction=float(np.mean(valid)),
+        leg_contact_s=len(leg_x) * cfg.ctrl_dt_s,
+        first_leg_contact_x_m=leg_x[0] if leg_x else None,
+        lateral_m=float(data.qpos[1]) - y0 if finite else 0.0,
+        yaw_deg=float(np.degrees(rotations.quat_yaw(data.qpos[3:7]))) if finite else 0.0,
     )
     return result, recorded

@@ -292,8 +292,8 @@ RECIPES: dict[str, Recipe] = {
         _WALK_PPO, _WALK_NET),
     "walk_terrain_v8_leg_torque_student08_noclock": Recipe(
         "walk_terrain_v8_leg_torque_student08_noclock",
-        "walk_terrain_v8_leg_torque_noclock with the student on 0.8 of the envs (lambda max; 0.5 before): the "
-        "student, the deployed actor, trails the teacher not for its map's noise; continue from "
+        "walk_terrain_v8_leg_torque_noclock with the student on 0.8 of the envs (lambda max; 0.5 before): "
+        "the student, the deployed actor, trails the teacher not for its map's noise; continue from "
         "checkpoints/walk_terrain_leg_torque_h100",
         _walk_v8_env(terminate_leg=True, terrain_types=STAIRS_WEIGHTED_TERRAINS, initial_level_max=2),
         {**_WALK_PPO, "student_ratio_max": STUDENT_RATIO_MAX_HIGH}, _WALK_NET),

@@ -20,7 +20,7 @@ BODY_CONTACT_GEOMS = (
     "right_shoulder", "right_upper_arm", "right_forearm", "right_hand",
 )
 """Geoms whose bounding sphere at the terrain terminates the episode (``env.MEASURE_METRICS``)."""
-UNDESIRED_CONTACT_GEOMS = ("left_thigh", "left_shin", "right_thigh", "right_shin")
+UNDESIRED_CONTACT_GEOMS = rc.LEG_CONTACT_GEOMS
 """Geoms whose terrain contacts count as undesired (``rewards.undesired_contacts``, a knee hitting a step)."""
 
 

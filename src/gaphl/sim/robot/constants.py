@@ -202,6 +202,12 @@ ANKLE_JOINT_IDS = _ids(tuple(f"{s}_ankle_{a}" for s in ("left", "right") for a i
 
 # Bodies, sites and sensors (names in the MJCF).
 BASE_BODY = "pelvis"  # carries the freejoint, the IMU and the depth camera
+
+LEG_CONTACT_GEOMS = ("left_thigh", "left_shin", "right_thigh", "right_shin")
+"""The thigh and shin geoms whose terrain contacts are a leg contact (``rewards.undesired_contacts``, stage
+04's body-contact failure on a leg, ``EnvConfig.terminate_leg_contact``, the deploy loop's record): a knee or
+shin at a step."""
+
 BASE_FREEJOINT = "floating_base"
 TORSO_BODY = "torso"
 HEAD_BODY = "head"
