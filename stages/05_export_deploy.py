@@ -65,6 +65,9 @@ class Args:
     """Sim-to-sim episode length per course."""
     sim_command_vx_m_s: float = 0.5
     """Forward velocity command of the sim-to-sim episodes."""
+    sim_heading_hold_per_s: float = 0.0
+    """0: the yaw rate held at 0 (stage 04's fixed commands); > 0: the spawn heading held with this gain
+    (sim2sim.Sim2SimConfig.heading_hold_per_s; the walking recipes' heading commands: 0.5)."""
     recorded_ticks: int = 8
     """Ticks of the first sim-to-sim episode whose runtime inputs are re-checked against JAX."""
     seed: int = 0
@@ -129,7 +132,8 @@ def main(args: Args) -> None:
     recorded = None
     for course in args.sim_courses:
         sim_cfg = sim2sim.Sim2SimConfig(course=course, duration_s=args.sim_duration_s,
-                                        command=(args.sim_command_vx_m_s, 0.0, 0.0))
+                                        command=(args.sim_command_vx_m_s, 0.0, 0.0),
+                                        heading_hold_per_s=args.sim_heading_hold_per_s)
         res, rec = sim2sim.run_episode(rt, sim_cfg, record_ticks=args.recorded_ticks if recorded is None
                                        else 0)
         recorded = recorded or rec
@@ -150,7 +154,8 @@ def main(args: Args) -> None:
 
     # ---- outputs ------------------------------------------------------------------------------------
     sim_doc = {"policy": policy_path.name, "unet": unet_path.name, "command_vx_m_s": args.sim_command_vx_m_s,
-               "duration_s": args.sim_duration_s, "results": results}
+               "duration_s": args.sim_duration_s, "heading_hold_per_s": args.sim_heading_hold_per_s,
+               "results": results}
     sio.write_json(out / "sim2sim.json", sim_doc)
     sio.write_config(out, args)
     sio.write_metrics(out, metrics | {"sim2sim": results})

@@ -212,3 +212,12 @@ def test_leg_contact_is_a_thigh_or_shin_at_the_terrain_not_a_foot(bundle):
     loop.data.qpos[2] = 0.25  # the pelvis 25 cm above the ground: the thighs and shins through it
     mujoco.mj_forward(loop.model, loop.data)
     assert loop.leg_on_terrain()
+
+
+def test_heading_hold_steers_back_to_the_spawn_heading_within_its_bound():
+    held = sim2sim.Sim2SimConfig(command=(0.5, 0.0, 0.2))
+    assert sim2sim.heading_hold_command(held, 0.3) == (0.5, 0.0, 0.2)  # off: the command's own yaw rate
+    hold = dataclasses.replace(held, heading_hold_per_s=0.5, heading_hold_max_yaw_rate_rad_s=1.0)
+    assert sim2sim.heading_hold_command(hold, 0.3)[2] == pytest.approx(-0.15)  # 0.5 /s x (0 - 0.3 rad)
+    assert sim2sim.heading_hold_command(hold, -3.0)[2] == pytest.approx(1.0)  # 1.5 rad/s, bounded
+    assert sim2sim.heading_hold_command(hold, 3.0 * np.pi / 2)[2] == pytest.approx(0.25 * np.pi)  # wrapped

@@ -47,6 +47,22 @@ class Sim2SimConfig:
     """Fall when the base z axis tilts more than this from vertical."""
     precision: str = "fp32"
     """Which ONNX files the runtime uses: fp32 or fp16."""
+    heading_hold_per_s: float = 0.0
+    """0: the command's yaw rate is held (stage 04's fixed commands). > 0: an operator holding the spawn
+    heading, as the heading commands the walking recipes train with (``EnvConfig.heading_command``): yaw rate
+    ``clip(heading_hold_per_s * wrap(0 - yaw), +-heading_hold_max_yaw_rate_rad_s)`` (training: 0.5 /s)."""
+    heading_hold_max_yaw_rate_rad_s: float = 1.0
+    """The heading hold's yaw-rate bound (rad/s)."""
+
+
+def heading_hold_command(cfg: Sim2SimConfig, yaw_rad: float) -> tuple[float, float, float]:
+    """The command of one tick: ``cfg.command``, its yaw rate from the heading hold when it is on."""
+    vx, vy, yaw_rate = cfg.command
+    if cfg.heading_hold_per_s > 0.0:
+        error = (0.0 - yaw_rad + np.pi) % (2.0 * np.pi) - np.pi
+        bound = cfg.heading_hold_max_yaw_rate_rad_s
+        yaw_rate = float(np.clip(cfg.heading_hold_per_s * error, -bound, bound))
+    return vx, vy, yaw_rate
 
 
 @dataclasses.dataclass(frozen=True)
@@ -112,7 +128,7 @@ def run_episode(runtime: DeployRuntime, sim_cfg: Sim2SimConfig, model: mujoco.Mj
     fell = False
     tick = 0
     for tick in range(num_ticks):
-        step = loop.tick(sim_cfg.command)
+        step = loop.tick(heading_hold_command(sim_cfg, float(rotations.quat_yaw(data.qpos[3:7]))))
         out = step.out
         latencies.append(step.runtime_s)
         freqs.append(runtime.state.gait_frequency_hz)
