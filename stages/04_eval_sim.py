@@ -91,6 +91,7 @@ class Args:
     """Risers per flight of the stair courses."""
     joint_limit_timeconst_s: float = 0.0
     """Hard-stop solref time constant (s) of every env (EnvConfig.joint_limit_timeconst_s); 0: the policy's"""
+    heading_hold_per_s: float = 0.0  # > 0: the yaw rate steers to the spawn heading (er.held_heading; 0.5)
     trace: bool = True
     """Record the gait-adaptation trace (flat -> stairs up -> turn -> stairs down) of the first method."""
     trace_duration_s: float = 24.0
@@ -152,7 +153,7 @@ def main(args: Args) -> None:
     videos = er.CellVideos(out / "videos", args.videos, args.modes[0], args.video_max_cells, args.video_every)
     envs = er.policy_envs(policies, cam_cfg, args.backend, args.joint_limit_timeconst_s)  # env + rig per MDP
     cells, timing = [], {}
-    rollouts = er.Rollouts.seeded(batch, args.seed, unet_apply, unet_params)  # one program per MDP, actor
+    rollouts = er.Rollouts.seeded(batch, args.seed, unet_apply, unet_params, args.heading_hold_per_s)
     for method, actor, mode in runs:
         label = method if actor == "student" else f"{method}_teacher"
         t0, (env, rig) = time.time(), envs[method]

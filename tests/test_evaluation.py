@@ -1,5 +1,6 @@
 """The success criterion on hand-made trajectories, and confidence intervals on known counts."""
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -267,3 +268,17 @@ def test_the_judged_env_keeps_the_training_mdp_but_not_the_terminations_the_judg
     assert not judged.curriculum_enabled
     assert judged.reward_scales == trained.reward_scales
     assert judged.joint_limit_timeconst_s == trained.joint_limit_timeconst_s == 0.01
+
+
+def test_held_heading_is_trainings_heading_controller_toward_the_spawn_heading():
+    cfg = recipes.get("walk_terrain_v8_leg_torque_noclock").env
+    yaw = jnp.array([0.3, -0.1, 2.0, 0.3])  # base headings (rad); quaternions about z
+    quat = jnp.stack([jnp.cos(yaw / 2), 0 * yaw, 0 * yaw, jnp.sin(yaw / 2)], axis=-1)
+    spawn = jnp.array([0.0, 0.0, 0.0, 0.5])
+    command = jnp.array([[0.5, 0.0, 0.2], [0.5, 0.0, 0.0], [0.5, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    np.testing.assert_allclose(er.held_heading(command, quat, spawn, cfg, 0.0), command)  # off
+    held = np.asarray(er.held_heading(command, quat, spawn, cfg, 0.5))
+    assert cfg.command_yaw_rad_s == (-1.0, 1.0)
+    np.testing.assert_allclose(held[:, :2], command[:, :2])
+    # 0.5 /s x (spawn - yaw); 0.5 x -2.0 clipped at the yaw range; a stand command stays zero
+    np.testing.assert_allclose(held[:, 2], [-0.15, 0.05, -1.0, 0.0], atol=1e-6)

@@ -21,6 +21,7 @@ from gaphl.rl import recipes
 from gaphl.sim import acting, control
 from gaphl.sim import env as env_lib
 from gaphl.sim import terrain as T
+from gaphl.sim.commands import steer_to_heading
 from gaphl.sim.robot import constants as rc
 
 
@@ -103,7 +104,20 @@ def policy_envs(policies: dict, cam_cfg: camera.CameraConfig, backend: str = "mj
     return out
 
 
-def make_rollout(env: env_lib.GaphlEnv, actor, unet_apply, rig):
+def held_heading(command: jax.Array, base_quat: jax.Array, spawn_yaw_rad: jax.Array, cfg: env_lib.EnvConfig,
+                 heading_hold_per_s: float) -> jax.Array:
+    """Commands (N, 3) with the yaw rate of training's heading controller (``steer_to_heading`` of
+    ``gaphl.sim.commands`` at full ranges, gain ``heading_hold_per_s``) holding each env's spawn heading;
+    unchanged when the gain is 0 (stage 04's fixed commands hold the yaw rate)."""
+    if heading_hold_per_s <= 0.0:
+        return command
+    hold = dataclasses.replace(cfg, heading_command=True, heading_control_stiffness=heading_hold_per_s)
+    yaw = jax.vmap(rotations.quat_yaw)(base_quat)
+    return jax.vmap(lambda c, target, y: steer_to_heading(c, target, y, hold))(
+        command, spawn_yaw_rad, yaw)
+
+
+def make_rollout(env: env_lib.GaphlEnv, actor, unet_apply, rig, heading_hold_per_s: float = 0.0):
     """jit(rollout)(actor_arrays, unet_params, use_unet () bool, keys (N,2), box_pos (N,M,3),
     box_half (N,M,3), commands (N,T,3), step_key (2,)) -> per-step records ``{name: [N, T, ...]}``
     (``commands[:, t]``: the command during step t; fixed for the scenarios, scripted for the gait trace).
@@ -111,7 +125,9 @@ def make_rollout(env: env_lib.GaphlEnv, actor, unet_apply, rig):
     ``actor(actor_arrays, obs)`` is a policy's action mean (``checkpoint.Policy.actor``); with ``use_unet``
     the policy sees the U-Net's reconstruction from the depth camera instead of the env's ``height_noisy``.
     Policy, U-Net weights and mode are arguments, so one compiled program serves every (method, mode) of
-    one env and actor shape (``unet_apply`` None: no U-Net in the program, ``use_unet`` must be False)."""
+    one env and actor shape (``unet_apply`` None: no U-Net in the program, ``use_unet`` must be False).
+    ``heading_hold_per_s`` > 0 steers each command's yaw rate back to the spawn heading
+    (:func:`held_heading`)."""
     cfg = env.cfg
     kp, kd = jnp.asarray(env.kp), jnp.asarray(env.kd)
     qadr, dadr = jnp.asarray(env.joint_qpos_adr), jnp.asarray(env.joint_dof_adr)
@@ -165,7 +181,9 @@ def make_rollout(env: env_lib.GaphlEnv, actor, unet_apply, rig):
             }
 
         def set_command(st, x):
-            return st.replace(info={**st.info, "command": x[0]})
+            command = held_heading(x[0], st.info["base_quat"], st.info["spawn_yaw_rad"], cfg,
+                                   heading_hold_per_s)
+            return st.replace(info={**st.info, "command": command})
 
         def policy(st, x):
             return actor(actor_arrays, perceive(st, x[1], unet_params, use_unet))
@@ -182,14 +200,18 @@ class Rollouts:
     ``make_rollout`` program per (env, actor shape), reused by every method and mode that fits it."""
 
     @classmethod
-    def seeded(cls, batch: ScenarioBatch, seed: int, unet_apply=None, unet_params=None) -> Rollouts:
+    def seeded(cls, batch: ScenarioBatch, seed: int, unet_apply=None, unet_params=None,
+               heading_hold_per_s: float = 0.0) -> Rollouts:
         """Stage 04's keys for ``seed``: one reset key per env and one sensor-noise key, from
         ``PRNGKey(seed)``, so every tool that rolls out a batch with the same seed replays stage 04's."""
         reset_key, step_key = jax.random.split(jax.random.PRNGKey(seed))
-        return cls(unet_apply, unet_params, batch, jax.random.split(reset_key, batch.num_envs), step_key)
+        return cls(unet_apply, unet_params, batch, jax.random.split(reset_key, batch.num_envs), step_key,
+                   heading_hold_per_s)
 
-    def __init__(self, unet_apply, unet_params, batch: ScenarioBatch, keys: jax.Array, step_key: jax.Array):
+    def __init__(self, unet_apply, unet_params, batch: ScenarioBatch, keys: jax.Array, step_key: jax.Array,
+                 heading_hold_per_s: float = 0.0):
         self.unet_apply, self.unet_params = unet_apply, unet_params
+        self.heading_hold_per_s = heading_hold_per_s
         self.batch, self.keys, self.step_key = batch, keys, step_key
         # the scenarios as a course: each env's fixed command at every step
         self.scenarios = (batch.box_pos, batch.box_half,
@@ -205,7 +227,8 @@ class Rollouts:
         course = self.scenarios if course is None else course
         n, steps = course[2].shape[:2]
         if (id(env), key, steps) not in self.programs:
-            self.programs[id(env), key, steps] = make_rollout(env, fn, self.unet_apply, rig)
+            self.programs[id(env), key, steps] = make_rollout(env, fn, self.unet_apply, rig,
+                                                              self.heading_hold_per_s)
             sio.compiling(f"the {actor} rollout of {label} ({n} envs x {steps} steps; one program for every "
                           "method and mode of this MDP)", "2 min")
         rollout = self.programs[id(env), key, steps]
