@@ -8,6 +8,8 @@
 # 1 and 2: 505 / 456 and 501 / 458 against 489 / 449 and 502 / 450) with its torque saturation gone (8 / 7
 # against 17 / 25), and its student, the deployed actor, trails its teacher by about 45 of 768, not for its
 # map's noise (session 21: with the map's noise terms at 0 the 5735 student gained 1 of 128 on stairs15_backward).
+# With the spawn heading held (stage 04 --heading-hold-per-s 0.5) 6310 reaches 575 / 493 (5735: 483 / 441): judge
+# the arms both ways.
 # The calls' minutes are 7.5, 9.0, 9.3 (session 22, no side job: 471 / 554 / 565 s wall at 7.3 / 8.8 / 9.0).
 # usage: bash gpu_call1.sh MINUTES   (carry [".whl", "artifacts/gpu_src"]; timeout 590)
 M="${1:-7.5}"

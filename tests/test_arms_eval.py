@@ -24,6 +24,9 @@ def test_stage04_argv_noisy_map_and_full_loop(tmp_path):
     assert loop[loop.index("--unet-dir") + 1] == str(tmp_path / "unet")
     assert loop[loop.index("--actors") + 1:loop.index("--actors") + 2] == ["student"]
     assert loop[loop.index("--modes") + 1] == "unet" and "flat_forward_0.5" not in loop
+    assert argv[argv.index("--heading-hold-per-s") + 1] == "0.0"  # the paper's fixed command by default
+    held = arms_eval.stage04_argv(tmp_path / "pol", tmp_path / "04_hold", 128, 1, heading_hold_per_s=0.5)
+    assert held[held.index("--heading-hold-per-s") + 1] == "0.5"
 
 
 def test_comparison_table_sums_teacher_and_student_apart():

@@ -30,12 +30,12 @@ PAPER_CELLS = CELLS[1:5]
 
 
 def stage04_argv(policies_dir: Path, out_dir: Path, num_rollouts: int, seed: int,
-                 unet_dir: Path | None = None) -> list[str]:
+                 unet_dir: Path | None = None, heading_hold_per_s: float = 0.0) -> list[str]:
     """Stage 04's command line: teacher + student on ``CELLS`` (noisy map), or with ``unet_dir`` the student
-    through the full loop on ``PAPER_CELLS``."""
+    through the full loop on ``PAPER_CELLS``; ``heading_hold_per_s`` > 0 holds the spawn heading."""
     argv = [sys.executable, str(ROOT / "stages" / "04_eval_sim.py"), "--out-dir", str(out_dir),
             "--policies-dir", str(policies_dir), "--backend", "native", "--num-rollouts", str(num_rollouts),
-            "--seed", str(seed), "--no-trace", "--no-videos"]
+            "--seed", str(seed), "--no-trace", "--no-videos", "--heading-hold-per-s", str(heading_hold_per_s)]
     if unet_dir is None:
         return [*argv, "--scenarios", *CELLS, "--actors", "teacher", "student", "--modes", "height_noisy"]
     return [*argv, "--unet-dir", str(unet_dir), "--scenarios", *PAPER_CELLS, "--actors", "student",
@@ -87,6 +87,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--num-rollouts", type=int, default=128)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--unet-dir", type=Path, default=None, help="also the full loop (stage 03's unet/)")
+    ap.add_argument("--heading-hold-per-s", type=float, default=0.0,
+                    help="stage 04's --heading-hold-per-s (0.5: the spawn heading held as in training); the "
+                    "runs go to <arm>/04_hold*")
     ap.add_argument("--baseline", action="append", default=[], metavar="NAME=PATH",
                     help="a stage-04 folder or success.json judged before (e.g. the kept policy's, "
                     "results/train/walk_terrain_stiff_stop_h100_eval_128.json) as a first column")
@@ -100,9 +103,10 @@ def main(argv: list[str] | None = None) -> int:
         for sub, unet_dir in (("04", None), ("04_unet", a.unet_dir)):
             if sub == "04_unet" and unet_dir is None:
                 continue
-            out = a.work / arm.name / sub
+            out = a.work / arm.name / (sub.replace("04", "04_hold") if a.heading_hold_per_s else sub)
             if not (out / "eval" / "success.json").is_file():
-                rc = subprocess.call(stage04_argv(policies, out, a.num_rollouts, a.seed, unet_dir))
+                rc = subprocess.call(stage04_argv(policies, out, a.num_rollouts, a.seed, unet_dir,
+                                                  a.heading_hold_per_s))
                 if rc != 0:
                     print(f"[arms_eval] stage 04 failed for {arm.name} ({sub}): exit {rc}", file=sys.stderr)
                     return rc
