@@ -39,6 +39,11 @@ def quat_rotate_inv(quat, v):
     return v + w * t + xp.cross(u, t)
 
 
+def wrap_to_pi(angle_rad):
+    """An angle (numpy or JAX array, or float) into [-pi, pi)."""
+    return (angle_rad + np.pi) % (2 * np.pi) - np.pi
+
+
 def quat_yaw(quat):
     """Heading (rad) of ``quat``: the z-y-x Euler yaw, ``atan2(2 (w z + x y), 1 - 2 (y^2 + z^2))``."""
     xp = array_module(quat)

@@ -59,7 +59,7 @@ def heading_hold_command(cfg: Sim2SimConfig, yaw_rad: float) -> tuple[float, flo
     """The command of one tick: ``cfg.command``, its yaw rate from the heading hold when it is on."""
     vx, vy, yaw_rate = cfg.command
     if cfg.heading_hold_per_s > 0.0:
-        error = (0.0 - yaw_rad + np.pi) % (2.0 * np.pi) - np.pi
+        error = rotations.wrap_to_pi(0.0 - yaw_rad)
         bound = cfg.heading_hold_max_yaw_rate_rad_s
         yaw_rate = float(np.clip(cfg.heading_hold_per_s * error, -bound, bound))
     return vx, vy, yaw_rate
@@ -86,7 +86,7 @@ class Sim2SimResult:
     lateral_m: float = 0.0
     """Base y displacement from the spawn point (m), at the end or at the fall: the drift off the course."""
     yaw_deg: float = 0.0
-    """Base heading at the end or at the fall (deg, 0 = the spawn heading; the command's yaw rate is held)."""
+    """Base heading at the end or at the fall (deg, 0 = the spawn heading)."""
 
     def to_json_dict(self) -> dict:
         return dataclasses.asdict(self)

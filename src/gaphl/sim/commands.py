@@ -18,6 +18,8 @@ from typing import TYPE_CHECKING
 import jax
 import jax.numpy as jnp
 
+from gaphl.core.rotations import wrap_to_pi
+
 if TYPE_CHECKING:
     from gaphl.sim.env import EnvConfig
 
@@ -49,11 +51,6 @@ def sample_command(key: jax.Array, cfg: EnvConfig, progress=1.0) -> jnp.ndarray:
 def sample_heading_rad(key: jax.Array) -> jnp.ndarray:
     """A target heading () uniform in [-pi, pi) (IsaacLab's ``ranges.heading``), rad."""
     return jax.random.uniform(key, (), minval=-jnp.pi, maxval=jnp.pi)
-
-
-def wrap_to_pi(angle_rad: jnp.ndarray) -> jnp.ndarray:
-    """An angle into [-pi, pi)."""
-    return (angle_rad + jnp.pi) % (2 * jnp.pi) - jnp.pi
 
 
 def steer_to_heading(command: jnp.ndarray, heading_target_rad, yaw_rad, cfg: EnvConfig, progress=1.0,
