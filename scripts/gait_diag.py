@@ -4,8 +4,9 @@
 
 Rolls the policy's teacher (or ``--actor student``) out in the MJX env it was trained in (its policy.json's
 env config, on stage 04's flat course, nominal physics), with a fixed forward command, and prints per-second
-figures a person can compare against a walking gait (0.5 m/s, ~1 Hz per leg, swing ~8-10 cm). CPU is fine:
-one compile (~1-2 min on 2 cores), then a few seconds.
+figures a person can compare against a walking gait (0.5 m/s, ~1 Hz per leg, swing ~8-10 cm), and how far
+the heading drifts under the held yaw rate of 0 (stage 04's fixed command: the yaw change over the episode
+and the sideways drift). CPU is fine: one compile (~1-2 min on 2 cores), then a few seconds.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gaphl.core import compile_cache
+from gaphl.core import compile_cache, rotations
 from gaphl.evaluation import rollout as er
 from gaphl.rl import checkpoint
 from gaphl.sim import env as env_lib
@@ -42,6 +43,20 @@ def swing_apex_m(foot_z_m: np.ndarray, in_air: np.ndarray, alive: np.ndarray) ->
                         apex.append(foot_z_m[start:t, i, f].max())
                     start = None
     return np.asarray(apex, np.float64)
+
+
+def heading_drift(quat: np.ndarray, pos: np.ndarray, first_done: np.ndarray, dt: float) -> dict:
+    """Yaw change and sideways drift of every env up to its last live step: ``quat`` (T, N, 4) wxyz, ``pos``
+    (T, N, 3), ``first_done`` (N,) -> mean |yaw change| deg, mean |yaw rate| deg/s, mean |lateral| m (the
+    world y, the command being +x)."""
+    n = quat.shape[1]
+    last = np.maximum(first_done - 1, 0)
+    yaw = np.unwrap(rotations.quat_yaw(np.moveaxis(quat, -1, 0)), axis=0)  # (T, N)
+    dyaw = np.array([yaw[last[i], i] - yaw[0, i] for i in range(n)])
+    lateral = np.array([pos[last[i], i, 1] - pos[0, i, 1] for i in range(n)])
+    return {"yaw_change_deg_abs_mean": float(np.degrees(np.abs(dyaw)).mean()),
+            "yaw_rate_deg_s_abs_mean": float((np.degrees(np.abs(dyaw)) / np.maximum(last * dt, dt)).mean()),
+            "lateral_m_abs_mean": float(np.abs(lateral).mean())}
 
 
 def main() -> None:
@@ -76,7 +91,8 @@ def main() -> None:
             action = act(state.obs)
             nxt = env.step(state, action)
             info = nxt.info
-            return nxt, {"base_pos": info["base_pos"], "done": nxt.done, "gait_hz": info["gait_frequency_hz"],
+            return nxt, {"base_pos": info["base_pos"], "base_quat": nxt.pipeline_state.qpos[:, 3:7],
+                         "done": nxt.done, "gait_hz": info["gait_frequency_hz"],
                          "action": action, "foot_air_time_s": info["foot_air_time_s"],
                          "foot_z_m": nxt.pipeline_state.site_xpos[..., env.foot_sites, 2]}
 
@@ -108,6 +124,7 @@ def main() -> None:
     apex = swing_apex_m(np.asarray(rec["foot_z_m"]), ~c, alive)
     out["swing_height_cm"] = float(100 * apex.mean()) if apex.size else 0.0
     out["swing_height_cm_p90"] = float(100 * np.percentile(apex, 90)) if apex.size else 0.0
+    out.update(heading_drift(np.asarray(rec["base_quat"]), pos, first_done, dt))
     print(json.dumps(out, indent=1))
     if a.json:
         with open(a.json, "w") as f:

@@ -27,3 +27,23 @@ def test_swing_apex_takes_each_whole_air_phase_while_alive():
     np.testing.assert_allclose(np.sort(gait_diag.swing_apex_m(z, air, alive)), [0.05, 0.09])
     alive[5:] = False                  # fell at t = 5: the right foot's swing never landed alive
     np.testing.assert_allclose(gait_diag.swing_apex_m(z, air, alive), [0.09])
+
+
+def _yaw_quat(yaw_rad):
+    return np.stack([np.cos(yaw_rad / 2), 0 * yaw_rad, 0 * yaw_rad, np.sin(yaw_rad / 2)], -1)
+
+
+def test_heading_drift_up_to_each_envs_last_live_step():
+    # two envs, 11 steps of 0.1 s: env 0 turns 10 deg per step through +-180 (unwrapped: 100 deg in all) and
+    # slides 0.2 m sideways; env 1 turns -5 deg per step but is done at step 5, so its last live step is 4
+    t = np.arange(11)
+    yaw = np.radians(np.stack([175 + 10 * t, -5 * t], 1))            # (T, N)
+    quat = _yaw_quat(yaw)
+    pos = np.zeros((11, 2, 3))
+    pos[:, 0, 1] = 0.02 * t
+    pos[:, 1, 1] = -0.1 * t
+    out = gait_diag.heading_drift(quat, pos, np.array([11, 5]), 0.1)
+    # env 0: 100 deg over 1.0 s; env 1: -20 deg over 0.4 s, 0.4 m
+    np.testing.assert_allclose(out["yaw_change_deg_abs_mean"], (100 + 20) / 2, atol=1e-6)
+    np.testing.assert_allclose(out["yaw_rate_deg_s_abs_mean"], (100 / 1.0 + 20 / 0.4) / 2, atol=1e-6)
+    np.testing.assert_allclose(out["lateral_m_abs_mean"], (0.2 + 0.4) / 2, atol=1e-9)

@@ -257,3 +257,13 @@ def test_walk_terrain_v8_student08_is_v8_leg_torque_with_the_student_on_08_of_th
     assert arm.env == src.env and arm.network == src.network
     assert "student_ratio_max" not in src.ppo and ppo.PPOConfig().student_ratio_max == 0.5
     assert arm.ppo == {**src.ppo, "student_ratio_max": 0.8}
+
+
+def test_walk_terrain_v9_yaw_is_student08_with_a_4x_sharper_yaw_tracking():
+    src = recipes.get("walk_terrain_v8_leg_torque_student08_noclock")
+    arm = recipes.get("walk_terrain_v9_yaw_noclock")
+    assert src.env.yaw_tracking_sharpness == 4.0  # the paper's exp(-4 (w_cmd - w_z)^2)
+    assert arm.env.yaw_tracking_sharpness == 16.0
+    assert R.reward_params(arm.env).yaw_tracking_sharpness == 16.0  # the term sees it
+    assert dataclasses.replace(arm.env, yaw_tracking_sharpness=4.0) == src.env
+    assert arm.ppo == src.ppo and arm.network == src.network

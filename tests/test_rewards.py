@@ -1,5 +1,6 @@
 """Each reward term against hand-computed values on constructed inputs."""
 
+import dataclasses
 import math
 
 import jax
@@ -45,6 +46,8 @@ def test_tracking_terms():
     x = make(command=[1.0, 0.2, 0.5], base_lin_vel_yaw=[0.5, 0.0, 9.0], base_yaw_rate=0.0)
     assert val("tracking_lin_vel", x) == pytest.approx(math.exp(-4 * (0.25 + 0.04)), rel=1e-5)
     assert val("tracking_ang_vel", x) == pytest.approx(math.exp(-4 * 0.25), rel=1e-5)
+    sharp = dataclasses.replace(PARAMS, yaw_tracking_sharpness=16.0)  # 0.5 rad/s off: exp(-16 x 0.25)
+    assert float(R.REWARD_TERMS["tracking_ang_vel"][0](x, sharp)) == pytest.approx(math.exp(-4.0), rel=1e-5)
     assert val("base_height",
                make(base_height_over_feet_m=0.75)) == pytest.approx(math.exp(-200 * 0.0025), rel=1e-5)
 

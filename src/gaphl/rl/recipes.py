@@ -187,6 +187,16 @@ there: scripts/student_clean_map.py, results/train/walk.md, session 21); more of
 student's own."""
 
 
+YAW_TRACKING_SHARPNESS_HIGH = 16.0
+"""walk_terrain_v9_yaw_noclock's k in tracking_ang_vel = exp(-k (w_cmd - w_z)^2) (the paper's 4): under stage
+04's held yaw rate of 0 the 6771 policy (student08) turns 4.4 deg/s on flat ground, teacher and student alike
+(44 deg in 10 s, 1.3-1.5 m sideways: scripts/gait_diag.py), which at k = 4 costs 2.4 % of the term's weight
+(exp(-4 x 0.078^2)); in training the heading controller hides it as a heading offset. Its student then times
+out on stage 04's flat cell in 43 and 51 of 128 rollouts (seeds 1, 2) and reaches 128 of 128 with the heading
+held. At k = 16 the same drift costs 9 % (exp(-16 x 0.078^2)) and a 0.3 rad/s error still pays 24 %
+(results/train/walk.md, session 23)."""
+
+
 GAIT_SHAPING_TERMS = R.PROGRESS_GATED_TERMS
 """The positive-valued gait-shaping terms whose weights tracking must exceed twice over in the v2 recipes."""
 
@@ -296,6 +306,15 @@ RECIPES: dict[str, Recipe] = {
         "the student, the deployed actor, trails the teacher not for its map's noise; continue from "
         "checkpoints/walk_terrain_leg_torque_h100",
         _walk_v8_env(terminate_leg=True, terrain_types=STAIRS_WEIGHTED_TERRAINS, initial_level_max=2),
+        {**_WALK_PPO, "student_ratio_max": STUDENT_RATIO_MAX_HIGH}, _WALK_NET),
+    "walk_terrain_v9_yaw_noclock": Recipe(
+        "walk_terrain_v9_yaw_noclock",
+        "walk_terrain_v8_leg_torque_student08_noclock with the yaw-rate tracking 4x sharper (k 16, the "
+        "paper's 4): the policy turns 4.4 deg/s under a held yaw rate of 0; continue from "
+        "checkpoints/walk_terrain_student08_h200",
+        dataclasses.replace(
+            _walk_v8_env(terminate_leg=True, terrain_types=STAIRS_WEIGHTED_TERRAINS, initial_level_max=2),
+            yaw_tracking_sharpness=YAW_TRACKING_SHARPNESS_HIGH),
         {**_WALK_PPO, "student_ratio_max": STUDENT_RATIO_MAX_HIGH}, _WALK_NET),
 }
 

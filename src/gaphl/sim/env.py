@@ -232,6 +232,8 @@ class EnvConfig:
     (rewards.forward_progress): nothing for stepping in place."""
     swing_height_m: float = 0.08
     """Peak sole clearance of the clock's swing trajectory (rewards.feet_swing_height)."""
+    yaw_tracking_sharpness: float = 4.0
+    """k of ``tracking_ang_vel`` = exp(-k (w_cmd - w_z)^2), s^2/rad^2 (the paper's Table: 4)."""
     clearance_height_m: float = 0.10
     """A horizontally moving sole lower than this above the terrain under it is punished
     (rewards.foot_clearance; mjlab's G1 target 0.1 m)."""

@@ -119,6 +119,8 @@ class RewardParams:
     """gait.GaitConfig.stance_fraction: a leg is in swing while its phase is >= this."""
     swing_height_m: float = 0.08
     """feet_swing_height: peak sole clearance of the clock's swing trajectory (Playground G1: 0.08-0.12 m)."""
+    yaw_tracking_sharpness: float = 4.0
+    """tracking_ang_vel: k of exp(-k (w_cmd - w_z)^2), s^2/rad^2 (the paper: 4)."""
     swing_height_sigma_m: float = 0.05
     """feet_swing_height: tolerance of the swing-height tracking, exp(-sum err^2 / sigma^2)."""
     clearance_height_m: float = 0.10
@@ -154,8 +156,8 @@ def tracking_lin_vel(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
 
 
 def tracking_ang_vel(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
-    """exp(-4 (w_cmd - w_z)^2), world yaw rate."""
-    return jnp.exp(-4.0 * jnp.square(x.command[2] - x.base_yaw_rate))
+    """exp(-k (w_cmd - w_z)^2), world yaw rate; k = ``p.yaw_tracking_sharpness`` (the paper's 4)."""
+    return jnp.exp(-p.yaw_tracking_sharpness * jnp.square(x.command[2] - x.base_yaw_rate))
 
 
 def base_height(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
@@ -500,6 +502,7 @@ def reward_params(cfg: EnvConfig) -> RewardParams:
         base_height_target_m=cfg.base_height_target_m, arm_swing_gain=cfg.arm_swing_gain,
         standing_speed_threshold=cfg.standing_speed_threshold,
         stance_fraction=cfg.gait.stance_fraction, swing_height_m=cfg.swing_height_m,
+        yaw_tracking_sharpness=cfg.yaw_tracking_sharpness,
         clearance_height_m=cfg.clearance_height_m, foothold_needs_edge=cfg.foothold_needs_edge,
         gait_rewards_need_progress=cfg.gait_rewards_need_progress,
         waist_ids=rc.WAIST_JOINT_IDS + rc.HEAD_JOINT_IDS, arm_ids=rc.ARM_JOINT_IDS,
