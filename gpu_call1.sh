@@ -7,7 +7,8 @@
 # Why (results/train/walk.md, session 23): with the spawn heading held, 6771's student reaches 560 / 581 of 768
 # in stage 04 (seeds 1 / 2; 6310: 493 / 520), but under the paper's held yaw rate of 0 it turns 4.4 deg/s on flat
 # ground (scripts/gait_diag.py; 6310's control continuation 0.9 deg/s) and times out on the flat cell in 43 / 51
-# of 128: at k = 4 that drift costs 2.4 % of the term, at 16 it costs 9 %. Judge the arms both ways.
+# of 128; over the gait's yaw oscillation (rms 0.17 rad/s, scripts/yaw_probe.py) k = 16 doubles the drift's
+# price. Judge the arms both ways (stage 04 fixed and --heading-hold-per-s 0.5; gait_diag's yaw rate).
 # The calls' minutes are 7.5, 9.0, 8.0 (session 23 on an H200: 504 / 583 / 530 s wall; the first call's build +
 # compile took 391 s of its 450, 183 s on session 22's H100).
 # usage: bash gpu_call1.sh MINUTES   (carry [".whl", "artifacts/gpu_src"]; timeout 590)

@@ -47,3 +47,20 @@ def test_heading_drift_up_to_each_envs_last_live_step():
     np.testing.assert_allclose(out["yaw_change_deg_abs_mean"], (100 + 20) / 2, atol=1e-6)
     np.testing.assert_allclose(out["yaw_rate_deg_s_abs_mean"], (100 / 1.0 + 20 / 0.4) / 2, atol=1e-6)
     np.testing.assert_allclose(out["lateral_m_abs_mean"], (0.2 + 0.4) / 2, atol=1e-9)
+
+
+spec2 = importlib.util.spec_from_file_location("yaw_probe", ROOT / "scripts" / "yaw_probe.py")
+yaw_probe = importlib.util.module_from_spec(spec2)
+spec2.loader.exec_module(yaw_probe)
+
+
+def test_yaw_error_table_bins_by_the_commanded_yaw_rate():
+    cmd = np.array([0.0, 0.05, 0.2, -0.5, 0.9])
+    err = np.array([0.1, -0.1, 0.3, 0.0, 0.5])
+    rows = yaw_probe.yaw_error_table(cmd, err)
+    assert [r["share"] for r in rows] == [0.4, 0.2, 0.2, 0.2, 1.0]
+    np.testing.assert_allclose(rows[0]["rms_error_rad_s"], 0.1)
+    np.testing.assert_allclose(rows[0]["exp_4"], np.exp(-0.04))
+    np.testing.assert_allclose(rows[0]["exp_16"], np.exp(-0.16))
+    np.testing.assert_allclose(rows[2]["exp_16"], 1.0)                      # |cmd| 0.5: no error
+    np.testing.assert_allclose(rows[4]["rms_error_rad_s"], np.sqrt(np.mean(err ** 2)))

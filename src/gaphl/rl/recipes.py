@@ -189,12 +189,15 @@ student's own."""
 
 YAW_TRACKING_SHARPNESS_HIGH = 16.0
 """walk_terrain_v9_yaw_noclock's k in tracking_ang_vel = exp(-k (w_cmd - w_z)^2) (the paper's 4): under stage
-04's held yaw rate of 0 the 6771 policy (student08) turns 4.4 deg/s on flat ground, teacher and student alike
-(44 deg in 10 s, 1.3-1.5 m sideways: scripts/gait_diag.py), which at k = 4 costs 2.4 % of the term's weight
-(exp(-4 x 0.078^2)); in training the heading controller hides it as a heading offset. Its student then times
-out on stage 04's flat cell in 43 and 51 of 128 rollouts (seeds 1, 2) and reaches 128 of 128 with the heading
-held. At k = 16 the same drift costs 9 % (exp(-16 x 0.078^2)) and a 0.3 rad/s error still pays 24 %
-(results/train/walk.md, session 23)."""
+04's held yaw rate of 0 the 6771 policy (student08) turns 4.4 deg/s (0.078 rad/s) on flat ground, teacher and
+student alike (44 deg in 10 s, 1.3-1.5 m sideways: scripts/gait_diag.py); its student then times out on stage
+04's flat cell in 43 and 51 of 128 rollouts (seeds 1, 2) and reaches 128 of 128 with the heading held; in
+training the heading controller hides the drift as a heading offset. Per step the error is mostly the gait's
+yaw oscillation (rms 0.17 / 0.25 rad/s, teacher / student, at commands under 0.1 rad/s in its training env:
+scripts/yaw_probe.py), and for an error b + o with o ~ N(0, s^2) the term's mean is (1 + 2 k s^2)^-1/2
+exp(-k b^2 / (1 + 2 k s^2)): the bias b sees k / (1 + 2 k s^2), 3.2 -> 8.1 (teacher) and 2.7 -> 5.3 (student)
+from k 4 to 16, so k = 16 doubles the price of the drift, and the oscillation is paid for too (the term's
+mean 0.86 -> 0.67, teacher; results/train/walk.md, session 23)."""
 
 
 GAIT_SHAPING_TERMS = R.PROGRESS_GATED_TERMS
