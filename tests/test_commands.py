@@ -74,9 +74,11 @@ def test_env_steers_at_reset_and_every_step(heading_env):
                                 action=one["prev_action"])
     m = types.SimpleNamespace(torque=one["prev_torque"], lin_vel_world=jnp.zeros(3), air_time_s=jnp.zeros(2),
                               contact_time_s=jnp.zeros(2), base_pos=one["base_pos"], quat=one["base_quat"],
-                              yaw=one["heading_target_rad"] - 0.4)
+                              yaw=one["heading_target_rad"] - 0.4,
+                              reward_inputs=types.SimpleNamespace(yaw_error_mean_rad_s=jnp.float32(0.07)))
     nxt = env._next_info(one, one["rng"], jax.random.PRNGKey(9), act, m, one["randomization"],
                          jnp.bool_(False))
     np.testing.assert_allclose(nxt["command"][2], 0.2, atol=1e-5)
     np.testing.assert_array_equal(nxt["command"][:2], one["command"][:2])
     np.testing.assert_array_equal(nxt["heading_target_rad"], one["heading_target_rad"])
+    np.testing.assert_allclose(nxt["yaw_error_mean_rad_s"], 0.07)  # the step's measured EMA carried on

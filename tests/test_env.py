@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from gaphl.core import rotations
 from gaphl.sim import env as env_lib
 from gaphl.sim import mirror, randomize
 from gaphl.sim import rewards as R
@@ -333,3 +334,22 @@ def test_the_step_measures_the_share_past_a_hard_stop(sim):
     state = step(state, jnp.zeros((N, env.action_size)))
     # standing: inside every range
     np.testing.assert_array_equal(state.metrics["measure/past_joint_stop"], 0.0)
+
+
+def test_the_yaw_error_mean_is_an_ema_of_the_commanded_minus_the_world_yaw_rate(sim):
+    """info["yaw_error_mean_rad_s"] starts at 0 and follows e_mean += dt / tau (w_cmd - w_z - e_mean), with
+    w_z the world-z rate of the base (the free joint's angular velocity is in the body frame)."""
+    env, reset_from, step = sim
+    state = flat_batch(reset_from, [0.5, 0.0, 0.3])
+    np.testing.assert_array_equal(state.info["yaw_error_mean_rad_s"], 0.0)
+    alpha = env.cfg.ctrl_dt_s / env.cfg.yaw_error_filter_s
+    action = 0.3 * jax.random.normal(jax.random.PRNGKey(5), (N, 32))
+    want = np.zeros(N)
+    for _ in range(2):
+        state = step(state, action)
+        quat = np.asarray(state.pipeline_state.qpos[:, 3:7])
+        w_body = np.asarray(state.pipeline_state.qvel[:, 3:6])
+        w_z = np.array([rotations.quat_rotate(q, w)[2] for q, w in zip(quat, w_body, strict=True)])
+        want = want + alpha * (0.3 - w_z - want)
+        np.testing.assert_allclose(state.info["yaw_error_mean_rad_s"], want, rtol=1e-4, atol=1e-6)
+    assert np.abs(want).max() > 1e-3  # not vacuous

@@ -44,7 +44,7 @@ def test_alive_and_paper_terms():
     assert float(R.REWARD_TERMS["alive"][0](make(), PARAMS)) == 1.0
     assert len(R.PAPER_TERMS) == 27
     assert set(R.REWARD_TERMS) - set(R.PAPER_TERMS) == {
-        "feet_swing_height", "alive", "low_speed", "foot_clearance"}
+        "feet_swing_height", "alive", "low_speed", "foot_clearance", "tracking_ang_vel_mean"}
     assert all(R.default_scales()[n] == 0.0 for n in R.EXTRA_TERMS)
 
 
@@ -259,11 +259,22 @@ def test_walk_terrain_v8_student08_is_v8_leg_torque_with_the_student_on_08_of_th
     assert arm.ppo == {**src.ppo, "student_ratio_max": 0.8}
 
 
-def test_walk_terrain_v9_yaw_is_student08_with_a_4x_sharper_yaw_tracking():
+def test_walk_terrain_v9_yawsharp_is_student08_with_a_4x_sharper_yaw_tracking():
     src = recipes.get("walk_terrain_v8_leg_torque_student08_noclock")
-    arm = recipes.get("walk_terrain_v9_yaw_noclock")
+    arm = recipes.get("walk_terrain_v9_yawsharp_noclock")
     assert src.env.yaw_tracking_sharpness == 4.0  # the paper's exp(-4 (w_cmd - w_z)^2)
     assert arm.env.yaw_tracking_sharpness == 16.0
     assert R.reward_params(arm.env).yaw_tracking_sharpness == 16.0  # the term sees it
     assert dataclasses.replace(arm.env, yaw_tracking_sharpness=4.0) == src.env
+    assert arm.ppo == src.ppo and arm.network == src.network
+
+
+def test_walk_terrain_v9_yawmean_is_student08_with_the_gait_cycle_yaw_error_paid_for():
+    src = recipes.get("walk_terrain_v8_leg_torque_student08_noclock")
+    arm = recipes.get("walk_terrain_v9_yawmean_noclock")
+    assert src.env.reward_scales["tracking_ang_vel_mean"] == 0.0
+    assert arm.env.reward_scales["tracking_ang_vel_mean"] == 1.0
+    assert arm.env.reward_scales["tracking_ang_vel"] == src.env.reward_scales["tracking_ang_vel"] == 1.0
+    assert dataclasses.replace(arm.env, reward_scales=src.env.reward_scales) == src.env
+    assert arm.env.yaw_error_filter_s == 1.0 and arm.env.yaw_tracking_sharpness == 4.0
     assert arm.ppo == src.ppo and arm.network == src.network

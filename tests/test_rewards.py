@@ -25,7 +25,8 @@ PARAMS = R.RewardParams(
 def make(**kw) -> R.RewardInputs:
     z3, zj, za, z2, z23 = (jnp.zeros(3), jnp.asarray(DEFAULT), jnp.zeros(32), jnp.zeros(2), jnp.zeros((2, 3)))
     base = dict(
-        command=z3, base_lin_vel_yaw=z3, base_ang_vel=z3, base_yaw_rate=jnp.float32(0), base_lin_acc=z3,
+        command=z3, base_lin_vel_yaw=z3, base_ang_vel=z3, base_yaw_rate=jnp.float32(0),
+        yaw_error_mean_rad_s=jnp.float32(0), base_lin_acc=z3,
         projected_gravity=jnp.array([0.0, 0.0, -1.0]), base_height_over_feet_m=jnp.float32(0.8),
         joint_pos=zj, joint_vel=jnp.zeros(NJ), joint_acc=jnp.zeros(NJ), torque=jnp.zeros(NJ),
         torque_desired=jnp.zeros(NJ), prev_torque=jnp.zeros(NJ), action=za, prev_action=za,
@@ -48,6 +49,11 @@ def test_tracking_terms():
     assert val("tracking_ang_vel", x) == pytest.approx(math.exp(-4 * 0.25), rel=1e-5)
     sharp = dataclasses.replace(PARAMS, yaw_tracking_sharpness=16.0)  # 0.5 rad/s off: exp(-16 x 0.25)
     assert float(R.REWARD_TERMS["tracking_ang_vel"][0](x, sharp)) == pytest.approx(math.exp(-4.0), rel=1e-5)
+    # the gait-cycle mean of the yaw-rate error: 0.078 rad/s (4.4 deg/s) costs 9 %
+    assert val("tracking_ang_vel_mean", make(yaw_error_mean_rad_s=0.078)) == pytest.approx(
+        math.exp(-16 * 0.078 ** 2), rel=1e-5)
+    assert val("tracking_ang_vel_mean", make(yaw_error_mean_rad_s=-0.25)) == pytest.approx(math.exp(-1.0),
+                                                                              rel=1e-5)
     assert val("base_height",
                make(base_height_over_feet_m=0.75)) == pytest.approx(math.exp(-200 * 0.0025), rel=1e-5)
 
@@ -210,3 +216,12 @@ def test_penalty_curriculum_scale_by_hand():
     # ramp 0: the paper's weights throughout
     assert float(f(0, 0.1, 0)) == 1.0
     assert float(jax.jit(lambda k: f(k, 0.2, 10))(jnp.int32(5))) == pytest.approx(0.6)
+
+
+def test_yaw_error_mean_steps_an_ema_by_hand():
+    from gaphl.sim.measure import yaw_error_mean
+
+    assert float(yaw_error_mean(0.0, 0.5, 0.02, 1.0)) == pytest.approx(0.01)       # dt / tau = 0.02
+    assert float(yaw_error_mean(0.1, -0.1, 0.02, 0.1)) == pytest.approx(0.1 - 0.2 * 0.2)
+    assert float(yaw_error_mean(0.1, -0.3, 0.02, 0.01)) == pytest.approx(-0.3)     # dt / tau capped at 1
+    assert float(yaw_error_mean(0.1, -0.3, 0.02, 0.0)) == pytest.approx(-0.3)      # no filter

@@ -179,6 +179,12 @@ def _walk_v8_env(terminate_leg: bool, **kw) -> env_lib.EnvConfig:
                                                    "joint_torque_limits": TORQUE_LIMITS_SCALE})
 
 
+def _walk_v9_mean_env() -> env_lib.EnvConfig:
+    cfg = _walk_v8_env(terminate_leg=True, terrain_types=STAIRS_WEIGHTED_TERRAINS, initial_level_max=2)
+    return dataclasses.replace(cfg, reward_scales={**cfg.reward_scales,
+                                                   "tracking_ang_vel_mean": YAW_MEAN_TRACKING_SCALE})
+
+
 STUDENT_RATIO_MAX_HIGH = 0.8
 """walk_terrain_v8_leg_torque_student08's final student share lambda (the default 0.5; the paper's lambda_k
 ranges over [0, 1]): the 5735 student trails its teacher by 40 rollouts of 768 in stage 04, 43 on the
@@ -188,16 +194,24 @@ student's own."""
 
 
 YAW_TRACKING_SHARPNESS_HIGH = 16.0
-"""walk_terrain_v9_yaw_noclock's k in tracking_ang_vel = exp(-k (w_cmd - w_z)^2) (the paper's 4): under stage
-04's held yaw rate of 0 the 6771 policy (student08) turns 4.4 deg/s (0.078 rad/s) on flat ground, teacher and
-student alike (44 deg in 10 s, 1.3-1.5 m sideways: scripts/gait_diag.py); its student then times out on stage
-04's flat cell in 43 and 51 of 128 rollouts (seeds 1, 2) and reaches 128 of 128 with the heading held; in
-training the heading controller hides the drift as a heading offset. Per step the error is mostly the gait's
-yaw oscillation (rms 0.17 / 0.25 rad/s, teacher / student, at commands under 0.1 rad/s in its training env:
-scripts/yaw_probe.py), and for an error b + o with o ~ N(0, s^2) the term's mean is (1 + 2 k s^2)^-1/2
-exp(-k b^2 / (1 + 2 k s^2)): the bias b sees k / (1 + 2 k s^2), 3.2 -> 8.1 (teacher) and 2.7 -> 5.3 (student)
-from k 4 to 16, so k = 16 doubles the price of the drift, and the oscillation is paid for too (the term's
-mean 0.86 -> 0.67, teacher; results/train/walk.md, session 23)."""
+"""walk_terrain_v9_yawsharp_noclock's k in tracking_ang_vel = exp(-k (w_cmd - w_z)^2) (the paper's 4): under
+stage 04's held yaw rate of 0 the 6771 policy (student08) turns 4.4 deg/s (0.078 rad/s) on flat ground,
+teacher and student alike (44 deg in 10 s, 1.3-1.5 m sideways: scripts/gait_diag.py); its student then times
+out on stage 04's flat cell in 43 and 51 of 128 rollouts (seeds 1, 2) and reaches 128 of 128 with the heading
+held; in training the heading controller hides the drift as a heading offset. Per step the error is mostly
+the gait's yaw oscillation (rms 0.17 / 0.25 rad/s, teacher / student, at commands under 0.1 rad/s in its
+training env: scripts/yaw_probe.py), and for an error b + o with o ~ N(0, s^2) the term's mean is (1 + 2 k
+s^2)^-1/2 exp(-k b^2 / (1 + 2 k s^2)): the bias b sees k / (1 + 2 k s^2), 3.2 -> 8.1 (teacher) and 2.7 -> 5.3
+(student) from k 4 to 16, so k = 16 doubles the price of the drift, and the oscillation is paid for too (the
+term's mean 0.86 -> 0.67, teacher; results/train/walk.md, session 23)."""
+
+
+YAW_MEAN_TRACKING_SCALE = 1.0
+"""walk_terrain_v9_yawmean_noclock's tracking_ang_vel_mean weight (a term beyond the paper's table; the
+per-step tracking_ang_vel's weight in the v2 recipes): exp(-16 e_mean^2) of the yaw-rate error averaged over
+about a gait cycle (EnvConfig.yaw_error_filter_s, 1 s), which the gait's yaw oscillation (rms 0.17 / 0.25
+rad/s per step, scripts/yaw_probe.py) does not reach: 6771's drift of 0.078 rad/s costs 9 % of it a step,
+against about 2 % of the per-step term (results/train/walk.md, session 23)."""
 
 
 GAIT_SHAPING_TERMS = R.PROGRESS_GATED_TERMS
@@ -310,8 +324,15 @@ RECIPES: dict[str, Recipe] = {
         "checkpoints/walk_terrain_leg_torque_h100",
         _walk_v8_env(terminate_leg=True, terrain_types=STAIRS_WEIGHTED_TERRAINS, initial_level_max=2),
         {**_WALK_PPO, "student_ratio_max": STUDENT_RATIO_MAX_HIGH}, _WALK_NET),
-    "walk_terrain_v9_yaw_noclock": Recipe(
-        "walk_terrain_v9_yaw_noclock",
+    "walk_terrain_v9_yawmean_noclock": Recipe(
+        "walk_terrain_v9_yawmean_noclock",
+        "walk_terrain_v8_leg_torque_student08_noclock + tracking_ang_vel_mean 1.0 (the yaw-rate error "
+        "averaged over about a gait cycle, exp(-16 e^2)): the policy turns 4.4 deg/s under a held yaw rate "
+        "of 0; continue from checkpoints/walk_terrain_student08_h200",
+        _walk_v9_mean_env(),
+        {**_WALK_PPO, "student_ratio_max": STUDENT_RATIO_MAX_HIGH}, _WALK_NET),
+    "walk_terrain_v9_yawsharp_noclock": Recipe(
+        "walk_terrain_v9_yawsharp_noclock",
         "walk_terrain_v8_leg_torque_student08_noclock with the yaw-rate tracking 4x sharper (k 16, the "
         "paper's 4): the policy turns 4.4 deg/s under a held yaw rate of 0; continue from "
         "checkpoints/walk_terrain_student08_h200",

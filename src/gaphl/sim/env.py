@@ -43,7 +43,8 @@ keep the terrain at auto-reset: the eval stage), ``gait_phase``, ``gait_frequenc
 (N), ``prev_action``, ``prev_prev_action``, ``prev_torque``, ``prev_base_lin_vel``, ``foot_air_time_s``,
 ``foot_contact_time_s``, ``terrain_type``, ``terrain_level``, ``box_pos``, ``box_half_size`` (MAX_BOXES, 3),
 ``spawn_xy``, ``spawn_yaw_rad``, ``heading_target_rad`` (``EnvConfig.heading_command``'s target; 0 when
-off), ``command_speed_sum``, ``height_offset_m``, ``history`` (H, 106),
+off), ``yaw_error_mean_rad_s`` (the yaw-rate error's EMA, ``EnvConfig.yaw_error_filter_s``),
+``command_speed_sum``, ``height_offset_m``, ``history`` (H, 106),
 ``randomization`` (``randomize.Randomization``), ``base_pos``, ``base_quat`` (wxyz), ``truncation``,
 ``episode_distance_m`` (distance walked by the last finished episode, logged at its reset), and the
 ``CURRICULA`` keys. ``State.metrics`` (``gaphl.sim.state_metrics``): ``reward/<term>`` (scaled contribution,
@@ -234,6 +235,10 @@ class EnvConfig:
     """Peak sole clearance of the clock's swing trajectory (rewards.feet_swing_height)."""
     yaw_tracking_sharpness: float = 4.0
     """k of ``tracking_ang_vel`` = exp(-k (w_cmd - w_z)^2), s^2/rad^2 (the paper's Table: 4)."""
+    yaw_error_filter_s: float = 1.0
+    """Time constant of the yaw-rate error's moving average (``info["yaw_error_mean_rad_s"]``, an EMA of
+    w_cmd - w_z) that ``tracking_ang_vel_mean`` reads: about a gait cycle, so the gait's step-to-step yaw
+    oscillation averages out and a steady turn (a drift under a yaw rate of 0) does not, s."""
     clearance_height_m: float = 0.10
     """A horizontally moving sole lower than this above the terrain under it is punished
     (rewards.foot_clearance; mjlab's G1 target 0.1 m)."""
@@ -389,7 +394,8 @@ def initial_info(k_rng: jax.Array, k_offset: jax.Array, terrain_type, level, ter
         "foot_contact_time_s": jnp.zeros(2), "terrain_type": jnp.asarray(terrain_type, jnp.int32),
         "terrain_level": jnp.asarray(level, jnp.int32), "box_pos": terrain.box_pos,
         "box_half_size": terrain.box_half_size, "spawn_xy": spawn_xy, "spawn_yaw_rad": yaw_rad,
-        "heading_target_rad": jnp.float32(0.0), "command_speed_sum": jnp.float32(0.0),
+        "heading_target_rad": jnp.float32(0.0), "yaw_error_mean_rad_s": jnp.float32(0.0),
+        "command_speed_sum": jnp.float32(0.0),
         "height_offset_m": sensors.episode_height_offset_m(k_offset, cfg),
         "history": jnp.zeros((HISTORY_LENGTH, O.O_PRO_SIZE)), "randomization": dr,
         "base_pos": qpos[0:3], "base_quat": qpos[3:7], "truncation": jnp.float32(0.0),
@@ -657,6 +663,7 @@ class GaphlEnv(Env):
         return {
             **info, "rng": rng, "step_count": step_count, "command": command,
             "heading_target_rad": heading_target,
+            "yaw_error_mean_rad_s": m.reward_inputs.yaw_error_mean_rad_s,
             "gait_phase": act.gait_phase, "gait_frequency_hz": act.gait_frequency_hz,
             "gait_filter_hz": act.gait_filter_hz, "prev_action": act.action,
             "prev_prev_action": info["prev_action"],

@@ -62,6 +62,13 @@ def local_terrain(terrain: T.Terrain, xy: jnp.ndarray) -> T.Terrain:
 
 
 
+def yaw_error_mean(previous, error, dt_s: float, time_constant_s: float):
+    """One step of the yaw-rate error's EMA: ``previous + dt / tau (error - previous)`` (dt / tau at most 1;
+    a time constant <= 0 gives the error itself), rad/s."""
+    alpha = 1.0 if time_constant_s <= 0 else min(1.0, dt_s / time_constant_s)
+    return previous + alpha * (error - previous)
+
+
 def measure(data, info: dict, act, torque, torque_desired, ids: ModelIds, cfg, sole_offsets) -> Measured:
     """One env's :class:`Measured` from the stepped physics ``data``, its ``info`` before the step, the
     action ``act`` (``GaphlEnv._apply_action``'s) and the last physics step's torques; ``cfg`` is the
@@ -94,10 +101,12 @@ def measure(data, info: dict, act, torque, torque_desired, ids: ModelIds, cfg, s
     geom_pos = data.geom_xpos[ids.body_contact_geoms]
     body_clearance = (geom_pos[:, 2] - T.terrain_height_at(local, geom_pos[:, :2])
                       - jnp.asarray(ids.body_contact_rbound_m))
+    yaw_rate = jnp.dot(quat_rotate(quat, qvel[3:6]), jnp.array([0.0, 0.0, 1.0]))  # free joint: body-frame w
     x = R.RewardInputs(
         command=info["command"], base_lin_vel_yaw=yaw_rotate_inv(yaw, lin_vel_world),
-        base_ang_vel=qvel[3:6], base_yaw_rate=jnp.dot(quat_rotate(quat, qvel[3:6]),
-                                                      jnp.array([0.0, 0.0, 1.0])),
+        base_ang_vel=qvel[3:6], base_yaw_rate=yaw_rate,
+        yaw_error_mean_rad_s=yaw_error_mean(info["yaw_error_mean_rad_s"], info["command"][2] - yaw_rate,
+                                            cfg.ctrl_dt_s, cfg.yaw_error_filter_s),
         base_lin_acc=(lin_vel_world - info["prev_base_lin_vel"]) / cfg.ctrl_dt_s,
         projected_gravity=gravity, base_height_over_feet_m=base_pos[2] - mean_feet_z,
         joint_pos=qpos[ids.joint_qpos_adr], joint_vel=qvel[ids.joint_dof_adr], joint_acc=joint_acc,
@@ -122,4 +131,4 @@ def measure(data, info: dict, act, torque, torque_desired, ids: ModelIds, cfg, s
         finite=jnp.all(jnp.isfinite(qpos)) & jnp.all(jnp.isfinite(qvel)), reward_inputs=x)
 
 
-__all__ = ["LOCAL_REACH_M", "Measured", "NUM_LOCAL_BOXES", "local_terrain", "measure"]
+__all__ = ["LOCAL_REACH_M", "Measured", "NUM_LOCAL_BOXES", "local_terrain", "measure", "yaw_error_mean"]

@@ -75,6 +75,7 @@ class RewardInputs:
     base_lin_vel_yaw: jnp.ndarray  # (3,) base linear velocity in the yaw-aligned frame, m/s
     base_ang_vel: jnp.ndarray  # (3,) base angular velocity in the base frame, rad/s
     base_yaw_rate: jnp.ndarray  # () world-z angular velocity, rad/s
+    yaw_error_mean_rad_s: jnp.ndarray  # () EMA of w_cmd - w_z, about a gait cycle (yaw_error_filter_s)
     base_lin_acc: jnp.ndarray  # (3,) world base linear acceleration, m/s^2
     projected_gravity: jnp.ndarray  # (3,) gravity direction in the base frame (unit)
     base_height_over_feet_m: jnp.ndarray  # () base z - mean z of the feet in contact (both if none)
@@ -153,6 +154,13 @@ def _sq(x: jnp.ndarray) -> jnp.ndarray:
 def tracking_lin_vel(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
     """exp(-4 |v_cmd_xy - v_xy|^2), yaw frame."""
     return jnp.exp(-4.0 * _sq(x.command[:2] - x.base_lin_vel_yaw[:2]))
+
+
+def tracking_ang_vel_mean(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
+    """exp(-16 mean_err^2), the yaw-rate error averaged over about a gait cycle (``yaw_error_mean_rad_s``):
+    a steady turn under the command, which the per-step term barely sees through the gait's yaw oscillation
+    (scripts/yaw_probe.py), costs 9 % of it at 0.078 rad/s (4.4 deg/s)."""
+    return jnp.exp(-16.0 * jnp.square(x.yaw_error_mean_rad_s))
 
 
 def tracking_ang_vel(x: RewardInputs, p: RewardParams) -> jnp.ndarray:
@@ -420,9 +428,11 @@ REWARD_TERMS: dict[str, tuple[Term, float]] = {
     "alive": (alive, 0.0),
     "low_speed": (low_speed, 0.0),
     "foot_clearance": (foot_clearance, 0.0),
+    "tracking_ang_vel_mean": (tracking_ang_vel_mean, 0.0),
 }
 
-EXTRA_TERMS: tuple[str, ...] = ("feet_swing_height", "alive", "low_speed", "foot_clearance")
+EXTRA_TERMS: tuple[str, ...] = ("feet_swing_height", "alive", "low_speed", "foot_clearance",
+                                 "tracking_ang_vel_mean")
 """Terms beyond the paper's table (scale 0 in the paper preset; the walking recipes set them)."""
 
 PAPER_TERMS: tuple[str, ...] = tuple(n for n in REWARD_TERMS if n not in EXTRA_TERMS)
