@@ -168,7 +168,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--steps", nargs="+",
                    default=["level_more_frames_8000steps:0", "level_more_frames_16000steps:0",
                             "level_stones60k_16000steps:0", "level_stones60k_32000steps:0",
-                            "table_level_stones60k_32000steps"],
+                            "level_stones60k_32000steps_edge2:0", "table_level_stones60k_32000steps"],
                    help="what to run, in order: table (the 4 variants x 3 seeds), more_frames, pit_carving, "
                    "more_frames_pit_carving, table_more_frames_pit_carving (the 4 variants x 3 seeds at the "
                    "best setting), level_channel (the full model at it with the level channel), "
