@@ -58,7 +58,7 @@ def main() -> None:
         def step(s, _):
             nxt = env.step(s, act(s.obs))
             quat, w = nxt.pipeline_state.qpos[:, 3:7], nxt.pipeline_state.qvel[:, 3:6]
-            wz = jax.vmap(lambda q, v: rotations.quat_rotate(q, v)[2])(quat, w)  # free joint: body-frame w
+            wz = jax.vmap(rotations.world_yaw_rate)(quat, w)
             return nxt, {"cmd": nxt.info["command"][:, 2], "wz": wz, "done": nxt.done}
 
         return jax.lax.scan(step, env.reset(jax.random.split(key, a.envs)), None, length=a.steps)[1]

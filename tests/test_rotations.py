@@ -67,3 +67,13 @@ def test_quat_yaw_of_a_batch_laid_out_along_the_last_axis():
     yaws = np.array([-2.0, -0.3, 0.0, 1.2, 3.0])
     q = np.stack([quat_about([0, 0, 1], y) for y in yaws])  # (5, 4)
     np.testing.assert_allclose(rotations.quat_yaw(q.T), yaws, atol=1e-12)
+
+
+def test_world_yaw_rate_of_a_body_frame_angular_velocity_by_hand():
+    # pitched 90 deg about y: the body x axis points down (world -z), so a body-frame roll rate of 2 rad/s is
+    # a world yaw rate of -2; a body z rate is world +x, no yaw
+    q = np.array([np.cos(np.pi / 4), 0.0, np.sin(np.pi / 4), 0.0])
+    np.testing.assert_allclose(rotations.world_yaw_rate(q, np.array([2.0, 0.0, 0.0])), -2.0, atol=1e-12)
+    np.testing.assert_allclose(rotations.world_yaw_rate(q, np.array([0.0, 0.0, 3.0])), 0.0, atol=1e-12)
+    identity = np.array([1.0, 0.0, 0.0, 0.0])
+    np.testing.assert_allclose(rotations.world_yaw_rate(identity, np.array([0.1, 0.2, 0.3])), 0.3)

@@ -31,6 +31,12 @@ def quat_rotate(quat, v):
     return v + w * t + xp.cross(u, t)
 
 
+def world_yaw_rate(quat, body_ang_vel):
+    """World-z angular velocity (rad/s) of a body at ``quat`` (4,) whose angular velocity ``body_ang_vel``
+    (3,) is in its own frame (a MuJoCo free joint's ``qvel[3:6]``)."""
+    return quat_rotate(quat, body_ang_vel)[2]
+
+
 def quat_rotate_inv(quat, v):
     """World vector ``v`` (3,) into the body frame of ``quat`` (4,): ``R(q)^T v``."""
     xp = array_module(quat, v)

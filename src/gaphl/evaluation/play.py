@@ -203,7 +203,7 @@ class PlayLoop:
         quat = d.qpos[3:7]
         lin = rotations.yaw_rotate_inv(rotations.quat_yaw(quat), d.qvel[:3])  # heading frame
         # vx, vy, world yaw rate
-        now = np.array([lin[0], lin[1], rotations.quat_rotate(quat, d.qvel[3:6])[2]])
+        now = np.array([lin[0], lin[1], rotations.world_yaw_rate(quat, d.qvel[3:6])])
         alpha = min(1.0, dt / SPEED_FILTER_S)
         self.measured = (1 - alpha) * self.measured + alpha * now
         return out

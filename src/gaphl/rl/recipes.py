@@ -179,12 +179,6 @@ def _walk_v8_env(terminate_leg: bool, **kw) -> env_lib.EnvConfig:
                                                    "joint_torque_limits": TORQUE_LIMITS_SCALE})
 
 
-def _walk_v9_mean_env() -> env_lib.EnvConfig:
-    cfg = _walk_v8_env(terminate_leg=True, terrain_types=STAIRS_WEIGHTED_TERRAINS, initial_level_max=2)
-    return dataclasses.replace(cfg, reward_scales={**cfg.reward_scales,
-                                                   "tracking_ang_vel_mean": YAW_MEAN_TRACKING_SCALE})
-
-
 STUDENT_RATIO_MAX_HIGH = 0.8
 """walk_terrain_v8_leg_torque_student08's final student share lambda (the default 0.5; the paper's lambda_k
 ranges over [0, 1]): the 5735 student trails its teacher by 40 rollouts of 768 in stage 04, 43 on the
@@ -222,6 +216,9 @@ _FLAT = {"plane_only": True, "terrain_types": ("flat",), "initial_level_max": 0,
 _WALK_PPO = {"curriculum": "performance", "penalty_scale_start": 0.1, "gate_mode": "performance",
              "obs_std_eps": 1e-2}
 _WALK_NET = {"init_noise_std": 0.5, "init_noise_std_upper_body": 0.2}
+_V8_LEG_ENV = _walk_v8_env(terminate_leg=True, terrain_types=STAIRS_WEIGHTED_TERRAINS, initial_level_max=2)
+"""walk_terrain_v8_leg_torque_noclock's MDP, which student08 and the v9 arms keep."""
+_STUDENT08_PPO = {**_WALK_PPO, "student_ratio_max": STUDENT_RATIO_MAX_HIGH}
 
 RECIPES: dict[str, Recipe] = {
     "paper": Recipe(
@@ -308,8 +305,7 @@ RECIPES: dict[str, Recipe] = {
         "walk_terrain_v7_leg_noclock with joint_torque_limits at -0.1 (the paper's -0.01): sustained torque "
         "saturation, the v7 arms' new stage-04 failure, paid for; continue from "
         "checkpoints/walk_terrain_stiff_stop_h100",
-        _walk_v8_env(terminate_leg=True, terrain_types=STAIRS_WEIGHTED_TERRAINS, initial_level_max=2),
-        _WALK_PPO, _WALK_NET),
+        _V8_LEG_ENV, _WALK_PPO, _WALK_NET),
     "walk_terrain_v8_torque_noclock": Recipe(
         "walk_terrain_v8_torque_noclock",
         "walk_terrain_v6_stiff_stop_noclock (the 5735 policy's recipe) with joint_torque_limits at -0.1 (the "
@@ -322,24 +318,22 @@ RECIPES: dict[str, Recipe] = {
         "walk_terrain_v8_leg_torque_noclock with the student on 0.8 of the envs (lambda max; 0.5 before): "
         "the student, the deployed actor, trails the teacher not for its map's noise; continue from "
         "checkpoints/walk_terrain_leg_torque_h100",
-        _walk_v8_env(terminate_leg=True, terrain_types=STAIRS_WEIGHTED_TERRAINS, initial_level_max=2),
-        {**_WALK_PPO, "student_ratio_max": STUDENT_RATIO_MAX_HIGH}, _WALK_NET),
+        _V8_LEG_ENV, _STUDENT08_PPO, _WALK_NET),
     "walk_terrain_v9_yawmean_noclock": Recipe(
         "walk_terrain_v9_yawmean_noclock",
         "walk_terrain_v8_leg_torque_student08_noclock + tracking_ang_vel_mean 1.0 (the yaw-rate error "
         "averaged over about a gait cycle, exp(-16 e^2)): the policy turns 4.4 deg/s under a held yaw rate "
         "of 0; continue from checkpoints/walk_terrain_student08_h200",
-        _walk_v9_mean_env(),
-        {**_WALK_PPO, "student_ratio_max": STUDENT_RATIO_MAX_HIGH}, _WALK_NET),
+        dataclasses.replace(_V8_LEG_ENV, reward_scales={**_V8_LEG_ENV.reward_scales,
+                                                        "tracking_ang_vel_mean": YAW_MEAN_TRACKING_SCALE}),
+        _STUDENT08_PPO, _WALK_NET),
     "walk_terrain_v9_yawsharp_noclock": Recipe(
         "walk_terrain_v9_yawsharp_noclock",
         "walk_terrain_v8_leg_torque_student08_noclock with the yaw-rate tracking 4x sharper (k 16, the "
         "paper's 4): the policy turns 4.4 deg/s under a held yaw rate of 0; continue from "
         "checkpoints/walk_terrain_student08_h200",
-        dataclasses.replace(
-            _walk_v8_env(terminate_leg=True, terrain_types=STAIRS_WEIGHTED_TERRAINS, initial_level_max=2),
-            yaw_tracking_sharpness=YAW_TRACKING_SHARPNESS_HIGH),
-        {**_WALK_PPO, "student_ratio_max": STUDENT_RATIO_MAX_HIGH}, _WALK_NET),
+        dataclasses.replace(_V8_LEG_ENV, yaw_tracking_sharpness=YAW_TRACKING_SHARPNESS_HIGH),
+        _STUDENT08_PPO, _WALK_NET),
 }
 
 

@@ -13,7 +13,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from gaphl.core.rotations import quat_rotate, quat_rotate_inv, quat_yaw, yaw_rotate_inv
+from gaphl.core.rotations import quat_rotate_inv, quat_yaw, world_yaw_rate, yaw_rotate_inv
 from gaphl.sim import commands, contacts, gait, physics, scene, terminations
 from gaphl.sim import rewards as R
 from gaphl.sim import terrain as T
@@ -101,7 +101,7 @@ def measure(data, info: dict, act, torque, torque_desired, ids: ModelIds, cfg, s
     geom_pos = data.geom_xpos[ids.body_contact_geoms]
     body_clearance = (geom_pos[:, 2] - T.terrain_height_at(local, geom_pos[:, :2])
                       - jnp.asarray(ids.body_contact_rbound_m))
-    yaw_rate = jnp.dot(quat_rotate(quat, qvel[3:6]), jnp.array([0.0, 0.0, 1.0]))  # free joint: body-frame w
+    yaw_rate = world_yaw_rate(quat, qvel[3:6])
     x = R.RewardInputs(
         command=info["command"], base_lin_vel_yaw=yaw_rotate_inv(yaw, lin_vel_world),
         base_ang_vel=qvel[3:6], base_yaw_rate=yaw_rate,
