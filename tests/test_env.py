@@ -291,7 +291,7 @@ def test_a_joint_past_its_hard_stop_terminates_only_when_asked():
         return SimpleNamespace(body_clearance_m=jnp.ones(10), base_height=jnp.float32(0.84),
                                gravity=jnp.array([0.0, 0.0, -1.0]), finite=jnp.bool_(True),
                                joint_stop_overshoot_rad=jnp.float32(overshoot_rad),
-                               leg_contact_count=jnp.float32(0.0))
+                               leg_contact_count=jnp.float32(0.0), torque_saturation_steps=jnp.int32(0))
 
     info = {"step_count": jnp.int32(3)}
     margin = terminations.JOINT_STOP_MARGIN_RAD
@@ -314,7 +314,8 @@ def test_a_thigh_or_shin_at_the_terrain_terminates_only_when_asked():
         return SimpleNamespace(body_clearance_m=jnp.ones(10), base_height=jnp.float32(0.84),
                                gravity=jnp.array([0.0, 0.0, -1.0]), finite=jnp.bool_(True),
                                joint_stop_overshoot_rad=jnp.float32(0.0),
-                               leg_contact_count=jnp.float32(leg_contacts))
+                               leg_contact_count=jnp.float32(leg_contacts),
+                               torque_saturation_steps=jnp.int32(0))
 
     info = {"step_count": jnp.int32(3)}
     on = env_lib.GaphlEnv.__new__(env_lib.GaphlEnv)
@@ -325,6 +326,44 @@ def test_a_thigh_or_shin_at_the_terrain_terminates_only_when_asked():
     assert bool(on._terminate(measured(1), info)[0])
     assert not bool(on._terminate(measured(0), info)[0])
     assert not bool(off._terminate(measured(2), info)[0])
+
+
+def test_a_joint_saturated_longer_than_half_a_second_terminates_only_when_asked():
+    """``terminate_torque_saturation``: a saturation run of 26 control steps (0.52 s at 50 Hz) ends the
+    episode, 25 (0.5 s) does not (stage 04's torque-limit failure); off (the paper's preset) no run does."""
+    from types import SimpleNamespace
+
+    def measured(run_steps):  # standing, upright, inside every range, no leg contact: only the run can end it
+        return SimpleNamespace(body_clearance_m=jnp.ones(10), base_height=jnp.float32(0.84),
+                               gravity=jnp.array([0.0, 0.0, -1.0]), finite=jnp.bool_(True),
+                               joint_stop_overshoot_rad=jnp.float32(0.0), leg_contact_count=jnp.float32(0.0),
+                               torque_saturation_steps=jnp.int32(run_steps))
+
+    info = {"step_count": jnp.int32(30)}
+    on = env_lib.GaphlEnv.__new__(env_lib.GaphlEnv)
+    on.cfg = dataclasses.replace(env_lib.default_config(), terminate_torque_saturation=True)
+    off = env_lib.GaphlEnv.__new__(env_lib.GaphlEnv)
+    off.cfg = env_lib.default_config()
+    assert not off.cfg.terminate_torque_saturation and on.cfg.ctrl_dt_s == 0.02
+    assert bool(on._terminate(measured(26), info)[0])
+    assert not bool(on._terminate(measured(25), info)[0])
+    assert not bool(off._terminate(measured(200), info)[0])
+
+
+def test_the_step_counts_the_torque_saturation_run(sim):
+    """info["torque_saturation_steps"] starts at 0; standing still nothing saturates, and a hard action
+    saturates some joint: the run is +1 per saturated step (the demand read off the PD law of the last
+    physics step against its clipped torque), 0 otherwise."""
+    env, reset_from, step = sim
+    state = flat_batch(reset_from, [0.0, 0.0, 0.0])
+    np.testing.assert_array_equal(state.info["torque_saturation_steps"], 0)
+    state = step(state, jnp.zeros((N, env.action_size)))
+    np.testing.assert_array_equal(state.info["torque_saturation_steps"], 0)
+    hard = jnp.full((N, env.action_size), 8.0)  # 2 rad past default on every joint: the PD law saturates
+    state = step(state, hard)
+    np.testing.assert_array_equal(state.info["torque_saturation_steps"], 1)
+    state = step(state, hard)
+    np.testing.assert_array_equal(state.info["torque_saturation_steps"], 2)
 
 
 def test_the_step_measures_the_share_past_a_hard_stop(sim):

@@ -278,3 +278,15 @@ def test_walk_terrain_v9_yawmean_is_student08_with_the_gait_cycle_yaw_error_paid
     assert dataclasses.replace(arm.env, reward_scales=src.env.reward_scales) == src.env
     assert arm.env.yaw_error_filter_s == 1.0 and arm.env.yaw_tracking_sharpness == 4.0
     assert arm.ppo == src.ppo and arm.network == src.network
+
+
+def test_walk_terrain_v10_is_yawmean_with_the_torque_saturation_judged_in_training():
+    src = recipes.get("walk_terrain_v9_yawmean_noclock")
+    arm = recipes.get("walk_terrain_v10_yawmean_torque_noclock")
+    assert not src.env.terminate_torque_saturation and arm.env.terminate_torque_saturation
+    assert dataclasses.replace(arm.env, terminate_torque_saturation=False) == src.env
+    assert arm.ppo == src.ppo and arm.network == src.network
+    # stage 04 judges it itself: its env never ends an episode for it
+    from gaphl.evaluation import rollout
+    judged = rollout.policy_env_config({"env_config": recipes.env_config_to_dict(arm.env)})
+    assert not judged.terminate_torque_saturation

@@ -66,3 +66,21 @@ def test_joint_stop_overshoot_by_hand_on_numpy_and_jax():
     out = terminations.joint_stop_overshoot(jnp.asarray(q, jnp.float32), jnp.asarray(rng, jnp.float32))
     np.testing.assert_allclose(np.asarray(out), want, atol=1e-6)
     assert terminations.JOINT_STOP_MARGIN_RAD == 0.05   # stage 04's margin: 0.06 fails, 0.03 does not
+
+
+def test_torque_saturation_run_by_hand_on_numpy_and_jax():
+    """The run grows by one on a step where some joint's demand exceeds what was applied, and restarts at 0
+    on a step where none does; 0.5 s at 50 Hz allows 25 steps (stage 04's and the env's limit)."""
+    import jax.numpy as jnp
+
+    demanded = np.array([[70.0, 10.0], [50.0, -10.0], [5.0, -90.0]])  # [steps, joints], N m
+    applied = np.array([[60.0, 10.0], [50.0, -10.0], [5.0, -60.0]])  # clipped at +-60
+    run, runs = 3, []
+    for d, a in zip(demanded, applied, strict=True):
+        run = terminations.torque_saturation_run(run, d, a)
+        runs.append(int(run))
+    assert runs == [4, 0, 1]
+    jrun = terminations.torque_saturation_run(jnp.int32(7), jnp.asarray(demanded), jnp.asarray(applied))
+    np.testing.assert_array_equal(np.asarray(jrun), [8, 0, 8])  # each row against the same previous run
+    assert terminations.torque_saturation_max_steps(0.02) == 25
+    assert terminations.torque_saturation_max_steps(0.02, 0.1) == 5

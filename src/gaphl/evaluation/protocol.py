@@ -68,7 +68,7 @@ class SuccessCriteria:
     (<= 0: penetration)."""
     joint_limit_margin_rad: float = terminations.JOINT_STOP_MARGIN_RAD
     """Joint-limit violation if a joint leaves its range by more than this."""
-    max_torque_saturation_s: float = 0.5
+    max_torque_saturation_s: float = terminations.TORQUE_SATURATION_MAX_S
     """Torque-limit violation if some joint's demanded torque exceeds its limit longer than this."""
     ctrl_dt_s: float = 0.02
     """Control period of the recorded trajectory."""

@@ -373,11 +373,12 @@ def policy_env_config(policy_config: dict) -> env_lib.EnvConfig:
     """The env a policy is judged in: the MDP it was trained in (recipes.policy_env_config) on the scripted
     courses (recipes.eval_env_config), no terrain curriculum, and none of the terminations whose cause the
     judge counts itself (``env_lib.judged_termination``: a joint past its stop, a thigh or shin at the
-    terrain): the judge fails the rollout at the same step, and what the robot does after it (walked on, a
-    fall) stays visible, as in the deploy runtime, where nothing ends an episode."""
+    terrain, a joint saturated too long): the judge fails the rollout at the same step, and what the robot
+    does after it (walked on, a fall) stays visible, as in the deploy runtime, where nothing ends an
+    episode."""
     cfg = recipes.eval_env_config(recipes.policy_env_config(policy_config))
     return dataclasses.replace(cfg, curriculum_enabled=False, terminate_past_joint_stop=False,
-                               terminate_leg_contact=False)
+                               terminate_leg_contact=False, terminate_torque_saturation=False)
 
 
 def gait_trace(rollouts: Rollouts, env: env_lib.GaphlEnv, rig, policy, ter: T.Terrain,

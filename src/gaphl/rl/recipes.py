@@ -219,6 +219,9 @@ _WALK_NET = {"init_noise_std": 0.5, "init_noise_std_upper_body": 0.2}
 _V8_LEG_ENV = _walk_v8_env(terminate_leg=True, terrain_types=STAIRS_WEIGHTED_TERRAINS, initial_level_max=2)
 """walk_terrain_v8_leg_torque_noclock's MDP, which student08 and the v9 arms keep."""
 _STUDENT08_PPO = {**_WALK_PPO, "student_ratio_max": STUDENT_RATIO_MAX_HIGH}
+_V9_YAWMEAN_ENV = dataclasses.replace(_V8_LEG_ENV, reward_scales={
+    **_V8_LEG_ENV.reward_scales, "tracking_ang_vel_mean": YAW_MEAN_TRACKING_SCALE})
+"""walk_terrain_v9_yawmean_noclock's MDP, which the v10 arm keeps."""
 
 RECIPES: dict[str, Recipe] = {
     "paper": Recipe(
@@ -324,9 +327,13 @@ RECIPES: dict[str, Recipe] = {
         "walk_terrain_v8_leg_torque_student08_noclock + tracking_ang_vel_mean 1.0 (the yaw-rate error "
         "averaged over about a gait cycle, exp(-16 e^2)): the policy turns 4.4 deg/s under a held yaw rate "
         "of 0; continue from checkpoints/walk_terrain_student08_h200",
-        dataclasses.replace(_V8_LEG_ENV, reward_scales={**_V8_LEG_ENV.reward_scales,
-                                                        "tracking_ang_vel_mean": YAW_MEAN_TRACKING_SCALE}),
-        _STUDENT08_PPO, _WALK_NET),
+        _V9_YAWMEAN_ENV, _STUDENT08_PPO, _WALK_NET),
+    "walk_terrain_v10_yawmean_torque_noclock": Recipe(
+        "walk_terrain_v10_yawmean_torque_noclock",
+        "walk_terrain_v9_yawmean_noclock + a joint saturated longer than 0.5 s in a row ends the episode "
+        "(stage 04's torque-limit failure, judged in training): 7343's student fails the gaps at the waist "
+        "pitch's torque limit; continue from checkpoints/walk_terrain_yawmean_h200",
+        dataclasses.replace(_V9_YAWMEAN_ENV, terminate_torque_saturation=True), _STUDENT08_PPO, _WALK_NET),
     "walk_terrain_v9_yawsharp_noclock": Recipe(
         "walk_terrain_v9_yawsharp_noclock",
         "walk_terrain_v8_leg_torque_student08_noclock with the yaw-rate tracking 4x sharper (k 16, the "

@@ -44,6 +44,7 @@ keep the terrain at auto-reset: the eval stage), ``gait_phase``, ``gait_frequenc
 ``foot_contact_time_s``, ``terrain_type``, ``terrain_level``, ``box_pos``, ``box_half_size`` (MAX_BOXES, 3),
 ``spawn_xy``, ``spawn_yaw_rad``, ``heading_target_rad`` (``EnvConfig.heading_command``'s target; 0 when
 off), ``yaw_error_mean_rad_s`` (the yaw-rate error's EMA, ``EnvConfig.yaw_error_filter_s``),
+``torque_saturation_steps`` (control steps in a row with some joint saturated),
 ``command_speed_sum``, ``height_offset_m``, ``history`` (H, 106),
 ``randomization`` (``randomize.Randomization``), ``base_pos``, ``base_quat`` (wxyz), ``truncation``,
 ``episode_distance_m`` (distance walked by the last finished episode, logged at its reset), and the
@@ -221,6 +222,11 @@ class EnvConfig:
     """Terminate when a thigh or shin touches the terrain (``model_ids.UNDESIRED_CONTACT_GEOMS``): stage 04's
     leg body-contact failure, judged in training too (off in the paper's preset, which only penalizes it
     through ``undesired_contacts``)."""
+    terminate_torque_saturation: bool = False
+    """Terminate when some joint's PD law has demanded more than its torque limit for longer than
+    ``terminations.TORQUE_SATURATION_MAX_S`` in a row (``info["torque_saturation_steps"]``): stage 04's
+    torque-limit failure, judged in training too (off in the paper's preset, which only penalizes the clipped
+    torque through ``joint_torque_limits``)."""
     # feet
     contact_force_threshold_n: float = 5.0
     hold_search_m: float = 0.3
@@ -395,6 +401,7 @@ def initial_info(k_rng: jax.Array, k_offset: jax.Array, terrain_type, level, ter
         "terrain_level": jnp.asarray(level, jnp.int32), "box_pos": terrain.box_pos,
         "box_half_size": terrain.box_half_size, "spawn_xy": spawn_xy, "spawn_yaw_rad": yaw_rad,
         "heading_target_rad": jnp.float32(0.0), "yaw_error_mean_rad_s": jnp.float32(0.0),
+        "torque_saturation_steps": jnp.int32(0),
         "command_speed_sum": jnp.float32(0.0),
         "height_offset_m": sensors.episode_height_offset_m(k_offset, cfg),
         "history": jnp.zeros((HISTORY_LENGTH, O.O_PRO_SIZE)), "randomization": dr,
@@ -630,14 +637,15 @@ class GaphlEnv(Env):
 
     def _terminate(self, m: Measured, info: dict) -> tuple[jnp.ndarray, jnp.ndarray]:
         """(terminated, timeout), bools: a fall (base height or tilt), a torso/head/arm geom at the terrain,
-        a non-finite state, (``terminate_past_joint_stop``) a joint past its hard stop or
-        (``terminate_leg_contact``) a thigh/shin at the terrain terminates; reaching ``episode_steps`` times
-        out."""
+        a non-finite state, (``terminate_past_joint_stop``) a joint past its hard stop,
+        (``terminate_leg_contact``) a thigh/shin at the terrain or (``terminate_torque_saturation``) a joint
+        saturated too long terminates; reaching ``episode_steps`` times out."""
         cfg = self.cfg
         body_contact = jnp.any(m.body_clearance_m < cfg.body_contact_margin_m)
         fell = terminations.fallen(m.base_height, m.gravity, cfg.min_base_height_m, cfg.max_tilt_rad)
         judged = judged_termination(cfg, m.joint_stop_overshoot_rad > terminations.JOINT_STOP_MARGIN_RAD,
-                                    m.leg_contact_count > 0)
+                                    m.leg_contact_count > 0, m.torque_saturation_steps
+                                    > terminations.torque_saturation_max_steps(cfg.ctrl_dt_s))
         terminated = fell | body_contact | ~m.finite | judged
         timeout = info["step_count"] + 1 >= cfg.episode_steps
         return terminated, timeout
@@ -664,6 +672,7 @@ class GaphlEnv(Env):
             **info, "rng": rng, "step_count": step_count, "command": command,
             "heading_target_rad": heading_target,
             "yaw_error_mean_rad_s": m.reward_inputs.yaw_error_mean_rad_s,
+            "torque_saturation_steps": m.torque_saturation_steps,
             "gait_phase": act.gait_phase, "gait_frequency_hz": act.gait_frequency_hz,
             "gait_filter_hz": act.gait_filter_hz, "prev_action": act.action,
             "prev_prev_action": info["prev_action"],
@@ -717,12 +726,16 @@ def grid_heightmap(local: T.Terrain, base_pos: jnp.ndarray, yaw: jnp.ndarray) ->
     return grid.clip_heights(T.heightmap(local, base_pos, yaw)).reshape(-1)
 
 
-def judged_termination(cfg: EnvConfig, past_stop: jnp.ndarray, leg_contact: jnp.ndarray) -> jnp.ndarray:
+def judged_termination(cfg: EnvConfig, past_stop: jnp.ndarray, leg_contact: jnp.ndarray,
+                       saturated_too_long: jnp.ndarray | bool = False) -> jnp.ndarray:
     """The terminations whose cause stage 04 judges itself: (``terminate_past_joint_stop``) a joint more than
     ``terminations.JOINT_STOP_MARGIN_RAD`` past its stop, (``terminate_leg_contact``) a thigh/shin at the
-    terrain. The env's termination rule and the evaluation's reading of it (``measure/past_joint_stop``,
-    ``measure/leg_contact_count`` of the terminal step) both call this."""
-    return (cfg.terminate_past_joint_stop & past_stop) | (cfg.terminate_leg_contact & leg_contact)
+    terrain, (``terminate_torque_saturation``) a saturation run longer than
+    ``terminations.TORQUE_SATURATION_MAX_S``. The env's termination rule and the evaluation's reading of it
+    (``measure/past_joint_stop``, ``measure/leg_contact_count`` of the terminal step) both call this; the
+    evaluation judges in an env with all three off (``evaluation.rollout.policy_env_config``)."""
+    return ((cfg.terminate_past_joint_stop & past_stop) | (cfg.terminate_leg_contact & leg_contact)
+            | (cfg.terminate_torque_saturation & saturated_too_long))
 
 
 __all__ = ["CURRICULA", "EnvConfig", "body_clearance_m", "GaphlEnv", "HISTORY_LENGTH", "MEASURE_METRICS",

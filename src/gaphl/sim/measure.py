@@ -51,6 +51,7 @@ class Measured(NamedTuple):
     body_clearance_m: jax.Array  # (10,) model_ids.BODY_CONTACT_GEOMS bounding-sphere clearance, m
     leg_contact_count: jax.Array  # () model_ids.UNDESIRED_CONTACT_GEOMS touching the terrain
     joint_stop_overshoot_rad: jax.Array  # () the largest distance of a joint past its hard stop (0 inside)
+    torque_saturation_steps: jax.Array  # () int32 steps in a row (this one too) with some joint saturated
     finite: jax.Array  # () bool, qpos and qvel finite
     reward_inputs: R.RewardInputs
 
@@ -126,6 +127,8 @@ def measure(data, info: dict, act, torque, torque_desired, ids: ModelIds, cfg, s
         prev_air_time_s=info["foot_air_time_s"], air_time_s=air, contact_time_s=contact_time,
         joint_acc=joint_acc, torque=torque, body_clearance_m=body_clearance,
         leg_contact_count=n_undesired,
+        torque_saturation_steps=terminations.torque_saturation_run(info["torque_saturation_steps"],
+                                                                  torque_desired, torque),
         joint_stop_overshoot_rad=jnp.max(terminations.joint_stop_overshoot(
             x.joint_pos, jnp.asarray(rc.JOINT_RANGE_RAD, x.joint_pos.dtype))),
         finite=jnp.all(jnp.isfinite(qpos)) & jnp.all(jnp.isfinite(qvel)), reward_inputs=x)

@@ -8,6 +8,8 @@ numpy in -> numpy out, JAX in -> JAX out (jit-safe); JAX is never imported here
 
 from __future__ import annotations
 
+import math
+
 from gaphl.core.rotations import array_module
 
 FALL_MIN_BASE_HEIGHT_M = 0.45
@@ -47,3 +49,21 @@ def joint_stop_overshoot(joint_pos_rad, joint_range_rad):
     lo, hi = joint_range_rad[..., 0], joint_range_rad[..., 1]
     return xp.maximum(xp.maximum(lo - joint_pos_rad, joint_pos_rad - hi), 0.0)
 
+
+TORQUE_SATURATION_MAX_S = 0.5
+"""Some joint's PD law demanding more than its torque limit for longer than this, in a row, has violated the
+safety constraint: stage 04's torque-limit failure (brief saturation is normal), and with
+``EnvConfig.terminate_torque_saturation`` the env's termination."""
+
+
+def torque_saturation_run(previous_steps, demanded_torque_nm, applied_torque_nm):
+    """The run of consecutive control steps with some joint saturated, after this step: ``previous_steps``
+    + 1 where a joint's demanded torque [..., J] exceeds its applied (clipped) one in magnitude, else 0."""
+    xp = array_module(demanded_torque_nm, applied_torque_nm)
+    saturated = xp.any(xp.abs(demanded_torque_nm) > xp.abs(applied_torque_nm), axis=-1)
+    return xp.where(saturated, previous_steps + 1, 0)
+
+
+def torque_saturation_max_steps(ctrl_dt_s: float, max_s: float = TORQUE_SATURATION_MAX_S) -> int:
+    """Control steps a saturation run may last (a run longer than this violates): floor(max_s / dt)."""
+    return int(math.floor(max_s / ctrl_dt_s + 1e-9))
