@@ -74,7 +74,7 @@ def test_env_steers_at_reset_and_every_step(heading_env):
                                 action=one["prev_action"])
     m = types.SimpleNamespace(torque=one["prev_torque"], lin_vel_world=jnp.zeros(3), air_time_s=jnp.zeros(2),
                               contact_time_s=jnp.zeros(2), base_pos=one["base_pos"], quat=one["base_quat"],
-                              yaw=one["heading_target_rad"] - 0.4,
+                              yaw=one["heading_target_rad"] - 0.4, torque_saturation_steps=jnp.int32(0),
                               reward_inputs=types.SimpleNamespace(yaw_error_mean_rad_s=jnp.float32(0.07)))
     nxt = env._next_info(one, one["rng"], jax.random.PRNGKey(9), act, m, one["randomization"],
                          jnp.bool_(False))

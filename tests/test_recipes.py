@@ -287,6 +287,6 @@ def test_walk_terrain_v10_is_yawmean_with_the_torque_saturation_judged_in_traini
     assert dataclasses.replace(arm.env, terminate_torque_saturation=False) == src.env
     assert arm.ppo == src.ppo and arm.network == src.network
     # stage 04 judges it itself: its env never ends an episode for it
-    from gaphl.evaluation import rollout
-    judged = rollout.policy_env_config({"env_config": recipes.env_config_to_dict(arm.env)})
+    from gaphl.evaluation import rollout as er
+    judged = er.policy_env_config({"env_config": recipes.env_config_to_dict(arm.env)})
     assert not judged.terminate_torque_saturation
