@@ -215,7 +215,7 @@ def judge_rollouts(
     if past_stop is not None:
         joint_violation = joint_violation | np.asarray(past_stop, bool)
     saturated = np.abs(np.asarray(demanded_torque_nm)) > np.asarray(torque_limit_nm)  # [B, T, J]
-    max_run = int(math.floor(criteria.max_torque_saturation_s / criteria.ctrl_dt_s))
+    max_run = terminations.torque_saturation_max_steps(criteria.ctrl_dt_s, criteria.max_torque_saturation_s)
     torque_violation = saturation_too_long(saturated.any(axis=-1), max_run)
 
     reached = progress >= criteria.distance_m
@@ -251,7 +251,7 @@ def saturation_too_long(saturated: np.ndarray, max_run_steps: int) -> np.ndarray
     run = np.zeros(saturated.shape[0], dtype=np.int64)
     too_long = np.zeros(saturated.shape, dtype=bool)
     for i in range(saturated.shape[1]):
-        run = np.where(saturated[:, i], run + 1, 0)
+        run = terminations.saturation_run(run, saturated[:, i])
         too_long[:, i] = run > max_run_steps
     return too_long
 

@@ -56,12 +56,19 @@ safety constraint: stage 04's torque-limit failure (brief saturation is normal),
 ``EnvConfig.terminate_torque_saturation`` the env's termination."""
 
 
-def torque_saturation_run(previous_steps, demanded_torque_nm, applied_torque_nm):
-    """The run of consecutive control steps with some joint saturated, after this step: ``previous_steps``
-    + 1 where a joint's demanded torque [..., J] exceeds its applied (clipped) one in magnitude, else 0."""
-    xp = array_module(demanded_torque_nm, applied_torque_nm)
-    saturated = xp.any(xp.abs(demanded_torque_nm) > xp.abs(applied_torque_nm), axis=-1)
+def saturation_run(previous_steps, saturated):
+    """The run of consecutive saturated control steps after this one: ``previous_steps`` + 1 where
+    ``saturated`` [...] (bool), else 0 (the env's counter and stage 04's judge both step it)."""
+    xp = array_module(saturated)
     return xp.where(saturated, previous_steps + 1, 0)
+
+
+def torque_saturation_run(previous_steps, demanded_torque_nm, applied_torque_nm):
+    """:func:`saturation_run` of "some joint saturated": a joint's demanded torque [..., J] exceeds its
+    applied (clipped) one in magnitude."""
+    xp = array_module(demanded_torque_nm, applied_torque_nm)
+    return saturation_run(previous_steps, xp.any(xp.abs(demanded_torque_nm) > xp.abs(applied_torque_nm),
+                                                 axis=-1))
 
 
 def torque_saturation_max_steps(ctrl_dt_s: float, max_s: float = TORQUE_SATURATION_MAX_S) -> int:
